@@ -1,0 +1,41 @@
+# Make is the driver only: the cache logic lives in `cari` (DESIGN.md §5).
+ENV     ?= hopper-medium
+PROFILE ?= smoke
+SEED    ?= 0
+SET     ?=
+CARGO   ?= cargo
+BIN     := target/release/cari
+PY      := .venv/bin/python
+
+.PHONY: setup build pipeline status test lint bench clean-runs help
+
+help:
+	@echo "make pipeline ENV=hopper-medium [PROFILE=smoke|local|paper] [SEED=0]  - run one pipeline cell"
+	@echo "make status   ENV=...                                                   - what is up to date, and why not"
+	@echo "make test                                                               - all tests"
+	@echo "make bench                                                              - benchmarks beside the references"
+
+setup:
+	@bash scripts/setup.sh
+
+build: setup
+	$(CARGO) build --release --locked
+
+pipeline: build
+	$(BIN) pipeline --env $(ENV) --profile $(PROFILE) --seed $(SEED) $(foreach s,$(SET),--set $(s))
+
+status: build
+	$(BIN) status --env $(ENV) --profile $(PROFILE) --seed $(SEED) $(foreach s,$(SET),--set $(s))
+
+test: setup
+	$(CARGO) test --release --locked
+
+lint: setup
+	$(CARGO) fmt --check
+	$(CARGO) clippy --release --all-targets -- -D warnings
+
+bench: build
+	bash benches/run.sh
+
+clean-runs:
+	rm -rf data/runs

@@ -1,0 +1,92 @@
+#!/usr/bin/env bash
+# Idempotent, pinned, checksummed setup for a fresh machine (DESIGN.md §3).
+#  - Debian libhdf5-dev + pkg-config (hdf5-metno links the system HDF5 1.10.8)
+#  - libmujoco.so.3.17.0 from the PyPI wheel mujoco==3.17.0 -> third_party/mujoco-3.17.0/lib
+#  - hopper.xml / walker2d.xml (+ LICENSE) from the gymnasium 1.4.0 wheel -> third_party/gymnasium-assets
+#  - a venv (.venv) with the Python packages the tests use to check our files.
+# Nothing here downloads outside the package registries.
+set -euo pipefail
+ROOT="$(cd "$(dirname "$0")/.." && pwd)"
+TP="$ROOT/third_party"
+MJ_VER=3.17.0
+MJ_WHL_SHA=d66928d86a2d1b601bbaa4dc11db50214d17d5301bb8afd84721313b67ff0874
+MJ_LIB_SHA=23496b023ee80fb61ab71167e94bc649f9941710fde96b18bb8204fb332523ad
+GYM_VER=1.4.0
+GYM_WHL_SHA=1cb947c59e7c72d8eabb2c2274c00cd20948e69f8452a9ef4092223be24fdf0e
+PY="${PYTHON:-python3}"
+
+log() { printf '[setup] %s\n' "$*" >&2; }
+
+# 1. System packages (only when missing).
+if ! pkg-config --exists hdf5 2>/dev/null; then
+  log "installing libhdf5-dev pkg-config (apt)"
+  SUDO=""; [ "$(id -u)" = 0 ] || SUDO="sudo"
+  $SUDO apt-get update -qq
+  DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq libhdf5-dev pkg-config >/dev/null
+fi
+
+fetch_wheel() { # name==ver sha extra-pip-args... -> prints path
+  local spec="$1" sha="$2"; shift 2
+  local dir="$TP/wheels"; mkdir -p "$dir"
+  local name="${spec%%==*}" ver="${spec##*==}"
+  local whl; whl="$(ls "$dir"/"$name"-"$ver"-*.whl 2>/dev/null | head -n1 || true)"
+  if [ -z "$whl" ]; then
+    log "downloading $spec"
+    "$PY" -m pip download --no-deps --only-binary=:all: "$@" "$spec" -d "$dir" -q
+    whl="$(ls "$dir"/"$name"-"$ver"-*.whl | head -n1)"
+  fi
+  echo "$sha  $whl" | sha256sum -c --quiet - >&2 || { log "checksum mismatch: $whl"; rm -f "$whl"; exit 1; }
+  echo "$whl"
+}
+
+# 2. MuJoCo shared library.
+MJ="$TP/mujoco-$MJ_VER"
+if [ ! -f "$MJ/lib/libmujoco.so.$MJ_VER" ]; then
+  WHL="$(fetch_wheel "mujoco==$MJ_VER" "$MJ_WHL_SHA" --python-version 3.11 --implementation cp --abi cp311 --platform manylinux_2_28_x86_64)"
+  mkdir -p "$MJ/lib"
+  "$PY" - "$WHL" "$MJ" "$MJ_VER" <<'PY'
+import os, sys, zipfile
+whl, dest, ver = sys.argv[1:]
+with zipfile.ZipFile(whl) as z:
+    for n in z.namelist():
+        if n == f"mujoco/libmujoco.so.{ver}":
+            open(os.path.join(dest, "lib", os.path.basename(n)), "wb").write(z.read(n))
+        elif n.endswith("licenses/LICENSE"):
+            open(os.path.join(dest, "LICENSE"), "wb").write(z.read(n))
+PY
+fi
+echo "$MJ_LIB_SHA  $MJ/lib/libmujoco.so.$MJ_VER" | sha256sum -c --quiet -
+ln -sfn "libmujoco.so.$MJ_VER" "$MJ/lib/libmujoco.so"
+
+# 3. Model XMLs (gymnasium 1.4.0, MIT).
+ASSETS="$TP/gymnasium-assets"
+if [ ! -f "$ASSETS/walker2d.xml" ] || [ ! -f "$ASSETS/hopper.xml" ]; then
+  WHL="$(fetch_wheel "gymnasium==$GYM_VER" "$GYM_WHL_SHA")"
+  mkdir -p "$ASSETS"
+  "$PY" - "$WHL" "$ASSETS" <<'PY'
+import os, sys, zipfile
+whl, dest = sys.argv[1:]
+want = {"gymnasium/envs/mujoco/assets/hopper.xml": "hopper.xml",
+        "gymnasium/envs/mujoco/assets/walker2d.xml": "walker2d.xml"}
+with zipfile.ZipFile(whl) as z:
+    for n in z.namelist():
+        if n in want:
+            open(os.path.join(dest, want[n]), "wb").write(z.read(n))
+        elif n.endswith(".dist-info/licenses/LICENSE") or n.endswith(".dist-info/LICENSE"):
+            open(os.path.join(dest, "LICENSE"), "wb").write(z.read(n))
+PY
+fi
+
+# 4. Test venv (pinned). Skipped with CARI_NO_VENV=1 (a user who only wants the binary).
+if [ "${CARI_NO_VENV:-0}" != 1 ]; then
+  VENV="$ROOT/.venv"
+  STAMP="$VENV/.cari-reqs"
+  REQS="$ROOT/scripts/requirements-test.txt"
+  if [ ! -f "$STAMP" ] || ! cmp -s "$REQS" "$STAMP"; then
+    log "creating test venv $VENV"
+    "$PY" -m venv "$VENV"
+    "$VENV/bin/pip" install -q --disable-pip-version-check -r "$REQS"
+    cp "$REQS" "$STAMP"
+  fi
+fi
+log "ok"

@@ -1,0 +1,168 @@
+//! D4RL-protocol datasets made in our own MuJoCo envs (DESIGN.md §7): a behaviour policy runs
+//! whole episodes (reset noise, 1000-step limit) until the requested number of rows, and the
+//! rows are written in D4RL's HDF5 layout (`observations`, `actions`, `next_observations`,
+//! `rewards`, `terminals`, `timeouts`, `infos/qpos`, `infos/qvel`, `infos/action_log_probs`,
+//! `metadata/*`; gzip as D4RL's `collect_data.py`). Episodes are generated in parallel waves;
+//! episode `i` uses the stream (seed, "generate", i), so the bytes do not depend on threads.
+
+use super::{Domain, StateMatrix, Transitions, number_episodes};
+use crate::envs::eval::Policy;
+use crate::envs::{EnvModel, LocoEnv};
+use crate::error::{Error, Result};
+use crate::rng::Rng;
+use rayon::prelude::*;
+use std::path::Path;
+
+/// Episodes run per parallel wave (fixed, so output is independent of the thread count).
+const WAVE: usize = 32;
+
+/// Rolls `policy` out until `rows` transitions exist. The last episode is cut at `rows` and its
+/// last row marked as a timeout, so every episode in the file ends with a flag.
+pub fn rollout_dataset(model: &EnvModel, policy: &dyn Policy, rows: usize, seed: u64, purpose: &str, domain: Domain) -> Result<Transitions> {
+    if rows == 0 {
+        return Err(Error::Invalid("generate: rows must be > 0".into()));
+    }
+    let name = model.name;
+    let (od, ad, nq, nv) = (name.obs_dim(), name.act_dim(), model.nq(), model.nv());
+    let mut t = Transitions { obs_dim: od, act_dim: ad, ..Default::default() };
+    let mut qpos = Vec::new();
+    let mut qvel = Vec::new();
+    let mut next_ep = 0u64;
+    while t.len() < rows {
+        let eps: Vec<Transitions> = (next_ep..next_ep + WAVE as u64)
+            .into_par_iter()
+            .map(|i| episode(model, policy, Rng::stream(seed, purpose, i)))
+            .collect::<Result<_>>()?;
+        next_ep += WAVE as u64;
+        for e in eps {
+            if t.len() >= rows {
+                break;
+            }
+            let take = e.len().min(rows - t.len());
+            let mut e = if take < e.len() { e.select(&(0..take).collect::<Vec<_>>()) } else { e };
+            if !(e.terminals[take - 1] || e.timeouts[take - 1]) {
+                e.timeouts[take - 1] = true;
+            }
+            let q = e.qpos.take().expect("episode has qpos");
+            let v = e.qvel.take().expect("episode has qvel");
+            qpos.extend_from_slice(&q.data);
+            qvel.extend_from_slice(&v.data);
+            t.append(&e)?;
+        }
+    }
+    let ends: Vec<bool> = t.terminals.iter().zip(&t.timeouts).map(|(a, b)| *a || *b).collect();
+    let (ep, st) = number_episodes(&ends);
+    t.episode = ep;
+    t.step = st;
+    t.domain = vec![domain; t.len()];
+    t.qpos = Some(StateMatrix { dim: nq, data: qpos });
+    t.qvel = Some(StateMatrix { dim: nv, data: qvel });
+    Ok(t)
+}
+
+/// One whole episode (terminal wins over the time limit).
+fn episode(model: &EnvModel, policy: &dyn Policy, rng: Rng) -> Result<Transitions> {
+    let name = model.name;
+    let (od, ad) = (name.obs_dim(), name.act_dim());
+    let mut env = LocoEnv::new(model, rng);
+    env.reset();
+    let mut t = Transitions { obs_dim: od, act_dim: ad, ..Default::default() };
+    let (mut qp, mut qv) = (Vec::new(), Vec::new());
+    let mut obs = env.obs();
+    let mut act = vec![0.0; ad];
+    let mut next = vec![0.0; od];
+    loop {
+        qp.extend_from_slice(env.qpos());
+        qv.extend_from_slice(env.qvel());
+        policy.act(&obs, &mut env.rng, &mut act);
+        let s = env.step(&act)?;
+        env.obs_into(&mut next);
+        t.observations.extend(obs.iter().map(|x| *x as f32));
+        t.actions.extend(act.iter().map(|x| *x as f32));
+        t.next_observations.extend(next.iter().map(|x| *x as f32));
+        t.rewards.push(s.reward as f32);
+        t.terminals.push(s.terminated);
+        t.timeouts.push(s.truncated && !s.terminated);
+        t.episode.push(0);
+        t.step.push(env.elapsed - 1);
+        t.domain.push(Domain::Target);
+        if s.terminated || s.truncated {
+            break;
+        }
+        std::mem::swap(&mut obs, &mut next);
+    }
+    t.qpos = Some(StateMatrix { dim: model.nq(), data: qp });
+    t.qvel = Some(StateMatrix { dim: model.nv(), data: qv });
+    Ok(t)
+}
+
+fn h5(file: &Path, e: impl std::fmt::Display) -> Error {
+    Error::Hdf5 { file: file.into(), msg: e.to_string() }
+}
+
+/// Writes `t` in D4RL's layout, atomically (temp file + rename). `metadata` holds string or
+/// integer values stored under `metadata/`.
+pub fn write_d4rl(t: &Transitions, out: &Path, metadata: &[(&str, serde_json::Value)]) -> Result<()> {
+    t.validate(out)?;
+    if let Some(dir) = out.parent().filter(|p| !p.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
+    }
+    crate::data::parquet::sweep_stale_temps(out);
+    let tmp = super::parquet::temp_path(out);
+    let res = (|| -> Result<()> {
+        let f = hdf5::File::create(&tmp).map_err(|e| h5(&tmp, e))?;
+        let n = t.len();
+        let m2 = |v: &[f32], d: usize| ndarray::Array2::from_shape_vec((n, d), v.to_vec()).expect("shape");
+        let put2 = |key: &str, a: ndarray::Array2<f32>| -> Result<()> {
+            f.new_dataset_builder().deflate(4).with_data(&a).create(key).map(|_| ()).map_err(|e| h5(out, format!("{key}: {e}")))
+        };
+        put2("observations", m2(&t.observations, t.obs_dim))?;
+        put2("actions", m2(&t.actions, t.act_dim))?;
+        put2("next_observations", m2(&t.next_observations, t.obs_dim))?;
+        let put1f = |key: &str, v: &[f32]| -> Result<()> {
+            let a = ndarray::Array1::from_vec(v.to_vec());
+            f.new_dataset_builder().deflate(4).with_data(&a).create(key).map(|_| ()).map_err(|e| h5(out, format!("{key}: {e}")))
+        };
+        put1f("rewards", &t.rewards)?;
+        let put1b = |key: &str, v: &[bool]| -> Result<()> {
+            let a = ndarray::Array1::from_vec(v.to_vec());
+            f.new_dataset_builder().deflate(4).with_data(&a).create(key).map(|_| ()).map_err(|e| h5(out, format!("{key}: {e}")))
+        };
+        put1b("terminals", &t.terminals)?;
+        put1b("timeouts", &t.timeouts)?;
+        let infos = f.create_group_builder().obj_track_times(false).create("infos").map_err(|e| h5(out, e))?;
+        for (key, m) in [("qpos", &t.qpos), ("qvel", &t.qvel)] {
+            if let Some(m) = m {
+                let a = ndarray::Array2::from_shape_vec((n, m.dim), m.data.clone()).expect("shape");
+                infos.new_dataset_builder().deflate(4).with_data(&a).create(key).map_err(|e| h5(out, format!("infos/{key}: {e}")))?;
+            }
+        }
+        // Uniform actions on [-1, 1]^d have log-density -d·ln 2; policies with a density
+        // (SAC, issue 5) will record their own.
+        let lp = ndarray::Array1::from_elem(n, -(t.act_dim as f32) * std::f32::consts::LN_2);
+        infos.new_dataset_builder().deflate(4).with_data(&lp).create("action_log_probs").map_err(|e| h5(out, e))?;
+        let meta = f.create_group_builder().obj_track_times(false).create("metadata").map_err(|e| h5(out, e))?;
+        for (k, v) in metadata {
+            match v {
+                serde_json::Value::Number(x) if x.is_i64() => {
+                    let a = ndarray::arr0(x.as_i64().expect("i64"));
+                    meta.new_dataset_builder().with_data(&a).create(*k).map_err(|e| h5(out, e))?;
+                }
+                other => {
+                    let s = match other {
+                        serde_json::Value::String(s) => s.clone(),
+                        o => o.to_string(),
+                    };
+                    let vs: hdf5::types::VarLenUnicode = s.parse().map_err(|e| h5(out, format!("metadata/{k}: {e:?}")))?;
+                    meta.new_dataset_builder().with_data(&ndarray::arr0(vs)).create(*k).map_err(|e| h5(out, e))?;
+                }
+            }
+        }
+        f.close().map_err(|e| h5(&tmp, e))?;
+        std::fs::rename(&tmp, out).map_err(|e| Error::io(out, e))
+    })();
+    if res.is_err() {
+        let _ = std::fs::remove_file(&tmp);
+    }
+    res
+}

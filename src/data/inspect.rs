@@ -1,0 +1,156 @@
+//! Summary statistics of a table or a directory of shards (`cari inspect`).
+
+use super::parquet::{dataset_files, read_table};
+use super::{Domain, Transitions};
+use crate::error::Result;
+use serde::Serialize;
+use std::collections::BTreeMap;
+use std::path::Path;
+
+/// min / mean / max of a column.
+#[derive(Debug, Clone, Serialize)]
+pub struct Range {
+    /// Smallest value.
+    pub min: f64,
+    /// Mean value.
+    pub mean: f64,
+    /// Largest value.
+    pub max: f64,
+}
+
+impl Range {
+    fn of(v: impl Iterator<Item = f64>) -> Option<Range> {
+        let (mut lo, mut hi, mut s, mut n) = (f64::INFINITY, f64::NEG_INFINITY, 0.0, 0usize);
+        for x in v {
+            lo = lo.min(x);
+            hi = hi.max(x);
+            s += x;
+            n += 1;
+        }
+        (n > 0).then(|| Range { min: lo, mean: s / n as f64, max: hi })
+    }
+}
+
+/// What `cari inspect` reports.
+#[derive(Debug, Clone, Serialize)]
+pub struct Summary {
+    /// Files read.
+    pub files: usize,
+    /// Rows in all files.
+    pub rows: usize,
+    /// Episodes (per file, summed).
+    pub episodes: usize,
+    /// Observation width.
+    pub obs_dim: usize,
+    /// Action width.
+    pub act_dim: usize,
+    /// Episode returns.
+    pub returns: Option<Range>,
+    /// Rows with `terminals`.
+    pub terminals: usize,
+    /// Rows with `timeouts`.
+    pub timeouts: usize,
+    /// Rows per domain.
+    pub domains: BTreeMap<String, usize>,
+    /// Rows per hive partition `source=...` (D_total directories).
+    pub partitions: BTreeMap<String, usize>,
+    /// Per column: min/mean/max over all entries.
+    pub columns: BTreeMap<String, Range>,
+    /// Per observation dimension: min/mean/max.
+    pub observation_dims: Vec<Range>,
+}
+
+fn add(cols: &mut BTreeMap<String, Vec<f64>>, name: &str, v: impl Iterator<Item = f64>) {
+    cols.entry(name.into()).or_default().extend(v);
+}
+
+/// Reads every file under `path` and summarises it.
+pub fn inspect(path: &Path) -> Result<Summary> {
+    let files = dataset_files(path)?;
+    let mut vals: BTreeMap<String, Vec<f64>> = BTreeMap::new();
+    let mut returns = Vec::new();
+    let mut s = Summary {
+        files: files.len(),
+        rows: 0,
+        episodes: 0,
+        obs_dim: 0,
+        act_dim: 0,
+        returns: None,
+        terminals: 0,
+        timeouts: 0,
+        domains: BTreeMap::new(),
+        partitions: BTreeMap::new(),
+        columns: BTreeMap::new(),
+        observation_dims: Vec::new(),
+    };
+    let mut per_dim: Vec<Vec<f64>> = Vec::new();
+    for f in &files {
+        let t: Transitions = read_table(f)?;
+        s.rows += t.len();
+        s.obs_dim = t.obs_dim;
+        s.act_dim = t.act_dim;
+        let rets = t.episode_returns();
+        s.episodes += rets.len();
+        returns.extend(rets);
+        s.terminals += t.terminals.iter().filter(|x| **x).count();
+        s.timeouts += t.timeouts.iter().filter(|x| **x).count();
+        for d in [Domain::Source, Domain::Target] {
+            let c = t.domain.iter().filter(|x| **x == d).count();
+            if c > 0 {
+                *s.domains.entry(d.as_str().into()).or_default() += c;
+            }
+        }
+        let part = f
+            .strip_prefix(path)
+            .ok()
+            .and_then(|r| r.components().find_map(|c| c.as_os_str().to_str().and_then(|s| s.strip_prefix("source=")).map(str::to_owned)));
+        if let Some(p) = part {
+            *s.partitions.entry(p).or_default() += t.len();
+        }
+        add(&mut vals, "observations", t.observations.iter().map(|x| *x as f64));
+        add(&mut vals, "actions", t.actions.iter().map(|x| *x as f64));
+        add(&mut vals, "next_observations", t.next_observations.iter().map(|x| *x as f64));
+        add(&mut vals, "rewards", t.rewards.iter().map(|x| *x as f64));
+        add(&mut vals, "step", t.step.iter().map(|x| *x as f64));
+        if let Some(w) = &t.weight {
+            add(&mut vals, "weight", w.iter().map(|x| *x as f64));
+        }
+        if let Some(h) = &t.horizon {
+            add(&mut vals, "horizon", h.iter().map(|x| *x as f64));
+        }
+        per_dim.resize(t.obs_dim, Vec::new());
+        for i in 0..t.len() {
+            for (d, x) in t.obs(i).iter().enumerate() {
+                per_dim[d].push(*x as f64);
+            }
+        }
+    }
+    s.returns = Range::of(returns.into_iter());
+    s.columns = vals.into_iter().filter_map(|(k, v)| Range::of(v.into_iter()).map(|r| (k, r))).collect();
+    s.observation_dims = per_dim.into_iter().filter_map(|v| Range::of(v.into_iter())).collect();
+    Ok(s)
+}
+
+impl std::fmt::Display for Summary {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        writeln!(f, "files      {}", self.files)?;
+        writeln!(f, "rows       {}", self.rows)?;
+        writeln!(f, "episodes   {}", self.episodes)?;
+        writeln!(f, "obs_dim    {}   act_dim {}", self.obs_dim, self.act_dim)?;
+        writeln!(f, "terminals  {}   timeouts {}", self.terminals, self.timeouts)?;
+        if let Some(r) = &self.returns {
+            writeln!(f, "returns    min {:.3}  mean {:.3}  max {:.3}", r.min, r.mean, r.max)?;
+        }
+        let dom: Vec<String> = self.domains.iter().map(|(k, v)| format!("{k}={v}")).collect();
+        writeln!(f, "domains    {}", dom.join("  "))?;
+        if !self.partitions.is_empty() {
+            let p: Vec<String> = self.partitions.iter().map(|(k, v)| format!("source={k}: {v}")).collect();
+            writeln!(f, "partitions {}", p.join("  "))?;
+        }
+        writeln!(f, "{:<18} {:>14} {:>14} {:>14}", "column", "min", "mean", "max")?;
+        for (k, r) in &self.columns {
+            writeln!(f, "{:<18} {:>14.5} {:>14.5} {:>14.5}", k, r.min, r.mean, r.max)?;
+        }
+        Ok(())
+    }
+}

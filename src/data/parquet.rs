@@ -1,0 +1,385 @@
+//! The Parquet side of the transition table: schema, an atomic writer with provenance in the
+//! footer, and a validating reader. Settings follow research/io.md §6: FixedSizeList vector
+//! columns (Polars reads `Array(Float32, d)` thanks to the `ARROW:schema` footer), dictionary
+//! encoding off for floats, zstd(3), 256 Ki-row row groups.
+
+use super::{Domain, StateMatrix, Transitions};
+use crate::error::{Error, IoContext, Result};
+use arrow_array::{
+    Array, ArrayRef, BooleanArray, FixedSizeListArray, Float32Array, Float64Array, LargeStringArray,
+    RecordBatch, StringArray, StringViewArray, UInt8Array, UInt32Array,
+};
+use arrow_schema::{DataType, Field, Schema, SchemaRef};
+use parquet::arrow::ArrowWriter;
+use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
+use parquet::basic::{Compression, ZstdLevel};
+use parquet::file::metadata::KeyValue;
+use parquet::file::properties::WriterProperties;
+use parquet::schema::types::ColumnPath;
+use std::fs::File;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+/// Version of the table layout; bumped on any incompatible change and checked on read.
+pub const FORMAT_VERSION: &str = "1";
+/// Footer key holding the layout version.
+pub const KEY_FORMAT: &str = "cari.format_version";
+/// Footer key holding the provenance JSON (stage, config hash, input hashes, code version).
+pub const KEY_PROVENANCE: &str = "cari.provenance";
+/// Rows per row group (research/io.md: 256 Ki rows).
+pub const ROW_GROUP_ROWS: usize = 256 * 1024;
+
+fn fsl(name: &str, inner: DataType, dim: usize) -> Field {
+    Field::new(
+        name,
+        DataType::FixedSizeList(Arc::new(Field::new("item", inner, false)), dim as i32),
+        false,
+    )
+}
+
+/// The Arrow schema of a table with these widths and optional columns.
+pub fn schema_for(t: &Transitions) -> SchemaRef {
+    let mut f = vec![
+        fsl("observations", DataType::Float32, t.obs_dim),
+        fsl("actions", DataType::Float32, t.act_dim),
+        fsl("next_observations", DataType::Float32, t.obs_dim),
+        Field::new("rewards", DataType::Float32, false),
+        Field::new("terminals", DataType::Boolean, false),
+        Field::new("timeouts", DataType::Boolean, false),
+        Field::new("episode", DataType::UInt32, false),
+        Field::new("step", DataType::UInt32, false),
+        Field::new("domain", DataType::Utf8, false),
+    ];
+    if t.weight.is_some() {
+        f.push(Field::new("weight", DataType::Float32, false));
+    }
+    if let Some(q) = &t.qpos {
+        f.push(fsl("qpos", DataType::Float64, q.dim));
+    }
+    if let Some(q) = &t.qvel {
+        f.push(fsl("qvel", DataType::Float64, q.dim));
+    }
+    if t.horizon.is_some() {
+        f.push(Field::new("horizon", DataType::UInt8, false));
+    }
+    Arc::new(Schema::new(f))
+}
+
+fn fsl_f32(field: &Field, v: &[f32], dim: usize) -> ArrayRef {
+    let DataType::FixedSizeList(inner, _) = field.data_type() else { unreachable!("schema_for") };
+    Arc::new(FixedSizeListArray::new(
+        inner.clone(),
+        dim as i32,
+        Arc::new(Float32Array::from(v.to_vec())),
+        None,
+    ))
+}
+
+fn fsl_f64(field: &Field, v: &[f64], dim: usize) -> ArrayRef {
+    let DataType::FixedSizeList(inner, _) = field.data_type() else { unreachable!("schema_for") };
+    Arc::new(FixedSizeListArray::new(
+        inner.clone(),
+        dim as i32,
+        Arc::new(Float64Array::from(v.to_vec())),
+        None,
+    ))
+}
+
+/// Builds the record batch for rows `a..b`.
+fn batch(t: &Transitions, schema: &SchemaRef, a: usize, b: usize) -> Result<RecordBatch> {
+    let (o, d) = (t.obs_dim, t.act_dim);
+    let mut cols: Vec<ArrayRef> = Vec::with_capacity(schema.fields().len());
+    let fields = schema.fields();
+    cols.push(fsl_f32(&fields[0], &t.observations[a * o..b * o], o));
+    cols.push(fsl_f32(&fields[1], &t.actions[a * d..b * d], d));
+    cols.push(fsl_f32(&fields[2], &t.next_observations[a * o..b * o], o));
+    cols.push(Arc::new(Float32Array::from(t.rewards[a..b].to_vec())));
+    cols.push(Arc::new(BooleanArray::from(t.terminals[a..b].to_vec())));
+    cols.push(Arc::new(BooleanArray::from(t.timeouts[a..b].to_vec())));
+    cols.push(Arc::new(UInt32Array::from(t.episode[a..b].to_vec())));
+    cols.push(Arc::new(UInt32Array::from(t.step[a..b].to_vec())));
+    cols.push(Arc::new(StringArray::from_iter_values(t.domain[a..b].iter().map(|d| d.as_str()))));
+    let mut k = 9;
+    if let Some(w) = &t.weight {
+        cols.push(Arc::new(Float32Array::from(w[a..b].to_vec())));
+        k += 1;
+    }
+    for q in [&t.qpos, &t.qvel].into_iter().flatten() {
+        cols.push(fsl_f64(&fields[k], &q.data[a * q.dim..b * q.dim], q.dim));
+        k += 1;
+    }
+    if let Some(h) = &t.horizon {
+        cols.push(Arc::new(UInt8Array::from(h[a..b].to_vec())));
+    }
+    RecordBatch::try_new(schema.clone(), cols)
+        .map_err(|e| Error::Invalid(format!("building record batch: {e}")))
+}
+
+/// Writer settings shared by every table we write.
+pub fn writer_properties(footer: &[(String, String)]) -> WriterProperties {
+    let mut kv = vec![KeyValue::new(KEY_FORMAT.into(), FORMAT_VERSION.to_string())];
+    kv.extend(footer.iter().map(|(k, v)| KeyValue::new(k.clone(), v.clone())));
+    WriterProperties::builder()
+        .set_compression(Compression::ZSTD(ZstdLevel::try_new(3).expect("valid level")))
+        .set_dictionary_enabled(false)
+        .set_column_dictionary_enabled(ColumnPath::from("domain"), true)
+        .set_max_row_group_row_count(Some(ROW_GROUP_ROWS))
+        .set_created_by(format!("cari {}", env!("CARGO_PKG_VERSION")))
+        .set_key_value_metadata(Some(kv))
+        .build()
+}
+
+/// Temp path next to `out`, so the final rename stays on one file system.
+pub fn temp_path(out: &Path) -> PathBuf {
+    let name = out.file_name().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
+    out.with_file_name(format!(".{name}.tmp-{}", std::process::id()))
+}
+
+/// Removes temp files of dead processes next to `out` (`.NAME.tmp-PID` where PID is gone), so a
+/// SIGKILLed run leaves nothing behind once the next run starts.
+pub fn sweep_stale_temps(out: &Path) {
+    let Some(name) = out.file_name().map(|s| s.to_string_lossy().into_owned()) else { return };
+    let dir = match out.parent() {
+        Some(p) if !p.as_os_str().is_empty() => p.to_path_buf(),
+        _ => PathBuf::from("."),
+    };
+    let prefix = format!(".{name}.tmp-");
+    let Ok(rd) = std::fs::read_dir(&dir) else { return };
+    for e in rd.flatten() {
+        let n = e.file_name().to_string_lossy().into_owned();
+        if let Some(pid) = n.strip_prefix(&prefix).and_then(|p| p.parse::<u32>().ok())
+            && pid != std::process::id()
+            && !Path::new(&format!("/proc/{pid}")).exists()
+        {
+            let p = e.path();
+            let _ = if p.is_dir() { std::fs::remove_dir_all(&p) } else { std::fs::remove_file(&p) };
+        }
+    }
+}
+
+/// Writes `t` to `out` atomically: a temp file in the same directory, fsync, rename. A killed
+/// process leaves at most a hidden `.NAME.tmp-PID` file, never a partial `out`.
+pub fn write_table(t: &Transitions, out: &Path, footer: &[(String, String)]) -> Result<()> {
+    t.validate(out)?;
+    if let Some(dir) = out.parent().filter(|p| !p.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).at(dir)?;
+    }
+    sweep_stale_temps(out);
+    let tmp = temp_path(out);
+    let res = (|| -> Result<()> {
+        let file = File::create(&tmp).at(&tmp)?;
+        let schema = schema_for(t);
+        let pq = |e: parquet::errors::ParquetError| Error::Parquet { file: out.into(), msg: e.to_string() };
+        let mut w = ArrowWriter::try_new(file, schema.clone(), Some(writer_properties(footer))).map_err(pq)?;
+        let n = t.len();
+        let mut a = 0;
+        while a < n {
+            let b = (a + ROW_GROUP_ROWS).min(n);
+            w.write(&batch(t, &schema, a, b)?).map_err(pq)?;
+            a = b;
+        }
+        let file = w.into_inner().map_err(pq)?;
+        file.sync_all().at(&tmp)?;
+        std::fs::rename(&tmp, out).at(out)?;
+        Ok(())
+    })();
+    if res.is_err() {
+        let _ = std::fs::remove_file(&tmp);
+    }
+    res
+}
+
+/// Footer key-value pairs of a Parquet file.
+pub fn read_footer(path: &Path) -> Result<Vec<(String, String)>> {
+    let file = File::open(path).at(path)?;
+    let b = ParquetRecordBatchReaderBuilder::try_new(file)
+        .map_err(|e| Error::Parquet { file: path.into(), msg: e.to_string() })?;
+    Ok(b.metadata()
+        .file_metadata()
+        .key_value_metadata()
+        .map(|kv| kv.iter().map(|k| (k.key.clone(), k.value.clone().unwrap_or_default())).collect())
+        .unwrap_or_default())
+}
+
+fn need<'a>(file: &Path, b: &'a RecordBatch, name: &str, expected: &str) -> Result<&'a ArrayRef> {
+    b.column_by_name(name).ok_or_else(|| Error::Schema {
+        file: file.into(),
+        column: name.into(),
+        msg: format!("missing (expected {expected})"),
+    })
+}
+
+fn schema_err(file: &Path, column: &str, msg: impl Into<String>) -> Error {
+    Error::Schema { file: file.into(), column: column.into(), msg: msg.into() }
+}
+
+/// Appends the values of a FixedSizeList<Float32> column; returns its width.
+fn take_fsl_f32(file: &Path, name: &str, a: &ArrayRef, out: &mut Vec<f32>) -> Result<usize> {
+    let l = a.as_any().downcast_ref::<FixedSizeListArray>().ok_or_else(|| {
+        schema_err(file, name, format!("is {}, expected FixedSizeList<Float32>[dim]", a.data_type()))
+    })?;
+    let v = l.values().as_any().downcast_ref::<Float32Array>().ok_or_else(|| {
+        schema_err(file, name, format!("items are {}, expected Float32", l.value_type()))
+    })?;
+    if l.null_count() > 0 || v.null_count() > 0 {
+        return Err(schema_err(file, name, "has nulls"));
+    }
+    let dim = l.value_length() as usize;
+    let off = l.offset() * dim;
+    out.extend_from_slice(&v.values()[off..off + l.len() * dim]);
+    Ok(dim)
+}
+
+fn take_fsl_f64(file: &Path, name: &str, a: &ArrayRef, out: &mut Vec<f64>) -> Result<usize> {
+    let l = a.as_any().downcast_ref::<FixedSizeListArray>().ok_or_else(|| {
+        schema_err(file, name, format!("is {}, expected FixedSizeList<Float64>[dim]", a.data_type()))
+    })?;
+    let v = l.values().as_any().downcast_ref::<Float64Array>().ok_or_else(|| {
+        schema_err(file, name, format!("items are {}, expected Float64", l.value_type()))
+    })?;
+    let dim = l.value_length() as usize;
+    let off = l.offset() * dim;
+    out.extend_from_slice(&v.values()[off..off + l.len() * dim]);
+    Ok(dim)
+}
+
+/// Appends a non-null primitive column.
+fn take_prim<A>(file: &Path, name: &str, a: &ArrayRef, out: &mut Vec<A::Native>) -> Result<()>
+where
+    A: arrow_array::ArrowPrimitiveType,
+{
+    let arr = a
+        .as_any()
+        .downcast_ref::<arrow_array::PrimitiveArray<A>>()
+        .ok_or_else(|| schema_err(file, name, format!("is {}, expected {}", a.data_type(), A::DATA_TYPE)))?;
+    if arr.null_count() > 0 {
+        return Err(schema_err(file, name, "has nulls"));
+    }
+    out.extend_from_slice(arr.values());
+    Ok(())
+}
+
+fn take_bool(file: &Path, name: &str, a: &ArrayRef, out: &mut Vec<bool>) -> Result<()> {
+    let arr = a
+        .as_any()
+        .downcast_ref::<BooleanArray>()
+        .ok_or_else(|| schema_err(file, name, format!("is {}, expected Boolean", a.data_type())))?;
+    if arr.null_count() > 0 {
+        return Err(schema_err(file, name, "has nulls"));
+    }
+    out.extend(arr.values().iter());
+    Ok(())
+}
+
+fn take_domain(file: &Path, a: &ArrayRef, out: &mut Vec<Domain>) -> Result<()> {
+    let parse = |s: Option<&str>| {
+        s.and_then(Domain::parse)
+            .ok_or_else(|| schema_err(file, "domain", format!("value {s:?}, expected \"source\" or \"target\"")))
+    };
+    if let Some(s) = a.as_any().downcast_ref::<StringArray>() {
+        for v in s.iter() {
+            out.push(parse(v)?);
+        }
+    } else if let Some(s) = a.as_any().downcast_ref::<LargeStringArray>() {
+        for v in s.iter() {
+            out.push(parse(v)?);
+        }
+    } else if let Some(s) = a.as_any().downcast_ref::<StringViewArray>() {
+        for v in s.iter() {
+            out.push(parse(v)?);
+        }
+    } else {
+        return Err(schema_err(file, "domain", format!("is {}, expected Utf8", a.data_type())));
+    }
+    Ok(())
+}
+
+/// Reads a cari table (one file). Checks the schema and the format version, so files from an
+/// incompatible cari (or a tool that dropped `ARROW:schema`) are rejected with a clear message.
+pub fn read_table(path: &Path) -> Result<Transitions> {
+    let file = File::open(path).at(path)?;
+    let pq = |e: parquet::errors::ParquetError| Error::Parquet { file: path.into(), msg: e.to_string() };
+    let builder = ParquetRecordBatchReaderBuilder::try_new(file).map_err(pq)?;
+    if let Some(kv) = builder.metadata().file_metadata().key_value_metadata()
+        && let Some(v) = kv.iter().find(|k| k.key == KEY_FORMAT)
+        && v.value.as_deref() != Some(FORMAT_VERSION)
+    {
+        return Err(schema_err(
+            path,
+            KEY_FORMAT,
+            format!("format version {:?}, this cari reads {FORMAT_VERSION}", v.value),
+        ));
+    }
+    let has = |n: &str| builder.schema().field_with_name(n).is_ok();
+    let (hw, hq, hv, hh) = (has("weight"), has("qpos"), has("qvel"), has("horizon"));
+    let reader = builder.with_batch_size(65536).build().map_err(pq)?;
+    let mut t = Transitions::default();
+    let (mut w, mut qp, mut qv, mut hz) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    let (mut qpd, mut qvd) = (0, 0);
+    for b in reader {
+        let b = b.map_err(|e| Error::Parquet { file: path.into(), msg: e.to_string() })?;
+        let od = take_fsl_f32(path, "observations", need(path, &b, "observations", "FixedSizeList<Float32>")?, &mut t.observations)?;
+        let ad = take_fsl_f32(path, "actions", need(path, &b, "actions", "FixedSizeList<Float32>")?, &mut t.actions)?;
+        let nd = take_fsl_f32(path, "next_observations", need(path, &b, "next_observations", "FixedSizeList<Float32>")?, &mut t.next_observations)?;
+        if nd != od {
+            return Err(schema_err(path, "next_observations", format!("width {nd}, observations width {od}")));
+        }
+        t.obs_dim = od;
+        t.act_dim = ad;
+        take_prim::<arrow_array::types::Float32Type>(path, "rewards", need(path, &b, "rewards", "Float32")?, &mut t.rewards)?;
+        take_bool(path, "terminals", need(path, &b, "terminals", "Boolean")?, &mut t.terminals)?;
+        take_bool(path, "timeouts", need(path, &b, "timeouts", "Boolean")?, &mut t.timeouts)?;
+        take_prim::<arrow_array::types::UInt32Type>(path, "episode", need(path, &b, "episode", "UInt32")?, &mut t.episode)?;
+        take_prim::<arrow_array::types::UInt32Type>(path, "step", need(path, &b, "step", "UInt32")?, &mut t.step)?;
+        take_domain(path, need(path, &b, "domain", "Utf8")?, &mut t.domain)?;
+        if hw {
+            take_prim::<arrow_array::types::Float32Type>(path, "weight", need(path, &b, "weight", "Float32")?, &mut w)?;
+        }
+        if hq {
+            qpd = take_fsl_f64(path, "qpos", need(path, &b, "qpos", "FixedSizeList<Float64>")?, &mut qp)?;
+        }
+        if hv {
+            qvd = take_fsl_f64(path, "qvel", need(path, &b, "qvel", "FixedSizeList<Float64>")?, &mut qv)?;
+        }
+        if hh {
+            take_prim::<arrow_array::types::UInt8Type>(path, "horizon", need(path, &b, "horizon", "UInt8")?, &mut hz)?;
+        }
+    }
+    t.weight = hw.then_some(w);
+    t.qpos = hq.then_some(StateMatrix { dim: qpd, data: qp });
+    t.qvel = hv.then_some(StateMatrix { dim: qvd, data: qv });
+    t.horizon = hh.then_some(hz);
+    Ok(t)
+}
+
+/// Parquet files that make up a dataset path: the file itself, or every `*.parquet` under a
+/// directory (recursively, sorted, hidden/temp files skipped), like a Polars glob scan.
+pub fn dataset_files(path: &Path) -> Result<Vec<PathBuf>> {
+    if path.is_file() {
+        return Ok(vec![path.to_path_buf()]);
+    }
+    if !path.is_dir() {
+        return Err(Error::io(path, std::io::Error::new(std::io::ErrorKind::NotFound, "no such file or directory")));
+    }
+    let mut out = Vec::new();
+    let mut stack = vec![path.to_path_buf()];
+    while let Some(d) = stack.pop() {
+        for e in std::fs::read_dir(&d).at(&d)? {
+            let p = e.at(&d)?.path();
+            let name = p.file_name().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
+            if name.starts_with('.') || name.starts_with('_') {
+                continue;
+            }
+            if p.is_dir() {
+                stack.push(p);
+            } else if name.ends_with(".parquet") {
+                out.push(p);
+            }
+        }
+    }
+    out.sort();
+    if out.is_empty() {
+        return Err(Error::Empty { file: path.into(), detail: ": no .parquet files in the directory".into() });
+    }
+    Ok(out)
+}

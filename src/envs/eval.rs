@@ -1,0 +1,114 @@
+//! Policy evaluation: N episodes in parallel (rayon; one shared model, one `MjData` per
+//! episode). Episode `i` draws its reset noise and any policy noise from the stream
+//! (seed, "eval", i), so the returns do not depend on the thread count.
+
+use super::{EnvModel, LocoEnv};
+use crate::error::Result;
+use crate::rng::Rng;
+use rayon::prelude::*;
+
+/// Something that acts. Later issues' agents (BCQ, BC, SAC) implement this.
+pub trait Policy: Sync {
+    /// Fills `action` for `obs`. `rng` is the episode's own stream (for stochastic policies).
+    fn act(&self, obs: &[f64], rng: &mut Rng, action: &mut [f64]);
+    /// A short name for logs and manifests.
+    fn name(&self) -> String;
+}
+
+/// Uniform actions in [−1, 1]: D4RL's *random* behaviour.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct RandomPolicy;
+
+impl Policy for RandomPolicy {
+    fn act(&self, _obs: &[f64], rng: &mut Rng, action: &mut [f64]) {
+        for a in action.iter_mut() {
+            *a = rng.range(-1.0, 1.0);
+        }
+    }
+    fn name(&self) -> String {
+        "random".into()
+    }
+}
+
+/// All-zero actions: a baseline that shows what standing still scores.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct ZeroPolicy;
+
+impl Policy for ZeroPolicy {
+    fn act(&self, _obs: &[f64], _rng: &mut Rng, action: &mut [f64]) {
+        action.fill(0.0);
+    }
+    fn name(&self) -> String {
+        "zero".into()
+    }
+}
+
+/// Result of an evaluation.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct EvalResult {
+    /// Policy name.
+    pub policy: String,
+    /// Env name.
+    pub env: String,
+    /// Dynamics label.
+    pub dynamics: String,
+    /// Seed.
+    pub seed: u64,
+    /// Return of each episode, in episode order.
+    pub returns: Vec<f64>,
+    /// Length of each episode.
+    pub lengths: Vec<u32>,
+    /// Mean return.
+    pub return_mean: f64,
+    /// Standard deviation of the return (population).
+    pub return_std: f64,
+    /// D4RL normalized score of the mean return.
+    pub normalized_score: f64,
+    /// Env steps taken.
+    pub env_steps: u64,
+}
+
+/// Runs one episode to its end; returns (return, length).
+pub fn run_episode(env: &mut LocoEnv, policy: &dyn Policy) -> Result<(f64, u32)> {
+    env.reset();
+    let mut obs = env.obs();
+    let mut act = vec![0.0; env.name.act_dim()];
+    let mut ret = 0.0;
+    loop {
+        policy.act(&obs, &mut env.rng, &mut act);
+        let s = env.step(&act)?;
+        ret += s.reward;
+        if s.terminated || s.truncated {
+            return Ok((ret, env.elapsed));
+        }
+        env.obs_into(&mut obs);
+    }
+}
+
+/// Evaluates `policy` for `episodes` episodes with `seed`.
+pub fn evaluate(model: &EnvModel, policy: &dyn Policy, episodes: usize, seed: u64) -> Result<EvalResult> {
+    let out: Vec<(f64, u32)> = (0..episodes)
+        .into_par_iter()
+        .map(|i| {
+            let mut env = LocoEnv::new(model, Rng::stream(seed, "eval", i as u64));
+            run_episode(&mut env, policy)
+        })
+        .collect::<Result<_>>()?;
+    let returns: Vec<f64> = out.iter().map(|r| r.0).collect();
+    let lengths: Vec<u32> = out.iter().map(|r| r.1).collect();
+    let n = returns.len().max(1) as f64;
+    let mean = returns.iter().sum::<f64>() / n;
+    let std = (returns.iter().map(|r| (r - mean) * (r - mean)).sum::<f64>() / n).sqrt();
+    Ok(EvalResult {
+        policy: policy.name(),
+        env: model.name.as_str().into(),
+        dynamics: model.dynamics.label(),
+        seed,
+        env_steps: lengths.iter().map(|l| *l as u64).sum(),
+        returns,
+        lengths,
+        return_mean: mean,
+        return_std: std,
+        normalized_score: model.name.normalized_score(mean),
+    })
+}

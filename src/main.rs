@@ -1,0 +1,419 @@
+//! `cari` command line: parses arguments and calls the library. Nothing below `main.rs` looks
+//! at raw flags.
+
+use anyhow::Result;
+use cari::data::hdf5io::{InputFormat, read_hdf5};
+use cari::data::{Domain, generate, inspect, mix, npy, parquet};
+use cari::envs::eval::{Policy, RandomPolicy, ZeroPolicy, evaluate};
+use cari::envs::{Dynamics, EnvModel, EnvName, replay};
+use cari::pipeline::config::{ConfigRequest, resolve};
+use cari::pipeline::{Outcome, Status, graph};
+use clap::{Args, Parser, Subcommand, ValueEnum};
+use serde_json::json;
+use std::path::PathBuf;
+
+/// Reverse model-based imagination for cross-domain offline RL (CARI, ROMI and baselines) on
+/// MuJoCo Hopper and Walker2d. Each stage of the pipeline is a subcommand; `pipeline` runs them
+/// all, cached, and `status` says what is up to date and why the rest would rerun.
+#[derive(Parser, Debug)]
+#[command(name = "cari", version = concat!(env!("CARGO_PKG_VERSION"), " (", env!("CARI_GIT_COMMIT"), ")"))]
+struct Cli {
+    /// Worker threads for parallel work (default: all cores). Results do not depend on it.
+    #[arg(long, global = true)]
+    threads: Option<usize>,
+    /// Log format on stderr.
+    #[arg(long, global = true, value_enum, default_value_t = LogFormat::Text)]
+    log_format: LogFormat,
+    /// More log output (-v debug, -vv trace).
+    #[arg(short, long, global = true, action = clap::ArgAction::Count)]
+    verbose: u8,
+    /// Only warnings and errors.
+    #[arg(short, long, global = true)]
+    quiet: bool,
+    #[command(subcommand)]
+    cmd: Cmd,
+}
+
+#[derive(Clone, Copy, Debug, ValueEnum)]
+enum LogFormat {
+    Text,
+    Json,
+}
+
+#[derive(Subcommand, Debug)]
+enum Cmd {
+    /// Convert a D4RL / DARA / Minari HDF5 dataset to one Parquet file in the cari schema.
+    ///
+    /// D4RL v0 files without `next_observations` are rebuilt like `d4rl.qlearning_dataset`
+    /// (next = obs[i+1], rows at timeouts dropped); a terminal wins over a timeout; episode
+    /// ends that carry no flag (file end, observation discontinuity, 1000-step counter when
+    /// there is no `timeouts` key) are marked as timeouts and counted in the report.
+    Convert(ConvertArgs),
+    /// Build the cross-domain dataset: the first ⌊N_target·fraction⌋ target rows (medium-expert:
+    /// half from each end) followed by the whole source dataset (CDG's `get_data`).
+    Mix(MixArgs),
+    /// Rows, episodes, returns, per-column ranges and domains of a Parquet file or a directory
+    /// of shards (hive `source=...` partitions are counted).
+    #[command(alias = "stats")]
+    Inspect(InspectArgs),
+    /// Generate a D4RL-layout HDF5 dataset in our MuJoCo env with a behaviour policy.
+    Generate(GenerateArgs),
+    /// Simulator tools.
+    #[command(subcommand)]
+    Env(EnvCmd),
+    /// Run a policy for N episodes in parallel and report mean/std return and the D4RL
+    /// normalized score. Seeded per episode: identical for any --threads.
+    Evaluate(EvaluateArgs),
+    /// Run every stage of one pipeline cell (env variant × profile × seed), skipping the stages
+    /// that are up to date and saying why the others run.
+    #[command(alias = "run")]
+    Pipeline(PipelineArgs),
+    /// For every stage of a pipeline cell: up to date, or why it would rerun.
+    Status(CellArgs),
+}
+
+#[derive(Args, Debug)]
+struct ConvertArgs {
+    /// Input HDF5 file (or a Minari dataset directory).
+    input: PathBuf,
+    /// Output Parquet file (written atomically).
+    #[arg(long)]
+    out: PathBuf,
+    /// Input layout.
+    #[arg(long, value_enum, default_value_t = InputFormat::Auto)]
+    format: InputFormat,
+    /// Domain recorded in the `domain` column (default: source for dara, else target).
+    #[arg(long, value_enum)]
+    domain: Option<DomainArg>,
+}
+
+#[derive(Clone, Copy, Debug, ValueEnum)]
+enum DomainArg {
+    Source,
+    Target,
+}
+
+impl From<DomainArg> for Domain {
+    fn from(d: DomainArg) -> Self {
+        match d {
+            DomainArg::Source => Domain::Source,
+            DomainArg::Target => Domain::Target,
+        }
+    }
+}
+
+#[derive(Args, Debug)]
+struct MixArgs {
+    /// Target (original-dynamics) Parquet file.
+    #[arg(long)]
+    target: PathBuf,
+    /// Source (shifted-dynamics) Parquet file.
+    #[arg(long)]
+    source: PathBuf,
+    /// Output Parquet file.
+    #[arg(long)]
+    out: PathBuf,
+    /// Fraction of the target rows to keep.
+    #[arg(long, default_value_t = 0.1)]
+    target_fraction: f64,
+    /// Medium-expert rule: keep half of the target rows from the start, half from the end.
+    #[arg(long, alias = "medium-expert")]
+    both_ends: bool,
+}
+
+#[derive(Args, Debug)]
+struct InspectArgs {
+    /// Parquet file or directory.
+    path: PathBuf,
+    /// Print JSON instead of a table (includes per-dimension observation ranges).
+    #[arg(long)]
+    json: bool,
+}
+
+#[derive(Args, Debug)]
+struct EnvArgs {
+    /// Robot.
+    #[arg(long, value_enum)]
+    env: EnvName,
+    /// TOML file with a `[dynamics]` table (e.g. `body_mass = { torso = 2.0 }`).
+    #[arg(long)]
+    dynamics: Option<PathBuf>,
+}
+
+impl EnvArgs {
+    fn model(&self) -> Result<EnvModel> {
+        let d = match &self.dynamics {
+            Some(p) => Dynamics::from_file(p)?,
+            None => Dynamics::default(),
+        };
+        Ok(EnvModel::new(self.env, &d)?)
+    }
+}
+
+#[derive(Clone, Copy, Debug, ValueEnum)]
+enum PolicyArg {
+    /// Uniform actions in [-1, 1].
+    Random,
+    /// All-zero actions.
+    Zero,
+}
+
+fn policy(p: PolicyArg) -> Box<dyn Policy> {
+    match p {
+        PolicyArg::Random => Box::new(RandomPolicy),
+        PolicyArg::Zero => Box::new(ZeroPolicy),
+    }
+}
+
+#[derive(Args, Debug)]
+struct GenerateArgs {
+    #[command(flatten)]
+    env: EnvArgs,
+    /// Behaviour policy.
+    #[arg(long, value_enum, default_value_t = PolicyArg::Random)]
+    policy: PolicyArg,
+    /// Rows to generate (the last episode is cut and marked as a timeout).
+    #[arg(long)]
+    rows: usize,
+    /// Seed.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Output HDF5 file.
+    #[arg(long)]
+    out: PathBuf,
+}
+
+#[derive(Subcommand, Debug)]
+enum EnvCmd {
+    /// Replay explicit initial states and float64 actions and record every step.
+    ///
+    /// INIT is a float64 .npy of shape [n, nq+nv] (qpos then qvel; Hopper 6+6, Walker2d 9+9);
+    /// its rows are used in order, at the first reset and at each reset after a termination or
+    /// truncation. ACTIONS is a float64 .npy of shape [T, act_dim]. OUT gets one row per step:
+    /// `step` (u32, within the episode), `episode` (u32), `observations` (the observation
+    /// returned by the step, FixedSizeList<Float64>), `rewards` (Float64), `terminated`,
+    /// `truncated` (Boolean). Actions are clipped to [-1, 1] (D4RL's wrapper) and must be finite.
+    Replay(ReplayArgs),
+    /// Bodies, masses and sizes of an env model (with an optional shift).
+    Info(EnvArgs),
+}
+
+#[derive(Args, Debug)]
+struct ReplayArgs {
+    #[command(flatten)]
+    env: EnvArgs,
+    /// Initial states, float64 [n, nq+nv].
+    #[arg(long)]
+    init: PathBuf,
+    /// Actions, float64 [T, act_dim].
+    #[arg(long)]
+    actions: PathBuf,
+    /// Output Parquet file.
+    #[arg(long)]
+    out: PathBuf,
+}
+
+#[derive(Args, Debug)]
+struct EvaluateArgs {
+    #[command(flatten)]
+    env: EnvArgs,
+    /// Policy to evaluate.
+    #[arg(long, value_enum, default_value_t = PolicyArg::Random)]
+    policy: PolicyArg,
+    /// Episodes.
+    #[arg(long, default_value_t = 100)]
+    episodes: usize,
+    /// Seed (episode i uses the stream (seed, i)).
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Print JSON (with every episode's return).
+    #[arg(long)]
+    json: bool,
+}
+
+#[derive(Args, Debug)]
+struct CellArgs {
+    /// Env variant, `<env>-<level>` (a file under pipelines/envs/).
+    #[arg(long, default_value = "hopper-medium")]
+    env: String,
+    /// Profile (a file under pipelines/profiles/): smoke, local or paper.
+    #[arg(long, default_value = "smoke")]
+    profile: String,
+    /// Seed.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Directory of the pipeline configs.
+    #[arg(long, default_value = "pipelines")]
+    config_dir: PathBuf,
+    /// Config overrides, `KEY=VALUE` (TOML value), e.g. `--set data.target_rows=5000`.
+    #[arg(long = "set")]
+    overrides: Vec<String>,
+}
+
+#[derive(Args, Debug)]
+struct PipelineArgs {
+    #[command(flatten)]
+    cell: CellArgs,
+    /// Rerun this stage even if up to date (repeatable; `all` for every stage). Stages after it
+    /// rerun only if its output changes.
+    #[arg(long)]
+    force: Vec<String>,
+}
+
+fn init_logging(cli: &Cli) {
+    use tracing_subscriber::EnvFilter;
+    let level = if cli.quiet {
+        "warn"
+    } else {
+        match cli.verbose {
+            0 => "info",
+            1 => "debug",
+            _ => "trace",
+        }
+    };
+    let filter = EnvFilter::try_from_env("CARI_LOG").unwrap_or_else(|_| EnvFilter::new(level));
+    let b = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).with_target(false);
+    match cli.log_format {
+        LogFormat::Text => b.init(),
+        LogFormat::Json => b.json().init(),
+    }
+}
+
+fn request(c: &CellArgs) -> ConfigRequest {
+    ConfigRequest { dir: c.config_dir.clone(), env: c.env.clone(), profile: c.profile.clone(), seed: c.seed, overrides: c.overrides.clone() }
+}
+
+fn run(cli: Cli) -> Result<()> {
+    match cli.cmd {
+        Cmd::Convert(a) => {
+            let t0 = std::time::Instant::now();
+            let c = read_hdf5(&a.input, a.format, a.domain.map(Into::into))?;
+            let input_hash = cari::pipeline::hash_file(&cari::data::hdf5io::resolve_input(&a.input))?;
+            let prov = json!({
+                "stage": "convert", "code_version": env!("CARGO_PKG_VERSION"), "git_commit": cari::pipeline::GIT_COMMIT,
+                "config": {"format": c.report.format, "domain": c.table.domain.first()},
+                "inputs": [{"label": "hdf5", "blake3": input_hash}],
+            });
+            let footer = vec![
+                (parquet::KEY_PROVENANCE.to_string(), prov.to_string()),
+                ("d4rl.metadata".to_string(), c.metadata.to_string()),
+            ];
+            parquet::write_table(&c.table, &a.out, &footer)?;
+            let r = &c.report;
+            tracing::info!(
+                "{} -> {}: {} rows ({} in, format {}, {} episodes, rebuilt next_observations: {}, dropped {}, repaired timeouts {}, terminal+timeout {}) in {:.2}s",
+                a.input.display(), a.out.display(), r.rows_out, r.rows_in, r.format, r.episodes,
+                r.rebuilt_next_observations, r.dropped_rows, r.repaired_timeouts, r.terminal_and_timeout, t0.elapsed().as_secs_f64()
+            );
+        }
+        Cmd::Mix(a) => {
+            let t = parquet::read_table(&a.target)?;
+            let s = parquet::read_table(&a.source)?;
+            let (m, rep) = mix::mix(&t, &s, a.target_fraction, a.both_ends, &a.target, &a.source)?;
+            let prov = json!({
+                "stage": "mix", "code_version": env!("CARGO_PKG_VERSION"), "git_commit": cari::pipeline::GIT_COMMIT,
+                "config": {"target_fraction": a.target_fraction, "both_ends": a.both_ends},
+                "inputs": [{"label": "target", "blake3": cari::pipeline::hash_file(&a.target)?},
+                           {"label": "source", "blake3": cari::pipeline::hash_file(&a.source)?}],
+            });
+            parquet::write_table(&m, &a.out, &[(parquet::KEY_PROVENANCE.to_string(), prov.to_string())])?;
+            tracing::info!("mix -> {}: {} target rows (of {}) + {} source rows", a.out.display(), rep.target_rows, rep.target_rows_in, rep.source_rows);
+        }
+        Cmd::Inspect(a) => {
+            let s = inspect::inspect(&a.path)?;
+            if a.json {
+                println!("{}", serde_json::to_string_pretty(&s)?);
+            } else {
+                print!("{s}");
+            }
+        }
+        Cmd::Generate(a) => {
+            let model = a.env.model()?;
+            let p = policy(a.policy);
+            let t = generate::rollout_dataset(&model, p.as_ref(), a.rows, a.seed, "generate", Domain::Target)?;
+            generate::write_d4rl(
+                &t,
+                &a.out,
+                &[("algorithm", json!(p.name())), ("env", json!(model.name.as_str())), ("dynamics", json!(model.dynamics.label())), ("seed", json!(a.seed as i64))],
+            )?;
+            let rets = t.episode_returns();
+            let mean = rets.iter().sum::<f64>() / rets.len().max(1) as f64;
+            tracing::info!("{}: {} rows, {} episodes, mean return {:.2} (normalized {:.2})", a.out.display(), t.len(), rets.len(), mean, model.name.normalized_score(mean));
+        }
+        Cmd::Env(EnvCmd::Replay(a)) => {
+            let model = a.env.model()?;
+            let (ir, ic, init) = npy::read_f64_matrix(&a.init)?;
+            let (_, ac, acts) = npy::read_f64_matrix(&a.actions)?;
+            let r = replay::replay(&model, &init, ir, ic, &acts, ac, &a.init, &a.actions)?;
+            let prov = json!({"stage": "env-replay", "env": model.name.as_str(), "dynamics": model.dynamics, "git_commit": cari::pipeline::GIT_COMMIT});
+            replay::write_replay(&r, &a.out, &[(parquet::KEY_PROVENANCE.to_string(), prov.to_string())])?;
+            let eps = r.episode.last().map_or(0, |e| e + 1);
+            tracing::info!("{}: {} steps, {} episodes", a.out.display(), r.rewards.len(), eps);
+        }
+        Cmd::Env(EnvCmd::Info(a)) => {
+            let m = a.model()?;
+            let info = json!({
+                "env": m.name.as_str(), "dynamics": m.dynamics, "label": m.dynamics.label(),
+                "obs_dim": m.name.obs_dim(), "act_dim": m.name.act_dim(), "nq": m.nq(), "nv": m.nv(),
+                "bodies": m.body_names(), "body_mass": m.body_masses(),
+                "ref_min_score": m.name.ref_scores().0, "ref_max_score": m.name.ref_scores().1,
+            });
+            println!("{}", serde_json::to_string_pretty(&info)?);
+        }
+        Cmd::Evaluate(a) => {
+            let model = a.env.model()?;
+            let p = policy(a.policy);
+            let r = evaluate(&model, p.as_ref(), a.episodes, a.seed)?;
+            if a.json {
+                println!("{}", serde_json::to_string_pretty(&r)?);
+            } else {
+                println!(
+                    "{} {} ({}): {} episodes, return {:.3} ± {:.3}, normalized score {:.3}",
+                    r.env, r.policy, r.dynamics, a.episodes, r.return_mean, r.return_std, r.normalized_score
+                );
+            }
+        }
+        Cmd::Pipeline(a) => {
+            let (cfg, table) = resolve(&request(&a.cell))?;
+            let dir = graph::cell_dir(&cfg);
+            let out = graph::run(&cfg, &table, &a.force)?;
+            let ran = out.iter().filter(|(_, o)| *o != Outcome::Skipped).count();
+            if ran == 0 {
+                println!("{}: all {} stages up to date, nothing to do", dir.display(), out.len());
+            } else {
+                println!("{}: ran {ran} of {} stages", dir.display(), out.len());
+            }
+            if let Some(m) = cari::pipeline::read_manifest(&dir.join("mix").join(cari::pipeline::MANIFEST)).ok() {
+                println!("D_env: {} ({} target + {} source rows)", dir.join("mix/data.parquet").display(), m.metrics["target_rows"], m.metrics["source_rows"]);
+            }
+        }
+        Cmd::Status(a) => {
+            let (cfg, _) = resolve(&request(&a))?;
+            println!("{}", graph::cell_dir(&cfg).display());
+            for (name, st, waits) in graph::status(&cfg)? {
+                let line = match st {
+                    Status::UpToDate if waits.is_empty() => "up to date".to_string(),
+                    Status::UpToDate => format!("up to date; reruns if the output of {} changes", waits.join(", ")),
+                    Status::Missing => "will run: no previous output".into(),
+                    Status::Changed(why) => format!("will rerun: {}", why.join("; ")),
+                    Status::Blocked(_) => format!("will run after {}", waits.join(", ")),
+                };
+                println!("  {name:<16} {line}");
+            }
+        }
+    }
+    Ok(())
+}
+
+fn main() {
+    let cli = Cli::parse();
+    init_logging(&cli);
+    if let Some(n) = cli.threads {
+        rayon::ThreadPoolBuilder::new().num_threads(n).build_global().expect("thread pool set once");
+    }
+    if let Err(e) = run(cli) {
+        let code = e.downcast_ref::<cari::Error>().map_or(1, |e| e.exit_code());
+        eprintln!("error: {e:#}");
+        std::process::exit(code);
+    }
+}

@@ -1,0 +1,222 @@
+//! Pipeline configs: TOML under `pipelines/`, merged in order `base.toml` < `envs/<ENV>.toml` <
+//! `profiles/<PROFILE>.toml` < `--set key=value` overrides, then checked against
+//! [`PipelineConfig`] (unknown fields are errors). The merged table is the *resolved* config,
+//! saved beside every output; a profile is data, never an `if` in code (DESIGN.md §10).
+
+use crate::data::hdf5io::InputFormat;
+use crate::envs::{Dynamics, EnvName};
+use crate::error::{Error, Result};
+use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
+
+/// Dataset quality levels of D4RL.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Level {
+    /// Uniform-random behaviour.
+    Random,
+    /// SAC stopped at about 1/3 of the expert return.
+    Medium,
+    /// The replay buffer of the training run up to the medium point.
+    MediumReplay,
+    /// Medium ++ expert.
+    MediumExpert,
+    /// Fully trained SAC.
+    Expert,
+}
+
+impl Level {
+    /// Kebab-case name.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Level::Random => "random",
+            Level::Medium => "medium",
+            Level::MediumReplay => "medium-replay",
+            Level::MediumExpert => "medium-expert",
+            Level::Expert => "expert",
+        }
+    }
+}
+
+/// What to do when a behaviour policy has no committed checkpoint yet.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum BehaviorFallback {
+    /// Stop with an error naming the missing checkpoint.
+    Error,
+    /// Use the uniform-random policy, with a warning and a record in the manifest.
+    Random,
+}
+
+/// One side of the cross-domain setup.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DatasetConfig {
+    /// An existing HDF5 file (D4RL/DARA/Minari) to use instead of generating one.
+    #[serde(default)]
+    pub file: Option<PathBuf>,
+    /// Layout of `file` (or of the generated file: always D4RL's).
+    pub format: InputFormat,
+    /// Behaviour policy used when generating: `random`, or a checkpoint name under
+    /// `data/behavior/<env>-<dynamics>/`.
+    pub behavior: String,
+    /// Dynamics shift of this side (source only, normally).
+    #[serde(default)]
+    pub dynamics: Dynamics,
+}
+
+/// Dataset sizes of a profile.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DataConfig {
+    /// Rows of a generated target dataset (D4RL: 1M; medium-replay: the buffer size).
+    pub target_rows: usize,
+    /// Rows of a generated source dataset.
+    pub source_rows: usize,
+    /// Missing behaviour checkpoint: error, or stand in the random policy.
+    pub behavior_fallback: BehaviorFallback,
+}
+
+/// The cross-domain mix.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct MixConfig {
+    /// Fraction of the target dataset kept (CDG: 10%).
+    pub target_fraction: f64,
+}
+
+/// Evaluation budget.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EvalConfig {
+    /// Episodes per evaluation (paper: 100).
+    pub episodes: usize,
+}
+
+/// The resolved config of one pipeline cell.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PipelineConfig {
+    /// Robot.
+    pub env: EnvName,
+    /// Dataset level.
+    pub level: Level,
+    /// Profile name (smoke/local/paper).
+    pub profile: String,
+    /// Seed of every random stream of the cell.
+    pub seed: u64,
+    /// Where run outputs go.
+    pub runs_dir: PathBuf,
+    /// Target (original dynamics) dataset.
+    pub target: DatasetConfig,
+    /// Source (shifted dynamics) dataset.
+    pub source: DatasetConfig,
+    /// Dataset sizes.
+    pub data: DataConfig,
+    /// Cross-domain mix.
+    pub mix: MixConfig,
+    /// Evaluation.
+    pub evaluate: EvalConfig,
+}
+
+fn read_toml(path: &Path) -> Result<toml::Table> {
+    let s = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+    toml::from_str(&s).map_err(|e| Error::Config { file: path.into(), msg: e.to_string() })
+}
+
+/// Deep-merges `over` into `base` (tables merge, everything else replaces).
+pub fn merge(base: &mut toml::Table, over: toml::Table) {
+    for (k, v) in over {
+        match (base.get_mut(&k), v) {
+            (Some(toml::Value::Table(b)), toml::Value::Table(o)) => merge(b, o),
+            (_, v) => {
+                base.insert(k, v);
+            }
+        }
+    }
+}
+
+/// Parses `a.b.c=value` (value as TOML, else a string) into a nested table.
+pub fn parse_override(s: &str) -> Result<toml::Table> {
+    let (key, val) = s.split_once('=').ok_or_else(|| Error::Invalid(format!("--set `{s}`: expected KEY=VALUE")))?;
+    let value: toml::Value = toml::from_str::<toml::Table>(&format!("v = {val}"))
+        .ok()
+        .and_then(|mut t| t.remove("v"))
+        .unwrap_or_else(|| toml::Value::String(val.to_string()));
+    let mut t = toml::Table::new();
+    let parts: Vec<&str> = key.trim().split('.').collect();
+    let mut cur = &mut t;
+    for (i, p) in parts.iter().enumerate() {
+        if i + 1 == parts.len() {
+            cur.insert(p.to_string(), value.clone());
+        } else {
+            cur = cur
+                .entry(p.to_string())
+                .or_insert_with(|| toml::Value::Table(toml::Table::new()))
+                .as_table_mut()
+                .expect("fresh table");
+        }
+    }
+    Ok(t)
+}
+
+/// Where the config files are, and which to merge.
+#[derive(Debug, Clone)]
+pub struct ConfigRequest {
+    /// The `pipelines/` directory.
+    pub dir: PathBuf,
+    /// `<env>-<level>`, e.g. `hopper-medium`.
+    pub env: String,
+    /// `smoke`, `local` or `paper`.
+    pub profile: String,
+    /// Seed.
+    pub seed: u64,
+    /// `KEY=VALUE` overrides.
+    pub overrides: Vec<String>,
+}
+
+/// Merges and checks the config; returns it with the merged table (for saving).
+pub fn resolve(req: &ConfigRequest) -> Result<(PipelineConfig, toml::Table)> {
+    let mut t = toml::Table::new();
+    let env_file = req.dir.join("envs").join(format!("{}.toml", req.env));
+    let prof_file = req.dir.join("profiles").join(format!("{}.toml", req.profile));
+    if !req.dir.is_dir() {
+        return Err(Error::Config {
+            file: req.dir.clone(),
+            msg: "config directory not found (run from the repository root, or pass --config-dir)".into(),
+        });
+    }
+    for (f, what) in [(&env_file, "env variant"), (&prof_file, "profile")] {
+        if !f.is_file() {
+            let dir = f.parent().expect("has parent");
+            let mut avail: Vec<String> = std::fs::read_dir(dir)
+                .map(|r| r.filter_map(|e| e.ok()?.file_name().to_str()?.strip_suffix(".toml").map(String::from)).collect())
+                .unwrap_or_default();
+            avail.sort();
+            return Err(Error::Config { file: f.clone(), msg: format!("no such {what}; available: {}", avail.join(", ")) });
+        }
+    }
+    let base = req.dir.join("base.toml");
+    let mut last = base.clone();
+    if base.is_file() {
+        merge(&mut t, read_toml(&base)?);
+    }
+    for f in [&env_file, &prof_file] {
+        merge(&mut t, read_toml(f)?);
+        last = f.clone();
+    }
+    let mut seed = toml::Table::new();
+    seed.insert("seed".into(), toml::Value::Integer(req.seed as i64));
+    merge(&mut t, seed);
+    for o in &req.overrides {
+        merge(&mut t, parse_override(o)?);
+    }
+    let cfg: PipelineConfig = t.clone().try_into().map_err(|e: toml::de::Error| Error::Config {
+        file: last,
+        msg: format!("resolved config ({} + {} + overrides) is invalid: {e}", env_file.display(), prof_file.display()),
+    })?;
+    if !(cfg.mix.target_fraction > 0.0 && cfg.mix.target_fraction <= 1.0) {
+        return Err(Error::Config { file: env_file, msg: format!("mix.target_fraction must be in (0, 1], got {}", cfg.mix.target_fraction) });
+    }
+    Ok((cfg, t))
+}

@@ -1,0 +1,280 @@
+//! The stage graph of one pipeline cell (env variant × profile × seed): which stages exist,
+//! what each reads, the config subset it keys on, and the code that runs it. `make pipeline`
+//! runs it; `cari status` explains it.
+
+use super::config::{BehaviorFallback, DatasetConfig, Level, PipelineConfig};
+use super::{Outcome, Stage, Status};
+use crate::data::hdf5io::{InputFormat, read_hdf5};
+use crate::data::{Domain, generate, mix, parquet};
+use crate::envs::eval::{Policy, RandomPolicy};
+use crate::envs::EnvModel;
+use crate::error::{Error, Result};
+use serde_json::{Value, json};
+use std::path::{Path, PathBuf};
+
+/// Which side of the cross-domain setup a stage works on.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Side {
+    /// Original dynamics.
+    Target,
+    /// Shifted dynamics.
+    Source,
+}
+
+impl Side {
+    fn as_str(self) -> &'static str {
+        match self {
+            Side::Target => "target",
+            Side::Source => "source",
+        }
+    }
+    fn domain(self) -> Domain {
+        match self {
+            Side::Target => Domain::Target,
+            Side::Source => Domain::Source,
+        }
+    }
+}
+
+/// What a stage does.
+#[derive(Debug, Clone)]
+pub enum Task {
+    /// Generate a D4RL-layout HDF5 in our env.
+    Generate(Side),
+    /// HDF5 → Parquet.
+    Convert(Side),
+    /// The cross-domain mix.
+    Mix,
+}
+
+/// A stage with its task.
+#[derive(Debug, Clone)]
+pub struct Planned {
+    /// The contract side (key, dir, inputs).
+    pub stage: Stage,
+    /// The work.
+    pub task: Task,
+}
+
+/// Output dir of a cell: `<runs_dir>/<env>-<level>/<profile>/seed<k>`.
+pub fn cell_dir(cfg: &PipelineConfig) -> PathBuf {
+    cfg.runs_dir
+        .join(format!("{}-{}", cfg.env.as_str(), cfg.level.as_str()))
+        .join(&cfg.profile)
+        .join(format!("seed{}", cfg.seed))
+}
+
+/// Resolves the behaviour policy: its name as used, and the policy. Checkpoint-backed
+/// behaviours (SAC, issue 5) are looked up under `data/behavior/<env>-<dynamics>/<name>`; until
+/// one exists, `data.behavior_fallback` decides between an error and the random policy. Pure:
+/// callers that generate data log the substitution.
+pub fn behavior(cfg: &PipelineConfig, side: &DatasetConfig) -> Result<(String, Box<dyn Policy>)> {
+    if side.behavior == "random" {
+        return Ok(("random".into(), Box::new(RandomPolicy)));
+    }
+    let ckpt = behavior_checkpoint(cfg, side);
+    match cfg.data.behavior_fallback {
+        BehaviorFallback::Random => Ok((format!("random (stand-in for {})", side.behavior), Box::new(RandomPolicy))),
+        BehaviorFallback::Error => Err(Error::Invalid(format!(
+            "behaviour policy `{}` not found at {} (set data.behavior_fallback = \"random\" to stand in the random policy, \
+             or point target.file / source.file at an existing HDF5 dataset)",
+            side.behavior,
+            ckpt.display(),
+        ))),
+    }
+}
+
+/// Where a behaviour checkpoint lives.
+pub fn behavior_checkpoint(cfg: &PipelineConfig, side: &DatasetConfig) -> PathBuf {
+    Path::new("data/behavior").join(format!("{}-{}", cfg.env.as_str(), side.dynamics.label())).join(&side.behavior)
+}
+
+fn side_cfg(cfg: &PipelineConfig, side: Side) -> &DatasetConfig {
+    match side {
+        Side::Target => &cfg.target,
+        Side::Source => &cfg.source,
+    }
+}
+
+/// The stages of a cell, in run order.
+pub fn plan(cfg: &PipelineConfig) -> Result<Vec<Planned>> {
+    let root = cell_dir(cfg);
+    let mut out = Vec::new();
+    let mut converted = Vec::new();
+    for side in [Side::Target, Side::Source] {
+        let sc = side_cfg(cfg, side);
+        let (raw, format) = match &sc.file {
+            Some(f) => (f.clone(), sc.format),
+            None => {
+                let (used, _) = behavior(cfg, sc)?;
+                let rows = match side {
+                    Side::Target => cfg.data.target_rows,
+                    Side::Source => cfg.data.source_rows,
+                };
+                let name = format!("generate-{}", side.as_str());
+                let dir = root.join(&name);
+                out.push(Planned {
+                    stage: Stage {
+                        name,
+                        dir: dir.clone(),
+                        inputs: vec![],
+                        config: json!({
+                            "env": cfg.env, "level": cfg.level, "rows": rows, "dynamics": sc.dynamics,
+                            "behavior": sc.behavior, "behavior_used": used,
+                        }),
+                        seed: cfg.seed,
+                        version: 1,
+                    },
+                    task: Task::Generate(side),
+                });
+                (dir.join("dataset.hdf5"), InputFormat::D4rl)
+            }
+        };
+        let name = format!("convert-{}", side.as_str());
+        let dir = root.join(&name);
+        out.push(Planned {
+            stage: Stage {
+                name,
+                dir: dir.clone(),
+                inputs: vec![("hdf5".into(), raw)],
+                config: json!({ "format": format, "domain": side.domain() }),
+                seed: cfg.seed,
+                version: 1,
+            },
+            task: Task::Convert(side),
+        });
+        converted.push(dir.join("data.parquet"));
+    }
+    out.push(Planned {
+        stage: Stage {
+            name: "mix".into(),
+            dir: root.join("mix"),
+            inputs: vec![("target".into(), converted[0].clone()), ("source".into(), converted[1].clone())],
+            config: json!({ "target_fraction": cfg.mix.target_fraction, "both_ends": cfg.level == Level::MediumExpert }),
+            seed: cfg.seed,
+            version: 1,
+        },
+        task: Task::Mix,
+    });
+    Ok(out)
+}
+
+/// Footer pairs recording a stage's provenance inside its Parquet outputs.
+pub fn provenance(stage: &Stage) -> Result<Vec<(String, String)>> {
+    let inputs = stage.input_records()?;
+    let p = json!({
+        "stage": stage.name,
+        "key": stage.key(&inputs),
+        "code_version": stage.code_version(),
+        "git_commit": super::GIT_COMMIT,
+        "config": stage.config,
+        "inputs": inputs.iter().map(|i| json!({"label": i.label, "blake3": i.hash})).collect::<Vec<_>>(),
+    });
+    Ok(vec![(parquet::KEY_PROVENANCE.to_string(), p.to_string())])
+}
+
+fn run_task(cfg: &PipelineConfig, p: &Planned, tmp: &Path) -> Result<Value> {
+    match &p.task {
+        Task::Generate(side) => {
+            let sc = side_cfg(cfg, *side);
+            let (used, policy) = behavior(cfg, sc)?;
+            if used != sc.behavior {
+                tracing::warn!(
+                    "{}: behaviour `{}` has no checkpoint at {} yet; using the uniform-random policy instead \
+                     (data.behavior_fallback = \"random\"; recorded as behavior_used in the manifest)",
+                    p.stage.name,
+                    sc.behavior,
+                    behavior_checkpoint(cfg, sc).display()
+                );
+            }
+            let model = EnvModel::new(cfg.env, &sc.dynamics)?;
+            let rows = p.stage.config["rows"].as_u64().expect("rows") as usize;
+            let purpose = format!("generate-{}", side.as_str());
+            let t = generate::rollout_dataset(&model, policy.as_ref(), rows, cfg.seed, &purpose, side.domain())?;
+            let rets = t.episode_returns();
+            generate::write_d4rl(
+                &t,
+                &tmp.join("dataset.hdf5"),
+                &[
+                    ("algorithm", json!(used)),
+                    ("env", json!(cfg.env.as_str())),
+                    ("level", json!(cfg.level.as_str())),
+                    ("dynamics", json!(sc.dynamics.label())),
+                    ("seed", json!(cfg.seed as i64)),
+                    ("generator", json!(format!("cari {}", env!("CARGO_PKG_VERSION")))),
+                ],
+            )?;
+            let mean = rets.iter().sum::<f64>() / rets.len().max(1) as f64;
+            Ok(json!({
+                "rows": t.len(), "episodes": rets.len(), "behavior_used": used,
+                "return_mean": mean, "normalized_score_mean": cfg.env.normalized_score(mean),
+            }))
+        }
+        Task::Convert(side) => {
+            let input = &p.stage.inputs[0].1;
+            let fmt = side_cfg(cfg, *side).file.as_ref().map_or(InputFormat::D4rl, |_| side_cfg(cfg, *side).format);
+            let c = read_hdf5(input, fmt, Some(side.domain()))?;
+            let mut footer = provenance(&p.stage)?;
+            footer.push(("d4rl.metadata".into(), c.metadata.to_string()));
+            parquet::write_table(&c.table, &tmp.join("data.parquet"), &footer)?;
+            Ok(serde_json::to_value(&c.report).expect("json"))
+        }
+        Task::Mix => {
+            let (tp, sp) = (&p.stage.inputs[0].1, &p.stage.inputs[1].1);
+            let t = parquet::read_table(tp)?;
+            let s = parquet::read_table(sp)?;
+            let both = p.stage.config["both_ends"].as_bool().unwrap_or(false);
+            let (m, rep) = mix::mix(&t, &s, cfg.mix.target_fraction, both, tp, sp)?;
+            parquet::write_table(&m, &tmp.join("data.parquet"), &provenance(&p.stage)?)?;
+            Ok(serde_json::to_value(&rep).expect("json"))
+        }
+    }
+}
+
+/// One line per stage: its status, and for stages that wait on others, which ones.
+pub fn status(cfg: &PipelineConfig) -> Result<Vec<(String, Status, Vec<String>)>> {
+    let plan = plan(cfg)?;
+    let mut pending: Vec<(String, PathBuf)> = Vec::new();
+    let mut out = Vec::new();
+    for p in &plan {
+        let waits: Vec<String> = pending
+            .iter()
+            .filter(|(_, dir)| p.stage.inputs.iter().any(|(_, i)| i.starts_with(dir)))
+            .map(|(n, _)| n.clone())
+            .collect();
+        let st = p.stage.status();
+        if st != Status::UpToDate || !waits.is_empty() {
+            pending.push((p.stage.name.clone(), p.stage.dir.clone()));
+        }
+        out.push((p.stage.name.clone(), st, waits));
+    }
+    Ok(out)
+}
+
+/// Runs every stage in order; `force` names stages to rerun even if up to date ("all" = every
+/// stage). Returns each stage's outcome.
+pub fn run(cfg: &PipelineConfig, resolved: &toml::Table, force: &[String]) -> Result<Vec<(String, Outcome)>> {
+    let root = cell_dir(cfg);
+    std::fs::create_dir_all(&root).map_err(|e| Error::io(&root, e))?;
+    let text = toml::to_string_pretty(resolved).map_err(|e| Error::Invalid(e.to_string()))?;
+    let rc = root.join("resolved-config.toml");
+    std::fs::write(&rc, text).map_err(|e| Error::io(&rc, e))?;
+    let mut out = Vec::new();
+    for p in plan(cfg)? {
+        let f = force.iter().any(|s| s == "all" || *s == p.stage.name);
+        let st = p.stage.status();
+        match &st {
+            Status::UpToDate if !f => {}
+            Status::UpToDate => tracing::info!("{}: forced rerun", p.stage.name),
+            Status::Missing => tracing::info!("{}: running (no previous output)", p.stage.name),
+            Status::Changed(why) => tracing::info!("{}: rerunning because {}", p.stage.name, why.join("; ")),
+            Status::Blocked(_) => tracing::info!("{}: running (its inputs were just made)", p.stage.name),
+        }
+        let o = p.stage.run(f, |tmp| run_task(cfg, &p, tmp))?;
+        if o == Outcome::Skipped {
+            tracing::info!("{}: up to date, skipped", p.stage.name);
+        }
+        out.push((p.stage.name.clone(), o));
+    }
+    Ok(out)
+}

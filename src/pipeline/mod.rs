@@ -1,0 +1,404 @@
+//! The stage contract (DESIGN.md §5). A stage is a pure function of its inputs' content, the
+//! config subset it reads, its implementation version and its seed. Its cache key is a blake3
+//! hash of those. Outputs are written into a temp dir, `manifest.json` is written last, and the
+//! dir is renamed into place: no manifest means not done, and a killed stage leaves nothing
+//! behind that a later run could mistake for output. A lock file keeps two runs of the same
+//! stage from racing. `status` explains, field by field, why a stage would rerun.
+
+
+use crate::error::{Error, IoContext, Result};
+use serde::{Deserialize, Serialize};
+use serde_json::{Map, Value};
+use std::fs::File;
+use std::io::Read;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+/// Version of the manifest layout.
+pub const MANIFEST_VERSION: u32 = 1;
+/// File name of the completion marker.
+pub const MANIFEST: &str = "manifest.json";
+
+pub mod config;
+pub mod graph;
+
+/// Git commit the binary was built from (recorded, not keyed: see `Stage::version`).
+pub const GIT_COMMIT: &str = env!("CARI_GIT_COMMIT");
+
+/// One input of a stage.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct InputRecord {
+    /// Name the stage uses for it.
+    pub label: String,
+    /// Where it was read.
+    pub path: PathBuf,
+    /// Content hash: blake3 of a file, or the `output_hash` of a stage directory.
+    pub hash: String,
+}
+
+/// One output file.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct OutputRecord {
+    /// Path relative to the stage dir.
+    pub path: String,
+    /// Size in bytes.
+    pub bytes: u64,
+    /// blake3 of the content.
+    pub blake3: String,
+}
+
+/// What a finished stage records. Written last; its presence marks the stage as done.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct Manifest {
+    /// Layout version of this file.
+    pub manifest_version: u32,
+    /// Stage name.
+    pub stage: String,
+    /// Cache key.
+    pub key: String,
+    /// `cari` version + stage implementation version (part of the key).
+    pub code_version: String,
+    /// Git commit of the binary (not part of the key).
+    pub git_commit: String,
+    /// Seed (part of the key).
+    pub seed: u64,
+    /// Inputs with their hashes.
+    pub inputs: Vec<InputRecord>,
+    /// The resolved config subset this stage reads.
+    pub config: Value,
+    /// Output files.
+    pub outputs: Vec<OutputRecord>,
+    /// blake3 over the outputs (names and hashes): what downstream stages key on.
+    pub output_hash: String,
+    /// Stage-specific numbers (rows, losses, scores, …).
+    pub metrics: Value,
+    /// Wall-clock seconds.
+    pub wall_s: f64,
+    /// CPU seconds of the process while the stage ran (all threads).
+    pub cpu_s: f64,
+    /// Peak resident memory of the process so far, MiB.
+    pub peak_rss_mib: f64,
+}
+
+/// blake3 of a file's bytes.
+pub fn hash_file(path: &Path) -> Result<String> {
+    let mut f = File::open(path).at(path)?;
+    let mut h = blake3::Hasher::new();
+    let mut buf = vec![0u8; 1 << 20];
+    loop {
+        let n = f.read(&mut buf).at(path)?;
+        if n == 0 {
+            break;
+        }
+        h.update(&buf[..n]);
+    }
+    Ok(h.finalize().to_hex().to_string())
+}
+
+/// Content hash of an input path: a stage dir's `output_hash`, a file's blake3, or for a plain
+/// directory the hash over its files (sorted by relative path).
+pub fn hash_input(path: &Path) -> Result<String> {
+    if path.is_dir() {
+        let m = path.join(MANIFEST);
+        if m.is_file() {
+            return Ok(read_manifest(&m)?.output_hash);
+        }
+        let mut files = Vec::new();
+        collect_files(path, path, &mut files)?;
+        let mut h = blake3::Hasher::new();
+        for rel in files {
+            h.update(rel.as_bytes());
+            h.update(hash_file(&path.join(&rel))?.as_bytes());
+        }
+        return Ok(h.finalize().to_hex().to_string());
+    }
+    if !path.exists() {
+        return Err(Error::io(path, std::io::Error::new(std::io::ErrorKind::NotFound, "input does not exist")));
+    }
+    hash_file(path)
+}
+
+fn collect_files(root: &Path, dir: &Path, out: &mut Vec<String>) -> Result<()> {
+    let mut entries: Vec<_> = std::fs::read_dir(dir).at(dir)?.filter_map(|e| e.ok()).map(|e| e.path()).collect();
+    entries.sort();
+    for p in entries {
+        let name = p.file_name().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
+        if name.starts_with('.') {
+            continue;
+        }
+        if p.is_dir() {
+            collect_files(root, &p, out)?;
+        } else {
+            out.push(p.strip_prefix(root).expect("under root").to_string_lossy().into_owned());
+        }
+    }
+    Ok(())
+}
+
+/// Reads a manifest.
+pub fn read_manifest(path: &Path) -> Result<Manifest> {
+    let s = std::fs::read_to_string(path).at(path)?;
+    serde_json::from_str(&s).map_err(|e| Error::Invalid(format!("{}: bad manifest: {e}", path.display())))
+}
+
+/// A stage to run: where, what it reads, what config it depends on.
+#[derive(Debug, Clone)]
+pub struct Stage {
+    /// Stage name (also the dir name).
+    pub name: String,
+    /// Output directory.
+    pub dir: PathBuf,
+    /// Inputs (label, path).
+    pub inputs: Vec<(String, PathBuf)>,
+    /// The config subset the stage reads.
+    pub config: Value,
+    /// Seed.
+    pub seed: u64,
+    /// Implementation version of the stage. Part of the key: bump it when a code change
+    /// changes the stage's output, so caches are invalidated on purpose and not on every commit.
+    pub version: u32,
+}
+
+/// Whether a stage is done, and if not, why.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Status {
+    /// Output present with the same key.
+    UpToDate,
+    /// Never ran (no manifest).
+    Missing,
+    /// Ran with other inputs/config/code: the reasons, one per changed item.
+    Changed(Vec<String>),
+    /// An input does not exist yet (an upstream stage has to run first).
+    Blocked(String),
+}
+
+/// What `Stage::run` did.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Outcome {
+    /// Skipped: up to date.
+    Skipped,
+    /// Ran, with the status that made it run.
+    Ran(Status),
+}
+
+/// Flattens JSON to dotted keys, for field-level config diffs.
+fn flatten(prefix: &str, v: &Value, out: &mut Map<String, Value>) {
+    match v {
+        Value::Object(m) => {
+            for (k, x) in m {
+                let p = if prefix.is_empty() { k.clone() } else { format!("{prefix}.{k}") };
+                flatten(&p, x, out);
+            }
+        }
+        other => {
+            out.insert(prefix.to_string(), other.clone());
+        }
+    }
+}
+
+impl Stage {
+    /// `cari` version + stage version.
+    pub fn code_version(&self) -> String {
+        format!("{}/{}v{}", env!("CARGO_PKG_VERSION"), self.name, self.version)
+    }
+
+    /// Hashes the inputs (fails with `Blocked` semantics if one is missing).
+    pub fn input_records(&self) -> Result<Vec<InputRecord>> {
+        self.inputs
+            .iter()
+            .map(|(label, path)| Ok(InputRecord { label: label.clone(), path: path.clone(), hash: hash_input(path)? }))
+            .collect()
+    }
+
+    /// The cache key for these input hashes.
+    pub fn key(&self, inputs: &[InputRecord]) -> String {
+        let mut h = blake3::Hasher::new();
+        h.update(b"cari-stage\0");
+        h.update(self.name.as_bytes());
+        h.update(b"\0");
+        h.update(self.code_version().as_bytes());
+        h.update(b"\0");
+        h.update(&self.seed.to_le_bytes());
+        // serde_json::Map is a BTreeMap: the serialisation is canonical (sorted keys).
+        h.update(self.config.to_string().as_bytes());
+        let mut ins: Vec<&InputRecord> = inputs.iter().collect();
+        ins.sort_by(|a, b| a.label.cmp(&b.label));
+        for i in ins {
+            h.update(b"\0");
+            h.update(i.label.as_bytes());
+            h.update(b"=");
+            h.update(i.hash.as_bytes());
+        }
+        h.finalize().to_hex().to_string()
+    }
+
+    /// The existing manifest, if the stage ever finished.
+    pub fn manifest(&self) -> Option<Manifest> {
+        read_manifest(&self.dir.join(MANIFEST)).ok()
+    }
+
+    /// Up to date, or why not.
+    pub fn status(&self) -> Status {
+        for (label, p) in &self.inputs {
+            if !p.exists() {
+                return Status::Blocked(format!("input `{label}` ({}) does not exist yet", p.display()));
+            }
+        }
+        let inputs = match self.input_records() {
+            Ok(i) => i,
+            Err(e) => return Status::Blocked(e.to_string()),
+        };
+        let Some(m) = self.manifest() else { return Status::Missing };
+        if m.key == self.key(&inputs) {
+            return Status::UpToDate;
+        }
+        Status::Changed(self.diff(&m, &inputs))
+    }
+
+    /// Human-readable reasons why `m` differs from the current stage.
+    fn diff(&self, m: &Manifest, inputs: &[InputRecord]) -> Vec<String> {
+        let mut why = Vec::new();
+        if m.code_version != self.code_version() {
+            why.push(format!("code version changed: {} -> {}", m.code_version, self.code_version()));
+        }
+        if m.seed != self.seed {
+            why.push(format!("seed changed: {} -> {}", m.seed, self.seed));
+        }
+        let (mut a, mut b) = (Map::new(), Map::new());
+        flatten("", &m.config, &mut a);
+        flatten("", &self.config, &mut b);
+        for (k, v) in &b {
+            match a.get(k) {
+                None => why.push(format!("config `{k}` added: {v}")),
+                Some(old) if old != v => why.push(format!("config `{k}` changed: {old} -> {v}")),
+                _ => {}
+            }
+        }
+        for k in a.keys().filter(|k| !b.contains_key(*k)) {
+            why.push(format!("config `{k}` removed"));
+        }
+        for i in inputs {
+            match m.inputs.iter().find(|o| o.label == i.label) {
+                None => why.push(format!("input `{}` added", i.label)),
+                Some(o) if o.hash != i.hash => why.push(format!(
+                    "input `{}` changed ({}): {} -> {}",
+                    i.label,
+                    i.path.display(),
+                    &o.hash[..12.min(o.hash.len())],
+                    &i.hash[..12.min(i.hash.len())]
+                )),
+                _ => {}
+            }
+        }
+        for o in m.inputs.iter().filter(|o| !inputs.iter().any(|i| i.label == o.label)) {
+            why.push(format!("input `{}` removed", o.label));
+        }
+        if why.is_empty() {
+            why.push("cache key differs".into());
+        }
+        why
+    }
+
+    /// Runs the stage unless it is up to date (or `force`). `work` writes its outputs into the
+    /// temp dir it is given and returns the stage metrics.
+    pub fn run(&self, force: bool, work: impl FnOnce(&Path) -> Result<Value>) -> Result<Outcome> {
+        let parent = self.dir.parent().unwrap_or(Path::new(".")).to_path_buf();
+        std::fs::create_dir_all(&parent).at(&parent)?;
+        let name = self.dir.file_name().map(|s| s.to_string_lossy().into_owned()).unwrap_or_else(|| self.name.clone());
+        let lock_path = parent.join(format!(".{name}.lock"));
+        let lock = File::options().create(true).truncate(false).write(true).open(&lock_path).at(&lock_path)?;
+        if lock.try_lock().is_err() {
+            tracing::info!(stage = %self.name, "another run holds {}; waiting", lock_path.display());
+            lock.lock().at(&lock_path)?;
+        }
+        let status = self.status();
+        if status == Status::UpToDate && !force {
+            return Ok(Outcome::Skipped);
+        }
+        if let Status::Blocked(why) = &status {
+            return Err(Error::Invalid(format!("stage `{}` cannot run: {why}", self.name)));
+        }
+        let inputs = self.input_records()?;
+        let key = self.key(&inputs);
+        crate::data::parquet::sweep_stale_temps(&self.dir);
+        let tmp = parent.join(format!(".{name}.tmp-{}", std::process::id()));
+        if tmp.exists() {
+            std::fs::remove_dir_all(&tmp).at(&tmp)?;
+        }
+        std::fs::create_dir_all(&tmp).at(&tmp)?;
+        let t0 = Instant::now();
+        let c0 = cpu_seconds();
+        let result = (|| -> Result<()> {
+            let metrics = work(&tmp)?;
+            let cfg = serde_json::to_string_pretty(&self.config).expect("json");
+            std::fs::write(tmp.join("config.json"), cfg).at(tmp.join("config.json"))?;
+            let mut files = Vec::new();
+            collect_files(&tmp, &tmp, &mut files)?;
+            let mut outputs = Vec::new();
+            let mut oh = blake3::Hasher::new();
+            for rel in files.iter().filter(|r| *r != MANIFEST && *r != "config.json") {
+                let p = tmp.join(rel);
+                let hash = hash_file(&p)?;
+                oh.update(rel.as_bytes());
+                oh.update(hash.as_bytes());
+                outputs.push(OutputRecord { path: rel.clone(), bytes: p.metadata().at(&p)?.len(), blake3: hash });
+            }
+            let m = Manifest {
+                manifest_version: MANIFEST_VERSION,
+                stage: self.name.clone(),
+                key: key.clone(),
+                code_version: self.code_version(),
+                git_commit: GIT_COMMIT.into(),
+                seed: self.seed,
+                inputs: inputs.clone(),
+                config: self.config.clone(),
+                outputs,
+                output_hash: oh.finalize().to_hex().to_string(),
+                metrics,
+                wall_s: t0.elapsed().as_secs_f64(),
+                cpu_s: cpu_seconds() - c0,
+                peak_rss_mib: peak_rss_mib(),
+            };
+            let mp = tmp.join(MANIFEST);
+            let f = File::create(&mp).at(&mp)?;
+            serde_json::to_writer_pretty(&f, &m).map_err(|e| Error::Invalid(e.to_string()))?;
+            f.sync_all().at(&mp)?;
+            // Swap in: old output aside, new in place, old removed.
+            let old = parent.join(format!(".{name}.old-{}", std::process::id()));
+            if self.dir.exists() {
+                std::fs::rename(&self.dir, &old).at(&self.dir)?;
+            }
+            std::fs::rename(&tmp, &self.dir).at(&self.dir)?;
+            if old.exists() {
+                std::fs::remove_dir_all(&old).at(&old)?;
+            }
+            Ok(())
+        })();
+        if let Err(e) = result {
+            let _ = std::fs::remove_dir_all(&tmp);
+            return Err(e);
+        }
+        drop(lock);
+        Ok(Outcome::Ran(status))
+    }
+}
+
+/// CPU seconds used by this process (user + system, all threads).
+pub fn cpu_seconds() -> f64 {
+    let Ok(s) = std::fs::read_to_string("/proc/self/stat") else { return 0.0 };
+    // Fields after the parenthesised command name: utime is field 14, stime 15 (1-based).
+    let Some(rest) = s.rfind(')').map(|i| &s[i + 2..]) else { return 0.0 };
+    let f: Vec<&str> = rest.split_whitespace().collect();
+    let tick = 100.0; // USER_HZ on Linux
+    let ut: f64 = f.get(11).and_then(|x| x.parse().ok()).unwrap_or(0.0);
+    let st: f64 = f.get(12).and_then(|x| x.parse().ok()).unwrap_or(0.0);
+    (ut + st) / tick
+}
+
+/// Peak resident set size of this process in MiB (VmHWM).
+pub fn peak_rss_mib() -> f64 {
+    std::fs::read_to_string("/proc/self/status")
+        .ok()
+        .and_then(|s| s.lines().find(|l| l.starts_with("VmHWM:")).and_then(|l| l.split_whitespace().nth(1)?.parse::<f64>().ok()))
+        .map_or(0.0, |kb| kb / 1024.0)
+}
