@@ -28,6 +28,8 @@ status: build
 	$(BIN) status --env $(ENV) --profile $(PROFILE) --seed $(SEED) $(foreach s,$(SET),--set $(s))
 
 test: setup
+	$(CARGO) fmt --check
+	$(CARGO) clippy --release --locked --all-targets -- -D warnings
 	$(CARGO) test --release --locked
 
 lint: setup

@@ -43,8 +43,8 @@ pub enum Error {
     #[error("{0}")]
     Env(String),
     /// File-system errors with the path they concern.
-    #[error("{path}: {source}")]
-    Io { path: PathBuf, source: std::io::Error },
+    #[error("{path}: {err}")]
+    Io { path: PathBuf, err: std::io::Error },
     /// Training diverged (NaN/inf loss or weights).
     #[error("non-finite value in training: {0}")]
     Diverged(String),
@@ -53,7 +53,7 @@ pub enum Error {
 impl Error {
     /// Wraps an `io::Error` with the path it concerns.
     pub fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
-        Error::Io { path: path.into(), source }
+        Error::Io { path: path.into(), err: source }
     }
     /// Exit code for the CLI: 2 = bad input/config, 3 = I/O, 4 = training diverged, 1 = other.
     pub fn exit_code(&self) -> i32 {

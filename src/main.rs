@@ -280,7 +280,13 @@ fn init_logging(cli: &Cli) {
 }
 
 fn request(c: &CellArgs) -> ConfigRequest {
-    ConfigRequest { dir: c.config_dir.clone(), env: c.env.clone(), profile: c.profile.clone(), seed: c.seed, overrides: c.overrides.clone() }
+    ConfigRequest {
+        dir: c.config_dir.clone(),
+        env: c.env.clone(),
+        profile: c.profile.clone(),
+        seed: c.seed,
+        overrides: c.overrides.clone(),
+    }
 }
 
 fn run(cli: Cli) -> Result<()> {
@@ -302,8 +308,17 @@ fn run(cli: Cli) -> Result<()> {
             let r = &c.report;
             tracing::info!(
                 "{} -> {}: {} rows ({} in, format {}, {} episodes, rebuilt next_observations: {}, dropped {}, repaired timeouts {}, terminal+timeout {}) in {:.2}s",
-                a.input.display(), a.out.display(), r.rows_out, r.rows_in, r.format, r.episodes,
-                r.rebuilt_next_observations, r.dropped_rows, r.repaired_timeouts, r.terminal_and_timeout, t0.elapsed().as_secs_f64()
+                a.input.display(),
+                a.out.display(),
+                r.rows_out,
+                r.rows_in,
+                r.format,
+                r.episodes,
+                r.rebuilt_next_observations,
+                r.dropped_rows,
+                r.repaired_timeouts,
+                r.terminal_and_timeout,
+                t0.elapsed().as_secs_f64()
             );
         }
         Cmd::Mix(a) => {
@@ -317,7 +332,13 @@ fn run(cli: Cli) -> Result<()> {
                            {"label": "source", "blake3": cari::pipeline::hash_file(&a.source)?}],
             });
             parquet::write_table(&m, &a.out, &[(parquet::KEY_PROVENANCE.to_string(), prov.to_string())])?;
-            tracing::info!("mix -> {}: {} target rows (of {}) + {} source rows", a.out.display(), rep.target_rows, rep.target_rows_in, rep.source_rows);
+            tracing::info!(
+                "mix -> {}: {} target rows (of {}) + {} source rows",
+                a.out.display(),
+                rep.target_rows,
+                rep.target_rows_in,
+                rep.source_rows
+            );
         }
         Cmd::Inspect(a) => {
             let s = inspect::inspect(&a.path)?;
@@ -334,17 +355,29 @@ fn run(cli: Cli) -> Result<()> {
             generate::write_d4rl(
                 &t,
                 &a.out,
-                &[("algorithm", json!(p.name())), ("env", json!(model.name.as_str())), ("dynamics", json!(model.dynamics.label())), ("seed", json!(a.seed as i64))],
+                &[
+                    ("algorithm", json!(p.name())),
+                    ("env", json!(model.name.as_str())),
+                    ("dynamics", json!(model.dynamics.label())),
+                    ("seed", json!(a.seed as i64)),
+                ],
             )?;
             let rets = t.episode_returns();
             let mean = rets.iter().sum::<f64>() / rets.len().max(1) as f64;
-            tracing::info!("{}: {} rows, {} episodes, mean return {:.2} (normalized {:.2})", a.out.display(), t.len(), rets.len(), mean, model.name.normalized_score(mean));
+            tracing::info!(
+                "{}: {} rows, {} episodes, mean return {:.2} (normalized {:.2})",
+                a.out.display(),
+                t.len(),
+                rets.len(),
+                mean,
+                model.name.normalized_score(mean)
+            );
         }
         Cmd::Env(EnvCmd::Replay(a)) => {
             let model = a.env.model()?;
-            let (ir, ic, init) = npy::read_f64_matrix(&a.init)?;
-            let (_, ac, acts) = npy::read_f64_matrix(&a.actions)?;
-            let r = replay::replay(&model, &init, ir, ic, &acts, ac, &a.init, &a.actions)?;
+            let init = npy::read_f64_matrix(&a.init)?;
+            let acts = npy::read_f64_matrix(&a.actions)?;
+            let r = replay::replay(&model, &init, &acts, &a.init, &a.actions)?;
             let prov = json!({"stage": "env-replay", "env": model.name.as_str(), "dynamics": model.dynamics, "git_commit": cari::pipeline::GIT_COMMIT});
             replay::write_replay(&r, &a.out, &[(parquet::KEY_PROVENANCE.to_string(), prov.to_string())])?;
             let eps = r.episode.last().map_or(0, |e| e + 1);
@@ -383,8 +416,13 @@ fn run(cli: Cli) -> Result<()> {
             } else {
                 println!("{}: ran {ran} of {} stages", dir.display(), out.len());
             }
-            if let Some(m) = cari::pipeline::read_manifest(&dir.join("mix").join(cari::pipeline::MANIFEST)).ok() {
-                println!("D_env: {} ({} target + {} source rows)", dir.join("mix/data.parquet").display(), m.metrics["target_rows"], m.metrics["source_rows"]);
+            if let Ok(m) = cari::pipeline::read_manifest(&dir.join("mix").join(cari::pipeline::MANIFEST)) {
+                println!(
+                    "D_env: {} ({} target + {} source rows)",
+                    dir.join("mix/data.parquet").display(),
+                    m.metrics["target_rows"],
+                    m.metrics["source_rows"]
+                );
             }
         }
         Cmd::Status(a) => {

@@ -56,7 +56,18 @@ fn mix_keeps_first_tenth_of_target_and_all_source() {
     t.ok(&["convert", "t.hdf5", "--out", "t.parquet"]);
     t.ok(&["convert", "s.hdf5", "--out", "s.parquet", "--format", "dara"]);
     t.ok(&["mix", "--target", "t.parquet", "--source", "s.parquet", "--out", "m.parquet"]);
-    t.ok(&["mix", "--target", "t.parquet", "--source", "s.parquet", "--out", "me.parquet", "--both-ends", "--target-fraction", "0.2"]);
+    t.ok(&[
+        "mix",
+        "--target",
+        "t.parquet",
+        "--source",
+        "s.parquet",
+        "--out",
+        "me.parquet",
+        "--both-ends",
+        "--target-fraction",
+        "0.2",
+    ]);
     let out = t.py_code(
         r#"
 import numpy as np, polars as pl
@@ -94,7 +105,9 @@ fn inspect_reads_directories_of_hive_shards() {
     t.ok(&["convert", "a.hdf5", "--out", "ds/source=imagined/part-00000.parquet"]);
     t.ok(&["convert", "a.hdf5", "--out", "ds/source=imagined/part-00001.parquet"]);
     let j = t.ok(&["stats", "ds", "--json"]);
-    let v: serde_json::Value = serde_json::from_str(j.lines().skip_while(|l| !l.starts_with('{')).collect::<Vec<_>>().join("\n").as_str()).unwrap();
+    let v: serde_json::Value =
+        serde_json::from_str(j.lines().skip_while(|l| !l.starts_with('{')).collect::<Vec<_>>().join("\n").as_str())
+            .unwrap();
     assert_eq!(v["rows"], 3000);
     assert_eq!(v["partitions"]["real"], 1000);
     assert_eq!(v["partitions"]["imagined"], 2000);

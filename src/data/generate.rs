@@ -18,7 +18,14 @@ const WAVE: usize = 32;
 
 /// Rolls `policy` out until `rows` transitions exist. The last episode is cut at `rows` and its
 /// last row marked as a timeout, so every episode in the file ends with a flag.
-pub fn rollout_dataset(model: &EnvModel, policy: &dyn Policy, rows: usize, seed: u64, purpose: &str, domain: Domain) -> Result<Transitions> {
+pub fn rollout_dataset(
+    model: &EnvModel,
+    policy: &dyn Policy,
+    rows: usize,
+    seed: u64,
+    purpose: &str,
+    domain: Domain,
+) -> Result<Transitions> {
     if rows == 0 {
         return Err(Error::Invalid("generate: rows must be > 0".into()));
     }
@@ -114,19 +121,34 @@ pub fn write_d4rl(t: &Transitions, out: &Path, metadata: &[(&str, serde_json::Va
         let n = t.len();
         let m2 = |v: &[f32], d: usize| ndarray::Array2::from_shape_vec((n, d), v.to_vec()).expect("shape");
         let put2 = |key: &str, a: ndarray::Array2<f32>| -> Result<()> {
-            f.new_dataset_builder().deflate(4).with_data(&a).create(key).map(|_| ()).map_err(|e| h5(out, format!("{key}: {e}")))
+            f.new_dataset_builder()
+                .deflate(4)
+                .with_data(&a)
+                .create(key)
+                .map(|_| ())
+                .map_err(|e| h5(out, format!("{key}: {e}")))
         };
         put2("observations", m2(&t.observations, t.obs_dim))?;
         put2("actions", m2(&t.actions, t.act_dim))?;
         put2("next_observations", m2(&t.next_observations, t.obs_dim))?;
         let put1f = |key: &str, v: &[f32]| -> Result<()> {
             let a = ndarray::Array1::from_vec(v.to_vec());
-            f.new_dataset_builder().deflate(4).with_data(&a).create(key).map(|_| ()).map_err(|e| h5(out, format!("{key}: {e}")))
+            f.new_dataset_builder()
+                .deflate(4)
+                .with_data(&a)
+                .create(key)
+                .map(|_| ())
+                .map_err(|e| h5(out, format!("{key}: {e}")))
         };
         put1f("rewards", &t.rewards)?;
         let put1b = |key: &str, v: &[bool]| -> Result<()> {
             let a = ndarray::Array1::from_vec(v.to_vec());
-            f.new_dataset_builder().deflate(4).with_data(&a).create(key).map(|_| ()).map_err(|e| h5(out, format!("{key}: {e}")))
+            f.new_dataset_builder()
+                .deflate(4)
+                .with_data(&a)
+                .create(key)
+                .map(|_| ())
+                .map_err(|e| h5(out, format!("{key}: {e}")))
         };
         put1b("terminals", &t.terminals)?;
         put1b("timeouts", &t.timeouts)?;
@@ -134,7 +156,12 @@ pub fn write_d4rl(t: &Transitions, out: &Path, metadata: &[(&str, serde_json::Va
         for (key, m) in [("qpos", &t.qpos), ("qvel", &t.qvel)] {
             if let Some(m) = m {
                 let a = ndarray::Array2::from_shape_vec((n, m.dim), m.data.clone()).expect("shape");
-                infos.new_dataset_builder().deflate(4).with_data(&a).create(key).map_err(|e| h5(out, format!("infos/{key}: {e}")))?;
+                infos
+                    .new_dataset_builder()
+                    .deflate(4)
+                    .with_data(&a)
+                    .create(key)
+                    .map_err(|e| h5(out, format!("infos/{key}: {e}")))?;
             }
         }
         // Uniform actions on [-1, 1]^d have log-density -d·ln 2; policies with a density
@@ -153,7 +180,8 @@ pub fn write_d4rl(t: &Transitions, out: &Path, metadata: &[(&str, serde_json::Va
                         serde_json::Value::String(s) => s.clone(),
                         o => o.to_string(),
                     };
-                    let vs: hdf5::types::VarLenUnicode = s.parse().map_err(|e| h5(out, format!("metadata/{k}: {e:?}")))?;
+                    let vs: hdf5::types::VarLenUnicode =
+                        s.parse().map_err(|e| h5(out, format!("metadata/{k}: {e:?}")))?;
                     meta.new_dataset_builder().with_data(&ndarray::arr0(vs)).create(*k).map_err(|e| h5(out, e))?;
                 }
             }

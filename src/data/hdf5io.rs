@@ -101,7 +101,13 @@ fn shape_err(file: &Path, key: &str, found: Vec<usize>, expected: impl Into<Stri
 }
 
 /// Reads a `[rows, dim]` float matrix (any float/int type, converted to f32).
-fn read_matrix(file: &Path, g: &hdf5::Group, key: &str, rows: Option<usize>, what: &str) -> Result<(Vec<f32>, usize, usize)> {
+fn read_matrix(
+    file: &Path,
+    g: &hdf5::Group,
+    key: &str,
+    rows: Option<usize>,
+    what: &str,
+) -> Result<(Vec<f32>, usize, usize)> {
     let expected = match rows {
         Some(n) => format!("{what} [{n}, dim]"),
         None => format!("{what} [N, dim]"),
@@ -226,7 +232,10 @@ pub fn read_hdf5(path: &Path, format: InputFormat, domain: Option<Domain>) -> Re
     conv.report.rows_out = conv.table.len();
     conv.report.episodes = conv.table.episode.last().map_or(0, |e| *e as usize + 1);
     if conv.table.is_empty() {
-        return Err(Error::Empty { file: path.clone(), detail: format!(" after conversion; {} rows in", conv.report.rows_in) });
+        return Err(Error::Empty {
+            file: path.clone(),
+            detail: format!(" after conversion; {} rows in", conv.report.rows_in),
+        });
     }
     conv.table.validate(&path)?;
     Ok(conv)
@@ -246,11 +255,15 @@ fn read_flat(file: &Path, f: &hdf5::File) -> Result<Converted> {
     check_finite(file, "rewards", &rew, 1)?;
     let infos = if f.link_exists("infos") { f.group("infos").ok() } else { None };
     let qpos = match &infos {
-        Some(g) if g.link_exists("qpos") => Some(read_matrix_f64(file, g, "qpos", n).map_err(|e| rename_key(e, "infos/qpos"))?),
+        Some(g) if g.link_exists("qpos") => {
+            Some(read_matrix_f64(file, g, "qpos", n).map_err(|e| rename_key(e, "infos/qpos"))?)
+        }
         _ => None,
     };
     let qvel = match &infos {
-        Some(g) if g.link_exists("qvel") => Some(read_matrix_f64(file, g, "qvel", n).map_err(|e| rename_key(e, "infos/qvel"))?),
+        Some(g) if g.link_exists("qvel") => {
+            Some(read_matrix_f64(file, g, "qvel", n).map_err(|e| rename_key(e, "infos/qvel"))?)
+        }
         _ => None,
     };
     let mut meta = Map::new();
@@ -263,7 +276,12 @@ fn read_flat(file: &Path, f: &hdf5::File) -> Result<Converted> {
     if f.link_exists("next_observations") {
         let (next, _, nd) = read_matrix(file, f, "next_observations", Some(n), "float")?;
         if nd != od {
-            return Err(shape_err(file, "next_observations", vec![n, nd], format!("float [{n}, {od}] like observations")));
+            return Err(shape_err(
+                file,
+                "next_observations",
+                vec![n, nd],
+                format!("float [{n}, {od}] like observations"),
+            ));
         }
         check_finite(file, "next_observations", &next, od)?;
         let mut terminals = term;
@@ -407,7 +425,8 @@ fn read_minari(file: &Path, f: &hdf5::File) -> Result<Converted> {
     for (e, (_, name)) in eps.iter().enumerate() {
         let g = f.group(name).map_err(|x| h5err(file, format!("group `{name}`: {x}")))?;
         let k = |s: &str| format!("{name}/{s}");
-        let (obs, n1, od) = read_matrix(file, &g, "observations", None, "float").map_err(|x| rename_key(x, &k("observations")))?;
+        let (obs, n1, od) =
+            read_matrix(file, &g, "observations", None, "float").map_err(|x| rename_key(x, &k("observations")))?;
         if n1 < 2 {
             continue;
         }
@@ -418,7 +437,12 @@ fn read_minari(file: &Path, f: &hdf5::File) -> Result<Converted> {
         let term = read_flags(file, &g, "terminations", n).map_err(|x| rename_key(x, &k("terminations")))?;
         let mut trunc = read_flags(file, &g, "truncations", n).map_err(|x| rename_key(x, &k("truncations")))?;
         if t.obs_dim != 0 && (t.obs_dim != od || t.act_dim != ad) {
-            return Err(shape_err(file, &k("observations"), vec![n1, od], format!("[T+1, {}] like the first episode", t.obs_dim)));
+            return Err(shape_err(
+                file,
+                &k("observations"),
+                vec![n1, od],
+                format!("[T+1, {}] like the first episode", t.obs_dim),
+            ));
         }
         check_finite(file, &k("observations"), &obs, od)?;
         check_finite(file, &k("actions"), &act, ad)?;

@@ -100,10 +100,10 @@ pub fn inspect(path: &Path) -> Result<Summary> {
                 *s.domains.entry(d.as_str().into()).or_default() += c;
             }
         }
-        let part = f
-            .strip_prefix(path)
-            .ok()
-            .and_then(|r| r.components().find_map(|c| c.as_os_str().to_str().and_then(|s| s.strip_prefix("source=")).map(str::to_owned)));
+        let part = f.strip_prefix(path).ok().and_then(|r| {
+            r.components()
+                .find_map(|c| c.as_os_str().to_str().and_then(|s| s.strip_prefix("source=")).map(str::to_owned))
+        });
         if let Some(p) = part {
             *s.partitions.entry(p).or_default() += t.len();
         }

@@ -26,13 +26,28 @@ pub fn kept_rows(n: usize, fraction: f64) -> usize {
 
 /// Builds the mix. `both_ends` selects the medium-expert rule. Episodes cut by the selection
 /// get a timeout on their last kept row, so every episode in the output ends with a flag.
-pub fn mix(target: &Transitions, source: &Transitions, fraction: f64, both_ends: bool, tpath: &Path, spath: &Path) -> Result<(Transitions, MixReport)> {
+pub fn mix(
+    target: &Transitions,
+    source: &Transitions,
+    fraction: f64,
+    both_ends: bool,
+    tpath: &Path,
+    spath: &Path,
+) -> Result<(Transitions, MixReport)> {
     if !(fraction > 0.0 && fraction <= 1.0) {
         return Err(Error::Invalid(format!("--target-fraction must be in (0, 1], got {fraction}")));
     }
-    for (what, a, b) in [("observation width", target.obs_dim, source.obs_dim), ("action width", target.act_dim, source.act_dim)] {
+    for (what, a, b) in
+        [("observation width", target.obs_dim, source.obs_dim), ("action width", target.act_dim, source.act_dim)]
+    {
         if a != b {
-            return Err(Error::Mismatch { what: what.into(), a: tpath.into(), a_val: a.to_string(), b: spath.into(), b_val: b.to_string() });
+            return Err(Error::Mismatch {
+                what: what.into(),
+                a: tpath.into(),
+                a_val: a.to_string(),
+                b: spath.into(),
+                b_val: b.to_string(),
+            });
         }
     }
     let n = target.len();
@@ -44,7 +59,9 @@ pub fn mix(target: &Transitions, source: &Transitions, fraction: f64, both_ends:
         (0..num).collect()
     };
     if idx.is_empty() {
-        return Err(Error::Empty { file: tpath.into(), detail: format!(": ⌊{n} · {fraction}⌋ = 0 target rows kept") });
+        return Err(Error::Empty {
+            file: tpath.into(), detail: format!(": ⌊{n} · {fraction}⌋ = 0 target rows kept")
+        });
     }
     let mut t = target.select(&idx);
     // Close episodes cut by the selection (the last row of each kept block).

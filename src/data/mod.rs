@@ -116,9 +116,8 @@ impl Transitions {
             }
             out
         }
-        let sm = |m: &Option<StateMatrix>| {
-            m.as_ref().map(|m| StateMatrix { dim: m.dim, data: rows(&m.data, m.dim, idx) })
-        };
+        let sm =
+            |m: &Option<StateMatrix>| m.as_ref().map(|m| StateMatrix { dim: m.dim, data: rows(&m.data, m.dim, idx) });
         Transitions {
             obs_dim: self.obs_dim,
             act_dim: self.act_dim,

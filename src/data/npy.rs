@@ -4,8 +4,19 @@
 use crate::error::{Error, IoContext, Result};
 use std::path::Path;
 
-/// Reads a 1-D or 2-D little-endian float64 array as (rows, cols, data); 1-D gives cols = 1.
-pub fn read_f64_matrix(path: &Path) -> Result<(usize, usize, Vec<f64>)> {
+/// A row-major float64 matrix.
+#[derive(Debug, Clone, PartialEq)]
+pub struct F64Matrix {
+    /// Rows.
+    pub rows: usize,
+    /// Columns.
+    pub cols: usize,
+    /// `rows * cols` values.
+    pub data: Vec<f64>,
+}
+
+/// Reads a 1-D or 2-D little-endian float64 array; 1-D gives cols = 1.
+pub fn read_f64_matrix(path: &Path) -> Result<F64Matrix> {
     let bytes = std::fs::read(path).at(path)?;
     let bad = |msg: String| Error::Invalid(format!("{}: not a float64 .npy matrix: {msg}", path.display()));
     if bytes.len() < 10 || &bytes[..6] != b"\x93NUMPY" {
@@ -54,5 +65,5 @@ pub fn read_f64_matrix(path: &Path) -> Result<(usize, usize, Vec<f64>)> {
         return Err(bad(format!("{} data bytes for shape ({inner}), expected {}", body.len(), rows * cols * 8)));
     }
     let data = body.chunks_exact(8).map(|c| f64::from_le_bytes(c.try_into().expect("8 bytes"))).collect();
-    Ok((rows, cols, data))
+    Ok(F64Matrix { rows, cols, data })
 }

@@ -6,8 +6,8 @@
 use super::{Domain, StateMatrix, Transitions};
 use crate::error::{Error, IoContext, Result};
 use arrow_array::{
-    Array, ArrayRef, BooleanArray, FixedSizeListArray, Float32Array, Float64Array, LargeStringArray,
-    RecordBatch, StringArray, StringViewArray, UInt8Array, UInt32Array,
+    Array, ArrayRef, BooleanArray, FixedSizeListArray, Float32Array, Float64Array, LargeStringArray, RecordBatch,
+    StringArray, StringViewArray, UInt8Array, UInt32Array,
 };
 use arrow_schema::{DataType, Field, Schema, SchemaRef};
 use parquet::arrow::ArrowWriter;
@@ -30,11 +30,7 @@ pub const KEY_PROVENANCE: &str = "cari.provenance";
 pub const ROW_GROUP_ROWS: usize = 256 * 1024;
 
 fn fsl(name: &str, inner: DataType, dim: usize) -> Field {
-    Field::new(
-        name,
-        DataType::FixedSizeList(Arc::new(Field::new("item", inner, false)), dim as i32),
-        false,
-    )
+    Field::new(name, DataType::FixedSizeList(Arc::new(Field::new("item", inner, false)), dim as i32), false)
 }
 
 /// The Arrow schema of a table with these widths and optional columns.
@@ -67,22 +63,12 @@ pub fn schema_for(t: &Transitions) -> SchemaRef {
 
 fn fsl_f32(field: &Field, v: &[f32], dim: usize) -> ArrayRef {
     let DataType::FixedSizeList(inner, _) = field.data_type() else { unreachable!("schema_for") };
-    Arc::new(FixedSizeListArray::new(
-        inner.clone(),
-        dim as i32,
-        Arc::new(Float32Array::from(v.to_vec())),
-        None,
-    ))
+    Arc::new(FixedSizeListArray::new(inner.clone(), dim as i32, Arc::new(Float32Array::from(v.to_vec())), None))
 }
 
 fn fsl_f64(field: &Field, v: &[f64], dim: usize) -> ArrayRef {
     let DataType::FixedSizeList(inner, _) = field.data_type() else { unreachable!("schema_for") };
-    Arc::new(FixedSizeListArray::new(
-        inner.clone(),
-        dim as i32,
-        Arc::new(Float64Array::from(v.to_vec())),
-        None,
-    ))
+    Arc::new(FixedSizeListArray::new(inner.clone(), dim as i32, Arc::new(Float64Array::from(v.to_vec())), None))
 }
 
 /// Builds the record batch for rows `a..b`.
@@ -111,8 +97,7 @@ fn batch(t: &Transitions, schema: &SchemaRef, a: usize, b: usize) -> Result<Reco
     if let Some(h) = &t.horizon {
         cols.push(Arc::new(UInt8Array::from(h[a..b].to_vec())));
     }
-    RecordBatch::try_new(schema.clone(), cols)
-        .map_err(|e| Error::Invalid(format!("building record batch: {e}")))
+    RecordBatch::try_new(schema.clone(), cols).map_err(|e| Error::Invalid(format!("building record batch: {e}")))
 }
 
 /// Writer settings shared by every table we write.
@@ -215,12 +200,15 @@ fn schema_err(file: &Path, column: &str, msg: impl Into<String>) -> Error {
 
 /// Appends the values of a FixedSizeList<Float32> column; returns its width.
 fn take_fsl_f32(file: &Path, name: &str, a: &ArrayRef, out: &mut Vec<f32>) -> Result<usize> {
-    let l = a.as_any().downcast_ref::<FixedSizeListArray>().ok_or_else(|| {
-        schema_err(file, name, format!("is {}, expected FixedSizeList<Float32>[dim]", a.data_type()))
-    })?;
-    let v = l.values().as_any().downcast_ref::<Float32Array>().ok_or_else(|| {
-        schema_err(file, name, format!("items are {}, expected Float32", l.value_type()))
-    })?;
+    let l = a
+        .as_any()
+        .downcast_ref::<FixedSizeListArray>()
+        .ok_or_else(|| schema_err(file, name, format!("is {}, expected FixedSizeList<Float32>[dim]", a.data_type())))?;
+    let v = l
+        .values()
+        .as_any()
+        .downcast_ref::<Float32Array>()
+        .ok_or_else(|| schema_err(file, name, format!("items are {}, expected Float32", l.value_type())))?;
     if l.null_count() > 0 || v.null_count() > 0 {
         return Err(schema_err(file, name, "has nulls"));
     }
@@ -231,12 +219,15 @@ fn take_fsl_f32(file: &Path, name: &str, a: &ArrayRef, out: &mut Vec<f32>) -> Re
 }
 
 fn take_fsl_f64(file: &Path, name: &str, a: &ArrayRef, out: &mut Vec<f64>) -> Result<usize> {
-    let l = a.as_any().downcast_ref::<FixedSizeListArray>().ok_or_else(|| {
-        schema_err(file, name, format!("is {}, expected FixedSizeList<Float64>[dim]", a.data_type()))
-    })?;
-    let v = l.values().as_any().downcast_ref::<Float64Array>().ok_or_else(|| {
-        schema_err(file, name, format!("items are {}, expected Float64", l.value_type()))
-    })?;
+    let l = a
+        .as_any()
+        .downcast_ref::<FixedSizeListArray>()
+        .ok_or_else(|| schema_err(file, name, format!("is {}, expected FixedSizeList<Float64>[dim]", a.data_type())))?;
+    let v = l
+        .values()
+        .as_any()
+        .downcast_ref::<Float64Array>()
+        .ok_or_else(|| schema_err(file, name, format!("items are {}, expected Float64", l.value_type())))?;
     let dim = l.value_length() as usize;
     let off = l.offset() * dim;
     out.extend_from_slice(&v.values()[off..off + l.len() * dim]);
@@ -318,18 +309,38 @@ pub fn read_table(path: &Path) -> Result<Transitions> {
     let (mut qpd, mut qvd) = (0, 0);
     for b in reader {
         let b = b.map_err(|e| Error::Parquet { file: path.into(), msg: e.to_string() })?;
-        let od = take_fsl_f32(path, "observations", need(path, &b, "observations", "FixedSizeList<Float32>")?, &mut t.observations)?;
+        let od = take_fsl_f32(
+            path,
+            "observations",
+            need(path, &b, "observations", "FixedSizeList<Float32>")?,
+            &mut t.observations,
+        )?;
         let ad = take_fsl_f32(path, "actions", need(path, &b, "actions", "FixedSizeList<Float32>")?, &mut t.actions)?;
-        let nd = take_fsl_f32(path, "next_observations", need(path, &b, "next_observations", "FixedSizeList<Float32>")?, &mut t.next_observations)?;
+        let nd = take_fsl_f32(
+            path,
+            "next_observations",
+            need(path, &b, "next_observations", "FixedSizeList<Float32>")?,
+            &mut t.next_observations,
+        )?;
         if nd != od {
             return Err(schema_err(path, "next_observations", format!("width {nd}, observations width {od}")));
         }
         t.obs_dim = od;
         t.act_dim = ad;
-        take_prim::<arrow_array::types::Float32Type>(path, "rewards", need(path, &b, "rewards", "Float32")?, &mut t.rewards)?;
+        take_prim::<arrow_array::types::Float32Type>(
+            path,
+            "rewards",
+            need(path, &b, "rewards", "Float32")?,
+            &mut t.rewards,
+        )?;
         take_bool(path, "terminals", need(path, &b, "terminals", "Boolean")?, &mut t.terminals)?;
         take_bool(path, "timeouts", need(path, &b, "timeouts", "Boolean")?, &mut t.timeouts)?;
-        take_prim::<arrow_array::types::UInt32Type>(path, "episode", need(path, &b, "episode", "UInt32")?, &mut t.episode)?;
+        take_prim::<arrow_array::types::UInt32Type>(
+            path,
+            "episode",
+            need(path, &b, "episode", "UInt32")?,
+            &mut t.episode,
+        )?;
         take_prim::<arrow_array::types::UInt32Type>(path, "step", need(path, &b, "step", "UInt32")?, &mut t.step)?;
         take_domain(path, need(path, &b, "domain", "Utf8")?, &mut t.domain)?;
         if hw {

@@ -18,7 +18,8 @@ use std::sync::Arc;
 /// The gymnasium 1.4.0 model files (MIT; `third_party/gymnasium-assets/LICENSE`), embedded so
 /// the binary needs no asset path at run time. Unpacked from the wheel by `make setup`.
 const HOPPER_XML: &str = include_str!(concat!(env!("CARGO_MANIFEST_DIR"), "/third_party/gymnasium-assets/hopper.xml"));
-const WALKER2D_XML: &str = include_str!(concat!(env!("CARGO_MANIFEST_DIR"), "/third_party/gymnasium-assets/walker2d.xml"));
+const WALKER2D_XML: &str =
+    include_str!(concat!(env!("CARGO_MANIFEST_DIR"), "/third_party/gymnasium-assets/walker2d.xml"));
 
 /// Frames per env step (gym v4).
 pub const FRAME_SKIP: usize = 4;
@@ -127,7 +128,8 @@ impl EnvModel {
             EnvName::Hopper => HOPPER_XML,
             EnvName::Walker2d => WALKER2D_XML,
         };
-        let mut model = MjModel::from_xml_string(xml).map_err(|e| Error::Env(format!("loading {} model: {e}", name.as_str())))?;
+        let mut model =
+            MjModel::from_xml_string(xml).map_err(|e| Error::Env(format!("loading {} model: {e}", name.as_str())))?;
         dynamics.apply(&mut model, name)?;
         Ok(EnvModel { name, model: Arc::new(model), dynamics: dynamics.clone() })
     }
@@ -186,7 +188,16 @@ impl LocoEnv {
         let init_qpos = data.qpos().to_vec();
         let init_qvel = data.qvel().to_vec();
         let dt = model.model.opt().timestep * FRAME_SKIP as f64;
-        LocoEnv { name: model.name, data, init_qpos, init_qvel, dt, elapsed: 0, rng, act: vec![0.0; model.name.act_dim()] }
+        LocoEnv {
+            name: model.name,
+            data,
+            init_qpos,
+            init_qvel,
+            dt,
+            elapsed: 0,
+            rng,
+            act: vec![0.0; model.name.act_dim()],
+        }
     }
 
     /// Env step duration (0.008 s).
@@ -249,7 +260,11 @@ impl LocoEnv {
             )));
         }
         if let Some(i) = action.iter().position(|a| !a.is_finite()) {
-            return Err(Error::Invalid(format!("{}: action[{i}] is {} (must be finite)", self.name.as_str(), action[i])));
+            return Err(Error::Invalid(format!(
+                "{}: action[{i}] is {} (must be finite)",
+                self.name.as_str(),
+                action[i]
+            )));
         }
         for (c, a) in self.act.iter_mut().zip(action) {
             *c = a.clamp(-1.0, 1.0);

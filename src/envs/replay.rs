@@ -3,6 +3,7 @@
 //! bit-exact cross-checks against gymnasium.
 
 use super::{EnvModel, LocoEnv};
+use crate::data::npy::F64Matrix;
 use crate::data::parquet::{temp_path, writer_properties};
 use crate::error::{Error, IoContext, Result};
 use crate::rng::Rng;
@@ -32,7 +33,15 @@ pub struct Replay {
 
 /// Replays `actions` (`[T, act_dim]`), taking the next row of `init` (`[n, nq+nv]`, qpos then
 /// qvel) at the first reset and after each termination or truncation.
-pub fn replay(model: &EnvModel, init: &[f64], init_rows: usize, init_cols: usize, actions: &[f64], act_cols: usize, init_path: &Path, act_path: &Path) -> Result<Replay> {
+pub fn replay(
+    model: &EnvModel,
+    init: &F64Matrix,
+    actions: &F64Matrix,
+    init_path: &Path,
+    act_path: &Path,
+) -> Result<Replay> {
+    let (init_rows, init_cols, act_cols) = (init.rows, init.cols, actions.cols);
+    let (init, actions) = (&init.data[..], &actions.data[..]);
     let (nq, nv) = (model.nq(), model.nv());
     let ad = model.name.act_dim();
     if init_cols != nq + nv {
@@ -54,7 +63,12 @@ pub fn replay(model: &EnvModel, init: &[f64], init_rows: usize, init_cols: usize
         return Err(Error::Empty { file: init_path.into(), detail: ": INIT has no rows".into() });
     }
     if let Some(i) = init.iter().position(|x| !x.is_finite()) {
-        return Err(Error::NonFinite { file: init_path.into(), key: "INIT".into(), row: i / init_cols, value: init[i] });
+        return Err(Error::NonFinite {
+            file: init_path.into(),
+            key: "INIT".into(),
+            row: i / init_cols,
+            value: init[i],
+        });
     }
     if let Some(i) = actions.iter().position(|x| !x.is_finite()) {
         return Err(Error::NonFinite { file: act_path.into(), key: "ACTIONS".into(), row: i / ad, value: actions[i] });
@@ -109,7 +123,12 @@ pub fn write_replay(r: &Replay, out: &Path, footer: &[(String, String)]) -> Resu
     let cols: Vec<ArrayRef> = vec![
         Arc::new(UInt32Array::from(r.step.clone())),
         Arc::new(UInt32Array::from(r.episode.clone())),
-        Arc::new(FixedSizeListArray::new(inner, r.obs_dim as i32, Arc::new(Float64Array::from(r.observations.clone())), None)),
+        Arc::new(FixedSizeListArray::new(
+            inner,
+            r.obs_dim as i32,
+            Arc::new(Float64Array::from(r.observations.clone())),
+            None,
+        )),
         Arc::new(Float64Array::from(r.rewards.clone())),
         Arc::new(BooleanArray::from(r.terminated.clone())),
         Arc::new(BooleanArray::from(r.truncated.clone())),

@@ -190,10 +190,15 @@ pub fn resolve(req: &ConfigRequest) -> Result<(PipelineConfig, toml::Table)> {
         if !f.is_file() {
             let dir = f.parent().expect("has parent");
             let mut avail: Vec<String> = std::fs::read_dir(dir)
-                .map(|r| r.filter_map(|e| e.ok()?.file_name().to_str()?.strip_suffix(".toml").map(String::from)).collect())
+                .map(|r| {
+                    r.filter_map(|e| e.ok()?.file_name().to_str()?.strip_suffix(".toml").map(String::from)).collect()
+                })
                 .unwrap_or_default();
             avail.sort();
-            return Err(Error::Config { file: f.clone(), msg: format!("no such {what}; available: {}", avail.join(", ")) });
+            return Err(Error::Config {
+                file: f.clone(),
+                msg: format!("no such {what}; available: {}", avail.join(", ")),
+            });
         }
     }
     let base = req.dir.join("base.toml");
@@ -216,7 +221,10 @@ pub fn resolve(req: &ConfigRequest) -> Result<(PipelineConfig, toml::Table)> {
         msg: format!("resolved config ({} + {} + overrides) is invalid: {e}", env_file.display(), prof_file.display()),
     })?;
     if !(cfg.mix.target_fraction > 0.0 && cfg.mix.target_fraction <= 1.0) {
-        return Err(Error::Config { file: env_file, msg: format!("mix.target_fraction must be in (0, 1], got {}", cfg.mix.target_fraction) });
+        return Err(Error::Config {
+            file: env_file,
+            msg: format!("mix.target_fraction must be in (0, 1], got {}", cfg.mix.target_fraction),
+        });
     }
     Ok((cfg, t))
 }

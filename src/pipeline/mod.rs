@@ -5,7 +5,6 @@
 //! behind that a later run could mistake for output. A lock file keeps two runs of the same
 //! stage from racing. `status` explains, field by field, why a stage would rerun.
 
-
 use crate::error::{Error, IoContext, Result};
 use serde::{Deserialize, Serialize};
 use serde_json::{Map, Value};
@@ -399,6 +398,81 @@ pub fn cpu_seconds() -> f64 {
 pub fn peak_rss_mib() -> f64 {
     std::fs::read_to_string("/proc/self/status")
         .ok()
-        .and_then(|s| s.lines().find(|l| l.starts_with("VmHWM:")).and_then(|l| l.split_whitespace().nth(1)?.parse::<f64>().ok()))
+        .and_then(|s| {
+            s.lines().find(|l| l.starts_with("VmHWM:")).and_then(|l| l.split_whitespace().nth(1)?.parse::<f64>().ok())
+        })
         .map_or(0.0, |kb| kb / 1024.0)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use serde_json::json;
+
+    fn stage(dir: &Path, cfg: Value, input: &Path) -> Stage {
+        Stage {
+            name: "s".into(),
+            dir: dir.join("s"),
+            inputs: vec![("in".into(), input.to_path_buf())],
+            config: cfg,
+            seed: 1,
+            version: 1,
+        }
+    }
+
+    #[test]
+    fn key_depends_on_config_seed_version_and_input_content() {
+        let d = tempfile::tempdir().unwrap();
+        let inp = d.path().join("in.txt");
+        std::fs::write(&inp, "a").unwrap();
+        let s = stage(d.path(), json!({"x": 1}), &inp);
+        let k = s.key(&s.input_records().unwrap());
+        let mut s2 = s.clone();
+        s2.seed = 2;
+        assert_ne!(k, s2.key(&s2.input_records().unwrap()));
+        let mut s3 = s.clone();
+        s3.version = 2;
+        assert_ne!(k, s3.key(&s3.input_records().unwrap()));
+        let s4 = stage(d.path(), json!({"x": 2}), &inp);
+        assert_ne!(k, s4.key(&s4.input_records().unwrap()));
+        // Same content elsewhere: same key (content-addressed, not path-addressed).
+        let other = d.path().join("copy.txt");
+        std::fs::write(&other, "a").unwrap();
+        let s5 = stage(d.path(), json!({"x": 1}), &other);
+        assert_eq!(k, s5.key(&s5.input_records().unwrap()));
+    }
+
+    #[test]
+    fn run_is_atomic_and_explains_reruns() {
+        let d = tempfile::tempdir().unwrap();
+        let inp = d.path().join("in.txt");
+        std::fs::write(&inp, "a").unwrap();
+        let s = stage(d.path(), json!({"x": 1, "nested": {"y": true}}), &inp);
+        assert_eq!(s.status(), Status::Missing);
+        // A failing stage leaves no output dir and no temp dir.
+        let e = s.run(false, |_| Err(Error::Invalid("boom".into())));
+        assert!(e.is_err());
+        assert!(!s.dir.exists());
+        assert!(
+            std::fs::read_dir(d.path()).unwrap().all(|e| !e.unwrap().file_name().to_string_lossy().contains(".tmp-"))
+        );
+        let o = s.run(false, |tmp| {
+            std::fs::write(tmp.join("out.txt"), "hello").unwrap();
+            Ok(json!({"n": 1}))
+        });
+        assert_eq!(o.unwrap(), Outcome::Ran(Status::Missing));
+        assert_eq!(s.status(), Status::UpToDate);
+        assert_eq!(s.run(false, |_| panic!("must not run")).unwrap(), Outcome::Skipped);
+        let m = s.manifest().unwrap();
+        assert_eq!(m.outputs.len(), 1);
+        assert_eq!(m.outputs[0].path, "out.txt");
+        std::fs::write(&inp, "b").unwrap();
+        let s2 = stage(d.path(), json!({"x": 2, "nested": {"y": false}, "z": 0}), &inp);
+        let Status::Changed(why) = s2.status() else { panic!("expected Changed") };
+        let all = why.join("\n");
+        assert!(all.contains("config `x` changed: 1 -> 2"), "{all}");
+        assert!(all.contains("config `nested.y` changed: true -> false"), "{all}");
+        assert!(all.contains("config `z` added: 0"), "{all}");
+        assert!(all.contains("input `in` changed"), "{all}");
+    }
 }

@@ -45,7 +45,11 @@ impl TestEnv {
     pub fn fails(&self, args: &[&str]) -> String {
         let o = self.cari(args);
         let err = String::from_utf8_lossy(&o.stderr).to_string();
-        assert!(!o.status.success(), "cari {args:?} should have failed; stdout:\n{}", String::from_utf8_lossy(&o.stdout));
+        assert!(
+            !o.status.success(),
+            "cari {args:?} should have failed; stdout:\n{}",
+            String::from_utf8_lossy(&o.stdout)
+        );
         err
     }
     /// Runs a script from tests/py with the venv's Python; asserts success; returns stdout.
@@ -67,14 +71,20 @@ impl TestEnv {
     /// Runs inline Python code.
     pub fn py_code(&self, code: &str) -> String {
         let o = Command::new(python()).arg("-c").arg(code).current_dir(self.dir.path()).output().expect("run python");
-        assert!(o.status.success(), "python failed:\n{}{}", String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr));
+        assert!(
+            o.status.success(),
+            "python failed:\n{}{}",
+            String::from_utf8_lossy(&o.stdout),
+            String::from_utf8_lossy(&o.stderr)
+        );
         String::from_utf8_lossy(&o.stdout).to_string()
     }
 }
 
 /// Files in `dir` (names only), hidden ones included.
 pub fn listing(dir: &Path) -> Vec<String> {
-    let mut v: Vec<String> = std::fs::read_dir(dir).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).collect();
+    let mut v: Vec<String> =
+        std::fs::read_dir(dir).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).collect();
     v.sort();
     v
 }

@@ -1,0 +1,115 @@
+//! The stage contract end to end: `cari pipeline` twice (second run does nothing), a config
+//! change reruns exactly the dependent stages and `cari status` says why, `--force`, and bad
+//! configs.
+
+mod common;
+use common::{TestEnv, root};
+
+fn cell(extra: &[&str]) -> Vec<String> {
+    let cfg = root().join("pipelines");
+    let mut a = vec![
+        "pipeline".to_string(),
+        "--env".into(),
+        "walker2d-medium-expert".into(),
+        "--profile".into(),
+        "smoke".into(),
+        "--config-dir".into(),
+        cfg.to_string_lossy().into_owned(),
+        "--set".into(),
+        "data.target_rows=4000".into(),
+        "--set".into(),
+        "data.source_rows=3000".into(),
+    ];
+    a.extend(extra.iter().map(|s| s.to_string()));
+    a
+}
+
+#[test]
+fn second_run_skips_everything_and_changes_rerun_what_depends_on_them() {
+    let t = TestEnv::new();
+    let args = cell(&[]);
+    let a: Vec<&str> = args.iter().map(String::as_str).collect();
+    let first = t.ok(&a);
+    assert!(first.contains("ran 5 of 5 stages"), "{first}");
+    assert!(first.contains("using the uniform-random policy instead"), "stand-in must be announced: {first}");
+    let second = t.ok(&a);
+    assert!(second.contains("all 5 stages up to date, nothing to do"), "{second}");
+    for s in ["generate-target", "convert-target", "generate-source", "convert-source", "mix"] {
+        assert!(second.contains(&format!("{s}: up to date, skipped")), "{second}");
+    }
+    let dir = t.path("data/runs/walker2d-medium-expert/smoke/seed0");
+    assert!(dir.join("resolved-config.toml").exists());
+    let m: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("generate-target/manifest.json")).unwrap()).unwrap();
+    assert_eq!(m["config"]["behavior_used"], "random (stand-in for medium-expert)");
+    assert_eq!(m["metrics"]["rows"], 4000);
+    let mix: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("mix/manifest.json")).unwrap()).unwrap();
+    assert_eq!(mix["metrics"]["target_rows"], 400);
+    assert_eq!(mix["metrics"]["both_ends"], true);
+    let mix_bytes = std::fs::read(dir.join("mix/data.parquet")).unwrap();
+
+    // Status explains a change before running it.
+    let mut st: Vec<String> = args.clone();
+    st[0] = "status".into();
+    st.extend(["--set".into(), "source.dynamics.body_mass.torso=3.0".into()]);
+    let s = t.ok(&st.iter().map(String::as_str).collect::<Vec<_>>());
+    assert!(s.contains("generate-source  will rerun: config `dynamics.body_mass.torso` changed: 2.0 -> 3.0"), "{s}");
+    assert!(s.contains("generate-target  up to date"), "{s}");
+    assert!(s.contains("mix              up to date; reruns if the output of convert-source changes"), "{s}");
+
+    let args2 = cell(&["--set", "source.dynamics.body_mass.torso=3.0"]);
+    let third = t.ok(&args2.iter().map(String::as_str).collect::<Vec<_>>());
+    assert!(third.contains("ran 3 of 5 stages"), "{third}");
+    assert!(third.contains("generate-target: up to date, skipped"), "{third}");
+    assert!(third.contains("convert-source: rerunning because input `hdf5` changed"), "{third}");
+
+    // Back to the original config: same bytes as the first time (determinism).
+    t.ok(&a);
+    assert_eq!(std::fs::read(dir.join("mix/data.parquet")).unwrap(), mix_bytes);
+
+    // --force reruns one stage; identical output bytes keep downstream stages cached.
+    let forced = t.ok(&cell(&["--force", "convert-target"]).iter().map(String::as_str).collect::<Vec<_>>());
+    assert!(forced.contains("convert-target: forced rerun") && forced.contains("ran 1 of 5"), "{forced}");
+    assert!(forced.contains("mix: up to date, skipped"), "{forced}");
+
+    // The mixed table reads in polars with both domains.
+    let out = t.py_code(&format!(
+        "import polars as pl; d = pl.read_parquet('{}'); print(sorted(d.group_by('domain').len().rows()))",
+        dir.join("mix/data.parquet").display()
+    ));
+    assert!(out.contains("('source', 3000)") && out.contains("('target', 400)"), "{out}");
+    let leftovers: Vec<String> =
+        common::listing(&dir).into_iter().filter(|n| n.contains(".tmp-") || n.contains(".old-")).collect();
+    assert!(leftovers.is_empty(), "{leftovers:?}");
+}
+
+#[test]
+fn bad_configs_are_rejected_with_the_file_and_field() {
+    let t = TestEnv::new();
+    let e = t.fails(&cell(&["--set", "data.bogus=1"]).iter().map(String::as_str).collect::<Vec<_>>());
+    assert!(e.contains("unknown field `bogus`") && e.contains("target_rows"), "{e}");
+    let e = t.fails(&cell(&["--set", "mix.target_fraction=1.5"]).iter().map(String::as_str).collect::<Vec<_>>());
+    assert!(e.contains("target_fraction must be in (0, 1]"), "{e}");
+    let mut a = cell(&[]);
+    a[2] = "hopper-expertish".into();
+    let e = t.fails(&a.iter().map(String::as_str).collect::<Vec<_>>());
+    assert!(e.contains("hopper-expertish.toml") && e.contains("hopper-medium-replay"), "{e}");
+    let e =
+        t.fails(&cell(&["--set", "data.behavior_fallback=\"error\""]).iter().map(String::as_str).collect::<Vec<_>>());
+    assert!(e.contains("behaviour policy `medium-expert` not found"), "{e}");
+    assert!(!t.path("data/runs/walker2d-medium-expert/smoke/seed0/generate-target").exists());
+}
+
+#[test]
+fn pipeline_reads_existing_hdf5_files_from_config() {
+    let t = TestEnv::new();
+    t.py("make_h5.py", &["d4rl-v2", "t.hdf5", "--rows", "3000", "--obs", "17", "--act", "6"]);
+    t.py("make_h5.py", &["dara", "s.hdf5", "--rows", "2000", "--obs", "17", "--act", "6", "--seed", "4"]);
+    let out = t.ok(&cell(&["--set", "target.file=\"t.hdf5\"", "--set", "source.file=\"s.hdf5\""])
+        .iter()
+        .map(String::as_str)
+        .collect::<Vec<_>>());
+    assert!(out.contains("ran 3 of 3 stages"), "{out}");
+    assert!(out.contains("300 target + 2000 source rows"), "{out}");
+}
