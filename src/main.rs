@@ -294,6 +294,7 @@ fn run(cli: Cli) -> Result<()> {
         Cmd::Convert(a) => {
             let t0 = std::time::Instant::now();
             let c = read_hdf5(&a.input, a.format, a.domain.map(Into::into))?;
+            let t_read = t0.elapsed().as_secs_f64();
             let input_hash = cari::pipeline::hash_file(&cari::data::hdf5io::resolve_input(&a.input))?;
             let prov = json!({
                 "stage": "convert", "code_version": env!("CARGO_PKG_VERSION"), "git_commit": cari::pipeline::GIT_COMMIT,
@@ -304,7 +305,9 @@ fn run(cli: Cli) -> Result<()> {
                 (parquet::KEY_PROVENANCE.to_string(), prov.to_string()),
                 ("d4rl.metadata".to_string(), c.metadata.to_string()),
             ];
+            let t1 = std::time::Instant::now();
             parquet::write_table(&c.table, &a.out, &footer)?;
+            tracing::debug!("read {t_read:.2}s, write {:.2}s", t1.elapsed().as_secs_f64());
             let r = &c.report;
             tracing::info!(
                 "{} -> {}: {} rows ({} in, format {}, {} episodes, rebuilt next_observations: {}, dropped {}, repaired timeouts {}, terminal+timeout {}) in {:.2}s",

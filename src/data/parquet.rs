@@ -12,10 +12,12 @@ use arrow_array::{
 use arrow_schema::{DataType, Field, Schema, SchemaRef};
 use parquet::arrow::ArrowWriter;
 use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
+use parquet::arrow::arrow_writer::{ArrowColumnChunk, compute_leaves};
 use parquet::basic::{Compression, ZstdLevel};
 use parquet::file::metadata::KeyValue;
 use parquet::file::properties::WriterProperties;
 use parquet::schema::types::ColumnPath;
+use rayon::prelude::*;
 use std::fs::File;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -155,15 +157,39 @@ pub fn write_table(t: &Transitions, out: &Path, footer: &[(String, String)]) -> 
         let file = File::create(&tmp).at(&tmp)?;
         let schema = schema_for(t);
         let pq = |e: parquet::errors::ParquetError| Error::Parquet { file: out.into(), msg: e.to_string() };
-        let mut w = ArrowWriter::try_new(file, schema.clone(), Some(writer_properties(footer))).map_err(pq)?;
+        // Columns of a row group are encoded in parallel (rayon), then spliced in schema order:
+        // the bytes do not depend on the thread count.
+        let w = ArrowWriter::try_new(file, schema.clone(), Some(writer_properties(footer))).map_err(pq)?;
+        let (mut fw, factory) = w.into_serialized_writer().map_err(pq)?;
         let n = t.len();
         let mut a = 0;
+        let mut rg_index = 0;
         while a < n {
             let b = (a + ROW_GROUP_ROWS).min(n);
-            w.write(&batch(t, &schema, a, b)?).map_err(pq)?;
+            let rb = batch(t, &schema, a, b)?;
+            let writers = factory.create_column_writers(rg_index).map_err(pq)?;
+            let mut leaves = Vec::with_capacity(writers.len());
+            for (f, c) in schema.fields().iter().zip(rb.columns()) {
+                leaves.extend(compute_leaves(f, c).map_err(pq)?);
+            }
+            let chunks: Vec<ArrowColumnChunk> = writers
+                .into_par_iter()
+                .zip(leaves.into_par_iter())
+                .map(|(mut w, leaf)| {
+                    w.write(&leaf)?;
+                    w.close()
+                })
+                .collect::<Result<_, _>>()
+                .map_err(pq)?;
+            let mut rg = fw.next_row_group().map_err(pq)?;
+            for c in chunks {
+                c.append_to_row_group(&mut rg).map_err(pq)?;
+            }
+            rg.close().map_err(pq)?;
             a = b;
+            rg_index += 1;
         }
-        let file = w.into_inner().map_err(pq)?;
+        let file = fw.into_inner().map_err(pq)?;
         file.sync_all().at(&tmp)?;
         std::fs::rename(&tmp, out).at(out)?;
         Ok(())

@@ -1,0 +1,5 @@
+#!/usr/bin/env bash
+# `make bench`: every benchmark side by side with its reference, in one run.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+.venv/bin/python benches/bench.py "$@"
