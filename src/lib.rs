@@ -7,7 +7,10 @@
 pub mod data;
 pub mod envs;
 pub mod error;
+pub mod models;
+pub mod nn;
 pub mod pipeline;
+pub mod progress;
 pub mod rng;
 
 pub use error::{Error, Result};

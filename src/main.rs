@@ -70,6 +70,65 @@ enum Cmd {
     Pipeline(PipelineArgs),
     /// For every stage of a pipeline cell: up to date, or why it would rerun.
     Status(CellArgs),
+    /// Fit a probabilistic dynamics ensemble (reverse for ROMI/CARI, forward for FOMI/CABI)
+    /// on a Parquet table. Cached like a pipeline stage: OUT gets model.safetensors,
+    /// training-log.csv, config.json and manifest.json (per-epoch holdout MSE per member,
+    /// elites, wall time); a rerun with the same inputs does nothing.
+    FitModel(FitModelArgs),
+    /// Batch inference of a fitted ensemble on a Parquet table: the input table plus the elite
+    /// mean prediction (`pred_rewards`, `pred_state`), the elites' disagreement, and the
+    /// true target for comparison in Polars.
+    Predict(PredictArgs),
+}
+
+#[derive(Args, Debug)]
+struct FitModelArgs {
+    /// Training table (cari schema).
+    #[arg(long)]
+    data: PathBuf,
+    /// Prediction direction.
+    #[arg(long, value_enum)]
+    direction: cari::models::fit::Direction,
+    /// Context head: `linear` is CARI's (reverse models only).
+    #[arg(long, value_enum, default_value = "none")]
+    context: cari::models::ensemble::Context,
+    /// Output directory (a stage dir).
+    #[arg(long)]
+    out: PathBuf,
+    /// Epoch cap (early stopping: 5 epochs without a >1% holdout gain).
+    #[arg(long, default_value_t = 1000)]
+    max_epochs: usize,
+    /// Use at most this many training rows (0 = all).
+    #[arg(long, default_value_t = 0)]
+    max_rows: usize,
+    /// Ensemble size.
+    #[arg(long, default_value_t = 7)]
+    members: usize,
+    /// Elites.
+    #[arg(long, default_value_t = 5)]
+    elites: usize,
+    /// Keep terminal rows in the training pairs.
+    #[arg(long)]
+    keep_terminals: bool,
+    /// Seed.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Refit even if up to date.
+    #[arg(long)]
+    force: bool,
+}
+
+#[derive(Args, Debug)]
+struct PredictArgs {
+    /// A fitted model: model.safetensors or its stage dir.
+    #[arg(long)]
+    model: PathBuf,
+    /// Input table.
+    #[arg(long)]
+    data: PathBuf,
+    /// Output Parquet file.
+    #[arg(long)]
+    out: PathBuf,
 }
 
 #[derive(Args, Debug)]
@@ -239,6 +298,9 @@ struct CellArgs {
     /// Profile (a file under pipelines/profiles/): smoke, local or paper.
     #[arg(long, default_value = "smoke")]
     profile: String,
+    /// Method (a file under pipelines/methods/): bcq, romi, cari, fomi.
+    #[arg(long, default_value = "cari")]
+    method: String,
     /// Seed.
     #[arg(long, default_value_t = 0)]
     seed: u64,
@@ -284,6 +346,7 @@ fn request(c: &CellArgs) -> ConfigRequest {
         dir: c.config_dir.clone(),
         env: c.env.clone(),
         profile: c.profile.clone(),
+        method: c.method.clone(),
         seed: c.seed,
         overrides: c.overrides.clone(),
     }
@@ -427,6 +490,48 @@ fn run(cli: Cli) -> Result<()> {
                     m.metrics["source_rows"]
                 );
             }
+        }
+        Cmd::FitModel(a) => {
+            let mc = cari::models::fit::ModelConfig {
+                direction: a.direction,
+                context: a.context,
+                exclude_terminals: !a.keep_terminals,
+                members: a.members,
+                elites: a.elites,
+                max_epochs: a.max_epochs,
+                max_rows: a.max_rows,
+            };
+            let stage = cari::pipeline::Stage {
+                name: format!("fit-model-{}", mc.label()),
+                dir: a.out.clone(),
+                inputs: vec![("data".into(), a.data.clone())],
+                config: serde_json::to_value(&mc)?,
+                seed: a.seed,
+                version: 1,
+            };
+            match stage.run(a.force, |tmp| cari::pipeline::stages::fit_model(&a.data, &mc, a.seed, tmp))? {
+                Outcome::Skipped => {
+                    println!("{}: up to date (same data, config and seed), nothing to do", a.out.display())
+                }
+                Outcome::Ran(_) => {
+                    let m = cari::pipeline::read_manifest(&a.out.join(cari::pipeline::MANIFEST))?;
+                    println!(
+                        "{}: {} epochs, elites {}, elite holdout MSE {:.5} (target variance {:.5}), {:.1}s",
+                        a.out.display(),
+                        m.metrics["epochs"],
+                        m.metrics["elites"],
+                        m.metrics["elite_holdout_mse"].as_f64().unwrap_or(f64::NAN),
+                        m.metrics["holdout_target_variance"].as_f64().unwrap_or(f64::NAN),
+                        m.wall_s
+                    );
+                }
+            }
+        }
+        Cmd::Predict(a) => {
+            let path =
+                if a.model.is_dir() { a.model.join(cari::pipeline::stages::MODEL_FILE) } else { a.model.clone() };
+            let n = cari::pipeline::stages::predict(&path, &a.data, &a.out)?;
+            tracing::info!("{}: {n} rows predicted with {}", a.out.display(), path.display());
         }
         Cmd::Status(a) => {
             let (cfg, _) = resolve(&request(&a))?;

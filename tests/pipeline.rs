@@ -30,11 +30,13 @@ fn second_run_skips_everything_and_changes_rerun_what_depends_on_them() {
     let args = cell(&[]);
     let a: Vec<&str> = args.iter().map(String::as_str).collect();
     let first = t.ok(&a);
-    assert!(first.contains("ran 5 of 5 stages"), "{first}");
+    assert!(first.contains("ran 6 of 6 stages"), "{first}");
     assert!(first.contains("using the uniform-random policy instead"), "stand-in must be announced: {first}");
     let second = t.ok(&a);
-    assert!(second.contains("all 5 stages up to date, nothing to do"), "{second}");
-    for s in ["generate-target", "convert-target", "generate-source", "convert-source", "mix"] {
+    assert!(second.contains("all 6 stages up to date, nothing to do"), "{second}");
+    for s in
+        ["generate-target", "convert-target", "generate-source", "convert-source", "mix", "fit-model-reverse-context"]
+    {
         assert!(second.contains(&format!("{s}: up to date, skipped")), "{second}");
     }
     let dir = t.path("data/runs/walker2d-medium-expert/smoke/seed0");
@@ -60,7 +62,7 @@ fn second_run_skips_everything_and_changes_rerun_what_depends_on_them() {
 
     let args2 = cell(&["--set", "source.dynamics.body_mass.torso=3.0"]);
     let third = t.ok(&args2.iter().map(String::as_str).collect::<Vec<_>>());
-    assert!(third.contains("ran 3 of 5 stages"), "{third}");
+    assert!(third.contains("ran 4 of 6 stages"), "{third}");
     assert!(third.contains("generate-target: up to date, skipped"), "{third}");
     assert!(third.contains("convert-source: rerunning because input `hdf5` changed"), "{third}");
 
@@ -70,7 +72,7 @@ fn second_run_skips_everything_and_changes_rerun_what_depends_on_them() {
 
     // --force reruns one stage; identical output bytes keep downstream stages cached.
     let forced = t.ok(&cell(&["--force", "convert-target"]).iter().map(String::as_str).collect::<Vec<_>>());
-    assert!(forced.contains("convert-target: forced rerun") && forced.contains("ran 1 of 5"), "{forced}");
+    assert!(forced.contains("convert-target: forced rerun") && forced.contains("ran 1 of 6"), "{forced}");
     assert!(forced.contains("mix: up to date, skipped"), "{forced}");
 
     // The mixed table reads in polars with both domains.
@@ -110,6 +112,6 @@ fn pipeline_reads_existing_hdf5_files_from_config() {
         .iter()
         .map(String::as_str)
         .collect::<Vec<_>>());
-    assert!(out.contains("ran 3 of 3 stages"), "{out}");
+    assert!(out.contains("ran 4 of 4 stages"), "{out}");
     assert!(out.contains("300 target + 2000 source rows"), "{out}");
 }

@@ -35,6 +35,7 @@ pub fn rollout_dataset(
     let mut qpos = Vec::new();
     let mut qvel = Vec::new();
     let mut next_ep = 0u64;
+    let pb = crate::progress::bar(rows as u64, "generate");
     while t.len() < rows {
         let eps: Vec<Transitions> = (next_ep..next_ep + WAVE as u64)
             .into_par_iter()
@@ -56,7 +57,9 @@ pub fn rollout_dataset(
             qvel.extend_from_slice(&v.data);
             t.append(&e)?;
         }
+        pb.set_position(t.len() as u64);
     }
+    pb.finish_and_clear();
     let ends: Vec<bool> = t.terminals.iter().zip(&t.timeouts).map(|(a, b)| *a || *b).collect();
     let (ep, st) = number_episodes(&ends);
     t.episode = ep;

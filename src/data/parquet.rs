@@ -200,6 +200,33 @@ pub fn write_table(t: &Transitions, out: &Path, footer: &[(String, String)]) -> 
     res
 }
 
+/// Writes arbitrary non-null columns atomically with our writer settings (for side tables:
+/// predictions, replays, learning curves).
+pub fn write_columns(out: &Path, cols: Vec<(&str, ArrayRef)>, footer: &[(String, String)]) -> Result<()> {
+    let fields: Vec<Field> = cols.iter().map(|(n, a)| Field::new(*n, a.data_type().clone(), false)).collect();
+    let schema = Arc::new(Schema::new(fields));
+    let batch = RecordBatch::try_new(schema.clone(), cols.into_iter().map(|(_, a)| a).collect())
+        .map_err(|e| Error::Invalid(format!("{}: {e}", out.display())))?;
+    let pq = |e: parquet::errors::ParquetError| Error::Parquet { file: out.into(), msg: e.to_string() };
+    if let Some(dir) = out.parent().filter(|p| !p.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).at(dir)?;
+    }
+    sweep_stale_temps(out);
+    let tmp = temp_path(out);
+    let res = (|| -> Result<()> {
+        let f = File::create(&tmp).at(&tmp)?;
+        let mut w = ArrowWriter::try_new(f, schema, Some(writer_properties(footer))).map_err(pq)?;
+        w.write(&batch).map_err(pq)?;
+        let f = w.into_inner().map_err(pq)?;
+        f.sync_all().at(&tmp)?;
+        std::fs::rename(&tmp, out).at(out)
+    })();
+    if res.is_err() {
+        let _ = std::fs::remove_file(&tmp);
+    }
+    res
+}
+
 /// Footer key-value pairs of a Parquet file.
 pub fn read_footer(path: &Path) -> Result<Vec<(String, String)>> {
     let file = File::open(path).at(path)?;

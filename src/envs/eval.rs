@@ -89,16 +89,20 @@ pub fn run_episode(env: &mut LocoEnv, policy: &dyn Policy) -> Result<(f64, u32)>
 pub fn evaluate(model: &EnvModel, policy: &dyn Policy, episodes: usize, seed: u64) -> Result<EvalResult> {
     // One env per worker, reused across episodes (mj_resetData restores the whole state, and
     // each episode gets its own stream), so results do not depend on how episodes are split.
+    let pb = crate::progress::bar(episodes as u64, "evaluate");
     let out: Vec<(f64, u32)> = (0..episodes)
         .into_par_iter()
         .map_init(
             || LocoEnv::new(model, Rng::new(0)),
             |env, i| {
                 env.rng = Rng::stream(seed, "eval", i as u64);
-                run_episode(env, policy)
+                let r = run_episode(env, policy);
+                pb.inc(1);
+                r
             },
         )
         .collect::<Result<_>>()?;
+    pb.finish_and_clear();
     let returns: Vec<f64> = out.iter().map(|r| r.0).collect();
     let lengths: Vec<u32> = out.iter().map(|r| r.1).collect();
     let n = returns.len().max(1) as f64;

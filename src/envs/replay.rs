@@ -4,11 +4,11 @@
 
 use super::{EnvModel, LocoEnv};
 use crate::data::npy::F64Matrix;
-use crate::data::parquet::{temp_path, writer_properties};
-use crate::error::{Error, IoContext, Result};
+use crate::data::parquet::write_columns;
+use crate::error::{Error, Result};
 use crate::rng::Rng;
-use arrow_array::{ArrayRef, BooleanArray, FixedSizeListArray, Float64Array, RecordBatch, UInt32Array};
-use arrow_schema::{DataType, Field, Schema};
+use arrow_array::{ArrayRef, BooleanArray, FixedSizeListArray, Float64Array, UInt32Array};
+use arrow_schema::{DataType, Field};
 use std::path::Path;
 use std::sync::Arc;
 
@@ -112,44 +112,21 @@ pub fn replay(
 /// Writes a replay atomically.
 pub fn write_replay(r: &Replay, out: &Path, footer: &[(String, String)]) -> Result<()> {
     let inner = Arc::new(Field::new("item", DataType::Float64, false));
-    let schema = Arc::new(Schema::new(vec![
-        Field::new("step", DataType::UInt32, false),
-        Field::new("episode", DataType::UInt32, false),
-        Field::new("observations", DataType::FixedSizeList(inner.clone(), r.obs_dim as i32), false),
-        Field::new("rewards", DataType::Float64, false),
-        Field::new("terminated", DataType::Boolean, false),
-        Field::new("truncated", DataType::Boolean, false),
-    ]));
-    let cols: Vec<ArrayRef> = vec![
-        Arc::new(UInt32Array::from(r.step.clone())),
-        Arc::new(UInt32Array::from(r.episode.clone())),
-        Arc::new(FixedSizeListArray::new(
-            inner,
-            r.obs_dim as i32,
-            Arc::new(Float64Array::from(r.observations.clone())),
-            None,
-        )),
-        Arc::new(Float64Array::from(r.rewards.clone())),
-        Arc::new(BooleanArray::from(r.terminated.clone())),
-        Arc::new(BooleanArray::from(r.truncated.clone())),
+    let cols: Vec<(&str, ArrayRef)> = vec![
+        ("step", Arc::new(UInt32Array::from(r.step.clone()))),
+        ("episode", Arc::new(UInt32Array::from(r.episode.clone()))),
+        (
+            "observations",
+            Arc::new(FixedSizeListArray::new(
+                inner,
+                r.obs_dim as i32,
+                Arc::new(Float64Array::from(r.observations.clone())),
+                None,
+            )),
+        ),
+        ("rewards", Arc::new(Float64Array::from(r.rewards.clone()))),
+        ("terminated", Arc::new(BooleanArray::from(r.terminated.clone()))),
+        ("truncated", Arc::new(BooleanArray::from(r.truncated.clone()))),
     ];
-    let pq = |e: parquet::errors::ParquetError| Error::Parquet { file: out.into(), msg: e.to_string() };
-    let batch = RecordBatch::try_new(schema.clone(), cols).map_err(|e| Error::Invalid(e.to_string()))?;
-    if let Some(dir) = out.parent().filter(|p| !p.as_os_str().is_empty()) {
-        std::fs::create_dir_all(dir).at(dir)?;
-    }
-    crate::data::parquet::sweep_stale_temps(out);
-    let tmp = temp_path(out);
-    let res = (|| -> Result<()> {
-        let f = std::fs::File::create(&tmp).at(&tmp)?;
-        let mut w = parquet::arrow::ArrowWriter::try_new(f, schema, Some(writer_properties(footer))).map_err(pq)?;
-        w.write(&batch).map_err(pq)?;
-        let f = w.into_inner().map_err(pq)?;
-        f.sync_all().at(&tmp)?;
-        std::fs::rename(&tmp, out).at(out)
-    })();
-    if res.is_err() {
-        let _ = std::fs::remove_file(&tmp);
-    }
-    res
+    write_columns(out, cols, footer)
 }

@@ -93,6 +93,33 @@ pub struct EvalConfig {
     pub episodes: usize,
 }
 
+/// The model a method fits (its `[model]` table).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct MethodModel {
+    /// Prediction direction.
+    pub direction: crate::models::fit::Direction,
+    /// Context head (CARI: `linear`).
+    pub context: crate::models::ensemble::Context,
+    /// Leave terminal rows out of the training pairs (CDG: yes).
+    #[serde(default = "yes")]
+    pub exclude_terminals: bool,
+}
+
+fn yes() -> bool {
+    true
+}
+
+/// Compute budget of a profile (DESIGN.md §10).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct BudgetConfig {
+    /// Epoch cap of the dynamics ensemble (early stopping usually stops it first).
+    pub model_epochs: usize,
+    /// Cap on the dynamics model's training rows (0 = all).
+    pub model_max_rows: usize,
+}
+
 /// The resolved config of one pipeline cell.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -117,6 +144,28 @@ pub struct PipelineConfig {
     pub mix: MixConfig,
     /// Evaluation.
     pub evaluate: EvalConfig,
+    /// Method name (a file under `pipelines/methods/`).
+    pub method: String,
+    /// The dynamics model the method fits, if any (plain BCQ fits none).
+    #[serde(default)]
+    pub model: Option<MethodModel>,
+    /// Compute budget.
+    pub budget: BudgetConfig,
+}
+
+impl PipelineConfig {
+    /// The `fit-model` stage config, if the method fits a model.
+    pub fn model_config(&self) -> Option<crate::models::fit::ModelConfig> {
+        self.model.as_ref().map(|m| crate::models::fit::ModelConfig {
+            direction: m.direction,
+            context: m.context,
+            exclude_terminals: m.exclude_terminals,
+            members: 7,
+            elites: 5,
+            max_epochs: self.budget.model_epochs,
+            max_rows: self.budget.model_max_rows,
+        })
+    }
 }
 
 fn read_toml(path: &Path) -> Result<toml::Table> {
@@ -169,24 +218,28 @@ pub struct ConfigRequest {
     pub env: String,
     /// `smoke`, `local` or `paper`.
     pub profile: String,
+    /// Method, e.g. `cari` (a file under `pipelines/methods/`).
+    pub method: String,
     /// Seed.
     pub seed: u64,
     /// `KEY=VALUE` overrides.
     pub overrides: Vec<String>,
 }
 
-/// Merges and checks the config; returns it with the merged table (for saving).
+/// Merges and checks the config; returns it with the merged table (for saving). Order:
+/// base < env < profile < method < `--set`.
 pub fn resolve(req: &ConfigRequest) -> Result<(PipelineConfig, toml::Table)> {
     let mut t = toml::Table::new();
     let env_file = req.dir.join("envs").join(format!("{}.toml", req.env));
     let prof_file = req.dir.join("profiles").join(format!("{}.toml", req.profile));
+    let method_file = req.dir.join("methods").join(format!("{}.toml", req.method));
     if !req.dir.is_dir() {
         return Err(Error::Config {
             file: req.dir.clone(),
             msg: "config directory not found (run from the repository root, or pass --config-dir)".into(),
         });
     }
-    for (f, what) in [(&env_file, "env variant"), (&prof_file, "profile")] {
+    for (f, what) in [(&env_file, "env variant"), (&prof_file, "profile"), (&method_file, "method")] {
         if !f.is_file() {
             let dir = f.parent().expect("has parent");
             let mut avail: Vec<String> = std::fs::read_dir(dir)
@@ -206,7 +259,7 @@ pub fn resolve(req: &ConfigRequest) -> Result<(PipelineConfig, toml::Table)> {
     if base.is_file() {
         merge(&mut t, read_toml(&base)?);
     }
-    for f in [&env_file, &prof_file] {
+    for f in [&env_file, &prof_file, &method_file] {
         merge(&mut t, read_toml(f)?);
         last = f.clone();
     }
@@ -218,7 +271,12 @@ pub fn resolve(req: &ConfigRequest) -> Result<(PipelineConfig, toml::Table)> {
     }
     let cfg: PipelineConfig = t.clone().try_into().map_err(|e: toml::de::Error| Error::Config {
         file: last,
-        msg: format!("resolved config ({} + {} + overrides) is invalid: {e}", env_file.display(), prof_file.display()),
+        msg: format!(
+            "resolved config ({} + {} + {} + overrides) is invalid: {e}",
+            env_file.display(),
+            prof_file.display(),
+            method_file.display()
+        ),
     })?;
     if !(cfg.mix.target_fraction > 0.0 && cfg.mix.target_fraction <= 1.0) {
         return Err(Error::Config {

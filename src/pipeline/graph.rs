@@ -45,6 +45,8 @@ pub enum Task {
     Convert(Side),
     /// The cross-domain mix.
     Mix,
+    /// Fit the method's dynamics ensemble on the mix.
+    FitModel,
 }
 
 /// A stage with its task.
@@ -156,6 +158,19 @@ pub fn plan(cfg: &PipelineConfig) -> Result<Vec<Planned>> {
         },
         task: Task::Mix,
     });
+    if let Some(mc) = cfg.model_config() {
+        out.push(Planned {
+            stage: Stage {
+                name: format!("fit-model-{}", mc.label()),
+                dir: root.join(format!("fit-model-{}", mc.label())),
+                inputs: vec![("data".into(), root.join("mix").join("data.parquet"))],
+                config: serde_json::to_value(&mc).expect("json"),
+                seed: cfg.seed,
+                version: 1,
+            },
+            task: Task::FitModel,
+        });
+    }
     Ok(out)
 }
 
@@ -227,6 +242,10 @@ fn run_task(cfg: &PipelineConfig, p: &Planned, tmp: &Path) -> Result<Value> {
             let (m, rep) = mix::mix(&t, &s, cfg.mix.target_fraction, both, tp, sp)?;
             parquet::write_table(&m, &tmp.join("data.parquet"), &provenance(&p.stage)?)?;
             Ok(serde_json::to_value(&rep).expect("json"))
+        }
+        Task::FitModel => {
+            let mc = cfg.model_config().expect("planned only with a model");
+            super::stages::fit_model(&p.stage.inputs[0].1, &mc, cfg.seed, tmp)
         }
     }
 }

@@ -1,0 +1,812 @@
+//! The probabilistic ensemble dynamics model of MOPO/ROMI (DESIGN.md §8; research/anchors.md
+//! §1.3): 7 members, 5 elites, swish hidden layers, separate mean and log-variance heads,
+//! learnable log-variance bounds shared by the members (max init +0.5, min init −10, soft
+//! clamp by softplus, loss + 0.01·Σmax − 0.01·Σmin), per-layer L2 weight decay, bootstrap
+//! resampling per member, standardised inputs, holdout early stopping and elites by holdout MSE.
+//!
+//! CARI (CDG `cari/mopo/mopo/models/constructor.py`): 3 hidden layers give `h`, a linear
+//! 200→200 context branch `c = W·h + b` (weight decay 1e-4, no activation), and both heads read
+//! `concat(h, c)`.
+//!
+//! Members are trained in parallel (rayon), each with single-threaded GEMMs, so results do not
+//! depend on the thread count.
+
+use crate::error::{Error, Result};
+use crate::nn::dense::{Dense, DenseGrad};
+use crate::nn::safetensors::{self, F32Tensor};
+use crate::nn::{Activation, Adam, sigmoid, softplus};
+use crate::rng::Rng;
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
+use std::path::Path;
+
+/// Checkpoint format version.
+pub const FORMAT_VERSION: u32 = 1;
+
+/// The context head of the reverse model.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum Context {
+    /// No context head (ROMI / forward models).
+    None,
+    /// CARI's per-sample linear context branch on the last hidden layer.
+    Linear,
+}
+
+/// Hyperparameters (defaults: ROMI/MOPO, research/anchors.md §1.3 and §2).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EnsembleConfig {
+    /// Ensemble size.
+    pub members: usize,
+    /// Members used for prediction (lowest holdout MSE).
+    pub elites: usize,
+    /// Hidden widths (ROMI: 4×200; CARI: 3×200 before the context branch).
+    pub hidden: Vec<usize>,
+    /// L2 weight decay per hidden layer (MOPO: 2.5e-5, 5e-5, 7.5e-5, 7.5e-5).
+    pub hidden_decay: Vec<f32>,
+    /// L2 weight decay of the heads and the context branch.
+    pub head_decay: f32,
+    /// Context head.
+    pub context: Context,
+    /// Context width (CARI: 200).
+    pub context_dim: usize,
+    /// Adam learning rate.
+    pub lr: f32,
+    /// Batch size.
+    pub batch: usize,
+    /// Holdout fraction.
+    pub holdout_ratio: f64,
+    /// Holdout cap.
+    pub max_holdout: usize,
+    /// Stop after this many epochs without a >1% holdout gain in any member.
+    pub patience: usize,
+    /// Relative gain that counts as improvement.
+    pub min_improvement: f64,
+    /// Hard cap on epochs (profiles set it).
+    pub max_epochs: usize,
+}
+
+impl Default for EnsembleConfig {
+    fn default() -> Self {
+        EnsembleConfig {
+            members: 7,
+            elites: 5,
+            hidden: vec![200; 4],
+            hidden_decay: vec![2.5e-5, 5e-5, 7.5e-5, 7.5e-5],
+            head_decay: 1e-4,
+            context: Context::None,
+            context_dim: 200,
+            lr: 1e-3,
+            batch: 256,
+            holdout_ratio: 0.2,
+            max_holdout: 1000,
+            patience: 5,
+            min_improvement: 0.01,
+            max_epochs: 1000,
+        }
+    }
+}
+
+impl EnsembleConfig {
+    /// CARI's network: 3×200 hidden layers plus the linear context branch.
+    pub fn cari() -> Self {
+        EnsembleConfig {
+            hidden: vec![200; 3],
+            hidden_decay: vec![2.5e-5, 5e-5, 7.5e-5],
+            context: Context::Linear,
+            ..Default::default()
+        }
+    }
+    fn check(&self) -> Result<()> {
+        if self.hidden.is_empty() || self.hidden.len() != self.hidden_decay.len() {
+            return Err(Error::Invalid(format!(
+                "ensemble: `hidden` ({} layers) and `hidden_decay` ({} values) must be non-empty and equally long",
+                self.hidden.len(),
+                self.hidden_decay.len()
+            )));
+        }
+        if self.elites == 0 || self.elites > self.members {
+            return Err(Error::Invalid(format!("ensemble: elites ({}) must be in 1..={}", self.elites, self.members)));
+        }
+        Ok(())
+    }
+}
+
+/// Input standardisation fitted on the training split (saved with the model).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Scaler {
+    /// Per-input mean.
+    pub mean: Vec<f32>,
+    /// Per-input std (1 where the std is ~0).
+    pub std: Vec<f32>,
+}
+
+impl Scaler {
+    /// Fits on `rows` rows of width `d`.
+    pub fn fit(x: &[f32], d: usize) -> Self {
+        let n = (x.len() / d).max(1) as f64;
+        let mut mean = vec![0f64; d];
+        for r in x.chunks_exact(d) {
+            for (m, v) in mean.iter_mut().zip(r) {
+                *m += *v as f64;
+            }
+        }
+        mean.iter_mut().for_each(|m| *m /= n);
+        let mut var = vec![0f64; d];
+        for r in x.chunks_exact(d) {
+            for ((s, v), m) in var.iter_mut().zip(r).zip(&mean) {
+                *s += (*v as f64 - m).powi(2);
+            }
+        }
+        let std = var.iter().map(|s| (s / n).sqrt()).map(|s| if s < 1e-12 { 1.0 } else { s as f32 }).collect();
+        Scaler { mean: mean.into_iter().map(|m| m as f32).collect(), std }
+    }
+    /// Standardises rows.
+    pub fn transform(&self, x: &[f32]) -> Vec<f32> {
+        let d = self.mean.len();
+        let mut out = x.to_vec();
+        for r in out.chunks_exact_mut(d) {
+            for ((v, m), s) in r.iter_mut().zip(&self.mean).zip(&self.std) {
+                *v = (*v - m) / s;
+            }
+        }
+        out
+    }
+}
+
+/// One member's network.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Member {
+    /// Hidden layers (swish).
+    pub hidden: Vec<Dense>,
+    /// CARI context branch (linear).
+    pub context: Option<Dense>,
+    /// Mean head.
+    pub mean: Dense,
+    /// Raw log-variance head.
+    pub logvar: Dense,
+}
+
+/// Gradients of one member.
+#[derive(Debug, Clone)]
+struct MemberGrad {
+    hidden: Vec<DenseGrad>,
+    context: Option<DenseGrad>,
+    mean: DenseGrad,
+    logvar: DenseGrad,
+    dmax: Vec<f32>,
+    dmin: Vec<f32>,
+    loss: f64,
+}
+
+/// Forward activations kept for the backward pass.
+struct Cache {
+    xs: Vec<Vec<f32>>,
+    zs: Vec<Vec<f32>>,
+    h: Vec<f32>,
+    ctx_z: Option<Vec<f32>>,
+    feat: Vec<f32>,
+    mu: Vec<f32>,
+    raw: Vec<f32>,
+}
+
+impl Member {
+    fn new(inp: usize, out: usize, cfg: &EnsembleConfig, rng: &mut Rng) -> Self {
+        let mut hidden = Vec::new();
+        let mut w = inp;
+        for &h in &cfg.hidden {
+            hidden.push(Dense::truncated_normal(w, h, Activation::Swish, rng));
+            w = h;
+        }
+        let context = match cfg.context {
+            Context::Linear => Some(Dense::truncated_normal(w, cfg.context_dim, Activation::Linear, rng)),
+            Context::None => None,
+        };
+        let feat = w + context.as_ref().map_or(0, |c| c.out);
+        Member {
+            hidden,
+            context,
+            mean: Dense::truncated_normal(feat, out, Activation::Linear, rng),
+            logvar: Dense::truncated_normal(feat, out, Activation::Linear, rng),
+        }
+    }
+
+    fn layers(&self) -> Vec<&Dense> {
+        let mut v: Vec<&Dense> = self.hidden.iter().collect();
+        v.extend(self.context.iter());
+        v.push(&self.mean);
+        v.push(&self.logvar);
+        v
+    }
+
+    fn layers_mut(&mut self) -> Vec<&mut Dense> {
+        let mut v: Vec<&mut Dense> = self.hidden.iter_mut().collect();
+        v.extend(self.context.iter_mut());
+        v.push(&mut self.mean);
+        v.push(&mut self.logvar);
+        v
+    }
+
+    fn forward(&self, x: &[f32], rows: usize) -> Cache {
+        let mut xs = Vec::with_capacity(self.hidden.len());
+        let mut zs = Vec::with_capacity(self.hidden.len());
+        let mut cur = x.to_vec();
+        for l in &self.hidden {
+            let (z, h) = l.forward(&cur, rows);
+            xs.push(cur);
+            zs.push(z);
+            cur = h;
+        }
+        let h = cur;
+        let (ctx_z, feat) = match &self.context {
+            Some(c) => {
+                let (z, _) = c.forward(&h, rows);
+                let (hw, cw) = (h.len() / rows.max(1), c.out);
+                let mut f = Vec::with_capacity(rows * (hw + cw));
+                for r in 0..rows {
+                    f.extend_from_slice(&h[r * hw..(r + 1) * hw]);
+                    f.extend_from_slice(&z[r * cw..(r + 1) * cw]);
+                }
+                (Some(z), f)
+            }
+            None => (None, h.clone()),
+        };
+        let (mu, _) = self.mean.forward(&feat, rows);
+        let (raw, _) = self.logvar.forward(&feat, rows);
+        Cache { xs, zs, h, ctx_z, feat, mu, raw }
+    }
+}
+
+/// Soft-bounded log-variance: `max − softplus(max − raw)`, then `min + softplus(· − min)`.
+#[inline]
+fn bound(raw: f32, max: f32, min: f32) -> f32 {
+    let t = max - softplus(max - raw);
+    min + softplus(t - min)
+}
+
+/// The ensemble with its scaler, shared log-variance bounds and elites.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Ensemble {
+    /// Hyperparameters.
+    pub cfg: EnsembleConfig,
+    /// Input width.
+    pub inp: usize,
+    /// Output width (1 + obs_dim: reward first).
+    pub out: usize,
+    /// Members.
+    pub members: Vec<Member>,
+    /// Learnable upper bound of the log-variance, per output.
+    pub max_logvar: Vec<f32>,
+    /// Learnable lower bound, per output.
+    pub min_logvar: Vec<f32>,
+    /// Input scaler.
+    pub scaler: Scaler,
+    /// Indices of the elite members, best first.
+    pub elites: Vec<usize>,
+    /// Holdout MSE per member after training.
+    pub holdout_mse: Vec<f64>,
+}
+
+/// Per-epoch record for the manifest.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct EpochLog {
+    /// Epoch (0-based).
+    pub epoch: usize,
+    /// Mean training loss over the epoch (summed over members, as MOPO).
+    pub train_loss: f64,
+    /// Holdout MSE per member.
+    pub holdout_mse: Vec<f64>,
+}
+
+/// What training did.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct TrainReport {
+    /// Rows used for training / holdout.
+    pub train_rows: usize,
+    /// Holdout rows.
+    pub holdout_rows: usize,
+    /// Epochs run.
+    pub epochs: usize,
+    /// Why training stopped.
+    pub stop_reason: String,
+    /// Every epoch.
+    pub log: Vec<EpochLog>,
+    /// Final holdout MSE per member (best weights restored).
+    pub holdout_mse: Vec<f64>,
+    /// Elite indices.
+    pub elites: Vec<usize>,
+    /// Mean holdout MSE of the elites.
+    pub elite_holdout_mse: f64,
+    /// Variance of the holdout targets (mean over dims): the MSE of predicting the mean.
+    pub holdout_target_variance: f64,
+    /// Gradient steps per second (ensemble steps).
+    pub steps_per_s: f64,
+}
+
+impl Ensemble {
+    /// A fresh ensemble with seeded weights.
+    pub fn new(cfg: EnsembleConfig, inp: usize, out: usize, seed: u64) -> Result<Self> {
+        cfg.check()?;
+        let members = (0..cfg.members)
+            .map(|m| Member::new(inp, out, &cfg, &mut Rng::stream(seed, "ensemble-init", m as u64)))
+            .collect();
+        Ok(Ensemble {
+            inp,
+            out,
+            members,
+            max_logvar: vec![0.5; out],
+            min_logvar: vec![-10.0; out],
+            scaler: Scaler { mean: vec![0.0; inp], std: vec![1.0; inp] },
+            elites: (0..cfg.elites).collect(),
+            holdout_mse: vec![],
+            cfg,
+        })
+    }
+
+    /// Mean and bounded log-variance of member `m` for raw (unscaled) inputs.
+    pub fn predict_member(&self, m: usize, x: &[f32]) -> (Vec<f32>, Vec<f32>) {
+        let rows = x.len() / self.inp;
+        let xs = self.scaler.transform(x);
+        let c = self.members[m].forward(&xs, rows);
+        let lv = c
+            .raw
+            .iter()
+            .enumerate()
+            .map(|(i, r)| bound(*r, self.max_logvar[i % self.out], self.min_logvar[i % self.out]))
+            .collect();
+        (c.mu, lv)
+    }
+
+    /// One member's loss and gradients on a standardised batch.
+    fn member_grad(&self, m: usize, x: &[f32], y: &[f32], rows: usize) -> MemberGrad {
+        let mem = &self.members[m];
+        let c = mem.forward(x, rows);
+        let d = self.out;
+        let scale = 1.0 / (rows * d) as f32;
+        let mut dmu = vec![0.0; rows * d];
+        let mut draw = vec![0.0; rows * d];
+        let mut dmax = vec![0.0; d];
+        let mut dmin = vec![0.0; d];
+        let mut loss = 0.0f64;
+        for i in 0..rows * d {
+            let k = i % d;
+            let (mx, mn) = (self.max_logvar[k], self.min_logvar[k]);
+            let raw = c.raw[i];
+            let u = mx - raw;
+            let t = mx - softplus(u);
+            let lv = mn + softplus(t - mn);
+            let inv = (-lv).exp();
+            let e = c.mu[i] - y[i];
+            loss += ((e * e * inv + lv) * scale) as f64;
+            dmu[i] = 2.0 * e * inv * scale;
+            let dlv = (1.0 - e * e * inv) * scale;
+            let s_tm = sigmoid(t - mn);
+            let s_u = sigmoid(u);
+            let dt = dlv * s_tm;
+            dmin[k] += dlv * (1.0 - s_tm);
+            draw[i] = dt * s_u;
+            dmax[k] += dt * (1.0 - s_u);
+        }
+        let mut g_mean = mem.mean.zero_grad();
+        let mut g_lv = mem.logvar.zero_grad();
+        let df1 = mem.mean.backward(&c.feat, &c.mu, &dmu, rows, &mut g_mean, true);
+        let df2 = mem.logvar.backward(&c.feat, &c.raw, &draw, rows, &mut g_lv, true);
+        let dfeat: Vec<f32> = df1.iter().zip(&df2).map(|(a, b)| a + b).collect();
+        let hw = c.h.len() / rows.max(1);
+        let (mut dh, g_ctx) = match (&mem.context, &c.ctx_z) {
+            (Some(ctx), Some(z)) => {
+                let fw = hw + ctx.out;
+                let mut dh = Vec::with_capacity(rows * hw);
+                let mut dc = Vec::with_capacity(rows * ctx.out);
+                for r in 0..rows {
+                    dh.extend_from_slice(&dfeat[r * fw..r * fw + hw]);
+                    dc.extend_from_slice(&dfeat[r * fw + hw..(r + 1) * fw]);
+                }
+                let mut g = ctx.zero_grad();
+                let dh2 = ctx.backward(&c.h, z, &dc, rows, &mut g, true);
+                dh.iter_mut().zip(&dh2).for_each(|(a, b)| *a += b);
+                (dh, Some(g))
+            }
+            _ => (dfeat, None),
+        };
+        let mut g_hidden: Vec<DenseGrad> = mem.hidden.iter().map(|l| l.zero_grad()).collect();
+        for l in (0..mem.hidden.len()).rev() {
+            dh = mem.hidden[l].backward(&c.xs[l], &c.zs[l], &dh, rows, &mut g_hidden[l], l > 0);
+        }
+        // L2 weight decay on weights (MOPO: wd · ½‖W‖²).
+        let mut decay = 0.0f64;
+        for (l, g) in g_hidden.iter_mut().enumerate() {
+            let wd = self.cfg.hidden_decay[l];
+            for (gw, w) in g.w.iter_mut().zip(&mem.hidden[l].w) {
+                *gw += wd * w;
+                decay += 0.5 * (wd * w * w) as f64;
+            }
+        }
+        let hd = self.cfg.head_decay;
+        let mut heads: Vec<(&mut DenseGrad, &Dense)> = vec![(&mut g_mean, &mem.mean), (&mut g_lv, &mem.logvar)];
+        let mut g_ctx = g_ctx;
+        if let (Some(g), Some(l)) = (g_ctx.as_mut(), mem.context.as_ref()) {
+            heads.push((g, l));
+        }
+        for (g, l) in heads {
+            for (gw, w) in g.w.iter_mut().zip(&l.w) {
+                *gw += hd * w;
+                decay += 0.5 * (hd * w * w) as f64;
+            }
+        }
+        MemberGrad { hidden: g_hidden, context: g_ctx, mean: g_mean, logvar: g_lv, dmax, dmin, loss: loss + decay }
+    }
+
+    /// Holdout MSE of member `m` (mean over rows and outputs) on standardised inputs.
+    fn mse(&self, m: usize, x: &[f32], y: &[f32]) -> f64 {
+        let rows = x.len() / self.inp;
+        let mut s = 0.0f64;
+        const CHUNK: usize = 1024;
+        for a in (0..rows).step_by(CHUNK) {
+            let b = (a + CHUNK).min(rows);
+            let c = self.members[m].forward(&x[a * self.inp..b * self.inp], b - a);
+            for (mu, t) in c.mu.iter().zip(&y[a * self.out..b * self.out]) {
+                s += ((mu - t) * (mu - t)) as f64;
+            }
+        }
+        s / (rows * self.out).max(1) as f64
+    }
+
+    /// Trains on `x` (`[n, inp]`, raw) → `y` (`[n, out]`). Deterministic for a seed.
+    pub fn train(
+        &mut self,
+        x: &[f32],
+        y: &[f32],
+        seed: u64,
+        mut on_epoch: impl FnMut(&EpochLog),
+    ) -> Result<TrainReport> {
+        let n = x.len() / self.inp;
+        if n < 2 || y.len() != n * self.out {
+            return Err(Error::Invalid(format!(
+                "ensemble: need ≥ 2 rows with matching targets, got {n} inputs and {} targets",
+                y.len() / self.out.max(1)
+            )));
+        }
+        let (inp, out) = (self.inp, self.out);
+        let mut rng = Rng::stream(seed, "ensemble-split", 0);
+        let mut perm: Vec<usize> = (0..n).collect();
+        shuffle(&mut perm, &mut rng);
+        let n_hold = ((n as f64 * self.cfg.holdout_ratio) as usize).min(self.cfg.max_holdout).min(n - 1);
+        let (hold_idx, train_idx) = perm.split_at(n_hold);
+        let gather = |idx: &[usize], src: &[f32], d: usize| -> Vec<f32> {
+            let mut v = Vec::with_capacity(idx.len() * d);
+            for &i in idx {
+                v.extend_from_slice(&src[i * d..(i + 1) * d]);
+            }
+            v
+        };
+        let xtr_raw = gather(train_idx, x, inp);
+        self.scaler = Scaler::fit(&xtr_raw, inp);
+        let xtr = self.scaler.transform(&xtr_raw);
+        let ytr = gather(train_idx, y, out);
+        let xho = self.scaler.transform(&gather(hold_idx, x, inp));
+        let yho = gather(hold_idx, y, out);
+        let ntr = train_idx.len();
+        let target_var = variance(&yho, out);
+        // Bootstrap: each member resamples the training split with replacement, once.
+        let boot: Vec<Vec<usize>> = (0..self.cfg.members)
+            .map(|m| {
+                let mut r = Rng::stream(seed, "ensemble-bootstrap", m as u64);
+                (0..ntr).map(|_| r.below(ntr as u64) as usize).collect()
+            })
+            .collect();
+        let sizes: Vec<usize> = self.members[0].layers().iter().flat_map(|l| [l.w.len(), l.b.len()]).collect();
+        let mut adams: Vec<Adam> = (0..self.cfg.members).map(|_| Adam::new(self.cfg.lr, &sizes)).collect();
+        let mut bound_adam = Adam::new(self.cfg.lr, &[out, out]);
+        let mut best: Vec<f64> = (0..self.cfg.members).map(|m| self.mse(m, &xho, &yho)).collect();
+        let mut snapshot = self.members.clone();
+        let mut since = 0usize;
+        let mut log = Vec::new();
+        let bs = self.cfg.batch;
+        let batches = ntr.div_ceil(bs);
+        let t0 = std::time::Instant::now();
+        let mut steps = 0u64;
+        let mut stop_reason = format!("max_epochs ({}) reached", self.cfg.max_epochs);
+        let pb = crate::progress::bar(self.cfg.max_epochs as u64, "fit-model");
+        for epoch in 0..self.cfg.max_epochs {
+            let orders: Vec<Vec<usize>> = boot
+                .iter()
+                .enumerate()
+                .map(|(m, b)| {
+                    let mut o = b.clone();
+                    shuffle(&mut o, &mut Rng::stream(seed, "ensemble-shuffle", (epoch * self.cfg.members + m) as u64));
+                    o
+                })
+                .collect();
+            let mut epoch_loss = 0.0;
+            for bi in 0..batches {
+                let (a, b) = (bi * bs, ((bi + 1) * bs).min(ntr));
+                let grads: Vec<MemberGrad> = (0..self.cfg.members)
+                    .into_par_iter()
+                    .map(|m| {
+                        let idx = &orders[m][a..b];
+                        let xb = gather(idx, &xtr, inp);
+                        let yb = gather(idx, &ytr, out);
+                        self.member_grad(m, &xb, &yb, b - a)
+                    })
+                    .collect();
+                let loss: f64 = grads.iter().map(|g| g.loss).sum();
+                if !loss.is_finite() {
+                    return Err(Error::Diverged(format!(
+                        "dynamics ensemble: loss {loss} at epoch {epoch}, batch {bi}"
+                    )));
+                }
+                epoch_loss += loss;
+                let mut dmax = vec![0.01f32; out];
+                let mut dmin = vec![-0.01f32; out];
+                for g in &grads {
+                    dmax.iter_mut().zip(&g.dmax).for_each(|(a, b)| *a += b);
+                    dmin.iter_mut().zip(&g.dmin).for_each(|(a, b)| *a += b);
+                }
+                self.members.par_iter_mut().zip(adams.par_iter_mut()).zip(grads.par_iter()).for_each(
+                    |((mem, adam), g)| {
+                        let mut gl: Vec<&DenseGrad> = g.hidden.iter().collect();
+                        gl.extend(g.context.iter());
+                        gl.push(&g.mean);
+                        gl.push(&g.logvar);
+                        let gs: Vec<&[f32]> = gl.iter().flat_map(|g| [&g.w[..], &g.b[..]]).collect();
+                        let mut ps: Vec<&mut [f32]> =
+                            mem.layers_mut().into_iter().flat_map(|l| [&mut l.w[..], &mut l.b[..]]).collect();
+                        adam.step(&mut ps, &gs);
+                    },
+                );
+                bound_adam.step(&mut [&mut self.max_logvar[..], &mut self.min_logvar[..]], &[&dmax, &dmin]);
+                steps += 1;
+            }
+            let mse: Vec<f64> = (0..self.cfg.members).into_par_iter().map(|m| self.mse(m, &xho, &yho)).collect();
+            let mut improved = false;
+            for m in 0..self.cfg.members {
+                if (best[m] - mse[m]) / best[m].max(1e-12) > self.cfg.min_improvement {
+                    best[m] = mse[m];
+                    snapshot[m] = self.members[m].clone();
+                    improved = true;
+                }
+            }
+            since = if improved { 0 } else { since + 1 };
+            let e = EpochLog { epoch, train_loss: epoch_loss / batches as f64, holdout_mse: mse };
+            on_epoch(&e);
+            log.push(e);
+            pb.inc(1);
+            if since > self.cfg.patience {
+                stop_reason =
+                    format!("no member improved > {}% for {} epochs", self.cfg.min_improvement * 100.0, since);
+                break;
+            }
+        }
+        pb.finish_and_clear();
+        let elapsed = t0.elapsed().as_secs_f64();
+        self.members = snapshot;
+        self.holdout_mse = (0..self.cfg.members).map(|m| self.mse(m, &xho, &yho)).collect();
+        let mut order: Vec<usize> = (0..self.cfg.members).collect();
+        order.sort_by(|a, b| self.holdout_mse[*a].total_cmp(&self.holdout_mse[*b]).then(a.cmp(b)));
+        self.elites = order[..self.cfg.elites].to_vec();
+        let elite_mse = self.elites.iter().map(|e| self.holdout_mse[*e]).sum::<f64>() / self.elites.len() as f64;
+        Ok(TrainReport {
+            train_rows: ntr,
+            holdout_rows: n_hold,
+            epochs: log.len(),
+            stop_reason,
+            log,
+            holdout_mse: self.holdout_mse.clone(),
+            elites: self.elites.clone(),
+            elite_holdout_mse: elite_mse,
+            holdout_target_variance: target_var,
+            steps_per_s: steps as f64 / elapsed.max(1e-9),
+        })
+    }
+
+    /// Saves as safetensors; the JSON header carries config, scaler, elites and the format.
+    pub fn save(&self, path: &Path, extra: &BTreeMap<String, String>) -> Result<()> {
+        let mut t = BTreeMap::new();
+        let put = |t: &mut BTreeMap<String, F32Tensor>, name: String, shape: Vec<usize>, data: &[f32]| {
+            t.insert(name, F32Tensor { shape, data: data.to_vec() });
+        };
+        for (m, mem) in self.members.iter().enumerate() {
+            for (k, l) in mem.hidden.iter().enumerate() {
+                put(&mut t, format!("member{m}.hidden{k}.weight"), vec![l.inp, l.out], &l.w);
+                put(&mut t, format!("member{m}.hidden{k}.bias"), vec![l.out], &l.b);
+            }
+            if let Some(c) = &mem.context {
+                put(&mut t, format!("member{m}.context.weight"), vec![c.inp, c.out], &c.w);
+                put(&mut t, format!("member{m}.context.bias"), vec![c.out], &c.b);
+            }
+            for (name, l) in [("mean", &mem.mean), ("logvar", &mem.logvar)] {
+                put(&mut t, format!("member{m}.{name}.weight"), vec![l.inp, l.out], &l.w);
+                put(&mut t, format!("member{m}.{name}.bias"), vec![l.out], &l.b);
+            }
+        }
+        put(&mut t, "max_logvar".into(), vec![self.out], &self.max_logvar);
+        put(&mut t, "min_logvar".into(), vec![self.out], &self.min_logvar);
+        put(&mut t, "scaler.mean".into(), vec![self.inp], &self.scaler.mean);
+        put(&mut t, "scaler.std".into(), vec![self.inp], &self.scaler.std);
+        let mut meta = extra.clone();
+        meta.insert("format".into(), "cari-ensemble".into());
+        meta.insert("format_version".into(), FORMAT_VERSION.to_string());
+        meta.insert("config".into(), serde_json::to_string(&self.cfg).expect("json"));
+        meta.insert("inp".into(), self.inp.to_string());
+        meta.insert("out".into(), self.out.to_string());
+        meta.insert("elites".into(), serde_json::to_string(&self.elites).expect("json"));
+        meta.insert("holdout_mse".into(), serde_json::to_string(&self.holdout_mse).expect("json"));
+        safetensors::save(path, &t, &meta)
+    }
+
+    /// Loads a checkpoint written by [`Ensemble::save`]; rejects other formats and versions.
+    pub fn load(path: &Path) -> Result<(Self, BTreeMap<String, String>)> {
+        let (t, meta) = safetensors::load(path)?;
+        let bad = |m: String| Error::Invalid(format!("{}: {m}", path.display()));
+        if meta.get("format").map(String::as_str) != Some("cari-ensemble") {
+            return Err(bad("not a cari ensemble checkpoint (metadata `format` missing)".into()));
+        }
+        if meta.get("format_version").map(String::as_str) != Some(&FORMAT_VERSION.to_string()) {
+            return Err(bad(format!(
+                "checkpoint format version {:?}, this cari reads {FORMAT_VERSION}",
+                meta.get("format_version")
+            )));
+        }
+        let cfg: EnsembleConfig = serde_json::from_str(&meta["config"]).map_err(|e| bad(format!("config: {e}")))?;
+        let inp: usize = meta["inp"].parse().map_err(|_| bad("inp".into()))?;
+        let out: usize = meta["out"].parse().map_err(|_| bad("out".into()))?;
+        let mut e = Ensemble::new(cfg, inp, out, 0)?;
+        let take = |name: &str, l: &mut Dense| -> Result<()> {
+            let w = t.get(&format!("{name}.weight")).ok_or_else(|| bad(format!("missing tensor {name}.weight")))?;
+            let b = t.get(&format!("{name}.bias")).ok_or_else(|| bad(format!("missing tensor {name}.bias")))?;
+            if w.shape != [l.inp, l.out] || b.shape != [l.out] {
+                return Err(bad(format!("tensor {name}: shape {:?}, expected [{}, {}]", w.shape, l.inp, l.out)));
+            }
+            l.w = w.data.clone();
+            l.b = b.data.clone();
+            Ok(())
+        };
+        for (m, mem) in e.members.iter_mut().enumerate() {
+            for (k, l) in mem.hidden.iter_mut().enumerate() {
+                take(&format!("member{m}.hidden{k}"), l)?;
+            }
+            if let Some(c) = mem.context.as_mut() {
+                take(&format!("member{m}.context"), c)?;
+            }
+            take(&format!("member{m}.mean"), &mut mem.mean)?;
+            take(&format!("member{m}.logvar"), &mut mem.logvar)?;
+        }
+        let vec = |name: &str| t.get(name).map(|x| x.data.clone()).ok_or_else(|| bad(format!("missing tensor {name}")));
+        e.max_logvar = vec("max_logvar")?;
+        e.min_logvar = vec("min_logvar")?;
+        e.scaler = Scaler { mean: vec("scaler.mean")?, std: vec("scaler.std")? };
+        e.elites = serde_json::from_str(&meta["elites"]).map_err(|_| bad("elites".into()))?;
+        e.holdout_mse = meta.get("holdout_mse").and_then(|s| serde_json::from_str(s).ok()).unwrap_or_default();
+        Ok((e, meta))
+    }
+}
+
+fn variance(y: &[f32], d: usize) -> f64 {
+    let n = (y.len() / d).max(1) as f64;
+    let mut tot = 0.0;
+    for k in 0..d {
+        let m = y.iter().skip(k).step_by(d).map(|v| *v as f64).sum::<f64>() / n;
+        tot += y.iter().skip(k).step_by(d).map(|v| (*v as f64 - m).powi(2)).sum::<f64>() / n;
+    }
+    tot / d as f64
+}
+
+/// Fisher–Yates with our stream.
+pub fn shuffle<T>(v: &mut [T], rng: &mut Rng) {
+    for i in (1..v.len()).rev() {
+        let j = rng.below(i as u64 + 1) as usize;
+        v.swap(i, j);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Finite-difference check of every parameter group's gradient (a random direction per
+    /// layer) and of the bound gradients, for ROMI's and CARI's networks.
+    #[test]
+    #[allow(clippy::needless_range_loop)]
+    fn gradients_match_finite_differences() {
+        for cfg in [
+            EnsembleConfig {
+                members: 1,
+                elites: 1,
+                hidden: vec![8, 8],
+                hidden_decay: vec![1e-2, 2e-2],
+                head_decay: 3e-2,
+                ..Default::default()
+            },
+            EnsembleConfig {
+                members: 1,
+                elites: 1,
+                hidden: vec![8, 8],
+                hidden_decay: vec![1e-2, 2e-2],
+                head_decay: 3e-2,
+                context: Context::Linear,
+                context_dim: 6,
+                ..Default::default()
+            },
+        ] {
+            let (inp, out, rows) = (5, 4, 9);
+            let mut e = Ensemble::new(cfg, inp, out, 3).unwrap();
+            e.max_logvar = vec![0.3, -0.2, 0.1, 0.4];
+            e.min_logvar = vec![-2.0, -1.5, -3.0, -2.5];
+            let mut r = Rng::new(11);
+            let x: Vec<f32> = (0..rows * inp).map(|_| r.normal() as f32).collect();
+            let y: Vec<f32> = (0..rows * out).map(|_| r.normal() as f32).collect();
+            let g = e.member_grad(0, &x, &y, rows);
+            let loss_of = |e: &Ensemble| e.member_grad(0, &x, &y, rows).loss;
+            let n_layers = e.members[0].layers().len();
+            let analytic: Vec<(Vec<f32>, Vec<f32>)> = {
+                let mut gl: Vec<&DenseGrad> = g.hidden.iter().collect();
+                gl.extend(g.context.iter());
+                gl.push(&g.mean);
+                gl.push(&g.logvar);
+                gl.iter().map(|g| (g.w.clone(), g.b.clone())).collect()
+            };
+            for li in 0..n_layers {
+                for part in 0..2 {
+                    let mut dir = Rng::new(100 + li as u64 * 2 + part);
+                    let len =
+                        if part == 0 { e.members[0].layers()[li].w.len() } else { e.members[0].layers()[li].b.len() };
+                    let v: Vec<f32> = (0..len).map(|_| dir.normal() as f32).collect();
+                    let an: f64 = v
+                        .iter()
+                        .zip(if part == 0 { &analytic[li].0 } else { &analytic[li].1 })
+                        .map(|(a, b)| (*a as f64) * (*b as f64))
+                        .sum();
+                    let h = 1e-3f32;
+                    let mut ep = e.clone();
+                    let mut em = e.clone();
+                    {
+                        let lp = &mut ep.members[0].layers_mut()[li];
+                        let tp = if part == 0 { &mut lp.w } else { &mut lp.b };
+                        tp.iter_mut().zip(&v).for_each(|(p, d)| *p += h * d);
+                        let lm = &mut em.members[0].layers_mut()[li];
+                        let tm = if part == 0 { &mut lm.w } else { &mut lm.b };
+                        tm.iter_mut().zip(&v).for_each(|(p, d)| *p -= h * d);
+                    }
+                    let num = (loss_of(&ep) - loss_of(&em)) / (2.0 * h as f64);
+                    let rel = (an - num).abs() / an.abs().max(num.abs()).max(1e-3);
+                    assert!(rel < 2e-2, "layer {li} part {part}: analytic {an}, numeric {num}");
+                }
+            }
+            // Bounds (the 0.01 penalties are added by the trainer, not member_grad).
+            for (which, an) in [(0, &g.dmax), (1, &g.dmin)] {
+                for k in 0..out {
+                    let h = 1e-3f32;
+                    let mut ep = e.clone();
+                    let mut em = e.clone();
+                    if which == 0 {
+                        ep.max_logvar[k] += h;
+                        em.max_logvar[k] -= h;
+                    } else {
+                        ep.min_logvar[k] += h;
+                        em.min_logvar[k] -= h;
+                    }
+                    let num = (loss_of(&ep) - loss_of(&em)) / (2.0 * h as f64);
+                    let a = an[k] as f64;
+                    assert!(
+                        (a - num).abs() < 2e-2 * a.abs().max(num.abs()).max(1e-2),
+                        "bound {which}[{k}]: {a} vs {num}"
+                    );
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn save_load_round_trip() {
+        let e = Ensemble::new(EnsembleConfig { members: 3, elites: 2, ..EnsembleConfig::cari() }, 7, 5, 1).unwrap();
+        let d = tempfile::tempdir().unwrap();
+        let p = d.path().join("m.safetensors");
+        e.save(&p, &BTreeMap::new()).unwrap();
+        let (l, meta) = Ensemble::load(&p).unwrap();
+        assert_eq!(l, e);
+        assert_eq!(meta["format"], "cari-ensemble");
+    }
+}

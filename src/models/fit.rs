@@ -1,0 +1,136 @@
+//! Fitting dynamics models on a transition table: the training pairs of each direction and
+//! the `fit-model` stage's work.
+//!
+//! - reverse (ROMI/CARI): input `[s′, a]` → target `[r, s − s′]`
+//! - forward (FOMI/CABI): input `[s, a]` → target `[r, s′ − s]`
+//!
+//! Terminal rows are left out by default, as CDG does for the dynamics model
+//! (`done_frame=False`): in D4RL v0 files their successor is the next episode's first state.
+
+use super::ensemble::{Context, Ensemble, EnsembleConfig, TrainReport};
+use crate::data::Transitions;
+use crate::error::{Error, Result};
+use serde::{Deserialize, Serialize};
+
+/// Which way the model predicts.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum Direction {
+    /// `[s, a] → [r, s′ − s]`.
+    Forward,
+    /// `[s′, a] → [r, s − s′]`.
+    Reverse,
+}
+
+impl Direction {
+    /// Lower-case name.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Direction::Forward => "forward",
+            Direction::Reverse => "reverse",
+        }
+    }
+}
+
+/// Everything `fit-model` depends on.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ModelConfig {
+    /// Prediction direction.
+    pub direction: Direction,
+    /// Context head (CARI: linear; only for reverse models).
+    pub context: Context,
+    /// Leave terminal rows out of the training pairs.
+    #[serde(default = "yes")]
+    pub exclude_terminals: bool,
+    /// Ensemble size.
+    #[serde(default = "seven")]
+    pub members: usize,
+    /// Elites.
+    #[serde(default = "five")]
+    pub elites: usize,
+    /// Epoch cap (early stopping usually ends training first).
+    pub max_epochs: usize,
+    /// Cap on training rows (a random subset is used above it; 0 = all).
+    #[serde(default)]
+    pub max_rows: usize,
+}
+
+fn yes() -> bool {
+    true
+}
+fn seven() -> usize {
+    7
+}
+fn five() -> usize {
+    5
+}
+
+impl ModelConfig {
+    /// The ensemble hyperparameters for this config (ROMI's or CARI's network).
+    pub fn ensemble(&self) -> EnsembleConfig {
+        let base = match self.context {
+            Context::Linear => EnsembleConfig::cari(),
+            Context::None => EnsembleConfig::default(),
+        };
+        EnsembleConfig { members: self.members, elites: self.elites, max_epochs: self.max_epochs, ..base }
+    }
+    /// Short name, e.g. `reverse-linear`, used for stage directories.
+    pub fn label(&self) -> String {
+        let c = match self.context {
+            Context::None => "plain",
+            Context::Linear => "context",
+        };
+        format!("{}-{c}", self.direction.as_str())
+    }
+}
+
+/// Training pairs `(x, y)` for a direction, from the rows kept (`keep`).
+pub fn pairs(t: &Transitions, dir: Direction, rows: &[usize]) -> (Vec<f32>, Vec<f32>) {
+    let (od, ad) = (t.obs_dim, t.act_dim);
+    let mut x = Vec::with_capacity(rows.len() * (od + ad));
+    let mut y = Vec::with_capacity(rows.len() * (od + 1));
+    for &i in rows {
+        let (s, s2, a) = (t.obs(i), t.next_obs(i), t.action(i));
+        let (from, to) = match dir {
+            Direction::Forward => (s, s2),
+            Direction::Reverse => (s2, s),
+        };
+        x.extend_from_slice(from);
+        x.extend_from_slice(a);
+        y.push(t.rewards[i]);
+        y.extend(to.iter().zip(from).map(|(b, a)| b - a));
+    }
+    (x, y)
+}
+
+/// Rows used for training.
+pub fn training_rows(t: &Transitions, cfg: &ModelConfig, seed: u64) -> Vec<usize> {
+    let mut rows: Vec<usize> = (0..t.len()).filter(|&i| !(cfg.exclude_terminals && t.terminals[i])).collect();
+    if cfg.max_rows > 0 && rows.len() > cfg.max_rows {
+        super::ensemble::shuffle(&mut rows, &mut crate::rng::Rng::stream(seed, "fit-subset", 0));
+        rows.truncate(cfg.max_rows);
+        rows.sort_unstable();
+    }
+    rows
+}
+
+/// Fits a model on `t`.
+pub fn fit(
+    t: &Transitions,
+    cfg: &ModelConfig,
+    seed: u64,
+    mut on_epoch: impl FnMut(&super::ensemble::EpochLog),
+) -> Result<(Ensemble, TrainReport)> {
+    if cfg.context != Context::None && cfg.direction == Direction::Forward {
+        return Err(Error::Invalid("model: a context head is defined for reverse models only (CARI)".into()));
+    }
+    let rows = training_rows(t, cfg, seed);
+    if rows.len() < 10 {
+        return Err(Error::Invalid(format!("model: only {} usable rows (need ≥ 10)", rows.len())));
+    }
+    let (x, y) = pairs(t, cfg.direction, &rows);
+    let mut e = Ensemble::new(cfg.ensemble(), t.obs_dim + t.act_dim, t.obs_dim + 1, seed)?;
+    let rep = e.train(&x, &y, seed, &mut on_epoch)?;
+    Ok((e, rep))
+}

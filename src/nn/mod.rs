@@ -1,0 +1,39 @@
+//! The neural-net layer: dense layers with hand-written backward passes on `matrixmultiply`
+//! GEMMs, Adam, seeded initialisation and safetensors checkpoints.
+//!
+//! Why hand-written rather than burn (the default): on this 2-core CPU the dynamics
+//! ensemble is the hot loop, and members trained in parallel with one single-threaded GEMM
+//! each measured 59 steps/s against burn-flex's 26–29 and PyTorch's 34/58 (research/nn.md).
+//! Every member's arithmetic is sequential, so results are bit-identical for any thread
+//! count. Each backward pass is checked against finite differences in the tests.
+
+pub mod adam;
+pub mod dense;
+pub mod gemm;
+pub mod safetensors;
+
+pub use adam::Adam;
+pub use dense::{Activation, Dense};
+
+/// Logistic sigmoid, stable for large |x|.
+#[inline]
+pub fn sigmoid(x: f32) -> f32 {
+    if x >= 0.0 {
+        1.0 / (1.0 + (-x).exp())
+    } else {
+        let e = x.exp();
+        e / (1.0 + e)
+    }
+}
+
+/// softplus(x) = ln(1 + e^x), stable for large |x|.
+#[inline]
+pub fn softplus(x: f32) -> f32 {
+    if x > 20.0 {
+        x
+    } else if x < -20.0 {
+        x.exp()
+    } else {
+        x.exp().ln_1p()
+    }
+}

@@ -1,0 +1,133 @@
+//! The work of stages that the graph and the standalone subcommands share.
+
+use crate::data::parquet;
+use crate::error::{Error, IoContext, Result};
+use crate::models::fit::{ModelConfig, fit};
+use serde_json::{Value, json};
+use std::collections::BTreeMap;
+use std::io::Write;
+use std::path::Path;
+
+/// File name of a fitted dynamics model inside its stage dir.
+pub const MODEL_FILE: &str = "model.safetensors";
+
+/// `fit-model`: fits the ensemble on `data` and writes `model.safetensors` and
+/// `training-log.csv` (epoch, train loss, holdout MSE per member) into `dir`.
+pub fn fit_model(data: &Path, cfg: &ModelConfig, seed: u64, dir: &Path) -> Result<Value> {
+    let t = parquet::read_table(data)?;
+    let csv_path = dir.join("training-log.csv");
+    let mut csv = std::fs::File::create(&csv_path).at(&csv_path)?;
+    let header: Vec<String> = (0..cfg.members).map(|m| format!("holdout_mse_{m}")).collect();
+    writeln!(csv, "epoch,train_loss,{}", header.join(",")).at(&csv_path)?;
+    let mut write_err = None;
+    let (model, rep) = fit(&t, cfg, seed, |e| {
+        let cols: Vec<String> = e.holdout_mse.iter().map(|x| format!("{x:.6e}")).collect();
+        tracing::info!(
+            "fit-model {}: epoch {} train loss {:.4}, holdout MSE min {:.5}",
+            cfg.label(),
+            e.epoch,
+            e.train_loss,
+            e.holdout_mse.iter().cloned().fold(f64::INFINITY, f64::min)
+        );
+        if let Err(err) = writeln!(csv, "{},{:.6e},{}", e.epoch, e.train_loss, cols.join(",")) {
+            write_err = Some(err);
+        }
+    })?;
+    if let Some(e) = write_err {
+        return Err(Error::io(&csv_path, e));
+    }
+    let mut extra = BTreeMap::new();
+    extra.insert("direction".into(), cfg.direction.as_str().into());
+    extra.insert("context".into(), format!("{:?}", cfg.context).to_lowercase());
+    extra.insert("obs_dim".into(), t.obs_dim.to_string());
+    extra.insert("act_dim".into(), t.act_dim.to_string());
+    model.save(&dir.join(MODEL_FILE), &extra)?;
+    tracing::info!(
+        "fit-model {}: {} epochs ({}), elite holdout MSE {:.5} vs target variance {:.5}, {:.1} ensemble steps/s",
+        cfg.label(),
+        rep.epochs,
+        rep.stop_reason,
+        rep.elite_holdout_mse,
+        rep.holdout_target_variance,
+        rep.steps_per_s
+    );
+    Ok(json!({
+        "direction": cfg.direction, "context": cfg.context, "label": cfg.label(),
+        "train_rows": rep.train_rows, "holdout_rows": rep.holdout_rows, "epochs": rep.epochs,
+        "stop_reason": rep.stop_reason, "elites": rep.elites, "holdout_mse": rep.holdout_mse,
+        "elite_holdout_mse": rep.elite_holdout_mse, "holdout_target_variance": rep.holdout_target_variance,
+        "steps_per_s": rep.steps_per_s, "epoch_log": rep.log,
+    }))
+}
+
+/// `predict`: the elite-mean prediction of a fitted model for every row of `data`, written
+/// beside the input columns. Forward models predict the next state from `observations`;
+/// reverse models the previous state from `next_observations`. Returns the row count.
+pub fn predict(model_path: &Path, data: &Path, out: &Path) -> Result<usize> {
+    use crate::models::Ensemble;
+    use crate::models::fit::{Direction, pairs};
+    use arrow_array::{ArrayRef, FixedSizeListArray, Float32Array, UInt32Array};
+    use arrow_schema::{DataType, Field};
+    use std::sync::Arc;
+    let (model, meta) = Ensemble::load(model_path)?;
+    let t = parquet::read_table(data)?;
+    if t.obs_dim + t.act_dim != model.inp {
+        return Err(Error::Mismatch {
+            what: "input width (obs_dim + act_dim)".into(),
+            a: model_path.into(),
+            a_val: model.inp.to_string(),
+            b: data.into(),
+            b_val: (t.obs_dim + t.act_dim).to_string(),
+        });
+    }
+    let dir = match meta.get("direction").map(String::as_str) {
+        Some("reverse") => Direction::Reverse,
+        _ => Direction::Forward,
+    };
+    let rows: Vec<usize> = (0..t.len()).collect();
+    let (x, y) = pairs(&t, dir, &rows);
+    let (d, n, od) = (model.out, t.len(), t.obs_dim);
+    let preds: Vec<Vec<f32>> = model.elites.iter().map(|&m| model.predict_member(m, &x).0).collect();
+    let k = preds.len() as f32;
+    let mean: Vec<f32> = (0..n * d).map(|i| preds.iter().map(|p| p[i]).sum::<f32>() / k).collect();
+    let mut disagreement = vec![0f32; n];
+    for (i, dis) in disagreement.iter_mut().enumerate() {
+        for p in &preds {
+            let s: f32 = (0..d).map(|j| (p[i * d + j] - mean[i * d + j]).powi(2)).sum();
+            *dis = dis.max(s.sqrt());
+        }
+    }
+    let base = |i: usize| match dir {
+        Direction::Forward => t.obs(i),
+        Direction::Reverse => t.next_obs(i),
+    };
+    let mut pred_state = Vec::with_capacity(n * od);
+    let mut true_state = Vec::with_capacity(n * od);
+    let mut pred_r = Vec::with_capacity(n);
+    for i in 0..n {
+        pred_r.push(mean[i * d]);
+        let b = base(i);
+        pred_state.extend((0..od).map(|j| b[j] + mean[i * d + 1 + j]));
+        true_state.extend((0..od).map(|j| b[j] + y[i * d + 1 + j]));
+    }
+    let fsl = |v: Vec<f32>| -> ArrayRef {
+        Arc::new(FixedSizeListArray::new(
+            Arc::new(Field::new("item", DataType::Float32, false)),
+            od as i32,
+            Arc::new(Float32Array::from(v)),
+            None,
+        ))
+    };
+    let cols: Vec<(&str, ArrayRef)> = vec![
+        ("episode", Arc::new(UInt32Array::from(t.episode.clone()))),
+        ("step", Arc::new(UInt32Array::from(t.step.clone()))),
+        ("rewards", Arc::new(Float32Array::from(t.rewards.clone()))),
+        ("pred_rewards", Arc::new(Float32Array::from(pred_r))),
+        ("true_state", fsl(true_state)),
+        ("pred_state", fsl(pred_state)),
+        ("disagreement", Arc::new(Float32Array::from(disagreement))),
+    ];
+    let prov = json!({"stage": "predict", "direction": dir, "model": model_path, "elites": model.elites});
+    parquet::write_columns(out, cols, &[(parquet::KEY_PROVENANCE.to_string(), prov.to_string())])?;
+    Ok(n)
+}

@@ -1,0 +1,124 @@
+//! Dynamics ensembles on data made by env rollouts: they learn (holdout MSE well below the
+//! target variance), are bit-identical for 1 and 2 threads, cache like stages, load from
+//! Python, and `predict` writes a table Polars reads.
+
+mod common;
+use common::TestEnv;
+
+fn data(t: &TestEnv) {
+    t.ok(&["generate", "--env", "hopper", "--rows", "12000", "--seed", "5", "--out", "d.hdf5"]);
+    t.ok(&["convert", "d.hdf5", "--out", "d.parquet"]);
+}
+
+fn manifest(t: &TestEnv, dir: &str) -> serde_json::Value {
+    serde_json::from_str(&std::fs::read_to_string(t.path(dir).join("manifest.json")).unwrap()).unwrap()
+}
+
+#[test]
+fn reverse_ensemble_learns_and_is_thread_count_independent() {
+    let t = TestEnv::new();
+    data(&t);
+    let args = |threads: &'static str, out: &'static str| {
+        vec![
+            "--threads",
+            threads,
+            "fit-model",
+            "--data",
+            "d.parquet",
+            "--direction",
+            "reverse",
+            "--out",
+            out,
+            "--max-epochs",
+            "6",
+            "--seed",
+            "3",
+        ]
+    };
+    t.ok(&args("1", "m1"));
+    t.ok(&args("2", "m2"));
+    let a = std::fs::read(t.path("m1/model.safetensors")).unwrap();
+    let b = std::fs::read(t.path("m2/model.safetensors")).unwrap();
+    assert!(a == b, "weights differ between 1 and 2 threads");
+    let m = manifest(&t, "m1");
+    let mse = m["metrics"]["elite_holdout_mse"].as_f64().unwrap();
+    let var = m["metrics"]["holdout_target_variance"].as_f64().unwrap();
+    assert!(mse < 0.2 * var, "holdout MSE {mse} not well below target variance {var}");
+    assert_eq!(m["metrics"]["epoch_log"].as_array().unwrap().len(), 6);
+    assert_eq!(m["metrics"]["epoch_log"][0]["holdout_mse"].as_array().unwrap().len(), 7);
+    assert_eq!(m["metrics"]["elites"].as_array().unwrap().len(), 5);
+    // Cached: the same command does nothing.
+    let again = t.ok(&args("1", "m1"));
+    assert!(again.contains("up to date"), "{again}");
+    // Another seed gives other weights.
+    t.ok(&[
+        "fit-model",
+        "--data",
+        "d.parquet",
+        "--direction",
+        "reverse",
+        "--out",
+        "m3",
+        "--max-epochs",
+        "1",
+        "--seed",
+        "4",
+    ]);
+    assert_ne!(std::fs::read(t.path("m3/model.safetensors")).unwrap(), a);
+    // Loadable from Python (safetensors + numpy), with the scaler and elites in the header.
+    let out = t.py_code(
+        r#"
+import json
+from safetensors import safe_open
+with safe_open("m1/model.safetensors", "numpy") as f:
+    meta = f.metadata()
+    w = f.get_tensor("member0.hidden0.weight")
+    print(w.shape, meta["direction"], len(json.loads(meta["elites"])), f.get_tensor("scaler.std").shape)
+"#,
+    );
+    assert!(out.contains("(14, 200) reverse 5 (14,)"), "{out}");
+}
+
+#[test]
+fn cari_and_forward_models_fit_and_predict() {
+    let t = TestEnv::new();
+    data(&t);
+    t.ok(&[
+        "fit-model",
+        "--data",
+        "d.parquet",
+        "--direction",
+        "reverse",
+        "--context",
+        "linear",
+        "--out",
+        "cari",
+        "--max-epochs",
+        "5",
+    ]);
+    t.ok(&["fit-model", "--data", "d.parquet", "--direction", "forward", "--out", "fwd", "--max-epochs", "5"]);
+    for dir in ["cari", "fwd"] {
+        let m = manifest(&t, dir);
+        let mse = m["metrics"]["elite_holdout_mse"].as_f64().unwrap();
+        let var = m["metrics"]["holdout_target_variance"].as_f64().unwrap();
+        assert!(mse < 0.2 * var, "{dir}: holdout MSE {mse} vs variance {var}");
+        t.ok(&["predict", "--model", dir, "--data", "d.parquet", "--out", &format!("{dir}-pred.parquet")]);
+    }
+    let out = t.py_code(
+        r#"
+import numpy as np, polars as pl
+for name in ["cari", "fwd"]:
+    p = pl.read_parquet(f"{name}-pred.parquet")
+    assert p.schema["pred_state"] == pl.Array(pl.Float32, 11), p.schema
+    err = ((p["pred_state"].to_numpy() - p["true_state"].to_numpy()) ** 2).mean()
+    var = p["true_state"].to_numpy().var(axis=0).mean()
+    assert err < 0.2 * var, (name, err, var)
+    print(name, p.height, round(float(err), 5), round(float(var), 5))
+"#,
+    );
+    assert!(out.contains("cari 12000") && out.contains("fwd 12000"), "{out}");
+    let e =
+        t.fails(&["fit-model", "--data", "d.parquet", "--direction", "forward", "--context", "linear", "--out", "bad"]);
+    assert!(e.contains("reverse models only"), "{e}");
+    assert!(!t.path("bad").exists());
+}
