@@ -75,6 +75,10 @@ enum Cmd {
     /// training-log.csv, config.json and manifest.json (per-epoch holdout MSE per member,
     /// elites, wall time); a rerun with the same inputs does nothing.
     FitModel(FitModelArgs),
+    /// Fit the CVAE rollout policy (BCQ's VAE shape) on (s′ → a) for reverse rollouts or
+    /// (s → a) for forward ones. Cached like a pipeline stage: OUT gets policy.safetensors,
+    /// training-log.csv and manifest.json.
+    FitRolloutPolicy(FitPolicyArgs),
     /// Batch inference of a fitted ensemble on a Parquet table: the input table plus the elite
     /// mean prediction (`pred_rewards`, `pred_state`), the elites' disagreement, and the
     /// true target for comparison in Polars.
@@ -110,6 +114,31 @@ struct FitModelArgs {
     /// Keep terminal rows in the training pairs.
     #[arg(long)]
     keep_terminals: bool,
+    /// Seed.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Refit even if up to date.
+    #[arg(long)]
+    force: bool,
+}
+
+#[derive(Args, Debug)]
+struct FitPolicyArgs {
+    /// Training table (cari schema).
+    #[arg(long)]
+    data: PathBuf,
+    /// Which rollouts the policy serves.
+    #[arg(long, value_enum)]
+    direction: cari::models::fit::Direction,
+    /// Output directory (a stage dir).
+    #[arg(long)]
+    out: PathBuf,
+    /// Gradient steps (ROMI: 500000).
+    #[arg(long, default_value_t = 500_000)]
+    steps: usize,
+    /// Batch size.
+    #[arg(long, default_value_t = 100)]
+    batch: usize,
     /// Seed.
     #[arg(long, default_value_t = 0)]
     seed: u64,
@@ -527,6 +556,33 @@ fn run(cli: Cli) -> Result<()> {
                 }
             }
         }
+        Cmd::FitRolloutPolicy(a) => {
+            let cc = cari::models::cvae::CvaeConfig { steps: a.steps, batch: a.batch, ..Default::default() };
+            let stage = cari::pipeline::Stage {
+                name: format!("fit-rollout-policy-{}", a.direction.as_str()),
+                dir: a.out.clone(),
+                inputs: vec![("data".into(), a.data.clone())],
+                config: json!({ "direction": a.direction, "cvae": cc }),
+                seed: a.seed,
+                version: 1,
+            };
+            match stage.run(a.force, |tmp| {
+                cari::pipeline::stages::fit_rollout_policy(&a.data, a.direction, &cc, a.seed, tmp)
+            })? {
+                Outcome::Skipped => println!("{}: up to date, nothing to do", a.out.display()),
+                Outcome::Ran(_) => {
+                    let m = cari::pipeline::read_manifest(&a.out.join(cari::pipeline::MANIFEST))?;
+                    println!(
+                        "{}: {} steps, recon {} -> {}, {:.1}s",
+                        a.out.display(),
+                        a.steps,
+                        m.metrics["first_recon"],
+                        m.metrics["final_recon"],
+                        m.wall_s
+                    );
+                }
+            }
+        }
         Cmd::Predict(a) => {
             let path =
                 if a.model.is_dir() { a.model.join(cari::pipeline::stages::MODEL_FILE) } else { a.model.clone() };
@@ -544,7 +600,7 @@ fn run(cli: Cli) -> Result<()> {
                     Status::Changed(why) => format!("will rerun: {}", why.join("; ")),
                     Status::Blocked(_) => format!("will run after {}", waits.join(", ")),
                 };
-                println!("  {name:<16} {line}");
+                println!("  {name:<28} {line}");
             }
         }
     }

@@ -122,3 +122,50 @@ for name in ["cari", "fwd"]:
     assert!(e.contains("reverse models only"), "{e}");
     assert!(!t.path("bad").exists());
 }
+
+#[test]
+fn rollout_policy_fits_and_loads_from_python() {
+    let t = TestEnv::new();
+    data(&t);
+    let o = t.ok(&[
+        "fit-rollout-policy",
+        "--data",
+        "d.parquet",
+        "--direction",
+        "reverse",
+        "--out",
+        "p",
+        "--steps",
+        "300",
+        "--seed",
+        "2",
+    ]);
+    assert!(o.contains("300 steps"), "{o}");
+    let m = manifest(&t, "p");
+    let (first, last) = (m["metrics"]["first_recon"].as_f64().unwrap(), m["metrics"]["final_recon"].as_f64().unwrap());
+    assert!(last < first, "recon {first} -> {last}");
+    assert!(
+        t.ok(&[
+            "fit-rollout-policy",
+            "--data",
+            "d.parquet",
+            "--direction",
+            "reverse",
+            "--out",
+            "p",
+            "--steps",
+            "300",
+            "--seed",
+            "2"
+        ])
+        .contains("up to date")
+    );
+    let out = t.py_code(
+        r#"
+from safetensors.numpy import load_file
+w = load_file("p/policy.safetensors")
+print(w["enc1.weight"].shape, w["dec3.weight"].shape, w["mean.weight"].shape)
+"#,
+    );
+    assert!(out.contains("(14, 750) (750, 3) (750, 6)"), "{out}");
+}

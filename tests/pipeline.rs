@@ -30,13 +30,19 @@ fn second_run_skips_everything_and_changes_rerun_what_depends_on_them() {
     let args = cell(&[]);
     let a: Vec<&str> = args.iter().map(String::as_str).collect();
     let first = t.ok(&a);
-    assert!(first.contains("ran 6 of 6 stages"), "{first}");
+    assert!(first.contains("ran 7 of 7 stages"), "{first}");
     assert!(first.contains("using the uniform-random policy instead"), "stand-in must be announced: {first}");
     let second = t.ok(&a);
-    assert!(second.contains("all 6 stages up to date, nothing to do"), "{second}");
-    for s in
-        ["generate-target", "convert-target", "generate-source", "convert-source", "mix", "fit-model-reverse-context"]
-    {
+    assert!(second.contains("all 7 stages up to date, nothing to do"), "{second}");
+    for s in [
+        "generate-target",
+        "convert-target",
+        "generate-source",
+        "convert-source",
+        "mix",
+        "fit-model-reverse-context",
+        "fit-rollout-policy-reverse",
+    ] {
         assert!(second.contains(&format!("{s}: up to date, skipped")), "{second}");
     }
     let dir = t.path("data/runs/walker2d-medium-expert/smoke/seed0");
@@ -56,13 +62,19 @@ fn second_run_skips_everything_and_changes_rerun_what_depends_on_them() {
     st[0] = "status".into();
     st.extend(["--set".into(), "source.dynamics.body_mass.torso=3.0".into()]);
     let s = t.ok(&st.iter().map(String::as_str).collect::<Vec<_>>());
-    assert!(s.contains("generate-source  will rerun: config `dynamics.body_mass.torso` changed: 2.0 -> 3.0"), "{s}");
-    assert!(s.contains("generate-target  up to date"), "{s}");
-    assert!(s.contains("mix              up to date; reruns if the output of convert-source changes"), "{s}");
+    let line =
+        |name: &str| s.lines().find(|l| l.trim_start().starts_with(&format!("{name} "))).unwrap_or("").to_string();
+    assert!(
+        line("generate-source").contains("will rerun: config `dynamics.body_mass.torso` changed: 2.0 -> 3.0"),
+        "{s}"
+    );
+    assert!(line("generate-target").ends_with("up to date"), "{s}");
+    assert!(line("mix").contains("up to date; reruns if the output of convert-source changes"), "{s}");
+    assert!(line("fit-model-reverse-context").contains("reruns if the output of mix changes"), "{s}");
 
     let args2 = cell(&["--set", "source.dynamics.body_mass.torso=3.0"]);
     let third = t.ok(&args2.iter().map(String::as_str).collect::<Vec<_>>());
-    assert!(third.contains("ran 4 of 6 stages"), "{third}");
+    assert!(third.contains("ran 5 of 7 stages"), "{third}");
     assert!(third.contains("generate-target: up to date, skipped"), "{third}");
     assert!(third.contains("convert-source: rerunning because input `hdf5` changed"), "{third}");
 
@@ -72,7 +84,7 @@ fn second_run_skips_everything_and_changes_rerun_what_depends_on_them() {
 
     // --force reruns one stage; identical output bytes keep downstream stages cached.
     let forced = t.ok(&cell(&["--force", "convert-target"]).iter().map(String::as_str).collect::<Vec<_>>());
-    assert!(forced.contains("convert-target: forced rerun") && forced.contains("ran 1 of 6"), "{forced}");
+    assert!(forced.contains("convert-target: forced rerun") && forced.contains("ran 1 of 7"), "{forced}");
     assert!(forced.contains("mix: up to date, skipped"), "{forced}");
 
     // The mixed table reads in polars with both domains.
@@ -84,6 +96,33 @@ fn second_run_skips_everything_and_changes_rerun_what_depends_on_them() {
     let leftovers: Vec<String> =
         common::listing(&dir).into_iter().filter(|n| n.contains(".tmp-") || n.contains(".old-")).collect();
     assert!(leftovers.is_empty(), "{leftovers:?}");
+}
+
+#[test]
+fn methods_plan_their_own_stages() {
+    let t = TestEnv::new();
+    let mut a = cell(&["--set", "data.target_rows=2000", "--set", "data.source_rows=2000"]);
+    let run = |a: &Vec<String>| t.ok(&a.iter().map(String::as_str).collect::<Vec<_>>());
+    a.extend(["--method".into(), "bcq".into()]);
+    assert!(run(&a).contains("ran 5 of 5 stages"), "bcq fits no model");
+    let n = a.len();
+    a[n - 1] = "fomi".into();
+    let out = run(&a);
+    assert!(out.contains("ran 2 of 7 stages") && out.contains("fit-model-forward-plain: running"), "{out}");
+    a[n - 1] = "romi".into();
+    let out = run(&a);
+    assert!(
+        out.contains("fit-model-reverse-plain: running") && out.contains("fit-rollout-policy-reverse: running"),
+        "{out}"
+    );
+    // CARI shares the data stages and ROMI's reverse rollout policy; only its model is new.
+    a[n - 1] = "cari".into();
+    let out = run(&a);
+    assert!(out.contains("ran 1 of 7 stages") && out.contains("fit-rollout-policy-reverse: up to date"), "{out}");
+    let mut h = a.clone();
+    h[2] = "hopper-medium".into();
+    let out = run(&h);
+    assert!(!out.contains("fit-rollout-policy"), "hopper uses uniform rollout actions: {out}");
 }
 
 #[test]
@@ -112,6 +151,6 @@ fn pipeline_reads_existing_hdf5_files_from_config() {
         .iter()
         .map(String::as_str)
         .collect::<Vec<_>>());
-    assert!(out.contains("ran 4 of 4 stages"), "{out}");
+    assert!(out.contains("ran 5 of 5 stages"), "{out}");
     assert!(out.contains("300 target + 2000 source rows"), "{out}");
 }

@@ -110,6 +110,27 @@ fn yes() -> bool {
     true
 }
 
+/// How a method picks rollout actions, per robot (ROMI: uniform for Hopper, the CVAE for
+/// Walker2d; `wenzhe-li/romi: scripts/train_bcq.py`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RolloutPolicyConfig {
+    /// Hopper's rollout policy.
+    pub hopper: RolloutPolicyKind,
+    /// Walker2d's rollout policy.
+    pub walker2d: RolloutPolicyKind,
+}
+
+/// A rollout policy.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum RolloutPolicyKind {
+    /// Uniform actions in [−1, 1].
+    Uniform,
+    /// The CVAE fitted on the data (`fit-rollout-policy`).
+    Cvae,
+}
+
 /// Compute budget of a profile (DESIGN.md §10).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -118,6 +139,8 @@ pub struct BudgetConfig {
     pub model_epochs: usize,
     /// Cap on the dynamics model's training rows (0 = all).
     pub model_max_rows: usize,
+    /// Gradient steps of the CVAE rollout policy (ROMI: 5e5).
+    pub rollout_policy_steps: usize,
 }
 
 /// The resolved config of one pipeline cell.
@@ -149,11 +172,26 @@ pub struct PipelineConfig {
     /// The dynamics model the method fits, if any (plain BCQ fits none).
     #[serde(default)]
     pub model: Option<MethodModel>,
+    /// Rollout policy per robot (methods with a model).
+    #[serde(default)]
+    pub rollout_policy: Option<RolloutPolicyConfig>,
     /// Compute budget.
     pub budget: BudgetConfig,
 }
 
 impl PipelineConfig {
+    /// The CVAE config when this cell's method uses a CVAE rollout policy.
+    pub fn cvae_config(&self) -> Option<crate::models::cvae::CvaeConfig> {
+        let rp = self.rollout_policy.as_ref()?;
+        let kind = match self.env {
+            crate::envs::EnvName::Hopper => rp.hopper,
+            crate::envs::EnvName::Walker2d => rp.walker2d,
+        };
+        self.model.as_ref()?;
+        (kind == RolloutPolicyKind::Cvae)
+            .then(|| crate::models::cvae::CvaeConfig { steps: self.budget.rollout_policy_steps, ..Default::default() })
+    }
+
     /// The `fit-model` stage config, if the method fits a model.
     pub fn model_config(&self) -> Option<crate::models::fit::ModelConfig> {
         self.model.as_ref().map(|m| crate::models::fit::ModelConfig {

@@ -47,6 +47,8 @@ pub enum Task {
     Mix,
     /// Fit the method's dynamics ensemble on the mix.
     FitModel,
+    /// Fit the CVAE rollout policy on the mix.
+    FitRolloutPolicy,
 }
 
 /// A stage with its task.
@@ -170,6 +172,20 @@ pub fn plan(cfg: &PipelineConfig) -> Result<Vec<Planned>> {
             },
             task: Task::FitModel,
         });
+        if let Some(cc) = cfg.cvae_config() {
+            let name = format!("fit-rollout-policy-{}", mc.direction.as_str());
+            out.push(Planned {
+                stage: Stage {
+                    dir: root.join(&name),
+                    name,
+                    inputs: vec![("data".into(), root.join("mix").join("data.parquet"))],
+                    config: json!({ "direction": mc.direction, "cvae": cc }),
+                    seed: cfg.seed,
+                    version: 1,
+                },
+                task: Task::FitRolloutPolicy,
+            });
+        }
     }
     Ok(out)
 }
@@ -246,6 +262,11 @@ fn run_task(cfg: &PipelineConfig, p: &Planned, tmp: &Path) -> Result<Value> {
         Task::FitModel => {
             let mc = cfg.model_config().expect("planned only with a model");
             super::stages::fit_model(&p.stage.inputs[0].1, &mc, cfg.seed, tmp)
+        }
+        Task::FitRolloutPolicy => {
+            let mc = cfg.model_config().expect("planned only with a model");
+            let cc = cfg.cvae_config().expect("planned only with a CVAE");
+            super::stages::fit_rollout_policy(&p.stage.inputs[0].1, mc.direction, &cc, cfg.seed, tmp)
         }
     }
 }

@@ -131,3 +131,45 @@ pub fn predict(model_path: &Path, data: &Path, out: &Path) -> Result<usize> {
     parquet::write_columns(out, cols, &[(parquet::KEY_PROVENANCE.to_string(), prov.to_string())])?;
     Ok(n)
 }
+
+/// File name of a fitted rollout policy inside its stage dir.
+pub const POLICY_FILE: &str = "policy.safetensors";
+
+/// `fit-rollout-policy`: the CVAE rollout policy on (s′ → a) for reverse rollouts or (s → a)
+/// for forward ones; writes `policy.safetensors` and `training-log.csv`.
+pub fn fit_rollout_policy(
+    data: &Path,
+    direction: crate::models::fit::Direction,
+    cfg: &crate::models::cvae::CvaeConfig,
+    seed: u64,
+    dir: &Path,
+) -> Result<Value> {
+    use crate::models::cvae::Cvae;
+    use crate::models::fit::Direction;
+    let t = parquet::read_table(data)?;
+    let states = match direction {
+        Direction::Reverse => &t.next_observations,
+        Direction::Forward => &t.observations,
+    };
+    let mut c = Cvae::new(cfg.clone(), t.obs_dim, t.act_dim, seed);
+    let csv_path = dir.join("training-log.csv");
+    let mut csv = std::fs::File::create(&csv_path).at(&csv_path)?;
+    writeln!(csv, "step,recon,kl").at(&csv_path)?;
+    let mut log = Vec::new();
+    let every = (cfg.steps / 20).max(1);
+    let last = c.train(states, &t.actions, seed, every, |step, l| {
+        tracing::info!("fit-rollout-policy {}: step {step} recon {:.5} kl {:.5}", direction.as_str(), l.recon, l.kl);
+        log.push((step, l));
+    })?;
+    for (step, l) in &log {
+        writeln!(csv, "{step},{:.6e},{:.6e}", l.recon, l.kl).at(&csv_path)?;
+    }
+    let mut extra = BTreeMap::new();
+    extra.insert("direction".into(), direction.as_str().into());
+    c.save(&dir.join(POLICY_FILE), &extra)?;
+    Ok(json!({
+        "direction": direction, "steps": cfg.steps, "rows": t.len(),
+        "first_recon": log.first().map(|l| l.1.recon), "final_recon": last.recon, "final_kl": last.kl,
+        "log": log.iter().map(|(s, l)| json!({"step": s, "recon": l.recon, "kl": l.kl})).collect::<Vec<_>>(),
+    }))
+}

@@ -1,0 +1,370 @@
+//! The conditional VAE of BCQ (sfujim/BCQ `continuous_BCQ/BCQ.py`), used as ROMI's/CARI's
+//! reverse rollout policy (s′ → a), FOMI's forward one (s → a) and later as BCQ's generative
+//! model: encoder 750-750 ReLU on [s, a] → (μ, log σ clamped to [−4, 15]), latent 2·act_dim,
+//! decoder 750-750 ReLU on [s, z] → tanh; loss MSE(recon) + 0.5·KL (KL averaged over
+//! elements); sampling z ~ N(0, I) clipped to ±0.5.
+//!
+//! A batch is split into a fixed number of shards whose gradients are computed in parallel and
+//! summed in shard order, so results do not depend on the thread count.
+
+use crate::error::{Error, Result};
+use crate::nn::dense::{Dense, DenseGrad};
+use crate::nn::safetensors::{self, F32Tensor};
+use crate::nn::{Activation, Adam};
+use crate::rng::Rng;
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
+use std::path::Path;
+
+/// Checkpoint format version.
+pub const FORMAT_VERSION: u32 = 1;
+/// Gradient shards per batch (fixed: part of the arithmetic, not of the scheduling).
+const SHARDS: usize = 2;
+
+/// Hyperparameters (BCQ / ROMI's ReverseBC).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CvaeConfig {
+    /// Hidden width of encoder and decoder.
+    pub hidden: usize,
+    /// Latent width (0 = 2·act_dim).
+    pub latent: usize,
+    /// KL weight.
+    pub kl_weight: f32,
+    /// Adam learning rate.
+    pub lr: f32,
+    /// Batch size.
+    pub batch: usize,
+    /// Gradient steps.
+    pub steps: usize,
+}
+
+impl Default for CvaeConfig {
+    fn default() -> Self {
+        CvaeConfig { hidden: 750, latent: 0, kl_weight: 0.5, lr: 1e-3, batch: 100, steps: 500_000 }
+    }
+}
+
+/// The network.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Cvae {
+    /// Hyperparameters.
+    pub cfg: CvaeConfig,
+    /// State width.
+    pub state_dim: usize,
+    /// Action width.
+    pub act_dim: usize,
+    /// Latent width.
+    pub latent: usize,
+    layers: Vec<Dense>,
+}
+
+// Layer indices.
+const E1: usize = 0;
+const E2: usize = 1;
+const MU: usize = 2;
+const LS: usize = 3;
+const D1: usize = 4;
+const D2: usize = 5;
+const D3: usize = 6;
+const NAMES: [&str; 7] = ["enc1", "enc2", "mean", "log_std", "dec1", "dec2", "dec3"];
+
+/// Loss parts of one batch.
+#[derive(Debug, Clone, Copy, Default, Serialize, Deserialize)]
+pub struct CvaeLoss {
+    /// Reconstruction MSE.
+    pub recon: f64,
+    /// KL to N(0, I).
+    pub kl: f64,
+}
+
+fn concat(a: &[f32], da: usize, b: &[f32], db: usize, rows: usize) -> Vec<f32> {
+    let mut v = Vec::with_capacity(rows * (da + db));
+    for r in 0..rows {
+        v.extend_from_slice(&a[r * da..(r + 1) * da]);
+        v.extend_from_slice(&b[r * db..(r + 1) * db]);
+    }
+    v
+}
+
+impl Cvae {
+    /// Fresh weights (PyTorch `nn.Linear` init, as BCQ).
+    pub fn new(cfg: CvaeConfig, state_dim: usize, act_dim: usize, seed: u64) -> Self {
+        let latent = if cfg.latent == 0 { 2 * act_dim } else { cfg.latent };
+        let h = cfg.hidden;
+        let mut r = Rng::stream(seed, "cvae-init", 0);
+        let layers = vec![
+            Dense::uniform(state_dim + act_dim, h, Activation::Relu, &mut r),
+            Dense::uniform(h, h, Activation::Relu, &mut r),
+            Dense::uniform(h, latent, Activation::Linear, &mut r),
+            Dense::uniform(h, latent, Activation::Linear, &mut r),
+            Dense::uniform(state_dim + latent, h, Activation::Relu, &mut r),
+            Dense::uniform(h, h, Activation::Relu, &mut r),
+            Dense::uniform(h, act_dim, Activation::Tanh, &mut r),
+        ];
+        Cvae { cfg, state_dim, act_dim, latent, layers }
+    }
+
+    /// Decodes actions for states `s` and latents `z`.
+    pub fn decode(&self, s: &[f32], z: &[f32]) -> Vec<f32> {
+        let rows = s.len() / self.state_dim;
+        let x = concat(s, self.state_dim, z, self.latent, rows);
+        let (_, h1) = self.layers[D1].forward(&x, rows);
+        let (_, h2) = self.layers[D2].forward(&h1, rows);
+        self.layers[D3].forward(&h2, rows).1
+    }
+
+    /// Samples actions: z ~ N(0, I) clipped to ±0.5 (BCQ's `decode` without z).
+    pub fn sample(&self, s: &[f32], rng: &mut Rng) -> Vec<f32> {
+        let rows = s.len() / self.state_dim;
+        let z: Vec<f32> = (0..rows * self.latent).map(|_| (rng.normal() as f32).clamp(-0.5, 0.5)).collect();
+        self.decode(s, &z)
+    }
+
+    /// Loss and gradients for one shard with given noise `eps` (`[rows, latent]`).
+    fn grad(&self, s: &[f32], a: &[f32], eps: &[f32], rows: usize, total_rows: usize) -> (Vec<DenseGrad>, CvaeLoss) {
+        let (l, ad, sd) = (self.latent, self.act_dim, self.state_dim);
+        let x = concat(s, sd, a, ad, rows);
+        let (z1, h1) = self.layers[E1].forward(&x, rows);
+        let (z2, h2) = self.layers[E2].forward(&h1, rows);
+        let (mu, _) = self.layers[MU].forward(&h2, rows);
+        let (ls_raw, _) = self.layers[LS].forward(&h2, rows);
+        let ls: Vec<f32> = ls_raw.iter().map(|v| v.clamp(-4.0, 15.0)).collect();
+        let std: Vec<f32> = ls.iter().map(|v| v.exp()).collect();
+        let zl: Vec<f32> = (0..rows * l).map(|i| mu[i] + std[i] * eps[i]).collect();
+        let dx = concat(s, sd, &zl, l, rows);
+        let (y1, g1) = self.layers[D1].forward(&dx, rows);
+        let (y2, g2) = self.layers[D2].forward(&g1, rows);
+        let (u, ahat) = self.layers[D3].forward(&g2, rows);
+        // Means are over the whole batch (all shards), so shard gradients sum to the batch's.
+        let rs = 1.0 / (total_rows * ad) as f32;
+        let ks = self.cfg.kl_weight / (total_rows * l) as f32;
+        let mut loss = CvaeLoss::default();
+        let mut da = vec![0.0; rows * ad];
+        for i in 0..rows * ad {
+            let e = ahat[i] - a[i];
+            loss.recon += (e * e * rs) as f64;
+            da[i] = 2.0 * e * rs;
+        }
+        let mut g: Vec<DenseGrad> = self.layers.iter().map(|l| l.zero_grad()).collect();
+        let dg2 = self.layers[D3].backward(&g2, &u, &da, rows, &mut g[D3], true);
+        let dg1 = self.layers[D2].backward(&g1, &y2, &dg2, rows, &mut g[D2], true);
+        let ddx = self.layers[D1].backward(&dx, &y1, &dg1, rows, &mut g[D1], true);
+        let mut dmu = vec![0.0; rows * l];
+        let mut dls = vec![0.0; rows * l];
+        let w = sd + l;
+        for r in 0..rows {
+            for k in 0..l {
+                let i = r * l + k;
+                let dz = ddx[r * w + sd + k];
+                let (m, sdv) = (mu[i], std[i]);
+                // KL = −½·mean(1 + 2·ls − μ² − σ²), weighted.
+                loss.kl += (-0.5 * (1.0 + 2.0 * ls[i] - m * m - sdv * sdv) / (total_rows * l) as f32) as f64;
+                dmu[i] = dz + ks * m;
+                let d_ls = dz * eps[i] * sdv + ks * (sdv * sdv - 1.0);
+                dls[i] = if ls_raw[i] >= -4.0 && ls_raw[i] <= 15.0 { d_ls } else { 0.0 };
+            }
+        }
+        let dh2a = self.layers[MU].backward(&h2, &mu, &dmu, rows, &mut g[MU], true);
+        let dh2b = self.layers[LS].backward(&h2, &ls_raw, &dls, rows, &mut g[LS], true);
+        let dh2: Vec<f32> = dh2a.iter().zip(&dh2b).map(|(a, b)| a + b).collect();
+        let dh1 = self.layers[E2].backward(&h1, &z2, &dh2, rows, &mut g[E2], true);
+        self.layers[E1].backward(&x, &z1, &dh1, rows, &mut g[E1], false);
+        (g, loss)
+    }
+
+    /// One Adam step on a batch: returns the loss parts.
+    fn step(&mut self, adam: &mut Adam, s: &[f32], a: &[f32], eps: &[f32]) -> CvaeLoss {
+        let rows = a.len() / self.act_dim;
+        let per = rows.div_ceil(SHARDS);
+        let (sd, ad, l) = (self.state_dim, self.act_dim, self.latent);
+        let parts: Vec<(Vec<DenseGrad>, CvaeLoss)> = (0..SHARDS)
+            .into_par_iter()
+            .filter_map(|k| {
+                let (lo, hi) = (k * per, ((k + 1) * per).min(rows));
+                (lo < hi)
+                    .then(|| self.grad(&s[lo * sd..hi * sd], &a[lo * ad..hi * ad], &eps[lo * l..hi * l], hi - lo, rows))
+            })
+            .collect();
+        let mut it = parts.into_iter();
+        let (mut g, mut loss) = it.next().expect("one shard");
+        for (gk, lk) in it {
+            for (a, b) in g.iter_mut().zip(&gk) {
+                a.w.iter_mut().zip(&b.w).for_each(|(x, y)| *x += y);
+                a.b.iter_mut().zip(&b.b).for_each(|(x, y)| *x += y);
+            }
+            loss.recon += lk.recon;
+            loss.kl += lk.kl;
+        }
+        let gs: Vec<&[f32]> = g.iter().flat_map(|g| [&g.w[..], &g.b[..]]).collect();
+        let mut ps: Vec<&mut [f32]> = self.layers.iter_mut().flat_map(|l| [&mut l.w[..], &mut l.b[..]]).collect();
+        adam.step(&mut ps, &gs);
+        loss
+    }
+
+    /// Trains on pairs (`states` `[n, state_dim]`, `actions` `[n, act_dim]`); calls `on_log`
+    /// every `log_every` steps with the mean loss since the last call.
+    pub fn train(
+        &mut self,
+        states: &[f32],
+        actions: &[f32],
+        seed: u64,
+        log_every: usize,
+        mut on_log: impl FnMut(usize, CvaeLoss),
+    ) -> Result<CvaeLoss> {
+        let n = actions.len() / self.act_dim;
+        if n == 0 || states.len() != n * self.state_dim {
+            return Err(Error::Invalid(format!("cvae: {n} actions but {} state values", states.len())));
+        }
+        let sizes: Vec<usize> = self.layers.iter().flat_map(|l| [l.w.len(), l.b.len()]).collect();
+        let mut adam = Adam::new(self.cfg.lr, &sizes);
+        let mut rng = Rng::stream(seed, "cvae-train", 0);
+        let (bs, sd, ad, l) = (self.cfg.batch, self.state_dim, self.act_dim, self.latent);
+        let mut acc = CvaeLoss::default();
+        let mut last = CvaeLoss::default();
+        let mut k = 0usize;
+        let pb = crate::progress::bar(self.cfg.steps as u64, "rollout-policy");
+        for step in 0..self.cfg.steps {
+            let mut s = Vec::with_capacity(bs * sd);
+            let mut a = Vec::with_capacity(bs * ad);
+            for _ in 0..bs {
+                let i = rng.below(n as u64) as usize;
+                s.extend_from_slice(&states[i * sd..(i + 1) * sd]);
+                a.extend_from_slice(&actions[i * ad..(i + 1) * ad]);
+            }
+            let eps: Vec<f32> = (0..bs * l).map(|_| rng.normal() as f32).collect();
+            let lo = self.step(&mut adam, &s, &a, &eps);
+            if !(lo.recon.is_finite() && lo.kl.is_finite()) {
+                return Err(Error::Diverged(format!("cvae: loss recon {} kl {} at step {step}", lo.recon, lo.kl)));
+            }
+            acc.recon += lo.recon;
+            acc.kl += lo.kl;
+            k += 1;
+            if k == log_every || step + 1 == self.cfg.steps {
+                last = CvaeLoss { recon: acc.recon / k as f64, kl: acc.kl / k as f64 };
+                on_log(step + 1, last);
+                acc = CvaeLoss::default();
+                k = 0;
+            }
+            pb.inc(1);
+        }
+        pb.finish_and_clear();
+        Ok(last)
+    }
+
+    /// Saves as safetensors.
+    pub fn save(&self, path: &Path, extra: &BTreeMap<String, String>) -> Result<()> {
+        let mut t = BTreeMap::new();
+        for (name, l) in NAMES.iter().zip(&self.layers) {
+            t.insert(format!("{name}.weight"), F32Tensor { shape: vec![l.inp, l.out], data: l.w.clone() });
+            t.insert(format!("{name}.bias"), F32Tensor { shape: vec![l.out], data: l.b.clone() });
+        }
+        let mut meta = extra.clone();
+        meta.insert("format".into(), "cari-cvae".into());
+        meta.insert("format_version".into(), FORMAT_VERSION.to_string());
+        meta.insert("config".into(), serde_json::to_string(&self.cfg).expect("json"));
+        meta.insert("state_dim".into(), self.state_dim.to_string());
+        meta.insert("act_dim".into(), self.act_dim.to_string());
+        safetensors::save(path, &t, &meta)
+    }
+
+    /// Loads a checkpoint written by [`Cvae::save`].
+    pub fn load(path: &Path) -> Result<(Self, BTreeMap<String, String>)> {
+        let (t, meta) = safetensors::load(path)?;
+        let bad = |m: String| Error::Invalid(format!("{}: {m}", path.display()));
+        if meta.get("format").map(String::as_str) != Some("cari-cvae")
+            || meta.get("format_version").map(String::as_str) != Some("1")
+        {
+            return Err(bad("not a cari CVAE checkpoint of format version 1".into()));
+        }
+        let cfg: CvaeConfig = serde_json::from_str(&meta["config"]).map_err(|e| bad(e.to_string()))?;
+        let sd: usize = meta["state_dim"].parse().map_err(|_| bad("state_dim".into()))?;
+        let ad: usize = meta["act_dim"].parse().map_err(|_| bad("act_dim".into()))?;
+        let mut c = Cvae::new(cfg, sd, ad, 0);
+        for (name, l) in NAMES.iter().zip(c.layers.iter_mut()) {
+            let w = t.get(&format!("{name}.weight")).ok_or_else(|| bad(format!("missing {name}.weight")))?;
+            let b = t.get(&format!("{name}.bias")).ok_or_else(|| bad(format!("missing {name}.bias")))?;
+            if w.shape != [l.inp, l.out] {
+                return Err(bad(format!("{name}.weight has shape {:?}, expected [{}, {}]", w.shape, l.inp, l.out)));
+            }
+            l.w = w.data.clone();
+            l.b = b.data.clone();
+        }
+        Ok((c, meta))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    #[allow(clippy::needless_range_loop)]
+    fn gradients_match_finite_differences() {
+        let cfg = CvaeConfig { hidden: 9, latent: 3, ..Default::default() };
+        let (sd, ad, rows) = (4, 2, 6);
+        let mut c = Cvae::new(cfg, sd, ad, 1);
+        // Push some log-stds outside the clamp to check that branch too.
+        c.layers[LS].b[0] = -6.0;
+        let mut r = Rng::new(3);
+        let s: Vec<f32> = (0..rows * sd).map(|_| r.normal() as f32).collect();
+        let a: Vec<f32> = (0..rows * ad).map(|_| r.range(-0.9, 0.9) as f32).collect();
+        let eps: Vec<f32> = (0..rows * 3).map(|_| r.normal() as f32).collect();
+        let (g, _) = c.grad(&s, &a, &eps, rows, rows);
+        let loss = |c: &Cvae| {
+            let (_, l) = c.grad(&s, &a, &eps, rows, rows);
+            l.recon + c.cfg.kl_weight as f64 * l.kl
+        };
+        for li in 0..7 {
+            for part in 0..2 {
+                let len = if part == 0 { c.layers[li].w.len() } else { c.layers[li].b.len() };
+                let mut dr = Rng::new(50 + li as u64 * 2 + part);
+                let v: Vec<f32> = (0..len).map(|_| dr.normal() as f32).collect();
+                let ga = if part == 0 { &g[li].w } else { &g[li].b };
+                let an: f64 = v.iter().zip(ga).map(|(x, y)| (*x as f64) * (*y as f64)).sum();
+                let h = 1e-3;
+                let (mut cp, mut cm) = (c.clone(), c.clone());
+                let (tp, tm) = if part == 0 {
+                    (&mut cp.layers[li].w, &mut cm.layers[li].w)
+                } else {
+                    (&mut cp.layers[li].b, &mut cm.layers[li].b)
+                };
+                tp.iter_mut().zip(&v).for_each(|(p, d)| *p += h * d);
+                tm.iter_mut().zip(&v).for_each(|(p, d)| *p -= h * d);
+                let num = (loss(&cp) - loss(&cm)) / (2.0 * h as f64);
+                let rel = (an - num).abs() / an.abs().max(num.abs()).max(1e-3);
+                assert!(rel < 2e-2, "{} part {part}: analytic {an}, numeric {num}", NAMES[li]);
+            }
+        }
+    }
+
+    #[test]
+    fn learns_a_state_dependent_action_and_round_trips() {
+        // a = tanh-shaped function of s: the decoder must reproduce it from z ≈ 0.
+        let (sd, ad, n) = (3, 2, 2000);
+        let mut r = Rng::new(9);
+        let s: Vec<f32> = (0..n * sd).map(|_| r.normal() as f32).collect();
+        let a: Vec<f32> = (0..n)
+            .flat_map(|i| [(0.8 * s[i * sd]).tanh() * 0.9, (0.5 * (s[i * sd + 1] - s[i * sd + 2])).tanh() * 0.9])
+            .collect();
+        let mut c = Cvae::new(CvaeConfig { hidden: 64, steps: 1500, batch: 64, ..Default::default() }, sd, ad, 2);
+        let first = std::cell::Cell::new(None);
+        let last = c
+            .train(&s, &a, 4, 100, |_, l| {
+                if first.get().is_none() {
+                    first.set(Some(l.recon))
+                }
+            })
+            .unwrap();
+        assert!(last.recon < 0.25 * first.get().unwrap(), "recon {} -> {}", first.get().unwrap(), last.recon);
+        let d = tempfile::tempdir().unwrap();
+        c.save(&d.path().join("p.safetensors"), &BTreeMap::new()).unwrap();
+        let (l, _) = Cvae::load(&d.path().join("p.safetensors")).unwrap();
+        assert_eq!(l, c);
+        let z = vec![0.0; 10 * c.latent];
+        let pred = c.decode(&s[..10 * sd], &z);
+        let err: f32 = pred.iter().zip(&a[..10 * ad]).map(|(x, y)| (x - y).powi(2)).sum::<f32>() / (10 * ad) as f32;
+        assert!(err < 0.05, "decode error {err}");
+    }
+}
