@@ -3,8 +3,10 @@
 - convert: `cari convert` vs h5py + pyarrow on the same 1M-row gzip D4RL file (rows/s, peak RSS),
   and cari's peak RSS on a 2M-row file (goal < 1.5 GB).
 - env: Hopper/Walker2d env steps per CPU-second, cari (1 and 2 threads) vs gymnasium 1.4.0 v4.
-Prints a Markdown table (paste into BENCHMARKS.md) and writes benches/results.json.
-Each measurement is the best of --repeat runs (interleaved), timed with os.wait4 (wall, CPU, peak RSS).
+- nn: training steps/s of an MLP, ROMI's 7-member ensemble and BCQ's CVAE, cari vs PyTorch CPU
+  (1 and 2 threads), and the fraction of the machine's float32 GEMM rate each reaches.
+Prints Markdown tables (paste into BENCHMARKS.md) and writes benches/results.json.
+Measurements are interleaved (cari, reference, cari, ...) and the best of --repeat is kept.
 """
 import argparse
 import json
@@ -16,17 +18,31 @@ import time
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 PY = os.path.join(ROOT, ".venv/bin/python")
+BPY = os.path.join(ROOT, ".venv-bench/bin/python")
 CARI = os.path.join(ROOT, "target/release/cari")
 p = argparse.ArgumentParser()
 p.add_argument("--repeat", type=int, default=3)
 p.add_argument("--rows", type=int, default=1_000_000)
 p.add_argument("--env-steps", type=int, default=50_000)
+p.add_argument("--only", default="convert,env,nn", help="comma-separated sections")
 a = p.parse_args()
+sections = set(a.only.split(","))
 
 
-def run(cmd, env=None):
+def run(cmd):
     t0 = time.perf_counter()
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env)
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    out, err = proc.communicate()
+    _, status, ru = os.wait4(proc.pid, 0) if proc.returncode is None else (0, proc.returncode, None)
+    wall = time.perf_counter() - t0
+    if proc.returncode != 0:
+        sys.exit(f"failed: {cmd}\n{err.decode()}")
+    return {"wall_s": wall, "stdout": out.decode()}
+
+
+def run_rusage(cmd):
+    t0 = time.perf_counter()
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     out = proc.stdout.read()
     err = proc.stderr.read()
     _, status, ru = os.wait4(proc.pid, 0)
@@ -36,59 +52,88 @@ def run(cmd, env=None):
     return {"wall_s": wall, "cpu_s": ru.ru_utime + ru.ru_stime, "peak_rss_mb": ru.ru_maxrss / 1024, "stdout": out.decode()}
 
 
-def best(runs, key="wall_s"):
-    return min(runs, key=lambda r: r[key])
+res = {"nproc": os.cpu_count(), "date": time.strftime("%Y-%m-%d %H:%M")}
+md = []
 
+if "convert" in sections:
+    tmp = tempfile.mkdtemp(prefix="cari-bench-")
+    h1, h2 = os.path.join(tmp, "d1m.hdf5"), os.path.join(tmp, "d2m.hdf5")
+    print(f"generating {a.rows} and {2 * a.rows} rows in {tmp} ...", file=sys.stderr)
+    run([PY, os.path.join(ROOT, "benches/gen_d4rl.py"), h1, str(a.rows)])
+    run([PY, os.path.join(ROOT, "benches/gen_d4rl.py"), h2, str(2 * a.rows)])
+    conv = {"cari 1 thread": [], "cari 2 threads": [], "h5py + pyarrow (whole command)": []}
+    for _ in range(a.repeat):
+        conv["cari 1 thread"].append(run_rusage([CARI, "-q", "--threads", "1", "convert", h1, "--out", os.path.join(tmp, "c1.parquet")]))
+        conv["cari 2 threads"].append(run_rusage([CARI, "-q", "--threads", "2", "convert", h1, "--out", os.path.join(tmp, "c2.parquet")]))
+        conv["h5py + pyarrow (whole command)"].append(run_rusage([PY, os.path.join(ROOT, "benches/py_convert.py"), h1, os.path.join(tmp, "p.parquet")]))
+    imp = min(run_rusage([PY, "-c", "import h5py, numpy, pyarrow, pyarrow.parquet"])["wall_s"] for _ in range(a.repeat))
+    big = min((run_rusage([CARI, "-q", "convert", h2, "--out", os.path.join(tmp, "c2m.parquet")]) for _ in range(a.repeat)), key=lambda r: r["wall_s"])
+    res["convert"] = {k: min(v, key=lambda r: r["wall_s"]) for k, v in conv.items()}
+    res["convert_2m_cari"] = big
+    res["python_import_s"] = imp
+    md.append(f"### convert: {a.rows:,} rows, gzip D4RL layout (hopper widths), best of {a.repeat}\n")
+    md.append("| converter | wall s | CPU s | rows/s | peak RSS MB |\n|---|---|---|---|---|")
+    for k, v in res["convert"].items():
+        md.append(f"| {k} | {v['wall_s']:.2f} | {v['cpu_s']:.2f} | {a.rows / v['wall_s'] / 1e6:.2f} M | {v['peak_rss_mb']:.0f} |")
+    md.append(f"| cari, {2 * a.rows:,} rows | {big['wall_s']:.2f} | {big['cpu_s']:.2f} | {2 * a.rows / big['wall_s'] / 1e6:.2f} M | {big['peak_rss_mb']:.0f} |")
+    md.append(f"\nPython interpreter start + imports alone: {imp:.2f} s (included in the h5py + pyarrow row).")
+    md.append(f"Output sizes: cari {os.path.getsize(os.path.join(tmp, 'c1.parquet')) / 1e6:.1f} MB, pyarrow {os.path.getsize(os.path.join(tmp, 'p.parquet')) / 1e6:.1f} MB\n")
 
-res = {"machine": os.uname().nodename, "nproc": os.cpu_count(), "date": time.strftime("%Y-%m-%d")}
-tmp = tempfile.mkdtemp(prefix="cari-bench-")
-h1 = os.path.join(tmp, "d1m.hdf5")
-h2 = os.path.join(tmp, "d2m.hdf5")
-print(f"generating {a.rows} and {2 * a.rows} rows in {tmp} ...", file=sys.stderr)
-run([PY, os.path.join(ROOT, "benches/gen_d4rl.py"), h1, str(a.rows)])
-run([PY, os.path.join(ROOT, "benches/gen_d4rl.py"), h2, str(2 * a.rows)])
-conv = {"cari 1 thread": [], "cari 2 threads": [], "h5py + pyarrow": []}
-for _ in range(a.repeat):
-    conv["cari 1 thread"].append(run([CARI, "-q", "--threads", "1", "convert", h1, "--out", os.path.join(tmp, "c1.parquet")]))
-    conv["cari 2 threads"].append(run([CARI, "-q", "--threads", "2", "convert", h1, "--out", os.path.join(tmp, "c2.parquet")]))
-    conv["h5py + pyarrow"].append(run([PY, os.path.join(ROOT, "benches/py_convert.py"), h1, os.path.join(tmp, "p.parquet")]))
-big = best([run([CARI, "-q", "convert", h2, "--out", os.path.join(tmp, "c2m.parquet")]) for _ in range(a.repeat)])
-res["convert"] = {k: best(v) | {"rows_per_s": a.rows / best(v)["wall_s"]} for k, v in conv.items()}
-res["convert_2m_cari"] = big | {"rows_per_s": 2 * a.rows / big["wall_s"]}
-res["convert_sizes_mb"] = {k: os.path.getsize(os.path.join(tmp, f)) / 1e6 for k, f in [("cari", "c1.parquet"), ("pyarrow", "p.parquet")]}
-
-envs = {}
-for name, eps in [("hopper", a.env_steps // 20), ("walker2d", a.env_steps // 20)]:
-    rows = {}
-    for label, cmd in [
-        ("cari 1 thread", [CARI, "-q", "--threads", "1", "evaluate", "--env", name, "--episodes", str(eps), "--json"]),
-        ("cari 2 threads", [CARI, "-q", "--threads", "2", "evaluate", "--env", name, "--episodes", str(eps), "--json"]),
-        ("gymnasium v4", [PY, os.path.join(ROOT, "benches/gym_steps.py"), name, str(a.env_steps)]),
-    ]:
-        runs = []
+if "env" in sections:
+    envs = {}
+    for name in ["hopper", "walker2d"]:
+        eps = a.env_steps // 20
+        rows = {}
+        cmds = [
+            ("cari 1 thread", [CARI, "-q", "--threads", "1", "evaluate", "--env", name, "--episodes", str(eps), "--json"], True),
+            ("cari 2 threads", [CARI, "-q", "--threads", "2", "evaluate", "--env", name, "--episodes", str(eps), "--json"], True),
+            ("gymnasium v4", [PY, os.path.join(ROOT, "benches/gym_steps.py"), name, str(a.env_steps)], False),
+        ]
+        runs = {k: [] for k, _, _ in cmds}
         for _ in range(a.repeat):
-            r = run(cmd)
-            j = json.loads(r["stdout"])
-            steps = j.get("env_steps", j.get("steps"))
-            cpu = j.get("cpu_s", r["cpu_s"])  # gymnasium: loop CPU only (no interpreter start)
-            wall = j.get("wall_s", r["wall_s"])
-            runs.append({"steps": steps, "steps_per_cpu_s": steps / cpu, "steps_per_wall_s": steps / wall})
-        rows[label] = max(runs, key=lambda r: r["steps_per_wall_s"])
-    envs[name] = rows
-res["env"] = envs
-json.dump(res, open(os.path.join(ROOT, "benches/results.json"), "w"), indent=2)
+            for label, cmd, is_cari in cmds:
+                r = run_rusage(cmd)
+                j = json.loads(r["stdout"])
+                steps = j["env_steps"] if is_cari else j["steps"]
+                cpu = r["cpu_s"] if is_cari else j["cpu_s"]
+                wall = r["wall_s"] if is_cari else j["wall_s"]
+                runs[label].append({"steps": steps, "steps_per_cpu_s": steps / cpu, "steps_per_wall_s": steps / wall})
+        envs[name] = {k: max(v, key=lambda r: r["steps_per_wall_s"]) for k, v in runs.items()}
+    res["env"] = envs
+    md.append(f"### env steps (uniform random actions, reset on termination), best of {a.repeat}\n")
+    md.append("| env | runner | steps/CPU-s | steps/wall-s |\n|---|---|---|---|")
+    for name, rows in envs.items():
+        for k, v in rows.items():
+            md.append(f"| {name} | {k} | {v['steps_per_cpu_s']:,.0f} | {v['steps_per_wall_s']:,.0f} |")
+    md.append("\ncari's figures include process start and model compile; gymnasium's are the step loop only.\n")
 
-print(f"\n### convert: {a.rows:,} rows, gzip D4RL layout (hopper widths), best of {a.repeat}\n")
-print("| converter | wall s | CPU s | rows/s | peak RSS MB |")
-print("|---|---|---|---|---|")
-for k, v in res["convert"].items():
-    print(f"| {k} | {v['wall_s']:.2f} | {v['cpu_s']:.2f} | {v['rows_per_s'] / 1e6:.2f} M | {v['peak_rss_mb']:.0f} |")
-b = res["convert_2m_cari"]
-print(f"| cari, {2 * a.rows:,} rows | {b['wall_s']:.2f} | {b['cpu_s']:.2f} | {b['rows_per_s'] / 1e6:.2f} M | {b['peak_rss_mb']:.0f} |")
-print(f"\nOutput sizes: cari {res['convert_sizes_mb']['cari']:.1f} MB, pyarrow {res['convert_sizes_mb']['pyarrow']:.1f} MB")
-print(f"\n### env steps (uniform random actions, reset on termination), best of {a.repeat}\n")
-print("| env | runner | steps/CPU-s | steps/wall-s |")
-print("|---|---|---|---|")
-for name, rows in envs.items():
-    for k, v in rows.items():
-        print(f"| {name} | {k} | {v['steps_per_cpu_s']:,.0f} | {v['steps_per_wall_s']:,.0f} |")
+if "nn" in sections:
+    if not os.path.exists(BPY):
+        sys.exit("bench venv missing: run scripts/setup-bench.sh (make bench does)")
+    steps = {"gemm": 30, "mlp": 300, "ensemble": 100, "cvae": 150}
+    nn = {}
+    for w, n in steps.items():
+        for t in (1, 2):
+            best = {}
+            for _ in range(a.repeat):
+                for impl, cmd in [("cari", [CARI, "-q", "--threads", str(t), "bench-nn", w, "--steps", str(n)]),
+                                  ("torch", [BPY, os.path.join(ROOT, "benches/torch_nn.py"), w, str(n), str(t)])]:
+                    j = json.loads(run(cmd)["stdout"].strip().splitlines()[-1])
+                    if impl not in best or j["steps_per_s"] > best[impl]["steps_per_s"]:
+                        best[impl] = j
+            nn[f"{w}/{t}"] = best
+    res["nn"] = nn
+    peak = max(nn["gemm/2"]["torch"].get("numpy_gflops", 0), nn["gemm/2"]["torch"]["gflops"], nn["gemm/2"]["cari"]["gflops"])
+    res["gemm_peak_gflops"] = peak
+    md.append(f"### nn training steps/s (forward + backward + Adam), best of {a.repeat}\n")
+    md.append(f"Machine float32 GEMM rate ([1000x750]x[750x750], best of numpy/torch/cari on 2 threads): **{peak:.0f} GFLOP/s**.\n")
+    md.append("| workload | threads | cari steps/s | PyTorch steps/s | cari / PyTorch | cari GFLOP/s (% of peak) | PyTorch GFLOP/s (% of peak) |\n|---|---|---|---|---|---|---|")
+    names = {"gemm": "GEMM 1000x750x750", "mlp": "MLP 14-256-256-256-11 ReLU, batch 256", "ensemble": "ROMI ensemble 7 x (4x200 swish), Gaussian NLL, batch 256", "cvae": "BCQ CVAE 750-750 (walker2d), batch 100"}
+    for w in steps:
+        for t in (1, 2):
+            c, q = nn[f"{w}/{t}"]["cari"], nn[f"{w}/{t}"]["torch"]
+            md.append(f"| {names[w]} | {t} | {c['steps_per_s']:.1f} | {q['steps_per_s']:.1f} | {c['steps_per_s'] / q['steps_per_s']:.2f}x | {c['gflops']:.0f} ({100 * c['gflops'] / peak:.0f}%) | {q['gflops']:.0f} ({100 * q['gflops'] / peak:.0f}%) |")
+    md.append("")
+
+json.dump(res, open(os.path.join(ROOT, "benches/results.json"), "w"), indent=2)
+print("\n".join(md))

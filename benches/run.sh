@@ -2,4 +2,5 @@
 # `make bench`: every benchmark side by side with its reference, in one run.
 set -euo pipefail
 cd "$(dirname "$0")/.."
+bash scripts/setup-bench.sh
 .venv/bin/python benches/bench.py "$@"

@@ -79,6 +79,15 @@ enum Cmd {
     /// (s → a) for forward ones. Cached like a pipeline stage: OUT gets policy.safetensors,
     /// training-log.csv and manifest.json.
     FitRolloutPolicy(FitPolicyArgs),
+    /// Time one nn workload (gemm, mlp, ensemble, cvae) and print JSON; used by `make bench`.
+    #[command(hide = true)]
+    BenchNn {
+        /// Workload.
+        workload: String,
+        /// Timed steps.
+        #[arg(long, default_value_t = 200)]
+        steps: usize,
+    },
     /// Batch inference of a fitted ensemble on a Parquet table: the input table plus the elite
     /// mean prediction (`pred_rewards`, `pred_state`), the elites' disagreement, and the
     /// true target for comparison in Polars.
@@ -583,6 +592,10 @@ fn run(cli: Cli) -> Result<()> {
                 }
             }
         }
+        Cmd::BenchNn { workload, steps } => {
+            let threads = rayon::current_num_threads();
+            println!("{}", cari::nn::bench::run(&workload, steps, threads)?);
+        }
         Cmd::Predict(a) => {
             let path =
                 if a.model.is_dir() { a.model.join(cari::pipeline::stages::MODEL_FILE) } else { a.model.clone() };
@@ -607,7 +620,20 @@ fn run(cli: Cli) -> Result<()> {
     Ok(())
 }
 
+/// Training allocates and frees many 100 KB–3 MB buffers per step. glibc serves those with
+/// mmap and trims the heap on free, so every step page-faults fresh zeroed memory (15% of a
+/// CVAE step in `perf`). Raising both thresholds keeps them on the heap and reused.
+fn tune_allocator() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: mallopt only adjusts allocator parameters; called once before any threads start.
+    unsafe {
+        libc::mallopt(libc::M_MMAP_THRESHOLD, 64 << 20);
+        libc::mallopt(libc::M_TRIM_THRESHOLD, 256 << 20);
+    }
+}
+
 fn main() {
+    tune_allocator();
     let cli = Cli::parse();
     init_logging(&cli);
     if let Some(n) = cli.threads {

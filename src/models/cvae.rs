@@ -110,9 +110,9 @@ impl Cvae {
     pub fn decode(&self, s: &[f32], z: &[f32]) -> Vec<f32> {
         let rows = s.len() / self.state_dim;
         let x = concat(s, self.state_dim, z, self.latent, rows);
-        let (_, h1) = self.layers[D1].forward(&x, rows);
-        let (_, h2) = self.layers[D2].forward(&h1, rows);
-        self.layers[D3].forward(&h2, rows).1
+        let h1 = self.layers[D1].infer(&x, rows);
+        let h2 = self.layers[D2].infer(&h1, rows);
+        self.layers[D3].infer(&h2, rows)
     }
 
     /// Samples actions: z ~ N(0, I) clipped to ±0.5 (BCQ's `decode` without z).
@@ -128,8 +128,8 @@ impl Cvae {
         let x = concat(s, sd, a, ad, rows);
         let (z1, h1) = self.layers[E1].forward(&x, rows);
         let (z2, h2) = self.layers[E2].forward(&h1, rows);
-        let (mu, _) = self.layers[MU].forward(&h2, rows);
-        let (ls_raw, _) = self.layers[LS].forward(&h2, rows);
+        let mu = self.layers[MU].infer(&h2, rows);
+        let ls_raw = self.layers[LS].infer(&h2, rows);
         let ls: Vec<f32> = ls_raw.iter().map(|v| v.clamp(-4.0, 15.0)).collect();
         let std: Vec<f32> = ls.iter().map(|v| v.exp()).collect();
         let zl: Vec<f32> = (0..rows * l).map(|i| mu[i] + std[i] * eps[i]).collect();
@@ -166,8 +166,8 @@ impl Cvae {
                 dls[i] = if ls_raw[i] >= -4.0 && ls_raw[i] <= 15.0 { d_ls } else { 0.0 };
             }
         }
-        let dh2a = self.layers[MU].backward(&h2, &mu, &dmu, rows, &mut g[MU], true);
-        let dh2b = self.layers[LS].backward(&h2, &ls_raw, &dls, rows, &mut g[LS], true);
+        let dh2a = self.layers[MU].backward(&h2, &[], &dmu, rows, &mut g[MU], true);
+        let dh2b = self.layers[LS].backward(&h2, &[], &dls, rows, &mut g[LS], true);
         let dh2: Vec<f32> = dh2a.iter().zip(&dh2b).map(|(a, b)| a + b).collect();
         let dh1 = self.layers[E2].backward(&h1, &z2, &dh2, rows, &mut g[E2], true);
         self.layers[E1].backward(&x, &z1, &dh1, rows, &mut g[E1], false);

@@ -242,7 +242,7 @@ impl Member {
         let h = cur;
         let (ctx_z, feat) = match &self.context {
             Some(c) => {
-                let (z, _) = c.forward(&h, rows);
+                let z = c.infer(&h, rows);
                 let (hw, cw) = (h.len() / rows.max(1), c.out);
                 let mut f = Vec::with_capacity(rows * (hw + cw));
                 for r in 0..rows {
@@ -253,8 +253,8 @@ impl Member {
             }
             None => (None, h.clone()),
         };
-        let (mu, _) = self.mean.forward(&feat, rows);
-        let (raw, _) = self.logvar.forward(&feat, rows);
+        let mu = self.mean.infer(&feat, rows);
+        let raw = self.logvar.infer(&feat, rows);
         Cache { xs, zs, h, ctx_z, feat, mu, raw }
     }
 }
@@ -391,12 +391,12 @@ impl Ensemble {
         }
         let mut g_mean = mem.mean.zero_grad();
         let mut g_lv = mem.logvar.zero_grad();
-        let df1 = mem.mean.backward(&c.feat, &c.mu, &dmu, rows, &mut g_mean, true);
-        let df2 = mem.logvar.backward(&c.feat, &c.raw, &draw, rows, &mut g_lv, true);
+        let df1 = mem.mean.backward(&c.feat, &[], &dmu, rows, &mut g_mean, true);
+        let df2 = mem.logvar.backward(&c.feat, &[], &draw, rows, &mut g_lv, true);
         let dfeat: Vec<f32> = df1.iter().zip(&df2).map(|(a, b)| a + b).collect();
         let hw = c.h.len() / rows.max(1);
         let (mut dh, g_ctx) = match (&mem.context, &c.ctx_z) {
-            (Some(ctx), Some(z)) => {
+            (Some(ctx), Some(_)) => {
                 let fw = hw + ctx.out;
                 let mut dh = Vec::with_capacity(rows * hw);
                 let mut dc = Vec::with_capacity(rows * ctx.out);
@@ -405,7 +405,7 @@ impl Ensemble {
                     dc.extend_from_slice(&dfeat[r * fw + hw..(r + 1) * fw]);
                 }
                 let mut g = ctx.zero_grad();
-                let dh2 = ctx.backward(&c.h, z, &dc, rows, &mut g, true);
+                let dh2 = ctx.backward(&c.h, &[], &dc, rows, &mut g, true);
                 dh.iter_mut().zip(&dh2).for_each(|(a, b)| *a += b);
                 (dh, Some(g))
             }

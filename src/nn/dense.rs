@@ -1,7 +1,6 @@
 //! A dense layer `y = act(x·W + b)` with its backward pass. `W` is `[in, out]` row-major.
 
 use super::gemm::gemm;
-use super::sigmoid;
 use crate::rng::Rng;
 
 /// Activations used by our networks.
@@ -82,26 +81,36 @@ impl Dense {
         gemm(rows, self.inp, self.out, x, false, &self.w, false, 1.0, z);
     }
 
-    /// Forward pass: returns (pre-activation, output).
+    /// Forward pass for training: returns (act′(z), output). The derivative factor is kept
+    /// instead of z so the backward pass needs no transcendental functions; it is empty for
+    /// linear layers.
     pub fn forward(&self, x: &[f32], rows: usize) -> (Vec<f32>, Vec<f32>) {
         let mut z = Vec::new();
         self.affine(x, rows, &mut z);
-        let h = activate(self.act, &z);
-        (z, h)
+        activate_train(self.act, z)
     }
 
-    /// Backward pass. `x` is the layer input, `z` its pre-activation, `dh` the gradient at the
-    /// output. Accumulates into `g` and returns the gradient at the input (if `need_dx`).
+    /// Forward pass for inference (no derivative kept).
+    pub fn infer(&self, x: &[f32], rows: usize) -> Vec<f32> {
+        let mut z = Vec::new();
+        self.affine(x, rows, &mut z);
+        activate_train(self.act, z).1
+    }
+
+    /// Backward pass. `x` is the layer input, `deriv` the factor from [`Dense::forward`], `dh`
+    /// the gradient at the output. Accumulates into `g` and returns the gradient at the input
+    /// (if `need_dx`).
     pub fn backward(
         &self,
         x: &[f32],
-        z: &[f32],
+        deriv: &[f32],
         dh: &[f32],
         rows: usize,
         g: &mut DenseGrad,
         need_dx: bool,
     ) -> Vec<f32> {
-        let dz = act_backward(self.act, z, dh);
+        let dz: Vec<f32> =
+            if deriv.is_empty() { dh.to_vec() } else { dh.iter().zip(deriv).map(|(d, f)| d * f).collect() };
         gemm(self.inp, rows, self.out, x, true, &dz, false, 1.0, &mut g.w);
         for r in 0..rows {
             for (gb, d) in g.b.iter_mut().zip(&dz[r * self.out..(r + 1) * self.out]) {
@@ -117,36 +126,83 @@ impl Dense {
     }
 }
 
-/// Applies an activation elementwise.
-pub fn activate(act: Activation, z: &[f32]) -> Vec<f32> {
+/// Applies an activation in place and returns (act′(z), act(z)); act′ is empty for linear.
+pub fn activate_train(act: Activation, mut z: Vec<f32>) -> (Vec<f32>, Vec<f32>) {
     match act {
-        Activation::Swish => z.iter().map(|&v| v * sigmoid(v)).collect(),
-        Activation::Relu => z.iter().map(|&v| v.max(0.0)).collect(),
-        Activation::Tanh => z.iter().map(|&v| v.tanh()).collect(),
-        Activation::Linear => z.to_vec(),
+        Activation::Linear => (Vec::new(), z),
+        Activation::Swish => {
+            let mut d = vec![0.0; z.len()];
+            for (v, dv) in z.iter_mut().zip(d.iter_mut()) {
+                let x = *v;
+                let s = sigmoid_fast(x);
+                *dv = s * (1.0 + x * (1.0 - s));
+                *v = x * s;
+            }
+            (d, z)
+        }
+        Activation::Relu => {
+            let mut d = vec![0.0; z.len()];
+            for (v, dv) in z.iter_mut().zip(d.iter_mut()) {
+                let pos = *v > 0.0;
+                *dv = if pos { 1.0 } else { 0.0 };
+                *v = if pos { *v } else { 0.0 };
+            }
+            (d, z)
+        }
+        Activation::Tanh => {
+            let mut d = vec![0.0; z.len()];
+            for (v, dv) in z.iter_mut().zip(d.iter_mut()) {
+                // tanh(x) = 2σ(2x) − 1
+                let t = 2.0 * sigmoid_fast(2.0 * *v) - 1.0;
+                *dv = 1.0 - t * t;
+                *v = t;
+            }
+            (d, z)
+        }
     }
 }
 
-/// Gradient through an activation: dz = dh · act'(z).
-pub fn act_backward(act: Activation, z: &[f32], dh: &[f32]) -> Vec<f32> {
-    match act {
-        Activation::Swish => z
-            .iter()
-            .zip(dh)
-            .map(|(&v, &d)| {
-                let s = sigmoid(v);
-                d * (s + v * s * (1.0 - s))
-            })
-            .collect(),
-        Activation::Relu => z.iter().zip(dh).map(|(&v, &d)| if v > 0.0 { d } else { 0.0 }).collect(),
-        Activation::Tanh => z
-            .iter()
-            .zip(dh)
-            .map(|(&v, &d)| {
-                let t = v.tanh();
-                d * (1.0 - t * t)
-            })
-            .collect(),
-        Activation::Linear => dh.to_vec(),
+/// e^x for f32 (relative error < 1e-6 for |x| < 10, < 1e-5 up to the clamp at ±87), branch-free so loops over it vectorise: 2^t split
+/// into 2^round(t) (exponent bits) and a degree-6 polynomial for 2^f, |f| ≤ ½.
+#[inline(always)]
+pub fn exp_fast(x: f32) -> f32 {
+    const ROUND: f32 = 12_582_912.0; // 1.5·2^23: adding and subtracting rounds to nearest
+    let t = x.clamp(-87.0, 88.0) * std::f32::consts::LOG2_E;
+    let n = (t + ROUND) - ROUND;
+    let f = t - n;
+    let p = 1.0
+        + f * (std::f32::consts::LN_2
+            + f * (0.240_226_5
+                + f * (0.055_504_11 + f * (0.009_618_129 + f * (0.001_333_355_8 + f * 0.000_154_035_3)))));
+    let bits = ((n as i32 + 127) << 23) as u32;
+    p * f32::from_bits(bits)
+}
+
+/// σ(x) = 1/(1 + e^−x) with [`exp_fast`].
+#[inline(always)]
+pub fn sigmoid_fast(x: f32) -> f32 {
+    1.0 / (1.0 + exp_fast(-x))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn fast_exp_and_sigmoid_are_accurate() {
+        for (lim, tol) in [(10.0f32, 1e-6), (80.0, 1e-5)] {
+            let mut worst = 0.0f64;
+            let mut x = -lim;
+            while x < lim {
+                let (a, b) = (exp_fast(x) as f64, (x as f64).exp());
+                worst = worst.max((a - b).abs() / b);
+                x += 0.01;
+            }
+            assert!(worst < tol, "exp rel err {worst} on ±{lim}");
+        }
+        for x in [-50.0f32, -5.0, -0.3, 0.0, 0.7, 4.0, 60.0] {
+            let e = (sigmoid_fast(x) - crate::nn::sigmoid(x)).abs();
+            assert!(e < 1e-6, "sigmoid({x}) err {e}");
+        }
     }
 }

@@ -8,8 +8,10 @@
 //! count. Each backward pass is checked against finite differences in the tests.
 
 pub mod adam;
+pub mod bench;
 pub mod dense;
 pub mod gemm;
+pub mod mlp;
 pub mod safetensors;
 
 pub use adam::Adam;

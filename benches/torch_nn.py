@@ -1,0 +1,144 @@
+"""PyTorch CPU reference for `cari bench-nn`: the same workloads, sizes and optimiser.
+usage: torch_nn.py WORKLOAD STEPS THREADS  -> one JSON line"""
+import json
+import sys
+import time
+
+import numpy as np
+import torch
+
+workload, steps, threads = sys.argv[1], int(sys.argv[2]), int(sys.argv[3])
+torch.set_num_threads(threads)
+torch.manual_seed(0)
+g = torch.Generator().manual_seed(0)
+
+
+def flops(widths, b):
+    fwd = sum(2 * b * i * o for i, o in widths)
+    return 3 * fwd - 2 * b * widths[0][0] * widths[0][1]
+
+
+if workload == "gemm":
+    a = np.random.default_rng(1).standard_normal((1000, 750), dtype=np.float32)
+    b = np.random.default_rng(2).standard_normal((750, 750), dtype=np.float32)
+    ta, tb = torch.from_numpy(a), torch.from_numpy(b)
+    for _ in range(5):
+        ta @ tb
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        ta @ tb
+    secs = time.perf_counter() - t0
+    fl = 2 * 1000 * 750 * 750
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        a @ b
+    np_secs = time.perf_counter() - t0
+    print(json.dumps({"impl": "torch", "workload": "gemm", "threads": threads, "steps": steps, "seconds": secs,
+                      "steps_per_s": steps / secs, "gflops": steps * fl / secs / 1e9, "numpy_gflops": steps * fl / np_secs / 1e9}))
+    sys.exit()
+
+if workload == "mlp":
+    b = 256
+    widths = [14, 256, 256, 256, 11]
+    layers = []
+    for i in range(4):
+        layers.append(torch.nn.Linear(widths[i], widths[i + 1]))
+        if i < 3:
+            layers.append(torch.nn.ReLU())
+    net = torch.nn.Sequential(*layers)
+    opt = torch.optim.Adam(net.parameters(), lr=1e-3)
+    x, y = torch.randn(b, 14), torch.randn(b, 11)
+
+    def step():
+        loss = ((net(x) - y) ** 2).mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        return loss.item()
+
+    fl = flops(list(zip(widths[:-1], widths[1:])), b)
+elif workload == "ensemble":
+    # ROMI's model: 7 x (14 -> 200x4 swish -> 12 mean + 12 logvar), batched members (baddbmm),
+    # Gaussian NLL with learnable soft bounds, per-layer L2 decay, Adam 1e-3, batch 256.
+    E, b, inp, out = 7, 256, 14, 12
+    dims = [inp, 200, 200, 200, 200]
+    ws = [torch.nn.Parameter(torch.randn(E, dims[i], dims[i + 1]) / (2 * dims[i] ** 0.5)) for i in range(4)]
+    bs = [torch.nn.Parameter(torch.zeros(E, 1, dims[i + 1])) for i in range(4)]
+    wm = torch.nn.Parameter(torch.randn(E, 200, out) / (2 * 200 ** 0.5))
+    wl = torch.nn.Parameter(torch.randn(E, 200, out) / (2 * 200 ** 0.5))
+    bm, bl = torch.nn.Parameter(torch.zeros(E, 1, out)), torch.nn.Parameter(torch.zeros(E, 1, out))
+    mx, mn = torch.nn.Parameter(torch.full((1, out), 0.5)), torch.nn.Parameter(torch.full((1, out), -10.0))
+    params = ws + bs + [wm, wl, bm, bl, mx, mn]
+    opt = torch.optim.Adam(params, lr=1e-3)
+    wd = [2.5e-5, 5e-5, 7.5e-5, 7.5e-5]
+    n = 256 * 50
+    X, Y = torch.randn(n, inp), torch.randn(n, out)
+    boot = torch.randint(0, n, (E, n), generator=g)
+
+    def step(i=[0]):
+        k = i[0] % 50
+        i[0] += 1
+        idx = boot[:, k * b:(k + 1) * b]
+        h = X[idx]
+        for w, bb in zip(ws, bs):
+            h = torch.nn.functional.silu(torch.baddbmm(bb, h, w))
+        mu = torch.baddbmm(bm, h, wm)
+        lv = torch.baddbmm(bl, h, wl)
+        lv = mx - torch.nn.functional.softplus(mx - lv)
+        lv = mn + torch.nn.functional.softplus(lv - mn)
+        yt = Y[idx]
+        loss = (((mu - yt) ** 2) * torch.exp(-lv)).mean(dim=(1, 2)).sum() + lv.mean(dim=(1, 2)).sum()
+        loss = loss + sum(d * 0.5 * (w ** 2).sum() for d, w in zip(wd, ws)) + 1e-4 * 0.5 * ((wm ** 2).sum() + (wl ** 2).sum())
+        loss = loss + 0.01 * mx.sum() - 0.01 * mn.sum()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        return loss.item()
+
+    fl = E * flops([(14, 200), (200, 200), (200, 200), (200, 200), (200, 24)], b)
+elif workload == "cvae":
+    sd, ad, lat, b = 17, 6, 12, 100
+
+    class VAE(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.e1, self.e2 = torch.nn.Linear(sd + ad, 750), torch.nn.Linear(750, 750)
+            self.mean, self.log_std = torch.nn.Linear(750, lat), torch.nn.Linear(750, lat)
+            self.d1, self.d2, self.d3 = torch.nn.Linear(sd + lat, 750), torch.nn.Linear(750, 750), torch.nn.Linear(750, ad)
+
+        def forward(self, s, a):
+            z = torch.relu(self.e2(torch.relu(self.e1(torch.cat([s, a], 1)))))
+            mean, log_std = self.mean(z), self.log_std(z).clamp(-4, 15)
+            std = torch.exp(log_std)
+            z = mean + std * torch.randn_like(std)
+            u = torch.tanh(self.d3(torch.relu(self.d2(torch.relu(self.d1(torch.cat([s, z], 1)))))))
+            return u, mean, std
+
+    vae = VAE()
+    opt = torch.optim.Adam(vae.parameters(), lr=1e-3)
+    n = 10000
+    S, A = torch.randn(n, sd), torch.tanh(torch.randn(n, ad)) * 0.9
+
+    def step():
+        idx = torch.randint(0, n, (b,), generator=g)
+        s, a = S[idx], A[idx]
+        recon, mean, std = vae(s, a)
+        kl = -0.5 * (1 + torch.log(std.pow(2)) - mean.pow(2) - std.pow(2)).mean()
+        loss = ((recon - a) ** 2).mean() + 0.5 * kl
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        return loss.item()
+
+    fl = flops([(23, 750), (750, 750), (750, 24), (29, 750), (750, 750), (750, 6)], b)
+else:
+    sys.exit(f"unknown workload {workload}")
+
+for _ in range(20):
+    step()
+t0 = time.perf_counter()
+for _ in range(steps):
+    step()
+secs = time.perf_counter() - t0
+print(json.dumps({"impl": "torch", "workload": workload, "threads": threads, "steps": steps, "seconds": secs,
+                  "steps_per_s": steps / secs, "gflops": steps * fl / secs / 1e9}))

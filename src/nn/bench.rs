@@ -1,0 +1,94 @@
+//! Workloads for `make bench` (`cari bench-nn`): the same networks, batch sizes and optimiser
+//! as `benches/torch_nn.py` runs in PyTorch, timed in-process after a warm-up.
+
+use super::Adam;
+use super::dense::Activation;
+use super::gemm::gemm;
+use super::mlp::Mlp;
+use crate::error::{Error, Result};
+use crate::models::cvae::{Cvae, CvaeConfig};
+use crate::models::ensemble::{Ensemble, EnsembleConfig};
+use crate::rng::Rng;
+use rayon::prelude::*;
+use serde_json::{Value, json};
+use std::time::Instant;
+
+fn rand(n: usize, seed: u64) -> Vec<f32> {
+    let mut r = Rng::new(seed);
+    (0..n).map(|_| r.normal() as f32).collect()
+}
+
+/// FLOPs of a forward+backward pass through dense layers `widths` at batch `b` (backward ≈ 2×
+/// forward, without the input gradient of the first layer).
+fn train_flops(widths: &[(usize, usize)], b: usize) -> f64 {
+    let fwd: f64 = widths.iter().map(|(i, o)| 2.0 * (b * i * o) as f64).sum();
+    3.0 * fwd - 2.0 * (b * widths[0].0 * widths[0].1) as f64
+}
+
+/// Runs `workload` (`gemm`, `mlp`, `ensemble`, `cvae`) for `steps` timed steps.
+pub fn run(workload: &str, steps: usize, threads: usize) -> Result<Value> {
+    let (secs, flops_per_step, timed) = match workload {
+        "gemm" => {
+            // [1000×750]·[750×750], one GEMM per thread at a time (ours are single-threaded).
+            let (m, k, n) = (1000, 750, 750);
+            let a = rand(m * k, 1);
+            let b = rand(k * n, 2);
+            let t0 = Instant::now();
+            (0..steps * threads).into_par_iter().for_each(|_| {
+                let mut c = vec![0.0; m * n];
+                gemm(m, k, n, &a, false, &b, false, 0.0, &mut c);
+                std::hint::black_box(&c);
+            });
+            (t0.elapsed().as_secs_f64(), 2.0 * (m * k * n) as f64 * threads as f64, steps)
+        }
+        "mlp" => {
+            let (b, widths) = (256, [14, 256, 256, 256, 11]);
+            let mut net = Mlp::new(&widths, Activation::Relu, Activation::Linear, &mut Rng::new(0));
+            let mut adam = Adam::new(1e-3, &net.sizes());
+            let (x, y) = (rand(b * 14, 3), rand(b * 11, 4));
+            for _ in 0..50 {
+                net.mse_step(&mut adam, &x, &y, threads);
+            }
+            let t0 = Instant::now();
+            for _ in 0..steps {
+                net.mse_step(&mut adam, &x, &y, threads);
+            }
+            let w: Vec<(usize, usize)> = widths.windows(2).map(|p| (p[0], p[1])).collect();
+            (t0.elapsed().as_secs_f64(), train_flops(&w, b), steps)
+        }
+        "ensemble" => {
+            // ROMI's model: 7 × (14 → 200×4 swish → 12 mean + 12 log-var), batch 256, one epoch.
+            let (inp, out, b) = (14, 12, 256);
+            let rows = (steps * b) * 10 / 8 + 1;
+            let (x, y) = (rand(rows * inp, 5), rand(rows * out, 6));
+            let cfg = EnsembleConfig { max_epochs: 1, ..Default::default() };
+            let mut e = Ensemble::new(cfg, inp, out, 0)?;
+            let t0 = Instant::now();
+            let rep = e.train(&x, &y, 0, |_| {})?;
+            let batches = rep.train_rows.div_ceil(b);
+            let w = [(14, 200), (200, 200), (200, 200), (200, 200), (200, 24)];
+            (t0.elapsed().as_secs_f64(), 7.0 * train_flops(&w, b), batches)
+        }
+        "cvae" => {
+            // BCQ's VAE for Walker2d: [17 + 6] → 750 → 750 → 12 (×2), [17 + 12] → 750 → 750 → 6, batch 100.
+            let (sd, ad) = (17, 6);
+            let n = 10_000;
+            let (s, a) = (rand(n * sd, 7), rand(n * ad, 8).iter().map(|v| v.tanh() * 0.9).collect::<Vec<_>>());
+            let mut c = Cvae::new(CvaeConfig { steps: 20, ..Default::default() }, sd, ad, 0);
+            c.train(&s, &a, 0, 1000, |_, _| {})?;
+            c.cfg.steps = steps;
+            let t0 = Instant::now();
+            c.train(&s, &a, 1, 1000, |_, _| {})?;
+            let w = [(23, 750), (750, 750), (750, 24), (29, 750), (750, 750), (750, 6)];
+            (t0.elapsed().as_secs_f64(), train_flops(&w, 100), steps)
+        }
+        other => {
+            return Err(Error::Invalid(format!("bench-nn: unknown workload `{other}` (gemm, mlp, ensemble, cvae)")));
+        }
+    };
+    let sps = timed as f64 / secs;
+    Ok(json!({
+        "impl": "cari", "workload": workload, "threads": threads, "steps": timed, "seconds": secs,
+        "steps_per_s": sps, "gflops": sps * flops_per_step / 1e9,
+    }))
+}

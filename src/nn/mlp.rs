@@ -1,0 +1,179 @@
+//! A plain multi-layer perceptron on [`Dense`] layers with a data-parallel gradient over a
+//! fixed number of batch shards (summed in shard order: thread-count independent). The
+//! building block for BCQ's actor and critics and for the nn benchmarks.
+
+use super::Adam;
+use super::dense::{Activation, Dense, DenseGrad};
+use crate::rng::Rng;
+use rayon::prelude::*;
+
+/// Layers in order.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Mlp {
+    /// The layers.
+    pub layers: Vec<Dense>,
+}
+
+impl Mlp {
+    /// `widths = [in, h1, …, out]`, `act` on hidden layers, `out_act` on the last.
+    pub fn new(widths: &[usize], act: Activation, out_act: Activation, rng: &mut Rng) -> Self {
+        let n = widths.len() - 1;
+        let layers = (0..n)
+            .map(|i| Dense::uniform(widths[i], widths[i + 1], if i + 1 == n { out_act } else { act }, rng))
+            .collect();
+        Mlp { layers }
+    }
+
+    /// Input width.
+    pub fn inp(&self) -> usize {
+        self.layers[0].inp
+    }
+    /// Output width.
+    pub fn out(&self) -> usize {
+        self.layers.last().expect("layers").out
+    }
+
+    /// Forward pass.
+    pub fn forward(&self, x: &[f32], rows: usize) -> Vec<f32> {
+        let mut h = x.to_vec();
+        for l in &self.layers {
+            h = l.infer(&h, rows);
+        }
+        h
+    }
+
+    /// Forward + backward for `dloss(out) -> dout`; returns (grads, dinput).
+    pub fn grad(
+        &self,
+        x: &[f32],
+        rows: usize,
+        dloss: impl Fn(&[f32]) -> Vec<f32>,
+        need_dx: bool,
+    ) -> (Vec<DenseGrad>, Vec<f32>) {
+        let mut xs = Vec::with_capacity(self.layers.len());
+        let mut zs = Vec::with_capacity(self.layers.len());
+        let mut h = x.to_vec();
+        for l in &self.layers {
+            let (z, a) = l.forward(&h, rows);
+            xs.push(h);
+            zs.push(z);
+            h = a;
+        }
+        let mut d = dloss(&h);
+        let mut g: Vec<DenseGrad> = self.layers.iter().map(|l| l.zero_grad()).collect();
+        for i in (0..self.layers.len()).rev() {
+            d = self.layers[i].backward(&xs[i], &zs[i], &d, rows, &mut g[i], i > 0 || need_dx);
+        }
+        (g, d)
+    }
+
+    /// Parameter sizes (for [`Adam::new`]).
+    pub fn sizes(&self) -> Vec<usize> {
+        self.layers.iter().flat_map(|l| [l.w.len(), l.b.len()]).collect()
+    }
+
+    /// Applies summed gradients with Adam.
+    pub fn apply(&mut self, adam: &mut Adam, g: &[DenseGrad]) {
+        let gs: Vec<&[f32]> = g.iter().flat_map(|g| [&g.w[..], &g.b[..]]).collect();
+        let mut ps: Vec<&mut [f32]> = self.layers.iter_mut().flat_map(|l| [&mut l.w[..], &mut l.b[..]]).collect();
+        adam.step(&mut ps, &gs);
+    }
+
+    /// One MSE regression step on a batch split into `shards` (gradients summed in order).
+    pub fn mse_step(&mut self, adam: &mut Adam, x: &[f32], y: &[f32], shards: usize) -> f64 {
+        let (inp, out) = (self.inp(), self.out());
+        let rows = y.len() / out;
+        let per = rows.div_ceil(shards.max(1));
+        let scale = 1.0 / (rows * out) as f32;
+        let parts: Vec<(Vec<DenseGrad>, f64)> = (0..shards.max(1))
+            .into_par_iter()
+            .filter_map(|k| {
+                let (lo, hi) = (k * per, ((k + 1) * per).min(rows));
+                (lo < hi).then(|| {
+                    let yk = &y[lo * out..hi * out];
+                    let loss = std::cell::Cell::new(0.0f64);
+                    let (g, _) = self.grad(
+                        &x[lo * inp..hi * inp],
+                        hi - lo,
+                        |o| {
+                            let mut l = 0.0f64;
+                            let d = o
+                                .iter()
+                                .zip(yk)
+                                .map(|(p, t)| {
+                                    l += ((p - t) * (p - t) * scale) as f64;
+                                    2.0 * (p - t) * scale
+                                })
+                                .collect();
+                            loss.set(l);
+                            d
+                        },
+                        false,
+                    );
+                    (g, loss.get())
+                })
+            })
+            .collect();
+        let mut it = parts.into_iter();
+        let (mut g, mut loss) = it.next().expect("a shard");
+        for (gk, lk) in it {
+            add_grads(&mut g, &gk);
+            loss += lk;
+        }
+        self.apply(adam, &g);
+        loss
+    }
+}
+
+/// `a += b`, layer by layer.
+pub fn add_grads(a: &mut [DenseGrad], b: &[DenseGrad]) {
+    for (x, y) in a.iter_mut().zip(b) {
+        x.w.iter_mut().zip(&y.w).for_each(|(p, q)| *p += q);
+        x.b.iter_mut().zip(&y.b).for_each(|(p, q)| *p += q);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn input_gradient_matches_finite_differences() {
+        let mut r = Rng::new(1);
+        let m = Mlp::new(&[4, 7, 5, 2], Activation::Relu, Activation::Tanh, &mut r);
+        let x: Vec<f32> = (0..3 * 4).map(|_| r.normal() as f32).collect();
+        let f = |x: &[f32]| m.forward(x, 3).iter().map(|v| *v as f64).sum::<f64>();
+        let (_, dx) = m.grad(&x, 3, |o| vec![1.0; o.len()], true);
+        for i in 0..x.len() {
+            let (mut xp, mut xm) = (x.clone(), x.clone());
+            xp[i] += 1e-3;
+            xm[i] -= 1e-3;
+            let num = (f(&xp) - f(&xm)) / 2e-3;
+            assert!((num - dx[i] as f64).abs() < 1e-2 * num.abs().max(0.1), "dx[{i}]: {} vs {num}", dx[i]);
+        }
+    }
+
+    #[test]
+    fn sharded_steps_equal_for_any_thread_count_and_learn() {
+        let mut r = Rng::new(2);
+        let x: Vec<f32> = (0..64 * 3).map(|_| r.normal() as f32).collect();
+        let y: Vec<f32> = x.chunks(3).map(|c| c[0] * 0.5 - c[1] * c[2] * 0.2).collect();
+        let run = |threads: usize| {
+            let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+            pool.install(|| {
+                let mut m = Mlp::new(&[3, 16, 16, 1], Activation::Relu, Activation::Linear, &mut Rng::new(3));
+                let mut adam = Adam::new(1e-2, &m.sizes());
+                let first = m.mse_step(&mut adam, &x, &y, 2);
+                let mut last = first;
+                for _ in 0..300 {
+                    last = m.mse_step(&mut adam, &x, &y, 2);
+                }
+                (m, first, last)
+            })
+        };
+        let (a, first, last) = run(1);
+        let (b, _, _) = run(2);
+        assert_eq!(a, b);
+        assert!(last < 0.1 * first, "{first} -> {last}");
+    }
+}
