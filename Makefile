@@ -1,6 +1,7 @@
 # Make is the driver only: the cache logic lives in `cari` (DESIGN.md §5).
 ENV     ?= hopper-medium
 PROFILE ?= smoke
+METHOD  ?= cari
 SEED    ?= 0
 SET     ?=
 CARGO   ?= cargo
@@ -10,7 +11,7 @@ PY      := .venv/bin/python
 .PHONY: setup build pipeline status test lint bench clean-runs help
 
 help:
-	@echo "make pipeline ENV=hopper-medium [PROFILE=smoke|local|paper] [SEED=0]  - run one pipeline cell"
+	@echo "make pipeline ENV=hopper-medium [METHOD=cari|romi|fomi|bcq] [PROFILE=smoke|local|paper] [SEED=0]"
 	@echo "make status   ENV=...                                                   - what is up to date, and why not"
 	@echo "make test                                                               - all tests"
 	@echo "make bench                                                              - benchmarks beside the references"
@@ -22,10 +23,10 @@ build: setup
 	$(CARGO) build --release --locked
 
 pipeline: build
-	$(BIN) pipeline --env $(ENV) --profile $(PROFILE) --seed $(SEED) $(foreach s,$(SET),--set $(s))
+	$(BIN) pipeline --env $(ENV) --method $(METHOD) --profile $(PROFILE) --seed $(SEED) $(foreach s,$(SET),--set $(s))
 
 status: build
-	$(BIN) status --env $(ENV) --profile $(PROFILE) --seed $(SEED) $(foreach s,$(SET),--set $(s))
+	$(BIN) status --env $(ENV) --method $(METHOD) --profile $(PROFILE) --seed $(SEED) $(foreach s,$(SET),--set $(s))
 
 test: setup
 	$(CARGO) fmt --check

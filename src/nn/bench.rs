@@ -39,7 +39,7 @@ pub fn run(workload: &str, steps: usize, threads: usize) -> Result<Value> {
                 gemm(m, k, n, &a, false, &b, false, 0.0, &mut c);
                 std::hint::black_box(&c);
             });
-            (t0.elapsed().as_secs_f64(), 2.0 * (m * k * n) as f64 * threads as f64, steps)
+            (t0.elapsed().as_secs_f64(), 2.0 * (m * k * n) as f64, steps * threads)
         }
         "mlp" => {
             let (b, widths) = (256, [14, 256, 256, 256, 11]);

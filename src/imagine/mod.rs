@@ -1,0 +1,273 @@
+//! Model imagination (DESIGN.md §8; research/anchors.md §1.4): rollouts from a fitted dynamics
+//! ensemble, written as Parquet shards in the transition schema plus `horizon`.
+//!
+//! Reverse (ROMI/CARI): start from dataset states s′ drawn in proportion to their trajectory's
+//! return weight, pick an action (uniform or the reverse CVAE), predict the previous state and
+//! reward with one random elite per sample (a Gaussian sample, as ROMI), store (s, a, s′, r̂)
+//! and continue backwards from s. A sample stops when the termination function fails on the
+//! later state of a step (`done`, stored as the row's terminal). Forward (FOMI) is the same with
+//! time running forwards. Start states come in chunks; chunk `k` uses the stream
+//! (seed, "imagine", k) and chunks run in parallel in fixed waves, so the shards do not depend
+//! on the thread count.
+
+use crate::data::{Domain, Transitions};
+use crate::envs::EnvName;
+use crate::error::{Error, Result};
+use crate::models::Ensemble;
+use crate::models::cvae::Cvae;
+use crate::models::fit::Direction;
+use crate::rng::Rng;
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+/// Rollout settings.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ImagineConfig {
+    /// Steps per rollout (paper: 5; CDG's CARI: Hopper 1, Walker2d 7).
+    pub horizon: usize,
+    /// Start states per chunk (ROMI: 1000).
+    pub chunk: usize,
+    /// Stop once D_model has this many rows (ROMI: 4e6).
+    pub target_rows: usize,
+    /// Draw start states ∝ trajectory-return weight (ROMI) instead of uniformly.
+    pub weighted_starts: bool,
+}
+
+/// What a set of rollouts did.
+#[derive(Debug, Clone, Default, Serialize, Deserialize)]
+pub struct RolloutStats {
+    /// Rows produced.
+    pub rows: usize,
+    /// Rollouts started.
+    pub rollouts: usize,
+    /// Rollouts stopped before the horizon by the termination function.
+    pub cut_short: usize,
+    /// Reward range.
+    pub reward_min: f32,
+    /// Reward range.
+    pub reward_max: f32,
+    /// Smallest imagined state value.
+    pub state_min: f32,
+    /// Largest imagined state value.
+    pub state_max: f32,
+}
+
+/// ROMI's return weight per row: the row's trajectory return, min-max normalised to [0, 1]
+/// over trajectories (`(R − R_min) / max(1, R_max − R_min)`).
+pub fn return_weights(t: &Transitions) -> Vec<f32> {
+    let rets = t.episode_returns();
+    let (lo, hi) = rets.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), r| (a.min(*r), b.max(*r)));
+    let span = (hi - lo).max(1.0);
+    let mut w = Vec::with_capacity(t.len());
+    let mut k = 0usize;
+    for i in 0..t.len() {
+        if i > 0 && t.episode[i] != t.episode[i - 1] {
+            k += 1;
+        }
+        w.push(((rets[k] - lo) / span) as f32);
+    }
+    w
+}
+
+/// Draws `n` indices ∝ `cdf` increments (binary search on the cumulative weights).
+fn draw(cdf: &[f64], n: usize, rng: &mut Rng) -> Vec<usize> {
+    let total = *cdf.last().expect("non-empty");
+    (0..n)
+        .map(|_| {
+            let u = rng.uniform() * total;
+            cdf.partition_point(|c| *c <= u).min(cdf.len() - 1)
+        })
+        .collect()
+}
+
+/// The rollout policy.
+pub enum ActionSource<'a> {
+    /// Uniform in [−1, 1].
+    Uniform,
+    /// Samples from a fitted CVAE (z clipped to ±0.5).
+    Cvae(&'a Cvae),
+}
+
+/// One chunk of rollouts.
+#[allow(clippy::too_many_arguments)]
+fn chunk(
+    data: &Transitions,
+    weights: &[f32],
+    cdf: &[f64],
+    model: &Ensemble,
+    policy: &ActionSource,
+    env: EnvName,
+    dir: Direction,
+    cfg: &ImagineConfig,
+    seed: u64,
+    k: u64,
+) -> (Transitions, RolloutStats) {
+    let (od, ad) = (data.obs_dim, data.act_dim);
+    let mut rng = Rng::stream(seed, "imagine", k);
+    let starts = draw(cdf, cfg.chunk, &mut rng);
+    let mut cur: Vec<f32> = Vec::with_capacity(starts.len() * od);
+    for &i in &starts {
+        cur.extend_from_slice(match dir {
+            Direction::Reverse => data.next_obs(i),
+            Direction::Forward => data.obs(i),
+        });
+    }
+    let mut alive: Vec<usize> = (0..starts.len()).collect();
+    let mut out = Transitions { obs_dim: od, act_dim: ad, horizon: Some(Vec::new()), weight: Some(Vec::new()), ..Default::default() };
+    let mut st = RolloutStats { rollouts: starts.len(), reward_min: f32::INFINITY, reward_max: f32::NEG_INFINITY, state_min: f32::INFINITY, state_max: f32::NEG_INFINITY, ..Default::default() };
+    for h in 0..cfg.horizon {
+        if alive.is_empty() {
+            break;
+        }
+        let n = alive.len();
+        let mut s = Vec::with_capacity(n * od);
+        for &j in &alive {
+            s.extend_from_slice(&cur[j * od..(j + 1) * od]);
+        }
+        let acts: Vec<f32> = match policy {
+            ActionSource::Uniform => (0..n * ad).map(|_| rng.range(-1.0, 1.0) as f32).collect(),
+            ActionSource::Cvae(c) => c.sample(&s, &mut rng),
+        };
+        let mut x = Vec::with_capacity(n * (od + ad));
+        for r in 0..n {
+            x.extend_from_slice(&s[r * od..(r + 1) * od]);
+            x.extend_from_slice(&acts[r * ad..(r + 1) * ad]);
+        }
+        // One random elite per sample: predict with every elite, pick per row.
+        let pick: Vec<usize> = (0..n).map(|_| rng.below(model.elites.len() as u64) as usize).collect();
+        let preds: Vec<(Vec<f32>, Vec<f32>)> = model.elites.iter().map(|&m| model.predict_member(m, &x)).collect();
+        let d = model.out;
+        let mut next_alive = Vec::with_capacity(n);
+        for (r, &j) in alive.iter().enumerate() {
+            let (mu, lv) = (&preds[pick[r]].0, &preds[pick[r]].1);
+            let sample: Vec<f32> = (0..d).map(|q| mu[r * d + q] + (0.5 * lv[r * d + q]).exp() * rng.normal() as f32).collect();
+            let here = &s[r * od..(r + 1) * od];
+            let other: Vec<f32> = (0..od).map(|q| here[q] + sample[1 + q]).collect();
+            let (o, nx) = match dir {
+                Direction::Reverse => (other.as_slice(), here),
+                Direction::Forward => (here, other.as_slice()),
+            };
+            let later = nx;
+            let done = !env.obs_is_healthy(later);
+            let rew = sample[0];
+            if !(rew.is_finite() && other.iter().all(|v| v.is_finite())) {
+                st.cut_short += 1;
+                continue;
+            }
+            out.observations.extend_from_slice(o);
+            out.next_observations.extend_from_slice(nx);
+            out.actions.extend_from_slice(&acts[r * ad..(r + 1) * ad]);
+            out.rewards.push(rew);
+            out.terminals.push(done);
+            out.timeouts.push(false);
+            out.episode.push((k as usize * cfg.chunk + j) as u32);
+            out.step.push(h as u32);
+            out.domain.push(data.domain[starts[j]]);
+            out.horizon.as_mut().expect("set").push((h + 1) as u8);
+            out.weight.as_mut().expect("set").push(weights[starts[j]]);
+            st.reward_min = st.reward_min.min(rew);
+            st.reward_max = st.reward_max.max(rew);
+            for v in &other {
+                st.state_min = st.state_min.min(*v);
+                st.state_max = st.state_max.max(*v);
+            }
+            // Continue from the new state unless the step ended the rollout.
+            let continues = match dir {
+                Direction::Reverse => env.obs_is_healthy(&other),
+                Direction::Forward => !done,
+            };
+            if continues && !done {
+                cur[j * od..(j + 1) * od].copy_from_slice(&other);
+                next_alive.push(j);
+            } else if h + 1 < cfg.horizon {
+                st.cut_short += 1;
+            }
+        }
+        alive = next_alive;
+    }
+    st.rows = out.len();
+    (out, st)
+}
+
+/// Runs rollouts until `cfg.target_rows` rows exist (the last chunk is trimmed to fit).
+pub fn imagine(data: &Transitions, model: &Ensemble, policy: &ActionSource, env: EnvName, dir: Direction, cfg: &ImagineConfig, seed: u64) -> Result<(Transitions, RolloutStats)> {
+    if data.obs_dim + data.act_dim != model.inp {
+        return Err(Error::Invalid(format!(
+            "imagine: model input width {} does not match the data's obs+act width {}",
+            model.inp,
+            data.obs_dim + data.act_dim
+        )));
+    }
+    if cfg.horizon == 0 || cfg.chunk == 0 || cfg.target_rows == 0 || cfg.horizon > 255 {
+        return Err(Error::Invalid("imagine: horizon (1..=255), chunk and target_rows must be > 0".into()));
+    }
+    let weights = return_weights(data);
+    let mut cdf = Vec::with_capacity(data.len());
+    let mut acc = 0.0f64;
+    for (i, w) in weights.iter().enumerate() {
+        // Terminal rows' s′ is not a valid reverse start (it may be another episode's state).
+        let ok = !(dir == Direction::Reverse && data.terminals[i]);
+        acc += if !ok { 0.0 } else if cfg.weighted_starts { *w as f64 } else { 1.0 };
+        cdf.push(acc);
+    }
+    if acc <= 0.0 {
+        return Err(Error::Invalid("imagine: no start state has positive weight".into()));
+    }
+    const WAVE: u64 = 8;
+    let mut out = Transitions { obs_dim: data.obs_dim, act_dim: data.act_dim, horizon: Some(vec![]), weight: Some(vec![]), ..Default::default() };
+    let mut total = RolloutStats { reward_min: f32::INFINITY, reward_max: f32::NEG_INFINITY, state_min: f32::INFINITY, state_max: f32::NEG_INFINITY, ..Default::default() };
+    let mut next = 0u64;
+    let pb = crate::progress::bar(cfg.target_rows as u64, "imagine");
+    while out.len() < cfg.target_rows {
+        let parts: Vec<(Transitions, RolloutStats)> =
+            (next..next + WAVE).into_par_iter().map(|k| chunk(data, &weights, &cdf, model, policy, env, dir, cfg, seed, k)).collect();
+        next += WAVE;
+        let mut produced = 0;
+        for (t, s) in parts {
+            if out.len() >= cfg.target_rows {
+                break;
+            }
+            produced += t.len();
+            let t = if out.len() + t.len() > cfg.target_rows { t.select(&(0..cfg.target_rows - out.len()).collect::<Vec<_>>()) } else { t };
+            extend(&mut out, &t);
+            total.rollouts += s.rollouts;
+            total.cut_short += s.cut_short;
+            total.reward_min = total.reward_min.min(s.reward_min);
+            total.reward_max = total.reward_max.max(s.reward_max);
+            total.state_min = total.state_min.min(s.state_min);
+            total.state_max = total.state_max.max(s.state_max);
+        }
+        if produced == 0 {
+            return Err(Error::Invalid("imagine: a whole wave of rollouts produced no rows (model diverged?)".into()));
+        }
+        pb.set_position(out.len() as u64);
+    }
+    pb.finish_and_clear();
+    total.rows = out.len();
+    Ok((out, total))
+}
+
+/// Appends rows keeping episode ids as they are (rollout ids are already unique).
+fn extend(a: &mut Transitions, b: &Transitions) {
+    a.observations.extend_from_slice(&b.observations);
+    a.next_observations.extend_from_slice(&b.next_observations);
+    a.actions.extend_from_slice(&b.actions);
+    a.rewards.extend_from_slice(&b.rewards);
+    a.terminals.extend_from_slice(&b.terminals);
+    a.timeouts.extend_from_slice(&b.timeouts);
+    a.episode.extend_from_slice(&b.episode);
+    a.step.extend_from_slice(&b.step);
+    a.domain.extend_from_slice(&b.domain);
+    if let (Some(x), Some(y)) = (a.horizon.as_mut(), b.horizon.as_ref()) {
+        x.extend_from_slice(y);
+    }
+    if let (Some(x), Some(y)) = (a.weight.as_mut(), b.weight.as_ref()) {
+        x.extend_from_slice(y);
+    }
+}
+
+/// The domain recorded for imagined rows is the start row's; exposed for tests.
+pub fn start_domain(t: &Transitions, i: usize) -> Domain {
+    t.domain[i]
+}
