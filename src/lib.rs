@@ -7,6 +7,7 @@
 pub mod data;
 pub mod envs;
 pub mod error;
+pub mod imagine;
 pub mod models;
 pub mod nn;
 pub mod pipeline;

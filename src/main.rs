@@ -79,6 +79,14 @@ enum Cmd {
     /// (s → a) for forward ones. Cached like a pipeline stage: OUT gets policy.safetensors,
     /// training-log.csv and manifest.json.
     FitRolloutPolicy(FitPolicyArgs),
+    /// Model rollouts from a fitted ensemble (reverse: ROMI/CARI, forward: FOMI, from the
+    /// model's direction) written as OUT/source=imagined/part-NNNNN.parquet, with per-shard
+    /// statistics in OUT/manifest.json. Start states ∝ trajectory-return weight; one random
+    /// elite per sample; a rollout stops when the termination function fails on a later state.
+    Imagine(ImagineArgs),
+    /// D_total = D_env ∪ D_model as a hive directory OUT/data/source={real,imagined}/ made of
+    /// hard links (no copy): `pl.scan_parquet(OUT/data, hive_partitioning=True)`.
+    Merge(MergeArgs),
     /// Time one nn workload (gemm, mlp, ensemble, cvae) and print JSON; used by `make bench`.
     #[command(hide = true)]
     BenchNn {
@@ -154,6 +162,56 @@ struct FitPolicyArgs {
     /// Refit even if up to date.
     #[arg(long)]
     force: bool,
+}
+
+#[derive(Args, Debug)]
+struct ImagineArgs {
+    /// Real data (start states; cari schema).
+    #[arg(long)]
+    data: PathBuf,
+    /// Fitted model: model.safetensors or its stage dir.
+    #[arg(long)]
+    model: PathBuf,
+    /// CVAE rollout policy (policy.safetensors or its dir); uniform actions without it.
+    #[arg(long)]
+    policy: Option<PathBuf>,
+    /// Robot (termination function).
+    #[arg(long, value_enum)]
+    env: EnvName,
+    /// Rollout horizon.
+    #[arg(long, default_value_t = 5)]
+    horizon: usize,
+    /// Rows of imagined data to produce.
+    #[arg(long)]
+    rows: usize,
+    /// Start states per chunk.
+    #[arg(long, default_value_t = 1000)]
+    chunk: usize,
+    /// Draw start states uniformly instead of ∝ return weight.
+    #[arg(long)]
+    uniform_starts: bool,
+    /// Output directory (a stage dir).
+    #[arg(long)]
+    out: PathBuf,
+    /// Seed.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Rerun even if up to date.
+    #[arg(long)]
+    force: bool,
+}
+
+#[derive(Args, Debug)]
+struct MergeArgs {
+    /// Real data (Parquet file).
+    #[arg(long)]
+    real: PathBuf,
+    /// An imagine output directory.
+    #[arg(long)]
+    imagined: PathBuf,
+    /// Output directory.
+    #[arg(long)]
+    out: PathBuf,
 }
 
 #[derive(Args, Debug)]
@@ -591,6 +649,57 @@ fn run(cli: Cli) -> Result<()> {
                     );
                 }
             }
+        }
+        Cmd::Imagine(a) => {
+            let file = |p: &PathBuf, f: &str| if p.is_dir() { p.join(f) } else { p.clone() };
+            let model = file(&a.model, cari::pipeline::stages::MODEL_FILE);
+            let policy = a.policy.as_ref().map(|p| file(p, cari::pipeline::stages::POLICY_FILE));
+            let ic = cari::imagine::ImagineConfig {
+                horizon: a.horizon,
+                chunk: a.chunk,
+                target_rows: a.rows,
+                weighted_starts: !a.uniform_starts,
+            };
+            let mut inputs = vec![("data".to_string(), a.data.clone()), ("model".to_string(), model.clone())];
+            if let Some(p) = &policy {
+                inputs.push(("policy".into(), p.clone()));
+            }
+            let stage = cari::pipeline::Stage {
+                name: "imagine".into(),
+                dir: a.out.clone(),
+                inputs,
+                config: json!({ "env": a.env, "imagine": ic }),
+                seed: a.seed,
+                version: 1,
+            };
+            let footer = graph::provenance(&stage)?;
+            match stage.run(a.force, |tmp| {
+                cari::pipeline::stages::imagine(&a.data, &model, policy.as_deref(), a.env, &ic, a.seed, tmp, &footer)
+            })? {
+                Outcome::Skipped => println!("{}: up to date, nothing to do", a.out.display()),
+                Outcome::Ran(_) => {
+                    let m = cari::pipeline::read_manifest(&a.out.join(cari::pipeline::MANIFEST))?;
+                    println!(
+                        "{}: {} imagined rows, {} rollouts ({} cut short)",
+                        a.out.display(),
+                        m.metrics["rows"],
+                        m.metrics["rollouts"],
+                        m.metrics["cut_short"]
+                    );
+                }
+            }
+        }
+        Cmd::Merge(a) => {
+            let stage = cari::pipeline::Stage {
+                name: "merge".into(),
+                dir: a.out.clone(),
+                inputs: vec![("real".into(), a.real.clone()), ("imagined".into(), a.imagined.clone())],
+                config: json!({}),
+                seed: 0,
+                version: 1,
+            };
+            stage.run(false, |tmp| cari::pipeline::stages::merge(&a.real, &a.imagined, tmp))?;
+            println!("{}", a.out.join("data").display());
         }
         Cmd::BenchNn { workload, steps } => {
             let threads = rayon::current_num_threads();

@@ -1,6 +1,7 @@
 //! The cross-domain mix of CDG's `get_data` (`YanasGH/CDG: cari/utils/dataset_utils.py`):
 //! keep the first ⌊N_target · fraction⌋ target rows (medium-expert: half of them from the
 //! start and half from the end, the medium and expert parts), then append the whole source set.
+//! The mix carries ROMI's return weight per row (`weight`) and `horizon = 0`.
 
 use super::Transitions;
 use crate::error::{Error, Result};
@@ -78,5 +79,10 @@ pub fn mix(
     t.episode = super::number_episodes(&ends).0;
     let rep = MixReport { target_rows_in: n, target_rows: t.len(), source_rows: source.len(), both_ends };
     t.append(source)?;
+    // ROMI's return weights over the mixed trajectories, and horizon 0 (= real), so real and
+    // imagined shards share one schema and `pl.scan_parquet(dir, hive_partitioning=True)` reads
+    // D_total without options.
+    t.weight = Some(crate::imagine::return_weights(&t));
+    t.horizon = Some(vec![0; t.len()]);
     Ok((t, rep))
 }

@@ -114,8 +114,21 @@ fn chunk(
         });
     }
     let mut alive: Vec<usize> = (0..starts.len()).collect();
-    let mut out = Transitions { obs_dim: od, act_dim: ad, horizon: Some(Vec::new()), weight: Some(Vec::new()), ..Default::default() };
-    let mut st = RolloutStats { rollouts: starts.len(), reward_min: f32::INFINITY, reward_max: f32::NEG_INFINITY, state_min: f32::INFINITY, state_max: f32::NEG_INFINITY, ..Default::default() };
+    let mut out = Transitions {
+        obs_dim: od,
+        act_dim: ad,
+        horizon: Some(Vec::new()),
+        weight: Some(Vec::new()),
+        ..Default::default()
+    };
+    let mut st = RolloutStats {
+        rollouts: starts.len(),
+        reward_min: f32::INFINITY,
+        reward_max: f32::NEG_INFINITY,
+        state_min: f32::INFINITY,
+        state_max: f32::NEG_INFINITY,
+        ..Default::default()
+    };
     for h in 0..cfg.horizon {
         if alive.is_empty() {
             break;
@@ -141,7 +154,8 @@ fn chunk(
         let mut next_alive = Vec::with_capacity(n);
         for (r, &j) in alive.iter().enumerate() {
             let (mu, lv) = (&preds[pick[r]].0, &preds[pick[r]].1);
-            let sample: Vec<f32> = (0..d).map(|q| mu[r * d + q] + (0.5 * lv[r * d + q]).exp() * rng.normal() as f32).collect();
+            let sample: Vec<f32> =
+                (0..d).map(|q| mu[r * d + q] + (0.5 * lv[r * d + q]).exp() * rng.normal() as f32).collect();
             let here = &s[r * od..(r + 1) * od];
             let other: Vec<f32> = (0..od).map(|q| here[q] + sample[1 + q]).collect();
             let (o, nx) = match dir {
@@ -186,17 +200,45 @@ fn chunk(
         }
         alive = next_alive;
     }
+    // Rows of one rollout together, in horizon order (easier to read; same content).
+    let mut order: Vec<usize> = (0..out.len()).collect();
+    order.sort_by_key(|&i| (out.episode[i], out.step[i]));
+    let mut out = out.select(&order);
+    if let Some(q) = &data.qpos {
+        out.qpos = Some(crate::data::StateMatrix { dim: q.dim, data: vec![f64::NAN; out.len() * q.dim] });
+    }
+    if let Some(q) = &data.qvel {
+        out.qvel = Some(crate::data::StateMatrix { dim: q.dim, data: vec![f64::NAN; out.len() * q.dim] });
+    }
     st.rows = out.len();
     (out, st)
 }
 
 /// Runs rollouts until `cfg.target_rows` rows exist (the last chunk is trimmed to fit).
-pub fn imagine(data: &Transitions, model: &Ensemble, policy: &ActionSource, env: EnvName, dir: Direction, cfg: &ImagineConfig, seed: u64) -> Result<(Transitions, RolloutStats)> {
+pub fn imagine(
+    data: &Transitions,
+    model: &Ensemble,
+    policy: &ActionSource,
+    env: EnvName,
+    dir: Direction,
+    cfg: &ImagineConfig,
+    seed: u64,
+) -> Result<(Transitions, RolloutStats)> {
     if data.obs_dim + data.act_dim != model.inp {
         return Err(Error::Invalid(format!(
             "imagine: model input width {} does not match the data's obs+act width {}",
             model.inp,
             data.obs_dim + data.act_dim
+        )));
+    }
+    if data.obs_dim != env.obs_dim() || data.act_dim != env.act_dim() {
+        return Err(Error::Invalid(format!(
+            "imagine: the data has obs/act widths {}/{}, but {} has {}/{}",
+            data.obs_dim,
+            data.act_dim,
+            env.as_str(),
+            env.obs_dim(),
+            env.act_dim()
         )));
     }
     if cfg.horizon == 0 || cfg.chunk == 0 || cfg.target_rows == 0 || cfg.horizon > 255 {
@@ -208,20 +250,40 @@ pub fn imagine(data: &Transitions, model: &Ensemble, policy: &ActionSource, env:
     for (i, w) in weights.iter().enumerate() {
         // Terminal rows' s′ is not a valid reverse start (it may be another episode's state).
         let ok = !(dir == Direction::Reverse && data.terminals[i]);
-        acc += if !ok { 0.0 } else if cfg.weighted_starts { *w as f64 } else { 1.0 };
+        acc += if !ok {
+            0.0
+        } else if cfg.weighted_starts {
+            *w as f64
+        } else {
+            1.0
+        };
         cdf.push(acc);
     }
     if acc <= 0.0 {
         return Err(Error::Invalid("imagine: no start state has positive weight".into()));
     }
     const WAVE: u64 = 8;
-    let mut out = Transitions { obs_dim: data.obs_dim, act_dim: data.act_dim, horizon: Some(vec![]), weight: Some(vec![]), ..Default::default() };
-    let mut total = RolloutStats { reward_min: f32::INFINITY, reward_max: f32::NEG_INFINITY, state_min: f32::INFINITY, state_max: f32::NEG_INFINITY, ..Default::default() };
+    let mut out = Transitions {
+        obs_dim: data.obs_dim,
+        act_dim: data.act_dim,
+        horizon: Some(vec![]),
+        weight: Some(vec![]),
+        ..Default::default()
+    };
+    let mut total = RolloutStats {
+        reward_min: f32::INFINITY,
+        reward_max: f32::NEG_INFINITY,
+        state_min: f32::INFINITY,
+        state_max: f32::NEG_INFINITY,
+        ..Default::default()
+    };
     let mut next = 0u64;
     let pb = crate::progress::bar(cfg.target_rows as u64, "imagine");
     while out.len() < cfg.target_rows {
-        let parts: Vec<(Transitions, RolloutStats)> =
-            (next..next + WAVE).into_par_iter().map(|k| chunk(data, &weights, &cdf, model, policy, env, dir, cfg, seed, k)).collect();
+        let parts: Vec<(Transitions, RolloutStats)> = (next..next + WAVE)
+            .into_par_iter()
+            .map(|k| chunk(data, &weights, &cdf, model, policy, env, dir, cfg, seed, k))
+            .collect();
         next += WAVE;
         let mut produced = 0;
         for (t, s) in parts {
@@ -229,7 +291,11 @@ pub fn imagine(data: &Transitions, model: &Ensemble, policy: &ActionSource, env:
                 break;
             }
             produced += t.len();
-            let t = if out.len() + t.len() > cfg.target_rows { t.select(&(0..cfg.target_rows - out.len()).collect::<Vec<_>>()) } else { t };
+            let t = if out.len() + t.len() > cfg.target_rows {
+                t.select(&(0..cfg.target_rows - out.len()).collect::<Vec<_>>())
+            } else {
+                t
+            };
             extend(&mut out, &t);
             total.rollouts += s.rollouts;
             total.cut_short += s.cut_short;
@@ -248,8 +314,17 @@ pub fn imagine(data: &Transitions, model: &Ensemble, policy: &ActionSource, env:
     Ok((out, total))
 }
 
-/// Appends rows keeping episode ids as they are (rollout ids are already unique).
+/// Appends rows keeping episode ids as they are (rollout ids are already unique). Imagined
+/// rows carry NaN `qpos`/`qvel` when the real data has those columns: the simulator state of an
+/// imagined row is unknown, and one schema across shards keeps hive scans simple.
 fn extend(a: &mut Transitions, b: &Transitions) {
+    for (x, y) in [(&mut a.qpos, &b.qpos), (&mut a.qvel, &b.qvel)] {
+        match (x.as_mut(), y) {
+            (Some(x), Some(y)) => x.data.extend_from_slice(&y.data),
+            (None, Some(y)) if a.rewards.is_empty() => *x = Some(y.clone()),
+            _ => {}
+        }
+    }
     a.observations.extend_from_slice(&b.observations);
     a.next_observations.extend_from_slice(&b.next_observations);
     a.actions.extend_from_slice(&b.actions);

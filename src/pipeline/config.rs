@@ -131,6 +131,44 @@ pub enum RolloutPolicyKind {
     Cvae,
 }
 
+/// A method's imagination settings (its `[imagine]` table).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct MethodImagine {
+    /// Rollout horizon per robot (paper: 5; CDG's CARI code: Hopper 1, Walker2d 7).
+    pub horizon: PerEnv<usize>,
+    /// Start states drawn ∝ trajectory-return weight (ROMI's prioritisation).
+    #[serde(default = "yes")]
+    pub weighted_starts: bool,
+    /// Start states per rollout chunk (ROMI: 1000).
+    #[serde(default = "thousand")]
+    pub chunk: usize,
+}
+
+fn thousand() -> usize {
+    1000
+}
+
+/// A value per robot.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PerEnv<T> {
+    /// Hopper's value.
+    pub hopper: T,
+    /// Walker2d's value.
+    pub walker2d: T,
+}
+
+impl<T: Copy> PerEnv<T> {
+    /// The value for `env`.
+    pub fn get(&self, env: crate::envs::EnvName) -> T {
+        match env {
+            crate::envs::EnvName::Hopper => self.hopper,
+            crate::envs::EnvName::Walker2d => self.walker2d,
+        }
+    }
+}
+
 /// Compute budget of a profile (DESIGN.md §10).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -141,6 +179,8 @@ pub struct BudgetConfig {
     pub model_max_rows: usize,
     /// Gradient steps of the CVAE rollout policy (ROMI: 5e5).
     pub rollout_policy_steps: usize,
+    /// Rows of imagined data D_model (ROMI: 4e6).
+    pub imagine_rows: usize,
 }
 
 /// The resolved config of one pipeline cell.
@@ -175,11 +215,26 @@ pub struct PipelineConfig {
     /// Rollout policy per robot (methods with a model).
     #[serde(default)]
     pub rollout_policy: Option<RolloutPolicyConfig>,
+    /// Imagination (methods with a model).
+    #[serde(default)]
+    pub imagine: Option<MethodImagine>,
     /// Compute budget.
     pub budget: BudgetConfig,
 }
 
 impl PipelineConfig {
+    /// The `imagine` stage config, if the method imagines.
+    pub fn imagine_config(&self) -> Option<crate::imagine::ImagineConfig> {
+        self.model.as_ref()?;
+        let im = self.imagine.as_ref()?;
+        Some(crate::imagine::ImagineConfig {
+            horizon: im.horizon.get(self.env),
+            chunk: im.chunk,
+            target_rows: self.budget.imagine_rows,
+            weighted_starts: im.weighted_starts,
+        })
+    }
+
     /// The CVAE config when this cell's method uses a CVAE rollout policy.
     pub fn cvae_config(&self) -> Option<crate::models::cvae::CvaeConfig> {
         let rp = self.rollout_policy.as_ref()?;

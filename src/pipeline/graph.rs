@@ -49,6 +49,10 @@ pub enum Task {
     FitModel,
     /// Fit the CVAE rollout policy on the mix.
     FitRolloutPolicy,
+    /// Model rollouts → imagined shards.
+    Imagine,
+    /// D_total = D_env ∪ D_model (hive directory of links).
+    Merge,
 }
 
 /// A stage with its task.
@@ -156,7 +160,7 @@ pub fn plan(cfg: &PipelineConfig) -> Result<Vec<Planned>> {
             inputs: vec![("target".into(), converted[0].clone()), ("source".into(), converted[1].clone())],
             config: json!({ "target_fraction": cfg.mix.target_fraction, "both_ends": cfg.level == Level::MediumExpert }),
             seed: cfg.seed,
-            version: 1,
+            version: 2,
         },
         task: Task::Mix,
     });
@@ -184,6 +188,44 @@ pub fn plan(cfg: &PipelineConfig) -> Result<Vec<Planned>> {
                     version: 1,
                 },
                 task: Task::FitRolloutPolicy,
+            });
+        }
+        if let Some(ic) = cfg.imagine_config() {
+            let mdir = root.join(&cfg.method);
+            let mut inputs = vec![
+                ("data".to_string(), root.join("mix").join("data.parquet")),
+                ("model".to_string(), root.join(format!("fit-model-{}", mc.label())).join(super::stages::MODEL_FILE)),
+            ];
+            if cfg.cvae_config().is_some() {
+                inputs.push((
+                    "policy".into(),
+                    root.join(format!("fit-rollout-policy-{}", mc.direction.as_str())).join(super::stages::POLICY_FILE),
+                ));
+            }
+            out.push(Planned {
+                stage: Stage {
+                    name: "imagine".into(),
+                    dir: mdir.join("imagine"),
+                    inputs,
+                    config: json!({ "env": cfg.env, "imagine": ic }),
+                    seed: cfg.seed,
+                    version: 1,
+                },
+                task: Task::Imagine,
+            });
+            out.push(Planned {
+                stage: Stage {
+                    name: "merge".into(),
+                    dir: mdir.join("merge"),
+                    inputs: vec![
+                        ("real".into(), root.join("mix").join("data.parquet")),
+                        ("imagined".into(), mdir.join("imagine")),
+                    ],
+                    config: json!({}),
+                    seed: cfg.seed,
+                    version: 1,
+                },
+                task: Task::Merge,
             });
         }
     }
@@ -268,6 +310,22 @@ fn run_task(cfg: &PipelineConfig, p: &Planned, tmp: &Path) -> Result<Value> {
             let cc = cfg.cvae_config().expect("planned only with a CVAE");
             super::stages::fit_rollout_policy(&p.stage.inputs[0].1, mc.direction, &cc, cfg.seed, tmp)
         }
+        Task::Imagine => {
+            let ic = cfg.imagine_config().expect("planned only with imagine");
+            let policy = p.stage.inputs.iter().find(|(l, _)| l == "policy").map(|(_, p)| p.as_path());
+            let footer = provenance(&p.stage)?;
+            super::stages::imagine(
+                &p.stage.inputs[0].1,
+                &p.stage.inputs[1].1,
+                policy,
+                cfg.env,
+                &ic,
+                cfg.seed,
+                tmp,
+                &footer,
+            )
+        }
+        Task::Merge => super::stages::merge(&p.stage.inputs[0].1, &p.stage.inputs[1].1, tmp),
     }
 }
 

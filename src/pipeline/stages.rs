@@ -173,3 +173,151 @@ pub fn fit_rollout_policy(
         "log": log.iter().map(|(s, l)| json!({"step": s, "recon": l.recon, "kl": l.kl})).collect::<Vec<_>>(),
     }))
 }
+
+/// Rows per imagined shard.
+pub const SHARD_ROWS: usize = 250_000;
+
+/// `imagine`: rollouts from a fitted model (and rollout policy, if any) written as
+/// `source=imagined/part-NNNNN.parquet` in `dir`, with per-shard statistics in the metrics.
+#[allow(clippy::too_many_arguments)]
+pub fn imagine(
+    data: &Path,
+    model_path: &Path,
+    policy_path: Option<&Path>,
+    env: crate::envs::EnvName,
+    cfg: &crate::imagine::ImagineConfig,
+    seed: u64,
+    dir: &Path,
+    footer: &[(String, String)],
+) -> Result<Value> {
+    use crate::imagine::{ActionSource, imagine};
+    use crate::models::Ensemble;
+    use crate::models::cvae::Cvae;
+    use crate::models::fit::Direction;
+    let t = parquet::read_table(data)?;
+    let (model, meta) = Ensemble::load(model_path)?;
+    let direction = match meta.get("direction").map(String::as_str) {
+        Some("reverse") => Direction::Reverse,
+        Some("forward") => Direction::Forward,
+        other => return Err(Error::Invalid(format!("{}: unknown direction {other:?}", model_path.display()))),
+    };
+    let cvae = match policy_path {
+        Some(p) => Some(Cvae::load(p)?.0),
+        None => None,
+    };
+    let policy = match &cvae {
+        Some(c) => ActionSource::Cvae(c),
+        None => ActionSource::Uniform,
+    };
+    let (rows, stats) = imagine(&t, &model, &policy, env, direction, cfg, seed)?;
+    let shard_dir = dir.join("source=imagined");
+    let mut shards = Vec::new();
+    for (k, a) in (0..rows.len()).step_by(SHARD_ROWS).enumerate() {
+        let b = (a + SHARD_ROWS).min(rows.len());
+        let part = rows.select(&(a..b).collect::<Vec<_>>());
+        let path = shard_dir.join(format!("part-{k:05}.parquet"));
+        parquet::write_table(&part, &path, footer)?;
+        let cut = part.horizon.as_ref().map_or(0, |h| h.iter().filter(|x| **x == 1).count());
+        let (rmin, rmax) =
+            part.rewards.iter().fold((f32::INFINITY, f32::NEG_INFINITY), |(l, h), r| (l.min(*r), h.max(*r)));
+        let (smin, smax) =
+            part.observations.iter().fold((f32::INFINITY, f32::NEG_INFINITY), |(l, h), r| (l.min(*r), h.max(*r)));
+        shards.push(json!({
+            "file": format!("source=imagined/part-{k:05}.parquet"), "rows": part.len(),
+            "reward_min": rmin, "reward_max": rmax, "state_min": smin, "state_max": smax,
+            "rows_at_horizon_1": cut, "terminals": part.terminals.iter().filter(|x| **x).count(),
+        }));
+    }
+    let mut by_h = vec![0usize; cfg.horizon + 1];
+    for h in rows.horizon.as_ref().expect("imagined rows carry horizon") {
+        by_h[*h as usize] += 1;
+    }
+    tracing::info!(
+        "imagine {}: {} rows from {} rollouts ({} cut short), reward [{:.3}, {:.3}], {} shards",
+        direction.as_str(),
+        stats.rows,
+        stats.rollouts,
+        stats.cut_short,
+        stats.reward_min,
+        stats.reward_max,
+        shards.len()
+    );
+    Ok(json!({
+        "direction": direction, "policy": if cvae.is_some() { "cvae" } else { "uniform" },
+        "rows": stats.rows, "rollouts": stats.rollouts, "cut_short": stats.cut_short,
+        "rows_per_horizon_step": &by_h[1..], "reward_min": stats.reward_min, "reward_max": stats.reward_max,
+        "state_min": stats.state_min, "state_max": stats.state_max, "shards": shards,
+    }))
+}
+
+/// `merge`: D_total = D_env ∪ D_model as a hive directory `data/source=real/…` and
+/// `data/source=imagined/…`, made of hard links to the inputs (no copy; a symlink or, last, a
+/// copy where hard links are impossible).
+pub fn merge(real: &Path, imagined_dir: &Path, dir: &Path) -> Result<Value> {
+    let link = |from: &Path, to: &Path| -> Result<&'static str> {
+        if let Some(p) = to.parent() {
+            std::fs::create_dir_all(p).at(p)?;
+        }
+        if std::fs::hard_link(from, to).is_ok() {
+            return Ok("hardlink");
+        }
+        let abs = std::fs::canonicalize(from).at(from)?;
+        if std::os::unix::fs::symlink(&abs, to).is_ok() {
+            return Ok("symlink");
+        }
+        std::fs::copy(from, to).at(to)?;
+        Ok("copy")
+    };
+    let src = imagined_dir.join("source=imagined");
+    let files = parquet::dataset_files(&src)?;
+    // One schema across partitions, or hive scans fail on missing columns: link the real table
+    // when it already has the imagined shards' columns, else write it once in their schema.
+    let mut rt = parquet::read_table(real)?;
+    let it = parquet::read_table(&files[0])?;
+    let real_out = dir.join("data/source=real/part-00000.parquet");
+    let same = parquet::schema_for(&rt) == parquet::schema_for(&it);
+    let real_how = if same {
+        link(real, &real_out)?
+    } else {
+        tracing::warn!(
+            "merge: {} lacks columns of the imagined shards; writing it in their schema (a copy)",
+            real.display()
+        );
+        if it.weight.is_some() && rt.weight.is_none() {
+            rt.weight = Some(crate::imagine::return_weights(&rt));
+        }
+        if it.horizon.is_some() && rt.horizon.is_none() {
+            rt.horizon = Some(vec![0; rt.len()]);
+        }
+        for (r, i) in [(&mut rt.qpos, &it.qpos), (&mut rt.qvel, &it.qvel)] {
+            match (r.is_some(), i) {
+                (false, Some(q)) => {
+                    *r = Some(crate::data::StateMatrix { dim: q.dim, data: vec![f64::NAN; q.dim * rt.rewards.len()] })
+                }
+                (true, None) => *r = None,
+                _ => {}
+            }
+        }
+        if parquet::schema_for(&rt) != parquet::schema_for(&it) {
+            return Err(Error::Mismatch {
+                what: "table schema".into(),
+                a: real.into(),
+                a_val: format!("{:?}", parquet::schema_for(&rt).fields().iter().map(|f| f.name()).collect::<Vec<_>>()),
+                b: files[0].clone(),
+                b_val: format!("{:?}", parquet::schema_for(&it).fields().iter().map(|f| f.name()).collect::<Vec<_>>()),
+            });
+        }
+        parquet::write_table(&rt, &real_out, &[])?;
+        "rewritten"
+    };
+    let mut how = real_how;
+    for f in &files {
+        let name = f.file_name().expect("file");
+        how = link(f, &dir.join("data/source=imagined").join(name))?;
+    }
+    let imagined_rows: usize = files.iter().map(|f| parquet::read_table(f).map(|t| t.len())).sum::<Result<usize>>()?;
+    Ok(json!({
+        "real_rows": rt.len(), "imagined_rows": imagined_rows, "imagined_files": files.len(),
+        "real_part": real_how, "imagined_parts": how,
+    }))
+}

@@ -1,0 +1,171 @@
+//! Imagination and merge: rollouts chain correctly backwards (reverse) and forwards, respect
+//! the termination function, do not depend on the thread count, and D_total reads in Polars
+//! with a `source` column. Plus the smoke pipeline for each model-based method.
+
+mod common;
+use common::{TestEnv, root};
+
+fn setup(t: &TestEnv) {
+    t.ok(&["generate", "--env", "hopper", "--rows", "6000", "--seed", "1", "--out", "t.hdf5"]);
+    t.ok(&["convert", "t.hdf5", "--out", "t.parquet"]);
+    t.ok(&["fit-model", "--data", "t.parquet", "--direction", "reverse", "--out", "rev", "--max-epochs", "3"]);
+    t.ok(&["fit-model", "--data", "t.parquet", "--direction", "forward", "--out", "fwd", "--max-epochs", "3"]);
+}
+
+#[test]
+fn rollouts_chain_terminate_and_are_thread_count_independent() {
+    let t = TestEnv::new();
+    setup(&t);
+    let im = |threads: &'static str, model: &'static str, out: &'static str| {
+        t.ok(&[
+            "--threads",
+            threads,
+            "imagine",
+            "--data",
+            "t.parquet",
+            "--model",
+            model,
+            "--env",
+            "hopper",
+            "--horizon",
+            "4",
+            "--rows",
+            "3000",
+            "--chunk",
+            "200",
+            "--out",
+            out,
+        ]);
+    };
+    im("1", "rev", "r1");
+    im("2", "rev", "r2");
+    im("2", "fwd", "f1");
+    let a = std::fs::read(t.path("r1/source=imagined/part-00000.parquet")).unwrap();
+    let b = std::fs::read(t.path("r2/source=imagined/part-00000.parquet")).unwrap();
+    assert!(a == b, "imagined shards differ between 1 and 2 threads");
+    let out = t.py_code(
+        r#"
+import numpy as np, polars as pl
+real = pl.read_parquet("t.parquet")
+real_next = {tuple(r) for r in real["next_observations"].to_numpy()}
+for name, reverse in [("r1", True), ("f1", False)]:
+    d = pl.read_parquet(f"{name}/source=imagined/part-00000.parquet")
+    assert d.height == 3000 and d.schema["horizon"] == pl.UInt8, d.schema
+    h = d["horizon"].to_numpy()
+    assert h.min() == 1 and h.max() <= 4
+    obs, nxt = d["observations"].to_numpy(), d["next_observations"].to_numpy()
+    ep = d["episode"].to_numpy()
+    # Consecutive rows of one rollout chain: reverse s(h) = s'(h+1); forward s'(h) = s(h+1).
+    same = (ep[1:] == ep[:-1]) & (h[1:] == h[:-1] + 1)
+    assert same.sum() > 100, same.sum()
+    if reverse:
+        assert np.array_equal(obs[:-1][same], nxt[1:][same])
+        first = nxt[h == 1]
+    else:
+        assert np.array_equal(nxt[:-1][same], obs[1:][same])
+        first = obs[h == 1]
+    # Reverse rollouts start from dataset next states.
+    if reverse:
+        assert all(tuple(r) in real_next for r in first[:200])
+    # Hopper termination on the later state: healthy => |angle| < 0.2 and z > 0.7.
+    later = nxt
+    if not reverse:
+        term = d["terminals"].to_numpy()
+        ok = (later[:, 0] > 0.7) & (np.abs(later[:, 1]) < 0.2) & (np.abs(later[:, 1:]) < 100).all(1)
+        assert (term == ~ok).all()
+    print(name, d.height, int(same.sum()), bool(np.isnan(d["qpos"].to_numpy()).all()))
+"#,
+    );
+    assert!(out.contains("r1 3000") && out.contains("f1 3000") && !out.contains("False"), "{out}");
+    let m: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(t.path("r1/manifest.json")).unwrap()).unwrap();
+    assert_eq!(m["metrics"]["shards"][0]["rows"], 3000);
+    assert!(
+        m["metrics"]["rows_per_horizon_step"][0].as_u64().unwrap()
+            >= m["metrics"]["rows_per_horizon_step"][3].as_u64().unwrap()
+    );
+    // merge: a hive directory of links that Polars reads with a `source` column.
+    t.ok(&["merge", "--real", "t.parquet", "--imagined", "r1", "--out", "total"]);
+    let out = t.py_code("import polars as pl; d = pl.scan_parquet('total/data', hive_partitioning=True); print(sorted(d.group_by('source').len().collect().rows()), d.select(pl.col('horizon').max()).collect().item())");
+    assert!(out.contains("('imagined', 3000)") && out.contains("('real', 6000)"), "{out}");
+    let e = t.fails(&[
+        "imagine",
+        "--data",
+        "t.parquet",
+        "--model",
+        "rev",
+        "--env",
+        "walker2d",
+        "--rows",
+        "10",
+        "--out",
+        "bad",
+    ]);
+    assert!(e.contains("obs/act widths 11/3") && e.contains("walker2d has 17/6"), "{e}");
+    assert!(!t.path("bad").exists());
+}
+
+#[test]
+fn smoke_pipeline_for_each_model_based_method() {
+    let t = TestEnv::new();
+    let cfg = root().join("pipelines");
+    for m in ["romi", "cari", "fomi"] {
+        let out = t.ok(&[
+            "pipeline",
+            "--env",
+            "walker2d-medium",
+            "--method",
+            m,
+            "--config-dir",
+            cfg.to_str().unwrap(),
+            "--set",
+            "data.target_rows=3000",
+            "--set",
+            "data.source_rows=3000",
+            "--set",
+            "budget.imagine_rows=2000",
+        ]);
+        assert!(out.contains("ran"), "{out}");
+        let dir = t.path(&format!("data/runs/walker2d-medium/smoke/seed0/{m}/merge/data"));
+        let q = t.py_code(&format!(
+            "import polars as pl; d = pl.scan_parquet('{}', hive_partitioning=True).group_by('source').len().collect(); print(sorted(d.rows()))",
+            dir.display()
+        ));
+        assert!(q.contains("('imagined', 2000)") && q.contains("('real', 3300)"), "{m}: {q}");
+    }
+    let again = t.ok(&[
+        "pipeline",
+        "--env",
+        "walker2d-medium",
+        "--method",
+        "cari",
+        "--config-dir",
+        cfg.to_str().unwrap(),
+        "--set",
+        "data.target_rows=3000",
+        "--set",
+        "data.source_rows=3000",
+        "--set",
+        "budget.imagine_rows=2000",
+    ]);
+    assert!(again.contains("all 9 stages up to date"), "{again}");
+    let st = t.ok(&[
+        "status",
+        "--env",
+        "walker2d-medium",
+        "--method",
+        "cari",
+        "--config-dir",
+        cfg.to_str().unwrap(),
+        "--set",
+        "data.target_rows=3000",
+        "--set",
+        "data.source_rows=3000",
+        "--set",
+        "budget.imagine_rows=2000",
+        "--set",
+        "imagine.horizon.walker2d=3",
+    ]);
+    let line = st.lines().find(|l| l.trim_start().starts_with("imagine ")).unwrap_or("");
+    assert!(line.contains("config `imagine.horizon` changed: 5 -> 3"), "{st}");
+}
