@@ -87,6 +87,9 @@ enum Cmd {
     /// D_total = D_env ∪ D_model as a hive directory OUT/data/source={real,imagined}/ made of
     /// hard links (no copy): `pl.scan_parquet(OUT/data, hive_partitioning=True)`.
     Merge(MergeArgs),
+    /// Model diagnostics against the true simulator.
+    #[command(subcommand)]
+    Model(ModelCmd),
     /// Time one nn workload (gemm, mlp, ensemble, cvae) and print JSON; used by `make bench`.
     #[command(hide = true)]
     BenchNn {
@@ -199,6 +202,42 @@ struct ImagineArgs {
     /// Rerun even if up to date.
     #[arg(long)]
     force: bool,
+}
+
+#[derive(Subcommand, Debug)]
+enum ModelCmd {
+    /// Compare a fitted model with the simulator, for source and target rows separately:
+    /// one-step error of the predicted state and reward, re-simulation error (the predicted
+    /// state put back into the right dynamics and stepped with the row's action; needs
+    /// qpos/qvel in the data) beside the same measure for the recorded state, and the error
+    /// after chaining h dataset actions. Source rows use --source-dynamics, target rows the
+    /// original model.
+    Check(CheckArgs),
+}
+
+#[derive(Args, Debug)]
+struct CheckArgs {
+    /// Fitted model: model.safetensors or its stage dir.
+    #[arg(long)]
+    model: PathBuf,
+    /// Data (cari schema; qpos/qvel enable re-simulation).
+    #[arg(long)]
+    data: PathBuf,
+    /// Robot.
+    #[arg(long, value_enum)]
+    env: EnvName,
+    /// `[dynamics]` TOML of the source domain (required when the data has source rows).
+    #[arg(long)]
+    source_dynamics: Option<PathBuf>,
+    /// Rows sampled per domain.
+    #[arg(long, default_value_t = 500)]
+    rows: usize,
+    /// Steps to chain the model for the h-step error.
+    #[arg(long, default_value_t = 5)]
+    horizon: usize,
+    /// Seed of the row sample.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
 }
 
 #[derive(Args, Debug)]
@@ -700,6 +739,32 @@ fn run(cli: Cli) -> Result<()> {
             };
             stage.run(false, |tmp| cari::pipeline::stages::merge(&a.real, &a.imagined, tmp))?;
             println!("{}", a.out.join("data").display());
+        }
+        Cmd::Model(ModelCmd::Check(a)) => {
+            let path =
+                if a.model.is_dir() { a.model.join(cari::pipeline::stages::MODEL_FILE) } else { a.model.clone() };
+            let (model, meta) = cari::models::Ensemble::load(&path)?;
+            let direction = if meta.get("direction").map(String::as_str) == Some("reverse") {
+                cari::models::fit::Direction::Reverse
+            } else {
+                cari::models::fit::Direction::Forward
+            };
+            let t = parquet::read_table(&a.data)?;
+            let mut sims = vec![(Domain::Target, EnvModel::new(a.env, &Dynamics::default())?)];
+            if t.domain.contains(&Domain::Source) {
+                let p = a.source_dynamics.as_ref().ok_or_else(|| {
+                    anyhow::anyhow!(
+                        "{} has source rows: pass --source-dynamics FILE.toml (their [dynamics] table)",
+                        a.data.display()
+                    )
+                })?;
+                sims.push((Domain::Source, EnvModel::new(a.env, &Dynamics::from_file(p)?)?));
+            }
+            let r = cari::models::check::check(&model, direction, &t, &sims, a.rows, a.horizon, a.seed)?;
+            println!(
+                "{}",
+                serde_json::to_string_pretty(&json!({ "model": path, "direction": direction, "domains": r }))?
+            );
         }
         Cmd::BenchNn { workload, steps } => {
             let threads = rayon::current_num_threads();

@@ -148,7 +148,7 @@ fn smoke_pipeline_for_each_model_based_method() {
         "--set",
         "budget.imagine_rows=2000",
     ]);
-    assert!(again.contains("all 9 stages up to date"), "{again}");
+    assert!(again.contains("all 10 stages up to date"), "{again}");
     let st = t.ok(&[
         "status",
         "--env",

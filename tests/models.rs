@@ -169,3 +169,102 @@ print(w["enc1.weight"].shape, w["dec3.weight"].shape, w["mean.weight"].shape)
     );
     assert!(out.contains("(14, 750) (750, 3) (750, 6)"), "{out}");
 }
+
+#[test]
+fn model_check_compares_with_the_simulator_per_domain() {
+    let t = TestEnv::new();
+    std::fs::write(t.path("shift.toml"), "[dynamics]\nbody_mass = { torso = 2.0 }\n").unwrap();
+    t.ok(&["generate", "--env", "hopper", "--rows", "6000", "--seed", "1", "--out", "tg.hdf5"]);
+    t.ok(&[
+        "generate",
+        "--env",
+        "hopper",
+        "--dynamics",
+        "shift.toml",
+        "--rows",
+        "6000",
+        "--seed",
+        "2",
+        "--out",
+        "sr.hdf5",
+    ]);
+    t.ok(&["convert", "tg.hdf5", "--out", "tg.parquet"]);
+    t.ok(&["convert", "sr.hdf5", "--out", "sr.parquet", "--domain", "source"]);
+    t.ok(&[
+        "mix",
+        "--target",
+        "tg.parquet",
+        "--source",
+        "sr.parquet",
+        "--out",
+        "mix.parquet",
+        "--target-fraction",
+        "0.5",
+    ]);
+    t.ok(&[
+        "fit-model",
+        "--data",
+        "mix.parquet",
+        "--direction",
+        "reverse",
+        "--context",
+        "linear",
+        "--out",
+        "m",
+        "--max-epochs",
+        "4",
+    ]);
+    let e = t.fails(&["model", "check", "--model", "m", "--data", "mix.parquet", "--env", "hopper"]);
+    assert!(e.contains("--source-dynamics"), "{e}");
+    let out = t.ok(&[
+        "model",
+        "check",
+        "--model",
+        "m",
+        "--data",
+        "mix.parquet",
+        "--env",
+        "hopper",
+        "--source-dynamics",
+        "shift.toml",
+        "--rows",
+        "200",
+        "--horizon",
+        "3",
+    ]);
+    let v: serde_json::Value = serde_json::from_str(&out[out.find('{').unwrap()..]).unwrap();
+    let doms = v["domains"].as_array().unwrap();
+    assert_eq!(doms.len(), 2);
+    for d in doms {
+        // The recorded state replays exactly in its own dynamics (float32 rounding only)...
+        assert!(d["resim_mse_true_state"].as_f64().unwrap() < 1e-9, "{d}");
+        // ...and the model's prediction is close but not exact.
+        let (one, resim) = (d["one_step_mse"].as_f64().unwrap(), d["resim_mse"].as_f64().unwrap());
+        assert!(one > 0.0 && one < 0.5 && resim > 0.0, "{d}");
+        let m = d["multi_step_mse"].as_array().unwrap();
+        assert_eq!(m.len(), 3);
+        assert!(m[2].as_f64().unwrap() > m[0].as_f64().unwrap(), "errors compound: {d}");
+    }
+    // Simulating source rows in the wrong (original) dynamics breaks the exact replay: the check
+    // really uses each domain's simulator.
+    std::fs::write(t.path("none.toml"), "[dynamics]\n").unwrap();
+    let out = t.ok(&[
+        "model",
+        "check",
+        "--model",
+        "m",
+        "--data",
+        "mix.parquet",
+        "--env",
+        "hopper",
+        "--source-dynamics",
+        "none.toml",
+        "--rows",
+        "200",
+        "--horizon",
+        "1",
+    ]);
+    let v: serde_json::Value = serde_json::from_str(&out[out.find('{').unwrap()..]).unwrap();
+    let src = v["domains"].as_array().unwrap().iter().find(|d| d["domain"] == "source").unwrap().clone();
+    assert!(src["resim_mse_true_state"].as_f64().unwrap() > 1e-6, "{src}");
+}

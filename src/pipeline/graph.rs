@@ -49,6 +49,8 @@ pub enum Task {
     FitModel,
     /// Fit the CVAE rollout policy on the mix.
     FitRolloutPolicy,
+    /// The fitted model against the simulator, per domain.
+    CheckModel,
     /// Model rollouts → imagined shards.
     Imagine,
     /// D_total = D_env ∪ D_model (hive directory of links).
@@ -175,6 +177,18 @@ pub fn plan(cfg: &PipelineConfig) -> Result<Vec<Planned>> {
                 version: 1,
             },
             task: Task::FitModel,
+        });
+        let model_file = root.join(format!("fit-model-{}", mc.label())).join(super::stages::MODEL_FILE);
+        out.push(Planned {
+            stage: Stage {
+                name: format!("check-model-{}", mc.label()),
+                dir: root.join(format!("check-model-{}", mc.label())),
+                inputs: vec![("data".into(), root.join("mix").join("data.parquet")), ("model".into(), model_file)],
+                config: json!({ "rows": 500, "horizon": 5, "source_dynamics": cfg.source.dynamics, "target_dynamics": cfg.target.dynamics }),
+                seed: cfg.seed,
+                version: 1,
+            },
+            task: Task::CheckModel,
         });
         if let Some(cc) = cfg.cvae_config() {
             let name = format!("fit-rollout-policy-{}", mc.direction.as_str());
@@ -326,6 +340,35 @@ fn run_task(cfg: &PipelineConfig, p: &Planned, tmp: &Path) -> Result<Value> {
             )
         }
         Task::Merge => super::stages::merge(&p.stage.inputs[0].1, &p.stage.inputs[1].1, tmp),
+        Task::CheckModel => {
+            use crate::models::fit::Direction;
+            let (model, meta) = crate::models::Ensemble::load(&p.stage.inputs[1].1)?;
+            let dir = if meta.get("direction").map(String::as_str) == Some("reverse") {
+                Direction::Reverse
+            } else {
+                Direction::Forward
+            };
+            let t = parquet::read_table(&p.stage.inputs[0].1)?;
+            let sims = vec![
+                (Domain::Target, EnvModel::new(cfg.env, &cfg.target.dynamics)?),
+                (Domain::Source, EnvModel::new(cfg.env, &cfg.source.dynamics)?),
+            ];
+            let r = crate::models::check::check(&model, dir, &t, &sims, 500, 5, cfg.seed)?;
+            let v = json!({ "direction": dir, "domains": r });
+            let path = tmp.join("check.json");
+            std::fs::write(&path, serde_json::to_string_pretty(&v).expect("json")).map_err(|e| Error::io(&path, e))?;
+            for d in &r {
+                tracing::info!(
+                    "check-model: {} rows: one-step MSE {:.5}, re-simulated {:?}, {}-step {:?}",
+                    d.domain.as_str(),
+                    d.one_step_mse,
+                    d.resim_mse,
+                    d.multi_step_mse.len(),
+                    d.multi_step_mse.last()
+                );
+            }
+            Ok(v)
+        }
     }
 }
 

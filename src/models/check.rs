@@ -1,0 +1,170 @@
+//! `cari model check`: a fitted dynamics model against the true simulator (none of the anchor
+//! codebases can do this; we have the simulator). For sampled dataset rows of each domain:
+//!
+//! - **one-step error**: the elite-mean prediction of the other state of the transition vs the
+//!   recorded one (forward: s′ from (s, a); reverse: s from (s′, a));
+//! - **re-simulation error** (rows with `qpos`/`qvel`): the predicted state is put back into
+//!   the simulator of that row's dynamics and stepped with the row's action; for a reverse model
+//!   this asks "does the predicted previous state lead to s′?", for a forward model it checks
+//!   the simulated s′ against the prediction. Reported beside the same measure for the true
+//!   state, which is non-zero only where velocities were clipped in the observation;
+//! - **h-step error**: the model chained over h dataset actions inside an episode vs the
+//!   recorded state h steps away.
+//!
+//! Source rows are simulated in the source (shifted) dynamics, target rows in the original.
+
+use super::Ensemble;
+use super::fit::Direction;
+use crate::data::{Domain, Transitions};
+use crate::envs::{EnvModel, LocoEnv};
+use crate::error::{Error, Result};
+use crate::rng::Rng;
+use serde::Serialize;
+
+/// Errors of one domain.
+#[derive(Debug, Clone, Serialize)]
+pub struct DomainCheck {
+    /// Domain.
+    pub domain: Domain,
+    /// Rows checked.
+    pub rows: usize,
+    /// Mean squared error of the predicted state (mean over rows and dims).
+    pub one_step_mse: f64,
+    /// Mean squared error of the predicted reward.
+    pub reward_mse: f64,
+    /// Re-simulation MSE of the predicted state (None without qpos/qvel).
+    pub resim_mse: Option<f64>,
+    /// The same measure for the recorded state (the floor set by velocity clipping).
+    pub resim_mse_true_state: Option<f64>,
+    /// MSE after chaining `h` steps, for h = 1..=horizon.
+    pub multi_step_mse: Vec<f64>,
+}
+
+/// Mean elite prediction of [r, Δ] for inputs `x`.
+fn elite_mean(model: &Ensemble, x: &[f32]) -> Vec<f32> {
+    let preds: Vec<Vec<f32>> = model.elites.iter().map(|&m| model.predict_member(m, x).0).collect();
+    let k = preds.len() as f32;
+    (0..preds[0].len()).map(|i| preds.iter().map(|p| p[i]).sum::<f32>() / k).collect()
+}
+
+fn input(s: &[f32], a: &[f32]) -> Vec<f32> {
+    let mut x = s.to_vec();
+    x.extend_from_slice(a);
+    x
+}
+
+/// Puts an observation back into the simulator: qpos = [x, obs[..nq−1]], qvel = obs[nq−1..].
+fn set_obs(env: &mut LocoEnv, x0: f64, obs: &[f32], nq: usize) {
+    let mut qpos = vec![x0];
+    qpos.extend(obs[..nq - 1].iter().map(|v| *v as f64));
+    let qvel: Vec<f64> = obs[nq - 1..].iter().map(|v| *v as f64).collect();
+    env.reset_to(&qpos, &qvel);
+}
+
+fn mse(a: &[f32], b: &[f32]) -> f64 {
+    a.iter().zip(b).map(|(x, y)| ((x - y) as f64).powi(2)).sum::<f64>() / a.len().max(1) as f64
+}
+
+/// Checks `model` on up to `rows` sampled rows per domain. `sims` gives the simulator of
+/// each domain (source: shifted, target: original).
+pub fn check(
+    model: &Ensemble,
+    direction: Direction,
+    t: &Transitions,
+    sims: &[(Domain, EnvModel)],
+    rows: usize,
+    horizon: usize,
+    seed: u64,
+) -> Result<Vec<DomainCheck>> {
+    if t.obs_dim + t.act_dim != model.inp {
+        return Err(Error::Invalid(format!(
+            "model check: model input width {} vs data obs+act {}",
+            model.inp,
+            t.obs_dim + t.act_dim
+        )));
+    }
+    let (od, ad) = (t.obs_dim, t.act_dim);
+    let mut out = Vec::new();
+    for (dom, sim) in sims {
+        let candidates: Vec<usize> = (0..t.len()).filter(|&i| t.domain[i] == *dom && !t.terminals[i]).collect();
+        if candidates.is_empty() {
+            continue;
+        }
+        let mut rng = Rng::stream(seed, "model-check", *dom as u64);
+        let pick: Vec<usize> =
+            (0..rows.min(candidates.len())).map(|_| candidates[rng.below(candidates.len() as u64) as usize]).collect();
+        let nq = sim.nq();
+        let mut env = LocoEnv::new(sim, Rng::new(0));
+        let (mut one, mut rew, mut rs, mut rs_true) = (0.0, 0.0, 0.0, 0.0);
+        let mut multi = vec![(0.0f64, 0usize); horizon];
+        let has_state = t.qpos.is_some() && t.qvel.is_some();
+        for &i in &pick {
+            let (s, s2, a) = (t.obs(i), t.next_obs(i), t.action(i));
+            let (from, to) = match direction {
+                Direction::Forward => (s, s2),
+                Direction::Reverse => (s2, s),
+            };
+            let p = elite_mean(model, &input(from, a));
+            let pred: Vec<f32> = (0..od).map(|j| from[j] + p[1 + j]).collect();
+            one += mse(&pred, to);
+            rew += ((p[0] - t.rewards[i]) as f64).powi(2);
+            if has_state {
+                let x0 = t.qpos.as_ref().expect("qpos").data[i * nq];
+                let act: Vec<f64> = a.iter().map(|v| *v as f64).collect();
+                let mut sim_next = |state: &[f32]| -> Result<Vec<f32>> {
+                    set_obs(&mut env, x0, state, nq);
+                    env.step(&act)?;
+                    Ok(env.obs().iter().map(|v| *v as f32).collect())
+                };
+                match direction {
+                    Direction::Reverse => {
+                        rs += mse(&sim_next(&pred)?, s2);
+                        rs_true += mse(&sim_next(s)?, s2);
+                    }
+                    Direction::Forward => {
+                        let truth = sim_next(s)?;
+                        rs += mse(&pred, &truth);
+                        rs_true += mse(&truth, s2);
+                    }
+                }
+            }
+            // Chain the model over h dataset steps inside the episode.
+            let mut cur = from.to_vec();
+            for (h, slot) in multi.iter_mut().enumerate() {
+                let j = match direction {
+                    Direction::Forward => i + h,
+                    Direction::Reverse => match i.checked_sub(h) {
+                        Some(j) => j,
+                        None => break,
+                    },
+                };
+                if j >= t.len()
+                    || t.episode[j] != t.episode[i]
+                    || (h > 0 && direction == Direction::Forward && t.terminals[j - 1])
+                {
+                    break;
+                }
+                let p = elite_mean(model, &input(&cur, t.action(j)));
+                cur = (0..od).map(|q| cur[q] + p[1 + q]).collect();
+                let truth = match direction {
+                    Direction::Forward => t.next_obs(j),
+                    Direction::Reverse => t.obs(j),
+                };
+                slot.0 += mse(&cur, truth);
+                slot.1 += 1;
+            }
+        }
+        let n = pick.len() as f64;
+        let _ = ad;
+        out.push(DomainCheck {
+            domain: *dom,
+            rows: pick.len(),
+            one_step_mse: one / n,
+            reward_mse: rew / n,
+            resim_mse: has_state.then_some(rs / n),
+            resim_mse_true_state: has_state.then_some(rs_true / n),
+            multi_step_mse: multi.iter().take_while(|(_, c)| *c > 0).map(|(s, c)| s / *c as f64).collect(),
+        });
+    }
+    Ok(out)
+}
