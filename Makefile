@@ -8,11 +8,12 @@ CARGO   ?= cargo
 BIN     := target/release/cari
 PY      := .venv/bin/python
 
-.PHONY: setup build pipeline status test lint bench clean-runs help
+.PHONY: setup build pipeline status data test lint bench clean-runs help
 
 help:
 	@echo "make pipeline ENV=hopper-medium [METHOD=cari|romi|fomi|bcq] [PROFILE=smoke|local|paper] [SEED=0]"
 	@echo "make status   ENV=...                                                   - what is up to date, and why not"
+	@echo "make data     [PROFILE=...]                                             - datasets of all 8 variants x 2 dynamics"
 	@echo "make test                                                               - all tests"
 	@echo "make bench                                                              - benchmarks beside the references"
 
@@ -24,6 +25,11 @@ build: setup
 
 pipeline: build
 	$(BIN) pipeline --env $(ENV) --method $(METHOD) --profile $(PROFILE) --seed $(SEED) $(foreach s,$(SET),--set $(s))
+
+# Every env variant's datasets (target + source, generated, converted, mixed) at a profile.
+VARIANTS := $(foreach e,hopper walker2d,$(foreach l,random medium medium-replay medium-expert,$(e)-$(l)))
+data: build
+	@for v in $(VARIANTS); do $(BIN) pipeline --env $$v --method bcq --profile $(PROFILE) --seed $(SEED) || exit 1; done
 
 status: build
 	$(BIN) status --env $(ENV) --method $(METHOD) --profile $(PROFILE) --seed $(SEED) $(foreach s,$(SET),--set $(s))
