@@ -4,6 +4,7 @@
 //! (MuJoCo Hopper/Walker2d, dynamics shifts, evaluation) → models, imagination and agents
 //! (later issues) → `report`. Every stage goes through the contract in [`pipeline`].
 
+pub mod agents;
 pub mod data;
 pub mod envs;
 pub mod error;

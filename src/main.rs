@@ -87,6 +87,12 @@ enum Cmd {
     /// D_total = D_env ∪ D_model as a hive directory OUT/data/source={real,imagined}/ made of
     /// hard links (no copy): `pl.scan_parquet(OUT/data, hive_partitioning=True)`.
     Merge(MergeArgs),
+    /// Train an offline RL agent on D_total (a merge output dir) or D_env (a Parquet file) and
+    /// evaluate it periodically in the target (original) dynamics, seeded seed+100. OUT gets
+    /// curve.csv and curve.parquet (step, return mean/std, normalized score, losses, Q) and a
+    /// manifest with final_normalized_score and best_normalized_score (best is optimistic: it
+    /// picks the maximum over evaluations, as CDG does).
+    Train(TrainArgs),
     /// Model diagnostics against the true simulator.
     #[command(subcommand)]
     Model(ModelCmd),
@@ -200,6 +206,46 @@ struct ImagineArgs {
     #[arg(long, default_value_t = 0)]
     seed: u64,
     /// Rerun even if up to date.
+    #[arg(long)]
+    force: bool,
+}
+
+#[derive(Clone, Copy, Debug, ValueEnum)]
+enum Algo {
+    /// BCQ (sfujim hyperparameters; 90:10 real:imagined batches when imagined rows exist).
+    Bcq,
+}
+
+#[derive(Args, Debug)]
+struct TrainArgs {
+    /// Algorithm.
+    #[arg(long, value_enum, default_value_t = Algo::Bcq)]
+    algo: Algo,
+    /// A merge output dir, a hive dir (source=real/, source=imagined/) or a Parquet file.
+    #[arg(long)]
+    data: PathBuf,
+    /// Robot (evaluation env, original dynamics).
+    #[arg(long, value_enum)]
+    env: EnvName,
+    /// Gradient steps.
+    #[arg(long, default_value_t = 1_000_000)]
+    steps: usize,
+    /// Evaluate every this many steps.
+    #[arg(long, default_value_t = 5000)]
+    eval_every: usize,
+    /// Episodes per evaluation.
+    #[arg(long, default_value_t = 10)]
+    eval_episodes: usize,
+    /// Imagined rows per batch of 100 (0 = real only).
+    #[arg(long, default_value_t = 10)]
+    imagined_per_batch: usize,
+    /// Output directory (a stage dir).
+    #[arg(long)]
+    out: PathBuf,
+    /// Seed.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Retrain even if up to date.
     #[arg(long)]
     force: bool,
 }
@@ -625,6 +671,17 @@ fn run(cli: Cli) -> Result<()> {
                     m.metrics["source_rows"]
                 );
             }
+            let train = dir.join(&cfg.method).join("train");
+            if let Ok(m) = cari::pipeline::read_manifest(&train.join(cari::pipeline::MANIFEST)) {
+                println!(
+                    "{} on {}: final normalized score {:.2}, best {:.2} (curve: {})",
+                    cfg.method,
+                    a.cell.env,
+                    m.metrics["final_normalized_score"].as_f64().unwrap_or(f64::NAN),
+                    m.metrics["best_normalized_score"].as_f64().unwrap_or(f64::NAN),
+                    train.join("curve.csv").display()
+                );
+            }
         }
         Cmd::FitModel(a) => {
             let mc = cari::models::fit::ModelConfig {
@@ -739,6 +796,39 @@ fn run(cli: Cli) -> Result<()> {
             };
             stage.run(false, |tmp| cari::pipeline::stages::merge(&a.real, &a.imagined, tmp))?;
             println!("{}", a.out.join("data").display());
+        }
+        Cmd::Train(a) => {
+            let Algo::Bcq = a.algo;
+            let cfg = cari::agents::bcq::BcqConfig { imagined_per_batch: a.imagined_per_batch, ..Default::default() };
+            let budget = cari::pipeline::stages::TrainBudget {
+                steps: a.steps,
+                eval_every: a.eval_every,
+                eval_episodes: a.eval_episodes,
+            };
+            let stage = cari::pipeline::Stage {
+                name: "train".into(),
+                dir: a.out.clone(),
+                inputs: vec![("data".into(), a.data.clone())],
+                config: json!({ "algo": "bcq", "env": a.env, "bcq": cfg, "budget": budget }),
+                seed: a.seed,
+                version: 1,
+            };
+            match stage
+                .run(a.force, |tmp| cari::pipeline::stages::train_bcq(&a.data, a.env, &cfg, &budget, a.seed, tmp))?
+            {
+                Outcome::Skipped => println!("{}: up to date, nothing to do", a.out.display()),
+                Outcome::Ran(_) => {
+                    let m = cari::pipeline::read_manifest(&a.out.join(cari::pipeline::MANIFEST))?;
+                    println!(
+                        "{}: final normalized score {:.2}, best {:.2} ({} steps, {:.1} steps/s)",
+                        a.out.display(),
+                        m.metrics["final_normalized_score"].as_f64().unwrap_or(f64::NAN),
+                        m.metrics["best_normalized_score"].as_f64().unwrap_or(f64::NAN),
+                        a.steps,
+                        m.metrics["train_steps_per_s"].as_f64().unwrap_or(f64::NAN)
+                    );
+                }
+            }
         }
         Cmd::Model(ModelCmd::Check(a)) => {
             let path =

@@ -105,8 +105,30 @@ for name, reverse in [("r1", True), ("f1", False)]:
     assert!(!t.path("bad").exists());
 }
 
+/// A finite final and best score in the manifest and a learning curve Polars reads.
+fn check_train(t: &TestEnv, method: &str) {
+    let dir = t.path(&format!("data/runs/walker2d-medium/smoke/seed0/{method}/train"));
+    let m: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("manifest.json")).unwrap()).unwrap();
+    let (f, b) = (
+        m["metrics"]["final_normalized_score"].as_f64().unwrap(),
+        m["metrics"]["best_normalized_score"].as_f64().unwrap(),
+    );
+    assert!(f.is_finite() && b >= f, "{method}: final {f} best {b}");
+    let q = t.py_code(&format!(
+        "import polars as pl; c = pl.read_parquet('{}'); print(c.height, c['step'].to_list(), c['normalized_score'].is_finite().all())",
+        dir.join("curve.parquet").display()
+    ));
+    assert!(q.contains("2 [100, 200] True"), "{method}: {q}");
+    assert!(
+        std::fs::read_to_string(dir.join("curve.csv"))
+            .unwrap()
+            .starts_with("step,return_mean,return_std,normalized_score")
+    );
+}
+
 #[test]
-fn smoke_pipeline_for_each_model_based_method() {
+fn smoke_pipeline_for_each_method() {
     let t = TestEnv::new();
     let cfg = root().join("pipelines");
     for m in ["romi", "cari", "fomi"] {
@@ -132,7 +154,23 @@ fn smoke_pipeline_for_each_model_based_method() {
             dir.display()
         ));
         assert!(q.contains("('imagined', 2000)") && q.contains("('real', 3300)"), "{m}: {q}");
+        check_train(&t, m);
     }
+    let out = t.ok(&[
+        "pipeline",
+        "--env",
+        "walker2d-medium",
+        "--method",
+        "bcq",
+        "--config-dir",
+        cfg.to_str().unwrap(),
+        "--set",
+        "data.target_rows=3000",
+        "--set",
+        "data.source_rows=3000",
+    ]);
+    assert!(out.contains("bcq on walker2d-medium: final normalized score"), "{out}");
+    check_train(&t, "bcq");
     let again = t.ok(&[
         "pipeline",
         "--env",
@@ -148,7 +186,7 @@ fn smoke_pipeline_for_each_model_based_method() {
         "--set",
         "budget.imagine_rows=2000",
     ]);
-    assert!(again.contains("all 10 stages up to date"), "{again}");
+    assert!(again.contains("all 11 stages up to date"), "{again}");
     let st = t.ok(&[
         "status",
         "--env",

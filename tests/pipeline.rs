@@ -30,10 +30,10 @@ fn second_run_skips_everything_and_changes_rerun_what_depends_on_them() {
     let args = cell(&[]);
     let a: Vec<&str> = args.iter().map(String::as_str).collect();
     let first = t.ok(&a);
-    assert!(first.contains("ran 10 of 10 stages"), "{first}");
+    assert!(first.contains("ran 11 of 11 stages"), "{first}");
     assert!(first.contains("using the uniform-random policy instead"), "stand-in must be announced: {first}");
     let second = t.ok(&a);
-    assert!(second.contains("all 10 stages up to date, nothing to do"), "{second}");
+    assert!(second.contains("all 11 stages up to date, nothing to do"), "{second}");
     for s in [
         "generate-target",
         "convert-target",
@@ -74,7 +74,7 @@ fn second_run_skips_everything_and_changes_rerun_what_depends_on_them() {
 
     let args2 = cell(&["--set", "source.dynamics.body_mass.torso=3.0"]);
     let third = t.ok(&args2.iter().map(String::as_str).collect::<Vec<_>>());
-    assert!(third.contains("ran 8 of 10 stages"), "{third}");
+    assert!(third.contains("ran 9 of 11 stages"), "{third}");
     assert!(third.contains("generate-target: up to date, skipped"), "{third}");
     assert!(third.contains("convert-source: rerunning because input `hdf5` changed"), "{third}");
 
@@ -84,7 +84,7 @@ fn second_run_skips_everything_and_changes_rerun_what_depends_on_them() {
 
     // --force reruns one stage; identical output bytes keep downstream stages cached.
     let forced = t.ok(&cell(&["--force", "convert-target"]).iter().map(String::as_str).collect::<Vec<_>>());
-    assert!(forced.contains("convert-target: forced rerun") && forced.contains("ran 1 of 10"), "{forced}");
+    assert!(forced.contains("convert-target: forced rerun") && forced.contains("ran 1 of 11"), "{forced}");
     assert!(forced.contains("mix: up to date, skipped"), "{forced}");
 
     // The mixed table reads in polars with both domains.
@@ -104,11 +104,11 @@ fn methods_plan_their_own_stages() {
     let mut a = cell(&["--set", "data.target_rows=2000", "--set", "data.source_rows=2000"]);
     let run = |a: &Vec<String>| t.ok(&a.iter().map(String::as_str).collect::<Vec<_>>());
     a.extend(["--method".into(), "bcq".into()]);
-    assert!(run(&a).contains("ran 5 of 5 stages"), "bcq fits no model");
+    assert!(run(&a).contains("ran 6 of 6 stages"), "bcq fits no model");
     let n = a.len();
     a[n - 1] = "fomi".into();
     let out = run(&a);
-    assert!(out.contains("ran 5 of 10 stages") && out.contains("fit-model-forward-plain: running"), "{out}");
+    assert!(out.contains("ran 6 of 11 stages") && out.contains("fit-model-forward-plain: running"), "{out}");
     a[n - 1] = "romi".into();
     let out = run(&a);
     assert!(
@@ -118,7 +118,7 @@ fn methods_plan_their_own_stages() {
     // CARI shares the data stages and ROMI's reverse rollout policy; only its model and what follows it run.
     a[n - 1] = "cari".into();
     let out = run(&a);
-    assert!(out.contains("ran 4 of 10 stages") && out.contains("fit-rollout-policy-reverse: up to date"), "{out}");
+    assert!(out.contains("ran 5 of 11 stages") && out.contains("fit-rollout-policy-reverse: up to date"), "{out}");
     let mut h = a.clone();
     h[2] = "hopper-medium".into();
     let out = run(&h);
@@ -151,6 +151,6 @@ fn pipeline_reads_existing_hdf5_files_from_config() {
         .iter()
         .map(String::as_str)
         .collect::<Vec<_>>());
-    assert!(out.contains("ran 8 of 8 stages"), "{out}");
+    assert!(out.contains("ran 9 of 9 stages"), "{out}");
     assert!(out.contains("300 target + 2000 source rows"), "{out}");
 }

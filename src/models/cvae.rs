@@ -174,8 +174,8 @@ impl Cvae {
         (g, loss)
     }
 
-    /// One Adam step on a batch: returns the loss parts.
-    fn step(&mut self, adam: &mut Adam, s: &[f32], a: &[f32], eps: &[f32]) -> CvaeLoss {
+    /// One Adam step on a batch with noise `eps` (`[rows, latent]`): returns the loss parts.
+    pub fn step(&mut self, adam: &mut Adam, s: &[f32], a: &[f32], eps: &[f32]) -> CvaeLoss {
         let rows = a.len() / self.act_dim;
         let per = rows.div_ceil(SHARDS);
         let (sd, ad, l) = (self.state_dim, self.act_dim, self.latent);
@@ -201,6 +201,11 @@ impl Cvae {
         let mut ps: Vec<&mut [f32]> = self.layers.iter_mut().flat_map(|l| [&mut l.w[..], &mut l.b[..]]).collect();
         adam.step(&mut ps, &gs);
         loss
+    }
+
+    /// Parameter sizes (for [`Adam::new`]).
+    pub fn sizes(&self) -> Vec<usize> {
+        self.layers.iter().flat_map(|l| [l.w.len(), l.b.len()]).collect()
     }
 
     /// Trains on pairs (`states` `[n, state_dim]`, `actions` `[n, act_dim]`); calls `on_log`

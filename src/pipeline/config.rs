@@ -181,6 +181,10 @@ pub struct BudgetConfig {
     pub rollout_policy_steps: usize,
     /// Rows of imagined data D_model (ROMI: 4e6).
     pub imagine_rows: usize,
+    /// BCQ gradient steps (paper: 1e6).
+    pub train_steps: usize,
+    /// Evaluate every this many steps (CDG: 5e3).
+    pub eval_every: usize,
 }
 
 /// The resolved config of one pipeline cell.
@@ -223,6 +227,23 @@ pub struct PipelineConfig {
 }
 
 impl PipelineConfig {
+    /// BCQ hyperparameters (sfujim defaults; no imagined rows for methods without a model).
+    pub fn bcq_config(&self) -> crate::agents::bcq::BcqConfig {
+        let d = crate::agents::bcq::BcqConfig::default();
+        crate::agents::bcq::BcqConfig {
+            imagined_per_batch: if self.imagine_config().is_some() { d.imagined_per_batch } else { 0 },
+            ..d
+        }
+    }
+    /// Training budget.
+    pub fn train_budget(&self) -> super::stages::TrainBudget {
+        super::stages::TrainBudget {
+            steps: self.budget.train_steps,
+            eval_every: self.budget.eval_every,
+            eval_episodes: self.evaluate.episodes,
+        }
+    }
+
     /// The `imagine` stage config, if the method imagines.
     pub fn imagine_config(&self) -> Option<crate::imagine::ImagineConfig> {
         self.model.as_ref()?;

@@ -55,6 +55,8 @@ pub enum Task {
     Imagine,
     /// D_total = D_env ∪ D_model (hive directory of links).
     Merge,
+    /// BCQ on D_total (or D_env), evaluated in the target dynamics.
+    Train,
 }
 
 /// A stage with its task.
@@ -243,6 +245,21 @@ pub fn plan(cfg: &PipelineConfig) -> Result<Vec<Planned>> {
             });
         }
     }
+    let train_input = match out.iter().find(|p| matches!(p.task, Task::Merge)) {
+        Some(m) => m.stage.dir.clone(),
+        None => root.join("mix").join("data.parquet"),
+    };
+    out.push(Planned {
+        stage: Stage {
+            name: "train".into(),
+            dir: root.join(&cfg.method).join("train"),
+            inputs: vec![("data".into(), train_input)],
+            config: json!({ "algo": "bcq", "env": cfg.env, "bcq": cfg.bcq_config(), "budget": cfg.train_budget() }),
+            seed: cfg.seed,
+            version: 1,
+        },
+        task: Task::Train,
+    });
     Ok(out)
 }
 
@@ -340,6 +357,14 @@ fn run_task(cfg: &PipelineConfig, p: &Planned, tmp: &Path) -> Result<Value> {
             )
         }
         Task::Merge => super::stages::merge(&p.stage.inputs[0].1, &p.stage.inputs[1].1, tmp),
+        Task::Train => super::stages::train_bcq(
+            &p.stage.inputs[0].1,
+            cfg.env,
+            &cfg.bcq_config(),
+            &cfg.train_budget(),
+            cfg.seed,
+            tmp,
+        ),
         Task::CheckModel => {
             use crate::models::fit::Direction;
             let (model, meta) = crate::models::Ensemble::load(&p.stage.inputs[1].1)?;

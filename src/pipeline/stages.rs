@@ -321,3 +321,160 @@ pub fn merge(real: &Path, imagined_dir: &Path, dir: &Path) -> Result<Value> {
         "real_part": real_how, "imagined_parts": how,
     }))
 }
+
+/// Training budget of `train`.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TrainBudget {
+    /// Gradient steps.
+    pub steps: usize,
+    /// Evaluate every this many steps (and at the end).
+    pub eval_every: usize,
+    /// Episodes per evaluation (target dynamics).
+    pub eval_episodes: usize,
+}
+
+/// Loads D_total: a merge dir (`data/source=real|imagined`), a hive dir, or one Parquet file
+/// (real rows only).
+pub fn load_total(path: &Path) -> Result<(crate::data::Transitions, Option<crate::data::Transitions>)> {
+    let root = if path.join("data").is_dir() { path.join("data") } else { path.to_path_buf() };
+    if root.is_file() {
+        return Ok((parquet::read_table(&root)?, None));
+    }
+    let read_all = |dir: &Path| -> Result<Option<crate::data::Transitions>> {
+        if !dir.is_dir() {
+            return Ok(None);
+        }
+        let mut t = crate::data::Transitions::default();
+        for f in parquet::dataset_files(dir)? {
+            t.append(&parquet::read_table(&f)?)?;
+        }
+        Ok(Some(t))
+    };
+    let real = read_all(&root.join("source=real"))?.ok_or_else(|| {
+        Error::Invalid(format!(
+            "{}: no source=real/ partition (expected a merge output or a Parquet file)",
+            path.display()
+        ))
+    })?;
+    Ok((real, read_all(&root.join("source=imagined"))?))
+}
+
+/// One evaluation on the learning curve.
+#[derive(Debug, Clone, Copy)]
+struct CurveRow {
+    step: u64,
+    return_mean: f64,
+    return_std: f64,
+    normalized: f64,
+    losses: crate::agents::bcq::StepLog,
+}
+
+/// `train --algo bcq`: BCQ on D_total with periodic evaluation in the target dynamics; writes
+/// `curve.csv` / `curve.parquet` (step, return mean/std, normalized score, losses, Q) and
+/// `final_normalized_score` / `best_normalized_score` in the metrics.
+pub fn train_bcq(
+    data: &Path,
+    env: crate::envs::EnvName,
+    cfg: &crate::agents::bcq::BcqConfig,
+    budget: &TrainBudget,
+    seed: u64,
+    dir: &Path,
+) -> Result<Value> {
+    use crate::agents::bcq::{Bcq, sample_batch};
+    use crate::envs::{Dynamics, EnvModel, eval::evaluate};
+    use arrow_array::{ArrayRef, Float64Array, UInt64Array};
+    use std::sync::Arc;
+    let (real, imagined) = load_total(data)?;
+    if real.obs_dim != env.obs_dim() {
+        return Err(Error::Invalid(format!(
+            "train: data obs width {} but {} has {}",
+            real.obs_dim,
+            env.as_str(),
+            env.obs_dim()
+        )));
+    }
+    let target = EnvModel::new(env, &Dynamics::default())?;
+    let mut agent = Bcq::new(cfg.clone(), real.obs_dim, real.act_dim, seed);
+    let mut rng = crate::rng::Rng::stream(seed, "bcq-train", 0);
+    let mut rows: Vec<CurveRow> = Vec::new();
+    let mut acc = crate::agents::bcq::StepLog::default();
+    let mut k = 0usize;
+    let t0 = std::time::Instant::now();
+    let mut train_s = 0.0;
+    let pb = crate::progress::bar(budget.steps as u64, "train bcq");
+    for step in 1..=budget.steps {
+        let ts = std::time::Instant::now();
+        let (s, a, r, s2, nd) = sample_batch(&real, imagined.as_ref(), cfg.batch, cfg.imagined_per_batch, &mut rng);
+        let l = agent.step(&s, &a, &r, &s2, &nd, &mut rng)?;
+        train_s += ts.elapsed().as_secs_f64();
+        acc.critic_loss += l.critic_loss;
+        acc.actor_loss += l.actor_loss;
+        acc.vae_loss += l.vae_loss;
+        acc.q_mean += l.q_mean;
+        k += 1;
+        pb.inc(1);
+        if step % budget.eval_every.max(1) == 0 || step == budget.steps {
+            let e = evaluate(&target, &agent, budget.eval_episodes, seed + 100)?;
+            let kk = k as f64;
+            let avg = crate::agents::bcq::StepLog {
+                critic_loss: acc.critic_loss / kk,
+                actor_loss: acc.actor_loss / kk,
+                vae_loss: acc.vae_loss / kk,
+                q_mean: acc.q_mean / kk,
+            };
+            tracing::info!(
+                "train bcq: step {step}: return {:.1} ± {:.1}, normalized {:.2}, critic {:.4}, Q {:.2}",
+                e.return_mean,
+                e.return_std,
+                e.normalized_score,
+                avg.critic_loss,
+                avg.q_mean
+            );
+            rows.push(CurveRow {
+                step: step as u64,
+                return_mean: e.return_mean,
+                return_std: e.return_std,
+                normalized: e.normalized_score,
+                losses: avg,
+            });
+            acc = Default::default();
+            k = 0;
+        }
+    }
+    pb.finish_and_clear();
+    let csv = dir.join("curve.csv");
+    let mut text =
+        String::from("step,return_mean,return_std,normalized_score,critic_loss,actor_loss,vae_loss,q_mean\n");
+    for r in &rows {
+        let l = r.losses;
+        text.push_str(&format!(
+            "{},{:.4},{:.4},{:.4},{:.6},{:.6},{:.6},{:.4}\n",
+            r.step, r.return_mean, r.return_std, r.normalized, l.critic_loss, l.actor_loss, l.vae_loss, l.q_mean
+        ));
+    }
+    std::fs::write(&csv, text).at(&csv)?;
+    let col = |f: &dyn Fn(&CurveRow) -> f64| -> ArrayRef {
+        Arc::new(Float64Array::from(rows.iter().map(f).collect::<Vec<_>>()))
+    };
+    let cols: Vec<(&str, ArrayRef)> = vec![
+        ("step", Arc::new(UInt64Array::from(rows.iter().map(|r| r.step).collect::<Vec<_>>()))),
+        ("return_mean", col(&|r| r.return_mean)),
+        ("return_std", col(&|r| r.return_std)),
+        ("normalized_score", col(&|r| r.normalized)),
+        ("critic_loss", col(&|r| r.losses.critic_loss)),
+        ("actor_loss", col(&|r| r.losses.actor_loss)),
+        ("vae_loss", col(&|r| r.losses.vae_loss)),
+        ("q_mean", col(&|r| r.losses.q_mean)),
+    ];
+    parquet::write_columns(&dir.join("curve.parquet"), cols, &[])?;
+    let last = rows.last().expect("at least one evaluation");
+    let best = rows.iter().map(|r| r.normalized).fold(f64::NEG_INFINITY, f64::max);
+    Ok(json!({
+        "algo": "bcq", "env": env, "steps": budget.steps, "real_rows": real.len(),
+        "imagined_rows": imagined.as_ref().map_or(0, |t| t.len()),
+        "final_normalized_score": last.normalized, "best_normalized_score": best,
+        "final_return_mean": last.return_mean, "train_steps_per_s": budget.steps as f64 / train_s.max(1e-9),
+        "wall_s_with_eval": t0.elapsed().as_secs_f64(), "evaluations": rows.len(),
+    }))
+}

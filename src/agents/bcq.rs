@@ -1,0 +1,351 @@
+//! BCQ, continuous (sfujim/BCQ `continuous_BCQ/BCQ.py`; DESIGN.md §8, research/anchors.md §6):
+//! a perturbation actor ξ([s, a]) → φ·tanh(·) with φ = 0.05 added to VAE-decoded actions,
+//! twin critics 400-300, the CVAE as generative model, targets over 10 decoded actions with
+//! Q = λ·min + (1 − λ)·max (λ = 0.75), γ = 0.99, τ = 0.005, Adam 1e-3, batch 100; acting by
+//! argmax Q1 over 100 decoded, perturbed actions.
+//!
+//! Batches mix real and imagined rows (ROMI: 90 : 10). Every random draw comes from streams of
+//! the seed; network arithmetic is independent of the thread count.
+
+use crate::data::Transitions;
+use crate::envs::eval::Policy;
+use crate::error::{Error, Result};
+use crate::models::cvae::{Cvae, CvaeConfig};
+use crate::nn::Adam;
+use crate::nn::dense::Activation;
+use crate::nn::mlp::Mlp;
+use crate::rng::Rng;
+use serde::{Deserialize, Serialize};
+
+/// Hyperparameters (sfujim defaults).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct BcqConfig {
+    /// Perturbation scale φ.
+    pub phi: f32,
+    /// Soft clipped double-Q weight λ.
+    pub lambda: f32,
+    /// Discount γ.
+    pub gamma: f32,
+    /// Target update rate τ.
+    pub tau: f32,
+    /// Learning rate (actor, critics, VAE).
+    pub lr: f32,
+    /// Batch size.
+    pub batch: usize,
+    /// Imagined rows per batch (ROMI: 10 of 100).
+    pub imagined_per_batch: usize,
+    /// Actions decoded per next state for the target.
+    pub target_samples: usize,
+    /// Actions decoded per state when acting.
+    pub act_samples: usize,
+}
+
+impl Default for BcqConfig {
+    fn default() -> Self {
+        BcqConfig {
+            phi: 0.05,
+            lambda: 0.75,
+            gamma: 0.99,
+            tau: 0.005,
+            lr: 1e-3,
+            batch: 100,
+            imagined_per_batch: 10,
+            target_samples: 10,
+            act_samples: 100,
+        }
+    }
+}
+
+/// Losses of one step.
+#[derive(Debug, Clone, Copy, Default, Serialize, Deserialize)]
+pub struct StepLog {
+    /// Critic loss (both critics).
+    pub critic_loss: f64,
+    /// Actor loss (−mean Q1).
+    pub actor_loss: f64,
+    /// VAE loss (recon + ½·KL).
+    pub vae_loss: f64,
+    /// Mean Q1 on the batch.
+    pub q_mean: f64,
+}
+
+/// The agent.
+pub struct Bcq {
+    /// Hyperparameters.
+    pub cfg: BcqConfig,
+    /// State width.
+    pub sd: usize,
+    /// Action width.
+    pub ad: usize,
+    actor: Mlp,
+    actor_t: Mlp,
+    q1: Mlp,
+    q2: Mlp,
+    q1_t: Mlp,
+    q2_t: Mlp,
+    /// The generative model.
+    pub vae: Cvae,
+    opt_actor: Adam,
+    opt_q1: Adam,
+    opt_q2: Adam,
+    opt_vae: Adam,
+}
+
+fn cat(a: &[f32], da: usize, b: &[f32], db: usize) -> Vec<f32> {
+    let rows = a.len() / da;
+    let mut v = Vec::with_capacity(rows * (da + db));
+    for r in 0..rows {
+        v.extend_from_slice(&a[r * da..(r + 1) * da]);
+        v.extend_from_slice(&b[r * db..(r + 1) * db]);
+    }
+    v
+}
+
+fn soft_update(target: &mut Mlp, src: &Mlp, tau: f32) {
+    for (t, s) in target.layers.iter_mut().zip(&src.layers) {
+        t.w.iter_mut().zip(&s.w).for_each(|(a, b)| *a = tau * b + (1.0 - tau) * *a);
+        t.b.iter_mut().zip(&s.b).for_each(|(a, b)| *a = tau * b + (1.0 - tau) * *a);
+    }
+}
+
+impl Bcq {
+    /// Fresh networks for states of width `sd` and actions of width `ad`.
+    pub fn new(cfg: BcqConfig, sd: usize, ad: usize, seed: u64) -> Self {
+        let mut r = Rng::stream(seed, "bcq-init", 0);
+        let actor = Mlp::new(&[sd + ad, 400, 300, ad], Activation::Relu, Activation::Tanh, &mut r);
+        let q1 = Mlp::new(&[sd + ad, 400, 300, 1], Activation::Relu, Activation::Linear, &mut r);
+        let q2 = Mlp::new(&[sd + ad, 400, 300, 1], Activation::Relu, Activation::Linear, &mut r);
+        let vae = Cvae::new(CvaeConfig { lr: cfg.lr, batch: cfg.batch, ..Default::default() }, sd, ad, seed ^ 0xB0C0);
+        let lr = cfg.lr;
+        Bcq {
+            opt_actor: Adam::new(lr, &actor.sizes()),
+            opt_q1: Adam::new(lr, &q1.sizes()),
+            opt_q2: Adam::new(lr, &q2.sizes()),
+            opt_vae: Adam::new(lr, &vae.sizes()),
+            actor_t: actor.clone(),
+            q1_t: q1.clone(),
+            q2_t: q2.clone(),
+            actor,
+            q1,
+            q2,
+            vae,
+            cfg,
+            sd,
+            ad,
+        }
+    }
+
+    /// Perturbed actions clamp(a + φ·ξ([s, a]), ±1), and the pre-clamp mask.
+    fn perturb(&self, net: &Mlp, s: &[f32], a: &[f32]) -> Vec<f32> {
+        let out = net.forward(&cat(s, self.sd, a, self.ad), a.len() / self.ad);
+        a.iter().zip(&out).map(|(x, o)| (x + self.cfg.phi * o).clamp(-1.0, 1.0)).collect()
+    }
+
+    /// One gradient step on a batch (s, a, r, s′, not_done) with its own noise stream.
+    pub fn step(
+        &mut self,
+        s: &[f32],
+        a: &[f32],
+        r: &[f32],
+        s2: &[f32],
+        not_done: &[f32],
+        rng: &mut Rng,
+    ) -> Result<StepLog> {
+        let (sd, ad) = (self.sd, self.ad);
+        let b = r.len();
+        // 1. VAE.
+        let eps: Vec<f32> = (0..b * self.vae.latent).map(|_| rng.normal() as f32).collect();
+        let vl = self.vae.step(&mut self.opt_vae, s, a, &eps);
+        // 2. Critic target over `target_samples` decoded actions per next state.
+        let k = self.cfg.target_samples;
+        let mut s2r = Vec::with_capacity(b * k * sd);
+        for i in 0..b {
+            for _ in 0..k {
+                s2r.extend_from_slice(&s2[i * sd..(i + 1) * sd]);
+            }
+        }
+        let a2 = self.vae.sample(&s2r, rng);
+        let a2p = self.perturb(&self.actor_t, &s2r, &a2);
+        let x2 = cat(&s2r, sd, &a2p, ad);
+        let t1 = self.q1_t.forward(&x2, b * k);
+        let t2 = self.q2_t.forward(&x2, b * k);
+        let lam = self.cfg.lambda;
+        let mut y = Vec::with_capacity(b);
+        for i in 0..b {
+            let mut best = f32::NEG_INFINITY;
+            for j in 0..k {
+                let (u, v) = (t1[i * k + j], t2[i * k + j]);
+                best = best.max(lam * u.min(v) + (1.0 - lam) * u.max(v));
+            }
+            y.push(r[i] + not_done[i] * self.cfg.gamma * best);
+        }
+        let x = cat(s, sd, a, ad);
+        let mut critic_loss = 0.0f64;
+        let mut q_mean = 0.0f64;
+        for (net, opt, first) in [(&mut self.q1, &mut self.opt_q1, true), (&mut self.q2, &mut self.opt_q2, false)] {
+            let loss = std::cell::Cell::new(0.0f64);
+            let qm = std::cell::Cell::new(0.0f64);
+            let (g, _) = net.grad(
+                &x,
+                b,
+                |q| {
+                    let mut l = 0.0;
+                    let d = q
+                        .iter()
+                        .zip(&y)
+                        .map(|(q, t)| {
+                            l += ((q - t) * (q - t)) as f64 / b as f64;
+                            2.0 * (q - t) / b as f32
+                        })
+                        .collect();
+                    loss.set(l);
+                    qm.set(q.iter().map(|v| *v as f64).sum::<f64>() / b as f64);
+                    d
+                },
+                false,
+            );
+            net.apply(opt, &g);
+            critic_loss += loss.get();
+            if first {
+                q_mean = qm.get();
+            }
+        }
+        // 3. Actor: maximise Q1(s, ξ(s, a_vae)).
+        let av = self.vae.sample(s, rng);
+        let xa = cat(s, sd, &av, ad);
+        let out = self.actor.forward(&xa, b);
+        let pert: Vec<f32> = av.iter().zip(&out).map(|(x, o)| (x + self.cfg.phi * o).clamp(-1.0, 1.0)).collect();
+        let xq = cat(s, sd, &pert, ad);
+        let qv = std::cell::Cell::new(0.0f64);
+        let (_, dxq) = self.q1.grad(
+            &xq,
+            b,
+            |q| {
+                qv.set(q.iter().map(|v| *v as f64).sum::<f64>() / b as f64);
+                vec![-1.0 / b as f32; q.len()]
+            },
+            true,
+        );
+        let phi = self.cfg.phi;
+        let dout: Vec<f32> = (0..b * ad)
+            .map(|i| {
+                let (row, j) = (i / ad, i % ad);
+                let raw = av[i] + phi * out[i];
+                if raw.abs() >= 1.0 { 0.0 } else { dxq[row * (sd + ad) + sd + j] * phi }
+            })
+            .collect();
+        let (ga, _) = self.actor.grad(&xa, b, |_| dout.clone(), false);
+        self.actor.apply(&mut self.opt_actor, &ga);
+        // 4. Targets.
+        let tau = self.cfg.tau;
+        soft_update(&mut self.q1_t, &self.q1, tau);
+        soft_update(&mut self.q2_t, &self.q2, tau);
+        soft_update(&mut self.actor_t, &self.actor, tau);
+        let log = StepLog {
+            critic_loss,
+            actor_loss: -qv.get(),
+            vae_loss: vl.recon + self.vae.cfg.kl_weight as f64 * vl.kl,
+            q_mean,
+        };
+        if !(log.critic_loss.is_finite() && log.actor_loss.is_finite() && log.vae_loss.is_finite()) {
+            return Err(Error::Diverged(format!(
+                "bcq: critic {} actor {} vae {}",
+                log.critic_loss, log.actor_loss, log.vae_loss
+            )));
+        }
+        Ok(log)
+    }
+
+    /// Acts: `act_samples` decoded and perturbed actions, argmax Q1.
+    pub fn select(&self, obs: &[f32], rng: &mut Rng) -> Vec<f32> {
+        let (sd, ad, n) = (self.sd, self.ad, self.cfg.act_samples);
+        let mut sr = Vec::with_capacity(n * sd);
+        for _ in 0..n {
+            sr.extend_from_slice(obs);
+        }
+        let a = self.vae.sample(&sr, rng);
+        let p = self.perturb(&self.actor, &sr, &a);
+        let q = self.q1.forward(&cat(&sr, sd, &p, ad), n);
+        let best = (0..n).max_by(|x, y| q[*x].total_cmp(&q[*y]).then(y.cmp(x))).expect("n > 0");
+        p[best * ad..(best + 1) * ad].to_vec()
+    }
+}
+
+impl Policy for Bcq {
+    fn act(&self, obs: &[f64], rng: &mut Rng, action: &mut [f64]) {
+        let o: Vec<f32> = obs.iter().map(|v| *v as f32).collect();
+        for (a, v) in action.iter_mut().zip(self.select(&o, rng)) {
+            *a = v as f64;
+        }
+    }
+    fn name(&self) -> String {
+        "bcq".into()
+    }
+}
+
+/// Draws a training batch: `n_img` rows from `imagined` (if any) and the rest from `real`.
+#[allow(clippy::type_complexity)]
+pub fn sample_batch(
+    real: &Transitions,
+    imagined: Option<&Transitions>,
+    batch: usize,
+    n_img: usize,
+    rng: &mut Rng,
+) -> (Vec<f32>, Vec<f32>, Vec<f32>, Vec<f32>, Vec<f32>) {
+    let (sd, ad) = (real.obs_dim, real.act_dim);
+    let (mut s, mut a, mut r, mut s2, mut nd) = (Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    let n_img = if imagined.is_some_and(|t| !t.is_empty()) { n_img.min(batch) } else { 0 };
+    for k in 0..batch {
+        let t = if k < batch - n_img { real } else { imagined.expect("checked") };
+        let i = rng.below(t.len() as u64) as usize;
+        s.extend_from_slice(&t.observations[i * sd..(i + 1) * sd]);
+        a.extend_from_slice(&t.actions[i * ad..(i + 1) * ad]);
+        r.push(t.rewards[i]);
+        s2.extend_from_slice(&t.next_observations[i * sd..(i + 1) * sd]);
+        nd.push(if t.terminals[i] { 0.0 } else { 1.0 });
+    }
+    (s, a, r, s2, nd)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A one-step bandit: reward = −‖a − a*(s)‖²; data actions are noisy versions of a*. BCQ's
+    /// critic must learn it and its policy must beat the data's average reward.
+    #[test]
+    fn learns_a_contextual_bandit() {
+        let (sd, ad, n) = (3, 2, 2000);
+        let mut r = Rng::new(1);
+        let mut t = Transitions { obs_dim: sd, act_dim: ad, ..Default::default() };
+        let target = |s: &[f32]| [(0.5 * s[0]).tanh() * 0.8, (0.5 * s[1] - 0.3 * s[2]).tanh() * 0.8];
+        for _ in 0..n {
+            let s: Vec<f32> = (0..sd).map(|_| r.normal() as f32).collect();
+            let at = target(&s);
+            let a: Vec<f32> = at.iter().map(|v| (v + 0.3 * r.normal() as f32).clamp(-1.0, 1.0)).collect();
+            let rew = -a.iter().zip(&at).map(|(x, y)| (x - y).powi(2)).sum::<f32>();
+            t.observations.extend_from_slice(&s);
+            t.next_observations.extend_from_slice(&s);
+            t.actions.extend_from_slice(&a);
+            t.rewards.push(rew);
+            t.terminals.push(true);
+        }
+        let data_mean = t.rewards.iter().sum::<f32>() / n as f32;
+        let cfg = BcqConfig { act_samples: 50, ..Default::default() };
+        let mut agent = Bcq::new(cfg, sd, ad, 3);
+        let mut rng = Rng::new(4);
+        for _ in 0..600 {
+            let (s, a, rw, s2, nd) = sample_batch(&t, None, 100, 0, &mut rng);
+            agent.step(&s, &a, &rw, &s2, &nd, &mut rng).unwrap();
+        }
+        let mut tot = 0.0;
+        for _ in 0..200 {
+            let s: Vec<f32> = (0..sd).map(|_| r.normal() as f32).collect();
+            let a = agent.select(&s, &mut rng);
+            tot += -a.iter().zip(&target(&s)).map(|(x, y)| (x - y).powi(2)).sum::<f32>();
+        }
+        let policy_mean = tot / 200.0;
+        assert!(policy_mean > data_mean * 0.6, "policy {policy_mean} vs data {data_mean}");
+    }
+}
