@@ -110,7 +110,7 @@ if "env" in sections:
 if "nn" in sections:
     if not os.path.exists(BPY):
         sys.exit("bench venv missing: run scripts/setup-bench.sh (make bench does)")
-    steps = {"gemm": 30, "mlp": 300, "ensemble": 100, "cvae": 150}
+    steps = {"gemm": 30, "mlp": 300, "ensemble": 100, "cvae": 150, "bcq": 60}
     nn = {}
     for w, n in steps.items():
         for t in (1, 2):
@@ -128,11 +128,12 @@ if "nn" in sections:
     md.append(f"### nn training steps/s (forward + backward + Adam), best of {a.repeat}\n")
     md.append(f"Machine float32 GEMM rate ([1000x750]x[750x750], best of numpy/torch/cari on 2 threads): **{peak:.0f} GFLOP/s**.\n")
     md.append("| workload | threads | cari steps/s | PyTorch steps/s | cari / PyTorch | cari GFLOP/s (% of peak) | PyTorch GFLOP/s (% of peak) |\n|---|---|---|---|---|---|---|")
-    names = {"gemm": "GEMM 1000x750x750", "mlp": "MLP 14-256-256-256-11 ReLU, batch 256", "ensemble": "ROMI ensemble 7 x (4x200 swish), Gaussian NLL, batch 256", "cvae": "BCQ CVAE 750-750 (walker2d), batch 100"}
+    names = {"gemm": "GEMM 1000x750x750", "mlp": "MLP 14-256-256-256-11 ReLU, batch 256", "ensemble": "ROMI ensemble 7 x (4x200 swish), Gaussian NLL, batch 256", "cvae": "BCQ CVAE 750-750 (walker2d), batch 100", "bcq": "BCQ step (walker2d), batch 100"}
     for w in steps:
         for t in (1, 2):
             c, q = nn[f"{w}/{t}"]["cari"], nn[f"{w}/{t}"]["torch"]
-            md.append(f"| {names[w]} | {t} | {c['steps_per_s']:.1f} | {q['steps_per_s']:.1f} | {c['steps_per_s'] / q['steps_per_s']:.2f}x | {c['gflops']:.0f} ({100 * c['gflops'] / peak:.0f}%) | {q['gflops']:.0f} ({100 * q['gflops'] / peak:.0f}%) |")
+            qg = q["gflops"] if q.get("gflops") is not None else c["gflops"] * q["steps_per_s"] / c["steps_per_s"]
+            md.append(f"| {names[w]} | {t} | {c['steps_per_s']:.1f} | {q['steps_per_s']:.1f} | {c['steps_per_s'] / q['steps_per_s']:.2f}x | {c['gflops']:.0f} ({100 * c['gflops'] / peak:.0f}%) | {qg:.0f} ({100 * qg / peak:.0f}%) |")
     md.append("")
 
 json.dump(res, open(os.path.join(ROOT, "benches/results.json"), "w"), indent=2)

@@ -131,6 +131,78 @@ elif workload == "cvae":
         return loss.item()
 
     fl = flops([(23, 750), (750, 750), (750, 24), (29, 750), (750, 750), (750, 6)], b)
+elif workload == "bcq":
+    # sfujim/BCQ continuous_BCQ train step, written from the published hyperparameters.
+    sd, ad, lat, b = 17, 6, 12, 100
+    F = torch.nn.functional
+
+    class Actor(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.l1, self.l2, self.l3 = torch.nn.Linear(sd + ad, 400), torch.nn.Linear(400, 300), torch.nn.Linear(300, ad)
+
+        def forward(self, s, a):
+            x = F.relu(self.l2(F.relu(self.l1(torch.cat([s, a], 1)))))
+            return (a + 0.05 * torch.tanh(self.l3(x))).clamp(-1, 1)
+
+    class Critic(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.l1, self.l2, self.l3 = torch.nn.Linear(sd + ad, 400), torch.nn.Linear(400, 300), torch.nn.Linear(300, 1)
+            self.l4, self.l5, self.l6 = torch.nn.Linear(sd + ad, 400), torch.nn.Linear(400, 300), torch.nn.Linear(300, 1)
+
+        def forward(self, s, a):
+            x = torch.cat([s, a], 1)
+            return self.l3(F.relu(self.l2(F.relu(self.l1(x))))), self.l6(F.relu(self.l5(F.relu(self.l4(x)))))
+
+    class VAE(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.e1, self.e2 = torch.nn.Linear(sd + ad, 750), torch.nn.Linear(750, 750)
+            self.mean, self.log_std = torch.nn.Linear(750, lat), torch.nn.Linear(750, lat)
+            self.d1, self.d2, self.d3 = torch.nn.Linear(sd + lat, 750), torch.nn.Linear(750, 750), torch.nn.Linear(750, ad)
+
+        def forward(self, s, a):
+            z = F.relu(self.e2(F.relu(self.e1(torch.cat([s, a], 1)))))
+            mean, log_std = self.mean(z), self.log_std(z).clamp(-4, 15)
+            std = torch.exp(log_std)
+            return self.decode(s, mean + std * torch.randn_like(std)), mean, std
+
+        def decode(self, s, z=None):
+            if z is None:
+                z = torch.randn((s.shape[0], lat)).clamp(-0.5, 0.5)
+            return torch.tanh(self.d3(F.relu(self.d2(F.relu(self.d1(torch.cat([s, z], 1)))))))
+
+    import copy
+    actor, critic, vae = Actor(), Critic(), VAE()
+    actor_t, critic_t = copy.deepcopy(actor), copy.deepcopy(critic)
+    oa, oc, ov = (torch.optim.Adam(m.parameters(), lr=1e-3) for m in (actor, critic, vae))
+    s, s2 = torch.randn(b, sd), torch.randn(b, sd)
+    a, r, nd = torch.tanh(torch.randn(b, ad)) * 0.9, torch.randn(b, 1), torch.ones(b, 1)
+
+    def step():
+        recon, mean, std = vae(s, a)
+        vl = F.mse_loss(recon, a) + 0.5 * (-0.5 * (1 + torch.log(std.pow(2)) - mean.pow(2) - std.pow(2)).mean())
+        ov.zero_grad(); vl.backward(); ov.step()
+        with torch.no_grad():
+            ns = torch.repeat_interleave(s2, 10, 0)
+            q1, q2 = critic_t(ns, actor_t(ns, vae.decode(ns)))
+            q = 0.75 * torch.min(q1, q2) + 0.25 * torch.max(q1, q2)
+            q = q.reshape(b, -1).max(1)[0].reshape(-1, 1)
+            y = r + nd * 0.99 * q
+        c1, c2 = critic(s, a)
+        cl = F.mse_loss(c1, y) + F.mse_loss(c2, y)
+        oc.zero_grad(); cl.backward(); oc.step()
+        al = -critic(s, actor(s, vae.decode(s)))[0].mean()
+        oa.zero_grad(); al.backward(); oa.step()
+        with torch.no_grad():
+            for p, tp in zip(critic.parameters(), critic_t.parameters()):
+                tp.mul_(0.995).add_(0.005 * p)
+            for p, tp in zip(actor.parameters(), actor_t.parameters()):
+                tp.mul_(0.995).add_(0.005 * p)
+        return cl.item()
+
+    fl = None
 else:
     sys.exit(f"unknown workload {workload}")
 
@@ -141,4 +213,4 @@ for _ in range(steps):
     step()
 secs = time.perf_counter() - t0
 print(json.dumps({"impl": "torch", "workload": workload, "threads": threads, "steps": steps, "seconds": secs,
-                  "steps_per_s": steps / secs, "gflops": steps * fl / secs / 1e9}))
+                  "steps_per_s": steps / secs, "gflops": steps * fl / secs / 1e9 if fl else None}))

@@ -137,9 +137,18 @@ impl Transitions {
         }
     }
 
-    /// Appends `other` below `self`. Optional columns survive only when both sides have them;
-    /// episode ids of `other` are shifted so they stay unique.
+    /// Appends `other` below `self`; episode ids of `other` are shifted so they stay unique.
+    /// Optional columns survive when both sides have them (or `self` has no rows yet).
     pub fn append(&mut self, other: &Transitions) -> Result<()> {
+        self.append_with(other, true)
+    }
+
+    /// Appends `other` keeping its episode ids (imagined rollouts carry unique ids already).
+    pub fn append_keep_ids(&mut self, other: &Transitions) -> Result<()> {
+        self.append_with(other, false)
+    }
+
+    fn append_with(&mut self, other: &Transitions, renumber: bool) -> Result<()> {
         if self.is_empty() && self.obs_dim == 0 {
             *self = other.clone();
             return Ok(());
@@ -150,7 +159,8 @@ impl Transitions {
                 self.obs_dim, self.act_dim, other.obs_dim, other.act_dim
             )));
         }
-        let shift = self.episode.iter().max().map_or(0, |m| m + 1);
+        let empty = self.is_empty();
+        let shift = if renumber { self.episode.iter().max().map_or(0, |m| m + 1) } else { 0 };
         self.observations.extend_from_slice(&other.observations);
         self.next_observations.extend_from_slice(&other.next_observations);
         self.actions.extend_from_slice(&other.actions);
@@ -160,29 +170,28 @@ impl Transitions {
         self.episode.extend(other.episode.iter().map(|e| e + shift));
         self.step.extend_from_slice(&other.step);
         self.domain.extend_from_slice(&other.domain);
-        self.weight = match (self.weight.take(), &other.weight) {
-            (Some(mut a), Some(b)) => {
-                a.extend_from_slice(b);
-                Some(a)
+        fn join<T: Clone>(a: Option<Vec<T>>, b: &Option<Vec<T>>, empty: bool) -> Option<Vec<T>> {
+            match (a, b) {
+                (Some(mut a), Some(b)) => {
+                    a.extend_from_slice(b);
+                    Some(a)
+                }
+                (None, Some(b)) if empty => Some(b.clone()),
+                _ => None,
             }
-            _ => None,
-        };
-        let join = |a: Option<StateMatrix>, b: &Option<StateMatrix>| match (a, b) {
+        }
+        self.weight = join(self.weight.take(), &other.weight, empty);
+        self.horizon = join(self.horizon.take(), &other.horizon, empty);
+        let join_m = |a: Option<StateMatrix>, b: &Option<StateMatrix>| match (a, b) {
             (Some(mut a), Some(b)) if a.dim == b.dim => {
                 a.data.extend_from_slice(&b.data);
                 Some(a)
             }
+            (None, Some(b)) if empty => Some(b.clone()),
             _ => None,
         };
-        self.qpos = join(self.qpos.take(), &other.qpos);
-        self.qvel = join(self.qvel.take(), &other.qvel);
-        self.horizon = match (self.horizon.take(), &other.horizon) {
-            (Some(mut a), Some(b)) => {
-                a.extend_from_slice(b);
-                Some(a)
-            }
-            _ => None,
-        };
+        self.qpos = join_m(self.qpos.take(), &other.qpos);
+        self.qvel = join_m(self.qvel.take(), &other.qvel);
         Ok(())
     }
 

@@ -10,7 +10,7 @@
 //! (seed, "imagine", k) and chunks run in parallel in fixed waves, so the shards do not depend
 //! on the thread count.
 
-use crate::data::{Domain, Transitions};
+use crate::data::Transitions;
 use crate::envs::EnvName;
 use crate::error::{Error, Result};
 use crate::models::Ensemble;
@@ -200,7 +200,9 @@ fn chunk(
         }
         alive = next_alive;
     }
-    // Rows of one rollout together, in horizon order (easier to read; same content).
+    // Rows of one rollout together, in horizon order (easier to read; same content). Imagined
+    // rows carry NaN `qpos`/`qvel` when the real data has those columns: the simulator state of
+    // an imagined row is unknown, and one schema across shards keeps hive scans simple.
     let mut order: Vec<usize> = (0..out.len()).collect();
     order.sort_by_key(|&i| (out.episode[i], out.step[i]));
     let mut out = out.select(&order);
@@ -296,7 +298,7 @@ pub fn imagine(
             } else {
                 t
             };
-            extend(&mut out, &t);
+            out.append_keep_ids(&t)?;
             total.rollouts += s.rollouts;
             total.cut_short += s.cut_short;
             total.reward_min = total.reward_min.min(s.reward_min);
@@ -312,37 +314,4 @@ pub fn imagine(
     pb.finish_and_clear();
     total.rows = out.len();
     Ok((out, total))
-}
-
-/// Appends rows keeping episode ids as they are (rollout ids are already unique). Imagined
-/// rows carry NaN `qpos`/`qvel` when the real data has those columns: the simulator state of an
-/// imagined row is unknown, and one schema across shards keeps hive scans simple.
-fn extend(a: &mut Transitions, b: &Transitions) {
-    for (x, y) in [(&mut a.qpos, &b.qpos), (&mut a.qvel, &b.qvel)] {
-        match (x.as_mut(), y) {
-            (Some(x), Some(y)) => x.data.extend_from_slice(&y.data),
-            (None, Some(y)) if a.rewards.is_empty() => *x = Some(y.clone()),
-            _ => {}
-        }
-    }
-    a.observations.extend_from_slice(&b.observations);
-    a.next_observations.extend_from_slice(&b.next_observations);
-    a.actions.extend_from_slice(&b.actions);
-    a.rewards.extend_from_slice(&b.rewards);
-    a.terminals.extend_from_slice(&b.terminals);
-    a.timeouts.extend_from_slice(&b.timeouts);
-    a.episode.extend_from_slice(&b.episode);
-    a.step.extend_from_slice(&b.step);
-    a.domain.extend_from_slice(&b.domain);
-    if let (Some(x), Some(y)) = (a.horizon.as_mut(), b.horizon.as_ref()) {
-        x.extend_from_slice(y);
-    }
-    if let (Some(x), Some(y)) = (a.weight.as_mut(), b.weight.as_ref()) {
-        x.extend_from_slice(y);
-    }
-}
-
-/// The domain recorded for imagined rows is the start row's; exposed for tests.
-pub fn start_domain(t: &Transitions, i: usize) -> Domain {
-    t.domain[i]
 }
