@@ -17,6 +17,10 @@ use crate::nn::mlp::Mlp;
 use crate::rng::Rng;
 use serde::{Deserialize, Serialize};
 
+/// Fixed row blocks for the large inference passes (target over 10 actions per state, acting
+/// over 100): part of the arithmetic's layout, not of the scheduling.
+const SHARDS: usize = 2;
+
 /// Hyperparameters (sfujim defaults).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -136,9 +140,9 @@ impl Bcq {
         }
     }
 
-    /// Perturbed actions clamp(a + φ·ξ([s, a]), ±1), and the pre-clamp mask.
+    /// Perturbed actions clamp(a + φ·ξ([s, a]), ±1).
     fn perturb(&self, net: &Mlp, s: &[f32], a: &[f32]) -> Vec<f32> {
-        let out = net.forward(&cat(s, self.sd, a, self.ad), a.len() / self.ad);
+        let out = net.forward_par(&cat(s, self.sd, a, self.ad), a.len() / self.ad, SHARDS);
         a.iter().zip(&out).map(|(x, o)| (x + self.cfg.phi * o).clamp(-1.0, 1.0)).collect()
     }
 
@@ -165,11 +169,11 @@ impl Bcq {
                 s2r.extend_from_slice(&s2[i * sd..(i + 1) * sd]);
             }
         }
-        let a2 = self.vae.sample(&s2r, rng);
+        let a2 = self.vae.sample_par(&s2r, rng, SHARDS);
         let a2p = self.perturb(&self.actor_t, &s2r, &a2);
         let x2 = cat(&s2r, sd, &a2p, ad);
-        let t1 = self.q1_t.forward(&x2, b * k);
-        let t2 = self.q2_t.forward(&x2, b * k);
+        let (t1, t2) =
+            rayon::join(|| self.q1_t.forward_par(&x2, b * k, SHARDS), || self.q2_t.forward_par(&x2, b * k, SHARDS));
         let lam = self.cfg.lambda;
         let mut y = Vec::with_capacity(b);
         for i in 0..b {
@@ -264,9 +268,9 @@ impl Bcq {
         for _ in 0..n {
             sr.extend_from_slice(obs);
         }
-        let a = self.vae.sample(&sr, rng);
+        let a = self.vae.sample_par(&sr, rng, SHARDS);
         let p = self.perturb(&self.actor, &sr, &a);
-        let q = self.q1.forward(&cat(&sr, sd, &p, ad), n);
+        let q = self.q1.forward_par(&cat(&sr, sd, &p, ad), n, SHARDS);
         let best = (0..n).max_by(|x, y| q[*x].total_cmp(&q[*y]).then(y.cmp(x))).expect("n > 0");
         p[best * ad..(best + 1) * ad].to_vec()
     }

@@ -115,6 +115,28 @@ impl Cvae {
         self.layers[D3].infer(&h2, rows)
     }
 
+    /// [`Cvae::decode`] over `shards` fixed row blocks in parallel.
+    pub fn decode_par(&self, s: &[f32], z: &[f32], shards: usize) -> Vec<f32> {
+        let rows = s.len() / self.state_dim;
+        let per = rows.div_ceil(shards.max(1)).max(1);
+        let (sd, l) = (self.state_dim, self.latent);
+        let parts: Vec<Vec<f32>> = (0..rows.div_ceil(per))
+            .into_par_iter()
+            .map(|k| {
+                let (lo, hi) = (k * per, ((k + 1) * per).min(rows));
+                self.decode(&s[lo * sd..hi * sd], &z[lo * l..hi * l])
+            })
+            .collect();
+        parts.concat()
+    }
+
+    /// Samples actions for many states, decoding in `shards` parallel blocks.
+    pub fn sample_par(&self, s: &[f32], rng: &mut Rng, shards: usize) -> Vec<f32> {
+        let rows = s.len() / self.state_dim;
+        let z: Vec<f32> = (0..rows * self.latent).map(|_| (rng.normal() as f32).clamp(-0.5, 0.5)).collect();
+        self.decode_par(s, &z, shards)
+    }
+
     /// Samples actions: z ~ N(0, I) clipped to ±0.5 (BCQ's `decode` without z).
     pub fn sample(&self, s: &[f32], rng: &mut Rng) -> Vec<f32> {
         let rows = s.len() / self.state_dim;

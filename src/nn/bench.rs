@@ -82,8 +82,39 @@ pub fn run(workload: &str, steps: usize, threads: usize) -> Result<Value> {
             let w = [(23, 750), (750, 750), (750, 24), (29, 750), (750, 750), (750, 6)];
             (t0.elapsed().as_secs_f64(), train_flops(&w, 100), steps)
         }
+        "bcq" => {
+            // One BCQ step (VAE + twin critics over 10 decoded next actions + actor), walker2d widths.
+            use crate::agents::bcq::{Bcq, BcqConfig};
+            let (sd, ad, b) = (17, 6, 100);
+            let mut agent = Bcq::new(BcqConfig::default(), sd, ad, 0);
+            let mut rng = Rng::new(1);
+            let (s, s2) = (rand(b * sd, 9), rand(b * sd, 10));
+            let a: Vec<f32> = rand(b * ad, 11).iter().map(|v| v.tanh() * 0.9).collect();
+            let r = rand(b, 12);
+            let nd = vec![1.0; b];
+            for _ in 0..5 {
+                agent.step(&s, &a, &r, &s2, &nd, &mut rng)?;
+            }
+            let t0 = Instant::now();
+            for _ in 0..steps {
+                agent.step(&s, &a, &r, &s2, &nd, &mut rng)?;
+            }
+            let fwd = |w: &[(usize, usize)], n: usize| -> f64 { w.iter().map(|(i, o)| 2.0 * (n * i * o) as f64).sum() };
+            let dec = [(29, 750), (750, 750), (750, 6)];
+            let actor = [(23, 400), (400, 300), (300, 6)];
+            let q = [(23, 400), (400, 300), (300, 1)];
+            // VAE step; target: decoder, target actor and both target critics on 1000 rows; two
+            // critic steps; actor step (decoder + actor + critic forward, actor + critic backward).
+            let vae = train_flops(&[(23, 750), (750, 750), (750, 24), (29, 750), (750, 750), (750, 6)], b);
+            let target = fwd(&dec, 1000) + fwd(&actor, 1000) + 2.0 * fwd(&q, 1000);
+            let critics = 2.0 * train_flops(&q, b);
+            let actor_step = fwd(&dec, b) + 3.0 * fwd(&actor, b) + 3.0 * fwd(&q, b);
+            (t0.elapsed().as_secs_f64(), vae + target + critics + actor_step, steps)
+        }
         other => {
-            return Err(Error::Invalid(format!("bench-nn: unknown workload `{other}` (gemm, mlp, ensemble, cvae)")));
+            return Err(Error::Invalid(format!(
+                "bench-nn: unknown workload `{other}` (gemm, mlp, ensemble, cvae, bcq)"
+            )));
         }
     };
     let sps = timed as f64 / secs;

@@ -42,6 +42,25 @@ impl Mlp {
         h
     }
 
+    /// Forward pass over `shards` fixed row blocks in parallel (rows are independent, and the
+    /// split is fixed, so the result does not depend on the thread count).
+    pub fn forward_par(&self, x: &[f32], rows: usize, shards: usize) -> Vec<f32> {
+        let (inp, out) = (self.inp(), self.out());
+        let per = rows.div_ceil(shards.max(1)).max(1);
+        let parts: Vec<Vec<f32>> = (0..rows.div_ceil(per))
+            .into_par_iter()
+            .map(|k| {
+                let (lo, hi) = (k * per, ((k + 1) * per).min(rows));
+                self.forward(&x[lo * inp..hi * inp], hi - lo)
+            })
+            .collect();
+        let mut y = Vec::with_capacity(rows * out);
+        for p in parts {
+            y.extend(p);
+        }
+        y
+    }
+
     /// Forward + backward for `dloss(out) -> dout`; returns (grads, dinput).
     pub fn grad(
         &self,
