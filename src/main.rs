@@ -239,6 +239,9 @@ struct TrainArgs {
     /// Imagined rows per batch of 100 (0 = real only).
     #[arg(long, default_value_t = 10)]
     imagined_per_batch: usize,
+    /// Sample real rows ∝ ROMI's return weight (`weight` column) instead of uniformly.
+    #[arg(long)]
+    weighted_real: bool,
     /// Output directory (a stage dir).
     #[arg(long)]
     out: PathBuf,
@@ -799,7 +802,11 @@ fn run(cli: Cli) -> Result<()> {
         }
         Cmd::Train(a) => {
             let Algo::Bcq = a.algo;
-            let cfg = cari::agents::bcq::BcqConfig { imagined_per_batch: a.imagined_per_batch, ..Default::default() };
+            let cfg = cari::agents::bcq::BcqConfig {
+                imagined_per_batch: a.imagined_per_batch,
+                weighted_real: a.weighted_real,
+                ..Default::default()
+            };
             let budget = cari::pipeline::stages::TrainBudget {
                 steps: a.steps,
                 eval_every: a.eval_every,

@@ -64,6 +64,12 @@ impl Rng {
         ((self.next_u64() as u128 * n as u128) >> 64) as u64
     }
 
+    /// An index drawn ∝ the increments of the cumulative weights `cdf` (non-decreasing, last > 0).
+    pub fn weighted(&mut self, cdf: &[f64]) -> usize {
+        let u = self.uniform() * cdf[cdf.len() - 1];
+        cdf.partition_point(|c| *c <= u).min(cdf.len() - 1)
+    }
+
     /// Standard normal (Box–Muller).
     pub fn normal(&mut self) -> f64 {
         let u1 = 1.0 - self.uniform();

@@ -43,6 +43,9 @@ pub struct BcqConfig {
     pub target_samples: usize,
     /// Actions decoded per state when acting.
     pub act_samples: usize,
+    /// Sample real rows ∝ ROMI's return weight (the mix's `weight` column) instead of uniformly.
+    #[serde(default)]
+    pub weighted_real: bool,
 }
 
 impl Default for BcqConfig {
@@ -57,6 +60,7 @@ impl Default for BcqConfig {
             imagined_per_batch: 10,
             target_samples: 10,
             act_samples: 100,
+            weighted_real: false,
         }
     }
 }
@@ -288,10 +292,27 @@ impl Policy for Bcq {
     }
 }
 
-/// Draws a training batch: `n_img` rows from `imagined` (if any) and the rest from `real`.
+/// Cumulative sampling weights of the real rows: ROMI's return weight (`weight` column) when
+/// `weighted`, else `None` (uniform).
+pub fn real_cdf(real: &Transitions, weighted: bool) -> Option<Vec<f64>> {
+    let w = real.weight.as_ref().filter(|_| weighted)?;
+    let mut acc = 0.0;
+    let cdf: Vec<f64> = w
+        .iter()
+        .map(|x| {
+            acc += *x as f64;
+            acc
+        })
+        .collect();
+    (acc > 0.0).then_some(cdf)
+}
+
+/// Draws a training batch: `n_img` rows from `imagined` (if any) and the rest from `real`,
+/// uniformly or ∝ `real_cdf` (ROMI's prioritised real buffer; with replacement).
 #[allow(clippy::type_complexity)]
 pub fn sample_batch(
     real: &Transitions,
+    real_cdf: Option<&[f64]>,
     imagined: Option<&Transitions>,
     batch: usize,
     n_img: usize,
@@ -301,8 +322,12 @@ pub fn sample_batch(
     let (mut s, mut a, mut r, mut s2, mut nd) = (Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new());
     let n_img = if imagined.is_some_and(|t| !t.is_empty()) { n_img.min(batch) } else { 0 };
     for k in 0..batch {
-        let t = if k < batch - n_img { real } else { imagined.expect("checked") };
-        let i = rng.below(t.len() as u64) as usize;
+        let is_real = k < batch - n_img;
+        let t = if is_real { real } else { imagined.expect("checked") };
+        let i = match real_cdf {
+            Some(cdf) if is_real => rng.weighted(cdf),
+            _ => rng.below(t.len() as u64) as usize,
+        };
         s.extend_from_slice(&t.observations[i * sd..(i + 1) * sd]);
         a.extend_from_slice(&t.actions[i * ad..(i + 1) * ad]);
         r.push(t.rewards[i]);
@@ -315,6 +340,25 @@ pub fn sample_batch(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn weighted_real_sampling_follows_the_weight_column() {
+        let mut t = Transitions { obs_dim: 1, act_dim: 1, ..Default::default() };
+        for i in 0..4 {
+            t.observations.push(i as f32);
+            t.next_observations.push(i as f32);
+            t.actions.push(0.0);
+            t.rewards.push(0.0);
+            t.terminals.push(false);
+        }
+        t.weight = Some(vec![0.0, 0.0, 1.0, 3.0]);
+        let cdf = real_cdf(&t, true).unwrap();
+        assert!(real_cdf(&t, false).is_none());
+        let (s, ..) = sample_batch(&t, Some(&cdf), None, 4000, 0, &mut Rng::new(5));
+        assert!(s.iter().all(|v| *v >= 2.0), "zero-weight rows were drawn");
+        let threes = s.iter().filter(|v| **v == 3.0).count() as f64 / 4000.0;
+        assert!((threes - 0.75).abs() < 0.03, "share of the weight-3 row: {threes}");
+    }
 
     /// A one-step bandit: reward = −‖a − a*(s)‖²; data actions are noisy versions of a*. BCQ's
     /// critic must learn it and its policy must beat the data's average reward.
@@ -340,7 +384,7 @@ mod tests {
         let mut agent = Bcq::new(cfg, sd, ad, 3);
         let mut rng = Rng::new(4);
         for _ in 0..600 {
-            let (s, a, rw, s2, nd) = sample_batch(&t, None, 100, 0, &mut rng);
+            let (s, a, rw, s2, nd) = sample_batch(&t, None, None, 100, 0, &mut rng);
             agent.step(&s, &a, &rw, &s2, &nd, &mut rng).unwrap();
         }
         let mut tot = 0.0;

@@ -70,15 +70,9 @@ pub fn return_weights(t: &Transitions) -> Vec<f32> {
     w
 }
 
-/// Draws `n` indices ∝ `cdf` increments (binary search on the cumulative weights).
+/// Draws `n` indices ∝ `cdf` increments.
 fn draw(cdf: &[f64], n: usize, rng: &mut Rng) -> Vec<usize> {
-    let total = *cdf.last().expect("non-empty");
-    (0..n)
-        .map(|_| {
-            let u = rng.uniform() * total;
-            cdf.partition_point(|c| *c <= u).min(cdf.len() - 1)
-        })
-        .collect()
+    (0..n).map(|_| rng.weighted(cdf)).collect()
 }
 
 /// The rollout policy.

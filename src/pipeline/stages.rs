@@ -381,7 +381,7 @@ pub fn train_bcq(
     seed: u64,
     dir: &Path,
 ) -> Result<Value> {
-    use crate::agents::bcq::{Bcq, sample_batch};
+    use crate::agents::bcq::{Bcq, real_cdf, sample_batch};
     use crate::envs::{Dynamics, EnvModel, eval::evaluate};
     use arrow_array::{ArrayRef, Float64Array, UInt64Array};
     use std::sync::Arc;
@@ -396,6 +396,13 @@ pub fn train_bcq(
     }
     let target = EnvModel::new(env, &Dynamics::default())?;
     let mut agent = Bcq::new(cfg.clone(), real.obs_dim, real.act_dim, seed);
+    let cdf = real_cdf(&real, cfg.weighted_real);
+    if cfg.weighted_real && cdf.is_none() {
+        tracing::warn!(
+            "train: weighted_real is set but {} has no positive `weight` column; sampling uniformly",
+            data.display()
+        );
+    }
     let mut rng = crate::rng::Rng::stream(seed, "bcq-train", 0);
     let mut rows: Vec<CurveRow> = Vec::new();
     let mut acc = crate::agents::bcq::StepLog::default();
@@ -405,7 +412,8 @@ pub fn train_bcq(
     let pb = crate::progress::bar(budget.steps as u64, "train bcq");
     for step in 1..=budget.steps {
         let ts = std::time::Instant::now();
-        let (s, a, r, s2, nd) = sample_batch(&real, imagined.as_ref(), cfg.batch, cfg.imagined_per_batch, &mut rng);
+        let (s, a, r, s2, nd) =
+            sample_batch(&real, cdf.as_deref(), imagined.as_ref(), cfg.batch, cfg.imagined_per_batch, &mut rng);
         let l = agent.step(&s, &a, &r, &s2, &nd, &mut rng)?;
         train_s += ts.elapsed().as_secs_f64();
         acc.critic_loss += l.critic_loss;
