@@ -820,9 +820,9 @@ fn run(cli: Cli) -> Result<()> {
                 seed: a.seed,
                 version: 1,
             };
-            match stage
-                .run(a.force, |tmp| cari::pipeline::stages::train_bcq(&a.data, a.env, &cfg, &budget, a.seed, tmp))?
-            {
+            match stage.run(a.force, |tmp| {
+                cari::pipeline::stages::train_bcq(&a.data, None, a.env, &cfg, &budget, a.seed, tmp)
+            })? {
                 Outcome::Skipped => println!("{}: up to date, nothing to do", a.out.display()),
                 Outcome::Ran(_) => {
                     let m = cari::pipeline::read_manifest(&a.out.join(cari::pipeline::MANIFEST))?;

@@ -115,6 +115,9 @@ fn check_train(t: &TestEnv, method: &str) {
         m["metrics"]["best_normalized_score"].as_f64().unwrap(),
     );
     assert!(f.is_finite() && b >= f, "{method}: final {f} best {b}");
+    // Model-based methods sample real rows by ROMI's return weight; plain BCQ uniformly.
+    assert_eq!(m["config"]["bcq"]["weighted_real"], method != "bcq", "{method}");
+    assert_eq!(m["config"]["bcq"]["imagined_per_batch"], if method == "bcq" { 0 } else { 10 }, "{method}");
     let q = t.py_code(&format!(
         "import polars as pl; c = pl.read_parquet('{}'); print(c.height, c['step'].to_list(), c['normalized_score'].is_finite().all())",
         dir.join("curve.parquet").display()

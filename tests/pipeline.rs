@@ -119,6 +119,16 @@ fn methods_plan_their_own_stages() {
     a[n - 1] = "cari".into();
     let out = run(&a);
     assert!(out.contains("ran 5 of 11 stages") && out.contains("fit-rollout-policy-reverse: up to date"), "{out}");
+    // CDG's fidelity switch: BCQ on the full target dataset, said by status and recorded.
+    let mut tf = a.clone();
+    tf.extend(["--set".into(), "train.bcq_real_data=\"target-full\"".into()]);
+    let out = run(&tf);
+    assert!(
+        out.contains(
+            "train: rerunning because config `bcq_real_data` changed: \"mix\" -> \"target-full\"; input `real` added"
+        ),
+        "{out}"
+    );
     let mut h = a.clone();
     h[2] = "hopper-medium".into();
     let out = run(&h);

@@ -82,7 +82,7 @@ pub fn mix(
     // ROMI's return weights over the mixed trajectories, and horizon 0 (= real), so real and
     // imagined shards share one schema and `pl.scan_parquet(dir, hive_partitioning=True)` reads
     // D_total without options.
-    t.weight = Some(crate::imagine::return_weights(&t));
+    t.weight = Some(t.return_weights());
     t.horizon = Some(vec![0; t.len()]);
     Ok((t, rep))
 }

@@ -228,6 +228,24 @@ impl Transitions {
         Ok(())
     }
 
+    /// ROMI's return weight per row: the row's trajectory return, min-max normalised over
+    /// trajectories to [0, 1] as `(R − R_min) / max(1, R_max − R_min)` (wenzhe-li/romi
+    /// `scripts/train_bcq.py`, weight_k = 0). Used for rollout starts and real-row sampling.
+    pub fn return_weights(&self) -> Vec<f32> {
+        let rets = self.episode_returns();
+        let (lo, hi) = rets.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), r| (a.min(*r), b.max(*r)));
+        let span = (hi - lo).max(1.0);
+        let mut w = Vec::with_capacity(self.len());
+        let mut k = 0usize;
+        for i in 0..self.len() {
+            if i > 0 && self.episode[i] != self.episode[i - 1] {
+                k += 1;
+            }
+            w.push(((rets[k] - lo) / span) as f32);
+        }
+        w
+    }
+
     /// Undiscounted return of every episode, in order of first appearance.
     pub fn episode_returns(&self) -> Vec<f64> {
         let mut out: Vec<f64> = Vec::new();

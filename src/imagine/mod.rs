@@ -53,23 +53,6 @@ pub struct RolloutStats {
     pub state_max: f32,
 }
 
-/// ROMI's return weight per row: the row's trajectory return, min-max normalised to [0, 1]
-/// over trajectories (`(R − R_min) / max(1, R_max − R_min)`).
-pub fn return_weights(t: &Transitions) -> Vec<f32> {
-    let rets = t.episode_returns();
-    let (lo, hi) = rets.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), r| (a.min(*r), b.max(*r)));
-    let span = (hi - lo).max(1.0);
-    let mut w = Vec::with_capacity(t.len());
-    let mut k = 0usize;
-    for i in 0..t.len() {
-        if i > 0 && t.episode[i] != t.episode[i - 1] {
-            k += 1;
-        }
-        w.push(((rets[k] - lo) / span) as f32);
-    }
-    w
-}
-
 /// Draws `n` indices ∝ `cdf` increments.
 fn draw(cdf: &[f64], n: usize, rng: &mut Rng) -> Vec<usize> {
     (0..n).map(|_| rng.weighted(cdf)).collect()
@@ -240,7 +223,7 @@ pub fn imagine(
     if cfg.horizon == 0 || cfg.chunk == 0 || cfg.target_rows == 0 || cfg.horizon > 255 {
         return Err(Error::Invalid("imagine: horizon (1..=255), chunk and target_rows must be > 0".into()));
     }
-    let weights = return_weights(data);
+    let weights = data.return_weights();
     let mut cdf = Vec::with_capacity(data.len());
     let mut acc = 0.0f64;
     for (i, w) in weights.iter().enumerate() {

@@ -169,6 +169,26 @@ impl<T: Copy> PerEnv<T> {
     }
 }
 
+/// Which real rows BCQ trains on (DESIGN.md §11).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "kebab-case")]
+pub enum RealData {
+    /// The cross-domain mix (10% target + source): the setting as the paper describes it.
+    #[default]
+    Mix,
+    /// The full target dataset: what CDG's ROMI/CARI/FOMI code does (`bcq=True` skips `get_data`).
+    TargetFull,
+}
+
+/// Settings of the `train` stage (the `[train]` table).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
+#[serde(deny_unknown_fields)]
+pub struct TrainConfig {
+    /// Real rows for BCQ.
+    #[serde(default)]
+    pub bcq_real_data: RealData,
+}
+
 /// Compute budget of a profile (DESIGN.md §10).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -222,6 +242,9 @@ pub struct PipelineConfig {
     /// Imagination (methods with a model).
     #[serde(default)]
     pub imagine: Option<MethodImagine>,
+    /// Training settings.
+    #[serde(default)]
+    pub train: TrainConfig,
     /// Compute budget.
     pub budget: BudgetConfig,
 }
@@ -230,8 +253,11 @@ impl PipelineConfig {
     /// BCQ hyperparameters (sfujim defaults; no imagined rows for methods without a model).
     pub fn bcq_config(&self) -> crate::agents::bcq::BcqConfig {
         let d = crate::agents::bcq::BcqConfig::default();
+        let im = self.imagine_config();
         crate::agents::bcq::BcqConfig {
-            imagined_per_batch: if self.imagine_config().is_some() { d.imagined_per_batch } else { 0 },
+            imagined_per_batch: if im.is_some() { d.imagined_per_batch } else { 0 },
+            // ROMI samples real rows with the same return weights as its rollout starts.
+            weighted_real: im.is_some_and(|i| i.weighted_starts),
             ..d
         }
     }

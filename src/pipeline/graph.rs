@@ -249,12 +249,19 @@ pub fn plan(cfg: &PipelineConfig) -> Result<Vec<Planned>> {
         Some(m) => m.stage.dir.clone(),
         None => root.join("mix").join("data.parquet"),
     };
+    let mut inputs = vec![("data".to_string(), train_input)];
+    if cfg.train.bcq_real_data == super::config::RealData::TargetFull {
+        inputs.push(("real".into(), root.join("convert-target").join("data.parquet")));
+    }
     out.push(Planned {
         stage: Stage {
             name: "train".into(),
             dir: root.join(&cfg.method).join("train"),
-            inputs: vec![("data".into(), train_input)],
-            config: json!({ "algo": "bcq", "env": cfg.env, "bcq": cfg.bcq_config(), "budget": cfg.train_budget() }),
+            inputs,
+            config: json!({
+                "algo": "bcq", "env": cfg.env, "bcq": cfg.bcq_config(), "budget": cfg.train_budget(),
+                "bcq_real_data": cfg.train.bcq_real_data,
+            }),
             seed: cfg.seed,
             version: 1,
         },
@@ -357,14 +364,18 @@ fn run_task(cfg: &PipelineConfig, p: &Planned, tmp: &Path) -> Result<Value> {
             )
         }
         Task::Merge => super::stages::merge(&p.stage.inputs[0].1, &p.stage.inputs[1].1, tmp),
-        Task::Train => super::stages::train_bcq(
-            &p.stage.inputs[0].1,
-            cfg.env,
-            &cfg.bcq_config(),
-            &cfg.train_budget(),
-            cfg.seed,
-            tmp,
-        ),
+        Task::Train => {
+            let real = p.stage.inputs.iter().find(|(l, _)| l == "real").map(|(_, p)| p.as_path());
+            super::stages::train_bcq(
+                &p.stage.inputs[0].1,
+                real,
+                cfg.env,
+                &cfg.bcq_config(),
+                &cfg.train_budget(),
+                cfg.seed,
+                tmp,
+            )
+        }
         Task::CheckModel => {
             use crate::models::fit::Direction;
             let (model, meta) = crate::models::Ensemble::load(&p.stage.inputs[1].1)?;

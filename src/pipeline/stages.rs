@@ -284,7 +284,7 @@ pub fn merge(real: &Path, imagined_dir: &Path, dir: &Path) -> Result<Value> {
             real.display()
         );
         if it.weight.is_some() && rt.weight.is_none() {
-            rt.weight = Some(crate::imagine::return_weights(&rt));
+            rt.weight = Some(rt.return_weights());
         }
         if it.horizon.is_some() && rt.horizon.is_none() {
             rt.horizon = Some(vec![0; rt.len()]);
@@ -375,6 +375,7 @@ struct CurveRow {
 /// `final_normalized_score` / `best_normalized_score` in the metrics.
 pub fn train_bcq(
     data: &Path,
+    real_override: Option<&Path>,
     env: crate::envs::EnvName,
     cfg: &crate::agents::bcq::BcqConfig,
     budget: &TrainBudget,
@@ -385,7 +386,14 @@ pub fn train_bcq(
     use crate::envs::{Dynamics, EnvModel, eval::evaluate};
     use arrow_array::{ArrayRef, Float64Array, UInt64Array};
     use std::sync::Arc;
-    let (real, imagined) = load_total(data)?;
+    let (mut real, imagined) = load_total(data)?;
+    if let Some(p) = real_override {
+        // CDG's fidelity switch: the full target dataset as BCQ's real rows.
+        real = parquet::read_table(p)?;
+    }
+    if cfg.weighted_real && real.weight.is_none() {
+        real.weight = Some(real.return_weights());
+    }
     if real.obs_dim != env.obs_dim() {
         return Err(Error::Invalid(format!(
             "train: data obs width {} but {} has {}",
