@@ -153,9 +153,8 @@ fn read_flags(file: &Path, g: &hdf5::Group, key: &str, rows: usize) -> Result<Ve
     let td = ds.dtype().and_then(|t| t.to_descriptor()).map_err(|e| h5err(file, format!("key `{key}`: {e}")))?;
     match td {
         TypeDescriptor::Boolean => ds.read_raw::<bool>().map_err(|e| h5err(file, format!("key `{key}`: {e}"))),
-        TypeDescriptor::Enum(en) => {
+        TypeDescriptor::Enum(_) => {
             // h5py writes bool as enum(int8) {FALSE: 0, TRUE: 1}; other enums: nonzero = true.
-            let _ = en;
             let v: Vec<i8> = ds.read_raw().map_err(|e| h5err(file, format!("key `{key}`: {e}")))?;
             Ok(v.into_iter().map(|x| x != 0).collect())
         }

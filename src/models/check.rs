@@ -83,7 +83,7 @@ pub fn check(
             t.obs_dim + t.act_dim
         )));
     }
-    let (od, ad) = (t.obs_dim, t.act_dim);
+    let od = t.obs_dim;
     let mut out = Vec::new();
     for (dom, sim) in sims {
         let candidates: Vec<usize> = (0..t.len()).filter(|&i| t.domain[i] == *dom && !t.terminals[i]).collect();
@@ -155,7 +155,6 @@ pub fn check(
             }
         }
         let n = pick.len() as f64;
-        let _ = ad;
         out.push(DomainCheck {
             domain: *dom,
             rows: pick.len(),
