@@ -114,63 +114,27 @@ fn h5(file: &Path, e: impl std::fmt::Display) -> Error {
 /// integer values stored under `metadata/`.
 pub fn write_d4rl(t: &Transitions, out: &Path, metadata: &[(&str, serde_json::Value)]) -> Result<()> {
     t.validate(out)?;
-    if let Some(dir) = out.parent().filter(|p| !p.as_os_str().is_empty()) {
-        std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
-    }
-    crate::data::parquet::sweep_stale_temps(out);
-    let tmp = super::parquet::temp_path(out);
-    let res = (|| -> Result<()> {
-        let f = hdf5::File::create(&tmp).map_err(|e| h5(&tmp, e))?;
+    super::parquet::atomic_write(out, |tmp| {
+        let f = hdf5::File::create(tmp).map_err(|e| h5(tmp, e))?;
         let n = t.len();
         let m2 = |v: &[f32], d: usize| ndarray::Array2::from_shape_vec((n, d), v.to_vec()).expect("shape");
-        let put2 = |key: &str, a: ndarray::Array2<f32>| -> Result<()> {
-            f.new_dataset_builder()
-                .deflate(4)
-                .with_data(&a)
-                .create(key)
-                .map(|_| ())
-                .map_err(|e| h5(out, format!("{key}: {e}")))
-        };
-        put2("observations", m2(&t.observations, t.obs_dim))?;
-        put2("actions", m2(&t.actions, t.act_dim))?;
-        put2("next_observations", m2(&t.next_observations, t.obs_dim))?;
-        let put1f = |key: &str, v: &[f32]| -> Result<()> {
-            let a = ndarray::Array1::from_vec(v.to_vec());
-            f.new_dataset_builder()
-                .deflate(4)
-                .with_data(&a)
-                .create(key)
-                .map(|_| ())
-                .map_err(|e| h5(out, format!("{key}: {e}")))
-        };
-        put1f("rewards", &t.rewards)?;
-        let put1b = |key: &str, v: &[bool]| -> Result<()> {
-            let a = ndarray::Array1::from_vec(v.to_vec());
-            f.new_dataset_builder()
-                .deflate(4)
-                .with_data(&a)
-                .create(key)
-                .map(|_| ())
-                .map_err(|e| h5(out, format!("{key}: {e}")))
-        };
-        put1b("terminals", &t.terminals)?;
-        put1b("timeouts", &t.timeouts)?;
+        gz(&f, out, "observations", &m2(&t.observations, t.obs_dim))?;
+        gz(&f, out, "actions", &m2(&t.actions, t.act_dim))?;
+        gz(&f, out, "next_observations", &m2(&t.next_observations, t.obs_dim))?;
+        gz(&f, out, "rewards", &ndarray::Array1::from_vec(t.rewards.clone()))?;
+        gz(&f, out, "terminals", &ndarray::Array1::from_vec(t.terminals.clone()))?;
+        gz(&f, out, "timeouts", &ndarray::Array1::from_vec(t.timeouts.clone()))?;
         let infos = f.create_group_builder().obj_track_times(false).create("infos").map_err(|e| h5(out, e))?;
         for (key, m) in [("qpos", &t.qpos), ("qvel", &t.qvel)] {
             if let Some(m) = m {
                 let a = ndarray::Array2::from_shape_vec((n, m.dim), m.data.clone()).expect("shape");
-                infos
-                    .new_dataset_builder()
-                    .deflate(4)
-                    .with_data(&a)
-                    .create(key)
-                    .map_err(|e| h5(out, format!("infos/{key}: {e}")))?;
+                gz(&infos, out, key, &a)?;
             }
         }
         // Uniform actions on [-1, 1]^d have log-density -d·ln 2; policies with a density
         // (SAC, issue 5) will record their own.
         let lp = ndarray::Array1::from_elem(n, -(t.act_dim as f32) * std::f32::consts::LN_2);
-        infos.new_dataset_builder().deflate(4).with_data(&lp).create("action_log_probs").map_err(|e| h5(out, e))?;
+        gz(&infos, out, "action_log_probs", &lp)?;
         let meta = f.create_group_builder().obj_track_times(false).create("metadata").map_err(|e| h5(out, e))?;
         for (k, v) in metadata {
             match v {
@@ -189,11 +153,16 @@ pub fn write_d4rl(t: &Transitions, out: &Path, metadata: &[(&str, serde_json::Va
                 }
             }
         }
-        f.close().map_err(|e| h5(&tmp, e))?;
-        std::fs::rename(&tmp, out).map_err(|e| Error::io(out, e))
-    })();
-    if res.is_err() {
-        let _ = std::fs::remove_file(&tmp);
-    }
-    res
+        f.close().map_err(|e| h5(tmp, e))
+    })
+}
+
+/// One gzip-compressed dataset (level 4, as D4RL's `create_dataset(..., compression='gzip')`).
+fn gz<T: hdf5::H5Type, D: ndarray::Dimension>(
+    g: &hdf5::Group,
+    out: &Path,
+    key: &str,
+    a: &ndarray::Array<T, D>,
+) -> Result<()> {
+    g.new_dataset_builder().deflate(4).with_data(a).create(key).map(|_| ()).map_err(|e| h5(out, format!("{key}: {e}")))
 }

@@ -144,17 +144,28 @@ pub fn sweep_stale_temps(out: &Path) {
     }
 }
 
-/// Writes `t` to `out` atomically: a temp file in the same directory, fsync, rename. A killed
-/// process leaves at most a hidden `.NAME.tmp-PID` file, never a partial `out`.
-pub fn write_table(t: &Transitions, out: &Path, footer: &[(String, String)]) -> Result<()> {
-    t.validate(out)?;
+/// Runs `write(tmp)` on a temp path beside `out` and renames it into place: the parent dir is
+/// created, temps of dead runs are swept first, and a failed write removes its temp. A killed
+/// process leaves at most a hidden `.NAME.tmp-PID` file (swept by the next run), never a
+/// partial `out`. Every file cari writes goes through here.
+pub fn atomic_write(out: &Path, write: impl FnOnce(&Path) -> Result<()>) -> Result<()> {
     if let Some(dir) = out.parent().filter(|p| !p.as_os_str().is_empty()) {
         std::fs::create_dir_all(dir).at(dir)?;
     }
     sweep_stale_temps(out);
     let tmp = temp_path(out);
-    let res = (|| -> Result<()> {
-        let file = File::create(&tmp).at(&tmp)?;
+    let res = write(&tmp).and_then(|()| std::fs::rename(&tmp, out).at(out));
+    if res.is_err() {
+        let _ = std::fs::remove_file(&tmp);
+    }
+    res
+}
+
+/// Writes `t` to `out` atomically (temp file, fsync, rename; see [`atomic_write`]).
+pub fn write_table(t: &Transitions, out: &Path, footer: &[(String, String)]) -> Result<()> {
+    t.validate(out)?;
+    atomic_write(out, |tmp| {
+        let file = File::create(tmp).at(tmp)?;
         let schema = schema_for(t);
         let pq = |e: parquet::errors::ParquetError| Error::Parquet { file: out.into(), msg: e.to_string() };
         // Columns of a row group are encoded in parallel (rayon), then spliced in schema order:
@@ -190,14 +201,8 @@ pub fn write_table(t: &Transitions, out: &Path, footer: &[(String, String)]) -> 
             rg_index += 1;
         }
         let file = fw.into_inner().map_err(pq)?;
-        file.sync_all().at(&tmp)?;
-        std::fs::rename(&tmp, out).at(out)?;
-        Ok(())
-    })();
-    if res.is_err() {
-        let _ = std::fs::remove_file(&tmp);
-    }
-    res
+        file.sync_all().at(tmp)
+    })
 }
 
 /// Writes arbitrary non-null columns atomically with our writer settings (for side tables:
@@ -208,23 +213,13 @@ pub fn write_columns(out: &Path, cols: Vec<(&str, ArrayRef)>, footer: &[(String,
     let batch = RecordBatch::try_new(schema.clone(), cols.into_iter().map(|(_, a)| a).collect())
         .map_err(|e| Error::Invalid(format!("{}: {e}", out.display())))?;
     let pq = |e: parquet::errors::ParquetError| Error::Parquet { file: out.into(), msg: e.to_string() };
-    if let Some(dir) = out.parent().filter(|p| !p.as_os_str().is_empty()) {
-        std::fs::create_dir_all(dir).at(dir)?;
-    }
-    sweep_stale_temps(out);
-    let tmp = temp_path(out);
-    let res = (|| -> Result<()> {
-        let f = File::create(&tmp).at(&tmp)?;
+    atomic_write(out, |tmp| {
+        let f = File::create(tmp).at(tmp)?;
         let mut w = ArrowWriter::try_new(f, schema, Some(writer_properties(footer))).map_err(pq)?;
         w.write(&batch).map_err(pq)?;
         let f = w.into_inner().map_err(pq)?;
-        f.sync_all().at(&tmp)?;
-        std::fs::rename(&tmp, out).at(out)
-    })();
-    if res.is_err() {
-        let _ = std::fs::remove_file(&tmp);
-    }
-    res
+        f.sync_all().at(tmp)
+    })
 }
 
 /// Footer key-value pairs of a Parquet file.

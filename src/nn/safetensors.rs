@@ -43,9 +43,7 @@ pub fn save(path: &Path, tensors: &BTreeMap<String, F32Tensor>, metadata: &BTree
             bytes.extend_from_slice(&v.to_le_bytes());
         }
     }
-    let tmp = crate::data::parquet::temp_path(path);
-    std::fs::write(&tmp, &bytes).at(&tmp)?;
-    std::fs::rename(&tmp, path).at(path)
+    crate::data::parquet::atomic_write(path, |tmp| std::fs::write(tmp, &bytes).at(tmp))
 }
 
 /// Reads a file written by [`save`] (F32 tensors only).
