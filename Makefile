@@ -29,7 +29,7 @@ pipeline: build
 # Every env variant's datasets (target + source, generated, converted, mixed) at a profile.
 VARIANTS := $(foreach e,hopper walker2d,$(foreach l,random medium medium-replay medium-expert,$(e)-$(l)))
 data: build
-	@for v in $(VARIANTS); do $(BIN) pipeline --env $$v --method bcq --profile $(PROFILE) --seed $(SEED) || exit 1; done
+	@for v in $(VARIANTS); do $(BIN) pipeline --env $$v --method bcq --profile $(PROFILE) --seed $(SEED) --until mix || exit 1; done
 
 status: build
 	$(BIN) status --env $(ENV) --method $(METHOD) --profile $(PROFILE) --seed $(SEED) $(foreach s,$(SET),--set $(s))

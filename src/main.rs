@@ -96,6 +96,9 @@ enum Cmd {
     /// Model diagnostics against the true simulator.
     #[command(subcommand)]
     Model(ModelCmd),
+    /// Behaviour policies (SAC) that generate the D4RL-protocol datasets.
+    #[command(subcommand)]
+    Behavior(BehaviorCmd),
     /// Time one nn workload (gemm, mlp, ensemble, cvae) and print JSON; used by `make bench`.
     #[command(hide = true)]
     BenchNn {
@@ -251,6 +254,74 @@ struct TrainArgs {
     /// Retrain even if up to date.
     #[arg(long)]
     force: bool,
+}
+
+#[derive(Subcommand, Debug)]
+enum BehaviorCmd {
+    /// Train (or resume) SAC in one env and dynamics: checkpoints of the actor every
+    /// --checkpoint-every steps with an evaluation (deterministic policy), the learning curve,
+    /// and a full resume state, so the same command continues a stopped run bit-for-bit.
+    /// Expert = the final checkpoint; medium = the one closest to 1/3 of the expert's return.
+    Train(BehaviorTrainArgs),
+    /// Evaluate a run's random, medium and expert policies (deterministic, in the run's own
+    /// dynamics) and write evaluation.json and README.md in the run dir.
+    Eval(BehaviorEvalArgs),
+}
+
+#[derive(Args, Debug)]
+struct BehaviorTrainArgs {
+    /// Robot.
+    #[arg(long, value_enum)]
+    env: EnvName,
+    /// `original`, `shifted` (the default source shift: torso mass x2, as pipelines/envs/*) or a
+    /// TOML file with a `[dynamics]` table.
+    #[arg(long, default_value = "original")]
+    dynamics: String,
+    /// Total env steps of the run.
+    #[arg(long, default_value_t = 1_000_000)]
+    steps: u64,
+    /// Envs stepped together.
+    #[arg(long, default_value_t = 1)]
+    envs: usize,
+    /// Env steps between checkpoints.
+    #[arg(long, default_value_t = 10_000)]
+    checkpoint_every: u64,
+    /// Evaluation episodes per checkpoint.
+    #[arg(long, default_value_t = 10)]
+    eval_episodes: usize,
+    /// Stop after the first checkpoint past this many minutes (rerun to resume).
+    #[arg(long)]
+    max_minutes: Option<f64>,
+    /// Start from the final networks of another run dir (fine-tuning in new dynamics).
+    #[arg(long)]
+    init_from: Option<PathBuf>,
+    /// Random steps before the policy acts (SAC default 10000).
+    #[arg(long, default_value_t = 10_000)]
+    start_steps: u64,
+    /// Root of the run dirs.
+    #[arg(long, default_value = "data/behavior")]
+    root: PathBuf,
+    /// Seed.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+}
+
+#[derive(Args, Debug)]
+struct BehaviorEvalArgs {
+    /// A run dir (data/behavior/<env>-<dynamics>).
+    #[arg(long)]
+    dir: PathBuf,
+    /// Episodes per policy.
+    #[arg(long, default_value_t = 100)]
+    episodes: usize,
+}
+
+fn parse_dynamics(s: &str) -> Result<Dynamics> {
+    Ok(match s {
+        "original" => Dynamics::default(),
+        "shifted" => Dynamics { body_mass: [("torso".to_string(), 2.0)].into(), scale_inertia: false },
+        file => Dynamics::from_file(std::path::Path::new(file))?,
+    })
 }
 
 #[derive(Subcommand, Debug)]
@@ -412,9 +483,15 @@ fn policy(p: PolicyArg) -> Box<dyn Policy> {
 struct GenerateArgs {
     #[command(flatten)]
     env: EnvArgs,
-    /// Behaviour policy.
+    /// Behaviour policy (without --behavior).
     #[arg(long, value_enum, default_value_t = PolicyArg::Random)]
     policy: PolicyArg,
+    /// A SAC run dir (data/behavior/<env>-<dynamics>) to take the --level policies from.
+    #[arg(long)]
+    behavior: Option<PathBuf>,
+    /// Dataset level from the run: random, medium, medium-replay, expert, medium-expert.
+    #[arg(long, default_value = "medium", requires = "behavior")]
+    level: String,
     /// Rows to generate (the last episode is cut and marked as a timeout).
     #[arg(long)]
     rows: usize,
@@ -504,6 +581,9 @@ struct PipelineArgs {
     /// rerun only if its output changes.
     #[arg(long)]
     force: Vec<String>,
+    /// Stop after this stage (e.g. `mix`: only the datasets).
+    #[arg(long)]
+    until: Option<String>,
 }
 
 fn init_logging(cli: &Cli) {
@@ -600,13 +680,25 @@ fn run(cli: Cli) -> Result<()> {
         }
         Cmd::Generate(a) => {
             let model = a.env.model()?;
-            let p = policy(a.policy);
-            let t = generate::rollout_dataset(&model, p.as_ref(), a.rows, a.seed, "generate", Domain::Target)?;
+            let (name, t) = match &a.behavior {
+                None => {
+                    let p = policy(a.policy);
+                    (
+                        p.name(),
+                        generate::rollout_dataset(&model, p.as_ref(), a.rows, a.seed, "generate", Domain::Target)?,
+                    )
+                }
+                Some(dir) => {
+                    let plan = cari::agents::behavior::level_plan(dir, &a.level, a.rows)?;
+                    let parts: Vec<(&dyn Policy, usize)> = plan.parts.iter().map(|(p, n)| (p.as_ref(), *n)).collect();
+                    (plan.used, generate::rollout_parts(&model, &parts, a.seed, "generate", Domain::Target)?)
+                }
+            };
             generate::write_d4rl(
                 &t,
                 &a.out,
                 &[
-                    ("algorithm", json!(p.name())),
+                    ("algorithm", json!(name)),
                     ("env", json!(model.name.as_str())),
                     ("dynamics", json!(model.dynamics.label())),
                     ("seed", json!(a.seed as i64)),
@@ -659,7 +751,7 @@ fn run(cli: Cli) -> Result<()> {
         Cmd::Pipeline(a) => {
             let (cfg, table) = resolve(&request(&a.cell))?;
             let dir = graph::cell_dir(&cfg);
-            let out = graph::run(&cfg, &table, &a.force)?;
+            let out = graph::run(&cfg, &table, &a.force, a.until.as_deref())?;
             let ran = out.iter().filter(|(_, o)| *o != Outcome::Skipped).count();
             if ran == 0 {
                 println!("{}: all {} stages up to date, nothing to do", dir.display(), out.len());
@@ -836,6 +928,38 @@ fn run(cli: Cli) -> Result<()> {
                     );
                 }
             }
+        }
+        Cmd::Behavior(BehaviorCmd::Train(a)) => {
+            use cari::agents::{behavior, sac::SacConfig};
+            let dynamics = parse_dynamics(&a.dynamics)?;
+            let cfg = behavior::RunConfig {
+                env: a.env,
+                dynamics: dynamics.clone(),
+                seed: a.seed,
+                envs: a.envs,
+                checkpoint_every: a.checkpoint_every,
+                eval_episodes: a.eval_episodes,
+                sac: SacConfig { start_steps: a.start_steps, ..Default::default() },
+                init_from: a.init_from.clone(),
+            };
+            let dir = behavior::run_dir(&a.root, a.env, &dynamics);
+            let command = std::env::args().collect::<Vec<_>>().join(" ");
+            let piece = behavior::Piece { steps: a.steps, max_seconds: a.max_minutes.map(|m| m * 60.0) };
+            let ix = behavior::train(&dir, &cfg, piece, &command)?;
+            if let Some(c) = ix.checkpoints.last() {
+                println!(
+                    "{}: step {} of {}, last eval return {:.1} (normalized {:.1})",
+                    dir.display(),
+                    c.step,
+                    ix.steps,
+                    c.eval_return_mean,
+                    c.normalized_score
+                );
+            }
+        }
+        Cmd::Behavior(BehaviorCmd::Eval(a)) => {
+            let ev = cari::agents::behavior::evaluate_run(&a.dir, a.episodes)?;
+            println!("{}", serde_json::to_string_pretty(&ev)?);
         }
         Cmd::Model(ModelCmd::Check(a)) => {
             let path =

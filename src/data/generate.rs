@@ -70,6 +70,27 @@ pub fn rollout_dataset(
     Ok(t)
 }
 
+/// A dataset made of parts, each rolled out by its own policy (medium-replay: one part per
+/// training checkpoint; medium-expert: medium then expert). Part `k` gets `rows[k]` rows and
+/// the streams (seed, "<purpose>/<k>", episode).
+pub fn rollout_parts(
+    model: &EnvModel,
+    parts: &[(&dyn Policy, usize)],
+    seed: u64,
+    purpose: &str,
+    domain: Domain,
+) -> Result<Transitions> {
+    let mut t = Transitions::default();
+    for (k, (policy, rows)) in parts.iter().enumerate() {
+        if *rows == 0 {
+            continue;
+        }
+        let p = if parts.len() == 1 { purpose.to_string() } else { format!("{purpose}/{k}") };
+        t.append(&rollout_dataset(model, *policy, *rows, seed, &p, domain)?)?;
+    }
+    Ok(t)
+}
+
 /// One whole episode (terminal wins over the time limit).
 fn episode(model: &EnvModel, policy: &dyn Policy, rng: Rng) -> Result<Transitions> {
     let name = model.name;
@@ -81,10 +102,11 @@ fn episode(model: &EnvModel, policy: &dyn Policy, rng: Rng) -> Result<Transition
     let mut obs = env.obs();
     let mut act = vec![0.0; ad];
     let mut next = vec![0.0; od];
+    let mut lp = Vec::new();
     loop {
         qp.extend_from_slice(env.qpos());
         qv.extend_from_slice(env.qvel());
-        policy.act(&obs, &mut env.rng, &mut act);
+        lp.push(policy.act_logp(&obs, &mut env.rng, &mut act) as f32);
         let s = env.step(&act)?;
         env.obs_into(&mut next);
         t.observations.extend(obs.iter().map(|x| *x as f32));
@@ -103,6 +125,7 @@ fn episode(model: &EnvModel, policy: &dyn Policy, rng: Rng) -> Result<Transition
     }
     t.qpos = Some(StateMatrix { dim: model.nq(), data: qp });
     t.qvel = Some(StateMatrix { dim: model.nv(), data: qv });
+    t.log_prob = Some(lp);
     Ok(t)
 }
 
@@ -131,9 +154,9 @@ pub fn write_d4rl(t: &Transitions, out: &Path, metadata: &[(&str, serde_json::Va
                 gz(&infos, out, key, &a)?;
             }
         }
-        // Uniform actions on [-1, 1]^d have log-density -d·ln 2; policies with a density
-        // (SAC, issue 5) will record their own.
-        let lp = ndarray::Array1::from_elem(n, -(t.act_dim as f32) * std::f32::consts::LN_2);
+        // The behaviour policy's log π(a|s) (uniform: −d·ln 2; SAC: its tanh-Gaussian density);
+        // NaN for rows whose policy has none.
+        let lp = ndarray::Array1::from_vec(t.log_prob.clone().unwrap_or_else(|| vec![f32::NAN; n]));
         gz(&infos, out, "action_log_probs", &lp)?;
         let meta = f.create_group_builder().obj_track_times(false).create("metadata").map_err(|e| h5(out, e))?;
         for (k, v) in metadata {

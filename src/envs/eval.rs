@@ -11,6 +11,12 @@ use rayon::prelude::*;
 pub trait Policy: Sync {
     /// Fills `action` for `obs`. `rng` is the episode's own stream (for stochastic policies).
     fn act(&self, obs: &[f64], rng: &mut Rng, action: &mut [f64]);
+    /// Like `act`, and returns log π(action | obs) where the policy has a density (the uniform
+    /// policy, SAC's tanh-Gaussian), NaN otherwise: D4RL's `infos/action_log_probs`.
+    fn act_logp(&self, obs: &[f64], rng: &mut Rng, action: &mut [f64]) -> f64 {
+        self.act(obs, rng, action);
+        f64::NAN
+    }
     /// A short name for logs and manifests.
     fn name(&self) -> String;
 }
@@ -24,6 +30,10 @@ impl Policy for RandomPolicy {
         for a in action.iter_mut() {
             *a = rng.range(-1.0, 1.0);
         }
+    }
+    fn act_logp(&self, obs: &[f64], rng: &mut Rng, action: &mut [f64]) -> f64 {
+        self.act(obs, rng, action);
+        -(action.len() as f64) * std::f64::consts::LN_2
     }
     fn name(&self) -> String {
         "random".into()

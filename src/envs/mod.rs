@@ -221,6 +221,25 @@ impl LocoEnv {
         self.elapsed = 0;
     }
 
+    /// The full integration state (`mj_getState(mjSTATE_INTEGRATION)`: time, qpos, qvel,
+    /// warm-start accelerations, …) and the step counter, so a resumed run continues
+    /// bit-for-bit where the saved one stopped (qpos/qvel alone would lose the solver's warm start).
+    pub fn save_state(&self) -> Vec<f64> {
+        let mut v = self.data.state(MjtState::mjSTATE_INTEGRATION as u32).to_vec();
+        v.push(self.elapsed as f64);
+        v
+    }
+
+    /// Restores a [`LocoEnv::save_state`] vector.
+    pub fn load_state(&mut self, state: &[f64]) -> Result<()> {
+        let (last, body) = state.split_last().ok_or_else(|| Error::Invalid("empty env state".into()))?;
+        self.data
+            .set_state(body, MjtState::mjSTATE_INTEGRATION as u32)
+            .map_err(|e| Error::Invalid(format!("env state: {e}")))?;
+        self.elapsed = *last as u32;
+        Ok(())
+    }
+
     /// Current simulator positions.
     pub fn qpos(&self) -> &[f64] {
         self.data.qpos()

@@ -126,6 +126,18 @@ impl Dense {
     }
 }
 
+impl Dense {
+    /// Backward pass for the input gradient only (no weight gradients): what an actor needs
+    /// from a critic it does not update.
+    pub fn backward_dx(&self, deriv: &[f32], dh: &[f32], rows: usize) -> Vec<f32> {
+        let dz: Vec<f32> =
+            if deriv.is_empty() { dh.to_vec() } else { dh.iter().zip(deriv).map(|(d, f)| d * f).collect() };
+        let mut dx = vec![0.0; rows * self.inp];
+        gemm(rows, self.out, self.inp, &dz, false, &self.w, true, 0.0, &mut dx);
+        dx
+    }
+}
+
 /// Applies an activation in place and returns (act′(z), act(z)); act′ is empty for linear.
 pub fn activate_train(act: Activation, mut z: Vec<f32>) -> (Vec<f32>, Vec<f32>) {
     match act {

@@ -4,8 +4,10 @@
 
 use super::Adam;
 use super::dense::{Activation, Dense, DenseGrad};
+use super::safetensors::F32Tensor;
 use crate::rng::Rng;
 use rayon::prelude::*;
+use std::collections::BTreeMap;
 
 /// Layers in order.
 #[derive(Debug, Clone, PartialEq)]
@@ -86,6 +88,22 @@ impl Mlp {
         (g, d)
     }
 
+    /// Output and d(loss)/d(input) for `dloss(out) -> dout`, without weight gradients.
+    pub fn input_grad(&self, x: &[f32], rows: usize, dloss: impl Fn(&[f32]) -> Vec<f32>) -> (Vec<f32>, Vec<f32>) {
+        let mut zs = Vec::with_capacity(self.layers.len());
+        let mut h = x.to_vec();
+        for l in &self.layers {
+            let (z, a) = l.forward(&h, rows);
+            zs.push(z);
+            h = a;
+        }
+        let mut d = dloss(&h);
+        for i in (0..self.layers.len()).rev() {
+            d = self.layers[i].backward_dx(&zs[i], &d, rows);
+        }
+        (h, d)
+    }
+
     /// Parameter sizes (for [`Adam::new`]).
     pub fn sizes(&self) -> Vec<usize> {
         self.layers.iter().flat_map(|l| [l.w.len(), l.b.len()]).collect()
@@ -141,6 +159,31 @@ impl Mlp {
         }
         self.apply(adam, &g);
         loss
+    }
+}
+
+impl Mlp {
+    /// Adds this net's weights to a safetensors map as `<prefix>.<layer>.weight|bias`
+    /// (weights `[in, out]`, row-major).
+    pub fn put(&self, prefix: &str, t: &mut BTreeMap<String, F32Tensor>) {
+        for (i, l) in self.layers.iter().enumerate() {
+            t.insert(format!("{prefix}.{i}.weight"), F32Tensor { shape: vec![l.inp, l.out], data: l.w.clone() });
+            t.insert(format!("{prefix}.{i}.bias"), F32Tensor { shape: vec![l.out], data: l.b.clone() });
+        }
+    }
+
+    /// Reads weights written by [`Mlp::put`] into a net of the same shape.
+    pub fn take(&mut self, prefix: &str, t: &BTreeMap<String, F32Tensor>) -> Result<(), String> {
+        for (i, l) in self.layers.iter_mut().enumerate() {
+            let get = |k: &str| t.get(&format!("{prefix}.{i}.{k}")).ok_or(format!("missing tensor {prefix}.{i}.{k}"));
+            let (w, b) = (get("weight")?, get("bias")?);
+            if w.shape != [l.inp, l.out] || b.data.len() != l.out {
+                return Err(format!("{prefix}.{i}.weight has shape {:?}, expected [{}, {}]", w.shape, l.inp, l.out));
+            }
+            l.w.clone_from(&w.data);
+            l.b.clone_from(&b.data);
+        }
+        Ok(())
     }
 }
 

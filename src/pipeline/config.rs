@@ -57,8 +57,8 @@ pub struct DatasetConfig {
     pub file: Option<PathBuf>,
     /// Layout of `file` (or of the generated file: always D4RL's).
     pub format: InputFormat,
-    /// Behaviour policy used when generating: `random`, or a checkpoint name under
-    /// `data/behavior/<env>-<dynamics>/`.
+    /// Dataset level when generating (`random`, `medium`, `medium-replay`, `expert`,
+    /// `medium-expert`), made from the SAC run `<data.behavior_dir>/<env>-<dynamics>/`.
     pub behavior: String,
     /// Dynamics shift of this side (source only, normally).
     #[serde(default)]
@@ -75,6 +75,13 @@ pub struct DataConfig {
     pub source_rows: usize,
     /// Missing behaviour checkpoint: error, or stand in the random policy.
     pub behavior_fallback: BehaviorFallback,
+    /// Root of the committed SAC behaviour runs (relative to the working dir).
+    #[serde(default = "default_behavior_dir")]
+    pub behavior_dir: PathBuf,
+}
+
+fn default_behavior_dir() -> PathBuf {
+    PathBuf::from("data/behavior")
 }
 
 /// The cross-domain mix.

@@ -4,10 +4,11 @@
 
 use super::config::{BehaviorFallback, DatasetConfig, Level, PipelineConfig};
 use super::{Outcome, Stage, Status};
+use crate::agents::behavior::{LevelPlan, level_plan, run_dir};
 use crate::data::hdf5io::{InputFormat, read_hdf5};
 use crate::data::{Domain, generate, mix, parquet};
 use crate::envs::EnvModel;
-use crate::envs::eval::{Policy, RandomPolicy};
+use crate::envs::eval::Policy;
 use crate::error::{Error, Result};
 use serde_json::{Value, json};
 use std::path::{Path, PathBuf};
@@ -76,29 +77,35 @@ pub fn cell_dir(cfg: &PipelineConfig) -> PathBuf {
         .join(format!("seed{}", cfg.seed))
 }
 
-/// Resolves the behaviour policy: its name as used, and the policy. Checkpoint-backed
-/// behaviours (SAC, issue 5) are looked up under `data/behavior/<env>-<dynamics>/<name>`; until
-/// one exists, `data.behavior_fallback` decides between an error and the random policy. Pure:
-/// callers that generate data log the substitution.
-pub fn behavior(cfg: &PipelineConfig, side: &DatasetConfig) -> Result<(String, Box<dyn Policy>)> {
-    if side.behavior == "random" {
-        return Ok(("random".into(), Box::new(RandomPolicy)));
+/// Resolves the behaviour of a generated dataset: random, or a level made from the SAC run
+/// committed under `data/behavior/<env>-<dynamics>/` (`agents::behavior::level_plan`). With no
+/// run there, `data.behavior_fallback` decides between an error and the random policy (the
+/// manifest's `behavior_used` says which). Pure: callers that generate data log the substitution.
+pub fn behavior(cfg: &PipelineConfig, side: &DatasetConfig, rows: usize) -> Result<LevelPlan> {
+    let dir = behavior_checkpoint(cfg, side);
+    if side.behavior == "random" || dir.join("behavior.json").exists() {
+        return level_plan(&dir, &side.behavior, rows);
     }
-    let ckpt = behavior_checkpoint(cfg, side);
     match cfg.data.behavior_fallback {
-        BehaviorFallback::Random => Ok((format!("random (stand-in for {})", side.behavior), Box::new(RandomPolicy))),
+        BehaviorFallback::Random => {
+            let mut p = level_plan(&dir, "random", rows)?;
+            p.used = format!("random (stand-in for {})", side.behavior);
+            Ok(p)
+        }
         BehaviorFallback::Error => Err(Error::Invalid(format!(
-            "behaviour policy `{}` not found at {} (set data.behavior_fallback = \"random\" to stand in the random policy, \
+            "behaviour policy `{}` needs the SAC run at {} (train it with `cari behavior train --env {} ...`, \
+             set data.behavior_fallback = \"random\" to stand in the random policy, \
              or point target.file / source.file at an existing HDF5 dataset)",
             side.behavior,
-            ckpt.display(),
+            dir.display(),
+            cfg.env.as_str(),
         ))),
     }
 }
 
-/// Where a behaviour checkpoint lives.
+/// The behaviour run dir of a dataset side.
 pub fn behavior_checkpoint(cfg: &PipelineConfig, side: &DatasetConfig) -> PathBuf {
-    Path::new("data/behavior").join(format!("{}-{}", cfg.env.as_str(), side.dynamics.label())).join(&side.behavior)
+    run_dir(&cfg.data.behavior_dir, cfg.env, &side.dynamics)
 }
 
 fn side_cfg(cfg: &PipelineConfig, side: Side) -> &DatasetConfig {
@@ -118,18 +125,24 @@ pub fn plan(cfg: &PipelineConfig) -> Result<Vec<Planned>> {
         let (raw, format) = match &sc.file {
             Some(f) => (f.clone(), sc.format),
             None => {
-                let (used, _) = behavior(cfg, sc)?;
                 let rows = match side {
                     Side::Target => cfg.data.target_rows,
                     Side::Source => cfg.data.source_rows,
                 };
+                let plan = behavior(cfg, sc, rows)?;
+                let used = plan.used;
+                let inputs = plan
+                    .files
+                    .into_iter()
+                    .map(|f| (format!("behavior:{}", f.file_name().map_or("".into(), |n| n.to_string_lossy())), f))
+                    .collect();
                 let name = format!("generate-{}", side.as_str());
                 let dir = root.join(&name);
                 out.push(Planned {
                     stage: Stage {
                         name,
                         dir: dir.clone(),
-                        inputs: vec![],
+                        inputs,
                         config: json!({
                             "env": cfg.env, "level": cfg.level, "rows": rows, "dynamics": sc.dynamics,
                             "behavior": sc.behavior, "behavior_used": used,
@@ -288,8 +301,10 @@ fn run_task(cfg: &PipelineConfig, p: &Planned, tmp: &Path) -> Result<Value> {
     match &p.task {
         Task::Generate(side) => {
             let sc = side_cfg(cfg, *side);
-            let (used, policy) = behavior(cfg, sc)?;
-            if used != sc.behavior {
+            let rows = p.stage.config["rows"].as_u64().expect("rows") as usize;
+            let plan = behavior(cfg, sc, rows)?;
+            let used = plan.used.clone();
+            if used.starts_with("random (stand-in") {
                 tracing::warn!(
                     "{}: behaviour `{}` has no checkpoint at {} yet; using the uniform-random policy instead \
                      (data.behavior_fallback = \"random\"; recorded as behavior_used in the manifest)",
@@ -299,9 +314,9 @@ fn run_task(cfg: &PipelineConfig, p: &Planned, tmp: &Path) -> Result<Value> {
                 );
             }
             let model = EnvModel::new(cfg.env, &sc.dynamics)?;
-            let rows = p.stage.config["rows"].as_u64().expect("rows") as usize;
             let purpose = format!("generate-{}", side.as_str());
-            let t = generate::rollout_dataset(&model, policy.as_ref(), rows, cfg.seed, &purpose, side.domain())?;
+            let parts: Vec<(&dyn Policy, usize)> = plan.parts.iter().map(|(p, n)| (p.as_ref(), *n)).collect();
+            let t = generate::rollout_parts(&model, &parts, cfg.seed, &purpose, side.domain())?;
             let rets = t.episode_returns();
             generate::write_d4rl(
                 &t,
@@ -430,14 +445,26 @@ pub fn status(cfg: &PipelineConfig) -> Result<Vec<(String, Status, Vec<String>)>
 
 /// Runs every stage in order; `force` names stages to rerun even if up to date ("all" = every
 /// stage). Returns each stage's outcome.
-pub fn run(cfg: &PipelineConfig, resolved: &toml::Table, force: &[String]) -> Result<Vec<(String, Outcome)>> {
+pub fn run(
+    cfg: &PipelineConfig,
+    resolved: &toml::Table,
+    force: &[String],
+    until: Option<&str>,
+) -> Result<Vec<(String, Outcome)>> {
     let root = cell_dir(cfg);
+    let stages = plan(cfg)?;
+    if let Some(u) = until
+        && !stages.iter().any(|p| p.stage.name == u)
+    {
+        let names: Vec<&str> = stages.iter().map(|p| p.stage.name.as_str()).collect();
+        return Err(Error::Invalid(format!("--until {u}: no such stage in this cell (stages: {})", names.join(", "))));
+    }
     std::fs::create_dir_all(&root).map_err(|e| Error::io(&root, e))?;
     let text = toml::to_string_pretty(resolved).map_err(|e| Error::Invalid(e.to_string()))?;
     let rc = root.join("resolved-config.toml");
     std::fs::write(&rc, text).map_err(|e| Error::io(&rc, e))?;
     let mut out = Vec::new();
-    for p in plan(cfg)? {
+    for p in stages {
         let f = force.iter().any(|s| s == "all" || *s == p.stage.name);
         let st = p.stage.status();
         match &st {
@@ -452,6 +479,9 @@ pub fn run(cfg: &PipelineConfig, resolved: &toml::Table, force: &[String]) -> Re
             tracing::info!("{}: up to date, skipped", p.stage.name);
         }
         out.push((p.stage.name.clone(), o));
+        if until == Some(p.stage.name.as_str()) {
+            break;
+        }
     }
     Ok(out)
 }

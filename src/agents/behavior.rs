@@ -1,0 +1,661 @@
+//! Behaviour-policy training (DESIGN.md §7, issue 5): SAC in one env and dynamics, in pieces.
+//!
+//! A run lives in `data/behavior/<env>-<dynamics>/`:
+//! - `behavior.json`: the run's config, the exact command, and one entry per checkpoint
+//!   (step, evaluated return) — the committed index the dataset generator reads;
+//! - `curve.csv`: the learning curve (evaluation and training statistics per checkpoint);
+//! - `checkpoints/step-NNNNNNN.safetensors`: the actor at every checkpoint (small; medium-replay
+//!   is regenerated from the ones up to the medium point);
+//! - `state/resume.safetensors` (not committed): networks, optimiser moments, the replay
+//!   buffer in its ring order, every random stream and the simulators' full integration
+//!   state, so `train` resumes bit-for-bit where it stopped.
+//!
+//! Levels (D4RL's rule, Fu et al. 2020 §5): *expert* = the final checkpoint; *medium* = the
+//! checkpoint whose evaluated return is closest to ⅓ of the expert's.
+
+use super::sac::{Actor, Replay, Sac, SacConfig, SacLog, SacPolicy};
+use crate::envs::eval::{Policy, evaluate};
+use crate::envs::{Dynamics, EnvModel, EnvName, LocoEnv};
+use crate::error::{Error, IoContext, Result};
+use crate::nn::safetensors;
+use crate::rng::Rng;
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+/// Index format version (bump when the layout changes).
+pub const FORMAT_VERSION: u32 = 1;
+
+/// What a run is: fixed at its start (a resumed run must match, except `steps`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RunConfig {
+    /// Robot.
+    pub env: EnvName,
+    /// Dynamics the policy trains in.
+    pub dynamics: Dynamics,
+    /// Seed of every stream.
+    pub seed: u64,
+    /// Envs stepped together (each env step is followed by `updates_per_step` updates).
+    pub envs: usize,
+    /// Env steps between checkpoints (a multiple of `envs`).
+    pub checkpoint_every: u64,
+    /// Deterministic-policy episodes evaluated at each checkpoint.
+    pub eval_episodes: usize,
+    /// SAC hyperparameters.
+    pub sac: SacConfig,
+    /// Run dir whose final networks this run starts from (fine-tuning), if any.
+    pub init_from: Option<PathBuf>,
+}
+
+/// One checkpoint in the index.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Checkpoint {
+    /// Env steps when it was taken.
+    pub step: u64,
+    /// Actor file, relative to the run dir.
+    pub file: String,
+    /// Mean evaluated return (deterministic policy, `eval_episodes` episodes).
+    pub eval_return_mean: f64,
+    /// Its standard deviation.
+    pub eval_return_std: f64,
+    /// D4RL normalized score of the mean.
+    pub normalized_score: f64,
+    /// Mean return of the last 10 training episodes (stochastic policy).
+    pub train_return_recent: f64,
+    /// Statistics of the last update.
+    pub last_update: SacLog,
+    /// Gradient steps per second over the interval.
+    pub updates_per_s: f64,
+    /// Wall seconds since the run started (summed over pieces).
+    pub wall_s: f64,
+}
+
+/// `behavior.json`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Index {
+    /// [`FORMAT_VERSION`].
+    pub format_version: u32,
+    /// The run's config.
+    pub config: RunConfig,
+    /// Dynamics label (the dir name's suffix).
+    pub dynamics_label: String,
+    /// Target length of the run (env steps); may grow between pieces.
+    pub steps: u64,
+    /// The commands that ran the pieces, in order.
+    pub commands: Vec<String>,
+    /// Checkpoints in step order.
+    pub checkpoints: Vec<Checkpoint>,
+}
+
+impl Index {
+    /// Reads `<dir>/behavior.json`.
+    pub fn load(dir: &Path) -> Result<Index> {
+        let p = dir.join("behavior.json");
+        let s = std::fs::read_to_string(&p).at(&p)?;
+        let ix: Index = serde_json::from_str(&s).map_err(|e| Error::Invalid(format!("{}: {e}", p.display())))?;
+        if ix.format_version != FORMAT_VERSION {
+            return Err(Error::Invalid(format!(
+                "{}: format_version {} (this cari reads {FORMAT_VERSION})",
+                p.display(),
+                ix.format_version
+            )));
+        }
+        Ok(ix)
+    }
+
+    /// The expert: the final checkpoint.
+    pub fn expert(&self) -> Option<&Checkpoint> {
+        self.checkpoints.last()
+    }
+
+    /// The medium policy: the checkpoint whose evaluated return is closest to ⅓ of the
+    /// expert's (the earliest on ties).
+    pub fn medium(&self) -> Option<&Checkpoint> {
+        let goal = self.expert()?.eval_return_mean / 3.0;
+        self.checkpoints
+            .iter()
+            .min_by(|a, b| (a.eval_return_mean - goal).abs().total_cmp(&(b.eval_return_mean - goal).abs()))
+    }
+
+    /// The checkpoints a medium-replay dataset is regenerated from: every one before the
+    /// medium point (the first interval used uniform-random actions: `None`).
+    pub fn replay_policies(&self) -> Vec<Option<&Checkpoint>> {
+        let Some(m) = self.medium() else { return vec![] };
+        let mut v: Vec<Option<&Checkpoint>> = vec![None];
+        v.extend(self.checkpoints.iter().filter(|c| c.step < m.step).map(Some));
+        v
+    }
+}
+
+/// The run dir for an env and dynamics under `root` (`data/behavior`).
+pub fn run_dir(root: &Path, env: EnvName, dynamics: &Dynamics) -> PathBuf {
+    root.join(format!("{}-{}", env.as_str(), dynamics.label()))
+}
+
+/// Loads a checkpoint's actor as a policy.
+pub fn load_policy(dir: &Path, ck: &Checkpoint, stochastic: bool) -> Result<SacPolicy> {
+    let p = dir.join(&ck.file);
+    let (t, meta) = safetensors::load(&p)?;
+    let bad = |m: String| Error::Invalid(format!("{}: {m}", p.display()));
+    if meta.get("format").map(String::as_str) != Some("cari-sac-actor") {
+        return Err(bad("not a cari SAC actor checkpoint".into()));
+    }
+    let num = |k: &str| meta.get(k).and_then(|v| v.parse::<usize>().ok()).ok_or_else(|| bad(format!("metadata `{k}`")));
+    let (sd, ad, h) = (num("state_dim")?, num("act_dim")?, num("hidden")?);
+    let mut actor = Actor::new(sd, ad, h, &mut Rng::new(0));
+    actor.net.take("actor", &t).map_err(bad)?;
+    Ok(SacPolicy { actor, stochastic, label: format!("sac@{}", ck.step) })
+}
+
+fn save_actor(path: &Path, actor: &Actor, sd: usize, hidden: usize, step: u64) -> Result<()> {
+    let mut t = BTreeMap::new();
+    actor.net.put("actor", &mut t);
+    let meta: BTreeMap<String, String> = [
+        ("format", "cari-sac-actor".to_string()),
+        ("format_version", "1".into()),
+        ("state_dim", sd.to_string()),
+        ("act_dim", actor.ad.to_string()),
+        ("hidden", hidden.to_string()),
+        ("step", step.to_string()),
+    ]
+    .into_iter()
+    .map(|(k, v)| (k.to_string(), v))
+    .collect();
+    safetensors::save(path, &t, &meta)
+}
+
+/// Everything that changes while training.
+struct Live {
+    sac: Sac,
+    replay: Replay,
+    envs: Vec<LocoEnv>,
+    obs: Vec<Vec<f64>>,
+    ep_ret: Vec<f64>,
+    recent: Vec<f64>,
+    act_rng: Rng,
+    upd_rng: Rng,
+    step: u64,
+    wall_s: f64,
+    last: SacLog,
+}
+
+fn rng_json(r: &Rng) -> serde_json::Value {
+    serde_json::json!(r.state().iter().map(|x| x.to_string()).collect::<Vec<_>>())
+}
+
+fn rng_from(v: &serde_json::Value) -> Option<Rng> {
+    let a: Vec<u64> = v.as_array()?.iter().filter_map(|x| x.as_str()?.parse().ok()).collect();
+    Some(Rng::from_state(a.try_into().ok()?))
+}
+
+impl Live {
+    fn fresh(cfg: &RunConfig, model: &EnvModel) -> Result<Live> {
+        let (sd, ad) = (cfg.env.obs_dim(), cfg.env.act_dim());
+        let mut sac = Sac::new(cfg.sac.clone(), sd, ad, cfg.seed);
+        if let Some(src) = &cfg.init_from {
+            let p = src.join("state/resume.safetensors");
+            let (t, _) = safetensors::load(&p)?;
+            sac.take(&t, false).map_err(|m| Error::Invalid(format!("{}: {m}", p.display())))?;
+        }
+        let envs: Vec<LocoEnv> = (0..cfg.envs)
+            .map(|k| {
+                let mut e = LocoEnv::new(model, Rng::stream(cfg.seed, "sac-env", k as u64));
+                e.reset();
+                e
+            })
+            .collect();
+        let obs = envs.iter().map(|e| e.obs()).collect();
+        Ok(Live {
+            sac,
+            replay: Replay::new(sd, ad, cfg.sac.buffer),
+            envs,
+            obs,
+            ep_ret: vec![0.0; cfg.envs],
+            recent: vec![],
+            act_rng: Rng::stream(cfg.seed, "sac-act", 0),
+            upd_rng: Rng::stream(cfg.seed, "sac-update", 0),
+            step: 0,
+            wall_s: 0.0,
+            last: SacLog::default(),
+        })
+    }
+
+    fn save(&self, path: &Path, index: &Index) -> Result<()> {
+        let mut t = BTreeMap::new();
+        let mut meta = BTreeMap::new();
+        self.sac.put(&mut t);
+        self.replay.put(&mut t, &mut meta);
+        let envs: Vec<serde_json::Value> = self
+            .envs
+            .iter()
+            .zip(&self.obs)
+            .zip(&self.ep_ret)
+            .map(|((e, o), r)| serde_json::json!({"state": e.save_state(), "rng": rng_json(&e.rng), "obs": o, "ep_ret": r}))
+            .collect();
+        let live = serde_json::json!({
+            "step": self.step, "wall_s": self.wall_s, "recent": self.recent, "envs": envs,
+            "act_rng": rng_json(&self.act_rng), "upd_rng": rng_json(&self.upd_rng), "last": self.last,
+        });
+        meta.insert("format".into(), "cari-sac-resume".into());
+        meta.insert("live".into(), live.to_string());
+        meta.insert("index".into(), serde_json::to_string(index).expect("json"));
+        safetensors::save(path, &t, &meta)
+    }
+
+    fn load(path: &Path, cfg: &RunConfig, model: &EnvModel) -> Result<(Live, Index)> {
+        let (t, meta) = safetensors::load(path)?;
+        let bad = |m: &str| Error::Invalid(format!("{}: {m}", path.display()));
+        if meta.get("format").map(String::as_str) != Some("cari-sac-resume") {
+            return Err(bad("not a cari SAC resume state"));
+        }
+        let index: Index = serde_json::from_str(meta.get("index").ok_or_else(|| bad("no index"))?)
+            .map_err(|e| bad(&format!("index: {e}")))?;
+        let mut saved = index.config.clone();
+        saved.sac.buffer = cfg.sac.buffer;
+        if saved != *cfg {
+            return Err(bad(&format!(
+                "was started with a different config ({}); use another --out or delete the run dir",
+                serde_json::to_string(&index.config).expect("json")
+            )));
+        }
+        let live: serde_json::Value = serde_json::from_str(meta.get("live").ok_or_else(|| bad("no live state"))?)
+            .map_err(|_| bad("live state"))?;
+        let mut l = Live::fresh(&RunConfig { init_from: None, ..cfg.clone() }, model)?;
+        l.sac.take(&t, true).map_err(|m| bad(&m))?;
+        l.replay.take(&t, &meta).map_err(|m| bad(&m))?;
+        let envs = live["envs"].as_array().ok_or_else(|| bad("envs"))?;
+        if envs.len() != l.envs.len() {
+            return Err(bad("env count differs"));
+        }
+        for (k, e) in envs.iter().enumerate() {
+            let st: Vec<f64> = serde_json::from_value(e["state"].clone()).map_err(|_| bad("env state"))?;
+            l.envs[k].load_state(&st)?;
+            l.envs[k].rng = rng_from(&e["rng"]).ok_or_else(|| bad("env rng"))?;
+            l.obs[k] = serde_json::from_value(e["obs"].clone()).map_err(|_| bad("env obs"))?;
+            l.ep_ret[k] = e["ep_ret"].as_f64().ok_or_else(|| bad("ep_ret"))?;
+        }
+        l.recent = serde_json::from_value(live["recent"].clone()).map_err(|_| bad("recent"))?;
+        l.act_rng = rng_from(&live["act_rng"]).ok_or_else(|| bad("act_rng"))?;
+        l.upd_rng = rng_from(&live["upd_rng"]).ok_or_else(|| bad("upd_rng"))?;
+        l.step = live["step"].as_u64().ok_or_else(|| bad("step"))?;
+        l.wall_s = live["wall_s"].as_f64().unwrap_or(0.0);
+        l.last = serde_json::from_value(live["last"].clone()).unwrap_or_default();
+        Ok((l, index))
+    }
+
+    /// One env step in every env (in parallel), then the gradient steps; returns how many.
+    fn tick(&mut self, cfg: &RunConfig) -> Result<u64> {
+        let (sd, ad) = (cfg.env.obs_dim(), cfg.env.act_dim());
+        let n = self.envs.len();
+        let acts: Vec<f32> = if self.step < cfg.sac.start_steps {
+            (0..n * ad).map(|_| self.act_rng.range(-1.0, 1.0) as f32).collect()
+        } else {
+            let o: Vec<f32> = self.obs.iter().flatten().map(|v| *v as f32).collect();
+            self.sac.actor.sample(&o, n, &mut self.act_rng).0
+        };
+        let outs: Vec<_> = self
+            .envs
+            .par_iter_mut()
+            .zip(acts.par_chunks(ad))
+            .map(|(env, a)| {
+                let a64: Vec<f64> = a.iter().map(|v| *v as f64).collect();
+                let s = env.step(&a64)?;
+                Ok((s, env.obs()))
+            })
+            .collect::<Result<_>>()?;
+        for (k, (s, next)) in outs.into_iter().enumerate() {
+            let o: Vec<f32> = self.obs[k].iter().map(|v| *v as f32).collect();
+            let nx: Vec<f32> = next.iter().map(|v| *v as f32).collect();
+            debug_assert_eq!(o.len(), sd);
+            self.replay.push(&o, &acts[k * ad..(k + 1) * ad], s.reward as f32, &nx, s.terminated);
+            self.ep_ret[k] += s.reward;
+            if s.terminated || s.truncated {
+                self.recent.push(self.ep_ret[k]);
+                if self.recent.len() > 10 {
+                    self.recent.remove(0);
+                }
+                self.ep_ret[k] = 0.0;
+                self.envs[k].reset();
+                self.obs[k] = self.envs[k].obs();
+            } else {
+                self.obs[k] = next;
+            }
+        }
+        self.step += n as u64;
+        if self.step < cfg.sac.update_after {
+            return Ok(0);
+        }
+        let updates = n * cfg.sac.updates_per_step;
+        for _ in 0..updates {
+            let (s, a, r, s2, nd) = self.replay.sample(cfg.sac.batch, &mut self.upd_rng);
+            self.last = self.sac.update(&s, &a, &r, &s2, &nd, &mut self.upd_rng)?;
+        }
+        Ok(updates as u64)
+    }
+}
+
+/// How far to go in this piece.
+#[derive(Debug, Clone, Copy)]
+pub struct Piece {
+    /// Total env steps of the run (the run stops there).
+    pub steps: u64,
+    /// Stop after the first checkpoint past this many wall seconds (to run in pieces).
+    pub max_seconds: Option<f64>,
+}
+
+/// Trains (or resumes) the run in `dir`. Returns the index as of the last checkpoint.
+pub fn train(dir: &Path, cfg: &RunConfig, piece: Piece, command: &str) -> Result<Index> {
+    if cfg.envs == 0 || cfg.checkpoint_every == 0 || !cfg.checkpoint_every.is_multiple_of(cfg.envs as u64) {
+        return Err(Error::Invalid(format!(
+            "behavior train: checkpoint_every ({}) must be a positive multiple of envs ({})",
+            cfg.checkpoint_every, cfg.envs
+        )));
+    }
+    let model = EnvModel::new(cfg.env, &cfg.dynamics)?;
+    let resume = dir.join("state/resume.safetensors");
+    std::fs::create_dir_all(dir.join("state")).at(dir)?;
+    std::fs::create_dir_all(dir.join("checkpoints")).at(dir)?;
+    let (mut live, mut index) = if resume.exists() {
+        let (l, ix) = Live::load(&resume, cfg, &model)?;
+        tracing::info!("resuming {} at step {}", dir.display(), l.step);
+        (l, ix)
+    } else {
+        let ix = Index {
+            format_version: FORMAT_VERSION,
+            config: cfg.clone(),
+            dynamics_label: cfg.dynamics.label(),
+            steps: piece.steps,
+            commands: vec![],
+            checkpoints: vec![],
+        };
+        (Live::fresh(cfg, &model)?, ix)
+    };
+    index.steps = piece.steps;
+    index.commands.push(command.to_string());
+    let t0 = Instant::now();
+    let wall0 = live.wall_s;
+    let pb = crate::progress::bar(piece.steps, "sac");
+    pb.set_position(live.step);
+    let mut interval = Instant::now();
+    let mut updates_in_interval = 0u64;
+    while live.step < piece.steps {
+        updates_in_interval += live.tick(cfg)?;
+        pb.set_position(live.step);
+        if live.step.is_multiple_of(cfg.checkpoint_every) {
+            live.wall_s = wall0 + t0.elapsed().as_secs_f64();
+            let ups = updates_in_interval as f64 / interval.elapsed().as_secs_f64().max(1e-9);
+            let ck = checkpoint(dir, cfg, &model, &live, ups)?;
+            tracing::info!(
+                "step {}: eval return {:.1} ± {:.1} (normalized {:.1}), train {:.1}, alpha {:.3}, {:.0} updates/s",
+                ck.step,
+                ck.eval_return_mean,
+                ck.eval_return_std,
+                ck.normalized_score,
+                ck.train_return_recent,
+                ck.last_update.alpha,
+                ck.updates_per_s
+            );
+            index.checkpoints.retain(|c| c.step < ck.step);
+            index.checkpoints.push(ck);
+            live.save(&resume, &index)?;
+            write_index(dir, &index)?;
+            interval = Instant::now();
+            updates_in_interval = 0;
+            if piece.max_seconds.is_some_and(|m| t0.elapsed().as_secs_f64() >= m) {
+                tracing::info!("time budget reached at step {}; rerun the same command to resume", live.step);
+                break;
+            }
+        }
+    }
+    pb.finish_and_clear();
+    write_index(dir, &index)?;
+    Ok(index)
+}
+
+fn checkpoint(dir: &Path, cfg: &RunConfig, model: &EnvModel, live: &Live, ups: f64) -> Result<Checkpoint> {
+    let file = format!("checkpoints/step-{:07}.safetensors", live.step);
+    save_actor(&dir.join(&file), &live.sac.actor, cfg.env.obs_dim(), cfg.sac.hidden, live.step)?;
+    let pol = SacPolicy { actor: live.sac.actor.clone(), stochastic: false, label: "sac".into() };
+    // The same evaluation seed at every checkpoint (common random numbers along the curve).
+    let ev = evaluate(model, &pol, cfg.eval_episodes, cfg.seed ^ 0x5AC_E7A1)?;
+    let recent =
+        if live.recent.is_empty() { f64::NAN } else { live.recent.iter().sum::<f64>() / live.recent.len() as f64 };
+    Ok(Checkpoint {
+        step: live.step,
+        file,
+        eval_return_mean: ev.return_mean,
+        eval_return_std: ev.return_std,
+        normalized_score: ev.normalized_score,
+        train_return_recent: recent,
+        last_update: live.last,
+        updates_per_s: ups,
+        wall_s: live.wall_s,
+    })
+}
+
+/// Writes `behavior.json` and `curve.csv`.
+pub fn write_index(dir: &Path, index: &Index) -> Result<()> {
+    let p = dir.join("behavior.json");
+    let s = serde_json::to_string_pretty(index).expect("json");
+    crate::data::parquet::atomic_write(&p, |tmp| std::fs::write(tmp, s.as_bytes()).at(tmp))?;
+    let mut csv = String::from(
+        "step,eval_return_mean,eval_return_std,normalized_score,train_return_recent,critic_loss,actor_loss,alpha,entropy,q_mean,updates_per_s,wall_s\n",
+    );
+    for c in &index.checkpoints {
+        let u = &c.last_update;
+        csv.push_str(&format!(
+            "{},{:.3},{:.3},{:.3},{:.3},{:.6},{:.6},{:.6},{:.4},{:.3},{:.1},{:.1}\n",
+            c.step,
+            c.eval_return_mean,
+            c.eval_return_std,
+            c.normalized_score,
+            c.train_return_recent,
+            u.critic_loss,
+            u.actor_loss,
+            u.alpha,
+            u.entropy,
+            u.q_mean,
+            c.updates_per_s,
+            c.wall_s
+        ));
+    }
+    let p = dir.join("curve.csv");
+    crate::data::parquet::atomic_write(&p, |tmp| std::fs::write(tmp, csv.as_bytes()).at(tmp))
+}
+
+/// Evaluates a policy in a run's own dynamics (the committed README's numbers).
+pub fn evaluate_policy(
+    cfg: &RunConfig,
+    policy: &dyn Policy,
+    episodes: usize,
+    seed: u64,
+) -> Result<crate::envs::eval::EvalResult> {
+    let model = EnvModel::new(cfg.env, &cfg.dynamics)?;
+    evaluate(&model, policy, episodes, seed)
+}
+
+/// A policy's evaluation in the run's README.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct LevelEval {
+    /// `random`, `medium` or `expert`.
+    pub level: String,
+    /// Checkpoint step (none for random).
+    pub step: Option<u64>,
+    /// Mean return.
+    pub return_mean: f64,
+    /// Standard deviation.
+    pub return_std: f64,
+    /// D4RL normalized score.
+    pub normalized_score: f64,
+    /// Episodes.
+    pub episodes: usize,
+}
+
+/// Evaluates random, medium and expert (deterministic, `episodes` each, in the run's own
+/// dynamics) and writes `evaluation.json` and `README.md` in the run dir.
+pub fn evaluate_run(dir: &Path, episodes: usize) -> Result<Vec<LevelEval>> {
+    let ix = Index::load(dir)?;
+    let (Some(medium), Some(expert)) = (ix.medium().cloned(), ix.expert().cloned()) else {
+        return Err(Error::Invalid(format!("{}: no checkpoints yet", dir.display())));
+    };
+    let seed = 1_000_003;
+    let mut out = Vec::new();
+    let r = evaluate_policy(&ix.config, &crate::envs::eval::RandomPolicy, episodes, seed)?;
+    out.push(LevelEval {
+        level: "random".into(),
+        step: None,
+        return_mean: r.return_mean,
+        return_std: r.return_std,
+        normalized_score: r.normalized_score,
+        episodes,
+    });
+    for (level, ck) in [("medium", &medium), ("expert", &expert)] {
+        let p = load_policy(dir, ck, false)?;
+        let r = evaluate_policy(&ix.config, &p, episodes, seed)?;
+        out.push(LevelEval {
+            level: level.into(),
+            step: Some(ck.step),
+            return_mean: r.return_mean,
+            return_std: r.return_std,
+            normalized_score: r.normalized_score,
+            episodes,
+        });
+    }
+    let p = dir.join("evaluation.json");
+    let s = serde_json::to_string_pretty(&out).expect("json");
+    crate::data::parquet::atomic_write(&p, |tmp| std::fs::write(tmp, s.as_bytes()).at(tmp))?;
+    let readme = readme(&ix, &out);
+    let p = dir.join("README.md");
+    crate::data::parquet::atomic_write(&p, |tmp| std::fs::write(tmp, readme.as_bytes()).at(tmp))?;
+    Ok(out)
+}
+
+fn readme(ix: &Index, ev: &[LevelEval]) -> String {
+    let c = &ix.config;
+    let last = ix.checkpoints.last().map_or(0, |c| c.step);
+    let mut s = format!(
+        "# SAC behaviour policy: {} in `{}` dynamics\n\n\
+         Written by `cari behavior eval`; the numbers come from `behavior.json` and `evaluation.json`.\n\n\
+         - Trained {} of {} env steps (seed {}, {} env(s), checkpoint every {} steps, SAC defaults of \
+         `src/agents/sac.rs`: Haarnoja et al. 2018 Table 1){}.\n\
+         - Expert = the final checkpoint (step {}); medium = the checkpoint closest to 1/3 of the \
+         expert's evaluated return (D4RL's rule of thumb, Fu et al. 2020).\n\
+         - Wall time {:.0} s ({:.0} gradient steps/s at the last checkpoint).\n\n\
+         ## Commands (each piece of the run, in order)\n\n",
+        c.env.as_str(),
+        ix.dynamics_label,
+        last,
+        ix.steps,
+        c.seed,
+        c.envs,
+        c.checkpoint_every,
+        c.init_from.as_ref().map_or(String::new(), |p| format!(", fine-tuned from `{}`", p.display())),
+        last,
+        ix.checkpoints.last().map_or(0.0, |c| c.wall_s),
+        ix.checkpoints.last().map_or(0.0, |c| c.updates_per_s),
+    );
+    for cmd in &ix.commands {
+        // argv[0] is whatever path the binary ran from; show it as `cari`.
+        let args = cmd.split_once(' ').map_or("", |(_, rest)| rest);
+        s.push_str(&format!("    cari {args}\n"));
+    }
+    s.push_str("\n## Evaluated returns (deterministic policy, own dynamics)\n\n| level | step | episodes | return | normalized |\n|---|---|---|---|---|\n");
+    for e in ev {
+        s.push_str(&format!(
+            "| {} | {} | {} | {:.1} ± {:.1} | {:.1} |\n",
+            e.level,
+            e.step.map_or("-".into(), |x| x.to_string()),
+            e.episodes,
+            e.return_mean,
+            e.return_std,
+            e.normalized_score
+        ));
+    }
+    s.push_str("\n## Learning curve (every checkpoint's 10-episode evaluation; full curve in `curve.csv`)\n\n| step | eval return | train return | alpha |\n|---|---|---|---|\n");
+    let every = (ix.checkpoints.len() / 25).max(1);
+    for (i, ck) in ix.checkpoints.iter().enumerate() {
+        if i % every == 0 || i + 1 == ix.checkpoints.len() {
+            s.push_str(&format!(
+                "| {} | {:.1} ± {:.1} | {:.1} | {:.3} |\n",
+                ck.step, ck.eval_return_mean, ck.eval_return_std, ck.train_return_recent, ck.last_update.alpha
+            ));
+        }
+    }
+    s
+}
+
+/// Dataset levels made from behaviour policies (D4RL's names).
+pub const LEVELS: [&str; 5] = ["random", "medium", "medium-replay", "expert", "medium-expert"];
+
+/// What a dataset level is made of: parts (policy, rows), and the files it depends on (the
+/// run's index and the checkpoints used: stage inputs, so a retrained policy regenerates).
+pub struct LevelPlan {
+    /// What was used, for manifests (e.g. `sac medium @ step 120000`).
+    pub used: String,
+    /// Policies and their rows, in order.
+    pub parts: Vec<(Box<dyn Policy>, usize)>,
+    /// Files read.
+    pub files: Vec<PathBuf>,
+}
+
+/// Resolves `level` for `rows` rows from the run in `dir` (D4RL protocol, DESIGN.md §7):
+/// random = uniform actions; medium / expert = that checkpoint's stochastic policy;
+/// medium-replay = every checkpoint interval before the medium point, equal rows each (the
+/// training run's replay buffer up to medium, regenerated: the first interval's actions were
+/// uniform); medium-expert = medium rows then expert rows, half each.
+pub fn level_plan(dir: &Path, level: &str, rows: usize) -> Result<LevelPlan> {
+    if level == "random" {
+        return Ok(LevelPlan {
+            used: "random".into(),
+            parts: vec![(Box::new(crate::envs::eval::RandomPolicy), rows)],
+            files: vec![],
+        });
+    }
+    let ix = Index::load(dir)?;
+    let (Some(medium), Some(expert)) = (ix.medium().cloned(), ix.expert().cloned()) else {
+        return Err(Error::Invalid(format!("{}: the run has no checkpoints yet", dir.display())));
+    };
+    let sac = |ck: &Checkpoint| -> Result<Box<dyn Policy>> { Ok(Box::new(load_policy(dir, ck, true)?)) };
+    let mut files = vec![dir.join("behavior.json")];
+    let (used, parts) = match level {
+        "medium" => {
+            files.push(dir.join(&medium.file));
+            (format!("sac medium @ step {}", medium.step), vec![(sac(&medium)?, rows)])
+        }
+        "expert" => {
+            files.push(dir.join(&expert.file));
+            (format!("sac expert @ step {}", expert.step), vec![(sac(&expert)?, rows)])
+        }
+        "medium-expert" => {
+            files.push(dir.join(&medium.file));
+            files.push(dir.join(&expert.file));
+            (
+                format!("sac medium @ step {} + expert @ step {}", medium.step, expert.step),
+                vec![(sac(&medium)?, rows / 2), (sac(&expert)?, rows - rows / 2)],
+            )
+        }
+        "medium-replay" => {
+            let pols = ix.replay_policies();
+            let n = pols.len();
+            let mut parts: Vec<(Box<dyn Policy>, usize)> = Vec::with_capacity(n);
+            for (k, p) in pols.iter().enumerate() {
+                let share = rows / n + usize::from(k < rows % n);
+                match p {
+                    None => parts.push((Box::new(crate::envs::eval::RandomPolicy), share)),
+                    Some(ck) => {
+                        files.push(dir.join(&ck.file));
+                        parts.push((sac(ck)?, share));
+                    }
+                }
+            }
+            (format!("sac replay: random + {} checkpoints before medium @ step {}", n - 1, medium.step), parts)
+        }
+        other => {
+            return Err(Error::Invalid(format!("unknown behaviour level `{other}` (expected one of {LEVELS:?})")));
+        }
+    };
+    Ok(LevelPlan { used, parts, files })
+}

@@ -1,0 +1,152 @@
+//! Behaviour policies end to end with the real binary and simulator: SAC trained in pieces is
+//! bit-identical to one go; datasets made from its checkpoints are byte-identical across runs
+//! and thread counts and carry the policy's log-probabilities; a pipeline cell generates its
+//! level from the run found under `data.behavior_dir`.
+
+mod common;
+use common::{TestEnv, root};
+
+fn train_args<'a>(threads: &'a str, steps: &'a str, dir: &'a str) -> Vec<&'a str> {
+    vec![
+        "--threads",
+        threads,
+        "-q",
+        "behavior",
+        "train",
+        "--env",
+        "hopper",
+        "--steps",
+        steps,
+        "--checkpoint-every",
+        "500",
+        "--start-steps",
+        "500",
+        "--eval-episodes",
+        "3",
+        "--root",
+        dir,
+    ]
+}
+
+/// The deterministic columns of curve.csv (timing columns dropped).
+fn curve(t: &TestEnv, dir: &str) -> Vec<String> {
+    std::fs::read_to_string(t.path(&format!("{dir}/hopper-original/curve.csv")))
+        .unwrap()
+        .lines()
+        .map(|l| l.split(',').take(10).collect::<Vec<_>>().join(","))
+        .collect()
+}
+
+#[test]
+fn sac_in_pieces_equals_one_go_and_its_datasets_are_reproducible() {
+    let t = TestEnv::new();
+    t.ok(&train_args("2", "1500", "one"));
+    t.ok(&train_args("1", "1000", "pieces"));
+    t.ok(&train_args("2", "1500", "pieces"));
+    let ck = "hopper-original/checkpoints/step-0001500.safetensors";
+    let a = std::fs::read(t.path(&format!("one/{ck}"))).unwrap();
+    let b = std::fs::read(t.path(&format!("pieces/{ck}"))).unwrap();
+    assert!(a == b, "resumed run differs from the uninterrupted one");
+    assert_eq!(curve(&t, "one"), curve(&t, "pieces"));
+    assert_eq!(curve(&t, "one").len(), 4, "header + 3 checkpoints");
+    let ix: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(t.path("pieces/hopper-original/behavior.json")).unwrap())
+            .unwrap();
+    assert_eq!(ix["commands"].as_array().unwrap().len(), 2, "both pieces recorded");
+
+    // A resumed run with another config is refused, naming the run.
+    let mut other = train_args("1", "2000", "pieces");
+    other.extend(["--seed", "5"]);
+    let err = t.fails(&other);
+    assert!(err.contains("different config"), "{err}");
+
+    // Datasets from the checkpoints: identical bytes for any thread count.
+    let run = t.path("one/hopper-original");
+    let run = run.to_str().unwrap();
+    for level in ["medium-replay", "medium-expert"] {
+        for th in ["1", "2"] {
+            let out = format!("{level}-{th}.hdf5");
+            t.ok(&[
+                "--threads",
+                th,
+                "-q",
+                "generate",
+                "--env",
+                "hopper",
+                "--behavior",
+                run,
+                "--level",
+                level,
+                "--rows",
+                "2500",
+                "--out",
+                &out,
+            ]);
+        }
+        let a = std::fs::read(t.path(&format!("{level}-1.hdf5"))).unwrap();
+        let b = std::fs::read(t.path(&format!("{level}-2.hdf5"))).unwrap();
+        assert!(a == b, "{level}: thread count changed the file");
+    }
+    // medium-replay = random interval + the checkpoints before medium; the SAC rows carry
+    // finite tanh-Gaussian log-probabilities, the uniform rows −3·ln 2.
+    let out = t.py_code(
+        "import h5py, numpy as np\n\
+         f = h5py.File('medium-replay-1.hdf5')\n\
+         lp = f['infos/action_log_probs'][:]\n\
+         assert f['observations'].shape == (2500, 11), f['observations'].shape\n\
+         assert np.isfinite(lp).all()\n\
+         u = np.isclose(lp, -3 * np.log(2))\n\
+         print(f['metadata/algorithm'][()].decode(), int(u.sum()), int((~u).sum()))\n",
+    );
+    let parts: Vec<&str> = out.split_whitespace().collect();
+    assert!(out.contains("sac replay"), "{out}");
+    let (uniform, sac): (usize, usize) =
+        (parts[parts.len() - 2].parse().unwrap(), parts[parts.len() - 1].parse().unwrap());
+    assert!(uniform > 0 && sac > 0, "expected both uniform and SAC rows: {out}");
+}
+
+#[test]
+fn a_pipeline_cell_generates_its_level_from_the_behavior_run() {
+    let t = TestEnv::new();
+    t.ok(&train_args("2", "1000", "data/behavior"));
+    let cfg = root().join("pipelines");
+    let args = [
+        "pipeline",
+        "--env",
+        "hopper-medium-expert",
+        "--profile",
+        "smoke",
+        "--method",
+        "bcq",
+        "--config-dir",
+        cfg.to_str().unwrap(),
+        "--set",
+        "data.target_rows=3000",
+        "--set",
+        "data.source_rows=2000",
+        "--until",
+        "mix",
+    ];
+    let log = t.ok(&args);
+    assert!(log.contains("no checkpoint") || log.contains("stand"), "the shifted side has no run: {log}");
+    let cell = "data/runs/hopper-medium-expert/smoke/seed0";
+    let m: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(t.path(&format!("{cell}/generate-target/manifest.json"))).unwrap(),
+    )
+    .unwrap();
+    let used = m["metrics"]["behavior_used"].as_str().unwrap().to_string();
+    assert!(used.starts_with("sac medium @ step") && used.contains("expert @ step 1000"), "{used}");
+    let ms: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(t.path(&format!("{cell}/generate-source/manifest.json"))).unwrap(),
+    )
+    .unwrap();
+    assert!(ms["metrics"]["behavior_used"].as_str().unwrap().starts_with("random (stand-in"), "{ms}");
+    assert!(!t.path(&format!("{cell}/bcq")).exists(), "--until mix must stop before training");
+    // Retraining the behaviour run changes the generate stage's inputs: it reruns and says why.
+    t.ok(&train_args("2", "1500", "data/behavior"));
+    let mut st = vec!["status"];
+    st.extend(&args[1..args.len() - 2]);
+    let status = t.ok(&st);
+    let line = status.lines().find(|l| l.contains("generate-target")).unwrap_or_default();
+    assert!(line.contains("will rerun") && line.contains("behavior:"), "{status}");
+}
