@@ -93,6 +93,10 @@ enum Cmd {
     /// manifest with final_normalized_score and best_normalized_score (best is optimistic: it
     /// picks the maximum over evaluations, as CDG does).
     Train(TrainArgs),
+    /// DARA's reward correction: train the domain classifiers q(domain|s,a) and q(domain|s,a,s′)
+    /// on a mixed table and write it with source rewards r − η·clip(Δr). Cached like a stage:
+    /// OUT gets data.parquet and manifest.json (classifier accuracies, Δr statistics).
+    DaraReward(DaraArgs),
     /// Model diagnostics against the true simulator.
     #[command(subcommand)]
     Model(ModelCmd),
@@ -143,6 +147,9 @@ struct FitModelArgs {
     /// Keep terminal rows in the training pairs.
     #[arg(long)]
     keep_terminals: bool,
+    /// Hidden width of every layer (default 200; CABI: 400).
+    #[arg(long)]
+    hidden: Option<usize>,
     /// Seed.
     #[arg(long, default_value_t = 0)]
     seed: u64,
@@ -213,11 +220,7 @@ struct ImagineArgs {
     force: bool,
 }
 
-#[derive(Clone, Copy, Debug, ValueEnum)]
-enum Algo {
-    /// BCQ (sfujim hyperparameters; 90:10 real:imagined batches when imagined rows exist).
-    Bcq,
-}
+use cari::pipeline::config::Algo;
 
 #[derive(Args, Debug)]
 struct TrainArgs {
@@ -245,6 +248,9 @@ struct TrainArgs {
     /// Sample real rows ∝ ROMI's return weight (`weight` column) instead of uniformly.
     #[arg(long)]
     weighted_real: bool,
+    /// BC only: BMIL's trace schedule up to this length (0 = all imagined rows from the start).
+    #[arg(long, default_value_t = 0)]
+    max_trace: usize,
     /// Output directory (a stage dir).
     #[arg(long)]
     out: PathBuf,
@@ -252,6 +258,34 @@ struct TrainArgs {
     #[arg(long, default_value_t = 0)]
     seed: u64,
     /// Retrain even if up to date.
+    #[arg(long)]
+    force: bool,
+}
+
+#[derive(Args, Debug)]
+struct DaraArgs {
+    /// The mixed table (source and target rows).
+    #[arg(long)]
+    data: PathBuf,
+    /// Output directory (a stage dir).
+    #[arg(long)]
+    out: PathBuf,
+    /// Penalty weight η.
+    #[arg(long, default_value_t = 0.1)]
+    eta: f32,
+    /// |Δr| clip.
+    #[arg(long, default_value_t = 10.0)]
+    clip: f32,
+    /// Input noise std while training the classifiers.
+    #[arg(long, default_value_t = 1.0)]
+    noise_std: f32,
+    /// Classifier gradient steps.
+    #[arg(long, default_value_t = 10_000)]
+    steps: usize,
+    /// Seed.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Rerun even if up to date.
     #[arg(long)]
     force: bool,
 }
@@ -780,6 +814,7 @@ fn run(cli: Cli) -> Result<()> {
         }
         Cmd::FitModel(a) => {
             let mc = cari::models::fit::ModelConfig {
+                hidden: a.hidden,
                 direction: a.direction,
                 context: a.context,
                 exclude_terminals: !a.keep_terminals,
@@ -893,7 +928,6 @@ fn run(cli: Cli) -> Result<()> {
             println!("{}", a.out.join("data").display());
         }
         Cmd::Train(a) => {
-            let Algo::Bcq = a.algo;
             let cfg = cari::agents::bcq::BcqConfig {
                 imagined_per_batch: a.imagined_per_batch,
                 weighted_real: a.weighted_real,
@@ -908,12 +942,18 @@ fn run(cli: Cli) -> Result<()> {
                 name: "train".into(),
                 dir: a.out.clone(),
                 inputs: vec![("data".into(), a.data.clone())],
-                config: json!({ "algo": "bcq", "env": a.env, "bcq": cfg, "budget": budget }),
+                config: match a.algo {
+                    Algo::Bcq => json!({ "algo": "bcq", "env": a.env, "bcq": cfg, "budget": budget }),
+                    Algo::Bc => json!({ "algo": "bc", "env": a.env, "budget": budget, "max_trace": a.max_trace }),
+                },
                 seed: a.seed,
                 version: 1,
             };
-            match stage.run(a.force, |tmp| {
-                cari::pipeline::stages::train_bcq(&a.data, None, a.env, &cfg, &budget, a.seed, tmp)
+            let bc = cari::agents::bc::BcConfig::default();
+            let max_trace = (a.max_trace > 0).then_some(a.max_trace);
+            match stage.run(a.force, |tmp| match a.algo {
+                Algo::Bcq => cari::pipeline::stages::train_bcq(&a.data, None, a.env, &cfg, &budget, a.seed, tmp),
+                Algo::Bc => cari::pipeline::stages::train_bc(&a.data, a.env, &bc, &budget, max_trace, a.seed, tmp),
             })? {
                 Outcome::Skipped => println!("{}: up to date, nothing to do", a.out.display()),
                 Outcome::Ran(_) => {
@@ -927,6 +967,25 @@ fn run(cli: Cli) -> Result<()> {
                         m.metrics["train_steps_per_s"].as_f64().unwrap_or(f64::NAN)
                     );
                 }
+            }
+        }
+        Cmd::DaraReward(a) => {
+            let d =
+                cari::pipeline::config::DaraConfig { eta: a.eta, clip: a.clip, noise_std: a.noise_std, hidden: 256 };
+            let stage = cari::pipeline::Stage {
+                name: "dara-reward".into(),
+                dir: a.out.clone(),
+                inputs: vec![("data".into(), a.data.clone())],
+                config: json!({ "dara": d, "steps": a.steps }),
+                seed: a.seed,
+                version: 1,
+            };
+            let footer = cari::pipeline::graph::provenance(&stage)?;
+            match stage
+                .run(a.force, |tmp| cari::pipeline::stages::dara_reward(&a.data, &d, a.steps, a.seed, tmp, &footer))?
+            {
+                Outcome::Skipped => println!("{}: up to date, nothing to do", a.out.display()),
+                Outcome::Ran(_) => println!("{}", a.out.join("data.parquet").display()),
             }
         }
         Cmd::Behavior(BehaviorCmd::Train(a)) => {

@@ -20,6 +20,8 @@ use crate::rng::Rng;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
+pub mod cabi;
+
 /// Rollout settings.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -98,14 +100,7 @@ fn chunk(
         weight: Some(Vec::new()),
         ..Default::default()
     };
-    let mut st = RolloutStats {
-        rollouts: starts.len(),
-        reward_min: f32::INFINITY,
-        reward_max: f32::NEG_INFINITY,
-        state_min: f32::INFINITY,
-        state_max: f32::NEG_INFINITY,
-        ..Default::default()
-    };
+    let mut st = RolloutStats::empty(starts.len());
     for h in 0..cfg.horizon {
         if alive.is_empty() {
             break;
@@ -157,12 +152,7 @@ fn chunk(
             out.domain.push(data.domain[starts[j]]);
             out.horizon.as_mut().expect("set").push((h + 1) as u8);
             out.weight.as_mut().expect("set").push(weights[starts[j]]);
-            st.reward_min = st.reward_min.min(rew);
-            st.reward_max = st.reward_max.max(rew);
-            for v in &other {
-                st.state_min = st.state_min.min(*v);
-                st.state_max = st.state_max.max(*v);
-            }
+            st.see(rew, &other);
             // Continue from the new state unless the step ended the rollout.
             let continues = match dir {
                 Direction::Reverse => env.obs_is_healthy(&other),
@@ -177,9 +167,15 @@ fn chunk(
         }
         alive = next_alive;
     }
-    // Rows of one rollout together, in horizon order (easier to read; same content). Imagined
-    // rows carry NaN `qpos`/`qvel` when the real data has those columns: the simulator state of
-    // an imagined row is unknown, and one schema across shards keeps hive scans simple.
+    let out = finish_chunk(out, data);
+    st.rows = out.len();
+    (out, st)
+}
+
+/// Rows of one rollout together, in horizon order (easier to read; same content). Imagined
+/// rows carry NaN `qpos`/`qvel` when the real data has those columns: the simulator state of
+/// an imagined row is unknown, and one schema across shards keeps hive scans simple.
+pub(crate) fn finish_chunk(out: Transitions, data: &Transitions) -> Transitions {
     let mut order: Vec<usize> = (0..out.len()).collect();
     order.sort_by_key(|&i| (out.episode[i], out.step[i]));
     let mut out = out.select(&order);
@@ -189,8 +185,81 @@ fn chunk(
     if let Some(q) = &data.qvel {
         out.qvel = Some(crate::data::StateMatrix { dim: q.dim, data: vec![f64::NAN; out.len() * q.dim] });
     }
-    st.rows = out.len();
-    (out, st)
+    out
+}
+
+impl RolloutStats {
+    /// Empty statistics (ranges at ±∞) for `rollouts` starts.
+    pub fn empty(rollouts: usize) -> Self {
+        RolloutStats {
+            rollouts,
+            reward_min: f32::INFINITY,
+            reward_max: f32::NEG_INFINITY,
+            state_min: f32::INFINITY,
+            state_max: f32::NEG_INFINITY,
+            ..Default::default()
+        }
+    }
+
+    /// Widens the ranges by one row.
+    pub fn see(&mut self, reward: f32, state: &[f32]) {
+        self.reward_min = self.reward_min.min(reward);
+        self.reward_max = self.reward_max.max(reward);
+        for v in state {
+            self.state_min = self.state_min.min(*v);
+            self.state_max = self.state_max.max(*v);
+        }
+    }
+
+    fn absorb(&mut self, s: &RolloutStats) {
+        self.rollouts += s.rollouts;
+        self.cut_short += s.cut_short;
+        self.reward_min = self.reward_min.min(s.reward_min);
+        self.reward_max = self.reward_max.max(s.reward_max);
+        self.state_min = self.state_min.min(s.state_min);
+        self.state_max = self.state_max.max(s.state_max);
+    }
+}
+
+/// Runs chunks `0, 1, …` in parallel waves of fixed size until `target_rows` rows exist (the
+/// last chunk is trimmed): the output depends on the seed only, never on the thread count.
+pub(crate) fn run_waves(
+    od: usize,
+    ad: usize,
+    target_rows: usize,
+    chunk: impl Fn(u64) -> (Transitions, RolloutStats) + Sync,
+) -> Result<(Transitions, RolloutStats)> {
+    const WAVE: u64 = 8;
+    let mut out =
+        Transitions { obs_dim: od, act_dim: ad, horizon: Some(vec![]), weight: Some(vec![]), ..Default::default() };
+    let mut total = RolloutStats::empty(0);
+    let mut next = 0u64;
+    let pb = crate::progress::bar(target_rows as u64, "imagine");
+    while out.len() < target_rows {
+        let parts: Vec<(Transitions, RolloutStats)> = (next..next + WAVE).into_par_iter().map(&chunk).collect();
+        next += WAVE;
+        let mut produced = 0;
+        for (t, s) in parts {
+            if out.len() >= target_rows {
+                break;
+            }
+            produced += t.len();
+            let t = if out.len() + t.len() > target_rows {
+                t.select(&(0..target_rows - out.len()).collect::<Vec<_>>())
+            } else {
+                t
+            };
+            out.append_keep_ids(&t)?;
+            total.absorb(&s);
+        }
+        if produced == 0 {
+            return Err(Error::Invalid("imagine: a whole wave of rollouts produced no rows (model diverged?)".into()));
+        }
+        pb.set_position(out.len() as u64);
+    }
+    pb.finish_and_clear();
+    total.rows = out.len();
+    Ok((out, total))
 }
 
 /// Runs rollouts until `cfg.target_rows` rows exist (the last chunk is trimmed to fit).
@@ -241,54 +310,7 @@ pub fn imagine(
     if acc <= 0.0 {
         return Err(Error::Invalid("imagine: no start state has positive weight".into()));
     }
-    const WAVE: u64 = 8;
-    let mut out = Transitions {
-        obs_dim: data.obs_dim,
-        act_dim: data.act_dim,
-        horizon: Some(vec![]),
-        weight: Some(vec![]),
-        ..Default::default()
-    };
-    let mut total = RolloutStats {
-        reward_min: f32::INFINITY,
-        reward_max: f32::NEG_INFINITY,
-        state_min: f32::INFINITY,
-        state_max: f32::NEG_INFINITY,
-        ..Default::default()
-    };
-    let mut next = 0u64;
-    let pb = crate::progress::bar(cfg.target_rows as u64, "imagine");
-    while out.len() < cfg.target_rows {
-        let parts: Vec<(Transitions, RolloutStats)> = (next..next + WAVE)
-            .into_par_iter()
-            .map(|k| chunk(data, &weights, &cdf, model, policy, env, dir, cfg, seed, k))
-            .collect();
-        next += WAVE;
-        let mut produced = 0;
-        for (t, s) in parts {
-            if out.len() >= cfg.target_rows {
-                break;
-            }
-            produced += t.len();
-            let t = if out.len() + t.len() > cfg.target_rows {
-                t.select(&(0..cfg.target_rows - out.len()).collect::<Vec<_>>())
-            } else {
-                t
-            };
-            out.append_keep_ids(&t)?;
-            total.rollouts += s.rollouts;
-            total.cut_short += s.cut_short;
-            total.reward_min = total.reward_min.min(s.reward_min);
-            total.reward_max = total.reward_max.max(s.reward_max);
-            total.state_min = total.state_min.min(s.state_min);
-            total.state_max = total.state_max.max(s.state_max);
-        }
-        if produced == 0 {
-            return Err(Error::Invalid("imagine: a whole wave of rollouts produced no rows (model diverged?)".into()));
-        }
-        pb.set_position(out.len() as u64);
-    }
-    pb.finish_and_clear();
-    total.rows = out.len();
-    Ok((out, total))
+    run_waves(data.obs_dim, data.act_dim, cfg.target_rows, |k| {
+        chunk(data, &weights, &cdf, model, policy, env, dir, cfg, seed, k)
+    })
 }

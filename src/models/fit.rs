@@ -54,6 +54,9 @@ pub struct ModelConfig {
     /// Cap on training rows (a random subset is used above it; 0 = all).
     #[serde(default)]
     pub max_rows: usize,
+    /// Hidden width of every layer (None = the network's default, 200).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub hidden: Option<usize>,
 }
 
 fn yes() -> bool {
@@ -73,7 +76,11 @@ impl ModelConfig {
             Context::Linear => EnsembleConfig::cari(),
             Context::None => EnsembleConfig::default(),
         };
-        EnsembleConfig { members: self.members, elites: self.elites, max_epochs: self.max_epochs, ..base }
+        let hidden = match self.hidden {
+            Some(w) => vec![w; base.hidden.len()],
+            None => base.hidden.clone(),
+        };
+        EnsembleConfig { members: self.members, elites: self.elites, max_epochs: self.max_epochs, hidden, ..base }
     }
     /// Short name, e.g. `reverse-linear`, used for stage directories.
     pub fn label(&self) -> String {
@@ -81,7 +88,10 @@ impl ModelConfig {
             Context::None => "plain",
             Context::Linear => "context",
         };
-        format!("{}-{c}", self.direction.as_str())
+        match self.hidden {
+            Some(w) if w != 200 => format!("{}-{c}-w{w}", self.direction.as_str()),
+            _ => format!("{}-{c}", self.direction.as_str()),
+        }
     }
 }
 

@@ -111,6 +111,33 @@ pub struct MethodModel {
     /// Leave terminal rows out of the training pairs (CDG: yes).
     #[serde(default = "yes")]
     pub exclude_terminals: bool,
+    /// Hidden width of every layer (default 200, ROMI/MOPO; CABI: 400).
+    #[serde(default)]
+    pub hidden: Option<usize>,
+}
+
+/// CABI's bidirectional imagination (its `[cabi]` table; dmksjfl/CABI `cabi_config.py`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CabiConfig {
+    /// Fraction of each step's samples kept by the double check (CABI: 0.2).
+    pub top_k: f64,
+    /// Reward penalty per unit of ensemble disagreement (CABI: 3.0).
+    pub reward_penalty: f32,
+}
+
+/// DARA's reward correction (its `[dara]` table; research/anchors.md §5).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DaraConfig {
+    /// Penalty weight η (0.1).
+    pub eta: f32,
+    /// |Δr| clip (10).
+    pub clip: f32,
+    /// Std of the Gaussian input noise while training the classifiers (1.0).
+    pub noise_std: f32,
+    /// Hidden width of the classifiers (256).
+    pub hidden: usize,
 }
 
 fn yes() -> bool {
@@ -187,6 +214,17 @@ pub enum RealData {
     TargetFull,
 }
 
+/// The offline learner.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum Algo {
+    /// BCQ (sfujim).
+    #[default]
+    Bcq,
+    /// Behaviour cloning (BMIL's learner).
+    Bc,
+}
+
 /// Settings of the `train` stage (the `[train]` table).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
 #[serde(deny_unknown_fields)]
@@ -194,6 +232,15 @@ pub struct TrainConfig {
     /// Real rows for BCQ.
     #[serde(default)]
     pub bcq_real_data: RealData,
+    /// Learner.
+    #[serde(default)]
+    pub algo: Algo,
+    /// Imagined rows per batch of 100 (ROMI: 10; CABI in CDG: real ratio 0.7 = 30).
+    #[serde(default)]
+    pub imagined_per_batch: Option<usize>,
+    /// BC only: grow the trace length from 1 to the horizon over training (BMIL).
+    #[serde(default)]
+    pub trace_schedule: bool,
 }
 
 /// Compute budget of a profile (DESIGN.md §10).
@@ -206,12 +253,19 @@ pub struct BudgetConfig {
     pub model_max_rows: usize,
     /// Gradient steps of the CVAE rollout policy (ROMI: 5e5).
     pub rollout_policy_steps: usize,
+    /// Gradient steps of each DARA domain classifier.
+    #[serde(default = "classifier_steps")]
+    pub classifier_steps: usize,
     /// Rows of imagined data D_model (ROMI: 4e6).
     pub imagine_rows: usize,
     /// BCQ gradient steps (paper: 1e6).
     pub train_steps: usize,
     /// Evaluate every this many steps (CDG: 5e3).
     pub eval_every: usize,
+}
+
+fn classifier_steps() -> usize {
+    10_000
 }
 
 /// The resolved config of one pipeline cell.
@@ -249,6 +303,12 @@ pub struct PipelineConfig {
     /// Imagination (methods with a model).
     #[serde(default)]
     pub imagine: Option<MethodImagine>,
+    /// CABI's double check (CABI only).
+    #[serde(default)]
+    pub cabi: Option<CabiConfig>,
+    /// DARA's reward correction (DARA only).
+    #[serde(default)]
+    pub dara: Option<DaraConfig>,
     /// Training settings.
     #[serde(default)]
     pub train: TrainConfig,
@@ -262,7 +322,11 @@ impl PipelineConfig {
         let d = crate::agents::bcq::BcqConfig::default();
         let im = self.imagine_config();
         crate::agents::bcq::BcqConfig {
-            imagined_per_batch: if im.is_some() { d.imagined_per_batch } else { 0 },
+            imagined_per_batch: if im.is_some() {
+                self.train.imagined_per_batch.unwrap_or(d.imagined_per_batch)
+            } else {
+                0
+            },
             // ROMI samples real rows with the same return weights as its rollout starts.
             weighted_real: im.is_some_and(|i| i.weighted_starts),
             ..d
@@ -301,9 +365,26 @@ impl PipelineConfig {
             .then(|| crate::models::cvae::CvaeConfig { steps: self.budget.rollout_policy_steps, ..Default::default() })
     }
 
+    /// The models a method fits: its `[model]`, and for CABI the same in the other direction too.
+    pub fn model_configs(&self) -> Vec<crate::models::fit::ModelConfig> {
+        use crate::models::fit::Direction;
+        let Some(mc) = self.model_config() else { return vec![] };
+        if self.cabi.is_none() {
+            return vec![mc];
+        }
+        let other = match mc.direction {
+            Direction::Forward => Direction::Reverse,
+            Direction::Reverse => Direction::Forward,
+        };
+        let mut b = mc.clone();
+        b.direction = other;
+        vec![mc, b]
+    }
+
     /// The `fit-model` stage config, if the method fits a model.
     pub fn model_config(&self) -> Option<crate::models::fit::ModelConfig> {
         self.model.as_ref().map(|m| crate::models::fit::ModelConfig {
+            hidden: m.hidden,
             direction: m.direction,
             context: m.context,
             exclude_terminals: m.exclude_terminals,

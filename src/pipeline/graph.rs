@@ -2,7 +2,7 @@
 //! what each reads, the config subset it keys on, and the code that runs it. `make pipeline`
 //! runs it; `cari status` explains it.
 
-use super::config::{BehaviorFallback, DatasetConfig, Level, PipelineConfig};
+use super::config::{Algo, BehaviorFallback, DatasetConfig, Level, PipelineConfig};
 use super::{Outcome, Stage, Status};
 use crate::agents::behavior::{LevelPlan, level_plan, run_dir};
 use crate::data::hdf5io::{InputFormat, read_hdf5};
@@ -46,10 +46,12 @@ pub enum Task {
     Convert(Side),
     /// The cross-domain mix.
     Mix,
-    /// Fit the method's dynamics ensemble on the mix.
-    FitModel,
-    /// Fit the CVAE rollout policy on the mix.
-    FitRolloutPolicy,
+    /// Fit the method's k-th dynamics ensemble on the mix.
+    FitModel(usize),
+    /// Fit the CVAE rollout policy of a direction on the mix.
+    FitRolloutPolicy(crate::models::fit::Direction),
+    /// DARA: domain classifiers and corrected source rewards.
+    DaraReward,
     /// The fitted model against the simulator, per domain.
     CheckModel,
     /// Model rollouts → imagined shards.
@@ -181,86 +183,107 @@ pub fn plan(cfg: &PipelineConfig) -> Result<Vec<Planned>> {
         },
         task: Task::Mix,
     });
-    if let Some(mc) = cfg.model_config() {
+    let mix_file = root.join("mix").join("data.parquet");
+    // Models (CABI: both directions), each with its simulator check and, where the method uses
+    // one, its CVAE rollout policy. Stage names carry the model's label, so methods that fit
+    // the same model in a cell share the stage.
+    let mut models: Vec<PathBuf> = Vec::new();
+    let mut policies: Vec<PathBuf> = Vec::new();
+    for (k, mc) in cfg.model_configs().into_iter().enumerate() {
+        let fit_name = format!("fit-model-{}", mc.label());
+        let model_file = root.join(&fit_name).join(super::stages::MODEL_FILE);
         out.push(Planned {
             stage: Stage {
-                name: format!("fit-model-{}", mc.label()),
-                dir: root.join(format!("fit-model-{}", mc.label())),
-                inputs: vec![("data".into(), root.join("mix").join("data.parquet"))],
+                name: fit_name.clone(),
+                dir: root.join(&fit_name),
+                inputs: vec![("data".into(), mix_file.clone())],
                 config: serde_json::to_value(&mc).expect("json"),
                 seed: cfg.seed,
                 version: 1,
             },
-            task: Task::FitModel,
+            task: Task::FitModel(k),
         });
-        let model_file = root.join(format!("fit-model-{}", mc.label())).join(super::stages::MODEL_FILE);
         out.push(Planned {
             stage: Stage {
                 name: format!("check-model-{}", mc.label()),
                 dir: root.join(format!("check-model-{}", mc.label())),
-                inputs: vec![("data".into(), root.join("mix").join("data.parquet")), ("model".into(), model_file)],
+                inputs: vec![("data".into(), mix_file.clone()), ("model".into(), model_file.clone())],
                 config: json!({ "rows": 500, "horizon": 5, "source_dynamics": cfg.source.dynamics, "target_dynamics": cfg.target.dynamics }),
                 seed: cfg.seed,
                 version: 1,
             },
             task: Task::CheckModel,
         });
+        models.push(model_file);
         if let Some(cc) = cfg.cvae_config() {
             let name = format!("fit-rollout-policy-{}", mc.direction.as_str());
+            policies.push(root.join(&name).join(super::stages::POLICY_FILE));
             out.push(Planned {
                 stage: Stage {
                     dir: root.join(&name),
                     name,
-                    inputs: vec![("data".into(), root.join("mix").join("data.parquet"))],
+                    inputs: vec![("data".into(), mix_file.clone())],
                     config: json!({ "direction": mc.direction, "cvae": cc }),
                     seed: cfg.seed,
                     version: 1,
                 },
-                task: Task::FitRolloutPolicy,
-            });
-        }
-        if let Some(ic) = cfg.imagine_config() {
-            let mdir = root.join(&cfg.method);
-            let mut inputs = vec![
-                ("data".to_string(), root.join("mix").join("data.parquet")),
-                ("model".to_string(), root.join(format!("fit-model-{}", mc.label())).join(super::stages::MODEL_FILE)),
-            ];
-            if cfg.cvae_config().is_some() {
-                inputs.push((
-                    "policy".into(),
-                    root.join(format!("fit-rollout-policy-{}", mc.direction.as_str())).join(super::stages::POLICY_FILE),
-                ));
-            }
-            out.push(Planned {
-                stage: Stage {
-                    name: "imagine".into(),
-                    dir: mdir.join("imagine"),
-                    inputs,
-                    config: json!({ "env": cfg.env, "imagine": ic }),
-                    seed: cfg.seed,
-                    version: 1,
-                },
-                task: Task::Imagine,
-            });
-            out.push(Planned {
-                stage: Stage {
-                    name: "merge".into(),
-                    dir: mdir.join("merge"),
-                    inputs: vec![
-                        ("real".into(), root.join("mix").join("data.parquet")),
-                        ("imagined".into(), mdir.join("imagine")),
-                    ],
-                    config: json!({}),
-                    seed: cfg.seed,
-                    version: 1,
-                },
-                task: Task::Merge,
+                task: Task::FitRolloutPolicy(mc.direction),
             });
         }
     }
-    let train_input = match out.iter().find(|p| matches!(p.task, Task::Merge)) {
-        Some(m) => m.stage.dir.clone(),
-        None => root.join("mix").join("data.parquet"),
+    let mdir = root.join(&cfg.method);
+    if let Some(ic) = cfg.imagine_config() {
+        let mut inputs = vec![("data".to_string(), mix_file.clone())];
+        for (k, m) in models.iter().enumerate() {
+            inputs.push((if k == 0 { "model".into() } else { format!("model{}", k + 1) }, m.clone()));
+        }
+        for (k, p) in policies.iter().enumerate() {
+            inputs.push((if k == 0 { "policy".into() } else { format!("policy{}", k + 1) }, p.clone()));
+        }
+        let mut config = json!({ "env": cfg.env, "imagine": ic });
+        if let Some(c) = &cfg.cabi {
+            config["cabi"] = serde_json::to_value(c).expect("json");
+        }
+        out.push(Planned {
+            stage: Stage {
+                name: "imagine".into(),
+                dir: mdir.join("imagine"),
+                inputs,
+                config,
+                seed: cfg.seed,
+                version: 1,
+            },
+            task: Task::Imagine,
+        });
+        out.push(Planned {
+            stage: Stage {
+                name: "merge".into(),
+                dir: mdir.join("merge"),
+                inputs: vec![("real".into(), mix_file.clone()), ("imagined".into(), mdir.join("imagine"))],
+                config: json!({}),
+                seed: cfg.seed,
+                version: 1,
+            },
+            task: Task::Merge,
+        });
+    }
+    if let Some(d) = &cfg.dara {
+        out.push(Planned {
+            stage: Stage {
+                name: "dara-reward".into(),
+                dir: mdir.join("dara-reward"),
+                inputs: vec![("data".into(), mix_file.clone())],
+                config: json!({ "dara": d, "steps": cfg.budget.classifier_steps }),
+                seed: cfg.seed,
+                version: 1,
+            },
+            task: Task::DaraReward,
+        });
+    }
+    let train_input = match out.iter().rev().find(|p| matches!(p.task, Task::Merge | Task::DaraReward)) {
+        Some(p) if matches!(p.task, Task::Merge) => p.stage.dir.clone(),
+        Some(p) => p.stage.dir.join("data.parquet"),
+        None => mix_file.clone(),
     };
     let mut inputs = vec![("data".to_string(), train_input)];
     if cfg.train.bcq_real_data == super::config::RealData::TargetFull {
@@ -271,10 +294,17 @@ pub fn plan(cfg: &PipelineConfig) -> Result<Vec<Planned>> {
             name: "train".into(),
             dir: root.join(&cfg.method).join("train"),
             inputs,
-            config: json!({
-                "algo": "bcq", "env": cfg.env, "bcq": cfg.bcq_config(), "budget": cfg.train_budget(),
-                "bcq_real_data": cfg.train.bcq_real_data,
-            }),
+            config: match cfg.train.algo {
+                Algo::Bcq => json!({
+                    "algo": "bcq", "env": cfg.env, "bcq": cfg.bcq_config(), "budget": cfg.train_budget(),
+                    "bcq_real_data": cfg.train.bcq_real_data,
+                }),
+                Algo::Bc => json!({
+                    "algo": "bc", "env": cfg.env, "bc": crate::agents::bc::BcConfig::default(),
+                    "budget": cfg.train_budget(), "trace_schedule": cfg.train.trace_schedule,
+                    "max_trace": cfg.imagine_config().map_or(0, |i| i.horizon),
+                }),
+            },
             seed: cfg.seed,
             version: 1,
         },
@@ -354,31 +384,67 @@ fn run_task(cfg: &PipelineConfig, p: &Planned, tmp: &Path) -> Result<Value> {
             parquet::write_table(&m, &tmp.join("data.parquet"), &provenance(&p.stage)?)?;
             Ok(serde_json::to_value(&rep).expect("json"))
         }
-        Task::FitModel => {
-            let mc = cfg.model_config().expect("planned only with a model");
+        Task::FitModel(k) => {
+            let mc = cfg.model_configs().swap_remove(*k);
             super::stages::fit_model(&p.stage.inputs[0].1, &mc, cfg.seed, tmp)
         }
-        Task::FitRolloutPolicy => {
-            let mc = cfg.model_config().expect("planned only with a model");
+        Task::FitRolloutPolicy(dir) => {
             let cc = cfg.cvae_config().expect("planned only with a CVAE");
-            super::stages::fit_rollout_policy(&p.stage.inputs[0].1, mc.direction, &cc, cfg.seed, tmp)
+            super::stages::fit_rollout_policy(&p.stage.inputs[0].1, *dir, &cc, cfg.seed, tmp)
+        }
+        Task::DaraReward => {
+            let d = cfg.dara.as_ref().expect("planned only for DARA");
+            super::stages::dara_reward(
+                &p.stage.inputs[0].1,
+                d,
+                cfg.budget.classifier_steps,
+                cfg.seed,
+                tmp,
+                &provenance(&p.stage)?,
+            )
         }
         Task::Imagine => {
             let ic = cfg.imagine_config().expect("planned only with imagine");
-            let policy = p.stage.inputs.iter().find(|(l, _)| l == "policy").map(|(_, p)| p.as_path());
+            let input = |l: &str| p.stage.inputs.iter().find(|(x, _)| x == l).map(|(_, p)| p.as_path());
             let footer = provenance(&p.stage)?;
-            super::stages::imagine(
-                &p.stage.inputs[0].1,
-                &p.stage.inputs[1].1,
-                policy,
-                cfg.env,
-                &ic,
-                cfg.seed,
-                tmp,
-                &footer,
-            )
+            match &cfg.cabi {
+                None => super::stages::imagine(
+                    &p.stage.inputs[0].1,
+                    &p.stage.inputs[1].1,
+                    input("policy"),
+                    cfg.env,
+                    &ic,
+                    cfg.seed,
+                    tmp,
+                    &footer,
+                ),
+                Some(c) => {
+                    let cc = crate::imagine::cabi::CabiImagine {
+                        horizon: ic.horizon,
+                        chunk: ic.chunk,
+                        target_rows: ic.target_rows,
+                        top_k: c.top_k,
+                        reward_penalty: c.reward_penalty,
+                    };
+                    let models = [input("model").expect("model"), input("model2").expect("model2")];
+                    let policies = [input("policy"), input("policy2")];
+                    super::stages::imagine_cabi(&p.stage.inputs[0].1, models, policies, &cc, cfg.seed, tmp, &footer)
+                }
+            }
         }
         Task::Merge => super::stages::merge(&p.stage.inputs[0].1, &p.stage.inputs[1].1, tmp),
+        Task::Train if cfg.train.algo == Algo::Bc => {
+            let max_trace = p.stage.config["max_trace"].as_u64().unwrap_or(0) as usize;
+            super::stages::train_bc(
+                &p.stage.inputs[0].1,
+                cfg.env,
+                &crate::agents::bc::BcConfig::default(),
+                &cfg.train_budget(),
+                cfg.train.trace_schedule.then_some(max_trace),
+                cfg.seed,
+                tmp,
+            )
+        }
         Task::Train => {
             let real = p.stage.inputs.iter().find(|(l, _)| l == "real").map(|(_, p)| p.as_path());
             super::stages::train_bcq(

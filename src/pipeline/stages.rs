@@ -210,6 +210,33 @@ pub fn imagine(
         None => ActionSource::Uniform,
     };
     let (rows, stats) = imagine(&t, &model, &policy, env, direction, cfg, seed)?;
+    let (shards, by_h) = write_shards(&rows, cfg.horizon, dir, footer)?;
+    tracing::info!(
+        "imagine {}: {} rows from {} rollouts ({} cut short), reward [{:.3}, {:.3}], {} shards",
+        direction.as_str(),
+        stats.rows,
+        stats.rollouts,
+        stats.cut_short,
+        stats.reward_min,
+        stats.reward_max,
+        shards.len()
+    );
+    Ok(json!({
+        "direction": direction, "policy": if cvae.is_some() { "cvae" } else { "uniform" },
+        "rows": stats.rows, "rollouts": stats.rollouts, "cut_short": stats.cut_short,
+        "rows_per_horizon_step": by_h, "reward_min": stats.reward_min, "reward_max": stats.reward_max,
+        "state_min": stats.state_min, "state_max": stats.state_max, "shards": shards,
+    }))
+}
+
+/// Writes imagined rows as `source=imagined/part-NNNNN.parquet` shards; returns per-shard
+/// statistics and the row count per rollout step.
+fn write_shards(
+    rows: &crate::data::Transitions,
+    horizon: usize,
+    dir: &Path,
+    footer: &[(String, String)],
+) -> Result<(Vec<Value>, Vec<usize>)> {
     let shard_dir = dir.join("source=imagined");
     let mut shards = Vec::new();
     for (k, a) in (0..rows.len()).step_by(SHARD_ROWS).enumerate() {
@@ -228,26 +255,99 @@ pub fn imagine(
             "rows_at_horizon_1": cut, "terminals": part.terminals.iter().filter(|x| **x).count(),
         }));
     }
-    let mut by_h = vec![0usize; cfg.horizon + 1];
+    let mut by_h = vec![0usize; horizon + 1];
     for h in rows.horizon.as_ref().expect("imagined rows carry horizon") {
         by_h[*h as usize] += 1;
     }
+    by_h.remove(0);
+    Ok((shards, by_h))
+}
+
+/// `imagine` for CABI: both models and rollout policies, the double check, written as shards.
+pub fn imagine_cabi(
+    data: &Path,
+    models: [&Path; 2],
+    policies: [Option<&Path>; 2],
+    cfg: &crate::imagine::cabi::CabiImagine,
+    seed: u64,
+    dir: &Path,
+    footer: &[(String, String)],
+) -> Result<Value> {
+    use crate::imagine::ActionSource;
+    use crate::imagine::cabi::{Bidirectional, imagine_cabi};
+    use crate::models::Ensemble;
+    use crate::models::cvae::Cvae;
+    let t = parquet::read_table(data)?;
+    let mut fwd = None;
+    let mut bwd = None;
+    for path in models {
+        let (m, meta) = Ensemble::load(path)?;
+        match meta.get("direction").map(String::as_str) {
+            Some("forward") => fwd = Some(m),
+            Some("reverse") => bwd = Some(m),
+            other => return Err(Error::Invalid(format!("{}: unknown direction {other:?}", path.display()))),
+        }
+    }
+    let need = |m: Option<Ensemble>, what: &str| {
+        m.ok_or_else(|| Error::Invalid(format!("imagine (cabi): needs a {what} model among {models:?}")))
+    };
+    let (fwd, bwd) = (need(fwd, "forward")?, need(bwd, "reverse")?);
+    // Policies follow the models' order (the method's direction first).
+    let mut pol: [Option<Cvae>; 2] = [None, None];
+    for (k, p) in policies.iter().enumerate() {
+        if let Some(p) = p {
+            pol[k] = Some(Cvae::load(p)?.0);
+        }
+    }
+    let first_is_forward = Ensemble::load(models[0])?.1.get("direction").map(String::as_str) == Some("forward");
+    fn src(c: &Option<Cvae>) -> ActionSource<'_> {
+        match c {
+            Some(c) => ActionSource::Cvae(c),
+            None => ActionSource::Uniform,
+        }
+    }
+    let (pf, pb) = if first_is_forward { (src(&pol[0]), src(&pol[1])) } else { (src(&pol[1]), src(&pol[0])) };
+    let m = Bidirectional { forward: &fwd, backward: &bwd, forward_policy: &pf, backward_policy: &pb };
+    let (rows, stats) = imagine_cabi(&t, &m, cfg, seed)?;
+    let (shards, by_h) = write_shards(&rows, cfg.horizon, dir, footer)?;
     tracing::info!(
-        "imagine {}: {} rows from {} rollouts ({} cut short), reward [{:.3}, {:.3}], {} shards",
-        direction.as_str(),
+        "imagine cabi: {} rows kept by the double check from {} rollouts, reward [{:.3}, {:.3}], {} shards",
         stats.rows,
         stats.rollouts,
-        stats.cut_short,
         stats.reward_min,
         stats.reward_max,
         shards.len()
     );
     Ok(json!({
-        "direction": direction, "policy": if cvae.is_some() { "cvae" } else { "uniform" },
-        "rows": stats.rows, "rollouts": stats.rollouts, "cut_short": stats.cut_short,
-        "rows_per_horizon_step": &by_h[1..], "reward_min": stats.reward_min, "reward_max": stats.reward_max,
+        "direction": "bidirectional", "top_k": cfg.top_k, "reward_penalty": cfg.reward_penalty,
+        "rows": stats.rows, "rollouts": stats.rollouts, "rejected_by_double_check": stats.cut_short,
+        "rows_per_horizon_step": by_h, "reward_min": stats.reward_min, "reward_max": stats.reward_max,
         "state_min": stats.state_min, "state_max": stats.state_max, "shards": shards,
     }))
+}
+
+/// `dara-reward`: the two domain classifiers on the mix, source rewards corrected, written as
+/// `data.parquet` (the augmented real dataset BCQ then trains on).
+pub fn dara_reward(
+    data: &Path,
+    cfg: &super::config::DaraConfig,
+    steps: usize,
+    seed: u64,
+    dir: &Path,
+    footer: &[(String, String)],
+) -> Result<Value> {
+    let t = parquet::read_table(data)?;
+    let (out, rep) = crate::agents::dara::correct(&t, cfg.eta, cfg.clip, cfg.noise_std, cfg.hidden, steps, seed)?;
+    parquet::write_table(&out, &dir.join("data.parquet"), footer)?;
+    tracing::info!(
+        "dara-reward: {} source rows, mean Δr {:.3} ± {:.3}, classifier accuracy sa {:.3} / sas {:.3}",
+        rep.source_rows,
+        rep.delta_r_mean,
+        rep.delta_r_std,
+        rep.sa_accuracy,
+        rep.sas_accuracy
+    );
+    Ok(serde_json::to_value(&rep).expect("json"))
 }
 
 /// `merge`: D_total = D_env ∪ D_model as a hive directory `data/source=real/…` and
@@ -384,8 +484,6 @@ pub fn train_bcq(
 ) -> Result<Value> {
     use crate::agents::bcq::{Bcq, real_cdf, sample_batch};
     use crate::envs::{Dynamics, EnvModel, eval::evaluate};
-    use arrow_array::{ArrayRef, Float64Array, UInt64Array};
-    use std::sync::Arc;
     let (mut real, imagined) = load_total(data)?;
     if let Some(p) = real_override {
         // CDG's fidelity switch: the full target dataset as BCQ's real rows.
@@ -459,31 +557,18 @@ pub fn train_bcq(
         }
     }
     pb.finish_and_clear();
-    let csv = dir.join("curve.csv");
-    let mut text =
-        String::from("step,return_mean,return_std,normalized_score,critic_loss,actor_loss,vae_loss,q_mean\n");
-    for r in &rows {
-        let l = r.losses;
-        text.push_str(&format!(
-            "{},{:.4},{:.4},{:.4},{:.6},{:.6},{:.6},{:.4}\n",
-            r.step, r.return_mean, r.return_std, r.normalized, l.critic_loss, l.actor_loss, l.vae_loss, l.q_mean
-        ));
-    }
-    std::fs::write(&csv, text).at(&csv)?;
-    let col = |f: &dyn Fn(&CurveRow) -> f64| -> ArrayRef {
-        Arc::new(Float64Array::from(rows.iter().map(f).collect::<Vec<_>>()))
-    };
-    let cols: Vec<(&str, ArrayRef)> = vec![
-        ("step", Arc::new(UInt64Array::from(rows.iter().map(|r| r.step).collect::<Vec<_>>()))),
-        ("return_mean", col(&|r| r.return_mean)),
-        ("return_std", col(&|r| r.return_std)),
-        ("normalized_score", col(&|r| r.normalized)),
-        ("critic_loss", col(&|r| r.losses.critic_loss)),
-        ("actor_loss", col(&|r| r.losses.actor_loss)),
-        ("vae_loss", col(&|r| r.losses.vae_loss)),
-        ("q_mean", col(&|r| r.losses.q_mean)),
-    ];
-    parquet::write_columns(&dir.join("curve.parquet"), cols, &[])?;
+    let curve: Vec<(u64, Vec<f64>)> = rows
+        .iter()
+        .map(|r| {
+            let l = r.losses;
+            (r.step, vec![r.return_mean, r.return_std, r.normalized, l.critic_loss, l.actor_loss, l.vae_loss, l.q_mean])
+        })
+        .collect();
+    write_curve(
+        dir,
+        &["return_mean", "return_std", "normalized_score", "critic_loss", "actor_loss", "vae_loss", "q_mean"],
+        &curve,
+    )?;
     let last = rows.last().expect("at least one evaluation");
     let best = rows.iter().map(|r| r.normalized).fold(f64::NEG_INFINITY, f64::max);
     Ok(json!({
@@ -492,5 +577,121 @@ pub fn train_bcq(
         "final_normalized_score": last.normalized, "best_normalized_score": best,
         "final_return_mean": last.return_mean, "train_steps_per_s": budget.steps as f64 / train_s.max(1e-9),
         "wall_s_with_eval": t0.elapsed().as_secs_f64(), "evaluations": rows.len(),
+    }))
+}
+
+/// Writes a learning curve as `curve.csv` and `curve.parquet`: a `step` column, then `names`.
+fn write_curve(dir: &Path, names: &[&str], rows: &[(u64, Vec<f64>)]) -> Result<()> {
+    use arrow_array::{ArrayRef, Float64Array, UInt64Array};
+    use std::sync::Arc;
+    let csv = dir.join("curve.csv");
+    let mut text = format!("step,{}\n", names.join(","));
+    for (step, v) in rows {
+        let vals: Vec<String> = v.iter().map(|x| format!("{x:.6}")).collect();
+        text.push_str(&format!("{step},{}\n", vals.join(",")));
+    }
+    std::fs::write(&csv, text).at(&csv)?;
+    let mut cols: Vec<(&str, ArrayRef)> =
+        vec![("step", Arc::new(UInt64Array::from(rows.iter().map(|r| r.0).collect::<Vec<_>>())))];
+    for (k, n) in names.iter().enumerate() {
+        cols.push((n, Arc::new(Float64Array::from(rows.iter().map(|r| r.1[k]).collect::<Vec<_>>()))));
+    }
+    parquet::write_columns(&dir.join("curve.parquet"), cols, &[])
+}
+
+/// `train --algo bc`: behaviour cloning on D_env plus, when present, imagined traces (BMIL:
+/// `demo_ratio` of each batch from the real rows, the rest from traces no longer than the
+/// schedule's current length when `max_trace` is set), evaluated like BCQ.
+pub fn train_bc(
+    data: &Path,
+    env: crate::envs::EnvName,
+    cfg: &crate::agents::bc::BcConfig,
+    budget: &TrainBudget,
+    max_trace: Option<usize>,
+    seed: u64,
+    dir: &Path,
+) -> Result<Value> {
+    use crate::agents::bc::{Bc, trace_len};
+    use crate::envs::{Dynamics, EnvModel, eval::evaluate};
+    let (real, imagined) = load_total(data)?;
+    if real.obs_dim != env.obs_dim() {
+        return Err(Error::Invalid(format!(
+            "train: data obs width {} but {} has {}",
+            real.obs_dim,
+            env.as_str(),
+            env.obs_dim()
+        )));
+    }
+    // Trace rows ordered by rollout step, so "length ≤ L" is a prefix.
+    let (traces, by_len) = match &imagined {
+        Some(t) if !t.is_empty() => {
+            let h = t.horizon.clone().unwrap_or_else(|| vec![1; t.len()]);
+            let mut idx: Vec<usize> = (0..t.len()).collect();
+            idx.sort_by_key(|&i| (h[i], i));
+            let max_h = h.iter().copied().max().unwrap_or(1) as usize;
+            let prefix: Vec<usize> = (0..=max_h).map(|l| h.iter().filter(|x| (**x as usize) <= l).count()).collect();
+            (idx, prefix)
+        }
+        _ => (vec![], vec![]),
+    };
+    let target = EnvModel::new(env, &Dynamics::default())?;
+    let mut agent = Bc::new(cfg.clone(), real.obs_dim, real.act_dim, seed);
+    let mut rng = crate::rng::Rng::stream(seed, "bc-train", 0);
+    let n_demo = if traces.is_empty() { cfg.batch } else { (cfg.batch as f64 * cfg.demo_ratio).round() as usize };
+    let (sd, ad) = (real.obs_dim, real.act_dim);
+    let mut curve = Vec::new();
+    let (mut acc, mut k) = (0.0f64, 0usize);
+    let t0 = std::time::Instant::now();
+    let mut train_s = 0.0;
+    let pb = crate::progress::bar(budget.steps as u64, "train bc");
+    let mut len_now = 0usize;
+    for step in 1..=budget.steps {
+        let ts = std::time::Instant::now();
+        let (mut s, mut a) = (Vec::with_capacity(cfg.batch * sd), Vec::with_capacity(cfg.batch * ad));
+        for _ in 0..n_demo {
+            let i = rng.below(real.len() as u64) as usize;
+            s.extend_from_slice(real.obs(i));
+            a.extend_from_slice(real.action(i));
+        }
+        if let Some(t) = imagined.as_ref().filter(|_| !traces.is_empty()) {
+            let max_h = by_len.len() - 1;
+            len_now = max_trace.map_or(max_h, |m| trace_len(step as f64 / budget.steps as f64, m).min(max_h));
+            let avail = by_len[len_now].max(1);
+            for _ in n_demo..cfg.batch {
+                let i = traces[rng.below(avail as u64) as usize];
+                s.extend_from_slice(t.obs(i));
+                a.extend_from_slice(t.action(i));
+            }
+        }
+        acc += agent.step(&s, &a)?;
+        k += 1;
+        train_s += ts.elapsed().as_secs_f64();
+        pb.inc(1);
+        if step % budget.eval_every.max(1) == 0 || step == budget.steps {
+            let e = evaluate(&target, &agent, budget.eval_episodes, seed + 100)?;
+            tracing::info!(
+                "train bc: step {step}: return {:.1} ± {:.1}, normalized {:.2}, loss {:.5}, trace length {len_now}",
+                e.return_mean,
+                e.return_std,
+                e.normalized_score,
+                acc / k as f64
+            );
+            curve.push((
+                step as u64,
+                vec![e.return_mean, e.return_std, e.normalized_score, acc / k as f64, len_now as f64],
+            ));
+            (acc, k) = (0.0, 0);
+        }
+    }
+    pb.finish_and_clear();
+    write_curve(dir, &["return_mean", "return_std", "normalized_score", "bc_loss", "trace_len"], &curve)?;
+    let last = curve.last().expect("at least one evaluation");
+    let best = curve.iter().map(|r| r.1[2]).fold(f64::NEG_INFINITY, f64::max);
+    Ok(json!({
+        "algo": "bc", "env": env, "steps": budget.steps, "real_rows": real.len(),
+        "imagined_rows": imagined.as_ref().map_or(0, |t| t.len()), "demo_share": n_demo as f64 / cfg.batch as f64,
+        "final_normalized_score": last.1[2], "best_normalized_score": best, "final_return_mean": last.1[0],
+        "train_steps_per_s": budget.steps as f64 / train_s.max(1e-9),
+        "wall_s_with_eval": t0.elapsed().as_secs_f64(), "evaluations": curve.len(),
     }))
 }

@@ -1,0 +1,113 @@
+//! Behaviour cloning: BMIL's learner (CDG `bmil/src/policy/bc.py`, a tianshou ImitationPolicy;
+//! research/anchors.md §4): a deterministic actor s → 256 → 256 → 256 → tanh, MSE to the data
+//! action, Adam 3e-4, batch 256. Batches mix demonstrations (95%) and backward traces (5%),
+//! the traces limited to the current trace length of BMIL's schedule.
+
+use crate::envs::eval::Policy;
+use crate::error::{Error, Result};
+use crate::nn::Adam;
+use crate::nn::dense::Activation;
+use crate::nn::mlp::Mlp;
+use crate::rng::Rng;
+use serde::{Deserialize, Serialize};
+
+/// Hyperparameters (BMIL in CDG).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct BcConfig {
+    /// Hidden widths.
+    pub hidden: Vec<usize>,
+    /// Adam learning rate.
+    pub lr: f32,
+    /// Batch size.
+    pub batch: usize,
+    /// Share of each batch from demonstrations (BMIL `demo_ratio`: 0.95).
+    pub demo_ratio: f64,
+}
+
+impl Default for BcConfig {
+    fn default() -> Self {
+        BcConfig { hidden: vec![256; 3], lr: 3e-4, batch: 256, demo_ratio: 0.95 }
+    }
+}
+
+/// The cloned policy.
+#[derive(Debug, Clone)]
+pub struct Bc {
+    /// Hyperparameters.
+    pub cfg: BcConfig,
+    net: Mlp,
+    opt: Adam,
+}
+
+impl Bc {
+    /// A fresh actor.
+    pub fn new(cfg: BcConfig, sd: usize, ad: usize, seed: u64) -> Self {
+        let mut widths = vec![sd];
+        widths.extend(&cfg.hidden);
+        widths.push(ad);
+        let net = Mlp::new(&widths, Activation::Relu, Activation::Tanh, &mut Rng::stream(seed, "bc-init", 0));
+        let opt = Adam::new(cfg.lr, &net.sizes());
+        Bc { cfg, net, opt }
+    }
+
+    /// One MSE step on (s, a); returns the loss.
+    pub fn step(&mut self, s: &[f32], a: &[f32]) -> Result<f64> {
+        let loss = self.net.mse_step(&mut self.opt, s, a, 2);
+        if !loss.is_finite() {
+            return Err(Error::Diverged(format!("bc: loss {loss}")));
+        }
+        Ok(loss)
+    }
+
+    /// Actions for `rows` states.
+    pub fn act_batch(&self, s: &[f32], rows: usize) -> Vec<f32> {
+        self.net.forward(s, rows)
+    }
+}
+
+impl Policy for Bc {
+    fn act(&self, obs: &[f64], _rng: &mut Rng, action: &mut [f64]) {
+        let o: Vec<f32> = obs.iter().map(|v| *v as f32).collect();
+        for (x, v) in action.iter_mut().zip(self.act_batch(&o, 1)) {
+            *x = v as f64;
+        }
+    }
+    fn name(&self) -> String {
+        "bc".into()
+    }
+}
+
+/// BMIL's trace-length schedule (`threshold_linear_fn`: 1 until 25% of training, then linear
+/// to `max_len` at the end; CDG: epochs 100 → 400).
+pub fn trace_len(progress: f64, max_len: usize) -> usize {
+    let p = ((progress - 0.25) / 0.75).clamp(0.0, 1.0);
+    1 + ((max_len.saturating_sub(1)) as f64 * p).round() as usize
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn schedule_grows_from_one_to_the_horizon() {
+        assert_eq!(trace_len(0.0, 10), 1);
+        assert_eq!(trace_len(0.25, 10), 1);
+        assert_eq!(trace_len(1.0, 10), 10);
+        assert!(trace_len(0.6, 10) > 1 && trace_len(0.6, 10) < 10);
+    }
+
+    #[test]
+    fn clones_a_linear_policy() {
+        let mut r = Rng::new(1);
+        let s: Vec<f32> = (0..256 * 3).map(|_| r.normal() as f32).collect();
+        let a: Vec<f32> = s.chunks(3).flat_map(|c| [(0.5 * c[0]).tanh(), (0.3 * c[1] - 0.2 * c[2]).tanh()]).collect();
+        let mut bc = Bc::new(BcConfig { lr: 1e-3, ..Default::default() }, 3, 2, 0);
+        let first = bc.step(&s, &a).unwrap();
+        let mut last = first;
+        for _ in 0..300 {
+            last = bc.step(&s, &a).unwrap();
+        }
+        assert!(last < 0.05 * first, "{first} -> {last}");
+    }
+}

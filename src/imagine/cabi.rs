@@ -1,0 +1,222 @@
+//! CABI's bidirectional imagination with the double check (Lyu et al. 2022; dmksjfl/CABI
+//! `offlinerl/algo/modelbase/cabi.py`, research/anchors.md §3).
+//!
+//! Each chunk runs a forward and a backward branch from its own start states. Forward: a from
+//! the forward CVAE at s, ŝ′ sampled from one random forward elite m, reward penalised by
+//! `reward_penalty` × the elites' disagreement (max ‖μᵢ − μ̄‖); the backward model's member m
+//! re-predicts s̃ from (ŝ′, a), and only the `top_k` share of samples with the smallest
+//! mean (s − s̃)² is kept; every sample continues from ŝ′. Backward is the mirror image. No
+//! termination function: every imagined row has done = 0, as in CABI.
+
+use super::{ActionSource, RolloutStats, finish_chunk, run_waves};
+use crate::data::Transitions;
+use crate::error::{Error, Result};
+use crate::models::Ensemble;
+use crate::rng::Rng;
+use serde::{Deserialize, Serialize};
+
+/// Settings.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CabiImagine {
+    /// Steps per branch (CABI: 3; CDG runs 5).
+    pub horizon: usize,
+    /// Start states per branch and chunk.
+    pub chunk: usize,
+    /// Rows of D_model to produce.
+    pub target_rows: usize,
+    /// Share of samples kept per step (0.2).
+    pub top_k: f64,
+    /// Reward penalty per unit of disagreement (3.0).
+    pub reward_penalty: f32,
+}
+
+/// The two models and their rollout policies.
+pub struct Bidirectional<'a> {
+    /// [s, a] → [r, s′ − s].
+    pub forward: &'a Ensemble,
+    /// [s′, a] → [r, s − s′].
+    pub backward: &'a Ensemble,
+    /// Actions at s.
+    pub forward_policy: &'a ActionSource<'a>,
+    /// Actions at s′.
+    pub backward_policy: &'a ActionSource<'a>,
+}
+
+/// Per-row Gaussian sample from member `m`, its mean for every elite, and the disagreement.
+fn predict(model: &Ensemble, x: &[f32], n: usize, pick: &[usize], rng: &mut Rng) -> (Vec<f32>, Vec<f32>) {
+    let d = model.out;
+    let preds: Vec<(Vec<f32>, Vec<f32>)> = model.elites.iter().map(|&m| model.predict_member(m, x)).collect();
+    let mut sample = Vec::with_capacity(n * d);
+    let mut dis = Vec::with_capacity(n);
+    for r in 0..n {
+        let (mu, lv) = (&preds[pick[r]].0, &preds[pick[r]].1);
+        for q in 0..d {
+            sample.push(mu[r * d + q] + (0.5 * lv[r * d + q]).exp() * rng.normal() as f32);
+        }
+        let mean: Vec<f32> =
+            (0..d).map(|q| preds.iter().map(|p| p.0[r * d + q]).sum::<f32>() / preds.len() as f32).collect();
+        let u = preds
+            .iter()
+            .map(|p| (0..d).map(|q| (p.0[r * d + q] - mean[q]).powi(2)).sum::<f32>().sqrt())
+            .fold(0.0f32, f32::max);
+        dis.push(u);
+    }
+    (sample, dis)
+}
+
+/// The check model's member `m` (the same index) at `x`: a Gaussian sample per row.
+fn recheck(model: &Ensemble, x: &[f32], n: usize, members: &[usize], rng: &mut Rng) -> Vec<f32> {
+    let d = model.out;
+    let mut cache: Vec<Option<(Vec<f32>, Vec<f32>)>> = vec![None; model.members.len()];
+    for &m in members {
+        if cache[m].is_none() {
+            cache[m] = Some(model.predict_member(m, x));
+        }
+    }
+    let mut out = Vec::with_capacity(n * d);
+    for r in 0..n {
+        let (mu, lv) = cache[members[r]].as_ref().expect("filled");
+        for q in 0..d {
+            out.push(mu[r * d + q] + (0.5 * lv[r * d + q]).exp() * rng.normal() as f32);
+        }
+    }
+    out
+}
+
+fn cat(a: &[f32], da: usize, b: &[f32], db: usize) -> Vec<f32> {
+    let n = a.len() / da;
+    let mut v = Vec::with_capacity(n * (da + db));
+    for r in 0..n {
+        v.extend_from_slice(&a[r * da..(r + 1) * da]);
+        v.extend_from_slice(&b[r * db..(r + 1) * db]);
+    }
+    v
+}
+
+fn sample_actions(p: &ActionSource, s: &[f32], n: usize, ad: usize, rng: &mut Rng) -> Vec<f32> {
+    match p {
+        ActionSource::Uniform => (0..n * ad).map(|_| rng.range(-1.0, 1.0) as f32).collect(),
+        ActionSource::Cvae(c) => c.sample(s, rng),
+    }
+}
+
+fn chunk(data: &Transitions, m: &Bidirectional, cfg: &CabiImagine, seed: u64, k: u64) -> (Transitions, RolloutStats) {
+    let (od, ad) = (data.obs_dim, data.act_dim);
+    let mut rng = Rng::stream(seed, "imagine-cabi", k);
+    let n = cfg.chunk;
+    let keep = ((n as f64 * cfg.top_k).ceil() as usize).clamp(1, n);
+    let mut out =
+        Transitions { obs_dim: od, act_dim: ad, horizon: Some(vec![]), weight: Some(vec![]), ..Default::default() };
+    let mut st = RolloutStats::empty(2 * n);
+    for (branch, forward) in [(0u64, true), (1, false)] {
+        let starts: Vec<usize> = (0..n)
+            .map(|_| {
+                loop {
+                    let i = rng.below(data.len() as u64) as usize;
+                    // A terminal row's s′ is not a state the backward branch may start from.
+                    if forward || !data.terminals[i] {
+                        break i;
+                    }
+                }
+            })
+            .collect();
+        let mut cur: Vec<f32> = Vec::with_capacity(n * od);
+        for &i in &starts {
+            cur.extend_from_slice(if forward { data.obs(i) } else { data.next_obs(i) });
+        }
+        let (model, check, policy) = if forward {
+            (m.forward, m.backward, m.forward_policy)
+        } else {
+            (m.backward, m.forward, m.backward_policy)
+        };
+        for h in 0..cfg.horizon {
+            let acts = sample_actions(policy, &cur, n, ad, &mut rng);
+            let x = cat(&cur, od, &acts, ad);
+            let pick: Vec<usize> = (0..n).map(|_| rng.below(model.elites.len() as u64) as usize).collect();
+            let (y, dis) = predict(model, &x, n, &pick, &mut rng);
+            let d = model.out;
+            let other: Vec<f32> = (0..n * od).map(|i| cur[i] + y[(i / od) * d + 1 + i % od]).collect();
+            let members: Vec<usize> = pick.iter().map(|&p| model.elites[p]).collect();
+            let back = recheck(check, &cat(&other, od, &acts, ad), n, &members, &mut rng);
+            let mut scored: Vec<(f32, usize)> = (0..n)
+                .map(|r| {
+                    let err = (0..od)
+                        .map(|q| {
+                            let rebuilt = other[r * od + q] + back[r * d + 1 + q];
+                            (cur[r * od + q] - rebuilt).powi(2)
+                        })
+                        .sum::<f32>()
+                        / od as f32;
+                    (if err.is_finite() { -err } else { f32::NEG_INFINITY }, r)
+                })
+                .collect();
+            // Highest score first; ties by row index, so the order is fully determined.
+            scored.sort_by(|a, b| b.0.total_cmp(&a.0).then(a.1.cmp(&b.1)));
+            let mut kept: Vec<usize> = scored[..keep].iter().filter(|(sc, _)| sc.is_finite()).map(|x| x.1).collect();
+            kept.sort_unstable();
+            for &r in &kept {
+                let here = &cur[r * od..(r + 1) * od];
+                let there = &other[r * od..(r + 1) * od];
+                let rew = y[r * d] - cfg.reward_penalty * dis[r];
+                if !(rew.is_finite() && there.iter().all(|v| v.is_finite())) {
+                    continue;
+                }
+                let (o, nx) = if forward { (here, there) } else { (there, here) };
+                out.observations.extend_from_slice(o);
+                out.next_observations.extend_from_slice(nx);
+                out.actions.extend_from_slice(&acts[r * ad..(r + 1) * ad]);
+                out.rewards.push(rew);
+                out.terminals.push(false);
+                out.timeouts.push(false);
+                out.episode.push(((k * 2 + branch) * n as u64 + r as u64) as u32);
+                out.step.push(h as u32);
+                out.domain.push(data.domain[starts[r]]);
+                out.horizon.as_mut().expect("set").push((h + 1) as u8);
+                out.weight.as_mut().expect("set").push(1.0);
+                st.see(rew, there);
+            }
+            st.cut_short += n - kept.len();
+            // Every sample continues (CABI); non-finite ones restart from their start state.
+            for r in 0..n {
+                let nxt = &other[r * od..(r + 1) * od];
+                if nxt.iter().all(|v| v.is_finite()) {
+                    cur[r * od..(r + 1) * od].copy_from_slice(nxt);
+                }
+            }
+        }
+    }
+    let out = finish_chunk(out, data);
+    st.rows = out.len();
+    (out, st)
+}
+
+/// Runs CABI's imagination until `cfg.target_rows` rows exist.
+pub fn imagine_cabi(
+    data: &Transitions,
+    m: &Bidirectional,
+    cfg: &CabiImagine,
+    seed: u64,
+) -> Result<(Transitions, RolloutStats)> {
+    let w = data.obs_dim + data.act_dim;
+    if m.forward.inp != w || m.backward.inp != w {
+        return Err(Error::Invalid(format!(
+            "imagine (cabi): model input widths {}/{} do not match the data's obs+act width {w}",
+            m.forward.inp, m.backward.inp
+        )));
+    }
+    if m.forward.members.len() != m.backward.members.len() {
+        return Err(Error::Invalid("imagine (cabi): the double check needs ensembles of the same size".into()));
+    }
+    if cfg.horizon == 0
+        || cfg.chunk == 0
+        || cfg.target_rows == 0
+        || cfg.horizon > 255
+        || !(cfg.top_k > 0.0 && cfg.top_k <= 1.0)
+    {
+        return Err(Error::Invalid(
+            "imagine (cabi): horizon (1..=255), chunk, target_rows > 0 and top_k in (0, 1]".into(),
+        ));
+    }
+    run_waves(data.obs_dim, data.act_dim, cfg.target_rows, |k| chunk(data, m, cfg, seed, k))
+}

@@ -1,0 +1,95 @@
+//! The baselines end to end on smoke data with the real binary: CABI (bidirectional double-check
+//! imagination + BCQ), BMIL (backward traces + BC with the trace schedule) and DARA (corrected
+//! source rewards + BCQ); outputs read back with Python polars.
+
+mod common;
+use common::{TestEnv, root};
+
+fn run(t: &TestEnv, method: &str) -> String {
+    let cfg = root().join("pipelines");
+    t.ok(&[
+        "pipeline",
+        "--env",
+        "hopper-medium",
+        "--method",
+        method,
+        "--config-dir",
+        cfg.to_str().unwrap(),
+        "--set",
+        "data.target_rows=3000",
+        "--set",
+        "data.source_rows=3000",
+        "--set",
+        "budget.imagine_rows=2000",
+    ])
+}
+
+fn manifest(t: &TestEnv, rel: &str) -> serde_json::Value {
+    serde_json::from_str(
+        &std::fs::read_to_string(t.path(&format!("data/runs/hopper-medium/smoke/seed0/{rel}"))).unwrap(),
+    )
+    .unwrap()
+}
+
+fn check_score(t: &TestEnv, method: &str, algo: &str) {
+    let m = manifest(t, &format!("{method}/train/manifest.json"));
+    assert_eq!(m["metrics"]["algo"], algo, "{method}");
+    assert!(m["metrics"]["final_normalized_score"].as_f64().is_some_and(f64::is_finite), "{method}: {m}");
+    let curve = t.path(&format!("data/runs/hopper-medium/smoke/seed0/{method}/train/curve.parquet"));
+    let q = t.py_code(&format!(
+        "import polars as pl; c = pl.read_parquet('{}'); print(c.height, c['normalized_score'].is_finite().all())",
+        curve.display()
+    ));
+    assert!(q.contains("2 True"), "{method}: {q}");
+}
+
+#[test]
+fn cabi_bmil_and_dara_run_from_data_to_score() {
+    let t = TestEnv::new();
+    let cell = t.path("data/runs/hopper-medium/smoke/seed0");
+
+    // CABI: both directions' 4x400 models and CVAEs; the double check keeps 20% per step; done = 0.
+    let out = run(&t, "cabi");
+    for s in ["fit-model-forward-plain-w400", "fit-model-reverse-plain-w400", "fit-rollout-policy-forward"] {
+        assert!(out.contains(&format!("{s}: running")), "{s}: {out}");
+    }
+    let im = manifest(&t, "cabi/imagine/manifest.json");
+    assert_eq!(im["metrics"]["rows"], 2000);
+    assert!(im["metrics"]["rejected_by_double_check"].as_u64().unwrap() >= 4 * 2000 - 2000, "{im}");
+    let q = t.py_code(&format!(
+        "import polars as pl; d = pl.scan_parquet('{}/cabi/merge/data', hive_partitioning=True).filter(pl.col('source') == 'imagined').collect(); print(d.height, d['terminals'].any())",
+        cell.display()
+    ));
+    assert!(q.contains("2000 False"), "{q}");
+    let m = manifest(&t, "cabi/train/manifest.json");
+    assert_eq!(m["config"]["bcq"]["imagined_per_batch"], 30, "CDG's real ratio 0.7");
+    check_score(&t, "cabi", "bcq");
+
+    // BMIL: shares nothing with CABI's models (reverse 4x200); BC with the trace schedule.
+    let out = run(&t, "bmil");
+    assert!(out.contains("fit-model-reverse-plain: running"), "{out}");
+    let im = manifest(&t, "bmil/imagine/manifest.json");
+    assert_eq!(im["metrics"]["rows_per_horizon_step"].as_array().unwrap().len(), 10, "traces up to length 10");
+    check_score(&t, "bmil", "bc");
+    let q = t.py_code(&format!(
+        "import polars as pl; c = pl.read_csv('{}/bmil/train/curve.csv'); print(c['trace_len'].to_list())",
+        cell.display()
+    ));
+    assert!(q.contains("[4.0, 10.0]"), "trace length grows 1 -> 10: {q}");
+
+    // DARA: source rewards change, target rows do not; BCQ on the corrected table.
+    run(&t, "dara");
+    let q = t.py_code(&format!(
+        "import polars as pl\n\
+         a = pl.read_parquet('{c}/mix/data.parquet'); b = pl.read_parquet('{c}/dara/dara-reward/data.parquet')\n\
+         d = (b['rewards'] - a['rewards']).abs()\n\
+         src = a['domain'] == 'source'\n\
+         print(int((d.filter(src) > 0).sum()), float(d.filter(~src).max()))",
+        c = cell.display()
+    ));
+    let v: Vec<&str> = q.split_whitespace().collect();
+    assert!(v[0].parse::<usize>().unwrap() > 2500 && v[1] == "0.0", "{q}");
+    let m = manifest(&t, "dara/dara-reward/manifest.json");
+    assert!(m["metrics"]["sas_accuracy"].as_f64().unwrap() > 0.5, "{m}");
+    check_score(&t, "dara", "bcq");
+}
