@@ -8,12 +8,18 @@ CARGO   ?= cargo
 BIN     := target/release/cari
 PY      := .venv/bin/python
 
-.PHONY: setup build pipeline status data test lint bench clean-runs help
+.PHONY: setup build pipeline status data table report ablation-horizon behavior test lint bench clean-runs help
+SEEDS   ?= 5
+JOBS    ?=
 
 help:
-	@echo "make pipeline ENV=hopper-medium [METHOD=cari|romi|fomi|bcq] [PROFILE=smoke|local|paper] [SEED=0]"
+	@echo "make pipeline ENV=hopper-medium [METHOD=cari|romi|fomi|cabi|bmil|dara|bcq] [PROFILE=smoke|local|paper] [SEED=0]"
 	@echo "make status   ENV=...                                                   - what is up to date, and why not"
 	@echo "make data     [PROFILE=...]                                             - datasets of all 8 variants x 2 dynamics"
+	@echo "make table    [PROFILE=smoke] [SEEDS=5] [JOBS=]                         - the Table 1 study + report/"
+	@echo "make report   [PROFILE=smoke]                                           - report/ from finished cells"
+	@echo "make ablation-horizon [PROFILE=smoke] [SEEDS=5]                         - ROMI vs CARI, horizons 1..10 (Figure 5)"
+	@echo "make behavior ROBOT=hopper [DYN=original|shifted] [STEPS=1000000]        - train (or resume) a SAC behaviour policy"
 	@echo "make test                                                               - all tests"
 	@echo "make bench                                                              - benchmarks beside the references"
 
@@ -30,6 +36,28 @@ pipeline: build
 VARIANTS := $(foreach e,hopper walker2d,$(foreach l,random medium medium-replay medium-expert,$(e)-$(l)))
 data: build
 	@for v in $(VARIANTS); do $(BIN) pipeline --env $$v --method bcq --profile $(PROFILE) --seed $(SEED) --until mix || exit 1; done
+
+# The study grid (8 variants x 7 methods x SEEDS) at PROFILE; every cell cached, so it resumes.
+table: build
+	$(BIN) study --profile $(PROFILE) --seeds $(SEEDS) $(if $(JOBS),--jobs $(JOBS)) $(foreach s,$(SET),--set $(s))
+
+report: build
+	$(BIN) report --profile $(PROFILE)
+
+# Paper Figure 5: ROMI vs CARI on walker2d-medium with rollout horizons 1..10 (cells tagged h<N>).
+HORIZONS ?= 1 2 3 4 5 6 7 8 9 10
+ablation-horizon: build
+	@for h in $(HORIZONS); do for m in romi cari; do for s in $$(seq 0 $$(($(or $(SEEDS),3) - 1))); do \
+	  $(BIN) pipeline --env walker2d-medium --method $$m --profile $(PROFILE) --seed $$s \
+	    --set imagine.horizon.walker2d=$$h --set run_tag=\"h$$h\" $(foreach s,$(SET),--set $(s)) || exit 1; \
+	done; done; done
+	$(BIN) report --profile $(PROFILE)
+
+ROBOT ?= hopper
+DYN   ?= original
+STEPS ?= 1000000
+behavior: build
+	$(BIN) behavior train --env $(ROBOT) --dynamics $(DYN) --steps $(STEPS)
 
 status: build
 	$(BIN) status --env $(ENV) --method $(METHOD) --profile $(PROFILE) --seed $(SEED) $(foreach s,$(SET),--set $(s))

@@ -25,6 +25,14 @@ if ! pkg-config --exists hdf5 2>/dev/null; then
   DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq libhdf5-dev pkg-config >/dev/null
 fi
 
+# The report's PNG plots rasterise text with a TrueType font (DejaVu Sans; SVGs need none).
+if [ ! -f /usr/share/fonts/truetype/dejavu/DejaVuSans.ttf ] && [ -z "${CARI_FONT:-}" ]; then
+  log "installing fonts-dejavu-core (apt)"
+  SUDO=""; [ "$(id -u)" = 0 ] || SUDO="sudo"
+  $SUDO apt-get update -qq
+  DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq fonts-dejavu-core >/dev/null || log "no font installed: PNG plots will be skipped"
+fi
+
 fetch_wheel() { # name==ver sha extra-pip-args... -> prints path
   local spec="$1" sha="$2"; shift 2
   local dir="$TP/wheels"; mkdir -p "$dir"

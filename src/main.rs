@@ -103,6 +103,14 @@ enum Cmd {
     /// Behaviour policies (SAC) that generate the D4RL-protocol datasets.
     #[command(subcommand)]
     Behavior(BehaviorCmd),
+    /// Run the study grid (env variants × methods × seeds at a profile), every cell a cached
+    /// pipeline: an interrupted study resumes, a finished one costs nothing. Then writes the
+    /// report (like `cari report`).
+    Study(StudyArgs),
+    /// Aggregate finished cells into report/: table1.md/.csv (mean ± std over seeds, final and
+    /// best, the paper's numbers beside), cells.csv, learning curves per variant and a bar chart
+    /// (PNG + SVG), the horizon ablation when its runs exist, and wall/CPU time per cell and stage.
+    Report(ReportArgs),
     /// Time one nn workload (gemm, mlp, ensemble, cvae) and print JSON; used by `make bench`.
     #[command(hide = true)]
     BenchNn {
@@ -260,6 +268,50 @@ struct TrainArgs {
     /// Retrain even if up to date.
     #[arg(long)]
     force: bool,
+}
+
+#[derive(Args, Debug)]
+struct StudyArgs {
+    /// Profile.
+    #[arg(long, default_value = "smoke")]
+    profile: String,
+    /// Seeds 0..N.
+    #[arg(long, default_value_t = 5)]
+    seeds: u64,
+    /// Env variants (comma-separated; default: all 8).
+    #[arg(long, value_delimiter = ',')]
+    variants: Vec<String>,
+    /// Methods (comma-separated; default: bcq,dara,bmil,cabi,romi,fomi,cari).
+    #[arg(long, value_delimiter = ',')]
+    methods: Vec<String>,
+    /// Cell groups run at once (default: cores / 2, at least 1).
+    #[arg(long)]
+    jobs: Option<usize>,
+    /// Directory of the pipeline configs.
+    #[arg(long, default_value = "pipelines")]
+    config_dir: PathBuf,
+    /// Config overrides for every cell, `KEY=VALUE`.
+    #[arg(long = "set")]
+    overrides: Vec<String>,
+    /// Where runs live (must match the configs' runs_dir).
+    #[arg(long, default_value = "data/runs")]
+    runs: PathBuf,
+    /// Report directory.
+    #[arg(long, default_value = "report")]
+    out: PathBuf,
+}
+
+#[derive(Args, Debug)]
+struct ReportArgs {
+    /// Profile.
+    #[arg(long, default_value = "smoke")]
+    profile: String,
+    /// Where runs live.
+    #[arg(long, default_value = "data/runs")]
+    runs: PathBuf,
+    /// Report directory.
+    #[arg(long, default_value = "report")]
+    out: PathBuf,
 }
 
 #[derive(Args, Debug)]
@@ -800,7 +852,7 @@ fn run(cli: Cli) -> Result<()> {
                     m.metrics["source_rows"]
                 );
             }
-            let train = dir.join(&cfg.method).join("train");
+            let train = dir.join(cfg.method_dir()).join("train");
             if let Ok(m) = cari::pipeline::read_manifest(&train.join(cari::pipeline::MANIFEST)) {
                 println!(
                     "{} on {}: final normalized score {:.2}, best {:.2} (curve: {})",
@@ -968,6 +1020,62 @@ fn run(cli: Cli) -> Result<()> {
                     );
                 }
             }
+        }
+        Cmd::Study(a) => {
+            let cores = std::thread::available_parallelism().map_or(2, |n| n.get());
+            let jobs = a.jobs.unwrap_or((cores / 2).max(1));
+            let plan = cari::pipeline::study::StudyPlan {
+                variants: if a.variants.is_empty() {
+                    cari::report::VARIANTS.iter().map(|s| s.to_string()).collect()
+                } else {
+                    a.variants.clone()
+                },
+                methods: if a.methods.is_empty() {
+                    cari::report::METHODS.iter().map(|s| s.to_string()).collect()
+                } else {
+                    a.methods.clone()
+                },
+                seeds: (0..a.seeds).collect(),
+                profile: a.profile.clone(),
+                config_dir: a.config_dir.clone(),
+                overrides: {
+                    // The cells must write where the report reads.
+                    let mut o = vec![format!("runs_dir={:?}", a.runs.display().to_string())];
+                    o.extend(a.overrides.iter().cloned());
+                    o
+                },
+                jobs,
+                threads: (cores / jobs).max(1),
+            };
+            let t0 = std::time::Instant::now();
+            let out = cari::pipeline::study::run(&plan, &a.runs)?;
+            let failed: Vec<&cari::pipeline::study::CellOutcome> = out.iter().filter(|c| !c.ok).collect();
+            println!(
+                "study: {} cells ({} failed) in {:.0} s with {jobs} job(s) x {} thread(s)",
+                out.len(),
+                failed.len(),
+                t0.elapsed().as_secs_f64(),
+                plan.threads
+            );
+            let cells = cari::report::collect(&a.runs, &a.profile)?;
+            let rows = cari::report::write(&cells, &a.profile, &a.out)?;
+            println!("report: {} rows -> {}", rows.len(), a.out.join("table1.md").display());
+            if !failed.is_empty() {
+                for f in &failed {
+                    eprintln!("failed: {} (log: {})", f.cell, f.log.display());
+                }
+                anyhow::bail!("{} of {} cells failed", failed.len(), out.len());
+            }
+        }
+        Cmd::Report(a) => {
+            let cells = cari::report::collect(&a.runs, &a.profile)?;
+            let rows = cari::report::write(&cells, &a.profile, &a.out)?;
+            println!(
+                "report: {} cells, {} table rows -> {}",
+                cells.len(),
+                rows.len(),
+                a.out.join("table1.md").display()
+            );
         }
         Cmd::DaraReward(a) => {
             let d =

@@ -294,6 +294,10 @@ pub struct PipelineConfig {
     pub evaluate: EvalConfig,
     /// Method name (a file under `pipelines/methods/`).
     pub method: String,
+    /// Optional tag for variants of a method in one cell (the horizon ablation: `h3`); the
+    /// method's stages then live in `<method>@<tag>/`.
+    #[serde(default)]
+    pub run_tag: Option<String>,
     /// The dynamics model the method fits, if any (plain BCQ fits none).
     #[serde(default)]
     pub model: Option<MethodModel>,
@@ -317,6 +321,14 @@ pub struct PipelineConfig {
 }
 
 impl PipelineConfig {
+    /// The method's stage dir name inside the cell: `<method>` or `<method>@<tag>`.
+    pub fn method_dir(&self) -> String {
+        match &self.run_tag {
+            Some(t) => format!("{}@{t}", self.method),
+            None => self.method.clone(),
+        }
+    }
+
     /// BCQ hyperparameters (sfujim defaults; no imagined rows for methods without a model).
     pub fn bcq_config(&self) -> crate::agents::bcq::BcqConfig {
         let d = crate::agents::bcq::BcqConfig::default();

@@ -231,7 +231,7 @@ pub fn plan(cfg: &PipelineConfig) -> Result<Vec<Planned>> {
             });
         }
     }
-    let mdir = root.join(&cfg.method);
+    let mdir = root.join(cfg.method_dir());
     if let Some(ic) = cfg.imagine_config() {
         let mut inputs = vec![("data".to_string(), mix_file.clone())];
         for (k, m) in models.iter().enumerate() {
@@ -292,7 +292,7 @@ pub fn plan(cfg: &PipelineConfig) -> Result<Vec<Planned>> {
     out.push(Planned {
         stage: Stage {
             name: "train".into(),
-            dir: root.join(&cfg.method).join("train"),
+            dir: root.join(cfg.method_dir()).join("train"),
             inputs,
             config: match cfg.train.algo {
                 Algo::Bcq => json!({

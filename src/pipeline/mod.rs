@@ -21,6 +21,7 @@ pub const MANIFEST: &str = "manifest.json";
 pub mod config;
 pub mod graph;
 pub mod stages;
+pub mod study;
 
 /// Git commit the binary was built from (recorded, not keyed: see `Stage::version`).
 pub const GIT_COMMIT: &str = env!("CARI_GIT_COMMIT");

@@ -1,0 +1,421 @@
+//! The study report (DESIGN.md §9; issue 7): every finished cell's train manifest under
+//! `<runs>/<env>-<level>/<profile>/seed<k>/<method>/train/` aggregated into Table 1 (mean ± std
+//! over seeds of the final and the best normalized score, the paper's numbers beside ours),
+//! learning-curve plots per variant, a bar chart of the table, the rollout-horizon ablation when
+//! its runs exist, and the wall and CPU time of every cell and stage.
+
+pub mod plot;
+
+use crate::error::{Error, IoContext, Result};
+use crate::pipeline::{MANIFEST, Manifest, read_manifest};
+use serde::Serialize;
+use std::collections::{BTreeMap, BTreeSet};
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+
+/// Column order of Table 1 (plain BCQ first, then the paper's order).
+pub const METHODS: [&str; 7] = ["bcq", "dara", "bmil", "cabi", "romi", "fomi", "cari"];
+
+/// Row order of Table 1.
+pub const VARIANTS: [&str; 8] = [
+    "hopper-random",
+    "hopper-medium",
+    "hopper-medium-expert",
+    "hopper-medium-replay",
+    "walker2d-random",
+    "walker2d-medium",
+    "walker2d-medium-expert",
+    "walker2d-medium-replay",
+];
+
+/// The paper's Table 1 (normalized return, mean ± std over five seeds; DARA's from Liu et al.
+/// 2022 without a std). Source: the CARI paper, Table 1 (`shared/paper`).
+pub fn paper_score(variant: &str, method: &str) -> Option<(f64, Option<f64>)> {
+    let row: [(f64, f64); 6] = match variant {
+        "hopper-random" => [(2.3, 0.0), (13.1, 0.3), (24.2, 3.5), (9.7, f64::NAN), (27.3, 2.3), (12.7, 1.8)],
+        "hopper-medium" => [(14.5, 0.1), (40.6, 2.7), (47.1, 5.2), (38.4, f64::NAN), (46.3, 0.9), (70.1, 8.7)],
+        "hopper-medium-expert" => [(48.4, 1.2), (63.6, 3.5), (106.3, 1.4), (84.2, f64::NAN), (110.1, 0.5), (95.2, 6.3)],
+        "hopper-medium-replay" => [(12.3, 0.1), (30.3, 1.1), (46.2, 3.4), (32.8, f64::NAN), (48.3, 1.9), (42.6, 5.8)],
+        "walker2d-random" => [(1.4, 0.0), (0.9, 0.2), (12.4, 8.0), (4.8, f64::NAN), (9.9, 4.5), (5.4, 0.2)],
+        "walker2d-medium" => [(37.0, 2.5), (80.5, 0.8), (87.0, 0.5), (52.3, f64::NAN), (87.5, 0.3), (87.2, 0.2)],
+        "walker2d-medium-expert" => [(61.9, 3.8), (88.3, 0.3), (93.3, 0.3), (57.2, f64::NAN), (92.8, 0.6), (93.1, 0.3)],
+        "walker2d-medium-replay" => [(10.0, 0.0), (62.6, 2.7), (84.1, 0.5), (15.1, f64::NAN), (85.9, 1.2), (84.3, 1.5)],
+        _ => return None,
+    };
+    let k = match method {
+        "bmil" => 0,
+        "cabi" => 1,
+        "romi" => 2,
+        "dara" => 3,
+        "cari" => 4,
+        "fomi" => 5,
+        _ => return None,
+    };
+    let (m, s) = row[k];
+    Some((m, (!s.is_nan()).then_some(s)))
+}
+
+/// Time spent by one stage.
+#[derive(Debug, Clone, Serialize)]
+pub struct StageTime {
+    /// Stage dir relative to the cell root (e.g. `mix`, `cari/imagine`).
+    pub stage: String,
+    /// Wall seconds.
+    pub wall_s: f64,
+    /// CPU seconds.
+    pub cpu_s: f64,
+}
+
+/// One finished cell (variant × method × seed).
+#[derive(Debug, Clone, Serialize)]
+pub struct Cell {
+    /// `<env>-<level>`.
+    pub variant: String,
+    /// Method (the method dir without its `@tag`).
+    pub method: String,
+    /// Run tag (`cari@h3` → `h3`), if any.
+    pub tag: Option<String>,
+    /// Seed.
+    pub seed: u64,
+    /// Final normalized score.
+    pub final_score: f64,
+    /// Best normalized score over the evaluations (optimistic, as CDG reports).
+    pub best_score: f64,
+    /// Every stage the train stage depends on, with its time.
+    pub stages: Vec<StageTime>,
+    /// Learning curve (step, normalized score).
+    pub curve: Vec<(u64, f64)>,
+}
+
+impl Cell {
+    /// Wall seconds of all its stages.
+    pub fn wall_s(&self) -> f64 {
+        self.stages.iter().map(|s| s.wall_s).sum()
+    }
+    /// CPU seconds of all its stages.
+    pub fn cpu_s(&self) -> f64 {
+        self.stages.iter().map(|s| s.cpu_s).sum()
+    }
+}
+
+fn stage_dir_of(p: &Path) -> Option<PathBuf> {
+    if p.join(MANIFEST).is_file() {
+        return Some(p.to_path_buf());
+    }
+    let parent = p.parent()?;
+    parent.join(MANIFEST).is_file().then(|| parent.to_path_buf())
+}
+
+/// The train stage and every stage upstream of it (following manifest inputs).
+fn upstream(train_dir: &Path) -> Result<Vec<(PathBuf, Manifest)>> {
+    let mut seen = BTreeSet::new();
+    let mut todo = vec![train_dir.to_path_buf()];
+    let mut out = Vec::new();
+    while let Some(d) = todo.pop() {
+        if !seen.insert(d.clone()) {
+            continue;
+        }
+        let m = read_manifest(&d.join(MANIFEST))?;
+        for i in &m.inputs {
+            if let Some(s) = stage_dir_of(&i.path) {
+                todo.push(s);
+            }
+        }
+        out.push((d, m));
+    }
+    Ok(out)
+}
+
+fn read_curve(path: &Path) -> Vec<(u64, f64)> {
+    let Ok(text) = std::fs::read_to_string(path) else { return vec![] };
+    let mut lines = text.lines();
+    let Some(head) = lines.next() else { return vec![] };
+    let Some(col) = head.split(',').position(|c| c == "normalized_score") else { return vec![] };
+    lines
+        .filter_map(|l| {
+            let v: Vec<&str> = l.split(',').collect();
+            Some((v.first()?.parse().ok()?, v.get(col)?.parse().ok()?))
+        })
+        .collect()
+}
+
+/// Finds every finished cell of `profile` under `runs`.
+pub fn collect(runs: &Path, profile: &str) -> Result<Vec<Cell>> {
+    let mut cells = Vec::new();
+    let rd = |p: &Path| -> Result<Vec<PathBuf>> {
+        let mut v: Vec<PathBuf> = std::fs::read_dir(p).at(p)?.filter_map(|e| e.ok().map(|e| e.path())).collect();
+        v.sort();
+        Ok(v)
+    };
+    if !runs.is_dir() {
+        return Err(Error::Invalid(format!(
+            "{}: no runs directory (run `cari study` or `make table` first)",
+            runs.display()
+        )));
+    }
+    for vdir in rd(runs)? {
+        let variant = vdir.file_name().and_then(|n| n.to_str()).unwrap_or_default().to_string();
+        let pdir = vdir.join(profile);
+        if !pdir.is_dir() {
+            continue;
+        }
+        for sdir in rd(&pdir)? {
+            let Some(seed) =
+                sdir.file_name().and_then(|n| n.to_str()).and_then(|n| n.strip_prefix("seed")?.parse().ok())
+            else {
+                continue;
+            };
+            for mdir in rd(&sdir)? {
+                let train = mdir.join("train");
+                if !train.join(MANIFEST).is_file() {
+                    continue;
+                }
+                let name = mdir.file_name().and_then(|n| n.to_str()).unwrap_or_default();
+                let (method, tag) = match name.split_once('@') {
+                    Some((m, t)) => (m.to_string(), Some(t.to_string())),
+                    None => (name.to_string(), None),
+                };
+                let chain = upstream(&train)?;
+                let m = &chain[0].1;
+                let num = |k: &str| m.metrics[k].as_f64().unwrap_or(f64::NAN);
+                let stages = chain
+                    .iter()
+                    .map(|(d, m)| StageTime {
+                        stage: d.strip_prefix(&sdir).unwrap_or(d).display().to_string(),
+                        wall_s: m.wall_s,
+                        cpu_s: m.cpu_s,
+                    })
+                    .collect();
+                cells.push(Cell {
+                    variant: variant.clone(),
+                    method,
+                    tag,
+                    seed,
+                    final_score: num("final_normalized_score"),
+                    best_score: num("best_normalized_score"),
+                    stages,
+                    curve: read_curve(&train.join("curve.csv")),
+                });
+            }
+        }
+    }
+    Ok(cells)
+}
+
+/// Mean and population standard deviation.
+pub fn mean_std(v: &[f64]) -> (f64, f64) {
+    let n = v.len().max(1) as f64;
+    let m = v.iter().sum::<f64>() / n;
+    (m, (v.iter().map(|x| (x - m).powi(2)).sum::<f64>() / n).sqrt())
+}
+
+/// One row of `table1.csv`.
+#[derive(Debug, Clone, Serialize)]
+pub struct Row {
+    /// Variant.
+    pub variant: String,
+    /// Method.
+    pub method: String,
+    /// Seeds found.
+    pub seeds: usize,
+    /// Final score mean.
+    pub final_mean: f64,
+    /// Final score std.
+    pub final_std: f64,
+    /// Best score mean.
+    pub best_mean: f64,
+    /// Best score std.
+    pub best_std: f64,
+    /// Paper's mean (Table 1).
+    pub paper_mean: Option<f64>,
+    /// Paper's std.
+    pub paper_std: Option<f64>,
+    /// Mean wall seconds per cell (all its stages, shared ones included).
+    pub wall_s: f64,
+    /// Mean CPU seconds per cell.
+    pub cpu_s: f64,
+}
+
+/// Aggregates untagged cells into Table 1 rows (variant and method order of the paper).
+pub fn table(cells: &[Cell]) -> Vec<Row> {
+    let mut groups: BTreeMap<(usize, usize, String, String), Vec<&Cell>> = BTreeMap::new();
+    for c in cells.iter().filter(|c| c.tag.is_none()) {
+        let vi = VARIANTS.iter().position(|v| *v == c.variant).unwrap_or(VARIANTS.len());
+        let mi = METHODS.iter().position(|m| *m == c.method).unwrap_or(METHODS.len());
+        groups.entry((vi, mi, c.variant.clone(), c.method.clone())).or_default().push(c);
+    }
+    groups
+        .into_iter()
+        .map(|((_, _, variant, method), cs)| {
+            let (fm, fs) = mean_std(&cs.iter().map(|c| c.final_score).collect::<Vec<_>>());
+            let (bm, bs) = mean_std(&cs.iter().map(|c| c.best_score).collect::<Vec<_>>());
+            let paper = paper_score(&variant, &method);
+            Row {
+                seeds: cs.len(),
+                final_mean: fm,
+                final_std: fs,
+                best_mean: bm,
+                best_std: bs,
+                paper_mean: paper.map(|p| p.0),
+                paper_std: paper.and_then(|p| p.1),
+                wall_s: cs.iter().map(|c| c.wall_s()).sum::<f64>() / cs.len() as f64,
+                cpu_s: cs.iter().map(|c| c.cpu_s()).sum::<f64>() / cs.len() as f64,
+                variant,
+                method,
+            }
+        })
+        .collect()
+}
+
+fn fmt_ms(m: f64, s: f64) -> String {
+    format!("{m:.1} ± {s:.1}")
+}
+
+/// Writes `table1.md`, `table1.csv`, `cells.csv`, the plots and (when its runs exist) the
+/// horizon ablation into `out`. Returns the rows.
+pub fn write(cells: &[Cell], profile: &str, out: &Path) -> Result<Vec<Row>> {
+    std::fs::create_dir_all(out).at(out)?;
+    let rows = table(cells);
+    if rows.is_empty() && cells.iter().all(|c| c.tag.is_none()) {
+        return Err(Error::Invalid(format!("no finished cells for profile `{profile}`")));
+    }
+    let methods: Vec<&str> =
+        METHODS.iter().copied().filter(|m| rows.iter().any(|r| r.method == *m)).collect::<Vec<_>>();
+    let variants: Vec<String> = {
+        let mut v: Vec<String> = Vec::new();
+        for r in &rows {
+            if !v.contains(&r.variant) {
+                v.push(r.variant.clone());
+            }
+        }
+        v
+    };
+    let get = |v: &str, m: &str| rows.iter().find(|r| r.variant == v && r.method == m);
+    let mut md = String::new();
+    let seeds: BTreeSet<u64> = cells.iter().map(|c| c.seed).collect();
+    let _ = writeln!(md, "# Table 1 — profile `{profile}`\n");
+    let _ = writeln!(
+        md,
+        "D4RL normalized score in the target (original) dynamics, mean ± std over seeds {:?}. Written by \
+         `cari report`; numbers in parentheses are the paper's Table 1 (CARI paper; DARA's from Liu et al. 2022, \
+         no std; the paper has no plain-BCQ column). A `{profile}` budget is far below the paper's (DESIGN.md §10), \
+         so compare orderings, not values.\n",
+        seeds
+    );
+    for (title, best) in [
+        ("Final score (last evaluation)", false),
+        ("Best score (max over evaluations; optimistic, as CDG reports)", true),
+    ] {
+        let _ = writeln!(md, "## {title}\n");
+        let _ = writeln!(md, "| variant | {} |", methods.join(" | "));
+        let _ = writeln!(md, "|---|{}", "---|".repeat(methods.len()));
+        for v in &variants {
+            let cells_md: Vec<String> = methods
+                .iter()
+                .map(|m| match get(v, m) {
+                    Some(r) => {
+                        let ours =
+                            if best { fmt_ms(r.best_mean, r.best_std) } else { fmt_ms(r.final_mean, r.final_std) };
+                        let paper = match (r.paper_mean, r.paper_std) {
+                            (Some(p), Some(s)) => format!(" ({p:.1} ± {s:.1})"),
+                            (Some(p), None) => format!(" ({p:.1})"),
+                            _ => String::new(),
+                        };
+                        format!("{ours}{paper} [n={}]", r.seeds)
+                    }
+                    None => "–".into(),
+                })
+                .collect();
+            let _ = writeln!(md, "| {v} | {} |", cells_md.join(" | "));
+        }
+        let _ = writeln!(md);
+    }
+    // Orderings: the paper's claim CARI ≥ ROMI ≥ CABI > BMIL, per variant, on the final score.
+    let _ = writeln!(md, "## Ordering per variant (final score, highest first)\n");
+    for v in &variants {
+        let mut ms: Vec<(&str, f64)> = methods.iter().filter_map(|m| get(v, m).map(|r| (*m, r.final_mean))).collect();
+        ms.sort_by(|a, b| b.1.total_cmp(&a.1));
+        let s: Vec<String> = ms.iter().map(|(m, x)| format!("{m} {x:.1}")).collect();
+        let _ = writeln!(md, "- {v}: {}", s.join(" > "));
+    }
+    let _ = writeln!(md);
+    // Time and cost.
+    let _ =
+        writeln!(md, "## Time and cost per cell (mean over seeds; all stages a cell needs, shared ones included)\n");
+    let _ = writeln!(md, "| variant | method | wall s | CPU s |\n|---|---|---|---|");
+    for r in &rows {
+        let _ = writeln!(md, "| {} | {} | {:.0} | {:.0} |", r.variant, r.method, r.wall_s, r.cpu_s);
+    }
+    let mut by_stage: BTreeMap<String, Vec<(f64, f64)>> = BTreeMap::new();
+    let mut seen = BTreeSet::new();
+    for c in cells {
+        for s in &c.stages {
+            // Shared stages appear in several cells: count each stage dir once.
+            if seen.insert((c.variant.clone(), c.seed, s.stage.clone())) {
+                let kind = s.stage.rsplit('/').next().unwrap_or(&s.stage).to_string();
+                by_stage.entry(kind).or_default().push((s.wall_s, s.cpu_s));
+            }
+        }
+    }
+    let _ = writeln!(md, "\n## Time per stage kind (mean over every run of it)\n");
+    let _ = writeln!(md, "| stage | runs | wall s | CPU s |\n|---|---|---|---|");
+    let (mut tw, mut tc) = (0.0, 0.0);
+    for (k, v) in &by_stage {
+        let w = v.iter().map(|x| x.0).sum::<f64>();
+        let c = v.iter().map(|x| x.1).sum::<f64>();
+        tw += w;
+        tc += c;
+        let _ = writeln!(md, "| {k} | {} | {:.1} | {:.1} |", v.len(), w / v.len() as f64, c / v.len() as f64);
+    }
+    let _ = writeln!(md, "\nTotal over distinct stages: {tw:.0} s wall, {tc:.0} s CPU.\n");
+    let _ = writeln!(md, "Plots: `curves/<variant>.png|svg` (mean ± std band over seeds), `table1.png|svg`.");
+    let ab = plot::ablation(cells, out)?;
+    if !ab.is_empty() {
+        let _ = writeln!(md, "\n## Rollout-horizon ablation (walker2d-medium; paper Figure 5)\n\n{ab}");
+    }
+    let p = out.join("table1.md");
+    crate::data::parquet::atomic_write(&p, |tmp| std::fs::write(tmp, md.as_bytes()).at(tmp))?;
+    let mut csv = String::from(
+        "variant,method,seeds,final_mean,final_std,best_mean,best_std,paper_mean,paper_std,wall_s,cpu_s\n",
+    );
+    let o = |x: Option<f64>| x.map_or(String::new(), |v| format!("{v}"));
+    for r in &rows {
+        let _ = writeln!(
+            csv,
+            "{},{},{},{:.4},{:.4},{:.4},{:.4},{},{},{:.1},{:.1}",
+            r.variant,
+            r.method,
+            r.seeds,
+            r.final_mean,
+            r.final_std,
+            r.best_mean,
+            r.best_std,
+            o(r.paper_mean),
+            o(r.paper_std),
+            r.wall_s,
+            r.cpu_s
+        );
+    }
+    let p = out.join("table1.csv");
+    crate::data::parquet::atomic_write(&p, |tmp| std::fs::write(tmp, csv.as_bytes()).at(tmp))?;
+    let mut cc = String::from("variant,method,tag,seed,final_score,best_score,wall_s,cpu_s\n");
+    for c in cells {
+        let _ = writeln!(
+            cc,
+            "{},{},{},{},{:.4},{:.4},{:.1},{:.1}",
+            c.variant,
+            c.method,
+            c.tag.clone().unwrap_or_default(),
+            c.seed,
+            c.final_score,
+            c.best_score,
+            c.wall_s(),
+            c.cpu_s()
+        );
+    }
+    let p = out.join("cells.csv");
+    crate::data::parquet::atomic_write(&p, |tmp| std::fs::write(tmp, cc.as_bytes()).at(tmp))?;
+    plot::curves(cells, &variants, &methods, out)?;
+    plot::bars(&rows, &variants, &methods, out)?;
+    Ok(rows)
+}

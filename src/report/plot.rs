@@ -1,0 +1,325 @@
+//! The report's figures with plotters, as SVG and PNG. Text is laid out (and rasterised for
+//! PNG) with ab_glyph from a TrueType font found on the system: `CARI_FONT`, or DejaVu Sans,
+//! which `scripts/setup.sh` installs. Without a font the plots are skipped with a warning
+//! (the tables are still written).
+
+use super::{Cell, Row, mean_std};
+use crate::error::{Error, Result};
+use plotters::coord::Shift;
+use plotters::prelude::*;
+use std::collections::BTreeMap;
+use std::path::Path;
+use std::sync::OnceLock;
+
+const SIZE: (u32, u32) = (900, 560);
+
+/// One colour per method, stable across plots.
+fn colour(method: &str) -> RGBColor {
+    match method {
+        "bcq" => RGBColor(120, 120, 120),
+        "dara" => RGBColor(140, 86, 75),
+        "bmil" => RGBColor(148, 103, 189),
+        "cabi" => RGBColor(44, 160, 44),
+        "romi" => RGBColor(31, 119, 180),
+        "fomi" => RGBColor(255, 127, 14),
+        "cari" => RGBColor(214, 39, 40),
+        _ => RGBColor(23, 190, 207),
+    }
+}
+
+/// Registers a system font once; false when none is found.
+fn font_ready() -> bool {
+    static READY: OnceLock<bool> = OnceLock::new();
+    *READY.get_or_init(|| {
+        let mut candidates: Vec<String> = std::env::var("CARI_FONT").into_iter().collect();
+        candidates.extend(
+            [
+                "/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf",
+                "/usr/share/fonts/TTF/DejaVuSans.ttf",
+                "/usr/share/fonts/dejavu/DejaVuSans.ttf",
+                "/usr/share/fonts/truetype/liberation/LiberationSans-Regular.ttf",
+            ]
+            .map(String::from),
+        );
+        for c in candidates {
+            if let Ok(bytes) = std::fs::read(&c) {
+                let bytes: &'static [u8] = Box::leak(bytes.into_boxed_slice());
+                if plotters::style::register_font("sans-serif", FontStyle::Normal, bytes).is_ok() {
+                    return true;
+                }
+            }
+        }
+        tracing::warn!("report: no TrueType font found (set CARI_FONT or install fonts-dejavu-core); skipping plots");
+        false
+    })
+}
+
+fn perr(e: impl std::fmt::Display) -> Error {
+    Error::Invalid(format!("plot: {e}"))
+}
+
+/// Draws with `draw` to `<stem>.svg` and, when a font is available, `<stem>.png`.
+fn both(
+    stem: &Path,
+    draw: impl Fn(DrawingArea<SVGBackend, Shift>) -> Result<()>,
+    png: impl Fn(DrawingArea<BitMapBackend, Shift>) -> Result<()>,
+) -> Result<()> {
+    if let Some(p) = stem.parent() {
+        std::fs::create_dir_all(p).map_err(|e| Error::io(p, e))?;
+    }
+    // plotters lays out text with the registered font in both backends.
+    if !font_ready() {
+        return Ok(());
+    }
+    draw(SVGBackend::new(&stem.with_extension("svg"), SIZE).into_drawing_area())?;
+    png(BitMapBackend::new(&stem.with_extension("png"), SIZE).into_drawing_area())?;
+    Ok(())
+}
+
+/// Mean ± std of the normalized score per evaluation step over seeds.
+fn band(cells: &[&Cell]) -> Vec<(f64, f64, f64)> {
+    let mut by: BTreeMap<u64, Vec<f64>> = BTreeMap::new();
+    for c in cells {
+        for (s, v) in &c.curve {
+            by.entry(*s).or_default().push(*v);
+        }
+    }
+    by.into_iter()
+        .map(|(s, v)| {
+            let (m, sd) = mean_std(&v);
+            (s as f64, m, sd)
+        })
+        .collect()
+}
+
+type Series = Vec<(String, Vec<(f64, f64, f64)>)>;
+
+fn draw_lines<DB: DrawingBackend>(
+    root: DrawingArea<DB, Shift>,
+    title: &str,
+    xlabel: &str,
+    series: &Series,
+) -> Result<()>
+where
+    DB::ErrorType: 'static,
+{
+    root.fill(&WHITE).map_err(perr)?;
+    let pts = series.iter().flat_map(|s| s.1.iter());
+    let (mut x0, mut x1, mut y0, mut y1) = (f64::INFINITY, f64::NEG_INFINITY, f64::INFINITY, f64::NEG_INFINITY);
+    for (x, m, s) in pts {
+        x0 = x0.min(*x);
+        x1 = x1.max(*x);
+        y0 = y0.min(m - s);
+        y1 = y1.max(m + s);
+    }
+    if !x0.is_finite() {
+        return Ok(());
+    }
+    if x1 <= x0 {
+        x1 = x0 + 1.0;
+    }
+    let pad = ((y1 - y0) * 0.08).max(1.0);
+    let mut chart = ChartBuilder::on(&root)
+        .caption(title, ("sans-serif", 22))
+        .margin(14)
+        .x_label_area_size(42)
+        .y_label_area_size(56)
+        .build_cartesian_2d(x0..x1, (y0 - pad)..(y1 + pad))
+        .map_err(perr)?;
+    chart
+        .configure_mesh()
+        .x_desc(xlabel)
+        .y_desc("D4RL normalized score")
+        .x_label_formatter(&|x| format!("{x:.0}"))
+        .y_label_formatter(&|y| format!("{y:.0}"))
+        .light_line_style(WHITE)
+        .draw()
+        .map_err(perr)?;
+    for (name, pts) in series {
+        let c = colour(name.split('@').next().unwrap_or(name));
+        let mut upper: Vec<(f64, f64)> = pts.iter().map(|(x, m, s)| (*x, m + s)).collect();
+        let lower: Vec<(f64, f64)> = pts.iter().rev().map(|(x, m, s)| (*x, m - s)).collect();
+        upper.extend(lower);
+        chart.draw_series(std::iter::once(Polygon::new(upper, c.mix(0.15)))).map_err(perr)?;
+        chart
+            .draw_series(LineSeries::new(pts.iter().map(|(x, m, _)| (*x, *m)), c.stroke_width(2)))
+            .map_err(perr)?
+            .label(name.clone())
+            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], c.stroke_width(3)));
+    }
+    chart
+        .configure_series_labels()
+        .background_style(WHITE.mix(0.85))
+        .border_style(BLACK.mix(0.3))
+        .position(SeriesLabelPosition::UpperLeft)
+        .draw()
+        .map_err(perr)?;
+    root.present().map_err(perr)?;
+    Ok(())
+}
+
+/// `curves/<variant>.{svg,png}`: one line per method (mean over seeds) with a ±std band.
+pub fn curves(cells: &[Cell], variants: &[String], methods: &[&str], out: &Path) -> Result<()> {
+    for v in variants {
+        let series: Series = methods
+            .iter()
+            .filter_map(|m| {
+                let cs: Vec<&Cell> =
+                    cells.iter().filter(|c| &c.variant == v && c.method == *m && c.tag.is_none()).collect();
+                (!cs.is_empty()).then(|| (m.to_string(), band(&cs)))
+            })
+            .collect();
+        let title = format!("{v}: learning curves (target dynamics)");
+        both(
+            &out.join("curves").join(v),
+            |a| draw_lines(a, &title, "gradient steps", &series),
+            |a| draw_lines(a, &title, "gradient steps", &series),
+        )?;
+    }
+    Ok(())
+}
+
+fn draw_bars<DB: DrawingBackend>(
+    root: DrawingArea<DB, Shift>,
+    rows: &[Row],
+    variants: &[String],
+    methods: &[&str],
+) -> Result<()>
+where
+    DB::ErrorType: 'static,
+{
+    root.fill(&WHITE).map_err(perr)?;
+    let ymax = rows
+        .iter()
+        .map(|r| r.final_mean + r.final_std)
+        .chain(rows.iter().filter_map(|r| r.paper_mean))
+        .fold(1.0f64, f64::max);
+    let ymin = rows.iter().map(|r| r.final_mean - r.final_std).fold(0.0f64, f64::min);
+    let nv = variants.len().max(1) as f64;
+    let nm = methods.len().max(1) as f64;
+    let mut chart = ChartBuilder::on(&root)
+        .caption("Table 1: final normalized score (bars: ours ± std; dots: paper)", ("sans-serif", 20))
+        .margin(14)
+        .x_label_area_size(70)
+        .y_label_area_size(56)
+        .build_cartesian_2d(0.0..nv, ymin..ymax * 1.1)
+        .map_err(perr)?;
+    let labels: Vec<String> = variants.to_vec();
+    chart
+        .configure_mesh()
+        .disable_x_mesh()
+        .x_labels(variants.len() * 2 + 1)
+        .x_label_formatter(&|x| {
+            let i = (*x - 0.5).round();
+            if (x - 0.5 - i).abs() < 1e-6 && i >= 0.0 && (i as usize) < labels.len() {
+                labels[i as usize].replace("walker2d", "w2d").replace("hopper", "hop").replace("medium", "med")
+            } else {
+                String::new()
+            }
+        })
+        .y_desc("D4RL normalized score")
+        .y_label_formatter(&|y| format!("{y:.0}"))
+        .light_line_style(WHITE)
+        .draw()
+        .map_err(perr)?;
+    let w = 0.8 / nm;
+    for (mi, m) in methods.iter().enumerate() {
+        let c = colour(m);
+        let mut first = true;
+        for (vi, v) in variants.iter().enumerate() {
+            let Some(r) = rows.iter().find(|r| &r.variant == v && r.method == *m) else { continue };
+            let x = vi as f64 + 0.1 + w * mi as f64;
+            let bar = chart
+                .draw_series(std::iter::once(Rectangle::new([(x, 0.0), (x + w * 0.9, r.final_mean)], c.filled())))
+                .map_err(perr)?;
+            if first {
+                bar.label(m.to_string())
+                    .legend(move |(x, y)| Rectangle::new([(x, y - 5), (x + 12, y + 5)], c.filled()));
+                first = false;
+            }
+            let xc = x + w * 0.45;
+            chart
+                .draw_series(std::iter::once(PathElement::new(
+                    vec![(xc, r.final_mean - r.final_std), (xc, r.final_mean + r.final_std)],
+                    BLACK.stroke_width(1),
+                )))
+                .map_err(perr)?;
+            if let Some(p) = r.paper_mean {
+                chart.draw_series(std::iter::once(Circle::new((xc, p), 3, BLACK.filled()))).map_err(perr)?;
+            }
+        }
+    }
+    chart
+        .configure_series_labels()
+        .background_style(WHITE.mix(0.85))
+        .border_style(BLACK.mix(0.3))
+        .position(SeriesLabelPosition::UpperLeft)
+        .draw()
+        .map_err(perr)?;
+    root.present().map_err(perr)?;
+    Ok(())
+}
+
+/// `table1.{svg,png}`: grouped bars of the final score per variant and method.
+pub fn bars(rows: &[Row], variants: &[String], methods: &[&str], out: &Path) -> Result<()> {
+    if rows.is_empty() {
+        return Ok(());
+    }
+    both(&out.join("table1"), |a| draw_bars(a, rows, variants, methods), |a| draw_bars(a, rows, variants, methods))
+}
+
+/// The rollout-horizon ablation (paper Figure 5): cells tagged `h<N>` on walker2d-medium, one
+/// line per method over N (final score, mean ± std over seeds). Returns a markdown table, or
+/// an empty string when there are no such cells.
+pub fn ablation(cells: &[Cell], out: &Path) -> Result<String> {
+    let mut by: BTreeMap<String, BTreeMap<u64, Vec<f64>>> = BTreeMap::new();
+    for c in cells.iter().filter(|c| c.variant == "walker2d-medium") {
+        let Some(h) = c.tag.as_deref().and_then(|t| t.strip_prefix('h')).and_then(|h| h.parse::<u64>().ok()) else {
+            continue;
+        };
+        by.entry(c.method.clone()).or_default().entry(h).or_default().push(c.final_score);
+    }
+    if by.is_empty() {
+        return Ok(String::new());
+    }
+    let series: Series = by
+        .iter()
+        .map(|(m, hs)| {
+            (
+                m.clone(),
+                hs.iter()
+                    .map(|(h, v)| {
+                        let (mm, s) = mean_std(v);
+                        (*h as f64, mm, s)
+                    })
+                    .collect(),
+            )
+        })
+        .collect();
+    let title = "walker2d-medium: final score vs rollout horizon";
+    both(
+        &out.join("ablation-horizon"),
+        |a| draw_lines(a, title, "rollout horizon", &series),
+        |a| draw_lines(a, title, "rollout horizon", &series),
+    )?;
+    let hs: std::collections::BTreeSet<u64> = by.values().flat_map(|m| m.keys().copied()).collect();
+    let mut md = format!(
+        "| method | {} |\n|---|{}\n",
+        hs.iter().map(|h| format!("h={h}")).collect::<Vec<_>>().join(" | "),
+        "---|".repeat(hs.len())
+    );
+    for (m, v) in &by {
+        let cells: Vec<String> = hs
+            .iter()
+            .map(|h| {
+                v.get(h).map_or("–".into(), |x| {
+                    let (a, b) = mean_std(x);
+                    format!("{a:.1} ± {b:.1}")
+                })
+            })
+            .collect();
+        md.push_str(&format!("| {m} | {} |\n", cells.join(" | ")));
+    }
+    md.push_str("\nPlot: `ablation-horizon.png|svg`.\n");
+    Ok(md)
+}

@@ -1,0 +1,76 @@
+//! The study harness end to end: `cari study` runs a small grid as child pipelines (a rerun
+//! costs nothing), `cari report` writes Table 1 (read back with polars), the plots (real PNG
+//! and SVG files) and the horizon ablation from cells tagged `h<N>`.
+
+mod common;
+use common::{TestEnv, root};
+
+#[test]
+fn study_then_report_with_tables_plots_and_the_horizon_ablation() {
+    let t = TestEnv::new();
+    let cfg = root().join("pipelines");
+    let cfg = cfg.to_str().unwrap();
+    let small =
+        ["--set", "data.target_rows=3000", "--set", "data.source_rows=3000", "--set", "budget.imagine_rows=2000"];
+    let mut args = vec![
+        "study",
+        "--profile",
+        "smoke",
+        "--seeds",
+        "1",
+        "--variants",
+        "hopper-medium",
+        "--methods",
+        "bcq,cari",
+        "--jobs",
+        "1",
+        "--config-dir",
+        cfg,
+    ];
+    args.extend(small);
+    let out = t.ok(&args);
+    assert!(out.contains("study: 2 cells (0 failed)"), "{out}");
+    assert!(t.path("data/runs/hopper-medium/smoke/seed0/cari/pipeline.log").is_file());
+    // The ablation's cells: the same cell with another horizon lives in `<method>@h<N>/`.
+    for h in ["1", "2"] {
+        let set_h = format!("imagine.horizon.walker2d={h}");
+        let tag = format!("run_tag=\"h{h}\"");
+        let mut a = vec![
+            "pipeline",
+            "--env",
+            "walker2d-medium",
+            "--method",
+            "romi",
+            "--config-dir",
+            cfg,
+            "--set",
+            &set_h,
+            "--set",
+            &tag,
+        ];
+        a.extend(small);
+        t.ok(&a);
+    }
+    assert!(t.path("data/runs/walker2d-medium/smoke/seed0/romi@h2/train/manifest.json").is_file());
+    // A second study run finds every stage up to date.
+    let again = t.ok(&args);
+    assert!(again.contains("study: 2 cells (0 failed)"), "{again}");
+    let log = std::fs::read_to_string(t.path("data/runs/hopper-medium/smoke/seed0/cari/pipeline.log")).unwrap();
+    assert!(log.contains("stages up to date, nothing to do"), "{log}");
+
+    t.ok(&["report", "--profile", "smoke"]);
+    let md = std::fs::read_to_string(t.path("report/table1.md")).unwrap();
+    assert!(md.contains("| hopper-medium |") && md.contains("(46.3 ± 0.9)"), "paper's CARI number beside ours:\n{md}");
+    assert!(md.contains("Rollout-horizon ablation") && md.contains("h=1 | h=2"), "{md}");
+    assert!(md.contains("| train |"), "per-stage time: {md}");
+    let q = t.py_code(
+        "import polars as pl; d = pl.read_csv('report/table1.csv'); print(sorted(d['method'].to_list()), d['final_mean'].is_finite().all(), (d['wall_s'] > 0).all())",
+    );
+    assert!(q.contains("['bcq', 'cari'] True True"), "{q}");
+    for f in ["report/table1.png", "report/curves/hopper-medium.png", "report/ablation-horizon.png"] {
+        let b = std::fs::read(t.path(f)).unwrap_or_default();
+        assert!(b.starts_with(b"\x89PNG") && b.len() > 5000, "{f}: not a PNG with content ({} bytes)", b.len());
+    }
+    let svg = std::fs::read_to_string(t.path("report/curves/hopper-medium.svg")).unwrap();
+    assert!(svg.contains("<svg") && svg.contains("cari") && svg.contains("bcq"), "legend names the methods");
+}
