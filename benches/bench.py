@@ -110,7 +110,7 @@ if "env" in sections:
 if "nn" in sections:
     if not os.path.exists(BPY):
         sys.exit("bench venv missing: run scripts/setup-bench.sh (make bench does)")
-    steps = {"gemm": 30, "mlp": 300, "ensemble": 100, "cvae": 150, "bcq": 60}
+    steps = {"gemm": 30, "mlp": 300, "ensemble": 100, "cvae": 150, "bcq": 60, "sac": 300}
     nn = {}
     for w, n in steps.items():
         for t in (1, 2):
@@ -128,7 +128,7 @@ if "nn" in sections:
     md.append(f"### nn training steps/s (forward + backward + Adam), best of {a.repeat}\n")
     md.append(f"Machine float32 GEMM rate ([1000x750]x[750x750], best of numpy/torch/cari on 2 threads): **{peak:.0f} GFLOP/s**.\n")
     md.append("| workload | threads | cari steps/s | PyTorch steps/s | cari / PyTorch | cari GFLOP/s (% of peak) | PyTorch GFLOP/s (% of peak) |\n|---|---|---|---|---|---|---|")
-    names = {"gemm": "GEMM 1000x750x750", "mlp": "MLP 14-256-256-256-11 ReLU, batch 256", "ensemble": "ROMI ensemble 7 x (4x200 swish), Gaussian NLL, batch 256", "cvae": "BCQ CVAE 750-750 (walker2d), batch 100", "bcq": "BCQ step (walker2d), batch 100"}
+    names = {"gemm": "GEMM 1000x750x750", "mlp": "MLP 14-256-256-256-11 ReLU, batch 256", "ensemble": "ROMI ensemble 7 x (4x200 swish), Gaussian NLL, batch 256", "cvae": "BCQ CVAE 750-750 (walker2d), batch 100", "bcq": "BCQ step (walker2d), batch 100", "sac": "SAC update (hopper), batch 256"}
     for w in steps:
         for t in (1, 2):
             c, q = nn[f"{w}/{t}"]["cari"], nn[f"{w}/{t}"]["torch"]

@@ -203,6 +203,55 @@ elif workload == "bcq":
         return cl.item()
 
     fl = None
+elif workload == "sac":
+    # One SAC update (Haarnoja et al. 2018 hyperparameters; hopper widths 11/3, batch 256): twin
+    # critics 256-256 towards min target Q - alpha log pi, tanh-Gaussian actor, auto-tuned alpha.
+    import torch.nn.functional as F
+    sd, ad, b = 11, 3, 256
+
+    def mlp(i, o):
+        return torch.nn.Sequential(torch.nn.Linear(i, 256), torch.nn.ReLU(), torch.nn.Linear(256, 256), torch.nn.ReLU(), torch.nn.Linear(256, o))
+
+    actor, q1, q2 = mlp(sd, 2 * ad), mlp(sd + ad, 1), mlp(sd + ad, 1)
+    q1t, q2t = mlp(sd + ad, 1), mlp(sd + ad, 1)
+    q1t.load_state_dict(q1.state_dict()); q2t.load_state_dict(q2.state_dict())
+    log_alpha = torch.zeros(1, requires_grad=True)
+    oa = torch.optim.Adam(actor.parameters(), lr=3e-4)
+    oq = torch.optim.Adam(list(q1.parameters()) + list(q2.parameters()), lr=3e-4)
+    oal = torch.optim.Adam([log_alpha], lr=3e-4)
+    s, s2 = torch.randn(b, sd), torch.randn(b, sd)
+    a, r, nd = torch.tanh(torch.randn(b, ad)) * 0.9, torch.randn(b, 1), torch.ones(b, 1)
+
+    def pi(x):
+        o = actor(x)
+        mu, ls = o[:, :ad], o[:, ad:].clamp(-20, 2)
+        u = mu + ls.exp() * torch.randn_like(mu)
+        lp = (-0.5 * ((u - mu) / ls.exp()) ** 2 - ls - 0.5 * np.log(2 * np.pi)).sum(1, keepdim=True)
+        lp = lp - (2 * (np.log(2) - u - F.softplus(-2 * u))).sum(1, keepdim=True)
+        return torch.tanh(u), lp
+
+    def step():
+        alpha = log_alpha.exp().detach()
+        with torch.no_grad():
+            a2, lp2 = pi(s2)
+            x2 = torch.cat([s2, a2], 1)
+            y = r + 0.99 * nd * (torch.min(q1t(x2), q2t(x2)) - alpha * lp2)
+        x = torch.cat([s, a], 1)
+        ql = F.mse_loss(q1(x), y) + F.mse_loss(q2(x), y)
+        oq.zero_grad(); ql.backward(); oq.step()
+        an, lp = pi(s)
+        xa = torch.cat([s, an], 1)
+        al = (alpha * lp - torch.min(q1(xa), q2(xa))).mean()
+        oa.zero_grad(); al.backward(); oa.step()
+        tl = -(log_alpha * (lp.detach() - ad)).mean()
+        oal.zero_grad(); tl.backward(); oal.step()
+        with torch.no_grad():
+            for net, tgt in ((q1, q1t), (q2, q2t)):
+                for p_, tp in zip(net.parameters(), tgt.parameters()):
+                    tp.mul_(0.995).add_(0.005 * p_)
+        return ql.item()
+
+    fl = None
 else:
     sys.exit(f"unknown workload {workload}")
 

@@ -111,9 +111,34 @@ pub fn run(workload: &str, steps: usize, threads: usize) -> Result<Value> {
             let actor_step = fwd(&dec, b) + 3.0 * fwd(&actor, b) + 3.0 * fwd(&q, b);
             (t0.elapsed().as_secs_f64(), vae + target + critics + actor_step, steps)
         }
+        "sac" => {
+            // One SAC update (critics, actor, α, targets), hopper widths, batch 256.
+            use crate::agents::sac::{Sac, SacConfig};
+            let (sd, ad, b) = (11, 3, 256);
+            let mut agent = Sac::new(SacConfig::default(), sd, ad, 0);
+            let mut rng = Rng::new(1);
+            let (s, s2) = (rand(b * sd, 13), rand(b * sd, 14));
+            let a: Vec<f32> = rand(b * ad, 15).iter().map(|v| v.tanh() * 0.9).collect();
+            let (r, nd) = (rand(b, 16), vec![1.0; b]);
+            for _ in 0..20 {
+                agent.update(&s, &a, &r, &s2, &nd, &mut rng)?;
+            }
+            let t0 = Instant::now();
+            for _ in 0..steps {
+                agent.update(&s, &a, &r, &s2, &nd, &mut rng)?;
+            }
+            let fwd = |w: &[(usize, usize)]| -> f64 { w.iter().map(|(i, o)| 2.0 * (b * i * o) as f64).sum() };
+            let actor = [(sd, 256), (256, 256), (256, 2 * ad)];
+            let q = [(sd + ad, 256), (256, 256), (256, 1)];
+            // Target: actor + 2 target critics forward; 2 critic steps; actor step: actor
+            // forward/backward and both critics forward + input backward (2× forward each).
+            let flops =
+                fwd(&actor) + 2.0 * fwd(&q) + 2.0 * train_flops(&q, b) + train_flops(&actor, b) + 2.0 * 2.0 * fwd(&q);
+            (t0.elapsed().as_secs_f64(), flops, steps)
+        }
         other => {
             return Err(Error::Invalid(format!(
-                "bench-nn: unknown workload `{other}` (gemm, mlp, ensemble, cvae, bcq)"
+                "bench-nn: unknown workload `{other}` (gemm, mlp, ensemble, cvae, bcq, sac)"
             )));
         }
     };
