@@ -37,3 +37,61 @@ fn bcq_training_is_thread_count_independent_and_cached() {
     assert!(e.contains("obs width 11") && e.contains("walker2d has 17"), "{e}");
     assert!(!t.path("c").exists());
 }
+
+/// A training run killed with SIGKILL resumes from its last evaluation checkpoint and ends with
+/// the same curve and scores as an uninterrupted run; the resumable state is removed on success.
+#[test]
+fn killed_training_resumes_to_the_same_result() {
+    let t = TestEnv::new();
+    t.ok(&["generate", "--env", "hopper", "--rows", "3000", "--out", "d.hdf5"]);
+    t.ok(&["convert", "d.hdf5", "--out", "d.parquet"]);
+    let args = |out: &'static str| {
+        vec![
+            "train",
+            "--data",
+            "d.parquet",
+            "--env",
+            "hopper",
+            "--steps",
+            "400",
+            "--eval-every",
+            "50",
+            "--eval-episodes",
+            "2",
+            "--out",
+            out,
+        ]
+    };
+    t.ok(&args("a"));
+    let mut child = std::process::Command::new(common::bin())
+        .args(args("b"))
+        .current_dir(t.dir.path())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let state = || {
+        std::fs::read_dir(t.dir.path())
+            .unwrap()
+            .filter_map(|e| e.ok())
+            .find(|e| e.file_name().to_string_lossy().starts_with(".b.resume-"))
+            .map(|e| e.path().join("state.safetensors"))
+            .filter(|p| p.exists())
+    };
+    let t0 = std::time::Instant::now();
+    while state().is_none() && t0.elapsed().as_secs() < 120 {
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+    child.kill().unwrap();
+    let status = child.wait().unwrap();
+    assert!(state().is_some(), "no checkpoint was written");
+    assert!(!status.success(), "the run finished before it was killed; the test needs a longer run");
+    assert!(!t.path("b/manifest.json").exists(), "a killed run must leave no output");
+    let log = t.ok(&args("b"));
+    assert!(log.contains("resuming at step"), "{log}");
+    assert_eq!(
+        std::fs::read_to_string(t.path("a/curve.csv")).unwrap(),
+        std::fs::read_to_string(t.path("b/curve.csv")).unwrap(),
+        "resumed curve differs"
+    );
+    assert!(state().is_none(), "resumable state left behind after success");
+}

@@ -60,6 +60,21 @@ impl Bc {
         Ok(loss)
     }
 
+    /// Network and optimiser state (resumable training).
+    pub fn put(&self, t: &mut std::collections::BTreeMap<String, crate::nn::safetensors::F32Tensor>) {
+        self.net.put("actor", t);
+        self.opt.put("adam.actor", t);
+    }
+
+    /// Restores what [`Bc::put`] wrote.
+    pub fn take(
+        &mut self,
+        t: &std::collections::BTreeMap<String, crate::nn::safetensors::F32Tensor>,
+    ) -> std::result::Result<(), String> {
+        self.net.take("actor", t)?;
+        self.opt.take("adam.actor", t)
+    }
+
     /// Actions for `rows` states.
     pub fn act_batch(&self, s: &[f32], rows: usize) -> Vec<f32> {
         self.net.forward(s, rows)

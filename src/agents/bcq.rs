@@ -265,6 +265,56 @@ impl Bcq {
         Ok(log)
     }
 
+    /// Every network and optimiser moment (a resumable training state).
+    pub fn put(&self, t: &mut std::collections::BTreeMap<String, crate::nn::safetensors::F32Tensor>) {
+        for (name, net) in [
+            ("actor", &self.actor),
+            ("actor_target", &self.actor_t),
+            ("q1", &self.q1),
+            ("q2", &self.q2),
+            ("q1_target", &self.q1_t),
+            ("q2_target", &self.q2_t),
+        ] {
+            net.put(name, t);
+        }
+        self.vae.put("vae", t);
+        for (name, o) in [
+            ("adam.actor", &self.opt_actor),
+            ("adam.q1", &self.opt_q1),
+            ("adam.q2", &self.opt_q2),
+            ("adam.vae", &self.opt_vae),
+        ] {
+            o.put(name, t);
+        }
+    }
+
+    /// Restores what [`Bcq::put`] wrote.
+    pub fn take(
+        &mut self,
+        t: &std::collections::BTreeMap<String, crate::nn::safetensors::F32Tensor>,
+    ) -> std::result::Result<(), String> {
+        for (name, net) in [
+            ("actor", &mut self.actor),
+            ("actor_target", &mut self.actor_t),
+            ("q1", &mut self.q1),
+            ("q2", &mut self.q2),
+            ("q1_target", &mut self.q1_t),
+            ("q2_target", &mut self.q2_t),
+        ] {
+            net.take(name, t)?;
+        }
+        self.vae.take("vae", t)?;
+        for (name, o) in [
+            ("adam.actor", &mut self.opt_actor),
+            ("adam.q1", &mut self.opt_q1),
+            ("adam.q2", &mut self.opt_q2),
+            ("adam.vae", &mut self.opt_vae),
+        ] {
+            o.take(name, t)?;
+        }
+        Ok(())
+    }
+
     /// Acts: `act_samples` decoded and perturbed actions, argmax Q1.
     pub fn select(&self, obs: &[f32], rng: &mut Rng) -> Vec<f32> {
         let (sd, ad, n) = (self.sd, self.ad, self.cfg.act_samples);

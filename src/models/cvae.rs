@@ -280,6 +280,28 @@ impl Cvae {
         Ok(last)
     }
 
+    /// Adds the weights to a safetensors map under `prefix` (resumable training state).
+    pub fn put(&self, prefix: &str, t: &mut BTreeMap<String, F32Tensor>) {
+        for (name, l) in NAMES.iter().zip(&self.layers) {
+            t.insert(format!("{prefix}.{name}.weight"), F32Tensor { shape: vec![l.inp, l.out], data: l.w.clone() });
+            t.insert(format!("{prefix}.{name}.bias"), F32Tensor { shape: vec![l.out], data: l.b.clone() });
+        }
+    }
+
+    /// Restores what [`Cvae::put`] wrote into a network of the same shape.
+    pub fn take(&mut self, prefix: &str, t: &BTreeMap<String, F32Tensor>) -> std::result::Result<(), String> {
+        for (name, l) in NAMES.iter().zip(self.layers.iter_mut()) {
+            let get = |k: &str| t.get(&format!("{prefix}.{name}.{k}")).ok_or(format!("missing {prefix}.{name}.{k}"));
+            let (w, b) = (get("weight")?, get("bias")?);
+            if w.data.len() != l.w.len() || b.data.len() != l.b.len() {
+                return Err(format!("{prefix}.{name}: shape differs"));
+            }
+            l.w.clone_from(&w.data);
+            l.b.clone_from(&b.data);
+        }
+        Ok(())
+    }
+
     /// Saves as safetensors.
     pub fn save(&self, path: &Path, extra: &BTreeMap<String, String>) -> Result<()> {
         let mut t = BTreeMap::new();

@@ -443,6 +443,7 @@ fn run_task(cfg: &PipelineConfig, p: &Planned, tmp: &Path) -> Result<Value> {
                 cfg.train.trace_schedule.then_some(max_trace),
                 cfg.seed,
                 tmp,
+                Some(&p.stage.resume_dir()?),
             )
         }
         Task::Train => {
@@ -455,6 +456,7 @@ fn run_task(cfg: &PipelineConfig, p: &Planned, tmp: &Path) -> Result<Value> {
                 &cfg.train_budget(),
                 cfg.seed,
                 tmp,
+                Some(&p.stage.resume_dir()?),
             )
         }
         Task::CheckModel => {
@@ -540,7 +542,12 @@ pub fn run(
             Status::Changed(why) => tracing::info!("{}: rerunning because {}", p.stage.name, why.join("; ")),
             Status::Blocked(_) => tracing::info!("{}: running (its inputs were just made)", p.stage.name),
         }
+        let resume = matches!(p.task, Task::Train).then(|| p.stage.resume_dir()).transpose()?;
         let o = p.stage.run(f, |tmp| run_task(cfg, &p, tmp))?;
+        // A finished train stage no longer needs its resumable state.
+        if let Some(r) = resume.filter(|r| o != Outcome::Skipped && r.exists()) {
+            std::fs::remove_dir_all(&r).map_err(|e| Error::io(&r, e))?;
+        }
         if o == Outcome::Skipped {
             tracing::info!("{}: up to date, skipped", p.stage.name);
         }

@@ -300,6 +300,15 @@ impl Stage {
         why
     }
 
+    /// Where a long stage keeps its resumable state between attempts: beside the stage dir,
+    /// named by the cache key, so a changed config or input never resumes a stale run.
+    pub fn resume_dir(&self) -> Result<PathBuf> {
+        let key = self.key(&self.input_records()?);
+        let parent = self.dir.parent().unwrap_or(Path::new("."));
+        let name = self.dir.file_name().map(|s| s.to_string_lossy().into_owned()).unwrap_or_else(|| self.name.clone());
+        Ok(parent.join(format!(".{name}.resume-{}", &key[..16])))
+    }
+
     /// Runs the stage unless it is up to date (or `force`). `work` writes its outputs into the
     /// temp dir it is given and returns the stage metrics.
     pub fn run(&self, force: bool, work: impl FnOnce(&Path) -> Result<Value>) -> Result<Outcome> {

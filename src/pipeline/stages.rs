@@ -461,7 +461,7 @@ pub fn load_total(path: &Path) -> Result<(crate::data::Transitions, Option<crate
 }
 
 /// One evaluation on the learning curve.
-#[derive(Debug, Clone, Copy)]
+#[derive(Debug, Clone, Copy, serde::Serialize, serde::Deserialize)]
 struct CurveRow {
     step: u64,
     return_mean: f64,
@@ -473,6 +473,7 @@ struct CurveRow {
 /// `train --algo bcq`: BCQ on D_total with periodic evaluation in the target dynamics; writes
 /// `curve.csv` / `curve.parquet` (step, return mean/std, normalized score, losses, Q) and
 /// `final_normalized_score` / `best_normalized_score` in the metrics.
+#[allow(clippy::too_many_arguments)]
 pub fn train_bcq(
     data: &Path,
     real_override: Option<&Path>,
@@ -481,6 +482,7 @@ pub fn train_bcq(
     budget: &TrainBudget,
     seed: u64,
     dir: &Path,
+    resume: Option<&Path>,
 ) -> Result<Value> {
     use crate::agents::bcq::{Bcq, real_cdf, sample_batch};
     use crate::envs::{Dynamics, EnvModel, eval::evaluate};
@@ -515,8 +517,21 @@ pub fn train_bcq(
     let mut k = 0usize;
     let t0 = std::time::Instant::now();
     let mut train_s = 0.0;
+    let mut first = 1;
+    let state_file = resume.map(|d| d.join("state.safetensors"));
+    if let Some(f) = state_file.as_ref().filter(|f| f.is_file()) {
+        let (t, meta) = crate::nn::safetensors::load(f)?;
+        let bad = |m: String| Error::Invalid(format!("{}: {m}", f.display()));
+        agent.take(&t).map_err(bad)?;
+        let st: ResumeMeta<CurveRow> = serde_json::from_str(meta.get("resume").map_or("", String::as_str))
+            .map_err(|e| bad(format!("resume metadata: {e}")))?;
+        rng = crate::rng::Rng::from_state(st.rng);
+        (rows, train_s, first) = (st.rows, st.train_s, st.step + 1);
+        tracing::info!("train bcq: resuming at step {first} from {}", f.display());
+    }
     let pb = crate::progress::bar(budget.steps as u64, "train bcq");
-    for step in 1..=budget.steps {
+    pb.set_position(first as u64 - 1);
+    for step in first..=budget.steps {
         let ts = std::time::Instant::now();
         let (s, a, r, s2, nd) =
             sample_batch(&real, cdf.as_deref(), imagined.as_ref(), cfg.batch, cfg.imagined_per_batch, &mut rng);
@@ -554,6 +569,11 @@ pub fn train_bcq(
             });
             acc = Default::default();
             k = 0;
+            if let Some(f) = &state_file {
+                let mut t = std::collections::BTreeMap::new();
+                agent.put(&mut t);
+                save_resume(f, t, &ResumeMeta { step, rng: rng.state(), rows: rows.clone(), train_s })?;
+            }
         }
     }
     pb.finish_and_clear();
@@ -580,6 +600,28 @@ pub fn train_bcq(
     }))
 }
 
+/// The non-tensor part of a resumable training state (checkpointed at every evaluation, so a
+/// resumed run continues exactly where the saved one was; the accumulators restart there).
+#[derive(serde::Serialize, serde::Deserialize)]
+struct ResumeMeta<R> {
+    step: usize,
+    rng: [u64; 4],
+    rows: Vec<R>,
+    train_s: f64,
+}
+
+fn save_resume<R: serde::Serialize>(
+    f: &Path,
+    t: BTreeMap<String, crate::nn::safetensors::F32Tensor>,
+    meta: &ResumeMeta<R>,
+) -> Result<()> {
+    if let Some(d) = f.parent() {
+        std::fs::create_dir_all(d).at(d)?;
+    }
+    let m: BTreeMap<String, String> = [("resume".to_string(), serde_json::to_string(meta).expect("json"))].into();
+    crate::nn::safetensors::save(f, &t, &m)
+}
+
 /// Writes a learning curve as `curve.csv` and `curve.parquet`: a `step` column, then `names`.
 fn write_curve(dir: &Path, names: &[&str], rows: &[(u64, Vec<f64>)]) -> Result<()> {
     use arrow_array::{ArrayRef, Float64Array, UInt64Array};
@@ -602,6 +644,7 @@ fn write_curve(dir: &Path, names: &[&str], rows: &[(u64, Vec<f64>)]) -> Result<(
 /// `train --algo bc`: behaviour cloning on D_env plus, when present, imagined traces (BMIL:
 /// `demo_ratio` of each batch from the real rows, the rest from traces no longer than the
 /// schedule's current length when `max_trace` is set), evaluated like BCQ.
+#[allow(clippy::too_many_arguments)]
 pub fn train_bc(
     data: &Path,
     env: crate::envs::EnvName,
@@ -610,6 +653,7 @@ pub fn train_bc(
     max_trace: Option<usize>,
     seed: u64,
     dir: &Path,
+    resume: Option<&Path>,
 ) -> Result<Value> {
     use crate::agents::bc::{Bc, trace_len};
     use crate::envs::{Dynamics, EnvModel, eval::evaluate};
@@ -639,13 +683,26 @@ pub fn train_bc(
     let mut rng = crate::rng::Rng::stream(seed, "bc-train", 0);
     let n_demo = if traces.is_empty() { cfg.batch } else { (cfg.batch as f64 * cfg.demo_ratio).round() as usize };
     let (sd, ad) = (real.obs_dim, real.act_dim);
-    let mut curve = Vec::new();
+    let mut curve: Vec<(u64, Vec<f64>)> = Vec::new();
     let (mut acc, mut k) = (0.0f64, 0usize);
     let t0 = std::time::Instant::now();
     let mut train_s = 0.0;
+    let mut first = 1;
+    let state_file = resume.map(|d| d.join("state.safetensors"));
+    if let Some(f) = state_file.as_ref().filter(|f| f.is_file()) {
+        let (t, meta) = crate::nn::safetensors::load(f)?;
+        let bad = |m: String| Error::Invalid(format!("{}: {m}", f.display()));
+        agent.take(&t).map_err(bad)?;
+        let st: ResumeMeta<(u64, Vec<f64>)> = serde_json::from_str(meta.get("resume").map_or("", String::as_str))
+            .map_err(|e| bad(format!("resume metadata: {e}")))?;
+        rng = crate::rng::Rng::from_state(st.rng);
+        (curve, train_s, first) = (st.rows, st.train_s, st.step + 1);
+        tracing::info!("train bc: resuming at step {first} from {}", f.display());
+    }
     let pb = crate::progress::bar(budget.steps as u64, "train bc");
+    pb.set_position(first as u64 - 1);
     let mut len_now = 0usize;
-    for step in 1..=budget.steps {
+    for step in first..=budget.steps {
         let ts = std::time::Instant::now();
         let (mut s, mut a) = (Vec::with_capacity(cfg.batch * sd), Vec::with_capacity(cfg.batch * ad));
         for _ in 0..n_demo {
@@ -681,6 +738,11 @@ pub fn train_bc(
                 vec![e.return_mean, e.return_std, e.normalized_score, acc / k as f64, len_now as f64],
             ));
             (acc, k) = (0.0, 0);
+            if let Some(f) = &state_file {
+                let mut t = BTreeMap::new();
+                agent.put(&mut t);
+                save_resume(f, t, &ResumeMeta { step, rng: rng.state(), rows: curve.clone(), train_s })?;
+            }
         }
     }
     pb.finish_and_clear();
