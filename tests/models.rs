@@ -268,3 +268,42 @@ fn model_check_compares_with_the_simulator_per_domain() {
     let src = v["domains"].as_array().unwrap().iter().find(|d| d["domain"] == "source").unwrap().clone();
     assert!(src["resim_mse_true_state"].as_f64().unwrap() > 1e-6, "{src}");
 }
+
+/// The CaDM-style history context: a reverse model reading the 3 preceding transitions fits,
+/// and predict, model check and imagine feed it the same windows (its manifest says which
+/// context it used).
+#[test]
+fn history_context_model_fits_and_serves_every_consumer() {
+    let t = TestEnv::new();
+    t.ok(&["generate", "--env", "hopper", "--rows", "4000", "--out", "d.hdf5"]);
+    t.ok(&["convert", "d.hdf5", "--out", "d.parquet"]);
+    t.ok(&[
+        "fit-model",
+        "--data",
+        "d.parquet",
+        "--direction",
+        "reverse",
+        "--context",
+        "history",
+        "--out",
+        "m",
+        "--max-epochs",
+        "15",
+    ]);
+    let m: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(t.path("m/manifest.json")).unwrap()).unwrap();
+    assert_eq!(m["metrics"]["label"], "reverse-history");
+    let (mse, var) = (
+        m["metrics"]["elite_holdout_mse"].as_f64().unwrap(),
+        m["metrics"]["holdout_target_variance"].as_f64().unwrap(),
+    );
+    assert!(mse < 0.2 * var, "holdout MSE {mse} vs target variance {var}");
+    t.ok(&["predict", "--model", "m", "--data", "d.parquet", "--out", "p.parquet"]);
+    t.ok(&["model", "check", "--model", "m", "--data", "d.parquet", "--env", "hopper"]);
+    let out =
+        t.ok(&["imagine", "--data", "d.parquet", "--model", "m", "--env", "hopper", "--rows", "1000", "--out", "im"]);
+    assert!(out.contains("1000 imagined rows"), "{out}");
+    let e =
+        t.fails(&["fit-model", "--data", "d.parquet", "--direction", "forward", "--context", "history", "--out", "f"]);
+    assert!(e.contains("reverse models only"), "{e}");
+}

@@ -114,10 +114,14 @@ fn chunk(
             ActionSource::Uniform => (0..n * ad).map(|_| rng.range(-1.0, 1.0) as f32).collect(),
             ActionSource::Cvae(c) => c.sample(&s, &mut rng),
         };
-        let mut x = Vec::with_capacity(n * (od + ad));
-        for r in 0..n {
+        let mut x = Vec::with_capacity(n * model.inp);
+        for (r, &j) in alive.iter().enumerate() {
             x.extend_from_slice(&s[r * od..(r + 1) * od]);
             x.extend_from_slice(&acts[r * ad..(r + 1) * ad]);
+            // A history-context model reads the real transitions before the rollout's start row.
+            if model.cfg.history_width > 0 {
+                crate::models::fit::history(data, starts[j], &mut x);
+            }
         }
         // One random elite per sample: predict with every elite, pick per row.
         let pick: Vec<usize> = (0..n).map(|_| rng.below(model.elites.len() as u64) as usize).collect();
@@ -272,11 +276,12 @@ pub fn imagine(
     cfg: &ImagineConfig,
     seed: u64,
 ) -> Result<(Transitions, RolloutStats)> {
-    if data.obs_dim + data.act_dim != model.inp {
+    if data.obs_dim + data.act_dim + model.cfg.history_width != model.inp {
         return Err(Error::Invalid(format!(
-            "imagine: model input width {} does not match the data's obs+act width {}",
+            "imagine: model input width {} does not match the data's obs+act width {} (+ history {})",
             model.inp,
-            data.obs_dim + data.act_dim
+            data.obs_dim + data.act_dim,
+            model.cfg.history_width
         )));
     }
     if data.obs_dim != env.obs_dim() || data.act_dim != env.act_dim() {

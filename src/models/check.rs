@@ -47,9 +47,13 @@ fn elite_mean(model: &Ensemble, x: &[f32]) -> Vec<f32> {
     (0..preds[0].len()).map(|i| preds.iter().map(|p| p[i]).sum::<f32>() / k).collect()
 }
 
-fn input(s: &[f32], a: &[f32]) -> Vec<f32> {
+/// The model input for (s, a); a history-context model also reads row `i`'s window.
+fn input(s: &[f32], a: &[f32], window: Option<(&Transitions, usize)>) -> Vec<f32> {
     let mut x = s.to_vec();
     x.extend_from_slice(a);
+    if let Some((t, i)) = window {
+        crate::models::fit::history(t, i, &mut x);
+    }
     x
 }
 
@@ -76,7 +80,8 @@ pub fn check(
     horizon: usize,
     seed: u64,
 ) -> Result<Vec<DomainCheck>> {
-    if t.obs_dim + t.act_dim != model.inp {
+    let hist = model.cfg.history_width > 0;
+    if t.obs_dim + t.act_dim + model.cfg.history_width != model.inp {
         return Err(Error::Invalid(format!(
             "model check: model input width {} vs data obs+act {}",
             model.inp,
@@ -104,7 +109,7 @@ pub fn check(
                 Direction::Forward => (s, s2),
                 Direction::Reverse => (s2, s),
             };
-            let p = elite_mean(model, &input(from, a));
+            let p = elite_mean(model, &input(from, a, hist.then_some((t, i))));
             let pred: Vec<f32> = (0..od).map(|j| from[j] + p[1 + j]).collect();
             one += mse(&pred, to);
             rew += ((p[0] - t.rewards[i]) as f64).powi(2);
@@ -144,7 +149,7 @@ pub fn check(
                 {
                     break;
                 }
-                let p = elite_mean(model, &input(&cur, t.action(j)));
+                let p = elite_mean(model, &input(&cur, t.action(j), hist.then_some((t, j))));
                 cur = (0..od).map(|q| cur[q] + p[1 + q]).collect();
                 let truth = match direction {
                     Direction::Forward => t.next_obs(j),

@@ -32,6 +32,10 @@ pub enum Context {
     None,
     /// CARI's per-sample linear context branch on the last hidden layer.
     Linear,
+    /// A CaDM-style context encoder (Lee et al. 2020): a linear map of the sample's preceding
+    /// transitions in its episode (`fit::history`, appended to the input), read by the heads
+    /// beside the trunk's features; the trunk itself sees only [s′, a].
+    History,
 }
 
 /// Hyperparameters (defaults: ROMI/MOPO, research/anchors.md §1.3 and §2).
@@ -52,6 +56,9 @@ pub struct EnsembleConfig {
     pub context: Context,
     /// Context width (CARI: 200).
     pub context_dim: usize,
+    /// Trailing input columns that are the history window (history context only; 0 otherwise).
+    #[serde(default)]
+    pub history_width: usize,
     /// Adam learning rate.
     pub lr: f32,
     /// Batch size.
@@ -78,6 +85,7 @@ impl Default for EnsembleConfig {
             head_decay: 1e-4,
             context: Context::None,
             context_dim: 200,
+            history_width: 0,
             lr: 1e-3,
             batch: 256,
             holdout_ratio: 0.2,
@@ -190,18 +198,22 @@ struct Cache {
     feat: Vec<f32>,
     mu: Vec<f32>,
     raw: Vec<f32>,
+    win: Option<Vec<f32>>,
 }
 
 impl Member {
     fn new(inp: usize, out: usize, cfg: &EnsembleConfig, rng: &mut Rng) -> Self {
         let mut hidden = Vec::new();
-        let mut w = inp;
+        let mut w = inp - cfg.history_width;
         for &h in &cfg.hidden {
             hidden.push(Dense::truncated_normal(w, h, Activation::Swish, rng));
             w = h;
         }
         let context = match cfg.context {
             Context::Linear => Some(Dense::truncated_normal(w, cfg.context_dim, Activation::Linear, rng)),
+            Context::History => {
+                Some(Dense::truncated_normal(cfg.history_width, cfg.context_dim, Activation::Linear, rng))
+            }
             Context::None => None,
         };
         let feat = w + context.as_ref().map_or(0, |c| c.out);
@@ -232,7 +244,21 @@ impl Member {
     fn forward(&self, x: &[f32], rows: usize) -> Cache {
         let mut xs = Vec::with_capacity(self.hidden.len());
         let mut zs = Vec::with_capacity(self.hidden.len());
-        let mut cur = x.to_vec();
+        // History context: the trailing columns are the window, read by the context layer only.
+        let trunk_in = self.hidden[0].inp;
+        let total = x.len() / rows.max(1);
+        let (mut cur, win) = if total > trunk_in {
+            let hw = total - trunk_in;
+            let mut main = Vec::with_capacity(rows * trunk_in);
+            let mut win = Vec::with_capacity(rows * hw);
+            for r in 0..rows {
+                main.extend_from_slice(&x[r * total..r * total + trunk_in]);
+                win.extend_from_slice(&x[r * total + trunk_in..(r + 1) * total]);
+            }
+            (main, Some(win))
+        } else {
+            (x.to_vec(), None)
+        };
         for l in &self.hidden {
             let (z, h) = l.forward(&cur, rows);
             xs.push(cur);
@@ -242,7 +268,7 @@ impl Member {
         let h = cur;
         let (ctx_z, feat) = match &self.context {
             Some(c) => {
-                let z = c.infer(&h, rows);
+                let z = c.infer(win.as_deref().unwrap_or(&h), rows);
                 let (hw, cw) = (h.len() / rows.max(1), c.out);
                 let mut f = Vec::with_capacity(rows * (hw + cw));
                 for r in 0..rows {
@@ -255,7 +281,7 @@ impl Member {
         };
         let mu = self.mean.infer(&feat, rows);
         let raw = self.logvar.infer(&feat, rows);
-        Cache { xs, zs, h, ctx_z, feat, mu, raw }
+        Cache { xs, zs, h, ctx_z, feat, mu, raw, win }
     }
 }
 
@@ -405,8 +431,16 @@ impl Ensemble {
                     dc.extend_from_slice(&dfeat[r * fw + hw..(r + 1) * fw]);
                 }
                 let mut g = ctx.zero_grad();
-                let dh2 = ctx.backward(&c.h, &[], &dc, rows, &mut g, true);
-                dh.iter_mut().zip(&dh2).for_each(|(a, b)| *a += b);
+                match &c.win {
+                    // The history encoder reads the input window: nothing flows into the trunk.
+                    Some(w) => {
+                        ctx.backward(w, &[], &dc, rows, &mut g, false);
+                    }
+                    None => {
+                        let dh2 = ctx.backward(&c.h, &[], &dc, rows, &mut g, true);
+                        dh.iter_mut().zip(&dh2).for_each(|(a, b)| *a += b);
+                    }
+                }
                 (dh, Some(g))
             }
             _ => (dfeat, None),

@@ -74,6 +74,8 @@ impl ModelConfig {
     pub fn ensemble(&self) -> EnsembleConfig {
         let base = match self.context {
             Context::Linear => EnsembleConfig::cari(),
+            // CARI's trunk, with the context read from the history window instead.
+            Context::History => EnsembleConfig { context: Context::History, ..EnsembleConfig::cari() },
             Context::None => EnsembleConfig::default(),
         };
         let hidden = match self.hidden {
@@ -87,6 +89,7 @@ impl ModelConfig {
         let c = match self.context {
             Context::None => "plain",
             Context::Linear => "context",
+            Context::History => "history",
         };
         match self.hidden {
             Some(w) if w != 200 => format!("{}-{c}-w{w}", self.direction.as_str()),
@@ -95,8 +98,32 @@ impl ModelConfig {
     }
 }
 
-/// Training pairs `(x, y)` for a direction, from the rows kept (`keep`).
-pub fn pairs(t: &Transitions, dir: Direction, rows: &[usize]) -> (Vec<f32>, Vec<f32>) {
+/// Transitions a history-context model reads before each sample.
+pub const HISTORY: usize = 3;
+
+/// Width of the history window for obs/act widths.
+pub fn history_width(od: usize, ad: usize) -> usize {
+    HISTORY * (od + ad)
+}
+
+/// Appends the window before row `i`: for j = 1..=HISTORY, row i − j of the same episode as
+/// [s′ − s, a] (what the dynamics did there), zeros where the episode has no such row.
+pub fn history(t: &Transitions, i: usize, out: &mut Vec<f32>) {
+    let (od, ad) = (t.obs_dim, t.act_dim);
+    for j in 1..=HISTORY {
+        match i.checked_sub(j).filter(|&k| t.episode[k] == t.episode[i]) {
+            Some(k) => {
+                out.extend(t.next_obs(k).iter().zip(t.obs(k)).map(|(b, a)| b - a));
+                out.extend_from_slice(t.action(k));
+            }
+            None => out.extend(std::iter::repeat_n(0.0, od + ad)),
+        }
+    }
+}
+
+/// Training pairs `(x, y)` for a direction, from the rows kept (`keep`); with `with_history`,
+/// each input row ends with its history window.
+pub fn pairs(t: &Transitions, dir: Direction, rows: &[usize], with_history: bool) -> (Vec<f32>, Vec<f32>) {
     let (od, ad) = (t.obs_dim, t.act_dim);
     let mut x = Vec::with_capacity(rows.len() * (od + ad));
     let mut y = Vec::with_capacity(rows.len() * (od + 1));
@@ -108,6 +135,9 @@ pub fn pairs(t: &Transitions, dir: Direction, rows: &[usize]) -> (Vec<f32>, Vec<
         };
         x.extend_from_slice(from);
         x.extend_from_slice(a);
+        if with_history {
+            history(t, i, &mut x);
+        }
         y.push(t.rewards[i]);
         y.extend(to.iter().zip(from).map(|(b, a)| b - a));
     }
@@ -139,8 +169,12 @@ pub fn fit(
     if rows.len() < 10 {
         return Err(Error::Invalid(format!("model: only {} usable rows (need ≥ 10)", rows.len())));
     }
-    let (x, y) = pairs(t, cfg.direction, &rows);
-    let mut e = Ensemble::new(cfg.ensemble(), t.obs_dim + t.act_dim, t.obs_dim + 1, seed)?;
+    let hist = cfg.context == Context::History;
+    let (x, y) = pairs(t, cfg.direction, &rows, hist);
+    let mut ec = cfg.ensemble();
+    ec.history_width = if hist { history_width(t.obs_dim, t.act_dim) } else { 0 };
+    let inp = t.obs_dim + t.act_dim + ec.history_width;
+    let mut e = Ensemble::new(ec, inp, t.obs_dim + 1, seed)?;
     let rep = e.train(&x, &y, seed, &mut on_epoch)?;
     Ok((e, rep))
 }

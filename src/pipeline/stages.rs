@@ -71,7 +71,7 @@ pub fn predict(model_path: &Path, data: &Path, out: &Path) -> Result<usize> {
     use std::sync::Arc;
     let (model, meta) = Ensemble::load(model_path)?;
     let t = parquet::read_table(data)?;
-    if t.obs_dim + t.act_dim != model.inp {
+    if t.obs_dim + t.act_dim + model.cfg.history_width != model.inp {
         return Err(Error::Mismatch {
             what: "input width (obs_dim + act_dim)".into(),
             a: model_path.into(),
@@ -85,7 +85,8 @@ pub fn predict(model_path: &Path, data: &Path, out: &Path) -> Result<usize> {
         _ => Direction::Forward,
     };
     let rows: Vec<usize> = (0..t.len()).collect();
-    let (x, y) = pairs(&t, dir, &rows);
+    let hist = model.cfg.context == crate::models::ensemble::Context::History;
+    let (x, y) = pairs(&t, dir, &rows, hist);
     let (d, n, od) = (model.out, t.len(), t.obs_dim);
     let preds: Vec<Vec<f32>> = model.elites.iter().map(|&m| model.predict_member(m, &x).0).collect();
     let k = preds.len() as f32;
