@@ -148,7 +148,7 @@ fn bad_configs_are_rejected_with_the_file_and_field() {
     assert!(e.contains("hopper-expertish.toml") && e.contains("hopper-medium-replay"), "{e}");
     let e =
         t.fails(&cell(&["--set", "data.behavior_fallback=\"error\""]).iter().map(String::as_str).collect::<Vec<_>>());
-    assert!(e.contains("behaviour policy `medium-expert` not found"), "{e}");
+    assert!(e.contains("behaviour policy `medium-expert` needs the SAC run at data/behavior/walker2d-original"), "{e}");
     assert!(!t.path("data/runs/walker2d-medium-expert/smoke/seed0/generate-target").exists());
 }
 
