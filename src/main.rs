@@ -378,6 +378,9 @@ struct BehaviorTrainArgs {
     /// Stop after the first checkpoint past this many minutes (rerun to resume).
     #[arg(long)]
     max_minutes: Option<f64>,
+    /// Stop at the first checkpoint whose evaluated return reaches this (e.g. 3000 for Hopper).
+    #[arg(long)]
+    stop_at_return: Option<f64>,
     /// Start from the final networks of another run dir (fine-tuning in new dynamics).
     #[arg(long)]
     init_from: Option<PathBuf>,
@@ -1117,7 +1120,11 @@ fn run(cli: Cli) -> Result<()> {
             };
             let dir = behavior::run_dir(&a.root, a.env, &dynamics);
             let command = std::env::args().collect::<Vec<_>>().join(" ");
-            let piece = behavior::Piece { steps: a.steps, max_seconds: a.max_minutes.map(|m| m * 60.0) };
+            let piece = behavior::Piece {
+                steps: a.steps,
+                max_seconds: a.max_minutes.map(|m| m * 60.0),
+                stop_at_return: a.stop_at_return,
+            };
             let ix = behavior::train(&dir, &cfg, piece, &command)?;
             if let Some(c) = ix.checkpoints.last() {
                 println!(

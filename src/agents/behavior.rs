@@ -344,6 +344,9 @@ pub struct Piece {
     pub steps: u64,
     /// Stop after the first checkpoint past this many wall seconds (to run in pieces).
     pub max_seconds: Option<f64>,
+    /// Stop at the first checkpoint whose evaluated return reaches this (D4RL's expert aim:
+    /// Hopper 3000, Walker2d 4000), so the final checkpoint — the expert — is one that got there.
+    pub stop_at_return: Option<f64>,
 }
 
 /// Trains (or resumes) the run in `dir`. Returns the index as of the last checkpoint.
@@ -404,6 +407,15 @@ pub fn train(dir: &Path, cfg: &RunConfig, piece: Piece, command: &str) -> Result
             write_index(dir, &index)?;
             interval = Instant::now();
             updates_in_interval = 0;
+            if let Some(r) = piece.stop_at_return
+                && index.checkpoints.last().is_some_and(|c| c.eval_return_mean >= r)
+            {
+                tracing::info!(
+                    "step {}: evaluated return reached {r}; stopping (this checkpoint is the expert)",
+                    live.step
+                );
+                break;
+            }
             if piece.max_seconds.is_some_and(|m| t0.elapsed().as_secs_f64() >= m) {
                 tracing::info!("time budget reached at step {}; rerun the same command to resume", live.step);
                 break;
