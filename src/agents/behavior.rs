@@ -88,6 +88,20 @@ pub struct Index {
     pub commands: Vec<String>,
     /// Checkpoints in step order.
     pub checkpoints: Vec<Checkpoint>,
+    /// The actor the run started with (step 0; a fine-tuned run's starting policy).
+    #[serde(default)]
+    pub initial_actor: Option<String>,
+}
+
+/// What produced one interval of a medium-replay dataset.
+#[derive(Debug, Clone, Copy)]
+pub enum ReplayPart<'a> {
+    /// Uniform actions (SAC's start-up steps).
+    Random,
+    /// The run's starting actor (fine-tuned runs with no random start-up).
+    Initial(&'a str),
+    /// A checkpoint's policy.
+    Checkpoint(&'a Checkpoint),
 }
 
 impl Index {
@@ -120,12 +134,17 @@ impl Index {
             .min_by(|a, b| (a.eval_return_mean - goal).abs().total_cmp(&(b.eval_return_mean - goal).abs()))
     }
 
-    /// The checkpoints a medium-replay dataset is regenerated from: every one before the
-    /// medium point (the first interval used uniform-random actions: `None`).
-    pub fn replay_policies(&self) -> Vec<Option<&Checkpoint>> {
+    /// What a medium-replay dataset is regenerated from, one part per checkpoint interval up to
+    /// the medium point: the first interval's policy (uniform start-up actions, or the starting
+    /// actor of a run without them), then every checkpoint before medium.
+    pub fn replay_policies(&self) -> Vec<ReplayPart<'_>> {
         let Some(m) = self.medium() else { return vec![] };
-        let mut v: Vec<Option<&Checkpoint>> = vec![None];
-        v.extend(self.checkpoints.iter().filter(|c| c.step < m.step).map(Some));
+        let first = match (&self.initial_actor, self.config.sac.start_steps) {
+            (Some(f), 0) => ReplayPart::Initial(f),
+            _ => ReplayPart::Random,
+        };
+        let mut v = vec![first];
+        v.extend(self.checkpoints.iter().filter(|c| c.step < m.step).map(ReplayPart::Checkpoint));
         v
     }
 }
@@ -137,7 +156,12 @@ pub fn run_dir(root: &Path, env: EnvName, dynamics: &Dynamics) -> PathBuf {
 
 /// Loads a checkpoint's actor as a policy.
 pub fn load_policy(dir: &Path, ck: &Checkpoint, stochastic: bool) -> Result<SacPolicy> {
-    let p = dir.join(&ck.file);
+    load_actor(dir, &ck.file, &format!("sac@{}", ck.step), stochastic)
+}
+
+/// Loads an actor file (relative to the run dir) as a policy.
+pub fn load_actor(dir: &Path, file: &str, label: &str, stochastic: bool) -> Result<SacPolicy> {
+    let p = dir.join(file);
     let (t, meta) = safetensors::load(&p)?;
     let bad = |m: String| Error::Invalid(format!("{}: {m}", p.display()));
     if meta.get("format").map(String::as_str) != Some("cari-sac-actor") {
@@ -147,7 +171,7 @@ pub fn load_policy(dir: &Path, ck: &Checkpoint, stochastic: bool) -> Result<SacP
     let (sd, ad, h) = (num("state_dim")?, num("act_dim")?, num("hidden")?);
     let mut actor = Actor::new(sd, ad, h, &mut Rng::new(0));
     actor.net.take("actor", &t).map_err(bad)?;
-    Ok(SacPolicy { actor, stochastic, label: format!("sac@{}", ck.step) })
+    Ok(SacPolicy { actor, stochastic, label: label.to_string() })
 }
 
 fn save_actor(path: &Path, actor: &Actor, sd: usize, hidden: usize, step: u64) -> Result<()> {
@@ -373,8 +397,11 @@ pub fn train(dir: &Path, cfg: &RunConfig, piece: Piece, command: &str) -> Result
             steps: piece.steps,
             commands: vec![],
             checkpoints: vec![],
+            initial_actor: Some("checkpoints/step-0000000.safetensors".into()),
         };
-        (Live::fresh(cfg, &model)?, ix)
+        let live = Live::fresh(cfg, &model)?;
+        save_actor(&dir.join("checkpoints/step-0000000.safetensors"), &live.sac.actor, cfg.env.obs_dim(), cfg.sac.hidden, 0)?;
+        (live, ix)
     };
     index.steps = piece.steps;
     index.commands.push(command.to_string());
@@ -656,14 +683,19 @@ pub fn level_plan(dir: &Path, level: &str, rows: usize) -> Result<LevelPlan> {
             for (k, p) in pols.iter().enumerate() {
                 let share = rows / n + usize::from(k < rows % n);
                 match p {
-                    None => parts.push((Box::new(crate::envs::eval::RandomPolicy), share)),
-                    Some(ck) => {
+                    ReplayPart::Random => parts.push((Box::new(crate::envs::eval::RandomPolicy), share)),
+                    ReplayPart::Initial(f) => {
+                        files.push(dir.join(f));
+                        parts.push((Box::new(load_actor(dir, f, "sac@0", true)?), share));
+                    }
+                    ReplayPart::Checkpoint(ck) => {
                         files.push(dir.join(&ck.file));
                         parts.push((sac(ck)?, share));
                     }
                 }
             }
-            (format!("sac replay: random + {} checkpoints before medium @ step {}", n - 1, medium.step), parts)
+            let first = if matches!(pols[0], ReplayPart::Random) { "random" } else { "the starting actor" };
+            (format!("sac replay: {first} + {} checkpoints before medium @ step {}", n - 1, medium.step), parts)
         }
         other => {
             return Err(Error::Invalid(format!("unknown behaviour level `{other}` (expected one of {LEVELS:?})")));
