@@ -400,7 +400,13 @@ pub fn train(dir: &Path, cfg: &RunConfig, piece: Piece, command: &str) -> Result
             initial_actor: Some("checkpoints/step-0000000.safetensors".into()),
         };
         let live = Live::fresh(cfg, &model)?;
-        save_actor(&dir.join("checkpoints/step-0000000.safetensors"), &live.sac.actor, cfg.env.obs_dim(), cfg.sac.hidden, 0)?;
+        save_actor(
+            &dir.join("checkpoints/step-0000000.safetensors"),
+            &live.sac.actor,
+            cfg.env.obs_dim(),
+            cfg.sac.hidden,
+            0,
+        )?;
         (live, ix)
     };
     index.steps = piece.steps;
