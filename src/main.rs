@@ -626,9 +626,13 @@ struct ReplayArgs {
 struct EvaluateArgs {
     #[command(flatten)]
     env: EnvArgs,
-    /// Policy to evaluate.
+    /// Policy to evaluate (without --actor).
     #[arg(long, value_enum, default_value_t = PolicyArg::Random)]
     policy: PolicyArg,
+    /// A SAC actor checkpoint (data/behavior/<run>/checkpoints/step-*.safetensors), acting
+    /// deterministically: how a behaviour policy does in other dynamics.
+    #[arg(long)]
+    actor: Option<PathBuf>,
     /// Episodes.
     #[arg(long, default_value_t = 100)]
     episodes: usize,
@@ -826,7 +830,14 @@ fn run(cli: Cli) -> Result<()> {
         }
         Cmd::Evaluate(a) => {
             let model = a.env.model()?;
-            let p = policy(a.policy);
+            let p: Box<dyn Policy> = match &a.actor {
+                Some(f) => {
+                    let dir = f.parent().unwrap_or(std::path::Path::new("."));
+                    let name = f.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+                    Box::new(cari::agents::behavior::load_actor(dir, &name, &format!("sac {}", f.display()), false)?)
+                }
+                None => policy(a.policy),
+            };
             let r = evaluate(&model, p.as_ref(), a.episodes, a.seed)?;
             if a.json {
                 println!("{}", serde_json::to_string_pretty(&r)?);

@@ -60,6 +60,22 @@ fn sac_in_pieces_equals_one_go_and_its_datasets_are_reproducible() {
     let err = t.fails(&other);
     assert!(err.contains("different config"), "{err}");
 
+    // A checkpoint evaluated in other dynamics (deterministic actor).
+    std::fs::write(t.path("torso3.toml"), "[dynamics]\nbody_mass = { torso = 3.0 }\n").unwrap();
+    let ck = t.path("one/hopper-original/checkpoints/step-0001500.safetensors");
+    let out = t.ok(&[
+        "evaluate",
+        "--env",
+        "hopper",
+        "--dynamics",
+        "torso3.toml",
+        "--actor",
+        ck.to_str().unwrap(),
+        "--episodes",
+        "3",
+    ]);
+    assert!(out.contains("(torso_mass_x3): 3 episodes"), "{out}");
+
     // Datasets from the checkpoints: identical bytes for any thread count.
     let run = t.path("one/hopper-original");
     let run = run.to_str().unwrap();
