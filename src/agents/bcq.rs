@@ -12,6 +12,7 @@ use crate::envs::eval::Policy;
 use crate::error::{Error, Result};
 use crate::models::cvae::{Cvae, CvaeConfig};
 use crate::nn::Adam;
+use crate::nn::concat_cols;
 use crate::nn::dense::Activation;
 use crate::nn::mlp::Mlp;
 use crate::rng::Rng;
@@ -100,23 +101,6 @@ pub struct Bcq {
     opt_vae: Adam,
 }
 
-fn cat(a: &[f32], da: usize, b: &[f32], db: usize) -> Vec<f32> {
-    let rows = a.len() / da;
-    let mut v = Vec::with_capacity(rows * (da + db));
-    for r in 0..rows {
-        v.extend_from_slice(&a[r * da..(r + 1) * da]);
-        v.extend_from_slice(&b[r * db..(r + 1) * db]);
-    }
-    v
-}
-
-fn soft_update(target: &mut Mlp, src: &Mlp, tau: f32) {
-    for (t, s) in target.layers.iter_mut().zip(&src.layers) {
-        t.w.iter_mut().zip(&s.w).for_each(|(a, b)| *a = tau * b + (1.0 - tau) * *a);
-        t.b.iter_mut().zip(&s.b).for_each(|(a, b)| *a = tau * b + (1.0 - tau) * *a);
-    }
-}
-
 impl Bcq {
     /// Fresh networks for states of width `sd` and actions of width `ad`.
     pub fn new(cfg: BcqConfig, sd: usize, ad: usize, seed: u64) -> Self {
@@ -146,7 +130,7 @@ impl Bcq {
 
     /// Perturbed actions clamp(a + φ·ξ([s, a]), ±1).
     fn perturb(&self, net: &Mlp, s: &[f32], a: &[f32]) -> Vec<f32> {
-        let out = net.forward_par(&cat(s, self.sd, a, self.ad), a.len() / self.ad, SHARDS);
+        let out = net.forward_par(&concat_cols(s, self.sd, a, self.ad), a.len() / self.ad, SHARDS);
         a.iter().zip(&out).map(|(x, o)| (x + self.cfg.phi * o).clamp(-1.0, 1.0)).collect()
     }
 
@@ -175,7 +159,7 @@ impl Bcq {
         }
         let a2 = self.vae.sample_par(&s2r, rng, SHARDS);
         let a2p = self.perturb(&self.actor_t, &s2r, &a2);
-        let x2 = cat(&s2r, sd, &a2p, ad);
+        let x2 = concat_cols(&s2r, sd, &a2p, ad);
         let (t1, t2) =
             rayon::join(|| self.q1_t.forward_par(&x2, b * k, SHARDS), || self.q2_t.forward_par(&x2, b * k, SHARDS));
         let lam = self.cfg.lambda;
@@ -188,7 +172,7 @@ impl Bcq {
             }
             y.push(r[i] + not_done[i] * self.cfg.gamma * best);
         }
-        let x = cat(s, sd, a, ad);
+        let x = concat_cols(s, sd, a, ad);
         let mut critic_loss = 0.0f64;
         let mut q_mean = 0.0f64;
         for (net, opt, first) in [(&mut self.q1, &mut self.opt_q1, true), (&mut self.q2, &mut self.opt_q2, false)] {
@@ -221,10 +205,10 @@ impl Bcq {
         }
         // 3. Actor: maximise Q1(s, ξ(s, a_vae)).
         let av = self.vae.sample(s, rng);
-        let xa = cat(s, sd, &av, ad);
+        let xa = concat_cols(s, sd, &av, ad);
         let out = self.actor.forward(&xa, b);
         let pert: Vec<f32> = av.iter().zip(&out).map(|(x, o)| (x + self.cfg.phi * o).clamp(-1.0, 1.0)).collect();
-        let xq = cat(s, sd, &pert, ad);
+        let xq = concat_cols(s, sd, &pert, ad);
         let qv = std::cell::Cell::new(0.0f64);
         let (_, dxq) = self.q1.grad(
             &xq,
@@ -247,9 +231,9 @@ impl Bcq {
         self.actor.apply(&mut self.opt_actor, &ga);
         // 4. Targets.
         let tau = self.cfg.tau;
-        soft_update(&mut self.q1_t, &self.q1, tau);
-        soft_update(&mut self.q2_t, &self.q2, tau);
-        soft_update(&mut self.actor_t, &self.actor, tau);
+        self.q1_t.soft_update(&self.q1, tau);
+        self.q2_t.soft_update(&self.q2, tau);
+        self.actor_t.soft_update(&self.actor, tau);
         let log = StepLog {
             critic_loss,
             actor_loss: -qv.get(),
@@ -324,7 +308,7 @@ impl Bcq {
         }
         let a = self.vae.sample_par(&sr, rng, SHARDS);
         let p = self.perturb(&self.actor, &sr, &a);
-        let q = self.q1.forward_par(&cat(&sr, sd, &p, ad), n, SHARDS);
+        let q = self.q1.forward_par(&concat_cols(&sr, sd, &p, ad), n, SHARDS);
         let best = (0..n).max_by(|x, y| q[*x].total_cmp(&q[*y]).then(y.cmp(x))).expect("n > 0");
         p[best * ad..(best + 1) * ad].to_vec()
     }

@@ -14,6 +14,7 @@
 
 use crate::envs::eval::Policy;
 use crate::error::{Error, Result};
+use crate::nn::concat_cols;
 use crate::nn::dense::Activation;
 use crate::nn::mlp::Mlp;
 use crate::nn::safetensors::F32Tensor;
@@ -202,23 +203,6 @@ pub struct Sac {
     opt_alpha: Adam,
 }
 
-fn cat(a: &[f32], da: usize, b: &[f32], db: usize) -> Vec<f32> {
-    let rows = a.len() / da;
-    let mut v = Vec::with_capacity(rows * (da + db));
-    for r in 0..rows {
-        v.extend_from_slice(&a[r * da..(r + 1) * da]);
-        v.extend_from_slice(&b[r * db..(r + 1) * db]);
-    }
-    v
-}
-
-fn soft_update(target: &mut Mlp, src: &Mlp, tau: f32) {
-    for (t, s) in target.layers.iter_mut().zip(&src.layers) {
-        t.w.iter_mut().zip(&s.w).for_each(|(a, b)| *a = tau * b + (1.0 - tau) * *a);
-        t.b.iter_mut().zip(&s.b).for_each(|(a, b)| *a = tau * b + (1.0 - tau) * *a);
-    }
-}
-
 /// One MSE step of a critic towards `y`; returns (loss, mean Q).
 fn critic_step(net: &mut Mlp, opt: &mut Adam, x: &[f32], y: &[f32]) -> (f64, f64) {
     let b = y.len();
@@ -298,11 +282,11 @@ impl Sac {
         let alpha = self.alpha();
         // 1. Critic targets with a fresh a′ ~ π(·|s′).
         let (a2, lp2) = self.actor.sample(s2, b, rng);
-        let x2 = cat(s2, sd, &a2, ad);
+        let x2 = concat_cols(s2, sd, &a2, ad);
         let (t1, t2) = rayon::join(|| self.q1_t.forward(&x2, b), || self.q2_t.forward(&x2, b));
         let y: Vec<f32> =
             (0..b).map(|i| r[i] + self.cfg.gamma * not_done[i] * (t1[i].min(t2[i]) - alpha * lp2[i])).collect();
-        let x = cat(s, sd, a, ad);
+        let x = concat_cols(s, sd, a, ad);
         let Sac { q1, q2, opt_q1, opt_q2, .. } = self;
         let ((l1, qm), (l2, _)) = rayon::join(|| critic_step(q1, opt_q1, &x, &y), || critic_step(q2, opt_q2, &x, &y));
         // 2. Actor: minimise E[α·log π(ã|s) − min Q(s, ã)], ã = tanh(μ + σε) (reparameterised).
@@ -314,7 +298,7 @@ impl Sac {
             b,
             |out| {
                 let smp = self.actor.sample_with(out, &eps);
-                let xq = cat(s, sd, &smp.a, ad);
+                let xq = concat_cols(s, sd, &smp.a, ad);
                 let ones = |q: &[f32]| vec![1.0f32; q.len()];
                 let ((v1, g1), (v2, g2)) =
                     rayon::join(|| self.q1.input_grad(&xq, b, ones), || self.q2.input_grad(&xq, b, ones));
@@ -351,8 +335,8 @@ impl Sac {
         self.opt_alpha.step(&mut [&mut la[..]], &[&[g_alpha][..]]);
         self.log_alpha = la[0];
         // 4. Targets.
-        soft_update(&mut self.q1_t, &self.q1, self.cfg.tau);
-        soft_update(&mut self.q2_t, &self.q2, self.cfg.tau);
+        self.q1_t.soft_update(&self.q1, self.cfg.tau);
+        self.q2_t.soft_update(&self.q2, self.cfg.tau);
         let log = SacLog {
             critic_loss: l1 + l2,
             actor_loss: actor_loss.get(),
@@ -516,14 +500,14 @@ mod tests {
         let alpha = sac.alpha();
         let loss_of = |out: &[f32]| -> f64 {
             let smp = sac.actor.sample_with(out, &eps);
-            let xq = cat(&s, sd, &smp.a, ad);
+            let xq = concat_cols(&s, sd, &smp.a, ad);
             let (q1, q2) = (sac.q1.forward(&xq, b), sac.q2.forward(&xq, b));
             (0..b).map(|i| (alpha * smp.logp[i] - q1[i].min(q2[i])) as f64).sum::<f64>() / b as f64
         };
         let out = sac.actor.net.forward(&s, b);
         // The analytic d(loss)/d(out), computed as in `update`.
         let smp = sac.actor.sample_with(&out, &eps);
-        let xq = cat(&s, sd, &smp.a, ad);
+        let xq = concat_cols(&s, sd, &smp.a, ad);
         let ones = |q: &[f32]| vec![1.0f32; q.len()];
         let ((v1, g1), (v2, g2)) = (sac.q1.input_grad(&xq, b, ones), sac.q2.input_grad(&xq, b, ones));
         for i in 0..b {

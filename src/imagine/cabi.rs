@@ -12,6 +12,7 @@ use super::{ActionSource, RolloutStats, finish_chunk, run_waves};
 use crate::data::Transitions;
 use crate::error::{Error, Result};
 use crate::models::Ensemble;
+use crate::nn::concat_cols;
 use crate::rng::Rng;
 use serde::{Deserialize, Serialize};
 
@@ -84,16 +85,6 @@ fn recheck(model: &Ensemble, x: &[f32], n: usize, members: &[usize], rng: &mut R
     out
 }
 
-fn cat(a: &[f32], da: usize, b: &[f32], db: usize) -> Vec<f32> {
-    let n = a.len() / da;
-    let mut v = Vec::with_capacity(n * (da + db));
-    for r in 0..n {
-        v.extend_from_slice(&a[r * da..(r + 1) * da]);
-        v.extend_from_slice(&b[r * db..(r + 1) * db]);
-    }
-    v
-}
-
 fn sample_actions(p: &ActionSource, s: &[f32], n: usize, ad: usize, rng: &mut Rng) -> Vec<f32> {
     match p {
         ActionSource::Uniform => (0..n * ad).map(|_| rng.range(-1.0, 1.0) as f32).collect(),
@@ -132,13 +123,13 @@ fn chunk(data: &Transitions, m: &Bidirectional, cfg: &CabiImagine, seed: u64, k:
         };
         for h in 0..cfg.horizon {
             let acts = sample_actions(policy, &cur, n, ad, &mut rng);
-            let x = cat(&cur, od, &acts, ad);
+            let x = concat_cols(&cur, od, &acts, ad);
             let pick: Vec<usize> = (0..n).map(|_| rng.below(model.elites.len() as u64) as usize).collect();
             let (y, dis) = predict(model, &x, n, &pick, &mut rng);
             let d = model.out;
             let other: Vec<f32> = (0..n * od).map(|i| cur[i] + y[(i / od) * d + 1 + i % od]).collect();
             let members: Vec<usize> = pick.iter().map(|&p| model.elites[p]).collect();
-            let back = recheck(check, &cat(&other, od, &acts, ad), n, &members, &mut rng);
+            let back = recheck(check, &concat_cols(&other, od, &acts, ad), n, &members, &mut rng);
             let mut scored: Vec<(f32, usize)> = (0..n)
                 .map(|r| {
                     let err = (0..od)

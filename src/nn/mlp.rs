@@ -172,6 +172,14 @@ impl Mlp {
         }
     }
 
+    /// Polyak averaging towards `src` (target networks): θ ← τ·θ_src + (1 − τ)·θ.
+    pub fn soft_update(&mut self, src: &Mlp, tau: f32) {
+        for (t, s) in self.layers.iter_mut().zip(&src.layers) {
+            t.w.iter_mut().zip(&s.w).for_each(|(a, b)| *a = tau * b + (1.0 - tau) * *a);
+            t.b.iter_mut().zip(&s.b).for_each(|(a, b)| *a = tau * b + (1.0 - tau) * *a);
+        }
+    }
+
     /// Reads weights written by [`Mlp::put`] into a net of the same shape.
     pub fn take(&mut self, prefix: &str, t: &BTreeMap<String, F32Tensor>) -> Result<(), String> {
         for (i, l) in self.layers.iter_mut().enumerate() {

@@ -39,3 +39,14 @@ pub fn softplus(x: f32) -> f32 {
         x.exp().ln_1p()
     }
 }
+
+/// Row-wise concatenation `[a | b]` of `[rows, da]` and `[rows, db]` (critic inputs [s, a]).
+pub fn concat_cols(a: &[f32], da: usize, b: &[f32], db: usize) -> Vec<f32> {
+    let rows = a.len() / da.max(1);
+    let mut v = Vec::with_capacity(rows * (da + db));
+    for r in 0..rows {
+        v.extend_from_slice(&a[r * da..(r + 1) * da]);
+        v.extend_from_slice(&b[r * db..(r + 1) * db]);
+    }
+    v
+}

@@ -521,11 +521,7 @@ pub fn train_bcq(
     let mut first = 1;
     let state_file = resume.map(|d| d.join("state.safetensors"));
     if let Some(f) = state_file.as_ref().filter(|f| f.is_file()) {
-        let (t, meta) = crate::nn::safetensors::load(f)?;
-        let bad = |m: String| Error::Invalid(format!("{}: {m}", f.display()));
-        agent.take(&t).map_err(bad)?;
-        let st: ResumeMeta<CurveRow> = serde_json::from_str(meta.get("resume").map_or("", String::as_str))
-            .map_err(|e| bad(format!("resume metadata: {e}")))?;
+        let st: ResumeMeta<CurveRow> = load_resume(f, |t| agent.take(t))?;
         rng = crate::rng::Rng::from_state(st.rng);
         (rows, train_s, first) = (st.rows, st.train_s, st.step + 1);
         tracing::info!("train bcq: resuming at step {first} from {}", f.display());
@@ -623,6 +619,18 @@ fn save_resume<R: serde::Serialize>(
     crate::nn::safetensors::save(f, &t, &m)
 }
 
+/// Reads a state written by [`save_resume`]: `take` restores the tensors, the rest is returned.
+fn load_resume<R: serde::de::DeserializeOwned>(
+    f: &Path,
+    take: impl FnOnce(&BTreeMap<String, crate::nn::safetensors::F32Tensor>) -> std::result::Result<(), String>,
+) -> Result<ResumeMeta<R>> {
+    let (t, meta) = crate::nn::safetensors::load(f)?;
+    let bad = |m: String| Error::Invalid(format!("{}: {m}", f.display()));
+    take(&t).map_err(bad)?;
+    serde_json::from_str(meta.get("resume").map_or("", String::as_str))
+        .map_err(|e| bad(format!("resume metadata: {e}")))
+}
+
 /// Writes a learning curve as `curve.csv` and `curve.parquet`: a `step` column, then `names`.
 fn write_curve(dir: &Path, names: &[&str], rows: &[(u64, Vec<f64>)]) -> Result<()> {
     use arrow_array::{ArrayRef, Float64Array, UInt64Array};
@@ -691,11 +699,7 @@ pub fn train_bc(
     let mut first = 1;
     let state_file = resume.map(|d| d.join("state.safetensors"));
     if let Some(f) = state_file.as_ref().filter(|f| f.is_file()) {
-        let (t, meta) = crate::nn::safetensors::load(f)?;
-        let bad = |m: String| Error::Invalid(format!("{}: {m}", f.display()));
-        agent.take(&t).map_err(bad)?;
-        let st: ResumeMeta<(u64, Vec<f64>)> = serde_json::from_str(meta.get("resume").map_or("", String::as_str))
-            .map_err(|e| bad(format!("resume metadata: {e}")))?;
+        let st: ResumeMeta<(u64, Vec<f64>)> = load_resume(f, |t| agent.take(t))?;
         rng = crate::rng::Rng::from_state(st.rng);
         (curve, train_s, first) = (st.rows, st.train_s, st.step + 1);
         tracing::info!("train bc: resuming at step {first} from {}", f.display());
