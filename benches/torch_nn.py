@@ -18,6 +18,30 @@ def flops(widths, b):
     return 3 * fwd - 2 * b * widths[0][0] * widths[0][1]
 
 
+class VAE(torch.nn.Module):
+    """BCQ's CVAE (sfujim/BCQ): encoder 750-750, latent `lat`, log-std clamp [-4, 15], decoder
+    750-750 -> tanh; decode() without z samples z ~ N(0, I) clipped to +-0.5. Shared by the
+    `cvae` and `bcq` workloads."""
+
+    def __init__(self, sd, ad, lat):
+        super().__init__()
+        self.lat = lat
+        self.e1, self.e2 = torch.nn.Linear(sd + ad, 750), torch.nn.Linear(750, 750)
+        self.mean, self.log_std = torch.nn.Linear(750, lat), torch.nn.Linear(750, lat)
+        self.d1, self.d2, self.d3 = torch.nn.Linear(sd + lat, 750), torch.nn.Linear(750, 750), torch.nn.Linear(750, ad)
+
+    def forward(self, s, a):
+        z = torch.relu(self.e2(torch.relu(self.e1(torch.cat([s, a], 1)))))
+        mean, log_std = self.mean(z), self.log_std(z).clamp(-4, 15)
+        std = torch.exp(log_std)
+        return self.decode(s, mean + std * torch.randn_like(std)), mean, std
+
+    def decode(self, s, z=None):
+        if z is None:
+            z = torch.randn((s.shape[0], self.lat)).clamp(-0.5, 0.5)
+        return torch.tanh(self.d3(torch.relu(self.d2(torch.relu(self.d1(torch.cat([s, z], 1)))))))
+
+
 if workload == "gemm":
     a = np.random.default_rng(1).standard_normal((1000, 750), dtype=np.float32)
     b = np.random.default_rng(2).standard_normal((750, 750), dtype=np.float32)
@@ -99,22 +123,7 @@ elif workload == "ensemble":
 elif workload == "cvae":
     sd, ad, lat, b = 17, 6, 12, 100
 
-    class VAE(torch.nn.Module):
-        def __init__(self):
-            super().__init__()
-            self.e1, self.e2 = torch.nn.Linear(sd + ad, 750), torch.nn.Linear(750, 750)
-            self.mean, self.log_std = torch.nn.Linear(750, lat), torch.nn.Linear(750, lat)
-            self.d1, self.d2, self.d3 = torch.nn.Linear(sd + lat, 750), torch.nn.Linear(750, 750), torch.nn.Linear(750, ad)
-
-        def forward(self, s, a):
-            z = torch.relu(self.e2(torch.relu(self.e1(torch.cat([s, a], 1)))))
-            mean, log_std = self.mean(z), self.log_std(z).clamp(-4, 15)
-            std = torch.exp(log_std)
-            z = mean + std * torch.randn_like(std)
-            u = torch.tanh(self.d3(torch.relu(self.d2(torch.relu(self.d1(torch.cat([s, z], 1)))))))
-            return u, mean, std
-
-    vae = VAE()
+    vae = VAE(sd, ad, lat)
     opt = torch.optim.Adam(vae.parameters(), lr=1e-3)
     n = 10000
     S, A = torch.randn(n, sd), torch.tanh(torch.randn(n, ad)) * 0.9
@@ -155,26 +164,8 @@ elif workload == "bcq":
             x = torch.cat([s, a], 1)
             return self.l3(F.relu(self.l2(F.relu(self.l1(x))))), self.l6(F.relu(self.l5(F.relu(self.l4(x)))))
 
-    class VAE(torch.nn.Module):
-        def __init__(self):
-            super().__init__()
-            self.e1, self.e2 = torch.nn.Linear(sd + ad, 750), torch.nn.Linear(750, 750)
-            self.mean, self.log_std = torch.nn.Linear(750, lat), torch.nn.Linear(750, lat)
-            self.d1, self.d2, self.d3 = torch.nn.Linear(sd + lat, 750), torch.nn.Linear(750, 750), torch.nn.Linear(750, ad)
-
-        def forward(self, s, a):
-            z = F.relu(self.e2(F.relu(self.e1(torch.cat([s, a], 1)))))
-            mean, log_std = self.mean(z), self.log_std(z).clamp(-4, 15)
-            std = torch.exp(log_std)
-            return self.decode(s, mean + std * torch.randn_like(std)), mean, std
-
-        def decode(self, s, z=None):
-            if z is None:
-                z = torch.randn((s.shape[0], lat)).clamp(-0.5, 0.5)
-            return torch.tanh(self.d3(F.relu(self.d2(F.relu(self.d1(torch.cat([s, z], 1)))))))
-
     import copy
-    actor, critic, vae = Actor(), Critic(), VAE()
+    actor, critic, vae = Actor(), Critic(), VAE(sd, ad, lat)
     actor_t, critic_t = copy.deepcopy(actor), copy.deepcopy(critic)
     oa, oc, ov = (torch.optim.Adam(m.parameters(), lr=1e-3) for m in (actor, critic, vae))
     s, s2 = torch.randn(b, sd), torch.randn(b, sd)
