@@ -1017,15 +1017,15 @@ fn run(cli: Cli) -> Result<()> {
             };
             let bc = cari::agents::bc::BcConfig::default();
             let max_trace = (a.max_trace > 0).then_some(a.max_trace);
-            let resume = stage.resume_dir()?;
-            let r = Some(resume.as_path());
-            let outcome = stage.run(a.force, |tmp| match a.algo {
-                Algo::Bcq => cari::pipeline::stages::train_bcq(&a.data, None, a.env, &cfg, &budget, a.seed, tmp, r),
-                Algo::Bc => cari::pipeline::stages::train_bc(&a.data, a.env, &bc, &budget, max_trace, a.seed, tmp, r),
+            let outcome = stage.run_resumable(a.force, |tmp, resume| {
+                let r = Some(resume);
+                match a.algo {
+                    Algo::Bcq => cari::pipeline::stages::train_bcq(&a.data, None, a.env, &cfg, &budget, a.seed, tmp, r),
+                    Algo::Bc => {
+                        cari::pipeline::stages::train_bc(&a.data, a.env, &bc, &budget, max_trace, a.seed, tmp, r)
+                    }
+                }
             })?;
-            if outcome != Outcome::Skipped && resume.exists() {
-                std::fs::remove_dir_all(&resume)?;
-            }
             match outcome {
                 Outcome::Skipped => println!("{}: up to date, nothing to do", a.out.display()),
                 Outcome::Ran(_) => {

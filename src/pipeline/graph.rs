@@ -327,7 +327,8 @@ pub fn provenance(stage: &Stage) -> Result<Vec<(String, String)>> {
     Ok(vec![(parquet::KEY_PROVENANCE.to_string(), p.to_string())])
 }
 
-fn run_task(cfg: &PipelineConfig, p: &Planned, tmp: &Path) -> Result<Value> {
+/// `resume`: where a train stage keeps its resumable state (computed once by the caller).
+fn run_task(cfg: &PipelineConfig, p: &Planned, tmp: &Path, resume: Option<&Path>) -> Result<Value> {
     match &p.task {
         Task::Generate(side) => {
             let sc = side_cfg(cfg, *side);
@@ -443,7 +444,7 @@ fn run_task(cfg: &PipelineConfig, p: &Planned, tmp: &Path) -> Result<Value> {
                 cfg.train.trace_schedule.then_some(max_trace),
                 cfg.seed,
                 tmp,
-                Some(&p.stage.resume_dir()?),
+                resume,
             )
         }
         Task::Train => {
@@ -456,7 +457,7 @@ fn run_task(cfg: &PipelineConfig, p: &Planned, tmp: &Path) -> Result<Value> {
                 &cfg.train_budget(),
                 cfg.seed,
                 tmp,
-                Some(&p.stage.resume_dir()?),
+                resume,
             )
         }
         Task::CheckModel => {
@@ -542,12 +543,10 @@ pub fn run(
             Status::Changed(why) => tracing::info!("{}: rerunning because {}", p.stage.name, why.join("; ")),
             Status::Blocked(_) => tracing::info!("{}: running (its inputs were just made)", p.stage.name),
         }
-        let resume = matches!(p.task, Task::Train).then(|| p.stage.resume_dir()).transpose()?;
-        let o = p.stage.run(f, |tmp| run_task(cfg, &p, tmp))?;
-        // A finished train stage no longer needs its resumable state.
-        if let Some(r) = resume.filter(|r| o != Outcome::Skipped && r.exists()) {
-            std::fs::remove_dir_all(&r).map_err(|e| Error::io(&r, e))?;
-        }
+        let o = match p.task {
+            Task::Train => p.stage.run_resumable(f, |tmp, resume| run_task(cfg, &p, tmp, Some(resume)))?,
+            _ => p.stage.run(f, |tmp| run_task(cfg, &p, tmp, None))?,
+        };
         if o == Outcome::Skipped {
             tracing::info!("{}: up to date, skipped", p.stage.name);
         }

@@ -309,6 +309,23 @@ impl Stage {
         Ok(parent.join(format!(".{name}.resume-{}", &key[..16])))
     }
 
+    /// [`Stage::run`] for long stages that checkpoint as they go: `work` also gets the
+    /// [`Stage::resume_dir`] (derived only when the stage runs). The dir survives a failed or
+    /// killed run, so the next attempt resumes, and is removed once the stage has succeeded.
+    pub fn run_resumable(&self, force: bool, work: impl FnOnce(&Path, &Path) -> Result<Value>) -> Result<Outcome> {
+        let mut resume = None;
+        let o = self.run(force, |tmp| {
+            let r = self.resume_dir()?;
+            let v = work(tmp, &r);
+            resume = Some(r);
+            v
+        })?;
+        if let Some(r) = resume.filter(|r| r.exists()) {
+            std::fs::remove_dir_all(&r).at(&r)?;
+        }
+        Ok(o)
+    }
+
     /// Runs the stage unless it is up to date (or `force`). `work` writes its outputs into the
     /// temp dir it is given and returns the stage metrics.
     pub fn run(&self, force: bool, work: impl FnOnce(&Path) -> Result<Value>) -> Result<Outcome> {

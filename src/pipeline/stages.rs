@@ -281,10 +281,14 @@ pub fn imagine_cabi(
     let t = parquet::read_table(data)?;
     let mut fwd = None;
     let mut bwd = None;
-    for path in models {
+    let mut first_is_forward = false;
+    for (k, path) in models.iter().enumerate() {
         let (m, meta) = Ensemble::load(path)?;
         match meta.get("direction").map(String::as_str) {
-            Some("forward") => fwd = Some(m),
+            Some("forward") => {
+                first_is_forward |= k == 0;
+                fwd = Some(m)
+            }
             Some("reverse") => bwd = Some(m),
             other => return Err(Error::Invalid(format!("{}: unknown direction {other:?}", path.display()))),
         }
@@ -300,7 +304,6 @@ pub fn imagine_cabi(
             pol[k] = Some(Cvae::load(p)?.0);
         }
     }
-    let first_is_forward = Ensemble::load(models[0])?.1.get("direction").map(String::as_str) == Some("forward");
     fn src(c: &Option<Cvae>) -> ActionSource<'_> {
         match c {
             Some(c) => ActionSource::Cvae(c),
