@@ -92,6 +92,24 @@ fn band(cells: &[&Cell]) -> Vec<(f64, f64, f64)> {
         .collect()
 }
 
+/// The legend every figure uses (upper left, translucent), then the drawing is flushed.
+fn legend_and_present<'a, DB: DrawingBackend + 'a, CT: plotters::coord::CoordTranslate>(
+    chart: &mut ChartContext<'a, DB, CT>,
+    root: &DrawingArea<DB, Shift>,
+) -> Result<()>
+where
+    DB::ErrorType: 'static,
+{
+    chart
+        .configure_series_labels()
+        .background_style(WHITE.mix(0.85))
+        .border_style(BLACK.mix(0.3))
+        .position(SeriesLabelPosition::UpperLeft)
+        .draw()
+        .map_err(perr)?;
+    root.present().map_err(perr)
+}
+
 type Series = Vec<(String, Vec<(f64, f64, f64)>)>;
 
 fn draw_lines<DB: DrawingBackend>(
@@ -147,15 +165,7 @@ where
             .label(name.clone())
             .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], c.stroke_width(3)));
     }
-    chart
-        .configure_series_labels()
-        .background_style(WHITE.mix(0.85))
-        .border_style(BLACK.mix(0.3))
-        .position(SeriesLabelPosition::UpperLeft)
-        .draw()
-        .map_err(perr)?;
-    root.present().map_err(perr)?;
-    Ok(())
+    legend_and_present(&mut chart, &root)
 }
 
 /// `curves/<variant>.{svg,png}`: one line per method (mean over seeds) with a ±std band.
@@ -249,15 +259,7 @@ where
             }
         }
     }
-    chart
-        .configure_series_labels()
-        .background_style(WHITE.mix(0.85))
-        .border_style(BLACK.mix(0.3))
-        .position(SeriesLabelPosition::UpperLeft)
-        .draw()
-        .map_err(perr)?;
-    root.present().map_err(perr)?;
-    Ok(())
+    legend_and_present(&mut chart, &root)
 }
 
 /// `table1.{svg,png}`: grouped bars of the final score per variant and method.
