@@ -7,6 +7,7 @@
 //! Batches mix real and imagined rows (ROMI: 90 : 10). Every random draw comes from streams of
 //! the seed; network arithmetic is independent of the thread count.
 
+use super::Batch;
 use crate::data::Transitions;
 use crate::envs::eval::Policy;
 use crate::error::{Error, Result};
@@ -135,15 +136,8 @@ impl Bcq {
     }
 
     /// One gradient step on a batch (s, a, r, s′, not_done) with its own noise stream.
-    pub fn step(
-        &mut self,
-        s: &[f32],
-        a: &[f32],
-        r: &[f32],
-        s2: &[f32],
-        not_done: &[f32],
-        rng: &mut Rng,
-    ) -> Result<StepLog> {
+    pub fn step(&mut self, batch: &Batch, rng: &mut Rng) -> Result<StepLog> {
+        let Batch { s, a, r, s2, not_done } = batch;
         let (sd, ad) = (self.sd, self.ad);
         let b = r.len();
         // 1. VAE.
@@ -343,7 +337,6 @@ pub fn real_cdf(real: &Transitions, weighted: bool) -> Option<Vec<f64>> {
 
 /// Draws a training batch: `n_img` rows from `imagined` (if any) and the rest from `real`,
 /// uniformly or ∝ `real_cdf` (ROMI's prioritised real buffer; with replacement).
-#[allow(clippy::type_complexity)]
 pub fn sample_batch(
     real: &Transitions,
     real_cdf: Option<&[f64]>,
@@ -351,9 +344,9 @@ pub fn sample_batch(
     batch: usize,
     n_img: usize,
     rng: &mut Rng,
-) -> (Vec<f32>, Vec<f32>, Vec<f32>, Vec<f32>, Vec<f32>) {
+) -> Batch {
     let (sd, ad) = (real.obs_dim, real.act_dim);
-    let (mut s, mut a, mut r, mut s2, mut nd) = (Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    let mut out = Batch::with_capacity(batch, sd, ad);
     let n_img = if imagined.is_some_and(|t| !t.is_empty()) { n_img.min(batch) } else { 0 };
     for k in 0..batch {
         let is_real = k < batch - n_img;
@@ -362,13 +355,15 @@ pub fn sample_batch(
             Some(cdf) if is_real => rng.weighted(cdf),
             _ => rng.below(t.len() as u64) as usize,
         };
-        s.extend_from_slice(&t.observations[i * sd..(i + 1) * sd]);
-        a.extend_from_slice(&t.actions[i * ad..(i + 1) * ad]);
-        r.push(t.rewards[i]);
-        s2.extend_from_slice(&t.next_observations[i * sd..(i + 1) * sd]);
-        nd.push(if t.terminals[i] { 0.0 } else { 1.0 });
+        out.push(
+            &t.observations[i * sd..(i + 1) * sd],
+            &t.actions[i * ad..(i + 1) * ad],
+            t.rewards[i],
+            &t.next_observations[i * sd..(i + 1) * sd],
+            if t.terminals[i] { 0.0 } else { 1.0 },
+        );
     }
-    (s, a, r, s2, nd)
+    out
 }
 
 #[cfg(test)]
@@ -388,7 +383,7 @@ mod tests {
         t.weight = Some(vec![0.0, 0.0, 1.0, 3.0]);
         let cdf = real_cdf(&t, true).unwrap();
         assert!(real_cdf(&t, false).is_none());
-        let (s, ..) = sample_batch(&t, Some(&cdf), None, 4000, 0, &mut Rng::new(5));
+        let s = sample_batch(&t, Some(&cdf), None, 4000, 0, &mut Rng::new(5)).s;
         assert!(s.iter().all(|v| *v >= 2.0), "zero-weight rows were drawn");
         let threes = s.iter().filter(|v| **v == 3.0).count() as f64 / 4000.0;
         assert!((threes - 0.75).abs() < 0.03, "share of the weight-3 row: {threes}");
@@ -418,8 +413,7 @@ mod tests {
         let mut agent = Bcq::new(cfg, sd, ad, 3);
         let mut rng = Rng::new(4);
         for _ in 0..600 {
-            let (s, a, rw, s2, nd) = sample_batch(&t, None, None, 100, 0, &mut rng);
-            agent.step(&s, &a, &rw, &s2, &nd, &mut rng).unwrap();
+            agent.step(&sample_batch(&t, None, None, 100, 0, &mut rng), &mut rng).unwrap();
         }
         let mut tot = 0.0;
         for _ in 0..200 {

@@ -354,8 +354,8 @@ impl Live {
         }
         let updates = n * cfg.sac.updates_per_step;
         for _ in 0..updates {
-            let (s, a, r, s2, nd) = self.replay.sample(cfg.sac.batch, &mut self.upd_rng);
-            self.last = self.sac.update(&s, &a, &r, &s2, &nd, &mut self.upd_rng)?;
+            let batch = self.replay.sample(cfg.sac.batch, &mut self.upd_rng);
+            self.last = self.sac.update(&batch, &mut self.upd_rng)?;
         }
         Ok(updates as u64)
     }

@@ -12,6 +12,7 @@
 //! freshly sampled. Every random draw comes from a stream of the seed; arithmetic does not
 //! depend on the thread count.
 
+use super::Batch;
 use crate::envs::eval::Policy;
 use crate::error::{Error, Result};
 use crate::nn::concat_cols;
@@ -268,15 +269,8 @@ impl Sac {
 
     /// One gradient step on a batch (s, a, r, s′, not_done): critics, then actor and α
     /// (Spinning Up's order), then the targets.
-    pub fn update(
-        &mut self,
-        s: &[f32],
-        a: &[f32],
-        r: &[f32],
-        s2: &[f32],
-        not_done: &[f32],
-        rng: &mut Rng,
-    ) -> Result<SacLog> {
+    pub fn update(&mut self, batch: &Batch, rng: &mut Rng) -> Result<SacLog> {
+        let Batch { s, a, r, s2, not_done } = batch;
         let (sd, ad) = (self.sd, self.ad);
         let b = r.len();
         let alpha = self.alpha();
@@ -430,23 +424,18 @@ impl Replay {
     }
 
     /// A uniform minibatch (with replacement): (s, a, r, s′, not_done).
-    #[allow(clippy::type_complexity)]
-    pub fn sample(&self, batch: usize, rng: &mut Rng) -> (Vec<f32>, Vec<f32>, Vec<f32>, Vec<f32>, Vec<f32>) {
+    pub fn sample(&self, batch: usize, rng: &mut Rng) -> Batch {
         let (sd, ad) = (self.sd, self.ad);
-        let mut out = (
-            Vec::with_capacity(batch * sd),
-            Vec::with_capacity(batch * ad),
-            Vec::with_capacity(batch),
-            Vec::with_capacity(batch * sd),
-            Vec::with_capacity(batch),
-        );
+        let mut out = Batch::with_capacity(batch, sd, ad);
         for _ in 0..batch {
             let i = rng.below(self.len as u64) as usize;
-            out.0.extend_from_slice(&self.s[i * sd..(i + 1) * sd]);
-            out.1.extend_from_slice(&self.a[i * ad..(i + 1) * ad]);
-            out.2.push(self.r[i]);
-            out.3.extend_from_slice(&self.s2[i * sd..(i + 1) * sd]);
-            out.4.push(self.nd[i]);
+            out.push(
+                &self.s[i * sd..(i + 1) * sd],
+                &self.a[i * ad..(i + 1) * ad],
+                self.r[i],
+                &self.s2[i * sd..(i + 1) * sd],
+                self.nd[i],
+            );
         }
         out
     }

@@ -5,6 +5,7 @@ use super::Adam;
 use super::dense::Activation;
 use super::gemm::gemm;
 use super::mlp::Mlp;
+use crate::agents::Batch;
 use crate::error::{Error, Result};
 use crate::models::cvae::{Cvae, CvaeConfig};
 use crate::models::ensemble::{Ensemble, EnsembleConfig};
@@ -90,14 +91,13 @@ pub fn run(workload: &str, steps: usize, threads: usize) -> Result<Value> {
             let mut rng = Rng::new(1);
             let (s, s2) = (rand(b * sd, 9), rand(b * sd, 10));
             let a: Vec<f32> = rand(b * ad, 11).iter().map(|v| v.tanh() * 0.9).collect();
-            let r = rand(b, 12);
-            let nd = vec![1.0; b];
+            let batch = Batch { s, a, r: rand(b, 12), s2, not_done: vec![1.0; b] };
             for _ in 0..5 {
-                agent.step(&s, &a, &r, &s2, &nd, &mut rng)?;
+                agent.step(&batch, &mut rng)?;
             }
             let t0 = Instant::now();
             for _ in 0..steps {
-                agent.step(&s, &a, &r, &s2, &nd, &mut rng)?;
+                agent.step(&batch, &mut rng)?;
             }
             let fwd = |w: &[(usize, usize)], n: usize| -> f64 { w.iter().map(|(i, o)| 2.0 * (n * i * o) as f64).sum() };
             let dec = [(29, 750), (750, 750), (750, 6)];
@@ -119,13 +119,13 @@ pub fn run(workload: &str, steps: usize, threads: usize) -> Result<Value> {
             let mut rng = Rng::new(1);
             let (s, s2) = (rand(b * sd, 13), rand(b * sd, 14));
             let a: Vec<f32> = rand(b * ad, 15).iter().map(|v| v.tanh() * 0.9).collect();
-            let (r, nd) = (rand(b, 16), vec![1.0; b]);
+            let batch = Batch { s, a, r: rand(b, 16), s2, not_done: vec![1.0; b] };
             for _ in 0..20 {
-                agent.update(&s, &a, &r, &s2, &nd, &mut rng)?;
+                agent.update(&batch, &mut rng)?;
             }
             let t0 = Instant::now();
             for _ in 0..steps {
-                agent.update(&s, &a, &r, &s2, &nd, &mut rng)?;
+                agent.update(&batch, &mut rng)?;
             }
             let fwd = |w: &[(usize, usize)]| -> f64 { w.iter().map(|(i, o)| 2.0 * (b * i * o) as f64).sum() };
             let actor = [(sd, 256), (256, 256), (256, 2 * ad)];

@@ -533,9 +533,8 @@ pub fn train_bcq(
     pb.set_position(first as u64 - 1);
     for step in first..=budget.steps {
         let ts = std::time::Instant::now();
-        let (s, a, r, s2, nd) =
-            sample_batch(&real, cdf.as_deref(), imagined.as_ref(), cfg.batch, cfg.imagined_per_batch, &mut rng);
-        let l = agent.step(&s, &a, &r, &s2, &nd, &mut rng)?;
+        let batch = sample_batch(&real, cdf.as_deref(), imagined.as_ref(), cfg.batch, cfg.imagined_per_batch, &mut rng);
+        let l = agent.step(&batch, &mut rng)?;
         train_s += ts.elapsed().as_secs_f64();
         acc.critic_loss += l.critic_loss;
         acc.actor_loss += l.actor_loss;
