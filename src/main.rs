@@ -526,7 +526,7 @@ struct MixArgs {
 
 #[derive(Args, Debug)]
 struct InspectArgs {
-    /// Parquet file or directory.
+    /// Parquet file or directory of shards, or an HDF5 file (D4RL / DARA / Minari layout).
     path: PathBuf,
     /// Print JSON instead of a table (includes per-dimension observation ranges).
     #[arg(long)]

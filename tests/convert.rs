@@ -49,6 +49,27 @@ fn same_input_gives_identical_bytes() {
 }
 
 #[test]
+fn inspect_reads_hdf5_inputs_as_convert_does() {
+    let t = TestEnv::new();
+    t.py("make_h5.py", &["dara", "in.hdf5", "--rows", "3000", "--seed", "3"]);
+    t.ok(&["convert", "in.hdf5", "--out", "in.parquet", "--format", "dara"]);
+    let h5 = t.ok(&["inspect", "in.hdf5", "--json"]);
+    let pq = t.ok(&["inspect", "in.parquet", "--json"]);
+    let (h5, pq): (serde_json::Value, serde_json::Value) =
+        (serde_json::from_str(&h5).unwrap(), serde_json::from_str(&pq).unwrap());
+    assert_eq!(h5["rows"], 3000, "{h5}");
+    assert!(h5["episodes"].as_u64().unwrap() > 1, "{h5}");
+    // Same rows, returns and columns; only the domain default differs (auto-detect reads DARA's
+    // flat keys as D4RL, target).
+    for k in ["rows", "episodes", "returns", "terminals", "timeouts", "columns", "observation_dims"] {
+        assert_eq!(h5[k], pq[k], "{k}");
+    }
+    std::fs::write(t.path("bad.hdf5"), b"not an hdf5 file").unwrap();
+    let e = t.fails(&["inspect", "bad.hdf5"]);
+    assert!(e.contains("bad.hdf5"), "{e}");
+}
+
+#[test]
 fn mix_keeps_first_tenth_of_target_and_all_source() {
     let t = TestEnv::new();
     t.py("make_h5.py", &["d4rl-v2", "t.hdf5", "--rows", "5000", "--seed", "1"]);

@@ -5,7 +5,7 @@
 //! `metadata/*`; gzip as D4RL's `collect_data.py`). Episodes are generated in parallel waves;
 //! episode `i` uses the stream (seed, "generate", i), so the bytes do not depend on threads.
 
-use super::{Domain, StateMatrix, Transitions, number_episodes};
+use super::{Domain, StateMatrix, Transitions};
 use crate::envs::eval::Policy;
 use crate::envs::{EnvModel, LocoEnv};
 use crate::error::{Error, Result};
@@ -60,10 +60,7 @@ pub fn rollout_dataset(
         pb.set_position(t.len() as u64);
     }
     pb.finish_and_clear();
-    let ends: Vec<bool> = t.terminals.iter().zip(&t.timeouts).map(|(a, b)| *a || *b).collect();
-    let (ep, st) = number_episodes(&ends);
-    t.episode = ep;
-    t.step = st;
+    t.renumber_episodes();
     t.domain = vec![domain; t.len()];
     t.qpos = Some(StateMatrix { dim: nq, data: qpos });
     t.qvel = Some(StateMatrix { dim: nv, data: qvel });

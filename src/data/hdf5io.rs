@@ -305,8 +305,6 @@ fn read_flat(file: &Path, f: &hdf5::File) -> Result<Converted> {
                 step = 0;
             }
         }
-        let ends: Vec<bool> = terminals.iter().zip(&timeouts).map(|(a, b)| *a || *b).collect();
-        let (ep, st) = number_episodes(&ends);
         terminals.truncate(n);
         t.observations = obs;
         t.next_observations = next;
@@ -314,8 +312,7 @@ fn read_flat(file: &Path, f: &hdf5::File) -> Result<Converted> {
         t.rewards = rew;
         t.terminals = terminals;
         t.timeouts = timeouts;
-        t.episode = ep;
-        t.step = st;
+        t.renumber_episodes();
         t.qpos = qpos;
         t.qvel = qvel;
     } else {
@@ -384,16 +381,13 @@ fn read_flat(file: &Path, f: &hdf5::File) -> Result<Converted> {
                 StateMatrix { dim: m.dim, data: d }
             })
         };
-        let ends: Vec<bool> = terminals.iter().zip(&timeouts).map(|(a, b)| *a || *b).collect();
-        let (ep, st) = number_episodes(&ends);
         t.observations = o;
         t.next_observations = nx;
         t.actions = a;
         t.rewards = r;
         t.terminals = terminals;
         t.timeouts = timeouts;
-        t.episode = ep;
-        t.step = st;
+        t.renumber_episodes();
         t.qpos = pick(qpos);
         t.qvel = pick(qvel);
     }

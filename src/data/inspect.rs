@@ -1,5 +1,6 @@
 //! Summary statistics of a table or a directory of shards (`cari inspect`).
 
+use super::hdf5io::{InputFormat, read_hdf5};
 use super::parquet::{dataset_files, read_table};
 use super::{Domain, Transitions};
 use crate::error::Result;
@@ -64,7 +65,16 @@ fn add(cols: &mut BTreeMap<String, Vec<f64>>, name: &str, v: impl Iterator<Item 
     cols.entry(name.into()).or_default().extend(v);
 }
 
-/// Reads every file under `path` and summarises it.
+/// HDF5's 8-byte signature at offset 0 (the common case of a file without a user block).
+fn is_hdf5(path: &Path) -> bool {
+    let mut sig = [0u8; 8];
+    std::fs::File::open(path).and_then(|mut f| std::io::Read::read_exact(&mut f, &mut sig)).is_ok()
+        && sig == *b"\x89HDF\r\n\x1a\n"
+}
+
+/// Reads every file under `path` and summarises it: a Parquet file or directory of shards, or
+/// one HDF5 input (D4RL, DARA or Minari layout, read as `cari convert` reads it) so a generated
+/// or downloaded dataset can be checked before it is converted.
 pub fn inspect(path: &Path) -> Result<Summary> {
     let files = dataset_files(path)?;
     let mut vals: BTreeMap<String, Vec<f64>> = BTreeMap::new();
@@ -85,7 +95,7 @@ pub fn inspect(path: &Path) -> Result<Summary> {
     };
     let mut per_dim: Vec<Vec<f64>> = Vec::new();
     for f in &files {
-        let t: Transitions = read_table(f)?;
+        let t: Transitions = if is_hdf5(f) { read_hdf5(f, InputFormat::Auto, None)?.table } else { read_table(f)? };
         s.rows += t.len();
         s.obs_dim = t.obs_dim;
         s.act_dim = t.act_dim;

@@ -97,6 +97,12 @@ impl Transitions {
     pub fn is_empty(&self) -> bool {
         self.rewards.is_empty()
     }
+    /// Sets `episode` and `step` from `terminals` and `timeouts`, for loaders and generators
+    /// that build the end flags first.
+    pub fn renumber_episodes(&mut self) {
+        let ends: Vec<bool> = self.terminals.iter().zip(&self.timeouts).map(|(a, b)| *a || *b).collect();
+        (self.episode, self.step) = number_episodes(&ends);
+    }
     /// Observation row `i`.
     pub fn obs(&self, i: usize) -> &[f32] {
         &self.observations[i * self.obs_dim..(i + 1) * self.obs_dim]
