@@ -1042,7 +1042,8 @@ fn run(cli: Cli) -> Result<()> {
             }
         }
         Cmd::Study(a) => {
-            let cores = std::thread::available_parallelism().map_or(2, |n| n.get());
+            // `--threads` bounds the whole study (jobs × threads per cell), as it bounds one command.
+            let cores = cli.threads.unwrap_or_else(|| std::thread::available_parallelism().map_or(2, |n| n.get()));
             let jobs = a.jobs.unwrap_or((cores / 2).max(1));
             let plan = cari::pipeline::study::StudyPlan {
                 variants: if a.variants.is_empty() {
