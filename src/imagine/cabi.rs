@@ -154,17 +154,21 @@ fn chunk(data: &Transitions, m: &Bidirectional, cfg: &CabiImagine, seed: u64, k:
                     continue;
                 }
                 let (o, nx) = if forward { (here, there) } else { (there, here) };
-                out.observations.extend_from_slice(o);
-                out.next_observations.extend_from_slice(nx);
-                out.actions.extend_from_slice(&acts[r * ad..(r + 1) * ad]);
-                out.rewards.push(rew);
-                out.terminals.push(false);
-                out.timeouts.push(false);
-                out.episode.push(((k * 2 + branch) * n as u64 + r as u64) as u32);
-                out.step.push(h as u32);
-                out.domain.push(data.domain[starts[r]]);
-                out.horizon.as_mut().expect("set").push((h + 1) as u8);
-                out.weight.as_mut().expect("set").push(1.0);
+                let row = super::ImaginedRow {
+                    episode: ((k * 2 + branch) * n as u64 + r as u64) as u32,
+                    step: h,
+                    weight: 1.0,
+                };
+                super::push_imagined(
+                    &mut out,
+                    o,
+                    nx,
+                    &acts[r * ad..(r + 1) * ad],
+                    rew,
+                    false,
+                    data.domain[starts[r]],
+                    row,
+                );
                 st.see(rew, there);
             }
             st.cut_short += n - kept.len();

@@ -145,17 +145,8 @@ fn chunk(
                 st.cut_short += 1;
                 continue;
             }
-            out.observations.extend_from_slice(o);
-            out.next_observations.extend_from_slice(nx);
-            out.actions.extend_from_slice(&acts[r * ad..(r + 1) * ad]);
-            out.rewards.push(rew);
-            out.terminals.push(done);
-            out.timeouts.push(false);
-            out.episode.push((k as usize * cfg.chunk + j) as u32);
-            out.step.push(h as u32);
-            out.domain.push(data.domain[starts[j]]);
-            out.horizon.as_mut().expect("set").push((h + 1) as u8);
-            out.weight.as_mut().expect("set").push(weights[starts[j]]);
+            let row = ImaginedRow { episode: (k as usize * cfg.chunk + j) as u32, step: h, weight: weights[starts[j]] };
+            push_imagined(&mut out, o, nx, &acts[r * ad..(r + 1) * ad], rew, done, data.domain[starts[j]], row);
             st.see(rew, &other);
             // Continue from the new state unless the step ended the rollout.
             let continues = match dir {
@@ -264,6 +255,40 @@ pub(crate) fn run_waves(
     pb.finish_and_clear();
     total.rows = out.len();
     Ok((out, total))
+}
+
+/// Where an imagined row sits: its rollout (`episode`), model step `step` (0-based; stored as
+/// `horizon` = step + 1, real rows being 0) and its sampling weight.
+pub(crate) struct ImaginedRow {
+    pub episode: u32,
+    pub step: usize,
+    pub weight: f32,
+}
+
+/// Appends one imagined transition to `out` (which has `horizon` and `weight` columns), the
+/// one place ROMI/CARI/FOMI and CABI write a row so their tables cannot drift apart.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn push_imagined(
+    out: &mut Transitions,
+    obs: &[f32],
+    next: &[f32],
+    act: &[f32],
+    reward: f32,
+    terminal: bool,
+    domain: crate::data::Domain,
+    row: ImaginedRow,
+) {
+    out.observations.extend_from_slice(obs);
+    out.next_observations.extend_from_slice(next);
+    out.actions.extend_from_slice(act);
+    out.rewards.push(reward);
+    out.terminals.push(terminal);
+    out.timeouts.push(false);
+    out.episode.push(row.episode);
+    out.step.push(row.step as u32);
+    out.domain.push(domain);
+    out.horizon.as_mut().expect("imagined tables have a horizon column").push((row.step + 1) as u8);
+    out.weight.as_mut().expect("imagined tables have a weight column").push(row.weight);
 }
 
 /// Runs rollouts until `cfg.target_rows` rows exist (the last chunk is trimmed to fit).

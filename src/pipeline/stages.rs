@@ -438,6 +438,20 @@ pub struct TrainBudget {
     pub eval_episodes: usize,
 }
 
+/// Refuses a dataset whose observation width is not the evaluation robot's (a walker2d table
+/// trained against hopper would otherwise fail deep inside the first evaluation).
+fn check_obs_width(real: &crate::data::Transitions, env: crate::envs::EnvName) -> Result<()> {
+    if real.obs_dim != env.obs_dim() {
+        return Err(Error::Invalid(format!(
+            "train: data obs width {} but {} has {}",
+            real.obs_dim,
+            env.as_str(),
+            env.obs_dim()
+        )));
+    }
+    Ok(())
+}
+
 /// Loads D_total: a merge dir (`data/source=real|imagined`), a hive dir, or one Parquet file
 /// (real rows only).
 pub fn load_total(path: &Path) -> Result<(crate::data::Transitions, Option<crate::data::Transitions>)> {
@@ -498,14 +512,7 @@ pub fn train_bcq(
     if cfg.weighted_real && real.weight.is_none() {
         real.weight = Some(real.return_weights());
     }
-    if real.obs_dim != env.obs_dim() {
-        return Err(Error::Invalid(format!(
-            "train: data obs width {} but {} has {}",
-            real.obs_dim,
-            env.as_str(),
-            env.obs_dim()
-        )));
-    }
+    check_obs_width(&real, env)?;
     let target = EnvModel::new(env, &Dynamics::default())?;
     let mut agent = Bcq::new(cfg.clone(), real.obs_dim, real.act_dim, seed);
     let cdf = real_cdf(&real, cfg.weighted_real);
@@ -669,14 +676,7 @@ pub fn train_bc(
     use crate::agents::bc::{Bc, trace_len};
     use crate::envs::{Dynamics, EnvModel, eval::evaluate};
     let (real, imagined) = load_total(data)?;
-    if real.obs_dim != env.obs_dim() {
-        return Err(Error::Invalid(format!(
-            "train: data obs width {} but {} has {}",
-            real.obs_dim,
-            env.as_str(),
-            env.obs_dim()
-        )));
-    }
+    check_obs_width(&real, env)?;
     // Trace rows ordered by rollout step, so "length ≤ L" is a prefix.
     let (traces, by_len) = match &imagined {
         Some(t) if !t.is_empty() => {
