@@ -61,6 +61,7 @@ fn study_then_report_with_tables_plots_and_the_horizon_ablation() {
     t.ok(&["report", "--profile", "smoke"]);
     let md = std::fs::read_to_string(t.path("report/table1.md")).unwrap();
     assert!(md.contains("| hopper-medium |") && md.contains("(46.3 ± 0.9)"), "paper's CARI number beside ours:\n{md}");
+    assert!(!md.contains(" ± 0.0 (46.3"), "one seed has no spread to show:\n{md}");
     assert!(md.contains("Rollout-horizon ablation") && md.contains("h=1 | h=2"), "{md}");
     assert!(md.contains("| train |"), "per-stage time: {md}");
     let q = t.py_code(

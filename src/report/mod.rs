@@ -267,8 +267,9 @@ pub fn table(cells: &[Cell]) -> Vec<Row> {
         .collect()
 }
 
-fn fmt_ms(m: f64, s: f64) -> String {
-    format!("{m:.1} ± {s:.1}")
+/// `mean ± std`, or the bare mean for one seed (a std of 0.0 over one run would read as "no spread").
+fn fmt_ms(m: f64, s: f64, seeds: usize) -> String {
+    if seeds < 2 { format!("{m:.1}") } else { format!("{m:.1} ± {s:.1}") }
 }
 
 /// Writes `table1.md`, `table1.csv`, `cells.csv`, the plots and (when its runs exist) the
@@ -314,8 +315,11 @@ pub fn write(cells: &[Cell], profile: &str, out: &Path) -> Result<Vec<Row>> {
                 .iter()
                 .map(|m| match get(v, m) {
                     Some(r) => {
-                        let ours =
-                            if best { fmt_ms(r.best_mean, r.best_std) } else { fmt_ms(r.final_mean, r.final_std) };
+                        let ours = if best {
+                            fmt_ms(r.best_mean, r.best_std, r.seeds)
+                        } else {
+                            fmt_ms(r.final_mean, r.final_std, r.seeds)
+                        };
                         let paper = match (r.paper_mean, r.paper_std) {
                             (Some(p), Some(s)) => format!(" ({p:.1} ± {s:.1})"),
                             (Some(p), None) => format!(" ({p:.1})"),
