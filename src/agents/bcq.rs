@@ -139,7 +139,7 @@ impl Bcq {
     pub fn step(&mut self, batch: &Batch, rng: &mut Rng) -> Result<StepLog> {
         let Batch { s, a, r, s2, not_done } = batch;
         let (sd, ad) = (self.sd, self.ad);
-        let b = r.len();
+        let b = batch.rows();
         // 1. VAE.
         let eps: Vec<f32> = (0..b * self.vae.latent).map(|_| rng.normal() as f32).collect();
         let vl = self.vae.step(&mut self.opt_vae, s, a, &eps);

@@ -272,7 +272,7 @@ impl Sac {
     pub fn update(&mut self, batch: &Batch, rng: &mut Rng) -> Result<SacLog> {
         let Batch { s, a, r, s2, not_done } = batch;
         let (sd, ad) = (self.sd, self.ad);
-        let b = r.len();
+        let b = batch.rows();
         let alpha = self.alpha();
         // 1. Critic targets with a fresh a′ ~ π(·|s′).
         let (a2, lp2) = self.actor.sample(s2, b, rng);

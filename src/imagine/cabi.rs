@@ -155,20 +155,13 @@ fn chunk(data: &Transitions, m: &Bidirectional, cfg: &CabiImagine, seed: u64, k:
                 }
                 let (o, nx) = if forward { (here, there) } else { (there, here) };
                 let row = super::ImaginedRow {
+                    terminal: false,
                     episode: ((k * 2 + branch) * n as u64 + r as u64) as u32,
                     step: h,
+                    domain: data.domain[starts[r]],
                     weight: 1.0,
                 };
-                super::push_imagined(
-                    &mut out,
-                    o,
-                    nx,
-                    &acts[r * ad..(r + 1) * ad],
-                    rew,
-                    false,
-                    data.domain[starts[r]],
-                    row,
-                );
+                super::push_imagined(&mut out, o, nx, &acts[r * ad..(r + 1) * ad], rew, row);
                 st.see(rew, there);
             }
             st.cut_short += n - kept.len();

@@ -145,8 +145,14 @@ fn chunk(
                 st.cut_short += 1;
                 continue;
             }
-            let row = ImaginedRow { episode: (k as usize * cfg.chunk + j) as u32, step: h, weight: weights[starts[j]] };
-            push_imagined(&mut out, o, nx, &acts[r * ad..(r + 1) * ad], rew, done, data.domain[starts[j]], row);
+            let row = ImaginedRow {
+                terminal: done,
+                episode: (k as usize * cfg.chunk + j) as u32,
+                step: h,
+                domain: data.domain[starts[j]],
+                weight: weights[starts[j]],
+            };
+            push_imagined(&mut out, o, nx, &acts[r * ad..(r + 1) * ad], rew, row);
             st.see(rew, &other);
             // Continue from the new state unless the step ended the rollout.
             let continues = match dir {
@@ -257,36 +263,36 @@ pub(crate) fn run_waves(
     Ok((out, total))
 }
 
-/// Where an imagined row sits: its rollout (`episode`), model step `step` (0-based; stored as
-/// `horizon` = step + 1, real rows being 0) and its sampling weight.
+/// What an imagined row carries besides its (s, a, r, s′): whether the model step ended in a
+/// terminal state, its rollout (`episode`), model step `step` (0-based; stored as `horizon` =
+/// step + 1, real rows being 0), its start state's domain and its sampling weight.
 pub(crate) struct ImaginedRow {
+    pub terminal: bool,
     pub episode: u32,
     pub step: usize,
+    pub domain: crate::data::Domain,
     pub weight: f32,
 }
 
 /// Appends one imagined transition to `out` (which has `horizon` and `weight` columns), the
 /// one place ROMI/CARI/FOMI and CABI write a row so their tables cannot drift apart.
-#[allow(clippy::too_many_arguments)]
 pub(crate) fn push_imagined(
     out: &mut Transitions,
     obs: &[f32],
     next: &[f32],
     act: &[f32],
     reward: f32,
-    terminal: bool,
-    domain: crate::data::Domain,
     row: ImaginedRow,
 ) {
     out.observations.extend_from_slice(obs);
     out.next_observations.extend_from_slice(next);
     out.actions.extend_from_slice(act);
     out.rewards.push(reward);
-    out.terminals.push(terminal);
+    out.terminals.push(row.terminal);
     out.timeouts.push(false);
     out.episode.push(row.episode);
     out.step.push(row.step as u32);
-    out.domain.push(domain);
+    out.domain.push(row.domain);
     out.horizon.as_mut().expect("imagined tables have a horizon column").push((row.step + 1) as u8);
     out.weight.as_mut().expect("imagined tables have a weight column").push(row.weight);
 }
