@@ -299,6 +299,10 @@ struct StudyArgs {
     /// Report directory.
     #[arg(long, default_value = "report")]
     out: PathBuf,
+    /// Run nothing: list what each cell would still run and what it should cost (CPU time
+    /// measured in the cells already run at this profile).
+    #[arg(long)]
+    plan: bool,
 }
 
 #[derive(Args, Debug)]
@@ -1068,6 +1072,10 @@ fn run(cli: Cli) -> Result<()> {
                 jobs,
                 threads: (cores / jobs).max(1),
             };
+            if a.plan {
+                print_study_plan(&cari::pipeline::study::plan_cells(&plan, &a.runs)?, &plan);
+                return Ok(());
+            }
             let t0 = std::time::Instant::now();
             let out = cari::pipeline::study::run(&plan, &a.runs)?;
             let failed: Vec<&cari::pipeline::study::CellOutcome> = out.iter().filter(|c| !c.ok).collect();
@@ -1205,6 +1213,60 @@ fn run(cli: Cli) -> Result<()> {
         }
     }
     Ok(())
+}
+
+/// `cari study --plan`: one line per cell, then the totals a user plans sessions with.
+fn print_study_plan(cells: &[cari::pipeline::study::CellPlan], plan: &cari::pipeline::study::StudyPlan) {
+    let hours = |s: f64| s / 3600.0;
+    let cost = |s: f64| match s {
+        s if s < 90.0 => format!("{s:.0} core-s"),
+        s if s < 5400.0 => format!("{:.0} core-min", s / 60.0),
+        s => format!("{:.1} core-h", s / 3600.0),
+    };
+    let (mut total, mut unmeasured, mut runs) = (0.0, 0usize, 0usize);
+    let done = cells.iter().filter(|c| c.pending.is_empty()).count();
+    println!(
+        "study plan ({}): {} variants x {} methods x {} seeds = {} cells, {done} up to date",
+        plan.profile,
+        plan.variants.len(),
+        plan.methods.len(),
+        plan.seeds.len(),
+        cells.len()
+    );
+    for c in cells {
+        if c.pending.is_empty() {
+            println!("  {:<36} up to date", c.cell);
+            continue;
+        }
+        let est: f64 = c.pending.iter().filter_map(|p| p.est_cpu_s).sum();
+        // "no output yet" / "after <upstream>" is the common case; name only the reasons worth reading.
+        let stages: Vec<String> = c
+            .pending
+            .iter()
+            .map(|p| {
+                if p.why.starts_with("changed") || p.why.starts_with("resumes") {
+                    format!("{} ({})", p.rel, p.why)
+                } else {
+                    p.rel.clone()
+                }
+            })
+            .collect();
+        println!("  {:<36} ~{}: {}", c.cell, cost(est), stages.join(", "));
+        total += est;
+        runs += c.pending.len();
+        unmeasured += c.pending.iter().filter(|p| p.est_cpu_s.is_none()).count();
+    }
+    let cores = (plan.jobs * plan.threads).max(1);
+    println!(
+        "left: {} cells, {runs} stage runs, ~{} (median CPU time of each stage measured at `{}`{}); \
+         ~{:.1} h wall at --jobs {} if the groups keep {cores} cores busy",
+        cells.len() - done,
+        cost(total),
+        plan.profile,
+        if unmeasured > 0 { format!("; {unmeasured} never measured, not counted") } else { String::new() },
+        hours(total) / plan.jobs.min(cores).max(1) as f64,
+        plan.jobs
+    );
 }
 
 /// Training allocates and frees many 100 KB–3 MB buffers per step. glibc serves those with

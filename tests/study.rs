@@ -28,6 +28,12 @@ fn study_then_report_with_tables_plots_and_the_horizon_ablation() {
         cfg,
     ];
     args.extend(small);
+    // `--plan` runs nothing and says what is left.
+    let mut plan_args = args.clone();
+    plan_args.push("--plan");
+    let before = t.ok(&plan_args);
+    assert!(before.contains("2 cells, 0 up to date") && before.contains("left: 2 cells"), "{before}");
+    assert!(!t.path("data/runs/hopper-medium/smoke/seed0/mix").exists(), "--plan must not run a stage");
     let out = t.ok(&args);
     assert!(out.contains("study: 2 cells (0 failed)"), "{out}");
     assert!(t.path("data/runs/hopper-medium/smoke/seed0/cari/pipeline.log").is_file());
@@ -57,6 +63,18 @@ fn study_then_report_with_tables_plots_and_the_horizon_ablation() {
     assert!(again.contains("study: 2 cells (0 failed)"), "{again}");
     let log = std::fs::read_to_string(t.path("data/runs/hopper-medium/smoke/seed0/cari/pipeline.log")).unwrap();
     assert!(log.contains("stages up to date, nothing to do"), "{log}");
+    assert!(log.contains("train: running"), "the first run's log is kept:\n{log}");
+    // With one more method: the done cells are up to date; romi's train is costed from the
+    // measured train stages, its model fit from the ablation's (walker2d) fits.
+    let mut more = plan_args.clone();
+    let m = more.iter().position(|a| *a == "bcq,cari").unwrap();
+    more[m] = "bcq,cari,romi";
+    let after = t.ok(&more);
+    assert!(after.contains("3 cells, 2 up to date") && after.contains("left: 1 cells"), "{after}");
+    let romi = after.lines().find(|l| l.contains("hopper-medium/romi/seed0")).unwrap_or("");
+    assert!(romi.contains("romi/train") && romi.contains("fit-model-reverse-plain"), "{after}");
+    assert!(!romi.contains("mix") && romi.contains(" core-s: "), "{after}");
+    assert!(!after.contains("never measured"), "every stage has run somewhere in this study: {after}");
 
     t.ok(&["report", "--profile", "smoke"]);
     let md = std::fs::read_to_string(t.path("report/table1.md")).unwrap();

@@ -494,10 +494,15 @@ fn run_task(cfg: &PipelineConfig, p: &Planned, tmp: &Path, resume: Option<&Path>
 
 /// One line per stage: its status, and for stages that wait on others, which ones.
 pub fn status(cfg: &PipelineConfig) -> Result<Vec<(String, Status, Vec<String>)>> {
-    let plan = plan(cfg)?;
+    Ok(status_planned(cfg)?.into_iter().map(|(p, st, waits)| (p.stage.name, st, waits)).collect())
+}
+
+/// [`status`] with the planned stages themselves (their dirs, inputs and config), for callers
+/// that look further (`cari study --plan` sums the cost of what would run).
+pub fn status_planned(cfg: &PipelineConfig) -> Result<Vec<(Planned, Status, Vec<String>)>> {
     let mut pending: Vec<(String, PathBuf)> = Vec::new();
     let mut out = Vec::new();
-    for p in &plan {
+    for p in plan(cfg)? {
         let waits: Vec<String> = pending
             .iter()
             .filter(|(_, dir)| p.stage.inputs.iter().any(|(_, i)| i.starts_with(dir)))
@@ -507,7 +512,7 @@ pub fn status(cfg: &PipelineConfig) -> Result<Vec<(String, Status, Vec<String>)>
         if st != Status::UpToDate || !waits.is_empty() {
             pending.push((p.stage.name.clone(), p.stage.dir.clone()));
         }
-        out.push((p.stage.name.clone(), st, waits));
+        out.push((p, st, waits));
     }
     Ok(out)
 }

@@ -529,7 +529,7 @@ pub fn train_bcq(
     let t0 = std::time::Instant::now();
     let mut train_s = 0.0;
     let mut first = 1;
-    let state_file = resume.map(|d| d.join("state.safetensors"));
+    let state_file = resume.map(|d| d.join(RESUME_FILE));
     if let Some(f) = state_file.as_ref().filter(|f| f.is_file()) {
         let st: ResumeMeta<CurveRow> = load_resume(f, |t| agent.take(t))?;
         rng = crate::rng::Rng::from_state(st.rng);
@@ -604,6 +604,17 @@ pub fn train_bcq(
         "final_return_mean": last.return_mean, "train_steps_per_s": budget.steps as f64 / train_s.max(1e-9),
         "wall_s_with_eval": t0.elapsed().as_secs_f64(), "evaluations": rows.len(),
     }))
+}
+
+/// A training stage's checkpoint inside its [`super::Stage::resume_dir`].
+pub const RESUME_FILE: &str = "state.safetensors";
+
+/// The step a training checkpoint in `resume_dir` has reached, if there is one: what
+/// `cari study --plan` counts as already done of an interrupted train stage.
+pub fn resumed_step(resume_dir: &Path) -> Option<usize> {
+    let (_, meta) = crate::nn::safetensors::load(&resume_dir.join(RESUME_FILE)).ok()?;
+    let v: Value = serde_json::from_str(meta.get("resume")?).ok()?;
+    v.get("step")?.as_u64().map(|s| s as usize)
 }
 
 /// The non-tensor part of a resumable training state (checkpointed at every evaluation, so a
@@ -699,7 +710,7 @@ pub fn train_bc(
     let t0 = std::time::Instant::now();
     let mut train_s = 0.0;
     let mut first = 1;
-    let state_file = resume.map(|d| d.join("state.safetensors"));
+    let state_file = resume.map(|d| d.join(RESUME_FILE));
     if let Some(f) = state_file.as_ref().filter(|f| f.is_file()) {
         let st: ResumeMeta<(u64, Vec<f64>)> = load_resume(f, |t| agent.take(t))?;
         rng = crate::rng::Rng::from_state(st.rng);

@@ -2,9 +2,13 @@
 //! pipeline, so an interrupted study resumes and a finished one costs nothing to rerun. Cells
 //! run as child `cari pipeline` processes (so each stage's CPU time is its own), grouped by
 //! (variant, seed): a group runs its methods in order, sharing the data and model stages, and
-//! `jobs` groups run at once. Each cell's log goes to `<cell>/<method>/pipeline.log`.
+//! `jobs` groups run at once. Each cell's log is appended to `<cell>/<method>/pipeline.log`.
 
+use super::config::{ConfigRequest, resolve};
+use super::graph::{self, Task};
+use super::{MANIFEST, Status, read_manifest, stages::resumed_step};
 use crate::error::{Error, Result};
+use std::collections::{HashMap, HashSet};
 use std::path::{Path, PathBuf};
 use std::sync::Mutex;
 use std::sync::atomic::{AtomicUsize, Ordering};
@@ -63,6 +67,7 @@ pub fn run(plan: &StudyPlan, runs_dir: &Path) -> Result<Vec<CellOutcome>> {
                         let dir = runs_dir.join(variant).join(&plan.profile).join(format!("seed{seed}")).join(m);
                         let _ = std::fs::create_dir_all(&dir);
                         let log = dir.join("pipeline.log");
+                        let cell_name = format!("{variant}/{m}/seed{seed}");
                         let t0 = std::time::Instant::now();
                         let mut cmd = std::process::Command::new(&exe);
                         cmd.args(["--threads", &plan.threads.to_string(), "pipeline", "--env", variant, "--method", m])
@@ -73,14 +78,23 @@ pub fn run(plan: &StudyPlan, runs_dir: &Path) -> Result<Vec<CellOutcome>> {
                         for o in &plan.overrides {
                             cmd.args(["--set", o]);
                         }
-                        let ok = match std::fs::File::create(&log) {
+                        die_with_parent(&mut cmd);
+                        // Appended: an earlier attempt's log (the run that did the work) survives a
+                        // rerun that finds everything cached.
+                        let opened =
+                            std::fs::OpenOptions::new().create(true).append(true).open(&log).and_then(|mut f| {
+                                use std::io::Write;
+                                writeln!(f, "---- cari study: {cell_name} (study pid {}) ----", std::process::id())?;
+                                Ok(f)
+                            });
+                        let ok = match opened {
                             Ok(f) => {
                                 let f2 = f.try_clone().expect("log handle");
                                 cmd.stdout(f).stderr(f2).status().map(|s| s.success()).unwrap_or(false)
                             }
                             Err(_) => false,
                         };
-                        let cell = format!("{variant}/{m}/seed{seed}");
+                        let cell = cell_name;
                         let wall_s = t0.elapsed().as_secs_f64();
                         if ok {
                             tracing::info!("study: {cell} done in {wall_s:.0} s");
@@ -98,4 +112,159 @@ pub fn run(plan: &StudyPlan, runs_dir: &Path) -> Result<Vec<CellOutcome>> {
     let mut out = done.into_inner().expect("lock");
     out.sort_by(|a, b| a.cell.cmp(&b.cell));
     Ok(out)
+}
+
+/// Stopping a study (Ctrl-C, `kill`) stops the cell it is running too, instead of leaving it
+/// to finish as an orphan that still holds a core. The child gets SIGTERM when the thread that
+/// started it exits; a killed stage leaves no output (stages write to a temp dir and rename).
+fn die_with_parent(cmd: &mut std::process::Command) {
+    #[cfg(target_os = "linux")]
+    {
+        use std::os::unix::process::CommandExt;
+        // SAFETY: prctl is async-signal-safe and touches only the child's own attributes.
+        unsafe {
+            cmd.pre_exec(|| {
+                if libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM) != 0 {
+                    return Err(std::io::Error::last_os_error());
+                }
+                Ok(())
+            });
+        }
+    }
+    #[cfg(not(target_os = "linux"))]
+    let _ = cmd;
+}
+
+/// A stage that a study cell would run, and what it should cost.
+#[derive(Debug, Clone)]
+pub struct PendingStage {
+    /// Stage dir relative to the seed dir: `mix`, `cari/train`.
+    pub rel: String,
+    /// Why it would run.
+    pub why: String,
+    /// CPU seconds it should take: the median of the same stage measured at this profile in any
+    /// cell (same robot first), scaled by what an interrupted train stage has left. `None` when
+    /// no cell has run it yet.
+    pub est_cpu_s: Option<f64>,
+}
+
+/// One cell of `cari study --plan`.
+#[derive(Debug, Clone)]
+pub struct CellPlan {
+    /// `<variant>/<method>/seed<k>`.
+    pub cell: String,
+    /// What would run for it. A stage shared within a (variant, seed) group (data, models) is
+    /// listed under the first method that needs it, as the study runs it once.
+    pub pending: Vec<PendingStage>,
+}
+
+/// What the study would still run, cell by cell, with measured costs: the plan of a study that
+/// spans sessions (a `local` grid is ~20 core-hours), without running anything.
+pub fn plan_cells(plan: &StudyPlan, runs_dir: &Path) -> Result<Vec<CellPlan>> {
+    let costs = measured_costs(runs_dir, &plan.profile);
+    let mut out = Vec::new();
+    for seed in &plan.seeds {
+        for variant in &plan.variants {
+            let robot = robot_of(variant);
+            let mut counted: HashSet<PathBuf> = HashSet::new();
+            for m in &plan.methods {
+                let req = ConfigRequest {
+                    dir: plan.config_dir.clone(),
+                    env: variant.clone(),
+                    profile: plan.profile.clone(),
+                    method: m.clone(),
+                    seed: *seed,
+                    overrides: plan.overrides.clone(),
+                };
+                let (cfg, _) = resolve(&req)?;
+                let seed_dir = graph::cell_dir(&cfg);
+                let mut pending = Vec::new();
+                for (p, st, waits) in graph::status_planned(&cfg)? {
+                    if (st == Status::UpToDate && waits.is_empty()) || !counted.insert(p.stage.dir.clone()) {
+                        continue;
+                    }
+                    let rel =
+                        p.stage.dir.strip_prefix(&seed_dir).unwrap_or(&p.stage.dir).to_string_lossy().into_owned();
+                    let mut why = match &st {
+                        Status::UpToDate => format!("if the output of {} changes", waits.join(", ")),
+                        Status::Missing => "no output yet".to_string(),
+                        Status::Changed(w) => format!("changed: {}", w.first().map_or("", String::as_str)),
+                        Status::Blocked(_) => format!("after {}", waits.join(", ")),
+                    };
+                    let mut est = estimate(&costs, robot, &rel);
+                    if matches!(p.task, Task::Train)
+                        && let Ok(dir) = p.stage.resume_dir()
+                        && let Some(step) = resumed_step(&dir)
+                    {
+                        let total = cfg.budget.train_steps.max(1);
+                        why = format!("resumes at step {step}/{total}");
+                        est = est.map(|e| e * (1.0 - step as f64 / total as f64).max(0.0));
+                    }
+                    pending.push(PendingStage { rel, why, est_cpu_s: est });
+                }
+                out.push(CellPlan { cell: format!("{variant}/{m}/seed{seed}"), pending });
+            }
+        }
+    }
+    Ok(out)
+}
+
+/// `hopper` of `hopper-medium`: stage costs are shared between a robot's levels.
+fn robot_of(variant: &str) -> &str {
+    variant.split('-').next().unwrap_or(variant)
+}
+
+/// CPU seconds of every finished stage at `profile`, by (robot, stage dir relative to its seed
+/// dir). Reads `<runs>/<variant>/<profile>/seed*/{stage,method/stage}/manifest.json`.
+fn measured_costs(runs_dir: &Path, profile: &str) -> HashMap<(String, String), Vec<f64>> {
+    let mut out: HashMap<(String, String), Vec<f64>> = HashMap::new();
+    let dirs = |p: &Path| -> Vec<PathBuf> {
+        std::fs::read_dir(p)
+            .map(|r| r.filter_map(|e| e.ok()).map(|e| e.path()).filter(|p| p.is_dir()).collect())
+            .unwrap_or_default()
+    };
+    for variant in dirs(runs_dir) {
+        let Some(robot) = variant.file_name().and_then(|n| n.to_str()).map(|v| robot_of(v).to_string()) else {
+            continue;
+        };
+        for seed in dirs(&variant.join(profile)) {
+            for d in dirs(&seed) {
+                let subs = if d.join(MANIFEST).is_file() { vec![d] } else { dirs(&d) };
+                for s in subs {
+                    if let (Ok(m), Ok(rel)) = (read_manifest(&s.join(MANIFEST)), s.strip_prefix(&seed)) {
+                        out.entry((robot.clone(), rel.to_string_lossy().into_owned())).or_default().push(m.cpu_s);
+                    }
+                }
+            }
+        }
+    }
+    out
+}
+
+/// The median measured cost of `rel`: this robot's, else any robot's, else (for a method's stage
+/// such as `fomi/train`) the same stage of any method.
+fn estimate(costs: &HashMap<(String, String), Vec<f64>>, robot: &str, rel: &str) -> Option<f64> {
+    let median = |v: &mut Vec<f64>| {
+        v.sort_by(f64::total_cmp);
+        v[v.len() / 2]
+    };
+    let stage = Path::new(rel).file_name().and_then(|n| n.to_str()).unwrap_or(rel);
+    let nested = Path::new(rel).components().count() > 1;
+    let pick = |same_robot: bool, any_method: bool| -> Option<f64> {
+        let mut v: Vec<f64> = costs
+            .iter()
+            .filter(|((r, k), _)| {
+                (!same_robot || r == robot)
+                    && (k == rel
+                        || (any_method
+                            && Path::new(k).components().count() > 1
+                            && Path::new(k).file_name().and_then(|n| n.to_str()) == Some(stage)))
+            })
+            .flat_map(|(_, v)| v.iter().copied())
+            .collect();
+        (!v.is_empty()).then(|| median(&mut v))
+    };
+    pick(true, false)
+        .or_else(|| pick(false, false))
+        .or_else(|| if nested { pick(true, true).or_else(|| pick(false, true)) } else { None })
 }
