@@ -89,7 +89,8 @@ enum Cmd {
     Merge(MergeArgs),
     /// Train an offline RL agent on D_total (a merge output dir) or D_env (a Parquet file) and
     /// evaluate it periodically in the target (original) dynamics, seeded seed+100. OUT gets
-    /// curve.csv and curve.parquet (step, return mean/std, normalized score, losses, Q) and a
+    /// curve.csv and curve.parquet (step, return mean/std, normalized score, losses, Q, mean
+    /// episode length), the final agent.safetensors (`cari evaluate --agent OUT`) and a
     /// manifest with final_normalized_score and best_normalized_score (best is optimistic: it
     /// picks the maximum over evaluations, as CDG does).
     Train(TrainArgs),
@@ -635,8 +636,12 @@ struct EvaluateArgs {
     policy: PolicyArg,
     /// A SAC actor checkpoint (data/behavior/<run>/checkpoints/step-*.safetensors), acting
     /// deterministically: how a behaviour policy does in other dynamics.
-    #[arg(long)]
+    #[arg(long, conflicts_with = "agent")]
     actor: Option<PathBuf>,
+    /// A trained agent: a train stage dir (`data/runs/<cell>/<method>/train`) or its
+    /// `agent.safetensors`. Add `--dynamics` to see how it does outside the target dynamics.
+    #[arg(long)]
+    agent: Option<PathBuf>,
     /// Episodes.
     #[arg(long, default_value_t = 100)]
     episodes: usize,
@@ -834,20 +839,25 @@ fn run(cli: Cli) -> Result<()> {
         }
         Cmd::Evaluate(a) => {
             let model = a.env.model()?;
-            let p: Box<dyn Policy> = match &a.actor {
-                Some(f) => {
+            let p: Box<dyn Policy> = match (&a.agent, &a.actor) {
+                (Some(p), _) => {
+                    let f = if p.is_dir() { p.join(cari::agents::AGENT_FILE) } else { p.clone() };
+                    Box::new(cari::agents::Agent::load(&f)?)
+                }
+                (None, Some(f)) => {
                     let dir = f.parent().unwrap_or(std::path::Path::new("."));
                     let name = f.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
                     Box::new(cari::agents::behavior::load_actor(dir, &name, &format!("sac {}", f.display()), false)?)
                 }
-                None => policy(a.policy),
+                (None, None) => policy(a.policy),
             };
             let r = evaluate(&model, p.as_ref(), a.episodes, a.seed)?;
             if a.json {
                 println!("{}", serde_json::to_string_pretty(&r)?);
             } else {
+                let len = r.lengths.iter().map(|l| *l as f64).sum::<f64>() / r.lengths.len().max(1) as f64;
                 println!(
-                    "{} {} ({}): {} episodes, return {:.3} ± {:.3}, normalized score {:.3}",
+                    "{} {} ({}): {} episodes, return {:.3} ± {:.3}, normalized score {:.3}, mean length {len:.1}",
                     r.env, r.policy, r.dynamics, a.episodes, r.return_mean, r.return_std, r.normalized_score
                 );
             }

@@ -41,6 +41,10 @@ fn check_score(t: &TestEnv, method: &str, algo: &str) {
         curve.display()
     ));
     assert!(q.contains("2 True"), "{method}: {q}");
+    // The final agent is saved and acts on its own (`cari evaluate --agent <train dir>`).
+    let dir = format!("data/runs/hopper-medium/smoke/seed0/{method}/train");
+    let e = t.ok(&["evaluate", "--env", "hopper", "--agent", &dir, "--episodes", "1"]);
+    assert!(e.contains(&format!("hopper {algo} (original): 1 episodes")), "{method}: {e}");
 }
 
 #[test]

@@ -1,5 +1,5 @@
 //! `cari train --algo bcq`: the learning curve and scores are identical for 1 and 2 threads,
-//! and a rerun is cached.
+//! a rerun is cached, and the saved agent evaluates to the curve's last point.
 
 mod common;
 use common::TestEnv;
@@ -33,6 +33,20 @@ fn bcq_training_is_thread_count_independent_and_cached() {
     t.ok(&args("2", "b"));
     assert_eq!(std::fs::read(t.path("a/curve.parquet")).unwrap(), std::fs::read(t.path("b/curve.parquet")).unwrap());
     assert!(t.ok(&args("1", "a")).contains("up to date"));
+    // The saved agent replays the last evaluation (same episodes: seed + 100) exactly, and the
+    // curve says how long the episodes lasted.
+    let csv = std::fs::read_to_string(t.path("a/curve.csv")).unwrap();
+    let head: Vec<&str> = csv.lines().next().unwrap().split(',').collect();
+    let last: Vec<f64> = csv.lines().last().unwrap().split(',').map(|v| v.parse().unwrap()).collect();
+    let col = |name: &str| last[head.iter().position(|h| *h == name).unwrap_or_else(|| panic!("no {name}: {head:?}"))];
+    let j = t.ok(&["evaluate", "--env", "hopper", "--agent", "a", "--episodes", "3", "--seed", "100", "--json"]);
+    let r: serde_json::Value = serde_json::from_str(&j).unwrap();
+    assert!((r["return_mean"].as_f64().unwrap() - col("return_mean")).abs() < 1e-5, "{j}\n{csv}");
+    let lens: Vec<f64> = r["lengths"].as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect();
+    assert!((lens.iter().sum::<f64>() / 3.0 - col("length_mean")).abs() < 1e-5, "{j}\n{csv}");
+    assert!(col("length_mean") >= 1.0 && col("length_mean") <= 1000.0);
+    let e = t.fails(&["evaluate", "--env", "hopper", "--agent", "d.parquet"]);
+    assert!(e.contains("d.parquet"), "names the file: {e}");
     let e = t.fails(&["train", "--data", "d.parquet", "--env", "walker2d", "--steps", "10", "--out", "c"]);
     assert!(e.contains("obs width 11") && e.contains("walker2d has 17"), "{e}");
     assert!(!t.path("c").exists());

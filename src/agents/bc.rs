@@ -75,6 +75,19 @@ impl Bc {
         self.opt.take("adam.actor", t)
     }
 
+    /// What acting needs (the network; no optimiser): a trained agent's file.
+    pub fn put_policy(&self, t: &mut std::collections::BTreeMap<String, crate::nn::safetensors::F32Tensor>) {
+        self.net.put("actor", t);
+    }
+
+    /// Restores what [`Bc::put_policy`] wrote.
+    pub fn take_policy(
+        &mut self,
+        t: &std::collections::BTreeMap<String, crate::nn::safetensors::F32Tensor>,
+    ) -> std::result::Result<(), String> {
+        self.net.take("actor", t)
+    }
+
     /// Actions for `rows` states.
     pub fn act_batch(&self, s: &[f32], rows: usize) -> Vec<f32> {
         self.net.forward(s, rows)

@@ -293,6 +293,25 @@ impl Bcq {
         Ok(())
     }
 
+    /// What acting needs (actor, Q1, Q2, VAE; no targets, no optimiser): a trained agent's file.
+    pub fn put_policy(&self, t: &mut std::collections::BTreeMap<String, crate::nn::safetensors::F32Tensor>) {
+        for (name, net) in [("actor", &self.actor), ("q1", &self.q1), ("q2", &self.q2)] {
+            net.put(name, t);
+        }
+        self.vae.put("vae", t);
+    }
+
+    /// Restores what [`Bcq::put_policy`] wrote.
+    pub fn take_policy(
+        &mut self,
+        t: &std::collections::BTreeMap<String, crate::nn::safetensors::F32Tensor>,
+    ) -> std::result::Result<(), String> {
+        for (name, net) in [("actor", &mut self.actor), ("q1", &mut self.q1), ("q2", &mut self.q2)] {
+            net.take(name, t)?;
+        }
+        self.vae.take("vae", t)
+    }
+
     /// Acts: `act_samples` decoded and perturbed actions, argmax Q1.
     pub fn select(&self, obs: &[f32], rng: &mut Rng) -> Vec<f32> {
         let (sd, ad, n) = (self.sd, self.ad, self.cfg.act_samples);

@@ -486,6 +486,18 @@ struct CurveRow {
     return_std: f64,
     normalized: f64,
     losses: crate::agents::bcq::StepLog,
+    /// Mean episode length: tells a policy that stands still until the time limit (≈ 1 reward
+    /// per step) from one that runs. NaN in rows resumed from a checkpoint that predates it.
+    #[serde(default = "nan")]
+    length_mean: f64,
+}
+
+fn nan() -> f64 {
+    f64::NAN
+}
+
+fn mean_length(e: &crate::envs::eval::EvalResult) -> f64 {
+    e.lengths.iter().map(|l| *l as f64).sum::<f64>() / e.lengths.len().max(1) as f64
 }
 
 /// `train --algo bcq`: BCQ on D_total with periodic evaluation in the target dynamics; writes
@@ -572,6 +584,7 @@ pub fn train_bcq(
                 return_std: e.return_std,
                 normalized: e.normalized_score,
                 losses: avg,
+                length_mean: mean_length(&e),
             });
             acc = Default::default();
             k = 0;
@@ -587,13 +600,29 @@ pub fn train_bcq(
         .iter()
         .map(|r| {
             let l = r.losses;
-            (r.step, vec![r.return_mean, r.return_std, r.normalized, l.critic_loss, l.actor_loss, l.vae_loss, l.q_mean])
+            let v = vec![r.return_mean, r.return_std, r.normalized, l.critic_loss, l.actor_loss, l.vae_loss, l.q_mean];
+            (r.step, [v, vec![r.length_mean]].concat())
         })
         .collect();
     write_curve(
         dir,
-        &["return_mean", "return_std", "normalized_score", "critic_loss", "actor_loss", "vae_loss", "q_mean"],
+        &[
+            "return_mean",
+            "return_std",
+            "normalized_score",
+            "critic_loss",
+            "actor_loss",
+            "vae_loss",
+            "q_mean",
+            "length_mean",
+        ],
         &curve,
+    )?;
+    crate::agents::Agent::Bcq(Box::new(agent)).save(
+        &dir.join(crate::agents::AGENT_FILE),
+        real.obs_dim,
+        real.act_dim,
+        budget.steps,
     )?;
     let last = rows.last().expect("at least one evaluation");
     let best = rows.iter().map(|r| r.normalized).fold(f64::NEG_INFINITY, f64::max);
@@ -715,6 +744,10 @@ pub fn train_bc(
         let st: ResumeMeta<(u64, Vec<f64>)> = load_resume(f, |t| agent.take(t))?;
         rng = crate::rng::Rng::from_state(st.rng);
         (curve, train_s, first) = (st.rows, st.train_s, st.step + 1);
+        for r in &mut curve {
+            // A checkpoint from before the length column.
+            r.1.resize(6, f64::NAN);
+        }
         tracing::info!("train bc: resuming at step {first} from {}", f.display());
     }
     let pb = crate::progress::bar(budget.steps as u64, "train bc");
@@ -753,7 +786,7 @@ pub fn train_bc(
             );
             curve.push((
                 step as u64,
-                vec![e.return_mean, e.return_std, e.normalized_score, acc / k as f64, len_now as f64],
+                vec![e.return_mean, e.return_std, e.normalized_score, acc / k as f64, len_now as f64, mean_length(&e)],
             ));
             (acc, k) = (0.0, 0);
             if let Some(f) = &state_file {
@@ -764,7 +797,12 @@ pub fn train_bc(
         }
     }
     pb.finish_and_clear();
-    write_curve(dir, &["return_mean", "return_std", "normalized_score", "bc_loss", "trace_len"], &curve)?;
+    write_curve(
+        dir,
+        &["return_mean", "return_std", "normalized_score", "bc_loss", "trace_len", "length_mean"],
+        &curve,
+    )?;
+    crate::agents::Agent::Bc(agent).save(&dir.join(crate::agents::AGENT_FILE), sd, ad, budget.steps)?;
     let last = curve.last().expect("at least one evaluation");
     let best = curve.iter().map(|r| r.1[2]).fold(f64::NEG_INFINITY, f64::max);
     Ok(json!({
