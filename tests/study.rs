@@ -82,6 +82,7 @@ fn study_then_report_with_tables_plots_and_the_horizon_ablation() {
     assert!(!md.contains(" ± 0.0 (46.3"), "one seed has no spread to show:\n{md}");
     assert!(md.contains("Rollout-horizon ablation") && md.contains("h=1 | h=2"), "{md}");
     assert!(md.contains("| train |"), "per-stage time: {md}");
+    assert!(md.contains("the paper's claim CARI ≥ ROMI ≥ CABI > BMIL here: cari ≥ romi: not run"), "{md}");
     let q = t.py_code(
         "import polars as pl; d = pl.read_csv('report/table1.csv'); print(sorted(d['method'].to_list()), d['final_mean'].is_finite().all(), (d['wall_s'] > 0).all())",
     );

@@ -55,6 +55,22 @@ pub fn paper_score(variant: &str, method: &str) -> Option<(f64, Option<f64>)> {
     Some((m, (!s.is_nan()).then_some(s)))
 }
 
+/// Kendall's τ-a between two score lists over the same items: +1 same ordering, −1 reversed,
+/// ties count as neither. `None` below two items.
+pub fn kendall_tau(a: &[f64], b: &[f64]) -> Option<f64> {
+    let n = a.len().min(b.len());
+    if n < 2 {
+        return None;
+    }
+    let mut sum = 0.0;
+    for i in 0..n {
+        for j in i + 1..n {
+            sum += ((a[i] - a[j]).signum() * (b[i] - b[j]).signum()) * f64::from(a[i] != a[j] && b[i] != b[j]);
+        }
+    }
+    Some(sum / (n * (n - 1) / 2) as f64)
+}
+
 /// Time spent by one stage.
 #[derive(Debug, Clone, Serialize)]
 pub struct StageTime {
@@ -341,6 +357,30 @@ pub fn write(cells: &[Cell], profile: &str, out: &Path) -> Result<Vec<Row>> {
         ms.sort_by(|a, b| b.1.total_cmp(&a.1));
         let s: Vec<String> = ms.iter().map(|(m, x)| format!("{m} {x:.1}")).collect();
         let _ = writeln!(md, "- {v}: {}", s.join(" > "));
+        // The paper's ordering of the same methods, and how far ours agrees with it.
+        let mut paper: Vec<(&str, f64, f64)> =
+            ms.iter().filter_map(|(m, x)| paper_score(v, m).map(|(p, _)| (*m, p, *x))).collect();
+        if paper.len() >= 2 {
+            paper.sort_by(|a, b| b.1.total_cmp(&a.1));
+            let ps: Vec<String> = paper.iter().map(|(m, p, _)| format!("{m} {p:.1}")).collect();
+            let ours: Vec<f64> = paper.iter().map(|x| x.2).collect();
+            let theirs: Vec<f64> = paper.iter().map(|x| x.1).collect();
+            let tau = kendall_tau(&ours, &theirs).map_or("n/a".into(), |t| format!("{t:+.2}"));
+            let _ =
+                writeln!(md, "  - paper: {} (Kendall τ with ours over these {}: {tau})", ps.join(" > "), paper.len());
+        }
+        let score = |m: &str| ms.iter().find(|x| x.0 == m).map(|x| x.1);
+        let claim: Vec<String> = [("cari", "romi", "≥"), ("romi", "cabi", "≥"), ("cabi", "bmil", ">")]
+            .iter()
+            .map(|(a, b, op)| match (score(a), score(b)) {
+                (Some(x), Some(y)) => {
+                    let holds = if *op == ">" { x > y } else { x >= y };
+                    format!("{a} {op} {b}: {} ({x:.1} vs {y:.1})", if holds { "yes" } else { "no" })
+                }
+                _ => format!("{a} {op} {b}: not run"),
+            })
+            .collect();
+        let _ = writeln!(md, "  - the paper's claim CARI ≥ ROMI ≥ CABI > BMIL here: {}", claim.join("; "));
     }
     let _ = writeln!(md);
     // Time and cost.
@@ -422,4 +462,21 @@ pub fn write(cells: &[Cell], profile: &str, out: &Path) -> Result<Vec<Row>> {
     plot::curves(cells, &variants, &methods, out)?;
     plot::bars(&rows, &variants, &methods, out)?;
     Ok(rows)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn kendall_tau_counts_agreeing_pairs() {
+        assert_eq!(kendall_tau(&[3.0, 2.0, 1.0], &[30.0, 20.0, 10.0]), Some(1.0));
+        assert_eq!(kendall_tau(&[1.0, 2.0, 3.0], &[30.0, 20.0, 10.0]), Some(-1.0));
+        // One of three pairs swapped: (2 - 1) / 3.
+        let t = kendall_tau(&[3.0, 1.0, 2.0], &[30.0, 20.0, 10.0]).unwrap();
+        assert!((t - 1.0 / 3.0).abs() < 1e-12, "{t}");
+        // A tie counts as neither.
+        assert_eq!(kendall_tau(&[1.0, 1.0], &[2.0, 1.0]), Some(0.0));
+        assert_eq!(kendall_tau(&[1.0], &[1.0]), None);
+    }
 }
