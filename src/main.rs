@@ -1,7 +1,7 @@
 //! `cari` command line: parses arguments and calls the library. Nothing below `main.rs` looks
 //! at raw flags.
 
-use anyhow::Result;
+use anyhow::{Context, Result};
 use cari::data::hdf5io::{InputFormat, read_hdf5};
 use cari::data::{Domain, generate, inspect, mix, npy, parquet};
 use cari::envs::eval::{Policy, RandomPolicy, ZeroPolicy, evaluate};
@@ -304,6 +304,10 @@ struct StudyArgs {
     /// measured in the cells already run at this profile).
     #[arg(long)]
     plan: bool,
+    /// Run nothing: write a Slurm array job for the grid to this file (one task per variant and
+    /// seed, `--threads` CPUs each, default 1), to run a `paper`-profile study on a cluster.
+    #[arg(long, conflicts_with = "plan")]
+    slurm: Option<PathBuf>,
 }
 
 #[derive(Args, Debug)]
@@ -1084,6 +1088,29 @@ fn run(cli: Cli) -> Result<()> {
             };
             if a.plan {
                 print_study_plan(&cari::pipeline::study::plan_cells(&plan, &a.runs)?, &plan);
+                return Ok(());
+            }
+            if let Some(f) = &a.slurm {
+                let abs = |p: &std::path::Path| std::path::absolute(p).unwrap_or_else(|_| p.to_path_buf());
+                let exe = std::env::current_exe()?;
+                // Per task: `--threads` CPUs (default 1; the ensemble fits use up to 7).
+                let plan = cari::pipeline::study::StudyPlan {
+                    config_dir: abs(&plan.config_dir),
+                    threads: cli.threads.unwrap_or(1),
+                    ..plan
+                };
+                let text =
+                    cari::pipeline::study::slurm_script(&plan, &exe, &abs(std::path::Path::new(".")), &abs(&a.runs));
+                let tmp = f.with_extension("sbatch.tmp");
+                std::fs::write(&tmp, text).with_context(|| format!("writing {}", tmp.display()))?;
+                std::fs::rename(&tmp, f).with_context(|| format!("writing {}", f.display()))?;
+                println!(
+                    "{}: {} array tasks ((variant, seed) groups) x {} methods; submit with `sbatch {}`",
+                    f.display(),
+                    plan.variants.len() * plan.seeds.len(),
+                    plan.methods.len(),
+                    f.display()
+                );
                 return Ok(());
             }
             let t0 = std::time::Instant::now();

@@ -76,6 +76,31 @@ fn study_then_report_with_tables_plots_and_the_horizon_ablation() {
     assert!(!romi.contains("mix") && romi.contains(" core-s: "), "{after}");
     assert!(!after.contains("never measured"), "every stage has run somewhere in this study: {after}");
 
+    // The same grid as a Slurm array job: task 1 (seed 1's group) runs here as sbatch would run
+    // it, through the same cached pipeline cells; seed 0's cells stay untouched.
+    let mut slurm = args.clone();
+    let s = slurm.iter().position(|a| *a == "--seeds").unwrap();
+    slurm[s + 1] = "2";
+    let m = slurm.iter().position(|a| *a == "bcq,cari").unwrap();
+    slurm[m] = "bcq";
+    slurm.extend(["--slurm", "grid.sbatch"]);
+    assert!(t.ok(&slurm).contains("2 array tasks"));
+    let script = std::fs::read_to_string(t.path("grid.sbatch")).unwrap();
+    assert!(script.contains("#SBATCH --array=0-1") && script.contains("'hopper-medium 1'"), "{script}");
+    let task = |id: Option<&str>| {
+        let mut c = std::process::Command::new("bash");
+        c.arg("grid.sbatch").current_dir(t.path("")).env_remove("SLURM_ARRAY_TASK_ID");
+        if let Some(id) = id {
+            c.env("SLURM_ARRAY_TASK_ID", id);
+        }
+        c.output().unwrap()
+    };
+    assert!(!task(None).status.success(), "outside sbatch the script refuses to guess a task");
+    let o = task(Some("1"));
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(String::from_utf8_lossy(&o.stdout).contains("done: hopper-medium/bcq/seed1"));
+    assert!(t.path("data/runs/hopper-medium/smoke/seed1/bcq/train/manifest.json").is_file());
+
     t.ok(&["report", "--profile", "smoke"]);
     let md = std::fs::read_to_string(t.path("report/table1.md")).unwrap();
     assert!(md.contains("| hopper-medium |") && md.contains("(46.3 ± 0.9)"), "paper's CARI number beside ours:\n{md}");

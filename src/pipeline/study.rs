@@ -135,6 +135,61 @@ fn die_with_parent(cmd: &mut std::process::Command) {
     let _ = cmd;
 }
 
+/// A Slurm array job for the study (DESIGN.md §12: scale-out goes through an existing engine):
+/// one array task per (variant, seed) group, running the group's methods in order through the
+/// same `cari pipeline` child commands as [`run`], so methods share data and model stages and
+/// every cell stays cached (resubmitting reruns only what is missing). `exe`, `workdir` and the
+/// runs dir must be on storage the nodes share.
+pub fn slurm_script(plan: &StudyPlan, exe: &Path, workdir: &Path, runs_dir: &Path) -> String {
+    let q = |s: &str| format!("'{}'", s.replace('\'', r"'\''"));
+    let groups: Vec<String> =
+        plan.seeds.iter().flat_map(|s| plan.variants.iter().map(move |v| q(&format!("{v} {s}")))).collect();
+    let methods: Vec<String> = plan.methods.iter().map(|m| q(m)).collect();
+    let sets: String = plan.overrides.iter().map(|o| format!(" --set {}", q(o))).collect();
+    let runs = q(&runs_dir.display().to_string());
+    let profile = q(&plan.profile);
+    format!(
+        r#"#!/bin/bash
+#SBATCH --job-name=cari-{name}
+#SBATCH --array=0-{last}
+#SBATCH --cpus-per-task={threads}
+#SBATCH --output={runs_raw}/slurm-%A_%a.out
+# Written by `cari study --slurm`: {n} (variant, seed) groups x {m} methods at profile `{name}`.
+# Submit with `sbatch <this file>` (add --partition/--time/--gres lines for your cluster above),
+# then `cari report --profile {name}` once the tasks are done. Cells are cached: resubmitting
+# after a failure or a time limit reruns only what is missing, and train stages resume.
+set -uo pipefail
+cd {workdir}
+TASKS=({groups})
+METHODS=({methods})
+read -r VARIANT SEED <<< "${{TASKS[${{SLURM_ARRAY_TASK_ID:?run under sbatch or set SLURM_ARRAY_TASK_ID}}]}}"
+status=0
+for M in "${{METHODS[@]}}"; do
+  dir={runs}/"$VARIANT"/{profile}/seed"$SEED"/"$M"
+  mkdir -p "$dir"
+  echo "---- slurm task ${{SLURM_ARRAY_TASK_ID}}: $VARIANT/$M/seed$SEED ----" >> "$dir/pipeline.log"
+  if {exe} --threads {threads} pipeline --env "$VARIANT" --method "$M" --profile {profile} --seed "$SEED" --config-dir {config}{sets} >> "$dir/pipeline.log" 2>&1; then
+    echo "done: $VARIANT/$M/seed$SEED"
+  else
+    echo "failed: $VARIANT/$M/seed$SEED (log: $dir/pipeline.log)"; status=1
+  fi
+done
+exit $status
+"#,
+        name = plan.profile,
+        last = groups.len().saturating_sub(1),
+        threads = plan.threads.max(1),
+        runs_raw = runs_dir.display(),
+        n = groups.len(),
+        m = plan.methods.len(),
+        workdir = q(&workdir.display().to_string()),
+        groups = groups.join(" "),
+        methods = methods.join(" "),
+        exe = q(&exe.display().to_string()),
+        config = q(&plan.config_dir.display().to_string()),
+    )
+}
+
 /// A stage that a study cell would run, and what it should cost.
 #[derive(Debug, Clone)]
 pub struct PendingStage {
