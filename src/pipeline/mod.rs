@@ -348,10 +348,17 @@ impl Stage {
         let inputs = self.input_records()?;
         let key = self.key(&inputs);
         crate::data::parquet::sweep_stale_temps(&self.dir);
-        let tmp = parent.join(format!(".{name}.tmp-{}", std::process::id()));
-        if tmp.exists() {
-            std::fs::remove_dir_all(&tmp).at(&tmp)?;
+        // We hold the stage's lock, so any other temp or swap dir of this stage was left by a
+        // run that was killed (a fit is 30+ MB of half-written output): remove them.
+        for prefix in [format!(".{name}.tmp-"), format!(".{name}.old-")] {
+            for e in std::fs::read_dir(&parent).at(&parent)?.flatten() {
+                if e.file_name().to_string_lossy().starts_with(&prefix) {
+                    tracing::info!(stage = %self.name, "removing {} (left by an interrupted run)", e.path().display());
+                    std::fs::remove_dir_all(e.path()).at(e.path())?;
+                }
+            }
         }
+        let tmp = parent.join(format!(".{name}.tmp-{}", std::process::id()));
         std::fs::create_dir_all(&tmp).at(&tmp)?;
         let t0 = Instant::now();
         let c0 = cpu_seconds();
@@ -484,11 +491,17 @@ mod tests {
         assert!(
             std::fs::read_dir(d.path()).unwrap().all(|e| !e.unwrap().file_name().to_string_lossy().contains(".tmp-"))
         );
+        // What a killed run leaves behind goes when the stage next runs; other stages' stays.
+        for stale in [".s.tmp-999999", ".s.old-999999", ".s2.tmp-999999"] {
+            std::fs::create_dir_all(d.path().join(stale).join("part")).unwrap();
+        }
         let o = s.run(false, |tmp| {
             std::fs::write(tmp.join("out.txt"), "hello").unwrap();
             Ok(json!({"n": 1}))
         });
         assert_eq!(o.unwrap(), Outcome::Ran(Status::Missing));
+        assert!(!d.path().join(".s.tmp-999999").exists() && !d.path().join(".s.old-999999").exists());
+        assert!(d.path().join(".s2.tmp-999999").exists());
         assert_eq!(s.status(), Status::UpToDate);
         assert_eq!(s.run(false, |_| panic!("must not run")).unwrap(), Outcome::Skipped);
         let m = s.manifest().unwrap();
