@@ -537,6 +537,30 @@ pub struct LevelEval {
     pub normalized_score: f64,
     /// Episodes.
     pub episodes: usize,
+    /// Mean episode length (absent in files written before it was recorded).
+    #[serde(default)]
+    pub length_mean: Option<f64>,
+}
+
+impl LevelEval {
+    /// Share of the return that is not the alive bonus (1 per step for Hopper and Walker2d):
+    /// near 0 for a policy that balances in place until the time limit, which scores about
+    /// 1000 (⅓ of a Hopper expert) without moving, i.e. passes D4RL's "medium" return rule
+    /// while being no locomotion policy at all.
+    pub fn forward_share(&self) -> Option<f64> {
+        let len = self.length_mean?;
+        (self.return_mean.abs() > 1e-9).then(|| (self.return_mean - len) / self.return_mean)
+    }
+
+    /// True for a policy that stands still: full-length episodes, < 5 % of the return from moving.
+    pub fn stands_still(&self) -> bool {
+        self.length_mean.is_some_and(|l| l >= 0.99 * crate::envs::MAX_STEPS as f64)
+            && self.forward_share().is_some_and(|f| f < 0.05)
+    }
+}
+
+fn mean_length(r: &crate::envs::eval::EvalResult) -> f64 {
+    r.lengths.iter().map(|l| *l as f64).sum::<f64>() / r.lengths.len().max(1) as f64
 }
 
 /// Evaluates random, medium and expert (deterministic, `episodes` each, in the run's own
@@ -556,6 +580,7 @@ pub fn evaluate_run(dir: &Path, episodes: usize) -> Result<Vec<LevelEval>> {
         return_std: r.return_std,
         normalized_score: r.normalized_score,
         episodes,
+        length_mean: Some(mean_length(&r)),
     });
     for (level, ck) in [("medium", &medium), ("expert", &expert)] {
         let p = load_policy(dir, ck, false)?;
@@ -567,7 +592,18 @@ pub fn evaluate_run(dir: &Path, episodes: usize) -> Result<Vec<LevelEval>> {
             return_std: r.return_std,
             normalized_score: r.normalized_score,
             episodes,
+            length_mean: Some(mean_length(&r)),
         });
+    }
+    for e in out.iter().filter(|e| e.level != "random" && e.stands_still()) {
+        tracing::warn!(
+            "{}: the {} policy (step {}) stands still: {:.0} steps per episode, {:.1} % of its return from moving",
+            dir.display(),
+            e.level,
+            e.step.unwrap_or(0),
+            e.length_mean.unwrap_or(0.0),
+            100.0 * e.forward_share().unwrap_or(0.0)
+        );
     }
     let p = dir.join("evaluation.json");
     let s = serde_json::to_string_pretty(&out).expect("json");
@@ -607,16 +643,27 @@ fn readme(ix: &Index, ev: &[LevelEval]) -> String {
         let args = cmd.split_once(' ').map_or("", |(_, rest)| rest);
         s.push_str(&format!("    cari {args}\n"));
     }
-    s.push_str("\n## Evaluated returns (deterministic policy, own dynamics)\n\n| level | step | episodes | return | normalized |\n|---|---|---|---|---|\n");
+    s.push_str("\n## Evaluated returns (deterministic policy, own dynamics)\n\n| level | step | episodes | return | normalized | episode length | return from moving |\n|---|---|---|---|---|---|---|\n");
     for e in ev {
         s.push_str(&format!(
-            "| {} | {} | {} | {:.1} ± {:.1} | {:.1} |\n",
+            "| {} | {} | {} | {:.1} ± {:.1} | {:.1} | {} | {} |\n",
             e.level,
             e.step.map_or("-".into(), |x| x.to_string()),
             e.episodes,
             e.return_mean,
             e.return_std,
-            e.normalized_score
+            e.normalized_score,
+            e.length_mean.map_or("-".into(), |l| format!("{l:.0}")),
+            e.forward_share().map_or("-".into(), |f| format!("{:.0} %", 100.0 * f)),
+        ));
+    }
+    for e in ev.iter().filter(|e| e.level != "random" && e.stands_still()) {
+        s.push_str(&format!(
+            "\n**Note:** the {} policy stands still (full-length episodes, {:.1} % of the return from \
+             moving): it meets the ⅓-of-expert return rule with the alive bonus alone, so its \
+             dataset is not a locomotion dataset like D4RL's.\n",
+            e.level,
+            100.0 * e.forward_share().unwrap_or(0.0)
         ));
     }
     s.push_str("\n## Learning curve (every checkpoint's 10-episode evaluation; full curve in `curve.csv`)\n\n| step | eval return | train return | alpha |\n|---|---|---|---|\n");
@@ -708,4 +755,33 @@ pub fn level_plan(dir: &Path, level: &str, rows: usize) -> Result<LevelPlan> {
         }
     };
     Ok(LevelPlan { used, parts, files })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn ev(return_mean: f64, length_mean: Option<f64>) -> LevelEval {
+        LevelEval {
+            level: "medium".into(),
+            step: Some(40_000),
+            return_mean,
+            return_std: 0.0,
+            normalized_score: 0.0,
+            episodes: 100,
+            length_mean,
+        }
+    }
+
+    #[test]
+    fn a_policy_that_balances_in_place_is_flagged() {
+        // hopper-original's 40k checkpoint: 1006.5 over 1000 steps.
+        assert!(ev(1006.5, Some(1000.0)).stands_still());
+        // Hops and falls (the ×2 run's medium) or runs the whole episode (an expert): fine.
+        assert!(!ev(1028.2, Some(322.7)).stands_still());
+        assert!(!ev(3035.9, Some(1000.0)).stands_still());
+        // Files from before the length was recorded say nothing.
+        assert!(!ev(1006.5, None).stands_still());
+        assert!((ev(3000.0, Some(1000.0)).forward_share().unwrap() - 2.0 / 3.0).abs() < 1e-12);
+    }
 }

@@ -362,6 +362,19 @@ fn run_task(cfg: &PipelineConfig, p: &Planned, tmp: &Path, resume: Option<&Path>
                 ],
             )?;
             let mean = rets.iter().sum::<f64>() / rets.len().max(1) as f64;
+            // A "medium" policy can reach ⅓ of the expert's return by balancing in place until
+            // the time limit (1 alive bonus per step): say so, as it is no locomotion data.
+            let (total, rows) = (rets.iter().sum::<f64>(), t.len() as f64);
+            let mean_len = rows / rets.len().max(1) as f64;
+            if sc.behavior != "random" && mean_len >= 990.0 && total > 0.0 && (total - rows) / total < 0.05 {
+                tracing::warn!(
+                    "{}: the `{}` policy stands still: {mean_len:.0} steps per episode, {:.1} % of the return \
+                     from moving (the rest is the alive bonus); see the behaviour run's README",
+                    p.stage.name,
+                    sc.behavior,
+                    100.0 * (total - rows) / total
+                );
+            }
             Ok(json!({
                 "rows": t.len(), "episodes": rets.len(), "behavior_used": used,
                 "return_mean": mean, "normalized_score_mean": cfg.env.normalized_score(mean),
