@@ -412,6 +412,12 @@ struct BehaviorEvalArgs {
     /// Episodes per policy.
     #[arg(long, default_value_t = 100)]
     episodes: usize,
+    /// First re-run the training-time evaluation of every checkpoint that has no recorded
+    /// episode length (runs trained before it was recorded) and record it in behavior.json, so
+    /// the medium rule can skip policies that stand still. Changes behavior.json, so the
+    /// run's datasets regenerate.
+    #[arg(long)]
+    checkpoint_lengths: bool,
 }
 
 fn parse_dynamics(s: &str) -> Result<Dynamics> {
@@ -1195,6 +1201,10 @@ fn run(cli: Cli) -> Result<()> {
             }
         }
         Cmd::Behavior(BehaviorCmd::Eval(a)) => {
+            if a.checkpoint_lengths {
+                let n = cari::agents::behavior::backfill_lengths(&a.dir)?;
+                tracing::info!("{}: recorded the episode length of {n} checkpoints", a.dir.display());
+            }
             let ev = cari::agents::behavior::evaluate_run(&a.dir, a.episodes)?;
             println!("{}", serde_json::to_string_pretty(&ev)?);
         }

@@ -54,6 +54,27 @@ fn sac_in_pieces_equals_one_go_and_its_datasets_are_reproducible() {
             .unwrap();
     assert_eq!(ix["commands"].as_array().unwrap().len(), 2, "both pieces recorded");
 
+    // Every checkpoint records its evaluation's episode length; a run recorded without them
+    // gets them back from `behavior eval --checkpoint-lengths` (which re-runs the training-time
+    // evaluation and checks it reproduces the recorded return).
+    let lengths = |ix: &serde_json::Value| -> Vec<f64> {
+        ix["checkpoints"].as_array().unwrap().iter().filter_map(|c| c["eval_length_mean"].as_f64()).collect()
+    };
+    let recorded = lengths(&ix);
+    assert_eq!(recorded.len(), 3, "{ix}");
+    assert!(recorded.iter().all(|l| *l >= 1.0 && *l <= 1000.0), "{recorded:?}");
+    let mut old = ix.clone();
+    for c in old["checkpoints"].as_array_mut().unwrap() {
+        c.as_object_mut().unwrap().remove("eval_length_mean");
+    }
+    let f = t.path("pieces/hopper-original/behavior.json");
+    std::fs::write(&f, serde_json::to_string_pretty(&old).unwrap()).unwrap();
+    t.ok(&["behavior", "eval", "--dir", "pieces/hopper-original", "--episodes", "2", "--checkpoint-lengths"]);
+    let back: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&f).unwrap()).unwrap();
+    assert_eq!(lengths(&back), recorded);
+    let ev = std::fs::read_to_string(t.path("pieces/hopper-original/evaluation.json")).unwrap();
+    assert!(ev.contains("length_mean"), "{ev}");
+
     // A resumed run with another config is refused, naming the run.
     let mut other = train_args("1", "2000", "pieces");
     other.extend(["--seed", "5"]);

@@ -71,6 +71,65 @@ pub struct Checkpoint {
     pub updates_per_s: f64,
     /// Wall seconds since the run started (summed over pieces).
     pub wall_s: f64,
+    /// Mean episode length of the same evaluation: tells a policy that balances in place until
+    /// the time limit from one that moves (see [`Index::medium`]). Absent in runs recorded before
+    /// it; `cari behavior eval --checkpoint-lengths` fills it in.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub eval_length_mean: Option<f64>,
+}
+
+impl Checkpoint {
+    /// Full-length episodes with < 5 % of the return from moving (the rest is the alive bonus
+    /// of 1 per step): a policy that stands still. `false` where the length was not recorded.
+    pub fn stands_still(&self) -> bool {
+        self.eval_length_mean.is_some_and(|l| stands_still(self.eval_return_mean, l))
+    }
+}
+
+/// See [`Checkpoint::stands_still`].
+fn stands_still(return_mean: f64, length_mean: f64) -> bool {
+    length_mean >= 0.99 * crate::envs::MAX_STEPS as f64
+        && return_mean > 0.0
+        && (return_mean - length_mean) / return_mean < 0.05
+}
+
+/// The evaluation every checkpoint gets (the same seed at every checkpoint: common random
+/// numbers along the curve).
+fn checkpoint_eval(model: &EnvModel, pol: &SacPolicy, cfg: &RunConfig) -> Result<crate::envs::eval::EvalResult> {
+    evaluate(model, pol, cfg.eval_episodes, cfg.seed ^ 0x5AC_E7A1)
+}
+
+/// Evaluates the checkpoints of a run that have no recorded episode length (runs trained
+/// before it was recorded) with the training-time evaluation, checks that it reproduces the
+/// recorded return, and records the length in `behavior.json`. Returns how many were filled.
+pub fn backfill_lengths(dir: &Path) -> Result<usize> {
+    let mut ix = Index::load(dir)?;
+    let model = EnvModel::new(ix.config.env, &ix.config.dynamics)?;
+    let mut n = 0;
+    let pb = crate::progress::bar(ix.checkpoints.len() as u64, "checkpoint lengths");
+    for i in 0..ix.checkpoints.len() {
+        pb.inc(1);
+        if ix.checkpoints[i].eval_length_mean.is_some() {
+            continue;
+        }
+        let pol = load_policy(dir, &ix.checkpoints[i], false)?;
+        let ev = checkpoint_eval(&model, &pol, &ix.config)?;
+        let ck = &mut ix.checkpoints[i];
+        if (ev.return_mean - ck.eval_return_mean).abs() > 1e-6 * ck.eval_return_mean.abs().max(1.0) {
+            return Err(Error::Invalid(format!(
+                "{}: checkpoint {} evaluates to {:.6}, but behavior.json records {:.6}: not the policy that was evaluated",
+                dir.display(),
+                ck.step,
+                ev.return_mean,
+                ck.eval_return_mean
+            )));
+        }
+        ck.eval_length_mean = Some(ev.lengths.iter().map(|l| *l as f64).sum::<f64>() / ev.lengths.len().max(1) as f64);
+        n += 1;
+    }
+    pb.finish_and_clear();
+    write_index(dir, &ix)?;
+    Ok(n)
 }
 
 /// `behavior.json`.
@@ -126,11 +185,14 @@ impl Index {
     }
 
     /// The medium policy: the checkpoint whose evaluated return is closest to ⅓ of the
-    /// expert's (the earliest on ties).
+    /// expert's (the earliest on ties), among those that do not stand still.
     pub fn medium(&self) -> Option<&Checkpoint> {
         let goal = self.expert()?.eval_return_mean / 3.0;
+        // A policy that balances in place for 1000 steps scores ≈ 1000, ⅓ of a Hopper expert,
+        // without being a locomotion policy: D4RL's medium policies move, so skip those.
         self.checkpoints
             .iter()
+            .filter(|c| !c.stands_still())
             .min_by(|a, b| (a.eval_return_mean - goal).abs().total_cmp(&(b.eval_return_mean - goal).abs()))
     }
 
@@ -464,8 +526,7 @@ fn checkpoint(dir: &Path, cfg: &RunConfig, model: &EnvModel, live: &Live, ups: f
     let file = format!("checkpoints/step-{:07}.safetensors", live.step);
     save_actor(&dir.join(&file), &live.sac.actor, cfg.env.obs_dim(), cfg.sac.hidden, live.step)?;
     let pol = SacPolicy { actor: live.sac.actor.clone(), stochastic: false, label: "sac".into() };
-    // The same evaluation seed at every checkpoint (common random numbers along the curve).
-    let ev = evaluate(model, &pol, cfg.eval_episodes, cfg.seed ^ 0x5AC_E7A1)?;
+    let ev = checkpoint_eval(model, &pol, cfg)?;
     let recent =
         if live.recent.is_empty() { f64::NAN } else { live.recent.iter().sum::<f64>() / live.recent.len() as f64 };
     Ok(Checkpoint {
@@ -478,6 +539,7 @@ fn checkpoint(dir: &Path, cfg: &RunConfig, model: &EnvModel, live: &Live, ups: f
         last_update: live.last,
         updates_per_s: ups,
         wall_s: live.wall_s,
+        eval_length_mean: Some(ev.lengths.iter().map(|l| *l as f64).sum::<f64>() / ev.lengths.len().max(1) as f64),
     })
 }
 
@@ -554,8 +616,7 @@ impl LevelEval {
 
     /// True for a policy that stands still: full-length episodes, < 5 % of the return from moving.
     pub fn stands_still(&self) -> bool {
-        self.length_mean.is_some_and(|l| l >= 0.99 * crate::envs::MAX_STEPS as f64)
-            && self.forward_share().is_some_and(|f| f < 0.05)
+        self.length_mean.is_some_and(|l| stands_still(self.return_mean, l))
     }
 }
 
