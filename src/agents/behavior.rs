@@ -79,18 +79,22 @@ pub struct Checkpoint {
 }
 
 impl Checkpoint {
-    /// Full-length episodes with < 5 % of the return from moving (the rest is the alive bonus
-    /// of 1 per step): a policy that stands still. `false` where the length was not recorded.
+    /// Under a quarter of the return from moving (the rest is the alive bonus of 1 per step): a
+    /// policy that mostly balances in place. `false` where the length was not recorded.
     pub fn stands_still(&self) -> bool {
         self.eval_length_mean.is_some_and(|l| stands_still(self.eval_return_mean, l))
     }
 }
 
+/// Share of the return a locomotion policy must earn by moving. Measured (100 episodes): the
+/// moving level policies earn 66–70 % (hopper ×2 medium, walker media, every expert 67–76 %), a
+/// hop-and-fall checkpoint 44 % (hopper 60k), while the balancing ones earn 0.6 % (hopper 40k,
+/// 1000 steps) to 13 % (48k, 1000 steps, shuffling forward).
+pub const MIN_MOVING_SHARE: f64 = 0.25;
+
 /// See [`Checkpoint::stands_still`].
-fn stands_still(return_mean: f64, length_mean: f64) -> bool {
-    length_mean >= 0.99 * crate::envs::MAX_STEPS as f64
-        && return_mean > 0.0
-        && (return_mean - length_mean) / return_mean < 0.05
+pub fn stands_still(return_mean: f64, length_mean: f64) -> bool {
+    return_mean > 0.0 && (return_mean - length_mean) / return_mean < MIN_MOVING_SHARE
 }
 
 /// The evaluation every checkpoint gets (the same seed at every checkpoint: common random
@@ -614,7 +618,7 @@ impl LevelEval {
         (self.return_mean.abs() > 1e-9).then(|| (self.return_mean - len) / self.return_mean)
     }
 
-    /// True for a policy that stands still: full-length episodes, < 5 % of the return from moving.
+    /// True for a policy that mostly balances in place ([`MIN_MOVING_SHARE`]).
     pub fn stands_still(&self) -> bool {
         self.length_mean.is_some_and(|l| stands_still(self.return_mean, l))
     }
@@ -658,7 +662,7 @@ pub fn evaluate_run(dir: &Path, episodes: usize) -> Result<Vec<LevelEval>> {
     }
     for e in out.iter().filter(|e| e.level != "random" && e.stands_still()) {
         tracing::warn!(
-            "{}: the {} policy (step {}) stands still: {:.0} steps per episode, {:.1} % of its return from moving",
+            "{}: the {} policy (step {}) mostly stands still: {:.0} steps per episode, {:.1} % of its return from moving",
             dir.display(),
             e.level,
             e.step.unwrap_or(0),
@@ -720,9 +724,9 @@ fn readme(ix: &Index, ev: &[LevelEval]) -> String {
     }
     for e in ev.iter().filter(|e| e.level != "random" && e.stands_still()) {
         s.push_str(&format!(
-            "\n**Note:** the {} policy stands still (full-length episodes, {:.1} % of the return from \
-             moving): it meets the ⅓-of-expert return rule with the alive bonus alone, so its \
-             dataset is not a locomotion dataset like D4RL's.\n",
+            "\n**Note:** the {} policy mostly stands still ({:.1} % of the return from moving): it \
+             meets the ⅓-of-expert return rule with the alive bonus, so its dataset is not a \
+             locomotion dataset like D4RL's.\n",
             e.level,
             100.0 * e.forward_share().unwrap_or(0.0)
         ));
@@ -838,8 +842,11 @@ mod tests {
     fn a_policy_that_balances_in_place_is_flagged() {
         // hopper-original's 40k checkpoint: 1006.5 over 1000 steps.
         assert!(ev(1006.5, Some(1000.0)).stands_still());
-        // Hops and falls (the ×2 run's medium) or runs the whole episode (an expert): fine.
+        // Balances and shuffles forward (its 48k checkpoint): 13 % from moving.
+        assert!(ev(1152.1, Some(999.6)).stands_still());
+        // Hops and falls (the ×2 run's medium; 60k: 44 %) or runs the whole episode (an expert).
         assert!(!ev(1028.2, Some(322.7)).stands_still());
+        assert!(!ev(636.1, Some(356.6)).stands_still());
         assert!(!ev(3035.9, Some(1000.0)).stands_still());
         // Files from before the length was recorded say nothing.
         assert!(!ev(1006.5, None).stands_still());

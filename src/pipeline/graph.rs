@@ -366,9 +366,11 @@ fn run_task(cfg: &PipelineConfig, p: &Planned, tmp: &Path, resume: Option<&Path>
             // the time limit (1 alive bonus per step): say so, as it is no locomotion data.
             let (total, rows) = (rets.iter().sum::<f64>(), t.len() as f64);
             let mean_len = rows / rets.len().max(1) as f64;
-            if sc.behavior != "random" && mean_len >= 990.0 && total > 0.0 && (total - rows) / total < 0.05 {
+            // (One policy's data only: a medium-replay mixes in SAC's first, falling policies.)
+            if matches!(sc.behavior.as_str(), "medium" | "expert") && crate::agents::behavior::stands_still(total, rows)
+            {
                 tracing::warn!(
-                    "{}: the `{}` policy stands still: {mean_len:.0} steps per episode, {:.1} % of the return \
+                    "{}: the `{}` policy mostly stands still: {mean_len:.0} steps per episode, {:.1} % of the return \
                      from moving (the rest is the alive bonus); see the behaviour run's README",
                     p.stage.name,
                     sc.behavior,
