@@ -79,8 +79,9 @@ pub struct Checkpoint {
 }
 
 impl Checkpoint {
-    /// Under a quarter of the return from moving (the rest is the alive bonus of 1 per step): a
-    /// policy that mostly balances in place. `false` where the length was not recorded.
+    /// Up for most of the episode with under a quarter of the return from moving (the rest is
+    /// the alive bonus of 1 per step): a policy that mostly balances in place. `false` where the
+    /// length was not recorded.
     pub fn stands_still(&self) -> bool {
         self.eval_length_mean.is_some_and(|l| stands_still(self.eval_return_mean, l))
     }
@@ -92,9 +93,12 @@ impl Checkpoint {
 /// 1000 steps) to 13 % (48k, 1000 steps, shuffling forward).
 pub const MIN_MOVING_SHARE: f64 = 0.25;
 
-/// See [`Checkpoint::stands_still`].
+/// See [`Checkpoint::stands_still`]. Only policies that stay up for most of the episode count:
+/// early ones that fall within a few dozen steps earn little by moving too, but do not balance.
 pub fn stands_still(return_mean: f64, length_mean: f64) -> bool {
-    return_mean > 0.0 && (return_mean - length_mean) / return_mean < MIN_MOVING_SHARE
+    length_mean >= 0.5 * crate::envs::MAX_STEPS as f64
+        && return_mean > 0.0
+        && (return_mean - length_mean) / return_mean < MIN_MOVING_SHARE
 }
 
 /// The evaluation every checkpoint gets (the same seed at every checkpoint: common random
@@ -194,10 +198,15 @@ impl Index {
         let goal = self.expert()?.eval_return_mean / 3.0;
         // A policy that balances in place for 1000 steps scores ≈ 1000, ⅓ of a Hopper expert,
         // without being a locomotion policy: D4RL's medium policies move, so skip those.
-        self.checkpoints
-            .iter()
-            .filter(|c| !c.stands_still())
-            .min_by(|a, b| (a.eval_return_mean - goal).abs().total_cmp(&(b.eval_return_mean - goal).abs()))
+        let closest = |moving: bool| {
+            self.checkpoints
+                .iter()
+                .filter(|c| !moving || !c.stands_still())
+                .min_by(|a, b| (a.eval_return_mean - goal).abs().total_cmp(&(b.eval_return_mean - goal).abs()))
+        };
+        // A run where every checkpoint balances (too short to hop) still has a medium point;
+        // `behavior eval` flags it.
+        closest(true).or_else(|| closest(false))
     }
 
     /// What a medium-replay dataset is regenerated from, one part per checkpoint interval up to
@@ -848,6 +857,8 @@ mod tests {
         assert!(!ev(1028.2, Some(322.7)).stands_still());
         assert!(!ev(636.1, Some(356.6)).stands_still());
         assert!(!ev(3035.9, Some(1000.0)).stands_still());
+        // Falls within 40 steps: earns little by moving, but does not balance.
+        assert!(!ev(45.0, Some(40.0)).stands_still());
         // Files from before the length was recorded say nothing.
         assert!(!ev(1006.5, None).stands_still());
         assert!((ev(3000.0, Some(1000.0)).forward_share().unwrap() - 2.0 / 3.0).abs() < 1e-12);
