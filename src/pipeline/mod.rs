@@ -329,7 +329,11 @@ impl Stage {
     /// Runs the stage unless it is up to date (or `force`). `work` writes its outputs into the
     /// temp dir it is given and returns the stage metrics.
     pub fn run(&self, force: bool, work: impl FnOnce(&Path) -> Result<Value>) -> Result<Outcome> {
-        let parent = self.dir.parent().unwrap_or(Path::new(".")).to_path_buf();
+        // `--out rev` has the parent "", which read_dir refuses: that is ".".
+        let parent = match self.dir.parent() {
+            Some(p) if !p.as_os_str().is_empty() => p.to_path_buf(),
+            _ => PathBuf::from("."),
+        };
         std::fs::create_dir_all(&parent).at(&parent)?;
         let name = self.dir.file_name().map(|s| s.to_string_lossy().into_owned()).unwrap_or_else(|| self.name.clone());
         let lock_path = parent.join(format!(".{name}.lock"));
