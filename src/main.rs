@@ -865,10 +865,16 @@ fn run(cli: Cli) -> Result<()> {
             if a.json {
                 println!("{}", serde_json::to_string_pretty(&r)?);
             } else {
-                let len = r.lengths.iter().map(|l| *l as f64).sum::<f64>() / r.lengths.len().max(1) as f64;
                 println!(
-                    "{} {} ({}): {} episodes, return {:.3} ± {:.3}, normalized score {:.3}, mean length {len:.1}",
-                    r.env, r.policy, r.dynamics, a.episodes, r.return_mean, r.return_std, r.normalized_score
+                    "{} {} ({}): {} episodes, return {:.3} ± {:.3}, normalized score {:.3}, mean length {:.1}",
+                    r.env,
+                    r.policy,
+                    r.dynamics,
+                    a.episodes,
+                    r.return_mean,
+                    r.return_std,
+                    r.normalized_score,
+                    r.length_mean()
                 );
             }
         }

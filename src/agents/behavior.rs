@@ -132,7 +132,7 @@ pub fn backfill_lengths(dir: &Path) -> Result<usize> {
                 ck.eval_return_mean
             )));
         }
-        ck.eval_length_mean = Some(ev.lengths.iter().map(|l| *l as f64).sum::<f64>() / ev.lengths.len().max(1) as f64);
+        ck.eval_length_mean = Some(ev.length_mean());
         n += 1;
     }
     pb.finish_and_clear();
@@ -552,7 +552,7 @@ fn checkpoint(dir: &Path, cfg: &RunConfig, model: &EnvModel, live: &Live, ups: f
         last_update: live.last,
         updates_per_s: ups,
         wall_s: live.wall_s,
-        eval_length_mean: Some(ev.lengths.iter().map(|l| *l as f64).sum::<f64>() / ev.lengths.len().max(1) as f64),
+        eval_length_mean: Some(ev.length_mean()),
     })
 }
 
@@ -633,10 +633,6 @@ impl LevelEval {
     }
 }
 
-fn mean_length(r: &crate::envs::eval::EvalResult) -> f64 {
-    r.lengths.iter().map(|l| *l as f64).sum::<f64>() / r.lengths.len().max(1) as f64
-}
-
 /// Evaluates random, medium and expert (deterministic, `episodes` each, in the run's own
 /// dynamics) and writes `evaluation.json` and `README.md` in the run dir.
 pub fn evaluate_run(dir: &Path, episodes: usize) -> Result<Vec<LevelEval>> {
@@ -654,7 +650,7 @@ pub fn evaluate_run(dir: &Path, episodes: usize) -> Result<Vec<LevelEval>> {
         return_std: r.return_std,
         normalized_score: r.normalized_score,
         episodes,
-        length_mean: Some(mean_length(&r)),
+        length_mean: Some(r.length_mean()),
     });
     for (level, ck) in [("medium", &medium), ("expert", &expert)] {
         let p = load_policy(dir, ck, false)?;
@@ -666,7 +662,7 @@ pub fn evaluate_run(dir: &Path, episodes: usize) -> Result<Vec<LevelEval>> {
             return_std: r.return_std,
             normalized_score: r.normalized_score,
             episodes,
-            length_mean: Some(mean_length(&r)),
+            length_mean: Some(r.length_mean()),
         });
     }
     for e in out.iter().filter(|e| e.level != "random" && e.stands_still()) {

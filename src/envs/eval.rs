@@ -78,6 +78,14 @@ pub struct EvalResult {
     pub env_steps: u64,
 }
 
+impl EvalResult {
+    /// Mean episode length: tells a policy that balances until the time limit from one that
+    /// moves (train curves, behaviour checkpoints, `cari evaluate`).
+    pub fn length_mean(&self) -> f64 {
+        self.lengths.iter().map(|l| *l as f64).sum::<f64>() / self.lengths.len().max(1) as f64
+    }
+}
+
 /// Runs one episode to its end; returns (return, length).
 pub fn run_episode(env: &mut LocoEnv, policy: &dyn Policy) -> Result<(f64, u32)> {
     env.reset();

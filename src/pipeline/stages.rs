@@ -496,10 +496,6 @@ fn nan() -> f64 {
     f64::NAN
 }
 
-fn mean_length(e: &crate::envs::eval::EvalResult) -> f64 {
-    e.lengths.iter().map(|l| *l as f64).sum::<f64>() / e.lengths.len().max(1) as f64
-}
-
 /// `train --algo bcq`: BCQ on D_total with periodic evaluation in the target dynamics; writes
 /// `curve.csv` / `curve.parquet` (step, return mean/std, normalized score, losses, Q) and
 /// `final_normalized_score` / `best_normalized_score` in the metrics.
@@ -584,7 +580,7 @@ pub fn train_bcq(
                 return_std: e.return_std,
                 normalized: e.normalized_score,
                 losses: avg,
-                length_mean: mean_length(&e),
+                length_mean: e.length_mean(),
             });
             acc = Default::default();
             k = 0;
@@ -786,7 +782,7 @@ pub fn train_bc(
             );
             curve.push((
                 step as u64,
-                vec![e.return_mean, e.return_std, e.normalized_score, acc / k as f64, len_now as f64, mean_length(&e)],
+                vec![e.return_mean, e.return_std, e.normalized_score, acc / k as f64, len_now as f64, e.length_mean()],
             ));
             (acc, k) = (0.0, 0);
             if let Some(f) = &state_file {
