@@ -671,7 +671,7 @@ struct CellArgs {
     /// Profile (a file under pipelines/profiles/): smoke, local or paper.
     #[arg(long, default_value = "smoke")]
     profile: String,
-    /// Method (a file under pipelines/methods/): bcq, romi, cari, fomi.
+    /// Method (a file under pipelines/methods/): bcq, dara, bmil, cabi, romi, fomi, cari.
     #[arg(long, default_value = "cari")]
     method: String,
     /// Seed.
@@ -1148,8 +1148,12 @@ fn run(cli: Cli) -> Result<()> {
         Cmd::Report(a) => {
             let cells = cari::report::collect(&a.runs, &a.profile)?;
             let rows = cari::report::write(&cells, &a.profile, &a.out)?;
+            let stale = cells.iter().filter(|c| c.stale.is_some()).count();
+            if stale > 0 {
+                tracing::warn!("{stale} superseded cells kept out of the table (listed in table1.md)");
+            }
             println!(
-                "report: {} cells, {} table rows -> {}",
+                "report: {} cells ({stale} superseded), {} table rows -> {}",
                 cells.len(),
                 rows.len(),
                 a.out.join("table1.md").display()

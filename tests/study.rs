@@ -118,4 +118,23 @@ fn study_then_report_with_tables_plots_and_the_horizon_ablation() {
     }
     let svg = std::fs::read_to_string(t.path("report/curves/hopper-medium.svg")).unwrap();
     assert!(svg.contains("<svg") && svg.contains("cari") && svg.contains("bcq"), "legend names the methods");
+
+    // New target data for seed 0 (only the datasets are rebuilt): its two cells are now
+    // superseded; the report lists them apart and keeps them out of the table.
+    let mut remix =
+        vec!["pipeline", "--env", "hopper-medium", "--method", "bcq", "--config-dir", cfg, "--until", "mix"];
+    remix.extend(small);
+    remix.extend(["--set", "data.target_rows=2900"]);
+    t.ok(&remix);
+    let out = t.ok(&["report", "--profile", "smoke"]);
+    assert!(out.contains("(2 superseded)"), "{out}");
+    let md = std::fs::read_to_string(t.path("report/table1.md")).unwrap();
+    let section = md.split("## Superseded cells").nth(1).unwrap_or_default();
+    assert!(section.contains("| hopper-medium | cari | 0 |") && section.contains("older `real`"), "{md}");
+    let table = md.split("## Superseded cells").next().unwrap_or_default();
+    assert!(table.contains("[n=1]") && !table.contains("(46.3 ± 0.9)"), "only bcq seed 1 is left:\n{md}");
+    let q = t.py_code(
+        "import polars as pl; d = pl.read_csv('report/cells.csv').filter(pl.col('tag').is_null()); print(sorted(zip(d['method'], d['seed'], d['stale'])))",
+    );
+    assert!(q.contains("[('bcq', 0, True), ('bcq', 1, False), ('cari', 0, True)]"), "{q}");
 }

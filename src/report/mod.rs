@@ -7,7 +7,7 @@
 pub mod plot;
 
 use crate::error::{Error, IoContext, Result};
-use crate::pipeline::{MANIFEST, Manifest, read_manifest};
+use crate::pipeline::{MANIFEST, Manifest, hash_input, read_manifest};
 use serde::Serialize;
 use std::collections::{BTreeMap, BTreeSet};
 use std::fmt::Write as _;
@@ -101,6 +101,9 @@ pub struct Cell {
     pub stages: Vec<StageTime>,
     /// Learning curve (step, normalized score).
     pub curve: Vec<(u64, f64)>,
+    /// Why the cell is superseded, if it is: a stage of its chain read an input that has been
+    /// rebuilt since (new target data, say). Such cells stay out of the table and the plots.
+    pub stale: Option<String>,
 }
 
 impl Cell {
@@ -142,6 +145,39 @@ fn upstream(train_dir: &Path) -> Result<Vec<(PathBuf, Manifest)>> {
     Ok(out)
 }
 
+/// The hash an input of a stage would have now: from the producing stage's manifest when the
+/// input is a stage output (no file is re-read), else by hashing it (memoised: behaviour
+/// checkpoints and HDF5 files are shared by every cell). `None` if it is gone.
+fn current_hash(path: &Path, external: &mut BTreeMap<PathBuf, Option<String>>) -> Option<String> {
+    if let Some(dir) = stage_dir_of(path) {
+        let m = read_manifest(&dir.join(MANIFEST)).ok()?;
+        if dir == path {
+            return Some(m.output_hash);
+        }
+        let rel = path.strip_prefix(&dir).ok()?.to_str()?.to_string();
+        return m.outputs.into_iter().find(|o| o.path == rel).map(|o| o.blake3);
+    }
+    external.entry(path.to_path_buf()).or_insert_with(|| hash_input(path).ok()).clone()
+}
+
+/// Why a train stage's chain is no longer consistent (the first stage found that read an
+/// input which has changed since), or `None` when every stage read what is there now.
+fn stale_reason(
+    chain: &[(PathBuf, Manifest)],
+    cell_dir: &Path,
+    external: &mut BTreeMap<PathBuf, Option<String>>,
+) -> Option<String> {
+    for (d, m) in chain {
+        for i in &m.inputs {
+            if current_hash(&i.path, external).as_deref() != Some(i.hash.as_str()) {
+                let stage = d.strip_prefix(cell_dir).unwrap_or(d).display().to_string();
+                return Some(format!("`{stage}` was built from an older `{}` ({})", i.label, i.path.display()));
+            }
+        }
+    }
+    None
+}
+
 fn read_curve(path: &Path) -> Vec<(u64, f64)> {
     let Ok(text) = std::fs::read_to_string(path) else { return vec![] };
     let mut lines = text.lines();
@@ -155,9 +191,10 @@ fn read_curve(path: &Path) -> Vec<(u64, f64)> {
         .collect()
 }
 
-/// Finds every finished cell of `profile` under `runs`.
+/// Finds every finished cell of `profile` under `runs`, marking superseded ones (`Cell::stale`).
 pub fn collect(runs: &Path, profile: &str) -> Result<Vec<Cell>> {
     let mut cells = Vec::new();
+    let mut external = BTreeMap::new();
     let rd = |p: &Path| -> Result<Vec<PathBuf>> {
         let mut v: Vec<PathBuf> = std::fs::read_dir(p).at(p)?.filter_map(|e| e.ok().map(|e| e.path())).collect();
         v.sort();
@@ -211,6 +248,7 @@ pub fn collect(runs: &Path, profile: &str) -> Result<Vec<Cell>> {
                     best_score: num("best_normalized_score"),
                     stages,
                     curve: read_curve(&train.join("curve.csv")),
+                    stale: stale_reason(&chain, &sdir, &mut external),
                 });
             }
         }
@@ -290,11 +328,20 @@ fn fmt_ms(m: f64, s: f64, seeds: usize) -> String {
 
 /// Writes `table1.md`, `table1.csv`, `cells.csv`, the plots and (when its runs exist) the
 /// horizon ablation into `out`. Returns the rows.
-pub fn write(cells: &[Cell], profile: &str, out: &Path) -> Result<Vec<Row>> {
+/// Superseded cells (`Cell::stale`) are listed with their scores in their own section and in
+/// `cells.csv`, and kept out of the table, the orderings and the plots.
+pub fn write(all: &[Cell], profile: &str, out: &Path) -> Result<Vec<Row>> {
     std::fs::create_dir_all(out).at(out)?;
+    let (fresh, stale): (Vec<Cell>, Vec<Cell>) = all.iter().cloned().partition(|c| c.stale.is_none());
+    let cells = &fresh[..];
     let rows = table(cells);
     if rows.is_empty() && cells.iter().all(|c| c.tag.is_none()) {
-        return Err(Error::Invalid(format!("no finished cells for profile `{profile}`")));
+        let why = if stale.is_empty() {
+            String::new()
+        } else {
+            format!(" ({} cells found, all superseded by rebuilt upstream stages: rerun them)", stale.len())
+        };
+        return Err(Error::Invalid(format!("no finished cells for profile `{profile}`{why}")));
     }
     let methods: Vec<&str> =
         METHODS.iter().copied().filter(|m| rows.iter().any(|r| r.method == *m)).collect::<Vec<_>>();
@@ -347,6 +394,25 @@ pub fn write(cells: &[Cell], profile: &str, out: &Path) -> Result<Vec<Row>> {
                 })
                 .collect();
             let _ = writeln!(md, "| {v} | {} |", cells_md.join(" | "));
+        }
+        let _ = writeln!(md);
+    }
+    if !stale.is_empty() {
+        let _ = writeln!(
+            md,
+            "## Superseded cells (not in the table)\n\nA stage of each of these read an input that was rebuilt \
+             after it ran, so its numbers describe data or models that no longer exist; rerunning the study \
+             (`cari study`, `make table`) replaces them.\n\n| variant | method | seed | final | best | why |\n\
+             |---|---|---|---|---|---|"
+        );
+        for c in &stale {
+            let m = c.tag.as_ref().map_or(c.method.clone(), |t| format!("{}@{t}", c.method));
+            let why = c.stale.as_deref().unwrap_or_default();
+            let _ = writeln!(
+                md,
+                "| {} | {m} | {} | {:.1} | {:.1} | {why} |",
+                c.variant, c.seed, c.final_score, c.best_score
+            );
         }
         let _ = writeln!(md);
     }
@@ -442,11 +508,11 @@ pub fn write(cells: &[Cell], profile: &str, out: &Path) -> Result<Vec<Row>> {
     }
     let p = out.join("table1.csv");
     crate::data::parquet::atomic_write(&p, |tmp| std::fs::write(tmp, csv.as_bytes()).at(tmp))?;
-    let mut cc = String::from("variant,method,tag,seed,final_score,best_score,wall_s,cpu_s\n");
-    for c in cells {
+    let mut cc = String::from("variant,method,tag,seed,final_score,best_score,wall_s,cpu_s,stale\n");
+    for c in all {
         let _ = writeln!(
             cc,
-            "{},{},{},{},{:.4},{:.4},{:.1},{:.1}",
+            "{},{},{},{},{:.4},{:.4},{:.1},{:.1},{}",
             c.variant,
             c.method,
             c.tag.clone().unwrap_or_default(),
@@ -454,7 +520,8 @@ pub fn write(cells: &[Cell], profile: &str, out: &Path) -> Result<Vec<Row>> {
             c.final_score,
             c.best_score,
             c.wall_s(),
-            c.cpu_s()
+            c.cpu_s(),
+            c.stale.is_some()
         );
     }
     let p = out.join("cells.csv");
