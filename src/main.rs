@@ -165,6 +165,10 @@ struct FitModelArgs {
     /// Refit even if up to date.
     #[arg(long)]
     force: bool,
+    /// Save the training state at most this often (seconds; 0 = every epoch): a killed fit
+    /// resumes from the last save and ends with the same model.
+    #[arg(long, default_value_t = cari::pipeline::stages::FIT_CHECKPOINT_S)]
+    checkpoint_every_s: f64,
 }
 
 #[derive(Args, Debug)]
@@ -927,7 +931,9 @@ fn run(cli: Cli) -> Result<()> {
                 seed: a.seed,
                 version: 1,
             };
-            match stage.run(a.force, |tmp| cari::pipeline::stages::fit_model(&a.data, &mc, a.seed, tmp))? {
+            match stage.run_resumable(a.force, |tmp, resume| {
+                cari::pipeline::stages::fit_model(&a.data, &mc, a.seed, tmp, Some(resume), a.checkpoint_every_s)
+            })? {
                 Outcome::Skipped => {
                     println!("{}: up to date (same data, config and seed), nothing to do", a.out.display())
                 }

@@ -315,6 +315,46 @@ pub struct Ensemble {
     pub holdout_mse: Vec<f64>,
 }
 
+/// Where and how often [`Ensemble::train`] saves its state between epochs: a killed fit
+/// resumes at the last saved epoch and ends with the same model as an uninterrupted one (the
+/// shuffles are drawn per epoch from their own streams, so nothing else needs restoring).
+#[derive(Debug, Clone, Copy)]
+pub struct Checkpointing<'a> {
+    /// The state file (inside the stage's resume dir).
+    pub file: &'a Path,
+    /// Minimum seconds between two saves (0: after every epoch).
+    pub every_s: f64,
+}
+
+/// The non-tensor part of a saved training state. Floats are kept as their bits: the early
+/// stopping compares them, so they must come back exact.
+#[derive(Debug, Serialize, Deserialize)]
+struct ResumeState {
+    next_epoch: usize,
+    since: usize,
+    steps: u64,
+    train_s: f64,
+    best: Vec<u64>,
+    log: Vec<EpochBits>,
+}
+
+/// An [`EpochLog`] with exact floats.
+#[derive(Debug, Serialize, Deserialize)]
+struct EpochBits(usize, u64, Vec<u64>);
+
+impl EpochBits {
+    fn encode(e: &EpochLog) -> Self {
+        EpochBits(e.epoch, e.train_loss.to_bits(), e.holdout_mse.iter().map(|x| x.to_bits()).collect())
+    }
+    fn decode(&self) -> EpochLog {
+        EpochLog {
+            epoch: self.0,
+            train_loss: f64::from_bits(self.1),
+            holdout_mse: self.2.iter().map(|x| f64::from_bits(*x)).collect(),
+        }
+    }
+}
+
 /// Per-epoch record for the manifest.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct EpochLog {
@@ -494,6 +534,7 @@ impl Ensemble {
         x: &[f32],
         y: &[f32],
         seed: u64,
+        ckpt: Option<&Checkpointing>,
         mut on_epoch: impl FnMut(&EpochLog),
     ) -> Result<TrainReport> {
         let n = x.len() / self.inp;
@@ -542,9 +583,20 @@ impl Ensemble {
         let batches = ntr.div_ceil(bs);
         let t0 = std::time::Instant::now();
         let mut steps = 0u64;
+        let mut first = 0;
+        let mut train_s_before = 0.0;
+        if let Some(c) = ckpt.filter(|c| c.file.is_file()) {
+            let st = self.load_state(c.file, &mut snapshot, &mut adams, &mut bound_adam)?;
+            best = st.best.iter().map(|b| f64::from_bits(*b)).collect();
+            log = st.log.iter().map(|l| l.decode()).collect();
+            (first, since, steps, train_s_before) = (st.next_epoch, st.since, st.steps, st.train_s);
+            tracing::info!("fit-model: resuming at epoch {first} from {}", c.file.display());
+        }
+        let mut saved_at = std::time::Instant::now();
         let mut stop_reason = format!("max_epochs ({}) reached", self.cfg.max_epochs);
         let pb = crate::progress::bar(self.cfg.max_epochs as u64, "fit-model");
-        for epoch in 0..self.cfg.max_epochs {
+        pb.set_position(first as u64);
+        for epoch in first..self.cfg.max_epochs {
             let orders: Vec<Vec<usize>> = boot
                 .iter()
                 .enumerate()
@@ -613,9 +665,21 @@ impl Ensemble {
                     format!("no member improved > {}% for {} epochs", self.cfg.min_improvement * 100.0, since);
                 break;
             }
+            if let Some(c) = ckpt.filter(|c| saved_at.elapsed().as_secs_f64() >= c.every_s) {
+                let st = ResumeState {
+                    next_epoch: epoch + 1,
+                    since,
+                    steps,
+                    train_s: train_s_before + t0.elapsed().as_secs_f64(),
+                    best: best.iter().map(|b| b.to_bits()).collect(),
+                    log: log.iter().map(EpochBits::encode).collect(),
+                };
+                self.save_state(c.file, &st, &snapshot, &adams, &bound_adam)?;
+                saved_at = std::time::Instant::now();
+            }
         }
         pb.finish_and_clear();
-        let elapsed = t0.elapsed().as_secs_f64();
+        let elapsed = train_s_before + t0.elapsed().as_secs_f64();
         self.members = snapshot;
         self.holdout_mse = (0..self.cfg.members).map(|m| self.mse(m, &xho, &yho)).collect();
         let mut order: Vec<usize> = (0..self.cfg.members).collect();
@@ -634,6 +698,75 @@ impl Ensemble {
             holdout_target_variance: target_var,
             steps_per_s: steps as f64 / elapsed.max(1e-9),
         })
+    }
+
+    /// Writes the state between two epochs (current and best weights, log-variance bounds,
+    /// every Adam moment, the early-stopping bookkeeping) atomically to `file`.
+    fn save_state(
+        &self,
+        file: &Path,
+        st: &ResumeState,
+        snapshot: &[Member],
+        adams: &[Adam],
+        bound_adam: &Adam,
+    ) -> Result<()> {
+        let mut t = BTreeMap::new();
+        for (prefix, members) in [("member", &self.members[..]), ("best", snapshot)] {
+            for (m, mem) in members.iter().enumerate() {
+                for (k, l) in mem.layers().into_iter().enumerate() {
+                    t.insert(format!("{prefix}{m}.l{k}.w"), F32Tensor { shape: vec![l.w.len()], data: l.w.clone() });
+                    t.insert(format!("{prefix}{m}.l{k}.b"), F32Tensor { shape: vec![l.b.len()], data: l.b.clone() });
+                }
+            }
+        }
+        for (m, a) in adams.iter().enumerate() {
+            a.put(&format!("adam{m}"), &mut t);
+        }
+        bound_adam.put("adam_bounds", &mut t);
+        t.insert("max_logvar".into(), F32Tensor { shape: vec![self.out], data: self.max_logvar.clone() });
+        t.insert("min_logvar".into(), F32Tensor { shape: vec![self.out], data: self.min_logvar.clone() });
+        let meta: BTreeMap<String, String> = [("resume".to_string(), serde_json::to_string(st).expect("json"))].into();
+        if let Some(d) = file.parent() {
+            std::fs::create_dir_all(d).map_err(|e| Error::io(d, e))?;
+        }
+        let tmp = file.with_extension("tmp");
+        safetensors::save(&tmp, &t, &meta)?;
+        std::fs::rename(&tmp, file).map_err(|e| Error::io(file, e))
+    }
+
+    /// Restores what [`Ensemble::save_state`] wrote into `self` and the training state.
+    fn load_state(
+        &mut self,
+        file: &Path,
+        snapshot: &mut [Member],
+        adams: &mut [Adam],
+        bound_adam: &mut Adam,
+    ) -> Result<ResumeState> {
+        let (t, meta) = safetensors::load(file)?;
+        let bad = |m: String| Error::Invalid(format!("{}: {m}", file.display()));
+        let get = |k: String, len: usize| -> Result<Vec<f32>> {
+            let x = t.get(&k).ok_or_else(|| bad(format!("missing tensor {k}")))?;
+            if x.data.len() != len {
+                return Err(bad(format!("tensor {k}: {} values, expected {len}", x.data.len())));
+            }
+            Ok(x.data.clone())
+        };
+        for (prefix, members) in [("member", &mut self.members[..]), ("best", snapshot)] {
+            for (m, mem) in members.iter_mut().enumerate() {
+                for (k, l) in mem.layers_mut().into_iter().enumerate() {
+                    l.w = get(format!("{prefix}{m}.l{k}.w"), l.w.len())?;
+                    l.b = get(format!("{prefix}{m}.l{k}.b"), l.b.len())?;
+                }
+            }
+        }
+        for (m, a) in adams.iter_mut().enumerate() {
+            a.take(&format!("adam{m}"), &t).map_err(bad)?;
+        }
+        bound_adam.take("adam_bounds", &t).map_err(bad)?;
+        self.max_logvar = get("max_logvar".into(), self.out)?;
+        self.min_logvar = get("min_logvar".into(), self.out)?;
+        serde_json::from_str(meta.get("resume").map_or("", String::as_str))
+            .map_err(|e| bad(format!("resume metadata: {e}")))
     }
 
     /// Saves as safetensors; the JSON header carries config, scaler, elites and the format.

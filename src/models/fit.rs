@@ -160,6 +160,7 @@ pub fn fit(
     t: &Transitions,
     cfg: &ModelConfig,
     seed: u64,
+    ckpt: Option<&super::ensemble::Checkpointing>,
     mut on_epoch: impl FnMut(&super::ensemble::EpochLog),
 ) -> Result<(Ensemble, TrainReport)> {
     if cfg.context != Context::None && cfg.direction == Direction::Forward {
@@ -175,6 +176,6 @@ pub fn fit(
     ec.history_width = if hist { history_width(t.obs_dim, t.act_dim) } else { 0 };
     let inp = t.obs_dim + t.act_dim + ec.history_width;
     let mut e = Ensemble::new(ec, inp, t.obs_dim + 1, seed)?;
-    let rep = e.train(&x, &y, seed, &mut on_epoch)?;
+    let rep = e.train(&x, &y, seed, ckpt, &mut on_epoch)?;
     Ok((e, rep))
 }

@@ -65,7 +65,7 @@ pub fn run(workload: &str, steps: usize, threads: usize) -> Result<Value> {
             let cfg = EnsembleConfig { max_epochs: 1, ..Default::default() };
             let mut e = Ensemble::new(cfg, inp, out, 0)?;
             let t0 = Instant::now();
-            let rep = e.train(&x, &y, 0, |_| {})?;
+            let rep = e.train(&x, &y, 0, None, |_| {})?;
             let batches = rep.train_rows.div_ceil(b);
             let w = [(14, 200), (200, 200), (200, 200), (200, 200), (200, 24)];
             (t0.elapsed().as_secs_f64(), 7.0 * train_flops(&w, b), batches)

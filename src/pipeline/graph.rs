@@ -402,7 +402,7 @@ fn run_task(cfg: &PipelineConfig, p: &Planned, tmp: &Path, resume: Option<&Path>
         }
         Task::FitModel(k) => {
             let mc = cfg.model_configs().swap_remove(*k);
-            super::stages::fit_model(&p.stage.inputs[0].1, &mc, cfg.seed, tmp)
+            super::stages::fit_model(&p.stage.inputs[0].1, &mc, cfg.seed, tmp, resume, super::stages::FIT_CHECKPOINT_S)
         }
         Task::FitRolloutPolicy(dir) => {
             let cc = cfg.cvae_config().expect("planned only with a CVAE");
@@ -564,7 +564,9 @@ pub fn run(
             Status::Blocked(_) => tracing::info!("{}: running (its inputs were just made)", p.stage.name),
         }
         let o = match p.task {
-            Task::Train => p.stage.run_resumable(f, |tmp, resume| run_task(cfg, &p, tmp, Some(resume)))?,
+            Task::Train | Task::FitModel(_) => {
+                p.stage.run_resumable(f, |tmp, resume| run_task(cfg, &p, tmp, Some(resume)))?
+            }
             _ => p.stage.run(f, |tmp| run_task(cfg, &p, tmp, None))?,
         };
         if o == Outcome::Skipped {

@@ -11,17 +11,25 @@ use std::path::Path;
 /// File name of a fitted dynamics model inside its stage dir.
 pub const MODEL_FILE: &str = "model.safetensors";
 
+/// Seconds between two saved states of a dynamics-model fit (a local fit is 20–60 min).
+pub const FIT_CHECKPOINT_S: f64 = 60.0;
+
 /// `fit-model`: fits the ensemble on `data` and writes `model.safetensors` and
-/// `training-log.csv` (epoch, train loss, holdout MSE per member) into `dir`.
-pub fn fit_model(data: &Path, cfg: &ModelConfig, seed: u64, dir: &Path) -> Result<Value> {
+/// `training-log.csv` (epoch, train loss, holdout MSE per member) into `dir`. With `resume`
+/// (the stage's resume dir) it saves its state every `checkpoint_s` seconds and a rerun after a
+/// kill continues from there to the same model.
+pub fn fit_model(
+    data: &Path,
+    cfg: &ModelConfig,
+    seed: u64,
+    dir: &Path,
+    resume: Option<&Path>,
+    checkpoint_s: f64,
+) -> Result<Value> {
     let t = parquet::read_table(data)?;
-    let csv_path = dir.join("training-log.csv");
-    let mut csv = std::fs::File::create(&csv_path).at(&csv_path)?;
-    let header: Vec<String> = (0..cfg.members).map(|m| format!("holdout_mse_{m}")).collect();
-    writeln!(csv, "epoch,train_loss,{}", header.join(",")).at(&csv_path)?;
-    let mut write_err = None;
-    let (model, rep) = fit(&t, cfg, seed, |e| {
-        let cols: Vec<String> = e.holdout_mse.iter().map(|x| format!("{x:.6e}")).collect();
+    let state = resume.map(|d| d.join(RESUME_FILE));
+    let ckpt = state.as_deref().map(|file| crate::models::ensemble::Checkpointing { file, every_s: checkpoint_s });
+    let (model, rep) = fit(&t, cfg, seed, ckpt.as_ref(), |e| {
         tracing::info!(
             "fit-model {}: epoch {} train loss {:.4}, holdout MSE min {:.5}",
             cfg.label(),
@@ -29,13 +37,16 @@ pub fn fit_model(data: &Path, cfg: &ModelConfig, seed: u64, dir: &Path) -> Resul
             e.train_loss,
             e.holdout_mse.iter().cloned().fold(f64::INFINITY, f64::min)
         );
-        if let Err(err) = writeln!(csv, "{},{:.6e},{}", e.epoch, e.train_loss, cols.join(",")) {
-            write_err = Some(err);
-        }
     })?;
-    if let Some(e) = write_err {
-        return Err(Error::io(&csv_path, e));
+    // Written from the whole log at the end, so a resumed fit's file has every epoch.
+    let csv_path = dir.join("training-log.csv");
+    let header: Vec<String> = (0..cfg.members).map(|m| format!("holdout_mse_{m}")).collect();
+    let mut csv = format!("epoch,train_loss,{}\n", header.join(","));
+    for e in &rep.log {
+        let cols: Vec<String> = e.holdout_mse.iter().map(|x| format!("{x:.6e}")).collect();
+        csv.push_str(&format!("{},{:.6e},{}\n", e.epoch, e.train_loss, cols.join(",")));
     }
+    std::fs::write(&csv_path, csv).at(&csv_path)?;
     let mut extra = BTreeMap::new();
     extra.insert("direction".into(), cfg.direction.as_str().into());
     extra.insert("context".into(), format!("{:?}", cfg.context).to_lowercase());
@@ -637,9 +648,18 @@ pub const RESUME_FILE: &str = "state.safetensors";
 /// The step a training checkpoint in `resume_dir` has reached, if there is one: what
 /// `cari study --plan` counts as already done of an interrupted train stage.
 pub fn resumed_step(resume_dir: &Path) -> Option<usize> {
+    resume_field(resume_dir, "step")
+}
+
+/// The epoch an interrupted dynamics-model fit in `resume_dir` resumes at, if any.
+pub fn resumed_epoch(resume_dir: &Path) -> Option<usize> {
+    resume_field(resume_dir, "next_epoch")
+}
+
+fn resume_field(resume_dir: &Path, key: &str) -> Option<usize> {
     let (_, meta) = crate::nn::safetensors::load(&resume_dir.join(RESUME_FILE)).ok()?;
     let v: Value = serde_json::from_str(meta.get("resume")?).ok()?;
-    v.get("step")?.as_u64().map(|s| s as usize)
+    v.get(key)?.as_u64().map(|s| s as usize)
 }
 
 /// The non-tensor part of a resumable training state (checkpointed at every evaluation, so a

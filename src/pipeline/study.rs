@@ -6,7 +6,7 @@
 
 use super::config::{ConfigRequest, resolve};
 use super::graph::{self, Task};
-use super::{MANIFEST, Status, read_manifest, stages::resumed_step};
+use super::{MANIFEST, Status, read_manifest, stages::resumed_epoch, stages::resumed_step};
 use crate::error::{Error, Result};
 use std::collections::{HashMap, HashSet};
 use std::path::{Path, PathBuf};
@@ -254,6 +254,13 @@ pub fn plan_cells(plan: &StudyPlan, runs_dir: &Path) -> Result<Vec<CellPlan>> {
                         let total = cfg.budget.train_steps.max(1);
                         why = format!("resumes at step {step}/{total}");
                         est = est.map(|e| e * (1.0 - step as f64 / total as f64).max(0.0));
+                    }
+                    // A fit's length depends on early stopping: say where it resumes, keep the estimate.
+                    if matches!(p.task, Task::FitModel(_))
+                        && let Ok(dir) = p.stage.resume_dir()
+                        && let Some(epoch) = resumed_epoch(&dir)
+                    {
+                        why = format!("resumes at epoch {epoch}");
                     }
                     pending.push(PendingStage { rel, why, est_cpu_s: est });
                 }
