@@ -103,29 +103,7 @@ fn killed_fit_resumes_to_the_same_model() {
         ]
     };
     t.ok(&args("a"));
-    let mut child = std::process::Command::new(common::bin())
-        .args(args("b"))
-        .current_dir(t.dir.path())
-        .stderr(std::process::Stdio::null())
-        .spawn()
-        .unwrap();
-    let state = || {
-        std::fs::read_dir(t.dir.path())
-            .unwrap()
-            .filter_map(|e| e.ok())
-            .find(|e| e.file_name().to_string_lossy().starts_with(".b.resume-"))
-            .map(|e| e.path().join("state.safetensors"))
-            .filter(|p| p.exists())
-    };
-    let t0 = std::time::Instant::now();
-    while state().is_none() && t0.elapsed().as_secs() < 120 {
-        std::thread::sleep(std::time::Duration::from_millis(10));
-    }
-    child.kill().unwrap();
-    let status = child.wait().unwrap();
-    assert!(state().is_some(), "no state was saved");
-    assert!(!status.success(), "the fit finished before it was killed; the test needs a longer fit");
-    assert!(!t.path("b/manifest.json").exists(), "a killed fit must leave no output");
+    t.kill_after_first_save(&args("b"), "b");
     let log = t.ok(&args("b"));
     assert!(log.contains("resuming at epoch"), "{log}");
     for f in ["model.safetensors", "training-log.csv"] {
@@ -136,7 +114,7 @@ fn killed_fit_resumes_to_the_same_model() {
     }
     let (ma, mb) = (manifest(&t, "a"), manifest(&t, "b"));
     assert_eq!(ma["metrics"]["epoch_log"], mb["metrics"]["epoch_log"]);
-    assert!(state().is_none(), "saved state left behind after success");
+    assert!(t.resume_state("b").is_none(), "saved state left behind after success");
 }
 
 #[test]

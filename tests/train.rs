@@ -77,29 +77,7 @@ fn killed_training_resumes_to_the_same_result() {
         ]
     };
     t.ok(&args("a"));
-    let mut child = std::process::Command::new(common::bin())
-        .args(args("b"))
-        .current_dir(t.dir.path())
-        .stderr(std::process::Stdio::null())
-        .spawn()
-        .unwrap();
-    let state = || {
-        std::fs::read_dir(t.dir.path())
-            .unwrap()
-            .filter_map(|e| e.ok())
-            .find(|e| e.file_name().to_string_lossy().starts_with(".b.resume-"))
-            .map(|e| e.path().join("state.safetensors"))
-            .filter(|p| p.exists())
-    };
-    let t0 = std::time::Instant::now();
-    while state().is_none() && t0.elapsed().as_secs() < 120 {
-        std::thread::sleep(std::time::Duration::from_millis(20));
-    }
-    child.kill().unwrap();
-    let status = child.wait().unwrap();
-    assert!(state().is_some(), "no checkpoint was written");
-    assert!(!status.success(), "the run finished before it was killed; the test needs a longer run");
-    assert!(!t.path("b/manifest.json").exists(), "a killed run must leave no output");
+    t.kill_after_first_save(&args("b"), "b");
     let log = t.ok(&args("b"));
     assert!(log.contains("resuming at step"), "{log}");
     assert_eq!(
@@ -107,5 +85,5 @@ fn killed_training_resumes_to_the_same_result() {
         std::fs::read_to_string(t.path("b/curve.csv")).unwrap(),
         "resumed curve differs"
     );
-    assert!(state().is_none(), "resumable state left behind after success");
+    assert!(t.resume_state("b").is_none(), "resumable state left behind after success");
 }

@@ -68,6 +68,34 @@ impl TestEnv {
         );
         String::from_utf8_lossy(&o.stdout).to_string()
     }
+    /// The resumable state a stage writing to `out` keeps beside it (`.<out>.resume-<key>/`).
+    pub fn resume_state(&self, out: &str) -> Option<PathBuf> {
+        std::fs::read_dir(self.dir.path())
+            .unwrap()
+            .filter_map(|e| e.ok())
+            .find(|e| e.file_name().to_string_lossy().starts_with(&format!(".{out}.resume-")))
+            .map(|e| e.path().join("state.safetensors"))
+            .filter(|p| p.exists())
+    }
+    /// Starts `cari args` (writing to `out`) and SIGKILLs it once it has saved a resumable
+    /// state; asserts that the state exists, that the run was cut short and left no output.
+    pub fn kill_after_first_save(&self, args: &[&str], out: &str) {
+        let mut child = Command::new(bin())
+            .args(args)
+            .current_dir(self.dir.path())
+            .stderr(std::process::Stdio::null())
+            .spawn()
+            .unwrap();
+        let t0 = std::time::Instant::now();
+        while self.resume_state(out).is_none() && t0.elapsed().as_secs() < 120 {
+            std::thread::sleep(std::time::Duration::from_millis(10));
+        }
+        child.kill().unwrap();
+        let status = child.wait().unwrap();
+        assert!(self.resume_state(out).is_some(), "no resumable state was saved");
+        assert!(!status.success(), "the run finished before it was killed; the test needs a longer run");
+        assert!(!self.path(out).join("manifest.json").exists(), "a killed run must leave no output");
+    }
     /// Runs inline Python code.
     pub fn py_code(&self, code: &str) -> String {
         let o = Command::new(python()).arg("-c").arg(code).current_dir(self.dir.path()).output().expect("run python");
