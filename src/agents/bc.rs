@@ -101,6 +101,14 @@ impl Policy for Bc {
             *x = v as f64;
         }
     }
+    fn act_many(&self, obs: &[Vec<f64>], _rngs: &mut [&mut Rng], actions: &mut [Vec<f64>]) {
+        let o: Vec<f32> = obs.iter().flatten().map(|v| *v as f32).collect();
+        let out = self.act_batch(&o, obs.len());
+        let ad = out.len() / obs.len().max(1);
+        for (a, v) in actions.iter_mut().zip(out.chunks(ad.max(1))) {
+            a.iter_mut().zip(v).for_each(|(x, y)| *x = *y as f64);
+        }
+    }
     fn name(&self) -> String {
         "bc".into()
     }

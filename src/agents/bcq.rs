@@ -314,16 +314,33 @@ impl Bcq {
 
     /// Acts: `act_samples` decoded and perturbed actions, argmax Q1.
     pub fn select(&self, obs: &[f32], rng: &mut Rng) -> Vec<f32> {
-        let (sd, ad, n) = (self.sd, self.ad, self.cfg.act_samples);
-        let mut sr = Vec::with_capacity(n * sd);
-        for _ in 0..n {
-            sr.extend_from_slice(obs);
+        self.select_many(&[obs], &mut [rng]).swap_remove(0)
+    }
+
+    /// [`Bcq::select`] for several states, each with its own stream, in one pass through the
+    /// networks (an evaluation step of 20 episodes is 2000 rows instead of 20 × 100). Rows of
+    /// a GEMM do not interact, so each action is bit-identical to a lone `select`.
+    pub fn select_many(&self, obs: &[&[f32]], rngs: &mut [&mut Rng]) -> Vec<Vec<f32>> {
+        let (sd, ad, n, l) = (self.sd, self.ad, self.cfg.act_samples, self.vae.latent);
+        let mut sr = Vec::with_capacity(obs.len() * n * sd);
+        let mut z = Vec::with_capacity(obs.len() * n * l);
+        for (o, rng) in obs.iter().zip(rngs.iter_mut()) {
+            for _ in 0..n {
+                sr.extend_from_slice(o);
+            }
+            // The draws of `Cvae::sample_par` for these n rows, from this state's stream.
+            z.extend((0..n * l).map(|_| (rng.normal() as f32).clamp(-0.5, 0.5)));
         }
-        let a = self.vae.sample_par(&sr, rng, SHARDS);
+        let a = self.vae.decode_par(&sr, &z, SHARDS);
         let p = self.perturb(&self.actor, &sr, &a);
-        let q = self.q1.forward_par(&concat_cols(&sr, sd, &p, ad), n, SHARDS);
-        let best = (0..n).max_by(|x, y| q[*x].total_cmp(&q[*y]).then(y.cmp(x))).expect("n > 0");
-        p[best * ad..(best + 1) * ad].to_vec()
+        let q = self.q1.forward_par(&concat_cols(&sr, sd, &p, ad), obs.len() * n, SHARDS);
+        (0..obs.len())
+            .map(|k| {
+                let q = &q[k * n..(k + 1) * n];
+                let best = k * n + (0..n).max_by(|x, y| q[*x].total_cmp(&q[*y]).then(y.cmp(x))).expect("n > 0");
+                p[best * ad..(best + 1) * ad].to_vec()
+            })
+            .collect()
     }
 }
 
@@ -332,6 +349,13 @@ impl Policy for Bcq {
         let o: Vec<f32> = obs.iter().map(|v| *v as f32).collect();
         for (a, v) in action.iter_mut().zip(self.select(&o, rng)) {
             *a = v as f64;
+        }
+    }
+    fn act_many(&self, obs: &[Vec<f64>], rngs: &mut [&mut Rng], actions: &mut [Vec<f64>]) {
+        let o: Vec<Vec<f32>> = obs.iter().map(|x| x.iter().map(|v| *v as f32).collect()).collect();
+        let o: Vec<&[f32]> = o.iter().map(|x| &x[..]).collect();
+        for (a, v) in actions.iter_mut().zip(self.select_many(&o, rngs)) {
+            a.iter_mut().zip(v).for_each(|(x, y)| *x = y as f64);
         }
     }
     fn name(&self) -> String {
@@ -406,6 +430,31 @@ mod tests {
         assert!(s.iter().all(|v| *v >= 2.0), "zero-weight rows were drawn");
         let threes = s.iter().filter(|v| **v == 3.0).count() as f64 / 4000.0;
         assert!((threes - 0.75).abs() < 0.03, "share of the weight-3 row: {threes}");
+    }
+
+    /// Batched action selection and the lockstep evaluation give bit-identical actions and
+    /// returns to one state / one episode at a time (what lets cells trained before and after
+    /// batching share a cache key).
+    #[test]
+    fn batched_selection_and_evaluation_match_one_at_a_time() {
+        use crate::envs::eval::{Policy, evaluate, run_episode};
+        use crate::envs::{Dynamics, EnvModel, EnvName, LocoEnv};
+        let agent = Bcq::new(BcqConfig::default(), 11, 3, 7);
+        let states: Vec<Vec<f32>> =
+            (0..5).map(|i| (0..11).map(|k| ((i * 11 + k) as f32 * 0.3).sin()).collect()).collect();
+        let one: Vec<Vec<f32>> =
+            states.iter().enumerate().map(|(i, s)| agent.select(s, &mut Rng::stream(1, "t", i as u64))).collect();
+        let mut rngs: Vec<Rng> = (0..5).map(|i| Rng::stream(1, "t", i)).collect();
+        let mut refs: Vec<&mut Rng> = rngs.iter_mut().collect();
+        let views: Vec<&[f32]> = states.iter().map(|s| &s[..]).collect();
+        assert_eq!(agent.select_many(&views, &mut refs), one);
+        let model = EnvModel::new(EnvName::Hopper, &Dynamics::default()).unwrap();
+        let e = evaluate(&model, &agent, 3, 9).unwrap();
+        for i in 0..3 {
+            let mut env = LocoEnv::new(&model, Rng::stream(9, "eval", i as u64));
+            let (ret, len) = run_episode(&mut env, &agent as &dyn Policy).unwrap();
+            assert_eq!((e.returns[i], e.lengths[i]), (ret, len), "episode {i}");
+        }
     }
 
     /// A one-step bandit: reward = −‖a − a*(s)‖²; data actions are noisy versions of a*. BCQ's

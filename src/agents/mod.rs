@@ -83,6 +83,9 @@ impl crate::envs::eval::Policy for Agent {
     fn act(&self, obs: &[f64], rng: &mut crate::rng::Rng, action: &mut [f64]) {
         self.inner().act(obs, rng, action)
     }
+    fn act_many(&self, obs: &[Vec<f64>], rngs: &mut [&mut crate::rng::Rng], actions: &mut [Vec<f64>]) {
+        self.inner().act_many(obs, rngs, actions)
+    }
     fn name(&self) -> String {
         self.inner().name()
     }

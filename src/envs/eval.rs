@@ -17,6 +17,14 @@ pub trait Policy: Sync {
         self.act(obs, rng, action);
         f64::NAN
     }
+    /// Acts for several episodes at once (`obs[i]` with its episode's stream `rngs[i]`), giving
+    /// the same actions as [`Policy::act`] on each: policies whose networks batch well (BCQ's
+    /// 100 sampled actions per state) override it to make one pass for all of them.
+    fn act_many(&self, obs: &[Vec<f64>], rngs: &mut [&mut Rng], actions: &mut [Vec<f64>]) {
+        for ((o, r), a) in obs.iter().zip(rngs.iter_mut()).zip(actions.iter_mut()) {
+            self.act(o, r, a);
+        }
+    }
     /// A short name for logs and manifests.
     fn name(&self) -> String;
 }
@@ -103,23 +111,70 @@ pub fn run_episode(env: &mut LocoEnv, policy: &dyn Policy) -> Result<(f64, u32)>
     }
 }
 
+/// Runs the episodes `ids` side by side, one env each, asking the policy for all the live
+/// episodes' actions at once; returns (return, length) per episode in `ids` order.
+fn run_group(
+    model: &EnvModel,
+    policy: &dyn Policy,
+    ids: std::ops::Range<usize>,
+    seed: u64,
+    pb: &indicatif::ProgressBar,
+) -> Result<Vec<(f64, u32)>> {
+    let mut envs: Vec<LocoEnv> =
+        ids.clone().map(|i| LocoEnv::new(model, Rng::stream(seed, "eval", i as u64))).collect();
+    let mut obs: Vec<Vec<f64>> = envs
+        .iter_mut()
+        .map(|e| {
+            e.reset();
+            e.obs()
+        })
+        .collect();
+    let ad = model.name.act_dim();
+    let mut out = vec![(0.0, 0u32); envs.len()];
+    let mut live: Vec<usize> = (0..envs.len()).collect();
+    while !live.is_empty() {
+        let o: Vec<Vec<f64>> = live.iter().map(|&k| std::mem::take(&mut obs[k])).collect();
+        let mut acts = vec![vec![0.0; ad]; live.len()];
+        {
+            let mut rngs: Vec<&mut Rng> = envs
+                .iter_mut()
+                .enumerate()
+                .filter(|(k, _)| live.binary_search(k).is_ok())
+                .map(|(_, e)| &mut e.rng)
+                .collect();
+            policy.act_many(&o, &mut rngs, &mut acts);
+        }
+        let mut still = Vec::with_capacity(live.len());
+        for ((&k, a), o) in live.iter().zip(&acts).zip(o) {
+            let s = envs[k].step(a)?;
+            out[k].0 += s.reward;
+            if s.terminated || s.truncated {
+                out[k].1 = envs[k].elapsed;
+                pb.inc(1);
+            } else {
+                obs[k] = o;
+                envs[k].obs_into(&mut obs[k]);
+                still.push(k);
+            }
+        }
+        live = still;
+    }
+    Ok(out)
+}
+
 /// Evaluates `policy` for `episodes` episodes with `seed`.
 pub fn evaluate(model: &EnvModel, policy: &dyn Policy, episodes: usize, seed: u64) -> Result<EvalResult> {
-    // One env per worker, reused across episodes (mj_resetData restores the whole state, and
-    // each episode gets its own stream), so results do not depend on how episodes are split.
+    // Episodes run in fixed groups, one per worker, in lockstep inside a group so a batching
+    // policy makes one network pass per step for the whole group. Each episode has its own env
+    // and stream and the networks' rows do not interact, so the results do not depend on how
+    // episodes are grouped (or on the thread count).
     let pb = crate::progress::bar(episodes as u64, "evaluate");
-    let out: Vec<(f64, u32)> = (0..episodes)
+    let per = episodes.div_ceil(rayon::current_num_threads().max(1)).max(1);
+    let out: Vec<(f64, u32)> = (0..episodes.div_ceil(per))
         .into_par_iter()
-        .map_init(
-            || LocoEnv::new(model, Rng::new(0)),
-            |env, i| {
-                env.rng = Rng::stream(seed, "eval", i as u64);
-                let r = run_episode(env, policy);
-                pb.inc(1);
-                r
-            },
-        )
-        .collect::<Result<_>>()?;
+        .map(|g| run_group(model, policy, g * per..((g + 1) * per).min(episodes), seed, &pb))
+        .collect::<Result<Vec<_>>>()?
+        .concat();
     pb.finish_and_clear();
     let returns: Vec<f64> = out.iter().map(|r| r.0).collect();
     let lengths: Vec<u32> = out.iter().map(|r| r.1).collect();
