@@ -222,6 +222,9 @@ struct ImagineArgs {
     /// Draw start states uniformly instead of ∝ return weight.
     #[arg(long)]
     uniform_starts: bool,
+    /// Clip imagined velocities to the observation space (±10), as the env does.
+    #[arg(long)]
+    clip_obs: bool,
     /// Output directory (a stage dir).
     #[arg(long)]
     out: PathBuf,
@@ -987,6 +990,7 @@ fn run(cli: Cli) -> Result<()> {
                 chunk: a.chunk,
                 target_rows: a.rows,
                 weighted_starts: !a.uniform_starts,
+                clip_obs: a.clip_obs,
             };
             let mut inputs = vec![("data".to_string(), a.data.clone()), ("model".to_string(), model.clone())];
             if let Some(p) = &policy {

@@ -40,6 +40,28 @@ fn rollouts_chain_terminate_and_are_thread_count_independent() {
     im("1", "rev", "r1");
     im("2", "rev", "r2");
     im("2", "fwd", "f1");
+    // The observation-space switch: the same rollouts with velocities clipped to ±10.
+    let clip = |model: &str, out: &str| {
+        let a = ["imagine", "--data", "t.parquet", "--model", model, "--env", "hopper", "--horizon", "4"];
+        t.ok(&[&a[..], &["--rows", "3000", "--chunk", "200", "--clip-obs", "--out", out]].concat());
+    };
+    clip("rev", "rc");
+    clip("fwd", "fc");
+    let out = t.py_code(
+        r#"
+import numpy as np, polars as pl
+for raw, clipped in [("r1", "rc"), ("f1", "fc")]:
+    v = {}
+    for name in (raw, clipped):
+        d = pl.read_parquet(f"{name}/source=imagined/part-00000.parquet")
+        v[name] = np.abs(np.concatenate([d["observations"].to_numpy()[:, 5:], d["next_observations"].to_numpy()[:, 5:]]))
+    print(raw, int((v[raw] > 10).sum()) > 0, clipped, float(v[clipped].max()) <= 10.0)
+"#,
+    );
+    // The reverse rollouts of this data leave ±10 unclipped (so the switch is exercised).
+    assert!(out.contains("r1 True rc True") && out.contains("fc True"), "{out}");
+    let cfg = |d: &str| std::fs::read_to_string(t.path(d).join("config.json")).unwrap();
+    assert!(!cfg("r1").contains("clip_obs") && cfg("rc").contains("\"clip_obs\": true"), "{}", cfg("rc"));
     let a = std::fs::read(t.path("r1/source=imagined/part-00000.parquet")).unwrap();
     let b = std::fs::read(t.path("r2/source=imagined/part-00000.parquet")).unwrap();
     assert!(a == b, "imagined shards differ between 1 and 2 threads");

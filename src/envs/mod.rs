@@ -25,6 +25,9 @@ const WALKER2D_XML: &str =
 pub const FRAME_SKIP: usize = 4;
 /// Episode limit (gym TimeLimit, D4RL `max_episode_steps`).
 pub const MAX_STEPS: u32 = 1000;
+
+/// Observations carry the velocities clipped to ± this (gymnasium's v4 Hopper and Walker2d).
+pub const VELOCITY_CLIP: f64 = 10.0;
 /// Reset noise half-width (`reset_noise_scale`).
 pub const RESET_NOISE: f64 = 5e-3;
 
@@ -59,6 +62,17 @@ impl EnvName {
         match self {
             EnvName::Hopper => 11,
             EnvName::Walker2d => 17,
+        }
+    }
+    /// Where the velocities start in an observation: `obs[k..]` is clip(qvel, ±[`VELOCITY_CLIP`]).
+    pub fn velocity_start(self) -> usize {
+        self.obs_dim() + 1 - self.qvel_dim()
+    }
+    /// Number of generalised velocities (nv): Hopper 6, Walker2d 9.
+    fn qvel_dim(self) -> usize {
+        match self {
+            EnvName::Hopper => 6,
+            EnvName::Walker2d => 9,
         }
     }
     /// Action width.
@@ -256,7 +270,7 @@ impl LocoEnv {
         let n = qp.len() - 1;
         out[..n].copy_from_slice(&qp[1..]);
         for (o, v) in out[n..].iter_mut().zip(qv) {
-            *o = v.clamp(-10.0, 10.0);
+            *o = v.clamp(-VELOCITY_CLIP, VELOCITY_CLIP);
         }
     }
 

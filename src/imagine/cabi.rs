@@ -30,6 +30,8 @@ pub struct CabiImagine {
     pub top_k: f64,
     /// Reward penalty per unit of disagreement (3.0).
     pub reward_penalty: f32,
+    /// Clip imagined velocities from this observation column on ([`super::ImagineConfig::clip_obs`]).
+    pub clip_velocities_from: Option<usize>,
 }
 
 /// The two models and their rollout policies.
@@ -127,7 +129,10 @@ fn chunk(data: &Transitions, m: &Bidirectional, cfg: &CabiImagine, seed: u64, k:
             let pick: Vec<usize> = (0..n).map(|_| rng.below(model.elites.len() as u64) as usize).collect();
             let (y, dis) = predict(model, &x, n, &pick, &mut rng);
             let d = model.out;
-            let other: Vec<f32> = (0..n * od).map(|i| cur[i] + y[(i / od) * d + 1 + i % od]).collect();
+            let mut other: Vec<f32> = (0..n * od).map(|i| cur[i] + y[(i / od) * d + 1 + i % od]).collect();
+            if let Some(from) = cfg.clip_velocities_from {
+                super::clip_velocities(&mut other, od, from);
+            }
             let members: Vec<usize> = pick.iter().map(|&p| model.elites[p]).collect();
             let back = recheck(check, &concat_cols(&other, od, &acts, ad), n, &members, &mut rng);
             let mut scored: Vec<(f32, usize)> = (0..n)

@@ -34,6 +34,20 @@ pub struct ImagineConfig {
     pub target_rows: usize,
     /// Draw start states ∝ trajectory-return weight (ROMI) instead of uniformly.
     pub weighted_starts: bool,
+    /// Clip imagined velocities to the observation space (±10) as the env does; the health
+    /// check still sees the unclipped prediction. Off by default: ROMI's and CDG's code do not
+    /// clip. Absent from the stage config when off, so existing cells keep their cache key.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub clip_obs: bool,
+}
+
+/// Clips the velocity part of each `od`-wide state in `x` from column `from` on (see
+/// [`ImagineConfig::clip_obs`]).
+pub(crate) fn clip_velocities(x: &mut [f32], od: usize, from: usize) {
+    let c = crate::envs::VELOCITY_CLIP as f32;
+    for s in x.chunks_mut(od) {
+        s[from..].iter_mut().for_each(|v| *v = v.clamp(-c, c));
+    }
 }
 
 /// What a set of rollouts did.
@@ -134,17 +148,27 @@ fn chunk(
                 (0..d).map(|q| mu[r * d + q] + (0.5 * lv[r * d + q]).exp() * rng.normal() as f32).collect();
             let here = &s[r * od..(r + 1) * od];
             let other: Vec<f32> = (0..od).map(|q| here[q] + sample[1 + q]).collect();
-            let (o, nx) = match dir {
-                Direction::Reverse => (other.as_slice(), here),
-                Direction::Forward => (here, other.as_slice()),
+            let later = match dir {
+                Direction::Reverse => here,
+                Direction::Forward => other.as_slice(),
             };
-            let later = nx;
             let done = !env.obs_is_healthy(later);
             let rew = sample[0];
             if !(rew.is_finite() && other.iter().all(|v| v.is_finite())) {
                 st.cut_short += 1;
                 continue;
             }
+            // The health checks above and below read the raw prediction (the env checks the
+            // unclipped state); what is stored and continued from is the observation.
+            let healthy_other = env.obs_is_healthy(&other);
+            let mut other = other;
+            if cfg.clip_obs {
+                clip_velocities(&mut other, od, env.velocity_start());
+            }
+            let (o, nx) = match dir {
+                Direction::Reverse => (other.as_slice(), here),
+                Direction::Forward => (here, other.as_slice()),
+            };
             let row = ImaginedRow {
                 terminal: done,
                 episode: (k as usize * cfg.chunk + j) as u32,
@@ -156,7 +180,7 @@ fn chunk(
             st.see(rew, &other);
             // Continue from the new state unless the step ended the rollout.
             let continues = match dir {
-                Direction::Reverse => env.obs_is_healthy(&other),
+                Direction::Reverse => healthy_other,
                 Direction::Forward => !done,
             };
             if continues && !done {

@@ -177,6 +177,9 @@ pub struct MethodImagine {
     /// Start states per rollout chunk (ROMI: 1000).
     #[serde(default = "thousand")]
     pub chunk: usize,
+    /// Clip imagined velocities to the observation space (fidelity switch; ROMI/CDG: off).
+    #[serde(default)]
+    pub clip_obs: bool,
 }
 
 fn thousand() -> usize {
@@ -362,6 +365,7 @@ impl PipelineConfig {
             chunk: im.chunk,
             target_rows: self.budget.imagine_rows,
             weighted_starts: im.weighted_starts,
+            clip_obs: im.clip_obs,
         })
     }
 

@@ -441,6 +441,7 @@ fn run_task(cfg: &PipelineConfig, p: &Planned, tmp: &Path, resume: Option<&Path>
                         target_rows: ic.target_rows,
                         top_k: c.top_k,
                         reward_penalty: c.reward_penalty,
+                        clip_velocities_from: ic.clip_obs.then(|| cfg.env.velocity_start()),
                     };
                     let models = [input("model").expect("model"), input("model2").expect("model2")];
                     let policies = [input("policy"), input("policy2")];
