@@ -1135,6 +1135,17 @@ fn run(cli: Cli) -> Result<()> {
                 );
                 return Ok(());
             }
+            // What is left, from the same costing as `--plan` (a few seconds of hashing): the
+            // one line that tells a user of a multi-hour study how far it is.
+            if let Ok(cells) = cari::pipeline::study::plan_cells(&plan, &a.runs) {
+                let left: f64 = cells.iter().flat_map(|c| &c.pending).filter_map(|p| p.est_cpu_s).sum();
+                let done = cells.iter().filter(|c| c.pending.is_empty()).count();
+                tracing::info!(
+                    "study: {} cells, {done} up to date, ~{:.1} core-h of measured stages left (`--plan` lists them)",
+                    cells.len(),
+                    left / 3600.0
+                );
+            }
             let t0 = std::time::Instant::now();
             let out = cari::pipeline::study::run(&plan, &a.runs)?;
             let failed: Vec<&cari::pipeline::study::CellOutcome> = out.iter().filter(|c| !c.ok).collect();

@@ -96,13 +96,18 @@ pub fn run(plan: &StudyPlan, runs_dir: &Path) -> Result<Vec<CellOutcome>> {
                         };
                         let cell = cell_name;
                         let wall_s = t0.elapsed().as_secs_f64();
+                        let mut d = done.lock().expect("lock");
+                        let k = d.len() + 1;
                         if ok {
-                            tracing::info!("study: {cell} done in {wall_s:.0} s");
+                            tracing::info!("study: {cell} done in {wall_s:.0} s ({k}/{total})");
                         } else {
-                            tracing::error!("study: {cell} failed after {wall_s:.0} s (log: {})", log.display());
+                            tracing::error!(
+                                "study: {cell} failed after {wall_s:.0} s ({k}/{total}; log: {})",
+                                log.display()
+                            );
                         }
                         pb.inc(1);
-                        done.lock().expect("lock").push(CellOutcome { cell, ok, wall_s, log });
+                        d.push(CellOutcome { cell, ok, wall_s, log });
                     }
                 }
             });
