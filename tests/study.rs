@@ -135,7 +135,7 @@ fn study_then_report_with_tables_plots_and_the_horizon_ablation() {
     let table = md.split("## Superseded cells").next().unwrap_or_default();
     assert!(table.contains("[n=1]") && !table.contains("(46.3 ± 0.9)"), "only bcq seed 1 is left:\n{md}");
     let q = t.py_code(
-        "import polars as pl; d = pl.read_csv('report/cells.csv').filter(pl.col('tag').is_null()); print(sorted(zip(d['method'], d['seed'], d['stale'])))",
+        "import polars as pl; d = pl.read_csv('report/cells.csv').filter(pl.col('tag').is_null()); print(sorted(zip(d['method'], d['seed'], d['stale'])), (d['final_episode_length'] >= 1).all())",
     );
-    assert!(q.contains("[('bcq', 0, True), ('bcq', 1, False), ('cari', 0, True)]"), "{q}");
+    assert!(q.contains("[('bcq', 0, True), ('bcq', 1, False), ('cari', 0, True)] True"), "{q}");
 }

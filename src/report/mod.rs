@@ -101,6 +101,9 @@ pub struct Cell {
     pub stages: Vec<StageTime>,
     /// Learning curve (step, normalized score).
     pub curve: Vec<(u64, f64)>,
+    /// Mean episode length at the last evaluation (NaN for cells trained before it was
+    /// recorded): tells an agent that balances in place (1000 steps) from one that moves.
+    pub final_length: f64,
     /// Why the cell is superseded, if it is: a stage of its chain read an input that has been
     /// rebuilt since (new target data, say). Such cells stay out of the table and the plots.
     pub stale: Option<String>,
@@ -178,11 +181,12 @@ fn stale_reason(
     None
 }
 
-fn read_curve(path: &Path) -> Vec<(u64, f64)> {
+/// (step, value of `column`) for every row of a `curve.csv`; empty if the column is absent.
+fn read_curve(path: &Path, column: &str) -> Vec<(u64, f64)> {
     let Ok(text) = std::fs::read_to_string(path) else { return vec![] };
     let mut lines = text.lines();
     let Some(head) = lines.next() else { return vec![] };
-    let Some(col) = head.split(',').position(|c| c == "normalized_score") else { return vec![] };
+    let Some(col) = head.split(',').position(|c| c == column) else { return vec![] };
     lines
         .filter_map(|l| {
             let v: Vec<&str> = l.split(',').collect();
@@ -247,7 +251,8 @@ pub fn collect(runs: &Path, profile: &str) -> Result<Vec<Cell>> {
                     final_score: num("final_normalized_score"),
                     best_score: num("best_normalized_score"),
                     stages,
-                    curve: read_curve(&train.join("curve.csv")),
+                    curve: read_curve(&train.join("curve.csv"), "normalized_score"),
+                    final_length: read_curve(&train.join("curve.csv"), "length_mean").last().map_or(f64::NAN, |x| x.1),
                     stale: stale_reason(&chain, &sdir, &mut external),
                 });
             }
@@ -508,17 +513,19 @@ pub fn write(all: &[Cell], profile: &str, out: &Path) -> Result<Vec<Row>> {
     }
     let p = out.join("table1.csv");
     crate::data::parquet::atomic_write(&p, |tmp| std::fs::write(tmp, csv.as_bytes()).at(tmp))?;
-    let mut cc = String::from("variant,method,tag,seed,final_score,best_score,wall_s,cpu_s,stale\n");
+    let mut cc =
+        String::from("variant,method,tag,seed,final_score,best_score,final_episode_length,wall_s,cpu_s,stale\n");
     for c in all {
         let _ = writeln!(
             cc,
-            "{},{},{},{},{:.4},{:.4},{:.1},{:.1},{}",
+            "{},{},{},{},{:.4},{:.4},{},{:.1},{:.1},{}",
             c.variant,
             c.method,
             c.tag.clone().unwrap_or_default(),
             c.seed,
             c.final_score,
             c.best_score,
+            if c.final_length.is_finite() { format!("{:.1}", c.final_length) } else { String::new() },
             c.wall_s(),
             c.cpu_s(),
             c.stale.is_some()
