@@ -444,6 +444,16 @@ mod tests {
             (0..5).map(|i| (0..11).map(|k| ((i * 11 + k) as f32 * 0.3).sin()).collect()).collect();
         let one: Vec<Vec<f32>> =
             states.iter().enumerate().map(|(i, s)| agent.select(s, &mut Rng::stream(1, "t", i as u64))).collect();
+        // `select` as it was before batching: the CVAE's own sampler on the 100 repeated rows.
+        let n = agent.cfg.act_samples;
+        for (i, s) in states.iter().enumerate() {
+            let sr: Vec<f32> = (0..n).flat_map(|_| s.iter().copied()).collect();
+            let a = agent.vae.sample_par(&sr, &mut Rng::stream(1, "t", i as u64), SHARDS);
+            let p = agent.perturb(&agent.actor, &sr, &a);
+            let q = agent.q1.forward_par(&concat_cols(&sr, 11, &p, 3), n, SHARDS);
+            let best = (0..n).max_by(|x, y| q[*x].total_cmp(&q[*y]).then(y.cmp(x))).unwrap();
+            assert_eq!(one[i], p[best * 3..(best + 1) * 3].to_vec(), "state {i}");
+        }
         let mut rngs: Vec<Rng> = (0..5).map(|i| Rng::stream(1, "t", i)).collect();
         let mut refs: Vec<&mut Rng> = rngs.iter_mut().collect();
         let views: Vec<&[f32]> = states.iter().map(|s| &s[..]).collect();
