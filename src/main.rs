@@ -1334,15 +1334,23 @@ fn print_study_plan(cells: &[cari::pipeline::study::CellPlan], plan: &cari::pipe
         runs += c.pending.len();
         unmeasured += c.pending.iter().filter(|p| p.est_cpu_s.is_none()).count();
     }
+    // Most stage time is single-threaded (BCQ steps, evaluations), so a job keeps about one
+    // core busy whatever its --threads: wall ≈ CPU / jobs.
     let cores = (plan.jobs * plan.threads).max(1);
+    let wall = |jobs: usize| hours(total) / jobs.max(1) as f64;
+    let more = if plan.jobs < cores {
+        format!("; --jobs {cores} on {cores} cores: ~{:.1} h", wall(cores))
+    } else {
+        String::new()
+    };
     println!(
         "left: {} cells, {runs} stage runs, ~{} (median CPU time of each stage measured at `{}`{}); \
-         ~{:.1} h wall at --jobs {} if the groups keep {cores} cores busy",
+         ~{:.1} h wall at --jobs {} (a cell keeps about one core busy{more})",
         cells.len() - done,
         cost(total),
         plan.profile,
         if unmeasured > 0 { format!("; {unmeasured} never measured, not counted") } else { String::new() },
-        hours(total) / plan.jobs.min(cores).max(1) as f64,
+        wall(plan.jobs),
         plan.jobs
     );
 }
