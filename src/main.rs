@@ -1334,24 +1334,25 @@ fn print_study_plan(cells: &[cari::pipeline::study::CellPlan], plan: &cari::pipe
         runs += c.pending.len();
         unmeasured += c.pending.iter().filter(|p| p.est_cpu_s.is_none()).count();
     }
-    // Most stage time is single-threaded (BCQ steps, evaluations), so a job keeps about one
-    // core busy whatever its --threads: wall ≈ CPU / jobs.
+    // A cell's threads are used by the BCQ steps (2 shards: 1.9x on 2 threads) and the
+    // ensembles, less by evaluations and imagination: the wall time lies between CPU / cores
+    // (every core busy) and CPU / jobs (one busy core per cell).
     let cores = (plan.jobs * plan.threads).max(1);
-    let wall = |jobs: usize| hours(total) / jobs.max(1) as f64;
-    let more = if plan.jobs < cores {
-        format!("; --jobs {cores} on {cores} cores: ~{:.1} h", wall(cores))
+    let wall = |n: usize| hours(total) / n.max(1) as f64;
+    let range = if cores > plan.jobs {
+        format!("~{:.1}–{:.1} h", wall(cores), wall(plan.jobs))
     } else {
-        String::new()
+        format!("~{:.1} h", wall(cores))
     };
     println!(
         "left: {} cells, {runs} stage runs, ~{} (median CPU time of each stage measured at `{}`{}); \
-         ~{:.1} h wall at --jobs {} (a cell keeps about one core busy{more})",
+         {range} wall at --jobs {} x {} threads (all {cores} cores busy … one busy core per cell)",
         cells.len() - done,
         cost(total),
         plan.profile,
         if unmeasured > 0 { format!("; {unmeasured} never measured, not counted") } else { String::new() },
-        wall(plan.jobs),
-        plan.jobs
+        plan.jobs,
+        plan.threads
     );
 }
 
