@@ -104,6 +104,14 @@ fn killed_fit_resumes_to_the_same_model() {
     };
     t.ok(&args("a"));
     t.kill_after_first_save(&args("b"), "b");
+    // An unreadable state stops the rerun with the way out, and leaves no output.
+    let state = t.resume_state("b").unwrap();
+    let saved = std::fs::read(&state).unwrap();
+    std::fs::write(&state, &saved[..saved.len() / 2]).unwrap();
+    let e = t.fails(&args("b"));
+    assert!(e.contains("cannot be read; remove") && e.contains(".b.resume-"), "{e}");
+    assert!(!t.path("b/manifest.json").exists());
+    std::fs::write(&state, &saved).unwrap();
     let log = t.ok(&args("b"));
     assert!(log.contains("resuming at epoch"), "{log}");
     for f in ["model.safetensors", "training-log.csv"] {

@@ -685,15 +685,19 @@ fn save_resume<R: serde::Serialize>(
 }
 
 /// Reads a state written by [`save_resume`]: `take` restores the tensors, the rest is returned.
+/// An unreadable state says how to start over (the state is only ever a shortcut).
 fn load_resume<R: serde::de::DeserializeOwned>(
     f: &Path,
     take: impl FnOnce(&BTreeMap<String, crate::nn::safetensors::F32Tensor>) -> std::result::Result<(), String>,
 ) -> Result<ResumeMeta<R>> {
-    let (t, meta) = crate::nn::safetensors::load(f)?;
-    let bad = |m: String| Error::Invalid(format!("{}: {m}", f.display()));
-    take(&t).map_err(bad)?;
-    serde_json::from_str(meta.get("resume").map_or("", String::as_str))
-        .map_err(|e| bad(format!("resume metadata: {e}")))
+    let read = || -> Result<ResumeMeta<R>> {
+        let (t, meta) = crate::nn::safetensors::load(f)?;
+        let bad = |m: String| Error::Invalid(format!("{}: {m}", f.display()));
+        take(&t).map_err(bad)?;
+        serde_json::from_str(meta.get("resume").map_or("", String::as_str))
+            .map_err(|e| bad(format!("resume metadata: {e}")))
+    };
+    read().map_err(|e| crate::models::ensemble::resume_hint(e, f))
 }
 
 /// Writes a learning curve as `curve.csv` and `curve.parquet`: a `step` column, then `names`.
