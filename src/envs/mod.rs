@@ -66,7 +66,7 @@ impl EnvName {
     }
     /// Where the velocities start in an observation: `obs[k..]` is clip(qvel, ±[`VELOCITY_CLIP`]).
     pub fn velocity_start(self) -> usize {
-        self.obs_dim() + 1 - self.qvel_dim()
+        self.obs_dim() - self.qvel_dim()
     }
     /// Number of generalised velocities (nv): Hopper 6, Walker2d 9.
     fn qvel_dim(self) -> usize {
@@ -318,5 +318,20 @@ impl LocoEnv {
         let reward = (1.0 * xv + 1.0) - ctrl_cost;
         self.elapsed += 1;
         Ok(StepOut { reward, terminated: !healthy, truncated: self.elapsed >= MAX_STEPS })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// `velocity_start` matches the observation `obs_into` builds: qpos[1:] first, then qvel.
+    #[test]
+    fn velocity_start_is_where_obs_into_puts_qvel() {
+        for name in [EnvName::Hopper, EnvName::Walker2d] {
+            let env = LocoEnv::new(&EnvModel::new(name, &Dynamics::default()).unwrap(), crate::rng::Rng::new(0));
+            assert_eq!(name.velocity_start(), env.qpos().len() - 1, "{name:?}");
+            assert_eq!(name.obs_dim() - name.velocity_start(), env.qvel().len(), "{name:?}");
+        }
     }
 }
