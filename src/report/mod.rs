@@ -148,17 +148,22 @@ fn upstream(train_dir: &Path) -> Result<Vec<(PathBuf, Manifest)>> {
     Ok(out)
 }
 
-/// The hash an input of a stage would have now: from the producing stage's manifest when the
-/// input is a stage output (no file is re-read), else by hashing it (memoised: behaviour
-/// checkpoints and HDF5 files are shared by every cell). `None` if it is gone.
-fn current_hash(path: &Path, external: &mut BTreeMap<PathBuf, Option<String>>) -> Option<String> {
+/// The hash an input of a stage would have now: from the producing stage's manifest (already
+/// in `chain`, which [`upstream`] built by following these inputs) when the input is a stage
+/// output, else by hashing it (memoised: behaviour checkpoints and HDF5 files are shared by
+/// every cell). `None` if it is gone.
+fn current_hash(
+    path: &Path,
+    chain: &[(PathBuf, Manifest)],
+    external: &mut BTreeMap<PathBuf, Option<String>>,
+) -> Option<String> {
     if let Some(dir) = stage_dir_of(path) {
-        let m = read_manifest(&dir.join(MANIFEST)).ok()?;
+        let m = &chain.iter().find(|(d, _)| *d == dir)?.1;
         if dir == path {
-            return Some(m.output_hash);
+            return Some(m.output_hash.clone());
         }
-        let rel = path.strip_prefix(&dir).ok()?.to_str()?.to_string();
-        return m.outputs.into_iter().find(|o| o.path == rel).map(|o| o.blake3);
+        let rel = path.strip_prefix(&dir).ok()?.to_str()?;
+        return m.outputs.iter().find(|o| o.path == rel).map(|o| o.blake3.clone());
     }
     external.entry(path.to_path_buf()).or_insert_with(|| hash_input(path).ok()).clone()
 }
@@ -172,7 +177,7 @@ fn stale_reason(
 ) -> Option<String> {
     for (d, m) in chain {
         for i in &m.inputs {
-            if current_hash(&i.path, external).as_deref() != Some(i.hash.as_str()) {
+            if current_hash(&i.path, chain, external).as_deref() != Some(i.hash.as_str()) {
                 let stage = d.strip_prefix(cell_dir).unwrap_or(d).display().to_string();
                 return Some(format!("`{stage}` was built from an older `{}` ({})", i.label, i.path.display()));
             }
@@ -181,9 +186,8 @@ fn stale_reason(
     None
 }
 
-/// (step, value of `column`) for every row of a `curve.csv`; empty if the column is absent.
-fn read_curve(path: &Path, column: &str) -> Vec<(u64, f64)> {
-    let Ok(text) = std::fs::read_to_string(path) else { return vec![] };
+/// (step, value of `column`) for every row of a `curve.csv`'s text; empty if the column is absent.
+fn curve_column(text: &str, column: &str) -> Vec<(u64, f64)> {
     let mut lines = text.lines();
     let Some(head) = lines.next() else { return vec![] };
     let Some(col) = head.split(',').position(|c| c == column) else { return vec![] };
@@ -233,6 +237,7 @@ pub fn collect(runs: &Path, profile: &str) -> Result<Vec<Cell>> {
                     None => (name.to_string(), None),
                 };
                 let chain = upstream(&train)?;
+                let curve = std::fs::read_to_string(train.join("curve.csv")).unwrap_or_default();
                 let m = &chain[0].1;
                 let num = |k: &str| m.metrics[k].as_f64().unwrap_or(f64::NAN);
                 let stages = chain
@@ -251,8 +256,8 @@ pub fn collect(runs: &Path, profile: &str) -> Result<Vec<Cell>> {
                     final_score: num("final_normalized_score"),
                     best_score: num("best_normalized_score"),
                     stages,
-                    curve: read_curve(&train.join("curve.csv"), "normalized_score"),
-                    final_length: read_curve(&train.join("curve.csv"), "length_mean").last().map_or(f64::NAN, |x| x.1),
+                    curve: curve_column(&curve, "normalized_score"),
+                    final_length: curve_column(&curve, "length_mean").last().map_or(f64::NAN, |x| x.1),
                     stale: stale_reason(&chain, &sdir, &mut external),
                 });
             }
