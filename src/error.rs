@@ -55,6 +55,15 @@ impl Error {
     pub fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
         Error::Io { path: path.into(), err: source }
     }
+    /// For a saved training state (`file`, in a stage's resume dir) that cannot be read: adds
+    /// how to start the stage over instead. Shared by every resumable stage.
+    pub fn unreadable_state(self, file: &std::path::Path) -> Self {
+        let dir = file.parent().unwrap_or(file);
+        Error::Invalid(format!(
+            "{self} (a saved training state that cannot be read; remove {} to start this stage over)",
+            dir.display()
+        ))
+    }
     /// Exit code for the CLI: 2 = bad input/config, 3 = I/O, 4 = training diverged, 1 = other.
     pub fn exit_code(&self) -> i32 {
         match self {

@@ -326,15 +326,6 @@ pub struct Checkpointing<'a> {
     pub every_s: f64,
 }
 
-/// Adds to a failure to read a resumable state how to start the stage over instead.
-pub fn resume_hint(e: Error, file: &Path) -> Error {
-    let dir = file.parent().unwrap_or(file);
-    Error::Invalid(format!(
-        "{e} (a saved training state that cannot be read; remove {} to start this stage over)",
-        dir.display()
-    ))
-}
-
 /// The non-tensor part of a saved training state. Floats are kept as their bits: the early
 /// stopping compares them, so they must come back exact.
 #[derive(Debug, Serialize, Deserialize)]
@@ -597,7 +588,7 @@ impl Ensemble {
         if let Some(c) = ckpt.filter(|c| c.file.is_file()) {
             let st = self
                 .load_state(c.file, &mut snapshot, &mut adams, &mut bound_adam)
-                .map_err(|e| resume_hint(e, c.file))?;
+                .map_err(|e| e.unreadable_state(c.file))?;
             best = st.best.iter().map(|b| f64::from_bits(*b)).collect();
             log = st.log.iter().map(|l| l.decode()).collect();
             (first, since, steps, train_s_before) = (st.next_epoch, st.since, st.steps, st.train_s);

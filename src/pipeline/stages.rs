@@ -697,7 +697,7 @@ fn load_resume<R: serde::de::DeserializeOwned>(
         serde_json::from_str(meta.get("resume").map_or("", String::as_str))
             .map_err(|e| bad(format!("resume metadata: {e}")))
     };
-    read().map_err(|e| crate::models::ensemble::resume_hint(e, f))
+    read().map_err(|e| e.unreadable_state(f))
 }
 
 /// Writes a learning curve as `curve.csv` and `curve.parquet`: a `step` column, then `names`.
