@@ -194,6 +194,10 @@ struct FitPolicyArgs {
     /// Refit even if up to date.
     #[arg(long)]
     force: bool,
+    /// Save the training state at most this often (seconds; 0 = every step): a killed fit
+    /// resumes from the last save and ends with the same policy.
+    #[arg(long, default_value_t = cari::pipeline::stages::FIT_CHECKPOINT_S)]
+    checkpoint_every_s: f64,
 }
 
 #[derive(Args, Debug)]
@@ -964,8 +968,16 @@ fn run(cli: Cli) -> Result<()> {
                 seed: a.seed,
                 version: 1,
             };
-            match stage.run(a.force, |tmp| {
-                cari::pipeline::stages::fit_rollout_policy(&a.data, a.direction, &cc, a.seed, tmp)
+            match stage.run_resumable(a.force, |tmp, resume| {
+                cari::pipeline::stages::fit_rollout_policy(
+                    &a.data,
+                    a.direction,
+                    &cc,
+                    a.seed,
+                    tmp,
+                    Some(resume),
+                    a.checkpoint_every_s,
+                )
             })? {
                 Outcome::Skipped => println!("{}: up to date, nothing to do", a.out.display()),
                 Outcome::Ran(_) => {

@@ -214,6 +214,34 @@ print(w["enc1.weight"].shape, w["dec3.weight"].shape, w["mean.weight"].shape)
 "#,
     );
     assert!(out.contains("(14, 750) (750, 3) (750, 6)"), "{out}");
+    // Killed after its first saved state, a rerun resumes there and ends with the same policy
+    // and log, byte for byte, as the uninterrupted fit above.
+    let args = [
+        "fit-rollout-policy",
+        "--data",
+        "d.parquet",
+        "--direction",
+        "reverse",
+        "--out",
+        "q",
+        "--steps",
+        "300",
+        "--seed",
+        "2",
+        "--checkpoint-every-s",
+        "0.5",
+    ];
+    t.kill_after_first_save(&args, "q");
+    let log = t.ok(&args);
+    assert!(log.contains("resuming at step"), "{log}");
+    for f in ["policy.safetensors", "training-log.csv"] {
+        assert!(
+            std::fs::read(t.path("p").join(f)).unwrap() == std::fs::read(t.path("q").join(f)).unwrap(),
+            "{f} differs"
+        );
+    }
+    assert_eq!(m["metrics"]["log"], manifest(&t, "q")["metrics"]["log"]);
+    assert!(t.resume_state("q").is_none(), "saved state left behind after success");
 }
 
 #[test]

@@ -79,6 +79,28 @@ pub struct CvaeLoss {
     pub kl: f64,
 }
 
+/// What [`Cvae::train`] returns.
+#[derive(Debug, Clone)]
+pub struct CvaeFit {
+    /// (step, mean loss since the previous entry), every `log_every` steps and at the end.
+    pub log: Vec<(usize, CvaeLoss)>,
+    /// The last entry of `log`.
+    pub last: CvaeLoss,
+    /// The step a saved state was resumed at, if one was.
+    pub resumed_at: Option<usize>,
+}
+
+/// The non-tensor part of a saved training state; floats as bits so they come back exact.
+/// `step` is the next step to run (what `cari study --plan` reads).
+#[derive(Debug, Serialize, Deserialize)]
+struct TrainState {
+    step: usize,
+    rng: [u64; 4],
+    acc: [u64; 2],
+    k: usize,
+    log: Vec<(usize, u64, u64)>,
+}
+
 fn concat(a: &[f32], da: usize, b: &[f32], db: usize, rows: usize) -> Vec<f32> {
     let mut v = Vec::with_capacity(rows * (da + db));
     for r in 0..rows {
@@ -231,15 +253,19 @@ impl Cvae {
     }
 
     /// Trains on pairs (`states` `[n, state_dim]`, `actions` `[n, act_dim]`); calls `on_log`
-    /// every `log_every` steps with the mean loss since the last call.
+    /// every `log_every` steps with the mean loss since the last call. With `ckpt` the state
+    /// (weights, Adam moments, the batch stream, the loss accumulators and the log) is saved
+    /// at most every `every_s` seconds, and a run that finds a saved state continues from it
+    /// to the same network as an uninterrupted one: at the paper's 500k steps a fit is hours.
     pub fn train(
         &mut self,
         states: &[f32],
         actions: &[f32],
         seed: u64,
         log_every: usize,
+        ckpt: Option<&super::Checkpointing>,
         mut on_log: impl FnMut(usize, CvaeLoss),
-    ) -> Result<CvaeLoss> {
+    ) -> Result<CvaeFit> {
         let n = actions.len() / self.act_dim;
         if n == 0 || states.len() != n * self.state_dim {
             return Err(Error::Invalid(format!("cvae: {n} actions but {} state values", states.len())));
@@ -248,11 +274,25 @@ impl Cvae {
         let mut adam = Adam::new(self.cfg.lr, &sizes);
         let mut rng = Rng::stream(seed, "cvae-train", 0);
         let (bs, sd, ad, l) = (self.cfg.batch, self.state_dim, self.act_dim, self.latent);
-        let mut acc = CvaeLoss::default();
-        let mut last = CvaeLoss::default();
-        let mut k = 0usize;
+        let mut st = TrainState { step: 0, rng: rng.state(), acc: [0; 2], k: 0, log: Vec::new() };
+        let mut resumed_at = None;
+        if let Some(c) = ckpt.filter(|c| c.file.exists()) {
+            st = self.load_state(c.file, &mut adam).map_err(|e| e.unreadable_state(c.file))?;
+            rng = Rng::from_state(st.rng);
+            resumed_at = Some(st.step);
+            tracing::info!("fit-rollout-policy: resuming at step {} from {}", st.step, c.file.display());
+        }
+        let mut acc = CvaeLoss { recon: f64::from_bits(st.acc[0]), kl: f64::from_bits(st.acc[1]) };
+        let mut k = st.k;
+        let mut log: Vec<(usize, CvaeLoss)> = st
+            .log
+            .iter()
+            .map(|(s, r, kl)| (*s, CvaeLoss { recon: f64::from_bits(*r), kl: f64::from_bits(*kl) }))
+            .collect();
+        let mut saved_at = std::time::Instant::now();
         let pb = crate::progress::bar(self.cfg.steps as u64, "rollout-policy");
-        for step in 0..self.cfg.steps {
+        pb.set_position(st.step as u64);
+        for step in st.step..self.cfg.steps {
             let mut s = Vec::with_capacity(bs * sd);
             let mut a = Vec::with_capacity(bs * ad);
             for _ in 0..bs {
@@ -269,15 +309,54 @@ impl Cvae {
             acc.kl += lo.kl;
             k += 1;
             if k == log_every || step + 1 == self.cfg.steps {
-                last = CvaeLoss { recon: acc.recon / k as f64, kl: acc.kl / k as f64 };
-                on_log(step + 1, last);
+                let mean = CvaeLoss { recon: acc.recon / k as f64, kl: acc.kl / k as f64 };
+                on_log(step + 1, mean);
+                log.push((step + 1, mean));
                 acc = CvaeLoss::default();
                 k = 0;
             }
             pb.inc(1);
+            if let Some(c) = ckpt.filter(|c| step + 1 < self.cfg.steps && saved_at.elapsed().as_secs_f64() >= c.every_s)
+            {
+                let st = TrainState {
+                    step: step + 1,
+                    rng: rng.state(),
+                    acc: [acc.recon.to_bits(), acc.kl.to_bits()],
+                    k,
+                    log: log.iter().map(|(s, l)| (*s, l.recon.to_bits(), l.kl.to_bits())).collect(),
+                };
+                self.save_state(c.file, &st, &adam)?;
+                saved_at = std::time::Instant::now();
+            }
         }
         pb.finish_and_clear();
-        Ok(last)
+        let last = log.last().map_or_else(CvaeLoss::default, |l| l.1);
+        Ok(CvaeFit { log, last, resumed_at })
+    }
+
+    /// Writes weights, Adam and `st` to `file` (via a temp file and a rename, so a kill while
+    /// saving leaves the previous state).
+    fn save_state(&self, file: &Path, st: &TrainState, adam: &Adam) -> Result<()> {
+        let mut t = BTreeMap::new();
+        self.put("cvae", &mut t);
+        adam.put("adam", &mut t);
+        let meta: BTreeMap<String, String> = [("resume".to_string(), serde_json::to_string(st).expect("json"))].into();
+        if let Some(d) = file.parent() {
+            std::fs::create_dir_all(d).map_err(|e| Error::io(d, e))?;
+        }
+        let tmp = file.with_extension("tmp");
+        safetensors::save(&tmp, &t, &meta)?;
+        std::fs::rename(&tmp, file).map_err(|e| Error::io(file, e))
+    }
+
+    /// Restores what [`Cvae::save_state`] wrote.
+    fn load_state(&mut self, file: &Path, adam: &mut Adam) -> Result<TrainState> {
+        let (t, meta) = safetensors::load(file)?;
+        let bad = |m: String| Error::Invalid(format!("{}: {m}", file.display()));
+        self.take("cvae", &t).map_err(bad)?;
+        adam.take("adam", &t).map_err(bad)?;
+        serde_json::from_str(meta.get("resume").map_or("", String::as_str))
+            .map_err(|e| bad(format!("resume metadata: {e}")))
     }
 
     /// Adds the weights to a safetensors map under `prefix` (resumable training state).
@@ -400,12 +479,13 @@ mod tests {
         let mut c = Cvae::new(CvaeConfig { hidden: 64, steps: 1500, batch: 64, ..Default::default() }, sd, ad, 2);
         let first = std::cell::Cell::new(None);
         let last = c
-            .train(&s, &a, 4, 100, |_, l| {
+            .train(&s, &a, 4, 100, None, |_, l| {
                 if first.get().is_none() {
                     first.set(Some(l.recon))
                 }
             })
-            .unwrap();
+            .unwrap()
+            .last;
         assert!(last.recon < 0.25 * first.get().unwrap(), "recon {} -> {}", first.get().unwrap(), last.recon);
         let d = tempfile::tempdir().unwrap();
         c.save(&d.path().join("p.safetensors"), &BTreeMap::new()).unwrap();

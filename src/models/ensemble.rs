@@ -11,6 +11,7 @@
 //! Members are trained in parallel (rayon), each with single-threaded GEMMs, so results do not
 //! depend on the thread count.
 
+use super::Checkpointing;
 use crate::error::{Error, Result};
 use crate::nn::dense::{Dense, DenseGrad};
 use crate::nn::safetensors::{self, F32Tensor};
@@ -285,6 +286,21 @@ impl Member {
     }
 }
 
+/// `Σ ½·wd·w²` in f64 over eight lanes. The term only enters the logged training loss (the
+/// gradient `wd·w` is added apart), and one serial f64 sum over a 400×400 layer was ~9% of a
+/// fit step: a chain of dependent adds that cannot vectorise.
+fn decay_term(w: &[f32], wd: f32) -> f64 {
+    let mut acc = [0.0f64; 8];
+    let chunks = w.chunks_exact(8);
+    let tail: f64 = chunks.remainder().iter().map(|w| 0.5 * (wd * w * w) as f64).sum();
+    for c in chunks {
+        for (a, w) in acc.iter_mut().zip(c) {
+            *a += 0.5 * (wd * w * w) as f64;
+        }
+    }
+    acc.iter().sum::<f64>() + tail
+}
+
 /// Soft-bounded log-variance: `max − softplus(max − raw)`, then `min + softplus(· − min)`.
 #[inline]
 fn bound(raw: f32, max: f32, min: f32) -> f32 {
@@ -313,17 +329,6 @@ pub struct Ensemble {
     pub elites: Vec<usize>,
     /// Holdout MSE per member after training.
     pub holdout_mse: Vec<f64>,
-}
-
-/// Where and how often [`Ensemble::train`] saves its state between epochs: a killed fit
-/// resumes at the last saved epoch and ends with the same model as an uninterrupted one (the
-/// shuffles are drawn per epoch from their own streams, so nothing else needs restoring).
-#[derive(Debug, Clone, Copy)]
-pub struct Checkpointing<'a> {
-    /// The state file (inside the stage's resume dir).
-    pub file: &'a Path,
-    /// Minimum seconds between two saves (0: after every epoch).
-    pub every_s: f64,
 }
 
 /// The non-tensor part of a saved training state. Floats are kept as their bits: the early
@@ -493,10 +498,8 @@ impl Ensemble {
         let mut decay = 0.0f64;
         for (l, g) in g_hidden.iter_mut().enumerate() {
             let wd = self.cfg.hidden_decay[l];
-            for (gw, w) in g.w.iter_mut().zip(&mem.hidden[l].w) {
-                *gw += wd * w;
-                decay += 0.5 * (wd * w * w) as f64;
-            }
+            g.w.iter_mut().zip(&mem.hidden[l].w).for_each(|(gw, w)| *gw += wd * w);
+            decay += decay_term(&mem.hidden[l].w, wd);
         }
         let hd = self.cfg.head_decay;
         let mut heads: Vec<(&mut DenseGrad, &Dense)> = vec![(&mut g_mean, &mem.mean), (&mut g_lv, &mem.logvar)];
@@ -505,10 +508,8 @@ impl Ensemble {
             heads.push((g, l));
         }
         for (g, l) in heads {
-            for (gw, w) in g.w.iter_mut().zip(&l.w) {
-                *gw += hd * w;
-                decay += 0.5 * (hd * w * w) as f64;
-            }
+            g.w.iter_mut().zip(&l.w).for_each(|(gw, w)| *gw += hd * w);
+            decay += decay_term(&l.w, hd);
         }
         MemberGrad { hidden: g_hidden, context: g_ctx, mean: g_mean, logvar: g_lv, dmax, dmin, loss: loss + decay }
     }
@@ -528,7 +529,9 @@ impl Ensemble {
         s / (rows * self.out).max(1) as f64
     }
 
-    /// Trains on `x` (`[n, inp]`, raw) → `y` (`[n, out]`). Deterministic for a seed.
+    /// Trains on `x` (`[n, inp]`, raw) → `y` (`[n, out]`). Deterministic for a seed. With
+    /// `ckpt` the state is saved between epochs; the shuffles are drawn per epoch from their own
+    /// streams, so a resumed fit needs no random state restored.
     pub fn train(
         &mut self,
         x: &[f32],

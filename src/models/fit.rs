@@ -160,7 +160,7 @@ pub fn fit(
     t: &Transitions,
     cfg: &ModelConfig,
     seed: u64,
-    ckpt: Option<&super::ensemble::Checkpointing>,
+    ckpt: Option<&super::Checkpointing>,
     mut on_epoch: impl FnMut(&super::ensemble::EpochLog),
 ) -> Result<(Ensemble, TrainReport)> {
     if cfg.context != Context::None && cfg.direction == Direction::Forward {

@@ -7,3 +7,13 @@ pub mod ensemble;
 pub mod fit;
 
 pub use ensemble::{Ensemble, EnsembleConfig};
+
+/// Where and how often a long fit ([`Ensemble::train`], [`cvae::Cvae::train`]) saves its state:
+/// a killed fit resumes from the last save and ends with the same model as an uninterrupted one.
+#[derive(Debug, Clone, Copy)]
+pub struct Checkpointing<'a> {
+    /// The state file (inside the stage's resume dir).
+    pub file: &'a std::path::Path,
+    /// Minimum seconds between two saves (0: after every epoch or step).
+    pub every_s: f64,
+}

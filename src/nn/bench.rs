@@ -76,10 +76,10 @@ pub fn run(workload: &str, steps: usize, threads: usize) -> Result<Value> {
             let n = 10_000;
             let (s, a) = (rand(n * sd, 7), rand(n * ad, 8).iter().map(|v| v.tanh() * 0.9).collect::<Vec<_>>());
             let mut c = Cvae::new(CvaeConfig { steps: 20, ..Default::default() }, sd, ad, 0);
-            c.train(&s, &a, 0, 1000, |_, _| {})?;
+            c.train(&s, &a, 0, 1000, None, |_, _| {})?;
             c.cfg.steps = steps;
             let t0 = Instant::now();
-            c.train(&s, &a, 1, 1000, |_, _| {})?;
+            c.train(&s, &a, 1, 1000, None, |_, _| {})?;
             let w = [(23, 750), (750, 750), (750, 24), (29, 750), (750, 750), (750, 6)];
             (t0.elapsed().as_secs_f64(), train_flops(&w, 100), steps)
         }

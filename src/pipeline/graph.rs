@@ -406,7 +406,15 @@ fn run_task(cfg: &PipelineConfig, p: &Planned, tmp: &Path, resume: Option<&Path>
         }
         Task::FitRolloutPolicy(dir) => {
             let cc = cfg.cvae_config().expect("planned only with a CVAE");
-            super::stages::fit_rollout_policy(&p.stage.inputs[0].1, *dir, &cc, cfg.seed, tmp)
+            super::stages::fit_rollout_policy(
+                &p.stage.inputs[0].1,
+                *dir,
+                &cc,
+                cfg.seed,
+                tmp,
+                resume,
+                super::stages::FIT_CHECKPOINT_S,
+            )
         }
         Task::DaraReward => {
             let d = cfg.dara.as_ref().expect("planned only for DARA");
@@ -565,7 +573,7 @@ pub fn run(
             Status::Blocked(_) => tracing::info!("{}: running (its inputs were just made)", p.stage.name),
         }
         let o = match p.task {
-            Task::Train | Task::FitModel(_) => {
+            Task::Train | Task::FitModel(_) | Task::FitRolloutPolicy(_) => {
                 p.stage.run_resumable(f, |tmp, resume| run_task(cfg, &p, tmp, Some(resume)))?
             }
             _ => p.stage.run(f, |tmp| run_task(cfg, &p, tmp, None))?,

@@ -11,7 +11,8 @@ use std::path::Path;
 /// File name of a fitted dynamics model inside its stage dir.
 pub const MODEL_FILE: &str = "model.safetensors";
 
-/// Seconds between two saved states of a dynamics-model fit (a local fit is 20–60 min).
+/// Seconds between two saved states of a dynamics-model or rollout-policy fit (a local model
+/// fit is 20–60 min, a paper-budget rollout policy hours).
 pub const FIT_CHECKPOINT_S: f64 = 60.0;
 
 /// `fit-model`: fits the ensemble on `data` and writes `model.safetensors` and
@@ -28,7 +29,7 @@ pub fn fit_model(
 ) -> Result<Value> {
     let t = parquet::read_table(data)?;
     let state = resume.map(|d| d.join(RESUME_FILE));
-    let ckpt = state.as_deref().map(|file| crate::models::ensemble::Checkpointing { file, every_s: checkpoint_s });
+    let ckpt = state.as_deref().map(|file| crate::models::Checkpointing { file, every_s: checkpoint_s });
     let (model, rep) = fit(&t, cfg, seed, ckpt.as_ref(), |e| {
         tracing::info!(
             "fit-model {}: epoch {} train loss {:.4}, holdout MSE min {:.5}",
@@ -155,6 +156,8 @@ pub fn fit_rollout_policy(
     cfg: &crate::models::cvae::CvaeConfig,
     seed: u64,
     dir: &Path,
+    resume: Option<&Path>,
+    checkpoint_s: f64,
 ) -> Result<Value> {
     use crate::models::cvae::Cvae;
     use crate::models::fit::Direction;
@@ -164,16 +167,17 @@ pub fn fit_rollout_policy(
         Direction::Forward => &t.observations,
     };
     let mut c = Cvae::new(cfg.clone(), t.obs_dim, t.act_dim, seed);
+    let every = (cfg.steps / 20).max(1);
+    let state = resume.map(|d| d.join(RESUME_FILE));
+    let ckpt = state.as_deref().map(|file| crate::models::Checkpointing { file, every_s: checkpoint_s });
+    let fit = c.train(states, &t.actions, seed, every, ckpt.as_ref(), |step, l| {
+        tracing::info!("fit-rollout-policy {}: step {step} recon {:.5} kl {:.5}", direction.as_str(), l.recon, l.kl);
+    })?;
+    // Written from the whole log at the end, so a resumed fit's file has every entry.
     let csv_path = dir.join("training-log.csv");
     let mut csv = std::fs::File::create(&csv_path).at(&csv_path)?;
     writeln!(csv, "step,recon,kl").at(&csv_path)?;
-    let mut log = Vec::new();
-    let every = (cfg.steps / 20).max(1);
-    let last = c.train(states, &t.actions, seed, every, |step, l| {
-        tracing::info!("fit-rollout-policy {}: step {step} recon {:.5} kl {:.5}", direction.as_str(), l.recon, l.kl);
-        log.push((step, l));
-    })?;
-    for (step, l) in &log {
+    for (step, l) in &fit.log {
         writeln!(csv, "{step},{:.6e},{:.6e}", l.recon, l.kl).at(&csv_path)?;
     }
     let mut extra = BTreeMap::new();
@@ -181,8 +185,8 @@ pub fn fit_rollout_policy(
     c.save(&dir.join(POLICY_FILE), &extra)?;
     Ok(json!({
         "direction": direction, "steps": cfg.steps, "rows": t.len(),
-        "first_recon": log.first().map(|l| l.1.recon), "final_recon": last.recon, "final_kl": last.kl,
-        "log": log.iter().map(|(s, l)| json!({"step": s, "recon": l.recon, "kl": l.kl})).collect::<Vec<_>>(),
+        "first_recon": fit.log.first().map(|l| l.1.recon), "final_recon": fit.last.recon, "final_kl": fit.last.kl,
+        "log": fit.log.iter().map(|(s, l)| json!({"step": s, "recon": l.recon, "kl": l.kl})).collect::<Vec<_>>(),
     }))
 }
 

@@ -260,6 +260,14 @@ pub fn plan_cells(plan: &StudyPlan, runs_dir: &Path) -> Result<Vec<CellPlan>> {
                         why = format!("resumes at step {step}/{total}");
                         est = est.map(|e| e * (1.0 - step as f64 / total as f64).max(0.0));
                     }
+                    if matches!(p.task, Task::FitRolloutPolicy(_))
+                        && let Ok(dir) = p.stage.resume_dir()
+                        && let Some(step) = resumed_step(&dir)
+                        && let Some(total) = cfg.cvae_config().map(|c| c.steps.max(1))
+                    {
+                        why = format!("resumes at step {step}/{total}");
+                        est = est.map(|e| e * (1.0 - step as f64 / total as f64).max(0.0));
+                    }
                     // A fit's length depends on early stopping: say where it resumes, keep the estimate.
                     if matches!(p.task, Task::FitModel(_))
                         && let Ok(dir) = p.stage.resume_dir()
