@@ -108,11 +108,15 @@ fn study_then_report_with_tables_plots_and_the_horizon_ablation() {
     assert!(!md.contains(" ± 0.0 (46.3"), "one seed has no spread to show:\n{md}");
     assert!(md.contains("Rollout-horizon ablation") && md.contains("h=1 | h=2"), "{md}");
     assert!(md.contains("| train |"), "per-stage time: {md}");
-    assert!(md.contains("the paper's claim CARI ≥ ROMI ≥ CABI > BMIL here: cari ≥ romi: not run"), "{md}");
-    let q = t.py_code(
-        "import polars as pl; d = pl.read_csv('report/table1.csv'); print(sorted(d['method'].to_list()), d['final_mean'].is_finite().all(), (d['wall_s'] > 0).all())",
+    assert!(md.contains("the paper's claim CARI ≥ ROMI ≥ CABI > BMIL: cari ≥ romi: not run"), "{md}");
+    assert!(
+        md.contains("## Mean of the last 3 evaluations") && md.contains("  - mean of the last 3 evaluations: "),
+        "{md}"
     );
-    assert!(q.contains("['bcq', 'cari'] True True"), "{q}");
+    let q = t.py_code(
+        "import polars as pl; d = pl.read_csv('report/table1.csv'); print(sorted(d['method'].to_list()), d['final_mean'].is_finite().all(), d['last_mean'].is_finite().all(), (d['wall_s'] > 0).all())",
+    );
+    assert!(q.contains("['bcq', 'cari'] True True True"), "{q}");
     for f in ["report/table1.png", "report/curves/hopper-medium.png", "report/ablation-horizon.png"] {
         let b = std::fs::read(t.path(f)).unwrap_or_default();
         assert!(b.starts_with(b"\x89PNG") && b.len() > 5000, "{f}: not a PNG with content ({} bytes)", b.len());

@@ -82,6 +82,15 @@ pub struct StageTime {
     pub cpu_s: f64,
 }
 
+/// Evaluations the `last_score` of a cell averages (the last three of ten at `local`).
+pub const LAST_EVALS: usize = 3;
+
+/// Mean of the last `LAST_EVALS` values of a curve (NaN if it is empty).
+fn last_mean(curve: &[(u64, f64)]) -> f64 {
+    let tail = &curve[curve.len().saturating_sub(LAST_EVALS)..];
+    if tail.is_empty() { f64::NAN } else { tail.iter().map(|x| x.1).sum::<f64>() / tail.len() as f64 }
+}
+
 /// One finished cell (variant × method × seed).
 #[derive(Debug, Clone, Serialize)]
 pub struct Cell {
@@ -97,6 +106,9 @@ pub struct Cell {
     pub final_score: f64,
     /// Best normalized score over the evaluations (optimistic, as CDG reports).
     pub best_score: f64,
+    /// Mean normalized score of the last [`LAST_EVALS`] evaluations: steadier than the final
+    /// one, whose 20 episodes swing by tens of points between neighbouring evaluations.
+    pub last_score: f64,
     /// Every stage the train stage depends on, with its time.
     pub stages: Vec<StageTime>,
     /// Learning curve (step, normalized score).
@@ -237,7 +249,7 @@ pub fn collect(runs: &Path, profile: &str) -> Result<Vec<Cell>> {
                     None => (name.to_string(), None),
                 };
                 let chain = upstream(&train)?;
-                let curve = std::fs::read_to_string(train.join("curve.csv")).unwrap_or_default();
+                let curve_text = std::fs::read_to_string(train.join("curve.csv")).unwrap_or_default();
                 let m = &chain[0].1;
                 let num = |k: &str| m.metrics[k].as_f64().unwrap_or(f64::NAN);
                 let stages = chain
@@ -248,6 +260,7 @@ pub fn collect(runs: &Path, profile: &str) -> Result<Vec<Cell>> {
                         cpu_s: m.cpu_s,
                     })
                     .collect();
+                let curve = curve_column(&curve_text, "normalized_score");
                 cells.push(Cell {
                     variant: variant.clone(),
                     method,
@@ -255,9 +268,10 @@ pub fn collect(runs: &Path, profile: &str) -> Result<Vec<Cell>> {
                     seed,
                     final_score: num("final_normalized_score"),
                     best_score: num("best_normalized_score"),
+                    last_score: last_mean(&curve),
                     stages,
-                    curve: curve_column(&curve, "normalized_score"),
-                    final_length: curve_column(&curve, "length_mean").last().map_or(f64::NAN, |x| x.1),
+                    curve,
+                    final_length: curve_column(&curve_text, "length_mean").last().map_or(f64::NAN, |x| x.1),
                     stale: stale_reason(&chain, &sdir, &mut external),
                 });
             }
@@ -290,6 +304,10 @@ pub struct Row {
     pub best_mean: f64,
     /// Best score std.
     pub best_std: f64,
+    /// Mean of the cells' last-evaluations score ([`Cell::last_score`]).
+    pub last_mean: f64,
+    /// Its std.
+    pub last_std: f64,
     /// Paper's mean (Table 1).
     pub paper_mean: Option<f64>,
     /// Paper's std.
@@ -313,6 +331,7 @@ pub fn table(cells: &[Cell]) -> Vec<Row> {
         .map(|((_, _, variant, method), cs)| {
             let (fm, fs) = mean_std(&cs.iter().map(|c| c.final_score).collect::<Vec<_>>());
             let (bm, bs) = mean_std(&cs.iter().map(|c| c.best_score).collect::<Vec<_>>());
+            let (lm, ls) = mean_std(&cs.iter().map(|c| c.last_score).collect::<Vec<_>>());
             let paper = paper_score(&variant, &method);
             Row {
                 seeds: cs.len(),
@@ -320,6 +339,8 @@ pub fn table(cells: &[Cell]) -> Vec<Row> {
                 final_std: fs,
                 best_mean: bm,
                 best_std: bs,
+                last_mean: lm,
+                last_std: ls,
                 paper_mean: paper.map(|p| p.0),
                 paper_std: paper.and_then(|p| p.1),
                 wall_s: cs.iter().map(|c| c.wall_s()).sum::<f64>() / cs.len() as f64,
@@ -329,6 +350,19 @@ pub fn table(cells: &[Cell]) -> Vec<Row> {
             }
         })
         .collect()
+}
+
+/// A label, a row's score and a cell's score: what one ordering line ranks by.
+type OrderingMetric = (String, fn(&Row) -> f64, fn(&Cell) -> f64);
+
+/// (`score` of `a`'s cell, of `b`'s) for every seed where both methods have an untagged cell of
+/// `variant`.
+fn paired_seeds(cells: &[Cell], variant: &str, a: &str, b: &str, score: fn(&Cell) -> f64) -> Vec<(f64, f64)> {
+    let find = |m: &str, seed: u64| {
+        cells.iter().find(|c| c.variant == variant && c.method == m && c.tag.is_none() && c.seed == seed)
+    };
+    let seeds: BTreeSet<u64> = cells.iter().filter(|c| c.variant == variant).map(|c| c.seed).collect();
+    seeds.into_iter().filter_map(|s| Some((score(find(a, s)?), score(find(b, s)?)))).collect()
 }
 
 /// `mean ± std`, or the bare mean for one seed (a std of 0.0 over one run would read as "no spread").
@@ -376,9 +410,17 @@ pub fn write(all: &[Cell], profile: &str, out: &Path) -> Result<Vec<Row>> {
          so compare orderings, not values.\n",
         seeds
     );
-    for (title, best) in [
-        ("Final score (last evaluation)", false),
-        ("Best score (max over evaluations; optimistic, as CDG reports)", true),
+    #[derive(PartialEq)]
+    enum Metric {
+        Final,
+        Last,
+        Best,
+    }
+    let last_title = format!("Mean of the last {LAST_EVALS} evaluations (steadier than the final one)");
+    for (title, metric) in [
+        ("Final score (last evaluation)", Metric::Final),
+        (last_title.as_str(), Metric::Last),
+        ("Best score (max over evaluations; optimistic, as CDG reports)", Metric::Best),
     ] {
         let _ = writeln!(md, "## {title}\n");
         let _ = writeln!(md, "| variant | {} |", methods.join(" | "));
@@ -388,10 +430,10 @@ pub fn write(all: &[Cell], profile: &str, out: &Path) -> Result<Vec<Row>> {
                 .iter()
                 .map(|m| match get(v, m) {
                     Some(r) => {
-                        let ours = if best {
-                            fmt_ms(r.best_mean, r.best_std, r.seeds)
-                        } else {
-                            fmt_ms(r.final_mean, r.final_std, r.seeds)
+                        let ours = match metric {
+                            Metric::Final => fmt_ms(r.final_mean, r.final_std, r.seeds),
+                            Metric::Last => fmt_ms(r.last_mean, r.last_std, r.seeds),
+                            Metric::Best => fmt_ms(r.best_mean, r.best_std, r.seeds),
                         };
                         let paper = match (r.paper_mean, r.paper_std) {
                             (Some(p), Some(s)) => format!(" ({p:.1} ± {s:.1})"),
@@ -426,37 +468,61 @@ pub fn write(all: &[Cell], profile: &str, out: &Path) -> Result<Vec<Row>> {
         }
         let _ = writeln!(md);
     }
-    // Orderings: the paper's claim CARI ≥ ROMI ≥ CABI > BMIL, per variant, on the final score.
-    let _ = writeln!(md, "## Ordering per variant (final score, highest first)\n");
+    // Orderings: the paper's claim CARI ≥ ROMI ≥ CABI > BMIL, per variant, on the final score
+    // and on the steadier mean of the last evaluations.
+    let _ = writeln!(md, "## Ordering per variant (highest first)\n");
     for v in &variants {
-        let mut ms: Vec<(&str, f64)> = methods.iter().filter_map(|m| get(v, m).map(|r| (*m, r.final_mean))).collect();
-        ms.sort_by(|a, b| b.1.total_cmp(&a.1));
-        let s: Vec<String> = ms.iter().map(|(m, x)| format!("{m} {x:.1}")).collect();
-        let _ = writeln!(md, "- {v}: {}", s.join(" > "));
-        // The paper's ordering of the same methods, and how far ours agrees with it.
-        let mut paper: Vec<(&str, f64, f64)> =
-            ms.iter().filter_map(|(m, x)| paper_score(v, m).map(|(p, _)| (*m, p, *x))).collect();
+        let metrics: [OrderingMetric; 2] = [
+            ("final score".into(), |r| r.final_mean, |c| c.final_score),
+            (format!("mean of the last {LAST_EVALS} evaluations"), |r| r.last_mean, |c| c.last_score),
+        ];
+        let _ = writeln!(md, "- {v}");
+        let mut paper: Vec<(&str, f64)> = methods
+            .iter()
+            .filter(|m| get(v, m).is_some())
+            .filter_map(|m| paper_score(v, m).map(|p| (*m, p.0)))
+            .collect();
         if paper.len() >= 2 {
             paper.sort_by(|a, b| b.1.total_cmp(&a.1));
-            let ps: Vec<String> = paper.iter().map(|(m, p, _)| format!("{m} {p:.1}")).collect();
-            let ours: Vec<f64> = paper.iter().map(|x| x.2).collect();
-            let theirs: Vec<f64> = paper.iter().map(|x| x.1).collect();
-            let tau = kendall_tau(&ours, &theirs).map_or("n/a".into(), |t| format!("{t:+.2}"));
-            let _ =
-                writeln!(md, "  - paper: {} (Kendall τ with ours over these {}: {tau})", ps.join(" > "), paper.len());
+            let ps: Vec<String> = paper.iter().map(|(m, p)| format!("{m} {p:.1}")).collect();
+            let _ = writeln!(md, "  - paper: {}", ps.join(" > "));
         }
-        let score = |m: &str| ms.iter().find(|x| x.0 == m).map(|x| x.1);
-        let claim: Vec<String> = [("cari", "romi", "≥"), ("romi", "cabi", "≥"), ("cabi", "bmil", ">")]
-            .iter()
-            .map(|(a, b, op)| match (score(a), score(b)) {
-                (Some(x), Some(y)) => {
-                    let holds = if *op == ">" { x > y } else { x >= y };
-                    format!("{a} {op} {b}: {} ({x:.1} vs {y:.1})", if holds { "yes" } else { "no" })
-                }
-                _ => format!("{a} {op} {b}: not run"),
-            })
-            .collect();
-        let _ = writeln!(md, "  - the paper's claim CARI ≥ ROMI ≥ CABI > BMIL here: {}", claim.join("; "));
+        for (label, of_row, of_cell) in &metrics {
+            let mut ms: Vec<(&str, f64)> = methods.iter().filter_map(|m| get(v, m).map(|r| (*m, of_row(r)))).collect();
+            ms.sort_by(|a, b| b.1.total_cmp(&a.1));
+            let s: Vec<String> = ms.iter().map(|(m, x)| format!("{m} {x:.1}")).collect();
+            let _ = writeln!(md, "  - {label}: {}", s.join(" > "));
+            // The paper's ordering of the same methods, and how far ours agrees with it.
+            let mut paper: Vec<(&str, f64, f64)> =
+                ms.iter().filter_map(|(m, x)| paper_score(v, m).map(|(p, _)| (*m, p, *x))).collect();
+            if paper.len() >= 2 {
+                paper.sort_by(|a, b| b.1.total_cmp(&a.1));
+                let ours: Vec<f64> = paper.iter().map(|x| x.2).collect();
+                let theirs: Vec<f64> = paper.iter().map(|x| x.1).collect();
+                let tau = kendall_tau(&ours, &theirs).map_or("n/a".into(), |t| format!("{t:+.2}"));
+                let _ = writeln!(md, "    - Kendall τ with the paper over these {}: {tau}", paper.len());
+            }
+            let score = |m: &str| ms.iter().find(|x| x.0 == m).map(|x| x.1);
+            let claim: Vec<String> = [("cari", "romi", "≥"), ("romi", "cabi", "≥"), ("cabi", "bmil", ">")]
+                .iter()
+                .map(|(a, b, op)| match (score(a), score(b)) {
+                    (Some(x), Some(y)) => {
+                        let holds = |x: f64, y: f64| if *op == ">" { x > y } else { x >= y };
+                        // Seeds share their data and models, so the per-seed comparison is paired.
+                        let paired = paired_seeds(cells, v, a, b, *of_cell);
+                        let per_seed = if paired.len() < 2 {
+                            String::new()
+                        } else {
+                            let k = paired.iter().filter(|(x, y)| holds(*x, *y)).count();
+                            format!("; in {k} of {} seeds", paired.len())
+                        };
+                        format!("{a} {op} {b}: {} ({x:.1} vs {y:.1}{per_seed})", if holds(x, y) { "yes" } else { "no" })
+                    }
+                    _ => format!("{a} {op} {b}: not run"),
+                })
+                .collect();
+            let _ = writeln!(md, "    - the paper's claim CARI ≥ ROMI ≥ CABI > BMIL: {}", claim.join("; "));
+        }
     }
     let _ = writeln!(md);
     // Time and cost.
@@ -496,18 +562,20 @@ pub fn write(all: &[Cell], profile: &str, out: &Path) -> Result<Vec<Row>> {
     let p = out.join("table1.md");
     crate::data::parquet::atomic_write(&p, |tmp| std::fs::write(tmp, md.as_bytes()).at(tmp))?;
     let mut csv = String::from(
-        "variant,method,seeds,final_mean,final_std,best_mean,best_std,paper_mean,paper_std,wall_s,cpu_s\n",
+        "variant,method,seeds,final_mean,final_std,last_mean,last_std,best_mean,best_std,paper_mean,paper_std,wall_s,cpu_s\n",
     );
     let o = |x: Option<f64>| x.map_or(String::new(), |v| format!("{v}"));
     for r in &rows {
         let _ = writeln!(
             csv,
-            "{},{},{},{:.4},{:.4},{:.4},{:.4},{},{},{:.1},{:.1}",
+            "{},{},{},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{},{},{:.1},{:.1}",
             r.variant,
             r.method,
             r.seeds,
             r.final_mean,
             r.final_std,
+            r.last_mean,
+            r.last_std,
             r.best_mean,
             r.best_std,
             o(r.paper_mean),
@@ -518,17 +586,19 @@ pub fn write(all: &[Cell], profile: &str, out: &Path) -> Result<Vec<Row>> {
     }
     let p = out.join("table1.csv");
     crate::data::parquet::atomic_write(&p, |tmp| std::fs::write(tmp, csv.as_bytes()).at(tmp))?;
-    let mut cc =
-        String::from("variant,method,tag,seed,final_score,best_score,final_episode_length,wall_s,cpu_s,stale\n");
+    let mut cc = String::from(
+        "variant,method,tag,seed,final_score,last_score,best_score,final_episode_length,wall_s,cpu_s,stale\n",
+    );
     for c in all {
         let _ = writeln!(
             cc,
-            "{},{},{},{},{:.4},{:.4},{},{:.1},{:.1},{}",
+            "{},{},{},{},{:.4},{:.4},{:.4},{},{:.1},{:.1},{}",
             c.variant,
             c.method,
             c.tag.clone().unwrap_or_default(),
             c.seed,
             c.final_score,
+            c.last_score,
             c.best_score,
             if c.final_length.is_finite() { format!("{:.1}", c.final_length) } else { String::new() },
             c.wall_s(),
@@ -546,6 +616,44 @@ pub fn write(all: &[Cell], profile: &str, out: &Path) -> Result<Vec<Row>> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    fn cell(method: &str, seed: u64, final_score: f64) -> Cell {
+        Cell {
+            variant: "hopper-medium".into(),
+            method: method.into(),
+            tag: None,
+            seed,
+            final_score,
+            best_score: final_score,
+            last_score: -final_score,
+            stages: vec![],
+            curve: vec![],
+            final_length: f64::NAN,
+            stale: None,
+        }
+    }
+
+    #[test]
+    fn seeds_pair_up_where_both_methods_ran() {
+        let mut cells = vec![cell("cari", 0, 5.0), cell("cari", 1, 1.0), cell("cari", 2, 7.0)];
+        cells.extend([cell("romi", 0, 4.0), cell("romi", 2, 9.0), cell("romi", 3, 1.0)]);
+        let mut tagged = cell("romi", 1, 0.0);
+        tagged.tag = Some("h1".into());
+        cells.push(tagged);
+        assert_eq!(paired_seeds(&cells, "hopper-medium", "cari", "romi", |c| c.final_score), [(5.0, 4.0), (7.0, 9.0)]);
+        assert_eq!(
+            paired_seeds(&cells, "hopper-medium", "cari", "romi", |c| c.last_score),
+            [(-5.0, -4.0), (-7.0, -9.0)]
+        );
+        assert!(paired_seeds(&cells, "walker2d-medium", "cari", "romi", |c| c.final_score).is_empty());
+    }
+
+    #[test]
+    fn last_mean_averages_the_tail_of_a_curve() {
+        assert!(last_mean(&[]).is_nan());
+        assert_eq!(last_mean(&[(1, 4.0)]), 4.0);
+        assert_eq!(last_mean(&[(1, 100.0), (2, 1.0), (3, 2.0), (4, 6.0)]), 3.0);
+    }
 
     #[test]
     fn kendall_tau_counts_agreeing_pairs() {
