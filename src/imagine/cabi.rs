@@ -2,11 +2,14 @@
 //! `offlinerl/algo/modelbase/cabi.py`, research/anchors.md §3).
 //!
 //! Each chunk runs a forward and a backward branch from its own start states. Forward: a from
-//! the forward CVAE at s, ŝ′ sampled from one random forward elite m, reward penalised by
-//! `reward_penalty` × the elites' disagreement (max ‖μᵢ − μ̄‖); the backward model's member m
-//! re-predicts s̃ from (ŝ′, a), and only the `top_k` share of samples with the smallest
-//! mean (s − s̃)² is kept; every sample continues from ŝ′. Backward is the mirror image. No
-//! termination function: every imagined row has done = 0, as in CABI.
+//! the forward CVAE at s, ŝ′ sampled from the forward elite at a random position p of its elite
+//! list, reward penalised by `reward_penalty` × the elites' disagreement on the next state
+//! (max ‖μᵢ − μ̄‖ over the state columns; the reward column is left out, as CABI's
+//! `next_obs_dists.mean[:, :, :-1]`); the backward model's elite at the same position p
+//! re-predicts s̃ from (ŝ′, a) (CABI indexes both ensembles' outputs, which hold only their
+//! selected members, with one `model_indexes`), and only the `top_k` share of samples with the
+//! smallest mean (s − s̃)² is kept; every sample continues from ŝ′. Backward is the mirror
+//! image. No termination function: every imagined row has done = 0, as in CABI.
 
 use super::{ActionSource, RolloutStats, finish_chunk, run_waves};
 use crate::data::Transitions;
@@ -46,10 +49,21 @@ pub struct Bidirectional<'a> {
     pub backward_policy: &'a ActionSource<'a>,
 }
 
-/// Per-row Gaussian sample from member `m`, its mean for every elite, and the disagreement.
+/// max over members of ‖μᵢ − μ̄‖ for row `r`, over the state columns `1..d` of `[r, Δs]` outputs.
+fn disagreement(means: &[&[f32]], r: usize, d: usize) -> f32 {
+    let k = means.len() as f32;
+    let mean: Vec<f32> = (1..d).map(|q| means.iter().map(|p| p[r * d + q]).sum::<f32>() / k).collect();
+    means
+        .iter()
+        .map(|p| (1..d).map(|q| (p[r * d + q] - mean[q - 1]).powi(2)).sum::<f32>().sqrt())
+        .fold(0.0f32, f32::max)
+}
+
+/// Per-row Gaussian sample from the elite at position `pick[r]`, and the elites' disagreement.
 fn predict(model: &Ensemble, x: &[f32], n: usize, pick: &[usize], rng: &mut Rng) -> (Vec<f32>, Vec<f32>) {
     let d = model.out;
     let preds: Vec<(Vec<f32>, Vec<f32>)> = model.elites.iter().map(|&m| model.predict_member(m, x)).collect();
+    let means: Vec<&[f32]> = preds.iter().map(|p| &p.0[..]).collect();
     let mut sample = Vec::with_capacity(n * d);
     let mut dis = Vec::with_capacity(n);
     for r in 0..n {
@@ -57,18 +71,12 @@ fn predict(model: &Ensemble, x: &[f32], n: usize, pick: &[usize], rng: &mut Rng)
         for q in 0..d {
             sample.push(mu[r * d + q] + (0.5 * lv[r * d + q]).exp() * rng.normal() as f32);
         }
-        let mean: Vec<f32> =
-            (0..d).map(|q| preds.iter().map(|p| p.0[r * d + q]).sum::<f32>() / preds.len() as f32).collect();
-        let u = preds
-            .iter()
-            .map(|p| (0..d).map(|q| (p.0[r * d + q] - mean[q]).powi(2)).sum::<f32>().sqrt())
-            .fold(0.0f32, f32::max);
-        dis.push(u);
+        dis.push(disagreement(&means, r, d));
     }
     (sample, dis)
 }
 
-/// The check model's member `m` (the same index) at `x`: a Gaussian sample per row.
+/// The check model's members `members[r]` at `x`: a Gaussian sample per row.
 fn recheck(model: &Ensemble, x: &[f32], n: usize, members: &[usize], rng: &mut Rng) -> Vec<f32> {
     let d = model.out;
     let mut cache: Vec<Option<(Vec<f32>, Vec<f32>)>> = vec![None; model.members.len()];
@@ -133,7 +141,9 @@ fn chunk(data: &Transitions, m: &Bidirectional, cfg: &CabiImagine, seed: u64, k:
             if let Some(from) = cfg.clip_velocities_from {
                 super::clip_velocities(&mut other, od, from);
             }
-            let members: Vec<usize> = pick.iter().map(|&p| model.elites[p]).collect();
+            // The same position in the check model's elite list (its own members, not the index
+            // of the predicting model's member).
+            let members: Vec<usize> = pick.iter().map(|&p| check.elites[p]).collect();
             let back = recheck(check, &concat_cols(&other, od, &acts, ad), n, &members, &mut rng);
             let mut scored: Vec<(f32, usize)> = (0..n)
                 .map(|r| {
@@ -198,8 +208,10 @@ pub fn imagine_cabi(
             m.forward.inp, m.backward.inp
         )));
     }
-    if m.forward.members.len() != m.backward.members.len() {
-        return Err(Error::Invalid("imagine (cabi): the double check needs ensembles of the same size".into()));
+    if m.forward.elites.len() != m.backward.elites.len() {
+        return Err(Error::Invalid(
+            "imagine (cabi): the double check pairs elites by position, so both ensembles need as many".into(),
+        ));
     }
     if cfg.horizon == 0
         || cfg.chunk == 0
@@ -212,4 +224,20 @@ pub fn imagine_cabi(
         ));
     }
     run_waves(data.obs_dim, data.act_dim, cfg.target_rows, |k| chunk(data, m, cfg, seed, k))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn disagreement_is_over_the_state_columns_only() {
+        // Two members, d = 3 ([r, Δs₀, Δs₁]), two rows. Row 0: the rewards differ wildly, the
+        // states agree; row 1: states (0, 0) and (3, 4), so each is 2.5 from the mean.
+        let a = [100.0, 1.0, 2.0, 0.0, 0.0, 0.0];
+        let b = [-100.0, 1.0, 2.0, 0.0, 3.0, 4.0];
+        let means: Vec<&[f32]> = vec![&a, &b];
+        assert_eq!(disagreement(&means, 0, 3), 0.0);
+        assert!((disagreement(&means, 1, 3) - 2.5).abs() < 1e-6);
+    }
 }

@@ -251,7 +251,9 @@ pub fn plan(cfg: &PipelineConfig) -> Result<Vec<Planned>> {
                 inputs,
                 config,
                 seed: cfg.seed,
-                version: 1,
+                // CABI's 2: the double check pairs elites by position and the disagreement leaves
+                // the reward out (imagine::cabi). The other methods' imagination is unchanged.
+                version: if cfg.cabi.is_some() { 2 } else { 1 },
             },
             task: Task::Imagine,
         });
