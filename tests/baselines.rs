@@ -54,7 +54,12 @@ fn cabi_bmil_and_dara_run_from_data_to_score() {
 
     // CABI: both directions' 4x400 models and CVAEs; the double check keeps 20% per step; done = 0.
     let out = run(&t, "cabi");
-    for s in ["fit-model-forward-plain-w400", "fit-model-reverse-plain-w400", "fit-rollout-policy-forward"] {
+    for s in [
+        "fit-model-forward-plain-w400",
+        "fit-model-reverse-plain-w400",
+        "fit-rollout-policy-forward-s200b256",
+        "fit-rollout-policy-reverse-s200b256",
+    ] {
         assert!(out.contains(&format!("{s}: running")), "{s}: {out}");
     }
     let im = manifest(&t, "cabi/imagine/manifest.json");

@@ -153,6 +153,22 @@ pub struct RolloutPolicyConfig {
     pub hopper: RolloutPolicyKind,
     /// Walker2d's rollout policy.
     pub walker2d: RolloutPolicyKind,
+    /// The method's own CVAE gradient steps, in place of the profile's
+    /// `budget.rollout_policy_steps` (CABI trains its VAEs `vae_train_epoch` = 200 steps at any
+    /// budget; dmksjfl/CABI `offlinerl/config/algo/cabi_config.py`, the same in CDG `cabi/`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub steps: Option<usize>,
+    /// The method's own CVAE batch size (default 100, BCQ's; CABI: 256, `transition_batch_size`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub batch: Option<usize>,
+}
+
+impl RolloutPolicyConfig {
+    /// Whether the method sets its own CVAE budget: its fit then gets a stage of its own
+    /// (`fit-rollout-policy-<direction>-s<steps>b<batch>`) instead of sharing the profile's.
+    pub fn own_budget(&self) -> bool {
+        self.steps.is_some() || self.batch.is_some()
+    }
 }
 
 /// A rollout policy.
@@ -377,8 +393,12 @@ impl PipelineConfig {
             crate::envs::EnvName::Walker2d => rp.walker2d,
         };
         self.model.as_ref()?;
-        (kind == RolloutPolicyKind::Cvae)
-            .then(|| crate::models::cvae::CvaeConfig { steps: self.budget.rollout_policy_steps, ..Default::default() })
+        let d = crate::models::cvae::CvaeConfig::default();
+        (kind == RolloutPolicyKind::Cvae).then(|| crate::models::cvae::CvaeConfig {
+            steps: rp.steps.unwrap_or(self.budget.rollout_policy_steps),
+            batch: rp.batch.unwrap_or(d.batch),
+            ..d
+        })
     }
 
     /// The models a method fits: its `[model]`, and for CABI the same in the other direction too.

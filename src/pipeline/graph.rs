@@ -216,7 +216,9 @@ pub fn plan(cfg: &PipelineConfig) -> Result<Vec<Planned>> {
         });
         models.push(model_file);
         if let Some(cc) = cfg.cvae_config() {
-            let name = format!("fit-rollout-policy-{}", mc.direction.as_str());
+            let own = cfg.rollout_policy.as_ref().is_some_and(|r| r.own_budget());
+            let suffix = if own { format!("-s{}b{}", cc.steps, cc.batch) } else { String::new() };
+            let name = format!("fit-rollout-policy-{}{suffix}", mc.direction.as_str());
             policies.push(root.join(&name).join(super::stages::POLICY_FILE));
             out.push(Planned {
                 stage: Stage {
