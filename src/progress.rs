@@ -2,7 +2,11 @@
 //! logs and CI output stay clean.
 
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
+use serde::{Deserialize, Serialize};
 use std::io::IsTerminal;
+use std::path::{Path, PathBuf};
+use std::sync::Mutex;
+use std::time::Instant;
 
 /// A bar of `len` units labelled `what`; hidden when stderr is not a terminal.
 pub fn bar(len: u64, what: &str) -> ProgressBar {
@@ -17,4 +21,101 @@ pub fn bar(len: u64, what: &str) -> ProgressBar {
     );
     pb.set_message(what.to_string());
     pb
+}
+
+/// CPU seconds of this process so far (user + system, all threads), from `/proc/self/stat`.
+pub fn cpu_seconds() -> f64 {
+    let Ok(s) = std::fs::read_to_string("/proc/self/stat") else { return 0.0 };
+    // Fields after the parenthesised command name: utime is field 14, stime 15 (1-based).
+    let Some(rest) = s.rfind(')').map(|i| &s[i + 2..]) else { return 0.0 };
+    let f: Vec<&str> = rest.split_whitespace().collect();
+    let tick = 100.0; // USER_HZ on Linux
+    let ut: f64 = f.get(11).and_then(|x| x.parse().ok()).unwrap_or(0.0);
+    let st: f64 = f.get(12).and_then(|x| x.parse().ok()).unwrap_or(0.0);
+    (ut + st) / tick
+}
+
+/// The file in a resume dir that holds the time earlier attempts spent up to their last saved
+/// state, so a resumed stage's manifest reports what the whole stage cost, not its last part
+/// (a `local` fit is killed and resumed at every session boundary).
+pub const ELAPSED_FILE: &str = "elapsed.json";
+
+/// Wall and CPU seconds a resumable stage has spent, over its attempts.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct Elapsed {
+    /// Wall seconds.
+    pub wall_s: f64,
+    /// CPU seconds.
+    pub cpu_s: f64,
+}
+
+struct Segment {
+    dir: PathBuf,
+    t0: Instant,
+    c0: f64,
+    before: Elapsed,
+}
+
+/// The attempt running in this process (stages of one process run one at a time).
+static SEGMENT: Mutex<Option<Segment>> = Mutex::new(None);
+
+/// Starts the clock of an attempt at a resumable stage whose state lives in `dir`; returns what
+/// earlier attempts had spent up to their last save (zero for a first attempt).
+pub fn start_attempt(dir: &Path) -> Elapsed {
+    let before: Elapsed = std::fs::read_to_string(dir.join(ELAPSED_FILE))
+        .ok()
+        .and_then(|t| serde_json::from_str(&t).ok())
+        .unwrap_or_default();
+    let seg = Segment { dir: dir.to_path_buf(), t0: Instant::now(), c0: cpu_seconds(), before };
+    *SEGMENT.lock().unwrap_or_else(|e| e.into_inner()) = Some(seg);
+    before
+}
+
+/// Ends the attempt started by [`start_attempt`].
+pub fn end_attempt() {
+    *SEGMENT.lock().unwrap_or_else(|e| e.into_inner()) = None;
+}
+
+/// Records, after a resumable state was saved in `dir`, the stage's time up to this save; a
+/// no-op outside an attempt at that stage (a standalone library call, say). Best effort: the
+/// figure is bookkeeping, never a reason to fail the stage.
+pub fn checkpoint_saved(dir: &Path) {
+    let g = SEGMENT.lock().unwrap_or_else(|e| e.into_inner());
+    let Some(seg) = g.as_ref().filter(|s| s.dir == dir) else { return };
+    let now = Elapsed {
+        wall_s: seg.before.wall_s + seg.t0.elapsed().as_secs_f64(),
+        cpu_s: seg.before.cpu_s + cpu_seconds() - seg.c0,
+    };
+    let (p, tmp) = (dir.join(ELAPSED_FILE), dir.join(format!("{ELAPSED_FILE}.tmp")));
+    if std::fs::write(&tmp, serde_json::to_string(&now).expect("json")).and_then(|_| std::fs::rename(&tmp, &p)).is_err()
+    {
+        tracing::warn!("could not record the stage time in {}", p.display());
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn an_attempt_carries_the_time_of_the_ones_before() {
+        let d = tempfile::tempdir().unwrap();
+        assert_eq!(start_attempt(d.path()), Elapsed::default());
+        checkpoint_saved(d.path());
+        end_attempt();
+        let first: Elapsed =
+            serde_json::from_str(&std::fs::read_to_string(d.path().join(ELAPSED_FILE)).unwrap()).unwrap();
+        assert!(first.wall_s > 0.0);
+        std::fs::write(d.path().join(ELAPSED_FILE), r#"{"wall_s": 100.0, "cpu_s": 40.0}"#).unwrap();
+        assert_eq!(start_attempt(d.path()), Elapsed { wall_s: 100.0, cpu_s: 40.0 });
+        // Another stage's save is not this attempt's.
+        let other = tempfile::tempdir().unwrap();
+        checkpoint_saved(other.path());
+        assert!(!other.path().join(ELAPSED_FILE).exists());
+        checkpoint_saved(d.path());
+        end_attempt();
+        let now: Elapsed =
+            serde_json::from_str(&std::fs::read_to_string(d.path().join(ELAPSED_FILE)).unwrap()).unwrap();
+        assert!(now.wall_s >= 100.0 && now.cpu_s >= 40.0, "{now:?}");
+    }
 }

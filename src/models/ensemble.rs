@@ -736,7 +736,11 @@ impl Ensemble {
         }
         let tmp = file.with_extension("tmp");
         safetensors::save(&tmp, &t, &meta)?;
-        std::fs::rename(&tmp, file).map_err(|e| Error::io(file, e))
+        std::fs::rename(&tmp, file).map_err(|e| Error::io(file, e))?;
+        if let Some(d) = file.parent() {
+            crate::progress::checkpoint_saved(d);
+        }
+        Ok(())
     }
 
     /// Restores what [`Ensemble::save_state`] wrote into `self` and the training state.

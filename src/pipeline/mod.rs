@@ -73,9 +73,10 @@ pub struct Manifest {
     pub output_hash: String,
     /// Stage-specific numbers (rows, losses, scores, …).
     pub metrics: Value,
-    /// Wall-clock seconds.
+    /// Wall-clock seconds. A resumed stage counts its earlier attempts up to their last saved
+    /// state ([`crate::progress::ELAPSED_FILE`]), so this is what the whole stage cost.
     pub wall_s: f64,
-    /// CPU seconds of the process while the stage ran (all threads).
+    /// CPU seconds of the process while the stage ran (all threads; earlier attempts too).
     pub cpu_s: f64,
     /// Peak resident memory of the process so far, MiB.
     pub peak_rss_mib: f64,
@@ -314,9 +315,21 @@ impl Stage {
     /// killed run, so the next attempt resumes, and is removed once the stage has succeeded.
     pub fn run_resumable(&self, force: bool, work: impl FnOnce(&Path, &Path) -> Result<Value>) -> Result<Outcome> {
         let mut resume = None;
-        let o = self.run(force, |tmp| {
+        let carried = std::cell::Cell::new(crate::progress::Elapsed::default());
+        let o = self.run_carrying(force, &carried, |tmp| {
             let r = self.resume_dir()?;
+            let before = crate::progress::start_attempt(&r);
+            if before.wall_s > 0.0 {
+                tracing::info!(
+                    stage = %self.name,
+                    "earlier attempts spent {:.0} s wall, {:.0} s CPU up to their last saved state",
+                    before.wall_s,
+                    before.cpu_s
+                );
+            }
+            carried.set(before);
             let v = work(tmp, &r);
+            crate::progress::end_attempt();
             resume = Some(r);
             v
         })?;
@@ -329,6 +342,16 @@ impl Stage {
     /// Runs the stage unless it is up to date (or `force`). `work` writes its outputs into the
     /// temp dir it is given and returns the stage metrics.
     pub fn run(&self, force: bool, work: impl FnOnce(&Path) -> Result<Value>) -> Result<Outcome> {
+        self.run_carrying(force, &std::cell::Cell::new(crate::progress::Elapsed::default()), work)
+    }
+
+    /// [`Stage::run`], adding `carried` (set by `work`: earlier attempts' time) to the manifest's.
+    fn run_carrying(
+        &self,
+        force: bool,
+        carried: &std::cell::Cell<crate::progress::Elapsed>,
+        work: impl FnOnce(&Path) -> Result<Value>,
+    ) -> Result<Outcome> {
         // `--out rev` has the parent "", which read_dir refuses: that is ".".
         let parent = match self.dir.parent() {
             Some(p) if !p.as_os_str().is_empty() => p.to_path_buf(),
@@ -393,8 +416,8 @@ impl Stage {
                 outputs,
                 output_hash: oh.finalize().to_hex().to_string(),
                 metrics,
-                wall_s: t0.elapsed().as_secs_f64(),
-                cpu_s: cpu_seconds() - c0,
+                wall_s: carried.get().wall_s + t0.elapsed().as_secs_f64(),
+                cpu_s: carried.get().cpu_s + cpu_seconds() - c0,
                 peak_rss_mib: peak_rss_mib(),
             };
             let mp = tmp.join(MANIFEST);
@@ -421,17 +444,7 @@ impl Stage {
     }
 }
 
-/// CPU seconds used by this process (user + system, all threads).
-pub fn cpu_seconds() -> f64 {
-    let Ok(s) = std::fs::read_to_string("/proc/self/stat") else { return 0.0 };
-    // Fields after the parenthesised command name: utime is field 14, stime 15 (1-based).
-    let Some(rest) = s.rfind(')').map(|i| &s[i + 2..]) else { return 0.0 };
-    let f: Vec<&str> = rest.split_whitespace().collect();
-    let tick = 100.0; // USER_HZ on Linux
-    let ut: f64 = f.get(11).and_then(|x| x.parse().ok()).unwrap_or(0.0);
-    let st: f64 = f.get(12).and_then(|x| x.parse().ok()).unwrap_or(0.0);
-    (ut + st) / tick
-}
+pub use crate::progress::cpu_seconds;
 
 /// Peak resident set size of this process in MiB (VmHWM).
 pub fn peak_rss_mib() -> f64 {
@@ -479,6 +492,30 @@ mod tests {
         std::fs::write(&other, "a").unwrap();
         let s5 = stage(d.path(), json!({"x": 1}), &other);
         assert_eq!(k, s5.key(&s5.input_records().unwrap()));
+    }
+
+    #[test]
+    fn a_resumed_stage_reports_its_earlier_attempts_time() {
+        let d = tempfile::tempdir().unwrap();
+        let inp = d.path().join("in.txt");
+        std::fs::write(&inp, "a").unwrap();
+        let s = stage(d.path(), json!({"x": 1}), &inp);
+        let r = s.resume_dir().unwrap();
+        std::fs::create_dir_all(&r).unwrap();
+        std::fs::write(r.join(crate::progress::ELAPSED_FILE), r#"{"wall_s": 1000.0, "cpu_s": 500.0}"#).unwrap();
+        s.run_resumable(false, |tmp, _| {
+            std::fs::write(tmp.join("out.txt"), "x").unwrap();
+            Ok(json!({}))
+        })
+        .unwrap();
+        let m = s.manifest().unwrap();
+        assert!(
+            m.wall_s >= 1000.0 && m.wall_s < 1100.0 && m.cpu_s >= 500.0 && m.cpu_s < 600.0,
+            "{} {}",
+            m.wall_s,
+            m.cpu_s
+        );
+        assert!(!r.exists(), "the resume dir goes once the stage has succeeded");
     }
 
     #[test]

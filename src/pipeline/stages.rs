@@ -685,7 +685,14 @@ fn save_resume<R: serde::Serialize>(
         std::fs::create_dir_all(d).at(d)?;
     }
     let m: BTreeMap<String, String> = [("resume".to_string(), serde_json::to_string(meta).expect("json"))].into();
-    crate::nn::safetensors::save(f, &t, &m)
+    // Via a temp file and a rename: a kill while saving leaves the previous state.
+    let tmp = f.with_extension("tmp");
+    crate::nn::safetensors::save(&tmp, &t, &m)?;
+    std::fs::rename(&tmp, f).at(f)?;
+    if let Some(d) = f.parent() {
+        crate::progress::checkpoint_saved(d);
+    }
+    Ok(())
 }
 
 /// Reads a state written by [`save_resume`]: `take` restores the tensors, the rest is returned.
