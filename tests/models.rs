@@ -173,39 +173,30 @@ for name in ["cari", "fwd"]:
 fn rollout_policy_fits_and_loads_from_python() {
     let t = TestEnv::new();
     data(&t);
-    let o = t.ok(&[
-        "fit-rollout-policy",
-        "--data",
-        "d.parquet",
-        "--direction",
-        "reverse",
-        "--out",
-        "p",
-        "--steps",
-        "300",
-        "--seed",
-        "2",
-    ]);
-    assert!(o.contains("300 steps"), "{o}");
-    let m = manifest(&t, "p");
-    let (first, last) = (m["metrics"]["first_recon"].as_f64().unwrap(), m["metrics"]["final_recon"].as_f64().unwrap());
-    assert!(last < first, "recon {first} -> {last}");
-    assert!(
-        t.ok(&[
+    // The same fit into `out`, with `extra` flags.
+    let args = |out: &'static str, extra: &[&'static str]| {
+        let mut a = vec![
             "fit-rollout-policy",
             "--data",
             "d.parquet",
             "--direction",
             "reverse",
             "--out",
-            "p",
+            out,
             "--steps",
             "300",
             "--seed",
-            "2"
-        ])
-        .contains("up to date")
-    );
+            "2",
+        ];
+        a.extend_from_slice(extra);
+        a
+    };
+    let o = t.ok(&args("p", &[]));
+    assert!(o.contains("300 steps"), "{o}");
+    let m = manifest(&t, "p");
+    let (first, last) = (m["metrics"]["first_recon"].as_f64().unwrap(), m["metrics"]["final_recon"].as_f64().unwrap());
+    assert!(last < first, "recon {first} -> {last}");
+    assert!(t.ok(&args("p", &[])).contains("up to date"));
     let out = t.py_code(
         r#"
 from safetensors.numpy import load_file
@@ -216,21 +207,7 @@ print(w["enc1.weight"].shape, w["dec3.weight"].shape, w["mean.weight"].shape)
     assert!(out.contains("(14, 750) (750, 3) (750, 6)"), "{out}");
     // Killed after its first saved state, a rerun resumes there and ends with the same policy
     // and log, byte for byte, as the uninterrupted fit above.
-    let args = [
-        "fit-rollout-policy",
-        "--data",
-        "d.parquet",
-        "--direction",
-        "reverse",
-        "--out",
-        "q",
-        "--steps",
-        "300",
-        "--seed",
-        "2",
-        "--checkpoint-every-s",
-        "0.5",
-    ];
+    let args = args("q", &["--checkpoint-every-s", "0.5"]);
     t.kill_after_first_save(&args, "q");
     let log = t.ok(&args);
     assert!(log.contains("resuming at step"), "{log}");

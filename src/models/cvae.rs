@@ -277,7 +277,7 @@ impl Cvae {
         let mut st = TrainState { step: 0, rng: rng.state(), acc: [0; 2], k: 0, log: Vec::new() };
         let mut resumed_at = None;
         if let Some(c) = ckpt.filter(|c| c.file.exists()) {
-            st = self.load_state(c.file, &mut adam).map_err(|e| e.unreadable_state(c.file))?;
+            st = self.load_state(c.file, &mut adam)?;
             rng = Rng::from_state(st.rng);
             resumed_at = Some(st.step);
             tracing::info!("fit-rollout-policy: resuming at step {} from {}", st.step, c.file.display());
@@ -334,33 +334,20 @@ impl Cvae {
         Ok(CvaeFit { log, last, resumed_at })
     }
 
-    /// Writes weights, Adam and `st` to `file` (via a temp file and a rename, so a kill while
-    /// saving leaves the previous state).
+    /// Writes weights, Adam and `st` to `file` ([`super::save_state`]).
     fn save_state(&self, file: &Path, st: &TrainState, adam: &Adam) -> Result<()> {
         let mut t = BTreeMap::new();
         self.put("cvae", &mut t);
         adam.put("adam", &mut t);
-        let meta: BTreeMap<String, String> = [("resume".to_string(), serde_json::to_string(st).expect("json"))].into();
-        if let Some(d) = file.parent() {
-            std::fs::create_dir_all(d).map_err(|e| Error::io(d, e))?;
-        }
-        let tmp = file.with_extension("tmp");
-        safetensors::save(&tmp, &t, &meta)?;
-        std::fs::rename(&tmp, file).map_err(|e| Error::io(file, e))?;
-        if let Some(d) = file.parent() {
-            crate::progress::checkpoint_saved(d);
-        }
-        Ok(())
+        super::save_state(file, &t, st)
     }
 
     /// Restores what [`Cvae::save_state`] wrote.
     fn load_state(&mut self, file: &Path, adam: &mut Adam) -> Result<TrainState> {
-        let (t, meta) = safetensors::load(file)?;
-        let bad = |m: String| Error::Invalid(format!("{}: {m}", file.display()));
-        self.take("cvae", &t).map_err(bad)?;
-        adam.take("adam", &t).map_err(bad)?;
-        serde_json::from_str(meta.get("resume").map_or("", String::as_str))
-            .map_err(|e| bad(format!("resume metadata: {e}")))
+        super::load_state(file, |t| {
+            self.take("cvae", t)?;
+            adam.take("adam", t)
+        })
     }
 
     /// Adds the weights to a safetensors map under `prefix` (resumable training state).

@@ -589,9 +589,7 @@ impl Ensemble {
         let mut first = 0;
         let mut train_s_before = 0.0;
         if let Some(c) = ckpt.filter(|c| c.file.is_file()) {
-            let st = self
-                .load_state(c.file, &mut snapshot, &mut adams, &mut bound_adam)
-                .map_err(|e| e.unreadable_state(c.file))?;
+            let st = self.load_state(c.file, &mut snapshot, &mut adams, &mut bound_adam)?;
             best = st.best.iter().map(|b| f64::from_bits(*b)).collect();
             log = st.log.iter().map(|l| l.decode()).collect();
             (first, since, steps, train_s_before) = (st.next_epoch, st.since, st.steps, st.train_s);
@@ -730,17 +728,7 @@ impl Ensemble {
         bound_adam.put("adam_bounds", &mut t);
         t.insert("max_logvar".into(), F32Tensor { shape: vec![self.out], data: self.max_logvar.clone() });
         t.insert("min_logvar".into(), F32Tensor { shape: vec![self.out], data: self.min_logvar.clone() });
-        let meta: BTreeMap<String, String> = [("resume".to_string(), serde_json::to_string(st).expect("json"))].into();
-        if let Some(d) = file.parent() {
-            std::fs::create_dir_all(d).map_err(|e| Error::io(d, e))?;
-        }
-        let tmp = file.with_extension("tmp");
-        safetensors::save(&tmp, &t, &meta)?;
-        std::fs::rename(&tmp, file).map_err(|e| Error::io(file, e))?;
-        if let Some(d) = file.parent() {
-            crate::progress::checkpoint_saved(d);
-        }
-        Ok(())
+        super::save_state(file, &t, st)
     }
 
     /// Restores what [`Ensemble::save_state`] wrote into `self` and the training state.
@@ -751,31 +739,30 @@ impl Ensemble {
         adams: &mut [Adam],
         bound_adam: &mut Adam,
     ) -> Result<ResumeState> {
-        let (t, meta) = safetensors::load(file)?;
-        let bad = |m: String| Error::Invalid(format!("{}: {m}", file.display()));
-        let get = |k: String, len: usize| -> Result<Vec<f32>> {
-            let x = t.get(&k).ok_or_else(|| bad(format!("missing tensor {k}")))?;
-            if x.data.len() != len {
-                return Err(bad(format!("tensor {k}: {} values, expected {len}", x.data.len())));
-            }
-            Ok(x.data.clone())
-        };
-        for (prefix, members) in [("member", &mut self.members[..]), ("best", snapshot)] {
-            for (m, mem) in members.iter_mut().enumerate() {
-                for (k, l) in mem.layers_mut().into_iter().enumerate() {
-                    l.w = get(format!("{prefix}{m}.l{k}.w"), l.w.len())?;
-                    l.b = get(format!("{prefix}{m}.l{k}.b"), l.b.len())?;
+        super::load_state(file, |t| {
+            let get = |k: String, len: usize| -> std::result::Result<Vec<f32>, String> {
+                let x = t.get(&k).ok_or_else(|| format!("missing tensor {k}"))?;
+                if x.data.len() != len {
+                    return Err(format!("tensor {k}: {} values, expected {len}", x.data.len()));
+                }
+                Ok(x.data.clone())
+            };
+            for (prefix, members) in [("member", &mut self.members[..]), ("best", snapshot)] {
+                for (m, mem) in members.iter_mut().enumerate() {
+                    for (k, l) in mem.layers_mut().into_iter().enumerate() {
+                        l.w = get(format!("{prefix}{m}.l{k}.w"), l.w.len())?;
+                        l.b = get(format!("{prefix}{m}.l{k}.b"), l.b.len())?;
+                    }
                 }
             }
-        }
-        for (m, a) in adams.iter_mut().enumerate() {
-            a.take(&format!("adam{m}"), &t).map_err(bad)?;
-        }
-        bound_adam.take("adam_bounds", &t).map_err(bad)?;
-        self.max_logvar = get("max_logvar".into(), self.out)?;
-        self.min_logvar = get("min_logvar".into(), self.out)?;
-        serde_json::from_str(meta.get("resume").map_or("", String::as_str))
-            .map_err(|e| bad(format!("resume metadata: {e}")))
+            for (m, a) in adams.iter_mut().enumerate() {
+                a.take(&format!("adam{m}"), t)?;
+            }
+            bound_adam.take("adam_bounds", t)?;
+            self.max_logvar = get("max_logvar".into(), self.out)?;
+            self.min_logvar = get("min_logvar".into(), self.out)?;
+            Ok(())
+        })
     }
 
     /// Saves as safetensors; the JSON header carries config, scaler, elites and the format.

@@ -554,7 +554,7 @@ pub fn train_bcq(
     let mut first = 1;
     let state_file = resume.map(|d| d.join(RESUME_FILE));
     if let Some(f) = state_file.as_ref().filter(|f| f.is_file()) {
-        let st: ResumeMeta<CurveRow> = load_resume(f, |t| agent.take(t))?;
+        let st: ResumeMeta<CurveRow> = crate::models::load_state(f, |t| agent.take(t))?;
         rng = crate::rng::Rng::from_state(st.rng);
         (rows, train_s, first) = (st.rows, st.train_s, st.step + 1);
         tracing::info!("train bcq: resuming at step {first} from {}", f.display());
@@ -602,7 +602,7 @@ pub fn train_bcq(
             if let Some(f) = &state_file {
                 let mut t = std::collections::BTreeMap::new();
                 agent.put(&mut t);
-                save_resume(f, t, &ResumeMeta { step, rng: rng.state(), rows: rows.clone(), train_s })?;
+                crate::models::save_state(f, &t, &ResumeMeta { step, rng: rng.state(), rows: rows.clone(), train_s })?;
             }
         }
     }
@@ -676,41 +676,6 @@ struct ResumeMeta<R> {
     train_s: f64,
 }
 
-fn save_resume<R: serde::Serialize>(
-    f: &Path,
-    t: BTreeMap<String, crate::nn::safetensors::F32Tensor>,
-    meta: &ResumeMeta<R>,
-) -> Result<()> {
-    if let Some(d) = f.parent() {
-        std::fs::create_dir_all(d).at(d)?;
-    }
-    let m: BTreeMap<String, String> = [("resume".to_string(), serde_json::to_string(meta).expect("json"))].into();
-    // Via a temp file and a rename: a kill while saving leaves the previous state.
-    let tmp = f.with_extension("tmp");
-    crate::nn::safetensors::save(&tmp, &t, &m)?;
-    std::fs::rename(&tmp, f).at(f)?;
-    if let Some(d) = f.parent() {
-        crate::progress::checkpoint_saved(d);
-    }
-    Ok(())
-}
-
-/// Reads a state written by [`save_resume`]: `take` restores the tensors, the rest is returned.
-/// An unreadable state says how to start over (the state is only ever a shortcut).
-fn load_resume<R: serde::de::DeserializeOwned>(
-    f: &Path,
-    take: impl FnOnce(&BTreeMap<String, crate::nn::safetensors::F32Tensor>) -> std::result::Result<(), String>,
-) -> Result<ResumeMeta<R>> {
-    let read = || -> Result<ResumeMeta<R>> {
-        let (t, meta) = crate::nn::safetensors::load(f)?;
-        let bad = |m: String| Error::Invalid(format!("{}: {m}", f.display()));
-        take(&t).map_err(bad)?;
-        serde_json::from_str(meta.get("resume").map_or("", String::as_str))
-            .map_err(|e| bad(format!("resume metadata: {e}")))
-    };
-    read().map_err(|e| e.unreadable_state(f))
-}
-
 /// Writes a learning curve as `curve.csv` and `curve.parquet`: a `step` column, then `names`.
 fn write_curve(dir: &Path, names: &[&str], rows: &[(u64, Vec<f64>)]) -> Result<()> {
     use arrow_array::{ArrayRef, Float64Array, UInt64Array};
@@ -772,7 +737,7 @@ pub fn train_bc(
     let mut first = 1;
     let state_file = resume.map(|d| d.join(RESUME_FILE));
     if let Some(f) = state_file.as_ref().filter(|f| f.is_file()) {
-        let st: ResumeMeta<(u64, Vec<f64>)> = load_resume(f, |t| agent.take(t))?;
+        let st: ResumeMeta<(u64, Vec<f64>)> = crate::models::load_state(f, |t| agent.take(t))?;
         rng = crate::rng::Rng::from_state(st.rng);
         (curve, train_s, first) = (st.rows, st.train_s, st.step + 1);
         for r in &mut curve {
@@ -823,7 +788,7 @@ pub fn train_bc(
             if let Some(f) = &state_file {
                 let mut t = BTreeMap::new();
                 agent.put(&mut t);
-                save_resume(f, t, &ResumeMeta { step, rng: rng.state(), rows: curve.clone(), train_s })?;
+                crate::models::save_state(f, &t, &ResumeMeta { step, rng: rng.state(), rows: curve.clone(), train_s })?;
             }
         }
     }

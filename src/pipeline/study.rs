@@ -252,18 +252,15 @@ pub fn plan_cells(plan: &StudyPlan, runs_dir: &Path) -> Result<Vec<CellPlan>> {
                         Status::Blocked(_) => format!("after {}", waits.join(", ")),
                     };
                     let mut est = estimate(&costs, robot, &rel);
-                    if matches!(p.task, Task::Train)
+                    // Stages with a fixed step count: say where they resume, and scale the estimate.
+                    let steps = match p.task {
+                        Task::Train => Some(cfg.budget.train_steps),
+                        Task::FitRolloutPolicy(_) => cfg.cvae_config().map(|c| c.steps),
+                        _ => None,
+                    };
+                    if let Some(total) = steps.map(|s| s.max(1))
                         && let Ok(dir) = p.stage.resume_dir()
                         && let Some(step) = resumed_step(&dir)
-                    {
-                        let total = cfg.budget.train_steps.max(1);
-                        why = format!("resumes at step {step}/{total}");
-                        est = est.map(|e| e * (1.0 - step as f64 / total as f64).max(0.0));
-                    }
-                    if matches!(p.task, Task::FitRolloutPolicy(_))
-                        && let Ok(dir) = p.stage.resume_dir()
-                        && let Some(step) = resumed_step(&dir)
-                        && let Some(total) = cfg.cvae_config().map(|c| c.steps.max(1))
                     {
                         why = format!("resumes at step {step}/{total}");
                         est = est.map(|e| e * (1.0 - step as f64 / total as f64).max(0.0));

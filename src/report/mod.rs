@@ -352,6 +352,9 @@ pub fn table(cells: &[Cell]) -> Vec<Row> {
         .collect()
 }
 
+/// A table row's (mean, std) of one score: what one Table 1 section shows.
+type RowScore = fn(&Row) -> (f64, f64);
+
 /// A label, a row's score and a cell's score: what one ordering line ranks by.
 type OrderingMetric = (String, fn(&Row) -> f64, fn(&Cell) -> f64);
 
@@ -410,18 +413,13 @@ pub fn write(all: &[Cell], profile: &str, out: &Path) -> Result<Vec<Row>> {
          so compare orderings, not values.\n",
         seeds
     );
-    #[derive(PartialEq)]
-    enum Metric {
-        Final,
-        Last,
-        Best,
-    }
     let last_title = format!("Mean of the last {LAST_EVALS} evaluations (steadier than the final one)");
-    for (title, metric) in [
-        ("Final score (last evaluation)", Metric::Final),
-        (last_title.as_str(), Metric::Last),
-        ("Best score (max over evaluations; optimistic, as CDG reports)", Metric::Best),
-    ] {
+    let tables: [(&str, RowScore); 3] = [
+        ("Final score (last evaluation)", |r| (r.final_mean, r.final_std)),
+        (&last_title, |r| (r.last_mean, r.last_std)),
+        ("Best score (max over evaluations; optimistic, as CDG reports)", |r| (r.best_mean, r.best_std)),
+    ];
+    for (title, of_row) in tables {
         let _ = writeln!(md, "## {title}\n");
         let _ = writeln!(md, "| variant | {} |", methods.join(" | "));
         let _ = writeln!(md, "|---|{}", "---|".repeat(methods.len()));
@@ -430,11 +428,8 @@ pub fn write(all: &[Cell], profile: &str, out: &Path) -> Result<Vec<Row>> {
                 .iter()
                 .map(|m| match get(v, m) {
                     Some(r) => {
-                        let ours = match metric {
-                            Metric::Final => fmt_ms(r.final_mean, r.final_std, r.seeds),
-                            Metric::Last => fmt_ms(r.last_mean, r.last_std, r.seeds),
-                            Metric::Best => fmt_ms(r.best_mean, r.best_std, r.seeds),
-                        };
+                        let (m, sd) = of_row(r);
+                        let ours = fmt_ms(m, sd, r.seeds);
                         let paper = match (r.paper_mean, r.paper_std) {
                             (Some(p), Some(s)) => format!(" ({p:.1} ± {s:.1})"),
                             (Some(p), None) => format!(" ({p:.1})"),
