@@ -74,11 +74,29 @@ fn cabi_bmil_and_dara_run_from_data_to_score() {
     assert_eq!(m["config"]["bcq"]["imagined_per_batch"], 30, "CDG's real ratio 0.7");
     check_score(&t, "cabi", "bcq");
 
-    // BMIL: shares nothing with CABI's models (reverse 4x200); BC with the trace schedule.
+    // BMIL: its own backward model, a 10-step trace from every row of the mix, BC with the
+    // trace schedule.
     let out = run(&t, "bmil");
-    assert!(out.contains("fit-model-reverse-plain: running"), "{out}");
+    assert!(out.contains("fit-bmil-backward: running"), "{out}");
     let im = manifest(&t, "bmil/imagine/manifest.json");
-    assert_eq!(im["metrics"]["rows_per_horizon_step"].as_array().unwrap().len(), 10, "traces up to length 10");
+    assert_eq!(
+        im["metrics"]["rows_per_horizon_step"],
+        serde_json::json!(vec![3300; 10]),
+        "one trace per row, length 10"
+    );
+    let q = t.py_code(&format!(
+        "import polars as pl\n\
+         m = pl.read_parquet('{c}/mix/data.parquet').select('observations').with_row_index('episode')\n\
+         i = pl.read_parquet('{c}/bmil/imagine/source=imagined/*.parquet')\n\
+         f = i.filter(pl.col('horizon') == 1).with_columns(pl.col('episode').cast(pl.UInt32)).join(m, on='episode', suffix='_m')\n\
+         print(f.height, f['next_observations'].to_list() == f['observations_m'].to_list(), float(i['rewards'].abs().max()))",
+        c = cell.display()
+    ));
+    assert_eq!(
+        q.split_whitespace().collect::<Vec<_>>(),
+        ["3300", "True", "0.0"],
+        "traces end in the dataset's states: {q}"
+    );
     check_score(&t, "bmil", "bc");
     let q = t.py_code(&format!(
         "import polars as pl; c = pl.read_csv('{}/bmil/train/curve.csv'); print(c['trace_len'].to_list())",

@@ -20,6 +20,7 @@ use crate::rng::Rng;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
+pub mod bmil;
 pub mod cabi;
 
 /// Rollout settings.

@@ -1,6 +1,7 @@
 //! Learned models: the probabilistic dynamics ensemble (forward, reverse and CARI's
 //! context-aware reverse model) and its training data.
 
+pub mod bmil;
 pub mod check;
 pub mod cvae;
 pub mod ensemble;

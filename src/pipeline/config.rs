@@ -126,6 +126,17 @@ pub struct CabiConfig {
     pub reward_penalty: f32,
 }
 
+/// BMIL's backward model and traces (its `[bmil]` table; jypark0/bmil, CDG `bmil/`;
+/// research/anchors.md §4). The model's fit settings are BMIL's fixed ones
+/// ([`crate::models::bmil::BmilModelConfig`]), capped at the profile's `budget.model_epochs`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct BmilConfig {
+    /// `scale_coef` of the "entropy" action noise, std = scale·(−lv)·e^{lv} (CDG Hopper and
+    /// Walker2d: 40; BMIL's own maze runs: 1, Adroit: 3).
+    pub noise_scale: f32,
+}
+
 /// DARA's reward correction (its `[dara]` table; research/anchors.md §5).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -332,6 +343,9 @@ pub struct PipelineConfig {
     /// DARA's reward correction (DARA only).
     #[serde(default)]
     pub dara: Option<DaraConfig>,
+    /// BMIL's backward model and traces (BMIL only; it has no `[model]`).
+    #[serde(default)]
+    pub bmil: Option<BmilConfig>,
     /// Training settings.
     #[serde(default)]
     pub train: TrainConfig,
@@ -374,7 +388,9 @@ impl PipelineConfig {
 
     /// The `imagine` stage config, if the method imagines.
     pub fn imagine_config(&self) -> Option<crate::imagine::ImagineConfig> {
-        self.model.as_ref()?;
+        if self.model.is_none() && self.bmil.is_none() {
+            return None;
+        }
         let im = self.imagine.as_ref()?;
         Some(crate::imagine::ImagineConfig {
             horizon: im.horizon.get(self.env),
@@ -415,6 +431,12 @@ impl PipelineConfig {
         let mut b = mc.clone();
         b.direction = other;
         vec![mc, b]
+    }
+
+    /// The `fit-bmil-backward` stage config (BMIL only).
+    pub fn bmil_model_config(&self) -> Option<crate::models::bmil::BmilModelConfig> {
+        self.bmil.as_ref()?;
+        Some(crate::models::bmil::BmilModelConfig { max_epochs: self.budget.model_epochs, ..Default::default() })
     }
 
     /// The `fit-model` stage config, if the method fits a model.

@@ -50,6 +50,8 @@ pub enum Task {
     FitModel(usize),
     /// Fit the CVAE rollout policy of a direction on the mix.
     FitRolloutPolicy(crate::models::fit::Direction),
+    /// BMIL: its backward model (s′ → a, [s′, a] → s − s′) on the mix.
+    FitBmil,
     /// DARA: domain classifiers and corrected source rewards.
     DaraReward,
     /// The fitted model against the simulator, per domain.
@@ -233,6 +235,21 @@ pub fn plan(cfg: &PipelineConfig) -> Result<Vec<Planned>> {
             });
         }
     }
+    if let Some(bc) = cfg.bmil_model_config() {
+        let name = "fit-bmil-backward".to_string();
+        models.push(root.join(&name).join(super::stages::MODEL_FILE));
+        out.push(Planned {
+            stage: Stage {
+                dir: root.join(&name),
+                name,
+                inputs: vec![("data".into(), mix_file.clone())],
+                config: json!({ "model": bc }),
+                seed: cfg.seed,
+                version: 1,
+            },
+            task: Task::FitBmil,
+        });
+    }
     let mdir = root.join(cfg.method_dir());
     if let Some(ic) = cfg.imagine_config() {
         let mut inputs = vec![("data".to_string(), mix_file.clone())];
@@ -243,6 +260,10 @@ pub fn plan(cfg: &PipelineConfig) -> Result<Vec<Planned>> {
             inputs.push((if k == 0 { "policy".into() } else { format!("policy{}", k + 1) }, p.clone()));
         }
         let mut config = json!({ "env": cfg.env, "imagine": ic });
+        if let Some(b) = &cfg.bmil {
+            // Traces start from every row: the row budget and the start weights do not apply.
+            config = json!({ "env": cfg.env, "horizon": ic.horizon, "chunk": ic.chunk, "bmil": b });
+        }
         if let Some(c) = &cfg.cabi {
             config["cabi"] = serde_json::to_value(c).expect("json");
         }
@@ -420,6 +441,10 @@ fn run_task(cfg: &PipelineConfig, p: &Planned, tmp: &Path, resume: Option<&Path>
                 super::stages::FIT_CHECKPOINT_S,
             )
         }
+        Task::FitBmil => {
+            let bc = cfg.bmil_model_config().expect("planned only for BMIL");
+            super::stages::fit_bmil(&p.stage.inputs[0].1, &bc, cfg.seed, tmp, resume, super::stages::FIT_CHECKPOINT_S)
+        }
         Task::DaraReward => {
             let d = cfg.dara.as_ref().expect("planned only for DARA");
             super::stages::dara_reward(
@@ -435,6 +460,19 @@ fn run_task(cfg: &PipelineConfig, p: &Planned, tmp: &Path, resume: Option<&Path>
             let ic = cfg.imagine_config().expect("planned only with imagine");
             let input = |l: &str| p.stage.inputs.iter().find(|(x, _)| x == l).map(|(_, p)| p.as_path());
             let footer = provenance(&p.stage)?;
+            if let Some(b) = &cfg.bmil {
+                let model = input("model").expect("model");
+                return super::stages::imagine_bmil(
+                    &p.stage.inputs[0].1,
+                    model,
+                    ic.horizon,
+                    ic.chunk,
+                    b.noise_scale,
+                    cfg.seed,
+                    tmp,
+                    &footer,
+                );
+            }
             match &cfg.cabi {
                 None => super::stages::imagine(
                     &p.stage.inputs[0].1,
@@ -577,7 +615,7 @@ pub fn run(
             Status::Blocked(_) => tracing::info!("{}: running (its inputs were just made)", p.stage.name),
         }
         let o = match p.task {
-            Task::Train | Task::FitModel(_) | Task::FitRolloutPolicy(_) => {
+            Task::Train | Task::FitModel(_) | Task::FitRolloutPolicy(_) | Task::FitBmil => {
                 p.stage.run_resumable(f, |tmp, resume| run_task(cfg, &p, tmp, Some(resume)))?
             }
             _ => p.stage.run(f, |tmp| run_task(cfg, &p, tmp, None))?,

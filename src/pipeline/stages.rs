@@ -345,6 +345,101 @@ pub fn imagine_cabi(
     }))
 }
 
+/// `fit-bmil-backward`: BMIL's backward model on `data`, written as `model.safetensors` with
+/// `training-log.csv` (epoch, train loss, holdout MSE of both means). Resumable like
+/// [`fit_model`].
+pub fn fit_bmil(
+    data: &Path,
+    cfg: &crate::models::bmil::BmilModelConfig,
+    seed: u64,
+    dir: &Path,
+    resume: Option<&Path>,
+    checkpoint_s: f64,
+) -> Result<Value> {
+    use crate::models::bmil::BackwardModel;
+    let t = parquet::read_table(data)?;
+    let state = resume.map(|d| d.join(RESUME_FILE));
+    let ckpt = state.as_deref().map(|file| crate::models::Checkpointing { file, every_s: checkpoint_s });
+    let (model, rep) = BackwardModel::fit(&t, cfg, seed, ckpt.as_ref(), |e| {
+        tracing::info!(
+            "fit-bmil-backward: epoch {} train loss {:.4}, holdout MSE action {:.5}, state change {:.6}",
+            e.epoch,
+            e.train_loss,
+            e.holdout_act_mse,
+            e.holdout_obs_mse
+        );
+    })?;
+    let csv_path = dir.join("training-log.csv");
+    let mut csv = String::from("epoch,train_loss,holdout_act_mse,holdout_obs_mse\n");
+    for e in &rep.log {
+        csv.push_str(&format!(
+            "{},{:.6e},{:.6e},{:.6e}\n",
+            e.epoch, e.train_loss, e.holdout_act_mse, e.holdout_obs_mse
+        ));
+    }
+    std::fs::write(&csv_path, csv).at(&csv_path)?;
+    model.save(&dir.join(MODEL_FILE), &BTreeMap::new())?;
+    // What the traces will sample with: the mean log-variances over the data's first rows.
+    let n = t.len().min(4096);
+    let (_, lv_a) = model.act_net.predict(&t.next_observations[..n * t.obs_dim], n);
+    let x = crate::nn::concat_cols(
+        &t.next_observations[..n * t.obs_dim],
+        t.obs_dim,
+        &t.actions[..n * t.act_dim],
+        t.act_dim,
+    );
+    let (_, lv_o) = model.obs_net.predict(&x, n);
+    let mean = |v: &[f32]| v.iter().map(|x| *x as f64).sum::<f64>() / v.len().max(1) as f64;
+    tracing::info!(
+        "fit-bmil-backward: {} epochs ({}), mean log-variance action {:.2}, state change {:.2}, {:.1} steps/s",
+        rep.epochs,
+        rep.stop_reason,
+        mean(&lv_a),
+        mean(&lv_o),
+        rep.steps_per_s
+    );
+    Ok(json!({
+        "train_rows": rep.train_rows, "holdout_rows": rep.holdout_rows, "epochs": rep.epochs,
+        "stop_reason": rep.stop_reason, "steps_per_s": rep.steps_per_s,
+        "final_holdout_act_mse": rep.log.last().map(|e| e.holdout_act_mse),
+        "final_holdout_obs_mse": rep.log.last().map(|e| e.holdout_obs_mse),
+        "mean_logvar_act": mean(&lv_a), "mean_logvar_obs": mean(&lv_o), "epoch_log": rep.log,
+    }))
+}
+
+/// `imagine` for BMIL: a backward trace from every row of `data`, written as shards.
+#[allow(clippy::too_many_arguments)]
+pub fn imagine_bmil(
+    data: &Path,
+    model: &Path,
+    horizon: usize,
+    chunk: usize,
+    noise_scale: f32,
+    seed: u64,
+    dir: &Path,
+    footer: &[(String, String)],
+) -> Result<Value> {
+    let t = parquet::read_table(data)?;
+    let (m, _) = crate::models::bmil::BackwardModel::load(model)?;
+    let (rows, stats) = crate::imagine::bmil::imagine_bmil(&t, &m, horizon, chunk, noise_scale, seed)?;
+    let (shards, by_h) = write_shards(&rows, horizon, dir, footer)?;
+    let (amin, amax) = rows.actions.iter().fold((f32::INFINITY, f32::NEG_INFINITY), |(l, h), a| (l.min(*a), h.max(*a)));
+    let outside = rows.actions.iter().filter(|a| a.abs() > 1.0).count() as f64 / rows.actions.len().max(1) as f64;
+    tracing::info!(
+        "imagine bmil: {} rows from {} traces, actions [{amin:.2}, {amax:.2}] ({:.1} % outside [-1, 1]), {} shards",
+        stats.rows,
+        stats.rollouts,
+        100.0 * outside,
+        shards.len()
+    );
+    Ok(json!({
+        "direction": "reverse", "policy": "bmil-act-net", "noise_scale": noise_scale,
+        "rows": stats.rows, "rollouts": stats.rollouts, "cut_short": 0, "rows_per_horizon_step": by_h,
+        "action_min": amin, "action_max": amax, "actions_outside_bounds": outside,
+        "state_min": stats.state_min, "state_max": stats.state_max, "shards": shards,
+    }))
+}
+
 /// `dara-reward`: the two domain classifiers on the mix, source rewards corrected, written as
 /// `data.parquet` (the augmented real dataset BCQ then trains on).
 pub fn dara_reward(

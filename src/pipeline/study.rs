@@ -266,7 +266,7 @@ pub fn plan_cells(plan: &StudyPlan, runs_dir: &Path) -> Result<Vec<CellPlan>> {
                         est = est.map(|e| e * (1.0 - step as f64 / total as f64).max(0.0));
                     }
                     // A fit's length depends on early stopping: say where it resumes, keep the estimate.
-                    if matches!(p.task, Task::FitModel(_))
+                    if matches!(p.task, Task::FitModel(_) | Task::FitBmil)
                         && let Ok(dir) = p.stage.resume_dir()
                         && let Some(epoch) = resumed_epoch(&dir)
                     {

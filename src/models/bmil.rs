@@ -1,0 +1,665 @@
+//! BMIL's backward model (Park & Wong, 2022; jypark0/bmil `src/dynamics/backward.py`, used as is
+//! by CDG's `bmil/`; research/anchors.md §4): two probabilistic nets, `act_net`: s′ → N(a) and
+//! `obs_net`: [s′, a] → N(s − s′), each an MLP of three ReLU layers of 256 and a fourth linear
+//! 256 layer (tianshou's `MLP` puts no activation on its output) with linear μ and log-variance
+//! heads. The log-variance is bounded by learnable vectors as BMIL writes it, the lower bound
+//! with its sign quirk (`min − softplus(lv − min)`, so it always lies below `min`). Fitted "to
+//! convergence" (20 % holdout, stop after more than 3 epochs without a 0.1 % holdout gain) with
+//! Adam lr 1e-3 and PyTorch's coupled L2 weight decay 1e-5.
+//!
+//! Traces ([`BackwardModel::traces`]) sample as BMIL does: `Normal(μ, x)` is handed the
+//! *variance* expression as its scale, so the action noise std is
+//! `scale_coef · (−lv) · e^{lv}` ("entropy" noise; CDG: 40) and the state noise std `e^{lv}`.
+//! Actions are not clipped after sampling (only μ is, to the action bounds), rewards are 0.
+
+use crate::error::{Error, Result};
+use crate::nn::dense::{Activation, Dense, DenseGrad};
+use crate::nn::mlp::Mlp;
+use crate::nn::safetensors::{self, F32Tensor};
+use crate::nn::{Adam, sigmoid, softplus};
+use crate::rng::Rng;
+use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
+use std::path::Path;
+
+/// Format tag of a saved model.
+const FORMAT: &str = "cari-bmil-backward";
+
+/// Fit hyperparameters (jypark0/bmil `conf/dynamics/backward.yaml`, `src/trainer/bc.py`; the
+/// batch is the policy's, CDG's 256).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct BmilModelConfig {
+    /// Width of the four trunk layers (256).
+    pub hidden: usize,
+    /// Adam learning rate (1e-3).
+    pub lr: f32,
+    /// Coupled L2 weight decay on every parameter (torch Adam `weight_decay` 1e-5).
+    pub weight_decay: f32,
+    /// Batch size (CDG: the policy batch, 256).
+    pub batch: usize,
+    /// Holdout share (0.2).
+    pub holdout_ratio: f64,
+    /// Stop after more than this many epochs without improvement (`max_epochs_since_update` 3).
+    pub patience: usize,
+    /// Relative holdout gain that counts as improvement (`improvement_threshold` 1e-3).
+    pub min_improvement: f64,
+    /// Epoch cap (the profile's `budget.model_epochs`; BMIL has none).
+    pub max_epochs: usize,
+}
+
+impl Default for BmilModelConfig {
+    fn default() -> Self {
+        BmilModelConfig {
+            hidden: 256,
+            lr: 1e-3,
+            weight_decay: 1e-5,
+            batch: 256,
+            holdout_ratio: 0.2,
+            patience: 3,
+            min_improvement: 1e-3,
+            max_epochs: 1000,
+        }
+    }
+}
+
+/// BMIL's initial log-variance bounds (`SIGMA_MIN`, `SIGMA_MAX`).
+const LV_MIN0: f32 = -10.0;
+const LV_MAX0: f32 = 0.5;
+
+/// One probabilistic net: trunk + one head layer of width 2·out (μ | raw log-variance; two
+/// linear heads on the same features are one layer of twice the width) and the learnable bounds.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ProbNet {
+    /// Trunk and head.
+    pub net: Mlp,
+    /// Learnable lower log-variance bound, `[out]`.
+    pub min_lv: Vec<f32>,
+    /// Learnable upper log-variance bound, `[out]`.
+    pub max_lv: Vec<f32>,
+    /// Clamp of μ (the action bounds for `act_net`; none for `obs_net`, as MuJoCo's observation
+    /// space is unbounded).
+    pub mu_bound: Option<(f32, f32)>,
+}
+
+/// Gradients of a [`ProbNet`].
+struct ProbGrad {
+    net: Vec<DenseGrad>,
+    min_lv: Vec<f32>,
+    max_lv: Vec<f32>,
+}
+
+/// Normal weights with std 1/(2·√in), cut at ±2 in absolute value (`trunc_normal_init`: torch's
+/// `trunc_normal_(std, a=-2, b=2)`, bounds in weight units, not in standard deviations).
+fn bmil_layer(inp: usize, out: usize, act: Activation, rng: &mut Rng) -> Dense {
+    let std = 1.0 / (2.0 * (inp as f64).sqrt());
+    let w = (0..inp * out)
+        .map(|_| {
+            loop {
+                let v = rng.normal() * std;
+                if v.abs() <= 2.0 {
+                    break v as f32;
+                }
+            }
+        })
+        .collect();
+    Dense { inp, out, w, b: vec![0.0; out], act }
+}
+
+impl ProbNet {
+    /// A fresh net `inp → out`.
+    pub fn new(inp: usize, out: usize, hidden: usize, mu_bound: Option<(f32, f32)>, rng: &mut Rng) -> Self {
+        let layers = vec![
+            bmil_layer(inp, hidden, Activation::Relu, rng),
+            bmil_layer(hidden, hidden, Activation::Relu, rng),
+            bmil_layer(hidden, hidden, Activation::Relu, rng),
+            bmil_layer(hidden, hidden, Activation::Linear, rng),
+            bmil_layer(hidden, 2 * out, Activation::Linear, rng),
+        ];
+        ProbNet { net: Mlp { layers }, min_lv: vec![LV_MIN0; out], max_lv: vec![LV_MAX0; out], mu_bound }
+    }
+
+    /// Output width.
+    pub fn out(&self) -> usize {
+        self.min_lv.len()
+    }
+
+    /// Bounded μ and log-variance from the raw head output of `rows` rows.
+    fn heads(&self, o: &[f32], rows: usize) -> (Vec<f32>, Vec<f32>) {
+        let d = self.out();
+        let (mut mu, mut lv) = (Vec::with_capacity(rows * d), Vec::with_capacity(rows * d));
+        for r in o.chunks(2 * d) {
+            for j in 0..d {
+                let m = r[j];
+                mu.push(self.mu_bound.map_or(m, |(lo, hi)| m.clamp(lo, hi)));
+                let lv1 = self.max_lv[j] - softplus(self.max_lv[j] - r[d + j]);
+                lv.push(self.min_lv[j] - softplus(lv1 - self.min_lv[j]));
+            }
+        }
+        (mu, lv)
+    }
+
+    /// μ (clamped) and log-variance for `rows` inputs.
+    pub fn predict(&self, x: &[f32], rows: usize) -> (Vec<f32>, Vec<f32>) {
+        self.heads(&self.net.forward(x, rows), rows)
+    }
+
+    /// Gradient of `mean((μ − y)²·e^{−lv}) + mean(lv) + 0.01·(Σ max − Σ min)` (BMIL's per-net
+    /// loss, means over every element); returns the gradients and the loss.
+    fn grad(&self, x: &[f32], y: &[f32], rows: usize) -> (ProbGrad, f64) {
+        let d = self.out();
+        let n = (rows * d) as f32;
+        let bounds = std::cell::RefCell::new((vec![0.0f32; d], vec![0.0f32; d], 0.0f64));
+        let (g, _) = self.net.grad(
+            x,
+            rows,
+            |o| {
+                let mut b = bounds.borrow_mut();
+                let mut dout = vec![0.0f32; o.len()];
+                let mut loss = 0.0f64;
+                for r in 0..rows {
+                    for j in 0..d {
+                        let (m, raw) = (o[r * 2 * d + j], o[r * 2 * d + d + j]);
+                        let (mx, mn) = (self.max_lv[j], self.min_lv[j]);
+                        let s_hi = sigmoid(mx - raw);
+                        let lv1 = mx - softplus(mx - raw);
+                        let s_lo = sigmoid(lv1 - mn);
+                        let lv = mn - softplus(lv1 - mn);
+                        let (mc, inside) = match self.mu_bound {
+                            Some((lo, hi)) => (m.clamp(lo, hi), (lo..=hi).contains(&m)),
+                            None => (m, true),
+                        };
+                        let e = mc - y[r * d + j];
+                        let inv = (-lv).exp();
+                        loss += ((e * e * inv + lv) / n) as f64;
+                        if inside {
+                            dout[r * 2 * d + j] = 2.0 * e * inv / n;
+                        }
+                        let dlv = (1.0 - e * e * inv) / n;
+                        // lv = mn − sp(lv1 − mn), lv1 = mx − sp(mx − raw).
+                        dout[r * 2 * d + d + j] = dlv * (-s_lo) * s_hi;
+                        b.1[j] += dlv * (-s_lo) * (1.0 - s_hi);
+                        b.0[j] += dlv * (1.0 + s_lo);
+                    }
+                }
+                b.2 = loss;
+                dout
+            },
+            false,
+        );
+        let (mut dmin, mut dmax, mut loss) = bounds.into_inner();
+        dmin.iter_mut().for_each(|v| *v -= 0.01);
+        dmax.iter_mut().for_each(|v| *v += 0.01);
+        loss += 0.01 * (self.max_lv.iter().sum::<f32>() - self.min_lv.iter().sum::<f32>()) as f64;
+        (ProbGrad { net: g, min_lv: dmin, max_lv: dmax }, loss)
+    }
+
+    /// One Adam step with coupled L2 decay `wd` on every parameter.
+    fn apply(&mut self, adam: &mut Adam, mut g: ProbGrad, wd: f32) {
+        for (gl, l) in g.net.iter_mut().zip(&self.net.layers) {
+            gl.w.iter_mut().zip(&l.w).for_each(|(d, p)| *d += wd * p);
+            gl.b.iter_mut().zip(&l.b).for_each(|(d, p)| *d += wd * p);
+        }
+        g.min_lv.iter_mut().zip(&self.min_lv).for_each(|(d, p)| *d += wd * p);
+        g.max_lv.iter_mut().zip(&self.max_lv).for_each(|(d, p)| *d += wd * p);
+        let mut gs: Vec<&[f32]> = g.net.iter().flat_map(|g| [&g.w[..], &g.b[..]]).collect();
+        gs.push(&g.min_lv);
+        gs.push(&g.max_lv);
+        let mut ps: Vec<&mut [f32]> = self.net.layers.iter_mut().flat_map(|l| [&mut l.w[..], &mut l.b[..]]).collect();
+        ps.push(&mut self.min_lv);
+        ps.push(&mut self.max_lv);
+        adam.step(&mut ps, &gs);
+    }
+
+    fn sizes(&self) -> Vec<usize> {
+        let mut s = self.net.sizes();
+        s.extend([self.out(), self.out()]);
+        s
+    }
+
+    fn put(&self, prefix: &str, t: &mut BTreeMap<String, F32Tensor>) {
+        self.net.put(prefix, t);
+        t.insert(format!("{prefix}.min_logvar"), F32Tensor { shape: vec![self.out()], data: self.min_lv.clone() });
+        t.insert(format!("{prefix}.max_logvar"), F32Tensor { shape: vec![self.out()], data: self.max_lv.clone() });
+    }
+
+    fn take(&mut self, prefix: &str, t: &BTreeMap<String, F32Tensor>) -> std::result::Result<(), String> {
+        self.net.take(prefix, t)?;
+        for (k, v) in [("min_logvar", &mut self.min_lv), ("max_logvar", &mut self.max_lv)] {
+            let x = t.get(&format!("{prefix}.{k}")).ok_or(format!("missing tensor {prefix}.{k}"))?;
+            if x.data.len() != v.len() {
+                return Err(format!("{prefix}.{k} has {} values, expected {}", x.data.len(), v.len()));
+            }
+            v.clone_from(&x.data);
+        }
+        Ok(())
+    }
+}
+
+/// The two nets.
+#[derive(Debug, Clone, PartialEq)]
+pub struct BackwardModel {
+    /// Fit settings.
+    pub cfg: BmilModelConfig,
+    /// Observation width.
+    pub obs_dim: usize,
+    /// Action width.
+    pub act_dim: usize,
+    /// s′ → N(a).
+    pub act_net: ProbNet,
+    /// [s′, a] → N(s − s′).
+    pub obs_net: ProbNet,
+}
+
+/// One epoch of a fit.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct BmilEpoch {
+    /// Epoch (0-based).
+    pub epoch: usize,
+    /// Mean training loss (both nets).
+    pub train_loss: f64,
+    /// Holdout MSE of the action means.
+    pub holdout_act_mse: f64,
+    /// Holdout MSE of the state-change means.
+    pub holdout_obs_mse: f64,
+}
+
+/// What a fit did.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct BmilFit {
+    /// Training rows.
+    pub train_rows: usize,
+    /// Holdout rows.
+    pub holdout_rows: usize,
+    /// Epochs run.
+    pub epochs: usize,
+    /// Why it stopped.
+    pub stop_reason: String,
+    /// Per-epoch log.
+    pub log: Vec<BmilEpoch>,
+    /// Gradient steps per second (both nets).
+    pub steps_per_s: f64,
+}
+
+/// Resumable fit state (besides the tensors).
+#[derive(Serialize, Deserialize)]
+struct FitState {
+    next_epoch: usize,
+    best: u64,
+    since: usize,
+    rng: [u64; 4],
+    steps: usize,
+    train_s: f64,
+    /// (epoch, train loss, holdout MSEs) as bits: JSON does not round-trip every f64.
+    log: Vec<(usize, [u64; 3])>,
+}
+
+impl BmilEpoch {
+    fn encode(&self) -> (usize, [u64; 3]) {
+        (self.epoch, [self.train_loss.to_bits(), self.holdout_act_mse.to_bits(), self.holdout_obs_mse.to_bits()])
+    }
+    fn decode((epoch, b): &(usize, [u64; 3])) -> Self {
+        let f = f64::from_bits;
+        BmilEpoch { epoch: *epoch, train_loss: f(b[0]), holdout_act_mse: f(b[1]), holdout_obs_mse: f(b[2]) }
+    }
+}
+
+impl BackwardModel {
+    /// Fresh nets for `obs_dim`/`act_dim` (actions in [−1, 1]).
+    pub fn new(cfg: BmilModelConfig, obs_dim: usize, act_dim: usize, seed: u64) -> Self {
+        let mut rng = Rng::stream(seed, "bmil-init", 0);
+        let act_net = ProbNet::new(obs_dim, act_dim, cfg.hidden, Some((-1.0, 1.0)), &mut rng);
+        let obs_net = ProbNet::new(obs_dim + act_dim, obs_dim, cfg.hidden, None, &mut rng);
+        BackwardModel { cfg, obs_dim, act_dim, act_net, obs_net }
+    }
+
+    /// Holdout (MSE of clamped action means, MSE of state-change means) over rows `idx`.
+    fn holdout(&self, ai: &[f32], al: &[f32], oi: &[f32], ol: &[f32], idx: &[usize]) -> (f64, f64) {
+        let (sd, ad) = (self.obs_dim, self.act_dim);
+        let (mut ea, mut eo) = (0.0f64, 0.0f64);
+        for blk in idx.chunks(4096) {
+            let x = gather(ai, sd, blk);
+            let (mu, _) = self.act_net.predict(&x, blk.len());
+            let y = gather(al, ad, blk);
+            ea += mu.iter().zip(&y).map(|(m, t)| ((m - t) * (m - t)) as f64).sum::<f64>();
+            let x = gather(oi, sd + ad, blk);
+            let (mu, _) = self.obs_net.predict(&x, blk.len());
+            let y = gather(ol, sd, blk);
+            eo += mu.iter().zip(&y).map(|(m, t)| ((m - t) * (m - t)) as f64).sum::<f64>();
+        }
+        let n = idx.len().max(1) as f64;
+        (ea / (n * ad as f64), eo / (n * sd as f64))
+    }
+
+    /// Fits both nets on every row of `data` (s′ → a, [s′, a] → s − s′) to convergence, as
+    /// BMIL's `update_converge`: BMIL calls it again before each of its 400 epochs on the same
+    /// demonstrations (continuing from the last weights); a staged pipeline fits once. The
+    /// holdout score is the whole holdout's (BMIL's loop keeps its last batch's). With `ckpt` the
+    /// state is saved at most every `every_s` seconds after an epoch and a rerun continues from
+    /// it to the same model.
+    pub fn fit(
+        data: &crate::data::Transitions,
+        cfg: &BmilModelConfig,
+        seed: u64,
+        ckpt: Option<&super::Checkpointing>,
+        mut on_epoch: impl FnMut(&BmilEpoch),
+    ) -> Result<(BackwardModel, BmilFit)> {
+        let (sd, ad, n) = (data.obs_dim, data.act_dim, data.len());
+        if n < 2 {
+            return Err(Error::Invalid(format!("bmil backward model: {n} rows, need at least 2")));
+        }
+        let mut m = BackwardModel::new(cfg.clone(), sd, ad, seed);
+        let ai = &data.next_observations;
+        let al = &data.actions;
+        let oi = crate::nn::concat_cols(&data.next_observations, sd, &data.actions, ad);
+        let ol: Vec<f32> = data.observations.iter().zip(&data.next_observations).map(|(s, s2)| s - s2).collect();
+        let mut rng = Rng::stream(seed, "bmil-fit", 0);
+        let mut idx: Vec<usize> = (0..n).collect();
+        super::ensemble::shuffle(&mut idx, &mut rng);
+        let n_train = ((n as f64 * (1.0 - cfg.holdout_ratio)) as usize).clamp(1, n - 1);
+        let (train, hold) = idx.split_at(n_train);
+        let (train, hold) = (train.to_vec(), hold.to_vec());
+        let mut adam_a = Adam::new(cfg.lr, &m.act_net.sizes());
+        let mut adam_o = Adam::new(cfg.lr, &m.obs_net.sizes());
+        let mut st = FitState {
+            next_epoch: 0,
+            best: 1e4f64.to_bits(),
+            since: 0,
+            rng: rng.state(),
+            steps: 0,
+            train_s: 0.0,
+            log: Vec::new(),
+        };
+        let mut log: Vec<BmilEpoch> = Vec::new();
+        if let Some(c) = ckpt.filter(|c| c.file.exists()) {
+            st = super::load_state(c.file, |t| {
+                m.act_net.take("act_net", t)?;
+                m.obs_net.take("obs_net", t)?;
+                adam_a.take("adam_act", t)?;
+                adam_o.take("adam_obs", t)
+            })?;
+            tracing::info!("fit-bmil-backward: resuming at epoch {} from {}", st.next_epoch, c.file.display());
+            log = st.log.iter().map(BmilEpoch::decode).collect();
+        }
+        rng = Rng::from_state(st.rng);
+        let t0 = std::time::Instant::now();
+        let mut saved_at = std::time::Instant::now();
+        let mut stop_reason = format!("epoch cap {}", cfg.max_epochs);
+        let batches = (train.len() / cfg.batch).max(1);
+        let pb = crate::progress::bar(cfg.max_epochs as u64, "bmil backward model");
+        pb.set_position(st.next_epoch as u64);
+        let mut epoch = st.next_epoch;
+        while epoch < cfg.max_epochs {
+            // A fresh permutation of the split each epoch, so an epoch depends on the stream only.
+            let mut order = train.clone();
+            super::ensemble::shuffle(&mut order, &mut rng);
+            let mut loss = 0.0;
+            for b in 0..batches {
+                // The last batch takes the remainder (tianshou's `merge_last`).
+                let hi = if b + 1 == batches { order.len() } else { (b + 1) * cfg.batch };
+                let blk = &order[b * cfg.batch..hi];
+                let rows = blk.len();
+                let (xa, ya) = (gather(ai, sd, blk), gather(al, ad, blk));
+                let (xo, yo) = (gather(&oi, sd + ad, blk), gather(&ol, sd, blk));
+                let ((ga, la), (go, lo)) =
+                    rayon::join(|| m.act_net.grad(&xa, &ya, rows), || m.obs_net.grad(&xo, &yo, rows));
+                if !(la + lo).is_finite() {
+                    return Err(Error::Diverged(format!("bmil backward model: loss {} at epoch {epoch}", la + lo)));
+                }
+                m.act_net.apply(&mut adam_a, ga, cfg.weight_decay);
+                m.obs_net.apply(&mut adam_o, go, cfg.weight_decay);
+                loss += la + lo;
+                st.steps += 1;
+            }
+            let (ha, ho) = m.holdout(ai, al, &oi, &ol, &hold);
+            let e = BmilEpoch { epoch, train_loss: loss / batches as f64, holdout_act_mse: ha, holdout_obs_mse: ho };
+            on_epoch(&e);
+            log.push(e);
+            pb.inc(1);
+            let best = f64::from_bits(st.best);
+            if (best - (ha + ho)) / best > cfg.min_improvement {
+                st.best = (ha + ho).to_bits();
+                st.since = 0;
+            } else {
+                st.since += 1;
+            }
+            epoch += 1;
+            if st.since > cfg.patience {
+                stop_reason = format!("no {}% holdout gain for {} epochs", cfg.min_improvement * 100.0, st.since);
+                break;
+            }
+            if let Some(c) = ckpt.filter(|c| saved_at.elapsed().as_secs_f64() >= c.every_s && epoch < cfg.max_epochs) {
+                let mut t = BTreeMap::new();
+                m.act_net.put("act_net", &mut t);
+                m.obs_net.put("obs_net", &mut t);
+                adam_a.put("adam_act", &mut t);
+                adam_o.put("adam_obs", &mut t);
+                let s = FitState {
+                    next_epoch: epoch,
+                    rng: rng.state(),
+                    train_s: st.train_s + t0.elapsed().as_secs_f64(),
+                    log: log.iter().map(BmilEpoch::encode).collect(),
+                    ..st
+                };
+                super::save_state(c.file, &t, &s)?;
+                saved_at = std::time::Instant::now();
+            }
+        }
+        pb.finish_and_clear();
+        let train_s = st.train_s + t0.elapsed().as_secs_f64();
+        let fit = BmilFit {
+            train_rows: train.len(),
+            holdout_rows: hold.len(),
+            epochs: log.len(),
+            stop_reason,
+            steps_per_s: st.steps as f64 / train_s.max(1e-9),
+            log,
+        };
+        Ok((m, fit))
+    }
+
+    /// Backward traces of length `len` from each of the `rows` states `starts` (`[rows, obs]`),
+    /// as BMIL's `generate_trace` with `mode = "entropy"` and `samples_per_start = 1`. Returns
+    /// per step `t` (0 = the step into the start state) the rows (s, a, s′) as flat
+    /// `[len][rows × width]` blocks: previous states, actions, later states.
+    pub fn traces(
+        &self,
+        starts: &[f32],
+        rows: usize,
+        len: usize,
+        scale_coef: f32,
+        rng: &mut Rng,
+    ) -> Vec<(Vec<f32>, Vec<f32>, Vec<f32>)> {
+        let (sd, ad) = (self.obs_dim, self.act_dim);
+        let mut later = starts.to_vec();
+        let mut out = Vec::with_capacity(len);
+        for _ in 0..len {
+            let (mu_a, lv_a) = self.act_net.predict(&later, rows);
+            let a: Vec<f32> = mu_a
+                .iter()
+                .zip(&lv_a)
+                .map(|(m, lv)| {
+                    let scale = (scale_coef * (-lv) * lv.exp()).max(1e-12);
+                    m + scale * rng.normal() as f32
+                })
+                .collect();
+            let x = crate::nn::concat_cols(&later, sd, &a, ad);
+            let (mu_o, lv_o) = self.obs_net.predict(&x, rows);
+            let prev: Vec<f32> = later
+                .iter()
+                .zip(mu_o.iter().zip(&lv_o))
+                .map(|(s2, (m, lv))| s2 + m + lv.exp() * rng.normal() as f32)
+                .collect();
+            out.push((prev.clone(), a, std::mem::replace(&mut later, prev)));
+        }
+        out
+    }
+
+    /// Writes the model with `extra` metadata.
+    pub fn save(&self, path: &Path, extra: &BTreeMap<String, String>) -> Result<()> {
+        let mut t = BTreeMap::new();
+        self.act_net.put("act_net", &mut t);
+        self.obs_net.put("obs_net", &mut t);
+        let mut meta = extra.clone();
+        meta.insert("format".into(), FORMAT.into());
+        meta.insert("format_version".into(), "1".into());
+        meta.insert("config".into(), serde_json::to_string(&self.cfg).expect("json"));
+        meta.insert("obs_dim".into(), self.obs_dim.to_string());
+        meta.insert("act_dim".into(), self.act_dim.to_string());
+        safetensors::save(path, &t, &meta)
+    }
+
+    /// Reads a model written by [`BackwardModel::save`].
+    pub fn load(path: &Path) -> Result<(Self, BTreeMap<String, String>)> {
+        let (t, meta) = safetensors::load(path)?;
+        let bad = |m: String| Error::Invalid(format!("{}: {m}", path.display()));
+        if meta.get("format").map(String::as_str) != Some(FORMAT)
+            || meta.get("format_version").map(String::as_str) != Some("1")
+        {
+            return Err(bad(format!("not a {FORMAT} checkpoint of format version 1")));
+        }
+        let cfg: BmilModelConfig = serde_json::from_str(&meta["config"]).map_err(|e| bad(format!("config: {e}")))?;
+        let dim =
+            |k: &str| meta.get(k).and_then(|v| v.parse::<usize>().ok()).ok_or_else(|| bad(format!("metadata {k}")));
+        let mut m = BackwardModel::new(cfg, dim("obs_dim")?, dim("act_dim")?, 0);
+        m.act_net.take("act_net", &t).map_err(bad)?;
+        m.obs_net.take("obs_net", &t).map_err(bad)?;
+        Ok((m, meta))
+    }
+}
+
+/// Rows `idx` of a `[n, w]` matrix.
+fn gather(x: &[f32], w: usize, idx: &[usize]) -> Vec<f32> {
+    let mut v = Vec::with_capacity(idx.len() * w);
+    for &i in idx {
+        v.extend_from_slice(&x[i * w..(i + 1) * w]);
+    }
+    v
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The loss gradient with respect to the raw head outputs and both bounds matches finite
+    /// differences, μ clamp included (one μ is pushed outside the bound).
+    #[test]
+    fn loss_gradient_matches_finite_differences() {
+        let mut r = Rng::new(4);
+        let mut p = ProbNet::new(3, 2, 8, Some((-1.0, 1.0)), &mut r);
+        // Bounds away from their initial values, so both softplus branches matter.
+        p.min_lv = vec![-1.5, -0.5];
+        p.max_lv = vec![0.8, 1.2];
+        let rows = 5;
+        let x: Vec<f32> = (0..rows * 3).map(|_| r.normal() as f32).collect();
+        let y: Vec<f32> = (0..rows * 2).map(|_| r.normal() as f32 * 0.5).collect();
+        let (g, _) = p.grad(&x, &y, rows);
+        let loss = |q: &ProbNet| q.grad(&x, &y, rows).1;
+        let check = |num: f64, ana: f32, what: &str| {
+            assert!((num - ana as f64).abs() < 2e-3 * num.abs().max(0.05), "{what}: {ana} vs {num}");
+        };
+        for j in 0..2 {
+            for (sign, what) in [(0, "min"), (1, "max")] {
+                let (mut a, mut b) = (p.clone(), p.clone());
+                let (va, vb) = if sign == 0 { (&mut a.min_lv, &mut b.min_lv) } else { (&mut a.max_lv, &mut b.max_lv) };
+                va[j] += 1e-2;
+                vb[j] -= 1e-2;
+                let num = (loss(&a) - loss(&b)) / 2e-2;
+                check(num, if sign == 0 { g.min_lv[j] } else { g.max_lv[j] }, what);
+            }
+        }
+        // The head layer's bias is d(loss)/d(raw output) summed over rows.
+        let head = p.net.layers.len() - 1;
+        for k in 0..4 {
+            let (mut a, mut b) = (p.clone(), p.clone());
+            a.net.layers[head].b[k] += 1e-2;
+            b.net.layers[head].b[k] -= 1e-2;
+            check((loss(&a) - loss(&b)) / 2e-2, g.net[head].b[k], "head bias");
+        }
+    }
+
+    /// On a linear system with a known inverse the fit converges and stops by itself, the
+    /// means are right and the traces step backwards through it.
+    #[test]
+    fn fits_a_linear_backward_system_and_traces_through_it() {
+        let mut r = Rng::new(7);
+        let n = 3000;
+        let mut t = crate::data::Transitions { obs_dim: 2, act_dim: 1, ..Default::default() };
+        for _ in 0..n {
+            let s = [r.normal() as f32, r.normal() as f32];
+            let a = (r.uniform() * 2.0 - 1.0) as f32;
+            let s2 = [s[0] + 0.1 * s[1], s[1] + 0.2 * a];
+            t.observations.extend(s);
+            t.next_observations.extend(s2);
+            t.actions.push(a);
+            t.rewards.push(0.0);
+            t.terminals.push(false);
+            t.timeouts.push(false);
+            t.episode.push(0);
+            t.step.push(0);
+            t.domain.push(crate::data::Domain::Target);
+        }
+        let cfg = BmilModelConfig { hidden: 32, max_epochs: 200, ..Default::default() };
+        let (m, fit) = BackwardModel::fit(&t, &cfg, 3, None, |_| {}).unwrap();
+        assert!(fit.stop_reason.starts_with("no "), "{}", fit.stop_reason);
+        let last = fit.log.last().unwrap();
+        assert!(last.holdout_obs_mse < 1e-3, "{last:?}");
+        // s − s′ = (−0.1·s1, −0.2·a): given s′ and a, the previous state is exact.
+        let x = [0.5f32, -0.3, 0.4];
+        let (mu, _) = m.obs_net.predict(&x, 1);
+        let s1 = -0.3 - 0.2 * 0.4;
+        let want = [-0.1 * s1, -0.2 * 0.4];
+        assert!((mu[0] - want[0]).abs() < 0.05 && (mu[1] - want[1]).abs() < 0.05, "{mu:?} vs {want:?}");
+        let tr = m.traces(&t.observations[..20], 10, 3, 40.0, &mut Rng::new(1));
+        assert_eq!(tr.len(), 3);
+        assert_eq!(&tr[0].2[..], &t.observations[..20]);
+        assert_eq!(tr[1].2, tr[0].0, "each step continues from the previous state");
+        assert!(tr.iter().all(|(s, a, s2)| s.len() == 20 && a.len() == 10 && s2.len() == 20));
+    }
+
+    /// A fit that stops after a saved state and is run again continues from it to the same
+    /// model and log as one that never stopped (the epoch cap stands in for the kill).
+    #[test]
+    fn a_resumed_fit_ends_where_an_uninterrupted_one_does() {
+        let mut r = Rng::new(8);
+        let mut t = crate::data::Transitions { obs_dim: 2, act_dim: 1, ..Default::default() };
+        for _ in 0..600 {
+            let s = [r.normal() as f32, r.normal() as f32];
+            let a = r.range(-1.0, 1.0) as f32;
+            t.observations.extend(s);
+            t.next_observations.extend([s[0] + 0.1 * s[1], s[1] + 0.2 * a]);
+            t.actions.push(a);
+            t.rewards.push(0.0);
+            t.terminals.push(false);
+            t.timeouts.push(false);
+            t.episode.push(0);
+            t.step.push(0);
+            t.domain.push(crate::data::Domain::Target);
+        }
+        let cfg = |e| BmilModelConfig { hidden: 16, max_epochs: e, patience: 100, ..Default::default() };
+        let (whole, wf) = BackwardModel::fit(&t, &cfg(6), 2, None, |_| {}).unwrap();
+        let dir = tempfile::tempdir().unwrap();
+        let file = dir.path().join("state.safetensors");
+        let ck = crate::models::Checkpointing { file: &file, every_s: 0.0 };
+        BackwardModel::fit(&t, &cfg(3), 2, Some(&ck), |_| {}).unwrap();
+        assert!(file.exists());
+        let mut seen = Vec::new();
+        let (resumed, rf) = BackwardModel::fit(&t, &cfg(6), 2, Some(&ck), |e| seen.push(e.epoch)).unwrap();
+        assert_eq!(seen, [2, 3, 4, 5], "the last save was after epoch 1 (none at the cap)");
+        assert_eq!(resumed, whole);
+        assert_eq!(rf.log, wf.log);
+    }
+
+    #[test]
+    fn saves_and_loads_and_rejects_other_files() {
+        let dir = tempfile::tempdir().unwrap();
+        let m = BackwardModel::new(BmilModelConfig { hidden: 8, ..Default::default() }, 3, 2, 5);
+        let p = dir.path().join("m.safetensors");
+        m.save(&p, &BTreeMap::new()).unwrap();
+        assert_eq!(BackwardModel::load(&p).unwrap().0, m);
+        let c = crate::models::cvae::Cvae::new(Default::default(), 3, 2, 0);
+        c.save(&p, &BTreeMap::new()).unwrap();
+        let e = BackwardModel::load(&p).unwrap_err().to_string();
+        assert!(e.contains("m.safetensors") && e.contains(FORMAT), "{e}");
+    }
+}
