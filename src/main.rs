@@ -79,10 +79,16 @@ enum Cmd {
     /// (s → a) for forward ones. Cached like a pipeline stage: OUT gets policy.safetensors,
     /// training-log.csv and manifest.json.
     FitRolloutPolicy(FitPolicyArgs),
+    /// Fit BMIL's backward model (act_net s′ → N(a), obs_net [s′, a] → N(s − s′)) to
+    /// convergence on a Parquet table. Cached and resumable like a pipeline stage: OUT gets
+    /// model.safetensors, training-log.csv and manifest.json.
+    FitBmil(FitBmilArgs),
     /// Model rollouts from a fitted ensemble (reverse: ROMI/CARI, forward: FOMI, from the
     /// model's direction) written as OUT/source=imagined/part-NNNNN.parquet, with per-shard
     /// statistics in OUT/manifest.json. Start states ∝ trajectory-return weight; one random
     /// elite per sample; a rollout stops when the termination function fails on a later state.
+    /// With a BMIL backward model (`cari fit-bmil`): one backward trace of `--horizon` steps
+    /// from every row, with BMIL's action noise (`--noise-scale`).
     Imagine(ImagineArgs),
     /// D_total = D_env ∪ D_model as a hive directory OUT/data/source={real,imagined}/ made of
     /// hard links (no copy): `pl.scan_parquet(OUT/data, hive_partitioning=True)`.
@@ -201,6 +207,28 @@ struct FitPolicyArgs {
 }
 
 #[derive(Args, Debug)]
+struct FitBmilArgs {
+    /// Training table (cari schema).
+    #[arg(long)]
+    data: PathBuf,
+    /// Output directory (a stage dir).
+    #[arg(long)]
+    out: PathBuf,
+    /// Epoch cap (convergence: more than 3 epochs without a 0.1 % holdout gain).
+    #[arg(long, default_value_t = 1000)]
+    max_epochs: usize,
+    /// Seed.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Refit even if up to date.
+    #[arg(long)]
+    force: bool,
+    /// Save the training state at most this often (seconds; 0 = every epoch).
+    #[arg(long, default_value_t = cari::pipeline::stages::FIT_CHECKPOINT_S)]
+    checkpoint_every_s: f64,
+}
+
+#[derive(Args, Debug)]
 struct ImagineArgs {
     /// Real data (start states; cari schema).
     #[arg(long)]
@@ -217,9 +245,12 @@ struct ImagineArgs {
     /// Rollout horizon.
     #[arg(long, default_value_t = 5)]
     horizon: usize,
-    /// Rows of imagined data to produce.
+    /// Rows of imagined data to produce (ensembles; a BMIL model traces from every row).
+    #[arg(long, required_unless_present = "noise_scale")]
+    rows: Option<usize>,
+    /// BMIL models only: `scale_coef` of the action noise (CDG: 40).
     #[arg(long)]
-    rows: usize,
+    noise_scale: Option<f32>,
     /// Start states per chunk.
     #[arg(long, default_value_t = 1000)]
     chunk: usize,
@@ -958,6 +989,37 @@ fn run(cli: Cli) -> Result<()> {
                 }
             }
         }
+        Cmd::FitBmil(a) => {
+            let bc = cari::models::bmil::BmilModelConfig { max_epochs: a.max_epochs, ..Default::default() };
+            // The same stage config as a pipeline's fit-bmil-backward stage.
+            let stage = cari::pipeline::Stage {
+                name: "fit-bmil-backward".into(),
+                dir: a.out.clone(),
+                inputs: vec![("data".into(), a.data.clone())],
+                config: json!({ "model": bc }),
+                seed: a.seed,
+                version: 1,
+            };
+            match stage.run_resumable(a.force, |tmp, resume| {
+                cari::pipeline::stages::fit_bmil(&a.data, &bc, a.seed, tmp, Some(resume), a.checkpoint_every_s)
+            })? {
+                Outcome::Skipped => {
+                    println!("{}: up to date (same data, config and seed), nothing to do", a.out.display())
+                }
+                Outcome::Ran(_) => {
+                    let m = cari::pipeline::read_manifest(&a.out.join(cari::pipeline::MANIFEST))?;
+                    println!(
+                        "{}: {} epochs ({}), holdout MSE action {:.5}, state change {:.6}, {:.1}s",
+                        a.out.display(),
+                        m.metrics["epochs"],
+                        m.metrics["stop_reason"].as_str().unwrap_or(""),
+                        m.metrics["final_holdout_act_mse"].as_f64().unwrap_or(f64::NAN),
+                        m.metrics["final_holdout_obs_mse"].as_f64().unwrap_or(f64::NAN),
+                        m.wall_s
+                    );
+                }
+            }
+        }
         Cmd::FitRolloutPolicy(a) => {
             let cc = cari::models::cvae::CvaeConfig { steps: a.steps, batch: a.batch, ..Default::default() };
             let stage = cari::pipeline::Stage {
@@ -993,6 +1055,45 @@ fn run(cli: Cli) -> Result<()> {
                 }
             }
         }
+        Cmd::Imagine(a) if a.noise_scale.is_some() => {
+            let model =
+                if a.model.is_dir() { a.model.join(cari::pipeline::stages::MODEL_FILE) } else { a.model.clone() };
+            let b = cari::pipeline::config::BmilConfig { noise_scale: a.noise_scale.expect("checked") };
+            // The same stage config as a pipeline's BMIL imagine stage.
+            let stage = cari::pipeline::Stage {
+                name: "imagine".into(),
+                dir: a.out.clone(),
+                inputs: vec![("data".to_string(), a.data.clone()), ("model".to_string(), model.clone())],
+                config: json!({ "env": a.env, "horizon": a.horizon, "chunk": a.chunk, "bmil": b }),
+                seed: a.seed,
+                version: 1,
+            };
+            let footer = graph::provenance(&stage)?;
+            match stage.run(a.force, |tmp| {
+                cari::pipeline::stages::imagine_bmil(
+                    &a.data,
+                    &model,
+                    a.horizon,
+                    a.chunk,
+                    b.noise_scale,
+                    a.seed,
+                    tmp,
+                    &footer,
+                )
+            })? {
+                Outcome::Skipped => println!("{}: up to date, nothing to do", a.out.display()),
+                Outcome::Ran(_) => {
+                    let m = cari::pipeline::read_manifest(&a.out.join(cari::pipeline::MANIFEST))?;
+                    println!(
+                        "{}: {} trace rows from {} traces, {:.1} % of the actions outside [-1, 1]",
+                        a.out.display(),
+                        m.metrics["rows"],
+                        m.metrics["rollouts"],
+                        100.0 * m.metrics["actions_outside_bounds"].as_f64().unwrap_or(f64::NAN)
+                    );
+                }
+            }
+        }
         Cmd::Imagine(a) => {
             let file = |p: &PathBuf, f: &str| if p.is_dir() { p.join(f) } else { p.clone() };
             let model = file(&a.model, cari::pipeline::stages::MODEL_FILE);
@@ -1000,7 +1101,7 @@ fn run(cli: Cli) -> Result<()> {
             let ic = cari::imagine::ImagineConfig {
                 horizon: a.horizon,
                 chunk: a.chunk,
-                target_rows: a.rows,
+                target_rows: a.rows.expect("clap requires --rows without --noise-scale"),
                 weighted_starts: !a.uniform_starts,
                 clip_obs: a.clip_obs,
             };

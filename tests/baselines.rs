@@ -103,6 +103,34 @@ fn cabi_bmil_and_dara_run_from_data_to_score() {
         cell.display()
     ));
     assert!(q.contains("[4.0, 10.0]"), "trace length grows 1 -> 10: {q}");
+    // The standalone commands are the same stages: same model and traces, byte for byte.
+    let mix = format!("{}/mix/data.parquet", cell.display());
+    let epochs = manifest(&t, "fit-bmil-backward/manifest.json")["config"]["model"]["max_epochs"].to_string();
+    t.ok(&["fit-bmil", "--data", &mix, "--out", "alone/fit", "--max-epochs", &epochs]);
+    let same = |a: &str, b: &str| std::fs::read(t.path(a)).unwrap() == std::fs::read(cell.join(b)).unwrap();
+    assert!(same("alone/fit/model.safetensors", "fit-bmil-backward/model.safetensors"));
+    let out = t.ok(&[
+        "imagine",
+        "--data",
+        &mix,
+        "--model",
+        "alone/fit",
+        "--env",
+        "hopper",
+        "--horizon",
+        "10",
+        "--noise-scale",
+        "40",
+        "--out",
+        "alone/imagine",
+    ]);
+    assert!(out.contains("33000 trace rows from 3300 traces"), "{out}");
+    let part = "source=imagined/part-00000.parquet";
+    assert!(same(&format!("alone/imagine/{part}"), &format!("bmil/imagine/{part}")));
+    let e =
+        t.cari(&["imagine", "--data", &mix, "--model", "alone/fit", "--env", "hopper", "--rows", "10", "--out", "x"]);
+    let msg = String::from_utf8_lossy(&e.stderr);
+    assert!(!e.status.success() && msg.contains("cari-bmil-backward") && msg.contains("--noise-scale"), "{msg}");
 
     // DARA: source rewards change, target rows do not; BCQ on the corrected table.
     run(&t, "dara");

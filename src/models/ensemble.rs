@@ -804,8 +804,15 @@ impl Ensemble {
     pub fn load(path: &Path) -> Result<(Self, BTreeMap<String, String>)> {
         let (t, meta) = safetensors::load(path)?;
         let bad = |m: String| Error::Invalid(format!("{}: {m}", path.display()));
-        if meta.get("format").map(String::as_str) != Some("cari-ensemble") {
-            return Err(bad("not a cari ensemble checkpoint (metadata `format` missing)".into()));
+        match meta.get("format").map(String::as_str) {
+            Some("cari-ensemble") => {}
+            // BMIL's two nets are no ensemble; say where they go.
+            Some("cari-bmil-backward") => {
+                return Err(bad(
+                    "a cari-bmil-backward model (BMIL's backward nets), not an ensemble: trace with it via `cari imagine --noise-scale`".into(),
+                ));
+            }
+            other => return Err(bad(format!("not a cari ensemble checkpoint (metadata `format`: {other:?})"))),
         }
         if meta.get("format_version").map(String::as_str) != Some(&FORMAT_VERSION.to_string()) {
             return Err(bad(format!(
