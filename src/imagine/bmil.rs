@@ -107,6 +107,16 @@ mod tests {
         t
     }
 
+    #[test]
+    fn a_model_for_other_widths_or_no_horizon_is_refused() {
+        let d = data(10);
+        let m = BackwardModel::new(BmilModelConfig { hidden: 8, ..Default::default() }, 4, 2, 1);
+        let e = imagine_bmil(&d, &m, 3, 5, 40.0, 0).unwrap_err().to_string();
+        assert!(e.contains("4/2") && e.contains("3/2"), "{e}");
+        let m = BackwardModel::new(BmilModelConfig { hidden: 8, ..Default::default() }, 3, 2, 1);
+        assert!(imagine_bmil(&d, &m, 0, 5, 40.0, 0).unwrap_err().to_string().contains("horizon"));
+    }
+
     /// Every row starts a trace of the full length; the chunking and the thread count do not
     /// change a value; the action noise follows the scale (0 ⇒ the clamped mean).
     #[test]
