@@ -991,12 +991,11 @@ fn run(cli: Cli) -> Result<()> {
         }
         Cmd::FitBmil(a) => {
             let bc = cari::models::bmil::BmilModelConfig { max_epochs: a.max_epochs, ..Default::default() };
-            // The same stage config as a pipeline's fit-bmil-backward stage.
             let stage = cari::pipeline::Stage {
-                name: "fit-bmil-backward".into(),
+                name: graph::BMIL_FIT_STAGE.into(),
                 dir: a.out.clone(),
                 inputs: vec![("data".into(), a.data.clone())],
-                config: json!({ "model": bc }),
+                config: graph::bmil_fit_config(&bc),
                 seed: a.seed,
                 version: 1,
             };
@@ -1059,12 +1058,11 @@ fn run(cli: Cli) -> Result<()> {
             let model =
                 if a.model.is_dir() { a.model.join(cari::pipeline::stages::MODEL_FILE) } else { a.model.clone() };
             let b = cari::pipeline::config::BmilConfig { noise_scale: a.noise_scale.expect("checked") };
-            // The same stage config as a pipeline's BMIL imagine stage.
             let stage = cari::pipeline::Stage {
                 name: "imagine".into(),
                 dir: a.out.clone(),
                 inputs: vec![("data".to_string(), a.data.clone()), ("model".to_string(), model.clone())],
-                config: json!({ "env": a.env, "horizon": a.horizon, "chunk": a.chunk, "bmil": b }),
+                config: graph::bmil_imagine_config(a.env, a.horizon, a.chunk, &b),
                 seed: a.seed,
                 version: 1,
             };

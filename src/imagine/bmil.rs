@@ -9,7 +9,7 @@
 //! Chunk `k` (start rows `k·chunk …`) draws from the stream (seed, "imagine-bmil", k), so the
 //! rows do not depend on the thread count.
 
-use super::{ImaginedRow, RolloutStats, finish_chunk, push_imagined};
+use super::{ImaginedRow, RolloutStats, finish_chunk, imagined_table, push_imagined};
 use crate::data::Transitions;
 use crate::error::{Error, Result};
 use crate::models::bmil::BackwardModel;
@@ -43,13 +43,7 @@ pub fn imagine_bmil(
             let (lo, hi) = (k * chunk, ((k + 1) * chunk).min(data.len()));
             let mut rng = Rng::stream(seed, "imagine-bmil", k as u64);
             let steps = model.traces(&data.observations[lo * od..hi * od], hi - lo, horizon, noise_scale, &mut rng);
-            let mut out = Transitions {
-                obs_dim: od,
-                act_dim: ad,
-                horizon: Some(vec![]),
-                weight: Some(vec![]),
-                ..Default::default()
-            };
+            let mut out = imagined_table(od, ad);
             let mut st = RolloutStats::empty(hi - lo);
             for (h, (prev, act, later)) in steps.iter().enumerate() {
                 for r in 0..hi - lo {
@@ -70,8 +64,7 @@ pub fn imagine_bmil(
         })
         .collect();
     pb.finish_and_clear();
-    let mut out =
-        Transitions { obs_dim: od, act_dim: ad, horizon: Some(vec![]), weight: Some(vec![]), ..Default::default() };
+    let mut out = imagined_table(od, ad);
     let mut total = RolloutStats::empty(0);
     for (t, s) in parts {
         out.append_keep_ids(&t)?;

@@ -11,7 +11,7 @@
 //! smallest mean (s − s̃)² is kept; every sample continues from ŝ′. Backward is the mirror
 //! image. No termination function: every imagined row has done = 0, as in CABI.
 
-use super::{ActionSource, RolloutStats, finish_chunk, run_waves};
+use super::{ActionSource, RolloutStats, finish_chunk, imagined_table, run_waves};
 use crate::data::Transitions;
 use crate::error::{Error, Result};
 use crate::models::Ensemble;
@@ -107,8 +107,7 @@ fn chunk(data: &Transitions, m: &Bidirectional, cfg: &CabiImagine, seed: u64, k:
     let mut rng = Rng::stream(seed, "imagine-cabi", k);
     let n = cfg.chunk;
     let keep = ((n as f64 * cfg.top_k).ceil() as usize).clamp(1, n);
-    let mut out =
-        Transitions { obs_dim: od, act_dim: ad, horizon: Some(vec![]), weight: Some(vec![]), ..Default::default() };
+    let mut out = imagined_table(od, ad);
     let mut st = RolloutStats::empty(2 * n);
     for (branch, forward) in [(0u64, true), (1, false)] {
         let starts: Vec<usize> = (0..n)

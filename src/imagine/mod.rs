@@ -108,13 +108,7 @@ fn chunk(
         });
     }
     let mut alive: Vec<usize> = (0..starts.len()).collect();
-    let mut out = Transitions {
-        obs_dim: od,
-        act_dim: ad,
-        horizon: Some(Vec::new()),
-        weight: Some(Vec::new()),
-        ..Default::default()
-    };
+    let mut out = imagined_table(od, ad);
     let mut st = RolloutStats::empty(starts.len());
     for h in 0..cfg.horizon {
         if alive.is_empty() {
@@ -256,8 +250,7 @@ pub(crate) fn run_waves(
     chunk: impl Fn(u64) -> (Transitions, RolloutStats) + Sync,
 ) -> Result<(Transitions, RolloutStats)> {
     const WAVE: u64 = 8;
-    let mut out =
-        Transitions { obs_dim: od, act_dim: ad, horizon: Some(vec![]), weight: Some(vec![]), ..Default::default() };
+    let mut out = imagined_table(od, ad);
     let mut total = RolloutStats::empty(0);
     let mut next = 0u64;
     let pb = crate::progress::bar(target_rows as u64, "imagine");
@@ -297,6 +290,12 @@ pub(crate) struct ImaginedRow {
     pub step: usize,
     pub domain: crate::data::Domain,
     pub weight: f32,
+}
+
+/// An empty table of imagined rows (`horizon` and `weight` columns present), the one shape
+/// every imagination writes through [`push_imagined`].
+pub(crate) fn imagined_table(od: usize, ad: usize) -> Transitions {
+    Transitions { obs_dim: od, act_dim: ad, horizon: Some(vec![]), weight: Some(vec![]), ..Default::default() }
 }
 
 /// Appends one imagined transition to `out` (which has `horizon` and `weight` columns), the

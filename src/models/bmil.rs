@@ -12,6 +12,7 @@
 //! `scale_coef · (−lv) · e^{lv}` ("entropy" noise; CDG: 40) and the state noise std `e^{lv}`.
 //! Actions are not clipped after sampling (only μ is, to the action bounds), rewards are 0.
 
+use super::gather_rows;
 use crate::error::{Error, Result};
 use crate::nn::dense::{Activation, Dense, DenseGrad};
 use crate::nn::mlp::Mlp;
@@ -318,13 +319,13 @@ impl BackwardModel {
         let (sd, ad) = (self.obs_dim, self.act_dim);
         let (mut ea, mut eo) = (0.0f64, 0.0f64);
         for blk in idx.chunks(4096) {
-            let x = gather(ai, sd, blk);
+            let x = gather_rows(ai, sd, blk);
             let (mu, _) = self.act_net.predict(&x, blk.len());
-            let y = gather(al, ad, blk);
+            let y = gather_rows(al, ad, blk);
             ea += mu.iter().zip(&y).map(|(m, t)| ((m - t) * (m - t)) as f64).sum::<f64>();
-            let x = gather(oi, sd + ad, blk);
+            let x = gather_rows(oi, sd + ad, blk);
             let (mu, _) = self.obs_net.predict(&x, blk.len());
-            let y = gather(ol, sd, blk);
+            let y = gather_rows(ol, sd, blk);
             eo += mu.iter().zip(&y).map(|(m, t)| ((m - t) * (m - t)) as f64).sum::<f64>();
         }
         let n = idx.len().max(1) as f64;
@@ -399,8 +400,8 @@ impl BackwardModel {
                 let hi = if b + 1 == batches { order.len() } else { (b + 1) * cfg.batch };
                 let blk = &order[b * cfg.batch..hi];
                 let rows = blk.len();
-                let (xa, ya) = (gather(ai, sd, blk), gather(al, ad, blk));
-                let (xo, yo) = (gather(&oi, sd + ad, blk), gather(&ol, sd, blk));
+                let (xa, ya) = (gather_rows(ai, sd, blk), gather_rows(al, ad, blk));
+                let (xo, yo) = (gather_rows(&oi, sd + ad, blk), gather_rows(&ol, sd, blk));
                 let ((ga, la), (go, lo)) =
                     rayon::join(|| m.act_net.grad(&xa, &ya, rows), || m.obs_net.grad(&xo, &yo, rows));
                 if !(la + lo).is_finite() {
@@ -528,15 +529,6 @@ impl BackwardModel {
     }
 }
 
-/// Rows `idx` of a `[n, w]` matrix.
-fn gather(x: &[f32], w: usize, idx: &[usize]) -> Vec<f32> {
-    let mut v = Vec::with_capacity(idx.len() * w);
-    for &i in idx {
-        v.extend_from_slice(&x[i * w..(i + 1) * w]);
-    }
-    v
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -578,19 +570,15 @@ mod tests {
         }
     }
 
-    /// On a linear system with a known inverse the fit converges and stops by itself, the
-    /// means are right and the traces step backwards through it.
-    #[test]
-    fn fits_a_linear_backward_system_and_traces_through_it() {
-        let mut r = Rng::new(7);
-        let n = 3000;
+    /// `n` rows of s′ = (s0 + 0.1·s1, s1 + 0.2·a), s ~ N(0, I), a ~ U(−1, 1).
+    fn linear_system(n: usize, seed: u64) -> crate::data::Transitions {
+        let mut r = Rng::new(seed);
         let mut t = crate::data::Transitions { obs_dim: 2, act_dim: 1, ..Default::default() };
         for _ in 0..n {
             let s = [r.normal() as f32, r.normal() as f32];
-            let a = (r.uniform() * 2.0 - 1.0) as f32;
-            let s2 = [s[0] + 0.1 * s[1], s[1] + 0.2 * a];
+            let a = r.range(-1.0, 1.0) as f32;
             t.observations.extend(s);
-            t.next_observations.extend(s2);
+            t.next_observations.extend([s[0] + 0.1 * s[1], s[1] + 0.2 * a]);
             t.actions.push(a);
             t.rewards.push(0.0);
             t.terminals.push(false);
@@ -599,6 +587,14 @@ mod tests {
             t.step.push(0);
             t.domain.push(crate::data::Domain::Target);
         }
+        t
+    }
+
+    /// On a linear system with a known inverse the fit converges and stops by itself, the
+    /// means are right and the traces step backwards through it.
+    #[test]
+    fn fits_a_linear_backward_system_and_traces_through_it() {
+        let t = linear_system(3000, 7);
         let cfg = BmilModelConfig { hidden: 32, max_epochs: 200, ..Default::default() };
         let (m, fit) = BackwardModel::fit(&t, &cfg, 3, None, |_| {}).unwrap();
         assert!(fit.stop_reason.starts_with("no "), "{}", fit.stop_reason);
@@ -621,21 +617,7 @@ mod tests {
     /// model and log as one that never stopped (the epoch cap stands in for the kill).
     #[test]
     fn a_resumed_fit_ends_where_an_uninterrupted_one_does() {
-        let mut r = Rng::new(8);
-        let mut t = crate::data::Transitions { obs_dim: 2, act_dim: 1, ..Default::default() };
-        for _ in 0..600 {
-            let s = [r.normal() as f32, r.normal() as f32];
-            let a = r.range(-1.0, 1.0) as f32;
-            t.observations.extend(s);
-            t.next_observations.extend([s[0] + 0.1 * s[1], s[1] + 0.2 * a]);
-            t.actions.push(a);
-            t.rewards.push(0.0);
-            t.terminals.push(false);
-            t.timeouts.push(false);
-            t.episode.push(0);
-            t.step.push(0);
-            t.domain.push(crate::data::Domain::Target);
-        }
+        let t = linear_system(600, 8);
         let cfg = |e| BmilModelConfig { hidden: 16, max_epochs: e, patience: 100, ..Default::default() };
         let (whole, wf) = BackwardModel::fit(&t, &cfg(6), 2, None, |_| {}).unwrap();
         let dir = tempfile::tempdir().unwrap();

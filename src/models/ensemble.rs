@@ -11,7 +11,7 @@
 //! Members are trained in parallel (rayon), each with single-threaded GEMMs, so results do not
 //! depend on the thread count.
 
-use super::Checkpointing;
+use super::{Checkpointing, gather_rows};
 use crate::error::{Error, Result};
 use crate::nn::dense::{Dense, DenseGrad};
 use crate::nn::safetensors::{self, F32Tensor};
@@ -553,19 +553,12 @@ impl Ensemble {
         shuffle(&mut perm, &mut rng);
         let n_hold = ((n as f64 * self.cfg.holdout_ratio) as usize).min(self.cfg.max_holdout).min(n - 1);
         let (hold_idx, train_idx) = perm.split_at(n_hold);
-        let gather = |idx: &[usize], src: &[f32], d: usize| -> Vec<f32> {
-            let mut v = Vec::with_capacity(idx.len() * d);
-            for &i in idx {
-                v.extend_from_slice(&src[i * d..(i + 1) * d]);
-            }
-            v
-        };
-        let xtr_raw = gather(train_idx, x, inp);
+        let xtr_raw = gather_rows(x, inp, train_idx);
         self.scaler = Scaler::fit(&xtr_raw, inp);
         let xtr = self.scaler.transform(&xtr_raw);
-        let ytr = gather(train_idx, y, out);
-        let xho = self.scaler.transform(&gather(hold_idx, x, inp));
-        let yho = gather(hold_idx, y, out);
+        let ytr = gather_rows(y, out, train_idx);
+        let xho = self.scaler.transform(&gather_rows(x, inp, hold_idx));
+        let yho = gather_rows(y, out, hold_idx);
         let ntr = train_idx.len();
         let target_var = variance(&yho, out);
         // Bootstrap: each member resamples the training split with replacement, once.
@@ -616,8 +609,8 @@ impl Ensemble {
                     .into_par_iter()
                     .map(|m| {
                         let idx = &orders[m][a..b];
-                        let xb = gather(idx, &xtr, inp);
-                        let yb = gather(idx, &ytr, out);
+                        let xb = gather_rows(&xtr, inp, idx);
+                        let yb = gather_rows(&ytr, out, idx);
                         self.member_grad(m, &xb, &yb, b - a)
                     })
                     .collect();

@@ -24,6 +24,15 @@ pub struct Checkpointing<'a> {
     pub every_s: f64,
 }
 
+/// Rows `idx` of a row-major `[n, w]` matrix, in `idx` order (training batches, splits).
+pub(crate) fn gather_rows(x: &[f32], w: usize, idx: &[usize]) -> Vec<f32> {
+    let mut v = Vec::with_capacity(idx.len() * w);
+    for &i in idx {
+        v.extend_from_slice(&x[i * w..(i + 1) * w]);
+    }
+    v
+}
+
 /// Writes a resumable training state: `tensors`, and `meta` as JSON under the `resume` header
 /// key. Via a temp file and a rename, so a kill while saving leaves the previous state; then
 /// records the stage's time so far beside it ([`crate::progress::checkpoint_saved`]). Shared by

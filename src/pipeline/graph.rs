@@ -119,6 +119,26 @@ fn side_cfg(cfg: &PipelineConfig, side: Side) -> &DatasetConfig {
     }
 }
 
+/// Name of BMIL's model stage (in a cell, and for `cari fit-bmil`).
+pub const BMIL_FIT_STAGE: &str = "fit-bmil-backward";
+
+/// The keyed config of BMIL's model stage; `cari fit-bmil` uses it too, so a standalone fit
+/// and a cell's are the same stage.
+pub fn bmil_fit_config(bc: &crate::models::bmil::BmilModelConfig) -> Value {
+    json!({ "model": bc })
+}
+
+/// The keyed config of BMIL's imagine stage (also `cari imagine --noise-scale`). Traces start
+/// from every row, so the row budget and the start weights of other imaginations are not in it.
+pub fn bmil_imagine_config(
+    env: crate::envs::EnvName,
+    horizon: usize,
+    chunk: usize,
+    b: &super::config::BmilConfig,
+) -> Value {
+    json!({ "env": env, "horizon": horizon, "chunk": chunk, "bmil": b })
+}
+
 /// The stages of a cell, in run order.
 pub fn plan(cfg: &PipelineConfig) -> Result<Vec<Planned>> {
     let root = cell_dir(cfg);
@@ -236,14 +256,14 @@ pub fn plan(cfg: &PipelineConfig) -> Result<Vec<Planned>> {
         }
     }
     if let Some(bc) = cfg.bmil_model_config() {
-        let name = "fit-bmil-backward".to_string();
+        let name = BMIL_FIT_STAGE.to_string();
         models.push(root.join(&name).join(super::stages::MODEL_FILE));
         out.push(Planned {
             stage: Stage {
                 dir: root.join(&name),
                 name,
                 inputs: vec![("data".into(), mix_file.clone())],
-                config: json!({ "model": bc }),
+                config: bmil_fit_config(&bc),
                 seed: cfg.seed,
                 version: 1,
             },
@@ -259,11 +279,10 @@ pub fn plan(cfg: &PipelineConfig) -> Result<Vec<Planned>> {
         for (k, p) in policies.iter().enumerate() {
             inputs.push((if k == 0 { "policy".into() } else { format!("policy{}", k + 1) }, p.clone()));
         }
-        let mut config = json!({ "env": cfg.env, "imagine": ic });
-        if let Some(b) = &cfg.bmil {
-            // Traces start from every row: the row budget and the start weights do not apply.
-            config = json!({ "env": cfg.env, "horizon": ic.horizon, "chunk": ic.chunk, "bmil": b });
-        }
+        let mut config = match &cfg.bmil {
+            Some(b) => bmil_imagine_config(cfg.env, ic.horizon, ic.chunk, b),
+            None => json!({ "env": cfg.env, "imagine": ic }),
+        };
         if let Some(c) = &cfg.cabi {
             config["cabi"] = serde_json::to_value(c).expect("json");
         }
