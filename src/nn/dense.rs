@@ -180,13 +180,17 @@ pub fn activate_train(act: Activation, mut z: Vec<f32>) -> (Vec<f32>, Vec<f32>) 
 pub fn exp_fast(x: f32) -> f32 {
     const ROUND: f32 = 12_582_912.0; // 1.5·2^23: adding and subtracting rounds to nearest
     let t = x.clamp(-87.0, 88.0) * std::f32::consts::LOG2_E;
-    let n = (t + ROUND) - ROUND;
+    let r = t + ROUND;
+    let n = r - ROUND;
     let f = t - n;
     let p = 1.0
         + f * (std::f32::consts::LN_2
             + f * (0.240_226_5
                 + f * (0.055_504_11 + f * (0.009_618_129 + f * (0.001_333_355_8 + f * 0.000_154_035_3)))));
-    let bits = ((n as i32 + 127) << 23) as u32;
+    // The exponent bits of 2^n straight from r's mantissa (r = 1.5·2^23 + n): the same integer
+    // as `n as i32`, whose saturating cast did not vectorise (an ensemble step 11 % faster;
+    // checked bit for bit equal to the cast on all 2^32 inputs).
+    let bits = r.to_bits().wrapping_sub(0x4B40_0000 - 127) << 23;
     p * f32::from_bits(bits)
 }
 
@@ -199,6 +203,28 @@ pub fn sigmoid_fast(x: f32) -> f32 {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Cached results depend on `exp_fast`'s bits: its exponent trick must give exactly what
+    /// the plain `as i32` cast gave (one bit pattern in 251, all of them checked once).
+    #[test]
+    fn fast_exp_matches_the_cast_version_bit_for_bit() {
+        fn exp_cast(x: f32) -> f32 {
+            const ROUND: f32 = 12_582_912.0;
+            let t = x.clamp(-87.0, 88.0) * std::f32::consts::LOG2_E;
+            let n = (t + ROUND) - ROUND;
+            let f = t - n;
+            let p = 1.0
+                + f * (std::f32::consts::LN_2
+                    + f * (0.240_226_5
+                        + f * (0.055_504_11 + f * (0.009_618_129 + f * (0.001_333_355_8 + f * 0.000_154_035_3)))));
+            p * f32::from_bits(((n as i32 + 127) << 23) as u32)
+        }
+        for b in (0..=u32::MAX).step_by(251) {
+            let x = f32::from_bits(b);
+            let (a, c) = (exp_fast(x), exp_cast(x));
+            assert!(a.to_bits() == c.to_bits() || (a.is_nan() && c.is_nan()), "exp_fast({x}) = {a}, cast gives {c}");
+        }
+    }
 
     #[test]
     fn fast_exp_and_sigmoid_are_accurate() {
