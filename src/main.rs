@@ -969,25 +969,19 @@ fn run(cli: Cli) -> Result<()> {
                 seed: a.seed,
                 version: 1,
             };
-            match stage.run_resumable(a.force, |tmp, resume| {
+            let outcome = stage.run_resumable(a.force, |tmp, resume| {
                 cari::pipeline::stages::fit_model(&a.data, &mc, a.seed, tmp, Some(resume), a.checkpoint_every_s)
-            })? {
-                Outcome::Skipped => {
-                    println!("{}: up to date (same data, config and seed), nothing to do", a.out.display())
-                }
-                Outcome::Ran(_) => {
-                    let m = cari::pipeline::read_manifest(&a.out.join(cari::pipeline::MANIFEST))?;
-                    println!(
-                        "{}: {} epochs, elites {}, elite holdout MSE {:.5} (target variance {:.5}), {:.1}s",
-                        a.out.display(),
-                        m.metrics["epochs"],
-                        m.metrics["elites"],
-                        m.metrics["elite_holdout_mse"].as_f64().unwrap_or(f64::NAN),
-                        m.metrics["holdout_target_variance"].as_f64().unwrap_or(f64::NAN),
-                        m.wall_s
-                    );
-                }
-            }
+            })?;
+            print_outcome(&a.out, outcome, |m| {
+                format!(
+                    "{} epochs, elites {}, elite holdout MSE {:.5} (target variance {:.5}), {:.1}s",
+                    m.metrics["epochs"],
+                    m.metrics["elites"],
+                    m.metrics["elite_holdout_mse"].as_f64().unwrap_or(f64::NAN),
+                    m.metrics["holdout_target_variance"].as_f64().unwrap_or(f64::NAN),
+                    m.wall_s
+                )
+            })?;
         }
         Cmd::FitBmil(a) => {
             let bc = cari::models::bmil::BmilModelConfig { max_epochs: a.max_epochs, ..Default::default() };
@@ -999,25 +993,19 @@ fn run(cli: Cli) -> Result<()> {
                 seed: a.seed,
                 version: 1,
             };
-            match stage.run_resumable(a.force, |tmp, resume| {
+            let outcome = stage.run_resumable(a.force, |tmp, resume| {
                 cari::pipeline::stages::fit_bmil(&a.data, &bc, a.seed, tmp, Some(resume), a.checkpoint_every_s)
-            })? {
-                Outcome::Skipped => {
-                    println!("{}: up to date (same data, config and seed), nothing to do", a.out.display())
-                }
-                Outcome::Ran(_) => {
-                    let m = cari::pipeline::read_manifest(&a.out.join(cari::pipeline::MANIFEST))?;
-                    println!(
-                        "{}: {} epochs ({}), holdout MSE action {:.5}, state change {:.6}, {:.1}s",
-                        a.out.display(),
-                        m.metrics["epochs"],
-                        m.metrics["stop_reason"].as_str().unwrap_or(""),
-                        m.metrics["final_holdout_act_mse"].as_f64().unwrap_or(f64::NAN),
-                        m.metrics["final_holdout_obs_mse"].as_f64().unwrap_or(f64::NAN),
-                        m.wall_s
-                    );
-                }
-            }
+            })?;
+            print_outcome(&a.out, outcome, |m| {
+                format!(
+                    "{} epochs ({}), holdout MSE action {:.5}, state change {:.6}, {:.1}s",
+                    m.metrics["epochs"],
+                    m.metrics["stop_reason"].as_str().unwrap_or(""),
+                    m.metrics["final_holdout_act_mse"].as_f64().unwrap_or(f64::NAN),
+                    m.metrics["final_holdout_obs_mse"].as_f64().unwrap_or(f64::NAN),
+                    m.wall_s
+                )
+            })?;
         }
         Cmd::FitRolloutPolicy(a) => {
             let cc = cari::models::cvae::CvaeConfig { steps: a.steps, batch: a.batch, ..Default::default() };
@@ -1029,7 +1017,7 @@ fn run(cli: Cli) -> Result<()> {
                 seed: a.seed,
                 version: 1,
             };
-            match stage.run_resumable(a.force, |tmp, resume| {
+            let outcome = stage.run_resumable(a.force, |tmp, resume| {
                 cari::pipeline::stages::fit_rollout_policy(
                     &a.data,
                     a.direction,
@@ -1039,20 +1027,13 @@ fn run(cli: Cli) -> Result<()> {
                     Some(resume),
                     a.checkpoint_every_s,
                 )
-            })? {
-                Outcome::Skipped => println!("{}: up to date, nothing to do", a.out.display()),
-                Outcome::Ran(_) => {
-                    let m = cari::pipeline::read_manifest(&a.out.join(cari::pipeline::MANIFEST))?;
-                    println!(
-                        "{}: {} steps, recon {} -> {}, {:.1}s",
-                        a.out.display(),
-                        a.steps,
-                        m.metrics["first_recon"],
-                        m.metrics["final_recon"],
-                        m.wall_s
-                    );
-                }
-            }
+            })?;
+            print_outcome(&a.out, outcome, |m| {
+                format!(
+                    "{} steps, recon {} -> {}, {:.1}s",
+                    a.steps, m.metrics["first_recon"], m.metrics["final_recon"], m.wall_s
+                )
+            })?;
         }
         Cmd::Imagine(a) if a.noise_scale.is_some() => {
             let model =
@@ -1067,7 +1048,7 @@ fn run(cli: Cli) -> Result<()> {
                 version: 1,
             };
             let footer = graph::provenance(&stage)?;
-            match stage.run(a.force, |tmp| {
+            let outcome = stage.run(a.force, |tmp| {
                 cari::pipeline::stages::imagine_bmil(
                     &a.data,
                     &model,
@@ -1078,19 +1059,15 @@ fn run(cli: Cli) -> Result<()> {
                     tmp,
                     &footer,
                 )
-            })? {
-                Outcome::Skipped => println!("{}: up to date, nothing to do", a.out.display()),
-                Outcome::Ran(_) => {
-                    let m = cari::pipeline::read_manifest(&a.out.join(cari::pipeline::MANIFEST))?;
-                    println!(
-                        "{}: {} trace rows from {} traces, {:.1} % of the actions outside [-1, 1]",
-                        a.out.display(),
-                        m.metrics["rows"],
-                        m.metrics["rollouts"],
-                        100.0 * m.metrics["actions_outside_bounds"].as_f64().unwrap_or(f64::NAN)
-                    );
-                }
-            }
+            })?;
+            print_outcome(&a.out, outcome, |m| {
+                format!(
+                    "{} trace rows from {} traces, {:.1} % of the actions outside [-1, 1]",
+                    m.metrics["rows"],
+                    m.metrics["rollouts"],
+                    100.0 * m.metrics["actions_outside_bounds"].as_f64().unwrap_or(f64::NAN)
+                )
+            })?;
         }
         Cmd::Imagine(a) => {
             let file = |p: &PathBuf, f: &str| if p.is_dir() { p.join(f) } else { p.clone() };
@@ -1116,21 +1093,15 @@ fn run(cli: Cli) -> Result<()> {
                 version: 1,
             };
             let footer = graph::provenance(&stage)?;
-            match stage.run(a.force, |tmp| {
+            let outcome = stage.run(a.force, |tmp| {
                 cari::pipeline::stages::imagine(&a.data, &model, policy.as_deref(), a.env, &ic, a.seed, tmp, &footer)
-            })? {
-                Outcome::Skipped => println!("{}: up to date, nothing to do", a.out.display()),
-                Outcome::Ran(_) => {
-                    let m = cari::pipeline::read_manifest(&a.out.join(cari::pipeline::MANIFEST))?;
-                    println!(
-                        "{}: {} imagined rows, {} rollouts ({} cut short)",
-                        a.out.display(),
-                        m.metrics["rows"],
-                        m.metrics["rollouts"],
-                        m.metrics["cut_short"]
-                    );
-                }
-            }
+            })?;
+            print_outcome(&a.out, outcome, |m| {
+                format!(
+                    "{} imagined rows, {} rollouts ({} cut short)",
+                    m.metrics["rows"], m.metrics["rollouts"], m.metrics["cut_short"]
+                )
+            })?;
         }
         Cmd::Merge(a) => {
             let stage = cari::pipeline::Stage {
@@ -1177,20 +1148,15 @@ fn run(cli: Cli) -> Result<()> {
                     }
                 }
             })?;
-            match outcome {
-                Outcome::Skipped => println!("{}: up to date, nothing to do", a.out.display()),
-                Outcome::Ran(_) => {
-                    let m = cari::pipeline::read_manifest(&a.out.join(cari::pipeline::MANIFEST))?;
-                    println!(
-                        "{}: final normalized score {:.2}, best {:.2} ({} steps, {:.1} steps/s)",
-                        a.out.display(),
-                        m.metrics["final_normalized_score"].as_f64().unwrap_or(f64::NAN),
-                        m.metrics["best_normalized_score"].as_f64().unwrap_or(f64::NAN),
-                        a.steps,
-                        m.metrics["train_steps_per_s"].as_f64().unwrap_or(f64::NAN)
-                    );
-                }
-            }
+            print_outcome(&a.out, outcome, |m| {
+                format!(
+                    "final normalized score {:.2}, best {:.2} ({} steps, {:.1} steps/s)",
+                    m.metrics["final_normalized_score"].as_f64().unwrap_or(f64::NAN),
+                    m.metrics["best_normalized_score"].as_f64().unwrap_or(f64::NAN),
+                    a.steps,
+                    m.metrics["train_steps_per_s"].as_f64().unwrap_or(f64::NAN)
+                )
+            })?;
         }
         Cmd::Study(a) => {
             // `--threads` bounds the whole study (jobs × threads per cell), as it bounds one command.
@@ -1306,7 +1272,7 @@ fn run(cli: Cli) -> Result<()> {
             match stage
                 .run(a.force, |tmp| cari::pipeline::stages::dara_reward(&a.data, &d, a.steps, a.seed, tmp, &footer))?
             {
-                Outcome::Skipped => println!("{}: up to date, nothing to do", a.out.display()),
+                Outcome::Skipped => println!("{}: {UP_TO_DATE}", a.out.display()),
                 Outcome::Ran(_) => println!("{}", a.out.join("data.parquet").display()),
             }
         }
@@ -1399,6 +1365,26 @@ fn run(cli: Cli) -> Result<()> {
                 };
                 println!("  {name:<28} {line}");
             }
+        }
+    }
+    Ok(())
+}
+
+/// What a standalone stage command prints when its stage is up to date.
+const UP_TO_DATE: &str = "up to date (same inputs, config and seed), nothing to do";
+
+/// Prints what a standalone stage command did: [`UP_TO_DATE`], or `<out>: ` and the summary
+/// `line` makes of the new manifest.
+fn print_outcome(
+    out: &std::path::Path,
+    outcome: Outcome,
+    line: impl FnOnce(&cari::pipeline::Manifest) -> String,
+) -> Result<()> {
+    match outcome {
+        Outcome::Skipped => println!("{}: {UP_TO_DATE}", out.display()),
+        Outcome::Ran(_) => {
+            let m = cari::pipeline::read_manifest(&out.join(cari::pipeline::MANIFEST))?;
+            println!("{}: {}", out.display(), line(&m));
         }
     }
     Ok(())
