@@ -203,8 +203,9 @@ pub struct PendingStage {
     /// Why it would run.
     pub why: String,
     /// CPU seconds it should take: the median of the same stage measured at this profile in any
-    /// cell (same robot first), scaled by what an interrupted train stage has left. `None` when
-    /// no cell has run it yet.
+    /// cell (same robot first), scaled by what an interrupted stage has left (a train or CVAE
+    /// stage its steps, a fit the epochs the measured fits took). `None` when no cell has run it
+    /// yet.
     pub est_cpu_s: Option<f64>,
 }
 
@@ -251,7 +252,7 @@ pub fn plan_cells(plan: &StudyPlan, runs_dir: &Path) -> Result<Vec<CellPlan>> {
                         Status::Changed(w) => format!("changed: {}", w.first().map_or("", String::as_str)),
                         Status::Blocked(_) => format!("after {}", waits.join(", ")),
                     };
-                    let mut est = estimate(&costs, robot, &rel);
+                    let mut est = estimate(&costs, robot, &rel, |m| Some(m.cpu_s));
                     // Stages with a fixed step count: say where they resume, and scale the estimate.
                     let steps = match p.task {
                         Task::Train => Some(cfg.budget.train_steps),
@@ -265,12 +266,17 @@ pub fn plan_cells(plan: &StudyPlan, runs_dir: &Path) -> Result<Vec<CellPlan>> {
                         why = format!("resumes at step {step}/{total}");
                         est = est.map(|e| e * (1.0 - step as f64 / total as f64).max(0.0));
                     }
-                    // A fit's length depends on early stopping: say where it resumes, keep the estimate.
+                    // A fit's length depends on early stopping: scale by the epochs the measured
+                    // fits of this stage took (at least one more epoch is left).
                     if matches!(p.task, Task::FitModel(_) | Task::FitBmil)
                         && let Ok(dir) = p.stage.resume_dir()
                         && let Some(epoch) = resumed_epoch(&dir)
                     {
                         why = format!("resumes at epoch {epoch}");
+                        if let Some(total) = estimate(&costs, robot, &rel, |m| m.epochs).filter(|t| *t >= 1.0) {
+                            why = format!("resumes at epoch {epoch}, measured fits took {total:.0}");
+                            est = est.map(|e| e * (total - epoch as f64).max(1.0) / total);
+                        }
                     }
                     pending.push(PendingStage { rel, why, est_cpu_s: est });
                 }
@@ -286,10 +292,19 @@ fn robot_of(variant: &str) -> &str {
     variant.split('-').next().unwrap_or(variant)
 }
 
-/// CPU seconds of every finished stage at `profile`, by (robot, stage dir relative to its seed
-/// dir). Reads `<runs>/<variant>/<profile>/seed*/{stage,method/stage}/manifest.json`.
-fn measured_costs(runs_dir: &Path, profile: &str) -> HashMap<(String, String), Vec<f64>> {
-    let mut out: HashMap<(String, String), Vec<f64>> = HashMap::new();
+/// What one finished stage cost.
+#[derive(Debug, Clone, Copy)]
+struct Measured {
+    /// CPU seconds (all attempts).
+    cpu_s: f64,
+    /// Epochs, for model fits (their manifests' `epochs`).
+    epochs: Option<f64>,
+}
+
+/// Every finished stage at `profile`, by (robot, stage dir relative to its seed dir). Reads
+/// `<runs>/<variant>/<profile>/seed*/{stage,method/stage}/manifest.json`.
+fn measured_costs(runs_dir: &Path, profile: &str) -> HashMap<(String, String), Vec<Measured>> {
+    let mut out: HashMap<(String, String), Vec<Measured>> = HashMap::new();
     let dirs = |p: &Path| -> Vec<PathBuf> {
         std::fs::read_dir(p)
             .map(|r| r.filter_map(|e| e.ok()).map(|e| e.path()).filter(|p| p.is_dir()).collect())
@@ -304,7 +319,10 @@ fn measured_costs(runs_dir: &Path, profile: &str) -> HashMap<(String, String), V
                 let subs = if d.join(MANIFEST).is_file() { vec![d] } else { dirs(&d) };
                 for s in subs {
                     if let (Ok(m), Ok(rel)) = (read_manifest(&s.join(MANIFEST)), s.strip_prefix(&seed)) {
-                        out.entry((robot.clone(), rel.to_string_lossy().into_owned())).or_default().push(m.cpu_s);
+                        let epochs = m.metrics.get("epochs").and_then(|e| e.as_f64());
+                        out.entry((robot.clone(), rel.to_string_lossy().into_owned()))
+                            .or_default()
+                            .push(Measured { cpu_s: m.cpu_s, epochs });
                     }
                 }
             }
@@ -313,9 +331,14 @@ fn measured_costs(runs_dir: &Path, profile: &str) -> HashMap<(String, String), V
     out
 }
 
-/// The median measured cost of `rel`: this robot's, else any robot's, else (for a method's stage
-/// such as `fomi/train`) the same stage of any method.
-fn estimate(costs: &HashMap<(String, String), Vec<f64>>, robot: &str, rel: &str) -> Option<f64> {
+/// The median of `field` over the measured runs of `rel`: this robot's, else any robot's, else
+/// (for a method's stage such as `fomi/train`) the same stage of any method.
+fn estimate(
+    costs: &HashMap<(String, String), Vec<Measured>>,
+    robot: &str,
+    rel: &str,
+    field: impl Fn(&Measured) -> Option<f64>,
+) -> Option<f64> {
     let median = |v: &mut Vec<f64>| {
         v.sort_by(f64::total_cmp);
         v[v.len() / 2]
@@ -332,11 +355,40 @@ fn estimate(costs: &HashMap<(String, String), Vec<f64>>, robot: &str, rel: &str)
                             && Path::new(k).components().count() > 1
                             && Path::new(k).file_name().and_then(|n| n.to_str()) == Some(stage)))
             })
-            .flat_map(|(_, v)| v.iter().copied())
+            .flat_map(|(_, v)| v.iter().filter_map(&field))
             .collect();
         (!v.is_empty()).then(|| median(&mut v))
     };
     pick(true, false)
         .or_else(|| pick(false, false))
         .or_else(|| if nested { pick(true, true).or_else(|| pick(false, true)) } else { None })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn m(cpu_s: f64, epochs: Option<f64>) -> Measured {
+        Measured { cpu_s, epochs }
+    }
+
+    #[test]
+    fn estimates_prefer_the_same_robot_then_any_robot_then_any_method() {
+        let mut c: HashMap<(String, String), Vec<Measured>> = HashMap::new();
+        let k = |r: &str, s: &str| (r.to_string(), s.to_string());
+        c.insert(
+            k("hopper", "fit-model-reverse-plain"),
+            vec![m(100.0, Some(40.0)), m(300.0, Some(60.0)), m(200.0, None)],
+        );
+        c.insert(k("walker2d", "fit-model-reverse-plain"), vec![m(900.0, Some(100.0))]);
+        c.insert(k("walker2d", "romi/train"), vec![m(50.0, None)]);
+        let cpu = |m: &Measured| Some(m.cpu_s);
+        assert_eq!(estimate(&c, "hopper", "fit-model-reverse-plain", cpu), Some(200.0));
+        // Only the runs that have the field count: the median of 40 and 60 epochs is the upper one.
+        assert_eq!(estimate(&c, "hopper", "fit-model-reverse-plain", |m| m.epochs), Some(60.0));
+        assert_eq!(estimate(&c, "walker2d", "fit-model-reverse-plain", |m| m.epochs), Some(100.0));
+        assert_eq!(estimate(&c, "hopper", "romi/train", cpu), Some(50.0), "another robot's");
+        assert_eq!(estimate(&c, "hopper", "fomi/train", cpu), Some(50.0), "another method's train");
+        assert_eq!(estimate(&c, "hopper", "mix", cpu), None, "never measured");
+    }
 }
