@@ -1214,13 +1214,12 @@ fn run(cli: Cli) -> Result<()> {
             }
             // What is left, from the same costing as `--plan` (a few seconds of hashing): the
             // one line that tells a user of a multi-hour study how far it is.
-            if let Ok(cells) = cari::pipeline::study::plan_cells(&plan, &a.runs) {
-                let left: f64 = cells.iter().flat_map(|c| &c.pending).filter_map(|p| p.est_cpu_s).sum();
-                let done = cells.iter().filter(|c| c.pending.is_empty()).count();
+            if let Some(left) = cari::pipeline::study::left(&plan, &a.runs) {
                 tracing::info!(
-                    "study: {} cells, {done} up to date, ~{:.1} core-h of measured stages left (`--plan` lists them)",
-                    cells.len(),
-                    left / 3600.0
+                    "study: {} cells, {} up to date, ~{} of measured stages left (`--plan` lists them)",
+                    left.cells,
+                    left.up_to_date,
+                    cari::pipeline::study::core_time(left.cpu_s)
                 );
             }
             let t0 = std::time::Instant::now();
@@ -1393,11 +1392,7 @@ fn print_outcome(
 /// `cari study --plan`: one line per cell, then the totals a user plans sessions with.
 fn print_study_plan(cells: &[cari::pipeline::study::CellPlan], plan: &cari::pipeline::study::StudyPlan) {
     let hours = |s: f64| s / 3600.0;
-    let cost = |s: f64| match s {
-        s if s < 90.0 => format!("{s:.0} core-s"),
-        s if s < 5400.0 => format!("{:.0} core-min", s / 60.0),
-        s => format!("{:.1} core-h", s / 3600.0),
-    };
+    let cost = cari::pipeline::study::core_time;
     let (mut total, mut unmeasured, mut runs) = (0.0, 0usize, 0usize);
     let done = cells.iter().filter(|c| c.pending.is_empty()).count();
     println!(

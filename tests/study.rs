@@ -36,7 +36,9 @@ fn study_then_report_with_tables_plots_and_the_horizon_ablation() {
     assert!(!t.path("data/runs/hopper-medium/smoke/seed0/mix").exists(), "--plan must not run a stage");
     let out = t.ok(&args);
     assert!(out.contains("study: 2 cells (0 failed)"), "{out}");
-    assert!(out.contains("study: 2 cells, 0 up to date") && out.contains("done in") && out.contains("(2/2)"), "{out}");
+    assert!(out.contains("study: 2 cells, 0 up to date") && out.contains("done in"), "{out}");
+    // Every finished cell says what is left: after the first, cari's train (costed from bcq's).
+    assert!(out.contains("(1/2; ~") && out.contains("(2/2; ~0 core-s of measured stages left)"), "{out}");
     assert!(t.path("data/runs/hopper-medium/smoke/seed0/cari/pipeline.log").is_file());
     // The ablation's cells: the same cell with another horizon lives in `<method>@h<N>/`.
     for h in ["1", "2"] {

@@ -96,10 +96,13 @@ pub fn run(plan: &StudyPlan, runs_dir: &Path) -> Result<Vec<CellOutcome>> {
                         };
                         let cell = cell_name;
                         let wall_s = t0.elapsed().as_secs_f64();
+                        // Costed before taking the lock: a few seconds of hashing.
+                        let rest = left(plan, runs_dir)
+                            .map_or(String::new(), |l| format!("; ~{} of measured stages left", core_time(l.cpu_s)));
                         let mut d = done.lock().expect("lock");
                         let k = d.len() + 1;
                         if ok {
-                            tracing::info!("study: {cell} done in {wall_s:.0} s ({k}/{total})");
+                            tracing::info!("study: {cell} done in {wall_s:.0} s ({k}/{total}{rest})");
                         } else {
                             tracing::error!(
                                 "study: {cell} failed after {wall_s:.0} s ({k}/{total}; log: {})",
@@ -217,6 +220,38 @@ pub struct CellPlan {
     /// What would run for it. A stage shared within a (variant, seed) group (data, models) is
     /// listed under the first method that needs it, as the study runs it once.
     pub pending: Vec<PendingStage>,
+}
+
+/// How far a study is, in one line's numbers.
+#[derive(Debug, Clone, Copy)]
+pub struct Left {
+    /// Cells in the grid.
+    pub cells: usize,
+    /// Cells with nothing left to run.
+    pub up_to_date: usize,
+    /// CPU seconds of the stages left that have been measured somewhere ([`plan_cells`]).
+    pub cpu_s: f64,
+}
+
+/// CPU seconds as a person plans with them: `40 core-s`, `12 core-min`, `3.4 core-h`.
+pub fn core_time(s: f64) -> String {
+    match s.max(0.0) {
+        s if s < 90.0 => format!("{s:.0} core-s"),
+        s if s < 5400.0 => format!("{:.0} core-min", s / 60.0),
+        s => format!("{:.1} core-h", s / 3600.0),
+    }
+}
+
+/// [`plan_cells`] summed: what a user of a multi-hour study wants after every cell. `None` if
+/// the grid's configs do not resolve (the study itself then says why).
+pub fn left(plan: &StudyPlan, runs_dir: &Path) -> Option<Left> {
+    let cells = plan_cells(plan, runs_dir).ok()?;
+    Some(Left {
+        cells: cells.len(),
+        up_to_date: cells.iter().filter(|c| c.pending.is_empty()).count(),
+        // Folded from +0 (an empty f64 sum is −0).
+        cpu_s: cells.iter().flat_map(|c| &c.pending).filter_map(|p| p.est_cpu_s).fold(0.0, |a, b| a + b),
+    })
 }
 
 /// What the study would still run, cell by cell, with measured costs: the plan of a study that
