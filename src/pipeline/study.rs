@@ -55,6 +55,8 @@ pub fn run(plan: &StudyPlan, runs_dir: &Path) -> Result<Vec<CellOutcome>> {
         plan.seeds.iter().flat_map(|s| plan.variants.iter().map(move |v| (v.clone(), *s))).collect();
     let next = AtomicUsize::new(0);
     let done = Mutex::new(Vec::new());
+    // Seconds the last `left` costing took, as f64 bits (0: not yet costed).
+    let left_took = std::sync::atomic::AtomicU64::new(0);
     let total = groups.len() * plan.methods.len();
     let pb = crate::progress::bar(total as u64, "study");
     std::thread::scope(|sc| {
@@ -96,9 +98,17 @@ pub fn run(plan: &StudyPlan, runs_dir: &Path) -> Result<Vec<CellOutcome>> {
                         };
                         let cell = cell_name;
                         let wall_s = t0.elapsed().as_secs_f64();
-                        // Costed before taking the lock: a few seconds of hashing.
-                        let rest = left(plan, runs_dir)
-                            .map_or(String::new(), |l| format!("; ~{} of measured stages left", core_time(l.cpu_s)));
+                        // What is left, costed before taking the lock (a few seconds of hashing on a
+                        // big grid), and only after cells that took ten times that: a rerun of a
+                        // finished study, whose cells take a fraction of a second, stays that fast.
+                        let mut rest = String::new();
+                        if wall_s >= 10.0 * f64::from_bits(left_took.load(Ordering::SeqCst)) {
+                            let t = std::time::Instant::now();
+                            if let Some(l) = left(plan, runs_dir) {
+                                rest = format!("; ~{} of measured stages left", core_time(l.cpu_s));
+                            }
+                            left_took.store(t.elapsed().as_secs_f64().to_bits(), Ordering::SeqCst);
+                        }
                         let mut d = done.lock().expect("lock");
                         let k = d.len() + 1;
                         if ok {
