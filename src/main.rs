@@ -1212,16 +1212,6 @@ fn run(cli: Cli) -> Result<()> {
                 );
                 return Ok(());
             }
-            // What is left, from the same costing as `--plan` (a few seconds of hashing): the
-            // one line that tells a user of a multi-hour study how far it is.
-            if let Some(left) = cari::pipeline::study::left(&plan, &a.runs) {
-                tracing::info!(
-                    "study: {} cells, {} up to date, ~{} of measured stages left (`--plan` lists them)",
-                    left.cells,
-                    left.up_to_date,
-                    cari::pipeline::study::core_time(left.cpu_s)
-                );
-            }
             let t0 = std::time::Instant::now();
             let out = cari::pipeline::study::run(&plan, &a.runs)?;
             let failed: Vec<&cari::pipeline::study::CellOutcome> = out.iter().filter(|c| !c.ok).collect();

@@ -55,8 +55,19 @@ pub fn run(plan: &StudyPlan, runs_dir: &Path) -> Result<Vec<CellOutcome>> {
         plan.seeds.iter().flat_map(|s| plan.variants.iter().map(move |v| (v.clone(), *s))).collect();
     let next = AtomicUsize::new(0);
     let done = Mutex::new(Vec::new());
-    // Seconds the last `left` costing took, as f64 bits (0: not yet costed).
-    let left_took = std::sync::atomic::AtomicU64::new(0);
+    // What is left, from the same costing as `--plan` (a few seconds of hashing): the one line
+    // that tells a user of a multi-hour study how far it is. Its time, as f64 bits, is what the
+    // costing after each cell is weighed against.
+    let t = std::time::Instant::now();
+    if let Some(l) = left(plan, runs_dir) {
+        tracing::info!(
+            "study: {} cells, {} up to date, ~{} of measured stages left (`--plan` lists them)",
+            l.cells,
+            l.up_to_date,
+            core_time(l.cpu_s)
+        );
+    }
+    let left_took = std::sync::atomic::AtomicU64::new(t.elapsed().as_secs_f64().to_bits());
     let total = groups.len() * plan.methods.len();
     let pb = crate::progress::bar(total as u64, "study");
     std::thread::scope(|sc| {
