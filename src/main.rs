@@ -342,6 +342,10 @@ struct StudyArgs {
     /// Report directory.
     #[arg(long, default_value = "report")]
     out: PathBuf,
+    /// Where each finished cell leaves its scores, curve and stage manifests (a few KB, meant
+    /// to be committed); a cell recorded there and current is skipped when its run dir is gone.
+    #[arg(long, default_value = "results")]
+    results: PathBuf,
     /// Run nothing: list what each cell would still run and what it should cost (CPU time
     /// measured in the cells already run at this profile).
     #[arg(long)]
@@ -360,6 +364,9 @@ struct ReportArgs {
     /// Where runs live.
     #[arg(long, default_value = "data/runs")]
     runs: PathBuf,
+    /// Records of finished cells (`cari study` writes them), read for the cells not under RUNS.
+    #[arg(long, default_value = "results")]
+    results: PathBuf,
     /// Report directory.
     #[arg(long, default_value = "report")]
     out: PathBuf,
@@ -1184,6 +1191,7 @@ fn run(cli: Cli) -> Result<()> {
                 },
                 jobs,
                 threads: (cores / jobs).max(1),
+                results: Some(a.results.clone()),
             };
             if a.plan {
                 print_study_plan(&cari::pipeline::study::plan_cells(&plan, &a.runs)?, &plan);
@@ -1222,7 +1230,7 @@ fn run(cli: Cli) -> Result<()> {
                 t0.elapsed().as_secs_f64(),
                 plan.threads
             );
-            let cells = cari::report::collect(&a.runs, &a.profile)?;
+            let cells = cari::report::collect_all(&a.runs, &a.results, &a.profile)?;
             let rows = cari::report::write(&cells, &a.profile, &a.out)?;
             println!("report: {} rows -> {}", rows.len(), a.out.join("table1.md").display());
             if !failed.is_empty() {
@@ -1233,7 +1241,7 @@ fn run(cli: Cli) -> Result<()> {
             }
         }
         Cmd::Report(a) => {
-            let cells = cari::report::collect(&a.runs, &a.profile)?;
+            let cells = cari::report::collect_all(&a.runs, &a.results, &a.profile)?;
             let rows = cari::report::write(&cells, &a.profile, &a.out)?;
             let stale = cells.iter().filter(|c| c.stale.is_some()).count();
             if stale > 0 {
@@ -1386,14 +1394,22 @@ fn print_study_plan(cells: &[cari::pipeline::study::CellPlan], plan: &cari::pipe
     let (mut total, mut unmeasured, mut runs) = (0.0, 0usize, 0usize);
     let done = cells.iter().filter(|c| c.pending.is_empty()).count();
     println!(
-        "study plan ({}): {} variants x {} methods x {} seeds = {} cells, {done} up to date",
+        "study plan ({}): {} variants x {} methods x {} seeds = {} cells, {done} up to date{}",
         plan.profile,
         plan.variants.len(),
         plan.methods.len(),
         plan.seeds.len(),
-        cells.len()
+        cells.len(),
+        match cells.iter().filter(|c| c.recorded.is_some()).count() {
+            0 => String::new(),
+            n => format!(" ({n} from records)"),
+        }
     );
     for c in cells {
+        if let Some(r) = &c.recorded {
+            println!("  {:<36} recorded in {}", c.cell, r.display());
+            continue;
+        }
         if c.pending.is_empty() {
             println!("  {:<36} up to date", c.cell);
             continue;

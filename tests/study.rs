@@ -126,6 +126,63 @@ fn study_then_report_with_tables_plots_and_the_horizon_ablation() {
     let svg = std::fs::read_to_string(t.path("report/curves/hopper-medium.svg")).unwrap();
     assert!(svg.contains("<svg") && svg.contains("cari") && svg.contains("bcq"), "legend names the methods");
 
+    // Records: the study left each cell's scores, curve and manifests in results/ (the cell
+    // the Slurm task ran has none). Without the run dirs (a fresh clone), the report reads the
+    // same numbers from them, the plan and the study count them as done, and a changed config
+    // makes them stale.
+    let rec = |m: &str| t.path(&format!("results/smoke/hopper-medium/seed0/{m}"));
+    for m in ["bcq", "cari"] {
+        assert!(rec(m).join("record.json").is_file() && rec(m).join("curve.csv").is_file(), "{m}");
+    }
+    assert!(!t.path("results/smoke/hopper-medium/seed1").exists(), "only the study records");
+    let r: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(rec("cari").join("record.json")).unwrap()).unwrap();
+    let dirs: Vec<&str> =
+        r["chain"].as_array().unwrap().iter().map(|c| c["manifest"]["stage"].as_str().unwrap()).collect();
+    assert!(dirs[0] == "train" && dirs.contains(&"mix") && dirs.contains(&"imagine"), "{dirs:?}");
+    let cells_of = |csv: &str| {
+        t.py_code(&format!(
+            "import polars as pl; d = pl.read_csv('{csv}').filter(pl.col('tag').is_null() & (pl.col('seed') == 0)).sort('method'); print(d.select('method', 'final_score', 'last_score', 'best_score').rows(), d['source'].to_list())"
+        ))
+    };
+    let from_runs = cells_of("report/cells.csv");
+    std::fs::rename(t.path("data/runs"), t.path("data/runs-away")).unwrap();
+    let mut imp = std::fs::File::create(t.path("old-cells.csv")).unwrap();
+    use std::io::Write;
+    writeln!(imp, "variant,method,tag,seed,final_score,last_score,best_score,final_episode_length,wall_s,cpu_s,stale")
+        .unwrap();
+    writeln!(imp, "hopper-medium,bcq,,1,12.5,11.0,20.25,,30.0,29.0,false").unwrap();
+    drop(imp);
+    let script = root().join("scripts/import-report-cells.py");
+    let o = std::process::Command::new("python3")
+        .args([script.to_str().unwrap(), "old-cells.csv", "smoke", "a test's import"])
+        .current_dir(t.path(""))
+        .output()
+        .unwrap();
+    assert!(String::from_utf8_lossy(&o.stdout).contains("1 records imported"), "{o:?}");
+    t.ok(&["report", "--profile", "smoke", "--out", "report-rec"]);
+    let from_records = cells_of("report-rec/cells.csv");
+    assert_eq!(
+        from_runs.replace("'run', 'run'", "'record', 'record'"),
+        from_records,
+        "the records give the runs' numbers"
+    );
+    let md = std::fs::read_to_string(t.path("report-rec/table1.md")).unwrap();
+    assert!(md.contains("2 come from `results/` records") && md.contains("1 were imported"), "{md}");
+    let plan = t.ok(&plan_args);
+    assert!(plan.contains("2 cells, 2 up to date (2 from records)"), "{plan}");
+    assert!(plan.contains("recorded in results/smoke/hopper-medium/seed0/bcq"), "{plan}");
+    let again = t.ok(&args);
+    assert!(again.contains("recorded in results/smoke/hopper-medium/seed0/cari (current), skipped"), "{again}");
+    assert!(!t.path("data/runs/hopper-medium/smoke/seed0/cari").exists(), "a recorded cell runs nothing");
+    let mut changed = plan_args.clone();
+    changed.extend(["--set", "budget.train_steps=150"]);
+    let plan = t.ok(&changed);
+    assert!(plan.contains("2 cells, 0 up to date") && plan.contains("left: 2 cells"), "{plan}");
+    let _ = std::fs::remove_dir_all(t.path("data/runs")); // nothing ran: nothing was made
+    std::fs::remove_dir_all(t.path("results/smoke/hopper-medium/seed1")).unwrap();
+    std::fs::rename(t.path("data/runs-away"), t.path("data/runs")).unwrap();
+
     // New target data for seed 0 (only the datasets are rebuilt): its two cells are now
     // superseded; the report lists them apart and keeps them out of the table.
     let mut remix =

@@ -20,6 +20,7 @@ pub const MANIFEST: &str = "manifest.json";
 
 pub mod config;
 pub mod graph;
+pub mod record;
 pub mod stages;
 pub mod study;
 
@@ -258,7 +259,7 @@ impl Stage {
     }
 
     /// Human-readable reasons why `m` differs from the current stage.
-    fn diff(&self, m: &Manifest, inputs: &[InputRecord]) -> Vec<String> {
+    pub(crate) fn diff(&self, m: &Manifest, inputs: &[InputRecord]) -> Vec<String> {
         let mut why = Vec::new();
         if m.code_version != self.code_version() {
             why.push(format!("code version changed: {} -> {}", m.code_version, self.code_version()));

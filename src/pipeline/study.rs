@@ -6,6 +6,7 @@
 
 use super::config::{ConfigRequest, resolve};
 use super::graph::{self, Task};
+use super::record::{self, Verdict};
 use super::{MANIFEST, Status, read_manifest, stages::resumed_epoch, stages::resumed_step};
 use crate::error::{Error, Result};
 use std::collections::{HashMap, HashSet};
@@ -32,6 +33,54 @@ pub struct StudyPlan {
     pub jobs: usize,
     /// Threads per cell.
     pub threads: usize,
+    /// Where finished cells are recorded (`results/`, see [`super::record`]); `None` records
+    /// nothing and skips nothing on a record's account.
+    pub results: Option<PathBuf>,
+}
+
+impl StudyPlan {
+    /// The resolved config of one cell.
+    fn cell_config(&self, variant: &str, method: &str, seed: u64) -> Result<super::config::PipelineConfig> {
+        let req = ConfigRequest {
+            dir: self.config_dir.clone(),
+            env: variant.to_string(),
+            profile: self.profile.clone(),
+            method: method.to_string(),
+            seed,
+            overrides: self.overrides.clone(),
+        };
+        Ok(resolve(&req)?.0)
+    }
+
+    /// The record standing in for a cell whose train stage is not in the runs dir: a current
+    /// one, or one imported without a chain. With the train stage here the cell's pipeline
+    /// decides (it is up to date in a fraction of a second, or it reruns what changed), and
+    /// a stale record is replaced when the cell finishes.
+    fn standing_record(&self, cfg: &super::config::PipelineConfig) -> Option<(PathBuf, Verdict)> {
+        let results = self.results.as_ref()?;
+        let method_dir = cfg.method_dir();
+        if graph::cell_dir(cfg).join(&method_dir).join("train").join(MANIFEST).is_file() {
+            return None;
+        }
+        let dir = record::record_dir(results, &self.profile, &cfg_variant(cfg), cfg.seed, &method_dir);
+        let rec = record::read(&dir).ok()?;
+        match record::verdict(&rec, cfg) {
+            Ok(v @ (Verdict::Current | Verdict::Imported)) => Some((dir, v)),
+            Ok(Verdict::Stale(why)) => {
+                tracing::info!("{}: stale ({why}); the cell reruns", dir.display());
+                None
+            }
+            Err(e) => {
+                tracing::warn!("{}: cannot check it ({e}); the cell reruns", dir.display());
+                None
+            }
+        }
+    }
+}
+
+/// `<env>-<level>` of a resolved cell.
+fn cfg_variant(cfg: &super::config::PipelineConfig) -> String {
+    format!("{}-{}", cfg.env.as_str(), cfg.level.as_str())
 }
 
 /// One cell's outcome.
@@ -78,9 +127,22 @@ pub fn run(plan: &StudyPlan, runs_dir: &Path) -> Result<Vec<CellOutcome>> {
                     let Some((variant, seed)) = groups.get(g) else { break };
                     for m in &plan.methods {
                         let dir = runs_dir.join(variant).join(&plan.profile).join(format!("seed{seed}")).join(m);
-                        let _ = std::fs::create_dir_all(&dir);
                         let log = dir.join("pipeline.log");
                         let cell_name = format!("{variant}/{m}/seed{seed}");
+                        let cfg = plan.cell_config(variant, m, *seed).ok();
+                        if let Some((rdir, v)) = cfg.as_ref().and_then(|c| plan.standing_record(c)) {
+                            let mut d = done.lock().expect("lock");
+                            let k = d.len() + 1;
+                            let how = if v == Verdict::Imported { "imported, unchecked" } else { "current" };
+                            tracing::info!(
+                                "study: {cell_name} recorded in {} ({how}), skipped ({k}/{total})",
+                                rdir.display()
+                            );
+                            pb.inc(1);
+                            d.push(CellOutcome { cell: cell_name, ok: true, wall_s: 0.0, log });
+                            continue;
+                        }
+                        let _ = std::fs::create_dir_all(&dir);
                         let t0 = std::time::Instant::now();
                         let mut cmd = std::process::Command::new(&exe);
                         cmd.args(["--threads", &plan.threads.to_string(), "pipeline", "--env", variant, "--method", m])
@@ -109,6 +171,18 @@ pub fn run(plan: &StudyPlan, runs_dir: &Path) -> Result<Vec<CellOutcome>> {
                         };
                         let cell = cell_name;
                         let wall_s = t0.elapsed().as_secs_f64();
+                        // The few kilobytes of the cell that outlive its run dir (`results/`).
+                        let mut ok = ok;
+                        if ok && let (Some(results), Some(cfg)) = (&plan.results, &cfg) {
+                            let seed_dir = graph::cell_dir(cfg);
+                            match record::write(results, &plan.profile, variant, *seed, &seed_dir, &cfg.method_dir()) {
+                                Ok(r) => tracing::debug!("study: {cell} recorded in {}", r.display()),
+                                Err(e) => {
+                                    tracing::error!("study: {cell} finished but its record failed: {e}");
+                                    ok = false;
+                                }
+                            }
+                        }
                         // What is left, costed before taking the lock (a few seconds of hashing on a
                         // big grid), and only after cells that took ten times that: a rerun of a
                         // finished study, whose cells take a fraction of a second, stays that fast.
@@ -241,6 +315,8 @@ pub struct CellPlan {
     /// What would run for it. A stage shared within a (variant, seed) group (data, models) is
     /// listed under the first method that needs it, as the study runs it once.
     pub pending: Vec<PendingStage>,
+    /// The `results/` record that stands in for the cell, when one does (nothing pending).
+    pub recorded: Option<PathBuf>,
 }
 
 /// How far a study is, in one line's numbers.
@@ -278,7 +354,7 @@ pub fn left(plan: &StudyPlan, runs_dir: &Path) -> Option<Left> {
 /// What the study would still run, cell by cell, with measured costs: the plan of a study that
 /// spans sessions (a `local` grid is ~20 core-hours), without running anything.
 pub fn plan_cells(plan: &StudyPlan, runs_dir: &Path) -> Result<Vec<CellPlan>> {
-    let costs = measured_costs(runs_dir, &plan.profile);
+    let costs = measured_costs(runs_dir, plan.results.as_deref(), &plan.profile);
     let mut out = Vec::new();
     for seed in &plan.seeds {
         for variant in &plan.variants {
@@ -295,6 +371,14 @@ pub fn plan_cells(plan: &StudyPlan, runs_dir: &Path) -> Result<Vec<CellPlan>> {
                 };
                 let (cfg, _) = resolve(&req)?;
                 let seed_dir = graph::cell_dir(&cfg);
+                if let Some((dir, _)) = plan.standing_record(&cfg) {
+                    out.push(CellPlan {
+                        cell: format!("{variant}/{m}/seed{seed}"),
+                        pending: vec![],
+                        recorded: Some(dir),
+                    });
+                    continue;
+                }
                 let mut pending = Vec::new();
                 for (p, st, waits) in graph::status_planned(&cfg)? {
                     if (st == Status::UpToDate && waits.is_empty()) || !counted.insert(p.stage.dir.clone()) {
@@ -336,7 +420,7 @@ pub fn plan_cells(plan: &StudyPlan, runs_dir: &Path) -> Result<Vec<CellPlan>> {
                     }
                     pending.push(PendingStage { rel, why, est_cpu_s: est });
                 }
-                out.push(CellPlan { cell: format!("{variant}/{m}/seed{seed}"), pending });
+                out.push(CellPlan { cell: format!("{variant}/{m}/seed{seed}"), pending, recorded: None });
             }
         }
     }
@@ -358,9 +442,18 @@ struct Measured {
 }
 
 /// Every finished stage at `profile`, by (robot, stage dir relative to its seed dir). Reads
-/// `<runs>/<variant>/<profile>/seed*/{stage,method/stage}/manifest.json`.
-fn measured_costs(runs_dir: &Path, profile: &str) -> HashMap<(String, String), Vec<Measured>> {
+/// `<runs>/<variant>/<profile>/seed*/{stage,method/stage}/manifest.json`, then the chains of the
+/// `results/` records (each stage once: a stage in both counts by its key once), so a fresh
+/// clone of a study that spans sessions costs what is left from what has run.
+fn measured_costs(runs_dir: &Path, results: Option<&Path>, profile: &str) -> HashMap<(String, String), Vec<Measured>> {
     let mut out: HashMap<(String, String), Vec<Measured>> = HashMap::new();
+    let mut seen: HashSet<String> = HashSet::new();
+    let mut add = |robot: &str, rel: String, m: &super::Manifest| {
+        if seen.insert(m.key.clone()) {
+            let epochs = m.metrics.get("epochs").and_then(|e| e.as_f64());
+            out.entry((robot.to_string(), rel)).or_default().push(Measured { cpu_s: m.cpu_s, epochs });
+        }
+    };
     let dirs = |p: &Path| -> Vec<PathBuf> {
         std::fs::read_dir(p)
             .map(|r| r.filter_map(|e| e.ok()).map(|e| e.path()).filter(|p| p.is_dir()).collect())
@@ -375,12 +468,16 @@ fn measured_costs(runs_dir: &Path, profile: &str) -> HashMap<(String, String), V
                 let subs = if d.join(MANIFEST).is_file() { vec![d] } else { dirs(&d) };
                 for s in subs {
                     if let (Ok(m), Ok(rel)) = (read_manifest(&s.join(MANIFEST)), s.strip_prefix(&seed)) {
-                        let epochs = m.metrics.get("epochs").and_then(|e| e.as_f64());
-                        out.entry((robot.clone(), rel.to_string_lossy().into_owned()))
-                            .or_default()
-                            .push(Measured { cpu_s: m.cpu_s, epochs });
+                        add(&robot, rel.to_string_lossy().into_owned(), &m);
                     }
                 }
+            }
+        }
+    }
+    if let Some(results) = results {
+        for (_, r) in record::all(results, profile).unwrap_or_default() {
+            for c in &r.chain {
+                add(robot_of(&r.variant), c.dir.clone(), &c.manifest);
             }
         }
     }

@@ -7,7 +7,8 @@
 pub mod plot;
 
 use crate::error::{Error, IoContext, Result};
-use crate::pipeline::{MANIFEST, Manifest, hash_input, read_manifest};
+use crate::pipeline::record::{self, Record, chain as upstream, stage_dir_of};
+use crate::pipeline::{MANIFEST, Manifest, hash_input};
 use serde::Serialize;
 use std::collections::{BTreeMap, BTreeSet};
 use std::fmt::Write as _;
@@ -86,7 +87,7 @@ pub struct StageTime {
 pub const LAST_EVALS: usize = 3;
 
 /// Mean of the last `LAST_EVALS` values of a curve (NaN if it is empty).
-fn last_mean(curve: &[(u64, f64)]) -> f64 {
+pub(crate) fn last_mean(curve: &[(u64, f64)]) -> f64 {
     let tail = &curve[curve.len().saturating_sub(LAST_EVALS)..];
     if tail.is_empty() { f64::NAN } else { tail.iter().map(|x| x.1).sum::<f64>() / tail.len() as f64 }
 }
@@ -119,6 +120,50 @@ pub struct Cell {
     /// Why the cell is superseded, if it is: a stage of its chain read an input that has been
     /// rebuilt since (new target data, say). Such cells stay out of the table and the plots.
     pub stale: Option<String>,
+    /// Where the numbers come from: the run dir, or a `results/` record of a cell whose run
+    /// dir is not here (a fresh clone, another machine).
+    pub source: Source,
+}
+
+/// Where a [`Cell`] was read.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Source {
+    /// `<runs>/…/train/`.
+    Run,
+    /// `results/…/record.json` with its chain of manifests.
+    Record,
+    /// `results/…/record.json` imported without a chain (see `Record::imported`).
+    Imported,
+}
+
+impl Cell {
+    /// A cell from its record: the recorded numbers, the curve when the record has one.
+    pub fn from_record(dir: &Path, r: &Record) -> Cell {
+        let curve_text = std::fs::read_to_string(dir.join(record::CURVE)).unwrap_or_default();
+        let stages = if r.chain.is_empty() {
+            vec![StageTime { stage: "(all, imported)".into(), wall_s: r.wall_s, cpu_s: r.cpu_s }]
+        } else {
+            r.chain
+                .iter()
+                .map(|c| StageTime { stage: c.dir.clone(), wall_s: c.manifest.wall_s, cpu_s: c.manifest.cpu_s })
+                .collect()
+        };
+        Cell {
+            variant: r.variant.clone(),
+            method: r.method().to_string(),
+            tag: r.tag().map(str::to_string),
+            seed: r.seed,
+            final_score: r.final_score,
+            best_score: r.best_score,
+            last_score: r.last_score,
+            stages,
+            curve: curve_column(&curve_text, "normalized_score"),
+            final_length: r.final_length.unwrap_or(f64::NAN),
+            stale: record::stale_inputs(r),
+            source: if r.chain.is_empty() { Source::Imported } else { Source::Record },
+        }
+    }
 }
 
 impl Cell {
@@ -130,34 +175,6 @@ impl Cell {
     pub fn cpu_s(&self) -> f64 {
         self.stages.iter().map(|s| s.cpu_s).sum()
     }
-}
-
-fn stage_dir_of(p: &Path) -> Option<PathBuf> {
-    if p.join(MANIFEST).is_file() {
-        return Some(p.to_path_buf());
-    }
-    let parent = p.parent()?;
-    parent.join(MANIFEST).is_file().then(|| parent.to_path_buf())
-}
-
-/// The train stage and every stage upstream of it (following manifest inputs).
-fn upstream(train_dir: &Path) -> Result<Vec<(PathBuf, Manifest)>> {
-    let mut seen = BTreeSet::new();
-    let mut todo = vec![train_dir.to_path_buf()];
-    let mut out = Vec::new();
-    while let Some(d) = todo.pop() {
-        if !seen.insert(d.clone()) {
-            continue;
-        }
-        let m = read_manifest(&d.join(MANIFEST))?;
-        for i in &m.inputs {
-            if let Some(s) = stage_dir_of(&i.path) {
-                todo.push(s);
-            }
-        }
-        out.push((d, m));
-    }
-    Ok(out)
 }
 
 /// The hash an input of a stage would have now: from the producing stage's manifest (already
@@ -199,7 +216,7 @@ fn stale_reason(
 }
 
 /// (step, value of `column`) for every row of a `curve.csv`'s text; empty if the column is absent.
-fn curve_column(text: &str, column: &str) -> Vec<(u64, f64)> {
+pub(crate) fn curve_column(text: &str, column: &str) -> Vec<(u64, f64)> {
     let mut lines = text.lines();
     let Some(head) = lines.next() else { return vec![] };
     let Some(col) = head.split(',').position(|c| c == column) else { return vec![] };
@@ -209,6 +226,22 @@ fn curve_column(text: &str, column: &str) -> Vec<(u64, f64)> {
             Some((v.first()?.parse().ok()?, v.get(col)?.parse().ok()?))
         })
         .collect()
+}
+
+/// Every finished cell of `profile`: those under `runs`, then the `results/` records of the
+/// cells that are not there (a fresh clone, another machine). A run dir that is here speaks for
+/// its cell, superseded or not. Superseded cells are marked (`Cell::stale`).
+pub fn collect_all(runs: &Path, results: &Path, profile: &str) -> Result<Vec<Cell>> {
+    let recs = record::all(results, profile)?;
+    let mut cells = if runs.is_dir() || recs.is_empty() { collect(runs, profile)? } else { Vec::new() };
+    for (dir, r) in &recs {
+        let c = Cell::from_record(dir, r);
+        let same = |x: &Cell| x.variant == c.variant && x.method == c.method && x.tag == c.tag && x.seed == c.seed;
+        if !cells.iter().any(same) {
+            cells.push(c);
+        }
+    }
+    Ok(cells)
 }
 
 /// Finds every finished cell of `profile` under `runs`, marking superseded ones (`Cell::stale`).
@@ -273,6 +306,7 @@ pub fn collect(runs: &Path, profile: &str) -> Result<Vec<Cell>> {
                     curve,
                     final_length: curve_column(&curve_text, "length_mean").last().map_or(f64::NAN, |x| x.1),
                     stale: stale_reason(&chain, &sdir, &mut external),
+                    source: Source::Run,
                 });
             }
         }
@@ -413,6 +447,18 @@ pub fn write(all: &[Cell], profile: &str, out: &Path) -> Result<Vec<Row>> {
          so compare orderings, not values.\n",
         seeds
     );
+    let from = |s: Source| cells.iter().filter(|c| c.source == s).count();
+    let (recorded, imported) = (from(Source::Record), from(Source::Imported));
+    if recorded + imported > 0 {
+        let _ = writeln!(
+            md,
+            "Of these {} cells, {recorded} come from `results/` records (run dir not here; scores, curve and \
+             the manifests of every stage, checked against the inputs here) and {imported} were imported \
+             without manifests, unchecked (their `record.json` says from where; `cells.csv` has a `source` \
+             column).\n",
+            cells.len()
+        );
+    }
     let last_title = format!("Mean of the last {LAST_EVALS} evaluations (steadier than the final one)");
     let tables: [(&str, RowScore); 3] = [
         ("Final score (last evaluation)", |r| (r.final_mean, r.final_std)),
@@ -582,12 +628,12 @@ pub fn write(all: &[Cell], profile: &str, out: &Path) -> Result<Vec<Row>> {
     let p = out.join("table1.csv");
     crate::data::parquet::atomic_write(&p, |tmp| std::fs::write(tmp, csv.as_bytes()).at(tmp))?;
     let mut cc = String::from(
-        "variant,method,tag,seed,final_score,last_score,best_score,final_episode_length,wall_s,cpu_s,stale\n",
+        "variant,method,tag,seed,final_score,last_score,best_score,final_episode_length,wall_s,cpu_s,stale,source\n",
     );
     for c in all {
         let _ = writeln!(
             cc,
-            "{},{},{},{},{:.4},{:.4},{:.4},{},{:.1},{:.1},{}",
+            "{},{},{},{},{:.4},{:.4},{:.4},{},{:.1},{:.1},{},{}",
             c.variant,
             c.method,
             c.tag.clone().unwrap_or_default(),
@@ -598,7 +644,12 @@ pub fn write(all: &[Cell], profile: &str, out: &Path) -> Result<Vec<Row>> {
             if c.final_length.is_finite() { format!("{:.1}", c.final_length) } else { String::new() },
             c.wall_s(),
             c.cpu_s(),
-            c.stale.is_some()
+            c.stale.is_some(),
+            match c.source {
+                Source::Run => "run",
+                Source::Record => "record",
+                Source::Imported => "imported",
+            }
         );
     }
     let p = out.join("cells.csv");
@@ -625,6 +676,7 @@ mod tests {
             curve: vec![],
             final_length: f64::NAN,
             stale: None,
+            source: Source::Run,
         }
     }
 

@@ -1,0 +1,320 @@
+//! Results that outlive the run directory. A finished study cell's models and imagined data are
+//! gigabytes and live under the git-ignored `data/runs/`; what the report needs of it is a few
+//! kilobytes: its scores, its learning curve, and the manifests of the train stage and every
+//! stage upstream of it (keys, input and output hashes, times). `cari study` writes those to
+//! `results/<profile>/<variant>/seed<k>/<method>/` (`record.json` + `curve.csv`), a directory
+//! meant to be committed, so a fresh clone reports, costs and skips the cells a multi-session
+//! study has already run (the `local` grid is ≈ 35 core-hours).
+//!
+//! A record is *current* for a cell when every stage of its chain has the key the cell's stages
+//! would have now: the same code versions, config, seed, and inputs, where an input made by a
+//! stage of the chain is taken at its recorded output hash and any other input (behaviour
+//! checkpoints, HDF5 files) is hashed as it is now. Stages are deterministic, so a current
+//! record holds exactly what rerunning the cell would produce.
+
+use super::config::PipelineConfig;
+use super::graph::{self, Task};
+use super::{GIT_COMMIT, InputRecord, MANIFEST, Manifest, hash_input, read_manifest};
+use crate::error::{Error, IoContext, Result};
+use serde::{Deserialize, Serialize};
+use std::collections::BTreeSet;
+use std::path::{Path, PathBuf};
+
+/// File name of a record.
+pub const RECORD: &str = "record.json";
+/// Layout version of `record.json`.
+pub const RECORD_VERSION: u32 = 1;
+/// The learning curve beside it (the train stage's `curve.csv`, byte for byte).
+pub const CURVE: &str = "curve.csv";
+
+/// One stage of a recorded chain.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ChainStage {
+    /// Stage dir relative to the seed dir: `mix`, `cari/train`.
+    pub dir: String,
+    /// Its manifest as it was when the cell finished.
+    pub manifest: Manifest,
+}
+
+/// What a finished cell leaves in `results/`.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Record {
+    /// Layout version.
+    pub record_version: u32,
+    /// Profile (`local`).
+    pub profile: String,
+    /// `<env>-<level>`.
+    pub variant: String,
+    /// The method's dir in the cell: `cari`, or `cari@h3` for a tagged run.
+    pub method_dir: String,
+    /// Seed.
+    pub seed: u64,
+    /// The cell's seed dir when it ran (`data/runs/hopper-medium/local/seed0`): the chain's
+    /// manifests name their inputs by paths under it.
+    pub seed_dir: PathBuf,
+    /// Final normalized score (the train manifest's `final_normalized_score`).
+    pub final_score: f64,
+    /// Mean normalized score of the last `report::LAST_EVALS` evaluations.
+    pub last_score: f64,
+    /// Best normalized score over the evaluations.
+    pub best_score: f64,
+    /// Mean episode length at the last evaluation, when the curve has it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub final_length: Option<f64>,
+    /// Wall seconds of the chain's stages.
+    pub wall_s: f64,
+    /// CPU seconds of the chain's stages.
+    pub cpu_s: f64,
+    /// Git commit of the binary that wrote the record.
+    pub recorded_by: String,
+    /// The train stage first, then every stage upstream of it. Empty only for an imported
+    /// record.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub chain: Vec<ChainStage>,
+    /// Where an imported record's numbers come from, for results whose run directory was lost
+    /// before records existed: such a record has no chain, so nothing can check it, and it says
+    /// so wherever it is used.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub imported: Option<String>,
+}
+
+impl Record {
+    /// The method, without a run tag.
+    pub fn method(&self) -> &str {
+        self.method_dir.split_once('@').map_or(self.method_dir.as_str(), |(m, _)| m)
+    }
+    /// The run tag (`cari@h3` → `h3`), if any.
+    pub fn tag(&self) -> Option<&str> {
+        self.method_dir.split_once('@').map(|(_, t)| t)
+    }
+}
+
+/// Where the record of a cell lives.
+pub fn record_dir(results: &Path, profile: &str, variant: &str, seed: u64, method_dir: &str) -> PathBuf {
+    results.join(profile).join(variant).join(format!("seed{seed}")).join(method_dir)
+}
+
+/// The stage dir a path belongs to: the path itself or its parent, whichever has a manifest.
+pub(crate) fn stage_dir_of(p: &Path) -> Option<PathBuf> {
+    if p.join(MANIFEST).is_file() {
+        return Some(p.to_path_buf());
+    }
+    let parent = p.parent()?;
+    parent.join(MANIFEST).is_file().then(|| parent.to_path_buf())
+}
+
+/// The train stage and every stage upstream of it (following manifest inputs), train first.
+pub fn chain(train_dir: &Path) -> Result<Vec<(PathBuf, Manifest)>> {
+    let mut seen = BTreeSet::new();
+    let mut todo = vec![train_dir.to_path_buf()];
+    let mut out = Vec::new();
+    while let Some(d) = todo.pop() {
+        if !seen.insert(d.clone()) {
+            continue;
+        }
+        let m = read_manifest(&d.join(MANIFEST))?;
+        for i in &m.inputs {
+            if let Some(s) = stage_dir_of(&i.path) {
+                todo.push(s);
+            }
+        }
+        out.push((d, m));
+    }
+    Ok(out)
+}
+
+/// Writes the record of the finished cell `<seed_dir>/<method_dir>` (atomically: a temp dir
+/// renamed over the old record) and returns its dir.
+pub fn write(
+    results: &Path,
+    profile: &str,
+    variant: &str,
+    seed: u64,
+    seed_dir: &Path,
+    method_dir: &str,
+) -> Result<PathBuf> {
+    let train = seed_dir.join(method_dir).join("train");
+    let stages = chain(&train)?;
+    let curve_path = train.join(CURVE);
+    let curve = std::fs::read_to_string(&curve_path).at(&curve_path)?;
+    let scores = crate::report::curve_column(&curve, "normalized_score");
+    let m = &stages[0].1;
+    let num = |k: &str| m.metrics.get(k).and_then(|v| v.as_f64()).unwrap_or(f64::NAN);
+    let rec = Record {
+        record_version: RECORD_VERSION,
+        profile: profile.into(),
+        variant: variant.into(),
+        method_dir: method_dir.into(),
+        seed,
+        seed_dir: seed_dir.to_path_buf(),
+        final_score: num("final_normalized_score"),
+        last_score: crate::report::last_mean(&scores),
+        best_score: num("best_normalized_score"),
+        final_length: crate::report::curve_column(&curve, "length_mean").last().map(|x| x.1),
+        wall_s: stages.iter().map(|(_, m)| m.wall_s).sum(),
+        cpu_s: stages.iter().map(|(_, m)| m.cpu_s).sum(),
+        recorded_by: GIT_COMMIT.into(),
+        chain: stages
+            .iter()
+            .map(|(d, m)| ChainStage {
+                dir: d.strip_prefix(seed_dir).unwrap_or(d).to_string_lossy().into_owned(),
+                manifest: m.clone(),
+            })
+            .collect(),
+        imported: None,
+    };
+    for (what, v) in [("final", rec.final_score), ("last", rec.last_score), ("best", rec.best_score)] {
+        if !v.is_finite() {
+            return Err(Error::Invalid(format!("{}: no finite {what} score to record ({v})", train.display())));
+        }
+    }
+    let dir = record_dir(results, profile, variant, seed, method_dir);
+    let json = serde_json::to_string_pretty(&rec).map_err(|e| Error::Invalid(e.to_string()))?;
+    write_dir(&dir, &[(RECORD, json.as_bytes()), (CURVE, curve.as_bytes())])?;
+    Ok(dir)
+}
+
+/// Writes `files` into `dir` through a temp dir beside it, replacing what was there.
+pub(crate) fn write_dir(dir: &Path, files: &[(&str, &[u8])]) -> Result<()> {
+    let parent = dir.parent().unwrap_or(Path::new("."));
+    std::fs::create_dir_all(parent).at(parent)?;
+    let name = dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+    let tmp = parent.join(format!(".{name}.tmp-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&tmp);
+    std::fs::create_dir_all(&tmp).at(&tmp)?;
+    for (f, bytes) in files {
+        let p = tmp.join(f);
+        std::fs::write(&p, bytes).at(&p)?;
+    }
+    if dir.exists() {
+        std::fs::remove_dir_all(dir).at(dir)?;
+    }
+    std::fs::rename(&tmp, dir).at(dir)
+}
+
+/// Reads the record in `dir`.
+pub fn read(dir: &Path) -> Result<Record> {
+    let p = dir.join(RECORD);
+    let s = std::fs::read_to_string(&p).at(&p)?;
+    let r: Record =
+        serde_json::from_str(&s).map_err(|e| Error::Invalid(format!("{}: bad record: {e}", p.display())))?;
+    if r.record_version != RECORD_VERSION {
+        return Err(Error::Invalid(format!(
+            "{}: record_version {} (this cari reads {RECORD_VERSION})",
+            p.display(),
+            r.record_version
+        )));
+    }
+    Ok(r)
+}
+
+/// Every record of `profile` under `results` (none if the dir does not exist), sorted by path.
+pub fn all(results: &Path, profile: &str) -> Result<Vec<(PathBuf, Record)>> {
+    let sub = |p: &Path| -> Vec<PathBuf> {
+        let mut v: Vec<PathBuf> = std::fs::read_dir(p)
+            .map(|r| r.filter_map(|e| e.ok()).map(|e| e.path()).filter(|p| p.is_dir()).collect())
+            .unwrap_or_default();
+        v.sort();
+        v
+    };
+    let mut out = Vec::new();
+    for v in sub(&results.join(profile)) {
+        for s in sub(&v) {
+            for m in sub(&s) {
+                if m.join(RECORD).is_file() {
+                    out.push((m.clone(), read(&m)?));
+                }
+            }
+        }
+    }
+    Ok(out)
+}
+
+/// How a record stands against the cell it records.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Verdict {
+    /// Every stage of its chain has the key it would have now.
+    Current,
+    /// Imported without a chain: taken as it is (its `imported` says from where).
+    Imported,
+    /// Why it no longer describes the cell.
+    Stale(String),
+}
+
+/// The recorded hash of `path` if a stage of the chain made it: the stage's `output_hash` for
+/// its dir, an output file's blake3 for a file in it. `None` for a path outside the chain.
+fn chain_hash(rec: &Record, seed_dir: &Path, path: &Path) -> Option<String> {
+    let rel = path.strip_prefix(seed_dir).ok()?;
+    rec.chain.iter().find_map(|c| {
+        let rest = rel.strip_prefix(&c.dir).ok()?;
+        if rest.as_os_str().is_empty() {
+            return Some(c.manifest.output_hash.clone());
+        }
+        let rest = rest.to_str()?;
+        c.manifest.outputs.iter().find(|o| o.path == rest).map(|o| o.blake3.clone())
+    })
+}
+
+/// Checks a record against the cell `cfg` describes (see the module doc for what *current*
+/// means). Hashes only the inputs from outside the chain; runs nothing.
+pub fn verdict(rec: &Record, cfg: &PipelineConfig) -> Result<Verdict> {
+    if rec.imported.is_some() && rec.chain.is_empty() {
+        return Ok(Verdict::Imported);
+    }
+    let seed_dir = graph::cell_dir(cfg);
+    let planned = graph::plan(cfg)?;
+    let train = planned
+        .iter()
+        .find(|p| matches!(p.task, Task::Train))
+        .ok_or_else(|| Error::Invalid(format!("{}: the cell has no train stage", seed_dir.display())))?;
+    let rel = |p: &Path| p.strip_prefix(&seed_dir).unwrap_or(p).to_string_lossy().into_owned();
+    if rec.chain.first().map(|c| c.dir.as_str()) != Some(rel(&train.stage.dir).as_str()) {
+        return Ok(Verdict::Stale(format!("it records `{}`, not this cell's train stage", rec.method_dir)));
+    }
+    for c in &rec.chain {
+        let Some(p) = planned.iter().find(|p| rel(&p.stage.dir) == c.dir) else {
+            return Ok(Verdict::Stale(format!("stage `{}` is no longer part of the cell", c.dir)));
+        };
+        let mut inputs = Vec::new();
+        for (label, path) in &p.stage.inputs {
+            let hash = match chain_hash(rec, &seed_dir, path) {
+                Some(h) => h,
+                None => match hash_input(path) {
+                    Ok(h) => h,
+                    Err(_) => {
+                        return Ok(Verdict::Stale(format!(
+                            "`{}` reads `{label}` ({}), which is neither recorded nor here",
+                            c.dir,
+                            path.display()
+                        )));
+                    }
+                },
+            };
+            inputs.push(InputRecord { label: label.clone(), path: path.clone(), hash });
+        }
+        if p.stage.key(&inputs) != c.manifest.key {
+            let why = p.stage.diff(&c.manifest, &inputs);
+            return Ok(Verdict::Stale(format!("`{}`: {}", c.dir, why.join("; "))));
+        }
+    }
+    Ok(Verdict::Current)
+}
+
+/// Why a record's numbers no longer hold without a config at hand (what `cari report` checks):
+/// an input from outside the chain (a behaviour checkpoint, an HDF5 file) that differs now.
+/// `None` for an imported record, which has nothing to check.
+pub fn stale_inputs(rec: &Record) -> Option<String> {
+    for c in &rec.chain {
+        for i in &c.manifest.inputs {
+            if chain_hash(rec, &rec.seed_dir, &i.path).is_some() {
+                continue;
+            }
+            if hash_input(&i.path).ok().as_deref() != Some(i.hash.as_str()) {
+                return Some(format!("`{}` was built from an older `{}` ({})", c.dir, i.label, i.path.display()));
+            }
+        }
+    }
+    None
+}
