@@ -318,3 +318,69 @@ pub fn stale_inputs(rec: &Record) -> Option<String> {
     }
     None
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::pipeline::{MANIFEST_VERSION, OutputRecord};
+    use serde_json::json;
+
+    fn manifest(stage: &str, output_hash: &str, files: &[(&str, &str)]) -> Manifest {
+        Manifest {
+            manifest_version: MANIFEST_VERSION,
+            stage: stage.into(),
+            key: format!("key-{stage}"),
+            code_version: "test".into(),
+            git_commit: "test".into(),
+            seed: 0,
+            inputs: vec![],
+            config: json!({}),
+            outputs: files
+                .iter()
+                .map(|(p, h)| OutputRecord { path: p.to_string(), bytes: 1, blake3: h.to_string() })
+                .collect(),
+            output_hash: output_hash.into(),
+            metrics: json!({}),
+            wall_s: 1.0,
+            cpu_s: 1.0,
+            peak_rss_mib: 1.0,
+        }
+    }
+
+    #[test]
+    fn chain_hashes_come_from_the_recorded_stage_that_made_the_path() {
+        let seed_dir = PathBuf::from("data/runs/hopper-medium/local/seed0");
+        let rec = Record {
+            record_version: RECORD_VERSION,
+            profile: "local".into(),
+            variant: "hopper-medium".into(),
+            method_dir: "cari@h3".into(),
+            seed: 0,
+            seed_dir: seed_dir.clone(),
+            final_score: 1.0,
+            last_score: 1.0,
+            best_score: 1.0,
+            final_length: None,
+            wall_s: 2.0,
+            cpu_s: 2.0,
+            recorded_by: "test".into(),
+            chain: vec![
+                ChainStage { dir: "mix".into(), manifest: manifest("mix", "mixhash", &[("data.parquet", "filehash")]) },
+                ChainStage { dir: "fit-model-reverse-context".into(), manifest: manifest("fit-model", "ctxhash", &[]) },
+            ],
+            imported: None,
+        };
+        assert_eq!((rec.method(), rec.tag()), ("cari", Some("h3")));
+        let h = |p: &str| chain_hash(&rec, &seed_dir, &seed_dir.join(p));
+        assert_eq!(h("mix").as_deref(), Some("mixhash"), "a stage dir: its output hash");
+        assert_eq!(h("mix/data.parquet").as_deref(), Some("filehash"), "a file in it: the file's hash");
+        assert_eq!(h("mix/other.parquet"), None, "not one of its outputs");
+        assert_eq!(h("fit-model-reverse"), None, "a name prefix is not a path prefix");
+        assert_eq!(h("fit-model-reverse-context").as_deref(), Some("ctxhash"));
+        assert_eq!(chain_hash(&rec, &seed_dir, Path::new("data/behavior/hopper-original")), None, "outside the cell");
+        // What the file holds reads back as it was written.
+        let back: Record = serde_json::from_str(&serde_json::to_string(&rec).unwrap()).unwrap();
+        assert_eq!(back.chain.len(), 2);
+        assert_eq!(back.chain[0].manifest.outputs, rec.chain[0].manifest.outputs);
+    }
+}
