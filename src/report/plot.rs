@@ -154,7 +154,7 @@ where
         .draw()
         .map_err(perr)?;
     for (name, pts) in series {
-        let c = colour(name.split('@').next().unwrap_or(name));
+        let c = colour(name.split(['@', ' ']).next().unwrap_or(name));
         let mut upper: Vec<(f64, f64)> = pts.iter().map(|(x, m, s)| (*x, m + s)).collect();
         let lower: Vec<(f64, f64)> = pts.iter().rev().map(|(x, m, s)| (*x, m - s)).collect();
         upper.extend(lower);
@@ -171,15 +171,21 @@ where
 /// `curves/<variant>.{svg,png}`: one line per method (mean over seeds) with a ±std band.
 pub fn curves(cells: &[Cell], variants: &[String], methods: &[&str], out: &Path) -> Result<()> {
     for v in variants {
+        let of_v: Vec<&Cell> = cells.iter().filter(|c| &c.variant == v && c.tag.is_none()).collect();
+        // Imported cells have scores but no curve: each line says how many seeds it averages.
+        let with_curve = of_v.iter().filter(|c| !c.curve.is_empty()).count();
         let series: Series = methods
             .iter()
             .filter_map(|m| {
-                let cs: Vec<&Cell> =
-                    cells.iter().filter(|c| &c.variant == v && c.method == *m && c.tag.is_none()).collect();
-                (!cs.is_empty()).then(|| (m.to_string(), band(&cs)))
+                let cs: Vec<&Cell> = of_v.iter().copied().filter(|c| c.method == *m && !c.curve.is_empty()).collect();
+                (!cs.is_empty()).then(|| (format!("{m} (n={})", cs.len()), band(&cs)))
             })
             .collect();
-        let title = format!("{v}: learning curves (target dynamics)");
+        let title = if with_curve < of_v.len() {
+            format!("{v}: learning curves, {with_curve} of {} cells (the rest imported without one)", of_v.len())
+        } else {
+            format!("{v}: learning curves (target dynamics)")
+        };
         both(
             &out.join("curves").join(v),
             |a| draw_lines(a, &title, "gradient steps", &series),
