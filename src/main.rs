@@ -133,6 +133,21 @@ enum Cmd {
     Predict(PredictArgs),
 }
 
+/// What every standalone stage command takes: where its stage dir goes, the seed of its random
+/// streams, and whether to rerun it although its cache key matches.
+#[derive(Args, Debug)]
+struct StageArgs {
+    /// Output directory (a stage dir).
+    #[arg(long)]
+    out: PathBuf,
+    /// Seed.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Rerun even if up to date.
+    #[arg(long)]
+    force: bool,
+}
+
 #[derive(Args, Debug)]
 struct FitModelArgs {
     /// Training table (cari schema).
@@ -144,9 +159,8 @@ struct FitModelArgs {
     /// Context head: `linear` is CARI's (reverse models only).
     #[arg(long, value_enum, default_value = "none")]
     context: cari::models::ensemble::Context,
-    /// Output directory (a stage dir).
-    #[arg(long)]
-    out: PathBuf,
+    #[command(flatten)]
+    stage: StageArgs,
     /// Epoch cap (early stopping: 5 epochs without a >1% holdout gain).
     #[arg(long, default_value_t = 1000)]
     max_epochs: usize,
@@ -165,12 +179,6 @@ struct FitModelArgs {
     /// Hidden width of every layer (default 200; CABI: 400).
     #[arg(long)]
     hidden: Option<usize>,
-    /// Seed.
-    #[arg(long, default_value_t = 0)]
-    seed: u64,
-    /// Refit even if up to date.
-    #[arg(long)]
-    force: bool,
     /// Save the training state at most this often (seconds; 0 = every epoch): a killed fit
     /// resumes from the last save and ends with the same model.
     #[arg(long, default_value_t = cari::pipeline::stages::FIT_CHECKPOINT_S)]
@@ -185,21 +193,14 @@ struct FitPolicyArgs {
     /// Which rollouts the policy serves.
     #[arg(long, value_enum)]
     direction: cari::models::fit::Direction,
-    /// Output directory (a stage dir).
-    #[arg(long)]
-    out: PathBuf,
+    #[command(flatten)]
+    stage: StageArgs,
     /// Gradient steps (ROMI: 500000).
     #[arg(long, default_value_t = 500_000)]
     steps: usize,
     /// Batch size.
     #[arg(long, default_value_t = 100)]
     batch: usize,
-    /// Seed.
-    #[arg(long, default_value_t = 0)]
-    seed: u64,
-    /// Refit even if up to date.
-    #[arg(long)]
-    force: bool,
     /// Save the training state at most this often (seconds; 0 = every step): a killed fit
     /// resumes from the last save and ends with the same policy.
     #[arg(long, default_value_t = cari::pipeline::stages::FIT_CHECKPOINT_S)]
@@ -211,18 +212,11 @@ struct FitBmilArgs {
     /// Training table (cari schema).
     #[arg(long)]
     data: PathBuf,
-    /// Output directory (a stage dir).
-    #[arg(long)]
-    out: PathBuf,
+    #[command(flatten)]
+    stage: StageArgs,
     /// Epoch cap (convergence: more than 3 epochs without a 0.1 % holdout gain).
     #[arg(long, default_value_t = 1000)]
     max_epochs: usize,
-    /// Seed.
-    #[arg(long, default_value_t = 0)]
-    seed: u64,
-    /// Refit even if up to date.
-    #[arg(long)]
-    force: bool,
     /// Save the training state at most this often (seconds; 0 = every epoch).
     #[arg(long, default_value_t = cari::pipeline::stages::FIT_CHECKPOINT_S)]
     checkpoint_every_s: f64,
@@ -260,15 +254,8 @@ struct ImagineArgs {
     /// Clip imagined velocities to the observation space (±10), as the env does.
     #[arg(long)]
     clip_obs: bool,
-    /// Output directory (a stage dir).
-    #[arg(long)]
-    out: PathBuf,
-    /// Seed.
-    #[arg(long, default_value_t = 0)]
-    seed: u64,
-    /// Rerun even if up to date.
-    #[arg(long)]
-    force: bool,
+    #[command(flatten)]
+    stage: StageArgs,
 }
 
 use cari::pipeline::config::Algo;
@@ -302,15 +289,8 @@ struct TrainArgs {
     /// BC only: BMIL's trace schedule up to this length (0 = all imagined rows from the start).
     #[arg(long, default_value_t = 0)]
     max_trace: usize,
-    /// Output directory (a stage dir).
-    #[arg(long)]
-    out: PathBuf,
-    /// Seed.
-    #[arg(long, default_value_t = 0)]
-    seed: u64,
-    /// Retrain even if up to date.
-    #[arg(long)]
-    force: bool,
+    #[command(flatten)]
+    stage: StageArgs,
 }
 
 #[derive(Args, Debug)]
@@ -377,9 +357,8 @@ struct DaraArgs {
     /// The mixed table (source and target rows).
     #[arg(long)]
     data: PathBuf,
-    /// Output directory (a stage dir).
-    #[arg(long)]
-    out: PathBuf,
+    #[command(flatten)]
+    stage: StageArgs,
     /// Penalty weight η.
     #[arg(long, default_value_t = 0.1)]
     eta: f32,
@@ -392,12 +371,6 @@ struct DaraArgs {
     /// Classifier gradient steps.
     #[arg(long, default_value_t = 10_000)]
     steps: usize,
-    /// Seed.
-    #[arg(long, default_value_t = 0)]
-    seed: u64,
-    /// Rerun even if up to date.
-    #[arg(long)]
-    force: bool,
 }
 
 #[derive(Subcommand, Debug)]
@@ -970,16 +943,16 @@ fn run(cli: Cli) -> Result<()> {
             };
             let stage = cari::pipeline::Stage {
                 name: format!("fit-model-{}", mc.label()),
-                dir: a.out.clone(),
+                dir: a.stage.out.clone(),
                 inputs: vec![("data".into(), a.data.clone())],
                 config: serde_json::to_value(&mc)?,
-                seed: a.seed,
+                seed: a.stage.seed,
                 version: 1,
             };
-            let outcome = stage.run_resumable(a.force, |tmp, resume| {
-                cari::pipeline::stages::fit_model(&a.data, &mc, a.seed, tmp, Some(resume), a.checkpoint_every_s)
+            let outcome = stage.run_resumable(a.stage.force, |tmp, resume| {
+                cari::pipeline::stages::fit_model(&a.data, &mc, a.stage.seed, tmp, Some(resume), a.checkpoint_every_s)
             })?;
-            print_outcome(&a.out, outcome, |m| {
+            print_outcome(&a.stage.out, outcome, |m| {
                 format!(
                     "{} epochs, elites {}, elite holdout MSE {:.5} (target variance {:.5}), {:.1}s",
                     m.metrics["epochs"],
@@ -994,16 +967,16 @@ fn run(cli: Cli) -> Result<()> {
             let bc = cari::models::bmil::BmilModelConfig { max_epochs: a.max_epochs, ..Default::default() };
             let stage = cari::pipeline::Stage {
                 name: graph::BMIL_FIT_STAGE.into(),
-                dir: a.out.clone(),
+                dir: a.stage.out.clone(),
                 inputs: vec![("data".into(), a.data.clone())],
                 config: graph::bmil_fit_config(&bc),
-                seed: a.seed,
+                seed: a.stage.seed,
                 version: 1,
             };
-            let outcome = stage.run_resumable(a.force, |tmp, resume| {
-                cari::pipeline::stages::fit_bmil(&a.data, &bc, a.seed, tmp, Some(resume), a.checkpoint_every_s)
+            let outcome = stage.run_resumable(a.stage.force, |tmp, resume| {
+                cari::pipeline::stages::fit_bmil(&a.data, &bc, a.stage.seed, tmp, Some(resume), a.checkpoint_every_s)
             })?;
-            print_outcome(&a.out, outcome, |m| {
+            print_outcome(&a.stage.out, outcome, |m| {
                 format!(
                     "{} epochs ({}), holdout MSE action {:.5}, state change {:.6}, {:.1}s",
                     m.metrics["epochs"],
@@ -1018,24 +991,24 @@ fn run(cli: Cli) -> Result<()> {
             let cc = cari::models::cvae::CvaeConfig { steps: a.steps, batch: a.batch, ..Default::default() };
             let stage = cari::pipeline::Stage {
                 name: format!("fit-rollout-policy-{}", a.direction.as_str()),
-                dir: a.out.clone(),
+                dir: a.stage.out.clone(),
                 inputs: vec![("data".into(), a.data.clone())],
                 config: json!({ "direction": a.direction, "cvae": cc }),
-                seed: a.seed,
+                seed: a.stage.seed,
                 version: 1,
             };
-            let outcome = stage.run_resumable(a.force, |tmp, resume| {
+            let outcome = stage.run_resumable(a.stage.force, |tmp, resume| {
                 cari::pipeline::stages::fit_rollout_policy(
                     &a.data,
                     a.direction,
                     &cc,
-                    a.seed,
+                    a.stage.seed,
                     tmp,
                     Some(resume),
                     a.checkpoint_every_s,
                 )
             })?;
-            print_outcome(&a.out, outcome, |m| {
+            print_outcome(&a.stage.out, outcome, |m| {
                 format!(
                     "{} steps, recon {} -> {}, {:.1}s",
                     a.steps, m.metrics["first_recon"], m.metrics["final_recon"], m.wall_s
@@ -1048,26 +1021,26 @@ fn run(cli: Cli) -> Result<()> {
             let b = cari::pipeline::config::BmilConfig { noise_scale: a.noise_scale.expect("checked") };
             let stage = cari::pipeline::Stage {
                 name: "imagine".into(),
-                dir: a.out.clone(),
+                dir: a.stage.out.clone(),
                 inputs: vec![("data".to_string(), a.data.clone()), ("model".to_string(), model.clone())],
                 config: graph::bmil_imagine_config(a.env, a.horizon, a.chunk, &b),
-                seed: a.seed,
+                seed: a.stage.seed,
                 version: 1,
             };
             let footer = graph::provenance(&stage)?;
-            let outcome = stage.run(a.force, |tmp| {
+            let outcome = stage.run(a.stage.force, |tmp| {
                 cari::pipeline::stages::imagine_bmil(
                     &a.data,
                     &model,
                     a.horizon,
                     a.chunk,
                     b.noise_scale,
-                    a.seed,
+                    a.stage.seed,
                     tmp,
                     &footer,
                 )
             })?;
-            print_outcome(&a.out, outcome, |m| {
+            print_outcome(&a.stage.out, outcome, |m| {
                 format!(
                     "{} trace rows from {} traces, {:.1} % of the actions outside [-1, 1]",
                     m.metrics["rows"],
@@ -1093,17 +1066,26 @@ fn run(cli: Cli) -> Result<()> {
             }
             let stage = cari::pipeline::Stage {
                 name: "imagine".into(),
-                dir: a.out.clone(),
+                dir: a.stage.out.clone(),
                 inputs,
                 config: json!({ "env": a.env, "imagine": ic }),
-                seed: a.seed,
+                seed: a.stage.seed,
                 version: 1,
             };
             let footer = graph::provenance(&stage)?;
-            let outcome = stage.run(a.force, |tmp| {
-                cari::pipeline::stages::imagine(&a.data, &model, policy.as_deref(), a.env, &ic, a.seed, tmp, &footer)
+            let outcome = stage.run(a.stage.force, |tmp| {
+                cari::pipeline::stages::imagine(
+                    &a.data,
+                    &model,
+                    policy.as_deref(),
+                    a.env,
+                    &ic,
+                    a.stage.seed,
+                    tmp,
+                    &footer,
+                )
             })?;
-            print_outcome(&a.out, outcome, |m| {
+            print_outcome(&a.stage.out, outcome, |m| {
                 format!(
                     "{} imagined rows, {} rollouts ({} cut short)",
                     m.metrics["rows"], m.metrics["rollouts"], m.metrics["cut_short"]
@@ -1135,27 +1117,29 @@ fn run(cli: Cli) -> Result<()> {
             };
             let stage = cari::pipeline::Stage {
                 name: "train".into(),
-                dir: a.out.clone(),
+                dir: a.stage.out.clone(),
                 inputs: vec![("data".into(), a.data.clone())],
                 config: match a.algo {
                     Algo::Bcq => json!({ "algo": "bcq", "env": a.env, "bcq": cfg, "budget": budget }),
                     Algo::Bc => json!({ "algo": "bc", "env": a.env, "budget": budget, "max_trace": a.max_trace }),
                 },
-                seed: a.seed,
+                seed: a.stage.seed,
                 version: 1,
             };
             let bc = cari::agents::bc::BcConfig::default();
             let max_trace = (a.max_trace > 0).then_some(a.max_trace);
-            let outcome = stage.run_resumable(a.force, |tmp, resume| {
+            let outcome = stage.run_resumable(a.stage.force, |tmp, resume| {
                 let r = Some(resume);
                 match a.algo {
-                    Algo::Bcq => cari::pipeline::stages::train_bcq(&a.data, None, a.env, &cfg, &budget, a.seed, tmp, r),
+                    Algo::Bcq => {
+                        cari::pipeline::stages::train_bcq(&a.data, None, a.env, &cfg, &budget, a.stage.seed, tmp, r)
+                    }
                     Algo::Bc => {
-                        cari::pipeline::stages::train_bc(&a.data, a.env, &bc, &budget, max_trace, a.seed, tmp, r)
+                        cari::pipeline::stages::train_bc(&a.data, a.env, &bc, &budget, max_trace, a.stage.seed, tmp, r)
                     }
                 }
             })?;
-            print_outcome(&a.out, outcome, |m| {
+            print_outcome(&a.stage.out, outcome, |m| {
                 format!(
                     "final normalized score {:.2}, best {:.2} ({} steps, {:.1} steps/s)",
                     m.metrics["final_normalized_score"].as_f64().unwrap_or(f64::NAN),
@@ -1259,18 +1243,18 @@ fn run(cli: Cli) -> Result<()> {
                 cari::pipeline::config::DaraConfig { eta: a.eta, clip: a.clip, noise_std: a.noise_std, hidden: 256 };
             let stage = cari::pipeline::Stage {
                 name: "dara-reward".into(),
-                dir: a.out.clone(),
+                dir: a.stage.out.clone(),
                 inputs: vec![("data".into(), a.data.clone())],
                 config: json!({ "dara": d, "steps": a.steps }),
-                seed: a.seed,
+                seed: a.stage.seed,
                 version: 1,
             };
             let footer = cari::pipeline::graph::provenance(&stage)?;
-            match stage
-                .run(a.force, |tmp| cari::pipeline::stages::dara_reward(&a.data, &d, a.steps, a.seed, tmp, &footer))?
-            {
-                Outcome::Skipped => println!("{}: {UP_TO_DATE}", a.out.display()),
-                Outcome::Ran(_) => println!("{}", a.out.join("data.parquet").display()),
+            match stage.run(a.stage.force, |tmp| {
+                cari::pipeline::stages::dara_reward(&a.data, &d, a.steps, a.stage.seed, tmp, &footer)
+            })? {
+                Outcome::Skipped => println!("{}: {UP_TO_DATE}", a.stage.out.display()),
+                Outcome::Ran(_) => println!("{}", a.stage.out.join("data.parquet").display()),
             }
         }
         Cmd::Behavior(BehaviorCmd::Train(a)) => {
