@@ -463,7 +463,7 @@ enum ModelCmd {
 
 #[derive(Args, Debug)]
 struct CheckArgs {
-    /// Fitted model: model.safetensors or its stage dir.
+    /// Fitted model: model.safetensors or its stage dir (an ensemble, or BMIL's backward model).
     #[arg(long)]
     model: PathBuf,
     /// Data (cari schema; qpos/qvel enable re-simulation).
@@ -1298,14 +1298,9 @@ fn run(cli: Cli) -> Result<()> {
             println!("{}", serde_json::to_string_pretty(&ev)?);
         }
         Cmd::Model(ModelCmd::Check(a)) => {
+            use cari::models::fit::Direction;
             let path =
                 if a.model.is_dir() { a.model.join(cari::pipeline::stages::MODEL_FILE) } else { a.model.clone() };
-            let (model, meta) = cari::models::Ensemble::load(&path)?;
-            let direction = if meta.get("direction").map(String::as_str) == Some("reverse") {
-                cari::models::fit::Direction::Reverse
-            } else {
-                cari::models::fit::Direction::Forward
-            };
             let t = parquet::read_table(&a.data)?;
             let mut sims = vec![(Domain::Target, EnvModel::new(a.env, &Dynamics::default())?)];
             if t.domain.contains(&Domain::Source) {
@@ -1317,7 +1312,21 @@ fn run(cli: Cli) -> Result<()> {
                 })?;
                 sims.push((Domain::Source, EnvModel::new(a.env, &Dynamics::from_file(p)?)?));
             }
-            let r = cari::models::check::check(&model, direction, &t, &sims, a.rows, a.horizon, a.seed)?;
+            // A BMIL backward model (`cari fit-bmil`) is checked as the reverse model it is.
+            let (direction, r) = match cari::models::bmil::BackwardModel::load(&path) {
+                Ok((m, _)) => {
+                    (Direction::Reverse, cari::models::check::check_bmil(&m, &t, &sims, a.rows, a.horizon, a.seed)?)
+                }
+                Err(_) => {
+                    let (model, meta) = cari::models::Ensemble::load(&path)?;
+                    let direction = if meta.get("direction").map(String::as_str) == Some("reverse") {
+                        Direction::Reverse
+                    } else {
+                        Direction::Forward
+                    };
+                    (direction, cari::models::check::check(&model, direction, &t, &sims, a.rows, a.horizon, a.seed)?)
+                }
+            };
             println!(
                 "{}",
                 serde_json::to_string_pretty(&json!({ "model": path, "direction": direction, "domains": r }))?

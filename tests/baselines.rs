@@ -78,6 +78,19 @@ fn cabi_bmil_and_dara_run_from_data_to_score() {
     // trace schedule.
     let out = run(&t, "bmil");
     assert!(out.contains("fit-bmil-backward: running"), "{out}");
+    // Its backward model against the simulator, as check-model does for the ensembles: no
+    // reward head, an action MSE for its s′ → a net, and the predicted previous state re-simulated
+    // (the recorded one sets the floor).
+    let ck: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(cell.join("check-bmil-backward/check.json")).unwrap()).unwrap();
+    let doms = ck["domains"].as_array().unwrap();
+    assert_eq!((ck["direction"].as_str(), doms.len()), (Some("reverse"), 2), "{ck}");
+    for d in doms {
+        let f = |k: &str| d[k].as_f64().unwrap_or(f64::NAN);
+        assert!(f("one_step_mse") > 0.0 && f("action_mse") > 0.0 && d.get("reward_mse").is_none(), "{d}");
+        assert!(f("resim_mse") >= f("resim_mse_true_state") && f("resim_mse_true_state") >= 0.0, "{d}");
+        assert!(!d["multi_step_mse"].as_array().unwrap().is_empty(), "{d}");
+    }
     let im = manifest(&t, "bmil/imagine/manifest.json");
     assert_eq!(
         im["metrics"]["rows_per_horizon_step"],
@@ -109,6 +122,22 @@ fn cabi_bmil_and_dara_run_from_data_to_score() {
     t.ok(&["fit-bmil", "--data", &mix, "--out", "alone/fit", "--max-epochs", &epochs]);
     let same = |a: &str, b: &str| std::fs::read(t.path(a)).unwrap() == std::fs::read(cell.join(b)).unwrap();
     assert!(same("alone/fit/model.safetensors", "fit-bmil-backward/model.safetensors"));
+    // `cari model check` takes the BMIL model too and gives the stage's numbers.
+    std::fs::write(t.path("shift.toml"), "[dynamics]\nbody_mass = { torso = 2.0 }\n").unwrap();
+    let out = t.ok(&[
+        "model",
+        "check",
+        "--model",
+        "alone/fit",
+        "--data",
+        &mix,
+        "--env",
+        "hopper",
+        "--source-dynamics",
+        "shift.toml",
+    ]);
+    let alone: serde_json::Value = serde_json::from_str(&out[out.find('{').unwrap()..]).unwrap();
+    assert_eq!(alone["domains"], ck["domains"], "{alone}");
     let out = t.ok(&[
         "imagine",
         "--data",

@@ -30,8 +30,14 @@ pub struct DomainCheck {
     pub rows: usize,
     /// Mean squared error of the predicted state (mean over rows and dims).
     pub one_step_mse: f64,
-    /// Mean squared error of the predicted reward.
-    pub reward_mse: f64,
+    /// Mean squared error of the predicted reward (`None` for a model without a reward head:
+    /// BMIL's).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub reward_mse: Option<f64>,
+    /// Mean squared error of the predicted mean action against the recorded one, for a model
+    /// that proposes actions itself (BMIL's s′ → a net).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub action_mse: Option<f64>,
     /// Re-simulation MSE of the predicted state (None without qpos/qvel).
     pub resim_mse: Option<f64>,
     /// The same measure for the recorded state (the floor set by velocity clipping).
@@ -88,7 +94,52 @@ pub fn check(
             t.obs_dim + t.act_dim
         )));
     }
-    let od = t.obs_dim;
+    let predict = |from: &[f32], a: &[f32], i: usize| {
+        let p = elite_mean(model, &input(from, a, hist.then_some((t, i))));
+        let next: Vec<f32> = (0..t.obs_dim).map(|j| from[j] + p[1 + j]).collect();
+        (next, Some(p[0]))
+    };
+    check_with(predict, None::<fn(&[f32]) -> Vec<f32>>, direction, t, sims, rows, horizon, seed)
+}
+
+/// BMIL's backward model against the simulator: its [s′, a] → s − s′ net as a reverse model
+/// (one-step, re-simulation and h-step errors, on the same sampled rows as [`check`]), and its
+/// s′ → a net's mean action against the recorded one. It has no reward head.
+pub fn check_bmil(
+    model: &super::bmil::BackwardModel,
+    t: &Transitions,
+    sims: &[(Domain, EnvModel)],
+    rows: usize,
+    horizon: usize,
+    seed: u64,
+) -> Result<Vec<DomainCheck>> {
+    if t.obs_dim != model.obs_dim || t.act_dim != model.act_dim {
+        return Err(Error::Invalid(format!(
+            "model check (bmil): the model is for obs/act widths {}/{}, the data has {}/{}",
+            model.obs_dim, model.act_dim, t.obs_dim, t.act_dim
+        )));
+    }
+    let predict = |from: &[f32], a: &[f32], _: usize| {
+        let (d, _) = model.obs_net.predict(&[from, a].concat(), 1);
+        ((0..t.obs_dim).map(|j| from[j] + d[j]).collect::<Vec<f32>>(), None)
+    };
+    let act = |from: &[f32]| model.act_net.predict(from, 1).0;
+    check_with(predict, Some(act), Direction::Reverse, t, sims, rows, horizon, seed)
+}
+
+/// The checks of one model, given as `predict(from, a, row) → (other state, reward)` and, for
+/// a model with its own action proposal, `act(from) → mean action`.
+#[allow(clippy::too_many_arguments)]
+fn check_with(
+    predict: impl Fn(&[f32], &[f32], usize) -> (Vec<f32>, Option<f32>),
+    act: Option<impl Fn(&[f32]) -> Vec<f32>>,
+    direction: Direction,
+    t: &Transitions,
+    sims: &[(Domain, EnvModel)],
+    rows: usize,
+    horizon: usize,
+    seed: u64,
+) -> Result<Vec<DomainCheck>> {
     let mut out = Vec::new();
     for (dom, sim) in sims {
         let candidates: Vec<usize> = (0..t.len()).filter(|&i| t.domain[i] == *dom && !t.terminals[i]).collect();
@@ -100,7 +151,8 @@ pub fn check(
             (0..rows.min(candidates.len())).map(|_| candidates[rng.below(candidates.len() as u64) as usize]).collect();
         let nq = sim.nq();
         let mut env = LocoEnv::new(sim, Rng::new(0));
-        let (mut one, mut rew, mut rs, mut rs_true) = (0.0, 0.0, 0.0, 0.0);
+        let (mut one, mut rew, mut rs, mut rs_true, mut acts) = (0.0, 0.0, 0.0, 0.0, 0.0);
+        let mut has_reward = false;
         let mut multi = vec![(0.0f64, 0usize); horizon];
         let has_state = t.qpos.is_some() && t.qvel.is_some();
         for &i in &pick {
@@ -109,10 +161,15 @@ pub fn check(
                 Direction::Forward => (s, s2),
                 Direction::Reverse => (s2, s),
             };
-            let p = elite_mean(model, &input(from, a, hist.then_some((t, i))));
-            let pred: Vec<f32> = (0..od).map(|j| from[j] + p[1 + j]).collect();
+            let (pred, r) = predict(from, a, i);
             one += mse(&pred, to);
-            rew += ((p[0] - t.rewards[i]) as f64).powi(2);
+            if let Some(r) = r {
+                rew += ((r - t.rewards[i]) as f64).powi(2);
+                has_reward = true;
+            }
+            if let Some(act) = &act {
+                acts += mse(&act(from), a);
+            }
             if has_state {
                 let x0 = t.qpos.as_ref().expect("qpos").data[i * nq];
                 let act: Vec<f64> = a.iter().map(|v| *v as f64).collect();
@@ -149,8 +206,7 @@ pub fn check(
                 {
                     break;
                 }
-                let p = elite_mean(model, &input(&cur, t.action(j), hist.then_some((t, j))));
-                cur = (0..od).map(|q| cur[q] + p[1 + q]).collect();
+                cur = predict(&cur, t.action(j), j).0;
                 let truth = match direction {
                     Direction::Forward => t.next_obs(j),
                     Direction::Reverse => t.obs(j),
@@ -164,7 +220,8 @@ pub fn check(
             domain: *dom,
             rows: pick.len(),
             one_step_mse: one / n,
-            reward_mse: rew / n,
+            reward_mse: has_reward.then_some(rew / n),
+            action_mse: act.is_some().then_some(acts / n),
             resim_mse: has_state.then_some(rs / n),
             resim_mse_true_state: has_state.then_some(rs_true / n),
             multi_step_mse: multi.iter().take_while(|(_, c)| *c > 0).map(|(s, c)| s / *c as f64).collect(),

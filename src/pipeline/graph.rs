@@ -56,6 +56,8 @@ pub enum Task {
     DaraReward,
     /// The fitted model against the simulator, per domain.
     CheckModel,
+    /// BMIL's backward model against the simulator, per domain.
+    CheckBmil,
     /// Model rollouts → imagined shards.
     Imagine,
     /// D_total = D_env ∪ D_model (hive directory of links).
@@ -268,6 +270,20 @@ pub fn plan(cfg: &PipelineConfig) -> Result<Vec<Planned>> {
                 version: 1,
             },
             task: Task::FitBmil,
+        });
+        out.push(Planned {
+            stage: Stage {
+                name: "check-bmil-backward".into(),
+                dir: root.join("check-bmil-backward"),
+                inputs: vec![
+                    ("data".into(), mix_file.clone()),
+                    ("model".into(), root.join(BMIL_FIT_STAGE).join(super::stages::MODEL_FILE)),
+                ],
+                config: json!({ "rows": 500, "horizon": 5, "source_dynamics": cfg.source.dynamics, "target_dynamics": cfg.target.dynamics }),
+                seed: cfg.seed,
+                version: 1,
+            },
+            task: Task::CheckBmil,
         });
     }
     let mdir = root.join(cfg.method_dir());
@@ -545,26 +561,33 @@ fn run_task(cfg: &PipelineConfig, p: &Planned, tmp: &Path, resume: Option<&Path>
                 resume,
             )
         }
-        Task::CheckModel => {
+        Task::CheckModel | Task::CheckBmil => {
             use crate::models::fit::Direction;
-            let (model, meta) = crate::models::Ensemble::load(&p.stage.inputs[1].1)?;
-            let dir = if meta.get("direction").map(String::as_str) == Some("reverse") {
-                Direction::Reverse
-            } else {
-                Direction::Forward
-            };
             let t = parquet::read_table(&p.stage.inputs[0].1)?;
             let sims = vec![
                 (Domain::Target, EnvModel::new(cfg.env, &cfg.target.dynamics)?),
                 (Domain::Source, EnvModel::new(cfg.env, &cfg.source.dynamics)?),
             ];
-            let r = crate::models::check::check(&model, dir, &t, &sims, 500, 5, cfg.seed)?;
+            let (dir, r) = if matches!(p.task, Task::CheckBmil) {
+                let (model, _) = crate::models::bmil::BackwardModel::load(&p.stage.inputs[1].1)?;
+                (Direction::Reverse, crate::models::check::check_bmil(&model, &t, &sims, 500, 5, cfg.seed)?)
+            } else {
+                let (model, meta) = crate::models::Ensemble::load(&p.stage.inputs[1].1)?;
+                let dir = if meta.get("direction").map(String::as_str) == Some("reverse") {
+                    Direction::Reverse
+                } else {
+                    Direction::Forward
+                };
+                (dir, crate::models::check::check(&model, dir, &t, &sims, 500, 5, cfg.seed)?)
+            };
             let v = json!({ "direction": dir, "domains": r });
             let path = tmp.join("check.json");
             std::fs::write(&path, serde_json::to_string_pretty(&v).expect("json")).map_err(|e| Error::io(&path, e))?;
             for d in &r {
+                let action = d.action_mse.map_or(String::new(), |m| format!(", action MSE {m:.5}"));
                 tracing::info!(
-                    "check-model: {} rows: one-step MSE {:.5}, re-simulated {:?}, {}-step {:?}",
+                    "{}: {} rows: one-step MSE {:.5}, re-simulated {:?}, {}-step {:?}{action}",
+                    p.stage.name,
                     d.domain.as_str(),
                     d.one_step_mse,
                     d.resim_mse,
