@@ -1298,7 +1298,6 @@ fn run(cli: Cli) -> Result<()> {
             println!("{}", serde_json::to_string_pretty(&ev)?);
         }
         Cmd::Model(ModelCmd::Check(a)) => {
-            use cari::models::fit::Direction;
             let path =
                 if a.model.is_dir() { a.model.join(cari::pipeline::stages::MODEL_FILE) } else { a.model.clone() };
             let t = parquet::read_table(&a.data)?;
@@ -1312,21 +1311,8 @@ fn run(cli: Cli) -> Result<()> {
                 })?;
                 sims.push((Domain::Source, EnvModel::new(a.env, &Dynamics::from_file(p)?)?));
             }
-            // A BMIL backward model (`cari fit-bmil`) is checked as the reverse model it is.
-            let (direction, r) = match cari::models::bmil::BackwardModel::load(&path) {
-                Ok((m, _)) => {
-                    (Direction::Reverse, cari::models::check::check_bmil(&m, &t, &sims, a.rows, a.horizon, a.seed)?)
-                }
-                Err(_) => {
-                    let (model, meta) = cari::models::Ensemble::load(&path)?;
-                    let direction = if meta.get("direction").map(String::as_str) == Some("reverse") {
-                        Direction::Reverse
-                    } else {
-                        Direction::Forward
-                    };
-                    (direction, cari::models::check::check(&model, direction, &t, &sims, a.rows, a.horizon, a.seed)?)
-                }
-            };
+            // An ensemble, or a BMIL backward model (`cari fit-bmil`).
+            let (direction, r) = cari::models::check::check_saved(&path, &t, &sims, a.rows, a.horizon, a.seed)?;
             println!(
                 "{}",
                 serde_json::to_string_pretty(&json!({ "model": path, "direction": direction, "domains": r }))?

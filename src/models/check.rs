@@ -127,6 +127,28 @@ pub fn check_bmil(
     check_with(predict, Some(act), Direction::Reverse, t, sims, rows, horizon, seed)
 }
 
+/// Checks the model saved at `path`: an ensemble, in the direction its metadata names, or
+/// BMIL's backward model, as the reverse model it is. Returns the direction and the checks; what
+/// `cari model check` and the `check-*` stages both run.
+pub fn check_saved(
+    path: &std::path::Path,
+    t: &Transitions,
+    sims: &[(Domain, EnvModel)],
+    rows: usize,
+    horizon: usize,
+    seed: u64,
+) -> Result<(Direction, Vec<DomainCheck>)> {
+    if let Ok((m, _)) = super::bmil::BackwardModel::load(path) {
+        return Ok((Direction::Reverse, check_bmil(&m, t, sims, rows, horizon, seed)?));
+    }
+    let (model, meta) = Ensemble::load(path)?;
+    let direction = match meta.get("direction").map(String::as_str) {
+        Some("reverse") => Direction::Reverse,
+        _ => Direction::Forward,
+    };
+    Ok((direction, check(&model, direction, t, sims, rows, horizon, seed)?))
+}
+
 /// The checks of one model, given as `predict(from, a, row) → (other state, reward)` and, for
 /// a model with its own action proposal, `act(from) → mean action`.
 #[allow(clippy::too_many_arguments)]

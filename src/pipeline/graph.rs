@@ -54,10 +54,8 @@ pub enum Task {
     FitBmil,
     /// DARA: domain classifiers and corrected source rewards.
     DaraReward,
-    /// The fitted model against the simulator, per domain.
+    /// The fitted model (an ensemble, or BMIL's backward model) against the simulator, per domain.
     CheckModel,
-    /// BMIL's backward model against the simulator, per domain.
-    CheckBmil,
     /// Model rollouts → imagined shards.
     Imagine,
     /// D_total = D_env ∪ D_model (hive directory of links).
@@ -73,6 +71,11 @@ pub struct Planned {
     pub stage: Stage,
     /// The work.
     pub task: Task,
+}
+
+/// What a `check-*` stage keys on: the rows and horizon it checks and the two simulators.
+fn check_config(cfg: &PipelineConfig) -> Value {
+    json!({ "rows": 500, "horizon": 5, "source_dynamics": cfg.source.dynamics, "target_dynamics": cfg.target.dynamics })
 }
 
 /// Output dir of a cell: `<runs_dir>/<env>-<level>/<profile>/seed<k>`.
@@ -232,7 +235,7 @@ pub fn plan(cfg: &PipelineConfig) -> Result<Vec<Planned>> {
                 name: format!("check-model-{}", mc.label()),
                 dir: root.join(format!("check-model-{}", mc.label())),
                 inputs: vec![("data".into(), mix_file.clone()), ("model".into(), model_file.clone())],
-                config: json!({ "rows": 500, "horizon": 5, "source_dynamics": cfg.source.dynamics, "target_dynamics": cfg.target.dynamics }),
+                config: check_config(cfg),
                 seed: cfg.seed,
                 version: 1,
             },
@@ -279,11 +282,11 @@ pub fn plan(cfg: &PipelineConfig) -> Result<Vec<Planned>> {
                     ("data".into(), mix_file.clone()),
                     ("model".into(), root.join(BMIL_FIT_STAGE).join(super::stages::MODEL_FILE)),
                 ],
-                config: json!({ "rows": 500, "horizon": 5, "source_dynamics": cfg.source.dynamics, "target_dynamics": cfg.target.dynamics }),
+                config: check_config(cfg),
                 seed: cfg.seed,
                 version: 1,
             },
-            task: Task::CheckBmil,
+            task: Task::CheckModel,
         });
     }
     let mdir = root.join(cfg.method_dir());
@@ -561,25 +564,13 @@ fn run_task(cfg: &PipelineConfig, p: &Planned, tmp: &Path, resume: Option<&Path>
                 resume,
             )
         }
-        Task::CheckModel | Task::CheckBmil => {
-            use crate::models::fit::Direction;
+        Task::CheckModel => {
             let t = parquet::read_table(&p.stage.inputs[0].1)?;
             let sims = vec![
                 (Domain::Target, EnvModel::new(cfg.env, &cfg.target.dynamics)?),
                 (Domain::Source, EnvModel::new(cfg.env, &cfg.source.dynamics)?),
             ];
-            let (dir, r) = if matches!(p.task, Task::CheckBmil) {
-                let (model, _) = crate::models::bmil::BackwardModel::load(&p.stage.inputs[1].1)?;
-                (Direction::Reverse, crate::models::check::check_bmil(&model, &t, &sims, 500, 5, cfg.seed)?)
-            } else {
-                let (model, meta) = crate::models::Ensemble::load(&p.stage.inputs[1].1)?;
-                let dir = if meta.get("direction").map(String::as_str) == Some("reverse") {
-                    Direction::Reverse
-                } else {
-                    Direction::Forward
-                };
-                (dir, crate::models::check::check(&model, dir, &t, &sims, 500, 5, cfg.seed)?)
-            };
+            let (dir, r) = crate::models::check::check_saved(&p.stage.inputs[1].1, &t, &sims, 500, 5, cfg.seed)?;
             let v = json!({ "direction": dir, "domains": r });
             let path = tmp.join("check.json");
             std::fs::write(&path, serde_json::to_string_pretty(&v).expect("json")).map_err(|e| Error::io(&path, e))?;

@@ -139,9 +139,7 @@ pub fn write(
     let stages = chain(&train)?;
     let curve_path = train.join(CURVE);
     let curve = std::fs::read_to_string(&curve_path).at(&curve_path)?;
-    let scores = crate::report::curve_column(&curve, "normalized_score");
-    let m = &stages[0].1;
-    let num = |k: &str| m.metrics.get(k).and_then(|v| v.as_f64()).unwrap_or(f64::NAN);
+    let sc = crate::report::scores(&stages[0].1, &curve);
     let rec = Record {
         record_version: RECORD_VERSION,
         profile: profile.into(),
@@ -149,10 +147,10 @@ pub fn write(
         method_dir: method_dir.into(),
         seed,
         seed_dir: seed_dir.to_path_buf(),
-        final_score: num("final_normalized_score"),
-        last_score: crate::report::last_mean(&scores),
-        best_score: num("best_normalized_score"),
-        final_length: crate::report::curve_column(&curve, "length_mean").last().map(|x| x.1),
+        final_score: sc.final_score,
+        last_score: sc.last_score,
+        best_score: sc.best_score,
+        final_length: sc.final_length.is_finite().then_some(sc.final_length),
         wall_s: stages.iter().map(|(_, m)| m.wall_s).sum(),
         cpu_s: stages.iter().map(|(_, m)| m.cpu_s).sum(),
         recorded_by: GIT_COMMIT.into(),

@@ -361,15 +361,7 @@ pub fn plan_cells(plan: &StudyPlan, runs_dir: &Path) -> Result<Vec<CellPlan>> {
             let robot = robot_of(variant);
             let mut counted: HashSet<PathBuf> = HashSet::new();
             for m in &plan.methods {
-                let req = ConfigRequest {
-                    dir: plan.config_dir.clone(),
-                    env: variant.clone(),
-                    profile: plan.profile.clone(),
-                    method: m.clone(),
-                    seed: *seed,
-                    overrides: plan.overrides.clone(),
-                };
-                let (cfg, _) = resolve(&req)?;
+                let cfg = plan.cell_config(variant, m, *seed)?;
                 let seed_dir = graph::cell_dir(&cfg);
                 if let Some((dir, _)) = plan.standing_record(&cfg) {
                     out.push(CellPlan {

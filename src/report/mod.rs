@@ -87,9 +87,37 @@ pub struct StageTime {
 pub const LAST_EVALS: usize = 3;
 
 /// Mean of the last `LAST_EVALS` values of a curve (NaN if it is empty).
-pub(crate) fn last_mean(curve: &[(u64, f64)]) -> f64 {
+fn last_mean(curve: &[(u64, f64)]) -> f64 {
     let tail = &curve[curve.len().saturating_sub(LAST_EVALS)..];
     if tail.is_empty() { f64::NAN } else { tail.iter().map(|x| x.1).sum::<f64>() / tail.len() as f64 }
+}
+
+/// What a finished cell scored, read off its train manifest and the text of its `curve.csv`:
+/// the one reading that the report and the `results/` records share.
+pub(crate) struct Scores {
+    /// The manifest's `final_normalized_score`.
+    pub final_score: f64,
+    /// The manifest's `best_normalized_score`.
+    pub best_score: f64,
+    /// Mean of the last [`LAST_EVALS`] evaluations.
+    pub last_score: f64,
+    /// NaN when the curve has no `length_mean`.
+    pub final_length: f64,
+    /// (step, normalized score).
+    pub curve: Vec<(u64, f64)>,
+}
+
+/// [`Scores`] of a train manifest and its curve (NaN where a number is missing).
+pub(crate) fn scores(train: &Manifest, curve_text: &str) -> Scores {
+    let num = |k: &str| train.metrics.get(k).and_then(|v| v.as_f64()).unwrap_or(f64::NAN);
+    let curve = curve_column(curve_text, "normalized_score");
+    Scores {
+        final_score: num("final_normalized_score"),
+        best_score: num("best_normalized_score"),
+        last_score: last_mean(&curve),
+        final_length: curve_column(curve_text, "length_mean").last().map_or(f64::NAN, |x| x.1),
+        curve,
+    }
 }
 
 /// One finished cell (variant × method × seed).
@@ -283,8 +311,7 @@ pub fn collect(runs: &Path, profile: &str) -> Result<Vec<Cell>> {
                 };
                 let chain = upstream(&train)?;
                 let curve_text = std::fs::read_to_string(train.join("curve.csv")).unwrap_or_default();
-                let m = &chain[0].1;
-                let num = |k: &str| m.metrics[k].as_f64().unwrap_or(f64::NAN);
+                let sc = scores(&chain[0].1, &curve_text);
                 let stages = chain
                     .iter()
                     .map(|(d, m)| StageTime {
@@ -293,18 +320,17 @@ pub fn collect(runs: &Path, profile: &str) -> Result<Vec<Cell>> {
                         cpu_s: m.cpu_s,
                     })
                     .collect();
-                let curve = curve_column(&curve_text, "normalized_score");
                 cells.push(Cell {
                     variant: variant.clone(),
                     method,
                     tag,
                     seed,
-                    final_score: num("final_normalized_score"),
-                    best_score: num("best_normalized_score"),
-                    last_score: last_mean(&curve),
+                    final_score: sc.final_score,
+                    best_score: sc.best_score,
+                    last_score: sc.last_score,
                     stages,
-                    curve,
-                    final_length: curve_column(&curve_text, "length_mean").last().map_or(f64::NAN, |x| x.1),
+                    curve: sc.curve,
+                    final_length: sc.final_length,
                     stale: stale_reason(&chain, &sdir, &mut external),
                     source: Source::Run,
                 });
