@@ -132,3 +132,24 @@ np.save("act_f32.npy", np.zeros((10, 3), np.float32))
     let info = t.ok(&["env", "info", "--env", "walker2d"]);
     assert!(info.contains("thigh_left") && info.contains("\"nq\": 9"), "{info}");
 }
+
+/// Regression: `cari study --plan | head -1` panicked on the broken pipe (exit 101).
+#[test]
+fn a_closed_stdout_ends_quietly_not_with_a_panic() {
+    use std::os::unix::process::ExitStatusExt;
+    let mut child = std::process::Command::new(common::bin())
+        .args(["env", "info", "--env", "walker2d"])
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    drop(child.stdout.take()); // the reader goes away before cari writes
+    let out = child.wait_with_output().unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!err.contains("panicked"), "{err}");
+    assert!(
+        out.status.success() || out.status.signal() == Some(libc::SIGPIPE),
+        "ends like a Unix tool (SIGPIPE), not with an error: {:?}",
+        out.status
+    );
+}

@@ -126,15 +126,19 @@ fn study_then_report_with_tables_plots_and_the_horizon_ablation() {
     let svg = std::fs::read_to_string(t.path("report/curves/hopper-medium.svg")).unwrap();
     assert!(svg.contains("<svg") && svg.contains("cari") && svg.contains("bcq"), "legend names the methods");
 
-    // Records: the study left each cell's scores, curve and manifests in results/ (the cell
-    // the Slurm task ran has none). Without the run dirs (a fresh clone), the report reads the
+    // Records: the study left each cell's scores, curve and manifests in results/, and so did
+    // the Slurm task (`cari pipeline --results`). Without the run dirs (a fresh clone), the report reads the
     // same numbers from them, the plan and the study count them as done, and a changed config
     // makes them stale.
     let rec = |m: &str| t.path(&format!("results/smoke/hopper-medium/seed0/{m}"));
     for m in ["bcq", "cari"] {
         assert!(rec(m).join("record.json").is_file() && rec(m).join("curve.csv").is_file(), "{m}");
     }
-    assert!(!t.path("results/smoke/hopper-medium/seed1").exists(), "only the study records");
+    let slurm_rec = t.path("results/smoke/hopper-medium/seed1/bcq/record.json");
+    let r: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&slurm_rec).unwrap()).unwrap();
+    assert!(r["seed"] == 1 && r["final_score"].is_number(), "the Slurm task's record: {r}");
+    assert!(script.contains(" --results '/"), "tasks record by absolute path: {script}");
+    std::fs::remove_dir_all(t.path("results/smoke/hopper-medium/seed1")).unwrap(); // an import stands in below
     let r: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(rec("cari").join("record.json")).unwrap()).unwrap();
     let dirs: Vec<&str> =

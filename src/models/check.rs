@@ -142,10 +142,7 @@ pub fn check_saved(
         return Ok((Direction::Reverse, check_bmil(&m, t, sims, rows, horizon, seed)?));
     }
     let (model, meta) = Ensemble::load(path)?;
-    let direction = match meta.get("direction").map(String::as_str) {
-        Some("reverse") => Direction::Reverse,
-        _ => Direction::Forward,
-    };
+    let direction = Direction::of_saved(&meta, path)?;
     Ok((direction, check(&model, direction, t, sims, rows, horizon, seed)?))
 }
 

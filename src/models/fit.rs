@@ -30,6 +30,19 @@ impl Direction {
             Direction::Reverse => "reverse",
         }
     }
+
+    /// The direction a saved ensemble was fitted in, from its metadata (`fit-model` writes
+    /// it): what says how to read its outputs, so a file without it is refused, not guessed.
+    pub fn of_saved(meta: &std::collections::BTreeMap<String, String>, path: &std::path::Path) -> Result<Direction> {
+        match meta.get("direction").map(String::as_str) {
+            Some("reverse") => Ok(Direction::Reverse),
+            Some("forward") => Ok(Direction::Forward),
+            other => Err(Error::Invalid(format!(
+                "{}: metadata `direction` is {other:?}, expected \"forward\" or \"reverse\" (a `cari fit-model` output)",
+                path.display()
+            ))),
+        }
+    }
 }
 
 /// Everything `fit-model` depends on.

@@ -121,6 +121,23 @@ pub fn hash_input(path: &Path) -> Result<String> {
     hash_file(path)
 }
 
+/// The subdirectories of `dir`, sorted, leaving out hidden ones (a stage's or a record's
+/// `.…tmp-PID` dir being written); none if `dir` cannot be read. How the study, the report and
+/// the records walk `<runs>/<variant>/<profile>/seed<k>/…` and `results/`.
+pub fn subdirs(dir: &Path) -> Vec<PathBuf> {
+    let mut v: Vec<PathBuf> = std::fs::read_dir(dir)
+        .map(|r| {
+            r.filter_map(|e| e.ok())
+                .filter(|e| !e.file_name().to_string_lossy().starts_with('.'))
+                .map(|e| e.path())
+                .filter(|p| p.is_dir())
+                .collect()
+        })
+        .unwrap_or_default();
+    v.sort();
+    v
+}
+
 fn collect_files(root: &Path, dir: &Path, out: &mut Vec<String>) -> Result<()> {
     let mut entries: Vec<_> = std::fs::read_dir(dir).at(dir)?.filter_map(|e| e.ok()).map(|e| e.path()).collect();
     entries.sort();

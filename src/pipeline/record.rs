@@ -17,7 +17,7 @@ use super::graph::{self, Task};
 use super::{GIT_COMMIT, InputRecord, MANIFEST, Manifest, hash_input, read_manifest};
 use crate::error::{Error, IoContext, Result};
 use serde::{Deserialize, Serialize};
-use std::collections::BTreeSet;
+use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
 
 /// File name of a record.
@@ -210,13 +210,7 @@ pub fn read(dir: &Path) -> Result<Record> {
 
 /// Every record of `profile` under `results` (none if the dir does not exist), sorted by path.
 pub fn all(results: &Path, profile: &str) -> Result<Vec<(PathBuf, Record)>> {
-    let sub = |p: &Path| -> Vec<PathBuf> {
-        let mut v: Vec<PathBuf> = std::fs::read_dir(p)
-            .map(|r| r.filter_map(|e| e.ok()).map(|e| e.path()).filter(|p| p.is_dir()).collect())
-            .unwrap_or_default();
-        v.sort();
-        v
-    };
+    let sub = super::subdirs;
     let mut out = Vec::new();
     for v in sub(&results.join(profile)) {
         for s in sub(&v) {
@@ -241,18 +235,55 @@ pub enum Verdict {
     Stale(String),
 }
 
-/// The recorded hash of `path` if a stage of the chain made it: the stage's `output_hash` for
-/// its dir, an output file's blake3 for a file in it. `None` for a path outside the chain.
-fn chain_hash(rec: &Record, seed_dir: &Path, path: &Path) -> Option<String> {
-    let rel = path.strip_prefix(seed_dir).ok()?;
-    rec.chain.iter().find_map(|c| {
-        let rest = rel.strip_prefix(&c.dir).ok()?;
+/// The hash a stage of `chain` (stage dirs and their manifests) recorded for `path` if that
+/// stage made it: its `output_hash` for the stage dir, an output file's blake3 for a file in it.
+/// `None` for a path no stage of the chain made.
+fn made_by_chain(chain: &[(PathBuf, &Manifest)], path: &Path) -> Option<String> {
+    chain.iter().find_map(|(dir, m)| {
+        let rest = path.strip_prefix(dir).ok()?;
         if rest.as_os_str().is_empty() {
-            return Some(c.manifest.output_hash.clone());
+            return Some(m.output_hash.clone());
         }
         let rest = rest.to_str()?;
-        c.manifest.outputs.iter().find(|o| o.path == rest).map(|o| o.blake3.clone())
+        m.outputs.iter().find(|o| o.path == rest).map(|o| o.blake3.clone())
     })
+}
+
+/// Why a finished cell's scores no longer describe its inputs: the first stage of `chain` (as
+/// [`chain`] reads it from a run dir, or a record's) that read an input whose hash differs from
+/// what the chain recorded for it, for an input a stage of the chain made, or from the file now
+/// for any other (behaviour checkpoints, HDF5 files; hashed once per path in `external`, as
+/// every cell shares them). `None` when every stage read what is there. What `cari report`
+/// checks, without a config at hand.
+pub(crate) fn changed_input(
+    chain: &[(PathBuf, &Manifest)],
+    seed_dir: &Path,
+    external: &mut BTreeMap<PathBuf, Option<String>>,
+) -> Option<String> {
+    for (d, m) in chain {
+        for i in &m.inputs {
+            let now = made_by_chain(chain, &i.path)
+                .or_else(|| external.entry(i.path.clone()).or_insert_with(|| hash_input(&i.path).ok()).clone());
+            if now.as_deref() != Some(i.hash.as_str()) {
+                let stage = d.strip_prefix(seed_dir).unwrap_or(d).display();
+                return Some(format!("`{stage}` was built from an older `{}` ({})", i.label, i.path.display()));
+            }
+        }
+    }
+    None
+}
+
+impl Record {
+    /// Its chain with each stage dir under `seed_dir` (the recorded one, or the cell's now).
+    fn chain_under(&self, seed_dir: &Path) -> Vec<(PathBuf, &Manifest)> {
+        self.chain.iter().map(|c| (seed_dir.join(&c.dir), &c.manifest)).collect()
+    }
+
+    /// [`changed_input`] for the recorded chain. `None` for an imported record, which has
+    /// nothing to check.
+    pub fn changed_input(&self, external: &mut BTreeMap<PathBuf, Option<String>>) -> Option<String> {
+        changed_input(&self.chain_under(&self.seed_dir), &self.seed_dir, external)
+    }
 }
 
 /// Checks a record against the cell `cfg` describes (see the module doc for what *current*
@@ -271,13 +302,14 @@ pub fn verdict(rec: &Record, cfg: &PipelineConfig) -> Result<Verdict> {
     if rec.chain.first().map(|c| c.dir.as_str()) != Some(rel(&train.stage.dir).as_str()) {
         return Ok(Verdict::Stale(format!("it records `{}`, not this cell's train stage", rec.method_dir)));
     }
+    let chain = rec.chain_under(&seed_dir);
     for c in &rec.chain {
         let Some(p) = planned.iter().find(|p| rel(&p.stage.dir) == c.dir) else {
             return Ok(Verdict::Stale(format!("stage `{}` is no longer part of the cell", c.dir)));
         };
         let mut inputs = Vec::new();
         for (label, path) in &p.stage.inputs {
-            let hash = match chain_hash(rec, &seed_dir, path) {
+            let hash = match made_by_chain(&chain, path) {
                 Some(h) => h,
                 None => match hash_input(path) {
                     Ok(h) => h,
@@ -298,23 +330,6 @@ pub fn verdict(rec: &Record, cfg: &PipelineConfig) -> Result<Verdict> {
         }
     }
     Ok(Verdict::Current)
-}
-
-/// Why a record's numbers no longer hold without a config at hand (what `cari report` checks):
-/// an input from outside the chain (a behaviour checkpoint, an HDF5 file) that differs now.
-/// `None` for an imported record, which has nothing to check.
-pub fn stale_inputs(rec: &Record) -> Option<String> {
-    for c in &rec.chain {
-        for i in &c.manifest.inputs {
-            if chain_hash(rec, &rec.seed_dir, &i.path).is_some() {
-                continue;
-            }
-            if hash_input(&i.path).ok().as_deref() != Some(i.hash.as_str()) {
-                return Some(format!("`{}` was built from an older `{}` ({})", c.dir, i.label, i.path.display()));
-            }
-        }
-    }
-    None
 }
 
 #[cfg(test)]
@@ -369,13 +384,14 @@ mod tests {
             imported: None,
         };
         assert_eq!((rec.method(), rec.tag()), ("cari", Some("h3")));
-        let h = |p: &str| chain_hash(&rec, &seed_dir, &seed_dir.join(p));
+        let chain = rec.chain_under(&seed_dir);
+        let h = |p: &str| made_by_chain(&chain, &seed_dir.join(p));
         assert_eq!(h("mix").as_deref(), Some("mixhash"), "a stage dir: its output hash");
         assert_eq!(h("mix/data.parquet").as_deref(), Some("filehash"), "a file in it: the file's hash");
         assert_eq!(h("mix/other.parquet"), None, "not one of its outputs");
         assert_eq!(h("fit-model-reverse"), None, "a name prefix is not a path prefix");
         assert_eq!(h("fit-model-reverse-context").as_deref(), Some("ctxhash"));
-        assert_eq!(chain_hash(&rec, &seed_dir, Path::new("data/behavior/hopper-original")), None, "outside the cell");
+        assert_eq!(made_by_chain(&chain, Path::new("data/behavior/hopper-original")), None, "outside the cell");
         // What the file holds reads back as it was written.
         let back: Record = serde_json::from_str(&serde_json::to_string(&rec).unwrap()).unwrap();
         assert_eq!(back.chain.len(), 2);

@@ -92,10 +92,7 @@ pub fn predict(model_path: &Path, data: &Path, out: &Path) -> Result<usize> {
             b_val: (t.obs_dim + t.act_dim).to_string(),
         });
     }
-    let dir = match meta.get("direction").map(String::as_str) {
-        Some("reverse") => Direction::Reverse,
-        _ => Direction::Forward,
-    };
+    let dir = Direction::of_saved(&meta, model_path)?;
     let rows: Vec<usize> = (0..t.len()).collect();
     let hist = model.cfg.context == crate::models::ensemble::Context::History;
     let (x, y) = pairs(&t, dir, &rows, hist);
@@ -212,11 +209,7 @@ pub fn imagine(
     use crate::models::fit::Direction;
     let t = parquet::read_table(data)?;
     let (model, meta) = Ensemble::load(model_path)?;
-    let direction = match meta.get("direction").map(String::as_str) {
-        Some("reverse") => Direction::Reverse,
-        Some("forward") => Direction::Forward,
-        other => return Err(Error::Invalid(format!("{}: unknown direction {other:?}", model_path.display()))),
-    };
+    let direction = Direction::of_saved(&meta, model_path)?;
     let cvae = match policy_path {
         Some(p) => Some(Cvae::load(p)?.0),
         None => None,
@@ -299,13 +292,12 @@ pub fn imagine_cabi(
     let mut first_is_forward = false;
     for (k, path) in models.iter().enumerate() {
         let (m, meta) = Ensemble::load(path)?;
-        match meta.get("direction").map(String::as_str) {
-            Some("forward") => {
+        match crate::models::fit::Direction::of_saved(&meta, path)? {
+            crate::models::fit::Direction::Forward => {
                 first_is_forward |= k == 0;
                 fwd = Some(m)
             }
-            Some("reverse") => bwd = Some(m),
-            other => return Err(Error::Invalid(format!("{}: unknown direction {other:?}", path.display()))),
+            crate::models::fit::Direction::Reverse => bwd = Some(m),
         }
     }
     let need = |m: Option<Ensemble>, what: &str| {

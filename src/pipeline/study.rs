@@ -241,8 +241,9 @@ fn die_with_parent(cmd: &mut std::process::Command) {
 /// A Slurm array job for the study (DESIGN.md §12: scale-out goes through an existing engine):
 /// one array task per (variant, seed) group, running the group's methods in order through the
 /// same `cari pipeline` child commands as [`run`], so methods share data and model stages and
-/// every cell stays cached (resubmitting reruns only what is missing). `exe`, `workdir` and the
-/// runs dir must be on storage the nodes share.
+/// every cell stays cached (resubmitting reruns only what is missing); with `plan.results` each
+/// finished cell leaves its record there too. `exe`, `workdir`, the runs dir and the results dir
+/// must be on storage the nodes share.
 pub fn slurm_script(plan: &StudyPlan, exe: &Path, workdir: &Path, runs_dir: &Path) -> String {
     let q = |s: &str| format!("'{}'", s.replace('\'', r"'\''"));
     let groups: Vec<String> =
@@ -250,6 +251,9 @@ pub fn slurm_script(plan: &StudyPlan, exe: &Path, workdir: &Path, runs_dir: &Pat
     let methods: Vec<String> = plan.methods.iter().map(|m| q(m)).collect();
     let sets: String = plan.overrides.iter().map(|o| format!(" --set {}", q(o))).collect();
     let runs = q(&runs_dir.display().to_string());
+    // Each task records its finished cells like the study does (`cari pipeline --results`).
+    let record: String =
+        plan.results.as_ref().map(|r| format!(" --results {}", q(&r.display().to_string()))).unwrap_or_default();
     let profile = q(&plan.profile);
     format!(
         r#"#!/bin/bash
@@ -271,7 +275,7 @@ for M in "${{METHODS[@]}}"; do
   dir={runs}/"$VARIANT"/{profile}/seed"$SEED"/"$M"
   mkdir -p "$dir"
   echo "---- slurm task ${{SLURM_ARRAY_TASK_ID}}: $VARIANT/$M/seed$SEED ----" >> "$dir/pipeline.log"
-  if {exe} --threads {threads} pipeline --env "$VARIANT" --method "$M" --profile {profile} --seed "$SEED" --config-dir {config}{sets} >> "$dir/pipeline.log" 2>&1; then
+  if {exe} --threads {threads} pipeline --env "$VARIANT" --method "$M" --profile {profile} --seed "$SEED" --config-dir {config}{sets}{record} >> "$dir/pipeline.log" 2>&1; then
     echo "done: $VARIANT/$M/seed$SEED"
   else
     echo "failed: $VARIANT/$M/seed$SEED (log: $dir/pipeline.log)"; status=1
@@ -317,6 +321,11 @@ pub struct CellPlan {
     pub pending: Vec<PendingStage>,
     /// The `results/` record that stands in for the cell, when one does (nothing pending).
     pub recorded: Option<PathBuf>,
+    /// CPU seconds of the pending stages that were never measured, from the recorded cells of
+    /// this variant and method (imported ones too, which lack their stages' manifests): their
+    /// median whole-cell cost less what this cell's other stages took or should take. `None`
+    /// without such stages or records.
+    pub unmeasured_cpu_s: Option<f64>,
 }
 
 /// How far a study is, in one line's numbers.
@@ -328,6 +337,99 @@ pub struct Left {
     pub up_to_date: usize,
     /// CPU seconds of the stages left that have been measured somewhere ([`plan_cells`]).
     pub cpu_s: f64,
+}
+
+/// What `cari study --plan` prints: one line per cell, then the totals a user plans sessions
+/// with (writing to a `String` cannot fail).
+pub fn plan_text(cells: &[CellPlan], plan: &StudyPlan) -> String {
+    use std::fmt::Write;
+    let mut out = String::new();
+    let hours = |s: f64| s / 3600.0;
+    let cost = core_time;
+    let (mut total, mut unmeasured, mut runs) = (0.0, 0usize, 0usize);
+    // The total again with each cell that has never-measured stages counted at least at what
+    // its recorded siblings took whole.
+    let (mut with_cells, mut fallback_cells) = (0.0, 0usize);
+    let done = cells.iter().filter(|c| c.pending.is_empty()).count();
+    let _ = writeln!(
+        out,
+        "study plan ({}): {} variants x {} methods x {} seeds = {} cells, {done} up to date{}",
+        plan.profile,
+        plan.variants.len(),
+        plan.methods.len(),
+        plan.seeds.len(),
+        cells.len(),
+        match cells.iter().filter(|c| c.recorded.is_some()).count() {
+            0 => String::new(),
+            n => format!(" ({n} from records)"),
+        }
+    );
+    for c in cells {
+        if let Some(r) = &c.recorded {
+            let _ = writeln!(out, "  {:<36} recorded in {}", c.cell, r.display());
+            continue;
+        }
+        if c.pending.is_empty() {
+            let _ = writeln!(out, "  {:<36} up to date", c.cell);
+            continue;
+        }
+        let est: f64 = c.pending.iter().filter_map(|p| p.est_cpu_s).sum();
+        // "no output yet" / "after <upstream>" is the common case; name only the reasons worth reading.
+        let stages: Vec<String> = c
+            .pending
+            .iter()
+            .map(|p| {
+                if p.why.starts_with("changed") || p.why.starts_with("resumes") {
+                    format!("{} ({})", p.rel, p.why)
+                } else {
+                    p.rel.clone()
+                }
+            })
+            .collect();
+        let never = c.pending.iter().filter(|p| p.est_cpu_s.is_none()).count();
+        let note = c.unmeasured_cpu_s.map_or(String::new(), |u| {
+            let stages = if never == 1 { "stage" } else { "stages" };
+            format!(" (+ ~{} for {never} never-measured {stages}, from recorded cells)", cost(u))
+        });
+        let _ = writeln!(out, "  {:<36} ~{}{note}: {}", c.cell, cost(est), stages.join(", "));
+        total += est;
+        with_cells += est + c.unmeasured_cpu_s.unwrap_or(0.0);
+        fallback_cells += usize::from(c.unmeasured_cpu_s.is_some());
+        runs += c.pending.len();
+        unmeasured += never;
+    }
+    // A cell's threads are used by the BCQ steps (2 shards: 1.9x on 2 threads) and the
+    // ensembles, less by evaluations and imagination: the wall time lies between CPU / cores
+    // (every core busy) and CPU / jobs (one busy core per cell).
+    let cores = (plan.jobs * plan.threads).max(1);
+    let wall = |n: usize| hours(total) / n.max(1) as f64;
+    let range = if cores > plan.jobs {
+        format!("~{:.1}–{:.1} h", wall(cores), wall(plan.jobs))
+    } else {
+        format!("~{:.1} h", wall(cores))
+    };
+    let _ = writeln!(
+        out,
+        "left: {} cells, {runs} stage runs, ~{} (median CPU time of each stage measured at `{}`{}); \
+         {range} wall at --jobs {} x {} threads (all {cores} cores busy … one busy core per cell)",
+        cells.len() - done,
+        cost(total),
+        plan.profile,
+        if unmeasured > 0 { format!("; {unmeasured} never measured, not counted") } else { String::new() },
+        plan.jobs,
+        plan.threads
+    );
+    if fallback_cells > 0 {
+        let _ = writeln!(
+            out,
+            "      with the never-measured stages of {fallback_cells} cells costed from recorded cells: ~{} \
+             (~{:.1} h wall at {} cells at once)",
+            cost(with_cells),
+            hours(with_cells) / plan.jobs.max(1) as f64,
+            plan.jobs
+        );
+    }
+    out
 }
 
 /// CPU seconds as a person plans with them: `40 core-s`, `12 core-min`, `3.4 core-h`.
@@ -355,6 +457,19 @@ pub fn left(plan: &StudyPlan, runs_dir: &Path) -> Option<Left> {
 /// spans sessions (a `local` grid is ~20 core-hours), without running anything.
 pub fn plan_cells(plan: &StudyPlan, runs_dir: &Path) -> Result<Vec<CellPlan>> {
     let costs = measured_costs(runs_dir, plan.results.as_deref(), &plan.profile);
+    let mut cell_costs: HashMap<(String, String), Vec<f64>> = HashMap::new();
+    if let Some(results) = &plan.results {
+        for (_, r) in record::all(results, &plan.profile)? {
+            if r.cpu_s > 0.0 {
+                cell_costs.entry((r.variant.clone(), r.method_dir.clone())).or_default().push(r.cpu_s);
+            }
+        }
+    }
+    let cell_cost = |variant: &str, method_dir: &str| {
+        let mut v = cell_costs.get(&(variant.to_string(), method_dir.to_string()))?.clone();
+        v.sort_by(f64::total_cmp);
+        Some(v[v.len() / 2])
+    };
     let mut out = Vec::new();
     for seed in &plan.seeds {
         for variant in &plan.variants {
@@ -368,12 +483,20 @@ pub fn plan_cells(plan: &StudyPlan, runs_dir: &Path) -> Result<Vec<CellPlan>> {
                         cell: format!("{variant}/{m}/seed{seed}"),
                         pending: vec![],
                         recorded: Some(dir),
+                        unmeasured_cpu_s: None,
                     });
                     continue;
                 }
                 let mut pending = Vec::new();
+                // What the cell's stages cost that are done or costed (shared ones included,
+                // as in a record's whole-cell cost).
+                let mut known_cpu_s = 0.0;
                 for (p, st, waits) in graph::status_planned(&cfg)? {
-                    if (st == Status::UpToDate && waits.is_empty()) || !counted.insert(p.stage.dir.clone()) {
+                    if st == Status::UpToDate && waits.is_empty() {
+                        known_cpu_s += read_manifest(&p.stage.dir.join(MANIFEST)).map_or(0.0, |m| m.cpu_s);
+                        continue;
+                    }
+                    if !counted.insert(p.stage.dir.clone()) {
                         continue;
                     }
                     let rel =
@@ -410,9 +533,21 @@ pub fn plan_cells(plan: &StudyPlan, runs_dir: &Path) -> Result<Vec<CellPlan>> {
                             est = est.map(|e| e * (total - epoch as f64).max(1.0) / total);
                         }
                     }
+                    known_cpu_s += est.unwrap_or(0.0);
                     pending.push(PendingStage { rel, why, est_cpu_s: est });
                 }
-                out.push(CellPlan { cell: format!("{variant}/{m}/seed{seed}"), pending, recorded: None });
+                let unmeasured_cpu_s = pending
+                    .iter()
+                    .any(|p| p.est_cpu_s.is_none())
+                    .then(|| cell_cost(variant, &cfg.method_dir()))
+                    .flatten()
+                    .map(|whole| (whole - known_cpu_s).max(0.0));
+                out.push(CellPlan {
+                    cell: format!("{variant}/{m}/seed{seed}"),
+                    pending,
+                    recorded: None,
+                    unmeasured_cpu_s,
+                });
             }
         }
     }
@@ -446,11 +581,7 @@ fn measured_costs(runs_dir: &Path, results: Option<&Path>, profile: &str) -> Has
             out.entry((robot.to_string(), rel)).or_default().push(Measured { cpu_s: m.cpu_s, epochs });
         }
     };
-    let dirs = |p: &Path| -> Vec<PathBuf> {
-        std::fs::read_dir(p)
-            .map(|r| r.filter_map(|e| e.ok()).map(|e| e.path()).filter(|p| p.is_dir()).collect())
-            .unwrap_or_default()
-    };
+    let dirs = super::subdirs;
     for variant in dirs(runs_dir) {
         let Some(robot) = variant.file_name().and_then(|n| n.to_str()).map(|v| robot_of(v).to_string()) else {
             continue;
@@ -535,5 +666,46 @@ mod tests {
         assert_eq!(estimate(&c, "hopper", "romi/train", cpu), Some(50.0), "another robot's");
         assert_eq!(estimate(&c, "hopper", "fomi/train", cpu), Some(50.0), "another method's train");
         assert_eq!(estimate(&c, "hopper", "mix", cpu), None, "never measured");
+    }
+
+    #[test]
+    fn the_plan_costs_never_measured_stages_from_recorded_cells_apart() {
+        let plan = StudyPlan {
+            variants: vec!["hopper-medium".into()],
+            methods: vec!["cabi".into(), "bcq".into()],
+            seeds: vec![1],
+            profile: "local".into(),
+            config_dir: "pipelines".into(),
+            overrides: vec![],
+            jobs: 2,
+            threads: 1,
+            results: None,
+        };
+        let stage =
+            |rel: &str, est: Option<f64>| PendingStage { rel: rel.into(), why: "no output yet".into(), est_cpu_s: est };
+        let cells = vec![
+            CellPlan {
+                cell: "hopper-medium/cabi/seed1".into(),
+                pending: vec![stage("fit-model-forward-plain-w400", None), stage("cabi/train", Some(1800.0))],
+                recorded: None,
+                unmeasured_cpu_s: Some(5400.0),
+            },
+            CellPlan {
+                cell: "hopper-medium/bcq/seed1".into(),
+                pending: vec![stage("bcq/train", Some(1800.0))],
+                recorded: None,
+                unmeasured_cpu_s: None,
+            },
+        ];
+        let text = plan_text(&cells, &plan);
+        assert!(
+            text.contains("~30 core-min (+ ~1.5 core-h for 1 never-measured stage, from recorded cells)"),
+            "{text}"
+        );
+        assert!(
+            text.contains("left: 2 cells, 3 stage runs, ~60 core-min") && text.contains("1 never measured"),
+            "{text}"
+        );
+        assert!(text.contains("costed from recorded cells: ~2.5 core-h (~1.2 h wall at 2 cells at once)"), "{text}");
     }
 }

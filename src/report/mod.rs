@@ -7,8 +7,8 @@
 pub mod plot;
 
 use crate::error::{Error, IoContext, Result};
-use crate::pipeline::record::{self, Record, chain as upstream, stage_dir_of};
-use crate::pipeline::{MANIFEST, Manifest, hash_input};
+use crate::pipeline::record::{self, Record, chain as upstream};
+use crate::pipeline::{MANIFEST, Manifest};
 use serde::Serialize;
 use std::collections::{BTreeMap, BTreeSet};
 use std::fmt::Write as _;
@@ -167,7 +167,8 @@ pub enum Source {
 
 impl Cell {
     /// A cell from its record: the recorded numbers, the curve when the record has one.
-    pub fn from_record(dir: &Path, r: &Record) -> Cell {
+    /// `external` memoises the hashes of inputs from outside the chain ([`Record::changed_input`]).
+    pub fn from_record(dir: &Path, r: &Record, external: &mut BTreeMap<PathBuf, Option<String>>) -> Cell {
         let curve_text = std::fs::read_to_string(dir.join(record::CURVE)).unwrap_or_default();
         let stages = if r.chain.is_empty() {
             vec![StageTime { stage: "(all, imported)".into(), wall_s: r.wall_s, cpu_s: r.cpu_s }]
@@ -188,7 +189,7 @@ impl Cell {
             stages,
             curve: curve_column(&curve_text, "normalized_score"),
             final_length: r.final_length.unwrap_or(f64::NAN),
-            stale: record::stale_inputs(r),
+            stale: r.changed_input(external),
             source: if r.chain.is_empty() { Source::Imported } else { Source::Record },
         }
     }
@@ -203,44 +204,6 @@ impl Cell {
     pub fn cpu_s(&self) -> f64 {
         self.stages.iter().map(|s| s.cpu_s).sum()
     }
-}
-
-/// The hash an input of a stage would have now: from the producing stage's manifest (already
-/// in `chain`, which [`upstream`] built by following these inputs) when the input is a stage
-/// output, else by hashing it (memoised: behaviour checkpoints and HDF5 files are shared by
-/// every cell). `None` if it is gone.
-fn current_hash(
-    path: &Path,
-    chain: &[(PathBuf, Manifest)],
-    external: &mut BTreeMap<PathBuf, Option<String>>,
-) -> Option<String> {
-    if let Some(dir) = stage_dir_of(path) {
-        let m = &chain.iter().find(|(d, _)| *d == dir)?.1;
-        if dir == path {
-            return Some(m.output_hash.clone());
-        }
-        let rel = path.strip_prefix(&dir).ok()?.to_str()?;
-        return m.outputs.iter().find(|o| o.path == rel).map(|o| o.blake3.clone());
-    }
-    external.entry(path.to_path_buf()).or_insert_with(|| hash_input(path).ok()).clone()
-}
-
-/// Why a train stage's chain is no longer consistent (the first stage found that read an
-/// input which has changed since), or `None` when every stage read what is there now.
-fn stale_reason(
-    chain: &[(PathBuf, Manifest)],
-    cell_dir: &Path,
-    external: &mut BTreeMap<PathBuf, Option<String>>,
-) -> Option<String> {
-    for (d, m) in chain {
-        for i in &m.inputs {
-            if current_hash(&i.path, chain, external).as_deref() != Some(i.hash.as_str()) {
-                let stage = d.strip_prefix(cell_dir).unwrap_or(d).display().to_string();
-                return Some(format!("`{stage}` was built from an older `{}` ({})", i.label, i.path.display()));
-            }
-        }
-    }
-    None
 }
 
 /// (step, value of `column`) for every row of a `curve.csv`'s text; empty if the column is absent.
@@ -261,9 +224,10 @@ pub(crate) fn curve_column(text: &str, column: &str) -> Vec<(u64, f64)> {
 /// its cell, superseded or not. Superseded cells are marked (`Cell::stale`).
 pub fn collect_all(runs: &Path, results: &Path, profile: &str) -> Result<Vec<Cell>> {
     let recs = record::all(results, profile)?;
+    let mut external = BTreeMap::new();
     let mut cells = if runs.is_dir() || recs.is_empty() { collect(runs, profile)? } else { Vec::new() };
     for (dir, r) in &recs {
-        let c = Cell::from_record(dir, r);
+        let c = Cell::from_record(dir, r, &mut external);
         let same = |x: &Cell| x.variant == c.variant && x.method == c.method && x.tag == c.tag && x.seed == c.seed;
         if !cells.iter().any(same) {
             cells.push(c);
@@ -276,30 +240,26 @@ pub fn collect_all(runs: &Path, results: &Path, profile: &str) -> Result<Vec<Cel
 pub fn collect(runs: &Path, profile: &str) -> Result<Vec<Cell>> {
     let mut cells = Vec::new();
     let mut external = BTreeMap::new();
-    let rd = |p: &Path| -> Result<Vec<PathBuf>> {
-        let mut v: Vec<PathBuf> = std::fs::read_dir(p).at(p)?.filter_map(|e| e.ok().map(|e| e.path())).collect();
-        v.sort();
-        Ok(v)
-    };
+    let rd = crate::pipeline::subdirs;
     if !runs.is_dir() {
         return Err(Error::Invalid(format!(
             "{}: no runs directory (run `cari study` or `make table` first)",
             runs.display()
         )));
     }
-    for vdir in rd(runs)? {
+    for vdir in rd(runs) {
         let variant = vdir.file_name().and_then(|n| n.to_str()).unwrap_or_default().to_string();
         let pdir = vdir.join(profile);
         if !pdir.is_dir() {
             continue;
         }
-        for sdir in rd(&pdir)? {
+        for sdir in rd(&pdir) {
             let Some(seed) =
                 sdir.file_name().and_then(|n| n.to_str()).and_then(|n| n.strip_prefix("seed")?.parse().ok())
             else {
                 continue;
             };
-            for mdir in rd(&sdir)? {
+            for mdir in rd(&sdir) {
                 let train = mdir.join("train");
                 if !train.join(MANIFEST).is_file() {
                     continue;
@@ -331,7 +291,10 @@ pub fn collect(runs: &Path, profile: &str) -> Result<Vec<Cell>> {
                     stages,
                     curve: sc.curve,
                     final_length: sc.final_length,
-                    stale: stale_reason(&chain, &sdir, &mut external),
+                    stale: {
+                        let refs: Vec<(PathBuf, &Manifest)> = chain.iter().map(|(d, m)| (d.clone(), m)).collect();
+                        record::changed_input(&refs, &sdir, &mut external)
+                    },
                     source: Source::Run,
                 });
             }

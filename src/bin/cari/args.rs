@@ -1,0 +1,734 @@
+//! The command line's arguments (clap derive): what each subcommand takes, its defaults and
+//! help. `commands` turns them into library calls; nothing else reads raw flags.
+
+use anyhow::Result;
+use cari::data::Domain;
+use cari::data::hdf5io::InputFormat;
+use cari::envs::eval::{Policy, RandomPolicy, ZeroPolicy};
+use cari::envs::{Dynamics, EnvModel, EnvName};
+use cari::pipeline::config::{Algo, ConfigRequest};
+use clap::{Args, Parser, Subcommand, ValueEnum};
+use std::path::PathBuf;
+
+/// Reverse model-based imagination for cross-domain offline RL (CARI, ROMI and baselines) on
+/// MuJoCo Hopper and Walker2d. Each stage of the pipeline is a subcommand; `pipeline` runs them
+/// all, cached, and `status` says what is up to date and why the rest would rerun.
+#[derive(Parser, Debug)]
+#[command(name = "cari", version = concat!(env!("CARGO_PKG_VERSION"), " (", env!("CARI_GIT_COMMIT"), ")"))]
+pub struct Cli {
+    /// Worker threads for parallel work (default: all cores). Results do not depend on it.
+    #[arg(long, global = true)]
+    pub threads: Option<usize>,
+    /// Log format on stderr.
+    #[arg(long, global = true, value_enum, default_value_t = LogFormat::Text)]
+    pub log_format: LogFormat,
+    /// More log output (-v debug, -vv trace).
+    #[arg(short, long, global = true, action = clap::ArgAction::Count)]
+    pub verbose: u8,
+    /// Only warnings and errors.
+    #[arg(short, long, global = true)]
+    pub quiet: bool,
+    #[command(subcommand)]
+    pub cmd: Cmd,
+}
+
+#[derive(Clone, Copy, Debug, ValueEnum)]
+pub enum LogFormat {
+    Text,
+    Json,
+}
+
+#[derive(Subcommand, Debug)]
+pub enum Cmd {
+    /// Convert a D4RL / DARA / Minari HDF5 dataset to one Parquet file in the cari schema.
+    ///
+    /// D4RL v0 files without `next_observations` are rebuilt like `d4rl.qlearning_dataset`
+    /// (next = obs[i+1], rows at timeouts dropped); a terminal wins over a timeout; episode
+    /// ends that carry no flag (file end, observation discontinuity, 1000-step counter when
+    /// there is no `timeouts` key) are marked as timeouts and counted in the report.
+    Convert(ConvertArgs),
+    /// Build the cross-domain dataset: the first ⌊N_target·fraction⌋ target rows (medium-expert:
+    /// half from each end) followed by the whole source dataset (CDG's `get_data`).
+    Mix(MixArgs),
+    /// Rows, episodes, returns, per-column ranges and domains of a Parquet file or a directory
+    /// of shards (hive `source=...` partitions are counted).
+    #[command(alias = "stats")]
+    Inspect(InspectArgs),
+    /// Generate a D4RL-layout HDF5 dataset in our MuJoCo env with a behaviour policy.
+    Generate(GenerateArgs),
+    /// Simulator tools.
+    #[command(subcommand)]
+    Env(EnvCmd),
+    /// Run a policy for N episodes in parallel and report mean/std return and the D4RL
+    /// normalized score. Seeded per episode: identical for any --threads.
+    Evaluate(EvaluateArgs),
+    /// Run every stage of one pipeline cell (env variant × profile × seed), skipping the stages
+    /// that are up to date and saying why the others run.
+    #[command(alias = "run")]
+    Pipeline(PipelineArgs),
+    /// For every stage of a pipeline cell: up to date, or why it would rerun.
+    Status(CellArgs),
+    /// Fit a probabilistic dynamics ensemble (reverse for ROMI/CARI, forward for FOMI/CABI)
+    /// on a Parquet table. Cached like a pipeline stage: OUT gets model.safetensors,
+    /// training-log.csv, config.json and manifest.json (per-epoch holdout MSE per member,
+    /// elites, wall time); a rerun with the same inputs does nothing.
+    FitModel(FitModelArgs),
+    /// Fit the CVAE rollout policy (BCQ's VAE shape) on (s′ → a) for reverse rollouts or
+    /// (s → a) for forward ones. Cached like a pipeline stage: OUT gets policy.safetensors,
+    /// training-log.csv and manifest.json.
+    FitRolloutPolicy(FitPolicyArgs),
+    /// Fit BMIL's backward model (act_net s′ → N(a), obs_net [s′, a] → N(s − s′)) to
+    /// convergence on a Parquet table. Cached and resumable like a pipeline stage: OUT gets
+    /// model.safetensors, training-log.csv and manifest.json.
+    FitBmil(FitBmilArgs),
+    /// Model rollouts from a fitted ensemble (reverse: ROMI/CARI, forward: FOMI, from the
+    /// model's direction) written as OUT/source=imagined/part-NNNNN.parquet, with per-shard
+    /// statistics in OUT/manifest.json. Start states ∝ trajectory-return weight; one random
+    /// elite per sample; a rollout stops when the termination function fails on a later state.
+    /// With a BMIL backward model (`cari fit-bmil`): one backward trace of `--horizon` steps
+    /// from every row, with BMIL's action noise (`--noise-scale`).
+    Imagine(ImagineArgs),
+    /// D_total = D_env ∪ D_model as a hive directory OUT/data/source={real,imagined}/ made of
+    /// hard links (no copy): `pl.scan_parquet(OUT/data, hive_partitioning=True)`.
+    Merge(MergeArgs),
+    /// Train an offline RL agent on D_total (a merge output dir) or D_env (a Parquet file) and
+    /// evaluate it periodically in the target (original) dynamics, seeded seed+100. OUT gets
+    /// curve.csv and curve.parquet (step, return mean/std, normalized score, losses, Q, mean
+    /// episode length), the final agent.safetensors (`cari evaluate --agent OUT`) and a
+    /// manifest with final_normalized_score and best_normalized_score (best is optimistic: it
+    /// picks the maximum over evaluations, as CDG does).
+    Train(TrainArgs),
+    /// DARA's reward correction: train the domain classifiers q(domain|s,a) and q(domain|s,a,s′)
+    /// on a mixed table and write it with source rewards r − η·clip(Δr). Cached like a stage:
+    /// OUT gets data.parquet and manifest.json (classifier accuracies, Δr statistics).
+    DaraReward(DaraArgs),
+    /// Model diagnostics against the true simulator.
+    #[command(subcommand)]
+    Model(ModelCmd),
+    /// Behaviour policies (SAC) that generate the D4RL-protocol datasets.
+    #[command(subcommand)]
+    Behavior(BehaviorCmd),
+    /// Run the study grid (env variants × methods × seeds at a profile), every cell a cached
+    /// pipeline: an interrupted study resumes, a finished one costs nothing. Then writes the
+    /// report (like `cari report`).
+    Study(StudyArgs),
+    /// Aggregate finished cells into report/: table1.md/.csv (mean ± std over seeds, final and
+    /// best, the paper's numbers beside), cells.csv, learning curves per variant and a bar chart
+    /// (PNG + SVG), the horizon ablation when its runs exist, and wall/CPU time per cell and stage.
+    Report(ReportArgs),
+    /// Time one nn workload (gemm, mlp, ensemble, cvae) and print JSON; used by `make bench`.
+    #[command(hide = true)]
+    BenchNn {
+        /// Workload.
+        workload: String,
+        /// Timed steps.
+        #[arg(long, default_value_t = 200)]
+        steps: usize,
+    },
+    /// Batch inference of a fitted ensemble on a Parquet table: the input table plus the elite
+    /// mean prediction (`pred_rewards`, `pred_state`), the elites' disagreement, and the
+    /// true target for comparison in Polars.
+    Predict(PredictArgs),
+}
+
+/// What every standalone stage command takes: where its stage dir goes, the seed of its random
+/// streams, and whether to rerun it although its cache key matches.
+#[derive(Args, Debug)]
+pub struct StageArgs {
+    /// Output directory (a stage dir).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Seed.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Rerun even if up to date.
+    #[arg(long)]
+    pub force: bool,
+}
+
+#[derive(Args, Debug)]
+pub struct FitModelArgs {
+    /// Training table (cari schema).
+    #[arg(long)]
+    pub data: PathBuf,
+    /// Prediction direction.
+    #[arg(long, value_enum)]
+    pub direction: cari::models::fit::Direction,
+    /// Context head: `linear` is CARI's (reverse models only).
+    #[arg(long, value_enum, default_value = "none")]
+    pub context: cari::models::ensemble::Context,
+    #[command(flatten)]
+    pub stage: StageArgs,
+    /// Epoch cap (early stopping: 5 epochs without a >1% holdout gain).
+    #[arg(long, default_value_t = 1000)]
+    pub max_epochs: usize,
+    /// Use at most this many training rows (0 = all).
+    #[arg(long, default_value_t = 0)]
+    pub max_rows: usize,
+    /// Ensemble size.
+    #[arg(long, default_value_t = 7)]
+    pub members: usize,
+    /// Elites.
+    #[arg(long, default_value_t = 5)]
+    pub elites: usize,
+    /// Keep terminal rows in the training pairs.
+    #[arg(long)]
+    pub keep_terminals: bool,
+    /// Hidden width of every layer (default 200; CABI: 400).
+    #[arg(long)]
+    pub hidden: Option<usize>,
+    /// Save the training state at most this often (seconds; 0 = every epoch): a killed fit
+    /// resumes from the last save and ends with the same model.
+    #[arg(long, default_value_t = cari::pipeline::stages::FIT_CHECKPOINT_S)]
+    pub checkpoint_every_s: f64,
+}
+
+#[derive(Args, Debug)]
+pub struct FitPolicyArgs {
+    /// Training table (cari schema).
+    #[arg(long)]
+    pub data: PathBuf,
+    /// Which rollouts the policy serves.
+    #[arg(long, value_enum)]
+    pub direction: cari::models::fit::Direction,
+    #[command(flatten)]
+    pub stage: StageArgs,
+    /// Gradient steps (ROMI: 500000).
+    #[arg(long, default_value_t = 500_000)]
+    pub steps: usize,
+    /// Batch size.
+    #[arg(long, default_value_t = 100)]
+    pub batch: usize,
+    /// Save the training state at most this often (seconds; 0 = every step): a killed fit
+    /// resumes from the last save and ends with the same policy.
+    #[arg(long, default_value_t = cari::pipeline::stages::FIT_CHECKPOINT_S)]
+    pub checkpoint_every_s: f64,
+}
+
+#[derive(Args, Debug)]
+pub struct FitBmilArgs {
+    /// Training table (cari schema).
+    #[arg(long)]
+    pub data: PathBuf,
+    #[command(flatten)]
+    pub stage: StageArgs,
+    /// Epoch cap (convergence: more than 3 epochs without a 0.1 % holdout gain).
+    #[arg(long, default_value_t = 1000)]
+    pub max_epochs: usize,
+    /// Save the training state at most this often (seconds; 0 = every epoch).
+    #[arg(long, default_value_t = cari::pipeline::stages::FIT_CHECKPOINT_S)]
+    pub checkpoint_every_s: f64,
+}
+
+#[derive(Args, Debug)]
+pub struct ImagineArgs {
+    /// Real data (start states; cari schema).
+    #[arg(long)]
+    pub data: PathBuf,
+    /// Fitted model: model.safetensors or its stage dir.
+    #[arg(long)]
+    pub model: PathBuf,
+    /// CVAE rollout policy (policy.safetensors or its dir); uniform actions without it.
+    #[arg(long)]
+    pub policy: Option<PathBuf>,
+    /// Robot (termination function).
+    #[arg(long, value_enum)]
+    pub env: EnvName,
+    /// Rollout horizon.
+    #[arg(long, default_value_t = 5)]
+    pub horizon: usize,
+    /// Rows of imagined data to produce (ensembles; a BMIL model traces from every row).
+    #[arg(long, required_unless_present = "noise_scale")]
+    pub rows: Option<usize>,
+    /// BMIL models only: `scale_coef` of the action noise (CDG: 40).
+    #[arg(long)]
+    pub noise_scale: Option<f32>,
+    /// Start states per chunk.
+    #[arg(long, default_value_t = 1000)]
+    pub chunk: usize,
+    /// Draw start states uniformly instead of ∝ return weight.
+    #[arg(long)]
+    pub uniform_starts: bool,
+    /// Clip imagined velocities to the observation space (±10), as the env does.
+    #[arg(long)]
+    pub clip_obs: bool,
+    #[command(flatten)]
+    pub stage: StageArgs,
+}
+
+#[derive(Args, Debug)]
+pub struct TrainArgs {
+    /// Algorithm.
+    #[arg(long, value_enum, default_value_t = Algo::Bcq)]
+    pub algo: Algo,
+    /// A merge output dir, a hive dir (source=real/, source=imagined/) or a Parquet file.
+    #[arg(long)]
+    pub data: PathBuf,
+    /// Robot (evaluation env, original dynamics).
+    #[arg(long, value_enum)]
+    pub env: EnvName,
+    /// Gradient steps.
+    #[arg(long, default_value_t = 1_000_000)]
+    pub steps: usize,
+    /// Evaluate every this many steps.
+    #[arg(long, default_value_t = 5000)]
+    pub eval_every: usize,
+    /// Episodes per evaluation.
+    #[arg(long, default_value_t = 10)]
+    pub eval_episodes: usize,
+    /// Imagined rows per batch of 100 (0 = real only).
+    #[arg(long, default_value_t = 10)]
+    pub imagined_per_batch: usize,
+    /// Sample real rows ∝ ROMI's return weight (`weight` column) instead of uniformly.
+    #[arg(long)]
+    pub weighted_real: bool,
+    /// BC only: BMIL's trace schedule up to this length (0 = all imagined rows from the start).
+    #[arg(long, default_value_t = 0)]
+    pub max_trace: usize,
+    #[command(flatten)]
+    pub stage: StageArgs,
+}
+
+#[derive(Args, Debug)]
+pub struct StudyArgs {
+    /// Profile.
+    #[arg(long, default_value = "smoke")]
+    pub profile: String,
+    /// Seeds 0..N.
+    #[arg(long, default_value_t = 5)]
+    pub seeds: u64,
+    /// Env variants (comma-separated; default: all 8).
+    #[arg(long, value_delimiter = ',')]
+    pub variants: Vec<String>,
+    /// Methods (comma-separated; default: bcq,dara,bmil,cabi,romi,fomi,cari).
+    #[arg(long, value_delimiter = ',')]
+    pub methods: Vec<String>,
+    /// Cell groups run at once (default: cores / 2, at least 1).
+    #[arg(long)]
+    pub jobs: Option<usize>,
+    /// Directory of the pipeline configs.
+    #[arg(long, default_value = "pipelines")]
+    pub config_dir: PathBuf,
+    /// Config overrides for every cell, `KEY=VALUE`.
+    #[arg(long = "set")]
+    pub overrides: Vec<String>,
+    /// Where runs live (must match the configs' runs_dir).
+    #[arg(long, default_value = "data/runs")]
+    pub runs: PathBuf,
+    /// Report directory.
+    #[arg(long, default_value = "report")]
+    pub out: PathBuf,
+    /// Where each finished cell leaves its scores, curve and stage manifests (a few KB, meant
+    /// to be committed); a cell recorded there and current is skipped when its run dir is gone.
+    #[arg(long, default_value = "results")]
+    pub results: PathBuf,
+    /// Run nothing: list what each cell would still run and what it should cost (CPU time
+    /// measured in the cells already run at this profile).
+    #[arg(long)]
+    pub plan: bool,
+    /// Run nothing: write a Slurm array job for the grid to this file (one task per variant and
+    /// seed, `--threads` CPUs each, default 1), to run a `paper`-profile study on a cluster.
+    #[arg(long, conflicts_with = "plan")]
+    pub slurm: Option<PathBuf>,
+}
+
+#[derive(Args, Debug)]
+pub struct ReportArgs {
+    /// Profile.
+    #[arg(long, default_value = "smoke")]
+    pub profile: String,
+    /// Where runs live.
+    #[arg(long, default_value = "data/runs")]
+    pub runs: PathBuf,
+    /// Records of finished cells (`cari study` writes them), read for the cells not under RUNS.
+    #[arg(long, default_value = "results")]
+    pub results: PathBuf,
+    /// Report directory.
+    #[arg(long, default_value = "report")]
+    pub out: PathBuf,
+}
+
+#[derive(Args, Debug)]
+pub struct DaraArgs {
+    /// The mixed table (source and target rows).
+    #[arg(long)]
+    pub data: PathBuf,
+    #[command(flatten)]
+    pub stage: StageArgs,
+    /// Penalty weight η.
+    #[arg(long, default_value_t = 0.1)]
+    pub eta: f32,
+    /// |Δr| clip.
+    #[arg(long, default_value_t = 10.0)]
+    pub clip: f32,
+    /// Input noise std while training the classifiers.
+    #[arg(long, default_value_t = 1.0)]
+    pub noise_std: f32,
+    /// Classifier gradient steps.
+    #[arg(long, default_value_t = 10_000)]
+    pub steps: usize,
+}
+
+#[derive(Subcommand, Debug)]
+pub enum BehaviorCmd {
+    /// Train (or resume) SAC in one env and dynamics: checkpoints of the actor every
+    /// --checkpoint-every steps with an evaluation (deterministic policy), the learning curve,
+    /// and a full resume state, so the same command continues a stopped run bit-for-bit.
+    /// Expert = the final checkpoint; medium = the one closest to 1/3 of the expert's return.
+    Train(BehaviorTrainArgs),
+    /// Evaluate a run's random, medium and expert policies (deterministic, in the run's own
+    /// dynamics) and write evaluation.json and README.md in the run dir.
+    Eval(BehaviorEvalArgs),
+}
+
+#[derive(Args, Debug)]
+pub struct BehaviorTrainArgs {
+    /// Robot.
+    #[arg(long, value_enum)]
+    pub env: EnvName,
+    /// `original`, `shifted` (the default source shift: torso mass x2, as pipelines/envs/*) or a
+    /// TOML file with a `[dynamics]` table.
+    #[arg(long, default_value = "original")]
+    pub dynamics: String,
+    /// Total env steps of the run.
+    #[arg(long, default_value_t = 1_000_000)]
+    pub steps: u64,
+    /// Envs stepped together.
+    #[arg(long, default_value_t = 1)]
+    pub envs: usize,
+    /// Env steps between checkpoints.
+    #[arg(long, default_value_t = 10_000)]
+    pub checkpoint_every: u64,
+    /// Evaluation episodes per checkpoint.
+    #[arg(long, default_value_t = 10)]
+    pub eval_episodes: usize,
+    /// Stop after the first checkpoint past this many minutes (rerun to resume).
+    #[arg(long)]
+    pub max_minutes: Option<f64>,
+    /// Stop at the first checkpoint whose evaluated return reaches this (e.g. 3000 for Hopper).
+    #[arg(long)]
+    pub stop_at_return: Option<f64>,
+    /// Start from the final networks of another run dir (fine-tuning in new dynamics).
+    #[arg(long)]
+    pub init_from: Option<PathBuf>,
+    /// Random steps before the policy acts (SAC default 10000).
+    #[arg(long, default_value_t = 10_000)]
+    pub start_steps: u64,
+    /// Root of the run dirs.
+    #[arg(long, default_value = "data/behavior")]
+    pub root: PathBuf,
+    /// Seed.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+}
+
+#[derive(Args, Debug)]
+pub struct BehaviorEvalArgs {
+    /// A run dir (data/behavior/<env>-<dynamics>).
+    #[arg(long)]
+    pub dir: PathBuf,
+    /// Episodes per policy.
+    #[arg(long, default_value_t = 100)]
+    pub episodes: usize,
+    /// First re-run the training-time evaluation of every checkpoint that has no recorded
+    /// episode length (runs trained before it was recorded) and record it in behavior.json, so
+    /// the medium rule can skip policies that stand still. Changes behavior.json, so the
+    /// run's datasets regenerate.
+    #[arg(long)]
+    pub checkpoint_lengths: bool,
+}
+
+pub fn parse_dynamics(s: &str) -> Result<Dynamics> {
+    Ok(match s {
+        "original" => Dynamics::default(),
+        "shifted" => Dynamics { body_mass: [("torso".to_string(), 2.0)].into(), scale_inertia: false },
+        file => Dynamics::from_file(std::path::Path::new(file))?,
+    })
+}
+
+#[derive(Subcommand, Debug)]
+pub enum ModelCmd {
+    /// Compare a fitted model with the simulator, for source and target rows separately:
+    /// one-step error of the predicted state and reward, re-simulation error (the predicted
+    /// state put back into the right dynamics and stepped with the row's action; needs
+    /// qpos/qvel in the data) beside the same measure for the recorded state, and the error
+    /// after chaining h dataset actions. Source rows use --source-dynamics, target rows the
+    /// original model.
+    Check(CheckArgs),
+}
+
+#[derive(Args, Debug)]
+pub struct CheckArgs {
+    /// Fitted model: model.safetensors or its stage dir (an ensemble, or BMIL's backward model).
+    #[arg(long)]
+    pub model: PathBuf,
+    /// Data (cari schema; qpos/qvel enable re-simulation).
+    #[arg(long)]
+    pub data: PathBuf,
+    /// Robot.
+    #[arg(long, value_enum)]
+    pub env: EnvName,
+    /// `[dynamics]` TOML of the source domain (required when the data has source rows).
+    #[arg(long)]
+    pub source_dynamics: Option<PathBuf>,
+    /// Rows sampled per domain.
+    #[arg(long, default_value_t = 500)]
+    pub rows: usize,
+    /// Steps to chain the model for the h-step error.
+    #[arg(long, default_value_t = 5)]
+    pub horizon: usize,
+    /// Seed of the row sample.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+}
+
+#[derive(Args, Debug)]
+pub struct MergeArgs {
+    /// Real data (Parquet file).
+    #[arg(long)]
+    pub real: PathBuf,
+    /// An imagine output directory.
+    #[arg(long)]
+    pub imagined: PathBuf,
+    /// Output directory.
+    #[arg(long)]
+    pub out: PathBuf,
+}
+
+#[derive(Args, Debug)]
+pub struct PredictArgs {
+    /// A fitted model: model.safetensors or its stage dir.
+    #[arg(long)]
+    pub model: PathBuf,
+    /// Input table.
+    #[arg(long)]
+    pub data: PathBuf,
+    /// Output Parquet file.
+    #[arg(long)]
+    pub out: PathBuf,
+}
+
+#[derive(Args, Debug)]
+pub struct ConvertArgs {
+    /// Input HDF5 file (or a Minari dataset directory).
+    pub input: PathBuf,
+    /// Output Parquet file (written atomically).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Input layout.
+    #[arg(long, value_enum, default_value_t = InputFormat::Auto)]
+    pub format: InputFormat,
+    /// Domain recorded in the `domain` column (default: source for dara, else target).
+    #[arg(long, value_enum)]
+    pub domain: Option<DomainArg>,
+}
+
+#[derive(Clone, Copy, Debug, ValueEnum)]
+pub enum DomainArg {
+    Source,
+    Target,
+}
+
+impl From<DomainArg> for Domain {
+    fn from(d: DomainArg) -> Self {
+        match d {
+            DomainArg::Source => Domain::Source,
+            DomainArg::Target => Domain::Target,
+        }
+    }
+}
+
+#[derive(Args, Debug)]
+pub struct MixArgs {
+    /// Target (original-dynamics) Parquet file.
+    #[arg(long)]
+    pub target: PathBuf,
+    /// Source (shifted-dynamics) Parquet file.
+    #[arg(long)]
+    pub source: PathBuf,
+    /// Output Parquet file.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Fraction of the target rows to keep.
+    #[arg(long, default_value_t = 0.1)]
+    pub target_fraction: f64,
+    /// Medium-expert rule: keep half of the target rows from the start, half from the end.
+    #[arg(long, alias = "medium-expert")]
+    pub both_ends: bool,
+}
+
+#[derive(Args, Debug)]
+pub struct InspectArgs {
+    /// Parquet file or directory of shards, or an HDF5 file (D4RL / DARA / Minari layout).
+    pub path: PathBuf,
+    /// Print JSON instead of a table (includes per-dimension observation ranges).
+    #[arg(long)]
+    pub json: bool,
+}
+
+#[derive(Args, Debug)]
+pub struct EnvArgs {
+    /// Robot.
+    #[arg(long, value_enum)]
+    pub env: EnvName,
+    /// TOML file with a `[dynamics]` table (e.g. `body_mass = { torso = 2.0 }`).
+    #[arg(long)]
+    pub dynamics: Option<PathBuf>,
+}
+
+impl EnvArgs {
+    pub fn model(&self) -> Result<EnvModel> {
+        let d = match &self.dynamics {
+            Some(p) => Dynamics::from_file(p)?,
+            None => Dynamics::default(),
+        };
+        Ok(EnvModel::new(self.env, &d)?)
+    }
+}
+
+#[derive(Clone, Copy, Debug, ValueEnum)]
+pub enum PolicyArg {
+    /// Uniform actions in [-1, 1].
+    Random,
+    /// All-zero actions.
+    Zero,
+}
+
+pub fn policy(p: PolicyArg) -> Box<dyn Policy> {
+    match p {
+        PolicyArg::Random => Box::new(RandomPolicy),
+        PolicyArg::Zero => Box::new(ZeroPolicy),
+    }
+}
+
+#[derive(Args, Debug)]
+pub struct GenerateArgs {
+    #[command(flatten)]
+    pub env: EnvArgs,
+    /// Behaviour policy (without --behavior).
+    #[arg(long, value_enum, default_value_t = PolicyArg::Random)]
+    pub policy: PolicyArg,
+    /// A SAC run dir (data/behavior/<env>-<dynamics>) to take the --level policies from.
+    #[arg(long)]
+    pub behavior: Option<PathBuf>,
+    /// Dataset level from the run: random, medium, medium-replay, expert, medium-expert.
+    #[arg(long, default_value = "medium", requires = "behavior")]
+    pub level: String,
+    /// Rows to generate (the last episode is cut and marked as a timeout).
+    #[arg(long)]
+    pub rows: usize,
+    /// Seed.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Output HDF5 file.
+    #[arg(long)]
+    pub out: PathBuf,
+}
+
+#[derive(Subcommand, Debug)]
+pub enum EnvCmd {
+    /// Replay explicit initial states and float64 actions and record every step.
+    ///
+    /// INIT is a float64 .npy of shape [n, nq+nv] (qpos then qvel; Hopper 6+6, Walker2d 9+9);
+    /// its rows are used in order, at the first reset and at each reset after a termination or
+    /// truncation. ACTIONS is a float64 .npy of shape [T, act_dim]. OUT gets one row per step:
+    /// `step` (u32, within the episode), `episode` (u32), `observations` (the observation
+    /// returned by the step, FixedSizeList<Float64>), `rewards` (Float64), `terminated`,
+    /// `truncated` (Boolean). Actions are clipped to [-1, 1] (D4RL's wrapper) and must be finite.
+    Replay(ReplayArgs),
+    /// Bodies, masses and sizes of an env model (with an optional shift).
+    Info(EnvArgs),
+}
+
+#[derive(Args, Debug)]
+pub struct ReplayArgs {
+    #[command(flatten)]
+    pub env: EnvArgs,
+    /// Initial states, float64 [n, nq+nv].
+    #[arg(long)]
+    pub init: PathBuf,
+    /// Actions, float64 [T, act_dim].
+    #[arg(long)]
+    pub actions: PathBuf,
+    /// Output Parquet file.
+    #[arg(long)]
+    pub out: PathBuf,
+}
+
+#[derive(Args, Debug)]
+pub struct EvaluateArgs {
+    #[command(flatten)]
+    pub env: EnvArgs,
+    /// Policy to evaluate (without --actor).
+    #[arg(long, value_enum, default_value_t = PolicyArg::Random)]
+    pub policy: PolicyArg,
+    /// A SAC actor checkpoint (data/behavior/<run>/checkpoints/step-*.safetensors), acting
+    /// deterministically: how a behaviour policy does in other dynamics.
+    #[arg(long, conflicts_with = "agent")]
+    pub actor: Option<PathBuf>,
+    /// A trained agent: a train stage dir (`data/runs/<cell>/<method>/train`) or its
+    /// `agent.safetensors`. Add `--dynamics` to see how it does outside the target dynamics.
+    #[arg(long)]
+    pub agent: Option<PathBuf>,
+    /// Episodes.
+    #[arg(long, default_value_t = 100)]
+    pub episodes: usize,
+    /// Seed (episode i uses the stream (seed, i)).
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Print JSON (with every episode's return).
+    #[arg(long)]
+    pub json: bool,
+}
+
+#[derive(Args, Debug)]
+pub struct CellArgs {
+    /// Env variant, `<env>-<level>` (a file under pipelines/envs/).
+    #[arg(long, default_value = "hopper-medium")]
+    pub env: String,
+    /// Profile (a file under pipelines/profiles/): smoke, local or paper.
+    #[arg(long, default_value = "smoke")]
+    pub profile: String,
+    /// Method (a file under pipelines/methods/): bcq, dara, bmil, cabi, romi, fomi, cari.
+    #[arg(long, default_value = "cari")]
+    pub method: String,
+    /// Seed.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Directory of the pipeline configs.
+    #[arg(long, default_value = "pipelines")]
+    pub config_dir: PathBuf,
+    /// Config overrides, `KEY=VALUE` (TOML value), e.g. `--set data.target_rows=5000`.
+    #[arg(long = "set")]
+    pub overrides: Vec<String>,
+}
+
+#[derive(Args, Debug)]
+pub struct PipelineArgs {
+    #[command(flatten)]
+    pub cell: CellArgs,
+    /// Rerun this stage even if up to date (repeatable; `all` for every stage). Stages after it
+    /// rerun only if its output changes.
+    #[arg(long)]
+    pub force: Vec<String>,
+    /// Stop after this stage (e.g. `mix`: only the datasets).
+    #[arg(long)]
+    pub until: Option<String>,
+    /// Also leave the finished cell's record (scores, curve, stage manifests) in this results
+    /// dir, as `cari study` does, so a run made outside a study (a Slurm task) outlives its run
+    /// dir and counts in `cari report`.
+    #[arg(long)]
+    pub results: Option<PathBuf>,
+}
+
+/// The config request a cell's flags name (resolved by `pipeline::config::resolve`).
+pub fn request(c: &CellArgs) -> ConfigRequest {
+    ConfigRequest {
+        dir: c.config_dir.clone(),
+        env: c.env.clone(),
+        profile: c.profile.clone(),
+        method: c.method.clone(),
+        seed: c.seed,
+        overrides: c.overrides.clone(),
+    }
+}

@@ -1,0 +1,695 @@
+//! One function per subcommand: each turns its parsed arguments into library calls and prints
+//! what the user asked for. Logs go to stderr (`tracing`), results to stdout.
+
+use crate::args::*;
+use anyhow::{Context, Result};
+use cari::data::hdf5io::read_hdf5;
+use cari::data::{Domain, npy, parquet};
+use cari::envs::eval::Policy;
+use cari::envs::{Dynamics, EnvModel, replay};
+use cari::pipeline::config::{Algo, resolve};
+use cari::pipeline::{Outcome, Status, graph};
+use serde_json::json;
+use std::path::PathBuf;
+
+/// Runs one parsed subcommand; `threads` is the global `--threads` (a study divides it among
+/// its cells).
+pub fn run(cmd: Cmd, threads: Option<usize>) -> Result<()> {
+    match cmd {
+        Cmd::Convert(a) => convert(a),
+        Cmd::Mix(a) => mix(a),
+        Cmd::Inspect(a) => inspect(a),
+        Cmd::Generate(a) => generate(a),
+        Cmd::Env(EnvCmd::Replay(a)) => env_replay(a),
+        Cmd::Env(EnvCmd::Info(a)) => env_info(a),
+        Cmd::Evaluate(a) => evaluate(a),
+        Cmd::Pipeline(a) => pipeline(a),
+        Cmd::FitModel(a) => fit_model(a),
+        Cmd::FitBmil(a) => fit_bmil(a),
+        Cmd::FitRolloutPolicy(a) => fit_rollout_policy(a),
+        Cmd::Imagine(a) if a.noise_scale.is_some() => imagine_bmil(a),
+        Cmd::Imagine(a) => imagine(a),
+        Cmd::Merge(a) => merge(a),
+        Cmd::Train(a) => train(a),
+        Cmd::Study(a) => study(a, threads),
+        Cmd::Report(a) => report(a),
+        Cmd::DaraReward(a) => dara_reward(a),
+        Cmd::Behavior(BehaviorCmd::Train(a)) => behavior_train(a),
+        Cmd::Behavior(BehaviorCmd::Eval(a)) => behavior_eval(a),
+        Cmd::Model(ModelCmd::Check(a)) => model_check(a),
+        Cmd::BenchNn { workload, steps } => bench_nn(&workload, steps),
+        Cmd::Predict(a) => predict(a),
+        Cmd::Status(a) => status(a),
+    }
+}
+
+fn convert(a: ConvertArgs) -> Result<()> {
+    let t0 = std::time::Instant::now();
+    let c = read_hdf5(&a.input, a.format, a.domain.map(Into::into))?;
+    let t_read = t0.elapsed().as_secs_f64();
+    let input_hash = cari::pipeline::hash_file(&cari::data::hdf5io::resolve_input(&a.input))?;
+    let prov = json!({
+        "stage": "convert", "code_version": env!("CARGO_PKG_VERSION"), "git_commit": cari::pipeline::GIT_COMMIT,
+        "config": {"format": c.report.format, "domain": c.table.domain.first()},
+        "inputs": [{"label": "hdf5", "blake3": input_hash}],
+    });
+    let footer = vec![
+        (parquet::KEY_PROVENANCE.to_string(), prov.to_string()),
+        ("d4rl.metadata".to_string(), c.metadata.to_string()),
+    ];
+    let t1 = std::time::Instant::now();
+    parquet::write_table(&c.table, &a.out, &footer)?;
+    tracing::debug!("read {t_read:.2}s, write {:.2}s", t1.elapsed().as_secs_f64());
+    let r = &c.report;
+    tracing::info!(
+        "{} -> {}: {} rows ({} in, format {}, {} episodes, rebuilt next_observations: {}, dropped {}, repaired timeouts {}, terminal+timeout {}) in {:.2}s",
+        a.input.display(),
+        a.out.display(),
+        r.rows_out,
+        r.rows_in,
+        r.format,
+        r.episodes,
+        r.rebuilt_next_observations,
+        r.dropped_rows,
+        r.repaired_timeouts,
+        r.terminal_and_timeout,
+        t0.elapsed().as_secs_f64()
+    );
+    Ok(())
+}
+
+fn mix(a: MixArgs) -> Result<()> {
+    let t = parquet::read_table(&a.target)?;
+    let s = parquet::read_table(&a.source)?;
+    let (m, rep) = cari::data::mix::mix(&t, &s, a.target_fraction, a.both_ends, &a.target, &a.source)?;
+    let prov = json!({
+        "stage": "mix", "code_version": env!("CARGO_PKG_VERSION"), "git_commit": cari::pipeline::GIT_COMMIT,
+        "config": {"target_fraction": a.target_fraction, "both_ends": a.both_ends},
+        "inputs": [{"label": "target", "blake3": cari::pipeline::hash_file(&a.target)?},
+                   {"label": "source", "blake3": cari::pipeline::hash_file(&a.source)?}],
+    });
+    parquet::write_table(&m, &a.out, &[(parquet::KEY_PROVENANCE.to_string(), prov.to_string())])?;
+    tracing::info!(
+        "mix -> {}: {} target rows (of {}) + {} source rows",
+        a.out.display(),
+        rep.target_rows,
+        rep.target_rows_in,
+        rep.source_rows
+    );
+    Ok(())
+}
+
+fn inspect(a: InspectArgs) -> Result<()> {
+    let s = cari::data::inspect::inspect(&a.path)?;
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&s)?);
+    } else {
+        print!("{s}");
+    }
+    Ok(())
+}
+
+fn generate(a: GenerateArgs) -> Result<()> {
+    let model = a.env.model()?;
+    let (name, t) = match &a.behavior {
+        None => {
+            let p = policy(a.policy);
+            (
+                p.name(),
+                cari::data::generate::rollout_dataset(&model, p.as_ref(), a.rows, a.seed, "generate", Domain::Target)?,
+            )
+        }
+        Some(dir) => {
+            let plan = cari::agents::behavior::level_plan(dir, &a.level, a.rows)?;
+            let parts: Vec<(&dyn Policy, usize)> = plan.parts.iter().map(|(p, n)| (p.as_ref(), *n)).collect();
+            (plan.used, cari::data::generate::rollout_parts(&model, &parts, a.seed, "generate", Domain::Target)?)
+        }
+    };
+    cari::data::generate::write_d4rl(
+        &t,
+        &a.out,
+        &[
+            ("algorithm", json!(name)),
+            ("env", json!(model.name.as_str())),
+            ("dynamics", json!(model.dynamics.label())),
+            ("seed", json!(a.seed as i64)),
+        ],
+    )?;
+    let rets = t.episode_returns();
+    let mean = rets.iter().sum::<f64>() / rets.len().max(1) as f64;
+    tracing::info!(
+        "{}: {} rows, {} episodes, mean return {:.2} (normalized {:.2})",
+        a.out.display(),
+        t.len(),
+        rets.len(),
+        mean,
+        model.name.normalized_score(mean)
+    );
+    Ok(())
+}
+
+fn env_replay(a: ReplayArgs) -> Result<()> {
+    let model = a.env.model()?;
+    let init = npy::read_f64_matrix(&a.init)?;
+    let acts = npy::read_f64_matrix(&a.actions)?;
+    let r = replay::replay(&model, &init, &acts, &a.init, &a.actions)?;
+    let prov = json!({"stage": "env-replay", "env": model.name.as_str(), "dynamics": model.dynamics, "git_commit": cari::pipeline::GIT_COMMIT});
+    replay::write_replay(&r, &a.out, &[(parquet::KEY_PROVENANCE.to_string(), prov.to_string())])?;
+    let eps = r.episode.last().map_or(0, |e| e + 1);
+    tracing::info!("{}: {} steps, {} episodes", a.out.display(), r.rewards.len(), eps);
+    Ok(())
+}
+
+fn env_info(a: EnvArgs) -> Result<()> {
+    let m = a.model()?;
+    let info = json!({
+        "env": m.name.as_str(), "dynamics": m.dynamics, "label": m.dynamics.label(),
+        "obs_dim": m.name.obs_dim(), "act_dim": m.name.act_dim(), "nq": m.nq(), "nv": m.nv(),
+        "bodies": m.body_names(), "body_mass": m.body_masses(),
+        "ref_min_score": m.name.ref_scores().0, "ref_max_score": m.name.ref_scores().1,
+    });
+    println!("{}", serde_json::to_string_pretty(&info)?);
+    Ok(())
+}
+
+fn evaluate(a: EvaluateArgs) -> Result<()> {
+    let model = a.env.model()?;
+    let p: Box<dyn Policy> = match (&a.agent, &a.actor) {
+        (Some(p), _) => {
+            let f = if p.is_dir() { p.join(cari::agents::AGENT_FILE) } else { p.clone() };
+            Box::new(cari::agents::Agent::load(&f)?)
+        }
+        (None, Some(f)) => {
+            let dir = f.parent().unwrap_or(std::path::Path::new("."));
+            let name = f.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+            Box::new(cari::agents::behavior::load_actor(dir, &name, &format!("sac {}", f.display()), false)?)
+        }
+        (None, None) => policy(a.policy),
+    };
+    let r = cari::envs::eval::evaluate(&model, p.as_ref(), a.episodes, a.seed)?;
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&r)?);
+    } else {
+        println!(
+            "{} {} ({}): {} episodes, return {:.3} ± {:.3}, normalized score {:.3}, mean length {:.1}",
+            r.env,
+            r.policy,
+            r.dynamics,
+            a.episodes,
+            r.return_mean,
+            r.return_std,
+            r.normalized_score,
+            r.length_mean()
+        );
+    }
+    Ok(())
+}
+
+fn pipeline(a: PipelineArgs) -> Result<()> {
+    let (cfg, table) = resolve(&request(&a.cell))?;
+    let dir = graph::cell_dir(&cfg);
+    let out = graph::run(&cfg, &table, &a.force, a.until.as_deref())?;
+    let ran = out.iter().filter(|(_, o)| *o != Outcome::Skipped).count();
+    if ran == 0 {
+        println!("{}: all {} stages up to date, nothing to do", dir.display(), out.len());
+    } else {
+        println!("{}: ran {ran} of {} stages", dir.display(), out.len());
+    }
+    if let Ok(m) = cari::pipeline::read_manifest(&dir.join("mix").join(cari::pipeline::MANIFEST)) {
+        println!(
+            "D_env: {} ({} target + {} source rows)",
+            dir.join("mix/data.parquet").display(),
+            m.metrics["target_rows"],
+            m.metrics["source_rows"]
+        );
+    }
+    let train = dir.join(cfg.method_dir()).join("train");
+    if let Ok(m) = cari::pipeline::read_manifest(&train.join(cari::pipeline::MANIFEST)) {
+        println!(
+            "{} on {}: final normalized score {:.2}, best {:.2} (curve: {})",
+            cfg.method,
+            a.cell.env,
+            m.metrics["final_normalized_score"].as_f64().unwrap_or(f64::NAN),
+            m.metrics["best_normalized_score"].as_f64().unwrap_or(f64::NAN),
+            train.join("curve.csv").display()
+        );
+        if let Some(results) = &a.results {
+            let r = cari::pipeline::record::write(
+                results,
+                &a.cell.profile,
+                &a.cell.env,
+                cfg.seed,
+                &dir,
+                &cfg.method_dir(),
+            )?;
+            println!("recorded in {}", r.display());
+        }
+    } else if a.results.is_some() {
+        tracing::warn!("no train stage output yet (--until?): nothing to record");
+    }
+    Ok(())
+}
+
+fn fit_model(a: FitModelArgs) -> Result<()> {
+    let mc = cari::models::fit::ModelConfig {
+        hidden: a.hidden,
+        direction: a.direction,
+        context: a.context,
+        exclude_terminals: !a.keep_terminals,
+        members: a.members,
+        elites: a.elites,
+        max_epochs: a.max_epochs,
+        max_rows: a.max_rows,
+    };
+    let stage = cari::pipeline::Stage {
+        name: format!("fit-model-{}", mc.label()),
+        dir: a.stage.out.clone(),
+        inputs: vec![("data".into(), a.data.clone())],
+        config: serde_json::to_value(&mc)?,
+        seed: a.stage.seed,
+        version: 1,
+    };
+    let outcome = stage.run_resumable(a.stage.force, |tmp, resume| {
+        cari::pipeline::stages::fit_model(&a.data, &mc, a.stage.seed, tmp, Some(resume), a.checkpoint_every_s)
+    })?;
+    print_outcome(&a.stage.out, outcome, |m| {
+        format!(
+            "{} epochs, elites {}, elite holdout MSE {:.5} (target variance {:.5}), {:.1}s",
+            m.metrics["epochs"],
+            m.metrics["elites"],
+            m.metrics["elite_holdout_mse"].as_f64().unwrap_or(f64::NAN),
+            m.metrics["holdout_target_variance"].as_f64().unwrap_or(f64::NAN),
+            m.wall_s
+        )
+    })?;
+    Ok(())
+}
+
+fn fit_bmil(a: FitBmilArgs) -> Result<()> {
+    let bc = cari::models::bmil::BmilModelConfig { max_epochs: a.max_epochs, ..Default::default() };
+    let stage = cari::pipeline::Stage {
+        name: graph::BMIL_FIT_STAGE.into(),
+        dir: a.stage.out.clone(),
+        inputs: vec![("data".into(), a.data.clone())],
+        config: graph::bmil_fit_config(&bc),
+        seed: a.stage.seed,
+        version: 1,
+    };
+    let outcome = stage.run_resumable(a.stage.force, |tmp, resume| {
+        cari::pipeline::stages::fit_bmil(&a.data, &bc, a.stage.seed, tmp, Some(resume), a.checkpoint_every_s)
+    })?;
+    print_outcome(&a.stage.out, outcome, |m| {
+        format!(
+            "{} epochs ({}), holdout MSE action {:.5}, state change {:.6}, {:.1}s",
+            m.metrics["epochs"],
+            m.metrics["stop_reason"].as_str().unwrap_or(""),
+            m.metrics["final_holdout_act_mse"].as_f64().unwrap_or(f64::NAN),
+            m.metrics["final_holdout_obs_mse"].as_f64().unwrap_or(f64::NAN),
+            m.wall_s
+        )
+    })?;
+    Ok(())
+}
+
+fn fit_rollout_policy(a: FitPolicyArgs) -> Result<()> {
+    let cc = cari::models::cvae::CvaeConfig { steps: a.steps, batch: a.batch, ..Default::default() };
+    let stage = cari::pipeline::Stage {
+        name: format!("fit-rollout-policy-{}", a.direction.as_str()),
+        dir: a.stage.out.clone(),
+        inputs: vec![("data".into(), a.data.clone())],
+        config: json!({ "direction": a.direction, "cvae": cc }),
+        seed: a.stage.seed,
+        version: 1,
+    };
+    let outcome = stage.run_resumable(a.stage.force, |tmp, resume| {
+        cari::pipeline::stages::fit_rollout_policy(
+            &a.data,
+            a.direction,
+            &cc,
+            a.stage.seed,
+            tmp,
+            Some(resume),
+            a.checkpoint_every_s,
+        )
+    })?;
+    print_outcome(&a.stage.out, outcome, |m| {
+        format!(
+            "{} steps, recon {} -> {}, {:.1}s",
+            a.steps, m.metrics["first_recon"], m.metrics["final_recon"], m.wall_s
+        )
+    })?;
+    Ok(())
+}
+
+fn imagine_bmil(a: ImagineArgs) -> Result<()> {
+    let model = if a.model.is_dir() { a.model.join(cari::pipeline::stages::MODEL_FILE) } else { a.model.clone() };
+    let b = cari::pipeline::config::BmilConfig { noise_scale: a.noise_scale.expect("checked") };
+    let stage = cari::pipeline::Stage {
+        name: "imagine".into(),
+        dir: a.stage.out.clone(),
+        inputs: vec![("data".to_string(), a.data.clone()), ("model".to_string(), model.clone())],
+        config: graph::bmil_imagine_config(a.env, a.horizon, a.chunk, &b),
+        seed: a.stage.seed,
+        version: 1,
+    };
+    let footer = graph::provenance(&stage)?;
+    let outcome = stage.run(a.stage.force, |tmp| {
+        cari::pipeline::stages::imagine_bmil(
+            &a.data,
+            &model,
+            a.horizon,
+            a.chunk,
+            b.noise_scale,
+            a.stage.seed,
+            tmp,
+            &footer,
+        )
+    })?;
+    print_outcome(&a.stage.out, outcome, |m| {
+        format!(
+            "{} trace rows from {} traces, {:.1} % of the actions outside [-1, 1]",
+            m.metrics["rows"],
+            m.metrics["rollouts"],
+            100.0 * m.metrics["actions_outside_bounds"].as_f64().unwrap_or(f64::NAN)
+        )
+    })?;
+    Ok(())
+}
+
+fn imagine(a: ImagineArgs) -> Result<()> {
+    let file = |p: &PathBuf, f: &str| if p.is_dir() { p.join(f) } else { p.clone() };
+    let model = file(&a.model, cari::pipeline::stages::MODEL_FILE);
+    let policy = a.policy.as_ref().map(|p| file(p, cari::pipeline::stages::POLICY_FILE));
+    let ic = cari::imagine::ImagineConfig {
+        horizon: a.horizon,
+        chunk: a.chunk,
+        target_rows: a.rows.expect("clap requires --rows without --noise-scale"),
+        weighted_starts: !a.uniform_starts,
+        clip_obs: a.clip_obs,
+    };
+    let mut inputs = vec![("data".to_string(), a.data.clone()), ("model".to_string(), model.clone())];
+    if let Some(p) = &policy {
+        inputs.push(("policy".into(), p.clone()));
+    }
+    let stage = cari::pipeline::Stage {
+        name: "imagine".into(),
+        dir: a.stage.out.clone(),
+        inputs,
+        config: json!({ "env": a.env, "imagine": ic }),
+        seed: a.stage.seed,
+        version: 1,
+    };
+    let footer = graph::provenance(&stage)?;
+    let outcome = stage.run(a.stage.force, |tmp| {
+        cari::pipeline::stages::imagine(&a.data, &model, policy.as_deref(), a.env, &ic, a.stage.seed, tmp, &footer)
+    })?;
+    print_outcome(&a.stage.out, outcome, |m| {
+        format!(
+            "{} imagined rows, {} rollouts ({} cut short)",
+            m.metrics["rows"], m.metrics["rollouts"], m.metrics["cut_short"]
+        )
+    })?;
+    Ok(())
+}
+
+fn merge(a: MergeArgs) -> Result<()> {
+    let stage = cari::pipeline::Stage {
+        name: "merge".into(),
+        dir: a.out.clone(),
+        inputs: vec![("real".into(), a.real.clone()), ("imagined".into(), a.imagined.clone())],
+        config: json!({}),
+        seed: 0,
+        version: 1,
+    };
+    stage.run(false, |tmp| cari::pipeline::stages::merge(&a.real, &a.imagined, tmp))?;
+    println!("{}", a.out.join("data").display());
+    Ok(())
+}
+
+fn train(a: TrainArgs) -> Result<()> {
+    let cfg = cari::agents::bcq::BcqConfig {
+        imagined_per_batch: a.imagined_per_batch,
+        weighted_real: a.weighted_real,
+        ..Default::default()
+    };
+    let budget = cari::pipeline::stages::TrainBudget {
+        steps: a.steps,
+        eval_every: a.eval_every,
+        eval_episodes: a.eval_episodes,
+    };
+    let stage = cari::pipeline::Stage {
+        name: "train".into(),
+        dir: a.stage.out.clone(),
+        inputs: vec![("data".into(), a.data.clone())],
+        config: match a.algo {
+            Algo::Bcq => json!({ "algo": "bcq", "env": a.env, "bcq": cfg, "budget": budget }),
+            Algo::Bc => json!({ "algo": "bc", "env": a.env, "budget": budget, "max_trace": a.max_trace }),
+        },
+        seed: a.stage.seed,
+        version: 1,
+    };
+    let bc = cari::agents::bc::BcConfig::default();
+    let max_trace = (a.max_trace > 0).then_some(a.max_trace);
+    let outcome = stage.run_resumable(a.stage.force, |tmp, resume| {
+        let r = Some(resume);
+        match a.algo {
+            Algo::Bcq => cari::pipeline::stages::train_bcq(&a.data, None, a.env, &cfg, &budget, a.stage.seed, tmp, r),
+            Algo::Bc => cari::pipeline::stages::train_bc(&a.data, a.env, &bc, &budget, max_trace, a.stage.seed, tmp, r),
+        }
+    })?;
+    print_outcome(&a.stage.out, outcome, |m| {
+        format!(
+            "final normalized score {:.2}, best {:.2} ({} steps, {:.1} steps/s)",
+            m.metrics["final_normalized_score"].as_f64().unwrap_or(f64::NAN),
+            m.metrics["best_normalized_score"].as_f64().unwrap_or(f64::NAN),
+            a.steps,
+            m.metrics["train_steps_per_s"].as_f64().unwrap_or(f64::NAN)
+        )
+    })?;
+    Ok(())
+}
+
+fn study(a: StudyArgs, threads: Option<usize>) -> Result<()> {
+    // `--threads` bounds the whole study (jobs × threads per cell), as it bounds one command.
+    let cores = threads.unwrap_or_else(|| std::thread::available_parallelism().map_or(2, |n| n.get()));
+    let jobs = a.jobs.unwrap_or((cores / 2).max(1));
+    let plan = cari::pipeline::study::StudyPlan {
+        variants: if a.variants.is_empty() {
+            cari::report::VARIANTS.iter().map(|s| s.to_string()).collect()
+        } else {
+            a.variants.clone()
+        },
+        methods: if a.methods.is_empty() {
+            cari::report::METHODS.iter().map(|s| s.to_string()).collect()
+        } else {
+            a.methods.clone()
+        },
+        seeds: (0..a.seeds).collect(),
+        profile: a.profile.clone(),
+        config_dir: a.config_dir.clone(),
+        overrides: {
+            // The cells must write where the report reads.
+            let mut o = vec![format!("runs_dir={:?}", a.runs.display().to_string())];
+            o.extend(a.overrides.iter().cloned());
+            o
+        },
+        jobs,
+        threads: (cores / jobs).max(1),
+        results: Some(a.results.clone()),
+    };
+    if a.plan {
+        print!("{}", cari::pipeline::study::plan_text(&cari::pipeline::study::plan_cells(&plan, &a.runs)?, &plan));
+        return Ok(());
+    }
+    if let Some(f) = &a.slurm {
+        let abs = |p: &std::path::Path| std::path::absolute(p).unwrap_or_else(|_| p.to_path_buf());
+        let exe = std::env::current_exe()?;
+        // Per task: `--threads` CPUs (default 1; the ensemble fits use up to 7).
+        let plan = cari::pipeline::study::StudyPlan {
+            config_dir: abs(&plan.config_dir),
+            threads: threads.unwrap_or(1),
+            results: plan.results.as_deref().map(abs),
+            ..plan
+        };
+        let text = cari::pipeline::study::slurm_script(&plan, &exe, &abs(std::path::Path::new(".")), &abs(&a.runs));
+        let tmp = f.with_extension("sbatch.tmp");
+        std::fs::write(&tmp, text).with_context(|| format!("writing {}", tmp.display()))?;
+        std::fs::rename(&tmp, f).with_context(|| format!("writing {}", f.display()))?;
+        println!(
+            "{}: {} array tasks ((variant, seed) groups) x {} methods; submit with `sbatch {}`",
+            f.display(),
+            plan.variants.len() * plan.seeds.len(),
+            plan.methods.len(),
+            f.display()
+        );
+        return Ok(());
+    }
+    let t0 = std::time::Instant::now();
+    let out = cari::pipeline::study::run(&plan, &a.runs)?;
+    let failed: Vec<&cari::pipeline::study::CellOutcome> = out.iter().filter(|c| !c.ok).collect();
+    println!(
+        "study: {} cells ({} failed) in {:.0} s with {jobs} job(s) x {} thread(s)",
+        out.len(),
+        failed.len(),
+        t0.elapsed().as_secs_f64(),
+        plan.threads
+    );
+    let cells = cari::report::collect_all(&a.runs, &a.results, &a.profile)?;
+    let rows = cari::report::write(&cells, &a.profile, &a.out)?;
+    println!("report: {} rows -> {}", rows.len(), a.out.join("table1.md").display());
+    if !failed.is_empty() {
+        for f in &failed {
+            eprintln!("failed: {} (log: {})", f.cell, f.log.display());
+        }
+        anyhow::bail!("{} of {} cells failed", failed.len(), out.len());
+    }
+    Ok(())
+}
+
+fn report(a: ReportArgs) -> Result<()> {
+    let cells = cari::report::collect_all(&a.runs, &a.results, &a.profile)?;
+    let rows = cari::report::write(&cells, &a.profile, &a.out)?;
+    let stale = cells.iter().filter(|c| c.stale.is_some()).count();
+    if stale > 0 {
+        tracing::warn!("{stale} superseded cells kept out of the table (listed in table1.md)");
+    }
+    println!(
+        "report: {} cells ({stale} superseded), {} table rows -> {}",
+        cells.len(),
+        rows.len(),
+        a.out.join("table1.md").display()
+    );
+    Ok(())
+}
+
+fn dara_reward(a: DaraArgs) -> Result<()> {
+    let d = cari::pipeline::config::DaraConfig { eta: a.eta, clip: a.clip, noise_std: a.noise_std, hidden: 256 };
+    let stage = cari::pipeline::Stage {
+        name: "dara-reward".into(),
+        dir: a.stage.out.clone(),
+        inputs: vec![("data".into(), a.data.clone())],
+        config: json!({ "dara": d, "steps": a.steps }),
+        seed: a.stage.seed,
+        version: 1,
+    };
+    let footer = cari::pipeline::graph::provenance(&stage)?;
+    match stage.run(a.stage.force, |tmp| {
+        cari::pipeline::stages::dara_reward(&a.data, &d, a.steps, a.stage.seed, tmp, &footer)
+    })? {
+        Outcome::Skipped => println!("{}: {UP_TO_DATE}", a.stage.out.display()),
+        Outcome::Ran(_) => println!("{}", a.stage.out.join("data.parquet").display()),
+    }
+    Ok(())
+}
+
+fn behavior_train(a: BehaviorTrainArgs) -> Result<()> {
+    use cari::agents::{behavior, sac::SacConfig};
+    let dynamics = parse_dynamics(&a.dynamics)?;
+    let cfg = behavior::RunConfig {
+        env: a.env,
+        dynamics: dynamics.clone(),
+        seed: a.seed,
+        envs: a.envs,
+        checkpoint_every: a.checkpoint_every,
+        eval_episodes: a.eval_episodes,
+        sac: SacConfig { start_steps: a.start_steps, ..Default::default() },
+        init_from: a.init_from.clone(),
+    };
+    let dir = behavior::run_dir(&a.root, a.env, &dynamics);
+    let command = std::env::args().collect::<Vec<_>>().join(" ");
+    let piece = behavior::Piece {
+        steps: a.steps,
+        max_seconds: a.max_minutes.map(|m| m * 60.0),
+        stop_at_return: a.stop_at_return,
+    };
+    let ix = behavior::train(&dir, &cfg, piece, &command)?;
+    if let Some(c) = ix.checkpoints.last() {
+        println!(
+            "{}: step {} of {}, last eval return {:.1} (normalized {:.1})",
+            dir.display(),
+            c.step,
+            ix.steps,
+            c.eval_return_mean,
+            c.normalized_score
+        );
+    }
+    Ok(())
+}
+
+fn behavior_eval(a: BehaviorEvalArgs) -> Result<()> {
+    if a.checkpoint_lengths {
+        let n = cari::agents::behavior::backfill_lengths(&a.dir)?;
+        tracing::info!("{}: recorded the episode length of {n} checkpoints", a.dir.display());
+    }
+    let ev = cari::agents::behavior::evaluate_run(&a.dir, a.episodes)?;
+    println!("{}", serde_json::to_string_pretty(&ev)?);
+    Ok(())
+}
+
+fn model_check(a: CheckArgs) -> Result<()> {
+    let path = if a.model.is_dir() { a.model.join(cari::pipeline::stages::MODEL_FILE) } else { a.model.clone() };
+    let t = parquet::read_table(&a.data)?;
+    let mut sims = vec![(Domain::Target, EnvModel::new(a.env, &Dynamics::default())?)];
+    if t.domain.contains(&Domain::Source) {
+        let p = a.source_dynamics.as_ref().ok_or_else(|| {
+            anyhow::anyhow!(
+                "{} has source rows: pass --source-dynamics FILE.toml (their [dynamics] table)",
+                a.data.display()
+            )
+        })?;
+        sims.push((Domain::Source, EnvModel::new(a.env, &Dynamics::from_file(p)?)?));
+    }
+    // An ensemble, or a BMIL backward model (`cari fit-bmil`).
+    let (direction, r) = cari::models::check::check_saved(&path, &t, &sims, a.rows, a.horizon, a.seed)?;
+    println!("{}", serde_json::to_string_pretty(&json!({ "model": path, "direction": direction, "domains": r }))?);
+    Ok(())
+}
+
+fn bench_nn(workload: &str, steps: usize) -> Result<()> {
+    let threads = rayon::current_num_threads();
+    println!("{}", cari::nn::bench::run(workload, steps, threads)?);
+    Ok(())
+}
+
+fn predict(a: PredictArgs) -> Result<()> {
+    let path = if a.model.is_dir() { a.model.join(cari::pipeline::stages::MODEL_FILE) } else { a.model.clone() };
+    let n = cari::pipeline::stages::predict(&path, &a.data, &a.out)?;
+    tracing::info!("{}: {n} rows predicted with {}", a.out.display(), path.display());
+    Ok(())
+}
+
+fn status(a: CellArgs) -> Result<()> {
+    let (cfg, _) = resolve(&request(&a))?;
+    println!("{}", graph::cell_dir(&cfg).display());
+    for (name, st, waits) in graph::status(&cfg)? {
+        let line = match st {
+            Status::UpToDate if waits.is_empty() => "up to date".to_string(),
+            Status::UpToDate => format!("up to date; reruns if the output of {} changes", waits.join(", ")),
+            Status::Missing => "will run: no previous output".into(),
+            Status::Changed(why) => format!("will rerun: {}", why.join("; ")),
+            Status::Blocked(_) => format!("will run after {}", waits.join(", ")),
+        };
+        println!("  {name:<28} {line}");
+    }
+    Ok(())
+}
+
+/// What a standalone stage command prints when its stage is up to date.
+const UP_TO_DATE: &str = "up to date (same inputs, config and seed), nothing to do";
+
+/// Prints what a standalone stage command did: [`UP_TO_DATE`], or `<out>: ` and the summary
+/// `line` makes of the new manifest.
+fn print_outcome(
+    out: &std::path::Path,
+    outcome: Outcome,
+    line: impl FnOnce(&cari::pipeline::Manifest) -> String,
+) -> Result<()> {
+    match outcome {
+        Outcome::Skipped => println!("{}: {UP_TO_DATE}", out.display()),
+        Outcome::Ran(_) => {
+            let m = cari::pipeline::read_manifest(&out.join(cari::pipeline::MANIFEST))?;
+            println!("{}: {}", out.display(), line(&m));
+        }
+    }
+    Ok(())
+}

@@ -1,0 +1,67 @@
+//! `cari` command line: parses arguments (`args`) and calls the library (`commands`).
+//! Nothing below `main.rs` looks at raw flags.
+
+mod args;
+mod commands;
+
+use args::{Cli, LogFormat};
+use clap::Parser;
+
+/// Logs on stderr: `-v`/`-q` pick the level unless `CARI_LOG` sets a filter.
+fn init_logging(cli: &Cli) {
+    use tracing_subscriber::EnvFilter;
+    let level = if cli.quiet {
+        "warn"
+    } else {
+        match cli.verbose {
+            0 => "info",
+            1 => "debug",
+            _ => "trace",
+        }
+    };
+    let filter = EnvFilter::try_from_env("CARI_LOG").unwrap_or_else(|_| EnvFilter::new(level));
+    let b = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).with_target(false);
+    match cli.log_format {
+        LogFormat::Text => b.init(),
+        LogFormat::Json => b.json().init(),
+    }
+}
+
+/// Training allocates and frees many 100 KB–3 MB buffers per step. glibc serves those with
+/// mmap and trims the heap on free, so every step page-faults fresh zeroed memory (15% of a
+/// CVAE step in `perf`). Raising both thresholds keeps them on the heap and reused.
+fn tune_allocator() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: mallopt only adjusts allocator parameters; called once before any threads start.
+    unsafe {
+        libc::mallopt(libc::M_MMAP_THRESHOLD, 64 << 20);
+        libc::mallopt(libc::M_TRIM_THRESHOLD, 256 << 20);
+    }
+}
+
+/// `cari … | head` closes the pipe early. Rust ignores SIGPIPE, so the next `println!` would
+/// panic (exit 101); with the default action restored the process ends quietly as Unix tools
+/// do. Every stage writes to a temp dir and renames, so an interrupted command leaves no
+/// partial output.
+fn quiet_broken_pipe() {
+    #[cfg(unix)]
+    // SAFETY: restores the default disposition of one signal before any threads start.
+    unsafe {
+        libc::signal(libc::SIGPIPE, libc::SIG_DFL);
+    }
+}
+
+fn main() {
+    tune_allocator();
+    quiet_broken_pipe();
+    let cli = Cli::parse();
+    init_logging(&cli);
+    if let Some(n) = cli.threads {
+        rayon::ThreadPoolBuilder::new().num_threads(n).build_global().expect("thread pool set once");
+    }
+    if let Err(e) = commands::run(cli.cmd, cli.threads) {
+        let code = e.downcast_ref::<cari::Error>().map_or(1, |e| e.exit_code());
+        eprintln!("error: {e:#}");
+        std::process::exit(code);
+    }
+}
