@@ -169,9 +169,23 @@ pub fn write(
         }
     }
     let dir = record_dir(results, profile, variant, seed, method_dir);
+    // A rerun of a finished cell (a study run again) records what is there already: keep the
+    // file as it is rather than churn a committed record over `recorded_by` alone.
+    if let Ok(old) = read(&dir)
+        && same_but_recorder(&old, &rec)
+        && std::fs::read_to_string(dir.join(CURVE)).is_ok_and(|c| c == curve)
+    {
+        return Ok(dir);
+    }
     let json = serde_json::to_string_pretty(&rec).map_err(|e| Error::Invalid(e.to_string()))?;
     write_dir(&dir, &[(RECORD, json.as_bytes()), (CURVE, curve.as_bytes())])?;
     Ok(dir)
+}
+
+/// Whether two records say the same but for the commit that wrote them.
+fn same_but_recorder(a: &Record, b: &Record) -> bool {
+    let json = |r: &Record| serde_json::to_value(Record { recorded_by: String::new(), ..r.clone() }).ok();
+    json(a).is_some() && json(a) == json(b)
 }
 
 /// Writes `files` into `dir` through a temp dir beside it, replacing what was there.
@@ -392,6 +406,10 @@ mod tests {
         assert_eq!(h("fit-model-reverse"), None, "a name prefix is not a path prefix");
         assert_eq!(h("fit-model-reverse-context").as_deref(), Some("ctxhash"));
         assert_eq!(made_by_chain(&chain, Path::new("data/behavior/hopper-original")), None, "outside the cell");
+        // A rerun that records the same cell from another commit keeps the committed file.
+        let later = Record { recorded_by: "another commit".into(), ..rec.clone() };
+        assert!(same_but_recorder(&rec, &later));
+        assert!(!same_but_recorder(&rec, &Record { final_score: 2.0, ..later }));
         // What the file holds reads back as it was written.
         let back: Record = serde_json::from_str(&serde_json::to_string(&rec).unwrap()).unwrap();
         assert_eq!(back.chain.len(), 2);
