@@ -188,26 +188,34 @@ fn killed_convert_leaves_no_output() {
     use std::process::Command;
     let t = TestEnv::new();
     t.py("make_h5.py", &["d4rl-v2", "big.hdf5", "--rows", "600000", "--episode-len", "1000"]);
+    // Kill it as soon as its temp file appears (polling, so a loaded machine that reads the
+    // HDF5 file slowly still gets caught mid-write; fixed delays missed it under load).
     let mut killed_mid_write = false;
-    for delay_ms in [300u64, 600, 900, 1200, 1600] {
+    for _ in 0..5 {
         let mut child = Command::new(common::bin())
             .args(["convert", "big.hdf5", "--out", "big.parquet"])
             .current_dir(t.dir.path())
             .spawn()
             .unwrap();
-        std::thread::sleep(std::time::Duration::from_millis(delay_ms));
-        let done = child.try_wait().unwrap().is_some();
-        child.kill().unwrap();
+        let caught = loop {
+            if child.try_wait().unwrap().is_some() {
+                break false;
+            }
+            if listing(t.dir.path()).iter().any(|n| n.contains(".tmp-")) {
+                break true;
+            }
+            std::thread::sleep(std::time::Duration::from_millis(2));
+        };
+        child.kill().ok();
         child.wait().unwrap();
-        if done {
+        if !caught {
             std::fs::remove_file(t.path("big.parquet")).ok();
             continue;
         }
-        assert!(!t.path("big.parquet").exists(), "output exists after SIGKILL at {delay_ms} ms");
-        if listing(t.dir.path()).iter().any(|n| n.contains(".tmp-")) {
-            killed_mid_write = true;
-            break;
-        }
+        assert!(!t.path("big.parquet").exists(), "output exists after SIGKILL while writing");
+        assert!(listing(t.dir.path()).iter().any(|n| n.contains(".tmp-")), "the temp file is what it left");
+        killed_mid_write = true;
+        break;
     }
     assert!(killed_mid_write, "never caught the process while it was writing");
     t.ok(&["convert", "big.hdf5", "--out", "big.parquet"]);

@@ -176,7 +176,7 @@ fn evaluate(a: EvaluateArgs) -> Result<()> {
     let model = a.env.model()?;
     let p: Box<dyn Policy> = match (&a.agent, &a.actor) {
         (Some(p), _) => {
-            let f = if p.is_dir() { p.join(cari::agents::AGENT_FILE) } else { p.clone() };
+            let f = in_stage_dir(p, cari::agents::AGENT_FILE);
             Box::new(cari::agents::Agent::load(&f)?)
         }
         (None, Some(f)) => {
@@ -342,7 +342,7 @@ fn fit_rollout_policy(a: FitPolicyArgs) -> Result<()> {
 }
 
 fn imagine_bmil(a: ImagineArgs) -> Result<()> {
-    let model = if a.model.is_dir() { a.model.join(cari::pipeline::stages::MODEL_FILE) } else { a.model.clone() };
+    let model = in_stage_dir(&a.model, cari::pipeline::stages::MODEL_FILE);
     let b = cari::pipeline::config::BmilConfig { noise_scale: a.noise_scale.expect("checked") };
     let stage = cari::pipeline::Stage {
         name: "imagine".into(),
@@ -377,9 +377,8 @@ fn imagine_bmil(a: ImagineArgs) -> Result<()> {
 }
 
 fn imagine(a: ImagineArgs) -> Result<()> {
-    let file = |p: &PathBuf, f: &str| if p.is_dir() { p.join(f) } else { p.clone() };
-    let model = file(&a.model, cari::pipeline::stages::MODEL_FILE);
-    let policy = a.policy.as_ref().map(|p| file(p, cari::pipeline::stages::POLICY_FILE));
+    let model = in_stage_dir(&a.model, cari::pipeline::stages::MODEL_FILE);
+    let policy = a.policy.as_ref().map(|p| in_stage_dir(p, cari::pipeline::stages::POLICY_FILE));
     let ic = cari::imagine::ImagineConfig {
         horizon: a.horizon,
         chunk: a.chunk,
@@ -627,7 +626,7 @@ fn behavior_eval(a: BehaviorEvalArgs) -> Result<()> {
 }
 
 fn model_check(a: CheckArgs) -> Result<()> {
-    let path = if a.model.is_dir() { a.model.join(cari::pipeline::stages::MODEL_FILE) } else { a.model.clone() };
+    let path = in_stage_dir(&a.model, cari::pipeline::stages::MODEL_FILE);
     let t = parquet::read_table(&a.data)?;
     let mut sims = vec![(Domain::Target, EnvModel::new(a.env, &Dynamics::default())?)];
     if t.domain.contains(&Domain::Source) {
@@ -652,7 +651,7 @@ fn bench_nn(workload: &str, steps: usize) -> Result<()> {
 }
 
 fn predict(a: PredictArgs) -> Result<()> {
-    let path = if a.model.is_dir() { a.model.join(cari::pipeline::stages::MODEL_FILE) } else { a.model.clone() };
+    let path = in_stage_dir(&a.model, cari::pipeline::stages::MODEL_FILE);
     let n = cari::pipeline::stages::predict(&path, &a.data, &a.out)?;
     tracing::info!("{}: {n} rows predicted with {}", a.out.display(), path.display());
     Ok(())
@@ -672,6 +671,12 @@ fn status(a: CellArgs) -> Result<()> {
         println!("  {name:<28} {line}");
     }
     Ok(())
+}
+
+/// `path` itself, or the file `name` in it when it is a stage dir: every command that reads a
+/// fitted model, policy or agent takes either.
+fn in_stage_dir(path: &std::path::Path, name: &str) -> PathBuf {
+    if path.is_dir() { path.join(name) } else { path.to_path_buf() }
 }
 
 /// What a standalone stage command prints when its stage is up to date.
