@@ -389,7 +389,14 @@ pub fn plan_text(cells: &[CellPlan], plan: &StudyPlan) -> String {
         let never = c.pending.iter().filter(|p| p.est_cpu_s.is_none()).count();
         let note = c.unmeasured_cpu_s.map_or(String::new(), |u| {
             let stages = if never == 1 { "stage" } else { "stages" };
-            format!(" (+ ~{} for {never} never-measured {stages}, from recorded cells)", cost(u))
+            // Recorded siblings that took less whole than this cell's measured stages (other
+            // seeds stop their fits earlier, or the stages were measured on another robot) say
+            // nothing about the rest: "~0" would read as "free".
+            if u < 60.0 {
+                format!(" (+ ? for {never} never-measured {stages}: the recorded cells took no more whole)")
+            } else {
+                format!(" (+ ~{} for {never} never-measured {stages}, from recorded cells)", cost(u))
+            }
         });
         let _ = writeln!(out, "  {:<36} ~{}{note}: {}", c.cell, cost(est), stages.join(", "));
         total += est;
@@ -697,6 +704,13 @@ mod tests {
                 unmeasured_cpu_s: None,
             },
         ];
+        let mut cheaper = cells.clone();
+        cheaper[0].unmeasured_cpu_s = Some(0.0);
+        let text = plan_text(&cheaper, &plan);
+        assert!(
+            text.contains("~30 core-min (+ ? for 1 never-measured stage: the recorded cells took no more whole)"),
+            "{text}"
+        );
         let text = plan_text(&cells, &plan);
         assert!(
             text.contains("~30 core-min (+ ~1.5 core-h for 1 never-measured stage, from recorded cells)"),

@@ -436,17 +436,9 @@ pub fn write(all: &[Cell], profile: &str, out: &Path) -> Result<Vec<Row>> {
          so compare orderings, not values.\n",
         seeds
     );
-    let from = |s: Source| cells.iter().filter(|c| c.source == s).count();
-    let (recorded, imported) = (from(Source::Record), from(Source::Imported));
-    if recorded + imported > 0 {
-        let _ = writeln!(
-            md,
-            "Of these {} cells, {recorded} come from `results/` records (run dir not here; scores, curve and \
-             the manifests of every stage, checked against the inputs here) and {imported} were imported \
-             without manifests, unchecked (their `record.json` says from where; `cells.csv` has a `source` \
-             column).\n",
-            cells.len()
-        );
+    let sources = provenance_sentence(cells);
+    if !sources.is_empty() {
+        let _ = writeln!(md, "{sources}");
     }
     let last_title = format!("Mean of the last {LAST_EVALS} evaluations (steadier than the final one)");
     let tables: [(&str, RowScore); 3] = [
@@ -648,6 +640,41 @@ pub fn write(all: &[Cell], profile: &str, out: &Path) -> Result<Vec<Row>> {
     Ok(rows)
 }
 
+/// Where the table's cells were read, so a reader can tell checked numbers from imported ones:
+/// e.g. "Of these 33 cells, 13 were read from their run dirs here, 20 were imported …". Empty
+/// when every cell comes from a run dir (nothing to qualify).
+fn provenance_sentence(cells: &[Cell]) -> String {
+    let from = |s: Source| cells.iter().filter(|c| c.source == s).count();
+    let (run, recorded, imported) = (from(Source::Run), from(Source::Record), from(Source::Imported));
+    if recorded + imported == 0 {
+        return String::new();
+    }
+    let parts: Vec<String> = [
+        (run, "were read from their run dirs here (every stage's manifest)"),
+        (
+            recorded,
+            "come from `results/` records (run dir not here; scores, curve and the manifests of every stage, \
+             checked against the inputs here)",
+        ),
+        (
+            imported,
+            "were imported without manifests, unchecked (their `record.json` says from where; `cells.csv` has a \
+             `source` column)",
+        ),
+    ]
+    .into_iter()
+    .filter(|(n, _)| *n > 0)
+    .map(|(n, what)| format!("{n} {what}"))
+    .collect();
+    let list = match parts.as_slice() {
+        [a] => a.clone(),
+        [a, b] => format!("{a} and {b}"),
+        [a, b, c] => format!("{a}, {b} and {c}"),
+        _ => unreachable!("at most three sources"),
+    };
+    format!("Of these {} cells, {list}.\n", cells.len())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -682,6 +709,20 @@ mod tests {
             [(-5.0, -4.0), (-7.0, -9.0)]
         );
         assert!(paired_seeds(&cells, "walker2d-medium", "cari", "romi", |c| c.final_score).is_empty());
+    }
+
+    #[test]
+    fn the_provenance_sentence_counts_every_source_it_has() {
+        let with = |source| Cell { source, ..cell("cari", 0, 1.0) };
+        assert_eq!(provenance_sentence(&[with(Source::Run), with(Source::Run)]), "");
+        let mixed = [with(Source::Run), with(Source::Imported), with(Source::Run), with(Source::Imported)];
+        let s = provenance_sentence(&mixed);
+        assert!(s.starts_with("Of these 4 cells, 2 were read from their run dirs here"), "{s}");
+        assert!(s.contains(" and 2 were imported without manifests") && !s.contains("records"), "{s}");
+        let all = [with(Source::Record), with(Source::Run), with(Source::Imported)];
+        let s = provenance_sentence(&all);
+        assert!(s.contains("1 were read from their run dirs here (every stage's manifest), 1 come from"), "{s}");
+        assert!(s.contains("checked against the inputs here) and 1 were imported"), "{s}");
     }
 
     #[test]

@@ -6,8 +6,10 @@ use cari::data::Domain;
 use cari::data::hdf5io::InputFormat;
 use cari::envs::eval::{Policy, RandomPolicy, ZeroPolicy};
 use cari::envs::{Dynamics, EnvModel, EnvName};
+use cari::pipeline::Stage;
 use cari::pipeline::config::{Algo, ConfigRequest};
 use clap::{Args, Parser, Subcommand, ValueEnum};
+use serde_json::Value;
 use std::path::PathBuf;
 
 /// Reverse model-based imagination for cross-domain offline RL (CARI, ROMI and baselines) on
@@ -144,6 +146,14 @@ pub struct StageArgs {
     /// Rerun even if up to date.
     #[arg(long)]
     pub force: bool,
+}
+
+impl StageArgs {
+    /// The stage a standalone command runs in `--out`. Version 1 like its pipeline twin in
+    /// `pipeline::graph`, so the same inputs and config give the same key either way.
+    pub fn stage(&self, name: impl Into<String>, inputs: Vec<(String, PathBuf)>, config: Value) -> Stage {
+        Stage { name: name.into(), dir: self.out.clone(), inputs, config, seed: self.seed, version: 1 }
+    }
 }
 
 #[derive(Args, Debug)]

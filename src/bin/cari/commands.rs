@@ -261,14 +261,11 @@ fn fit_model(a: FitModelArgs) -> Result<()> {
         max_epochs: a.max_epochs,
         max_rows: a.max_rows,
     };
-    let stage = cari::pipeline::Stage {
-        name: format!("fit-model-{}", mc.label()),
-        dir: a.stage.out.clone(),
-        inputs: vec![("data".into(), a.data.clone())],
-        config: serde_json::to_value(&mc)?,
-        seed: a.stage.seed,
-        version: 1,
-    };
+    let stage = a.stage.stage(
+        format!("fit-model-{}", mc.label()),
+        vec![("data".into(), a.data.clone())],
+        serde_json::to_value(&mc)?,
+    );
     let outcome = stage.run_resumable(a.stage.force, |tmp, resume| {
         cari::pipeline::stages::fit_model(&a.data, &mc, a.stage.seed, tmp, Some(resume), a.checkpoint_every_s)
     })?;
@@ -287,14 +284,8 @@ fn fit_model(a: FitModelArgs) -> Result<()> {
 
 fn fit_bmil(a: FitBmilArgs) -> Result<()> {
     let bc = cari::models::bmil::BmilModelConfig { max_epochs: a.max_epochs, ..Default::default() };
-    let stage = cari::pipeline::Stage {
-        name: graph::BMIL_FIT_STAGE.into(),
-        dir: a.stage.out.clone(),
-        inputs: vec![("data".into(), a.data.clone())],
-        config: graph::bmil_fit_config(&bc),
-        seed: a.stage.seed,
-        version: 1,
-    };
+    let stage =
+        a.stage.stage(graph::BMIL_FIT_STAGE, vec![("data".into(), a.data.clone())], graph::bmil_fit_config(&bc));
     let outcome = stage.run_resumable(a.stage.force, |tmp, resume| {
         cari::pipeline::stages::fit_bmil(&a.data, &bc, a.stage.seed, tmp, Some(resume), a.checkpoint_every_s)
     })?;
@@ -313,14 +304,11 @@ fn fit_bmil(a: FitBmilArgs) -> Result<()> {
 
 fn fit_rollout_policy(a: FitPolicyArgs) -> Result<()> {
     let cc = cari::models::cvae::CvaeConfig { steps: a.steps, batch: a.batch, ..Default::default() };
-    let stage = cari::pipeline::Stage {
-        name: format!("fit-rollout-policy-{}", a.direction.as_str()),
-        dir: a.stage.out.clone(),
-        inputs: vec![("data".into(), a.data.clone())],
-        config: json!({ "direction": a.direction, "cvae": cc }),
-        seed: a.stage.seed,
-        version: 1,
-    };
+    let stage = a.stage.stage(
+        format!("fit-rollout-policy-{}", a.direction.as_str()),
+        vec![("data".into(), a.data.clone())],
+        json!({ "direction": a.direction, "cvae": cc }),
+    );
     let outcome = stage.run_resumable(a.stage.force, |tmp, resume| {
         cari::pipeline::stages::fit_rollout_policy(
             &a.data,
@@ -344,14 +332,11 @@ fn fit_rollout_policy(a: FitPolicyArgs) -> Result<()> {
 fn imagine_bmil(a: ImagineArgs) -> Result<()> {
     let model = in_stage_dir(&a.model, cari::pipeline::stages::MODEL_FILE);
     let b = cari::pipeline::config::BmilConfig { noise_scale: a.noise_scale.expect("checked") };
-    let stage = cari::pipeline::Stage {
-        name: "imagine".into(),
-        dir: a.stage.out.clone(),
-        inputs: vec![("data".to_string(), a.data.clone()), ("model".to_string(), model.clone())],
-        config: graph::bmil_imagine_config(a.env, a.horizon, a.chunk, &b),
-        seed: a.stage.seed,
-        version: 1,
-    };
+    let stage = a.stage.stage(
+        "imagine",
+        vec![("data".to_string(), a.data.clone()), ("model".to_string(), model.clone())],
+        graph::bmil_imagine_config(a.env, a.horizon, a.chunk, &b),
+    );
     let footer = graph::provenance(&stage)?;
     let outcome = stage.run(a.stage.force, |tmp| {
         cari::pipeline::stages::imagine_bmil(
@@ -390,14 +375,7 @@ fn imagine(a: ImagineArgs) -> Result<()> {
     if let Some(p) = &policy {
         inputs.push(("policy".into(), p.clone()));
     }
-    let stage = cari::pipeline::Stage {
-        name: "imagine".into(),
-        dir: a.stage.out.clone(),
-        inputs,
-        config: json!({ "env": a.env, "imagine": ic }),
-        seed: a.stage.seed,
-        version: 1,
-    };
+    let stage = a.stage.stage("imagine", inputs, json!({ "env": a.env, "imagine": ic }));
     let footer = graph::provenance(&stage)?;
     let outcome = stage.run(a.stage.force, |tmp| {
         cari::pipeline::stages::imagine(&a.data, &model, policy.as_deref(), a.env, &ic, a.stage.seed, tmp, &footer)
@@ -436,17 +414,14 @@ fn train(a: TrainArgs) -> Result<()> {
         eval_every: a.eval_every,
         eval_episodes: a.eval_episodes,
     };
-    let stage = cari::pipeline::Stage {
-        name: "train".into(),
-        dir: a.stage.out.clone(),
-        inputs: vec![("data".into(), a.data.clone())],
-        config: match a.algo {
+    let stage = a.stage.stage(
+        "train",
+        vec![("data".into(), a.data.clone())],
+        match a.algo {
             Algo::Bcq => json!({ "algo": "bcq", "env": a.env, "bcq": cfg, "budget": budget }),
             Algo::Bc => json!({ "algo": "bc", "env": a.env, "budget": budget, "max_trace": a.max_trace }),
         },
-        seed: a.stage.seed,
-        version: 1,
-    };
+    );
     let bc = cari::agents::bc::BcConfig::default();
     let max_trace = (a.max_trace > 0).then_some(a.max_trace);
     let outcome = stage.run_resumable(a.stage.force, |tmp, resume| {
@@ -563,14 +538,8 @@ fn report(a: ReportArgs) -> Result<()> {
 
 fn dara_reward(a: DaraArgs) -> Result<()> {
     let d = cari::pipeline::config::DaraConfig { eta: a.eta, clip: a.clip, noise_std: a.noise_std, hidden: 256 };
-    let stage = cari::pipeline::Stage {
-        name: "dara-reward".into(),
-        dir: a.stage.out.clone(),
-        inputs: vec![("data".into(), a.data.clone())],
-        config: json!({ "dara": d, "steps": a.steps }),
-        seed: a.stage.seed,
-        version: 1,
-    };
+    let stage =
+        a.stage.stage("dara-reward", vec![("data".into(), a.data.clone())], json!({ "dara": d, "steps": a.steps }));
     let footer = cari::pipeline::graph::provenance(&stage)?;
     match stage.run(a.stage.force, |tmp| {
         cari::pipeline::stages::dara_reward(&a.data, &d, a.steps, a.stage.seed, tmp, &footer)
