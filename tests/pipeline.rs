@@ -109,6 +109,32 @@ fn methods_plan_their_own_stages() {
     a[n - 1] = "fomi".into();
     let out = run(&a);
     assert!(out.contains("ran 6 of 11 stages") && out.contains("fit-model-forward-plain: running"), "{out}");
+    // `cari fit-model` with the cell's settings into the cell's stage dir is the cell's stage: a
+    // second core can fit one of CABI's directions beside the cell, and the cell skips it.
+    let dir = t.path("data/runs/walker2d-medium-expert/smoke/seed0");
+    let fit = dir.join("fit-model-forward-plain");
+    let m: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(fit.join("manifest.json")).unwrap()).unwrap();
+    let c = &m["config"];
+    let num = |k: &str| c[k].as_u64().unwrap_or_else(|| panic!("config {k}: {c}")).to_string();
+    let mix = dir.join("mix/data.parquet");
+    let mut standalone: Vec<String> =
+        ["fit-model", "--direction", "forward", "--context", "none", "--seed", "0"].map(String::from).into();
+    for (flag, key) in [("--members", "members"), ("--elites", "elites")] {
+        standalone.extend([flag.into(), num(key)]);
+    }
+    // The width is keyed only where it is not the default (older keys stay valid).
+    if c.get("hidden").is_some() {
+        standalone.extend(["--hidden".into(), num("hidden")]);
+    }
+    standalone.extend(["--max-epochs".into(), num("max_epochs"), "--max-rows".into(), num("max_rows")]);
+    if c["exclude_terminals"] == false {
+        standalone.push("--keep-terminals".into());
+    }
+    standalone.extend(["--data".into(), mix.to_string_lossy().into_owned()]);
+    standalone.extend(["--out".into(), fit.to_string_lossy().into_owned()]);
+    let same = run(&standalone);
+    assert!(same.contains("up to date (same inputs, config and seed), nothing to do"), "{same}");
     a[n - 1] = "romi".into();
     let out = run(&a);
     assert!(

@@ -133,6 +133,29 @@ pub fn bmil_fit_config(bc: &crate::models::bmil::BmilModelConfig) -> Value {
     json!({ "model": bc })
 }
 
+/// Name and keyed config of a dynamics-ensemble fit; `cari fit-model` uses them too, so a
+/// standalone fit into a cell's stage dir is that cell's stage (its pipeline then skips it), which
+/// lets a second core fit CABI's other direction beside the cell.
+pub fn model_fit_stage(mc: &crate::models::fit::ModelConfig) -> (String, Value) {
+    (format!("fit-model-{}", mc.label()), serde_json::to_value(mc).expect("json"))
+}
+
+/// The keyed config of a CVAE rollout-policy fit (cell and `cari fit-rollout-policy`).
+pub fn rollout_policy_config(direction: crate::models::fit::Direction, cc: &crate::models::cvae::CvaeConfig) -> Value {
+    json!({ "direction": direction, "cvae": cc })
+}
+
+/// The keyed config of a model-rollout imagine stage (cell and `cari imagine`); CABI's cells add
+/// their double-check settings under `cabi`.
+pub fn imagine_config(env: crate::envs::EnvName, ic: &crate::imagine::ImagineConfig) -> Value {
+    json!({ "env": env, "imagine": ic })
+}
+
+/// The keyed config of DARA's reward-correction stage (cell and `cari dara-reward`).
+pub fn dara_config(d: &super::config::DaraConfig, steps: usize) -> Value {
+    json!({ "dara": d, "steps": steps })
+}
+
 /// The keyed config of BMIL's imagine stage (also `cari imagine --noise-scale`). Traces start
 /// from every row, so the row budget and the start weights of other imaginations are not in it.
 pub fn bmil_imagine_config(
@@ -217,14 +240,14 @@ pub fn plan(cfg: &PipelineConfig) -> Result<Vec<Planned>> {
     let mut models: Vec<PathBuf> = Vec::new();
     let mut policies: Vec<PathBuf> = Vec::new();
     for (k, mc) in cfg.model_configs().into_iter().enumerate() {
-        let fit_name = format!("fit-model-{}", mc.label());
+        let (fit_name, fit_config) = model_fit_stage(&mc);
         let model_file = root.join(&fit_name).join(super::stages::MODEL_FILE);
         out.push(Planned {
             stage: Stage {
                 name: fit_name.clone(),
                 dir: root.join(&fit_name),
                 inputs: vec![("data".into(), mix_file.clone())],
-                config: serde_json::to_value(&mc).expect("json"),
+                config: fit_config,
                 seed: cfg.seed,
                 version: 1,
             },
@@ -252,7 +275,7 @@ pub fn plan(cfg: &PipelineConfig) -> Result<Vec<Planned>> {
                     dir: root.join(&name),
                     name,
                     inputs: vec![("data".into(), mix_file.clone())],
-                    config: json!({ "direction": mc.direction, "cvae": cc }),
+                    config: rollout_policy_config(mc.direction, &cc),
                     seed: cfg.seed,
                     version: 1,
                 },
@@ -300,7 +323,7 @@ pub fn plan(cfg: &PipelineConfig) -> Result<Vec<Planned>> {
         }
         let mut config = match &cfg.bmil {
             Some(b) => bmil_imagine_config(cfg.env, ic.horizon, ic.chunk, b),
-            None => json!({ "env": cfg.env, "imagine": ic }),
+            None => imagine_config(cfg.env, &ic),
         };
         if let Some(c) = &cfg.cabi {
             config["cabi"] = serde_json::to_value(c).expect("json");
@@ -336,7 +359,7 @@ pub fn plan(cfg: &PipelineConfig) -> Result<Vec<Planned>> {
                 name: "dara-reward".into(),
                 dir: mdir.join("dara-reward"),
                 inputs: vec![("data".into(), mix_file.clone())],
-                config: json!({ "dara": d, "steps": cfg.budget.classifier_steps }),
+                config: dara_config(d, cfg.budget.classifier_steps),
                 seed: cfg.seed,
                 version: 1,
             },

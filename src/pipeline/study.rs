@@ -387,21 +387,23 @@ pub fn plan_text(cells: &[CellPlan], plan: &StudyPlan) -> String {
             })
             .collect();
         let never = c.pending.iter().filter(|p| p.est_cpu_s.is_none()).count();
-        let note = c.unmeasured_cpu_s.map_or(String::new(), |u| {
-            let stages = if never == 1 { "stage" } else { "stages" };
-            // Recorded siblings that took less whole than this cell's measured stages (other
-            // seeds stop their fits earlier, or the stages were measured on another robot) say
-            // nothing about the rest: "~0" would read as "free".
-            if u < 60.0 {
-                format!(" (+ ? for {never} never-measured {stages}: the recorded cells took no more whole)")
-            } else {
-                format!(" (+ ~{} for {never} never-measured {stages}, from recorded cells)", cost(u))
+        // Recorded siblings that took less whole than this cell's measured stages (other seeds
+        // stop their fits earlier, or the stages were measured on another robot) say nothing
+        // about the rest: "~0" would read as "free", so such a cell is not costed at all, in
+        // its line or in the totals.
+        let costed = c.unmeasured_cpu_s.filter(|u| *u >= UNCOSTED_BELOW_S);
+        let stages_word = if never == 1 { "stage" } else { "stages" };
+        let note = match (c.unmeasured_cpu_s, costed) {
+            (_, Some(u)) => format!(" (+ ~{} for {never} never-measured {stages_word}, from recorded cells)", cost(u)),
+            (Some(_), None) => {
+                format!(" (+ ? for {never} never-measured {stages_word}: the recorded cells took no more whole)")
             }
-        });
+            (None, None) => String::new(),
+        };
         let _ = writeln!(out, "  {:<36} ~{}{note}: {}", c.cell, cost(est), stages.join(", "));
         total += est;
-        with_cells += est + c.unmeasured_cpu_s.unwrap_or(0.0);
-        fallback_cells += usize::from(c.unmeasured_cpu_s.is_some());
+        with_cells += est + costed.unwrap_or(0.0);
+        fallback_cells += usize::from(costed.is_some());
         runs += c.pending.len();
         unmeasured += never;
     }
@@ -429,8 +431,9 @@ pub fn plan_text(cells: &[CellPlan], plan: &StudyPlan) -> String {
     if fallback_cells > 0 {
         let _ = writeln!(
             out,
-            "      with the never-measured stages of {fallback_cells} cells costed from recorded cells: ~{} \
+            "      with the never-measured stages of {fallback_cells} {} costed from recorded cells: ~{} \
              (~{:.1} h wall at {} cells at once)",
+            if fallback_cells == 1 { "cell" } else { "cells" },
             cost(with_cells),
             hours(with_cells) / plan.jobs.max(1) as f64,
             plan.jobs
@@ -438,6 +441,10 @@ pub fn plan_text(cells: &[CellPlan], plan: &StudyPlan) -> String {
     }
     out
 }
+
+/// Below this many CPU seconds, "recorded cells took X whole minus this cell's measured stages"
+/// is noise (another seed stopped its fits earlier), not an estimate of the never-measured rest.
+const UNCOSTED_BELOW_S: f64 = 60.0;
 
 /// CPU seconds as a person plans with them: `40 core-s`, `12 core-min`, `3.4 core-h`.
 pub fn core_time(s: f64) -> String {
@@ -709,6 +716,15 @@ mod tests {
         let text = plan_text(&cheaper, &plan);
         assert!(
             text.contains("~30 core-min (+ ? for 1 never-measured stage: the recorded cells took no more whole)"),
+            "{text}"
+        );
+        // A "?" cell is not costed: no "costed from recorded cells" total counts it.
+        assert!(!text.contains("costed from recorded cells"), "{text}");
+        let mut mixed = cells.clone();
+        mixed.push(CellPlan { cell: "hopper-medium/cabi/seed2".into(), ..cheaper[0].clone() });
+        let text = plan_text(&mixed, &plan);
+        assert!(
+            text.contains("with the never-measured stages of 1 cell costed from recorded cells: ~3.0 core-h"),
             "{text}"
         );
         let text = plan_text(&cells, &plan);

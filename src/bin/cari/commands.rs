@@ -261,11 +261,8 @@ fn fit_model(a: FitModelArgs) -> Result<()> {
         max_epochs: a.max_epochs,
         max_rows: a.max_rows,
     };
-    let stage = a.stage.stage(
-        format!("fit-model-{}", mc.label()),
-        vec![("data".into(), a.data.clone())],
-        serde_json::to_value(&mc)?,
-    );
+    let (name, config) = graph::model_fit_stage(&mc);
+    let stage = a.stage.stage(name, vec![("data".into(), a.data.clone())], config);
     let outcome = stage.run_resumable(a.stage.force, |tmp, resume| {
         cari::pipeline::stages::fit_model(&a.data, &mc, a.stage.seed, tmp, Some(resume), a.checkpoint_every_s)
     })?;
@@ -307,7 +304,7 @@ fn fit_rollout_policy(a: FitPolicyArgs) -> Result<()> {
     let stage = a.stage.stage(
         format!("fit-rollout-policy-{}", a.direction.as_str()),
         vec![("data".into(), a.data.clone())],
-        json!({ "direction": a.direction, "cvae": cc }),
+        graph::rollout_policy_config(a.direction, &cc),
     );
     let outcome = stage.run_resumable(a.stage.force, |tmp, resume| {
         cari::pipeline::stages::fit_rollout_policy(
@@ -375,7 +372,7 @@ fn imagine(a: ImagineArgs) -> Result<()> {
     if let Some(p) = &policy {
         inputs.push(("policy".into(), p.clone()));
     }
-    let stage = a.stage.stage("imagine", inputs, json!({ "env": a.env, "imagine": ic }));
+    let stage = a.stage.stage("imagine", inputs, graph::imagine_config(a.env, &ic));
     let footer = graph::provenance(&stage)?;
     let outcome = stage.run(a.stage.force, |tmp| {
         cari::pipeline::stages::imagine(&a.data, &model, policy.as_deref(), a.env, &ic, a.stage.seed, tmp, &footer)
@@ -538,8 +535,7 @@ fn report(a: ReportArgs) -> Result<()> {
 
 fn dara_reward(a: DaraArgs) -> Result<()> {
     let d = cari::pipeline::config::DaraConfig { eta: a.eta, clip: a.clip, noise_std: a.noise_std, hidden: 256 };
-    let stage =
-        a.stage.stage("dara-reward", vec![("data".into(), a.data.clone())], json!({ "dara": d, "steps": a.steps }));
+    let stage = a.stage.stage("dara-reward", vec![("data".into(), a.data.clone())], graph::dara_config(&d, a.steps));
     let footer = cari::pipeline::graph::provenance(&stage)?;
     match stage.run(a.stage.force, |tmp| {
         cari::pipeline::stages::dara_reward(&a.data, &d, a.steps, a.stage.seed, tmp, &footer)
