@@ -59,13 +59,17 @@ struct Segment {
 /// The attempt running in this process (stages of one process run one at a time).
 static SEGMENT: Mutex<Option<Segment>> = Mutex::new(None);
 
+/// What earlier attempts at the resumable stage whose state lives in `dir` spent up to their
+/// last save (zero when none saved one): part of the stage's cost, which `cari study --plan`
+/// counts as spent.
+pub fn spent_before(dir: &Path) -> Elapsed {
+    std::fs::read_to_string(dir.join(ELAPSED_FILE)).ok().and_then(|t| serde_json::from_str(&t).ok()).unwrap_or_default()
+}
+
 /// Starts the clock of an attempt at a resumable stage whose state lives in `dir`; returns what
 /// earlier attempts had spent up to their last save (zero for a first attempt).
 pub fn start_attempt(dir: &Path) -> Elapsed {
-    let before: Elapsed = std::fs::read_to_string(dir.join(ELAPSED_FILE))
-        .ok()
-        .and_then(|t| serde_json::from_str(&t).ok())
-        .unwrap_or_default();
+    let before = spent_before(dir);
     let seg = Segment { dir: dir.to_path_buf(), t0: Instant::now(), c0: cpu_seconds(), before };
     *SEGMENT.lock().unwrap_or_else(|e| e.into_inner()) = Some(seg);
     before

@@ -62,6 +62,26 @@ fn cabi_bmil_and_dara_run_from_data_to_score() {
     ] {
         assert!(out.contains(&format!("{s}: running")), "{s}: {out}");
     }
+    // `cari fit-rollout-policy --own-budget` with the cell's budget is the cell's CVAE stage.
+    let c = manifest(&t, "fit-rollout-policy-forward-s200b256/manifest.json")["config"]["cvae"].clone();
+    let mix = format!("{}/mix/data.parquet", cell.display());
+    let out_dir = format!("{}/fit-rollout-policy-forward-s200b256", cell.display());
+    let (steps, batch) = (c["steps"].to_string(), c["batch"].to_string());
+    let same = t.ok(&[
+        "fit-rollout-policy",
+        "--direction",
+        "forward",
+        "--own-budget",
+        "--steps",
+        &steps,
+        "--batch",
+        &batch,
+        "--data",
+        &mix,
+        "--out",
+        &out_dir,
+    ]);
+    assert!(same.contains("up to date (same inputs, config and seed), nothing to do"), "{c}: {same}");
     let im = manifest(&t, "cabi/imagine/manifest.json");
     assert_eq!(im["metrics"]["rows"], 2000);
     assert!(im["metrics"]["rejected_by_double_check"].as_u64().unwrap() >= 4 * 2000 - 2000, "{im}");
@@ -117,7 +137,6 @@ fn cabi_bmil_and_dara_run_from_data_to_score() {
     ));
     assert!(q.contains("[4.0, 10.0]"), "trace length grows 1 -> 10: {q}");
     // The standalone commands are the same stages: same model and traces, byte for byte.
-    let mix = format!("{}/mix/data.parquet", cell.display());
     let epochs = manifest(&t, "fit-bmil-backward/manifest.json")["config"]["model"]["max_epochs"].to_string();
     t.ok(&["fit-bmil", "--data", &mix, "--out", "alone/fit", "--max-epochs", &epochs]);
     let same = |a: &str, b: &str| std::fs::read(t.path(a)).unwrap() == std::fs::read(cell.join(b)).unwrap();

@@ -140,6 +140,19 @@ pub fn model_fit_stage(mc: &crate::models::fit::ModelConfig) -> (String, Value) 
     (format!("fit-model-{}", mc.label()), serde_json::to_value(mc).expect("json"))
 }
 
+/// The stage name of a CVAE rollout-policy fit (cell and `cari fit-rollout-policy`). A method
+/// with its own CVAE budget (CABI's 200 steps at batch 256) gets a stage of its own,
+/// `fit-rollout-policy-<direction>-s<steps>b<batch>`, so it never overwrites the policy that
+/// ROMI and CARI share at the profile's budget.
+pub fn rollout_policy_stage_name(
+    direction: crate::models::fit::Direction,
+    cc: &crate::models::cvae::CvaeConfig,
+    own_budget: bool,
+) -> String {
+    let suffix = if own_budget { format!("-s{}b{}", cc.steps, cc.batch) } else { String::new() };
+    format!("fit-rollout-policy-{}{suffix}", direction.as_str())
+}
+
 /// The keyed config of a CVAE rollout-policy fit (cell and `cari fit-rollout-policy`).
 pub fn rollout_policy_config(direction: crate::models::fit::Direction, cc: &crate::models::cvae::CvaeConfig) -> Value {
     json!({ "direction": direction, "cvae": cc })
@@ -267,8 +280,7 @@ pub fn plan(cfg: &PipelineConfig) -> Result<Vec<Planned>> {
         models.push(model_file);
         if let Some(cc) = cfg.cvae_config() {
             let own = cfg.rollout_policy.as_ref().is_some_and(|r| r.own_budget());
-            let suffix = if own { format!("-s{}b{}", cc.steps, cc.batch) } else { String::new() };
-            let name = format!("fit-rollout-policy-{}{suffix}", mc.direction.as_str());
+            let name = rollout_policy_stage_name(mc.direction, &cc, own);
             policies.push(root.join(&name).join(super::stages::POLICY_FILE));
             out.push(Planned {
                 stage: Stage {

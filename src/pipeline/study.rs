@@ -522,6 +522,14 @@ pub fn plan_cells(plan: &StudyPlan, runs_dir: &Path) -> Result<Vec<CellPlan>> {
                         Status::Blocked(_) => format!("after {}", waits.join(", ")),
                     };
                     let mut est = estimate(&costs, robot, &rel, |m| Some(m.cpu_s));
+                    let resumable =
+                        matches!(p.task, Task::Train | Task::FitModel(_) | Task::FitRolloutPolicy(_) | Task::FitBmil);
+                    let resume = if resumable { p.stage.resume_dir().ok() } else { None };
+                    // What earlier attempts spent is part of the stage's whole cost, as in a
+                    // record's (`est` below is what is left); without it the CPU a resumed
+                    // never-measured fit already spent would be planned as still to spend.
+                    let spent = resume.as_deref().map_or(0.0, |d| crate::progress::spent_before(d).cpu_s);
+                    known_cpu_s += spent;
                     // Stages with a fixed step count: say where they resume, and scale the estimate.
                     let steps = match p.task {
                         Task::Train => Some(cfg.budget.train_steps),
@@ -529,8 +537,8 @@ pub fn plan_cells(plan: &StudyPlan, runs_dir: &Path) -> Result<Vec<CellPlan>> {
                         _ => None,
                     };
                     if let Some(total) = steps.map(|s| s.max(1))
-                        && let Ok(dir) = p.stage.resume_dir()
-                        && let Some(step) = resumed_step(&dir)
+                        && let Some(dir) = &resume
+                        && let Some(step) = resumed_step(dir)
                     {
                         why = format!("resumes at step {step}/{total}");
                         est = est.map(|e| e * (1.0 - step as f64 / total as f64).max(0.0));
@@ -538,14 +546,17 @@ pub fn plan_cells(plan: &StudyPlan, runs_dir: &Path) -> Result<Vec<CellPlan>> {
                     // A fit's length depends on early stopping: scale by the epochs the measured
                     // fits of this stage took (at least one more epoch is left).
                     if matches!(p.task, Task::FitModel(_) | Task::FitBmil)
-                        && let Ok(dir) = p.stage.resume_dir()
-                        && let Some(epoch) = resumed_epoch(&dir)
+                        && let Some(dir) = &resume
+                        && let Some(epoch) = resumed_epoch(dir)
                     {
                         why = format!("resumes at epoch {epoch}");
                         if let Some(total) = estimate(&costs, robot, &rel, |m| m.epochs).filter(|t| *t >= 1.0) {
                             why = format!("resumes at epoch {epoch}, measured fits took {total:.0}");
                             est = est.map(|e| e * (total - epoch as f64).max(1.0) / total);
                         }
+                    }
+                    if spent > 0.0 && why.starts_with("resumes") {
+                        why = format!("{why}; {} spent", core_time(spent));
                     }
                     known_cpu_s += est.unwrap_or(0.0);
                     pending.push(PendingStage { rel, why, est_cpu_s: est });

@@ -209,6 +209,11 @@ pub struct FitPolicyArgs {
     /// Batch size.
     #[arg(long, default_value_t = 100)]
     pub batch: usize,
+    /// Name the stage as a method with its own CVAE budget does (CABI:
+    /// `fit-rollout-policy-<direction>-s<steps>b<batch>`), so a fit into that cell's stage dir is
+    /// the cell's stage; without it the name is the shared `fit-rollout-policy-<direction>`.
+    #[arg(long)]
+    pub own_budget: bool,
     /// Save the training state at most this often (seconds; 0 = every step): a killed fit
     /// resumes from the last save and ends with the same policy.
     #[arg(long, default_value_t = cari::pipeline::stages::FIT_CHECKPOINT_S)]

@@ -302,7 +302,7 @@ fn fit_bmil(a: FitBmilArgs) -> Result<()> {
 fn fit_rollout_policy(a: FitPolicyArgs) -> Result<()> {
     let cc = cari::models::cvae::CvaeConfig { steps: a.steps, batch: a.batch, ..Default::default() };
     let stage = a.stage.stage(
-        format!("fit-rollout-policy-{}", a.direction.as_str()),
+        graph::rollout_policy_stage_name(a.direction, &cc, a.own_budget),
         vec![("data".into(), a.data.clone())],
         graph::rollout_policy_config(a.direction, &cc),
     );
