@@ -136,9 +136,22 @@ fn methods_plan_their_own_stages() {
     let same = run(&standalone);
     assert!(same.contains("up to date (same inputs, config and seed), nothing to do"), "{same}");
     a[n - 1] = "romi".into();
+    // `--only STAGE` runs one stage with the cell's config, once what it reads is up to date.
+    let mut only = a.clone();
+    only.extend(["--only".into(), "train".into()]);
+    let e = t.fails(&only.iter().map(String::as_str).collect::<Vec<_>>());
+    assert!(
+        e.contains("--only train: it reads the output of merge, not up to date yet: run it first (`--until merge`)"),
+        "{e}"
+    );
+    assert!(!dir.join("fit-model-reverse-plain").exists(), "a refused --only runs nothing");
+    let n_only = only.len();
+    only[n_only - 1] = "fit-model-reverse-plain".into();
+    let out = run(&only);
+    assert!(out.contains("ran 1 of 1 stages") && out.contains("fit-model-reverse-plain: running"), "{out}");
     let out = run(&a);
     assert!(
-        out.contains("fit-model-reverse-plain: running") && out.contains("fit-rollout-policy-reverse: running"),
+        out.contains("fit-model-reverse-plain: up to date") && out.contains("fit-rollout-policy-reverse: running"),
         "{out}"
     );
     // CARI shares the data stages and ROMI's reverse rollout policy; only its model and what follows it run.

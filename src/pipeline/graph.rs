@@ -651,21 +651,62 @@ pub fn status_planned(cfg: &PipelineConfig) -> Result<Vec<(Planned, Status, Vec<
     Ok(out)
 }
 
-/// Runs every stage in order; `force` names stages to rerun even if up to date ("all" = every
-/// stage). Returns each stage's outcome.
+/// Which of a cell's stages [`run`] runs.
+#[derive(Debug, Clone, Copy, Default)]
+pub enum Select<'a> {
+    /// Every stage, in order.
+    #[default]
+    All,
+    /// Every stage up to and including this one (`--until mix`: only the datasets).
+    Until(&'a str),
+    /// Only these stages, in plan order; what they read must be up to date already. A second
+    /// core can so run one of a cell's stages beside it (CABI's reverse fit while the cell
+    /// fits the forward one) with the cell's own config; the cell then skips it or waits on
+    /// its lock.
+    Only(&'a [String]),
+}
+
+/// Runs the selected stages in order; `force` names stages to rerun even if up to date ("all" =
+/// every stage). Returns each run stage's outcome.
 pub fn run(
     cfg: &PipelineConfig,
     resolved: &toml::Table,
     force: &[String],
-    until: Option<&str>,
+    select: Select<'_>,
 ) -> Result<Vec<(String, Outcome)>> {
     let root = cell_dir(cfg);
     let stages = plan(cfg)?;
-    if let Some(u) = until
-        && !stages.iter().any(|p| p.stage.name == u)
-    {
-        let names: Vec<&str> = stages.iter().map(|p| p.stage.name.as_str()).collect();
-        return Err(Error::Invalid(format!("--until {u}: no such stage in this cell (stages: {})", names.join(", "))));
+    let names: Vec<&str> = stages.iter().map(|p| p.stage.name.as_str()).collect();
+    let named: Vec<(&str, &str)> = match select {
+        Select::All => vec![],
+        Select::Until(u) => vec![("--until", u)],
+        Select::Only(o) => o.iter().map(|s| ("--only", s.as_str())).collect(),
+    };
+    for (flag, n) in named {
+        if !names.contains(&n) {
+            return Err(Error::Invalid(format!(
+                "{flag} {n}: no such stage in this cell (stages: {})",
+                names.join(", ")
+            )));
+        }
+    }
+    if let Select::Only(only) = select {
+        // Stages run alone only on inputs that are final: an upstream stage left to run (and
+        // not selected too) would change them under the result.
+        for (p, _, waits) in status_planned(cfg)? {
+            let missing: Vec<&String> = waits.iter().filter(|w| !only.contains(w)).collect();
+            if only.contains(&p.stage.name) && !missing.is_empty() {
+                let list: Vec<&str> = missing.iter().map(|s| s.as_str()).collect();
+                let it = if list.len() == 1 { "it" } else { "them" };
+                return Err(Error::Invalid(format!(
+                    "--only {}: it reads the output of {}, not up to date yet: run {it} first \
+                     (`--until {}`) or add {it} to --only",
+                    p.stage.name,
+                    list.join(", "),
+                    list.last().expect("non-empty")
+                )));
+            }
+        }
     }
     std::fs::create_dir_all(&root).map_err(|e| Error::io(&root, e))?;
     let text = toml::to_string_pretty(resolved).map_err(|e| Error::Invalid(e.to_string()))?;
@@ -673,6 +714,11 @@ pub fn run(
     std::fs::write(&rc, text).map_err(|e| Error::io(&rc, e))?;
     let mut out = Vec::new();
     for p in stages {
+        if let Select::Only(only) = select
+            && !only.contains(&p.stage.name)
+        {
+            continue;
+        }
         let f = force.iter().any(|s| s == "all" || *s == p.stage.name);
         let st = p.stage.status();
         match &st {
@@ -692,7 +738,7 @@ pub fn run(
             tracing::info!("{}: up to date, skipped", p.stage.name);
         }
         out.push((p.stage.name.clone(), o));
-        if until == Some(p.stage.name.as_str()) {
+        if matches!(select, Select::Until(u) if u == p.stage.name) {
             break;
         }
     }

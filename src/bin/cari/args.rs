@@ -727,8 +727,13 @@ pub struct PipelineArgs {
     #[arg(long)]
     pub force: Vec<String>,
     /// Stop after this stage (e.g. `mix`: only the datasets).
-    #[arg(long)]
+    #[arg(long, conflicts_with = "only")]
     pub until: Option<String>,
+    /// Run only this stage (repeatable), with the cell's config, once what it reads is up to
+    /// date: e.g. a CABI cell's `fit-model-reverse-plain-w400` on a second core while the cell
+    /// fits the forward model; the cell then takes it as done.
+    #[arg(long)]
+    pub only: Vec<String>,
     /// Also leave the finished cell's record (scores, curve, stage manifests) in this results
     /// dir, as `cari study` does, so a run made outside a study (a Slurm task) outlives its run
     /// dir and counts in `cari report`.

@@ -208,7 +208,12 @@ fn evaluate(a: EvaluateArgs) -> Result<()> {
 fn pipeline(a: PipelineArgs) -> Result<()> {
     let (cfg, table) = resolve(&request(&a.cell))?;
     let dir = graph::cell_dir(&cfg);
-    let out = graph::run(&cfg, &table, &a.force, a.until.as_deref())?;
+    let select = match (&a.until, a.only.is_empty()) {
+        (Some(u), _) => graph::Select::Until(u),
+        (None, false) => graph::Select::Only(&a.only),
+        (None, true) => graph::Select::All,
+    };
+    let out = graph::run(&cfg, &table, &a.force, select)?;
     let ran = out.iter().filter(|(_, o)| *o != Outcome::Skipped).count();
     if ran == 0 {
         println!("{}: all {} stages up to date, nothing to do", dir.display(), out.len());
