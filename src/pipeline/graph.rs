@@ -64,6 +64,14 @@ pub enum Task {
     Train,
 }
 
+impl Task {
+    /// Whether the stage saves its state as it goes and resumes there ([`Stage::run_resumable`]):
+    /// the long ones.
+    pub fn is_resumable(&self) -> bool {
+        matches!(self, Task::Train | Task::FitModel(_) | Task::FitRolloutPolicy(_) | Task::FitBmil)
+    }
+}
+
 /// A stage with its task.
 #[derive(Debug, Clone)]
 pub struct Planned {
@@ -652,10 +660,9 @@ pub fn status_planned(cfg: &PipelineConfig) -> Result<Vec<(Planned, Status, Vec<
 }
 
 /// Which of a cell's stages [`run`] runs.
-#[derive(Debug, Clone, Copy, Default)]
+#[derive(Debug, Clone, Copy)]
 pub enum Select<'a> {
     /// Every stage, in order.
-    #[default]
     All,
     /// Every stage up to and including this one (`--until mix`: only the datasets).
     Until(&'a str),
@@ -694,9 +701,8 @@ pub fn run(
         // Stages run alone only on inputs that are final: an upstream stage left to run (and
         // not selected too) would change them under the result.
         for (p, _, waits) in status_planned(cfg)? {
-            let missing: Vec<&String> = waits.iter().filter(|w| !only.contains(w)).collect();
-            if only.contains(&p.stage.name) && !missing.is_empty() {
-                let list: Vec<&str> = missing.iter().map(|s| s.as_str()).collect();
+            let list: Vec<&str> = waits.iter().filter(|w| !only.contains(w)).map(String::as_str).collect();
+            if only.contains(&p.stage.name) && !list.is_empty() {
                 let it = if list.len() == 1 { "it" } else { "them" };
                 return Err(Error::Invalid(format!(
                     "--only {}: it reads the output of {}, not up to date yet: run {it} first \
@@ -728,11 +734,10 @@ pub fn run(
             Status::Changed(why) => tracing::info!("{}: rerunning because {}", p.stage.name, why.join("; ")),
             Status::Blocked(_) => tracing::info!("{}: running (its inputs were just made)", p.stage.name),
         }
-        let o = match p.task {
-            Task::Train | Task::FitModel(_) | Task::FitRolloutPolicy(_) | Task::FitBmil => {
-                p.stage.run_resumable(f, |tmp, resume| run_task(cfg, &p, tmp, Some(resume)))?
-            }
-            _ => p.stage.run(f, |tmp| run_task(cfg, &p, tmp, None))?,
+        let o = if p.task.is_resumable() {
+            p.stage.run_resumable(f, |tmp, resume| run_task(cfg, &p, tmp, Some(resume)))?
+        } else {
+            p.stage.run(f, |tmp| run_task(cfg, &p, tmp, None))?
         };
         if o == Outcome::Skipped {
             tracing::info!("{}: up to date, skipped", p.stage.name);

@@ -522,9 +522,7 @@ pub fn plan_cells(plan: &StudyPlan, runs_dir: &Path) -> Result<Vec<CellPlan>> {
                         Status::Blocked(_) => format!("after {}", waits.join(", ")),
                     };
                     let mut est = estimate(&costs, robot, &rel, |m| Some(m.cpu_s));
-                    let resumable =
-                        matches!(p.task, Task::Train | Task::FitModel(_) | Task::FitRolloutPolicy(_) | Task::FitBmil);
-                    let resume = if resumable { p.stage.resume_dir().ok() } else { None };
+                    let resume = if p.task.is_resumable() { p.stage.resume_dir().ok() } else { None };
                     // What earlier attempts spent is part of the stage's whole cost, as in a
                     // record's (`est` below is what is left); without it the CPU a resumed
                     // never-measured fit already spent would be planned as still to spend.
