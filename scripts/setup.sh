@@ -4,6 +4,7 @@
 #  - libmujoco.so.3.17.0 from the PyPI wheel mujoco==3.17.0 -> third_party/mujoco-3.17.0/lib
 #  - hopper.xml / walker2d.xml (+ LICENSE) from the gymnasium 1.4.0 wheel -> third_party/gymnasium-assets
 #  - a venv (.venv) with the Python packages the tests use to check our files.
+#  - Debian slurm-wlm + munge for the real-Slurm test (a one-node cluster the test starts).
 # Nothing here downloads outside the package registries.
 set -euo pipefail
 ROOT="$(cd "$(dirname "$0")/.." && pwd)"
@@ -31,6 +32,17 @@ if [ ! -f /usr/share/fonts/truetype/dejavu/DejaVuSans.ttf ] && [ -z "${CARI_FONT
   SUDO=""; [ "$(id -u)" = 0 ] || SUDO="sudo"
   $SUDO apt-get update -qq
   DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq fonts-dejavu-core >/dev/null || log "no font installed: PNG plots will be skipped"
+fi
+
+# The real-Slurm test (tests/slurm.rs) runs a one-node cluster on localhost: Debian's Slurm
+# 22.05 daemons and munge for its authentication (started by the test, not by systemd).
+# Skipped with CARI_NO_SLURM=1; without them that test says it was skipped.
+if [ "${CARI_NO_SLURM:-0}" != 1 ] && { ! command -v slurmctld >/dev/null || ! command -v munged >/dev/null; }; then
+  log "installing slurm-wlm munge (apt; for the Slurm test)"
+  SUDO=""; [ "$(id -u)" = 0 ] || SUDO="sudo"
+  $SUDO apt-get update -qq
+  DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq --no-install-recommends slurm-wlm munge >/dev/null \
+    || log "slurm-wlm/munge not installed: the Slurm test will be skipped"
 fi
 
 fetch_wheel() { # name==ver sha extra-pip-args... -> prints path

@@ -194,7 +194,7 @@ fn smoke_pipeline_for_each_method() {
         "--set",
         "data.source_rows=3000",
     ]);
-    assert!(out.contains("bcq on walker2d-medium: final normalized score"), "{out}");
+    assert!(out.contains("bcq on walker2d-medium (profile `smoke`, seed 0): final normalized score"), "{out}");
     check_train(&t, "bcq");
     let again = t.ok(&[
         "pipeline",

@@ -96,6 +96,49 @@ fn second_run_skips_everything_and_changes_rerun_what_depends_on_them() {
     let leftovers: Vec<String> =
         common::listing(&dir).into_iter().filter(|n| n.contains(".tmp-") || n.contains(".old-")).collect();
     assert!(leftovers.is_empty(), "{leftovers:?}");
+
+    // A damaged output is never taken as up to date: truncated, deleted or edited, the stage
+    // that wrote it is rebuilt, and what reads it only if the new bytes differ (they do not).
+    let verify = t.ok(&["verify", "data/runs"]);
+    assert!(verify.contains("11 stages") && verify.contains("all intact"), "{verify}");
+    assert!(!verify.contains(" 0 hard links"), "merge's links to the mix and the shards count once: {verify}");
+    let mix_file = dir.join("mix/data.parquet");
+    let f = std::fs::OpenOptions::new().write(true).open(&mix_file).unwrap();
+    f.set_len(mix_bytes.len() as u64 / 2).unwrap();
+    drop(f);
+    let healed = t.ok(&a);
+    // merge's D_total links the same file, so it was truncated too.
+    assert!(healed.contains("mix: rebuilding because output `data.parquet` was truncated"), "{healed}");
+    assert!(healed.contains("merge: rebuilding because output `data/source=real/"), "{healed}");
+    assert!(healed.contains("ran 2 of 11") && healed.contains("fit-model-reverse-context: up to date"), "{healed}");
+    assert_eq!(std::fs::read(&mix_file).unwrap(), mix_bytes);
+
+    let model = dir.join("fit-model-reverse-context/model.safetensors");
+    let model_bytes = std::fs::read(&model).unwrap();
+    std::fs::remove_file(&model).unwrap();
+    let healed = t.ok(&a);
+    assert!(healed.contains("output `model.safetensors` is missing") && healed.contains("ran 1 of 11"), "{healed}");
+    assert_eq!(std::fs::read(&model).unwrap(), model_bytes, "the refit is bit for bit the first fit");
+
+    let curve = dir.join("cari/train/curve.csv");
+    let mut c = std::fs::read(&curve).unwrap();
+    let k = c.len() / 2;
+    c[k] = if c[k] == b'7' { b'8' } else { b'7' };
+    std::fs::write(&curve, &c).unwrap();
+    let mut st = args.clone();
+    st[0] = "status".into();
+    let s = t.ok(&st.iter().map(String::as_str).collect::<Vec<_>>());
+    assert!(s.contains("will rebuild: output `curve.csv` changed since it was written"), "{s}");
+    let v = t.cari(&["verify", "data/runs"]);
+    let vout = String::from_utf8_lossy(&v.stdout);
+    assert!(!v.status.success() && vout.contains("cari/train: output `curve.csv` changed"), "{vout}");
+    let healed = t.ok(&a);
+    assert!(healed.contains("ran 1 of 11") && healed.contains("train: rebuilding"), "{healed}");
+    assert!(t.ok(&["verify", "data/runs"]).contains("all intact"));
+    // A touched file with the same bytes is no damage: one hash, no rebuild.
+    let now = std::time::SystemTime::now();
+    std::fs::File::options().write(true).open(&mix_file).unwrap().set_modified(now).unwrap();
+    assert!(t.ok(&a).contains("all 11 stages up to date"));
 }
 
 #[test]
@@ -180,7 +223,7 @@ fn bad_configs_are_rejected_with_the_file_and_field() {
     let e = t.fails(&cell(&["--set", "data.bogus=1"]).iter().map(String::as_str).collect::<Vec<_>>());
     assert!(e.contains("unknown field `bogus`") && e.contains("target_rows"), "{e}");
     let e = t.fails(&cell(&["--set", "mix.target_fraction=1.5"]).iter().map(String::as_str).collect::<Vec<_>>());
-    assert!(e.contains("target_fraction must be in (0, 1]"), "{e}");
+    assert!(e.contains("`mix.target_fraction`: expected a finite number in (0, 1], got 1.5"), "{e}");
     let mut a = cell(&[]);
     a[2] = "hopper-expertish".into();
     let e = t.fails(&a.iter().map(String::as_str).collect::<Vec<_>>());

@@ -308,6 +308,10 @@ pub struct PipelineConfig {
     pub level: Level,
     /// Profile name (smoke/local/paper).
     pub profile: String,
+    /// What the profile is for and what its scores compare with: `cari pipeline` prints it
+    /// under the score, so a smoke run's number is not read as a result.
+    #[serde(default)]
+    pub profile_about: Option<String>,
     /// Seed of every random stream of the cell.
     pub seed: u64,
     /// Where run outputs go.
@@ -461,14 +465,256 @@ fn read_toml(path: &Path) -> Result<toml::Table> {
 
 /// Deep-merges `over` into `base` (tables merge, everything else replaces).
 pub fn merge(base: &mut toml::Table, over: toml::Table) {
+    merge_from(base, over, "", "", &mut Origins::new());
+}
+
+/// Where each leaf of a resolved config was set last: dotted key → a file path or `--set K=V`.
+pub type Origins = std::collections::BTreeMap<String, String>;
+
+/// [`merge`], remembering in `origins` that every leaf of `over` came from `origin`.
+fn merge_from(base: &mut toml::Table, over: toml::Table, origin: &str, prefix: &str, origins: &mut Origins) {
     for (k, v) in over {
+        let path = if prefix.is_empty() { k.clone() } else { format!("{prefix}.{k}") };
         match (base.get_mut(&k), v) {
-            (Some(toml::Value::Table(b)), toml::Value::Table(o)) => merge(b, o),
+            (Some(toml::Value::Table(b)), toml::Value::Table(o)) => merge_from(b, o, origin, &path, origins),
             (_, v) => {
+                // A replaced subtree forgets where its old leaves came from.
+                origins.retain(|p, _| !(p == &path || p.starts_with(&format!("{path}."))));
+                note_leaves(&path, &v, origin, origins);
                 base.insert(k, v);
             }
         }
     }
+}
+
+fn note_leaves(path: &str, v: &toml::Value, origin: &str, origins: &mut Origins) {
+    match v {
+        toml::Value::Table(t) => {
+            for (k, x) in t {
+                note_leaves(&format!("{path}.{k}"), x, origin, origins);
+            }
+        }
+        _ => {
+            origins.insert(path.to_string(), origin.to_string());
+        }
+    }
+}
+
+/// The largest count any config field takes: far past the paper's budget (1e6 BCQ steps, 2e6
+/// D4RL rows, 4e6 imagined rows), and small enough that no size computed from it overflows.
+pub const MAX_COUNT: i64 = 1_000_000_000;
+
+/// The largest batch any stage draws (the ensemble's and CABI's CVAE batch, 256): a dataset
+/// smaller than that cannot fill one.
+pub const MIN_ROWS: i64 = 256;
+
+/// The allowed values of one numeric config field.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Range {
+    /// An integer in `min..=max`.
+    Int {
+        /// Smallest allowed.
+        min: i64,
+        /// Largest allowed.
+        max: i64,
+    },
+    /// 0 (the field's "none" / "all") or an integer in `min..=max`.
+    ZeroOrInt {
+        /// Smallest allowed other than 0.
+        min: i64,
+        /// Largest allowed.
+        max: i64,
+    },
+    /// A finite number (an integer is taken as one) between `min` and `max`; `open_min`
+    /// excludes `min` itself.
+    Float {
+        /// Lower bound.
+        min: f64,
+        /// Whether the lower bound itself is excluded.
+        open_min: bool,
+        /// Upper bound (included).
+        max: f64,
+    },
+}
+
+impl Range {
+    /// Whether `v` is allowed; `Err` says what was expected.
+    pub fn check(&self, v: &toml::Value) -> std::result::Result<(), String> {
+        let shown = |v: &toml::Value| match v {
+            toml::Value::String(s) => format!("the string {s:?}"),
+            toml::Value::Table(_) => "a table".into(),
+            toml::Value::Array(_) => "an array".into(),
+            other => other.to_string(),
+        };
+        match *self {
+            Range::Int { min, max } | Range::ZeroOrInt { min, max } => {
+                let zero_ok = matches!(self, Range::ZeroOrInt { .. });
+                let want = if zero_ok {
+                    format!("0 or an integer from {min} to {max}")
+                } else {
+                    format!("an integer from {min} to {max}")
+                };
+                match v {
+                    toml::Value::Integer(i) if (*i == 0 && zero_ok) || (min..=max).contains(i) => Ok(()),
+                    other => Err(format!("expected {want}, got {}", shown(other))),
+                }
+            }
+            Range::Float { min, open_min, max } => {
+                let x = match v {
+                    toml::Value::Float(f) => *f,
+                    toml::Value::Integer(i) => *i as f64,
+                    other => return Err(format!("expected a number, got {}", shown(other))),
+                };
+                let lo = if open_min { x > min } else { x >= min };
+                if x.is_finite() && lo && x <= max {
+                    Ok(())
+                } else {
+                    let b = if open_min { "(" } else { "[" };
+                    Err(format!("expected a finite number in {b}{min}, {max}], got {}", shown(v)))
+                }
+            }
+        }
+    }
+}
+
+const fn count() -> Range {
+    Range::Int { min: 1, max: MAX_COUNT }
+}
+const fn rows() -> Range {
+    Range::Int { min: MIN_ROWS, max: MAX_COUNT }
+}
+const fn width() -> Range {
+    Range::Int { min: 1, max: 65_536 }
+}
+const fn weight() -> Range {
+    Range::Float { min: 0.0, open_min: false, max: 1e6 }
+}
+const fn fraction() -> Range {
+    Range::Float { min: 0.0, open_min: true, max: 1.0 }
+}
+
+/// Every numeric field of the resolved config with its allowed values (`*` matches any key of
+/// a table: the bodies of a dynamics shift). Checked on the merged table before it is read
+/// into [`PipelineConfig`], so a bad value is named with the file or `--set` that gave it and
+/// nothing runs. A new numeric field needs a line here: `tests/config.rs` fails on one without.
+pub const FIELD_RANGES: &[(&str, Range)] = &[
+    ("seed", Range::Int { min: 0, max: i64::MAX }),
+    ("data.target_rows", rows()),
+    ("data.source_rows", rows()),
+    ("mix.target_fraction", fraction()),
+    ("evaluate.episodes", Range::Int { min: 1, max: 1_000_000 }),
+    ("model.hidden", width()),
+    ("rollout_policy.steps", count()),
+    ("rollout_policy.batch", Range::Int { min: 1, max: 65_536 }),
+    // A horizon past the 1000-step time limit cannot be reached by any episode.
+    ("imagine.horizon.hopper", Range::Int { min: 1, max: 1000 }),
+    ("imagine.horizon.walker2d", Range::Int { min: 1, max: 1000 }),
+    ("imagine.chunk", count()),
+    ("cabi.top_k", fraction()),
+    ("cabi.reward_penalty", weight()),
+    ("bmil.noise_scale", weight()),
+    ("dara.eta", weight()),
+    ("dara.clip", Range::Float { min: 0.0, open_min: true, max: 1e6 }),
+    ("dara.noise_std", weight()),
+    ("dara.hidden", width()),
+    // Of BCQ's batch of 100 (`agents::bcq::BcqConfig::batch`); 0 trains on real rows only.
+    ("train.imagined_per_batch", Range::Int { min: 0, max: 100 }),
+    ("budget.model_epochs", count()),
+    ("budget.model_max_rows", Range::ZeroOrInt { min: MIN_ROWS, max: MAX_COUNT }),
+    ("budget.rollout_policy_steps", count()),
+    ("budget.classifier_steps", count()),
+    ("budget.imagine_rows", count()),
+    ("budget.train_steps", count()),
+    ("budget.eval_every", count()),
+    ("target.dynamics.body_mass.*", Range::Float { min: 0.0, open_min: true, max: 1000.0 }),
+    ("source.dynamics.body_mass.*", Range::Float { min: 0.0, open_min: true, max: 1000.0 }),
+];
+
+/// The rule of a dotted key, if it has one.
+pub fn field_range(path: &str) -> Option<Range> {
+    FIELD_RANGES.iter().find(|(p, _)| pattern_matches(p, path)).map(|(_, r)| *r)
+}
+
+fn pattern_matches(pattern: &str, path: &str) -> bool {
+    let (a, b): (Vec<&str>, Vec<&str>) = (pattern.split('.').collect(), path.split('.').collect());
+    a.len() == b.len() && a.iter().zip(&b).all(|(x, y)| *x == "*" || x == y)
+}
+
+/// Every leaf of a table as (dotted key, value).
+pub fn leaves(t: &toml::Table) -> Vec<(String, toml::Value)> {
+    fn walk(prefix: &str, t: &toml::Table, out: &mut Vec<(String, toml::Value)>) {
+        for (k, v) in t {
+            let p = if prefix.is_empty() { k.clone() } else { format!("{prefix}.{k}") };
+            match v {
+                toml::Value::Table(s) => walk(&p, s, out),
+                other => out.push((p, other.clone())),
+            }
+        }
+    }
+    let mut out = Vec::new();
+    walk("", t, &mut out);
+    out
+}
+
+fn value_at<'a>(t: &'a toml::Table, path: &str) -> Option<&'a toml::Value> {
+    let (parents, leaf) = path.rsplit_once('.').map_or(("", path), |(p, l)| (p, l));
+    let mut cur = t;
+    for p in parents.split('.').filter(|p| !p.is_empty()) {
+        cur = cur.get(p)?.as_table()?;
+    }
+    cur.get(leaf)
+}
+
+fn int_at(t: &toml::Table, path: &str) -> Option<i64> {
+    value_at(t, path)?.as_integer()
+}
+
+fn float_at(t: &toml::Table, path: &str) -> Option<f64> {
+    match value_at(t, path)? {
+        toml::Value::Float(f) => Some(*f),
+        toml::Value::Integer(i) => Some(*i as f64),
+        _ => None,
+    }
+}
+
+/// Checks every numeric field of a merged config against [`FIELD_RANGES`], then the rules
+/// that tie fields together. The error names the field, the value, what was expected and the
+/// file or `--set` that set it.
+pub fn validate(t: &toml::Table, origins: &Origins) -> Result<()> {
+    let from = |p: &str| origins.get(p).cloned().unwrap_or_else(|| "the resolved config".into());
+    let bad = |p: &str, msg: String| Error::Config { file: PathBuf::from(from(p)), msg: format!("`{p}`: {msg}") };
+    for (path, v) in leaves(t) {
+        if let Some(r) = field_range(&path) {
+            r.check(&v).map_err(|m| bad(&path, m))?;
+        }
+    }
+    // Fields checked one by one above; now the ones that only make sense together.
+    let both = |a: &str, b: &str, msg: String| Error::Config {
+        file: PathBuf::from(from(a)),
+        msg: format!("`{a}` and `{b}` (from {}): {msg}", from(b)),
+    };
+    if let (Some(every), Some(steps)) = (int_at(t, "budget.eval_every"), int_at(t, "budget.train_steps"))
+        && every > steps
+    {
+        return Err(both(
+            "budget.eval_every",
+            "budget.train_steps",
+            format!(
+                "every {every} steps of a {steps}-step run is only the final evaluation; \
+                 need eval_every <= train_steps (= train_steps to evaluate once, at the end)"
+            ),
+        ));
+    }
+    if let (Some(rows), Some(f)) = (int_at(t, "data.target_rows"), float_at(t, "mix.target_fraction"))
+        && ((rows as f64) * f).floor() < 1.0
+    {
+        return Err(both(
+            "mix.target_fraction",
+            "data.target_rows",
+            format!("{f} of {rows} target rows keeps no target row in the mix"),
+        ));
+    }
+    Ok(())
 }
 
 /// Parses `a.b.c=value` (value as TOML, else a string) into a nested table.
@@ -542,19 +788,25 @@ pub fn resolve(req: &ConfigRequest) -> Result<(PipelineConfig, toml::Table)> {
     }
     let base = req.dir.join("base.toml");
     let mut last = base.clone();
+    let mut origins = Origins::new();
     if base.is_file() {
-        merge(&mut t, read_toml(&base)?);
+        merge_from(&mut t, read_toml(&base)?, &base.display().to_string(), "", &mut origins);
     }
     for f in [&env_file, &prof_file, &method_file] {
-        merge(&mut t, read_toml(f)?);
+        merge_from(&mut t, read_toml(f)?, &f.display().to_string(), "", &mut origins);
         last = f.clone();
     }
+    let seed_value = i64::try_from(req.seed).map_err(|_| Error::Config {
+        file: "--seed".into(),
+        msg: format!("`seed`: expected an integer from 0 to {}, got {}", i64::MAX, req.seed),
+    })?;
     let mut seed = toml::Table::new();
-    seed.insert("seed".into(), toml::Value::Integer(req.seed as i64));
-    merge(&mut t, seed);
+    seed.insert("seed".into(), toml::Value::Integer(seed_value));
+    merge_from(&mut t, seed, "--seed", "", &mut origins);
     for o in &req.overrides {
-        merge(&mut t, parse_override(o)?);
+        merge_from(&mut t, parse_override(o)?, &format!("--set {o}"), "", &mut origins);
     }
+    validate(&t, &origins)?;
     let cfg: PipelineConfig = t.clone().try_into().map_err(|e: toml::de::Error| Error::Config {
         file: last,
         msg: format!(
@@ -564,11 +816,5 @@ pub fn resolve(req: &ConfigRequest) -> Result<(PipelineConfig, toml::Table)> {
             method_file.display()
         ),
     })?;
-    if !(cfg.mix.target_fraction > 0.0 && cfg.mix.target_fraction <= 1.0) {
-        return Err(Error::Config {
-            file: env_file,
-            msg: format!("mix.target_fraction must be in (0, 1], got {}", cfg.mix.target_fraction),
-        });
-    }
     Ok((cfg, t))
 }

@@ -733,6 +733,7 @@ pub fn run(
             Status::Missing => tracing::info!("{}: running (no previous output)", p.stage.name),
             Status::Changed(why) => tracing::info!("{}: rerunning because {}", p.stage.name, why.join("; ")),
             Status::Blocked(_) => tracing::info!("{}: running (its inputs were just made)", p.stage.name),
+            Status::Damaged(why) => tracing::warn!("{}: rebuilding because {}", p.stage.name, why.join("; ")),
         }
         let o = if p.task.is_resumable() {
             p.stage.run_resumable(f, |tmp, resume| run_task(cfg, &p, tmp, Some(resume)))?

@@ -4,6 +4,13 @@
 //! dir is renamed into place: no manifest means not done, and a killed stage leaves nothing
 //! behind that a later run could mistake for output. A lock file keeps two runs of the same
 //! stage from racing. `status` explains, field by field, why a stage would rerun.
+//!
+//! A stage is up to date only while its outputs are still what its manifest recorded: every
+//! status check compares each output's size and modification time with the manifest (a
+//! changed time costs one hash of that file, so a `touch` or a copy is not a rebuild), and
+//! with [`set_full_verify`] (`--verify`, `cari verify`) every output is hashed again. A
+//! missing, truncated or edited output makes the stage [`Status::Damaged`]: it is rebuilt
+//! before anything downstream reads it.
 
 use crate::error::{Error, IoContext, Result};
 use serde::{Deserialize, Serialize};
@@ -23,6 +30,7 @@ pub mod graph;
 pub mod record;
 pub mod stages;
 pub mod study;
+pub mod verify;
 
 /// Git commit the binary was built from (recorded, not keyed: see `Stage::version`).
 pub const GIT_COMMIT: &str = env!("CARI_GIT_COMMIT");
@@ -47,6 +55,124 @@ pub struct OutputRecord {
     pub bytes: u64,
     /// blake3 of the content.
     pub blake3: String,
+    /// Modification time when the stage finished (ns since the epoch): the cheap half of the
+    /// output check. Machine-local, so records in `results/` leave it out; manifests written
+    /// before it existed have none and are checked by size alone unless `--verify` is given.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub mtime_ns: Option<u64>,
+}
+
+static FULL_VERIFY: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
+
+/// Hash every output again on each status check (`--verify`), instead of trusting an output
+/// whose size and modification time match its manifest. A process-wide policy, like the thread
+/// count: every stage a command touches is checked the same way.
+pub fn set_full_verify(on: bool) {
+    FULL_VERIFY.store(on, std::sync::atomic::Ordering::Relaxed);
+}
+
+/// Whether [`set_full_verify`] is on.
+pub fn full_verify() -> bool {
+    FULL_VERIFY.load(std::sync::atomic::Ordering::Relaxed)
+}
+
+/// Modification time of a file's metadata in ns since the epoch.
+pub fn mtime_ns(md: &std::fs::Metadata) -> Option<u64> {
+    let t = md.modified().ok()?.duration_since(std::time::UNIX_EPOCH).ok()?;
+    u64::try_from(t.as_nanos()).ok()
+}
+
+/// What is wrong with one output of a finished stage.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Damage {
+    /// Path relative to the stage dir.
+    pub path: String,
+    /// What was found.
+    pub what: String,
+}
+
+impl std::fmt::Display for Damage {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "output `{}` {}", self.path, self.what)
+    }
+}
+
+/// Identity of a file's content for this process: (device, inode, size, mtime). A hard link
+/// (`merge` links the mix and the imagined shards) has the same identity as its original, so
+/// its bytes are hashed once per process.
+type FileId = (u64, u64, u64, u64);
+
+fn file_id(md: &std::fs::Metadata) -> Option<FileId> {
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::MetadataExt;
+        Some((md.dev(), md.ino(), md.len(), mtime_ns(md)?))
+    }
+    #[cfg(not(unix))]
+    {
+        let _ = md;
+        None
+    }
+}
+
+fn hash_cache() -> &'static std::sync::Mutex<std::collections::HashMap<FileId, String>> {
+    static C: std::sync::OnceLock<std::sync::Mutex<std::collections::HashMap<FileId, String>>> =
+        std::sync::OnceLock::new();
+    C.get_or_init(Default::default)
+}
+
+/// blake3 of a file, remembered for this process by [`FileId`]: a stage's outputs are hashed
+/// once whether they are checked as outputs, read as inputs or shared through hard links. An
+/// edit changes the size or the mtime, so it is never served from the cache.
+pub fn hash_file_cached(path: &Path) -> Result<String> {
+    let md = std::fs::metadata(path).at(path)?;
+    let Some(id) = file_id(&md) else { return hash_file(path) };
+    if let Some(h) = hash_cache().lock().ok().and_then(|c| c.get(&id).cloned()) {
+        return Ok(h);
+    }
+    let h = hash_file(path)?;
+    if let Ok(mut c) = hash_cache().lock() {
+        c.insert(id, h.clone());
+    }
+    Ok(h)
+}
+
+/// Checks a stage dir's outputs against its manifest. `full`: hash every file; otherwise only
+/// those whose size matches but whose mtime does not (or was never recorded: size alone).
+pub fn check_outputs(dir: &Path, m: &Manifest, full: bool) -> Vec<Damage> {
+    let mut out = Vec::new();
+    for o in &m.outputs {
+        let p = dir.join(&o.path);
+        let damage = |what: String| Damage { path: o.path.clone(), what };
+        let md = match std::fs::metadata(&p) {
+            Ok(md) if md.is_file() => md,
+            Ok(_) => {
+                out.push(damage("is no longer a file".into()));
+                continue;
+            }
+            Err(_) => {
+                out.push(damage("is missing".into()));
+                continue;
+            }
+        };
+        if md.len() != o.bytes {
+            let how = if md.len() < o.bytes { "was truncated" } else { "grew" };
+            out.push(damage(format!("{how} since it was written ({} bytes, recorded {})", md.len(), o.bytes)));
+            continue;
+        }
+        let touched = o.mtime_ns.is_some_and(|t| mtime_ns(&md) != Some(t));
+        if full || touched {
+            let h = if full { hash_file(&p) } else { hash_file_cached(&p) };
+            match h {
+                Ok(h) if h == o.blake3 => {}
+                Ok(_) => {
+                    out.push(damage("changed since it was written (its blake3 differs from the manifest's)".into()))
+                }
+                Err(e) => out.push(damage(format!("cannot be read: {e}"))),
+            }
+        }
+    }
+    out
 }
 
 /// What a finished stage records. Written last; its presence marks the stage as done.
@@ -118,7 +244,7 @@ pub fn hash_input(path: &Path) -> Result<String> {
     if !path.exists() {
         return Err(Error::io(path, std::io::Error::new(std::io::ErrorKind::NotFound, "input does not exist")));
     }
-    hash_file(path)
+    if full_verify() { hash_file(path) } else { hash_file_cached(path) }
 }
 
 /// The subdirectories of `dir`, sorted, leaving out hidden ones (a stage's or a record's
@@ -190,6 +316,8 @@ pub enum Status {
     Changed(Vec<String>),
     /// An input does not exist yet (an upstream stage has to run first).
     Blocked(String),
+    /// Ran with the same key, but an output is missing, truncated or edited since: rebuilt.
+    Damaged(Vec<String>),
 }
 
 /// What `Stage::run` did.
@@ -269,10 +397,15 @@ impl Stage {
             Err(e) => return Status::Blocked(e.to_string()),
         };
         let Some(m) = self.manifest() else { return Status::Missing };
-        if m.key == self.key(&inputs) {
-            return Status::UpToDate;
+        if m.key != self.key(&inputs) {
+            return Status::Changed(self.diff(&m, &inputs));
         }
-        Status::Changed(self.diff(&m, &inputs))
+        let damage = check_outputs(&self.dir, &m, full_verify());
+        if damage.is_empty() {
+            Status::UpToDate
+        } else {
+            Status::Damaged(damage.iter().map(|d| d.to_string()).collect())
+        }
     }
 
     /// Human-readable reasons why `m` differs from the current stage.
@@ -420,7 +553,14 @@ impl Stage {
                 let hash = hash_file(&p)?;
                 oh.update(rel.as_bytes());
                 oh.update(hash.as_bytes());
-                outputs.push(OutputRecord { path: rel.clone(), bytes: p.metadata().at(&p)?.len(), blake3: hash });
+                // Renaming the temp dir into place keeps every file's mtime.
+                let md = p.metadata().at(&p)?;
+                outputs.push(OutputRecord {
+                    path: rel.clone(),
+                    bytes: md.len(),
+                    blake3: hash,
+                    mtime_ns: mtime_ns(&md),
+                });
             }
             let m = Manifest {
                 manifest_version: MANIFEST_VERSION,
@@ -534,6 +674,44 @@ mod tests {
             m.cpu_s
         );
         assert!(!r.exists(), "the resume dir goes once the stage has succeeded");
+    }
+
+    #[test]
+    fn damaged_outputs_make_a_stage_rebuild_and_a_touch_does_not() {
+        let d = tempfile::tempdir().unwrap();
+        let inp = d.path().join("in.txt");
+        std::fs::write(&inp, "a").unwrap();
+        let s = stage(d.path(), json!({}), &inp);
+        let write = |tmp: &Path| {
+            std::fs::write(tmp.join("out.txt"), "hello world").unwrap();
+            Ok(json!({}))
+        };
+        s.run(false, write).unwrap();
+        let out = s.dir.join("out.txt");
+        assert!(s.manifest().unwrap().outputs[0].mtime_ns.is_some());
+        // Same bytes, new mtime: hashed once, still up to date.
+        std::fs::write(&out, "hello world").unwrap();
+        assert_eq!(s.status(), Status::UpToDate);
+        type Harm = fn(&Path);
+        let cases: [(Harm, &str); 3] = [
+            (|p| std::fs::write(p, "hello").unwrap(), "was truncated since it was written (5 bytes, recorded 11)"),
+            (|p| std::fs::write(p, "hello World").unwrap(), "changed since it was written"),
+            (|p| std::fs::remove_file(p).unwrap(), "is missing"),
+        ];
+        for (damage, want) in cases {
+            damage(&out);
+            let Status::Damaged(why) = s.status() else { panic!("{want}: expected Damaged, got {:?}", s.status()) };
+            assert!(why[0].starts_with("output `out.txt` ") && why[0].contains(want), "{why:?}");
+            assert_eq!(s.run(false, write).unwrap(), Outcome::Ran(Status::Damaged(why)));
+            assert_eq!(s.status(), Status::UpToDate);
+        }
+        // An edit that keeps size and mtime escapes the cheap check, not the full one.
+        let md = std::fs::metadata(&out).unwrap();
+        std::fs::write(&out, "hello World").unwrap();
+        std::fs::File::options().write(true).open(&out).unwrap().set_modified(md.modified().unwrap()).unwrap();
+        let m = s.manifest().unwrap();
+        assert!(check_outputs(&s.dir, &m, false).is_empty());
+        assert_eq!(check_outputs(&s.dir, &m, true).len(), 1);
     }
 
     #[test]

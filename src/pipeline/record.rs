@@ -156,9 +156,13 @@ pub fn write(
         recorded_by: GIT_COMMIT.into(),
         chain: stages
             .iter()
-            .map(|(d, m)| ChainStage {
-                dir: d.strip_prefix(seed_dir).unwrap_or(d).to_string_lossy().into_owned(),
-                manifest: m.clone(),
+            .map(|(d, m)| {
+                let mut manifest = m.clone();
+                // Modification times belong to one machine's run dir, not to a committed record.
+                for o in &mut manifest.outputs {
+                    o.mtime_ns = None;
+                }
+                ChainStage { dir: d.strip_prefix(seed_dir).unwrap_or(d).to_string_lossy().into_owned(), manifest }
             })
             .collect(),
         imported: None,
@@ -364,7 +368,7 @@ mod tests {
             config: json!({}),
             outputs: files
                 .iter()
-                .map(|(p, h)| OutputRecord { path: p.to_string(), bytes: 1, blake3: h.to_string() })
+                .map(|(p, h)| OutputRecord { path: p.to_string(), bytes: 1, blake3: h.to_string(), mtime_ns: None })
                 .collect(),
             output_hash: output_hash.into(),
             metrics: json!({}),

@@ -722,7 +722,8 @@ pub fn train_bcq(
         real.act_dim,
         budget.steps,
     )?;
-    let last = rows.last().expect("at least one evaluation");
+    let last =
+        rows.last().ok_or_else(|| Error::Invalid(format!("train: no evaluation ran in {} steps", budget.steps)))?;
     let best = rows.iter().map(|r| r.normalized).fold(f64::NEG_INFINITY, f64::max);
     Ok(json!({
         "algo": "bcq", "env": env, "steps": budget.steps, "real_rows": real.len(),
@@ -886,7 +887,8 @@ pub fn train_bc(
         &curve,
     )?;
     crate::agents::Agent::Bc(agent).save(&dir.join(crate::agents::AGENT_FILE), sd, ad, budget.steps)?;
-    let last = curve.last().expect("at least one evaluation");
+    let last =
+        curve.last().ok_or_else(|| Error::Invalid(format!("train: no evaluation ran in {} steps", budget.steps)))?;
     let best = curve.iter().map(|r| r.1[2]).fold(f64::NEG_INFINITY, f64::max);
     Ok(json!({
         "algo": "bc", "env": env, "steps": budget.steps, "real_rows": real.len(),

@@ -261,6 +261,9 @@ pub fn slurm_script(plan: &StudyPlan, exe: &Path, workdir: &Path, runs_dir: &Pat
 #SBATCH --array=0-{last}
 #SBATCH --cpus-per-task={threads}
 #SBATCH --output={runs_raw}/slurm-%A_%a.out
+# A task preempted or lost with its node is requeued; its cells resume where they stopped.
+#SBATCH --requeue
+#SBATCH --open-mode=append
 # Written by `cari study --slurm`: {n} (variant, seed) groups x {m} methods at profile `{name}`.
 # Submit with `sbatch <this file>` (add --partition/--time/--gres lines for your cluster above),
 # then `cari report --profile {name}` once the tasks are done. Cells are cached: resubmitting
@@ -520,6 +523,7 @@ pub fn plan_cells(plan: &StudyPlan, runs_dir: &Path) -> Result<Vec<CellPlan>> {
                         Status::Missing => "no output yet".to_string(),
                         Status::Changed(w) => format!("changed: {}", w.first().map_or("", String::as_str)),
                         Status::Blocked(_) => format!("after {}", waits.join(", ")),
+                        Status::Damaged(w) => format!("damaged: {}", w.first().map_or("", String::as_str)),
                     };
                     let mut est = estimate(&costs, robot, &rel, |m| Some(m.cpu_s));
                     let resume = if p.task.is_resumable() { p.stage.resume_dir().ok() } else { None };

@@ -19,7 +19,7 @@ use std::path::PathBuf;
 #[command(name = "cari", version = concat!(env!("CARGO_PKG_VERSION"), " (", env!("CARI_GIT_COMMIT"), ")"))]
 pub struct Cli {
     /// Worker threads for parallel work (default: all cores). Results do not depend on it.
-    #[arg(long, global = true)]
+    #[arg(value_parser = threads, allow_hyphen_values = true, long, global = true)]
     pub threads: Option<usize>,
     /// Log format on stderr.
     #[arg(long, global = true, value_enum, default_value_t = LogFormat::Text)]
@@ -30,6 +30,10 @@ pub struct Cli {
     /// Only warnings and errors.
     #[arg(short, long, global = true)]
     pub quiet: bool,
+    /// Hash every finished stage's outputs before trusting them as up to date (default: compare
+    /// size and modification time with the manifest, hashing only files whose time moved).
+    #[arg(long, global = true)]
+    pub verify: bool,
     #[command(subcommand)]
     pub cmd: Cmd,
 }
@@ -118,13 +122,18 @@ pub enum Cmd {
     /// best, the paper's numbers beside), cells.csv, learning curves per variant and a bar chart
     /// (PNG + SVG), the horizon ablation when its runs exist, and wall/CPU time per cell and stage.
     Report(ReportArgs),
+    /// Hash every finished stage under RUNS_DIR against its manifest (a hard-linked output
+    /// counts once) and check every record under --results against the manifests it carries.
+    /// Exits 1 naming each damaged stage; the next `cari pipeline` or `cari study` rebuilds
+    /// exactly those.
+    Verify(VerifyArgs),
     /// Time one nn workload (gemm, mlp, ensemble, cvae) and print JSON; used by `make bench`.
     #[command(hide = true)]
     BenchNn {
         /// Workload.
         workload: String,
         /// Timed steps.
-        #[arg(long, default_value_t = 200)]
+        #[arg(value_parser = count, allow_hyphen_values = true, long, default_value_t = 200)]
         steps: usize,
     },
     /// Batch inference of a fitted ensemble on a Parquet table: the input table plus the elite
@@ -141,7 +150,7 @@ pub struct StageArgs {
     #[arg(long)]
     pub out: PathBuf,
     /// Seed.
-    #[arg(long, default_value_t = 0)]
+    #[arg(allow_hyphen_values = true, long, default_value_t = 0)]
     pub seed: u64,
     /// Rerun even if up to date.
     #[arg(long)]
@@ -154,6 +163,16 @@ impl StageArgs {
     pub fn stage(&self, name: impl Into<String>, inputs: Vec<(String, PathBuf)>, config: Value) -> Stage {
         Stage { name: name.into(), dir: self.out.clone(), inputs, config, seed: self.seed, version: 1 }
     }
+}
+
+#[derive(Args, Debug)]
+pub struct VerifyArgs {
+    /// Runs dir to sweep (every stage dir below it).
+    #[arg(default_value = "data/runs")]
+    pub runs_dir: PathBuf,
+    /// Results dir whose records to check (`none` to skip).
+    #[arg(long, default_value = "results")]
+    pub results: PathBuf,
 }
 
 #[derive(Args, Debug)]
@@ -170,26 +189,26 @@ pub struct FitModelArgs {
     #[command(flatten)]
     pub stage: StageArgs,
     /// Epoch cap (early stopping: 5 epochs without a >1% holdout gain).
-    #[arg(long, default_value_t = 1000)]
+    #[arg(value_parser = count, allow_hyphen_values = true, long, default_value_t = 1000)]
     pub max_epochs: usize,
     /// Use at most this many training rows (0 = all).
-    #[arg(long, default_value_t = 0)]
+    #[arg(value_parser = count_or_zero, allow_hyphen_values = true, long, default_value_t = 0)]
     pub max_rows: usize,
     /// Ensemble size.
-    #[arg(long, default_value_t = 7)]
+    #[arg(value_parser = count, allow_hyphen_values = true, long, default_value_t = 7)]
     pub members: usize,
     /// Elites.
-    #[arg(long, default_value_t = 5)]
+    #[arg(value_parser = count, allow_hyphen_values = true, long, default_value_t = 5)]
     pub elites: usize,
     /// Keep terminal rows in the training pairs.
     #[arg(long)]
     pub keep_terminals: bool,
     /// Hidden width of every layer (default 200; CABI: 400).
-    #[arg(long)]
+    #[arg(value_parser = width, allow_hyphen_values = true, long)]
     pub hidden: Option<usize>,
     /// Save the training state at most this often (seconds; 0 = every epoch): a killed fit
     /// resumes from the last save and ends with the same model.
-    #[arg(long, default_value_t = cari::pipeline::stages::FIT_CHECKPOINT_S)]
+    #[arg(value_parser = seconds, allow_hyphen_values = true, long, default_value_t = cari::pipeline::stages::FIT_CHECKPOINT_S)]
     pub checkpoint_every_s: f64,
 }
 
@@ -204,10 +223,10 @@ pub struct FitPolicyArgs {
     #[command(flatten)]
     pub stage: StageArgs,
     /// Gradient steps (ROMI: 500000).
-    #[arg(long, default_value_t = 500_000)]
+    #[arg(value_parser = count, allow_hyphen_values = true, long, default_value_t = 500_000)]
     pub steps: usize,
     /// Batch size.
-    #[arg(long, default_value_t = 100)]
+    #[arg(value_parser = count, allow_hyphen_values = true, long, default_value_t = 100)]
     pub batch: usize,
     /// Name the stage as a method with its own CVAE budget does (CABI:
     /// `fit-rollout-policy-<direction>-s<steps>b<batch>`), so a fit into that cell's stage dir is
@@ -216,7 +235,7 @@ pub struct FitPolicyArgs {
     pub own_budget: bool,
     /// Save the training state at most this often (seconds; 0 = every step): a killed fit
     /// resumes from the last save and ends with the same policy.
-    #[arg(long, default_value_t = cari::pipeline::stages::FIT_CHECKPOINT_S)]
+    #[arg(value_parser = seconds, allow_hyphen_values = true, long, default_value_t = cari::pipeline::stages::FIT_CHECKPOINT_S)]
     pub checkpoint_every_s: f64,
 }
 
@@ -228,10 +247,10 @@ pub struct FitBmilArgs {
     #[command(flatten)]
     pub stage: StageArgs,
     /// Epoch cap (convergence: more than 3 epochs without a 0.1 % holdout gain).
-    #[arg(long, default_value_t = 1000)]
+    #[arg(value_parser = count, allow_hyphen_values = true, long, default_value_t = 1000)]
     pub max_epochs: usize,
     /// Save the training state at most this often (seconds; 0 = every epoch).
-    #[arg(long, default_value_t = cari::pipeline::stages::FIT_CHECKPOINT_S)]
+    #[arg(value_parser = seconds, allow_hyphen_values = true, long, default_value_t = cari::pipeline::stages::FIT_CHECKPOINT_S)]
     pub checkpoint_every_s: f64,
 }
 
@@ -250,16 +269,16 @@ pub struct ImagineArgs {
     #[arg(long, value_enum)]
     pub env: EnvName,
     /// Rollout horizon.
-    #[arg(long, default_value_t = 5)]
+    #[arg(value_parser = horizon, allow_hyphen_values = true, long, default_value_t = 5)]
     pub horizon: usize,
     /// Rows of imagined data to produce (ensembles; a BMIL model traces from every row).
-    #[arg(long, required_unless_present = "noise_scale")]
+    #[arg(value_parser = count, allow_hyphen_values = true, long, required_unless_present = "noise_scale")]
     pub rows: Option<usize>,
     /// BMIL models only: `scale_coef` of the action noise (CDG: 40).
-    #[arg(long)]
+    #[arg(value_parser = weight, allow_hyphen_values = true, long)]
     pub noise_scale: Option<f32>,
     /// Start states per chunk.
-    #[arg(long, default_value_t = 1000)]
+    #[arg(value_parser = count, allow_hyphen_values = true, long, default_value_t = 1000)]
     pub chunk: usize,
     /// Draw start states uniformly instead of ∝ return weight.
     #[arg(long)]
@@ -283,22 +302,23 @@ pub struct TrainArgs {
     #[arg(long, value_enum)]
     pub env: EnvName,
     /// Gradient steps.
-    #[arg(long, default_value_t = 1_000_000)]
+    #[arg(value_parser = count, allow_hyphen_values = true, long, default_value_t = 1_000_000)]
     pub steps: usize,
-    /// Evaluate every this many steps.
-    #[arg(long, default_value_t = 5000)]
-    pub eval_every: usize,
+    /// Evaluate every this many steps, and after the last (default 5000, or --steps when fewer;
+    /// at most --steps).
+    #[arg(value_parser = count, allow_hyphen_values = true, long)]
+    pub eval_every: Option<usize>,
     /// Episodes per evaluation.
-    #[arg(long, default_value_t = 10)]
+    #[arg(value_parser = count, allow_hyphen_values = true, long, default_value_t = 10)]
     pub eval_episodes: usize,
     /// Imagined rows per batch of 100 (0 = real only).
-    #[arg(long, default_value_t = 10)]
+    #[arg(value_parser = imagined, allow_hyphen_values = true, long, default_value_t = 10)]
     pub imagined_per_batch: usize,
     /// Sample real rows ∝ ROMI's return weight (`weight` column) instead of uniformly.
     #[arg(long)]
     pub weighted_real: bool,
     /// BC only: BMIL's trace schedule up to this length (0 = all imagined rows from the start).
-    #[arg(long, default_value_t = 0)]
+    #[arg(value_parser = trace, allow_hyphen_values = true, long, default_value_t = 0)]
     pub max_trace: usize,
     #[command(flatten)]
     pub stage: StageArgs,
@@ -310,7 +330,7 @@ pub struct StudyArgs {
     #[arg(long, default_value = "smoke")]
     pub profile: String,
     /// Seeds 0..N.
-    #[arg(long, default_value_t = 5)]
+    #[arg(value_parser = count_u64, allow_hyphen_values = true, long, default_value_t = 5)]
     pub seeds: u64,
     /// Env variants (comma-separated; default: all 8).
     #[arg(long, value_delimiter = ',')]
@@ -319,7 +339,7 @@ pub struct StudyArgs {
     #[arg(long, value_delimiter = ',')]
     pub methods: Vec<String>,
     /// Cell groups run at once (default: cores / 2, at least 1).
-    #[arg(long)]
+    #[arg(value_parser = count, allow_hyphen_values = true, long)]
     pub jobs: Option<usize>,
     /// Directory of the pipeline configs.
     #[arg(long, default_value = "pipelines")]
@@ -371,16 +391,16 @@ pub struct DaraArgs {
     #[command(flatten)]
     pub stage: StageArgs,
     /// Penalty weight η.
-    #[arg(long, default_value_t = 0.1)]
+    #[arg(value_parser = weight, allow_hyphen_values = true, long, default_value_t = 0.1)]
     pub eta: f32,
     /// |Δr| clip.
-    #[arg(long, default_value_t = 10.0)]
+    #[arg(value_parser = positive_f32, allow_hyphen_values = true, long, default_value_t = 10.0)]
     pub clip: f32,
     /// Input noise std while training the classifiers.
-    #[arg(long, default_value_t = 1.0)]
+    #[arg(value_parser = weight, allow_hyphen_values = true, long, default_value_t = 1.0)]
     pub noise_std: f32,
     /// Classifier gradient steps.
-    #[arg(long, default_value_t = 10_000)]
+    #[arg(value_parser = count, allow_hyphen_values = true, long, default_value_t = 10_000)]
     pub steps: usize,
 }
 
@@ -406,34 +426,34 @@ pub struct BehaviorTrainArgs {
     #[arg(long, default_value = "original")]
     pub dynamics: String,
     /// Total env steps of the run.
-    #[arg(long, default_value_t = 1_000_000)]
+    #[arg(value_parser = count_u64, allow_hyphen_values = true, long, default_value_t = 1_000_000)]
     pub steps: u64,
     /// Envs stepped together.
-    #[arg(long, default_value_t = 1)]
+    #[arg(value_parser = count, allow_hyphen_values = true, long, default_value_t = 1)]
     pub envs: usize,
     /// Env steps between checkpoints.
-    #[arg(long, default_value_t = 10_000)]
+    #[arg(value_parser = count_u64, allow_hyphen_values = true, long, default_value_t = 10_000)]
     pub checkpoint_every: u64,
     /// Evaluation episodes per checkpoint.
-    #[arg(long, default_value_t = 10)]
+    #[arg(value_parser = count, allow_hyphen_values = true, long, default_value_t = 10)]
     pub eval_episodes: usize,
     /// Stop after the first checkpoint past this many minutes (rerun to resume).
-    #[arg(long)]
+    #[arg(value_parser = minutes, allow_hyphen_values = true, long)]
     pub max_minutes: Option<f64>,
     /// Stop at the first checkpoint whose evaluated return reaches this (e.g. 3000 for Hopper).
-    #[arg(long)]
+    #[arg(value_parser = finite, allow_hyphen_values = true, long)]
     pub stop_at_return: Option<f64>,
     /// Start from the final networks of another run dir (fine-tuning in new dynamics).
     #[arg(long)]
     pub init_from: Option<PathBuf>,
     /// Random steps before the policy acts (SAC default 10000).
-    #[arg(long, default_value_t = 10_000)]
+    #[arg(value_parser = count_or_zero_u64, allow_hyphen_values = true, long, default_value_t = 10_000)]
     pub start_steps: u64,
     /// Root of the run dirs.
     #[arg(long, default_value = "data/behavior")]
     pub root: PathBuf,
     /// Seed.
-    #[arg(long, default_value_t = 0)]
+    #[arg(allow_hyphen_values = true, long, default_value_t = 0)]
     pub seed: u64,
 }
 
@@ -443,7 +463,7 @@ pub struct BehaviorEvalArgs {
     #[arg(long)]
     pub dir: PathBuf,
     /// Episodes per policy.
-    #[arg(long, default_value_t = 100)]
+    #[arg(value_parser = count, allow_hyphen_values = true, long, default_value_t = 100)]
     pub episodes: usize,
     /// First re-run the training-time evaluation of every checkpoint that has no recorded
     /// episode length (runs trained before it was recorded) and record it in behavior.json, so
@@ -487,13 +507,13 @@ pub struct CheckArgs {
     #[arg(long)]
     pub source_dynamics: Option<PathBuf>,
     /// Rows sampled per domain.
-    #[arg(long, default_value_t = 500)]
+    #[arg(value_parser = count, allow_hyphen_values = true, long, default_value_t = 500)]
     pub rows: usize,
     /// Steps to chain the model for the h-step error.
-    #[arg(long, default_value_t = 5)]
+    #[arg(value_parser = horizon, allow_hyphen_values = true, long, default_value_t = 5)]
     pub horizon: usize,
     /// Seed of the row sample.
-    #[arg(long, default_value_t = 0)]
+    #[arg(allow_hyphen_values = true, long, default_value_t = 0)]
     pub seed: u64,
 }
 
@@ -565,7 +585,7 @@ pub struct MixArgs {
     #[arg(long)]
     pub out: PathBuf,
     /// Fraction of the target rows to keep.
-    #[arg(long, default_value_t = 0.1)]
+    #[arg(value_parser = fraction, allow_hyphen_values = true, long, default_value_t = 0.1)]
     pub target_fraction: f64,
     /// Medium-expert rule: keep half of the target rows from the start, half from the end.
     #[arg(long, alias = "medium-expert")]
@@ -630,10 +650,10 @@ pub struct GenerateArgs {
     #[arg(long, default_value = "medium", requires = "behavior")]
     pub level: String,
     /// Rows to generate (the last episode is cut and marked as a timeout).
-    #[arg(long)]
+    #[arg(value_parser = count, allow_hyphen_values = true, long)]
     pub rows: usize,
     /// Seed.
-    #[arg(long, default_value_t = 0)]
+    #[arg(allow_hyphen_values = true, long, default_value_t = 0)]
     pub seed: u64,
     /// Output HDF5 file.
     #[arg(long)]
@@ -686,10 +706,10 @@ pub struct EvaluateArgs {
     #[arg(long)]
     pub agent: Option<PathBuf>,
     /// Episodes.
-    #[arg(long, default_value_t = 100)]
+    #[arg(value_parser = count, allow_hyphen_values = true, long, default_value_t = 100)]
     pub episodes: usize,
     /// Seed (episode i uses the stream (seed, i)).
-    #[arg(long, default_value_t = 0)]
+    #[arg(allow_hyphen_values = true, long, default_value_t = 0)]
     pub seed: u64,
     /// Print JSON (with every episode's return).
     #[arg(long)]
@@ -708,7 +728,7 @@ pub struct CellArgs {
     #[arg(long, default_value = "cari")]
     pub method: String,
     /// Seed.
-    #[arg(long, default_value_t = 0)]
+    #[arg(allow_hyphen_values = true, long, default_value_t = 0)]
     pub seed: u64,
     /// Directory of the pipeline configs.
     #[arg(long, default_value = "pipelines")]
@@ -751,4 +771,75 @@ pub fn request(c: &CellArgs) -> ConfigRequest {
         seed: c.seed,
         overrides: c.overrides.clone(),
     }
+}
+
+// Value parsers for numeric flags: a value that means nothing (0 steps, a NaN fraction, 10^18
+// episodes) is refused by clap with the flag's name, exit 2, before anything runs. The ranges
+// are the config's (`pipeline::config::Range`), so a flag and its config field agree.
+use cari::pipeline::config::{MAX_COUNT, Range};
+
+fn int_flag(s: &str, r: Range) -> Result<i64, String> {
+    let v: i64 = s.trim().parse().map_err(|_| format!("expected an integer, got {s:?}"))?;
+    r.check(&toml::Value::Integer(v))?;
+    Ok(v)
+}
+
+fn float_flag(s: &str, r: Range) -> Result<f64, String> {
+    let v: f64 = s.trim().parse().map_err(|_| format!("expected a number, got {s:?}"))?;
+    r.check(&toml::Value::Float(v))?;
+    Ok(v)
+}
+
+fn usize_in(s: &str, min: i64, max: i64) -> Result<usize, String> {
+    int_flag(s, Range::Int { min, max }).map(|v| v as usize)
+}
+
+/// 1 ..= MAX_COUNT: steps, epochs, episodes, rows, batch sizes.
+fn count(s: &str) -> Result<usize, String> {
+    usize_in(s, 1, MAX_COUNT)
+}
+/// 0 (none / all) ..= MAX_COUNT.
+fn count_or_zero(s: &str) -> Result<usize, String> {
+    usize_in(s, 0, MAX_COUNT)
+}
+fn count_u64(s: &str) -> Result<u64, String> {
+    int_flag(s, Range::Int { min: 1, max: MAX_COUNT }).map(|v| v as u64)
+}
+fn count_or_zero_u64(s: &str) -> Result<u64, String> {
+    int_flag(s, Range::Int { min: 0, max: MAX_COUNT }).map(|v| v as u64)
+}
+fn threads(s: &str) -> Result<usize, String> {
+    usize_in(s, 1, 4096)
+}
+fn width(s: &str) -> Result<usize, String> {
+    usize_in(s, 1, 65_536)
+}
+/// A rollout horizon: no episode outlasts the 1000-step time limit.
+fn horizon(s: &str) -> Result<usize, String> {
+    usize_in(s, 1, 1000)
+}
+fn trace(s: &str) -> Result<usize, String> {
+    usize_in(s, 0, 1000)
+}
+/// Imagined rows of BCQ's batch of 100.
+fn imagined(s: &str) -> Result<usize, String> {
+    usize_in(s, 0, 100)
+}
+fn seconds(s: &str) -> Result<f64, String> {
+    float_flag(s, Range::Float { min: 0.0, open_min: false, max: 1e9 })
+}
+fn minutes(s: &str) -> Result<f64, String> {
+    float_flag(s, Range::Float { min: 0.0, open_min: true, max: 1e9 })
+}
+fn finite(s: &str) -> Result<f64, String> {
+    float_flag(s, Range::Float { min: -1e12, open_min: false, max: 1e12 })
+}
+fn fraction(s: &str) -> Result<f64, String> {
+    float_flag(s, Range::Float { min: 0.0, open_min: true, max: 1.0 })
+}
+fn weight(s: &str) -> Result<f32, String> {
+    float_flag(s, Range::Float { min: 0.0, open_min: false, max: 1e6 }).map(|v| v as f32)
+}
+fn positive_f32(s: &str) -> Result<f32, String> {
+    float_flag(s, Range::Float { min: 0.0, open_min: true, max: 1e6 }).map(|v| v as f32)
 }

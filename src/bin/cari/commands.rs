@@ -33,6 +33,7 @@ pub fn run(cmd: Cmd, threads: Option<usize>) -> Result<()> {
         Cmd::Train(a) => train(a),
         Cmd::Study(a) => study(a, threads),
         Cmd::Report(a) => report(a),
+        Cmd::Verify(a) => verify(a),
         Cmd::DaraReward(a) => dara_reward(a),
         Cmd::Behavior(BehaviorCmd::Train(a)) => behavior_train(a),
         Cmd::Behavior(BehaviorCmd::Eval(a)) => behavior_eval(a),
@@ -231,13 +232,18 @@ fn pipeline(a: PipelineArgs) -> Result<()> {
     let train = dir.join(cfg.method_dir()).join("train");
     if let Ok(m) = cari::pipeline::read_manifest(&train.join(cari::pipeline::MANIFEST)) {
         println!(
-            "{} on {}: final normalized score {:.2}, best {:.2} (curve: {})",
+            "{} on {} (profile `{}`, seed {}): final normalized score {:.2}, best {:.2} (curve: {})",
             cfg.method,
             a.cell.env,
+            cfg.profile,
+            cfg.seed,
             m.metrics["final_normalized_score"].as_f64().unwrap_or(f64::NAN),
             m.metrics["best_normalized_score"].as_f64().unwrap_or(f64::NAN),
             train.join("curve.csv").display()
         );
+        if let Some(about) = &cfg.profile_about {
+            println!("profile `{}`: {about}", cfg.profile);
+        }
         if let Some(results) = &a.results {
             let r = cari::pipeline::record::write(
                 results,
@@ -255,7 +261,80 @@ fn pipeline(a: PipelineArgs) -> Result<()> {
     Ok(())
 }
 
+fn verify(a: VerifyArgs) -> Result<()> {
+    use cari::pipeline::verify;
+    let records = a.results.as_os_str() != "none" && a.results.is_dir();
+    if !a.runs_dir.is_dir() && !records {
+        return Err(cari::Error::Invalid(format!(
+            "{}: no such runs dir, and no results dir at {} (pass the dirs your pipelines write to)",
+            a.runs_dir.display(),
+            a.results.display()
+        ))
+        .into());
+    }
+    let t0 = std::time::Instant::now();
+    let runs = verify::verify_runs(&a.runs_dir);
+    let mut bad = 0;
+    for (dir, why) in &runs.unreadable {
+        println!("damaged: {}: {why}", dir.display());
+        bad += 1;
+    }
+    for (dir, damage) in &runs.damaged {
+        for d in damage {
+            println!("damaged: {}: {d}", dir.display());
+        }
+        bad += 1;
+    }
+    if !a.runs_dir.is_dir() {
+        println!("{}: no runs dir here, nothing to hash", a.runs_dir.display());
+    } else {
+        println!(
+            "{}: {} stages, {} files ({:.1} MB; {} hard links to them counted once) hashed in {:.1} s: {}",
+            a.runs_dir.display(),
+            runs.stages,
+            runs.files,
+            runs.bytes as f64 / 1e6,
+            runs.shared,
+            t0.elapsed().as_secs_f64(),
+            if bad == 0 {
+                "all intact".to_string()
+            } else {
+                format!("{bad} damaged (the next pipeline run rebuilds them)")
+            }
+        );
+    }
+    if records {
+        let recs = verify::verify_records(&a.results);
+        for p in &recs.problems {
+            println!("record: {p}");
+        }
+        println!(
+            "{}: {} records ({} compared with their run dir here): {}",
+            a.results.display(),
+            recs.records,
+            recs.compared,
+            if recs.problems.is_empty() {
+                "all consistent".to_string()
+            } else {
+                format!("{} problems", recs.problems.len())
+            }
+        );
+        bad += recs.problems.len();
+    }
+    if bad > 0 {
+        anyhow::bail!("verification found {bad} problem(s), listed above");
+    }
+    Ok(())
+}
+
 fn fit_model(a: FitModelArgs) -> Result<()> {
+    if a.elites > a.members {
+        return Err(cari::Error::Invalid(format!(
+            "--elites {} > --members {}: the elites are chosen among the members",
+            a.elites, a.members
+        ))
+        .into());
+    }
     let mc = cari::models::fit::ModelConfig {
         hidden: a.hidden,
         direction: a.direction,
@@ -406,16 +485,21 @@ fn merge(a: MergeArgs) -> Result<()> {
 }
 
 fn train(a: TrainArgs) -> Result<()> {
+    let eval_every = a.eval_every.unwrap_or(5000.min(a.steps));
+    if eval_every > a.steps {
+        return Err(cari::Error::Invalid(format!(
+            "--eval-every {eval_every} > --steps {}: the run evaluates only after its last step \
+             (give --eval-every {} for that, or fewer)",
+            a.steps, a.steps
+        ))
+        .into());
+    }
     let cfg = cari::agents::bcq::BcqConfig {
         imagined_per_batch: a.imagined_per_batch,
         weighted_real: a.weighted_real,
         ..Default::default()
     };
-    let budget = cari::pipeline::stages::TrainBudget {
-        steps: a.steps,
-        eval_every: a.eval_every,
-        eval_episodes: a.eval_episodes,
-    };
+    let budget = cari::pipeline::stages::TrainBudget { steps: a.steps, eval_every, eval_episodes: a.eval_episodes };
     let stage = a.stage.stage(
         "train",
         vec![("data".into(), a.data.clone())],
@@ -488,6 +572,8 @@ fn study(a: StudyArgs, threads: Option<usize>) -> Result<()> {
             ..plan
         };
         let text = cari::pipeline::study::slurm_script(&plan, &exe, &abs(std::path::Path::new(".")), &abs(&a.runs));
+        // Slurm opens each task's output file (in the runs dir) before the task runs.
+        std::fs::create_dir_all(&a.runs).with_context(|| format!("creating {}", a.runs.display()))?;
         let tmp = f.with_extension("sbatch.tmp");
         std::fs::write(&tmp, text).with_context(|| format!("writing {}", tmp.display()))?;
         std::fs::rename(&tmp, f).with_context(|| format!("writing {}", f.display()))?;
@@ -637,6 +723,7 @@ fn status(a: CellArgs) -> Result<()> {
             Status::Missing => "will run: no previous output".into(),
             Status::Changed(why) => format!("will rerun: {}", why.join("; ")),
             Status::Blocked(_) => format!("will run after {}", waits.join(", ")),
+            Status::Damaged(why) => format!("will rebuild: {}", why.join("; ")),
         };
         println!("  {name:<28} {line}");
     }

@@ -55,7 +55,14 @@ fn main() {
     tune_allocator();
     quiet_broken_pipe();
     let cli = Cli::parse();
+    // For tests of the argument parser (`tests/config.rs`): stop once the flags are accepted,
+    // so probing every flag with good and bad values runs nothing.
+    if std::env::var_os("CARI_CHECK_ARGS").is_some() {
+        eprintln!("arguments accepted (CARI_CHECK_ARGS is set: nothing runs)");
+        return;
+    }
     init_logging(&cli);
+    cari::pipeline::set_full_verify(cli.verify);
     if let Some(n) = cli.threads {
         rayon::ThreadPoolBuilder::new().num_threads(n).build_global().expect("thread pool set once");
     }

@@ -1,0 +1,240 @@
+//! Nothing a user types may panic or run on nonsense: every numeric field of the merged config
+//! schema (all methods, both robots, all profiles) and every numeric flag of every subcommand
+//! is tried with 0, −1, a huge value, NaN/±inf and a wrong type, against the real binary. A
+//! refused value exits 2 with a message naming the field or flag, and leaves no file behind.
+
+mod common;
+use cari::pipeline::config::{ConfigRequest, field_range, leaves, resolve};
+use common::{TestEnv, bin, root};
+use std::collections::BTreeMap;
+use std::process::Command;
+
+/// Fields where 0 means something (the seed, "all rows", "no imagined rows", "no penalty or
+/// noise"): the test's own list, not read from the code under test.
+const ZERO_OK: &[&str] = &[
+    "seed",
+    "budget.model_max_rows",
+    "train.imagined_per_batch",
+    "cabi.reward_penalty",
+    "bmil.noise_scale",
+    "dara.eta",
+    "dara.noise_std",
+];
+
+fn names(dir: &str) -> Vec<String> {
+    let mut v: Vec<String> = std::fs::read_dir(root().join("pipelines").join(dir))
+        .unwrap()
+        .filter_map(|e| e.ok()?.file_name().to_str()?.strip_suffix(".toml").map(String::from))
+        .collect();
+    v.sort();
+    v
+}
+
+/// Every numeric leaf of the merged configs, with one (variant, profile, method) that has it.
+fn numeric_fields() -> BTreeMap<String, (String, String, String, toml::Value)> {
+    let mut out = BTreeMap::new();
+    for method in names("methods") {
+        for profile in names("profiles") {
+            for env in ["hopper-medium", "walker2d-medium-replay", "hopper-medium-expert"] {
+                let req = ConfigRequest {
+                    dir: root().join("pipelines"),
+                    env: env.into(),
+                    profile: profile.clone(),
+                    method: method.clone(),
+                    seed: 0,
+                    overrides: vec![],
+                };
+                let (_, t) = resolve(&req).unwrap_or_else(|e| panic!("shipped config {env}/{profile}/{method}: {e}"));
+                for (path, v) in leaves(&t) {
+                    if matches!(v, toml::Value::Integer(_) | toml::Value::Float(_)) {
+                        out.entry(path).or_insert_with(|| (env.to_string(), profile.clone(), method.clone(), v));
+                    }
+                }
+            }
+        }
+    }
+    out
+}
+
+fn files_in(dir: &std::path::Path) -> Vec<String> {
+    let mut v = Vec::new();
+    let mut todo = vec![dir.to_path_buf()];
+    while let Some(d) = todo.pop() {
+        for e in std::fs::read_dir(&d).unwrap().flatten() {
+            if e.path().is_dir() {
+                todo.push(e.path());
+            }
+            v.push(e.path().strip_prefix(dir).unwrap().display().to_string());
+        }
+    }
+    v
+}
+
+#[test]
+fn every_numeric_config_field_refuses_nonsense_naming_it_and_writing_nothing() {
+    let fields = numeric_fields();
+    assert!(fields.len() >= 25, "the walk found only {} numeric fields: {:?}", fields.len(), fields.keys());
+    for p in ["budget.train_steps", "evaluate.episodes", "cabi.top_k", "dara.hidden", "source.dynamics.body_mass.torso"]
+    {
+        assert!(fields.contains_key(p), "{p} not in the merged schema: {:?}", fields.keys());
+    }
+    let uncovered: Vec<&String> = fields.keys().filter(|p| field_range(p).is_none()).collect();
+    assert!(uncovered.is_empty(), "numeric config fields without a range in FIELD_RANGES: {uncovered:?}");
+    let cfg = root().join("pipelines");
+    let mut tried = 0;
+    for (path, (env, profile, method, _)) in &fields {
+        let cases: &[(&str, bool)] = &[
+            ("0", ZERO_OK.contains(&path.as_str())),
+            ("-1", false),
+            ("1000000000000000000", path == "seed"),
+            ("1e300", false),
+            ("nan", false),
+            ("inf", false),
+            ("-inf", false),
+            ("\"x\"", false),
+            ("[1]", false),
+        ];
+        for (value, ok) in cases {
+            let t = TestEnv::new();
+            let set = format!("{path}={value}");
+            let args = [
+                "pipeline",
+                "--env",
+                env,
+                "--profile",
+                profile,
+                "--method",
+                method,
+                "--config-dir",
+                cfg.to_str().unwrap(),
+                "--set",
+                &set,
+            ];
+            if *ok {
+                // Accepted: `status` resolves the same config and runs nothing.
+                let mut a = args.to_vec();
+                a[0] = "status";
+                t.ok(&a);
+                continue;
+            }
+            tried += 1;
+            let o = t.cari(&args);
+            let err = String::from_utf8_lossy(&o.stderr);
+            assert_eq!(o.status.code(), Some(2), "--set {set} ({env}/{profile}/{method}): want exit 2, got\n{err}");
+            assert!(err.contains(&format!("`{path}`")), "--set {set}: the message must name the field:\n{err}");
+            assert!(!err.contains("panicked"), "--set {set}: {err}");
+            let left = files_in(t.dir.path());
+            assert!(left.is_empty(), "--set {set} left files behind: {left:?}");
+        }
+    }
+    assert!(tried > 200, "only {tried} refusals tried");
+}
+
+#[test]
+fn config_rules_across_fields_name_both() {
+    let t = TestEnv::new();
+    let cfg = root().join("pipelines");
+    let base = ["pipeline", "--config-dir", cfg.to_str().unwrap(), "--set"];
+    let mut a = base.to_vec();
+    a.push("budget.eval_every=201");
+    let err = t.fails(&a);
+    assert!(err.contains("`budget.eval_every` and `budget.train_steps`") && err.contains("smoke.toml"), "{err}");
+    let mut a = base.to_vec();
+    a.extend(["data.target_rows=300", "--set", "mix.target_fraction=0.001"]);
+    let err = t.fails(&a);
+    assert!(err.contains("keeps no target row"), "{err}");
+    // A seed past what TOML holds is refused by name, not wrapped to a negative number.
+    let err = t.fails(&["pipeline", "--config-dir", cfg.to_str().unwrap(), "--seed", "18446744073709551615"]);
+    assert!(err.contains("--seed") && err.contains("`seed`"), "{err}");
+    assert!(files_in(t.dir.path()).is_empty());
+}
+
+/// Flags where 0 means something.
+const FLAG_ZERO_OK: &[&str] = &[
+    "--seed",
+    "--max-rows",
+    "--checkpoint-every-s",
+    "--imagined-per-batch",
+    "--max-trace",
+    "--start-steps",
+    "--eta",
+    "--noise-std",
+    "--noise-scale",
+    "--stop-at-return",
+];
+
+fn cari_check(args: &[&str]) -> (Option<i32>, String) {
+    let d = tempfile::tempdir().unwrap();
+    let o = Command::new(bin()).args(args).current_dir(d.path()).env("CARI_CHECK_ARGS", "1").output().unwrap();
+    assert!(files_in(d.path()).is_empty(), "cari {args:?} wrote files");
+    (o.status.code(), format!("{}{}", String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr)))
+}
+
+fn help(cmd: &[&str]) -> String {
+    let mut a = cmd.to_vec();
+    a.push("--help");
+    cari_check(&a).1
+}
+
+/// Subcommands (nested ones as `env replay`), read from `--help` as a user finds them.
+fn subcommands(prefix: &[&str]) -> Vec<Vec<String>> {
+    let h = help(prefix);
+    let mut out = Vec::new();
+    let Some(list) = h.split("Commands:").nth(1) else { return vec![prefix.iter().map(|s| s.to_string()).collect()] };
+    for line in list.lines().skip(1) {
+        if !line.starts_with("  ") {
+            break;
+        }
+        let name = line.split_whitespace().next().unwrap_or("");
+        if name.is_empty() || name == "help" {
+            continue;
+        }
+        let mut p: Vec<&str> = prefix.to_vec();
+        p.push(name);
+        out.extend(subcommands(&p));
+    }
+    out
+}
+
+#[test]
+fn every_numeric_flag_of_every_subcommand_refuses_nonsense_by_name() {
+    let mut numeric = Vec::new();
+    for cmd in subcommands(&[]) {
+        let cmd: Vec<&str> = cmd.iter().map(String::as_str).collect();
+        for line in help(&cmd).lines() {
+            let w: Vec<&str> = line.split_whitespace().collect();
+            let Some(i) = w.iter().position(|x| x.starts_with("--")) else { continue };
+            let flag = w[i].trim_end_matches(',');
+            if !w.get(i + 1).is_some_and(|v| v.starts_with('<')) || flag == "--help" {
+                continue;
+            }
+            // A flag that refuses "x" as its value, and is no list of names, takes a number.
+            let mut a = cmd.clone();
+            a.extend([flag, "x"]);
+            let (_, out) = cari_check(&a);
+            if !out.contains(&format!("invalid value 'x' for '{flag}")) || out.contains("possible values") {
+                continue;
+            }
+            numeric.push(format!("{} {flag}", cmd.join(" ")));
+            for v in ["0", "-1", "1000000000000000000", "1e300", "nan", "inf", "-inf", "1.5x"] {
+                let accepted = (v == "0" && FLAG_ZERO_OK.contains(&flag))
+                    || (v == "1000000000000000000" && flag == "--seed")
+                    || (v == "-1" && flag == "--stop-at-return");
+                let mut a = cmd.clone();
+                a.extend([flag, v]);
+                let (code, out) = cari_check(&a);
+                if accepted {
+                    assert!(!out.contains(&format!("invalid value '{v}'")), "cari {a:?} refused a good value:\n{out}");
+                    continue;
+                }
+                assert_eq!(code, Some(2), "cari {a:?}: want exit 2:\n{out}");
+                assert!(out.contains(&format!("invalid value '{v}' for '{flag}")), "cari {a:?}: name the flag:\n{out}");
+            }
+        }
+    }
+    // The walk saw the stage commands' budgets (and so would see a new flag).
+    for f in ["train --steps", "fit-model --members", "imagine --horizon", "mix --target-fraction", "study --seeds"] {
+        assert!(numeric.iter().any(|n| n == f), "{f} not found among numeric flags: {numeric:?}");
+    }
+    assert!(numeric.len() >= 30, "{numeric:?}");
+}
