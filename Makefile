@@ -4,6 +4,7 @@ PROFILE ?= smoke
 METHOD  ?= cari
 SEED    ?= 0
 SET     ?=
+LEARNER ?=
 CARGO   ?= cargo
 BIN     := target/release/cari
 PY      := .venv/bin/python
@@ -15,7 +16,7 @@ ENVS    ?=
 METHODS ?=
 
 help:
-	@echo "make pipeline ENV=hopper-medium [METHOD=cari|romi|fomi|cabi|bmil|dara|bcq] [PROFILE=smoke|local|paper] [SEED=0]"
+	@echo "make pipeline ENV=hopper-medium [METHOD=cari|romi|fomi|cabi|bmil|dara|bcq] [PROFILE=smoke|local|paper] [SEED=0] [LEARNER=td3bc|iql]"
 	@echo "make status   ENV=...                                                   - what is up to date, and why not"
 	@echo "make data     [PROFILE=...]                                             - datasets of all 8 variants x 2 dynamics"
 	@echo "make table    [PROFILE=smoke] [SEEDS=5] [JOBS=] [ENVS=a,b] [METHODS=a,b] [PLAN=1] - the Table 1 study + report/ (PLAN=1: what is left and its cost, runs nothing)"
@@ -32,7 +33,7 @@ build: setup
 	$(CARGO) build --release --locked
 
 pipeline: build
-	$(BIN) pipeline --env $(ENV) --method $(METHOD) --profile $(PROFILE) --seed $(SEED) $(foreach s,$(SET),--set $(s))
+	$(BIN) pipeline --env $(ENV) --method $(METHOD) --profile $(PROFILE) --seed $(SEED) $(if $(LEARNER),--learner $(LEARNER)) $(foreach s,$(SET),--set $(s))
 
 # Every env variant's datasets (target + source, generated, converted, mixed) at a profile.
 VARIANTS := $(foreach e,hopper walker2d,$(foreach l,random medium medium-replay medium-expert,$(e)-$(l)))
@@ -64,7 +65,7 @@ behavior: build
 	$(BIN) behavior train --env $(ROBOT) --dynamics $(DYN) --steps $(STEPS)
 
 status: build
-	$(BIN) status --env $(ENV) --method $(METHOD) --profile $(PROFILE) --seed $(SEED) $(foreach s,$(SET),--set $(s))
+	$(BIN) status --env $(ENV) --method $(METHOD) --profile $(PROFILE) --seed $(SEED) $(if $(LEARNER),--learner $(LEARNER)) $(foreach s,$(SET),--set $(s))
 
 test: setup
 	$(CARGO) fmt --check

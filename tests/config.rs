@@ -19,6 +19,12 @@ const ZERO_OK: &[&str] = &[
     "bmil.noise_scale",
     "dara.eta",
     "dara.noise_std",
+    // TD3+BC with α = 0 is plain behaviour cloning, with no smoothing noise plain TD3's
+    // target; IQL with β = 0 weighs every row alike (behaviour cloning again).
+    "learner.td3bc.alpha",
+    "learner.td3bc.policy_noise",
+    "learner.td3bc.noise_clip",
+    "learner.iql.temperature",
 ];
 
 fn names(dir: &str) -> Vec<String> {
@@ -46,7 +52,9 @@ fn numeric_fields() -> BTreeMap<String, (String, String, String, toml::Value)> {
                 };
                 let (_, t) = resolve(&req).unwrap_or_else(|e| panic!("shipped config {env}/{profile}/{method}: {e}"));
                 for (path, v) in leaves(&t) {
-                    if matches!(v, toml::Value::Integer(_) | toml::Value::Float(_)) {
+                    let number = |v: &toml::Value| matches!(v, toml::Value::Integer(_) | toml::Value::Float(_));
+                    let list = matches!(&v, toml::Value::Array(a) if !a.is_empty() && a.iter().all(number));
+                    if number(&v) || list {
                         out.entry(path).or_insert_with(|| (env.to_string(), profile.clone(), method.clone(), v));
                     }
                 }
@@ -70,6 +78,27 @@ fn files_in(dir: &std::path::Path) -> Vec<String> {
     v
 }
 
+/// Runs `cari args`, which should refuse at once: one that is still running after 20 s took a
+/// bad value for a good one and is running the cell; it is killed and the test fails.
+fn refused_quickly(t: &TestEnv, args: &[&str]) -> std::process::Output {
+    let mut child = Command::new(bin())
+        .args(args)
+        .current_dir(t.dir.path())
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let t0 = std::time::Instant::now();
+    while child.try_wait().unwrap().is_none() {
+        if t0.elapsed().as_secs() > 20 {
+            child.kill().unwrap();
+            panic!("cari {args:?} accepted the value and ran for 20 s");
+        }
+        std::thread::sleep(std::time::Duration::from_millis(5));
+    }
+    child.wait_with_output().unwrap()
+}
+
 #[test]
 fn every_numeric_config_field_refuses_nonsense_naming_it_and_writing_nothing() {
     let fields = numeric_fields();
@@ -82,8 +111,8 @@ fn every_numeric_config_field_refuses_nonsense_naming_it_and_writing_nothing() {
     assert!(uncovered.is_empty(), "numeric config fields without a range in FIELD_RANGES: {uncovered:?}");
     let cfg = root().join("pipelines");
     let mut tried = 0;
-    for (path, (env, profile, method, _)) in &fields {
-        let cases: &[(&str, bool)] = &[
+    for (path, (env, profile, method, v)) in &fields {
+        let scalar: &[(&str, bool)] = &[
             ("0", ZERO_OK.contains(&path.as_str())),
             ("-1", false),
             ("1000000000000000000", path == "seed"),
@@ -94,6 +123,18 @@ fn every_numeric_config_field_refuses_nonsense_naming_it_and_writing_nothing() {
             ("\"x\"", false),
             ("[1]", false),
         ];
+        // Lists of widths: each element is checked, and a scalar is the wrong type.
+        let list: &[(&str, bool)] = &[
+            ("[0]", false),
+            ("[256, -1]", false),
+            ("[1000000000000000000]", false),
+            ("[nan]", false),
+            ("[]", false),
+            ("[\"x\"]", false),
+            ("256", false),
+            ("[64, 64, 64]", true),
+        ];
+        let cases = if v.is_array() { list } else { scalar };
         for (value, ok) in cases {
             let t = TestEnv::new();
             let set = format!("{path}={value}");
@@ -118,7 +159,7 @@ fn every_numeric_config_field_refuses_nonsense_naming_it_and_writing_nothing() {
                 continue;
             }
             tried += 1;
-            let o = t.cari(&args);
+            let o = refused_quickly(&t, &args);
             let err = String::from_utf8_lossy(&o.stderr);
             assert_eq!(o.status.code(), Some(2), "--set {set} ({env}/{profile}/{method}): want exit 2, got\n{err}");
             assert!(err.contains(&format!("`{path}`")), "--set {set}: the message must name the field:\n{err}");

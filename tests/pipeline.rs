@@ -106,6 +106,11 @@ fn second_run_skips_everything_and_changes_rerun_what_depends_on_them() {
     let f = std::fs::OpenOptions::new().write(true).open(&mix_file).unwrap();
     f.set_len(mix_bytes.len() as u64 / 2).unwrap();
     drop(f);
+    // A standalone stage command refuses the damaged file, naming the stage that wrote it.
+    let mix_arg = mix_file.to_str().unwrap();
+    let e = t.fails(&["fit-model", "--data", mix_arg, "--direction", "reverse", "--out", "fm"]);
+    assert!(e.contains("written by stage `mix`") && e.contains("was truncated"), "{e}");
+    assert!(!t.path("fm").exists());
     let healed = t.ok(&a);
     // merge's D_total links the same file, so it was truncated too.
     assert!(healed.contains("mix: rebuilding because output `data.parquet` was truncated"), "{healed}");
@@ -113,27 +118,28 @@ fn second_run_skips_everything_and_changes_rerun_what_depends_on_them() {
     assert!(healed.contains("ran 2 of 11") && healed.contains("fit-model-reverse-context: up to date"), "{healed}");
     assert_eq!(std::fs::read(&mix_file).unwrap(), mix_bytes);
 
-    let model = dir.join("fit-model-reverse-context/model.safetensors");
-    let model_bytes = std::fs::read(&model).unwrap();
-    std::fs::remove_file(&model).unwrap();
+    let conv = dir.join("convert-source/data.parquet");
+    let conv_bytes = std::fs::read(&conv).unwrap();
+    std::fs::remove_file(&conv).unwrap();
     let healed = t.ok(&a);
-    assert!(healed.contains("output `model.safetensors` is missing") && healed.contains("ran 1 of 11"), "{healed}");
-    assert_eq!(std::fs::read(&model).unwrap(), model_bytes, "the refit is bit for bit the first fit");
+    assert!(healed.contains("output `data.parquet` is missing") && healed.contains("ran 1 of 11"), "{healed}");
+    assert!(healed.contains("mix: up to date"), "the rebuilt bytes are the same: {healed}");
+    assert_eq!(std::fs::read(&conv).unwrap(), conv_bytes);
 
-    let curve = dir.join("cari/train/curve.csv");
-    let mut c = std::fs::read(&curve).unwrap();
-    let k = c.len() / 2;
+    let check = dir.join("check-model-reverse-context/check.json");
+    let mut c = std::fs::read(&check).unwrap();
+    let k = c.iter().position(|b| b.is_ascii_digit()).unwrap();
     c[k] = if c[k] == b'7' { b'8' } else { b'7' };
-    std::fs::write(&curve, &c).unwrap();
+    std::fs::write(&check, &c).unwrap();
     let mut st = args.clone();
     st[0] = "status".into();
     let s = t.ok(&st.iter().map(String::as_str).collect::<Vec<_>>());
-    assert!(s.contains("will rebuild: output `curve.csv` changed since it was written"), "{s}");
+    assert!(s.contains("will rebuild: output `check.json` changed since it was written"), "{s}");
     let v = t.cari(&["verify", "data/runs"]);
     let vout = String::from_utf8_lossy(&v.stdout);
-    assert!(!v.status.success() && vout.contains("cari/train: output `curve.csv` changed"), "{vout}");
+    assert!(!v.status.success() && vout.contains("check-model-reverse-context: output `check.json` changed"), "{vout}");
     let healed = t.ok(&a);
-    assert!(healed.contains("ran 1 of 11") && healed.contains("train: rebuilding"), "{healed}");
+    assert!(healed.contains("ran 1 of 11") && healed.contains("check-model-reverse-context: rebuilding"), "{healed}");
     assert!(t.ok(&["verify", "data/runs"]).contains("all intact"));
     // A touched file with the same bytes is no damage: one hash, no rebuild.
     let now = std::time::SystemTime::now();

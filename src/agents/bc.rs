@@ -96,21 +96,56 @@ impl Bc {
 
 impl Policy for Bc {
     fn act(&self, obs: &[f64], _rng: &mut Rng, action: &mut [f64]) {
-        let o: Vec<f32> = obs.iter().map(|v| *v as f32).collect();
-        for (x, v) in action.iter_mut().zip(self.act_batch(&o, 1)) {
-            *x = v as f64;
-        }
+        super::act_with(|s, rows| self.act_batch(s, rows), obs, action)
     }
     fn act_many(&self, obs: &[Vec<f64>], _rngs: &mut [&mut Rng], actions: &mut [Vec<f64>]) {
-        let o: Vec<f32> = obs.iter().flatten().map(|v| *v as f32).collect();
-        let out = self.act_batch(&o, obs.len());
-        let ad = out.len() / obs.len().max(1);
-        for (a, v) in actions.iter_mut().zip(out.chunks(ad.max(1))) {
-            a.iter_mut().zip(v).for_each(|(x, y)| *x = *y as f64);
-        }
+        super::act_many_with(|s, rows| self.act_batch(s, rows), obs, actions)
     }
     fn name(&self) -> String {
         "bc".into()
+    }
+}
+
+/// Behaviour cloning in the learner registry.
+pub const REGISTERED: super::learner::Registered = super::learner::Registered {
+    algo: "bc",
+    about: "behaviour cloning (BMIL's learner): a deterministic tanh actor regressed on the data's actions",
+    build: |cfg, sd, ad, seed| {
+        Ok(Box::new(Bc::new(super::learner::parse_config(cfg)?, sd, ad, seed)) as Box<dyn super::learner::Learner>)
+    },
+    default_config: || serde_json::to_value(BcConfig::default()).expect("json"),
+};
+
+impl super::learner::Learner for Bc {
+    fn algo(&self) -> &'static str {
+        "bc"
+    }
+    fn config_json(&self) -> String {
+        serde_json::to_string(&self.cfg).expect("json")
+    }
+    fn batch_size(&self) -> usize {
+        self.cfg.batch
+    }
+    fn loss_names(&self) -> &'static [&'static str] {
+        &["bc_loss"]
+    }
+    fn step(&mut self, batch: &super::Batch, _rng: &mut Rng) -> Result<Vec<f64>> {
+        Ok(vec![Bc::step(self, &batch.s, &batch.a)?])
+    }
+    fn put(&self, t: &mut super::learner::Tensors) {
+        Bc::put(self, t)
+    }
+    fn take(&mut self, t: &super::learner::Tensors) -> std::result::Result<(), String> {
+        Bc::take(self, t)
+    }
+    fn put_policy(&self, t: &mut super::learner::Tensors) {
+        Bc::put_policy(self, t)
+    }
+    fn take_policy(&mut self, t: &super::learner::Tensors) -> std::result::Result<(), String> {
+        Bc::take_policy(self, t)
+    }
+    fn reads_transitions(&self) -> bool {
+        false
     }
 }
 

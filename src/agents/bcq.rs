@@ -167,36 +167,9 @@ impl Bcq {
             y.push(r[i] + not_done[i] * self.cfg.gamma * best);
         }
         let x = concat_cols(s, sd, a, ad);
-        let mut critic_loss = 0.0f64;
-        let mut q_mean = 0.0f64;
-        for (net, opt, first) in [(&mut self.q1, &mut self.opt_q1, true), (&mut self.q2, &mut self.opt_q2, false)] {
-            let loss = std::cell::Cell::new(0.0f64);
-            let qm = std::cell::Cell::new(0.0f64);
-            let (g, _) = net.grad(
-                &x,
-                b,
-                |q| {
-                    let mut l = 0.0;
-                    let d = q
-                        .iter()
-                        .zip(&y)
-                        .map(|(q, t)| {
-                            l += ((q - t) * (q - t)) as f64 / b as f64;
-                            2.0 * (q - t) / b as f32
-                        })
-                        .collect();
-                    loss.set(l);
-                    qm.set(q.iter().map(|v| *v as f64).sum::<f64>() / b as f64);
-                    d
-                },
-                false,
-            );
-            net.apply(opt, &g);
-            critic_loss += loss.get();
-            if first {
-                q_mean = qm.get();
-            }
-        }
+        let (l1, q_mean) = super::critic_step(&mut self.q1, &mut self.opt_q1, &x, &y);
+        let (l2, _) = super::critic_step(&mut self.q2, &mut self.opt_q2, &x, &y);
+        let critic_loss = l1 + l2;
         // 3. Actor: maximise Q1(s, ξ(s, a_vae)).
         let av = self.vae.sample(s, rng);
         let xa = concat_cols(s, sd, &av, ad);
@@ -363,6 +336,47 @@ impl Policy for Bcq {
     }
 }
 
+/// BCQ in the learner registry.
+pub const REGISTERED: super::learner::Registered = super::learner::Registered {
+    algo: "bcq",
+    about: "BCQ (Fujimoto et al. 2019; sfujim/BCQ): VAE-constrained perturbation actor, twin critics",
+    build: |cfg, sd, ad, seed| {
+        Ok(Box::new(Bcq::new(super::learner::parse_config(cfg)?, sd, ad, seed)) as Box<dyn super::learner::Learner>)
+    },
+    default_config: || serde_json::to_value(BcqConfig::default()).expect("json"),
+};
+
+impl super::learner::Learner for Bcq {
+    fn algo(&self) -> &'static str {
+        "bcq"
+    }
+    fn config_json(&self) -> String {
+        serde_json::to_string(&self.cfg).expect("json")
+    }
+    fn batch_size(&self) -> usize {
+        self.cfg.batch
+    }
+    fn loss_names(&self) -> &'static [&'static str] {
+        &["critic_loss", "actor_loss", "vae_loss", "q_mean"]
+    }
+    fn step(&mut self, batch: &Batch, rng: &mut Rng) -> Result<Vec<f64>> {
+        let l = Bcq::step(self, batch, rng)?;
+        Ok(vec![l.critic_loss, l.actor_loss, l.vae_loss, l.q_mean])
+    }
+    fn put(&self, t: &mut super::learner::Tensors) {
+        Bcq::put(self, t)
+    }
+    fn take(&mut self, t: &super::learner::Tensors) -> std::result::Result<(), String> {
+        Bcq::take(self, t)
+    }
+    fn put_policy(&self, t: &mut super::learner::Tensors) {
+        Bcq::put_policy(self, t)
+    }
+    fn take_policy(&mut self, t: &super::learner::Tensors) -> std::result::Result<(), String> {
+        Bcq::take_policy(self, t)
+    }
+}
+
 /// Cumulative sampling weights of the real rows: ROMI's return weight (`weight` column) when
 /// `weighted`, else `None` (uniform).
 pub fn real_cdf(real: &Transitions, weighted: bool) -> Option<Vec<f64>> {
@@ -467,39 +481,5 @@ mod tests {
         }
     }
 
-    /// A one-step bandit: reward = −‖a − a*(s)‖²; data actions are noisy versions of a*. BCQ's
-    /// critic must learn it and its policy must beat the data's average reward.
-    #[test]
-    fn learns_a_contextual_bandit() {
-        let (sd, ad, n) = (3, 2, 2000);
-        let mut r = Rng::new(1);
-        let mut t = Transitions { obs_dim: sd, act_dim: ad, ..Default::default() };
-        let target = |s: &[f32]| [(0.5 * s[0]).tanh() * 0.8, (0.5 * s[1] - 0.3 * s[2]).tanh() * 0.8];
-        for _ in 0..n {
-            let s: Vec<f32> = (0..sd).map(|_| r.normal() as f32).collect();
-            let at = target(&s);
-            let a: Vec<f32> = at.iter().map(|v| (v + 0.3 * r.normal() as f32).clamp(-1.0, 1.0)).collect();
-            let rew = -a.iter().zip(&at).map(|(x, y)| (x - y).powi(2)).sum::<f32>();
-            t.observations.extend_from_slice(&s);
-            t.next_observations.extend_from_slice(&s);
-            t.actions.extend_from_slice(&a);
-            t.rewards.push(rew);
-            t.terminals.push(true);
-        }
-        let data_mean = t.rewards.iter().sum::<f32>() / n as f32;
-        let cfg = BcqConfig { act_samples: 50, ..Default::default() };
-        let mut agent = Bcq::new(cfg, sd, ad, 3);
-        let mut rng = Rng::new(4);
-        for _ in 0..600 {
-            agent.step(&sample_batch(&t, None, None, 100, 0, &mut rng), &mut rng).unwrap();
-        }
-        let mut tot = 0.0;
-        for _ in 0..200 {
-            let s: Vec<f32> = (0..sd).map(|_| r.normal() as f32).collect();
-            let a = agent.select(&s, &mut rng);
-            tot += -a.iter().zip(&target(&s)).map(|(x, y)| (x - y).powi(2)).sum::<f32>();
-        }
-        let policy_mean = tot / 200.0;
-        assert!(policy_mean > data_mean * 0.6, "policy {policy_mean} vs data {data_mean}");
-    }
+    // Learning a contextual bandit is part of every learner's contract: `tests/learners.rs`.
 }

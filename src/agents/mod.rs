@@ -1,93 +1,65 @@
-//! Agents. BCQ (Fujimoto et al., 2019) trains on D_total = D_env ∪ D_model; SAC (Haarnoja et
-//! al., 2018) only makes the behaviour policies that generate datasets.
+//! Agents. The offline learners (BCQ, BC, TD3+BC, IQL) share one interface
+//! ([`learner::Learner`]) and one training loop ([`train::run`]) and train on D_total = D_env ∪
+//! D_model; SAC (Haarnoja et al., 2018) only makes the behaviour policies that generate datasets.
 
 pub mod bc;
 pub mod bcq;
 pub mod behavior;
 pub mod dara;
+pub mod iql;
+pub mod learner;
 pub mod sac;
+pub mod td3bc;
+pub mod train;
 
-/// The file a train stage leaves its final agent in (beside `curve.csv`).
-pub const AGENT_FILE: &str = "agent.safetensors";
+pub use learner::{AGENT_FILE, Learner, load_agent, save_agent};
 
-/// A trained agent, as `train` saves it and `cari evaluate --agent` loads it.
-pub enum Agent {
-    /// BCQ (ROMI, CARI, FOMI, CABI, DARA and plain BCQ cells).
-    Bcq(Box<bcq::Bcq>),
-    /// Behaviour cloning (BMIL cells).
-    Bc(bc::Bc),
+/// One MSE step of a critic (or value net) towards `y` on `x`: Adam on the gradient of
+/// mean (q − y)²; returns (loss, mean q). Shared by BCQ's, TD3+BC's and IQL's critics.
+pub fn critic_step(net: &mut crate::nn::mlp::Mlp, opt: &mut crate::nn::Adam, x: &[f32], y: &[f32]) -> (f64, f64) {
+    let b = y.len();
+    let loss = std::cell::Cell::new(0.0f64);
+    let qm = std::cell::Cell::new(0.0f64);
+    let (g, _) = net.grad(
+        x,
+        b,
+        |q| {
+            let mut l = 0.0;
+            let d = q
+                .iter()
+                .zip(y)
+                .map(|(q, t)| {
+                    l += ((q - t) * (q - t)) as f64 / b as f64;
+                    2.0 * (q - t) / b as f32
+                })
+                .collect();
+            loss.set(l);
+            qm.set(q.iter().map(|v| *v as f64).sum::<f64>() / b as f64);
+            d
+        },
+        false,
+    );
+    net.apply(opt, &g);
+    (loss.get(), qm.get())
 }
 
-impl Agent {
-    /// Writes the acting part of the agent with what rebuilds it (algorithm, config, dims) in the
-    /// safetensors metadata, so the file alone is enough to evaluate or roll out the policy.
-    pub fn save(&self, path: &std::path::Path, obs_dim: usize, act_dim: usize, step: usize) -> crate::Result<()> {
-        let mut t = std::collections::BTreeMap::new();
-        let (algo, config) = match self {
-            Agent::Bcq(a) => {
-                a.put_policy(&mut t);
-                ("bcq", serde_json::to_string(&a.cfg).expect("json"))
-            }
-            Agent::Bc(a) => {
-                a.put_policy(&mut t);
-                ("bc", serde_json::to_string(&a.cfg).expect("json"))
-            }
-        };
-        let meta: std::collections::BTreeMap<String, String> = [
-            ("algo", algo.to_string()),
-            ("config", config),
-            ("obs_dim", obs_dim.to_string()),
-            ("act_dim", act_dim.to_string()),
-            ("step", step.to_string()),
-        ]
-        .into_iter()
-        .map(|(k, v)| (k.to_string(), v))
-        .collect();
-        crate::nn::safetensors::save(path, &t, &meta)
-    }
-
-    /// Loads a file written by [`Agent::save`]; errors name the file and what is wrong with it.
-    pub fn load(path: &std::path::Path) -> crate::Result<Self> {
-        let (t, meta) = crate::nn::safetensors::load(path)?;
-        let bad = |m: String| crate::Error::Invalid(format!("{}: not a cari agent file: {m}", path.display()));
-        let get = |k: &str| meta.get(k).ok_or_else(|| bad(format!("metadata has no `{k}`")));
-        let dim = |k: &str| get(k)?.parse::<usize>().map_err(|e| bad(format!("metadata `{k}`: {e}")));
-        let (sd, ad) = (dim("obs_dim")?, dim("act_dim")?);
-        let config = get("config")?;
-        match get("algo")?.as_str() {
-            "bcq" => {
-                let cfg = serde_json::from_str(config).map_err(|e| bad(format!("bcq config: {e}")))?;
-                let mut a = bcq::Bcq::new(cfg, sd, ad, 0);
-                a.take_policy(&t).map_err(bad)?;
-                Ok(Agent::Bcq(Box::new(a)))
-            }
-            "bc" => {
-                let cfg = serde_json::from_str(config).map_err(|e| bad(format!("bc config: {e}")))?;
-                let mut a = bc::Bc::new(cfg, sd, ad, 0);
-                a.take_policy(&t).map_err(bad)?;
-                Ok(Agent::Bc(a))
-            }
-            other => Err(bad(format!("unknown algo `{other}` (expected bcq or bc)"))),
-        }
-    }
-
-    fn inner(&self) -> &dyn crate::envs::eval::Policy {
-        match self {
-            Agent::Bcq(a) => a.as_ref(),
-            Agent::Bc(a) => a,
-        }
+/// [`crate::envs::eval::Policy::act`] for a deterministic policy given as a batched forward
+/// pass over f32 states (BC's, TD3+BC's and IQL's actors).
+pub fn act_with(forward: impl Fn(&[f32], usize) -> Vec<f32>, obs: &[f64], action: &mut [f64]) {
+    let o: Vec<f32> = obs.iter().map(|v| *v as f32).collect();
+    for (x, v) in action.iter_mut().zip(forward(&o, 1)) {
+        *x = v as f64;
     }
 }
 
-impl crate::envs::eval::Policy for Agent {
-    fn act(&self, obs: &[f64], rng: &mut crate::rng::Rng, action: &mut [f64]) {
-        self.inner().act(obs, rng, action)
-    }
-    fn act_many(&self, obs: &[Vec<f64>], rngs: &mut [&mut crate::rng::Rng], actions: &mut [Vec<f64>]) {
-        self.inner().act_many(obs, rngs, actions)
-    }
-    fn name(&self) -> String {
-        self.inner().name()
+/// [`crate::envs::eval::Policy::act_many`] for the same: one pass for every state (rows of a
+/// GEMM do not interact, so each action equals a lone [`act_with`]).
+pub fn act_many_with(forward: impl Fn(&[f32], usize) -> Vec<f32>, obs: &[Vec<f64>], actions: &mut [Vec<f64>]) {
+    let o: Vec<f32> = obs.iter().flatten().map(|v| *v as f32).collect();
+    let out = forward(&o, obs.len());
+    let ad = out.len() / obs.len().max(1);
+    for (a, v) in actions.iter_mut().zip(out.chunks(ad.max(1))) {
+        a.iter_mut().zip(v).for_each(|(x, y)| *x = *y as f64);
     }
 }
 

@@ -8,7 +8,6 @@
 //! count. Each backward pass is checked against finite differences in the tests.
 
 pub mod adam;
-pub mod bench;
 pub mod dense;
 pub mod gemm;
 pub mod mlp;

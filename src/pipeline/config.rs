@@ -244,7 +244,7 @@ pub enum RealData {
     TargetFull,
 }
 
-/// The offline learner.
+/// The offline learner (a name in `agents::learner::REGISTRY`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default, clap::ValueEnum)]
 #[serde(rename_all = "lowercase")]
 pub enum Algo {
@@ -253,6 +253,35 @@ pub enum Algo {
     Bcq,
     /// Behaviour cloning (BMIL's learner).
     Bc,
+    /// TD3+BC (Fujimoto & Gu 2021).
+    Td3bc,
+    /// IQL (Kostrikov et al. 2021).
+    Iql,
+}
+
+impl Algo {
+    /// The registry name.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Algo::Bcq => "bcq",
+            Algo::Bc => "bc",
+            Algo::Td3bc => "td3bc",
+            Algo::Iql => "iql",
+        }
+    }
+}
+
+/// Hyperparameters of the learners that are not a method's own (the `[learner.<name>]`
+/// tables; BCQ's and BC's stay their references' defaults).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
+#[serde(deny_unknown_fields)]
+pub struct LearnerParams {
+    /// TD3+BC (sfujim/TD3_BC `main.py`).
+    #[serde(default)]
+    pub td3bc: crate::agents::td3bc::Td3BcConfig,
+    /// IQL (ikostrikov/implicit_q_learning `configs/mujoco_config.py`).
+    #[serde(default)]
+    pub iql: crate::agents::iql::IqlConfig,
 }
 
 /// Settings of the `train` stage (the `[train]` table).
@@ -271,6 +300,10 @@ pub struct TrainConfig {
     /// BC only: grow the trace length from 1 to the horizon over training (BMIL).
     #[serde(default)]
     pub trace_schedule: bool,
+    /// Train another learner than the method's `algo` on the same D_total (`--learner`): its
+    /// stage is `<method>/train-<learner>`, beside the method's own `<method>/train`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub learner: Option<Algo>,
 }
 
 /// Compute budget of a profile (DESIGN.md §10).
@@ -353,6 +386,9 @@ pub struct PipelineConfig {
     /// Training settings.
     #[serde(default)]
     pub train: TrainConfig,
+    /// Hyperparameters of TD3+BC and IQL.
+    #[serde(default)]
+    pub learner: LearnerParams,
     /// Compute budget.
     pub budget: BudgetConfig,
 }
@@ -381,9 +417,23 @@ impl PipelineConfig {
             ..d
         }
     }
+    /// The learner of the train stage: `train.learner`, else the method's `train.algo`.
+    pub fn learner(&self) -> Algo {
+        self.train.learner.unwrap_or(self.train.algo)
+    }
+
+    /// The train stage's dir name: `train` for the method's own learner, `train-<learner>` for
+    /// another one, so both live in one cell and share its imagination.
+    pub fn train_dir_name(&self) -> String {
+        match self.train.learner {
+            Some(l) if l != self.train.algo => format!("train-{}", l.as_str()),
+            _ => "train".into(),
+        }
+    }
+
     /// Training budget.
-    pub fn train_budget(&self) -> super::stages::TrainBudget {
-        super::stages::TrainBudget {
+    pub fn train_budget(&self) -> crate::agents::train::TrainBudget {
+        crate::agents::train::TrainBudget {
             steps: self.budget.train_steps,
             eval_every: self.budget.eval_every,
             eval_episodes: self.evaluate.episodes,
@@ -525,6 +575,13 @@ pub enum Range {
         /// Largest allowed.
         max: i64,
     },
+    /// A non-empty list of integers, each in `min..=max` (hidden widths).
+    IntList {
+        /// Smallest allowed element.
+        min: i64,
+        /// Largest allowed element.
+        max: i64,
+    },
     /// A finite number (an integer is taken as one) between `min` and `max`; `open_min`
     /// excludes `min` itself.
     Float {
@@ -559,6 +616,17 @@ impl Range {
                     other => Err(format!("expected {want}, got {}", shown(other))),
                 }
             }
+            Range::IntList { min, max } => match v {
+                toml::Value::Array(a) if !a.is_empty() => {
+                    for x in a {
+                        Range::Int { min, max }.check(x).map_err(|e| format!("in the list: {e}"))?;
+                    }
+                    Ok(())
+                }
+                other => {
+                    Err(format!("expected a non-empty list of integers from {min} to {max}, got {}", shown(other)))
+                }
+            },
             Range::Float { min, open_min, max } => {
                 let x = match v {
                     toml::Value::Float(f) => *f,
@@ -590,6 +658,10 @@ const fn weight() -> Range {
     Range::Float { min: 0.0, open_min: false, max: 1e6 }
 }
 const fn fraction() -> Range {
+    Range::Float { min: 0.0, open_min: true, max: 1.0 }
+}
+/// A learning rate: positive, and below 1 (above it Adam only diverges).
+const fn rate() -> Range {
     Range::Float { min: 0.0, open_min: true, max: 1.0 }
 }
 
@@ -626,6 +698,26 @@ pub const FIELD_RANGES: &[(&str, Range)] = &[
     ("budget.imagine_rows", count()),
     ("budget.train_steps", count()),
     ("budget.eval_every", count()),
+    ("learner.td3bc.alpha", weight()),
+    ("learner.td3bc.gamma", fraction()),
+    ("learner.td3bc.tau", fraction()),
+    ("learner.td3bc.policy_noise", weight()),
+    ("learner.td3bc.noise_clip", weight()),
+    ("learner.td3bc.policy_freq", Range::Int { min: 1, max: 1000 }),
+    ("learner.td3bc.actor_lr", rate()),
+    ("learner.td3bc.critic_lr", rate()),
+    ("learner.td3bc.hidden", Range::IntList { min: 1, max: 65_536 }),
+    ("learner.td3bc.batch", Range::Int { min: 1, max: 65_536 }),
+    ("learner.iql.expectile", Range::Float { min: 0.0, open_min: true, max: 1.0 }),
+    ("learner.iql.temperature", weight()),
+    ("learner.iql.max_weight", Range::Float { min: 0.0, open_min: true, max: 1e6 }),
+    ("learner.iql.gamma", fraction()),
+    ("learner.iql.tau", fraction()),
+    ("learner.iql.actor_lr", rate()),
+    ("learner.iql.critic_lr", rate()),
+    ("learner.iql.value_lr", rate()),
+    ("learner.iql.hidden", Range::IntList { min: 1, max: 65_536 }),
+    ("learner.iql.batch", Range::Int { min: 1, max: 65_536 }),
     ("target.dynamics.body_mass.*", Range::Float { min: 0.0, open_min: true, max: 1000.0 }),
     ("source.dynamics.body_mass.*", Range::Float { min: 0.0, open_min: true, max: 1000.0 }),
 ];

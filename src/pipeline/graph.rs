@@ -397,10 +397,10 @@ pub fn plan(cfg: &PipelineConfig) -> Result<Vec<Planned>> {
     }
     out.push(Planned {
         stage: Stage {
-            name: "train".into(),
-            dir: root.join(cfg.method_dir()).join("train"),
+            name: cfg.train_dir_name(),
+            dir: root.join(cfg.method_dir()).join(cfg.train_dir_name()),
             inputs,
-            config: match cfg.train.algo {
+            config: match cfg.learner() {
                 Algo::Bcq => json!({
                     "algo": "bcq", "env": cfg.env, "bcq": cfg.bcq_config(), "budget": cfg.train_budget(),
                     "bcq_real_data": cfg.train.bcq_real_data,
@@ -410,6 +410,14 @@ pub fn plan(cfg: &PipelineConfig) -> Result<Vec<Planned>> {
                     "budget": cfg.train_budget(), "trace_schedule": cfg.train.trace_schedule,
                     "max_trace": cfg.imagine_config().map_or(0, |i| i.horizon),
                 }),
+                other => {
+                    let bcq = cfg.bcq_config();
+                    json!({
+                        "algo": other.as_str(), "env": cfg.env, "learner": learner_config(cfg, other),
+                        "budget": cfg.train_budget(), "real_data": cfg.train.bcq_real_data,
+                        "imagined_per_batch": bcq.imagined_per_batch, "weighted_real": bcq.weighted_real,
+                    })
+                }
             },
             seed: cfg.seed,
             version: 1,
@@ -417,6 +425,16 @@ pub fn plan(cfg: &PipelineConfig) -> Result<Vec<Planned>> {
         task: Task::Train,
     });
     Ok(out)
+}
+
+/// The hyperparameters of a learner that is not a method's own, as its registry reads them.
+pub fn learner_config(cfg: &PipelineConfig, algo: Algo) -> Value {
+    match algo {
+        Algo::Td3bc => serde_json::to_value(&cfg.learner.td3bc).expect("json"),
+        Algo::Iql => serde_json::to_value(&cfg.learner.iql).expect("json"),
+        Algo::Bcq => serde_json::to_value(cfg.bcq_config()).expect("json"),
+        Algo::Bc => serde_json::to_value(crate::agents::bc::BcConfig::default()).expect("json"),
+    }
 }
 
 /// Footer pairs recording a stage's provenance inside its Parquet outputs.
@@ -581,7 +599,24 @@ fn run_task(cfg: &PipelineConfig, p: &Planned, tmp: &Path, resume: Option<&Path>
             }
         }
         Task::Merge => super::stages::merge(&p.stage.inputs[0].1, &p.stage.inputs[1].1, tmp),
-        Task::Train if cfg.train.algo == Algo::Bc => {
+        Task::Train if matches!(cfg.learner(), Algo::Td3bc | Algo::Iql) => {
+            let real = p.stage.inputs.iter().find(|(l, _)| l == "real").map(|(_, p)| p.as_path());
+            let bcq = cfg.bcq_config();
+            super::stages::train_learner(
+                &p.stage.inputs[0].1,
+                real,
+                cfg.env,
+                cfg.learner().as_str(),
+                &learner_config(cfg, cfg.learner()),
+                bcq.imagined_per_batch,
+                bcq.weighted_real,
+                &cfg.train_budget(),
+                cfg.seed,
+                tmp,
+                resume,
+            )
+        }
+        Task::Train if cfg.learner() == Algo::Bc => {
             let max_trace = p.stage.config["max_trace"].as_u64().unwrap_or(0) as usize;
             super::stages::train_bc(
                 &p.stage.inputs[0].1,

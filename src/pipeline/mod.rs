@@ -138,41 +138,57 @@ pub fn hash_file_cached(path: &Path) -> Result<String> {
 }
 
 /// Checks a stage dir's outputs against its manifest. `full`: hash every file; otherwise only
-/// those whose size matches but whose mtime does not (or was never recorded: size alone).
+/// those whose size matches but whose mtime does not (or was never recorded: size alone). Each
+/// file is hashed at most once per process ([`hash_file_cached`]), so a hard link shared by
+/// `merge` costs one read.
 pub fn check_outputs(dir: &Path, m: &Manifest, full: bool) -> Vec<Damage> {
-    let mut out = Vec::new();
-    for o in &m.outputs {
-        let p = dir.join(&o.path);
-        let damage = |what: String| Damage { path: o.path.clone(), what };
-        let md = match std::fs::metadata(&p) {
-            Ok(md) if md.is_file() => md,
-            Ok(_) => {
-                out.push(damage("is no longer a file".into()));
-                continue;
-            }
-            Err(_) => {
-                out.push(damage("is missing".into()));
-                continue;
-            }
-        };
-        if md.len() != o.bytes {
-            let how = if md.len() < o.bytes { "was truncated" } else { "grew" };
-            out.push(damage(format!("{how} since it was written ({} bytes, recorded {})", md.len(), o.bytes)));
-            continue;
-        }
-        let touched = o.mtime_ns.is_some_and(|t| mtime_ns(&md) != Some(t));
-        if full || touched {
-            let h = if full { hash_file(&p) } else { hash_file_cached(&p) };
-            match h {
-                Ok(h) if h == o.blake3 => {}
-                Ok(_) => {
-                    out.push(damage("changed since it was written (its blake3 differs from the manifest's)".into()))
-                }
-                Err(e) => out.push(damage(format!("cannot be read: {e}"))),
-            }
-        }
+    m.outputs.iter().filter_map(|o| check_output(dir, o, full)).collect()
+}
+
+/// [`check_outputs`] for one recorded output.
+pub fn check_output(dir: &Path, o: &OutputRecord, full: bool) -> Option<Damage> {
+    let p = dir.join(&o.path);
+    let damage = |what: String| Some(Damage { path: o.path.clone(), what });
+    let md = match std::fs::metadata(&p) {
+        Ok(md) if md.is_file() => md,
+        Ok(_) => return damage("is no longer a file".into()),
+        Err(_) => return damage("is missing".into()),
+    };
+    if md.len() != o.bytes {
+        let how = if md.len() < o.bytes { "was truncated" } else { "grew" };
+        return damage(format!("{how} since it was written ({} bytes, recorded {})", md.len(), o.bytes));
     }
-    out
+    let touched = o.mtime_ns.is_some_and(|t| mtime_ns(&md) != Some(t));
+    if !(full || touched) {
+        return None;
+    }
+    match hash_file_cached(&p) {
+        Ok(h) if h == o.blake3 => None,
+        Ok(_) => damage("changed since it was written (its blake3 differs from the manifest's)".into()),
+        Err(e) => damage(format!("cannot be read: {e}")),
+    }
+}
+
+/// A stage's input that a finished stage wrote (its dir, or a file in it) must still be what
+/// that stage recorded: a damaged one is refused, naming the stage to rerun, instead of being
+/// read (`cari pipeline` rebuilds the upstream stage before it gets here).
+fn refuse_damaged_input(input: &Path, stage_dir: &Path, m: &Manifest, only: Option<&str>) -> Result<()> {
+    let damage: Vec<Damage> = m
+        .outputs
+        .iter()
+        .filter(|o| only.is_none_or(|f| o.path == f))
+        .filter_map(|o| check_output(stage_dir, o, full_verify()))
+        .collect();
+    if damage.is_empty() {
+        return Ok(());
+    }
+    Err(Error::Invalid(format!(
+        "{}: written by stage `{}` in {}, whose {} (rerun that stage: `cari pipeline` does so by itself)",
+        input.display(),
+        m.stage,
+        stage_dir.display(),
+        damage.iter().map(|d| d.to_string()).collect::<Vec<_>>().join("; ")
+    )))
 }
 
 /// What a finished stage records. Written last; its presence marks the stage as done.
@@ -230,7 +246,9 @@ pub fn hash_input(path: &Path) -> Result<String> {
     if path.is_dir() {
         let m = path.join(MANIFEST);
         if m.is_file() {
-            return Ok(read_manifest(&m)?.output_hash);
+            let m = read_manifest(&m)?;
+            refuse_damaged_input(path, path, &m, None)?;
+            return Ok(m.output_hash);
         }
         let mut files = Vec::new();
         collect_files(path, path, &mut files)?;
@@ -244,7 +262,13 @@ pub fn hash_input(path: &Path) -> Result<String> {
     if !path.exists() {
         return Err(Error::io(path, std::io::Error::new(std::io::ErrorKind::NotFound, "input does not exist")));
     }
-    if full_verify() { hash_file(path) } else { hash_file_cached(path) }
+    if let (Some(dir), Some(name)) = (path.parent(), path.file_name().and_then(|n| n.to_str()))
+        && let Ok(m) = read_manifest(&dir.join(MANIFEST))
+        && m.outputs.iter().any(|o| o.path == name)
+    {
+        refuse_damaged_input(path, dir, &m, Some(name))?;
+    }
+    hash_file_cached(path)
 }
 
 /// The subdirectories of `dir`, sorted, leaving out hidden ones (a stage's or a record's

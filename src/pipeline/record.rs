@@ -56,7 +56,7 @@ pub struct Record {
     pub seed_dir: PathBuf,
     /// Final normalized score (the train manifest's `final_normalized_score`).
     pub final_score: f64,
-    /// Mean normalized score of the last `report::LAST_EVALS` evaluations.
+    /// Mean normalized score of the last [`LAST_EVALS`] evaluations.
     pub last_score: f64,
     /// Best normalized score over the evaluations.
     pub best_score: f64,
@@ -89,6 +89,57 @@ impl Record {
     pub fn tag(&self) -> Option<&str> {
         self.method_dir.split_once('@').map(|(_, t)| t)
     }
+}
+
+/// Evaluations the `last_score` of a cell averages (the last three of ten at `local`).
+pub const LAST_EVALS: usize = 3;
+
+/// Mean of the last `LAST_EVALS` values of a curve (NaN if it is empty).
+pub(crate) fn last_mean(curve: &[(u64, f64)]) -> f64 {
+    let tail = &curve[curve.len().saturating_sub(LAST_EVALS)..];
+    if tail.is_empty() { f64::NAN } else { tail.iter().map(|x| x.1).sum::<f64>() / tail.len() as f64 }
+}
+
+/// What a finished cell scored, read off its train manifest and the text of its `curve.csv`:
+/// the one reading that the report and the `results/` records share (here, with the record it
+/// belongs to, so the pipeline never imports the report above it).
+pub(crate) struct Scores {
+    /// The manifest's `final_normalized_score`.
+    pub final_score: f64,
+    /// The manifest's `best_normalized_score`.
+    pub best_score: f64,
+    /// Mean of the last [`LAST_EVALS`] evaluations.
+    pub last_score: f64,
+    /// NaN when the curve has no `length_mean`.
+    pub final_length: f64,
+    /// (step, normalized score).
+    pub curve: Vec<(u64, f64)>,
+}
+
+/// [`Scores`] of a train manifest and its curve (NaN where a number is missing).
+pub(crate) fn scores(train: &Manifest, curve_text: &str) -> Scores {
+    let num = |k: &str| train.metrics.get(k).and_then(|v| v.as_f64()).unwrap_or(f64::NAN);
+    let curve = curve_column(curve_text, "normalized_score");
+    Scores {
+        final_score: num("final_normalized_score"),
+        best_score: num("best_normalized_score"),
+        last_score: last_mean(&curve),
+        final_length: curve_column(curve_text, "length_mean").last().map_or(f64::NAN, |x| x.1),
+        curve,
+    }
+}
+
+/// (step, value of `column`) for every row of a `curve.csv`'s text; empty if the column is absent.
+pub(crate) fn curve_column(text: &str, column: &str) -> Vec<(u64, f64)> {
+    let mut lines = text.lines();
+    let Some(head) = lines.next() else { return vec![] };
+    let Some(col) = head.split(',').position(|c| c == column) else { return vec![] };
+    lines
+        .filter_map(|l| {
+            let v: Vec<&str> = l.split(',').collect();
+            Some((v.first()?.parse().ok()?, v.get(col)?.parse().ok()?))
+        })
+        .collect()
 }
 
 /// Where the record of a cell lives.
@@ -139,7 +190,7 @@ pub fn write(
     let stages = chain(&train)?;
     let curve_path = train.join(CURVE);
     let curve = std::fs::read_to_string(&curve_path).at(&curve_path)?;
-    let sc = crate::report::scores(&stages[0].1, &curve);
+    let sc = scores(&stages[0].1, &curve);
     let rec = Record {
         record_version: RECORD_VERSION,
         profile: profile.into(),

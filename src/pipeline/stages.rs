@@ -528,17 +528,7 @@ pub fn merge(real: &Path, imagined_dir: &Path, dir: &Path) -> Result<Value> {
     }))
 }
 
-/// Training budget of `train`.
-#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct TrainBudget {
-    /// Gradient steps.
-    pub steps: usize,
-    /// Evaluate every this many steps (and at the end).
-    pub eval_every: usize,
-    /// Episodes per evaluation (target dynamics).
-    pub eval_episodes: usize,
-}
+pub use crate::agents::train::TrainBudget;
 
 /// Refuses a dataset whose observation width is not the evaluation robot's (a walker2d table
 /// trained against hopper would otherwise fail deep inside the first evaluation).
@@ -580,27 +570,81 @@ pub fn load_total(path: &Path) -> Result<(crate::data::Transitions, Option<crate
     Ok((real, read_all(&root.join("source=imagined"))?))
 }
 
-/// One evaluation on the learning curve.
-#[derive(Debug, Clone, Copy, serde::Serialize, serde::Deserialize)]
-struct CurveRow {
-    step: u64,
-    return_mean: f64,
-    return_std: f64,
-    normalized: f64,
-    losses: crate::agents::bcq::StepLog,
-    /// Mean episode length: tells a policy that stands still until the time limit (≈ 1 reward
-    /// per step) from one that runs. NaN in rows resumed from a checkpoint that predates it.
-    #[serde(default = "nan")]
-    length_mean: f64,
+/// `train`: any registered learner on D_total (a merge dir) or D_env (a Parquet file), through
+/// the one training loop ([`crate::agents::train::run`]), evaluated in the target dynamics;
+/// writes `curve.csv` / `curve.parquet` (step, return mean/std, normalized score, the learner's
+/// losses, mean episode length) and the final `agent.safetensors`, and returns the metrics
+/// (`final_normalized_score`, `best_normalized_score`, …).
+#[allow(clippy::too_many_arguments)]
+fn train_with(
+    learner: &mut dyn crate::agents::Learner,
+    real: &crate::data::Transitions,
+    imagined: Option<&crate::data::Transitions>,
+    source: &mut dyn crate::agents::train::BatchSource,
+    env: crate::envs::EnvName,
+    budget: &TrainBudget,
+    seed: u64,
+    dir: &Path,
+    resume: Option<&Path>,
+) -> Result<Value> {
+    use crate::envs::{Dynamics, EnvModel};
+    let target = EnvModel::new(env, &Dynamics::default())?;
+    let t0 = std::time::Instant::now();
+    let state = resume.map(|d| d.join(RESUME_FILE));
+    let curve = crate::agents::train::run(learner, real, source, &target, budget, seed, state.as_deref())?;
+    let names: Vec<&str> = curve.names.iter().map(String::as_str).collect();
+    write_curve(dir, &names, &curve.rows)?;
+    crate::agents::save_agent(
+        &*learner,
+        &dir.join(crate::agents::AGENT_FILE),
+        real.obs_dim,
+        real.act_dim,
+        budget.steps,
+    )?;
+    let (Some(last_norm), Some(last_ret)) = (curve.last("normalized_score"), curve.last("return_mean")) else {
+        return Err(Error::Invalid(format!("train: no evaluation ran in {} steps", budget.steps)));
+    };
+    let mut m = json!({
+        "algo": learner.algo(), "env": env, "steps": budget.steps, "real_rows": real.len(),
+        "imagined_rows": imagined.map_or(0, |t| t.len()),
+        "final_normalized_score": last_norm, "best_normalized_score": curve.best_normalized(),
+        "final_return_mean": last_ret, "train_steps_per_s": budget.steps as f64 / curve.train_s.max(1e-9),
+        "wall_s_with_eval": t0.elapsed().as_secs_f64(), "evaluations": curve.rows.len(),
+    });
+    if let Value::Object(o) = &mut m {
+        o.extend(source.metrics());
+    }
+    Ok(m)
 }
 
-fn nan() -> f64 {
-    f64::NAN
+/// D_total's rows for an offline-RL learner: `real_override` (CDG's full target set) in place of
+/// the real rows, their return weights when sampling ∝ return, and the robot's width checked.
+fn offline_rows(
+    data: &Path,
+    real_override: Option<&Path>,
+    weighted: bool,
+    env: crate::envs::EnvName,
+) -> Result<(crate::data::Transitions, Option<crate::data::Transitions>, Option<Vec<f64>>)> {
+    let (mut real, imagined) = load_total(data)?;
+    if let Some(p) = real_override {
+        // CDG's fidelity switch: the full target dataset as BCQ's real rows.
+        real = parquet::read_table(p)?;
+    }
+    if weighted && real.weight.is_none() {
+        real.weight = Some(real.return_weights());
+    }
+    check_obs_width(&real, env)?;
+    let cdf = crate::agents::bcq::real_cdf(&real, weighted);
+    if weighted && cdf.is_none() {
+        tracing::warn!(
+            "train: weighted_real is set but {} has no positive `weight` column; sampling uniformly",
+            data.display()
+        );
+    }
+    Ok((real, imagined, cdf))
 }
 
-/// `train --algo bcq`: BCQ on D_total with periodic evaluation in the target dynamics; writes
-/// `curve.csv` / `curve.parquet` (step, return mean/std, normalized score, losses, Q) and
-/// `final_normalized_score` / `best_normalized_score` in the metrics.
+/// `train --algo bcq`: BCQ on D_total with periodic evaluation in the target dynamics.
 #[allow(clippy::too_many_arguments)]
 pub fn train_bcq(
     data: &Path,
@@ -612,126 +656,52 @@ pub fn train_bcq(
     dir: &Path,
     resume: Option<&Path>,
 ) -> Result<Value> {
-    use crate::agents::bcq::{Bcq, real_cdf, sample_batch};
-    use crate::envs::{Dynamics, EnvModel, eval::evaluate};
-    let (mut real, imagined) = load_total(data)?;
-    if let Some(p) = real_override {
-        // CDG's fidelity switch: the full target dataset as BCQ's real rows.
-        real = parquet::read_table(p)?;
-    }
-    if cfg.weighted_real && real.weight.is_none() {
-        real.weight = Some(real.return_weights());
-    }
-    check_obs_width(&real, env)?;
-    let target = EnvModel::new(env, &Dynamics::default())?;
-    let mut agent = Bcq::new(cfg.clone(), real.obs_dim, real.act_dim, seed);
-    let cdf = real_cdf(&real, cfg.weighted_real);
-    if cfg.weighted_real && cdf.is_none() {
-        tracing::warn!(
-            "train: weighted_real is set but {} has no positive `weight` column; sampling uniformly",
-            data.display()
-        );
-    }
-    let mut rng = crate::rng::Rng::stream(seed, "bcq-train", 0);
-    let mut rows: Vec<CurveRow> = Vec::new();
-    let mut acc = crate::agents::bcq::StepLog::default();
-    let mut k = 0usize;
-    let t0 = std::time::Instant::now();
-    let mut train_s = 0.0;
-    let mut first = 1;
-    let state_file = resume.map(|d| d.join(RESUME_FILE));
-    if let Some(f) = state_file.as_ref().filter(|f| f.is_file()) {
-        let st: ResumeMeta<CurveRow> = crate::models::load_state(f, |t| agent.take(t))?;
-        rng = crate::rng::Rng::from_state(st.rng);
-        (rows, train_s, first) = (st.rows, st.train_s, st.step + 1);
-        tracing::info!("train bcq: resuming at step {first} from {}", f.display());
-    }
-    let pb = crate::progress::bar(budget.steps as u64, "train bcq");
-    pb.set_position(first as u64 - 1);
-    for step in first..=budget.steps {
-        let ts = std::time::Instant::now();
-        let batch = sample_batch(&real, cdf.as_deref(), imagined.as_ref(), cfg.batch, cfg.imagined_per_batch, &mut rng);
-        let l = agent.step(&batch, &mut rng)?;
-        train_s += ts.elapsed().as_secs_f64();
-        acc.critic_loss += l.critic_loss;
-        acc.actor_loss += l.actor_loss;
-        acc.vae_loss += l.vae_loss;
-        acc.q_mean += l.q_mean;
-        k += 1;
-        pb.inc(1);
-        if step % budget.eval_every.max(1) == 0 || step == budget.steps {
-            let e = evaluate(&target, &agent, budget.eval_episodes, seed + 100)?;
-            let kk = k as f64;
-            let avg = crate::agents::bcq::StepLog {
-                critic_loss: acc.critic_loss / kk,
-                actor_loss: acc.actor_loss / kk,
-                vae_loss: acc.vae_loss / kk,
-                q_mean: acc.q_mean / kk,
-            };
-            tracing::info!(
-                "train bcq: step {step}: return {:.1} ± {:.1}, normalized {:.2}, critic {:.4}, Q {:.2}",
-                e.return_mean,
-                e.return_std,
-                e.normalized_score,
-                avg.critic_loss,
-                avg.q_mean
-            );
-            rows.push(CurveRow {
-                step: step as u64,
-                return_mean: e.return_mean,
-                return_std: e.return_std,
-                normalized: e.normalized_score,
-                losses: avg,
-                length_mean: e.length_mean(),
-            });
-            acc = Default::default();
-            k = 0;
-            if let Some(f) = &state_file {
-                let mut t = std::collections::BTreeMap::new();
-                agent.put(&mut t);
-                crate::models::save_state(f, &t, &ResumeMeta { step, rng: rng.state(), rows: rows.clone(), train_s })?;
-            }
-        }
-    }
-    pb.finish_and_clear();
-    let curve: Vec<(u64, Vec<f64>)> = rows
-        .iter()
-        .map(|r| {
-            let l = r.losses;
-            let v = vec![r.return_mean, r.return_std, r.normalized, l.critic_loss, l.actor_loss, l.vae_loss, l.q_mean];
-            (r.step, [v, vec![r.length_mean]].concat())
-        })
-        .collect();
-    write_curve(
-        dir,
-        &[
-            "return_mean",
-            "return_std",
-            "normalized_score",
-            "critic_loss",
-            "actor_loss",
-            "vae_loss",
-            "q_mean",
-            "length_mean",
-        ],
-        &curve,
-    )?;
-    crate::agents::Agent::Bcq(Box::new(agent)).save(
-        &dir.join(crate::agents::AGENT_FILE),
-        real.obs_dim,
-        real.act_dim,
-        budget.steps,
-    )?;
-    let last =
-        rows.last().ok_or_else(|| Error::Invalid(format!("train: no evaluation ran in {} steps", budget.steps)))?;
-    let best = rows.iter().map(|r| r.normalized).fold(f64::NEG_INFINITY, f64::max);
-    Ok(json!({
-        "algo": "bcq", "env": env, "steps": budget.steps, "real_rows": real.len(),
-        "imagined_rows": imagined.as_ref().map_or(0, |t| t.len()),
-        "final_normalized_score": last.normalized, "best_normalized_score": best,
-        "final_return_mean": last.return_mean, "train_steps_per_s": budget.steps as f64 / train_s.max(1e-9),
-        "wall_s_with_eval": t0.elapsed().as_secs_f64(), "evaluations": rows.len(),
-    }))
+    let (real, imagined, cdf) = offline_rows(data, real_override, cfg.weighted_real, env)?;
+    let mut agent = crate::agents::bcq::Bcq::new(cfg.clone(), real.obs_dim, real.act_dim, seed);
+    let mut source = crate::agents::train::Mixed {
+        real: &real,
+        cdf,
+        imagined: imagined.as_ref(),
+        batch: cfg.batch,
+        imagined_per_batch: cfg.imagined_per_batch,
+    };
+    train_with(&mut agent, &real, imagined.as_ref(), &mut source, env, budget, seed, dir, resume)
+}
+
+/// `train --algo td3bc|iql|…`: a registered offline-RL learner (config: its hyperparameters as
+/// JSON) on D_total. Imagined rows take `imagined_per_batch` of every 100 rows of its batch
+/// (BCQ's ROMI ratio, scaled to the learner's batch size); real rows are drawn ∝ ROMI's return
+/// weight when `weighted_real`.
+#[allow(clippy::too_many_arguments)]
+pub fn train_learner(
+    data: &Path,
+    real_override: Option<&Path>,
+    env: crate::envs::EnvName,
+    algo: &str,
+    config: &Value,
+    imagined_per_batch: usize,
+    weighted_real: bool,
+    budget: &TrainBudget,
+    seed: u64,
+    dir: &Path,
+    resume: Option<&Path>,
+) -> Result<Value> {
+    let (real, imagined, cdf) = offline_rows(data, real_override, weighted_real, env)?;
+    let mut agent = crate::agents::learner::build(algo, config, real.obs_dim, real.act_dim, seed)?;
+    let batch = agent.batch_size();
+    let mut source = crate::agents::train::Mixed {
+        real: &real,
+        cdf,
+        imagined: imagined.as_ref(),
+        batch,
+        imagined_per_batch: imagined_rows_of(batch, imagined_per_batch),
+    };
+    train_with(agent.as_mut(), &real, imagined.as_ref(), &mut source, env, budget, seed, dir, resume)
+}
+
+/// Imagined rows of a `batch`-row batch at `per_100` of every 100 (rounded).
+pub fn imagined_rows_of(batch: usize, per_100: usize) -> usize {
+    ((batch * per_100) as f64 / 100.0).round() as usize
 }
 
 /// A training stage's checkpoint inside its [`super::Stage::resume_dir`].
@@ -752,16 +722,6 @@ fn resume_field(resume_dir: &Path, key: &str) -> Option<usize> {
     let (_, meta) = crate::nn::safetensors::load(&resume_dir.join(RESUME_FILE)).ok()?;
     let v: Value = serde_json::from_str(meta.get("resume")?).ok()?;
     v.get(key)?.as_u64().map(|s| s as usize)
-}
-
-/// The non-tensor part of a resumable training state (checkpointed at every evaluation, so a
-/// resumed run continues exactly where the saved one was; the accumulators restart there).
-#[derive(serde::Serialize, serde::Deserialize)]
-struct ResumeMeta<R> {
-    step: usize,
-    rng: [u64; 4],
-    rows: Vec<R>,
-    train_s: f64,
 }
 
 /// Writes a learning curve as `curve.csv` and `curve.parquet`: a `step` column, then `names`.
@@ -797,104 +757,9 @@ pub fn train_bc(
     dir: &Path,
     resume: Option<&Path>,
 ) -> Result<Value> {
-    use crate::agents::bc::{Bc, trace_len};
-    use crate::envs::{Dynamics, EnvModel, eval::evaluate};
     let (real, imagined) = load_total(data)?;
     check_obs_width(&real, env)?;
-    // Trace rows ordered by rollout step, so "length ≤ L" is a prefix.
-    let (traces, by_len) = match &imagined {
-        Some(t) if !t.is_empty() => {
-            let h = t.horizon.clone().unwrap_or_else(|| vec![1; t.len()]);
-            let mut idx: Vec<usize> = (0..t.len()).collect();
-            idx.sort_by_key(|&i| (h[i], i));
-            let max_h = h.iter().copied().max().unwrap_or(1) as usize;
-            let prefix: Vec<usize> = (0..=max_h).map(|l| h.iter().filter(|x| (**x as usize) <= l).count()).collect();
-            (idx, prefix)
-        }
-        _ => (vec![], vec![]),
-    };
-    let target = EnvModel::new(env, &Dynamics::default())?;
-    let mut agent = Bc::new(cfg.clone(), real.obs_dim, real.act_dim, seed);
-    let mut rng = crate::rng::Rng::stream(seed, "bc-train", 0);
-    let n_demo = if traces.is_empty() { cfg.batch } else { (cfg.batch as f64 * cfg.demo_ratio).round() as usize };
-    let (sd, ad) = (real.obs_dim, real.act_dim);
-    let mut curve: Vec<(u64, Vec<f64>)> = Vec::new();
-    let (mut acc, mut k) = (0.0f64, 0usize);
-    let t0 = std::time::Instant::now();
-    let mut train_s = 0.0;
-    let mut first = 1;
-    let state_file = resume.map(|d| d.join(RESUME_FILE));
-    if let Some(f) = state_file.as_ref().filter(|f| f.is_file()) {
-        let st: ResumeMeta<(u64, Vec<f64>)> = crate::models::load_state(f, |t| agent.take(t))?;
-        rng = crate::rng::Rng::from_state(st.rng);
-        (curve, train_s, first) = (st.rows, st.train_s, st.step + 1);
-        for r in &mut curve {
-            // A checkpoint from before the length column.
-            r.1.resize(6, f64::NAN);
-        }
-        tracing::info!("train bc: resuming at step {first} from {}", f.display());
-    }
-    let pb = crate::progress::bar(budget.steps as u64, "train bc");
-    pb.set_position(first as u64 - 1);
-    let mut len_now = 0usize;
-    for step in first..=budget.steps {
-        let ts = std::time::Instant::now();
-        let (mut s, mut a) = (Vec::with_capacity(cfg.batch * sd), Vec::with_capacity(cfg.batch * ad));
-        for _ in 0..n_demo {
-            let i = rng.below(real.len() as u64) as usize;
-            s.extend_from_slice(real.obs(i));
-            a.extend_from_slice(real.action(i));
-        }
-        if let Some(t) = imagined.as_ref().filter(|_| !traces.is_empty()) {
-            let max_h = by_len.len() - 1;
-            len_now = max_trace.map_or(max_h, |m| trace_len(step as f64 / budget.steps as f64, m).min(max_h));
-            let avail = by_len[len_now].max(1);
-            for _ in n_demo..cfg.batch {
-                let i = traces[rng.below(avail as u64) as usize];
-                s.extend_from_slice(t.obs(i));
-                a.extend_from_slice(t.action(i));
-            }
-        }
-        acc += agent.step(&s, &a)?;
-        k += 1;
-        train_s += ts.elapsed().as_secs_f64();
-        pb.inc(1);
-        if step % budget.eval_every.max(1) == 0 || step == budget.steps {
-            let e = evaluate(&target, &agent, budget.eval_episodes, seed + 100)?;
-            tracing::info!(
-                "train bc: step {step}: return {:.1} ± {:.1}, normalized {:.2}, loss {:.5}, trace length {len_now}",
-                e.return_mean,
-                e.return_std,
-                e.normalized_score,
-                acc / k as f64
-            );
-            curve.push((
-                step as u64,
-                vec![e.return_mean, e.return_std, e.normalized_score, acc / k as f64, len_now as f64, e.length_mean()],
-            ));
-            (acc, k) = (0.0, 0);
-            if let Some(f) = &state_file {
-                let mut t = BTreeMap::new();
-                agent.put(&mut t);
-                crate::models::save_state(f, &t, &ResumeMeta { step, rng: rng.state(), rows: curve.clone(), train_s })?;
-            }
-        }
-    }
-    pb.finish_and_clear();
-    write_curve(
-        dir,
-        &["return_mean", "return_std", "normalized_score", "bc_loss", "trace_len", "length_mean"],
-        &curve,
-    )?;
-    crate::agents::Agent::Bc(agent).save(&dir.join(crate::agents::AGENT_FILE), sd, ad, budget.steps)?;
-    let last =
-        curve.last().ok_or_else(|| Error::Invalid(format!("train: no evaluation ran in {} steps", budget.steps)))?;
-    let best = curve.iter().map(|r| r.1[2]).fold(f64::NEG_INFINITY, f64::max);
-    Ok(json!({
-        "algo": "bc", "env": env, "steps": budget.steps, "real_rows": real.len(),
-        "imagined_rows": imagined.as_ref().map_or(0, |t| t.len()), "demo_share": n_demo as f64 / cfg.batch as f64,
-        "final_normalized_score": last.1[2], "best_normalized_score": best, "final_return_mean": last.1[0],
-        "train_steps_per_s": budget.steps as f64 / train_s.max(1e-9),
-        "wall_s_with_eval": t0.elapsed().as_secs_f64(), "evaluations": curve.len(),
-    }))
+    let mut agent = crate::agents::bc::Bc::new(cfg.clone(), real.obs_dim, real.act_dim, seed);
+    let mut source = crate::agents::train::Traces::new(&real, imagined.as_ref(), cfg.batch, cfg.demo_ratio, max_trace);
+    train_with(&mut agent, &real, imagined.as_ref(), &mut source, env, budget, seed, dir, resume)
 }

@@ -83,42 +83,10 @@ pub struct StageTime {
     pub cpu_s: f64,
 }
 
-/// Evaluations the `last_score` of a cell averages (the last three of ten at `local`).
-pub const LAST_EVALS: usize = 3;
-
-/// Mean of the last `LAST_EVALS` values of a curve (NaN if it is empty).
-fn last_mean(curve: &[(u64, f64)]) -> f64 {
-    let tail = &curve[curve.len().saturating_sub(LAST_EVALS)..];
-    if tail.is_empty() { f64::NAN } else { tail.iter().map(|x| x.1).sum::<f64>() / tail.len() as f64 }
-}
-
-/// What a finished cell scored, read off its train manifest and the text of its `curve.csv`:
-/// the one reading that the report and the `results/` records share.
-pub(crate) struct Scores {
-    /// The manifest's `final_normalized_score`.
-    pub final_score: f64,
-    /// The manifest's `best_normalized_score`.
-    pub best_score: f64,
-    /// Mean of the last [`LAST_EVALS`] evaluations.
-    pub last_score: f64,
-    /// NaN when the curve has no `length_mean`.
-    pub final_length: f64,
-    /// (step, normalized score).
-    pub curve: Vec<(u64, f64)>,
-}
-
-/// [`Scores`] of a train manifest and its curve (NaN where a number is missing).
-pub(crate) fn scores(train: &Manifest, curve_text: &str) -> Scores {
-    let num = |k: &str| train.metrics.get(k).and_then(|v| v.as_f64()).unwrap_or(f64::NAN);
-    let curve = curve_column(curve_text, "normalized_score");
-    Scores {
-        final_score: num("final_normalized_score"),
-        best_score: num("best_normalized_score"),
-        last_score: last_mean(&curve),
-        final_length: curve_column(curve_text, "length_mean").last().map_or(f64::NAN, |x| x.1),
-        curve,
-    }
-}
+pub use crate::pipeline::record::LAST_EVALS;
+#[cfg(test)]
+use crate::pipeline::record::last_mean;
+use crate::pipeline::record::{curve_column, scores};
 
 /// One finished cell (variant × method × seed).
 #[derive(Debug, Clone, Serialize)]
@@ -204,19 +172,6 @@ impl Cell {
     pub fn cpu_s(&self) -> f64 {
         self.stages.iter().map(|s| s.cpu_s).sum()
     }
-}
-
-/// (step, value of `column`) for every row of a `curve.csv`'s text; empty if the column is absent.
-pub(crate) fn curve_column(text: &str, column: &str) -> Vec<(u64, f64)> {
-    let mut lines = text.lines();
-    let Some(head) = lines.next() else { return vec![] };
-    let Some(col) = head.split(',').position(|c| c == column) else { return vec![] };
-    lines
-        .filter_map(|l| {
-            let v: Vec<&str> = l.split(',').collect();
-            Some((v.first()?.parse().ok()?, v.get(col)?.parse().ok()?))
-        })
-        .collect()
 }
 
 /// Every finished cell of `profile`: those under `runs`, then the `results/` records of the

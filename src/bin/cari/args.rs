@@ -736,6 +736,11 @@ pub struct CellArgs {
     /// Config overrides, `KEY=VALUE` (TOML value), e.g. `--set data.target_rows=5000`.
     #[arg(long = "set")]
     pub overrides: Vec<String>,
+    /// Train this learner on the method's D_total instead of the method's own (BCQ; BMIL: BC),
+    /// in `<method>/train-<learner>`; its hyperparameters are `[learner.<name>]` in the config
+    /// (`--set learner.iql.expectile=0.8`). Same as `--set train.learner="NAME"`.
+    #[arg(long, value_enum)]
+    pub learner: Option<Algo>,
 }
 
 #[derive(Args, Debug)]
@@ -769,7 +774,12 @@ pub fn request(c: &CellArgs) -> ConfigRequest {
         profile: c.profile.clone(),
         method: c.method.clone(),
         seed: c.seed,
-        overrides: c.overrides.clone(),
+        overrides: c
+            .learner
+            .map(|l| format!("train.learner={:?}", l.as_str()))
+            .into_iter()
+            .chain(c.overrides.iter().cloned())
+            .collect(),
     }
 }
 

@@ -178,7 +178,7 @@ fn evaluate(a: EvaluateArgs) -> Result<()> {
     let p: Box<dyn Policy> = match (&a.agent, &a.actor) {
         (Some(p), _) => {
             let f = in_stage_dir(p, cari::agents::AGENT_FILE);
-            Box::new(cari::agents::Agent::load(&f)?)
+            cari::agents::load_agent(&f)?
         }
         (None, Some(f)) => {
             let dir = f.parent().unwrap_or(std::path::Path::new("."));
@@ -229,11 +229,22 @@ fn pipeline(a: PipelineArgs) -> Result<()> {
             m.metrics["source_rows"]
         );
     }
-    let train = dir.join(cfg.method_dir()).join("train");
+    if a.results.is_some() && cfg.train_dir_name() != "train" {
+        return Err(cari::Error::Invalid(format!(
+            "--results with --learner {}: records and the report cover each method's own learner so far \
+             (the cell's stage is {}/{})",
+            cfg.learner().as_str(),
+            cfg.method_dir(),
+            cfg.train_dir_name()
+        ))
+        .into());
+    }
+    let train = dir.join(cfg.method_dir()).join(cfg.train_dir_name());
     if let Ok(m) = cari::pipeline::read_manifest(&train.join(cari::pipeline::MANIFEST)) {
         println!(
-            "{} on {} (profile `{}`, seed {}): final normalized score {:.2}, best {:.2} (curve: {})",
+            "{}{} on {} (profile `{}`, seed {}): final normalized score {:.2}, best {:.2} (curve: {})",
             cfg.method,
+            if cfg.train_dir_name() == "train" { String::new() } else { format!(" with {}", cfg.learner().as_str()) },
             a.cell.env,
             cfg.profile,
             cfg.seed,
@@ -506,6 +517,13 @@ fn train(a: TrainArgs) -> Result<()> {
         match a.algo {
             Algo::Bcq => json!({ "algo": "bcq", "env": a.env, "bcq": cfg, "budget": budget }),
             Algo::Bc => json!({ "algo": "bc", "env": a.env, "budget": budget, "max_trace": a.max_trace }),
+            // As a cell keys it (graph::plan), with the learner's registered defaults.
+            other => json!({
+                "algo": other.as_str(), "env": a.env,
+                "learner": (cari::agents::learner::registered(other.as_str())?.default_config)(),
+                "budget": budget, "real_data": cari::pipeline::config::RealData::Mix,
+                "imagined_per_batch": a.imagined_per_batch, "weighted_real": a.weighted_real,
+            }),
         },
     );
     let bc = cari::agents::bc::BcConfig::default();
@@ -515,6 +533,19 @@ fn train(a: TrainArgs) -> Result<()> {
         match a.algo {
             Algo::Bcq => cari::pipeline::stages::train_bcq(&a.data, None, a.env, &cfg, &budget, a.stage.seed, tmp, r),
             Algo::Bc => cari::pipeline::stages::train_bc(&a.data, a.env, &bc, &budget, max_trace, a.stage.seed, tmp, r),
+            other => cari::pipeline::stages::train_learner(
+                &a.data,
+                None,
+                a.env,
+                other.as_str(),
+                &stage.config["learner"],
+                a.imagined_per_batch,
+                a.weighted_real,
+                &budget,
+                a.stage.seed,
+                tmp,
+                r,
+            ),
         }
     })?;
     print_outcome(&a.stage.out, outcome, |m| {
@@ -702,7 +733,7 @@ fn model_check(a: CheckArgs) -> Result<()> {
 
 fn bench_nn(workload: &str, steps: usize) -> Result<()> {
     let threads = rayon::current_num_threads();
-    println!("{}", cari::nn::bench::run(workload, steps, threads)?);
+    println!("{}", cari::bench::run(workload, steps, threads)?);
     Ok(())
 }
 

@@ -1,14 +1,14 @@
 //! Workloads for `make bench` (`cari bench-nn`): the same networks, batch sizes and optimiser
 //! as `benches/torch_nn.py` runs in PyTorch, timed in-process after a warm-up.
 
-use super::Adam;
-use super::dense::Activation;
-use super::gemm::gemm;
-use super::mlp::Mlp;
 use crate::agents::Batch;
 use crate::error::{Error, Result};
 use crate::models::cvae::{Cvae, CvaeConfig};
 use crate::models::ensemble::{Ensemble, EnsembleConfig};
+use crate::nn::Adam;
+use crate::nn::dense::Activation;
+use crate::nn::gemm::gemm;
+use crate::nn::mlp::Mlp;
 use crate::rng::Rng;
 use rayon::prelude::*;
 use serde_json::{Value, json};

@@ -1,0 +1,350 @@
+//! TD3+BC (Fujimoto & Gu, 2021, "A Minimalist Approach to Offline Reinforcement Learning";
+//! sfujim/TD3_BC `TD3_BC.py`, `main.py`): TD3 with a behaviour-cloning term in the actor loss,
+//! π = argmax λ·Q(s, π(s)) − (π(s) − a)², λ = α / mean|Q| (α = 2.5), states normalised by
+//! the dataset's mean and std (+1e-3), target policy smoothing (noise 0.2 clipped at 0.5), the
+//! actor and the targets updated every 2nd step, 256-256 ReLU networks, Adam 3e-4, batch 256,
+//! γ = 0.99, τ = 0.005 (all `main.py` defaults). Deterministic acting: tanh(actor(ŝ)).
+//!
+//! Initialisation is this crate's PyTorch-style uniform fan-in init (`Dense::uniform`), as
+//! PyTorch's `nn.Linear` default that sfujim's code keeps.
+
+use super::Batch;
+use super::learner::{Learner, Registered, Tensors, parse_config};
+use crate::data::Transitions;
+use crate::envs::eval::Policy;
+use crate::error::{Error, Result};
+use crate::nn::Adam;
+use crate::nn::concat_cols;
+use crate::nn::dense::Activation;
+use crate::nn::mlp::Mlp;
+use crate::nn::safetensors::F32Tensor;
+use crate::rng::Rng;
+use serde::{Deserialize, Serialize};
+
+/// Hyperparameters (sfujim/TD3_BC `main.py` defaults).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Td3BcConfig {
+    /// BC trade-off α: λ = α / mean|Q(s, π(s))| (2.5).
+    pub alpha: f32,
+    /// Discount γ (0.99).
+    pub gamma: f32,
+    /// Target update rate τ (0.005).
+    pub tau: f32,
+    /// Std of the target policy's smoothing noise (0.2).
+    pub policy_noise: f32,
+    /// The noise is clipped to ±this (0.5).
+    pub noise_clip: f32,
+    /// The actor and the targets are updated every this many critic steps (2).
+    pub policy_freq: usize,
+    /// Adam learning rate of the actor (3e-4).
+    pub actor_lr: f32,
+    /// Adam learning rate of the critics (3e-4).
+    pub critic_lr: f32,
+    /// Hidden widths of actor and critics (256, 256).
+    pub hidden: Vec<usize>,
+    /// Batch size (256).
+    pub batch: usize,
+    /// Normalise states by the real rows' mean and std (`--normalize`, on by default).
+    pub normalize: bool,
+}
+
+impl Default for Td3BcConfig {
+    fn default() -> Self {
+        Td3BcConfig {
+            alpha: 2.5,
+            gamma: 0.99,
+            tau: 0.005,
+            policy_noise: 0.2,
+            noise_clip: 0.5,
+            policy_freq: 2,
+            actor_lr: 3e-4,
+            critic_lr: 3e-4,
+            hidden: vec![256, 256],
+            batch: 256,
+            normalize: true,
+        }
+    }
+}
+
+/// TD3+BC in the learner registry.
+pub const REGISTERED: Registered = Registered {
+    algo: "td3bc",
+    about: "TD3+BC (Fujimoto & Gu 2021; sfujim/TD3_BC): TD3 with a BC term, normalised states",
+    build: |cfg, sd, ad, seed| Ok(Box::new(Td3Bc::new(parse_config(cfg)?, sd, ad, seed)) as Box<dyn Learner>),
+    default_config: || serde_json::to_value(Td3BcConfig::default()).expect("json"),
+};
+
+/// The agent.
+pub struct Td3Bc {
+    /// Hyperparameters.
+    pub cfg: Td3BcConfig,
+    sd: usize,
+    ad: usize,
+    actor: Mlp,
+    actor_t: Mlp,
+    q1: Mlp,
+    q2: Mlp,
+    q1_t: Mlp,
+    q2_t: Mlp,
+    opt_actor: Adam,
+    opt_q1: Adam,
+    opt_q2: Adam,
+    /// State normaliser (mean, std): identity until [`Learner::prepare`].
+    mean: Vec<f32>,
+    std: Vec<f32>,
+}
+
+impl Td3Bc {
+    /// Fresh networks.
+    pub fn new(cfg: Td3BcConfig, sd: usize, ad: usize, seed: u64) -> Self {
+        let mut r = Rng::stream(seed, "td3bc-init", 0);
+        let widths = |inp: usize, out: usize| [vec![inp], cfg.hidden.clone(), vec![out]].concat();
+        let actor = Mlp::new(&widths(sd, ad), Activation::Relu, Activation::Tanh, &mut r);
+        let q1 = Mlp::new(&widths(sd + ad, 1), Activation::Relu, Activation::Linear, &mut r);
+        let q2 = Mlp::new(&widths(sd + ad, 1), Activation::Relu, Activation::Linear, &mut r);
+        Td3Bc {
+            opt_actor: Adam::new(cfg.actor_lr, &actor.sizes()),
+            opt_q1: Adam::new(cfg.critic_lr, &q1.sizes()),
+            opt_q2: Adam::new(cfg.critic_lr, &q2.sizes()),
+            actor_t: actor.clone(),
+            q1_t: q1.clone(),
+            q2_t: q2.clone(),
+            actor,
+            q1,
+            q2,
+            mean: vec![0.0; sd],
+            std: vec![1.0; sd],
+            cfg,
+            sd,
+            ad,
+        }
+    }
+
+    fn norm(&self, s: &[f32]) -> Vec<f32> {
+        s.iter().enumerate().map(|(i, x)| (x - self.mean[i % self.sd]) / self.std[i % self.sd]).collect()
+    }
+
+    /// Deterministic actions for `rows` raw states.
+    pub fn act_batch(&self, s: &[f32], rows: usize) -> Vec<f32> {
+        self.actor.forward(&self.norm(s), rows)
+    }
+
+    fn put_norm(&self, t: &mut Tensors) {
+        t.insert("norm.mean".into(), F32Tensor { shape: vec![self.sd], data: self.mean.clone() });
+        t.insert("norm.std".into(), F32Tensor { shape: vec![self.sd], data: self.std.clone() });
+    }
+
+    fn take_norm(&mut self, t: &Tensors) -> std::result::Result<(), String> {
+        for (k, dst) in [("norm.mean", &mut self.mean), ("norm.std", &mut self.std)] {
+            let v = t.get(k).ok_or(format!("missing tensor {k}"))?;
+            if v.data.len() != self.sd {
+                return Err(format!("{k} has {} values, expected {}", v.data.len(), self.sd));
+            }
+            dst.clone_from(&v.data);
+        }
+        Ok(())
+    }
+}
+
+/// TD3+BC's actor loss −λ·mean Q + mean (π − a)² and its gradient with respect to π, from Q
+/// on the batch and dQ/d[s, π] (`mean`-scaled: `Mlp::input_grad` of 1/rows per row).
+pub fn actor_objective(q: &[f32], dq: &[f32], pi: &[f32], a: &[f32], sd: usize, lambda: f32) -> (f64, Vec<f32>) {
+    let (b, n) = (q.len(), pi.len());
+    let ad = n / b.max(1);
+    let mut bc = 0.0f64;
+    let dpi = (0..n)
+        .map(|i| {
+            let (row, j) = (i / ad, i % ad);
+            let diff = pi[i] - a[i];
+            bc += (diff * diff) as f64 / n as f64;
+            -lambda * dq[row * (sd + ad) + sd + j] + 2.0 * diff / n as f32
+        })
+        .collect();
+    (-(lambda as f64) * q.iter().map(|v| *v as f64).sum::<f64>() / b as f64 + bc, dpi)
+}
+
+/// Mean and std (population, + `eps`) of each state column: sfujim's
+/// `ReplayBuffer.normalize_states(eps = 1e-3)`.
+pub fn state_stats(t: &Transitions, eps: f64) -> (Vec<f32>, Vec<f32>) {
+    let (sd, n) = (t.obs_dim, t.len().max(1));
+    let mut mean = vec![0.0f64; sd];
+    for i in 0..t.len() {
+        for (m, x) in mean.iter_mut().zip(t.obs(i)) {
+            *m += *x as f64;
+        }
+    }
+    mean.iter_mut().for_each(|m| *m /= n as f64);
+    let mut var = vec![0.0f64; sd];
+    for i in 0..t.len() {
+        for ((v, x), m) in var.iter_mut().zip(t.obs(i)).zip(&mean) {
+            *v += (*x as f64 - m).powi(2);
+        }
+    }
+    let std = var.iter().map(|v| ((v / n as f64).sqrt() + eps) as f32).collect();
+    (mean.iter().map(|m| *m as f32).collect(), std)
+}
+
+impl Learner for Td3Bc {
+    fn algo(&self) -> &'static str {
+        "td3bc"
+    }
+    fn config_json(&self) -> String {
+        serde_json::to_string(&self.cfg).expect("json")
+    }
+    fn batch_size(&self) -> usize {
+        self.cfg.batch
+    }
+    fn loss_names(&self) -> &'static [&'static str] {
+        &["critic_loss", "actor_loss", "q_mean"]
+    }
+    fn prepare(&mut self, real: &Transitions, _total_steps: usize) {
+        if self.cfg.normalize {
+            (self.mean, self.std) = state_stats(real, 1e-3);
+        }
+    }
+
+    fn step(&mut self, batch: &Batch, rng: &mut Rng) -> Result<Vec<f64>> {
+        let (sd, ad, b) = (self.sd, self.ad, batch.rows());
+        let (s, s2) = (self.norm(&batch.s), self.norm(&batch.s2));
+        // Critics: y = r + γ·(1 − done)·min Q_target(s′, clip(π_target(s′) + clip(ε), ±1)).
+        let (pn, nc) = (self.cfg.policy_noise, self.cfg.noise_clip);
+        let noise: Vec<f32> = (0..b * ad).map(|_| (rng.normal() as f32 * pn).clamp(-nc, nc)).collect();
+        let a2: Vec<f32> =
+            self.actor_t.forward(&s2, b).iter().zip(&noise).map(|(a, e)| (a + e).clamp(-1.0, 1.0)).collect();
+        let x2 = concat_cols(&s2, sd, &a2, ad);
+        let (t1, t2) = (self.q1_t.forward(&x2, b), self.q2_t.forward(&x2, b));
+        let y: Vec<f32> = (0..b).map(|i| batch.r[i] + batch.not_done[i] * self.cfg.gamma * t1[i].min(t2[i])).collect();
+        let x = concat_cols(&s, sd, &batch.a, ad);
+        let (l1, q_mean) = super::critic_step(&mut self.q1, &mut self.opt_q1, &x, &y);
+        let (l2, _) = super::critic_step(&mut self.q2, &mut self.opt_q2, &x, &y);
+        let critic_loss = l1 + l2;
+        // The critics' Adam step count is sfujim's `total_it`.
+        let it = self.opt_q1.state().2 as usize;
+        let mut actor_loss = f64::NAN;
+        if it.is_multiple_of(self.cfg.policy_freq.max(1)) {
+            // Actor: −λ·mean Q1(s, π(s)) + mean (π(s) − a)², λ = α / mean|Q1| (not differentiated).
+            let pi = self.actor.forward(&s, b);
+            let xq = concat_cols(&s, sd, &pi, ad);
+            let (q, dq) = self.q1.input_grad(&xq, b, |q| vec![1.0 / b as f32; q.len()]);
+            let lambda = self.cfg.alpha / (q.iter().map(|v| v.abs() as f64).sum::<f64>() / b as f64).max(1e-12) as f32;
+            let (l, dpi) = actor_objective(&q, &dq, &pi, &batch.a, sd, lambda);
+            actor_loss = l;
+            let (ga, _) = self.actor.grad(&s, b, |_| dpi.clone(), false);
+            self.actor.apply(&mut self.opt_actor, &ga);
+            let tau = self.cfg.tau;
+            self.q1_t.soft_update(&self.q1, tau);
+            self.q2_t.soft_update(&self.q2, tau);
+            self.actor_t.soft_update(&self.actor, tau);
+        }
+        if !critic_loss.is_finite() || actor_loss.is_infinite() {
+            return Err(Error::Diverged(format!("td3bc: critic {critic_loss} actor {actor_loss}")));
+        }
+        // NaN on the steps without an actor update: the curve averages the others.
+        Ok(vec![critic_loss, actor_loss, q_mean])
+    }
+
+    fn put(&self, t: &mut Tensors) {
+        for (name, net) in [
+            ("actor", &self.actor),
+            ("actor_target", &self.actor_t),
+            ("q1", &self.q1),
+            ("q2", &self.q2),
+            ("q1_target", &self.q1_t),
+            ("q2_target", &self.q2_t),
+        ] {
+            net.put(name, t);
+        }
+        for (name, o) in [("adam.actor", &self.opt_actor), ("adam.q1", &self.opt_q1), ("adam.q2", &self.opt_q2)] {
+            o.put(name, t);
+        }
+        self.put_norm(t);
+    }
+    fn take(&mut self, t: &Tensors) -> std::result::Result<(), String> {
+        for (name, net) in [
+            ("actor", &mut self.actor),
+            ("actor_target", &mut self.actor_t),
+            ("q1", &mut self.q1),
+            ("q2", &mut self.q2),
+            ("q1_target", &mut self.q1_t),
+            ("q2_target", &mut self.q2_t),
+        ] {
+            net.take(name, t)?;
+        }
+        for (name, o) in
+            [("adam.actor", &mut self.opt_actor), ("adam.q1", &mut self.opt_q1), ("adam.q2", &mut self.opt_q2)]
+        {
+            o.take(name, t)?;
+        }
+        self.take_norm(t)
+    }
+    fn put_policy(&self, t: &mut Tensors) {
+        self.actor.put("actor", t);
+        self.put_norm(t);
+    }
+    fn take_policy(&mut self, t: &Tensors) -> std::result::Result<(), String> {
+        self.actor.take("actor", t)?;
+        self.take_norm(t)
+    }
+}
+
+impl Policy for Td3Bc {
+    fn act(&self, obs: &[f64], _rng: &mut Rng, action: &mut [f64]) {
+        super::act_with(|s, rows| self.act_batch(s, rows), obs, action)
+    }
+    fn act_many(&self, obs: &[Vec<f64>], _rngs: &mut [&mut Rng], actions: &mut [Vec<f64>]) {
+        super::act_many_with(|s, rows| self.act_batch(s, rows), obs, actions)
+    }
+    fn name(&self) -> String {
+        "td3bc".into()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The actor's loss as a function of π (λ held fixed, as the reference detaches it), by
+    /// central differences, against `actor_objective` through the critic's input gradient.
+    #[test]
+    fn actor_gradient_matches_finite_differences() {
+        let (sd, ad, b) = (4, 2, 5);
+        let agent = Td3Bc::new(Td3BcConfig::default(), sd, ad, 1);
+        let mut r = Rng::new(2);
+        let s: Vec<f32> = (0..b * sd).map(|_| r.normal() as f32).collect();
+        let a: Vec<f32> = (0..b * ad).map(|_| 0.5 * r.normal() as f32).collect();
+        let pi: Vec<f32> = (0..b * ad).map(|_| 0.5 * r.normal() as f32).collect();
+        let lambda = 0.7f32;
+        let loss = |p: &[f32]| {
+            let q = agent.q1.forward(&concat_cols(&s, sd, p, ad), b);
+            let bc: f64 = p.iter().zip(&a).map(|(x, y)| ((x - y) * (x - y)) as f64).sum::<f64>() / (b * ad) as f64;
+            -(lambda as f64) * q.iter().map(|v| *v as f64).sum::<f64>() / b as f64 + bc
+        };
+        let (q, dq) = agent.q1.input_grad(&concat_cols(&s, sd, &pi, ad), b, |q| vec![1.0 / b as f32; q.len()]);
+        let (l, dpi) = actor_objective(&q, &dq, &pi, &a, sd, lambda);
+        assert!((l - loss(&pi)).abs() < 1e-5, "{l} vs {}", loss(&pi));
+        for k in 0..b * ad {
+            let h = 1e-2f32;
+            let (mut u, mut d) = (pi.clone(), pi.clone());
+            u[k] += h;
+            d[k] -= h;
+            let n = (loss(&u) - loss(&d)) / (2.0 * h as f64);
+            assert!((n - dpi[k] as f64).abs() < 2e-3, "dpi[{k}]: {n} vs {}", dpi[k]);
+        }
+    }
+
+    #[test]
+    fn states_are_normalised_by_the_data() {
+        let mut t = Transitions { obs_dim: 2, act_dim: 1, ..Default::default() };
+        for i in 0..4 {
+            t.observations.extend([i as f32, 10.0]);
+            t.next_observations.extend([0.0, 0.0]);
+            t.actions.push(0.0);
+            t.rewards.push(0.0);
+            t.terminals.push(false);
+        }
+        let (m, s) = state_stats(&t, 1e-3);
+        assert_eq!(m, vec![1.5, 10.0]);
+        assert!((s[0] - (1.25f32.sqrt() + 1e-3)).abs() < 1e-6 && (s[1] - 1e-3).abs() < 1e-9, "{s:?}");
+    }
+}
