@@ -52,6 +52,26 @@ impl StudyPlan {
         Ok(resolve(&req)?.0)
     }
 
+    /// Refuses a grid whose cells train another learner than their method's own
+    /// (`--set train.learner=…`): records and the report cover each method's own learner so far,
+    /// and a study must not record a cell it cannot report.
+    pub fn check_learner(&self) -> Result<()> {
+        let (Some(v), Some(m), Some(s)) = (self.variants.first(), self.methods.first(), self.seeds.first()) else {
+            return Ok(());
+        };
+        let cfg = self.cell_config(v, m, *s)?;
+        if cfg.train_dir_name() != "train" {
+            return Err(Error::Invalid(format!(
+                "study with train.learner = {:?}: records and the report cover each method's own learner so far; \
+                 run such cells with `cari pipeline --learner {}` (their stage is <method>/{})",
+                cfg.learner().as_str(),
+                cfg.learner().as_str(),
+                cfg.train_dir_name()
+            )));
+        }
+        Ok(())
+    }
+
     /// The record standing in for a cell whose train stage is not in the runs dir: a current
     /// one, or one imported without a chain. With the train stage here the cell's pipeline
     /// decides (it is up to date in a fraction of a second, or it reruns what changed), and

@@ -588,6 +588,7 @@ fn study(a: StudyArgs, threads: Option<usize>) -> Result<()> {
         threads: (cores / jobs).max(1),
         results: Some(a.results.clone()),
     };
+    plan.check_learner()?;
     if a.plan {
         print!("{}", cari::pipeline::study::plan_text(&cari::pipeline::study::plan_cells(&plan, &a.runs)?, &plan));
         return Ok(());
