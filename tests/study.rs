@@ -150,6 +150,19 @@ fn study_then_report_with_tables_plots_and_the_horizon_ablation() {
         ))
     };
     let from_runs = cells_of("report/cells.csv");
+    // `cari verify` checks the records against the manifests they carry and the run dirs here.
+    let v = t.ok(&["verify", "data/runs", "--results", "results"]);
+    assert!(
+        v.contains("all intact") && v.contains("records (2 compared with their run dir here): all consistent"),
+        "{v}"
+    );
+    let curve = rec("bcq").join("curve.csv");
+    let good = std::fs::read(&curve).unwrap();
+    std::fs::write(&curve, [&good[..], b"9999,1,1,1,1,1,1,1,1\n"].concat()).unwrap();
+    let o = t.cari(&["verify", "data/runs", "--results", "results"]);
+    let out = String::from_utf8_lossy(&o.stdout);
+    assert!(!o.status.success() && out.contains("differs from the curve its train stage wrote"), "{out}");
+    std::fs::write(&curve, good).unwrap();
     std::fs::rename(t.path("data/runs"), t.path("data/runs-away")).unwrap();
     let mut imp = std::fs::File::create(t.path("old-cells.csv")).unwrap();
     use std::io::Write;
