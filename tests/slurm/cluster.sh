@@ -7,6 +7,8 @@
 #   cluster.sh start DIR CTLD_PORT SLURMD_PORT   # prints `export SLURM_CONF=...` when the node is idle
 #   cluster.sh stop DIR
 set -euo pipefail
+# The daemons live in /usr/sbin, which a non-login PATH (a CI runner's) may lack.
+export PATH="$PATH:/usr/sbin:/sbin"
 cmd="${1:?start|stop}"
 D="${2:?cluster dir}"
 NODE=caritest
