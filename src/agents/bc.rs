@@ -109,7 +109,6 @@ impl Policy for Bc {
 /// Behaviour cloning in the learner registry.
 pub const REGISTERED: super::learner::Registered = super::learner::Registered {
     algo: "bc",
-    about: "behaviour cloning (BMIL's learner): a deterministic tanh actor regressed on the data's actions",
     build: |cfg, sd, ad, seed| {
         Ok(Box::new(Bc::new(super::learner::parse_config(cfg)?, sd, ad, seed)) as Box<dyn super::learner::Learner>)
     },
@@ -143,9 +142,6 @@ impl super::learner::Learner for Bc {
     }
     fn take_policy(&mut self, t: &super::learner::Tensors) -> std::result::Result<(), String> {
         Bc::take_policy(self, t)
-    }
-    fn reads_transitions(&self) -> bool {
-        false
     }
 }
 

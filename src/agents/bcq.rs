@@ -339,7 +339,6 @@ impl Policy for Bcq {
 /// BCQ in the learner registry.
 pub const REGISTERED: super::learner::Registered = super::learner::Registered {
     algo: "bcq",
-    about: "BCQ (Fujimoto et al. 2019; sfujim/BCQ): VAE-constrained perturbation actor, twin critics",
     build: |cfg, sd, ad, seed| {
         Ok(Box::new(Bcq::new(super::learner::parse_config(cfg)?, sd, ad, seed)) as Box<dyn super::learner::Learner>)
     },

@@ -78,7 +78,6 @@ impl Default for IqlConfig {
 /// IQL in the learner registry.
 pub const REGISTERED: Registered = Registered {
     algo: "iql",
-    about: "IQL (Kostrikov et al. 2021): expectile value, twin critics, advantage-weighted actor",
     build: |cfg, sd, ad, seed| Ok(Box::new(Iql::new(parse_config(cfg)?, sd, ad, seed)) as Box<dyn Learner>),
     default_config: || serde_json::to_value(IqlConfig::default()).expect("json"),
 };

@@ -36,11 +36,6 @@ pub trait Learner: Policy + Send + Sync {
     fn put_policy(&self, t: &mut Tensors);
     /// Restores what [`Learner::put_policy`] wrote.
     fn take_policy(&mut self, t: &Tensors) -> std::result::Result<(), String>;
-    /// Whether [`Learner::step`] reads rewards and next states (offline RL) or only states and
-    /// actions (imitation): the batch source skips what is not read.
-    fn reads_transitions(&self) -> bool {
-        true
-    }
     /// Called once before training (and again before a resumed run continues) with the real
     /// rows and the run's length: what a learner derives from the dataset (TD3+BC's state
     /// normaliser, IQL's reward scale) and from the budget (IQL's cosine schedule). Must be a
@@ -55,8 +50,6 @@ pub type Build = fn(&serde_json::Value, usize, usize, u64) -> std::result::Resul
 pub struct Registered {
     /// The name (`train.algo`, `--learner`, agent files).
     pub algo: &'static str,
-    /// One line for `--help` and errors.
-    pub about: &'static str,
     /// Builds a fresh learner for `sd`-wide states and `ad`-wide actions from its config (JSON of
     /// its config type; unknown fields refused).
     pub build: Build,

@@ -70,7 +70,6 @@ impl Default for Td3BcConfig {
 /// TD3+BC in the learner registry.
 pub const REGISTERED: Registered = Registered {
     algo: "td3bc",
-    about: "TD3+BC (Fujimoto & Gu 2021; sfujim/TD3_BC): TD3 with a BC term, normalised states",
     build: |cfg, sd, ad, seed| Ok(Box::new(Td3Bc::new(parse_config(cfg)?, sd, ad, seed)) as Box<dyn Learner>),
     default_config: || serde_json::to_value(Td3BcConfig::default()).expect("json"),
 };

@@ -513,15 +513,11 @@ fn read_toml(path: &Path) -> Result<toml::Table> {
     toml::from_str(&s).map_err(|e| Error::Config { file: path.into(), msg: e.to_string() })
 }
 
-/// Deep-merges `over` into `base` (tables merge, everything else replaces).
-pub fn merge(base: &mut toml::Table, over: toml::Table) {
-    merge_from(base, over, "", "", &mut Origins::new());
-}
-
 /// Where each leaf of a resolved config was set last: dotted key → a file path or `--set K=V`.
 pub type Origins = std::collections::BTreeMap<String, String>;
 
-/// [`merge`], remembering in `origins` that every leaf of `over` came from `origin`.
+/// Deep-merges `over` into `base` (tables merge, everything else replaces), remembering in
+/// `origins` that every leaf of `over` came from `origin`.
 fn merge_from(base: &mut toml::Table, over: toml::Table, origin: &str, prefix: &str, origins: &mut Origins) {
     for (k, v) in over {
         let path = if prefix.is_empty() { k.clone() } else { format!("{prefix}.{k}") };
