@@ -29,9 +29,13 @@ a = p.parse_args()
 sections = set(a.only.split(","))
 
 
-def run(cmd):
+def run(cmd, threads=None):
     t0 = time.perf_counter()
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    env = None
+    if threads is not None:
+        # numpy's BLAS ignores torch.set_num_threads: pin every pool, so a 1-thread row is one core.
+        env = dict(os.environ, OMP_NUM_THREADS=str(threads), OPENBLAS_NUM_THREADS=str(threads), MKL_NUM_THREADS=str(threads))
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env)
     out, err = proc.communicate()
     _, status, ru = os.wait4(proc.pid, 0) if proc.returncode is None else (0, proc.returncode, None)
     wall = time.perf_counter() - t0
@@ -110,7 +114,7 @@ if "env" in sections:
 if "nn" in sections:
     if not os.path.exists(BPY):
         sys.exit("bench venv missing: run scripts/setup-bench.sh (make bench does)")
-    steps = {"gemm": 30, "mlp": 300, "ensemble": 100, "cvae": 150, "bcq": 60, "sac": 300}
+    steps = {"gemm": 30, "mlp": 300, "ensemble": 100, "ensemble400": 40, "cvae": 150, "bcq": 60, "sac": 300}
     nn = {}
     for w, n in steps.items():
         for t in (1, 2):
@@ -118,17 +122,22 @@ if "nn" in sections:
             for _ in range(a.repeat):
                 for impl, cmd in [("cari", [CARI, "-q", "--threads", str(t), "bench-nn", w, "--steps", str(n)]),
                                   ("torch", [BPY, os.path.join(ROOT, "benches/torch_nn.py"), w, str(n), str(t)])]:
-                    j = json.loads(run(cmd)["stdout"].strip().splitlines()[-1])
+                    j = json.loads(run(cmd, threads=t if impl == "torch" else None)["stdout"].strip().splitlines()[-1])
                     if impl not in best or j["steps_per_s"] > best[impl]["steps_per_s"]:
                         best[impl] = j
             nn[f"{w}/{t}"] = best
     res["nn"] = nn
-    peak = max(nn["gemm/2"]["torch"].get("numpy_gflops", 0), nn["gemm/2"]["torch"]["gflops"], nn["gemm/2"]["cari"]["gflops"])
+    # The reference rate: the best single-core GEMM any of them reaches in this run (issue 29's
+    # "1-core GEMM rate"), so a workload's percentage says how close it gets to the machine.
+    peak = max(nn["gemm/1"]["torch"].get("numpy_gflops", 0), nn["gemm/1"]["torch"]["gflops"], nn["gemm/1"]["cari"]["gflops"])
     res["gemm_peak_gflops"] = peak
+    flags = open("/proc/cpuinfo").read().split("flags")[1].split("\n")[0].split()
+    res["cpu_simd_flags"] = sorted(f for f in flags if f.startswith(("avx", "fma")))
     md.append(f"### nn training steps/s (forward + backward + Adam), best of {a.repeat}\n")
-    md.append(f"Machine float32 GEMM rate ([1000x750]x[750x750], best of numpy/torch/cari on 2 threads): **{peak:.0f} GFLOP/s**.\n")
+    md.append(f"1-core float32 GEMM rate ([1000x750]x[750x750], best of numpy/torch/cari on 1 thread): **{peak:.0f} GFLOP/s**; the percentages refer to it (2-thread rows can exceed 100%).")
+    md.append(f"CPU SIMD flags: {' '.join(res['cpu_simd_flags'])}.\n")
     md.append("| workload | threads | cari steps/s | PyTorch steps/s | cari / PyTorch | cari GFLOP/s (% of peak) | PyTorch GFLOP/s (% of peak) |\n|---|---|---|---|---|---|---|")
-    names = {"gemm": "GEMM 1000x750x750", "mlp": "MLP 14-256-256-256-11 ReLU, batch 256", "ensemble": "ROMI ensemble 7 x (4x200 swish), Gaussian NLL, batch 256", "cvae": "BCQ CVAE 750-750 (walker2d), batch 100", "bcq": "BCQ step (walker2d), batch 100", "sac": "SAC update (hopper), batch 256"}
+    names = {"gemm": "GEMM 1000x750x750", "mlp": "MLP 14-256-256-256-11 ReLU, batch 256", "ensemble": "ROMI ensemble 7 x (4x200 swish), Gaussian NLL, batch 256", "ensemble400": "CABI ensemble 7 x (4x400 swish), Gaussian NLL, batch 256", "cvae": "BCQ CVAE 750-750 (walker2d), batch 100", "bcq": "BCQ step (walker2d), batch 100", "sac": "SAC update (hopper), batch 256"}
     for w in steps:
         for t in (1, 2):
             c, q = nn[f"{w}/{t}"]["cari"], nn[f"{w}/{t}"]["torch"]

@@ -81,15 +81,17 @@ if workload == "mlp":
         return loss.item()
 
     fl = flops(list(zip(widths[:-1], widths[1:])), b)
-elif workload == "ensemble":
+elif workload in ("ensemble", "ensemble400"):
     # ROMI's model: 7 x (14 -> 200x4 swish -> 12 mean + 12 logvar), batched members (baddbmm),
     # Gaussian NLL with learnable soft bounds, per-layer L2 decay, Adam 1e-3, batch 256.
+    # ensemble400: CABI's width (4 x 400).
     E, b, inp, out = 7, 256, 14, 12
-    dims = [inp, 200, 200, 200, 200]
+    H = 400 if workload == "ensemble400" else 200
+    dims = [inp, H, H, H, H]
     ws = [torch.nn.Parameter(torch.randn(E, dims[i], dims[i + 1]) / (2 * dims[i] ** 0.5)) for i in range(4)]
     bs = [torch.nn.Parameter(torch.zeros(E, 1, dims[i + 1])) for i in range(4)]
-    wm = torch.nn.Parameter(torch.randn(E, 200, out) / (2 * 200 ** 0.5))
-    wl = torch.nn.Parameter(torch.randn(E, 200, out) / (2 * 200 ** 0.5))
+    wm = torch.nn.Parameter(torch.randn(E, H, out) / (2 * H ** 0.5))
+    wl = torch.nn.Parameter(torch.randn(E, H, out) / (2 * H ** 0.5))
     bm, bl = torch.nn.Parameter(torch.zeros(E, 1, out)), torch.nn.Parameter(torch.zeros(E, 1, out))
     mx, mn = torch.nn.Parameter(torch.full((1, out), 0.5)), torch.nn.Parameter(torch.full((1, out), -10.0))
     params = ws + bs + [wm, wl, bm, bl, mx, mn]
@@ -119,7 +121,7 @@ elif workload == "ensemble":
         opt.step()
         return loss.item()
 
-    fl = E * flops([(14, 200), (200, 200), (200, 200), (200, 200), (200, 24)], b)
+    fl = E * flops([(14, H), (H, H), (H, H), (H, H), (H, 24)], b)
 elif workload == "cvae":
     sd, ad, lat, b = 17, 6, 12, 100
 

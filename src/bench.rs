@@ -57,17 +57,19 @@ pub fn run(workload: &str, steps: usize, threads: usize) -> Result<Value> {
             let w: Vec<(usize, usize)> = widths.windows(2).map(|p| (p[0], p[1])).collect();
             (t0.elapsed().as_secs_f64(), train_flops(&w, b), steps)
         }
-        "ensemble" => {
-            // ROMI's model: 7 × (14 → 200×4 swish → 12 mean + 12 log-var), batch 256, one epoch.
+        "ensemble" | "ensemble400" => {
+            // ROMI's model: 7 × (14 → 200×4 swish → 12 mean + 12 log-var), batch 256, one epoch;
+            // `ensemble400`: CABI's width, 4×400.
             let (inp, out, b) = (14, 12, 256);
+            let h = if workload == "ensemble400" { 400 } else { 200 };
             let rows = (steps * b) * 10 / 8 + 1;
             let (x, y) = (rand(rows * inp, 5), rand(rows * out, 6));
-            let cfg = EnsembleConfig { max_epochs: 1, ..Default::default() };
+            let cfg = EnsembleConfig { max_epochs: 1, hidden: vec![h; 4], ..Default::default() };
             let mut e = Ensemble::new(cfg, inp, out, 0)?;
             let t0 = Instant::now();
             let rep = e.train(&x, &y, 0, None, |_| {})?;
             let batches = rep.train_rows.div_ceil(b);
-            let w = [(14, 200), (200, 200), (200, 200), (200, 200), (200, 24)];
+            let w = [(14, h), (h, h), (h, h), (h, h), (h, 24)];
             (t0.elapsed().as_secs_f64(), 7.0 * train_flops(&w, b), batches)
         }
         "cvae" => {
@@ -138,7 +140,7 @@ pub fn run(workload: &str, steps: usize, threads: usize) -> Result<Value> {
         }
         other => {
             return Err(Error::Invalid(format!(
-                "bench-nn: unknown workload `{other}` (gemm, mlp, ensemble, cvae, bcq, sac)"
+                "bench-nn: unknown workload `{other}` (gemm, mlp, ensemble, ensemble400, cvae, bcq, sac)"
             )));
         }
     };
