@@ -5,6 +5,7 @@ METHOD  ?= cari
 SEED    ?= 0
 SET     ?=
 LEARNER ?=
+FIDELITY ?=
 CARGO   ?= cargo
 BIN     := target/release/cari
 PY      := .venv/bin/python
@@ -16,7 +17,7 @@ ENVS    ?=
 METHODS ?=
 
 help:
-	@echo "make pipeline ENV=hopper-medium [METHOD=cari|romi|fomi|cabi|bmil|dara|bcq] [PROFILE=smoke|local|paper] [SEED=0] [LEARNER=td3bc|iql]"
+	@echo "make pipeline ENV=hopper-medium [METHOD=cari|romi|fomi|cabi|bmil|dara|bcq] [PROFILE=smoke|local|paper] [SEED=0] [LEARNER=td3bc|iql] [FIDELITY=paper-text|cdg]"
 	@echo "make status   ENV=...                                                   - what is up to date, and why not"
 	@echo "make data     [PROFILE=...]                                             - datasets of all 8 variants x 2 dynamics"
 	@echo "make table    [PROFILE=smoke] [SEEDS=5] [JOBS=] [ENVS=a,b] [METHODS=a,b] [PLAN=1] - the Table 1 study + report/ (PLAN=1: what is left and its cost, runs nothing)"
@@ -33,7 +34,7 @@ build: setup
 	$(CARGO) build --release --locked
 
 pipeline: build
-	$(BIN) pipeline --env $(ENV) --method $(METHOD) --profile $(PROFILE) --seed $(SEED) $(if $(LEARNER),--learner $(LEARNER)) $(foreach s,$(SET),--set $(s))
+	$(BIN) pipeline --env $(ENV) --method $(METHOD) --profile $(PROFILE) --seed $(SEED) $(if $(LEARNER),--learner $(LEARNER)) $(if $(FIDELITY),--fidelity $(FIDELITY)) $(foreach s,$(SET),--set $(s))
 
 # Every env variant's datasets (target + source, generated, converted, mixed) at a profile.
 VARIANTS := $(foreach e,hopper walker2d,$(foreach l,random medium medium-replay medium-expert,$(e)-$(l)))
@@ -42,6 +43,7 @@ data: build
 
 # The study grid (8 variants x 7 methods x SEEDS) at PROFILE; every cell cached, so it resumes.
 table: build
+	$(if $(FIDELITY),$(error FIDELITY=$(FIDELITY): the study and its report cover paper-text cells only so far (issue 28); run cdg cells with make pipeline FIDELITY=cdg))
 	$(BIN) study --profile $(PROFILE) --seeds $(SEEDS) $(if $(JOBS),--jobs $(JOBS)) \
 	  $(if $(ENVS),--variants $(ENVS)) $(if $(METHODS),--methods $(METHODS)) $(foreach s,$(SET),--set $(s)) \
 	  $(if $(PLAN),--plan)
@@ -65,7 +67,7 @@ behavior: build
 	$(BIN) behavior train --env $(ROBOT) --dynamics $(DYN) --steps $(STEPS)
 
 status: build
-	$(BIN) status --env $(ENV) --method $(METHOD) --profile $(PROFILE) --seed $(SEED) $(if $(LEARNER),--learner $(LEARNER)) $(foreach s,$(SET),--set $(s))
+	$(BIN) status --env $(ENV) --method $(METHOD) --profile $(PROFILE) --seed $(SEED) $(if $(LEARNER),--learner $(LEARNER)) $(if $(FIDELITY),--fidelity $(FIDELITY)) $(foreach s,$(SET),--set $(s))
 
 test: setup
 	$(CARGO) fmt --check

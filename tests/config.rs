@@ -41,7 +41,9 @@ fn numeric_fields() -> BTreeMap<String, (String, String, String, toml::Value)> {
     let mut out = BTreeMap::new();
     for method in names("methods") {
         for profile in names("profiles") {
-            for env in ["hopper-medium", "walker2d-medium-replay", "hopper-medium-expert"] {
+            for (env, fidelity) in names("fidelity").iter().flat_map(|f| {
+                ["hopper-medium", "walker2d-medium-replay", "hopper-medium-expert"].map(|e| (e, f.clone()))
+            }) {
                 let req = ConfigRequest {
                     dir: root().join("pipelines"),
                     env: env.into(),
@@ -49,8 +51,10 @@ fn numeric_fields() -> BTreeMap<String, (String, String, String, toml::Value)> {
                     method: method.clone(),
                     seed: 0,
                     overrides: vec![],
+                    fidelity: Some(fidelity.clone()),
                 };
-                let (_, t) = resolve(&req).unwrap_or_else(|e| panic!("shipped config {env}/{profile}/{method}: {e}"));
+                let (_, t) = resolve(&req)
+                    .unwrap_or_else(|e| panic!("shipped config {env}/{profile}/{method} ({fidelity}): {e}"));
                 for (path, v) in leaves(&t) {
                     let number = |v: &toml::Value| matches!(v, toml::Value::Integer(_) | toml::Value::Float(_));
                     let list = matches!(&v, toml::Value::Array(a) if !a.is_empty() && a.iter().all(number));
@@ -188,6 +192,67 @@ fn config_rules_across_fields_name_both() {
     let err = t.fails(&["pipeline", "--config-dir", cfg.to_str().unwrap(), "--seed", "18446744073709551615"]);
     assert!(err.contains("--seed") && err.contains("`seed`"), "{err}");
     assert!(files_in(t.dir.path()).is_empty());
+}
+
+/// A fidelity preset is a config layer (`--fidelity`), named in `cari status` with what it
+/// changes; its cells have their own stage dirs (`<method>+cdg/`, `mix-first/`), and the
+/// switches route the data as CDG does (rollout starts and BCQ's real rows from the full target).
+#[test]
+fn fidelity_presets_are_config_layers_with_their_own_identity() {
+    let t = TestEnv::new();
+    let cfg = root().join("pipelines");
+    let status = |args: &[&str]| {
+        let mut a = vec!["status", "--config-dir", cfg.to_str().unwrap()];
+        a.extend_from_slice(args);
+        t.ok(&a)
+    };
+    let line = |out: &str, stage: &str| {
+        out.lines().find(|l| l.trim_start().starts_with(&format!("{stage} "))).unwrap_or("").to_string()
+    };
+    let me = status(&["--env", "walker2d-medium-expert", "--method", "cari", "--fidelity", "cdg"]);
+    for want in [
+        "fidelity cdg: the method's stages in cari+cdg/",
+        "imagine.horizon.walker2d = 7 (paper-text: 5)",
+        "imagine.terminal_step = true",
+        "imagine.reverse_start = \"state\"",
+        "mix.medium_expert = \"first\"",
+        "train.bcq_real_data = \"target-full\" (paper-text: \"mix\")",
+    ] {
+        assert!(me.contains(want), "missing {want:?} in\n{me}");
+    }
+    assert!(line(&me, "mix-first").contains("convert-target, convert-source"), "{me}");
+    assert!(line(&me, "fit-model-reverse-context-first").contains("mix-first"), "{me}");
+    assert!(line(&me, "imagine").contains("after convert-target,"), "rollouts start from the target set:\n{me}");
+    assert!(line(&me, "train").contains("convert-target"), "{me}");
+    // paper-text: today's cells, plain paths, the mix everywhere.
+    let plain = status(&["--env", "walker2d-medium-expert", "--method", "cari"]);
+    assert!(!plain.contains("fidelity") && !plain.contains("-first"), "{plain}");
+    assert!(line(&plain, "imagine").contains("after mix,"), "{plain}");
+    assert_eq!(plain, status(&["--env", "walker2d-medium-expert", "--method", "cari", "--fidelity", "paper-text"]));
+    // Outside medium-expert the mix is the same under both presets; CABI has no CDG switch yet.
+    let hm = status(&["--env", "hopper-medium", "--method", "romi", "--fidelity", "cdg"]);
+    assert!(line(&hm, "mix").contains("convert-target") && !hm.contains("-first"), "{hm}");
+    let cabi = status(&["--env", "hopper-medium", "--method", "cabi", "--fidelity", "cdg"]);
+    assert!(cabi.contains("cabi+cdg/") && cabi.contains("nothing for cabi yet"), "{cabi}");
+    let e = t.fails(&["status", "--config-dir", cfg.to_str().unwrap(), "--fidelity", "cgd"]);
+    assert!(e.contains("fidelity/cgd.toml") && e.contains("available: cdg, paper-text"), "{e}");
+    let e = t.fails(&["status", "--config-dir", cfg.to_str().unwrap(), "--fidelity", "../methods/cari"]);
+    assert!(e.contains("--fidelity") && e.contains("expected a preset name"), "{e}");
+    // The preset names the cell's dirs, so it cannot be set around `--fidelity`.
+    let e = t.fails(&["status", "--config-dir", cfg.to_str().unwrap(), "--set", "fidelity=\"cdg\""]);
+    assert!(e.contains("--set fidelity=") && e.contains("set it with --fidelity"), "{e}");
+    // A preset naming a method that does not exist is refused, naming the table and the file.
+    let copy = t.path("cfg");
+    for dir in ["", "envs", "profiles", "methods", "fidelity"] {
+        std::fs::create_dir_all(copy.join(dir)).unwrap();
+        for f in std::fs::read_dir(cfg.join(dir)).unwrap().flatten().filter(|f| f.path().is_file()) {
+            std::fs::copy(f.path(), copy.join(dir).join(f.file_name())).unwrap();
+        }
+    }
+    std::fs::write(copy.join("fidelity/typo.toml"), "[method.cary.imagine]\nstarts = \"target-full\"\n").unwrap();
+    let e = t.fails(&["status", "--config-dir", copy.to_str().unwrap(), "--fidelity", "typo"]);
+    assert!(e.contains("typo.toml") && e.contains("`[method.cary]`: no such method"), "{e}");
+    assert!(!t.path("data").exists(), "status writes nothing");
 }
 
 /// Flags where 0 means something.

@@ -106,6 +106,62 @@ for name, reverse in [("r1", True), ("f1", False)]:
         m["metrics"]["rows_per_horizon_step"][0].as_u64().unwrap()
             >= m["metrics"]["rows_per_horizon_step"][3].as_u64().unwrap()
     );
+    // CDG's terminal step (`--terminal-step`, `imagine.terminal_step`): a reverse rollout whose
+    // predicted earlier state is unhealthy goes one step further and stores that step as a
+    // terminal row (its later state, the unhealthy one); without the switch no row is terminal.
+    let a = ["imagine", "--data", "t.parquet", "--model", "rev", "--env", "hopper", "--horizon", "4"];
+    t.ok(&[&a[..], &["--rows", "3000", "--chunk", "200", "--terminal-step", "--out", "rt"]].concat());
+    let out = t.py_code(
+        r#"
+import numpy as np, polars as pl
+def healthy(x):
+    return (x[:, 0] > 0.7) & (np.abs(x[:, 1]) < 0.2) & (np.abs(x[:, 1:]) < 100).all(1)
+for name in ("r1", "rt"):
+    d = pl.read_parquet(f"{name}/source=imagined/part-00000.parquet")
+    term, ep, h = d["terminals"].to_numpy(), d["episode"].to_numpy(), d["horizon"].to_numpy()
+    obs, nxt = d["observations"].to_numpy(), d["next_observations"].to_numpy()
+    # A row is terminal exactly when its later state is unhealthy.
+    assert (term == ~healthy(nxt)).all(), name
+    last = np.append(ep[1:] != ep[:-1], True)
+    # A terminal row ends its rollout, and follows the row that reached the unhealthy state.
+    assert last[term].all() and (h[term] >= 2).all(), name
+    prev_unhealthy = np.append(False, ~healthy(obs[:-1]) & (ep[1:] == ep[:-1]))
+    assert prev_unhealthy[term].all(), name
+    print(name, int(term.sum()))
+"#,
+    );
+    // CDG's reverse starts (`--reverse-from-state`, `imagine.reverse_start = "state"`): a
+    // rollout's first row ends in a dataset state s, not a next state s′.
+    t.ok(&[&a[..], &["--rows", "3000", "--chunk", "200", "--reverse-from-state", "--out", "rs"]].concat());
+    let starts = t.py_code(
+        r#"
+import numpy as np, polars as pl
+real = pl.read_parquet("t.parquet")
+obs = {tuple(r) for r in real["observations"].to_numpy()}
+nxt = {tuple(r) for r in real["next_observations"].to_numpy()}
+for name in ("r1", "rs"):
+    d = pl.read_parquet(f"{name}/source=imagined/part-00000.parquet")
+    first = d.filter(pl.col("horizon") == 1)["next_observations"].to_numpy()[:300]
+    print(name, sum(tuple(r) in obs for r in first), sum(tuple(r) in nxt for r in first), len(first))
+"#,
+    );
+    // Most states are both some row's s and another's s′; the episode starts are s only.
+    let parse = |name: &str| -> Vec<usize> {
+        starts
+            .lines()
+            .find_map(|l| l.strip_prefix(&format!("{name} ")))
+            .map(|l| l.split_whitespace().map(|x| x.parse().unwrap()).collect())
+            .unwrap_or_default()
+    };
+    let (r1, rs) = (parse("r1"), parse("rs"));
+    assert!(rs.len() == 3 && rs[0] == rs[2], "every reverse start is a dataset s: {starts}");
+    assert!(r1.len() == 3 && r1[1] == r1[2], "every default start is a dataset s′: {starts}");
+    assert!(cfg("rs").contains("\"reverse_from_state\": true") && !cfg("r1").contains("reverse_from_state"));
+    let count = |name: &str| -> usize {
+        out.lines().find_map(|l| l.strip_prefix(&format!("{name} "))).and_then(|n| n.trim().parse().ok()).unwrap_or(0)
+    };
+    assert!(out.contains("r1 0") && count("rt") > 0, "{out}");
+    assert!(cfg("rt").contains("\"terminal_step\": true") && !cfg("r1").contains("terminal_step"), "{}", cfg("rt"));
     // merge: a hive directory of links that Polars reads with a `source` column.
     t.ok(&["merge", "--real", "t.parquet", "--imagined", "r1", "--out", "total"]);
     let out = t.py_code("import polars as pl; d = pl.scan_parquet('total/data', hive_partitioning=True); print(sorted(d.group_by('source').len().collect().rows()), d.select(pl.col('horizon').max()).collect().item())");

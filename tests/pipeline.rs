@@ -228,6 +228,7 @@ fn bad_configs_are_rejected_with_the_file_and_field() {
     let t = TestEnv::new();
     let e = t.fails(&cell(&["--set", "data.bogus=1"]).iter().map(String::as_str).collect::<Vec<_>>());
     assert!(e.contains("unknown field `bogus`") && e.contains("target_rows"), "{e}");
+    assert!(e.starts_with("error: --set data.bogus=1:"), "names where the key was set: {e}");
     let e = t.fails(&cell(&["--set", "mix.target_fraction=1.5"]).iter().map(String::as_str).collect::<Vec<_>>());
     assert!(e.contains("`mix.target_fraction`: expected a finite number in (0, 1], got 1.5"), "{e}");
     let mut a = cell(&[]);

@@ -76,14 +76,41 @@ fn killed_training_resumes_to_the_same_result() {
             out,
         ]
     };
-    t.ok(&args("a"));
-    t.kill_after_first_save(&args("b"), "b");
-    let log = t.ok(&args("b"));
+    // CDG's reported score (`--reevaluate-best`, `train.report = "best-reevaluated"`) rides along:
+    // the best checkpoint is kept through the kill and re-evaluated the same way.
+    let best = |out: &'static str| [args(out), vec!["--reevaluate-best", "3"]].concat();
+    t.ok(&best("a"));
+    t.kill_after_first_save(&best("b"), "b");
+    let log = t.ok(&best("b"));
     assert!(log.contains("resuming at step"), "{log}");
-    assert_eq!(
-        std::fs::read_to_string(t.path("a/curve.csv")).unwrap(),
-        std::fs::read_to_string(t.path("b/curve.csv")).unwrap(),
-        "resumed curve differs"
-    );
+    let read = |f: &str| std::fs::read(t.path(f)).unwrap();
+    assert_eq!(read("a/curve.csv"), read("b/curve.csv"), "resumed curve differs");
     assert!(t.resume_state("b").is_none(), "resumable state left behind after success");
+    let metrics = |d: &str| -> serde_json::Value {
+        serde_json::from_slice::<serde_json::Value>(&read(&format!("{d}/manifest.json"))).unwrap()["metrics"].clone()
+    };
+    let (ma, mb) = (metrics("a"), metrics("b"));
+    for k in ["reported_normalized_score", "reported_step", "reported_return_mean"] {
+        assert!(ma[k].is_number() && ma[k] == mb[k], "{k}: {} vs {}", ma[k], mb[k]);
+    }
+    assert_eq!(ma["reported_rule"], "best-reevaluated");
+    assert_eq!(ma["reported_episodes"], 3);
+    // The kept step is the last evaluation scoring the curve's best (CDG's `>=`).
+    let curve = String::from_utf8(read("a/curve.csv")).unwrap();
+    let rows: Vec<(u64, f64)> = curve
+        .lines()
+        .skip(1)
+        .map(|l| {
+            let c: Vec<&str> = l.split(',').collect();
+            (c[0].parse().unwrap(), c[3].parse().unwrap())
+        })
+        .collect();
+    let top = rows.iter().map(|r| r.1).fold(f64::NEG_INFINITY, f64::max);
+    let want = rows.iter().filter(|r| r.1 == top).map(|r| r.0).max().unwrap();
+    assert_eq!(ma["reported_step"], want, "{curve}");
+    // Re-evaluating changes nothing else: a plain run has the same curve and final agent.
+    t.ok(&args("c"));
+    assert_eq!(read("a/curve.csv"), read("c/curve.csv"));
+    assert_eq!(read("a/agent.safetensors"), read("c/agent.safetensors"), "the final agent is the last one");
+    assert!(metrics("c").get("reported_normalized_score").is_none());
 }

@@ -23,6 +23,24 @@ pub struct TrainBudget {
     pub eval_every: usize,
     /// Episodes per evaluation.
     pub eval_episodes: usize,
+    /// Keep the checkpoint of the best evaluation and, after the last step, evaluate it again
+    /// with this many fresh episodes: the score CDG reports for ROMI, CARI and FOMI
+    /// (`cari/scripts/train_bcq_cari.py:185-212`). Absent from the stage config when off.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub reevaluate_best: Option<usize>,
+}
+
+/// The best checkpoint of a run, evaluated again after training ([`TrainBudget::reevaluate_best`]).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Reevaluated {
+    /// Step of the evaluation that scored best (the later one on a tie, as CDG's `>=`).
+    pub step: u64,
+    /// Fresh episodes run (seeded `seed + 200`, apart from the curve's `seed + 100`).
+    pub episodes: usize,
+    /// Their mean return.
+    pub return_mean: f64,
+    /// Their D4RL normalized score.
+    pub normalized_score: f64,
 }
 
 /// Where a learner's batches come from.
@@ -154,6 +172,8 @@ pub struct Curve {
     pub rows: Vec<(u64, Vec<f64>)>,
     /// Seconds spent in batches and gradient steps (earlier attempts included).
     pub train_s: f64,
+    /// The best checkpoint re-evaluated, when the budget asks for it.
+    pub reevaluated: Option<Reevaluated>,
 }
 
 impl Curve {
@@ -181,12 +201,19 @@ struct ResumeMeta {
     #[serde(default)]
     row_bits: Vec<(u64, Vec<u64>)>,
     train_s: f64,
+    /// Step and score bits of the best evaluation so far, whose tensors the checkpoint holds
+    /// under [`BEST`] (only under [`TrainBudget::reevaluate_best`]).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    best: Option<(u64, u64)>,
 }
 
+/// Prefix of the best checkpoint's tensors inside a training checkpoint.
+const BEST: &str = "best/";
+
 impl ResumeMeta {
-    fn new(step: usize, rng: [u64; 4], rows: &[(u64, Vec<f64>)], train_s: f64) -> Self {
+    fn new(step: usize, rng: [u64; 4], rows: &[(u64, Vec<f64>)], train_s: f64, best: Option<(u64, f64)>) -> Self {
         let row_bits = rows.iter().map(|(s, v)| (*s, v.iter().map(|x| x.to_bits()).collect())).collect();
-        ResumeMeta { step, rng, rows: vec![], row_bits, train_s }
+        ResumeMeta { step, rng, rows: vec![], row_bits, train_s, best: best.map(|(s, b)| (s, b.to_bits())) }
     }
     fn curve_rows(self) -> Vec<(u64, Vec<f64>)> {
         if self.row_bits.is_empty() {
@@ -223,10 +250,19 @@ pub fn run(
     let mut acc = vec![(0.0f64, 0usize); n_loss];
     let mut train_s = 0.0;
     let mut first = 1;
+    // The best evaluation so far (step, normalized score) and its tensors.
+    let mut best: Option<(u64, f64)> = None;
+    let mut best_t: Option<Tensors> = None;
     if let Some(f) = state_file.filter(|f| f.is_file()) {
-        let st: ResumeMeta = crate::models::load_state(f, |t| learner.take(t))?;
+        let st: ResumeMeta = crate::models::load_state(f, |t| {
+            let kept: Tensors =
+                t.iter().filter_map(|(k, v)| Some((k.strip_prefix(BEST)?.to_string(), v.clone()))).collect();
+            best_t = (!kept.is_empty()).then_some(kept);
+            learner.take(t)
+        })?;
         rng = Rng::from_state(st.rng);
         (train_s, first) = (st.train_s, st.step + 1);
+        best = st.best.map(|(s, b)| (s, f64::from_bits(b)));
         rows = st.curve_rows();
         tracing::info!("train {algo}: resuming at step {first} from {}", f.display());
     }
@@ -267,13 +303,39 @@ pub fn run(
             v.push(e.length_mean());
             rows.push((step as u64, v));
             acc.iter_mut().for_each(|a| *a = (0.0, 0));
+            // CDG keeps the policy whose evaluation is >= every earlier one.
+            if budget.reevaluate_best.is_some() && best.is_none_or(|(_, b)| e.normalized_score >= b) {
+                let mut t = Tensors::new();
+                learner.put(&mut t);
+                best = Some((step as u64, e.normalized_score));
+                best_t = Some(t);
+            }
             if let Some(f) = state_file {
                 let mut t = Tensors::new();
                 learner.put(&mut t);
-                crate::models::save_state(f, &t, &ResumeMeta::new(step, rng.state(), &rows, train_s))?;
+                for (k, v) in best_t.iter().flatten() {
+                    t.insert(format!("{BEST}{k}"), v.clone());
+                }
+                crate::models::save_state(f, &t, &ResumeMeta::new(step, rng.state(), &rows, train_s, best))?;
             }
         }
     }
     pb.finish_and_clear();
-    Ok(Curve { names, rows, train_s })
+    let reevaluated = match (budget.reevaluate_best, best, &best_t) {
+        (Some(episodes), Some((step, _)), Some(bt)) => {
+            // Evaluate the best checkpoint, then put the final state back (the stage saves it).
+            let mut last = Tensors::new();
+            learner.put(&mut last);
+            learner.take(bt).map_err(crate::error::Error::Invalid)?;
+            let e = evaluate(target, &*learner as &dyn Policy, episodes, seed + 200)?;
+            learner.take(&last).map_err(crate::error::Error::Invalid)?;
+            tracing::info!(
+                "train {algo}: best checkpoint (step {step}) re-evaluated over {episodes} episodes: normalized {:.2}",
+                e.normalized_score
+            );
+            Some(Reevaluated { step, episodes, return_mean: e.return_mean, normalized_score: e.normalized_score })
+        }
+        _ => None,
+    };
+    Ok(Curve { names, rows, train_s, reevaluated })
 }

@@ -40,6 +40,15 @@ pub struct ImagineConfig {
     /// clip. Absent from the stage config when off, so existing cells keep their cache key.
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub clip_obs: bool,
+    /// Reverse rollouts continue one step past an unhealthy predicted earlier state and store
+    /// it as a terminal row, as CDG does (`pipeline::config::MethodImagine::terminal_step`).
+    /// Absent from the stage config when off (existing cells keep their key).
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub terminal_step: bool,
+    /// Reverse rollouts start from a sampled row's s instead of its s′ (CDG,
+    /// `cari/utils/model_utils.py:15-17`). Absent from the stage config when off.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub reverse_from_state: bool,
 }
 
 /// Clips the velocity part of each `od`-wide state in `x` from column `from` on (see
@@ -103,8 +112,8 @@ fn chunk(
     let mut cur: Vec<f32> = Vec::with_capacity(starts.len() * od);
     for &i in &starts {
         cur.extend_from_slice(match dir {
-            Direction::Reverse => data.next_obs(i),
-            Direction::Forward => data.obs(i),
+            Direction::Reverse if !cfg.reverse_from_state => data.next_obs(i),
+            _ => data.obs(i),
         });
     }
     let mut alive: Vec<usize> = (0..starts.len()).collect();
@@ -173,9 +182,12 @@ fn chunk(
             };
             push_imagined(&mut out, o, nx, &acts[r * ad..(r + 1) * ad], rew, row);
             st.see(rew, &other);
-            // Continue from the new state unless the step ended the rollout.
+            // Continue from the new state unless the step ended the rollout. A reverse step's
+            // own row is terminal only when its later state is unhealthy, so under
+            // `terminal_step` the step after an unhealthy earlier state stores that terminal
+            // row (done = true above) and then stops.
             let continues = match dir {
-                Direction::Reverse => healthy_other,
+                Direction::Reverse => healthy_other || cfg.terminal_step,
                 Direction::Forward => !done,
             };
             if continues && !done {
@@ -349,6 +361,13 @@ pub fn imagine(
             env.act_dim()
         )));
     }
+    if cfg.reverse_from_state && model.cfg.history_width > 0 {
+        // The history window is read before the start row, which is one transition later when
+        // rollouts start from s: not defined for it yet.
+        return Err(Error::Invalid(
+            "imagine: reverse rollouts from s (imagine.reverse_start = \"state\") are not supported with a history-context model".into(),
+        ));
+    }
     if cfg.horizon == 0 || cfg.chunk == 0 || cfg.target_rows == 0 || cfg.horizon > 255 {
         return Err(Error::Invalid("imagine: horizon (1..=255), chunk and target_rows must be > 0".into()));
     }
@@ -357,7 +376,7 @@ pub fn imagine(
     let mut acc = 0.0f64;
     for (i, w) in weights.iter().enumerate() {
         // Terminal rows' s′ is not a valid reverse start (it may be another episode's state).
-        let ok = !(dir == Direction::Reverse && data.terminals[i]);
+        let ok = !(dir == Direction::Reverse && !cfg.reverse_from_state && data.terminals[i]);
         acc += if !ok {
             0.0
         } else if cfg.weighted_starts {

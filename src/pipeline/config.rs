@@ -90,6 +90,29 @@ fn default_behavior_dir() -> PathBuf {
 pub struct MixConfig {
     /// Fraction of the target dataset kept (CDG: 10%).
     pub target_fraction: f64,
+    /// Which part of a medium-expert target dataset the mix keeps (other levels: the first
+    /// rows, always). A fidelity switch: CDG's CABI and BMIL take both ends, its ROMI, CARI and
+    /// FOMI the first rows (their `--isMediumExpert` is never passed).
+    #[serde(default, skip_serializing_if = "MediumExpertMix::is_default")]
+    pub medium_expert: MediumExpertMix,
+}
+
+/// The medium-expert rule of the mix (CDG `get_data`, `cari/utils/dataset_utils.py:19-47`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "kebab-case")]
+pub enum MediumExpertMix {
+    /// Half the kept rows from the start (medium), half from the end (expert):
+    /// `isMediumExpert = True`.
+    #[default]
+    BothEnds,
+    /// The first rows only (the medium half): `isMediumExpert = False`, CDG's default.
+    First,
+}
+
+impl MediumExpertMix {
+    fn is_default(&self) -> bool {
+        *self == MediumExpertMix::BothEnds
+    }
 }
 
 /// Evaluation budget.
@@ -207,6 +230,32 @@ pub struct MethodImagine {
     /// Clip imagined velocities to the observation space (fidelity switch; ROMI/CDG: off).
     #[serde(default)]
     pub clip_obs: bool,
+    /// Where rollouts start: the mix the model was fitted on (ours) or the full target dataset
+    /// with its own return weights (CDG's ROMI/CARI/FOMI, `train_bcq_cari.py:117-128,162-164`).
+    #[serde(default)]
+    pub starts: RealData,
+    /// Reverse rollouts: continue one step past a predicted earlier state that is unhealthy and
+    /// store that step as a terminal row (CDG `cari/utils/fake_env.py:53` flags a reverse step by
+    /// its *later* state, `model_utils.py:26-38` stores it before dropping done rows). Off: stop
+    /// at the unhealthy state, so no imagined row is terminal.
+    #[serde(default)]
+    pub terminal_step: bool,
+    /// Where a reverse rollout starts in its sampled row: `next-state` (s′, ours: the row's
+    /// own transition is the first one predicted) or `state` (s, CDG:
+    /// `cari/utils/model_utils.py:15-17` sets `next_observations = state`).
+    #[serde(default)]
+    pub reverse_start: ReverseStart,
+}
+
+/// The state of a sampled row a reverse rollout starts from ([`MethodImagine::reverse_start`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "kebab-case")]
+pub enum ReverseStart {
+    /// s′.
+    #[default]
+    NextState,
+    /// s.
+    State,
 }
 
 fn thousand() -> usize {
@@ -304,6 +353,29 @@ pub struct TrainConfig {
     /// stage is `<method>/train-<learner>`, beside the method's own `<method>/train`.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub learner: Option<Algo>,
+    /// Which score the cell reports besides final / last-3 / best: `final` (nothing more), or
+    /// `best-reevaluated`: the best evaluation's checkpoint run again with `evaluate.episodes`
+    /// fresh episodes after training (CDG's rule for ROMI, CARI and FOMI) →
+    /// `reported_normalized_score` in the train manifest. Training itself is the same.
+    #[serde(default, skip_serializing_if = "ReportRule::is_final")]
+    pub report: ReportRule,
+}
+
+/// The score a cell reports ([`TrainConfig::report`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "kebab-case")]
+pub enum ReportRule {
+    /// The final policy's evaluation (CDG's CABI: OfflineRL's `eval()` of the last policy).
+    #[default]
+    Final,
+    /// The best checkpoint, evaluated again with fresh episodes.
+    BestReevaluated,
+}
+
+impl ReportRule {
+    fn is_final(&self) -> bool {
+        *self == ReportRule::Final
+    }
 }
 
 /// Compute budget of a profile (DESIGN.md §10).
@@ -365,6 +437,11 @@ pub struct PipelineConfig {
     /// method's stages then live in `<method>@<tag>/`.
     #[serde(default)]
     pub run_tag: Option<String>,
+    /// The fidelity preset the config was resolved with (`pipelines/fidelity/<name>.toml`;
+    /// `--fidelity`). Part of the cell's identity: a preset other than `paper-text` puts the
+    /// method's stages in `<method>+<preset>/`, so presets live side by side.
+    #[serde(default = "paper_text")]
+    pub fidelity: String,
     /// The dynamics model the method fits, if any (plain BCQ fits none).
     #[serde(default)]
     pub model: Option<MethodModel>,
@@ -393,13 +470,37 @@ pub struct PipelineConfig {
     pub budget: BudgetConfig,
 }
 
+/// The fidelity preset of today's setting (the paper's text), whose cells keep plain paths.
+pub const PAPER_TEXT: &str = "paper-text";
+
+fn paper_text() -> String {
+    PAPER_TEXT.into()
+}
+
 impl PipelineConfig {
-    /// The method's stage dir name inside the cell: `<method>` or `<method>@<tag>`.
+    /// The method's stage dir name inside the cell: `<method>[+<fidelity>][@<tag>]`
+    /// (the fidelity part only for presets other than `paper-text`).
     pub fn method_dir(&self) -> String {
-        match &self.run_tag {
-            Some(t) => format!("{}@{t}", self.method),
-            None => self.method.clone(),
+        let mut d = self.method.clone();
+        if self.fidelity != PAPER_TEXT {
+            d = format!("{d}+{}", self.fidelity);
         }
+        match &self.run_tag {
+            Some(t) => format!("{d}@{t}"),
+            None => d,
+        }
+    }
+
+    /// Whether the mix keeps both ends of the target dataset (medium-expert under
+    /// `mix.medium_expert = "both-ends"`).
+    pub fn mix_both_ends(&self) -> bool {
+        self.level == Level::MediumExpert && self.mix.medium_expert == MediumExpertMix::BothEnds
+    }
+
+    /// Suffix of the stage names that read the mix: `-first` for a medium-expert mix of the
+    /// first rows only, so both mixes (and what is fitted on them) live side by side in a cell.
+    pub fn mix_tag(&self) -> &'static str {
+        if self.level == Level::MediumExpert && !self.mix_both_ends() { "-first" } else { "" }
     }
 
     /// BCQ hyperparameters (sfujim defaults; no imagined rows for methods without a model).
@@ -437,6 +538,7 @@ impl PipelineConfig {
             steps: self.budget.train_steps,
             eval_every: self.budget.eval_every,
             eval_episodes: self.evaluate.episodes,
+            reevaluate_best: (self.train.report == ReportRule::BestReevaluated).then_some(self.evaluate.episodes),
         }
     }
 
@@ -452,6 +554,8 @@ impl PipelineConfig {
             target_rows: self.budget.imagine_rows,
             weighted_starts: im.weighted_starts,
             clip_obs: im.clip_obs,
+            terminal_step: im.terminal_step,
+            reverse_from_state: im.reverse_start == ReverseStart::State,
         })
     }
 
@@ -844,10 +948,50 @@ pub struct ConfigRequest {
     pub seed: u64,
     /// `KEY=VALUE` overrides.
     pub overrides: Vec<String>,
+    /// Fidelity preset (a file under `pipelines/fidelity/`); `None`: `paper-text`.
+    pub fidelity: Option<String>,
+}
+
+/// What a fidelity preset changes in a cell's merged config against `paper-text`: one
+/// `key = value (paper-text: value)` line per changed leaf (`cari status` prints them).
+pub fn fidelity_changes(req: &ConfigRequest) -> Result<Vec<String>> {
+    use std::collections::BTreeMap;
+    fn leaves(prefix: &str, v: &toml::Value, out: &mut BTreeMap<String, String>) {
+        match v {
+            toml::Value::Table(t) => {
+                for (k, v) in t {
+                    leaves(&if prefix.is_empty() { k.clone() } else { format!("{prefix}.{k}") }, v, out);
+                }
+            }
+            other => {
+                out.insert(prefix.to_string(), other.to_string());
+            }
+        }
+    }
+    let (_, with) = resolve(req)?;
+    let (_, without) = resolve(&ConfigRequest { fidelity: None, ..req.clone() })?;
+    let (mut a, mut b) = (BTreeMap::new(), BTreeMap::new());
+    leaves("", &toml::Value::Table(with), &mut a);
+    leaves("", &toml::Value::Table(without), &mut b);
+    Ok(a.iter()
+        .filter(|(k, v)| k.as_str() != "fidelity" && b.get(*k) != Some(*v))
+        .map(|(k, v)| format!("{k} = {v} ({PAPER_TEXT}: {})", b.get(k).map_or("unset", |s| s.as_str())))
+        .collect())
+}
+
+/// "no such `what`" for a missing config `file`, listing the `.toml` names beside it.
+fn no_such(file: &Path, what: &str) -> Error {
+    let dir = file.parent().expect("has parent");
+    let mut avail: Vec<String> = std::fs::read_dir(dir)
+        .map(|r| r.filter_map(|e| e.ok()?.file_name().to_str()?.strip_suffix(".toml").map(String::from)).collect())
+        .unwrap_or_default();
+    avail.sort();
+    Error::Config { file: file.to_path_buf(), msg: format!("no such {what}; available: {}", avail.join(", ")) }
 }
 
 /// Merges and checks the config; returns it with the merged table (for saving). Order:
-/// base < env < profile < method < `--set`.
+/// base < env < profile < method < fidelity preset (its common keys, then its
+/// `[method.<method>]` table) < `--seed` < `--set`.
 pub fn resolve(req: &ConfigRequest) -> Result<(PipelineConfig, toml::Table)> {
     let mut t = toml::Table::new();
     let env_file = req.dir.join("envs").join(format!("{}.toml", req.env));
@@ -861,17 +1005,7 @@ pub fn resolve(req: &ConfigRequest) -> Result<(PipelineConfig, toml::Table)> {
     }
     for (f, what) in [(&env_file, "env variant"), (&prof_file, "profile"), (&method_file, "method")] {
         if !f.is_file() {
-            let dir = f.parent().expect("has parent");
-            let mut avail: Vec<String> = std::fs::read_dir(dir)
-                .map(|r| {
-                    r.filter_map(|e| e.ok()?.file_name().to_str()?.strip_suffix(".toml").map(String::from)).collect()
-                })
-                .unwrap_or_default();
-            avail.sort();
-            return Err(Error::Config {
-                file: f.clone(),
-                msg: format!("no such {what}; available: {}", avail.join(", ")),
-            });
+            return Err(no_such(f, what));
         }
     }
     let base = req.dir.join("base.toml");
@@ -884,6 +1018,55 @@ pub fn resolve(req: &ConfigRequest) -> Result<(PipelineConfig, toml::Table)> {
         merge_from(&mut t, read_toml(f)?, &f.display().to_string(), "", &mut origins);
         last = f.clone();
     }
+    let fidelity = req.fidelity.as_deref().unwrap_or(PAPER_TEXT);
+    if fidelity.is_empty() || !fidelity.chars().all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_') {
+        return Err(Error::Config {
+            file: "--fidelity".into(),
+            msg: format!(
+                "`{fidelity}`: expected a preset name (letters, digits, `-`, `_`), a file under {}",
+                req.dir.join("fidelity").display()
+            ),
+        });
+    }
+    let fid_file = req.dir.join("fidelity").join(format!("{fidelity}.toml"));
+    if fid_file.is_file() {
+        let mut preset = read_toml(&fid_file)?;
+        let per_method = match preset.remove("method") {
+            None => toml::Table::new(),
+            Some(toml::Value::Table(m)) => m,
+            Some(_) => {
+                return Err(Error::Config {
+                    file: fid_file,
+                    msg: "`method`: expected tables `[method.<name>]` of per-method settings".into(),
+                });
+            }
+        };
+        for name in per_method.keys() {
+            if !req.dir.join("methods").join(format!("{name}.toml")).is_file() {
+                return Err(Error::Config {
+                    file: fid_file.clone(),
+                    msg: format!("`[method.{name}]`: no such method under {}", req.dir.join("methods").display()),
+                });
+            }
+        }
+        let src = fid_file.display().to_string();
+        if !preset.is_empty() {
+            last = fid_file.clone();
+        }
+        merge_from(&mut t, preset, &src, "", &mut origins);
+        if let Some(v) = per_method.get(&req.method) {
+            let toml::Value::Table(m) = v.clone() else {
+                return Err(Error::Config {
+                    file: fid_file,
+                    msg: format!("`method.{}`: expected a table", req.method),
+                });
+            };
+            merge_from(&mut t, m, &format!("{src} [method.{}]", req.method), "", &mut origins);
+            last = fid_file;
+        }
+    } else if req.fidelity.is_some() {
+        return Err(no_such(&fid_file, "fidelity preset"));
+    }
     let seed_value = i64::try_from(req.seed).map_err(|_| Error::Config {
         file: "--seed".into(),
         msg: format!("`seed`: expected an integer from 0 to {}, got {}", i64::MAX, req.seed),
@@ -894,15 +1077,37 @@ pub fn resolve(req: &ConfigRequest) -> Result<(PipelineConfig, toml::Table)> {
     for o in &req.overrides {
         merge_from(&mut t, parse_override(o)?, &format!("--set {o}"), "", &mut origins);
     }
+    // The preset is part of the cell's identity (`method_dir`): only `--fidelity` names it, so a
+    // cell's dirs always say which preset's settings they hold.
+    if let Some(o) = origins.get("fidelity") {
+        return Err(Error::Config {
+            file: o.into(),
+            msg: "`fidelity`: set it with --fidelity (FIDELITY=), not in a config layer".into(),
+        });
+    }
+    let mut fid = toml::Table::new();
+    fid.insert("fidelity".into(), toml::Value::String(fidelity.to_string()));
+    merge_from(&mut t, fid, "--fidelity", "", &mut origins);
     validate(&t, &origins)?;
-    let cfg: PipelineConfig = t.clone().try_into().map_err(|e: toml::de::Error| Error::Config {
-        file: last,
-        msg: format!(
-            "resolved config ({} + {} + {} + overrides) is invalid: {e}",
-            env_file.display(),
-            prof_file.display(),
-            method_file.display()
-        ),
+    let cfg: PipelineConfig = t.clone().try_into().map_err(|e: toml::de::Error| {
+        // Name where the offending key was set (a file or `--set …`) when the error says which.
+        let msg = e.to_string();
+        let key = msg.rsplit_once("in `").and_then(|(_, k)| k.split_once('`')).map(|(k, _)| k.to_string());
+        // An unknown field is reported in its table: look the field itself up.
+        let field = msg.split_once("unknown field `").and_then(|(_, f)| f.split_once('`')).map(|(f, _)| f);
+        let origin = key
+            .as_ref()
+            .and_then(|k| field.and_then(|f| origins.get(&format!("{k}.{f}"))).or_else(|| origins.get(k)))
+            .or_else(|| field.and_then(|f| origins.get(f)));
+        let mut layers =
+            vec![env_file.display().to_string(), prof_file.display().to_string(), method_file.display().to_string()];
+        if fidelity != PAPER_TEXT {
+            layers.push(format!("fidelity {fidelity}"));
+        }
+        Error::Config {
+            file: origin.map_or(last, PathBuf::from),
+            msg: format!("resolved config ({} + overrides) is invalid: {}", layers.join(" + "), msg.trim_end()),
+        }
     })?;
     Ok((cfg, t))
 }

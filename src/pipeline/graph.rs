@@ -2,7 +2,7 @@
 //! what each reads, the config subset it keys on, and the code that runs it. `make pipeline`
 //! runs it; `cari status` explains it.
 
-use super::config::{Algo, BehaviorFallback, DatasetConfig, Level, PipelineConfig};
+use super::config::{Algo, BehaviorFallback, DatasetConfig, PipelineConfig, RealData};
 use super::{Outcome, Stage, Status};
 use crate::agents::behavior::{LevelPlan, level_plan, run_dir};
 use crate::data::hdf5io::{InputFormat, read_hdf5};
@@ -243,18 +243,22 @@ pub fn plan(cfg: &PipelineConfig) -> Result<Vec<Planned>> {
         });
         converted.push(dir.join("data.parquet"));
     }
+    // `mix` (or `mix-first`: a medium-expert mix of the first rows only, `mix.medium_expert`);
+    // every stage fitted on it carries the same suffix, so both mixes can live in one cell.
+    let tag = cfg.mix_tag();
+    let mix_name = format!("mix{tag}");
     out.push(Planned {
         stage: Stage {
-            name: "mix".into(),
-            dir: root.join("mix"),
+            name: mix_name.clone(),
+            dir: root.join(&mix_name),
             inputs: vec![("target".into(), converted[0].clone()), ("source".into(), converted[1].clone())],
-            config: json!({ "target_fraction": cfg.mix.target_fraction, "both_ends": cfg.level == Level::MediumExpert }),
+            config: json!({ "target_fraction": cfg.mix.target_fraction, "both_ends": cfg.mix_both_ends() }),
             seed: cfg.seed,
             version: 2,
         },
         task: Task::Mix,
     });
-    let mix_file = root.join("mix").join("data.parquet");
+    let mix_file = root.join(&mix_name).join("data.parquet");
     // Models (CABI: both directions), each with its simulator check and, where the method uses
     // one, its CVAE rollout policy. Stage names carry the model's label, so methods that fit
     // the same model in a cell share the stage.
@@ -262,6 +266,7 @@ pub fn plan(cfg: &PipelineConfig) -> Result<Vec<Planned>> {
     let mut policies: Vec<PathBuf> = Vec::new();
     for (k, mc) in cfg.model_configs().into_iter().enumerate() {
         let (fit_name, fit_config) = model_fit_stage(&mc);
+        let fit_name = format!("{fit_name}{tag}");
         let model_file = root.join(&fit_name).join(super::stages::MODEL_FILE);
         out.push(Planned {
             stage: Stage {
@@ -276,8 +281,8 @@ pub fn plan(cfg: &PipelineConfig) -> Result<Vec<Planned>> {
         });
         out.push(Planned {
             stage: Stage {
-                name: format!("check-model-{}", mc.label()),
-                dir: root.join(format!("check-model-{}", mc.label())),
+                name: format!("check-model-{}{tag}", mc.label()),
+                dir: root.join(format!("check-model-{}{tag}", mc.label())),
                 inputs: vec![("data".into(), mix_file.clone()), ("model".into(), model_file.clone())],
                 config: check_config(cfg),
                 seed: cfg.seed,
@@ -288,7 +293,7 @@ pub fn plan(cfg: &PipelineConfig) -> Result<Vec<Planned>> {
         models.push(model_file);
         if let Some(cc) = cfg.cvae_config() {
             let own = cfg.rollout_policy.as_ref().is_some_and(|r| r.own_budget());
-            let name = rollout_policy_stage_name(mc.direction, &cc, own);
+            let name = format!("{}{tag}", rollout_policy_stage_name(mc.direction, &cc, own));
             policies.push(root.join(&name).join(super::stages::POLICY_FILE));
             out.push(Planned {
                 stage: Stage {
@@ -304,8 +309,9 @@ pub fn plan(cfg: &PipelineConfig) -> Result<Vec<Planned>> {
         }
     }
     if let Some(bc) = cfg.bmil_model_config() {
-        let name = BMIL_FIT_STAGE.to_string();
-        models.push(root.join(&name).join(super::stages::MODEL_FILE));
+        let name = format!("{BMIL_FIT_STAGE}{tag}");
+        let bmil_model = root.join(&name).join(super::stages::MODEL_FILE);
+        models.push(bmil_model.clone());
         out.push(Planned {
             stage: Stage {
                 dir: root.join(&name),
@@ -319,12 +325,9 @@ pub fn plan(cfg: &PipelineConfig) -> Result<Vec<Planned>> {
         });
         out.push(Planned {
             stage: Stage {
-                name: "check-bmil-backward".into(),
-                dir: root.join("check-bmil-backward"),
-                inputs: vec![
-                    ("data".into(), mix_file.clone()),
-                    ("model".into(), root.join(BMIL_FIT_STAGE).join(super::stages::MODEL_FILE)),
-                ],
+                name: format!("check-bmil-backward{tag}"),
+                dir: root.join(format!("check-bmil-backward{tag}")),
+                inputs: vec![("data".into(), mix_file.clone()), ("model".into(), bmil_model)],
                 config: check_config(cfg),
                 seed: cfg.seed,
                 version: 1,
@@ -334,7 +337,13 @@ pub fn plan(cfg: &PipelineConfig) -> Result<Vec<Planned>> {
     }
     let mdir = root.join(cfg.method_dir());
     if let Some(ic) = cfg.imagine_config() {
-        let mut inputs = vec![("data".to_string(), mix_file.clone())];
+        // Rollout starts: the mix, or the full target set (`imagine.starts = "target-full"`).
+        let starts = cfg.imagine.as_ref().map_or(RealData::Mix, |i| i.starts);
+        let start_file = match starts {
+            RealData::Mix => mix_file.clone(),
+            RealData::TargetFull => root.join("convert-target").join("data.parquet"),
+        };
+        let mut inputs = vec![("data".to_string(), start_file)];
         for (k, m) in models.iter().enumerate() {
             inputs.push((if k == 0 { "model".into() } else { format!("model{}", k + 1) }, m.clone()));
         }
@@ -347,6 +356,9 @@ pub fn plan(cfg: &PipelineConfig) -> Result<Vec<Planned>> {
         };
         if let Some(c) = &cfg.cabi {
             config["cabi"] = serde_json::to_value(c).expect("json");
+        }
+        if starts == RealData::TargetFull {
+            config["starts"] = json!(starts);
         }
         out.push(Planned {
             stage: Stage {
@@ -392,7 +404,7 @@ pub fn plan(cfg: &PipelineConfig) -> Result<Vec<Planned>> {
         None => mix_file.clone(),
     };
     let mut inputs = vec![("data".to_string(), train_input)];
-    if cfg.train.bcq_real_data == super::config::RealData::TargetFull {
+    if cfg.train.bcq_real_data == RealData::TargetFull {
         inputs.push(("real".into(), root.join("convert-target").join("data.parquet")));
     }
     out.push(Planned {

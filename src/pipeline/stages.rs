@@ -613,6 +613,13 @@ fn train_with(
     });
     if let Value::Object(o) = &mut m {
         o.extend(source.metrics());
+        if let Some(r) = &curve.reevaluated {
+            o.insert("reported_rule".into(), json!("best-reevaluated"));
+            o.insert("reported_normalized_score".into(), json!(r.normalized_score));
+            o.insert("reported_return_mean".into(), json!(r.return_mean));
+            o.insert("reported_step".into(), json!(r.step));
+            o.insert("reported_episodes".into(), json!(r.episodes));
+        }
     }
     Ok(m)
 }

@@ -48,6 +48,7 @@ impl StudyPlan {
             method: method.to_string(),
             seed,
             overrides: self.overrides.clone(),
+            fidelity: None,
         };
         Ok(resolve(&req)?.0)
     }

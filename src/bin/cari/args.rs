@@ -127,7 +127,7 @@ pub enum Cmd {
     /// Exits 1 naming each damaged stage; the next `cari pipeline` or `cari study` rebuilds
     /// exactly those.
     Verify(VerifyArgs),
-    /// Time one nn workload (gemm, mlp, ensemble, cvae) and print JSON; used by `make bench`.
+    /// Time one nn workload (gemm, mlp, ensemble, ensemble400, cvae, bcq, sac) and print JSON; used by `make bench`.
     #[command(hide = true)]
     BenchNn {
         /// Workload.
@@ -286,6 +286,14 @@ pub struct ImagineArgs {
     /// Clip imagined velocities to the observation space (±10), as the env does.
     #[arg(long)]
     pub clip_obs: bool,
+    /// Reverse rollouts: continue one step past an unhealthy predicted earlier state and store
+    /// it as a terminal row (CDG's rollouts; `imagine.terminal_step` in the config).
+    #[arg(long)]
+    pub terminal_step: bool,
+    /// Reverse rollouts start from a sampled row's s instead of its s′ (CDG's rollouts;
+    /// `imagine.reverse_start = "state"` in the config).
+    #[arg(long)]
+    pub reverse_from_state: bool,
     #[command(flatten)]
     pub stage: StageArgs,
 }
@@ -311,6 +319,10 @@ pub struct TrainArgs {
     /// Episodes per evaluation.
     #[arg(value_parser = count, allow_hyphen_values = true, long, default_value_t = 10)]
     pub eval_episodes: usize,
+    /// After training, evaluate the best evaluation's checkpoint again with this many fresh
+    /// episodes (`reported_normalized_score`; CDG's ROMI/CARI/FOMI score).
+    #[arg(value_parser = count, allow_hyphen_values = true, long)]
+    pub reevaluate_best: Option<usize>,
     /// Imagined rows per batch of 100 (0 = real only).
     #[arg(value_parser = imagined, allow_hyphen_values = true, long, default_value_t = 10)]
     pub imagined_per_batch: usize,
@@ -741,6 +753,11 @@ pub struct CellArgs {
     /// (`--set learner.iql.expectile=0.8`). Same as `--set train.learner="NAME"`.
     #[arg(long, value_enum)]
     pub learner: Option<Algo>,
+    /// Fidelity preset (a file under pipelines/fidelity/): `paper-text` (the setting as the
+    /// paper's text describes it; the default) or `cdg` (what the paper's code, YanasGH/CDG,
+    /// does). A preset other than paper-text keeps the method's stages in `<method>+<preset>/`.
+    #[arg(long)]
+    pub fidelity: Option<String>,
 }
 
 #[derive(Args, Debug)]
@@ -774,6 +791,7 @@ pub fn request(c: &CellArgs) -> ConfigRequest {
         profile: c.profile.clone(),
         method: c.method.clone(),
         seed: c.seed,
+        fidelity: c.fidelity.clone(),
         overrides: c
             .learner
             .map(|l| format!("train.learner={:?}", l.as_str()))

@@ -239,6 +239,13 @@ fn pipeline(a: PipelineArgs) -> Result<()> {
         ))
         .into());
     }
+    if a.results.is_some() && cfg.fidelity != cari::pipeline::config::PAPER_TEXT {
+        return Err(cari::Error::Invalid(format!(
+            "--results with --fidelity {}: records and the report cover paper-text cells only so far (issue 28)",
+            cfg.fidelity
+        ))
+        .into());
+    }
     let train = dir.join(cfg.method_dir()).join(cfg.train_dir_name());
     if let Ok(m) = cari::pipeline::read_manifest(&train.join(cari::pipeline::MANIFEST)) {
         println!(
@@ -252,6 +259,14 @@ fn pipeline(a: PipelineArgs) -> Result<()> {
             m.metrics["best_normalized_score"].as_f64().unwrap_or(f64::NAN),
             train.join("curve.csv").display()
         );
+        if let Some(r) = m.metrics["reported_normalized_score"].as_f64() {
+            println!(
+                "  as {} reports it: {r:.2} (the best evaluation's checkpoint, step {}, re-evaluated over {} episodes)",
+                if cfg.fidelity == cari::pipeline::config::PAPER_TEXT { "CDG" } else { cfg.fidelity.as_str() },
+                m.metrics["reported_step"],
+                m.metrics["reported_episodes"]
+            );
+        }
         if let Some(about) = &cfg.profile_about {
             println!("profile `{}`: {about}", cfg.profile);
         }
@@ -462,6 +477,8 @@ fn imagine(a: ImagineArgs) -> Result<()> {
         target_rows: a.rows.expect("clap requires --rows without --noise-scale"),
         weighted_starts: !a.uniform_starts,
         clip_obs: a.clip_obs,
+        terminal_step: a.terminal_step,
+        reverse_from_state: a.reverse_from_state,
     };
     let mut inputs = vec![("data".to_string(), a.data.clone()), ("model".to_string(), model.clone())];
     if let Some(p) = &policy {
@@ -510,7 +527,12 @@ fn train(a: TrainArgs) -> Result<()> {
         weighted_real: a.weighted_real,
         ..Default::default()
     };
-    let budget = cari::pipeline::stages::TrainBudget { steps: a.steps, eval_every, eval_episodes: a.eval_episodes };
+    let budget = cari::pipeline::stages::TrainBudget {
+        steps: a.steps,
+        eval_every,
+        eval_episodes: a.eval_episodes,
+        reevaluate_best: a.reevaluate_best,
+    };
     let stage = a.stage.stage(
         "train",
         vec![("data".into(), a.data.clone())],
@@ -549,8 +571,11 @@ fn train(a: TrainArgs) -> Result<()> {
         }
     })?;
     print_outcome(&a.stage.out, outcome, |m| {
+        let reported = m.metrics["reported_normalized_score"]
+            .as_f64()
+            .map_or(String::new(), |r| format!(", best checkpoint re-evaluated {r:.2}"));
         format!(
-            "final normalized score {:.2}, best {:.2} ({} steps, {:.1} steps/s)",
+            "final normalized score {:.2}, best {:.2}{reported} ({} steps, {:.1} steps/s)",
             m.metrics["final_normalized_score"].as_f64().unwrap_or(f64::NAN),
             m.metrics["best_normalized_score"].as_f64().unwrap_or(f64::NAN),
             a.steps,
@@ -748,6 +773,20 @@ fn predict(a: PredictArgs) -> Result<()> {
 fn status(a: CellArgs) -> Result<()> {
     let (cfg, _) = resolve(&request(&a))?;
     println!("{}", graph::cell_dir(&cfg).display());
+    if cfg.fidelity != cari::pipeline::config::PAPER_TEXT {
+        println!(
+            "  fidelity {}: the method's stages in {}/; against paper-text it sets",
+            cfg.fidelity,
+            cfg.method_dir()
+        );
+        let changes = cari::pipeline::config::fidelity_changes(&request(&a))?;
+        if changes.is_empty() {
+            println!("    nothing for {} yet (its settings are paper-text's)", cfg.method);
+        }
+        for line in changes {
+            println!("    {line}");
+        }
+    }
     for (name, st, waits) in graph::status(&cfg)? {
         let line = match st {
             Status::UpToDate if waits.is_empty() => "up to date".to_string(),
