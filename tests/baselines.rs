@@ -15,6 +15,9 @@ fn run(t: &TestEnv, method: &str) -> String {
         method,
         "--config-dir",
         cfg.to_str().unwrap(),
+        // cdg changes none of these three yet (issue 28, items 6 and 7): their plain stage dirs.
+        "--fidelity",
+        "paper-text",
         "--set",
         "data.target_rows=3000",
         "--set",

@@ -224,11 +224,12 @@ fn fidelity_presets_are_config_layers_with_their_own_identity() {
     assert!(line(&me, "fit-model-reverse-context-first").contains("mix-first"), "{me}");
     assert!(line(&me, "imagine").contains("after convert-target,"), "rollouts start from the target set:\n{me}");
     assert!(line(&me, "train").contains("convert-target"), "{me}");
-    // paper-text: today's cells, plain paths, the mix everywhere.
-    let plain = status(&["--env", "walker2d-medium-expert", "--method", "cari"]);
+    // cdg is the default preset.
+    assert_eq!(me, status(&["--env", "walker2d-medium-expert", "--method", "cari"]));
+    // paper-text: the base layers alone, plain paths, the mix everywhere.
+    let plain = status(&["--env", "walker2d-medium-expert", "--method", "cari", "--fidelity", "paper-text"]);
     assert!(!plain.contains("fidelity") && !plain.contains("-first"), "{plain}");
     assert!(line(&plain, "imagine").contains("after mix,"), "{plain}");
-    assert_eq!(plain, status(&["--env", "walker2d-medium-expert", "--method", "cari", "--fidelity", "paper-text"]));
     // Outside medium-expert the mix is the same under both presets; CABI has no CDG switch yet.
     let hm = status(&["--env", "hopper-medium", "--method", "romi", "--fidelity", "cdg"]);
     assert!(line(&hm, "mix").contains("convert-target") && !hm.contains("-first"), "{hm}");

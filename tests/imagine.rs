@@ -210,6 +210,7 @@ fn check_train(t: &TestEnv, method: &str) {
 
 #[test]
 fn smoke_pipeline_for_each_method() {
+    // The paper-text graph (the mix feeds BCQ and the rollouts): its row counts are asserted.
     let t = TestEnv::new();
     let cfg = root().join("pipelines");
     for m in ["romi", "cari", "fomi"] {
@@ -221,6 +222,8 @@ fn smoke_pipeline_for_each_method() {
             m,
             "--config-dir",
             cfg.to_str().unwrap(),
+            "--fidelity",
+            "paper-text",
             "--set",
             "data.target_rows=3000",
             "--set",
@@ -245,6 +248,8 @@ fn smoke_pipeline_for_each_method() {
         "bcq",
         "--config-dir",
         cfg.to_str().unwrap(),
+        "--fidelity",
+        "paper-text",
         "--set",
         "data.target_rows=3000",
         "--set",
@@ -260,6 +265,8 @@ fn smoke_pipeline_for_each_method() {
         "cari",
         "--config-dir",
         cfg.to_str().unwrap(),
+        "--fidelity",
+        "paper-text",
         "--set",
         "data.target_rows=3000",
         "--set",
@@ -276,6 +283,8 @@ fn smoke_pipeline_for_each_method() {
         "cari",
         "--config-dir",
         cfg.to_str().unwrap(),
+        "--fidelity",
+        "paper-text",
         "--set",
         "data.target_rows=3000",
         "--set",

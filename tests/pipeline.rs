@@ -15,6 +15,10 @@ fn cell(extra: &[&str]) -> Vec<String> {
         "smoke".into(),
         "--config-dir".into(),
         cfg.to_string_lossy().into_owned(),
+        // The stage contract on the paper-text graph (11 stages for cari); the cdg preset's
+        // switches have tests of their own (tests/config.rs, tests/imagine.rs, tests/study.rs).
+        "--fidelity".into(),
+        "paper-text".into(),
         "--set".into(),
         "data.target_rows=4000".into(),
         "--set".into(),

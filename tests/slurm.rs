@@ -85,6 +85,8 @@ fn study_args(cfg: &str) -> Vec<String> {
         "bcq",
         "--jobs",
         "1",
+        "--fidelity",
+        "paper-text",
         "--config-dir",
         cfg,
         "--set",

@@ -28,6 +28,9 @@ fn study_then_report_with_tables_plots_and_the_horizon_ablation() {
         cfg,
     ];
     args.extend(small);
+    // The cells below run the paper-text preset (plain dirs); the default, cdg, comes last.
+    let mut args_cdg = args.clone();
+    args.extend(["--fidelity", "paper-text"]);
     // `--plan` runs nothing and says what is left.
     let mut plan_args = args.clone();
     plan_args.push("--plan");
@@ -52,6 +55,8 @@ fn study_then_report_with_tables_plots_and_the_horizon_ablation() {
             "romi",
             "--config-dir",
             cfg,
+            "--fidelity",
+            "paper-text",
             "--set",
             &set_h,
             "--set",
@@ -211,11 +216,49 @@ fn study_then_report_with_tables_plots_and_the_horizon_ablation() {
     assert!(out.contains("(2 superseded)"), "{out}");
     let md = std::fs::read_to_string(t.path("report/table1.md")).unwrap();
     let section = md.split("## Superseded cells").nth(1).unwrap_or_default();
-    assert!(section.contains("| hopper-medium | cari | 0 |") && section.contains("older `real`"), "{md}");
+    assert!(section.contains("| hopper-medium | cari | paper-text | 0 |") && section.contains("older `real`"), "{md}");
     let table = md.split("## Superseded cells").next().unwrap_or_default();
     assert!(table.contains("[n=1]") && !table.contains("(46.3 ± 0.9)"), "only bcq seed 1 is left:\n{md}");
     let q = t.py_code(
         "import polars as pl; d = pl.read_csv('report/cells.csv').filter(pl.col('tag').is_null()); print(sorted(zip(d['method'], d['seed'], d['stale'])), (d['final_episode_length'] >= 1).all())",
     );
     assert!(q.contains("[('bcq', 0, True), ('bcq', 1, False), ('cari', 0, True)] True"), "{q}");
+
+    // The default preset, cdg, beside them: its cells keep their stages in `<method>+cdg/` and
+    // their records apart, and the report gives each preset its section, headed by the score
+    // as the paper reports it (CDG's CARI: the best checkpoint re-evaluated). The data stages
+    // go back to the study's rows, so the paper-text cells are current again and shared.
+    let m = args_cdg.iter().position(|a| *a == "bcq,cari").unwrap();
+    args_cdg[m] = "cari";
+    let mut plan_cdg = args_cdg.clone();
+    plan_cdg.push("--plan");
+    let plan = t.ok(&plan_cdg);
+    assert!(plan.contains("(smoke, preset cdg): 1 variants x 1 methods x 1 seeds = 1 cells, 0 up to date"), "{plan}");
+    let out = t.ok(&args_cdg);
+    assert!(out.contains("study: 1 cells (0 failed)"), "{out}");
+    assert!(t.path("data/runs/hopper-medium/smoke/seed0/cari+cdg/pipeline.log").is_file());
+    let r: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(t.path("results/smoke/hopper-medium/seed0/cari+cdg/record.json")).unwrap(),
+    )
+    .unwrap();
+    assert!(r["method_dir"] == "cari+cdg" && r["reported_score"].is_number(), "{r}");
+    assert!(t.ok(&plan_cdg).contains("1 cells, 1 up to date"));
+    let md = std::fs::read_to_string(t.path("report/table1.md")).unwrap();
+    let (cdg_part, text_part) = md.split_once("## Preset `paper-text`").unwrap_or_default();
+    assert!(cdg_part.contains("## Preset `cdg`") && cdg_part.contains("### As the paper reports (headline)"), "{md}");
+    assert!(cdg_part.contains("cari: its best evaluation's checkpoint re-evaluated with fresh episodes"), "{md}");
+    assert!(!text_part.contains("As the paper reports (headline)") && text_part.contains("| bcq | cari |"), "{md}");
+    let q = t.py_code(
+        "import polars as pl; c = pl.read_csv('report/cells.csv').filter(pl.col('tag').is_null()); t = pl.read_csv('report/table1.csv'); print(sorted(zip(c['fidelity'], c['method'], c['seed'], c['stale'], c['reported_score'].is_not_null())), sorted(zip(t['fidelity'], t['method'], t['reported_rule'])))",
+    );
+    assert!(
+        q.contains(
+            "[('cdg', 'cari', 0, False, True), ('paper-text', 'bcq', 0, False, False), ('paper-text', 'bcq', 1, False, False), ('paper-text', 'cari', 0, False, False)] [('cdg', 'cari', 'best-reevaluated'), ('paper-text', 'bcq', 'final'), ('paper-text', 'cari', 'final')]"
+        ),
+        "{q}"
+    );
+    for f in ["report/table1+cdg.png", "report/curves/hopper-medium+cdg.png", "report/curves/hopper-medium.png"] {
+        let b = std::fs::read(t.path(f)).unwrap_or_default();
+        assert!(b.starts_with(b"\x89PNG") && b.len() > 5000, "{f}: not a PNG with content ({} bytes)", b.len());
+    }
 }

@@ -473,6 +473,11 @@ pub struct PipelineConfig {
 /// The fidelity preset of today's setting (the paper's text), whose cells keep plain paths.
 pub const PAPER_TEXT: &str = "paper-text";
 
+/// The preset `cari pipeline`, `status` and `study` use when none is named: the protocol of
+/// the paper's code, which produced its Table 1 (issue 28). A [`ConfigRequest`] without one
+/// resolves to [`PAPER_TEXT`], the base layers alone.
+pub const DEFAULT_FIDELITY: &str = "cdg";
+
 fn paper_text() -> String {
     PAPER_TEXT.into()
 }

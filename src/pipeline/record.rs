@@ -47,7 +47,8 @@ pub struct Record {
     pub profile: String,
     /// `<env>-<level>`.
     pub variant: String,
-    /// The method's dir in the cell: `cari`, or `cari@h3` for a tagged run.
+    /// The method's dir in the cell: `cari`, `cari+cdg` under a fidelity preset, `cari@h3`
+    /// for a tagged run (see [`MethodDir`]).
     pub method_dir: String,
     /// Seed.
     pub seed: u64,
@@ -60,6 +61,10 @@ pub struct Record {
     pub last_score: f64,
     /// Best normalized score over the evaluations.
     pub best_score: f64,
+    /// The best evaluation's checkpoint re-evaluated with fresh episodes, for a cell whose
+    /// config reports that way (`train.report = "best-reevaluated"`: CDG's ROMI, CARI, FOMI).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub reported_score: Option<f64>,
     /// Mean episode length at the last evaluation, when the curve has it.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub final_length: Option<f64>,
@@ -80,14 +85,42 @@ pub struct Record {
     pub imported: Option<String>,
 }
 
+/// The parts of a method's stage dir name, `<method>[+<fidelity>][@<tag>]`
+/// ([`PipelineConfig::method_dir`] writes it).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct MethodDir<'a> {
+    /// `cari`.
+    pub method: &'a str,
+    /// The fidelity preset: `paper-text` where the name has none.
+    pub fidelity: &'a str,
+    /// The run tag (`cari@h3` → `h3`).
+    pub tag: Option<&'a str>,
+}
+
+impl<'a> MethodDir<'a> {
+    /// Splits a method dir name.
+    pub fn parse(name: &'a str) -> MethodDir<'a> {
+        let (head, tag) = match name.split_once('@') {
+            Some((h, t)) => (h, Some(t)),
+            None => (name, None),
+        };
+        let (method, fidelity) = head.split_once('+').unwrap_or((head, super::config::PAPER_TEXT));
+        MethodDir { method, fidelity, tag }
+    }
+}
+
 impl Record {
-    /// The method, without a run tag.
+    /// The method, without its preset or run tag.
     pub fn method(&self) -> &str {
-        self.method_dir.split_once('@').map_or(self.method_dir.as_str(), |(m, _)| m)
+        MethodDir::parse(&self.method_dir).method
+    }
+    /// The fidelity preset the cell ran under.
+    pub fn fidelity(&self) -> &str {
+        MethodDir::parse(&self.method_dir).fidelity
     }
     /// The run tag (`cari@h3` → `h3`), if any.
     pub fn tag(&self) -> Option<&str> {
-        self.method_dir.split_once('@').map(|(_, t)| t)
+        MethodDir::parse(&self.method_dir).tag
     }
 }
 
@@ -108,6 +141,9 @@ pub(crate) struct Scores {
     pub final_score: f64,
     /// The manifest's `best_normalized_score`.
     pub best_score: f64,
+    /// The manifest's `reported_normalized_score`, where the cell re-evaluated its best
+    /// checkpoint.
+    pub reported_score: Option<f64>,
     /// Mean of the last [`LAST_EVALS`] evaluations.
     pub last_score: f64,
     /// NaN when the curve has no `length_mean`.
@@ -123,6 +159,7 @@ pub(crate) fn scores(train: &Manifest, curve_text: &str) -> Scores {
     Scores {
         final_score: num("final_normalized_score"),
         best_score: num("best_normalized_score"),
+        reported_score: train.metrics.get("reported_normalized_score").and_then(|v| v.as_f64()),
         last_score: last_mean(&curve),
         final_length: curve_column(curve_text, "length_mean").last().map_or(f64::NAN, |x| x.1),
         curve,
@@ -201,6 +238,7 @@ pub fn write(
         final_score: sc.final_score,
         last_score: sc.last_score,
         best_score: sc.best_score,
+        reported_score: sc.reported_score,
         final_length: sc.final_length.is_finite().then_some(sc.final_length),
         wall_s: stages.iter().map(|(_, m)| m.wall_s).sum(),
         cpu_s: stages.iter().map(|(_, m)| m.cpu_s).sum(),
@@ -218,7 +256,10 @@ pub fn write(
             .collect(),
         imported: None,
     };
-    for (what, v) in [("final", rec.final_score), ("last", rec.last_score), ("best", rec.best_score)] {
+    let reported = rec.reported_score.unwrap_or(0.0);
+    for (what, v) in
+        [("final", rec.final_score), ("last", rec.last_score), ("best", rec.best_score), ("reported", reported)]
+    {
         if !v.is_finite() {
             return Err(Error::Invalid(format!("{}: no finite {what} score to record ({v})", train.display())));
         }
@@ -430,6 +471,15 @@ mod tests {
     }
 
     #[test]
+    fn a_method_dir_names_method_preset_and_tag() {
+        let p = MethodDir::parse;
+        assert_eq!(p("cari"), MethodDir { method: "cari", fidelity: "paper-text", tag: None });
+        assert_eq!(p("cari+cdg"), MethodDir { method: "cari", fidelity: "cdg", tag: None });
+        assert_eq!(p("romi@h3"), MethodDir { method: "romi", fidelity: "paper-text", tag: Some("h3") });
+        assert_eq!(p("romi+cdg@h3"), MethodDir { method: "romi", fidelity: "cdg", tag: Some("h3") });
+    }
+
+    #[test]
     fn chain_hashes_come_from_the_recorded_stage_that_made_the_path() {
         let seed_dir = PathBuf::from("data/runs/hopper-medium/local/seed0");
         let rec = Record {
@@ -442,6 +492,7 @@ mod tests {
             final_score: 1.0,
             last_score: 1.0,
             best_score: 1.0,
+            reported_score: None,
             final_length: None,
             wall_s: 2.0,
             cpu_s: 2.0,

@@ -36,6 +36,8 @@ pub struct StudyPlan {
     /// Where finished cells are recorded (`results/`, see [`super::record`]); `None` records
     /// nothing and skips nothing on a record's account.
     pub results: Option<PathBuf>,
+    /// Fidelity preset of every cell (`None`: paper-text, the base layers alone).
+    pub fidelity: Option<String>,
 }
 
 impl StudyPlan {
@@ -48,7 +50,7 @@ impl StudyPlan {
             method: method.to_string(),
             seed,
             overrides: self.overrides.clone(),
-            fidelity: None,
+            fidelity: self.fidelity.clone(),
         };
         Ok(resolve(&req)?.0)
     }
@@ -71,6 +73,14 @@ impl StudyPlan {
             )));
         }
         Ok(())
+    }
+
+    /// The stage dir name of `method`'s cells (`cari`, `cari+cdg`), for their logs.
+    fn method_dir(&self, method: &str) -> String {
+        match self.fidelity.as_deref() {
+            Some(f) if f != super::config::PAPER_TEXT => format!("{method}+{f}"),
+            _ => method.to_string(),
+        }
     }
 
     /// The record standing in for a cell whose train stage is not in the runs dir: a current
@@ -147,10 +157,12 @@ pub fn run(plan: &StudyPlan, runs_dir: &Path) -> Result<Vec<CellOutcome>> {
                     let g = next.fetch_add(1, Ordering::SeqCst);
                     let Some((variant, seed)) = groups.get(g) else { break };
                     for m in &plan.methods {
-                        let dir = runs_dir.join(variant).join(&plan.profile).join(format!("seed{seed}")).join(m);
-                        let log = dir.join("pipeline.log");
-                        let cell_name = format!("{variant}/{m}/seed{seed}");
                         let cfg = plan.cell_config(variant, m, *seed).ok();
+                        let method_dir = cfg.as_ref().map_or_else(|| plan.method_dir(m), |c| c.method_dir());
+                        let dir =
+                            runs_dir.join(variant).join(&plan.profile).join(format!("seed{seed}")).join(&method_dir);
+                        let log = dir.join("pipeline.log");
+                        let cell_name = format!("{variant}/{method_dir}/seed{seed}");
                         if let Some((rdir, v)) = cfg.as_ref().and_then(|c| plan.standing_record(c)) {
                             let mut d = done.lock().expect("lock");
                             let k = d.len() + 1;
@@ -171,6 +183,9 @@ pub fn run(plan: &StudyPlan, runs_dir: &Path) -> Result<Vec<CellOutcome>> {
                             .arg("--config-dir")
                             .arg(&plan.config_dir)
                             .env("NO_COLOR", "1");
+                        if let Some(f) = &plan.fidelity {
+                            cmd.args(["--fidelity", f]);
+                        }
                         for o in &plan.overrides {
                             cmd.args(["--set", o]);
                         }
@@ -276,6 +291,8 @@ pub fn slurm_script(plan: &StudyPlan, exe: &Path, workdir: &Path, runs_dir: &Pat
     let record: String =
         plan.results.as_ref().map(|r| format!(" --results {}", q(&r.display().to_string()))).unwrap_or_default();
     let profile = q(&plan.profile);
+    let fidelity = plan.fidelity.as_deref().map(|f| format!(" --fidelity {}", q(f))).unwrap_or_default();
+    let method_suffix = q(&plan.method_dir(""));
     format!(
         r#"#!/bin/bash
 #SBATCH --job-name=cari-{name}
@@ -296,10 +313,10 @@ METHODS=({methods})
 read -r VARIANT SEED <<< "${{TASKS[${{SLURM_ARRAY_TASK_ID:?run under sbatch or set SLURM_ARRAY_TASK_ID}}]}}"
 status=0
 for M in "${{METHODS[@]}}"; do
-  dir={runs}/"$VARIANT"/{profile}/seed"$SEED"/"$M"
+  dir={runs}/"$VARIANT"/{profile}/seed"$SEED"/"$M"{method_suffix}
   mkdir -p "$dir"
   echo "---- slurm task ${{SLURM_ARRAY_TASK_ID}}: $VARIANT/$M/seed$SEED ----" >> "$dir/pipeline.log"
-  if {exe} --threads {threads} pipeline --env "$VARIANT" --method "$M" --profile {profile} --seed "$SEED" --config-dir {config}{sets}{record} >> "$dir/pipeline.log" 2>&1; then
+  if {exe} --threads {threads} pipeline --env "$VARIANT" --method "$M" --profile {profile} --seed "$SEED" --config-dir {config}{fidelity}{sets}{record} >> "$dir/pipeline.log" 2>&1; then
     echo "done: $VARIANT/$M/seed$SEED"
   else
     echo "failed: $VARIANT/$M/seed$SEED (log: $dir/pipeline.log)"; status=1
@@ -377,8 +394,9 @@ pub fn plan_text(cells: &[CellPlan], plan: &StudyPlan) -> String {
     let done = cells.iter().filter(|c| c.pending.is_empty()).count();
     let _ = writeln!(
         out,
-        "study plan ({}): {} variants x {} methods x {} seeds = {} cells, {done} up to date{}",
+        "study plan ({}, preset {}): {} variants x {} methods x {} seeds = {} cells, {done} up to date{}",
         plan.profile,
+        plan.fidelity.as_deref().unwrap_or(super::config::PAPER_TEXT),
         plan.variants.len(),
         plan.methods.len(),
         plan.seeds.len(),
@@ -728,6 +746,7 @@ mod tests {
             jobs: 2,
             threads: 1,
             results: None,
+            fidelity: None,
         };
         let stage =
             |rel: &str, est: Option<f64>| PendingStage { rel: rel.into(), why: "no output yet".into(), est_cpu_s: est };

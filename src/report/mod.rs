@@ -7,7 +7,8 @@
 pub mod plot;
 
 use crate::error::{Error, IoContext, Result};
-use crate::pipeline::record::{self, Record, chain as upstream};
+use crate::pipeline::config::PAPER_TEXT;
+use crate::pipeline::record::{self, MethodDir, Record, chain as upstream};
 use crate::pipeline::{MANIFEST, Manifest};
 use serde::Serialize;
 use std::collections::{BTreeMap, BTreeSet};
@@ -93,8 +94,10 @@ use crate::pipeline::record::{curve_column, scores};
 pub struct Cell {
     /// `<env>-<level>`.
     pub variant: String,
-    /// Method (the method dir without its `@tag`).
+    /// Method (the method dir without its preset and `@tag`).
     pub method: String,
+    /// The fidelity preset it ran under (`paper-text`, `cdg`).
+    pub fidelity: String,
     /// Run tag (`cari@h3` → `h3`), if any.
     pub tag: Option<String>,
     /// Seed.
@@ -103,6 +106,9 @@ pub struct Cell {
     pub final_score: f64,
     /// Best normalized score over the evaluations (optimistic, as CDG reports).
     pub best_score: f64,
+    /// The best evaluation's checkpoint re-evaluated with fresh episodes, where the cell's
+    /// config reports that way (`train.report = "best-reevaluated"`).
+    pub reported_score: Option<f64>,
     /// Mean normalized score of the last [`LAST_EVALS`] evaluations: steadier than the final
     /// one, whose 20 episodes swing by tens of points between neighbouring evaluations.
     pub last_score: f64,
@@ -149,10 +155,12 @@ impl Cell {
         Cell {
             variant: r.variant.clone(),
             method: r.method().to_string(),
+            fidelity: r.fidelity().to_string(),
             tag: r.tag().map(str::to_string),
             seed: r.seed,
             final_score: r.final_score,
             best_score: r.best_score,
+            reported_score: r.reported_score,
             last_score: r.last_score,
             stages,
             curve: curve_column(&curve_text, "normalized_score"),
@@ -172,6 +180,11 @@ impl Cell {
     pub fn cpu_s(&self) -> f64 {
         self.stages.iter().map(|s| s.cpu_s).sum()
     }
+    /// Its score as the paper reports it: the re-evaluated best checkpoint where the cell's
+    /// config asks for one, else the final evaluation.
+    pub fn reported(&self) -> f64 {
+        self.reported_score.unwrap_or(self.final_score)
+    }
 }
 
 /// Every finished cell of `profile`: those under `runs`, then the `results/` records of the
@@ -183,7 +196,13 @@ pub fn collect_all(runs: &Path, results: &Path, profile: &str) -> Result<Vec<Cel
     let mut cells = if runs.is_dir() || recs.is_empty() { collect(runs, profile)? } else { Vec::new() };
     for (dir, r) in &recs {
         let c = Cell::from_record(dir, r, &mut external);
-        let same = |x: &Cell| x.variant == c.variant && x.method == c.method && x.tag == c.tag && x.seed == c.seed;
+        let same = |x: &Cell| {
+            x.variant == c.variant
+                && x.method == c.method
+                && x.fidelity == c.fidelity
+                && x.tag == c.tag
+                && x.seed == c.seed
+        };
         if !cells.iter().any(same) {
             cells.push(c);
         }
@@ -219,11 +238,7 @@ pub fn collect(runs: &Path, profile: &str) -> Result<Vec<Cell>> {
                 if !train.join(MANIFEST).is_file() {
                     continue;
                 }
-                let name = mdir.file_name().and_then(|n| n.to_str()).unwrap_or_default();
-                let (method, tag) = match name.split_once('@') {
-                    Some((m, t)) => (m.to_string(), Some(t.to_string())),
-                    None => (name.to_string(), None),
-                };
+                let name = MethodDir::parse(mdir.file_name().and_then(|n| n.to_str()).unwrap_or_default());
                 let chain = upstream(&train)?;
                 let curve_text = std::fs::read_to_string(train.join("curve.csv")).unwrap_or_default();
                 let sc = scores(&chain[0].1, &curve_text);
@@ -237,11 +252,13 @@ pub fn collect(runs: &Path, profile: &str) -> Result<Vec<Cell>> {
                     .collect();
                 cells.push(Cell {
                     variant: variant.clone(),
-                    method,
-                    tag,
+                    method: name.method.to_string(),
+                    fidelity: name.fidelity.to_string(),
+                    tag: name.tag.map(str::to_string),
                     seed,
                     final_score: sc.final_score,
                     best_score: sc.best_score,
+                    reported_score: sc.reported_score,
                     last_score: sc.last_score,
                     stages,
                     curve: sc.curve,
@@ -268,12 +285,21 @@ pub fn mean_std(v: &[f64]) -> (f64, f64) {
 /// One row of `table1.csv`.
 #[derive(Debug, Clone, Serialize)]
 pub struct Row {
+    /// Fidelity preset.
+    pub fidelity: String,
     /// Variant.
     pub variant: String,
     /// Method.
     pub method: String,
     /// Seeds found.
     pub seeds: usize,
+    /// Mean of the cells' score as the paper reports it ([`Cell::reported`]).
+    pub reported_mean: f64,
+    /// Its std.
+    pub reported_std: f64,
+    /// Whether that is the re-evaluated best checkpoint (every cell of the row has one) rather
+    /// than the final evaluation.
+    pub reported_best: bool,
     /// Final score mean.
     pub final_mean: f64,
     /// Final score std.
@@ -296,23 +322,55 @@ pub struct Row {
     pub cpu_s: f64,
 }
 
-/// Aggregates untagged cells into Table 1 rows (variant and method order of the paper).
+/// The fidelity presets of `cells` in report order: `cdg` (the default) first, `paper-text`
+/// next, any other after them by name.
+pub fn presets(cells: &[Cell]) -> Vec<String> {
+    let rank = |f: &str| match f {
+        "cdg" => 0,
+        PAPER_TEXT => 1,
+        _ => 2,
+    };
+    let mut v: Vec<String> = cells.iter().map(|c| c.fidelity.clone()).collect::<BTreeSet<_>>().into_iter().collect();
+    v.sort_by(|a, b| rank(a).cmp(&rank(b)).then_with(|| a.cmp(b)));
+    v
+}
+
+/// What a preset is, for the report's section heading.
+fn preset_about(f: &str) -> String {
+    match f {
+        "cdg" => {
+            "the protocol of the paper's code (YanasGH/CDG; `pipelines/fidelity/cdg.toml` cites each switch)".into()
+        }
+        PAPER_TEXT => "the setting as the paper's text describes it (`pipelines/fidelity/paper-text.toml`)".into(),
+        _ => format!("`pipelines/fidelity/{f}.toml`"),
+    }
+}
+
+/// Aggregates untagged cells into Table 1 rows (preset, then the paper's variant and method
+/// order).
 pub fn table(cells: &[Cell]) -> Vec<Row> {
-    let mut groups: BTreeMap<(usize, usize, String, String), Vec<&Cell>> = BTreeMap::new();
+    let order = presets(cells);
+    let mut groups: BTreeMap<(usize, usize, usize, String, String), Vec<&Cell>> = BTreeMap::new();
     for c in cells.iter().filter(|c| c.tag.is_none()) {
+        let fi = order.iter().position(|f| *f == c.fidelity).unwrap_or(order.len());
         let vi = VARIANTS.iter().position(|v| *v == c.variant).unwrap_or(VARIANTS.len());
         let mi = METHODS.iter().position(|m| *m == c.method).unwrap_or(METHODS.len());
-        groups.entry((vi, mi, c.variant.clone(), c.method.clone())).or_default().push(c);
+        groups.entry((fi, vi, mi, c.variant.clone(), c.method.clone())).or_default().push(c);
     }
     groups
         .into_iter()
-        .map(|((_, _, variant, method), cs)| {
+        .map(|((_, _, _, variant, method), cs)| {
+            let (rm, rs) = mean_std(&cs.iter().map(|c| c.reported()).collect::<Vec<_>>());
             let (fm, fs) = mean_std(&cs.iter().map(|c| c.final_score).collect::<Vec<_>>());
             let (bm, bs) = mean_std(&cs.iter().map(|c| c.best_score).collect::<Vec<_>>());
             let (lm, ls) = mean_std(&cs.iter().map(|c| c.last_score).collect::<Vec<_>>());
             let paper = paper_score(&variant, &method);
             Row {
+                fidelity: cs[0].fidelity.clone(),
                 seeds: cs.len(),
+                reported_mean: rm,
+                reported_std: rs,
+                reported_best: cs.iter().all(|c| c.reported_score.is_some()),
                 final_mean: fm,
                 final_std: fs,
                 best_mean: bm,
@@ -368,18 +426,6 @@ pub fn write(all: &[Cell], profile: &str, out: &Path) -> Result<Vec<Row>> {
         };
         return Err(Error::Invalid(format!("no finished cells for profile `{profile}`{why}")));
     }
-    let methods: Vec<&str> =
-        METHODS.iter().copied().filter(|m| rows.iter().any(|r| r.method == *m)).collect::<Vec<_>>();
-    let variants: Vec<String> = {
-        let mut v: Vec<String> = Vec::new();
-        for r in &rows {
-            if !v.contains(&r.variant) {
-                v.push(r.variant.clone());
-            }
-        }
-        v
-    };
-    let get = |v: &str, m: &str| rows.iter().find(|r| r.variant == v && r.method == m);
     let mut md = String::new();
     let seeds: BTreeSet<u64> = cells.iter().map(|c| c.seed).collect();
     let _ = writeln!(md, "# Table 1 — profile `{profile}`\n");
@@ -395,14 +441,169 @@ pub fn write(all: &[Cell], profile: &str, out: &Path) -> Result<Vec<Row>> {
     if !sources.is_empty() {
         let _ = writeln!(md, "{sources}");
     }
+    for f in presets(cells) {
+        let of_f: Vec<Cell> = cells.iter().filter(|c| c.fidelity == f).cloned().collect();
+        let rows_f: Vec<Row> = rows.iter().filter(|r| r.fidelity == f).cloned().collect();
+        preset_section(&mut md, &f, &of_f, &rows_f, out)?;
+    }
+    if !stale.is_empty() {
+        let _ = writeln!(
+            md,
+            "## Superseded cells (not in the tables)\n\nA stage of each of these read an input that was rebuilt \
+             after it ran, so its numbers describe data or models that no longer exist; rerunning the study \
+             (`cari study`, `make table`) replaces them.\n\n| variant | method | preset | seed | final | best | why |\n\
+             |---|---|---|---|---|---|---|"
+        );
+        for c in &stale {
+            let m = c.tag.as_ref().map_or(c.method.clone(), |t| format!("{}@{t}", c.method));
+            let why = c.stale.as_deref().unwrap_or_default();
+            let _ = writeln!(
+                md,
+                "| {} | {m} | {} | {} | {:.1} | {:.1} | {why} |",
+                c.variant, c.fidelity, c.seed, c.final_score, c.best_score
+            );
+        }
+        let _ = writeln!(md);
+    }
+    let mut by_stage: BTreeMap<String, Vec<(f64, f64)>> = BTreeMap::new();
+    let mut seen = BTreeSet::new();
+    for c in cells {
+        for s in &c.stages {
+            // Shared stages appear in several cells: count each stage dir once.
+            if seen.insert((c.variant.clone(), c.seed, s.stage.clone())) {
+                let kind = s.stage.rsplit('/').next().unwrap_or(&s.stage).to_string();
+                by_stage.entry(kind).or_default().push((s.wall_s, s.cpu_s));
+            }
+        }
+    }
+    let _ = writeln!(md, "## Time per stage kind (mean over every run of it, all presets)\n");
+    let _ = writeln!(md, "| stage | runs | wall s | CPU s |\n|---|---|---|---|");
+    let (mut tw, mut tc) = (0.0, 0.0);
+    for (k, v) in &by_stage {
+        let w = v.iter().map(|x| x.0).sum::<f64>();
+        let c = v.iter().map(|x| x.1).sum::<f64>();
+        tw += w;
+        tc += c;
+        let _ = writeln!(md, "| {k} | {} | {:.1} | {:.1} |", v.len(), w / v.len() as f64, c / v.len() as f64);
+    }
+    let _ = writeln!(md, "\nTotal over distinct stages: {tw:.0} s wall, {tc:.0} s CPU.");
+    let p = out.join("table1.md");
+    crate::data::parquet::atomic_write(&p, |tmp| std::fs::write(tmp, md.as_bytes()).at(tmp))?;
+    let mut csv = String::from(
+        "fidelity,variant,method,seeds,reported_mean,reported_std,reported_rule,final_mean,final_std,last_mean,\
+         last_std,best_mean,best_std,paper_mean,paper_std,wall_s,cpu_s\n",
+    );
+    let o = |x: Option<f64>| x.map_or(String::new(), |v| format!("{v}"));
+    for r in &rows {
+        let _ = writeln!(
+            csv,
+            "{},{},{},{},{:.4},{:.4},{},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{},{},{:.1},{:.1}",
+            r.fidelity,
+            r.variant,
+            r.method,
+            r.seeds,
+            r.reported_mean,
+            r.reported_std,
+            if r.reported_best { "best-reevaluated" } else { "final" },
+            r.final_mean,
+            r.final_std,
+            r.last_mean,
+            r.last_std,
+            r.best_mean,
+            r.best_std,
+            o(r.paper_mean),
+            o(r.paper_std),
+            r.wall_s,
+            r.cpu_s
+        );
+    }
+    let p = out.join("table1.csv");
+    crate::data::parquet::atomic_write(&p, |tmp| std::fs::write(tmp, csv.as_bytes()).at(tmp))?;
+    let mut cells_csv = String::from(
+        "fidelity,variant,method,tag,seed,reported_score,final_score,last_score,best_score,final_episode_length,\
+         wall_s,cpu_s,stale,source\n",
+    );
+    for c in all {
+        let _ = writeln!(
+            cells_csv,
+            "{},{},{},{},{},{},{:.4},{:.4},{:.4},{},{:.1},{:.1},{},{}",
+            c.fidelity,
+            c.variant,
+            c.method,
+            c.tag.clone().unwrap_or_default(),
+            c.seed,
+            c.reported_score.map_or(String::new(), |v| format!("{v:.4}")),
+            c.final_score,
+            c.last_score,
+            c.best_score,
+            if c.final_length.is_finite() { format!("{:.1}", c.final_length) } else { String::new() },
+            c.wall_s(),
+            c.cpu_s(),
+            c.stale.is_some(),
+            match c.source {
+                Source::Run => "run",
+                Source::Record => "record",
+                Source::Imported => "imported",
+            }
+        );
+    }
+    let p = out.join("cells.csv");
+    crate::data::parquet::atomic_write(&p, |tmp| std::fs::write(tmp, cells_csv.as_bytes()).at(tmp))?;
+    Ok(rows)
+}
+
+/// One preset's part of `table1.md`: the headline "as the paper reports", the final / last /
+/// best tables, the orderings against the paper's claim, the cost per cell, and its plots
+/// (`curves/<variant><suffix>`, `table1<suffix>`, `ablation-horizon<suffix>`; the suffix is
+/// `+<preset>` for presets other than paper-text, whose plots keep plain names).
+fn preset_section(md: &mut String, preset: &str, cells: &[Cell], rows: &[Row], out: &Path) -> Result<()> {
+    let suffix = if preset == PAPER_TEXT { String::new() } else { format!("+{preset}") };
+    let methods: Vec<&str> = METHODS.iter().copied().filter(|m| rows.iter().any(|r| r.method == *m)).collect();
+    let mut variants: Vec<String> = Vec::new();
+    for r in rows {
+        if !variants.contains(&r.variant) {
+            variants.push(r.variant.clone());
+        }
+    }
+    let get = |v: &str, m: &str| rows.iter().find(|r| r.variant == v && r.method == m);
+    let _ = writeln!(md, "## Preset `{preset}`: {}\n", preset_about(preset));
+    let any_best = rows.iter().any(|r| r.reported_best);
+    let rule_of = |best: bool| {
+        if best { "its best evaluation's checkpoint re-evaluated with fresh episodes" } else { "its final evaluation" }
+    };
+    let by_rule = |best: bool| -> Vec<&str> {
+        methods.iter().copied().filter(|m| rows.iter().any(|r| r.method == *m && r.reported_best == best)).collect()
+    };
+    let dara = if methods.contains(&"dara") {
+        " The paper's DARA column is copied from the DARA paper (Liu et al. 2022), not a run of CDG's code."
+    } else {
+        ""
+    };
     let last_title = format!("Mean of the last {LAST_EVALS} evaluations (steadier than the final one)");
-    let tables: [(&str, RowScore); 3] = [
-        ("Final score (last evaluation)", |r| (r.final_mean, r.final_std)),
-        (&last_title, |r| (r.last_mean, r.last_std)),
-        ("Best score (max over evaluations; optimistic, as CDG reports)", |r| (r.best_mean, r.best_std)),
-    ];
-    for (title, of_row) in tables {
-        let _ = writeln!(md, "## {title}\n");
+    let mut tables: Vec<(String, RowScore)> = Vec::new();
+    if any_best {
+        let rules: Vec<String> = [true, false]
+            .into_iter()
+            .filter(|b| !by_rule(*b).is_empty())
+            .map(|b| format!("{}: {}", by_rule(b).join(", "), rule_of(b)))
+            .collect();
+        let _ =
+            writeln!(md, "Headline, as the paper reports: each method by its own rule — {}.{dara}\n", rules.join("; "));
+        tables.push(("As the paper reports (headline)".into(), |r| (r.reported_mean, r.reported_std)));
+        tables.push(("Final score (last evaluation)".into(), |r| (r.final_mean, r.final_std)));
+    } else {
+        let _ = writeln!(
+            md,
+            "Headline, as the paper reports: under this preset every method reports {}, so the final score is the \
+             headline.{dara}\n",
+            rule_of(false)
+        );
+        tables.push(("Final score (last evaluation; the headline)".into(), |r| (r.final_mean, r.final_std)));
+    }
+    tables.push((last_title, |r| (r.last_mean, r.last_std)));
+    tables.push(("Best score (max over evaluations; optimistic)".into(), |r| (r.best_mean, r.best_std)));
+    for (title, of_row) in &tables {
+        let _ = writeln!(md, "### {title}\n");
         let _ = writeln!(md, "| variant | {} |", methods.join(" | "));
         let _ = writeln!(md, "|---|{}", "---|".repeat(methods.len()));
         for v in &variants {
@@ -426,33 +627,16 @@ pub fn write(all: &[Cell], profile: &str, out: &Path) -> Result<Vec<Row>> {
         }
         let _ = writeln!(md);
     }
-    if !stale.is_empty() {
-        let _ = writeln!(
-            md,
-            "## Superseded cells (not in the table)\n\nA stage of each of these read an input that was rebuilt \
-             after it ran, so its numbers describe data or models that no longer exist; rerunning the study \
-             (`cari study`, `make table`) replaces them.\n\n| variant | method | seed | final | best | why |\n\
-             |---|---|---|---|---|---|"
-        );
-        for c in &stale {
-            let m = c.tag.as_ref().map_or(c.method.clone(), |t| format!("{}@{t}", c.method));
-            let why = c.stale.as_deref().unwrap_or_default();
-            let _ = writeln!(
-                md,
-                "| {} | {m} | {} | {:.1} | {:.1} | {why} |",
-                c.variant, c.seed, c.final_score, c.best_score
-            );
-        }
-        let _ = writeln!(md);
+    // Orderings: the paper's claim CARI ≥ ROMI ≥ CABI > BMIL, per variant, on the headline
+    // score, the final one and the steadier mean of the last evaluations.
+    let _ = writeln!(md, "### Ordering per variant (highest first)\n");
+    let mut metrics: Vec<OrderingMetric> = Vec::new();
+    if any_best {
+        metrics.push(("as the paper reports".into(), |r| r.reported_mean, |c| c.reported()));
     }
-    // Orderings: the paper's claim CARI ≥ ROMI ≥ CABI > BMIL, per variant, on the final score
-    // and on the steadier mean of the last evaluations.
-    let _ = writeln!(md, "## Ordering per variant (highest first)\n");
+    metrics.push(("final score".into(), |r| r.final_mean, |c| c.final_score));
+    metrics.push((format!("mean of the last {LAST_EVALS} evaluations"), |r| r.last_mean, |c| c.last_score));
     for v in &variants {
-        let metrics: [OrderingMetric; 2] = [
-            ("final score".into(), |r| r.final_mean, |c| c.final_score),
-            (format!("mean of the last {LAST_EVALS} evaluations"), |r| r.last_mean, |c| c.last_score),
-        ];
         let _ = writeln!(md, "- {v}");
         let mut paper: Vec<(&str, f64)> = methods
             .iter()
@@ -502,97 +686,24 @@ pub fn write(all: &[Cell], profile: &str, out: &Path) -> Result<Vec<Row>> {
         }
     }
     let _ = writeln!(md);
-    // Time and cost.
     let _ =
-        writeln!(md, "## Time and cost per cell (mean over seeds; all stages a cell needs, shared ones included)\n");
+        writeln!(md, "### Time and cost per cell (mean over seeds; all stages a cell needs, shared ones included)\n");
     let _ = writeln!(md, "| variant | method | wall s | CPU s |\n|---|---|---|---|");
-    for r in &rows {
+    for r in rows {
         let _ = writeln!(md, "| {} | {} | {:.0} | {:.0} |", r.variant, r.method, r.wall_s, r.cpu_s);
     }
-    let mut by_stage: BTreeMap<String, Vec<(f64, f64)>> = BTreeMap::new();
-    let mut seen = BTreeSet::new();
-    for c in cells {
-        for s in &c.stages {
-            // Shared stages appear in several cells: count each stage dir once.
-            if seen.insert((c.variant.clone(), c.seed, s.stage.clone())) {
-                let kind = s.stage.rsplit('/').next().unwrap_or(&s.stage).to_string();
-                by_stage.entry(kind).or_default().push((s.wall_s, s.cpu_s));
-            }
-        }
-    }
-    let _ = writeln!(md, "\n## Time per stage kind (mean over every run of it)\n");
-    let _ = writeln!(md, "| stage | runs | wall s | CPU s |\n|---|---|---|---|");
-    let (mut tw, mut tc) = (0.0, 0.0);
-    for (k, v) in &by_stage {
-        let w = v.iter().map(|x| x.0).sum::<f64>();
-        let c = v.iter().map(|x| x.1).sum::<f64>();
-        tw += w;
-        tc += c;
-        let _ = writeln!(md, "| {k} | {} | {:.1} | {:.1} |", v.len(), w / v.len() as f64, c / v.len() as f64);
-    }
-    let _ = writeln!(md, "\nTotal over distinct stages: {tw:.0} s wall, {tc:.0} s CPU.\n");
-    let _ = writeln!(md, "Plots: `curves/<variant>.png|svg` (mean ± std band over seeds), `table1.png|svg`.");
-    let ab = plot::ablation(cells, out)?;
+    let _ = writeln!(
+        md,
+        "\nPlots: `curves/<variant>{suffix}.png|svg` (mean ± std band over seeds), `table1{suffix}.png|svg` (the \
+         headline score).\n"
+    );
+    let ab = plot::ablation(cells, out, &suffix)?;
     if !ab.is_empty() {
-        let _ = writeln!(md, "\n## Rollout-horizon ablation (walker2d-medium; paper Figure 5)\n\n{ab}");
+        let _ = writeln!(md, "### Rollout-horizon ablation (walker2d-medium; paper Figure 5)\n\n{ab}");
     }
-    let p = out.join("table1.md");
-    crate::data::parquet::atomic_write(&p, |tmp| std::fs::write(tmp, md.as_bytes()).at(tmp))?;
-    let mut csv = String::from(
-        "variant,method,seeds,final_mean,final_std,last_mean,last_std,best_mean,best_std,paper_mean,paper_std,wall_s,cpu_s\n",
-    );
-    let o = |x: Option<f64>| x.map_or(String::new(), |v| format!("{v}"));
-    for r in &rows {
-        let _ = writeln!(
-            csv,
-            "{},{},{},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{},{},{:.1},{:.1}",
-            r.variant,
-            r.method,
-            r.seeds,
-            r.final_mean,
-            r.final_std,
-            r.last_mean,
-            r.last_std,
-            r.best_mean,
-            r.best_std,
-            o(r.paper_mean),
-            o(r.paper_std),
-            r.wall_s,
-            r.cpu_s
-        );
-    }
-    let p = out.join("table1.csv");
-    crate::data::parquet::atomic_write(&p, |tmp| std::fs::write(tmp, csv.as_bytes()).at(tmp))?;
-    let mut cc = String::from(
-        "variant,method,tag,seed,final_score,last_score,best_score,final_episode_length,wall_s,cpu_s,stale,source\n",
-    );
-    for c in all {
-        let _ = writeln!(
-            cc,
-            "{},{},{},{},{:.4},{:.4},{:.4},{},{:.1},{:.1},{},{}",
-            c.variant,
-            c.method,
-            c.tag.clone().unwrap_or_default(),
-            c.seed,
-            c.final_score,
-            c.last_score,
-            c.best_score,
-            if c.final_length.is_finite() { format!("{:.1}", c.final_length) } else { String::new() },
-            c.wall_s(),
-            c.cpu_s(),
-            c.stale.is_some(),
-            match c.source {
-                Source::Run => "run",
-                Source::Record => "record",
-                Source::Imported => "imported",
-            }
-        );
-    }
-    let p = out.join("cells.csv");
-    crate::data::parquet::atomic_write(&p, |tmp| std::fs::write(tmp, cc.as_bytes()).at(tmp))?;
-    plot::curves(cells, &variants, &methods, out)?;
-    plot::bars(&rows, &variants, &methods, out)?;
-    Ok(rows)
+    plot::curves(cells, &variants, &methods, out, &suffix)?;
+    plot::bars(rows, &variants, &methods, out, &suffix)?;
+    Ok(())
 }
 
 /// Where the table's cells were read, so a reader can tell checked numbers from imported ones:
@@ -638,10 +749,12 @@ mod tests {
         Cell {
             variant: "hopper-medium".into(),
             method: method.into(),
+            fidelity: PAPER_TEXT.into(),
             tag: None,
             seed,
             final_score,
             best_score: final_score,
+            reported_score: None,
             last_score: -final_score,
             stages: vec![],
             curve: vec![],
@@ -649,6 +762,49 @@ mod tests {
             stale: None,
             source: Source::Run,
         }
+    }
+
+    #[test]
+    fn each_preset_gets_its_own_rows_and_headline() {
+        let cdg = |method: &str, seed: u64, final_score: f64, reported: Option<f64>| Cell {
+            fidelity: "cdg".into(),
+            reported_score: reported,
+            ..cell(method, seed, final_score)
+        };
+        let cells = vec![
+            cell("romi", 0, 10.0),
+            cell("romi", 1, 20.0),
+            cdg("romi", 0, 30.0, Some(50.0)),
+            cdg("romi", 1, 40.0, Some(70.0)),
+            cdg("cabi", 0, 25.0, None),
+        ];
+        assert_eq!(presets(&cells), ["cdg", "paper-text"], "the default preset first");
+        let rows = table(&cells);
+        let row = |f: &str, m: &str| rows.iter().find(|r| r.fidelity == f && r.method == m).unwrap();
+        assert_eq!(rows.len(), 3);
+        assert_eq!((row("paper-text", "romi").reported_mean, row("paper-text", "romi").final_mean), (15.0, 15.0));
+        assert!(!row("paper-text", "romi").reported_best);
+        assert_eq!((row("cdg", "romi").reported_mean, row("cdg", "romi").final_mean), (60.0, 35.0));
+        assert!(row("cdg", "romi").reported_best && !row("cdg", "cabi").reported_best);
+        assert_eq!(row("cdg", "cabi").reported_mean, 25.0, "CABI reports its final policy");
+        let out = tempfile::tempdir().unwrap();
+        write(&cells, "smoke", out.path()).unwrap();
+        let md = std::fs::read_to_string(out.path().join("table1.md")).unwrap();
+        let (cdg_part, text_part) = md.split_once("## Preset `paper-text`").unwrap();
+        assert!(cdg_part.contains("## Preset `cdg`") && cdg_part.contains("### As the paper reports (headline)"));
+        assert!(cdg_part.contains("romi: its best evaluation's checkpoint re-evaluated"), "{cdg_part}");
+        assert!(cdg_part.contains("cabi: its final evaluation") && cdg_part.contains("| 60.0 ± 10.0 (47.1 ± 5.2)"));
+        assert!(
+            !text_part.contains("### As the paper reports") && text_part.contains("the final score is the headline")
+        );
+        let csv = std::fs::read_to_string(out.path().join("table1.csv")).unwrap();
+        assert!(
+            csv.lines().any(|l| l.starts_with("cdg,hopper-medium,romi,2,60.0000,10.0000,best-reevaluated,35.0000"))
+        );
+        assert!(csv.lines().any(|l| l.starts_with("paper-text,hopper-medium,romi,2,15.0000,5.0000,final,15.0000")));
+        let cells_csv = std::fs::read_to_string(out.path().join("cells.csv")).unwrap();
+        assert!(cells_csv.lines().any(|l| l.starts_with("cdg,hopper-medium,romi,,1,70.0000,40.0000")), "{cells_csv}");
+        assert!(cells_csv.lines().any(|l| l.starts_with("paper-text,hopper-medium,romi,,0,,10.0000")), "{cells_csv}");
     }
 
     #[test]

@@ -168,8 +168,8 @@ where
     legend_and_present(&mut chart, &root)
 }
 
-/// `curves/<variant>.{svg,png}`: one line per method (mean over seeds) with a ±std band.
-pub fn curves(cells: &[Cell], variants: &[String], methods: &[&str], out: &Path) -> Result<()> {
+/// `curves/<variant><suffix>.{svg,png}`: one line per method (mean over seeds) with a ±std band.
+pub fn curves(cells: &[Cell], variants: &[String], methods: &[&str], out: &Path, suffix: &str) -> Result<()> {
     for v in variants {
         let of_v: Vec<&Cell> = cells.iter().filter(|c| &c.variant == v && c.tag.is_none()).collect();
         // Imported cells have scores but no curve: each line says how many seeds it averages.
@@ -187,7 +187,7 @@ pub fn curves(cells: &[Cell], variants: &[String], methods: &[&str], out: &Path)
             format!("{v}: learning curves (target dynamics)")
         };
         both(
-            &out.join("curves").join(v),
+            &out.join("curves").join(format!("{v}{suffix}")),
             |a| draw_lines(a, &title, "gradient steps", &series),
             |a| draw_lines(a, &title, "gradient steps", &series),
         )?;
@@ -207,14 +207,21 @@ where
     root.fill(&WHITE).map_err(perr)?;
     let ymax = rows
         .iter()
-        .map(|r| r.final_mean + r.final_std)
+        .map(|r| r.reported_mean + r.reported_std)
         .chain(rows.iter().filter_map(|r| r.paper_mean))
         .fold(1.0f64, f64::max);
-    let ymin = rows.iter().map(|r| r.final_mean - r.final_std).fold(0.0f64, f64::min);
+    let ymin = rows.iter().map(|r| r.reported_mean - r.reported_std).fold(0.0f64, f64::min);
     let nv = variants.len().max(1) as f64;
     let nm = methods.len().max(1) as f64;
     let mut chart = ChartBuilder::on(&root)
-        .caption("Table 1: final normalized score (bars: ours ± std; dots: paper)", ("sans-serif", 20))
+        .caption(
+            if rows.iter().any(|r| r.reported_best) {
+                "Table 1: normalized score as the paper reports it (bars: ours ± std; dots: paper)"
+            } else {
+                "Table 1: final normalized score (bars: ours ± std; dots: paper)"
+            },
+            ("sans-serif", 20),
+        )
         .margin(14)
         .x_label_area_size(70)
         .y_label_area_size(56)
@@ -246,7 +253,7 @@ where
             let Some(r) = rows.iter().find(|r| &r.variant == v && r.method == *m) else { continue };
             let x = vi as f64 + 0.1 + w * mi as f64;
             let bar = chart
-                .draw_series(std::iter::once(Rectangle::new([(x, 0.0), (x + w * 0.9, r.final_mean)], c.filled())))
+                .draw_series(std::iter::once(Rectangle::new([(x, 0.0), (x + w * 0.9, r.reported_mean)], c.filled())))
                 .map_err(perr)?;
             if first {
                 bar.label(m.to_string())
@@ -256,7 +263,7 @@ where
             let xc = x + w * 0.45;
             chart
                 .draw_series(std::iter::once(PathElement::new(
-                    vec![(xc, r.final_mean - r.final_std), (xc, r.final_mean + r.final_std)],
+                    vec![(xc, r.reported_mean - r.reported_std), (xc, r.reported_mean + r.reported_std)],
                     BLACK.stroke_width(1),
                 )))
                 .map_err(perr)?;
@@ -268,18 +275,23 @@ where
     legend_and_present(&mut chart, &root)
 }
 
-/// `table1.{svg,png}`: grouped bars of the final score per variant and method.
-pub fn bars(rows: &[Row], variants: &[String], methods: &[&str], out: &Path) -> Result<()> {
+/// `table1<suffix>.{svg,png}`: grouped bars of the headline score (as the paper reports it) per
+/// variant and method.
+pub fn bars(rows: &[Row], variants: &[String], methods: &[&str], out: &Path, suffix: &str) -> Result<()> {
     if rows.is_empty() {
         return Ok(());
     }
-    both(&out.join("table1"), |a| draw_bars(a, rows, variants, methods), |a| draw_bars(a, rows, variants, methods))
+    both(
+        &out.join(format!("table1{suffix}")),
+        |a| draw_bars(a, rows, variants, methods),
+        |a| draw_bars(a, rows, variants, methods),
+    )
 }
 
 /// The rollout-horizon ablation (paper Figure 5): cells tagged `h<N>` on walker2d-medium, one
 /// line per method over N (final score, mean ± std over seeds). Returns a markdown table, or
 /// an empty string when there are no such cells.
-pub fn ablation(cells: &[Cell], out: &Path) -> Result<String> {
+pub fn ablation(cells: &[Cell], out: &Path, suffix: &str) -> Result<String> {
     let mut by: BTreeMap<String, BTreeMap<u64, Vec<f64>>> = BTreeMap::new();
     for c in cells.iter().filter(|c| c.variant == "walker2d-medium") {
         let Some(h) = c.tag.as_deref().and_then(|t| t.strip_prefix('h')).and_then(|h| h.parse::<u64>().ok()) else {
@@ -306,7 +318,7 @@ pub fn ablation(cells: &[Cell], out: &Path) -> Result<String> {
         .collect();
     let title = "walker2d-medium: final score vs rollout horizon";
     both(
-        &out.join("ablation-horizon"),
+        &out.join(format!("ablation-horizon{suffix}")),
         |a| draw_lines(a, title, "rollout horizon", &series),
         |a| draw_lines(a, title, "rollout horizon", &series),
     )?;
@@ -328,6 +340,6 @@ pub fn ablation(cells: &[Cell], out: &Path) -> Result<String> {
             .collect();
         md.push_str(&format!("| {m} | {} |\n", cells.join(" | ")));
     }
-    md.push_str("\nPlot: `ablation-horizon.png|svg`.\n");
+    md.push_str(&format!("\nPlot: `ablation-horizon{suffix}.png|svg`.\n"));
     Ok(md)
 }

@@ -7,7 +7,7 @@ use cari::data::hdf5io::InputFormat;
 use cari::envs::eval::{Policy, RandomPolicy, ZeroPolicy};
 use cari::envs::{Dynamics, EnvModel, EnvName};
 use cari::pipeline::Stage;
-use cari::pipeline::config::{Algo, ConfigRequest};
+use cari::pipeline::config::{Algo, ConfigRequest, DEFAULT_FIDELITY};
 use clap::{Args, Parser, Subcommand, ValueEnum};
 use serde_json::Value;
 use std::path::PathBuf;
@@ -377,6 +377,10 @@ pub struct StudyArgs {
     /// seed, `--threads` CPUs each, default 1), to run a `paper`-profile study on a cluster.
     #[arg(long, conflicts_with = "plan")]
     pub slurm: Option<PathBuf>,
+    /// Fidelity preset of every cell (see `cari pipeline --help`); records and the report keep
+    /// each preset's cells apart.
+    #[arg(long, default_value = DEFAULT_FIDELITY)]
+    pub fidelity: String,
 }
 
 #[derive(Args, Debug)]
@@ -753,11 +757,12 @@ pub struct CellArgs {
     /// (`--set learner.iql.expectile=0.8`). Same as `--set train.learner="NAME"`.
     #[arg(long, value_enum)]
     pub learner: Option<Algo>,
-    /// Fidelity preset (a file under pipelines/fidelity/): `paper-text` (the setting as the
-    /// paper's text describes it; the default) or `cdg` (what the paper's code, YanasGH/CDG,
-    /// does). A preset other than paper-text keeps the method's stages in `<method>+<preset>/`.
-    #[arg(long)]
-    pub fidelity: Option<String>,
+    /// Fidelity preset (a file under pipelines/fidelity/): `cdg` (what the paper's code,
+    /// YanasGH/CDG, does: the protocol behind its Table 1) or `paper-text` (the setting as the
+    /// paper's text describes it). A preset other than paper-text keeps the method's stages in
+    /// `<method>+<preset>/`.
+    #[arg(long, default_value = DEFAULT_FIDELITY)]
+    pub fidelity: String,
 }
 
 #[derive(Args, Debug)]
@@ -791,7 +796,7 @@ pub fn request(c: &CellArgs) -> ConfigRequest {
         profile: c.profile.clone(),
         method: c.method.clone(),
         seed: c.seed,
-        fidelity: c.fidelity.clone(),
+        fidelity: Some(c.fidelity.clone()),
         overrides: c
             .learner
             .map(|l| format!("train.learner={:?}", l.as_str()))

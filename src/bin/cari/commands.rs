@@ -239,13 +239,6 @@ fn pipeline(a: PipelineArgs) -> Result<()> {
         ))
         .into());
     }
-    if a.results.is_some() && cfg.fidelity != cari::pipeline::config::PAPER_TEXT {
-        return Err(cari::Error::Invalid(format!(
-            "--results with --fidelity {}: records and the report cover paper-text cells only so far (issue 28)",
-            cfg.fidelity
-        ))
-        .into());
-    }
     let train = dir.join(cfg.method_dir()).join(cfg.train_dir_name());
     if let Ok(m) = cari::pipeline::read_manifest(&train.join(cari::pipeline::MANIFEST)) {
         println!(
@@ -261,10 +254,8 @@ fn pipeline(a: PipelineArgs) -> Result<()> {
         );
         if let Some(r) = m.metrics["reported_normalized_score"].as_f64() {
             println!(
-                "  as {} reports it: {r:.2} (the best evaluation's checkpoint, step {}, re-evaluated over {} episodes)",
-                if cfg.fidelity == cari::pipeline::config::PAPER_TEXT { "CDG" } else { cfg.fidelity.as_str() },
-                m.metrics["reported_step"],
-                m.metrics["reported_episodes"]
+                "  as the paper reports it: {r:.2} (the best evaluation's checkpoint, step {}, re-evaluated over {} episodes)",
+                m.metrics["reported_step"], m.metrics["reported_episodes"]
             );
         }
         if let Some(about) = &cfg.profile_about {
@@ -612,6 +603,7 @@ fn study(a: StudyArgs, threads: Option<usize>) -> Result<()> {
         jobs,
         threads: (cores / jobs).max(1),
         results: Some(a.results.clone()),
+        fidelity: Some(a.fidelity.clone()),
     };
     plan.check_learner()?;
     if a.plan {
