@@ -25,6 +25,11 @@ const ZERO_OK: &[&str] = &[
     "learner.td3bc.policy_noise",
     "learner.td3bc.noise_clip",
     "learner.iql.temperature",
+    // BCQ with φ = 0 acts with the VAE's decoded actions ranked by Q; λ = 0 takes the larger
+    // twin Q in the target; a KL weight of 0 leaves a plain autoencoder.
+    "learner.bcq.phi",
+    "learner.bcq.lambda",
+    "learner.bcq.vae_kl_weight",
 ];
 
 fn names(dir: &str) -> Vec<String> {
@@ -230,11 +235,22 @@ fn fidelity_presets_are_config_layers_with_their_own_identity() {
     let plain = status(&["--env", "walker2d-medium-expert", "--method", "cari", "--fidelity", "paper-text"]);
     assert!(!plain.contains("fidelity") && !plain.contains("-first"), "{plain}");
     assert!(line(&plain, "imagine").contains("after mix,"), "{plain}");
-    // Outside medium-expert the mix is the same under both presets; CABI has no CDG switch yet.
+    // Outside medium-expert the mix is the same under both presets.
     let hm = status(&["--env", "hopper-medium", "--method", "romi", "--fidelity", "cdg"]);
     assert!(line(&hm, "mix").contains("convert-target") && !hm.contains("-first"), "{hm}");
+    // CABI's learner is OfflineRL's BCQ under cdg: status names what it changes.
     let cabi = status(&["--env", "hopper-medium", "--method", "cabi", "--fidelity", "cdg"]);
-    assert!(cabi.contains("cabi+cdg/") && cabi.contains("nothing for cabi yet"), "{cabi}");
+    for want in [
+        "cabi+cdg/",
+        "learner.bcq.batch = 256 (paper-text: 100)",
+        "learner.bcq.phi = 0.001 (paper-text: 0.05)",
+        "learner.bcq.actor_hidden = [400, 400] (paper-text: unset)",
+        "learner.bcq.vae_kl_weight = 2.0 (paper-text: unset)",
+    ] {
+        assert!(cabi.contains(want), "missing {want:?} in\n{cabi}");
+    }
+    // CDG's real-data ratio 0.7 is paper-text's CABI setting already (30 of every 100 rows).
+    assert!(!cabi.contains("train.imagined_per_batch = "), "{cabi}");
     let e = t.fails(&["status", "--config-dir", cfg.to_str().unwrap(), "--fidelity", "cgd"]);
     assert!(e.contains("fidelity/cgd.toml") && e.contains("available: cdg, paper-text"), "{e}");
     let e = t.fails(&["status", "--config-dir", cfg.to_str().unwrap(), "--fidelity", "../methods/cari"]);
@@ -344,4 +360,69 @@ fn every_numeric_flag_of_every_subcommand_refuses_nonsense_by_name() {
         assert!(numeric.iter().any(|n| n == f), "{f} not found among numeric flags: {numeric:?}");
     }
     assert!(numeric.len() >= 30, "{numeric:?}");
+}
+
+/// BCQ's settings come from `[learner.bcq]`: sfujim's by default (the train stage's key holds
+/// none of the optional fields, so paper-text cells keep their keys), OfflineRL's for CABI
+/// under cdg (batch 256 of which 77 imagined, as CDG's `int(256 x 0.7)` real rows leave), and a
+/// `--set learner.bcq.*` reaches the learner.
+#[test]
+fn bcq_hyperparameters_are_config() {
+    let cfg = |method: &str, fidelity: &str, overrides: Vec<String>| {
+        resolve(&ConfigRequest {
+            dir: root().join("pipelines"),
+            env: "hopper-medium".into(),
+            profile: "smoke".into(),
+            method: method.into(),
+            seed: 0,
+            overrides,
+            fidelity: Some(fidelity.into()),
+        })
+        .unwrap()
+        .0
+        .bcq_config()
+    };
+    let d = cari::agents::bcq::BcqConfig::default();
+    let romi = cfg("romi", "paper-text", vec![]);
+    assert_eq!(romi, cari::agents::bcq::BcqConfig { weighted_real: true, ..d.clone() });
+    let keys: Vec<String> = serde_json::to_value(&romi).unwrap().as_object().unwrap().keys().cloned().collect();
+    assert_eq!(
+        keys,
+        [
+            "act_samples",
+            "batch",
+            "gamma",
+            "imagined_per_batch",
+            "lambda",
+            "lr",
+            "phi",
+            "target_samples",
+            "tau",
+            "weighted_real"
+        ],
+        "paper-text's train key must stay what it was"
+    );
+    assert_eq!(cfg("romi", "cdg", vec![]), romi, "cdg keeps sfujim's BCQ for ROMI");
+    let plain = cfg("cabi", "paper-text", vec![]);
+    assert_eq!((plain.batch, plain.imagined_per_batch, plain.phi), (100, 30, 0.05));
+    let c = cfg("cabi", "cdg", vec![]);
+    assert_eq!((c.batch, c.imagined_per_batch, c.phi, c.lr), (256, 77, 0.001, 1e-3));
+    assert_eq!((c.actor_lr, c.critic_lr, c.vae_lr, c.vae_kl_weight), (Some(3e-4), Some(3e-4), Some(1e-3), Some(2.0)));
+    assert_eq!((c.actor_hidden.as_deref(), c.critic_hidden.as_deref()), (Some(&[400, 400][..]), Some(&[400, 400][..])));
+    assert!(!c.weighted_real, "CDG's CABI draws real rows uniformly (train_d4rl.py:37 weights=None)");
+    let set = cfg("bcq", "cdg", vec!["learner.bcq.phi=0.1".into(), "learner.bcq.batch=50".into()]);
+    assert_eq!((set.phi, set.batch, set.imagined_per_batch), (0.1, 50, 0), "plain BCQ has no imagined rows");
+    // The networks are built as configured: the critics' and the actor's widths, and the VAE's
+    // learning rate and KL weight.
+    let agent = cari::agents::bcq::Bcq::new(c, 11, 3, 0);
+    assert_eq!((agent.vae.cfg.lr, agent.vae.cfg.kl_weight, agent.vae.cfg.batch), (1e-3, 2.0, 256));
+    let mut t = std::collections::BTreeMap::new();
+    agent.put(&mut t);
+    let shapes: Vec<(String, Vec<usize>)> = t
+        .iter()
+        .filter(|(k, _)| k.starts_with("q1.") || k.starts_with("actor."))
+        .map(|(k, v)| (k.clone(), v.shape.clone()))
+        .collect();
+    assert!(shapes.iter().any(|(_, s)| s == &[400, 400]), "{shapes:?}");
+    assert!(!shapes.iter().any(|(_, s)| s.contains(&300)), "sfujim's 300 is gone: {shapes:?}");
 }

@@ -4,6 +4,7 @@
 //! Q = λ·min + (1 − λ)·max (λ = 0.75), γ = 0.99, τ = 0.005, Adam 1e-3, batch 100; acting by
 //! argmax Q1 over 100 decoded, perturbed actions.
 //!
+//! Hyperparameters are `[learner.bcq]` (`pipeline::config::BcqParams`; CDG's CABI: OfflineRL's).
 //! Batches mix real and imagined rows (ROMI: 90 : 10). Every random draw comes from streams of
 //! the seed; network arithmetic is independent of the thread count.
 
@@ -48,7 +49,29 @@ pub struct BcqConfig {
     /// Sample real rows ∝ ROMI's return weight (the mix's `weight` column) instead of uniformly.
     #[serde(default)]
     pub weighted_real: bool,
+    /// The perturbation actor's learning rate, where it is not `lr` (OfflineRL's `jitter_lr`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub actor_lr: Option<f32>,
+    /// The critics' learning rate, where it is not `lr`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub critic_lr: Option<f32>,
+    /// The VAE's learning rate, where it is not `lr`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub vae_lr: Option<f32>,
+    /// The actor's hidden widths, where they are not sfujim's 400-300.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub actor_hidden: Option<Vec<usize>>,
+    /// The critics' hidden widths, where they are not sfujim's 400-300.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub critic_hidden: Option<Vec<usize>>,
+    /// The KL term's weight in the VAE loss (both terms element means), where it is not
+    /// sfujim's 0.5.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub vae_kl_weight: Option<f32>,
 }
+
+/// sfujim's hidden widths of the actor and the critics.
+pub const HIDDEN: [usize; 2] = [400, 300];
 
 impl Default for BcqConfig {
     fn default() -> Self {
@@ -63,6 +86,12 @@ impl Default for BcqConfig {
             target_samples: 10,
             act_samples: 100,
             weighted_real: false,
+            actor_lr: None,
+            critic_lr: None,
+            vae_lr: None,
+            actor_hidden: None,
+            critic_hidden: None,
+            vae_kl_weight: None,
         }
     }
 }
@@ -106,16 +135,29 @@ impl Bcq {
     /// Fresh networks for states of width `sd` and actions of width `ad`.
     pub fn new(cfg: BcqConfig, sd: usize, ad: usize, seed: u64) -> Self {
         let mut r = Rng::stream(seed, "bcq-init", 0);
-        let actor = Mlp::new(&[sd + ad, 400, 300, ad], Activation::Relu, Activation::Tanh, &mut r);
-        let q1 = Mlp::new(&[sd + ad, 400, 300, 1], Activation::Relu, Activation::Linear, &mut r);
-        let q2 = Mlp::new(&[sd + ad, 400, 300, 1], Activation::Relu, Activation::Linear, &mut r);
-        let vae = Cvae::new(CvaeConfig { lr: cfg.lr, batch: cfg.batch, ..Default::default() }, sd, ad, seed ^ 0xB0C0);
-        let lr = cfg.lr;
+        let sizes = |hidden: &Option<Vec<usize>>, out: usize| {
+            let mut s = vec![sd + ad];
+            s.extend(hidden.as_deref().unwrap_or(&HIDDEN));
+            s.push(out);
+            s
+        };
+        let actor = Mlp::new(&sizes(&cfg.actor_hidden, ad), Activation::Relu, Activation::Tanh, &mut r);
+        let q1 = Mlp::new(&sizes(&cfg.critic_hidden, 1), Activation::Relu, Activation::Linear, &mut r);
+        let q2 = Mlp::new(&sizes(&cfg.critic_hidden, 1), Activation::Relu, Activation::Linear, &mut r);
+        let d = CvaeConfig::default();
+        let vae_cfg = CvaeConfig {
+            lr: cfg.vae_lr.unwrap_or(cfg.lr),
+            batch: cfg.batch,
+            kl_weight: cfg.vae_kl_weight.unwrap_or(d.kl_weight),
+            ..d
+        };
+        let vae = Cvae::new(vae_cfg, sd, ad, seed ^ 0xB0C0);
+        let (actor_lr, critic_lr) = (cfg.actor_lr.unwrap_or(cfg.lr), cfg.critic_lr.unwrap_or(cfg.lr));
         Bcq {
-            opt_actor: Adam::new(lr, &actor.sizes()),
-            opt_q1: Adam::new(lr, &q1.sizes()),
-            opt_q2: Adam::new(lr, &q2.sizes()),
-            opt_vae: Adam::new(lr, &vae.sizes()),
+            opt_actor: Adam::new(actor_lr, &actor.sizes()),
+            opt_q1: Adam::new(critic_lr, &q1.sizes()),
+            opt_q2: Adam::new(critic_lr, &q2.sizes()),
+            opt_vae: Adam::new(vae.cfg.lr, &vae.sizes()),
             actor_t: actor.clone(),
             q1_t: q1.clone(),
             q2_t: q2.clone(),

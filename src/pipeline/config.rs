@@ -320,11 +320,78 @@ impl Algo {
     }
 }
 
-/// Hyperparameters of the learners that are not a method's own (the `[learner.<name>]`
-/// tables; BCQ's and BC's stay their references' defaults).
+/// BCQ's hyperparameters (the `[learner.bcq]` table): sfujim's by default; CDG's CABI runs
+/// OfflineRL's BCQ, which differs in φ, batch, widths, learning rates and the VAE's KL weight
+/// (`pipelines/fidelity/cdg.toml`). The optional fields are absent from sfujim's setting, so
+/// its train stages keep their keys.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct BcqParams {
+    /// Perturbation scale φ (0.05).
+    pub phi: f32,
+    /// Soft clipped double-Q weight λ (0.75).
+    pub lambda: f32,
+    /// Discount γ (0.99).
+    pub gamma: f32,
+    /// Target update rate τ (0.005).
+    pub tau: f32,
+    /// Adam learning rate of every network unless set apart below (1e-3).
+    pub lr: f32,
+    /// Rows per batch, real and imagined (100); `train.imagined_per_batch` is per 100 of them.
+    pub batch: usize,
+    /// Decoded actions per next state in the critic target (10).
+    pub target_samples: usize,
+    /// Decoded actions per state when acting (100).
+    pub act_samples: usize,
+    /// The perturbation actor's learning rate (default: `lr`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub actor_lr: Option<f32>,
+    /// The critics' learning rate (default: `lr`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub critic_lr: Option<f32>,
+    /// The VAE's learning rate (default: `lr`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub vae_lr: Option<f32>,
+    /// The actor's hidden widths (default 400-300).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub actor_hidden: Option<Vec<usize>>,
+    /// The critics' hidden widths (default 400-300).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub critic_hidden: Option<Vec<usize>>,
+    /// Weight of the KL term against the reconstruction, both element means (default 0.5).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub vae_kl_weight: Option<f32>,
+}
+
+impl Default for BcqParams {
+    fn default() -> Self {
+        let d = crate::agents::bcq::BcqConfig::default();
+        BcqParams {
+            phi: d.phi,
+            lambda: d.lambda,
+            gamma: d.gamma,
+            tau: d.tau,
+            lr: d.lr,
+            batch: d.batch,
+            target_samples: d.target_samples,
+            act_samples: d.act_samples,
+            actor_lr: d.actor_lr,
+            critic_lr: d.critic_lr,
+            vae_lr: d.vae_lr,
+            actor_hidden: d.actor_hidden,
+            critic_hidden: d.critic_hidden,
+            vae_kl_weight: d.vae_kl_weight,
+        }
+    }
+}
+
+/// Hyperparameters of the learners (the `[learner.<name>]` tables; BC's stay BMIL's defaults).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
 #[serde(deny_unknown_fields)]
 pub struct LearnerParams {
+    /// BCQ, the learner of every method but BMIL.
+    #[serde(default)]
+    pub bcq: BcqParams,
     /// TD3+BC (sfujim/TD3_BC `main.py`).
     #[serde(default)]
     pub td3bc: crate::agents::td3bc::Td3BcConfig,
@@ -343,7 +410,7 @@ pub struct TrainConfig {
     /// Learner.
     #[serde(default)]
     pub algo: Algo,
-    /// Imagined rows per batch of 100 (ROMI: 10; CABI in CDG: real ratio 0.7 = 30).
+    /// Imagined rows per 100 of the learner's batch (ROMI: 10; CABI in CDG: real ratio 0.7 = 30).
     #[serde(default)]
     pub imagined_per_batch: Option<usize>,
     /// BC only: grow the trace length from 1 to the horizon over training (BMIL).
@@ -508,19 +575,38 @@ impl PipelineConfig {
         if self.level == Level::MediumExpert && !self.mix_both_ends() { "-first" } else { "" }
     }
 
-    /// BCQ hyperparameters (sfujim defaults; no imagined rows for methods without a model).
+    /// Imagined rows per 100 of a learner's batch: `train.imagined_per_batch` (ROMI's 10 by
+    /// default), none for methods without a model.
+    pub fn imagined_per_100(&self) -> usize {
+        match self.imagine_config() {
+            Some(_) => {
+                self.train.imagined_per_batch.unwrap_or(crate::agents::bcq::BcqConfig::default().imagined_per_batch)
+            }
+            None => 0,
+        }
+    }
+
+    /// BCQ's hyperparameters from `[learner.bcq]`, its batch split by `train.imagined_per_batch`.
     pub fn bcq_config(&self) -> crate::agents::bcq::BcqConfig {
-        let d = crate::agents::bcq::BcqConfig::default();
-        let im = self.imagine_config();
+        let p = self.learner.bcq.clone();
         crate::agents::bcq::BcqConfig {
-            imagined_per_batch: if im.is_some() {
-                self.train.imagined_per_batch.unwrap_or(d.imagined_per_batch)
-            } else {
-                0
-            },
+            phi: p.phi,
+            lambda: p.lambda,
+            gamma: p.gamma,
+            tau: p.tau,
+            lr: p.lr,
+            batch: p.batch,
+            imagined_per_batch: crate::pipeline::stages::imagined_rows_of(p.batch, self.imagined_per_100()),
+            target_samples: p.target_samples,
+            act_samples: p.act_samples,
             // ROMI samples real rows with the same return weights as its rollout starts.
-            weighted_real: im.is_some_and(|i| i.weighted_starts),
-            ..d
+            weighted_real: self.imagine_config().is_some_and(|i| i.weighted_starts),
+            actor_lr: p.actor_lr,
+            critic_lr: p.critic_lr,
+            vae_lr: p.vae_lr,
+            actor_hidden: p.actor_hidden,
+            critic_hidden: p.critic_hidden,
+            vae_kl_weight: p.vae_kl_weight,
         }
     }
     /// The learner of the train stage: `train.learner`, else the method's `train.algo`.
@@ -794,7 +880,7 @@ pub const FIELD_RANGES: &[(&str, Range)] = &[
     ("dara.clip", Range::Float { min: 0.0, open_min: true, max: 1e6 }),
     ("dara.noise_std", weight()),
     ("dara.hidden", width()),
-    // Of BCQ's batch of 100 (`agents::bcq::BcqConfig::batch`); 0 trains on real rows only.
+    // Per 100 rows of the learner's batch; 0 trains on real rows only.
     ("train.imagined_per_batch", Range::Int { min: 0, max: 100 }),
     ("budget.model_epochs", count()),
     ("budget.model_max_rows", Range::ZeroOrInt { min: MIN_ROWS, max: MAX_COUNT }),
@@ -803,6 +889,20 @@ pub const FIELD_RANGES: &[(&str, Range)] = &[
     ("budget.imagine_rows", count()),
     ("budget.train_steps", count()),
     ("budget.eval_every", count()),
+    ("learner.bcq.phi", weight()),
+    ("learner.bcq.lambda", Range::Float { min: 0.0, open_min: false, max: 1.0 }),
+    ("learner.bcq.gamma", fraction()),
+    ("learner.bcq.tau", fraction()),
+    ("learner.bcq.lr", rate()),
+    ("learner.bcq.batch", Range::Int { min: 1, max: 65_536 }),
+    ("learner.bcq.target_samples", Range::Int { min: 1, max: 10_000 }),
+    ("learner.bcq.act_samples", Range::Int { min: 1, max: 10_000 }),
+    ("learner.bcq.actor_lr", rate()),
+    ("learner.bcq.critic_lr", rate()),
+    ("learner.bcq.vae_lr", rate()),
+    ("learner.bcq.actor_hidden", Range::IntList { min: 1, max: 65_536 }),
+    ("learner.bcq.critic_hidden", Range::IntList { min: 1, max: 65_536 }),
+    ("learner.bcq.vae_kl_weight", weight()),
     ("learner.td3bc.alpha", weight()),
     ("learner.td3bc.gamma", fraction()),
     ("learner.td3bc.tau", fraction()),

@@ -427,7 +427,7 @@ pub fn plan(cfg: &PipelineConfig) -> Result<Vec<Planned>> {
                     json!({
                         "algo": other.as_str(), "env": cfg.env, "learner": learner_config(cfg, other),
                         "budget": cfg.train_budget(), "real_data": cfg.train.bcq_real_data,
-                        "imagined_per_batch": bcq.imagined_per_batch, "weighted_real": bcq.weighted_real,
+                        "imagined_per_batch": cfg.imagined_per_100(), "weighted_real": bcq.weighted_real,
                     })
                 }
             },
@@ -620,7 +620,7 @@ fn run_task(cfg: &PipelineConfig, p: &Planned, tmp: &Path, resume: Option<&Path>
                 cfg.env,
                 cfg.learner().as_str(),
                 &learner_config(cfg, cfg.learner()),
-                bcq.imagined_per_batch,
+                cfg.imagined_per_100(),
                 bcq.weighted_real,
                 &cfg.train_budget(),
                 cfg.seed,
