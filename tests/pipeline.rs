@@ -51,6 +51,9 @@ fn second_run_skips_everything_and_changes_rerun_what_depends_on_them() {
     }
     let dir = t.path("data/runs/walker2d-medium-expert/smoke/seed0");
     assert!(dir.join("resolved-config.toml").exists());
+    // The cell's own copy sits beside its method's stages (the seed dir's is the last cell's).
+    let own = std::fs::read_to_string(dir.join("cari/resolved-config.toml")).unwrap();
+    assert!(own.contains("method = \"cari\"") && own.contains("[learner.bcq]"), "{own}");
     let m: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(dir.join("generate-target/manifest.json")).unwrap()).unwrap();
     assert_eq!(m["config"]["behavior_used"], "random (stand-in for medium-expert)");

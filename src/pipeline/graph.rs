@@ -763,8 +763,13 @@ pub fn run(
     }
     std::fs::create_dir_all(&root).map_err(|e| Error::io(&root, e))?;
     let text = toml::to_string_pretty(resolved).map_err(|e| Error::Invalid(e.to_string()))?;
-    let rc = root.join("resolved-config.toml");
-    std::fs::write(&rc, text).map_err(|e| Error::io(&rc, e))?;
+    // The seed dir's copy is the last cell run there (methods and presets share the dir); the
+    // method dir's is this cell's, beside the stages only it runs.
+    let own = root.join(cfg.method_dir());
+    std::fs::create_dir_all(&own).map_err(|e| Error::io(&own, e))?;
+    for rc in [root.join("resolved-config.toml"), own.join("resolved-config.toml")] {
+        std::fs::write(&rc, &text).map_err(|e| Error::io(&rc, e))?;
+    }
     let mut out = Vec::new();
     for p in stages {
         if let Select::Only(only) = select
