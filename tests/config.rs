@@ -193,6 +193,20 @@ fn config_rules_across_fields_name_both() {
     a.extend(["data.target_rows=300", "--set", "mix.target_fraction=0.001"]);
     let err = t.fails(&a);
     assert!(err.contains("keeps no target row"), "{err}");
+    // The ensemble's size is config: elites are chosen among the members, and a size of its
+    // own is a fit of its own (a stage dir beside the default one).
+    let mut a = base.to_vec();
+    a.extend(["model.members=5", "--set", "model.elites=6"]);
+    let err = t.fails(&a);
+    assert!(err.contains("`model.elites` and `model.members`") && err.contains("need elites <= members"), "{err}");
+    let mut a = base.to_vec();
+    a.push("model.members=0");
+    assert!(t.fails(&a).contains("`model.members`"));
+    let mut a = base.to_vec();
+    a.extend(["model.members=5", "--set", "model.elites=3"]);
+    a[0] = "status";
+    let out = t.ok(&a);
+    assert!(out.contains("fit-model-reverse-context-m5e3"), "{out}");
     // A seed past what TOML holds is refused by name, not wrapped to a negative number.
     let err = t.fails(&["pipeline", "--config-dir", cfg.to_str().unwrap(), "--seed", "18446744073709551615"]);
     assert!(err.contains("--seed") && err.contains("`seed`"), "{err}");

@@ -75,11 +75,16 @@ pub struct ModelConfig {
 fn yes() -> bool {
     true
 }
+/// Ensemble members unless configured (MOPO, ROMI, CABI: 7).
+pub const MEMBERS: usize = 7;
+/// Elites unless configured (MOPO, ROMI, CABI: 5).
+pub const ELITES: usize = 5;
+
 fn seven() -> usize {
-    7
+    MEMBERS
 }
 fn five() -> usize {
-    5
+    ELITES
 }
 
 impl ModelConfig {
@@ -104,10 +109,16 @@ impl ModelConfig {
             Context::Linear => "context",
             Context::History => "history",
         };
-        match self.hidden {
+        let mut s = match self.hidden {
             Some(w) if w != 200 => format!("{}-{c}-w{w}", self.direction.as_str()),
             _ => format!("{}-{c}", self.direction.as_str()),
+        };
+        // Another ensemble size is another fit: its own dir, so cells that differ only there
+        // do not refit each other's model in turn.
+        if (self.members, self.elites) != (MEMBERS, ELITES) {
+            s.push_str(&format!("-m{}e{}", self.members, self.elites));
         }
+        s
     }
 }
 

@@ -137,6 +137,12 @@ pub struct MethodModel {
     /// Hidden width of every layer (default 200, ROMI/MOPO; CABI: 400).
     #[serde(default)]
     pub hidden: Option<usize>,
+    /// Ensemble members (default 7: MOPO's, ROMI's and CABI's `transition_init_num`).
+    #[serde(default)]
+    pub members: Option<usize>,
+    /// Members kept for prediction, those of lowest holdout MSE (default 5; at most `members`).
+    #[serde(default)]
+    pub elites: Option<usize>,
 }
 
 /// CABI's bidirectional imagination (its `[cabi]` table; dmksjfl/CABI `cabi_config.py`).
@@ -695,8 +701,8 @@ impl PipelineConfig {
             direction: m.direction,
             context: m.context,
             exclude_terminals: m.exclude_terminals,
-            members: 7,
-            elites: 5,
+            members: m.members.unwrap_or(crate::models::fit::MEMBERS),
+            elites: m.elites.unwrap_or(crate::models::fit::ELITES),
             max_epochs: self.budget.model_epochs,
             max_rows: self.budget.model_max_rows,
         })
@@ -867,6 +873,8 @@ pub const FIELD_RANGES: &[(&str, Range)] = &[
     ("mix.target_fraction", fraction()),
     ("evaluate.episodes", Range::Int { min: 1, max: 1_000_000 }),
     ("model.hidden", width()),
+    ("model.members", Range::Int { min: 1, max: 64 }),
+    ("model.elites", Range::Int { min: 1, max: 64 }),
     ("rollout_policy.steps", count()),
     ("rollout_policy.batch", Range::Int { min: 1, max: 65_536 }),
     // A horizon past the 1000-step time limit cannot be reached by any episode.
@@ -1000,6 +1008,16 @@ pub fn validate(t: &toml::Table, origins: &Origins) -> Result<()> {
                 "every {every} steps of a {steps}-step run is only the final evaluation; \
                  need eval_every <= train_steps (= train_steps to evaluate once, at the end)"
             ),
+        ));
+    }
+    let members = int_at(t, "model.members").unwrap_or(crate::models::fit::MEMBERS as i64);
+    if let Some(elites) = int_at(t, "model.elites")
+        && elites > members
+    {
+        return Err(both(
+            "model.elites",
+            "model.members",
+            format!("{elites} elites of a {members}-member ensemble: need elites <= members"),
         ));
     }
     if let (Some(rows), Some(f)) = (int_at(t, "data.target_rows"), float_at(t, "mix.target_fraction"))
