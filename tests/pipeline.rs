@@ -224,6 +224,18 @@ fn methods_plan_their_own_stages() {
         ),
         "{out}"
     );
+    // ... and its real rows are the target set's 2000, not the mix's 200 target + 2000 source.
+    let manifest = |p: &str| -> serde_json::Value {
+        serde_json::from_str(&std::fs::read_to_string(dir.join(p).join("manifest.json")).unwrap()).unwrap()
+    };
+    let target_rows = manifest("convert-target")["metrics"]["rows_out"].as_u64();
+    assert_eq!(target_rows, Some(2000), "{}", manifest("convert-target"));
+    assert_eq!(manifest("cari/train")["metrics"]["real_rows"].as_u64(), target_rows);
+    assert_eq!(
+        manifest("cari/merge")["metrics"]["real_rows"].as_u64(),
+        Some(2200),
+        "the mix: 200 target + 2000 source"
+    );
     let mut h = a.clone();
     h[2] = "hopper-medium".into();
     let out = run(&h);
