@@ -5,6 +5,7 @@
 //! (later issues) → `report`. Every stage goes through the contract in [`pipeline`].
 
 pub mod agents;
+pub mod behavior;
 pub mod bench;
 pub mod data;
 pub mod envs;

@@ -293,6 +293,8 @@ const FLAG_ZERO_OK: &[&str] = &[
     "--checkpoint-every-s",
     "--imagined-per-batch",
     "--max-trace",
+    // CABI without its penalty (as `cabi.reward_penalty = 0`).
+    "--reward-penalty",
     "--start-steps",
     "--eta",
     "--noise-std",

@@ -210,6 +210,65 @@ fn methods_plan_their_own_stages() {
         out.contains("fit-model-reverse-plain: up to date") && out.contains("fit-rollout-policy-reverse: running"),
         "{out}"
     );
+    // Every stage command, run with the cell's settings into the cell's stage dir, is the
+    // cell's stage: same key, so it does nothing (the typed specs of pipeline::task).
+    let cfg_of = |stage: &str| -> serde_json::Value {
+        let m: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(dir.join(stage).join("manifest.json")).unwrap()).unwrap();
+        m["config"].clone()
+    };
+    let p = |rel: &str| dir.join(rel).to_string_lossy().into_owned();
+    let ic = cfg_of("romi/imagine");
+    let im = &ic["imagine"];
+    let bcq = cfg_of("romi/train");
+    assert_eq!(bcq["bcq_real_data"], "mix", "{bcq}");
+    let budget = &bcq["budget"];
+    let s = |v: &serde_json::Value| v.to_string();
+    let cvae = &cfg_of("fit-rollout-policy-reverse")["cvae"];
+    let mut commands: Vec<Vec<String>> = vec![
+        vec!["convert".into(), p("generate-target/dataset.hdf5"), "--format".into(), "d4rl".into()],
+        vec!["convert".into(), p("generate-source/dataset.hdf5"), "--format".into(), "d4rl".into()],
+        vec!["mix".into(), "--target".into(), p("convert-target/data.parquet")],
+        vec!["fit-rollout-policy".into(), "--direction".into(), "reverse".into()],
+        vec!["imagine".into(), "--env".into(), "walker2d".into(), "--data".into(), p("mix/data.parquet")],
+        vec!["merge".into(), "--real".into(), p("mix/data.parquet"), "--imagined".into(), p("romi/imagine")],
+        vec!["train".into(), "--env".into(), "walker2d".into(), "--data".into(), p("romi/merge")],
+    ];
+    commands[0].extend(["--domain".into(), "target".into(), "--out".into(), p("convert-target")]);
+    commands[1].extend(["--domain".into(), "source".into(), "--out".into(), p("convert-source")]);
+    commands[2].extend(["--source".into(), p("convert-source/data.parquet"), "--out".into(), p("mix")]);
+    commands[2].extend(["--target-fraction".into(), s(&cfg_of("mix")["target_fraction"])]);
+    if cfg_of("mix")["both_ends"] == true {
+        commands[2].push("--both-ends".into());
+    }
+    commands[3].extend(["--data".into(), p("mix/data.parquet"), "--out".into(), p("fit-rollout-policy-reverse")]);
+    commands[3].extend(["--steps".into(), s(&cvae["steps"]), "--batch".into(), s(&cvae["batch"])]);
+    commands[4].extend(["--model".into(), p("fit-model-reverse-plain"), "--policy".into()]);
+    commands[4].extend([p("fit-rollout-policy-reverse"), "--out".into(), p("romi/imagine")]);
+    commands[4].extend(["--horizon".into(), s(&im["horizon"]), "--rows".into(), s(&im["target_rows"])]);
+    commands[4].extend(["--chunk".into(), s(&im["chunk"])]);
+    assert_eq!(im["weighted_starts"], true, "{ic}");
+    commands[5].extend(["--out".into(), p("romi/merge")]);
+    commands[6].extend(["--out".into(), p("romi/train"), "--steps".into(), s(&budget["steps"])]);
+    commands[6].extend(["--eval-every".into(), s(&budget["eval_every"])]);
+    commands[6].extend(["--eval-episodes".into(), s(&budget["eval_episodes"])]);
+    commands[6].extend(["--imagined-per-batch".into(), s(&bcq["bcq"]["imagined_per_batch"]), "--weighted-real".into()]);
+    for c in &commands {
+        let out = run(c);
+        assert!(out.contains("up to date (same inputs, config and seed), nothing to do"), "{c:?}: {out}");
+    }
+    // A one-table command given a `.parquet` path writes the file alone, its provenance the stage's.
+    let file = t.path("alone.parquet");
+    let mut c = commands[2].clone();
+    let k = c.iter().position(|x| x == "--out").unwrap();
+    c[k + 1] = file.to_string_lossy().into_owned();
+    run(&c);
+    let said = t.py_code(&format!(
+        "import polars as pl; a = pl.read_parquet({:?}); b = pl.read_parquet({:?}); print(a.equals(b), a.height)",
+        file.to_string_lossy(),
+        dir.join("mix/data.parquet").to_string_lossy()
+    ));
+    assert!(said.starts_with("True 2200"), "{said}");
     // CARI shares the data stages and ROMI's reverse rollout policy; only its model and what follows it run.
     a[n - 1] = "cari".into();
     let out = run(&a);

@@ -4,8 +4,6 @@
 
 pub mod bc;
 pub mod bcq;
-pub mod behavior;
-pub mod dara;
 pub mod iql;
 pub mod learner;
 pub mod sac;

@@ -214,6 +214,12 @@ fn detect(file: &Path, f: &hdf5::File) -> Result<InputFormat> {
 
 /// Reads any supported HDF5 input. `domain` overrides the format's default (D4RL and Minari:
 /// target; DARA: source).
+/// The layout `auto` resolves to for this input (D4RL, DARA or Minari).
+pub fn detect_format(path: &Path) -> Result<InputFormat> {
+    let path = resolve_input(path);
+    detect(&path, &open(&path)?)
+}
+
 pub fn read_hdf5(path: &Path, format: InputFormat, domain: Option<Domain>) -> Result<Converted> {
     let path = resolve_input(path);
     let f = open(&path)?;

@@ -9,6 +9,9 @@
 //! time running forwards. Start states come in chunks; chunk `k` uses the stream
 //! (seed, "imagine", k) and chunks run in parallel in fixed waves, so the shards do not depend
 //! on the thread count.
+//!
+//! The module holds the data methods, what a method does to D_env before a learner reads it:
+//! model rollouts here and in [`cabi`] and [`bmil`], and DARA's reward relabelling in [`dara`].
 
 use crate::data::Transitions;
 use crate::envs::EnvName;
@@ -22,6 +25,7 @@ use serde::{Deserialize, Serialize};
 
 pub mod bmil;
 pub mod cabi;
+pub mod dara;
 
 /// Rollout settings.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

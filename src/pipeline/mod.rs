@@ -30,6 +30,7 @@ pub mod graph;
 pub mod record;
 pub mod stages;
 pub mod study;
+pub mod task;
 pub mod verify;
 
 /// Git commit the binary was built from (recorded, not keyed: see `Stage::version`).

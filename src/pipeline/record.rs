@@ -406,7 +406,7 @@ pub fn verdict(rec: &Record, cfg: &PipelineConfig) -> Result<Verdict> {
     let planned = graph::plan(cfg)?;
     let train = planned
         .iter()
-        .find(|p| matches!(p.task, Task::Train))
+        .find(|p| matches!(p.task, Task::Train(_)))
         .ok_or_else(|| Error::Invalid(format!("{}: the cell has no train stage", seed_dir.display())))?;
     let rel = |p: &Path| p.strip_prefix(&seed_dir).unwrap_or(p).to_string_lossy().into_owned();
     if rec.chain.first().map(|c| c.dir.as_str()) != Some(rel(&train.stage.dir).as_str()) {

@@ -15,6 +15,32 @@ pub const MODEL_FILE: &str = "model.safetensors";
 /// fit is 20–60 min, a paper-budget rollout policy hours).
 pub const FIT_CHECKPOINT_S: f64 = 60.0;
 
+/// Where a stage's work runs: its seed, the temp dir it writes into, where a long stage keeps
+/// its resumable state, and the provenance footer of the Parquet files it writes.
+#[derive(Debug, Clone, Copy)]
+pub struct Ctx<'a> {
+    /// The stage's seed.
+    pub seed: u64,
+    /// The stage's temp output dir (renamed into place when the stage finishes).
+    pub dir: &'a Path,
+    /// The resume dir of a long stage.
+    pub resume: Option<&'a Path>,
+    /// Footer pairs for Parquet outputs ([`super::task::provenance`]).
+    pub footer: &'a [(String, String)],
+}
+
+/// What a learner trains on: D_total (a merge dir) or D_env (a Parquet file), the real rows'
+/// own table under `train.bcq_real_data = "target-full"`, and the robot it is evaluated on.
+#[derive(Debug, Clone, Copy)]
+pub struct TrainData<'a> {
+    /// D_total or D_env.
+    pub data: &'a Path,
+    /// Real rows from this table instead of `data`'s.
+    pub real: Option<&'a Path>,
+    /// Evaluation robot (original dynamics).
+    pub env: crate::envs::EnvName,
+}
+
 /// `fit-model`: fits the ensemble on `data` and writes `model.safetensors` and
 /// `training-log.csv` (epoch, train loss, holdout MSE per member) into `dir`. With `resume`
 /// (the stage's resume dir) it saves its state every `checkpoint_s` seconds and a rerun after a
@@ -192,17 +218,15 @@ pub const SHARD_ROWS: usize = 250_000;
 
 /// `imagine`: rollouts from a fitted model (and rollout policy, if any) written as
 /// `source=imagined/part-NNNNN.parquet` in `dir`, with per-shard statistics in the metrics.
-#[allow(clippy::too_many_arguments)]
 pub fn imagine(
     data: &Path,
     model_path: &Path,
     policy_path: Option<&Path>,
     env: crate::envs::EnvName,
     cfg: &crate::imagine::ImagineConfig,
-    seed: u64,
-    dir: &Path,
-    footer: &[(String, String)],
+    cx: &Ctx<'_>,
 ) -> Result<Value> {
+    let (seed, dir, footer) = (cx.seed, cx.dir, cx.footer);
     use crate::imagine::{ActionSource, imagine};
     use crate::models::Ensemble;
     use crate::models::cvae::Cvae;
@@ -400,17 +424,15 @@ pub fn fit_bmil(
 }
 
 /// `imagine` for BMIL: a backward trace from every row of `data`, written as shards.
-#[allow(clippy::too_many_arguments)]
 pub fn imagine_bmil(
     data: &Path,
     model: &Path,
     horizon: usize,
     chunk: usize,
     noise_scale: f32,
-    seed: u64,
-    dir: &Path,
-    footer: &[(String, String)],
+    cx: &Ctx<'_>,
 ) -> Result<Value> {
+    let (seed, dir, footer) = (cx.seed, cx.dir, cx.footer);
     let t = parquet::read_table(data)?;
     let (m, _) = crate::models::bmil::BackwardModel::load(model)?;
     let (rows, stats) = crate::imagine::bmil::imagine_bmil(&t, &m, horizon, chunk, noise_scale, seed)?;
@@ -443,7 +465,7 @@ pub fn dara_reward(
     footer: &[(String, String)],
 ) -> Result<Value> {
     let t = parquet::read_table(data)?;
-    let (out, rep) = crate::agents::dara::correct(&t, cfg.eta, cfg.clip, cfg.noise_std, cfg.hidden, steps, seed)?;
+    let (out, rep) = crate::imagine::dara::correct(&t, cfg.eta, cfg.clip, cfg.noise_std, cfg.hidden, steps, seed)?;
     parquet::write_table(&out, &dir.join("data.parquet"), footer)?;
     tracing::info!(
         "dara-reward: {} source rows, mean Δr {:.3} ± {:.3}, classifier accuracy sa {:.3} / sas {:.3}",
@@ -575,7 +597,6 @@ pub fn load_total(path: &Path) -> Result<(crate::data::Transitions, Option<crate
 /// writes `curve.csv` / `curve.parquet` (step, return mean/std, normalized score, the learner's
 /// losses, mean episode length) and the final `agent.safetensors`, and returns the metrics
 /// (`final_normalized_score`, `best_normalized_score`, …).
-#[allow(clippy::too_many_arguments)]
 fn train_with(
     learner: &mut dyn crate::agents::Learner,
     real: &crate::data::Transitions,
@@ -583,10 +604,9 @@ fn train_with(
     source: &mut dyn crate::agents::train::BatchSource,
     env: crate::envs::EnvName,
     budget: &TrainBudget,
-    seed: u64,
-    dir: &Path,
-    resume: Option<&Path>,
+    cx: &Ctx<'_>,
 ) -> Result<Value> {
+    let (seed, dir, resume) = (cx.seed, cx.dir, cx.resume);
     use crate::envs::{Dynamics, EnvModel};
     let target = EnvModel::new(env, &Dynamics::default())?;
     let t0 = std::time::Instant::now();
@@ -652,19 +672,15 @@ fn offline_rows(
 }
 
 /// `train --algo bcq`: BCQ on D_total with periodic evaluation in the target dynamics.
-#[allow(clippy::too_many_arguments)]
 pub fn train_bcq(
-    data: &Path,
-    real_override: Option<&Path>,
-    env: crate::envs::EnvName,
+    td: &TrainData<'_>,
     cfg: &crate::agents::bcq::BcqConfig,
     budget: &TrainBudget,
-    seed: u64,
-    dir: &Path,
-    resume: Option<&Path>,
+    cx: &Ctx<'_>,
 ) -> Result<Value> {
-    let (real, imagined, cdf) = offline_rows(data, real_override, cfg.weighted_real, env)?;
-    let mut agent = crate::agents::bcq::Bcq::new(cfg.clone(), real.obs_dim, real.act_dim, seed);
+    let env = td.env;
+    let (real, imagined, cdf) = offline_rows(td.data, td.real, cfg.weighted_real, env)?;
+    let mut agent = crate::agents::bcq::Bcq::new(cfg.clone(), real.obs_dim, real.act_dim, cx.seed);
     let mut source = crate::agents::train::Mixed {
         real: &real,
         cdf,
@@ -672,29 +688,25 @@ pub fn train_bcq(
         batch: cfg.batch,
         imagined_per_batch: cfg.imagined_per_batch,
     };
-    train_with(&mut agent, &real, imagined.as_ref(), &mut source, env, budget, seed, dir, resume)
+    train_with(&mut agent, &real, imagined.as_ref(), &mut source, env, budget, cx)
 }
 
 /// `train --algo td3bc|iql|…`: a registered offline-RL learner (config: its hyperparameters as
 /// JSON) on D_total. Imagined rows take `imagined_per_batch` of every 100 rows of its batch
 /// (BCQ's ROMI ratio, scaled to the learner's batch size); real rows are drawn ∝ ROMI's return
 /// weight when `weighted_real`.
-#[allow(clippy::too_many_arguments)]
 pub fn train_learner(
-    data: &Path,
-    real_override: Option<&Path>,
-    env: crate::envs::EnvName,
+    td: &TrainData<'_>,
     algo: &str,
     config: &Value,
     imagined_per_batch: usize,
     weighted_real: bool,
     budget: &TrainBudget,
-    seed: u64,
-    dir: &Path,
-    resume: Option<&Path>,
+    cx: &Ctx<'_>,
 ) -> Result<Value> {
-    let (real, imagined, cdf) = offline_rows(data, real_override, weighted_real, env)?;
-    let mut agent = crate::agents::learner::build(algo, config, real.obs_dim, real.act_dim, seed)?;
+    let env = td.env;
+    let (real, imagined, cdf) = offline_rows(td.data, td.real, weighted_real, env)?;
+    let mut agent = crate::agents::learner::build(algo, config, real.obs_dim, real.act_dim, cx.seed)?;
     let batch = agent.batch_size();
     let mut source = crate::agents::train::Mixed {
         real: &real,
@@ -703,7 +715,7 @@ pub fn train_learner(
         batch,
         imagined_per_batch: imagined_rows_of(batch, imagined_per_batch),
     };
-    train_with(agent.as_mut(), &real, imagined.as_ref(), &mut source, env, budget, seed, dir, resume)
+    train_with(agent.as_mut(), &real, imagined.as_ref(), &mut source, env, budget, cx)
 }
 
 /// Imagined rows of a `batch`-row batch at `per_100` of every 100 (rounded).
@@ -753,20 +765,17 @@ fn write_curve(dir: &Path, names: &[&str], rows: &[(u64, Vec<f64>)]) -> Result<(
 /// `train --algo bc`: behaviour cloning on D_env plus, when present, imagined traces (BMIL:
 /// `demo_ratio` of each batch from the real rows, the rest from traces no longer than the
 /// schedule's current length when `max_trace` is set), evaluated like BCQ.
-#[allow(clippy::too_many_arguments)]
 pub fn train_bc(
     data: &Path,
     env: crate::envs::EnvName,
     cfg: &crate::agents::bc::BcConfig,
     budget: &TrainBudget,
     max_trace: Option<usize>,
-    seed: u64,
-    dir: &Path,
-    resume: Option<&Path>,
+    cx: &Ctx<'_>,
 ) -> Result<Value> {
     let (real, imagined) = load_total(data)?;
     check_obs_width(&real, env)?;
-    let mut agent = crate::agents::bc::Bc::new(cfg.clone(), real.obs_dim, real.act_dim, seed);
+    let mut agent = crate::agents::bc::Bc::new(cfg.clone(), real.obs_dim, real.act_dim, cx.seed);
     let mut source = crate::agents::train::Traces::new(&real, imagined.as_ref(), cfg.batch, cfg.demo_ratio, max_trace);
-    train_with(&mut agent, &real, imagined.as_ref(), &mut source, env, budget, seed, dir, resume)
+    train_with(&mut agent, &real, imagined.as_ref(), &mut source, env, budget, cx)
 }

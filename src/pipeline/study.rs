@@ -572,9 +572,9 @@ pub fn plan_cells(plan: &StudyPlan, runs_dir: &Path) -> Result<Vec<CellPlan>> {
                     let spent = resume.as_deref().map_or(0.0, |d| crate::progress::spent_before(d).cpu_s);
                     known_cpu_s += spent;
                     // Stages with a fixed step count: say where they resume, and scale the estimate.
-                    let steps = match p.task {
-                        Task::Train => Some(cfg.budget.train_steps),
-                        Task::FitRolloutPolicy(_) => cfg.cvae_config().map(|c| c.steps),
+                    let steps = match &p.task {
+                        Task::Train(t) => Some(t.budget().steps),
+                        Task::FitRolloutPolicy(f) => Some(f.config.cvae.steps),
                         _ => None,
                     };
                     if let Some(total) = steps.map(|s| s.max(1))
@@ -586,7 +586,7 @@ pub fn plan_cells(plan: &StudyPlan, runs_dir: &Path) -> Result<Vec<CellPlan>> {
                     }
                     // A fit's length depends on early stopping: scale by the epochs the measured
                     // fits of this stage took (at least one more epoch is left).
-                    if matches!(p.task, Task::FitModel(_) | Task::FitBmil)
+                    if matches!(p.task, Task::FitModel(_) | Task::FitBmil(_))
                         && let Some(dir) = &resume
                         && let Some(epoch) = resumed_epoch(dir)
                     {

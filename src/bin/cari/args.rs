@@ -6,10 +6,9 @@ use cari::data::Domain;
 use cari::data::hdf5io::InputFormat;
 use cari::envs::eval::{Policy, RandomPolicy, ZeroPolicy};
 use cari::envs::{Dynamics, EnvModel, EnvName};
-use cari::pipeline::Stage;
 use cari::pipeline::config::{Algo, ConfigRequest, DEFAULT_FIDELITY};
+use cari::pipeline::task::{Planned, Task};
 use clap::{Args, Parser, Subcommand, ValueEnum};
-use serde_json::Value;
 use std::path::PathBuf;
 
 /// Reverse model-based imagination for cross-domain offline RL (CARI, ROMI and baselines) on
@@ -158,10 +157,20 @@ pub struct StageArgs {
 }
 
 impl StageArgs {
-    /// The stage a standalone command runs in `--out`. Version 1 like its pipeline twin in
-    /// `pipeline::graph`, so the same inputs and config give the same key either way.
-    pub fn stage(&self, name: impl Into<String>, inputs: Vec<(String, PathBuf)>, config: Value) -> Stage {
-        Stage { name: name.into(), dir: self.out.clone(), inputs, config, seed: self.seed, version: 1 }
+    /// The stage a standalone command runs in `--out`, built by the constructor a cell's plan
+    /// uses, so the same inputs and settings give the cell's key.
+    pub fn planned(&self, base: &str, inputs: Vec<(String, PathBuf)>, task: Task) -> Planned {
+        Planned::new(stage_name(&self.out, base), self.out.clone(), inputs, self.seed, task)
+    }
+}
+
+/// A stage is named as its dir in a cell (`train-td3bc`, `mix-first`, …): a standalone command
+/// into such a dir takes the dir's name when it starts with the command's own (`base`), and
+/// `base` anywhere else.
+pub fn stage_name(out: &std::path::Path, base: &str) -> String {
+    match out.file_name().and_then(|n| n.to_str()) {
+        Some(n) if n.starts_with(base) => n.to_string(),
+        _ => base.to_string(),
     }
 }
 
@@ -265,6 +274,22 @@ pub struct ImagineArgs {
     /// CVAE rollout policy (policy.safetensors or its dir); uniform actions without it.
     #[arg(long)]
     pub policy: Option<PathBuf>,
+    /// CABI: the other direction's model (--model is the forward or reverse one the cell lists
+    /// first); with it the rollouts are CABI's double-checked bidirectional ones.
+    #[arg(long)]
+    pub model2: Option<PathBuf>,
+    /// CABI: the other direction's rollout policy.
+    #[arg(long, requires = "model2")]
+    pub policy2: Option<PathBuf>,
+    /// CABI: fraction of each step's samples the double check keeps.
+    #[arg(value_parser = fraction, allow_hyphen_values = true, long, default_value_t = 0.2, requires = "model2")]
+    pub top_k: f64,
+    /// CABI: reward penalty per unit of ensemble disagreement.
+    #[arg(value_parser = weight, allow_hyphen_values = true, long, default_value_t = 3.0, requires = "model2")]
+    pub reward_penalty: f32,
+    /// --data is the full target set (a cell's `imagine.starts = "target-full"`, keyed as it is).
+    #[arg(long)]
+    pub target_full_starts: bool,
     /// Robot (termination function).
     #[arg(long, value_enum)]
     pub env: EnvName,
@@ -306,6 +331,10 @@ pub struct TrainArgs {
     /// A merge output dir, a hive dir (source=real/, source=imagined/) or a Parquet file.
     #[arg(long)]
     pub data: PathBuf,
+    /// Real rows from this table instead of --data's (a cell's `train.bcq_real_data =
+    /// "target-full"`: the full target set's Parquet file).
+    #[arg(long)]
+    pub real: Option<PathBuf>,
     /// Robot (evaluation env, original dynamics).
     #[arg(long, value_enum)]
     pub env: EnvName,
@@ -541,9 +570,8 @@ pub struct MergeArgs {
     /// An imagine output directory.
     #[arg(long)]
     pub imagined: PathBuf,
-    /// Output directory.
-    #[arg(long)]
-    pub out: PathBuf,
+    #[command(flatten)]
+    pub stage: StageArgs,
 }
 
 #[derive(Args, Debug)]
@@ -563,9 +591,17 @@ pub struct PredictArgs {
 pub struct ConvertArgs {
     /// Input HDF5 file (or a Minari dataset directory).
     pub input: PathBuf,
-    /// Output Parquet file (written atomically).
+    /// Output: a Parquet file (`*.parquet`, written atomically), or a stage dir (`data.parquet`
+    /// and its manifest; a cell's `convert-<side>` dir with the cell's --format, --domain and
+    /// --seed is the cell's stage, which its pipeline then skips).
     #[arg(long)]
     pub out: PathBuf,
+    /// Seed (keyed only, as in a cell's convert stage).
+    #[arg(allow_hyphen_values = true, long, default_value_t = 0)]
+    pub seed: u64,
+    /// Rerun even if up to date (stage dirs).
+    #[arg(long)]
+    pub force: bool,
     /// Input layout.
     #[arg(long, value_enum, default_value_t = InputFormat::Auto)]
     pub format: InputFormat,
@@ -597,9 +633,16 @@ pub struct MixArgs {
     /// Source (shifted-dynamics) Parquet file.
     #[arg(long)]
     pub source: PathBuf,
-    /// Output Parquet file.
+    /// Output: a Parquet file (`*.parquet`), or a stage dir (`data.parquet` and its manifest;
+    /// a cell's `mix` dir with the cell's settings and --seed is the cell's stage).
     #[arg(long)]
     pub out: PathBuf,
+    /// Seed (keyed only, as in a cell's mix stage).
+    #[arg(allow_hyphen_values = true, long, default_value_t = 0)]
+    pub seed: u64,
+    /// Rerun even if up to date (stage dirs).
+    #[arg(long)]
+    pub force: bool,
     /// Fraction of the target rows to keep.
     #[arg(value_parser = fraction, allow_hyphen_values = true, long, default_value_t = 0.1)]
     pub target_fraction: f64,

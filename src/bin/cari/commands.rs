@@ -3,11 +3,15 @@
 
 use crate::args::*;
 use anyhow::{Context, Result};
-use cari::data::hdf5io::read_hdf5;
+use cari::data::hdf5io::InputFormat;
 use cari::data::{Domain, npy, parquet};
 use cari::envs::eval::Policy;
 use cari::envs::{Dynamics, EnvModel, replay};
+use cari::pipeline::config::RealData;
 use cari::pipeline::config::{Algo, resolve};
+use cari::pipeline::task::{
+    ConvertSpec, DaraSpec, Fit, ImagineSpec, MixSpec, Planned, RolloutPolicySpec, Task, TrainSpec,
+};
 use cari::pipeline::{Outcome, Status, graph};
 use serde_json::json;
 use std::path::PathBuf;
@@ -46,57 +50,75 @@ pub fn run(cmd: Cmd, threads: Option<usize>) -> Result<()> {
 
 fn convert(a: ConvertArgs) -> Result<()> {
     let t0 = std::time::Instant::now();
-    let c = read_hdf5(&a.input, a.format, a.domain.map(Into::into))?;
-    let t_read = t0.elapsed().as_secs_f64();
-    let input_hash = cari::pipeline::hash_file(&cari::data::hdf5io::resolve_input(&a.input))?;
-    let prov = json!({
-        "stage": "convert", "code_version": env!("CARGO_PKG_VERSION"), "git_commit": cari::pipeline::GIT_COMMIT,
-        "config": {"format": c.report.format, "domain": c.table.domain.first()},
-        "inputs": [{"label": "hdf5", "blake3": input_hash}],
-    });
-    let footer = vec![
-        (parquet::KEY_PROVENANCE.to_string(), prov.to_string()),
-        ("d4rl.metadata".to_string(), c.metadata.to_string()),
-    ];
-    let t1 = std::time::Instant::now();
-    parquet::write_table(&c.table, &a.out, &footer)?;
-    tracing::debug!("read {t_read:.2}s, write {:.2}s", t1.elapsed().as_secs_f64());
-    let r = &c.report;
+    // The domain is keyed: resolve the default (source for DARA files) before the key is made.
+    let domain = match a.domain {
+        Some(d) => d.into(),
+        None => {
+            let fmt = match a.format {
+                InputFormat::Auto => cari::data::hdf5io::detect_format(&a.input)?,
+                f => f,
+            };
+            if fmt == InputFormat::Dara { Domain::Source } else { Domain::Target }
+        }
+    };
+    let base = format!("convert-{}", domain.as_str());
+    let task = Task::Convert(ConvertSpec { format: a.format, domain });
+    let p =
+        Planned::new(stage_name(&a.out, &base), a.out.clone(), vec![("hdf5".into(), a.input.clone())], a.seed, task);
+    let (out_file, report) = match one_file_or_stage(&p, &a.out, a.force)? {
+        Some((file, report)) => (file, report),
+        None => return Ok(()),
+    };
+    let r = &report;
     tracing::info!(
         "{} -> {}: {} rows ({} in, format {}, {} episodes, rebuilt next_observations: {}, dropped {}, repaired timeouts {}, terminal+timeout {}) in {:.2}s",
         a.input.display(),
-        a.out.display(),
-        r.rows_out,
-        r.rows_in,
-        r.format,
-        r.episodes,
-        r.rebuilt_next_observations,
-        r.dropped_rows,
-        r.repaired_timeouts,
-        r.terminal_and_timeout,
+        out_file.display(),
+        r["rows_out"],
+        r["rows_in"],
+        r["format"].as_str().unwrap_or("?"),
+        r["episodes"],
+        r["rebuilt_next_observations"],
+        r["dropped_rows"],
+        r["repaired_timeouts"],
+        r["terminal_and_timeout"],
         t0.elapsed().as_secs_f64()
     );
     Ok(())
 }
 
+/// Runs a one-table stage (convert, mix) into `out`: a `*.parquet` path gets the file alone,
+/// anything else is the stage's dir (with its manifest; skipped when up to date, said on
+/// stdout). Returns the file written and the stage's report, or `None` when nothing ran.
+fn one_file_or_stage(p: &Planned, out: &std::path::Path, force: bool) -> Result<Option<(PathBuf, serde_json::Value)>> {
+    if out.extension().is_some_and(|e| e == "parquet") {
+        return Ok(Some((out.to_path_buf(), p.write_file(out)?)));
+    }
+    match p.run(force)? {
+        Outcome::Skipped => {
+            println!("{}: {UP_TO_DATE}", out.display());
+            Ok(None)
+        }
+        Outcome::Ran(_) => {
+            let m = cari::pipeline::read_manifest(&out.join(cari::pipeline::MANIFEST))?;
+            Ok(Some((out.join("data.parquet"), m.metrics)))
+        }
+    }
+}
+
 fn mix(a: MixArgs) -> Result<()> {
-    let t = parquet::read_table(&a.target)?;
-    let s = parquet::read_table(&a.source)?;
-    let (m, rep) = cari::data::mix::mix(&t, &s, a.target_fraction, a.both_ends, &a.target, &a.source)?;
-    let prov = json!({
-        "stage": "mix", "code_version": env!("CARGO_PKG_VERSION"), "git_commit": cari::pipeline::GIT_COMMIT,
-        "config": {"target_fraction": a.target_fraction, "both_ends": a.both_ends},
-        "inputs": [{"label": "target", "blake3": cari::pipeline::hash_file(&a.target)?},
-                   {"label": "source", "blake3": cari::pipeline::hash_file(&a.source)?}],
-    });
-    parquet::write_table(&m, &a.out, &[(parquet::KEY_PROVENANCE.to_string(), prov.to_string())])?;
-    tracing::info!(
-        "mix -> {}: {} target rows (of {}) + {} source rows",
-        a.out.display(),
-        rep.target_rows,
-        rep.target_rows_in,
-        rep.source_rows
-    );
+    let task = Task::Mix(MixSpec { target_fraction: a.target_fraction, both_ends: a.both_ends });
+    let inputs = vec![("target".into(), a.target.clone()), ("source".into(), a.source.clone())];
+    let p = Planned::new(stage_name(&a.out, "mix"), a.out.clone(), inputs, a.seed, task);
+    if let Some((file, rep)) = one_file_or_stage(&p, &a.out, a.force)? {
+        tracing::info!(
+            "mix -> {}: {} target rows (of {}) + {} source rows",
+            file.display(),
+            rep["target_rows"],
+            rep["target_rows_in"],
+            rep["source_rows"]
+        );
+    }
     Ok(())
 }
 
@@ -121,8 +143,9 @@ fn generate(a: GenerateArgs) -> Result<()> {
             )
         }
         Some(dir) => {
-            let plan = cari::agents::behavior::level_plan(dir, &a.level, a.rows)?;
-            let parts: Vec<(&dyn Policy, usize)> = plan.parts.iter().map(|(p, n)| (p.as_ref(), *n)).collect();
+            let plan = cari::behavior::level_plan(dir, &a.level, a.rows)?;
+            let policies = plan.policies()?;
+            let parts: Vec<(&dyn Policy, usize)> = policies.iter().map(|(p, n)| (p.as_ref(), *n)).collect();
             (plan.used, cari::data::generate::rollout_parts(&model, &parts, a.seed, "generate", Domain::Target)?)
         }
     };
@@ -183,7 +206,7 @@ fn evaluate(a: EvaluateArgs) -> Result<()> {
         (None, Some(f)) => {
             let dir = f.parent().unwrap_or(std::path::Path::new("."));
             let name = f.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
-            Box::new(cari::agents::behavior::load_actor(dir, &name, &format!("sac {}", f.display()), false)?)
+            Box::new(cari::behavior::load_actor(dir, &name, &format!("sac {}", f.display()), false)?)
         }
         (None, None) => policy(a.policy),
     };
@@ -362,11 +385,9 @@ fn fit_model(a: FitModelArgs) -> Result<()> {
         max_epochs: a.max_epochs,
         max_rows: a.max_rows,
     };
-    let (name, config) = graph::model_fit_stage(&mc);
-    let stage = a.stage.stage(name, vec![("data".into(), a.data.clone())], config);
-    let outcome = stage.run_resumable(a.stage.force, |tmp, resume| {
-        cari::pipeline::stages::fit_model(&a.data, &mc, a.stage.seed, tmp, Some(resume), a.checkpoint_every_s)
-    })?;
+    let name = graph::model_fit_name(&mc);
+    let task = Task::FitModel(Fit { config: mc, checkpoint_s: a.checkpoint_every_s });
+    let outcome = a.stage.planned(&name, vec![("data".into(), a.data.clone())], task).run(a.stage.force)?;
     print_outcome(&a.stage.out, outcome, |m| {
         format!(
             "{} epochs, elites {}, elite holdout MSE {:.5} (target variance {:.5}), {:.1}s",
@@ -382,11 +403,9 @@ fn fit_model(a: FitModelArgs) -> Result<()> {
 
 fn fit_bmil(a: FitBmilArgs) -> Result<()> {
     let bc = cari::models::bmil::BmilModelConfig { max_epochs: a.max_epochs, ..Default::default() };
-    let stage =
-        a.stage.stage(graph::BMIL_FIT_STAGE, vec![("data".into(), a.data.clone())], graph::bmil_fit_config(&bc));
-    let outcome = stage.run_resumable(a.stage.force, |tmp, resume| {
-        cari::pipeline::stages::fit_bmil(&a.data, &bc, a.stage.seed, tmp, Some(resume), a.checkpoint_every_s)
-    })?;
+    let task = Task::FitBmil(Fit { config: bc, checkpoint_s: a.checkpoint_every_s });
+    let outcome =
+        a.stage.planned(graph::BMIL_FIT_STAGE, vec![("data".into(), a.data.clone())], task).run(a.stage.force)?;
     print_outcome(&a.stage.out, outcome, |m| {
         format!(
             "{} epochs ({}), holdout MSE action {:.5}, state change {:.6}, {:.1}s",
@@ -401,23 +420,11 @@ fn fit_bmil(a: FitBmilArgs) -> Result<()> {
 }
 
 fn fit_rollout_policy(a: FitPolicyArgs) -> Result<()> {
-    let cc = cari::models::cvae::CvaeConfig { steps: a.steps, batch: a.batch, ..Default::default() };
-    let stage = a.stage.stage(
-        graph::rollout_policy_stage_name(a.direction, &cc, a.own_budget),
-        vec![("data".into(), a.data.clone())],
-        graph::rollout_policy_config(a.direction, &cc),
-    );
-    let outcome = stage.run_resumable(a.stage.force, |tmp, resume| {
-        cari::pipeline::stages::fit_rollout_policy(
-            &a.data,
-            a.direction,
-            &cc,
-            a.stage.seed,
-            tmp,
-            Some(resume),
-            a.checkpoint_every_s,
-        )
-    })?;
+    let cvae = cari::models::cvae::CvaeConfig { steps: a.steps, batch: a.batch, ..Default::default() };
+    let name = graph::rollout_policy_stage_name(a.direction, &cvae, a.own_budget);
+    let spec = RolloutPolicySpec { direction: a.direction, cvae };
+    let task = Task::FitRolloutPolicy(Fit { config: spec, checkpoint_s: a.checkpoint_every_s });
+    let outcome = a.stage.planned(&name, vec![("data".into(), a.data.clone())], task).run(a.stage.force)?;
     print_outcome(&a.stage.out, outcome, |m| {
         format!(
             "{} steps, recon {} -> {}, {:.1}s",
@@ -427,27 +434,16 @@ fn fit_rollout_policy(a: FitPolicyArgs) -> Result<()> {
     Ok(())
 }
 
+fn imagine_starts(a: &ImagineArgs) -> RealData {
+    if a.target_full_starts { RealData::TargetFull } else { RealData::Mix }
+}
+
 fn imagine_bmil(a: ImagineArgs) -> Result<()> {
     let model = in_stage_dir(&a.model, cari::pipeline::stages::MODEL_FILE);
-    let b = cari::pipeline::config::BmilConfig { noise_scale: a.noise_scale.expect("checked") };
-    let stage = a.stage.stage(
-        "imagine",
-        vec![("data".to_string(), a.data.clone()), ("model".to_string(), model.clone())],
-        graph::bmil_imagine_config(a.env, a.horizon, a.chunk, &b),
-    );
-    let footer = graph::provenance(&stage)?;
-    let outcome = stage.run(a.stage.force, |tmp| {
-        cari::pipeline::stages::imagine_bmil(
-            &a.data,
-            &model,
-            a.horizon,
-            a.chunk,
-            b.noise_scale,
-            a.stage.seed,
-            tmp,
-            &footer,
-        )
-    })?;
+    let bmil = cari::pipeline::config::BmilConfig { noise_scale: a.noise_scale.expect("checked") };
+    let spec = ImagineSpec::Bmil { env: a.env, horizon: a.horizon, chunk: a.chunk, bmil, starts: imagine_starts(&a) };
+    let inputs = vec![("data".to_string(), a.data.clone()), ("model".to_string(), model)];
+    let outcome = a.stage.planned("imagine", inputs, Task::Imagine(spec)).run(a.stage.force)?;
     print_outcome(&a.stage.out, outcome, |m| {
         format!(
             "{} trace rows from {} traces, {:.1} % of the actions outside [-1, 1]",
@@ -460,8 +456,6 @@ fn imagine_bmil(a: ImagineArgs) -> Result<()> {
 }
 
 fn imagine(a: ImagineArgs) -> Result<()> {
-    let model = in_stage_dir(&a.model, cari::pipeline::stages::MODEL_FILE);
-    let policy = a.policy.as_ref().map(|p| in_stage_dir(p, cari::pipeline::stages::POLICY_FILE));
     let ic = cari::imagine::ImagineConfig {
         horizon: a.horizon,
         chunk: a.chunk,
@@ -471,35 +465,40 @@ fn imagine(a: ImagineArgs) -> Result<()> {
         terminal_step: a.terminal_step,
         reverse_from_state: a.reverse_from_state,
     };
-    let mut inputs = vec![("data".to_string(), a.data.clone()), ("model".to_string(), model.clone())];
-    if let Some(p) = &policy {
-        inputs.push(("policy".into(), p.clone()));
+    // Inputs labelled as a cell labels them: model, model2, policy, policy2.
+    let mut inputs = vec![("data".to_string(), a.data.clone())];
+    for (label, m) in [("model", Some(&a.model)), ("model2", a.model2.as_ref())] {
+        if let Some(m) = m {
+            inputs.push((label.into(), in_stage_dir(m, cari::pipeline::stages::MODEL_FILE)));
+        }
     }
-    let stage = a.stage.stage("imagine", inputs, graph::imagine_config(a.env, &ic));
-    let footer = graph::provenance(&stage)?;
-    let outcome = stage.run(a.stage.force, |tmp| {
-        cari::pipeline::stages::imagine(&a.data, &model, policy.as_deref(), a.env, &ic, a.stage.seed, tmp, &footer)
-    })?;
+    for (label, p) in [("policy", a.policy.as_ref()), ("policy2", a.policy2.as_ref())] {
+        if let Some(p) = p {
+            inputs.push((label.into(), in_stage_dir(p, cari::pipeline::stages::POLICY_FILE)));
+        }
+    }
+    let (env, starts) = (a.env, imagine_starts(&a));
+    let spec = match a.model2 {
+        Some(_) => {
+            let cabi = cari::pipeline::config::CabiConfig { top_k: a.top_k, reward_penalty: a.reward_penalty };
+            ImagineSpec::Cabi { env, imagine: ic, cabi, starts }
+        }
+        None => ImagineSpec::Model { env, imagine: ic, starts },
+    };
+    let outcome = a.stage.planned("imagine", inputs, Task::Imagine(spec)).run(a.stage.force)?;
     print_outcome(&a.stage.out, outcome, |m| {
-        format!(
-            "{} imagined rows, {} rollouts ({} cut short)",
-            m.metrics["rows"], m.metrics["rollouts"], m.metrics["cut_short"]
-        )
+        let cut = m.metrics.get("cut_short").map_or(String::new(), |c| format!(" ({c} cut short)"));
+        format!("{} imagined rows, {} rollouts{cut}", m.metrics["rows"], m.metrics["rollouts"])
     })?;
     Ok(())
 }
 
 fn merge(a: MergeArgs) -> Result<()> {
-    let stage = cari::pipeline::Stage {
-        name: "merge".into(),
-        dir: a.out.clone(),
-        inputs: vec![("real".into(), a.real.clone()), ("imagined".into(), a.imagined.clone())],
-        config: json!({}),
-        seed: 0,
-        version: 1,
-    };
-    stage.run(false, |tmp| cari::pipeline::stages::merge(&a.real, &a.imagined, tmp))?;
-    println!("{}", a.out.join("data").display());
+    let inputs = vec![("real".into(), a.real.clone()), ("imagined".into(), a.imagined.clone())];
+    let outcome = a.stage.planned("merge", inputs, Task::Merge).run(a.stage.force)?;
+    print_outcome(&a.stage.out, outcome, |m| {
+        format!("{} real + {} imagined rows", m.metrics["real_rows"], m.metrics["imagined_rows"])
+    })?;
     Ok(())
 }
 
@@ -513,54 +512,46 @@ fn train(a: TrainArgs) -> Result<()> {
         ))
         .into());
     }
-    let cfg = cari::agents::bcq::BcqConfig {
-        imagined_per_batch: a.imagined_per_batch,
-        weighted_real: a.weighted_real,
-        ..Default::default()
-    };
-    let budget = cari::pipeline::stages::TrainBudget {
+    let budget = cari::agents::train::TrainBudget {
         steps: a.steps,
         eval_every,
         eval_episodes: a.eval_episodes,
         reevaluate_best: a.reevaluate_best,
     };
-    let stage = a.stage.stage(
-        "train",
-        vec![("data".into(), a.data.clone())],
-        match a.algo {
-            Algo::Bcq => json!({ "algo": "bcq", "env": a.env, "bcq": cfg, "budget": budget }),
-            Algo::Bc => json!({ "algo": "bc", "env": a.env, "budget": budget, "max_trace": a.max_trace }),
-            // As a cell keys it (graph::plan), with the learner's registered defaults.
-            other => json!({
-                "algo": other.as_str(), "env": a.env,
-                "learner": (cari::agents::learner::registered(other.as_str())?.default_config)(),
-                "budget": budget, "real_data": cari::pipeline::config::RealData::Mix,
-                "imagined_per_batch": a.imagined_per_batch, "weighted_real": a.weighted_real,
-            }),
-        },
-    );
-    let bc = cari::agents::bc::BcConfig::default();
-    let max_trace = (a.max_trace > 0).then_some(a.max_trace);
-    let outcome = stage.run_resumable(a.stage.force, |tmp, resume| {
-        let r = Some(resume);
-        match a.algo {
-            Algo::Bcq => cari::pipeline::stages::train_bcq(&a.data, None, a.env, &cfg, &budget, a.stage.seed, tmp, r),
-            Algo::Bc => cari::pipeline::stages::train_bc(&a.data, a.env, &bc, &budget, max_trace, a.stage.seed, tmp, r),
-            other => cari::pipeline::stages::train_learner(
-                &a.data,
-                None,
-                a.env,
-                other.as_str(),
-                &stage.config["learner"],
-                a.imagined_per_batch,
-                a.weighted_real,
-                &budget,
-                a.stage.seed,
-                tmp,
-                r,
-            ),
+    let (env, real_data) = (a.env, if a.real.is_some() { RealData::TargetFull } else { RealData::Mix });
+    // As a cell specifies it (graph::train_spec), with the learners' default hyperparameters.
+    let spec = match a.algo {
+        Algo::Bcq => {
+            let d = cari::agents::bcq::BcqConfig::default();
+            let bcq = cari::agents::bcq::BcqConfig {
+                imagined_per_batch: cari::pipeline::stages::imagined_rows_of(d.batch, a.imagined_per_batch),
+                weighted_real: a.weighted_real,
+                ..d
+            };
+            TrainSpec::Bcq { env, bcq, budget, real_data }
         }
-    })?;
+        Algo::Bc => TrainSpec::Bc {
+            env,
+            bc: cari::agents::bc::BcConfig::default(),
+            budget,
+            trace_schedule: a.max_trace > 0,
+            max_trace: a.max_trace,
+        },
+        algo => TrainSpec::Learner {
+            algo,
+            env,
+            learner: (cari::agents::learner::registered(algo.as_str())?.default_config)(),
+            budget,
+            real_data,
+            imagined_per_100: a.imagined_per_batch,
+            weighted_real: a.weighted_real,
+        },
+    };
+    let mut inputs = vec![("data".to_string(), a.data.clone())];
+    if let Some(r) = &a.real {
+        inputs.push(("real".into(), r.clone()));
+    }
+    let outcome = a.stage.planned("train", inputs, Task::Train(spec)).run(a.stage.force)?;
     print_outcome(&a.stage.out, outcome, |m| {
         let reported = m.metrics["reported_normalized_score"]
             .as_f64()
@@ -674,12 +665,9 @@ fn report(a: ReportArgs) -> Result<()> {
 }
 
 fn dara_reward(a: DaraArgs) -> Result<()> {
-    let d = cari::pipeline::config::DaraConfig { eta: a.eta, clip: a.clip, noise_std: a.noise_std, hidden: 256 };
-    let stage = a.stage.stage("dara-reward", vec![("data".into(), a.data.clone())], graph::dara_config(&d, a.steps));
-    let footer = cari::pipeline::graph::provenance(&stage)?;
-    match stage.run(a.stage.force, |tmp| {
-        cari::pipeline::stages::dara_reward(&a.data, &d, a.steps, a.stage.seed, tmp, &footer)
-    })? {
+    let dara = cari::pipeline::config::DaraConfig { eta: a.eta, clip: a.clip, noise_std: a.noise_std, hidden: 256 };
+    let task = Task::DaraReward(DaraSpec { dara, steps: a.steps });
+    match a.stage.planned("dara-reward", vec![("data".into(), a.data.clone())], task).run(a.stage.force)? {
         Outcome::Skipped => println!("{}: {UP_TO_DATE}", a.stage.out.display()),
         Outcome::Ran(_) => println!("{}", a.stage.out.join("data.parquet").display()),
     }
@@ -687,7 +675,7 @@ fn dara_reward(a: DaraArgs) -> Result<()> {
 }
 
 fn behavior_train(a: BehaviorTrainArgs) -> Result<()> {
-    use cari::agents::{behavior, sac::SacConfig};
+    use cari::{agents::sac::SacConfig, behavior};
     let dynamics = parse_dynamics(&a.dynamics)?;
     let cfg = behavior::RunConfig {
         env: a.env,
@@ -722,10 +710,10 @@ fn behavior_train(a: BehaviorTrainArgs) -> Result<()> {
 
 fn behavior_eval(a: BehaviorEvalArgs) -> Result<()> {
     if a.checkpoint_lengths {
-        let n = cari::agents::behavior::backfill_lengths(&a.dir)?;
+        let n = cari::behavior::backfill_lengths(&a.dir)?;
         tracing::info!("{}: recorded the episode length of {n} checkpoints", a.dir.display());
     }
-    let ev = cari::agents::behavior::evaluate_run(&a.dir, a.episodes)?;
+    let ev = cari::behavior::evaluate_run(&a.dir, a.episodes)?;
     println!("{}", serde_json::to_string_pretty(&ev)?);
     Ok(())
 }

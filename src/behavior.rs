@@ -13,7 +13,7 @@
 //! Levels (D4RL's rule, Fu et al. 2020 §5): *expert* = the final checkpoint; *medium* = the
 //! checkpoint whose evaluated return is closest to ⅓ of the expert's.
 
-use super::sac::{Actor, Replay, Sac, SacConfig, SacLog, SacPolicy};
+use crate::agents::sac::{Actor, Replay, Sac, SacConfig, SacLog, SacPolicy};
 use crate::envs::eval::{Policy, evaluate};
 use crate::envs::{Dynamics, EnvModel, EnvName, LocoEnv};
 use crate::error::{Error, IoContext, Result};
@@ -754,66 +754,98 @@ pub const LEVELS: [&str; 5] = ["random", "medium", "medium-replay", "expert", "m
 
 /// What a dataset level is made of: parts (policy, rows), and the files it depends on (the
 /// run's index and the checkpoints used: stage inputs, so a retrained policy regenerates).
+/// Planning only lists the files; [`LevelPlan::policies`] loads the actors when the data is made.
 pub struct LevelPlan {
     /// What was used, for manifests (e.g. `sac medium @ step 120000`).
     pub used: String,
-    /// Policies and their rows, in order.
-    pub parts: Vec<(Box<dyn Policy>, usize)>,
+    /// Which policy makes how many rows, in order.
+    pub parts: Vec<(LevelPart, usize)>,
     /// Files read.
     pub files: Vec<PathBuf>,
+    /// The run dir the actor files are relative to.
+    pub dir: PathBuf,
+}
+
+/// One policy of a level, not loaded yet.
+#[derive(Debug, Clone)]
+pub enum LevelPart {
+    /// Uniform actions.
+    Random,
+    /// An actor file of the run (its starting actor), with its label.
+    Actor { file: String, label: String },
+    /// A checkpoint's stochastic policy.
+    Checkpoint(Checkpoint),
+}
+
+impl LevelPlan {
+    /// The parts' policies, loaded from the run's files.
+    pub fn policies(&self) -> Result<Vec<(Box<dyn Policy>, usize)>> {
+        self.parts
+            .iter()
+            .map(|(part, n)| {
+                let p: Box<dyn Policy> = match part {
+                    LevelPart::Random => Box::new(crate::envs::eval::RandomPolicy),
+                    LevelPart::Actor { file, label } => Box::new(load_actor(&self.dir, file, label, true)?),
+                    LevelPart::Checkpoint(ck) => Box::new(load_policy(&self.dir, ck, true)?),
+                };
+                Ok((p, *n))
+            })
+            .collect()
+    }
 }
 
 /// Resolves `level` for `rows` rows from the run in `dir` (D4RL protocol, DESIGN.md §7):
 /// random = uniform actions; medium / expert = that checkpoint's stochastic policy;
 /// medium-replay = every checkpoint interval before the medium point, equal rows each (the
 /// training run's replay buffer up to medium, regenerated: the first interval's actions were
-/// uniform); medium-expert = medium rows then expert rows, half each.
+/// uniform); medium-expert = half medium, half expert. Reads the run's index only.
 pub fn level_plan(dir: &Path, level: &str, rows: usize) -> Result<LevelPlan> {
+    let plan = |used: String, parts: Vec<(LevelPart, usize)>, files: Vec<PathBuf>| LevelPlan {
+        used,
+        parts,
+        files,
+        dir: dir.to_path_buf(),
+    };
     if level == "random" {
-        return Ok(LevelPlan {
-            used: "random".into(),
-            parts: vec![(Box::new(crate::envs::eval::RandomPolicy), rows)],
-            files: vec![],
-        });
+        return Ok(plan("random".into(), vec![(LevelPart::Random, rows)], vec![]));
     }
     let ix = Index::load(dir)?;
     let (Some(medium), Some(expert)) = (ix.medium().cloned(), ix.expert().cloned()) else {
         return Err(Error::Invalid(format!("{}: the run has no checkpoints yet", dir.display())));
     };
-    let sac = |ck: &Checkpoint| -> Result<Box<dyn Policy>> { Ok(Box::new(load_policy(dir, ck, true)?)) };
     let mut files = vec![dir.join("behavior.json")];
     let (used, parts) = match level {
         "medium" => {
             files.push(dir.join(&medium.file));
-            (format!("sac medium @ step {}", medium.step), vec![(sac(&medium)?, rows)])
+            (format!("sac medium @ step {}", medium.step), vec![(LevelPart::Checkpoint(medium), rows)])
         }
         "expert" => {
             files.push(dir.join(&expert.file));
-            (format!("sac expert @ step {}", expert.step), vec![(sac(&expert)?, rows)])
+            (format!("sac expert @ step {}", expert.step), vec![(LevelPart::Checkpoint(expert), rows)])
         }
         "medium-expert" => {
             files.push(dir.join(&medium.file));
             files.push(dir.join(&expert.file));
             (
                 format!("sac medium @ step {} + expert @ step {}", medium.step, expert.step),
-                vec![(sac(&medium)?, rows / 2), (sac(&expert)?, rows - rows / 2)],
+                vec![(LevelPart::Checkpoint(medium), rows / 2), (LevelPart::Checkpoint(expert), rows - rows / 2)],
             )
         }
         "medium-replay" => {
             let pols = ix.replay_policies();
             let n = pols.len();
-            let mut parts: Vec<(Box<dyn Policy>, usize)> = Vec::with_capacity(n);
+            let mut parts = Vec::with_capacity(n);
             for (k, p) in pols.iter().enumerate() {
                 let share = rows / n + usize::from(k < rows % n);
                 match p {
-                    ReplayPart::Random => parts.push((Box::new(crate::envs::eval::RandomPolicy), share)),
+                    ReplayPart::Random => parts.push((LevelPart::Random, share)),
                     ReplayPart::Initial(f) => {
                         files.push(dir.join(f));
-                        parts.push((Box::new(load_actor(dir, f, "sac@0", true)?), share));
+                        parts.push((LevelPart::Actor { file: f.to_string(), label: "sac@0".into() }, share));
                     }
                     ReplayPart::Checkpoint(ck) => {
                         files.push(dir.join(&ck.file));
-                        parts.push((sac(ck)?, share));
+                        parts.push((LevelPart::Checkpoint((*ck).clone()), share));
                     }
                 }
             }
@@ -824,7 +856,7 @@ pub fn level_plan(dir: &Path, level: &str, rows: usize) -> Result<LevelPlan> {
             return Err(Error::Invalid(format!("unknown behaviour level `{other}` (expected one of {LEVELS:?})")));
         }
     };
-    Ok(LevelPlan { used, parts, files })
+    Ok(plan(used, parts, files))
 }
 
 #[cfg(test)]
