@@ -15,12 +15,13 @@ SEEDS   ?= 5
 JOBS    ?=
 ENVS    ?=
 METHODS ?=
+LEARNERS ?=
 
 help:
 	@echo "make pipeline ENV=hopper-medium [METHOD=cari|romi|fomi|cabi|bmil|dara|bcq] [PROFILE=smoke|local|paper] [SEED=0] [LEARNER=td3bc|iql] [FIDELITY=cdg|paper-text]"
 	@echo "make status   ENV=...                                                   - what is up to date, and why not"
 	@echo "make data     [PROFILE=...]                                             - datasets of all 8 variants x 2 dynamics"
-	@echo "make table    [PROFILE=smoke] [SEEDS=5] [JOBS=] [ENVS=a,b] [METHODS=a,b] [FIDELITY=cdg|paper-text] [PLAN=1] - the Table 1 study + report/ (PLAN=1: what is left and its cost, runs nothing)"
+	@echo "make table    [PROFILE=smoke] [SEEDS=5] [JOBS=] [ENVS=a,b] [METHODS=a,b] [LEARNERS=bcq,td3bc,iql] [FIDELITY=cdg|paper-text] [PLAN=1] - the Table 1 study + report/ (PLAN=1: what is left and its cost, runs nothing)"
 	@echo "make report   [PROFILE=smoke]                                           - report/ from finished cells"
 	@echo "make ablation-horizon [PROFILE=smoke] [SEEDS=5]                         - ROMI vs CARI, horizons 1..10 (Figure 5)"
 	@echo "make behavior ROBOT=hopper [DYN=original|shifted] [STEPS=1000000]        - train (or resume) a SAC behaviour policy"
@@ -44,8 +45,8 @@ data: build
 # The study grid (8 variants x 7 methods x SEEDS) at PROFILE; every cell cached, so it resumes.
 table: build
 	$(BIN) study --profile $(PROFILE) --seeds $(SEEDS) $(if $(JOBS),--jobs $(JOBS)) $(if $(FIDELITY),--fidelity $(FIDELITY)) \
-	  $(if $(ENVS),--variants $(ENVS)) $(if $(METHODS),--methods $(METHODS)) $(foreach s,$(SET),--set $(s)) \
-	  $(if $(PLAN),--plan)
+	  $(if $(ENVS),--variants $(ENVS)) $(if $(METHODS),--methods $(METHODS)) $(if $(LEARNERS),--learners $(LEARNERS)) \
+	  $(foreach s,$(SET),--set $(s)) $(if $(PLAN),--plan)
 
 report: build
 	$(BIN) report --profile $(PROFILE)

@@ -216,7 +216,10 @@ fn study_then_report_with_tables_plots_and_the_horizon_ablation() {
     assert!(out.contains("(2 superseded)"), "{out}");
     let md = std::fs::read_to_string(t.path("report/table1.md")).unwrap();
     let section = md.split("## Superseded cells").nth(1).unwrap_or_default();
-    assert!(section.contains("| hopper-medium | cari | paper-text | 0 |") && section.contains("older `real`"), "{md}");
+    assert!(
+        section.contains("| hopper-medium | cari | paper-text | bcq | 0 |") && section.contains("older `real`"),
+        "{md}"
+    );
     let table = md.split("## Superseded cells").next().unwrap_or_default();
     assert!(table.contains("[n=1]") && !table.contains("(46.3 ± 0.9)"), "only bcq seed 1 is left:\n{md}");
     let q = t.py_code(
@@ -261,4 +264,37 @@ fn study_then_report_with_tables_plots_and_the_horizon_ablation() {
         let b = std::fs::read(t.path(f)).unwrap_or_default();
         assert!(b.starts_with(b"\x89PNG") && b.len() > 5000, "{f}: not a PNG with content ({} bytes)", b.len());
     }
+
+    // Learners as a dimension: CARI's D_total trained with its own BCQ (the cell above, recorded)
+    // and with TD3+BC, which trains in `cari+cdg/train-td3bc` on the same imagination, records
+    // there and gets a Table 1 section of its own.
+    let mut learners = args_cdg.clone();
+    learners.extend(["--learners", "bcq,td3bc"]);
+    let mut plan_l = learners.clone();
+    plan_l.push("--plan");
+    let plan = t.ok(&plan_l);
+    assert!(plan.contains("1 variants x 1 methods x 2 learners x 1 seeds = 2 cells, 1 up to date"), "{plan}");
+    let td3 = plan.lines().find(|l| l.contains("hopper-medium/cari/train-td3bc/seed0")).unwrap_or("");
+    assert!(td3.contains("cari+cdg/train-td3bc") && !td3.contains("imagine"), "only its train stage runs: {plan}");
+    let out = t.ok(&learners);
+    assert!(out.contains("study: 2 cells (0 failed)"), "{out}");
+    let rec_l = t.path("results/smoke/hopper-medium/seed0/cari+cdg/train-td3bc/record.json");
+    let r: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&rec_l).unwrap()).unwrap();
+    assert!(r["learner"] == "td3bc" && r["chain"][0]["dir"] == "cari+cdg/train-td3bc", "{r}");
+    assert!(t.ok(&plan_l).contains("2 cells, 2 up to date"));
+    let md = std::fs::read_to_string(t.path("report/table1.md")).unwrap();
+    assert!(md.contains("## Preset `cdg`, learner `td3bc`: every method's data"), "{md}");
+    let q = t.py_code(
+        "import polars as pl; c = pl.read_csv('report/cells.csv').filter(pl.col('fidelity') == 'cdg'); t = pl.read_csv('report/table1.csv').filter(pl.col('fidelity') == 'cdg'); print(sorted(zip(c['method'], c['learner'])), sorted(zip(t['method'], t['learner'], t['seeds'])))",
+    );
+    assert!(q.contains("[('cari', 'bcq'), ('cari', 'td3bc')] [('cari', 'bcq', 1), ('cari', 'td3bc', 1)]"), "{q}");
+    let b = std::fs::read(t.path("report/table1+cdg~td3bc.png")).unwrap_or_default();
+    assert!(b.starts_with(b"\x89PNG"), "the learner's own plot");
+    // On a cluster: one array task per group runs both cells.
+    learners.extend(["--slurm", "learners.sbatch"]);
+    assert!(t.ok(&learners).contains("x 2 cells (methods x learners)"));
+    let script = std::fs::read_to_string(t.path("learners.sbatch")).unwrap();
+    assert!(script.contains("METHODS=('cari bcq' 'cari td3bc')") && script.contains("--learner \"$L\""), "{script}");
+    let e = t.fails(&["study", "--learners", "sac"]);
+    assert!(e.contains("invalid value 'sac' for '--learners"), "{e}");
 }

@@ -50,6 +50,11 @@ pub struct Record {
     /// The method's dir in the cell: `cari`, `cari+cdg` under a fidelity preset, `cari@h3`
     /// for a tagged run (see [`MethodDir`]).
     pub method_dir: String,
+    /// The learner, where the cell trained another than its method's own (`train.learner`,
+    /// `cari study --learners`): its train stage is `<method_dir>/train-<learner>` and the
+    /// record lives there too. Absent for the method's own learner.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub learner: Option<String>,
     /// Seed.
     pub seed: u64,
     /// The cell's seed dir when it ran (`data/runs/hopper-medium/local/seed0`): the chain's
@@ -110,6 +115,14 @@ impl<'a> MethodDir<'a> {
 }
 
 impl Record {
+    /// The train stage dir name of the cell: `train`, or `train-<learner>`.
+    pub fn train_dir(&self) -> String {
+        self.learner.as_ref().map_or_else(|| "train".into(), |l| format!("train-{l}"))
+    }
+    /// The learner that trained the cell (its train manifest's `algo`), where the chain has it.
+    pub fn algo(&self) -> Option<&str> {
+        self.chain.first()?.manifest.config.get("algo")?.as_str()
+    }
     /// The method, without its preset or run tag.
     pub fn method(&self) -> &str {
         MethodDir::parse(&self.method_dir).method
@@ -179,9 +192,24 @@ pub(crate) fn curve_column(text: &str, column: &str) -> Vec<(u64, f64)> {
         .collect()
 }
 
-/// Where the record of a cell lives.
-pub fn record_dir(results: &Path, profile: &str, variant: &str, seed: u64, method_dir: &str) -> PathBuf {
-    results.join(profile).join(variant).join(format!("seed{seed}")).join(method_dir)
+/// Where the record of a cell lives: `<results>/<profile>/<variant>/seed<k>/<method_dir>`, and
+/// below it `train-<learner>` for a cell of another learner than the method's own (`train_dir`
+/// is the cell's train stage dir name, [`PipelineConfig::train_dir_name`]).
+pub fn record_dir(
+    results: &Path,
+    profile: &str,
+    variant: &str,
+    seed: u64,
+    method_dir: &str,
+    train_dir: &str,
+) -> PathBuf {
+    let d = results.join(profile).join(variant).join(format!("seed{seed}")).join(method_dir);
+    if train_dir == "train" { d } else { d.join(train_dir) }
+}
+
+/// The learner a train stage dir name names (`train-td3bc` → `td3bc`; `train`: the method's own).
+pub fn learner_of_train_dir(train_dir: &str) -> Option<&str> {
+    train_dir.strip_prefix("train-")
 }
 
 /// The stage dir a path belongs to: the path itself or its parent, whichever has a manifest.
@@ -213,8 +241,8 @@ pub fn chain(train_dir: &Path) -> Result<Vec<(PathBuf, Manifest)>> {
     Ok(out)
 }
 
-/// Writes the record of the finished cell `<seed_dir>/<method_dir>` (atomically: a temp dir
-/// renamed over the old record) and returns its dir.
+/// Writes the record of the finished cell whose train stage is `<seed_dir>/<method_dir>/<train_dir>`
+/// (atomically: a temp dir renamed over the old record) and returns its dir.
 pub fn write(
     results: &Path,
     profile: &str,
@@ -222,8 +250,9 @@ pub fn write(
     seed: u64,
     seed_dir: &Path,
     method_dir: &str,
+    train_dir: &str,
 ) -> Result<PathBuf> {
-    let train = seed_dir.join(method_dir).join("train");
+    let train = seed_dir.join(method_dir).join(train_dir);
     let stages = chain(&train)?;
     let curve_path = train.join(CURVE);
     let curve = std::fs::read_to_string(&curve_path).at(&curve_path)?;
@@ -233,6 +262,7 @@ pub fn write(
         profile: profile.into(),
         variant: variant.into(),
         method_dir: method_dir.into(),
+        learner: learner_of_train_dir(train_dir).map(str::to_string),
         seed,
         seed_dir: seed_dir.to_path_buf(),
         final_score: sc.final_score,
@@ -264,7 +294,7 @@ pub fn write(
             return Err(Error::Invalid(format!("{}: no finite {what} score to record ({v})", train.display())));
         }
     }
-    let dir = record_dir(results, profile, variant, seed, method_dir);
+    let dir = record_dir(results, profile, variant, seed, method_dir, train_dir);
     // A rerun of a finished cell (a study run again) records what is there already: keep the
     // file as it is rather than churn a committed record over `recorded_by` alone.
     if let Ok(old) = read(&dir)
@@ -327,6 +357,13 @@ pub fn all(results: &Path, profile: &str) -> Result<Vec<(PathBuf, Record)>> {
             for m in sub(&s) {
                 if m.join(RECORD).is_file() {
                     out.push((m.clone(), read(&m)?));
+                }
+                // Cells of other learners, below their method's (`train-<learner>/`).
+                for l in sub(&m) {
+                    let is_train = l.file_name().and_then(|n| n.to_str()).is_some_and(|n| n.starts_with("train-"));
+                    if is_train && l.join(RECORD).is_file() {
+                        out.push((l.clone(), read(&l)?));
+                    }
                 }
             }
         }
@@ -445,6 +482,21 @@ pub fn verdict(rec: &Record, cfg: &PipelineConfig) -> Result<Verdict> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn another_learners_record_lives_below_its_methods() {
+        let r = Path::new("results");
+        assert_eq!(
+            record_dir(r, "local", "hopper-medium", 1, "romi+cdg", "train"),
+            r.join("local/hopper-medium/seed1/romi+cdg")
+        );
+        assert_eq!(
+            record_dir(r, "local", "hopper-medium", 1, "romi+cdg", "train-td3bc"),
+            r.join("local/hopper-medium/seed1/romi+cdg/train-td3bc")
+        );
+        assert_eq!(learner_of_train_dir("train-iql"), Some("iql"));
+        assert_eq!(learner_of_train_dir("train"), None);
+    }
     use crate::pipeline::{MANIFEST_VERSION, OutputRecord};
     use serde_json::json;
 
@@ -487,6 +539,7 @@ mod tests {
             profile: "local".into(),
             variant: "hopper-medium".into(),
             method_dir: "cari@h3".into(),
+            learner: None,
             seed: 0,
             seed_dir: seed_dir.clone(),
             final_score: 1.0,

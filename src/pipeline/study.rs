@@ -38,39 +38,55 @@ pub struct StudyPlan {
     pub results: Option<PathBuf>,
     /// Fidelity preset of every cell (`None`: paper-text, the base layers alone).
     pub fidelity: Option<String>,
+    /// Learners every method's D_total is trained with (`--learners bcq,td3bc,iql`); empty:
+    /// each method's own. A learner that is the method's own is its own cell.
+    pub learners: Vec<String>,
 }
 
 impl StudyPlan {
-    /// The resolved config of one cell.
-    fn cell_config(&self, variant: &str, method: &str, seed: u64) -> Result<super::config::PipelineConfig> {
+    /// The resolved config of one cell (`learner`: train that learner on the method's D_total).
+    fn cell_config(
+        &self,
+        variant: &str,
+        method: &str,
+        seed: u64,
+        learner: Option<&str>,
+    ) -> Result<super::config::PipelineConfig> {
+        let mut overrides = self.overrides.clone();
+        if let Some(l) = learner {
+            overrides.push(format!("train.learner={l:?}"));
+        }
         let req = ConfigRequest {
             dir: self.config_dir.clone(),
             env: variant.to_string(),
             profile: self.profile.clone(),
             method: method.to_string(),
             seed,
-            overrides: self.overrides.clone(),
+            overrides,
             fidelity: self.fidelity.clone(),
         };
         Ok(resolve(&req)?.0)
     }
 
-    /// Refuses a grid whose cells train another learner than their method's own
-    /// (`--set train.learner=…`): records and the report cover each method's own learner so far,
-    /// and a study must not record a cell it cannot report.
-    pub fn check_learner(&self) -> Result<()> {
-        let (Some(v), Some(m), Some(s)) = (self.variants.first(), self.methods.first(), self.seeds.first()) else {
-            return Ok(());
-        };
-        let cfg = self.cell_config(v, m, *s)?;
-        if cfg.train_dir_name() != "train" {
-            return Err(Error::Invalid(format!(
-                "study with train.learner = {:?}: records and the report cover each method's own learner so far; \
-                 run such cells with `cari pipeline --learner {}` (their stage is <method>/{})",
-                cfg.learner().as_str(),
-                cfg.learner().as_str(),
-                cfg.train_dir_name()
-            )));
+    /// The cells of one (variant, seed) group, in run order: each method, with each learner of
+    /// `--learners` (or its own alone).
+    pub fn method_learners(&self) -> Vec<(&str, Option<&str>)> {
+        let mut out = Vec::new();
+        for m in &self.methods {
+            if self.learners.is_empty() {
+                out.push((m.as_str(), None));
+            }
+            for l in &self.learners {
+                out.push((m.as_str(), Some(l.as_str())));
+            }
+        }
+        out
+    }
+
+    /// Refuses learners the registry does not know, naming those it does.
+    pub fn check_learners(&self) -> Result<()> {
+        for l in &self.learners {
+            crate::agents::learner::registered(l)?;
         }
         Ok(())
     }
@@ -89,11 +105,11 @@ impl StudyPlan {
     /// a stale record is replaced when the cell finishes.
     fn standing_record(&self, cfg: &super::config::PipelineConfig) -> Option<(PathBuf, Verdict)> {
         let results = self.results.as_ref()?;
-        let method_dir = cfg.method_dir();
-        if graph::cell_dir(cfg).join(&method_dir).join("train").join(MANIFEST).is_file() {
+        let (method_dir, train_dir) = (cfg.method_dir(), cfg.train_dir_name());
+        if graph::cell_dir(cfg).join(&method_dir).join(&train_dir).join(MANIFEST).is_file() {
             return None;
         }
-        let dir = record::record_dir(results, &self.profile, &cfg_variant(cfg), cfg.seed, &method_dir);
+        let dir = record::record_dir(results, &self.profile, &cfg_variant(cfg), cfg.seed, &method_dir, &train_dir);
         let rec = record::read(&dir).ok()?;
         match record::verdict(&rec, cfg) {
             Ok(v @ (Verdict::Current | Verdict::Imported)) => Some((dir, v)),
@@ -106,6 +122,15 @@ impl StudyPlan {
                 None
             }
         }
+    }
+}
+
+/// A cell's name in logs and plans: `<variant>/<method dir>[/train-<learner>]/seed<k>`.
+fn cell_name(variant: &str, method_dir: &str, train_dir: &str, seed: u64) -> String {
+    if train_dir == "train" {
+        format!("{variant}/{method_dir}/seed{seed}")
+    } else {
+        format!("{variant}/{method_dir}/{train_dir}/seed{seed}")
     }
 }
 
@@ -148,7 +173,7 @@ pub fn run(plan: &StudyPlan, runs_dir: &Path) -> Result<Vec<CellOutcome>> {
         );
     }
     let left_took = std::sync::atomic::AtomicU64::new(t.elapsed().as_secs_f64().to_bits());
-    let total = groups.len() * plan.methods.len();
+    let total = groups.len() * plan.method_learners().len();
     let pb = crate::progress::bar(total as u64, "study");
     std::thread::scope(|sc| {
         for _ in 0..plan.jobs.max(1) {
@@ -156,13 +181,17 @@ pub fn run(plan: &StudyPlan, runs_dir: &Path) -> Result<Vec<CellOutcome>> {
                 loop {
                     let g = next.fetch_add(1, Ordering::SeqCst);
                     let Some((variant, seed)) = groups.get(g) else { break };
-                    for m in &plan.methods {
-                        let cfg = plan.cell_config(variant, m, *seed).ok();
+                    for (m, learner) in plan.method_learners() {
+                        let cfg = plan.cell_config(variant, m, *seed, learner).ok();
                         let method_dir = cfg.as_ref().map_or_else(|| plan.method_dir(m), |c| c.method_dir());
+                        let train_dir = cfg.as_ref().map_or_else(
+                            || learner.map_or("train".into(), |l| format!("train-{l}")),
+                            |c| c.train_dir_name(),
+                        );
                         let dir =
                             runs_dir.join(variant).join(&plan.profile).join(format!("seed{seed}")).join(&method_dir);
                         let log = dir.join("pipeline.log");
-                        let cell_name = format!("{variant}/{method_dir}/seed{seed}");
+                        let cell_name = cell_name(variant, &method_dir, &train_dir, *seed);
                         if let Some((rdir, v)) = cfg.as_ref().and_then(|c| plan.standing_record(c)) {
                             let mut d = done.lock().expect("lock");
                             let k = d.len() + 1;
@@ -185,6 +214,9 @@ pub fn run(plan: &StudyPlan, runs_dir: &Path) -> Result<Vec<CellOutcome>> {
                             .env("NO_COLOR", "1");
                         if let Some(f) = &plan.fidelity {
                             cmd.args(["--fidelity", f]);
+                        }
+                        if let Some(l) = learner {
+                            cmd.args(["--learner", l]);
                         }
                         for o in &plan.overrides {
                             cmd.args(["--set", o]);
@@ -211,7 +243,8 @@ pub fn run(plan: &StudyPlan, runs_dir: &Path) -> Result<Vec<CellOutcome>> {
                         let mut ok = ok;
                         if ok && let (Some(results), Some(cfg)) = (&plan.results, &cfg) {
                             let seed_dir = graph::cell_dir(cfg);
-                            match record::write(results, &plan.profile, variant, *seed, &seed_dir, &cfg.method_dir()) {
+                            let (md, td) = (cfg.method_dir(), cfg.train_dir_name());
+                            match record::write(results, &plan.profile, variant, *seed, &seed_dir, &md, &td) {
                                 Ok(r) => tracing::debug!("study: {cell} recorded in {}", r.display()),
                                 Err(e) => {
                                     tracing::error!("study: {cell} finished but its record failed: {e}");
@@ -284,7 +317,12 @@ pub fn slurm_script(plan: &StudyPlan, exe: &Path, workdir: &Path, runs_dir: &Pat
     let q = |s: &str| format!("'{}'", s.replace('\'', r"'\''"));
     let groups: Vec<String> =
         plan.seeds.iter().flat_map(|s| plan.variants.iter().map(move |v| q(&format!("{v} {s}")))).collect();
-    let methods: Vec<String> = plan.methods.iter().map(|m| q(m)).collect();
+    // A cell: its method, and the learner of `--learners` where there is one ("romi td3bc").
+    let methods: Vec<String> = plan
+        .method_learners()
+        .into_iter()
+        .map(|(m, l)| q(&l.map_or_else(|| m.to_string(), |l| format!("{m} {l}"))))
+        .collect();
     let sets: String = plan.overrides.iter().map(|o| format!(" --set {}", q(o))).collect();
     let runs = q(&runs_dir.display().to_string());
     // Each task records its finished cells like the study does (`cari pipeline --results`).
@@ -302,7 +340,7 @@ pub fn slurm_script(plan: &StudyPlan, exe: &Path, workdir: &Path, runs_dir: &Pat
 # A task preempted or lost with its node is requeued; its cells resume where they stopped.
 #SBATCH --requeue
 #SBATCH --open-mode=append
-# Written by `cari study --slurm`: {n} (variant, seed) groups x {m} methods at profile `{name}`.
+# Written by `cari study --slurm`: {n} (variant, seed) groups x {m} cells (methods x learners) at profile `{name}`.
 # Submit with `sbatch <this file>` (add --partition/--time/--gres lines for your cluster above),
 # then `cari report --profile {name}` once the tasks are done. Cells are cached: resubmitting
 # after a failure or a time limit reruns only what is missing, and train stages resume.
@@ -312,14 +350,15 @@ TASKS=({groups})
 METHODS=({methods})
 read -r VARIANT SEED <<< "${{TASKS[${{SLURM_ARRAY_TASK_ID:?run under sbatch or set SLURM_ARRAY_TASK_ID}}]}}"
 status=0
-for M in "${{METHODS[@]}}"; do
+for CELL in "${{METHODS[@]}}"; do
+  read -r M L <<< "$CELL"
   dir={runs}/"$VARIANT"/{profile}/seed"$SEED"/"$M"{method_suffix}
   mkdir -p "$dir"
-  echo "---- slurm task ${{SLURM_ARRAY_TASK_ID}}: $VARIANT/$M/seed$SEED ----" >> "$dir/pipeline.log"
-  if {exe} --threads {threads} pipeline --env "$VARIANT" --method "$M" --profile {profile} --seed "$SEED" --config-dir {config}{fidelity}{sets}{record} >> "$dir/pipeline.log" 2>&1; then
-    echo "done: $VARIANT/$M/seed$SEED"
+  echo "---- slurm task ${{SLURM_ARRAY_TASK_ID}}: $VARIANT/$CELL/seed$SEED ----" >> "$dir/pipeline.log"
+  if {exe} --threads {threads} pipeline --env "$VARIANT" --method "$M" --profile {profile} --seed "$SEED" ${{L:+--learner "$L"}} --config-dir {config}{fidelity}{sets}{record} >> "$dir/pipeline.log" 2>&1; then
+    echo "done: $VARIANT/$CELL/seed$SEED"
   else
-    echo "failed: $VARIANT/$M/seed$SEED (log: $dir/pipeline.log)"; status=1
+    echo "failed: $VARIANT/$CELL/seed$SEED (log: $dir/pipeline.log)"; status=1
   fi
 done
 exit $status
@@ -329,7 +368,7 @@ exit $status
         threads = plan.threads.max(1),
         runs_raw = runs_dir.display(),
         n = groups.len(),
-        m = plan.methods.len(),
+        m = plan.method_learners().len(),
         workdir = q(&workdir.display().to_string()),
         groups = groups.join(" "),
         methods = methods.join(" "),
@@ -394,11 +433,15 @@ pub fn plan_text(cells: &[CellPlan], plan: &StudyPlan) -> String {
     let done = cells.iter().filter(|c| c.pending.is_empty()).count();
     let _ = writeln!(
         out,
-        "study plan ({}, preset {}): {} variants x {} methods x {} seeds = {} cells, {done} up to date{}",
+        "study plan ({}, preset {}): {} variants x {} methods{} x {} seeds = {} cells, {done} up to date{}",
         plan.profile,
         plan.fidelity.as_deref().unwrap_or(super::config::PAPER_TEXT),
         plan.variants.len(),
         plan.methods.len(),
+        match plan.learners.len() {
+            0 => String::new(),
+            n => format!(" x {n} learners"),
+        },
         plan.seeds.len(),
         cells.len(),
         match cells.iter().filter(|c| c.recorded.is_some()).count() {
@@ -517,7 +560,8 @@ pub fn plan_cells(plan: &StudyPlan, runs_dir: &Path) -> Result<Vec<CellPlan>> {
     if let Some(results) = &plan.results {
         for (_, r) in record::all(results, &plan.profile)? {
             if r.cpu_s > 0.0 {
-                cell_costs.entry((r.variant.clone(), r.method_dir.clone())).or_default().push(r.cpu_s);
+                let cell = format!("{}/{}", r.method_dir, r.train_dir());
+                cell_costs.entry((r.variant.clone(), cell)).or_default().push(r.cpu_s);
             }
         }
     }
@@ -531,16 +575,12 @@ pub fn plan_cells(plan: &StudyPlan, runs_dir: &Path) -> Result<Vec<CellPlan>> {
         for variant in &plan.variants {
             let robot = robot_of(variant);
             let mut counted: HashSet<PathBuf> = HashSet::new();
-            for m in &plan.methods {
-                let cfg = plan.cell_config(variant, m, *seed)?;
+            for (m, learner) in plan.method_learners() {
+                let cfg = plan.cell_config(variant, m, *seed, learner)?;
                 let seed_dir = graph::cell_dir(&cfg);
+                let name = cell_name(variant, m, &cfg.train_dir_name(), *seed);
                 if let Some((dir, _)) = plan.standing_record(&cfg) {
-                    out.push(CellPlan {
-                        cell: format!("{variant}/{m}/seed{seed}"),
-                        pending: vec![],
-                        recorded: Some(dir),
-                        unmeasured_cpu_s: None,
-                    });
+                    out.push(CellPlan { cell: name, pending: vec![], recorded: Some(dir), unmeasured_cpu_s: None });
                     continue;
                 }
                 let mut pending = Vec::new();
@@ -605,15 +645,10 @@ pub fn plan_cells(plan: &StudyPlan, runs_dir: &Path) -> Result<Vec<CellPlan>> {
                 let unmeasured_cpu_s = pending
                     .iter()
                     .any(|p| p.est_cpu_s.is_none())
-                    .then(|| cell_cost(variant, &cfg.method_dir()))
+                    .then(|| cell_cost(variant, &format!("{}/{}", cfg.method_dir(), cfg.train_dir_name())))
                     .flatten()
                     .map(|whole| (whole - known_cpu_s).max(0.0));
-                out.push(CellPlan {
-                    cell: format!("{variant}/{m}/seed{seed}"),
-                    pending,
-                    recorded: None,
-                    unmeasured_cpu_s,
-                });
+                out.push(CellPlan { cell: name, pending, recorded: None, unmeasured_cpu_s });
             }
         }
     }
@@ -747,6 +782,7 @@ mod tests {
             threads: 1,
             results: None,
             fidelity: None,
+            learners: vec![],
         };
         let stage =
             |rel: &str, est: Option<f64>| PendingStage { rel: rel.into(), why: "no output yet".into(), est_cpu_s: est };

@@ -100,6 +100,11 @@ pub struct Cell {
     pub fidelity: String,
     /// Run tag (`cari@h3` → `h3`), if any.
     pub tag: Option<String>,
+    /// The learner, where the cell trained another than its method's own
+    /// (`<method>/train-<learner>`); `None`: the method's own.
+    pub learner: Option<String>,
+    /// The learner that trained it (`bcq`, `bc`, `td3bc`, `iql`), own or not.
+    pub algo: String,
     /// Seed.
     pub seed: u64,
     /// Final normalized score.
@@ -157,6 +162,8 @@ impl Cell {
             method: r.method().to_string(),
             fidelity: r.fidelity().to_string(),
             tag: r.tag().map(str::to_string),
+            learner: r.learner.clone(),
+            algo: r.algo().map_or_else(|| own_learner(r.method(), r.learner.as_deref()), str::to_string),
             seed: r.seed,
             final_score: r.final_score,
             best_score: r.best_score,
@@ -169,6 +176,12 @@ impl Cell {
             source: if r.chain.is_empty() { Source::Imported } else { Source::Record },
         }
     }
+}
+
+/// The learner of a cell whose train manifest is not at hand (an imported record): the named
+/// one, else the method's own (BC for BMIL, BCQ for the others).
+fn own_learner(method: &str, learner: Option<&str>) -> String {
+    learner.unwrap_or(if method == "bmil" { "bc" } else { "bcq" }).to_string()
 }
 
 impl Cell {
@@ -200,6 +213,7 @@ pub fn collect_all(runs: &Path, results: &Path, profile: &str) -> Result<Vec<Cel
             x.variant == c.variant
                 && x.method == c.method
                 && x.fidelity == c.fidelity
+                && x.learner == c.learner
                 && x.tag == c.tag
                 && x.seed == c.seed
         };
@@ -233,11 +247,17 @@ pub fn collect(runs: &Path, profile: &str) -> Result<Vec<Cell>> {
             else {
                 continue;
             };
-            for mdir in rd(&sdir) {
-                let train = mdir.join("train");
-                if !train.join(MANIFEST).is_file() {
-                    continue;
-                }
+            // The method's own learner in `<method>/train`, others in `<method>/train-<learner>`.
+            let trains = rd(&sdir).into_iter().flat_map(|m| {
+                rd(&m).into_iter().filter(|t| {
+                    let n = t.file_name().and_then(|n| n.to_str()).unwrap_or_default();
+                    (n == "train" || n.starts_with("train-")) && t.join(MANIFEST).is_file()
+                })
+            });
+            for train in trains {
+                let Some(mdir) = train.parent() else { continue };
+                let train_name = train.file_name().and_then(|n| n.to_str()).unwrap_or_default();
+                let learner = record::learner_of_train_dir(train_name).map(str::to_string);
                 let name = MethodDir::parse(mdir.file_name().and_then(|n| n.to_str()).unwrap_or_default());
                 let chain = upstream(&train)?;
                 let curve_text = std::fs::read_to_string(train.join("curve.csv")).unwrap_or_default();
@@ -250,11 +270,14 @@ pub fn collect(runs: &Path, profile: &str) -> Result<Vec<Cell>> {
                         cpu_s: m.cpu_s,
                     })
                     .collect();
+                let algo = chain[0].1.config.get("algo").and_then(|a| a.as_str()).map(str::to_string);
                 cells.push(Cell {
                     variant: variant.clone(),
                     method: name.method.to_string(),
                     fidelity: name.fidelity.to_string(),
                     tag: name.tag.map(str::to_string),
+                    algo: algo.unwrap_or_else(|| own_learner(name.method, learner.as_deref())),
+                    learner,
                     seed,
                     final_score: sc.final_score,
                     best_score: sc.best_score,
@@ -287,6 +310,10 @@ pub fn mean_std(v: &[f64]) -> (f64, f64) {
 pub struct Row {
     /// Fidelity preset.
     pub fidelity: String,
+    /// The learner of the row's section (`None`: each method's own).
+    pub learner: Option<String>,
+    /// The learner that trained the row's cells.
+    pub algo: String,
     /// Variant.
     pub variant: String,
     /// Method.
@@ -346,13 +373,25 @@ fn preset_about(f: &str) -> String {
     }
 }
 
-/// Aggregates untagged cells into Table 1 rows (preset, then the paper's variant and method
+/// The report's sections: (preset, learner) in preset order, each preset's own-learner
+/// section first, then other learners by name.
+pub fn sections(cells: &[Cell]) -> Vec<(String, Option<String>)> {
+    let mut out = Vec::new();
+    for f in presets(cells) {
+        let learners: BTreeSet<Option<String>> =
+            cells.iter().filter(|c| c.fidelity == f).map(|c| c.learner.clone()).collect();
+        out.extend(learners.into_iter().map(|l| (f.clone(), l)));
+    }
+    out
+}
+
+/// Aggregates untagged cells into Table 1 rows (section, then the paper's variant and method
 /// order).
 pub fn table(cells: &[Cell]) -> Vec<Row> {
-    let order = presets(cells);
+    let order = sections(cells);
     let mut groups: BTreeMap<(usize, usize, usize, String, String), Vec<&Cell>> = BTreeMap::new();
     for c in cells.iter().filter(|c| c.tag.is_none()) {
-        let fi = order.iter().position(|f| *f == c.fidelity).unwrap_or(order.len());
+        let fi = order.iter().position(|(f, l)| *f == c.fidelity && *l == c.learner).unwrap_or(order.len());
         let vi = VARIANTS.iter().position(|v| *v == c.variant).unwrap_or(VARIANTS.len());
         let mi = METHODS.iter().position(|m| *m == c.method).unwrap_or(METHODS.len());
         groups.entry((fi, vi, mi, c.variant.clone(), c.method.clone())).or_default().push(c);
@@ -367,6 +406,8 @@ pub fn table(cells: &[Cell]) -> Vec<Row> {
             let paper = paper_score(&variant, &method);
             Row {
                 fidelity: cs[0].fidelity.clone(),
+                learner: cs[0].learner.clone(),
+                algo: cs[0].algo.clone(),
                 seeds: cs.len(),
                 reported_mean: rm,
                 reported_std: rs,
@@ -441,26 +482,26 @@ pub fn write(all: &[Cell], profile: &str, out: &Path) -> Result<Vec<Row>> {
     if !sources.is_empty() {
         let _ = writeln!(md, "{sources}");
     }
-    for f in presets(cells) {
-        let of_f: Vec<Cell> = cells.iter().filter(|c| c.fidelity == f).cloned().collect();
-        let rows_f: Vec<Row> = rows.iter().filter(|r| r.fidelity == f).cloned().collect();
-        preset_section(&mut md, &f, &of_f, &rows_f, out)?;
+    for (f, l) in sections(cells) {
+        let of_f: Vec<Cell> = cells.iter().filter(|c| c.fidelity == f && c.learner == l).cloned().collect();
+        let rows_f: Vec<Row> = rows.iter().filter(|r| r.fidelity == f && r.learner == l).cloned().collect();
+        preset_section(&mut md, &f, l.as_deref(), &of_f, &rows_f, out)?;
     }
     if !stale.is_empty() {
         let _ = writeln!(
             md,
             "## Superseded cells (not in the tables)\n\nA stage of each of these read an input that was rebuilt \
              after it ran, so its numbers describe data or models that no longer exist; rerunning the study \
-             (`cari study`, `make table`) replaces them.\n\n| variant | method | preset | seed | final | best | why |\n\
-             |---|---|---|---|---|---|---|"
+             (`cari study`, `make table`) replaces them.\n\n| variant | method | preset | learner | seed | final | best | why |\n\
+             |---|---|---|---|---|---|---|---|"
         );
         for c in &stale {
             let m = c.tag.as_ref().map_or(c.method.clone(), |t| format!("{}@{t}", c.method));
             let why = c.stale.as_deref().unwrap_or_default();
             let _ = writeln!(
                 md,
-                "| {} | {m} | {} | {} | {:.1} | {:.1} | {why} |",
-                c.variant, c.fidelity, c.seed, c.final_score, c.best_score
+                "| {} | {m} | {} | {} | {} | {:.1} | {:.1} | {why} |",
+                c.variant, c.fidelity, c.algo, c.seed, c.final_score, c.best_score
             );
         }
         let _ = writeln!(md);
@@ -490,17 +531,18 @@ pub fn write(all: &[Cell], profile: &str, out: &Path) -> Result<Vec<Row>> {
     let p = out.join("table1.md");
     crate::data::parquet::atomic_write(&p, |tmp| std::fs::write(tmp, md.as_bytes()).at(tmp))?;
     let mut csv = String::from(
-        "fidelity,variant,method,seeds,reported_mean,reported_std,reported_rule,final_mean,final_std,last_mean,\
+        "fidelity,variant,method,learner,seeds,reported_mean,reported_std,reported_rule,final_mean,final_std,last_mean,\
          last_std,best_mean,best_std,paper_mean,paper_std,wall_s,cpu_s\n",
     );
     let o = |x: Option<f64>| x.map_or(String::new(), |v| format!("{v}"));
     for r in &rows {
         let _ = writeln!(
             csv,
-            "{},{},{},{},{:.4},{:.4},{},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{},{},{:.1},{:.1}",
+            "{},{},{},{},{},{:.4},{:.4},{},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{},{},{:.1},{:.1}",
             r.fidelity,
             r.variant,
             r.method,
+            r.algo,
             r.seeds,
             r.reported_mean,
             r.reported_std,
@@ -520,16 +562,17 @@ pub fn write(all: &[Cell], profile: &str, out: &Path) -> Result<Vec<Row>> {
     let p = out.join("table1.csv");
     crate::data::parquet::atomic_write(&p, |tmp| std::fs::write(tmp, csv.as_bytes()).at(tmp))?;
     let mut cells_csv = String::from(
-        "fidelity,variant,method,tag,seed,reported_score,final_score,last_score,best_score,final_episode_length,\
+        "fidelity,variant,method,learner,tag,seed,reported_score,final_score,last_score,best_score,final_episode_length,\
          wall_s,cpu_s,stale,source\n",
     );
     for c in all {
         let _ = writeln!(
             cells_csv,
-            "{},{},{},{},{},{},{:.4},{:.4},{:.4},{},{:.1},{:.1},{},{}",
+            "{},{},{},{},{},{},{},{:.4},{:.4},{:.4},{},{:.1},{:.1},{},{}",
             c.fidelity,
             c.variant,
             c.method,
+            c.algo,
             c.tag.clone().unwrap_or_default(),
             c.seed,
             c.reported_score.map_or(String::new(), |v| format!("{v:.4}")),
@@ -552,12 +595,23 @@ pub fn write(all: &[Cell], profile: &str, out: &Path) -> Result<Vec<Row>> {
     Ok(rows)
 }
 
-/// One preset's part of `table1.md`: the headline "as the paper reports", the final / last /
-/// best tables, the orderings against the paper's claim, the cost per cell, and its plots
-/// (`curves/<variant><suffix>`, `table1<suffix>`, `ablation-horizon<suffix>`; the suffix is
-/// `+<preset>` for presets other than paper-text, whose plots keep plain names).
-fn preset_section(md: &mut String, preset: &str, cells: &[Cell], rows: &[Row], out: &Path) -> Result<()> {
-    let suffix = if preset == PAPER_TEXT { String::new() } else { format!("+{preset}") };
+/// One section of `table1.md` (a preset, with each method's own learner or one learner for
+/// all): the headline "as the paper reports", the final / last / best tables, the orderings
+/// against the paper's claim, the cost per cell, and its plots (`curves/<variant><suffix>`,
+/// `table1<suffix>`, `ablation-horizon<suffix>`; the suffix is `+<preset>` for presets other
+/// than paper-text, whose plots keep plain names, then `~<learner>` for another learner).
+fn preset_section(
+    md: &mut String,
+    preset: &str,
+    learner: Option<&str>,
+    cells: &[Cell],
+    rows: &[Row],
+    out: &Path,
+) -> Result<()> {
+    let mut suffix = if preset == PAPER_TEXT { String::new() } else { format!("+{preset}") };
+    if let Some(l) = learner {
+        suffix.push_str(&format!("~{l}"));
+    }
     let methods: Vec<&str> = METHODS.iter().copied().filter(|m| rows.iter().any(|r| r.method == *m)).collect();
     let mut variants: Vec<String> = Vec::new();
     for r in rows {
@@ -566,7 +620,19 @@ fn preset_section(md: &mut String, preset: &str, cells: &[Cell], rows: &[Row], o
         }
     }
     let get = |v: &str, m: &str| rows.iter().find(|r| r.variant == v && r.method == m);
-    let _ = writeln!(md, "## Preset `{preset}`: {}\n", preset_about(preset));
+    match learner {
+        None => {
+            let _ = writeln!(md, "## Preset `{preset}`: {}\n", preset_about(preset));
+        }
+        Some(l) => {
+            let _ = writeln!(
+                md,
+                "## Preset `{preset}`, learner `{l}`: every method's data (D_total, or D_env for those without \
+                 imagination) trained with {l} instead of the method's own learner; {}\n",
+                preset_about(preset)
+            );
+        }
+    }
     let any_best = rows.iter().any(|r| r.reported_best);
     let rule_of = |best: bool| {
         if best { "its best evaluation's checkpoint re-evaluated with fresh episodes" } else { "its final evaluation" }
@@ -751,6 +817,8 @@ mod tests {
             method: method.into(),
             fidelity: PAPER_TEXT.into(),
             tag: None,
+            learner: None,
+            algo: "bcq".into(),
             seed,
             final_score,
             best_score: final_score,

@@ -379,6 +379,12 @@ pub struct StudyArgs {
     /// Methods (comma-separated; default: bcq,dara,bmil,cabi,romi,fomi,cari).
     #[arg(long, value_delimiter = ',')]
     pub methods: Vec<String>,
+    /// Learners to train every method's D_total with (comma-separated, e.g. `bcq,td3bc,iql`);
+    /// default: each method's own (BCQ; BC for BMIL). A method's own learner is its own cell;
+    /// another's trains in `<method>/train-<learner>` beside it, sharing its imagination, and
+    /// the report gives each learner a Table 1 of its own.
+    #[arg(long, value_enum, value_delimiter = ',')]
+    pub learners: Vec<Algo>,
     /// Cell groups run at once (default: cores / 2, at least 1).
     #[arg(value_parser = count, allow_hyphen_values = true, long)]
     pub jobs: Option<usize>,

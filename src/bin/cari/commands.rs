@@ -252,16 +252,6 @@ fn pipeline(a: PipelineArgs) -> Result<()> {
             m.metrics["source_rows"]
         );
     }
-    if a.results.is_some() && cfg.train_dir_name() != "train" {
-        return Err(cari::Error::Invalid(format!(
-            "--results with --learner {}: records and the report cover each method's own learner so far \
-             (the cell's stage is {}/{})",
-            cfg.learner().as_str(),
-            cfg.method_dir(),
-            cfg.train_dir_name()
-        ))
-        .into());
-    }
     let train = dir.join(cfg.method_dir()).join(cfg.train_dir_name());
     if let Ok(m) = cari::pipeline::read_manifest(&train.join(cari::pipeline::MANIFEST)) {
         println!(
@@ -292,6 +282,7 @@ fn pipeline(a: PipelineArgs) -> Result<()> {
                 cfg.seed,
                 &dir,
                 &cfg.method_dir(),
+                &cfg.train_dir_name(),
             )?;
             println!("recorded in {}", r.display());
         }
@@ -595,8 +586,17 @@ fn study(a: StudyArgs, threads: Option<usize>) -> Result<()> {
         threads: (cores / jobs).max(1),
         results: Some(a.results.clone()),
         fidelity: Some(a.fidelity.clone()),
+        learners: {
+            let mut l: Vec<String> = Vec::new();
+            for x in &a.learners {
+                if !l.iter().any(|y| y == x.as_str()) {
+                    l.push(x.as_str().to_string());
+                }
+            }
+            l
+        },
     };
-    plan.check_learner()?;
+    plan.check_learners()?;
     if a.plan {
         print!("{}", cari::pipeline::study::plan_text(&cari::pipeline::study::plan_cells(&plan, &a.runs)?, &plan));
         return Ok(());
@@ -618,10 +618,10 @@ fn study(a: StudyArgs, threads: Option<usize>) -> Result<()> {
         std::fs::write(&tmp, text).with_context(|| format!("writing {}", tmp.display()))?;
         std::fs::rename(&tmp, f).with_context(|| format!("writing {}", f.display()))?;
         println!(
-            "{}: {} array tasks ((variant, seed) groups) x {} methods; submit with `sbatch {}`",
+            "{}: {} array tasks ((variant, seed) groups) x {} cells (methods x learners); submit with `sbatch {}`",
             f.display(),
             plan.variants.len() * plan.seeds.len(),
-            plan.methods.len(),
+            plan.method_learners().len(),
             f.display()
         );
         return Ok(());
