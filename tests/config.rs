@@ -283,6 +283,27 @@ fn fidelity_presets_are_config_layers_with_their_own_identity() {
     std::fs::write(copy.join("fidelity/typo.toml"), "[method.cary.imagine]\nstarts = \"target-full\"\n").unwrap();
     let e = t.fails(&["status", "--config-dir", copy.to_str().unwrap(), "--fidelity", "typo"]);
     assert!(e.contains("typo.toml") && e.contains("`[method.cary]`: no such method"), "{e}");
+    // A method is its file's sections: a later layer tunes them but cannot add one, which would
+    // make a ROMI cell CABI's (both directions fitted) under ROMI's name.
+    let e =
+        t.fails(&["pipeline", "--config-dir", cfg.to_str().unwrap(), "--method", "romi", "--set", "cabi.top_k=0.3"]);
+    assert!(
+        e.contains("--set cabi.top_k=0.3") && e.contains("method `romi`") && e.contains("use --method cabi"),
+        "{e}"
+    );
+    std::fs::write(copy.join("fidelity/adds.toml"), "[method.bcq.imagine]\nhorizon = { hopper = 3, walker2d = 3 }\n")
+        .unwrap();
+    let e = t.fails(&["status", "--config-dir", copy.to_str().unwrap(), "--fidelity", "adds", "--method", "bcq"]);
+    assert!(e.contains("adds.toml [method.bcq]") && e.contains("has no `[imagine]` section"), "{e}");
+    // ... and a method file's sections must make one method: DARA imagines nothing.
+    let dara = std::fs::read_to_string(copy.join("methods/dara.toml")).unwrap();
+    std::fs::write(
+        copy.join("methods/dara-model.toml"),
+        format!("{dara}\n[model]\ndirection = \"reverse\"\ncontext = \"none\"\n"),
+    )
+    .unwrap();
+    let e = t.fails(&["status", "--config-dir", copy.to_str().unwrap(), "--method", "dara-model"]);
+    assert!(e.contains("dara-model.toml") && e.contains("`[dara]` relabels the mix and imagines nothing"), "{e}");
     assert!(!t.path("data").exists(), "status writes nothing");
 }
 

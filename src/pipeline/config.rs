@@ -1032,6 +1032,45 @@ pub fn validate(t: &toml::Table, origins: &Origins) -> Result<()> {
     Ok(())
 }
 
+/// The top-level tables that make a method what it is (its imagination or relabelling).
+pub const METHOD_SECTIONS: [&str; 6] = ["model", "rollout_policy", "imagine", "cabi", "bmil", "dara"];
+
+/// Who a method section belongs to, for the error that refuses adding it.
+fn section_owner(k: &str) -> &'static str {
+    match k {
+        "cabi" => "`[cabi]` is CABI's: use --method cabi",
+        "bmil" => "`[bmil]` is BMIL's: use --method bmil",
+        "dara" => "`[dara]` is DARA's: use --method dara",
+        _ => "copy the method file under pipelines/methods/ with the section added, and run that method",
+    }
+}
+
+/// The combinations of sections a method file may have: a dynamics model with its imagination
+/// (ROMI, CARI, FOMI; CABI adds `[cabi]`), BMIL's own backward model with its traces, DARA's
+/// relabelling alone, or none (plain BCQ). Anything else would plan stages that nothing reads.
+fn check_method_shape(sections: &[&str], file: &Path) -> Result<()> {
+    let has = |k: &str| sections.contains(&k);
+    let bad = |msg: &str| Err(Error::Config { file: file.to_path_buf(), msg: msg.to_string() });
+    if has("bmil") && (has("model") || has("cabi")) {
+        return bad("`[bmil]` with `[model]`/`[cabi]`: BMIL fits its own backward model; a method is one of them");
+    }
+    if has("dara") && (has("model") || has("imagine") || has("bmil") || has("cabi") || has("rollout_policy")) {
+        return bad(
+            "`[dara]` relabels the mix and imagines nothing: it takes no `[model]`, `[imagine]`, `[bmil]`, `[cabi]` or `[rollout_policy]`",
+        );
+    }
+    if (has("cabi") || has("rollout_policy")) && !has("model") {
+        return bad("`[cabi]`/`[rollout_policy]` need the `[model]` they roll out");
+    }
+    if has("model") != has("imagine") && !has("bmil") {
+        return bad("`[model]` and `[imagine]` go together: a model is fitted to imagine with it");
+    }
+    if has("bmil") && !has("imagine") {
+        return bad("`[bmil]` needs `[imagine]` (its trace horizon and chunk)");
+    }
+    Ok(())
+}
+
 /// Parses `a.b.c=value` (value as TOML, else a string) into a nested table.
 pub fn parse_override(s: &str) -> Result<toml::Table> {
     let (key, val) = s.split_once('=').ok_or_else(|| Error::Invalid(format!("--set `{s}`: expected KEY=VALUE")))?;
@@ -1141,6 +1180,9 @@ pub fn resolve(req: &ConfigRequest) -> Result<(PipelineConfig, toml::Table)> {
         merge_from(&mut t, read_toml(f)?, &f.display().to_string(), "", &mut origins);
         last = f.clone();
     }
+    // A method is what its file's sections make it; later layers tune them, never add one.
+    let method_sections: Vec<&str> = METHOD_SECTIONS.iter().copied().filter(|k| t.contains_key(*k)).collect();
+    check_method_shape(&method_sections, &method_file)?;
     let fidelity = req.fidelity.as_deref().unwrap_or(PAPER_TEXT);
     if fidelity.is_empty() || !fidelity.chars().all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_') {
         return Err(Error::Config {
@@ -1211,6 +1253,19 @@ pub fn resolve(req: &ConfigRequest) -> Result<(PipelineConfig, toml::Table)> {
     let mut fid = toml::Table::new();
     fid.insert("fidelity".into(), toml::Value::String(fidelity.to_string()));
     merge_from(&mut t, fid, "--fidelity", "", &mut origins);
+    if let Some(k) = METHOD_SECTIONS.iter().find(|k| t.contains_key(**k) && !method_sections.contains(k)) {
+        let from = origins.iter().find(|(p, _)| p.starts_with(&format!("{k}."))).map(|(_, o)| o.clone());
+        return Err(Error::Config {
+            file: from.unwrap_or_else(|| "the resolved config".into()).into(),
+            msg: format!(
+                "`{k}`: method `{}` ({}) has no `[{k}]` section, and a later layer may tune a method's sections \
+                 but not add one (that would make it another method under this one's name; {})",
+                req.method,
+                method_file.display(),
+                section_owner(k)
+            ),
+        });
+    }
     validate(&t, &origins)?;
     let cfg: PipelineConfig = t.clone().try_into().map_err(|e: toml::de::Error| {
         // Name where the offending key was set (a file or `--set …`) when the error says which.

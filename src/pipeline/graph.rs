@@ -69,10 +69,10 @@ pub fn model_fit_name(mc: &crate::models::fit::ModelConfig) -> String {
 /// ROMI and CARI share at the profile's budget.
 pub fn rollout_policy_stage_name(
     direction: crate::models::fit::Direction,
-    cc: &crate::models::cvae::CvaeConfig,
+    cvae: &crate::models::cvae::CvaeConfig,
     own_budget: bool,
 ) -> String {
-    let suffix = if own_budget { format!("-s{}b{}", cc.steps, cc.batch) } else { String::new() };
+    let suffix = if own_budget { format!("-s{}b{}", cvae.steps, cvae.batch) } else { String::new() };
     format!("fit-rollout-policy-{}{suffix}", direction.as_str())
 }
 
@@ -174,17 +174,17 @@ pub fn plan(cfg: &PipelineConfig) -> Result<Vec<Planned>> {
             out.push(Planned::new(name.clone(), root.join(&name), on_mix(), seed, task));
         }
     }
-    if let Some(bc) = cfg.bmil_model_config() {
+    if let Some(bmil_model) = cfg.bmil_model_config() {
         let name = format!("{BMIL_FIT_STAGE}{tag}");
-        let bmil_model = root.join(&name).join(super::stages::MODEL_FILE);
-        models.push(bmil_model.clone());
-        out.push(Planned::new(name.clone(), root.join(&name), on_mix(), seed, Task::FitBmil(Fit::new(bc))));
+        let model_file = root.join(&name).join(super::stages::MODEL_FILE);
+        models.push(model_file.clone());
+        out.push(Planned::new(name.clone(), root.join(&name), on_mix(), seed, Task::FitBmil(Fit::new(bmil_model))));
         let check = format!("check-bmil-backward{tag}");
-        let inputs = vec![("data".into(), mix_file.clone()), ("model".into(), bmil_model)];
+        let inputs = vec![("data".into(), mix_file.clone()), ("model".into(), model_file)];
         out.push(Planned::new(check.clone(), root.join(&check), inputs, seed, Task::CheckModel(check_spec(cfg))));
     }
     let mdir = root.join(cfg.method_dir());
-    if let Some(ic) = cfg.imagine_config() {
+    if let Some(imagine) = cfg.imagine_config() {
         // Rollout starts: the mix, or the full target set (`imagine.starts = "target-full"`).
         let starts = cfg.imagine.as_ref().map_or(RealData::Mix, |i| i.starts);
         let start_file = match starts {
@@ -200,9 +200,11 @@ pub fn plan(cfg: &PipelineConfig) -> Result<Vec<Planned>> {
         }
         let env = cfg.env;
         let spec = match (&cfg.bmil, &cfg.cabi) {
-            (Some(b), _) => ImagineSpec::Bmil { env, horizon: ic.horizon, chunk: ic.chunk, bmil: b.clone(), starts },
-            (None, Some(c)) => ImagineSpec::Cabi { env, imagine: ic, cabi: c.clone(), starts },
-            (None, None) => ImagineSpec::Model { env, imagine: ic, starts },
+            (Some(b), _) => {
+                ImagineSpec::Bmil { env, horizon: imagine.horizon, chunk: imagine.chunk, bmil: b.clone(), starts }
+            }
+            (None, Some(c)) => ImagineSpec::Cabi { env, imagine, cabi: c.clone(), starts },
+            (None, None) => ImagineSpec::Model { env, imagine, starts },
         };
         out.push(Planned::new("imagine", mdir.join("imagine"), inputs, seed, Task::Imagine(spec)));
         let inputs = vec![("real".into(), mix_file.clone()), ("imagined".into(), mdir.join("imagine"))];

@@ -385,7 +385,7 @@ impl Planned {
                         super::stages::imagine(data, self.input("model")?, self.input_opt("policy"), *env, imagine, &cx)
                     }
                     ImagineSpec::Cabi { env, imagine, cabi, .. } => {
-                        let cc = crate::imagine::cabi::CabiImagine {
+                        let rollouts = crate::imagine::cabi::CabiImagine {
                             horizon: imagine.horizon,
                             chunk: imagine.chunk,
                             target_rows: imagine.target_rows,
@@ -395,7 +395,7 @@ impl Planned {
                         };
                         let models = [self.input("model")?, self.input("model2")?];
                         let policies = [self.input_opt("policy"), self.input_opt("policy2")];
-                        super::stages::imagine_cabi(data, models, policies, &cc, seed, tmp, &footer)
+                        super::stages::imagine_cabi(data, models, policies, &rollouts, seed, tmp, &footer)
                     }
                 }
             }

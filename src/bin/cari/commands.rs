@@ -393,8 +393,8 @@ fn fit_model(a: FitModelArgs) -> Result<()> {
 }
 
 fn fit_bmil(a: FitBmilArgs) -> Result<()> {
-    let bc = cari::models::bmil::BmilModelConfig { max_epochs: a.max_epochs, ..Default::default() };
-    let task = Task::FitBmil(Fit { config: bc, checkpoint_s: a.checkpoint_every_s });
+    let model = cari::models::bmil::BmilModelConfig { max_epochs: a.max_epochs, ..Default::default() };
+    let task = Task::FitBmil(Fit { config: model, checkpoint_s: a.checkpoint_every_s });
     let outcome =
         a.stage.planned(graph::BMIL_FIT_STAGE, vec![("data".into(), a.data.clone())], task).run(a.stage.force)?;
     print_outcome(&a.stage.out, outcome, |m| {
@@ -447,7 +447,7 @@ fn imagine_bmil(a: ImagineArgs) -> Result<()> {
 }
 
 fn imagine(a: ImagineArgs) -> Result<()> {
-    let ic = cari::imagine::ImagineConfig {
+    let imagine = cari::imagine::ImagineConfig {
         horizon: a.horizon,
         chunk: a.chunk,
         target_rows: a.rows.expect("clap requires --rows without --noise-scale"),
@@ -472,9 +472,9 @@ fn imagine(a: ImagineArgs) -> Result<()> {
     let spec = match a.model2 {
         Some(_) => {
             let cabi = cari::pipeline::config::CabiConfig { top_k: a.top_k, reward_penalty: a.reward_penalty };
-            ImagineSpec::Cabi { env, imagine: ic, cabi, starts }
+            ImagineSpec::Cabi { env, imagine, cabi, starts }
         }
-        None => ImagineSpec::Model { env, imagine: ic, starts },
+        None => ImagineSpec::Model { env, imagine, starts },
     };
     let outcome = a.stage.planned("imagine", inputs, Task::Imagine(spec)).run(a.stage.force)?;
     print_outcome(&a.stage.out, outcome, |m| {
