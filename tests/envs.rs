@@ -153,3 +153,75 @@ fn a_closed_stdout_ends_quietly_not_with_a_panic() {
         out.status
     );
 }
+
+#[test]
+fn an_agent_is_evaluated_over_a_grid_of_dynamics() {
+    let t = TestEnv::new();
+    let grid = |g: &str, out: &str| {
+        t.ok(&[
+            "evaluate",
+            "--env",
+            "hopper",
+            "--policy",
+            "random",
+            "--episodes",
+            "3",
+            "--seed",
+            "7",
+            "--dynamics-grid",
+            g,
+            "--out",
+            out,
+        ])
+    };
+    let printed = grid("default", "g.parquet");
+    assert!(printed.contains("over 22 dynamics, 3 episodes each") && printed.contains("all_mass_x2.5"), "{printed}");
+    let q = t.py_code(
+        "import polars as pl; d = pl.read_parquet('g.parquet'); print(d.height, sorted(set(d['body'])), d.filter(pl.col('body') == 'torso')['factor'].to_list(), (d['episodes'] == 3).all(), d['normalized_score'].is_finite().all())",
+    );
+    assert!(
+        q.contains("22 ['all', 'original', 'thigh', 'torso'] [0.5, 0.75, 1.25, 1.5, 2.0, 2.5, 3.0] True True"),
+        "{q}"
+    );
+    // A point is seeded by its dynamics, not its place: a grid of two of them scores them alike.
+    std::fs::write(
+        t.path("two.toml"),
+        "[[point]]\nbody_mass = { thigh = 0.5 }\n\n[[point]]\nbody_mass = { torso = 1.5 }\n",
+    )
+    .unwrap();
+    grid("two.toml", "two.parquet");
+    let same = t.py_code(
+        "import polars as pl; a = pl.read_parquet('g.parquet'); b = pl.read_parquet('two.parquet'); k = lambda r: (r['seed'], r['return_mean'], r['length_mean']); ra = {r['dynamics']: k(r) for r in a.iter_rows(named=True)}; print(b.height, all(ra[r['dynamics']] == k(r) for r in b.iter_rows(named=True)))",
+    );
+    assert!(same.contains("2 True"), "{same}");
+    grid("default", "g2.parquet");
+    assert_eq!(
+        std::fs::read(t.path("g.parquet")).unwrap(),
+        std::fs::read(t.path("g2.parquet")).unwrap(),
+        "same seed, same bytes"
+    );
+    // Bad grids name the file and what is wrong; nothing is written.
+    for (text, want) in [
+        ("", "no `[[point]]` tables"),
+        (
+            "[[point]]\nbody_mass = { torso = 2.0 }\n[[point]]\nbody_mass = { torso = 2.0 }\n",
+            "`point[1]` repeats `point[0]`",
+        ),
+        (
+            "[[point]]\nbody_mass = { torso = 0.0 }\n",
+            "`point[0].body_mass.torso`: expected a factor in (0, 1000], got 0",
+        ),
+        ("[[point]]\nbody_mas = { torso = 2.0 }\n", "unknown field `body_mas`"),
+        (
+            "[[point]]\nbody_mass = { tail = 2.0 }\n",
+            "hopper has no body `tail`; its bodies are: torso, thigh, leg, foot",
+        ),
+    ] {
+        std::fs::write(t.path("bad.toml"), text).unwrap();
+        let e = t.fails(&["evaluate", "--env", "hopper", "--dynamics-grid", "bad.toml", "--out", "bad.parquet"]);
+        assert!(e.contains(want), "{text:?}: {e}");
+        assert!(!t.path("bad.parquet").exists());
+    }
+    let e = t.fails(&["evaluate", "--env", "hopper", "--out", "x.parquet"]);
+    assert!(e.contains("--dynamics-grid"), "{e}");
+}

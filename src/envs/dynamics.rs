@@ -22,6 +22,72 @@ pub struct Dynamics {
     pub scale_inertia: bool,
 }
 
+/// A grid of dynamics to evaluate one agent in (`cari evaluate --dynamics-grid`): the file form
+/// is a list of `[[point]]` tables, each with the fields of a `[dynamics]` table.
+#[derive(Debug, Clone, Default, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DynamicsGrid {
+    /// The points, in file order.
+    #[serde(default)]
+    pub point: Vec<Dynamics>,
+}
+
+/// The body-mass factors of the default robustness grid (issue 27): from half to three times
+/// the original mass, which brackets the paper's shifts (×2 torso or thigh, ×3 for some DARA
+/// variants; research/datasets.md).
+pub const DEFAULT_GRID_FACTORS: [f64; 8] = [0.5, 0.75, 1.0, 1.25, 1.5, 2.0, 2.5, 3.0];
+
+impl DynamicsGrid {
+    /// The default grid: the torso's mass, the thigh's, and every body's at once, each at
+    /// [`DEFAULT_GRID_FACTORS`], with the original dynamics once (first).
+    pub fn default_grid() -> Self {
+        let mut point = vec![Dynamics::default()];
+        for body in ["torso", "thigh", "*"] {
+            for f in DEFAULT_GRID_FACTORS.iter().filter(|f| **f != 1.0) {
+                point.push(Dynamics { body_mass: [(body.to_string(), *f)].into(), scale_inertia: false });
+            }
+        }
+        DynamicsGrid { point }
+    }
+
+    /// Reads a grid file; an empty grid, or two equal points, is refused naming the file.
+    pub fn from_file(path: &std::path::Path) -> Result<Self> {
+        let s = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+        let g: DynamicsGrid =
+            toml::from_str(&s).map_err(|e| Error::Config { file: path.into(), msg: e.to_string() })?;
+        let bad = |msg: String| Err(Error::Config { file: path.into(), msg });
+        if g.point.is_empty() {
+            return bad("no `[[point]]` tables: a grid lists its dynamics as [[point]] tables, e.g. \
+                        `[[point]]` then `body_mass = { torso = 1.5 }`"
+                .into());
+        }
+        for (i, p) in g.point.iter().enumerate() {
+            for (body, f) in &p.body_mass {
+                if !(f.is_finite() && *f > 0.0 && *f <= 1000.0) {
+                    return bad(format!("`point[{i}].body_mass.{body}`: expected a factor in (0, 1000], got {f}"));
+                }
+            }
+            if let Some(j) = g.point[..i].iter().position(|q| q.label() == p.label()) {
+                return bad(format!("`point[{i}]` repeats `point[{j}]` ({})", p.label()));
+            }
+        }
+        Ok(g)
+    }
+}
+
+impl Dynamics {
+    /// The body and factor of a one-body shift (`("torso", 1.5)`; `"all"` for `"*"`;
+    /// `("original", 1.0)` for none); `None` for a shift of several bodies or of inertia.
+    pub fn single_factor(&self) -> Option<(String, f64)> {
+        let moved: Vec<(&String, &f64)> = self.body_mass.iter().filter(|(_, f)| **f != 1.0).collect();
+        match moved.as_slice() {
+            [] => Some(("original".into(), 1.0)),
+            [(b, f)] if !self.scale_inertia => Some((if b.as_str() == "*" { "all".into() } else { (*b).clone() }, **f)),
+            _ => None,
+        }
+    }
+}
+
 /// The file form: `[dynamics]` as in an env config.
 #[derive(Debug, Clone, Default, serde::Deserialize)]
 #[serde(deny_unknown_fields)]

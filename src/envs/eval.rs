@@ -162,6 +162,40 @@ fn run_group(
     Ok(out)
 }
 
+/// The evaluation seed of one grid point: derived from the study seed and the point's dynamics
+/// label, so a point scores the same wherever it sits in a grid (and a grid can grow).
+pub fn grid_point_seed(seed: u64, dynamics: &super::Dynamics) -> u64 {
+    Rng::stream(seed, &format!("robustness {}", dynamics.label()), 0).next_u64()
+}
+
+/// `policy` evaluated in `env` under every dynamics of `grid`, `episodes` episodes each (in
+/// parallel inside a point), each point seeded by [`grid_point_seed`].
+pub fn evaluate_grid(
+    env: super::EnvName,
+    policy: &dyn Policy,
+    grid: &[super::Dynamics],
+    episodes: usize,
+    seed: u64,
+) -> Result<Vec<EvalResult>> {
+    let pb = crate::progress::bar(grid.len() as u64, "dynamics grid");
+    let mut out = Vec::with_capacity(grid.len());
+    for d in grid {
+        let model = EnvModel::new(env, d)?;
+        let r = evaluate(&model, policy, episodes, grid_point_seed(seed, d))?;
+        tracing::info!(
+            "{}: return {:.1} ± {:.1}, normalized {:.1}",
+            r.dynamics,
+            r.return_mean,
+            r.return_std,
+            r.normalized_score
+        );
+        out.push(r);
+        pb.inc(1);
+    }
+    pb.finish_and_clear();
+    Ok(out)
+}
+
 /// Evaluates `policy` for `episodes` episodes with `seed`.
 pub fn evaluate(model: &EnvModel, policy: &dyn Policy, episodes: usize, seed: u64) -> Result<EvalResult> {
     // Episodes run in fixed groups, one per worker, in lockstep inside a group so a batching

@@ -8,7 +8,7 @@ pub mod dynamics;
 pub mod eval;
 pub mod replay;
 
-pub use dynamics::Dynamics;
+pub use dynamics::{Dynamics, DynamicsGrid};
 
 use crate::error::{Error, Result};
 use crate::rng::Rng;

@@ -779,6 +779,16 @@ pub struct EvaluateArgs {
     /// Print JSON (with every episode's return).
     #[arg(long)]
     pub json: bool,
+    /// Evaluate over a grid of dynamics instead of one: a TOML file of `[[point]]` tables, each
+    /// with the fields of a `[dynamics]` table (`body_mass = { thigh = 0.7 }`), or `default`:
+    /// the torso's mass, the thigh's and every body's at once ×{0.5, 0.75, 1.25, 1.5, 2, 2.5, 3},
+    /// and the original dynamics. Each point is seeded from --seed and its dynamics, so it
+    /// scores the same in any grid.
+    #[arg(long, conflicts_with = "dynamics")]
+    pub dynamics_grid: Option<String>,
+    /// With --dynamics-grid: write the table (one row per point) to this Parquet file.
+    #[arg(long, requires = "dynamics_grid")]
+    pub out: Option<PathBuf>,
 }
 
 #[derive(Args, Debug)]

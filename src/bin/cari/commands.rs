@@ -210,6 +210,9 @@ fn evaluate(a: EvaluateArgs) -> Result<()> {
         }
         (None, None) => policy(a.policy),
     };
+    if let Some(g) = &a.dynamics_grid {
+        return evaluate_grid(&a, g, p.as_ref());
+    }
     let r = cari::envs::eval::evaluate(&model, p.as_ref(), a.episodes, a.seed)?;
     if a.json {
         println!("{}", serde_json::to_string_pretty(&r)?);
@@ -225,6 +228,71 @@ fn evaluate(a: EvaluateArgs) -> Result<()> {
             r.normalized_score,
             r.length_mean()
         );
+    }
+    Ok(())
+}
+
+/// `cari evaluate --dynamics-grid`: one row per grid point, printed and written as Parquet.
+fn evaluate_grid(a: &EvaluateArgs, grid: &str, policy: &dyn Policy) -> Result<()> {
+    use arrow_array::{ArrayRef, Float64Array, StringArray, UInt32Array, UInt64Array};
+    use std::sync::Arc;
+    let g = if grid == "default" {
+        cari::envs::DynamicsGrid::default_grid()
+    } else {
+        cari::envs::DynamicsGrid::from_file(std::path::Path::new(grid))?
+    };
+    let rs = cari::envs::eval::evaluate_grid(a.env.env, policy, &g.point, a.episodes, a.seed)?;
+    let single: Vec<(String, f64)> =
+        g.point.iter().map(|d| d.single_factor().unwrap_or_else(|| ("several".into(), f64::NAN))).collect();
+    if a.json {
+        let rows: Vec<serde_json::Value> =
+            rs.iter().zip(&g.point).map(|(r, d)| json!({ "dynamics": d, "label": r.dynamics, "result": r })).collect();
+        println!("{}", serde_json::to_string_pretty(&rows)?);
+    } else {
+        println!("{} {} over {} dynamics, {} episodes each:", a.env.env.as_str(), policy.name(), rs.len(), a.episodes);
+        println!("{:<28} {:>8} {:>10} {:>10} {:>8}", "dynamics", "factor", "return", "normalized", "length");
+        for (r, (_, f)) in rs.iter().zip(&single) {
+            println!(
+                "{:<28} {:>8} {:>10.1} {:>10.1} {:>8.1}",
+                r.dynamics,
+                if f.is_finite() { format!("x{f}") } else { "-".into() },
+                r.return_mean,
+                r.normalized_score,
+                r.length_mean()
+            );
+        }
+    }
+    if let Some(out) = &a.out {
+        let n = rs.len();
+        let strs = |f: &dyn Fn(usize) -> String| -> ArrayRef {
+            Arc::new(StringArray::from((0..n).map(f).collect::<Vec<_>>()))
+        };
+        let f64s =
+            |f: &dyn Fn(usize) -> f64| -> ArrayRef { Arc::new(Float64Array::from((0..n).map(f).collect::<Vec<_>>())) };
+        let cols: Vec<(&str, ArrayRef)> = vec![
+            ("point", Arc::new(UInt32Array::from((0..n as u32).collect::<Vec<_>>()))),
+            ("body", strs(&|i| single[i].0.clone())),
+            ("factor", f64s(&|i| single[i].1)),
+            ("dynamics", strs(&|i| rs[i].dynamics.clone())),
+            ("dynamics_json", strs(&|i| serde_json::to_string(&g.point[i]).unwrap_or_default())),
+            ("episodes", Arc::new(UInt32Array::from(vec![a.episodes as u32; n]))),
+            ("seed", Arc::new(UInt64Array::from((0..n).map(|i| rs[i].seed).collect::<Vec<_>>()))),
+            ("return_mean", f64s(&|i| rs[i].return_mean)),
+            ("return_std", f64s(&|i| rs[i].return_std)),
+            ("normalized_score", f64s(&|i| rs[i].normalized_score)),
+            ("length_mean", f64s(&|i| rs[i].length_mean())),
+        ];
+        let agent = match (&a.agent, &a.actor) {
+            (Some(p), _) => Some(in_stage_dir(p, cari::agents::AGENT_FILE)),
+            (None, f) => f.clone(),
+        };
+        let hash = agent.as_deref().map(cari::pipeline::hash_file).transpose()?;
+        let prov = json!({
+            "command": "evaluate --dynamics-grid", "env": a.env.env.as_str(), "policy": policy.name(),
+            "agent": agent, "agent_blake3": hash, "episodes": a.episodes, "seed": a.seed, "grid": grid,
+        });
+        parquet::write_columns(out, cols, &[(parquet::KEY_PROVENANCE.to_string(), prov.to_string())])?;
+        tracing::info!("{} points -> {}", n, out.display());
     }
     Ok(())
 }
