@@ -297,4 +297,33 @@ fn study_then_report_with_tables_plots_and_the_horizon_ablation() {
     assert!(script.contains("METHODS=('cari bcq' 'cari td3bc')") && script.contains("--learner \"$L\""), "{script}");
     let e = t.fails(&["study", "--learners", "sac"]);
     assert!(e.contains("invalid value 'sac' for '--learners"), "{e}");
+
+    // Unseen dynamics: `--robustness` adds each cell's agent over the default grid of body
+    // masses (a cached stage beside its train stage); records carry the table and the report
+    // gives each section a robustness table, plots and `robustness.csv`.
+    let n = learners.len();
+    learners.truncate(n - 2); // drop --slurm FILE
+    learners.push("--robustness");
+    let out = t.ok(&learners);
+    assert!(out.contains("study: 2 cells (0 failed)"), "{out}");
+    for (stage, rec) in [("cari+cdg/robustness", "cari+cdg"), ("cari+cdg/robustness-td3bc", "cari+cdg/train-td3bc")] {
+        assert!(
+            t.path(&format!("data/runs/hopper-medium/smoke/seed0/{stage}/robustness.parquet")).is_file(),
+            "{stage}"
+        );
+        assert!(t.path(&format!("results/smoke/hopper-medium/seed0/{rec}/robustness.parquet")).is_file(), "{rec}");
+    }
+    let md = std::fs::read_to_string(t.path("report/table1.md")).unwrap();
+    assert_eq!(md.matches("### Robustness over unseen dynamics").count(), 2, "one per learner's section:\n{md}");
+    assert!(md.contains("| hopper-medium | cari | 1 | "), "{md}");
+    let q = t.py_code(
+        "import polars as pl; d = pl.read_csv('report/robustness.csv'); print(d.height, sorted(set(d['learner'])), sorted(set(d['body'])))",
+    );
+    assert!(q.contains("44 ['bcq', 'td3bc'] ['all', 'original', 'thigh', 'torso']"), "{q}");
+    let b = std::fs::read(t.path("report/robustness/hopper-medium-torso+cdg~td3bc.png")).unwrap_or_default();
+    assert!(b.starts_with(b"\x89PNG"), "the learner's robustness plot");
+    let again = t.ok(&learners);
+    assert!(again.contains("study: 2 cells (0 failed)"), "{again}");
+    let log = std::fs::read_to_string(t.path("data/runs/hopper-medium/smoke/seed0/cari+cdg/pipeline.log")).unwrap();
+    assert!(log.contains("robustness-td3bc: up to date, skipped"), "cached: {log}");
 }

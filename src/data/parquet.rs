@@ -442,3 +442,88 @@ pub fn dataset_files(path: &Path) -> Result<Vec<PathBuf>> {
     }
     Ok(out)
 }
+
+/// Writes a robustness table (`cari evaluate --dynamics-grid`, the `robustness` stage): one row
+/// per grid point, in grid order: `point`, `body` and `factor` for a one-body shift (`all` for
+/// every body, `several` and NaN otherwise), the `dynamics` label and its JSON, `episodes`, the
+/// point's `seed`, the return's mean and std, the normalized score and the mean episode length.
+pub fn write_robustness(
+    out: &Path,
+    points: &[crate::envs::Dynamics],
+    results: &[crate::envs::eval::EvalResult],
+    episodes: usize,
+    footer: &[(String, String)],
+) -> Result<()> {
+    use arrow_array::{Float64Array, StringArray, UInt32Array, UInt64Array};
+    let n = results.len().min(points.len());
+    let single: Vec<(String, f64)> =
+        points.iter().map(|d| d.single_factor().unwrap_or_else(|| ("several".into(), f64::NAN))).collect();
+    let strs =
+        |f: &dyn Fn(usize) -> String| -> ArrayRef { Arc::new(StringArray::from((0..n).map(f).collect::<Vec<_>>())) };
+    let f64s =
+        |f: &dyn Fn(usize) -> f64| -> ArrayRef { Arc::new(Float64Array::from((0..n).map(f).collect::<Vec<_>>())) };
+    let cols: Vec<(&str, ArrayRef)> = vec![
+        ("point", Arc::new(UInt32Array::from((0..n as u32).collect::<Vec<_>>()))),
+        ("body", strs(&|i| single[i].0.clone())),
+        ("factor", f64s(&|i| single[i].1)),
+        ("dynamics", strs(&|i| results[i].dynamics.clone())),
+        ("dynamics_json", strs(&|i| serde_json::to_string(&points[i]).unwrap_or_default())),
+        ("episodes", Arc::new(UInt32Array::from(vec![episodes as u32; n]))),
+        ("seed", Arc::new(UInt64Array::from((0..n).map(|i| results[i].seed).collect::<Vec<_>>()))),
+        ("return_mean", f64s(&|i| results[i].return_mean)),
+        ("return_std", f64s(&|i| results[i].return_std)),
+        ("normalized_score", f64s(&|i| results[i].normalized_score)),
+        ("length_mean", f64s(&|i| results[i].length_mean())),
+    ];
+    write_columns(out, cols, footer)
+}
+
+/// One row of a robustness table, as the report reads it back.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct RobustnessRow {
+    /// `torso`, `thigh`, `all`, `original`, or `several`.
+    pub body: String,
+    /// Mass factor (NaN for a shift of several bodies).
+    pub factor: f64,
+    /// Dynamics label.
+    pub dynamics: String,
+    /// D4RL normalized score of the mean return.
+    pub normalized_score: f64,
+}
+
+/// Reads the rows of a table [`write_robustness`] wrote.
+pub fn read_robustness(path: &Path) -> Result<Vec<RobustnessRow>> {
+    use arrow_array::{Array, Float64Array, StringArray};
+    let file = File::open(path).at(path)?;
+    let pq = |e: parquet::errors::ParquetError| Error::Parquet { file: path.into(), msg: e.to_string() };
+    let reader = ParquetRecordBatchReaderBuilder::try_new(file).map_err(pq)?.build().map_err(pq)?;
+    let mut out = Vec::new();
+    for b in reader {
+        let b = b.map_err(|e| Error::Parquet { file: path.into(), msg: e.to_string() })?;
+        let text = |n: &str| -> Result<StringArray> {
+            need(path, &b, n, "Utf8")?
+                .as_any()
+                .downcast_ref::<StringArray>()
+                .cloned()
+                .ok_or_else(|| schema_err(path, n, "expected Utf8"))
+        };
+        let num = |n: &str| -> Result<Float64Array> {
+            need(path, &b, n, "Float64")?
+                .as_any()
+                .downcast_ref::<Float64Array>()
+                .cloned()
+                .ok_or_else(|| schema_err(path, n, "expected Float64"))
+        };
+        let (body, dynamics, factor, score) =
+            (text("body")?, text("dynamics")?, num("factor")?, num("normalized_score")?);
+        for i in 0..b.num_rows() {
+            out.push(RobustnessRow {
+                body: body.value(i).to_string(),
+                factor: factor.value(i),
+                dynamics: dynamics.value(i).to_string(),
+                normalized_score: score.value(i),
+            });
+        }
+    }
+    Ok(out)
+}

@@ -123,6 +123,19 @@ pub struct EvalConfig {
     pub episodes: usize,
 }
 
+/// The robustness stage (`[robustness]`; `cari pipeline --robustness`): the cell's trained agent
+/// evaluated over a grid of dynamics (issue 27). Absent `grid`: no such stage.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
+#[serde(deny_unknown_fields)]
+pub struct RobustnessConfig {
+    /// `default` (`envs::DynamicsGrid::default_grid`) or a grid TOML of `[[point]]` tables.
+    #[serde(default)]
+    pub grid: Option<String>,
+    /// Episodes per grid point (default: `evaluate.episodes`).
+    #[serde(default)]
+    pub episodes: Option<usize>,
+}
+
 /// The model a method fits (its `[model]` table).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -539,6 +552,9 @@ pub struct PipelineConfig {
     /// Hyperparameters of TD3+BC and IQL.
     #[serde(default)]
     pub learner: LearnerParams,
+    /// The robustness stage over unseen dynamics, when `robustness.grid` is set.
+    #[serde(default)]
+    pub robustness: RobustnessConfig,
     /// Compute budget.
     pub budget: BudgetConfig,
 }
@@ -626,6 +642,15 @@ impl PipelineConfig {
         match self.train.learner {
             Some(l) if l != self.train.algo => format!("train-{}", l.as_str()),
             _ => "train".into(),
+        }
+    }
+
+    /// The robustness stage's dir name: `robustness` beside the method's own `train`,
+    /// `robustness-<learner>` beside `train-<learner>`.
+    pub fn robustness_dir_name(&self) -> String {
+        match self.train_dir_name().strip_prefix("train-") {
+            Some(l) => format!("robustness-{l}"),
+            None => "robustness".into(),
         }
     }
 
@@ -872,6 +897,7 @@ pub const FIELD_RANGES: &[(&str, Range)] = &[
     ("data.source_rows", rows()),
     ("mix.target_fraction", fraction()),
     ("evaluate.episodes", Range::Int { min: 1, max: 1_000_000 }),
+    ("robustness.episodes", Range::Int { min: 1, max: 1_000_000 }),
     ("model.hidden", width()),
     ("model.members", Range::Int { min: 1, max: 64 }),
     ("model.elites", Range::Int { min: 1, max: 64 }),

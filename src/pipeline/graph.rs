@@ -4,7 +4,8 @@
 
 use super::config::{Algo, DatasetConfig, PipelineConfig, RealData};
 use super::task::{
-    CheckSpec, ConvertSpec, DaraSpec, Fit, GenerateSpec, ImagineSpec, MixSpec, RolloutPolicySpec, TrainSpec,
+    CheckSpec, ConvertSpec, DaraSpec, Fit, GenerateSpec, ImagineSpec, MixSpec, RobustnessSpec, RolloutPolicySpec,
+    TrainSpec,
 };
 pub use super::task::{Planned, Side, Task, provenance};
 use super::{Outcome, Status};
@@ -12,7 +13,7 @@ use crate::behavior::{LevelPlan, run_dir};
 use crate::data::hdf5io::InputFormat;
 use crate::error::{Error, Result};
 use serde_json::{Value, json};
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 /// What a `check-*` stage keys on: the rows and horizon it checks and the two simulators.
 fn check_spec(cfg: &PipelineConfig) -> CheckSpec {
@@ -223,8 +224,21 @@ pub fn plan(cfg: &PipelineConfig) -> Result<Vec<Planned>> {
     if cfg.train.bcq_real_data == RealData::TargetFull {
         inputs.push(("real".into(), root.join("convert-target").join("data.parquet")));
     }
-    let dir = mdir.join(cfg.train_dir_name());
-    out.push(Planned::new(cfg.train_dir_name(), dir, inputs, seed, Task::Train(train_spec(cfg))));
+    let train_dir = mdir.join(cfg.train_dir_name());
+    out.push(Planned::new(cfg.train_dir_name(), train_dir.clone(), inputs, seed, Task::Train(train_spec(cfg))));
+    if let Some(grid) = &cfg.robustness.grid {
+        let points = if grid == "default" {
+            crate::envs::DynamicsGrid::default_grid()
+        } else {
+            crate::envs::DynamicsGrid::from_file(Path::new(grid))?
+        }
+        .point;
+        let episodes = cfg.robustness.episodes.unwrap_or(cfg.evaluate.episodes);
+        let task = Task::Robustness(RobustnessSpec { env: cfg.env, points, episodes });
+        let name = cfg.robustness_dir_name();
+        let inputs = vec![("agent".to_string(), train_dir.join(crate::agents::AGENT_FILE))];
+        out.push(Planned::new(name.clone(), mdir.join(&name), inputs, seed, task));
+    }
     Ok(out)
 }
 

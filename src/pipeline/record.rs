@@ -26,6 +26,26 @@ pub const RECORD: &str = "record.json";
 pub const RECORD_VERSION: u32 = 1;
 /// The learning curve beside it (the train stage's `curve.csv`, byte for byte).
 pub const CURVE: &str = "curve.csv";
+/// The cell's robustness table beside it, when the cell has a current one.
+pub const ROBUSTNESS: &str = "robustness.parquet";
+
+/// The robustness table of the cell whose train stage is `train_dir` (`…/romi/train` →
+/// `…/romi/robustness/robustness.parquet`, `train-td3bc` → `robustness-td3bc`), if its stage
+/// is done and read the agent this train stage wrote (so a retrained agent's old table is not
+/// taken for the new one's).
+pub fn current_robustness(train_dir: &Path) -> Option<PathBuf> {
+    let name = train_dir.file_name()?.to_str()?;
+    let rob = match learner_of_train_dir(name) {
+        Some(l) => format!("robustness-{l}"),
+        None => "robustness".into(),
+    };
+    let dir = train_dir.parent()?.join(rob);
+    let m = read_manifest(&dir.join(MANIFEST)).ok()?;
+    let t = read_manifest(&train_dir.join(MANIFEST)).ok()?;
+    let agent = t.outputs.iter().find(|o| o.path == crate::agents::AGENT_FILE)?;
+    let read = m.inputs.iter().find(|i| i.label == "agent")?;
+    (read.hash == agent.blake3).then(|| dir.join(super::task::ROBUSTNESS_FILE))
+}
 
 /// One stage of a recorded chain.
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -295,16 +315,25 @@ pub fn write(
         }
     }
     let dir = record_dir(results, profile, variant, seed, method_dir, train_dir);
+    let robustness = match current_robustness(&train) {
+        Some(p) => Some(std::fs::read(&p).at(&p)?),
+        None => None,
+    };
     // A rerun of a finished cell (a study run again) records what is there already: keep the
     // file as it is rather than churn a committed record over `recorded_by` alone.
     if let Ok(old) = read(&dir)
         && same_but_recorder(&old, &rec)
         && std::fs::read_to_string(dir.join(CURVE)).is_ok_and(|c| c == curve)
+        && std::fs::read(dir.join(ROBUSTNESS)).ok() == robustness
     {
         return Ok(dir);
     }
     let json = serde_json::to_string_pretty(&rec).map_err(|e| Error::Invalid(e.to_string()))?;
-    write_dir(&dir, &[(RECORD, json.as_bytes()), (CURVE, curve.as_bytes())])?;
+    let mut files: Vec<(&str, &[u8])> = vec![(RECORD, json.as_bytes()), (CURVE, curve.as_bytes())];
+    if let Some(b) = &robustness {
+        files.push((ROBUSTNESS, b));
+    }
+    write_dir(&dir, &files)?;
     Ok(dir)
 }
 

@@ -46,6 +46,9 @@ impl Side {
     }
 }
 
+/// The robustness stage's table.
+pub const ROBUSTNESS_FILE: &str = "robustness.parquet";
+
 /// How often the long fits save their resumable state.
 pub const FIT_CHECKPOINT_S: f64 = super::stages::FIT_CHECKPOINT_S;
 
@@ -148,6 +151,17 @@ pub enum ImagineSpec {
     Bmil { env: EnvName, horizon: usize, chunk: usize, bmil: BmilConfig, starts: RealData },
 }
 
+/// A trained agent over a grid of dynamics (issue 27).
+#[derive(Debug, Clone)]
+pub struct RobustnessSpec {
+    /// Robot.
+    pub env: EnvName,
+    /// The grid's points, in order.
+    pub points: Vec<Dynamics>,
+    /// Episodes per point.
+    pub episodes: usize,
+}
+
 /// A learner on D_total (or D_env), evaluated in the target dynamics.
 #[derive(Debug, Clone)]
 pub enum TrainSpec {
@@ -201,6 +215,8 @@ pub enum Task {
     Merge,
     /// A learner on D_total (or D_env), evaluated in the target dynamics.
     Train(TrainSpec),
+    /// The trained agent over a grid of dynamics.
+    Robustness(RobustnessSpec),
 }
 
 fn to_json(v: &impl serde::Serialize) -> Value {
@@ -249,6 +265,7 @@ impl Task {
                 v
             }
             Task::Merge => json!({}),
+            Task::Robustness(r) => json!({ "env": r.env, "points": r.points, "episodes": r.episodes }),
             Task::Train(TrainSpec::Bcq { env, bcq, budget, real_data }) => json!({
                 "algo": "bcq", "env": env, "bcq": bcq, "budget": budget, "bcq_real_data": real_data,
             }),
@@ -400,6 +417,17 @@ impl Planned {
                 }
             }
             Task::Merge => super::stages::merge(self.input("real")?, self.input("imagined")?, tmp),
+            Task::Robustness(r) => {
+                let agent = crate::agents::load_agent(self.input("agent")?)?;
+                let rs = crate::envs::eval::evaluate_grid(r.env, agent.as_ref(), &r.points, r.episodes, seed)?;
+                let file = tmp.join(ROBUSTNESS_FILE);
+                parquet::write_robustness(&file, &r.points, &rs, r.episodes, &provenance(&self.stage)?)?;
+                let scores: Vec<Value> = rs
+                    .iter()
+                    .map(|x| json!({ "dynamics": x.dynamics, "normalized_score": x.normalized_score }))
+                    .collect();
+                Ok(json!({ "points": rs.len(), "episodes": r.episodes, "scores": scores }))
+            }
             Task::Train(spec) => {
                 let cx = super::stages::Ctx { seed, dir: tmp, resume, footer: &[] };
                 let data = self.input("data")?;

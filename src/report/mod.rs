@@ -130,6 +130,8 @@ pub struct Cell {
     /// Where the numbers come from: the run dir, or a `results/` record of a cell whose run
     /// dir is not here (a fresh clone, another machine).
     pub source: Source,
+    /// Its agent over a grid of dynamics (the robustness stage), when the cell has one.
+    pub robustness: Vec<crate::data::parquet::RobustnessRow>,
 }
 
 /// Where a [`Cell`] was read.
@@ -174,6 +176,7 @@ impl Cell {
             final_length: r.final_length.unwrap_or(f64::NAN),
             stale: r.changed_input(external),
             source: if r.chain.is_empty() { Source::Imported } else { Source::Record },
+            robustness: crate::data::parquet::read_robustness(&dir.join(record::ROBUSTNESS)).unwrap_or_default(),
         }
     }
 }
@@ -291,6 +294,9 @@ pub fn collect(runs: &Path, profile: &str) -> Result<Vec<Cell>> {
                         record::changed_input(&refs, &sdir, &mut external)
                     },
                     source: Source::Run,
+                    robustness: record::current_robustness(&train)
+                        .and_then(|p| crate::data::parquet::read_robustness(&p).ok())
+                        .unwrap_or_default(),
                 });
             }
         }
@@ -592,6 +598,31 @@ pub fn write(all: &[Cell], profile: &str, out: &Path) -> Result<Vec<Row>> {
     }
     let p = out.join("cells.csv");
     crate::data::parquet::atomic_write(&p, |tmp| std::fs::write(tmp, cells_csv.as_bytes()).at(tmp))?;
+    if all.iter().any(|c| !c.robustness.is_empty()) {
+        let mut csv =
+            String::from("fidelity,variant,method,learner,tag,seed,body,factor,dynamics,normalized_score,stale\n");
+        for c in all {
+            for r in &c.robustness {
+                let _ = writeln!(
+                    csv,
+                    "{},{},{},{},{},{},{},{},{},{:.4},{}",
+                    c.fidelity,
+                    c.variant,
+                    c.method,
+                    c.algo,
+                    c.tag.clone().unwrap_or_default(),
+                    c.seed,
+                    r.body,
+                    if r.factor.is_finite() { format!("{}", r.factor) } else { String::new() },
+                    r.dynamics,
+                    r.normalized_score,
+                    c.stale.is_some()
+                );
+            }
+        }
+        let p = out.join("robustness.csv");
+        crate::data::parquet::atomic_write(&p, |tmp| std::fs::write(tmp, csv.as_bytes()).at(tmp))?;
+    }
     Ok(rows)
 }
 
@@ -763,6 +794,7 @@ fn preset_section(
         "\nPlots: `curves/<variant>{suffix}.png|svg` (mean ± std band over seeds), `table1{suffix}.png|svg` (the \
          headline score).\n"
     );
+    robustness_section(md, cells, &variants, &methods, out, &suffix)?;
     let ab = plot::ablation(cells, out, &suffix)?;
     if !ab.is_empty() {
         let _ = writeln!(md, "### Rollout-horizon ablation (walker2d-medium; paper Figure 5)\n\n{ab}");
@@ -770,6 +802,71 @@ fn preset_section(
     plot::curves(cells, &variants, &methods, out, &suffix)?;
     plot::bars(rows, &variants, &methods, out, &suffix)?;
     Ok(())
+}
+
+/// The bodies of the default robustness grid, in report order.
+const ROBUSTNESS_BODIES: [&str; 3] = ["torso", "thigh", "all"];
+
+/// A section's robustness table (cells with a robustness stage): per variant and method, the
+/// score in the training dynamics and, per body, the mean over the grid's other mass factors
+/// (the area under the robustness curve divided by its width, on the grid's points) and the
+/// worst point; then the plots.
+fn robustness_section(
+    md: &mut String,
+    cells: &[Cell],
+    variants: &[String],
+    methods: &[&str],
+    out: &Path,
+    suffix: &str,
+) -> Result<()> {
+    let with: Vec<&Cell> = cells.iter().filter(|c| c.tag.is_none() && !c.robustness.is_empty()).collect();
+    if with.is_empty() {
+        return Ok(());
+    }
+    let _ = writeln!(
+        md,
+        "### Robustness over unseen dynamics (the agent over a grid of body masses; mean over seeds)\n\n\
+         `x1` is the training target's dynamics; per body, *mean* is the score averaged over the grid's other \
+         factors of that body's mass and *worst* its lowest point.\n"
+    );
+    let head: Vec<String> = ROBUSTNESS_BODIES.iter().map(|b| format!("{b} mean | {b} worst")).collect();
+    let _ = writeln!(md, "| variant | method | seeds | x1 | {} |", head.join(" | "));
+    let _ = writeln!(md, "|---|---|---|---|{}", "---|---|".repeat(ROBUSTNESS_BODIES.len()));
+    for v in variants {
+        for m in methods {
+            let cs: Vec<&&Cell> = with.iter().filter(|c| &c.variant == v && c.method == *m).collect();
+            if cs.is_empty() {
+                continue;
+            }
+            // Per seed, then averaged: each seed's mean over the factors, and its worst point.
+            let per_seed = |f: &dyn Fn(&Cell) -> Option<f64>| -> String {
+                let xs: Vec<f64> = cs.iter().filter_map(|c| f(c)).collect();
+                if xs.is_empty() { "–".into() } else { format!("{:.1}", mean_std(&xs).0) }
+            };
+            let at = |c: &Cell, body: &str| -> Vec<f64> {
+                c.robustness.iter().filter(|r| r.body == body).map(|r| r.normalized_score).collect()
+            };
+            let orig = per_seed(&|c| at(c, "original").first().copied());
+            let cols: Vec<String> = ROBUSTNESS_BODIES
+                .iter()
+                .map(|b| {
+                    let mean = per_seed(&|c| {
+                        let xs = at(c, b);
+                        (!xs.is_empty()).then(|| mean_std(&xs).0)
+                    });
+                    let worst = per_seed(&|c| at(c, b).into_iter().reduce(f64::min));
+                    format!("{mean} | {worst}")
+                })
+                .collect();
+            let _ = writeln!(md, "| {v} | {m} | {} | {orig} | {} |", cs.len(), cols.join(" | "));
+        }
+    }
+    let _ = writeln!(
+        md,
+        "\nPlots: `robustness/<variant>-<body>{suffix}.png|svg` (score against the mass factor, one line per \
+         method); every point of every cell is in `robustness.csv`.\n"
+    );
+    plot::robustness(cells, variants, methods, out, suffix)
 }
 
 /// Where the table's cells were read, so a reader can tell checked numbers from imported ones:
@@ -829,6 +926,7 @@ mod tests {
             final_length: f64::NAN,
             stale: None,
             source: Source::Run,
+            robustness: vec![],
         }
     }
 

@@ -148,7 +148,8 @@ where
         .configure_mesh()
         .x_desc(xlabel)
         .y_desc("D4RL normalized score")
-        .x_label_formatter(&|x| format!("{x:.0}"))
+        // Steps and horizons read as integers; mass factors (a range under 5) need decimals.
+        .x_label_formatter(&|x| if x1 - x0 < 5.0 { format!("{x:.2}") } else { format!("{x:.0}") })
         .y_label_formatter(&|y| format!("{y:.0}"))
         .light_line_style(WHITE)
         .draw()
@@ -342,4 +343,50 @@ pub fn ablation(cells: &[Cell], out: &Path, suffix: &str) -> Result<String> {
     }
     md.push_str(&format!("\nPlot: `ablation-horizon{suffix}.png|svg`.\n"));
     Ok(md)
+}
+
+/// `robustness/<variant>-<body><suffix>.{svg,png}`: the normalized score against the body's
+/// mass factor, one line per method (mean ± std over seeds), the training dynamics at ×1.
+pub fn robustness(cells: &[Cell], variants: &[String], methods: &[&str], out: &Path, suffix: &str) -> Result<()> {
+    for v in variants {
+        let of_v: Vec<&Cell> = cells.iter().filter(|c| &c.variant == v && c.tag.is_none()).collect();
+        let bodies: std::collections::BTreeSet<&str> = of_v
+            .iter()
+            .flat_map(|c| c.robustness.iter().map(|r| r.body.as_str()))
+            .filter(|b| !matches!(*b, "original" | "several"))
+            .collect();
+        for body in bodies {
+            let series: Series = methods
+                .iter()
+                .filter_map(|m| {
+                    let cs: Vec<&Cell> =
+                        of_v.iter().copied().filter(|c| c.method == *m && !c.robustness.is_empty()).collect();
+                    let mut by: BTreeMap<u64, (f64, Vec<f64>)> = BTreeMap::new();
+                    for c in &cs {
+                        for r in c.robustness.iter().filter(|r| r.body == body || r.body == "original") {
+                            by.entry(r.factor.to_bits()).or_insert((r.factor, vec![])).1.push(r.normalized_score);
+                        }
+                    }
+                    let mut pts: Vec<(f64, f64, f64)> = by
+                        .into_values()
+                        .map(|(f, v)| {
+                            let (m, sd) = mean_std(&v);
+                            (f, m, sd)
+                        })
+                        .collect();
+                    pts.sort_by(|a, b| a.0.total_cmp(&b.0));
+                    (!cs.is_empty()).then(|| (format!("{m} (n={})", cs.len()), pts))
+                })
+                .collect();
+            let what = if body == "all" { "every body's mass".to_string() } else { format!("{body} mass") };
+            let title = format!("{v}: score against {what} (trained at x1)");
+            let x = format!("{what} factor");
+            both(
+                &out.join("robustness").join(format!("{v}-{body}{suffix}")),
+                |a| draw_lines(a, &title, &x, &series),
+                |a| draw_lines(a, &title, &x, &series),
+            )?;
+        }
+    }
+    Ok(())
 }

@@ -385,6 +385,10 @@ pub struct StudyArgs {
     /// the report gives each learner a Table 1 of its own.
     #[arg(long, value_enum, value_delimiter = ',')]
     pub learners: Vec<Algo>,
+    /// Add every cell's robustness stage (its agent over a grid of dynamics; `default` or a
+    /// grid TOML), as `cari pipeline --robustness` does.
+    #[arg(long, num_args = 0..=1, default_missing_value = "default", value_name = "GRID")]
+    pub robustness: Option<String>,
     /// Cell groups run at once (default: cores / 2, at least 1).
     #[arg(value_parser = count, allow_hyphen_values = true, long)]
     pub jobs: Option<usize>,
@@ -816,6 +820,11 @@ pub struct CellArgs {
     /// (`--set learner.iql.expectile=0.8`). Same as `--set train.learner="NAME"`.
     #[arg(long, value_enum)]
     pub learner: Option<Algo>,
+    /// Add the robustness stage: the trained agent over a grid of dynamics (`default`, or a
+    /// grid TOML of `[[point]]` tables; see `cari evaluate --dynamics-grid`), written to
+    /// `<method>/robustness/robustness.parquet`. Same as `--set robustness.grid="GRID"`.
+    #[arg(long, num_args = 0..=1, default_missing_value = "default", value_name = "GRID")]
+    pub robustness: Option<String>,
     /// Fidelity preset (a file under pipelines/fidelity/): `cdg` (what the paper's code,
     /// YanasGH/CDG, does: the protocol behind its Table 1) or `paper-text` (the setting as the
     /// paper's text describes it). A preset other than paper-text keeps the method's stages in
@@ -860,6 +869,7 @@ pub fn request(c: &CellArgs) -> ConfigRequest {
             .learner
             .map(|l| format!("train.learner={:?}", l.as_str()))
             .into_iter()
+            .chain(c.robustness.as_ref().map(|g| format!("robustness.grid={g:?}")))
             .chain(c.overrides.iter().cloned())
             .collect(),
     }

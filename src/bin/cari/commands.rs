@@ -234,8 +234,6 @@ fn evaluate(a: EvaluateArgs) -> Result<()> {
 
 /// `cari evaluate --dynamics-grid`: one row per grid point, printed and written as Parquet.
 fn evaluate_grid(a: &EvaluateArgs, grid: &str, policy: &dyn Policy) -> Result<()> {
-    use arrow_array::{ArrayRef, Float64Array, StringArray, UInt32Array, UInt64Array};
-    use std::sync::Arc;
     let g = if grid == "default" {
         cari::envs::DynamicsGrid::default_grid()
     } else {
@@ -263,25 +261,6 @@ fn evaluate_grid(a: &EvaluateArgs, grid: &str, policy: &dyn Policy) -> Result<()
         }
     }
     if let Some(out) = &a.out {
-        let n = rs.len();
-        let strs = |f: &dyn Fn(usize) -> String| -> ArrayRef {
-            Arc::new(StringArray::from((0..n).map(f).collect::<Vec<_>>()))
-        };
-        let f64s =
-            |f: &dyn Fn(usize) -> f64| -> ArrayRef { Arc::new(Float64Array::from((0..n).map(f).collect::<Vec<_>>())) };
-        let cols: Vec<(&str, ArrayRef)> = vec![
-            ("point", Arc::new(UInt32Array::from((0..n as u32).collect::<Vec<_>>()))),
-            ("body", strs(&|i| single[i].0.clone())),
-            ("factor", f64s(&|i| single[i].1)),
-            ("dynamics", strs(&|i| rs[i].dynamics.clone())),
-            ("dynamics_json", strs(&|i| serde_json::to_string(&g.point[i]).unwrap_or_default())),
-            ("episodes", Arc::new(UInt32Array::from(vec![a.episodes as u32; n]))),
-            ("seed", Arc::new(UInt64Array::from((0..n).map(|i| rs[i].seed).collect::<Vec<_>>()))),
-            ("return_mean", f64s(&|i| rs[i].return_mean)),
-            ("return_std", f64s(&|i| rs[i].return_std)),
-            ("normalized_score", f64s(&|i| rs[i].normalized_score)),
-            ("length_mean", f64s(&|i| rs[i].length_mean())),
-        ];
         let agent = match (&a.agent, &a.actor) {
             (Some(p), _) => Some(in_stage_dir(p, cari::agents::AGENT_FILE)),
             (None, f) => f.clone(),
@@ -291,8 +270,9 @@ fn evaluate_grid(a: &EvaluateArgs, grid: &str, policy: &dyn Policy) -> Result<()
             "command": "evaluate --dynamics-grid", "env": a.env.env.as_str(), "policy": policy.name(),
             "agent": agent, "agent_blake3": hash, "episodes": a.episodes, "seed": a.seed, "grid": grid,
         });
-        parquet::write_columns(out, cols, &[(parquet::KEY_PROVENANCE.to_string(), prov.to_string())])?;
-        tracing::info!("{} points -> {}", n, out.display());
+        let footer = [(parquet::KEY_PROVENANCE.to_string(), prov.to_string())];
+        parquet::write_robustness(out, &g.point, &rs, a.episodes, &footer)?;
+        tracing::info!("{} points -> {}", rs.len(), out.display());
     }
     Ok(())
 }
@@ -647,6 +627,7 @@ fn study(a: StudyArgs, threads: Option<usize>) -> Result<()> {
         overrides: {
             // The cells must write where the report reads.
             let mut o = vec![format!("runs_dir={:?}", a.runs.display().to_string())];
+            o.extend(a.robustness.as_ref().map(|g| format!("robustness.grid={g:?}")));
             o.extend(a.overrides.iter().cloned());
             o
         },
