@@ -16,12 +16,13 @@ JOBS    ?=
 ENVS    ?=
 METHODS ?=
 LEARNERS ?=
+ROBUSTNESS ?=
 
 help:
-	@echo "make pipeline ENV=hopper-medium [METHOD=cari|romi|fomi|cabi|bmil|dara|bcq] [PROFILE=smoke|local|paper] [SEED=0] [LEARNER=td3bc|iql] [FIDELITY=cdg|paper-text]"
+	@echo "make pipeline ENV=hopper-medium [METHOD=cari|romi|fomi|cabi|bmil|dara|bcq] [PROFILE=smoke|local|paper] [SEED=0] [LEARNER=td3bc|iql] [FIDELITY=cdg|paper-text] [ROBUSTNESS=default|GRID.toml]"
 	@echo "make status   ENV=...                                                   - what is up to date, and why not"
 	@echo "make data     [PROFILE=...]                                             - datasets of all 8 variants x 2 dynamics"
-	@echo "make table    [PROFILE=smoke] [SEEDS=5] [JOBS=] [ENVS=a,b] [METHODS=a,b] [LEARNERS=bcq,td3bc,iql] [FIDELITY=cdg|paper-text] [PLAN=1] - the Table 1 study + report/ (PLAN=1: what is left and its cost, runs nothing)"
+	@echo "make table    [PROFILE=smoke] [SEEDS=5] [JOBS=] [ENVS=a,b] [METHODS=a,b] [LEARNERS=bcq,td3bc,iql] [ROBUSTNESS=default] [FIDELITY=cdg|paper-text] [PLAN=1] - the Table 1 study + report/ (PLAN=1: what is left and its cost, runs nothing)"
 	@echo "make report   [PROFILE=smoke]                                           - report/ from finished cells"
 	@echo "make ablation-horizon [PROFILE=smoke] [SEEDS=5]                         - ROMI vs CARI, horizons 1..10 (Figure 5)"
 	@echo "make behavior ROBOT=hopper [DYN=original|shifted] [STEPS=1000000]        - train (or resume) a SAC behaviour policy"
@@ -35,7 +36,7 @@ build: setup
 	$(CARGO) build --release --locked
 
 pipeline: build
-	$(BIN) pipeline --env $(ENV) --method $(METHOD) --profile $(PROFILE) --seed $(SEED) $(if $(LEARNER),--learner $(LEARNER)) $(if $(FIDELITY),--fidelity $(FIDELITY)) $(foreach s,$(SET),--set $(s))
+	$(BIN) pipeline --env $(ENV) --method $(METHOD) --profile $(PROFILE) --seed $(SEED) $(if $(LEARNER),--learner $(LEARNER)) $(if $(FIDELITY),--fidelity $(FIDELITY)) $(if $(ROBUSTNESS),--robustness $(ROBUSTNESS)) $(foreach s,$(SET),--set $(s))
 
 # Every env variant's datasets (target + source, generated, converted, mixed) at a profile.
 VARIANTS := $(foreach e,hopper walker2d,$(foreach l,random medium medium-replay medium-expert,$(e)-$(l)))
@@ -46,7 +47,7 @@ data: build
 table: build
 	$(BIN) study --profile $(PROFILE) --seeds $(SEEDS) $(if $(JOBS),--jobs $(JOBS)) $(if $(FIDELITY),--fidelity $(FIDELITY)) \
 	  $(if $(ENVS),--variants $(ENVS)) $(if $(METHODS),--methods $(METHODS)) $(if $(LEARNERS),--learners $(LEARNERS)) \
-	  $(foreach s,$(SET),--set $(s)) $(if $(PLAN),--plan)
+	  $(if $(ROBUSTNESS),--robustness $(ROBUSTNESS)) $(foreach s,$(SET),--set $(s)) $(if $(PLAN),--plan)
 
 report: build
 	$(BIN) report --profile $(PROFILE)
