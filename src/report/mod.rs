@@ -965,12 +965,18 @@ mod tests {
         );
         let csv = std::fs::read_to_string(out.path().join("table1.csv")).unwrap();
         assert!(
-            csv.lines().any(|l| l.starts_with("cdg,hopper-medium,romi,2,60.0000,10.0000,best-reevaluated,35.0000"))
+            csv.lines().any(|l| l.starts_with("cdg,hopper-medium,romi,bcq,2,60.0000,10.0000,best-reevaluated,35.0000"))
         );
-        assert!(csv.lines().any(|l| l.starts_with("paper-text,hopper-medium,romi,2,15.0000,5.0000,final,15.0000")));
+        assert!(csv.lines().any(|l| l.starts_with("paper-text,hopper-medium,romi,bcq,2,15.0000,5.0000,final,15.0000")));
         let cells_csv = std::fs::read_to_string(out.path().join("cells.csv")).unwrap();
-        assert!(cells_csv.lines().any(|l| l.starts_with("cdg,hopper-medium,romi,,1,70.0000,40.0000")), "{cells_csv}");
-        assert!(cells_csv.lines().any(|l| l.starts_with("paper-text,hopper-medium,romi,,0,,10.0000")), "{cells_csv}");
+        assert!(
+            cells_csv.lines().any(|l| l.starts_with("cdg,hopper-medium,romi,bcq,,1,70.0000,40.0000")),
+            "{cells_csv}"
+        );
+        assert!(
+            cells_csv.lines().any(|l| l.starts_with("paper-text,hopper-medium,romi,bcq,,0,,10.0000")),
+            "{cells_csv}"
+        );
     }
 
     #[test]
