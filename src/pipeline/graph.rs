@@ -9,7 +9,7 @@ use super::task::{
 };
 pub use super::task::{Planned, Side, Task, provenance};
 use super::{Outcome, Status};
-use crate::behavior::{LevelPlan, run_dir};
+use crate::behavior::LevelPlan;
 use crate::data::hdf5io::InputFormat;
 use crate::error::{Error, Result};
 use serde_json::{Value, json};
@@ -40,11 +40,6 @@ pub fn cell_dir(cfg: &PipelineConfig) -> PathBuf {
 /// manifest's `behavior_used` says which). Pure: callers that generate data log the substitution.
 pub fn behavior(cfg: &PipelineConfig, side: &DatasetConfig, rows: usize) -> Result<LevelPlan> {
     super::task::behavior_plan(cfg.env, &cfg.data.behavior_dir, cfg.data.behavior_fallback, side, rows)
-}
-
-/// The behaviour run dir of a dataset side.
-pub fn behavior_checkpoint(cfg: &PipelineConfig, side: &DatasetConfig) -> PathBuf {
-    run_dir(&cfg.data.behavior_dir, cfg.env, &side.dynamics)
 }
 
 fn side_cfg(cfg: &PipelineConfig, side: Side) -> &DatasetConfig {
