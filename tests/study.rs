@@ -276,6 +276,7 @@ fn study_then_report_with_tables_plots_and_the_horizon_ablation() {
     assert!(plan.contains("1 variants x 1 methods x 2 learners x 1 seeds = 2 cells, 1 up to date"), "{plan}");
     let td3 = plan.lines().find(|l| l.contains("hopper-medium/cari/train-td3bc/seed0")).unwrap_or("");
     assert!(td3.contains("cari+cdg/train-td3bc") && !td3.contains("imagine"), "only its train stage runs: {plan}");
+    assert!(td3.contains("(+ ? for 1 never-measured stage)"), "not costed as free: {plan}");
     let out = t.ok(&learners);
     assert!(out.contains("study: 2 cells (0 failed)"), "{out}");
     let rec_l = t.path("results/smoke/hopper-medium/seed0/cari+cdg/train-td3bc/record.json");

@@ -483,6 +483,8 @@ pub fn plan_text(cells: &[CellPlan], plan: &StudyPlan) -> String {
             (Some(_), None) => {
                 format!(" (+ ? for {never} never-measured {stages_word}: the recorded cells took no more whole)")
             }
+            // No recorded sibling to cost them from: say so, or the line reads "~0", i.e. free.
+            (None, None) if never > 0 => format!(" (+ ? for {never} never-measured {stages_word})"),
             (None, None) => String::new(),
         };
         let _ = writeln!(out, "  {:<36} ~{}{note}: {}", c.cell, cost(est), stages.join(", "));
