@@ -214,6 +214,12 @@ fn detect(file: &Path, f: &hdf5::File) -> Result<InputFormat> {
 
 /// Reads any supported HDF5 input. `domain` overrides the format's default (D4RL and Minari:
 /// target; DARA: source).
+/// The `domain` of a layout's rows when none is given: DARA's files hold source (shifted)
+/// data, the others target data.
+pub fn default_domain(format: InputFormat) -> Domain {
+    if format == InputFormat::Dara { Domain::Source } else { Domain::Target }
+}
+
 /// The layout `auto` resolves to for this input (D4RL, DARA or Minari).
 pub fn detect_format(path: &Path) -> Result<InputFormat> {
     let path = resolve_input(path);
@@ -231,7 +237,7 @@ pub fn read_hdf5(path: &Path, format: InputFormat, domain: Option<Domain>) -> Re
         InputFormat::Minari => read_minari(&path, &f)?,
         _ => read_flat(&path, &f)?,
     };
-    let dom = domain.unwrap_or(if fmt == InputFormat::Dara { Domain::Source } else { Domain::Target });
+    let dom = domain.unwrap_or_else(|| default_domain(fmt));
     conv.table.domain = vec![dom; conv.table.len()];
     conv.report.format = format!("{fmt:?}").to_lowercase();
     conv.report.rows_out = conv.table.len();

@@ -456,8 +456,7 @@ pub fn write_robustness(
 ) -> Result<()> {
     use arrow_array::{Float64Array, StringArray, UInt32Array, UInt64Array};
     let n = results.len().min(points.len());
-    let single: Vec<(String, f64)> =
-        points.iter().map(|d| d.single_factor().unwrap_or_else(|| ("several".into(), f64::NAN))).collect();
+    let single: Vec<(String, f64)> = points.iter().map(|d| d.body_factor()).collect();
     let strs =
         |f: &dyn Fn(usize) -> String| -> ArrayRef { Arc::new(StringArray::from((0..n).map(f).collect::<Vec<_>>())) };
     let f64s =

@@ -50,6 +50,11 @@ impl DynamicsGrid {
         DynamicsGrid { point }
     }
 
+    /// The grid a config or flag names: `default` ([`DynamicsGrid::default_grid`]) or a file.
+    pub fn named(grid: &str) -> Result<Self> {
+        if grid == "default" { Ok(Self::default_grid()) } else { Self::from_file(std::path::Path::new(grid)) }
+    }
+
     /// Reads a grid file; an empty grid, or two equal points, is refused naming the file.
     pub fn from_file(path: &std::path::Path) -> Result<Self> {
         let s = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
@@ -77,13 +82,14 @@ impl DynamicsGrid {
 
 impl Dynamics {
     /// The body and factor of a one-body shift (`("torso", 1.5)`; `"all"` for `"*"`;
-    /// `("original", 1.0)` for none); `None` for a shift of several bodies or of inertia.
-    pub fn single_factor(&self) -> Option<(String, f64)> {
+    /// `("original", 1.0)` for none); `("several", NaN)` for a shift of several bodies or of
+    /// inertia: the `body` and `factor` columns of a robustness table.
+    pub fn body_factor(&self) -> (String, f64) {
         let moved: Vec<(&String, &f64)> = self.body_mass.iter().filter(|(_, f)| **f != 1.0).collect();
         match moved.as_slice() {
-            [] => Some(("original".into(), 1.0)),
-            [(b, f)] if !self.scale_inertia => Some((if b.as_str() == "*" { "all".into() } else { (*b).clone() }, **f)),
-            _ => None,
+            [] => ("original".into(), 1.0),
+            [(b, f)] if !self.scale_inertia => (if b.as_str() == "*" { "all".into() } else { (*b).clone() }, **f),
+            _ => ("several".into(), f64::NAN),
         }
     }
 }

@@ -559,6 +559,27 @@ pub struct PipelineConfig {
     pub budget: BudgetConfig,
 }
 
+/// A train stage's dir name: `train` for the method's own learner (`None`), `train-<learner>`
+/// for another one, so both live in one cell and share its imagination. Records and the
+/// report name cells the same way.
+pub fn train_dir_of(learner: Option<&str>) -> String {
+    learner.map_or_else(|| "train".into(), |l| format!("train-{l}"))
+}
+
+/// The learner a train stage dir name names (`train-td3bc` → `td3bc`; `train`: the method's own).
+pub fn learner_of_train_dir(train_dir: &str) -> Option<&str> {
+    train_dir.strip_prefix("train-")
+}
+
+/// The robustness stage's dir beside a train stage's: `train` → `robustness`,
+/// `train-<learner>` → `robustness-<learner>`.
+pub fn robustness_dir_of(train_dir: &str) -> String {
+    match learner_of_train_dir(train_dir) {
+        Some(l) => format!("robustness-{l}"),
+        None => "robustness".into(),
+    }
+}
+
 /// The fidelity preset of today's setting (the paper's text), whose cells keep plain paths.
 pub const PAPER_TEXT: &str = "paper-text";
 
@@ -636,22 +657,14 @@ impl PipelineConfig {
         self.train.learner.unwrap_or(self.train.algo)
     }
 
-    /// The train stage's dir name: `train` for the method's own learner, `train-<learner>` for
-    /// another one, so both live in one cell and share its imagination.
+    /// The train stage's dir name ([`train_dir_of`]): the method's own learner, or another.
     pub fn train_dir_name(&self) -> String {
-        match self.train.learner {
-            Some(l) if l != self.train.algo => format!("train-{}", l.as_str()),
-            _ => "train".into(),
-        }
+        train_dir_of(self.train.learner.filter(|l| *l != self.train.algo).map(Algo::as_str))
     }
 
-    /// The robustness stage's dir name: `robustness` beside the method's own `train`,
-    /// `robustness-<learner>` beside `train-<learner>`.
+    /// The robustness stage's dir name ([`robustness_dir_of`] its train stage's).
     pub fn robustness_dir_name(&self) -> String {
-        match self.train_dir_name().strip_prefix("train-") {
-            Some(l) => format!("robustness-{l}"),
-            None => "robustness".into(),
-        }
+        robustness_dir_of(&self.train_dir_name())
     }
 
     /// Training budget.

@@ -13,7 +13,7 @@ use crate::behavior::LevelPlan;
 use crate::data::hdf5io::InputFormat;
 use crate::error::{Error, Result};
 use serde_json::{Value, json};
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
 /// What a `check-*` stage keys on: the rows and horizon it checks and the two simulators.
 fn check_spec(cfg: &PipelineConfig) -> CheckSpec {
@@ -222,12 +222,7 @@ pub fn plan(cfg: &PipelineConfig) -> Result<Vec<Planned>> {
     let train_dir = mdir.join(cfg.train_dir_name());
     out.push(Planned::new(cfg.train_dir_name(), train_dir.clone(), inputs, seed, Task::Train(train_spec(cfg))));
     if let Some(grid) = &cfg.robustness.grid {
-        let points = if grid == "default" {
-            crate::envs::DynamicsGrid::default_grid()
-        } else {
-            crate::envs::DynamicsGrid::from_file(Path::new(grid))?
-        }
-        .point;
+        let points = crate::envs::DynamicsGrid::named(grid)?.point;
         let episodes = cfg.robustness.episodes.unwrap_or(cfg.evaluate.episodes);
         let task = Task::Robustness(RobustnessSpec { env: cfg.env, points, episodes });
         let name = cfg.robustness_dir_name();

@@ -12,7 +12,7 @@
 //! checkpoints, HDF5 files) is hashed as it is now. Stages are deterministic, so a current
 //! record holds exactly what rerunning the cell would produce.
 
-use super::config::PipelineConfig;
+use super::config::{PipelineConfig, learner_of_train_dir, robustness_dir_of, train_dir_of};
 use super::graph::{self, Task};
 use super::{GIT_COMMIT, InputRecord, MANIFEST, Manifest, hash_input, read_manifest};
 use crate::error::{Error, IoContext, Result};
@@ -29,20 +29,14 @@ pub const CURVE: &str = "curve.csv";
 /// The cell's robustness table beside it, when the cell has a current one.
 pub const ROBUSTNESS: &str = "robustness.parquet";
 
-/// The robustness table of the cell whose train stage is `train_dir` (`…/romi/train` →
-/// `…/romi/robustness/robustness.parquet`, `train-td3bc` → `robustness-td3bc`), if its stage
-/// is done and read the agent this train stage wrote (so a retrained agent's old table is not
-/// taken for the new one's).
-pub fn current_robustness(train_dir: &Path) -> Option<PathBuf> {
-    let name = train_dir.file_name()?.to_str()?;
-    let rob = match learner_of_train_dir(name) {
-        Some(l) => format!("robustness-{l}"),
-        None => "robustness".into(),
-    };
-    let dir = train_dir.parent()?.join(rob);
+/// The robustness table of the cell whose train stage is `train_dir` with manifest `train`
+/// (`…/romi/train` → `…/romi/robustness/robustness.parquet`, `train-td3bc` →
+/// `robustness-td3bc`), if its stage is done and read the agent this train stage wrote (so a
+/// retrained agent's old table is not taken for the new one's).
+pub fn current_robustness(train_dir: &Path, train: &Manifest) -> Option<PathBuf> {
+    let dir = train_dir.parent()?.join(robustness_dir_of(train_dir.file_name()?.to_str()?));
     let m = read_manifest(&dir.join(MANIFEST)).ok()?;
-    let t = read_manifest(&train_dir.join(MANIFEST)).ok()?;
-    let agent = t.outputs.iter().find(|o| o.path == crate::agents::AGENT_FILE)?;
+    let agent = train.outputs.iter().find(|o| o.path == crate::agents::AGENT_FILE)?;
     let read = m.inputs.iter().find(|i| i.label == "agent")?;
     (read.hash == agent.blake3).then(|| dir.join(super::task::ROBUSTNESS_FILE))
 }
@@ -137,7 +131,7 @@ impl<'a> MethodDir<'a> {
 impl Record {
     /// The train stage dir name of the cell: `train`, or `train-<learner>`.
     pub fn train_dir(&self) -> String {
-        self.learner.as_ref().map_or_else(|| "train".into(), |l| format!("train-{l}"))
+        train_dir_of(self.learner.as_deref())
     }
     /// The learner that trained the cell (its train manifest's `algo`), where the chain has it.
     pub fn algo(&self) -> Option<&str> {
@@ -227,11 +221,6 @@ pub fn record_dir(
     if train_dir == "train" { d } else { d.join(train_dir) }
 }
 
-/// The learner a train stage dir name names (`train-td3bc` → `td3bc`; `train`: the method's own).
-pub fn learner_of_train_dir(train_dir: &str) -> Option<&str> {
-    train_dir.strip_prefix("train-")
-}
-
 /// The stage dir a path belongs to: the path itself or its parent, whichever has a manifest.
 pub(crate) fn stage_dir_of(p: &Path) -> Option<PathBuf> {
     if p.join(MANIFEST).is_file() {
@@ -315,7 +304,7 @@ pub fn write(
         }
     }
     let dir = record_dir(results, profile, variant, seed, method_dir, train_dir);
-    let robustness = match current_robustness(&train) {
+    let robustness = match current_robustness(&train, &stages[0].1) {
         Some(p) => Some(std::fs::read(&p).at(&p)?),
         None => None,
     };

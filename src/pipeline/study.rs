@@ -184,10 +184,8 @@ pub fn run(plan: &StudyPlan, runs_dir: &Path) -> Result<Vec<CellOutcome>> {
                     for (m, learner) in plan.method_learners() {
                         let cfg = plan.cell_config(variant, m, *seed, learner).ok();
                         let method_dir = cfg.as_ref().map_or_else(|| plan.method_dir(m), |c| c.method_dir());
-                        let train_dir = cfg.as_ref().map_or_else(
-                            || learner.map_or("train".into(), |l| format!("train-{l}")),
-                            |c| c.train_dir_name(),
-                        );
+                        let train_dir =
+                            cfg.as_ref().map_or_else(|| super::config::train_dir_of(learner), |c| c.train_dir_name());
                         let dir =
                             runs_dir.join(variant).join(&plan.profile).join(format!("seed{seed}")).join(&method_dir);
                         let log = dir.join("pipeline.log");

@@ -196,6 +196,12 @@ impl Cell {
     pub fn cpu_s(&self) -> f64 {
         self.stages.iter().map(|s| s.cpu_s).sum()
     }
+    /// The columns that name the cell in `cells.csv` and `robustness.csv`:
+    /// `fidelity,variant,method,learner,tag,seed`.
+    fn csv_key(&self) -> String {
+        let tag = self.tag.as_deref().unwrap_or_default();
+        format!("{},{},{},{},{tag},{}", self.fidelity, self.variant, self.method, self.algo, self.seed)
+    }
     /// Its score as the paper reports it: the re-evaluated best checkpoint where the cell's
     /// config asks for one, else the final evaluation.
     pub fn reported(&self) -> f64 {
@@ -260,7 +266,7 @@ pub fn collect(runs: &Path, profile: &str) -> Result<Vec<Cell>> {
             for train in trains {
                 let Some(mdir) = train.parent() else { continue };
                 let train_name = train.file_name().and_then(|n| n.to_str()).unwrap_or_default();
-                let learner = record::learner_of_train_dir(train_name).map(str::to_string);
+                let learner = crate::pipeline::config::learner_of_train_dir(train_name).map(str::to_string);
                 let name = MethodDir::parse(mdir.file_name().and_then(|n| n.to_str()).unwrap_or_default());
                 let chain = upstream(&train)?;
                 let curve_text = std::fs::read_to_string(train.join("curve.csv")).unwrap_or_default();
@@ -294,7 +300,7 @@ pub fn collect(runs: &Path, profile: &str) -> Result<Vec<Cell>> {
                         record::changed_input(&refs, &sdir, &mut external)
                     },
                     source: Source::Run,
-                    robustness: record::current_robustness(&train)
+                    robustness: record::current_robustness(&train, &chain[0].1)
                         .and_then(|p| crate::data::parquet::read_robustness(&p).ok())
                         .unwrap_or_default(),
                 });
@@ -574,13 +580,8 @@ pub fn write(all: &[Cell], profile: &str, out: &Path) -> Result<Vec<Row>> {
     for c in all {
         let _ = writeln!(
             cells_csv,
-            "{},{},{},{},{},{},{},{:.4},{:.4},{:.4},{},{:.1},{:.1},{},{}",
-            c.fidelity,
-            c.variant,
-            c.method,
-            c.algo,
-            c.tag.clone().unwrap_or_default(),
-            c.seed,
+            "{},{},{:.4},{:.4},{:.4},{},{:.1},{:.1},{},{}",
+            c.csv_key(),
             c.reported_score.map_or(String::new(), |v| format!("{v:.4}")),
             c.final_score,
             c.last_score,
@@ -605,13 +606,8 @@ pub fn write(all: &[Cell], profile: &str, out: &Path) -> Result<Vec<Row>> {
             for r in &c.robustness {
                 let _ = writeln!(
                     csv,
-                    "{},{},{},{},{},{},{},{},{},{:.4},{}",
-                    c.fidelity,
-                    c.variant,
-                    c.method,
-                    c.algo,
-                    c.tag.clone().unwrap_or_default(),
-                    c.seed,
+                    "{},{},{},{},{:.4},{}",
+                    c.csv_key(),
                     r.body,
                     if r.factor.is_finite() { format!("{}", r.factor) } else { String::new() },
                     r.dynamics,

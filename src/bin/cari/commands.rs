@@ -58,7 +58,7 @@ fn convert(a: ConvertArgs) -> Result<()> {
                 InputFormat::Auto => cari::data::hdf5io::detect_format(&a.input)?,
                 f => f,
             };
-            if fmt == InputFormat::Dara { Domain::Source } else { Domain::Target }
+            cari::data::hdf5io::default_domain(fmt)
         }
     };
     let base = format!("convert-{}", domain.as_str());
@@ -234,14 +234,9 @@ fn evaluate(a: EvaluateArgs) -> Result<()> {
 
 /// `cari evaluate --dynamics-grid`: one row per grid point, printed and written as Parquet.
 fn evaluate_grid(a: &EvaluateArgs, grid: &str, policy: &dyn Policy) -> Result<()> {
-    let g = if grid == "default" {
-        cari::envs::DynamicsGrid::default_grid()
-    } else {
-        cari::envs::DynamicsGrid::from_file(std::path::Path::new(grid))?
-    };
+    let g = cari::envs::DynamicsGrid::named(grid)?;
     let rs = cari::envs::eval::evaluate_grid(a.env.env, policy, &g.point, a.episodes, a.seed)?;
-    let single: Vec<(String, f64)> =
-        g.point.iter().map(|d| d.single_factor().unwrap_or_else(|| ("several".into(), f64::NAN))).collect();
+    let single: Vec<(String, f64)> = g.point.iter().map(|d| d.body_factor()).collect();
     if a.json {
         let rows: Vec<serde_json::Value> =
             rs.iter().zip(&g.point).map(|(r, d)| json!({ "dynamics": d, "label": r.dynamics, "result": r })).collect();
