@@ -10,7 +10,7 @@ CARGO   ?= cargo
 BIN     := target/release/cari
 PY      := .venv/bin/python
 
-.PHONY: setup build pipeline status data table report ablation-horizon behavior test lint bench clean-runs help
+.PHONY: setup build pipeline status data table heldout report ablation-horizon behavior test lint bench clean-runs help
 SEEDS   ?= 5
 JOBS    ?=
 ENVS    ?=
@@ -23,6 +23,7 @@ help:
 	@echo "make status   ENV=...                                                   - what is up to date, and why not"
 	@echo "make data     [PROFILE=...]                                             - datasets of all 8 variants x 2 dynamics"
 	@echo "make table    [PROFILE=smoke] [SEEDS=5] [JOBS=] [ENVS=a,b] [METHODS=a,b] [LEARNERS=bcq,td3bc,iql] [ROBUSTNESS=default] [FIDELITY=cdg|paper-text] [PLAN=1] - the Table 1 study + report/ (PLAN=1: what is left and its cost, runs nothing)"
+	@echo "make heldout  [JOBS=] [PLAN=1]                                          - issue 27's held-out study (local, hopper-medium: trained on torso x1.5 + x3, scored over the default grid)"
 	@echo "make report   [PROFILE=smoke]                                           - report/ from finished cells"
 	@echo "make ablation-horizon [PROFILE=smoke] [SEEDS=5]                         - ROMI vs CARI, horizons 1..10 (Figure 5)"
 	@echo "make behavior ROBOT=hopper [DYN=original|shifted] [STEPS=1000000]        - train (or resume) a SAC behaviour policy"
@@ -44,6 +45,13 @@ data: build
 	@for v in $(VARIANTS); do $(BIN) pipeline --env $$v --method bcq --profile $(PROFILE) --seed $(SEED) --until mix || exit 1; done
 
 # The study grid (8 variants x 7 methods x SEEDS) at PROFILE; every cell cached, so it resumes.
+# Issue 27's held-out study: trained on the original 10 % + torso x1.5 and x3, scored over the
+# default grid (x0.75 and x2 held out); `make report PROFILE=local` then has its table.
+HELDOUT_SET := source.shifts=[{body_mass={torso=1.5}},{body_mass={torso=3.0}}] data.behavior_fallback="target"
+heldout: build
+	$(BIN) study --profile local --seeds 2 --variants hopper-medium --methods bcq,romi,cari,cari-history \
+	  --robustness default $(foreach s,$(HELDOUT_SET),--set '$(s)') $(if $(JOBS),--jobs $(JOBS)) $(if $(PLAN),--plan)
+
 table: build
 	$(BIN) study --profile $(PROFILE) --seeds $(SEEDS) $(if $(JOBS),--jobs $(JOBS)) $(if $(FIDELITY),--fidelity $(FIDELITY)) \
 	  $(if $(ENVS),--variants $(ENVS)) $(if $(METHODS),--methods $(METHODS)) $(if $(LEARNERS),--learners $(LEARNERS)) \

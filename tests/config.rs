@@ -213,6 +213,49 @@ fn config_rules_across_fields_name_both() {
     assert!(files_in(t.dir.path()).is_empty());
 }
 
+/// `source.shifts` (several source dynamics) is refused where it cannot mean one thing, naming
+/// the key and writing nothing; accepted, its first entry is the source's dynamics and the
+/// cell's mix-side stages carry its tag.
+#[test]
+fn several_source_dynamics_are_checked_before_anything_runs() {
+    let t = TestEnv::new();
+    let cfg = root().join("pipelines");
+    let run = |cmd: &str, sets: &[&str]| {
+        let mut a = vec![cmd, "--env", "hopper-medium", "--profile", "smoke", "--config-dir", cfg.to_str().unwrap()];
+        for s in sets {
+            a.extend(["--set", s]);
+        }
+        refused_quickly(&t, &a)
+    };
+    let two = "source.shifts=[{body_mass={torso=1.5}},{body_mass={torso=3.0}}]";
+    for (sets, want) in [
+        (vec!["target.shifts=[{body_mass={torso=1.5}}]"], "`target.shifts`: only the source side"),
+        (vec!["source.shifts=[{body_mass={torso=1.5}}]"], "expected at least two dynamics"),
+        (vec!["source.shifts=[{body_mass={torso=1.5}},{body_mass={torso=1.0}}]"], "`source.shifts[1]`: the original"),
+        (vec!["source.shifts=[{body_mass={torso=1.5}},{body_mass={torso=1.5}}]"], "the same dynamics as shifts[0]"),
+        (vec![two, "source.file=\"x.hdf5\""], "`source.file` = x.hdf5 names one"),
+        (vec!["source.shifts=[{body_mass={torso=1.5}},{mass=2}]"], "unknown field `mass`"),
+    ] {
+        let o = run("pipeline", &sets);
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(!o.status.success() && err.contains(want), "{sets:?}: {err}");
+        assert!(err.contains("--set "), "names where it was set: {err}");
+    }
+    assert!(files_in(t.dir.path()).is_empty());
+    let behavior = format!("data.behavior_dir={:?}", root().join("data/behavior").display().to_string());
+    let o = run("status", &[two, "data.behavior_fallback=\"target\"", &behavior]);
+    let out = format!("{}{}", String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr));
+    assert!(o.status.success(), "{out}");
+    for stage in [
+        "generate-source-torso_mass_x1.5",
+        "convert-source-torso_mass_x3",
+        "mix@src-torso_mass_x1.5-torso_mass_x3",
+        "fit-model-reverse-context@src-torso_mass_x1.5-torso_mass_x3",
+    ] {
+        assert!(out.contains(stage), "{stage}: {out}");
+    }
+}
+
 /// A fidelity preset is a config layer (`--fidelity`), named in `cari status` with what it
 /// changes; its cells have their own stage dirs (`<method>+cdg/`, `mix-first/`), and the
 /// switches route the data as CDG does (rollout starts and BCQ's real rows from the full target).

@@ -331,3 +331,47 @@ fn pipeline_reads_existing_hdf5_files_from_config() {
     assert!(out.contains("ran 9 of 9 stages"), "{out}");
     assert!(out.contains("300 target + 2000 source rows"), "{out}");
 }
+
+/// Several source dynamics in one mix (issue 27): one generate/convert pair per shift with an
+/// equal share of the source rows, the target's checkpoints run in the shifted dynamics
+/// (`behavior_fallback = "target"`, labelled in the manifest), a `dynamics` column Polars
+/// groups by, its list in the footer, imagined rows carrying their start row's id, and the
+/// cell's stages beside (not over) the one-source cell's.
+#[test]
+fn several_source_dynamics_mix_in_equal_shares_with_a_dynamics_column() {
+    let t = TestEnv::new();
+    let shifts = "source.shifts=[{body_mass={torso=1.5}},{body_mass={torso=3.0}}]";
+    let behavior = format!("data.behavior_dir={:?}", root().join("data/behavior").display().to_string());
+    let args =
+        cell(&["--method", "romi", "--set", shifts, "--set", "data.behavior_fallback=\"target\"", "--set", &behavior]);
+    let out = t.ok(&args.iter().map(String::as_str).collect::<Vec<_>>());
+    let dir = t.path("data/runs/walker2d-medium-expert/smoke/seed0");
+    let mix = dir.join("mix@src-torso_mass_x1.5-torso_mass_x3/data.parquet");
+    assert!(mix.is_file(), "{out}");
+    assert!(dir.join("romi@src-torso_mass_x1.5-torso_mass_x3/train/agent.safetensors").is_file(), "{out}");
+    for label in ["torso_mass_x1.5", "torso_mass_x3"] {
+        let m = std::fs::read_to_string(dir.join(format!("generate-source-{label}/manifest.json"))).unwrap();
+        assert!(
+            m.contains(&format!("medium-expert (the original dynamics' SAC run, in {label})")) && m.contains("1500"),
+            "{m}"
+        );
+    }
+    let code = format!(
+        "import polars as pl, pyarrow.parquet as pq, json\n\
+         d = pl.read_parquet('{mix}')\n\
+         print(sorted(d.group_by('dynamics', 'domain').len().rows()))\n\
+         print([p['label'] for p in json.loads(pq.read_metadata('{mix}').metadata[b'cari.dynamics'])])\n\
+         i = pl.scan_parquet('{total}/**/*.parquet', hive_partitioning=True)\n\
+         print(sorted(i.filter(pl.col('source') == 'imagined').select('dynamics').unique().collect()['dynamics']))",
+        mix = mix.display(),
+        total = dir.join("romi@src-torso_mass_x1.5-torso_mass_x3/merge/data").display()
+    );
+    let py = t.py_code(&code);
+    assert!(py.contains("[(0, 'target', 400), (1, 'source', 1500), (2, 'source', 1500)]"), "{py}");
+    assert!(py.contains("['original', 'torso_mass_x1.5', 'torso_mass_x3']"), "{py}");
+    assert!(py.contains("[0, 1, 2]"), "imagined rows keep their start's dynamics: {py}");
+    // The one-source cell of the same variant lives beside it.
+    let one = cell(&["--method", "romi", "--until", "mix"]);
+    t.ok(&one.iter().map(String::as_str).collect::<Vec<_>>());
+    assert!(dir.join("mix/data.parquet").is_file() && mix.is_file());
+}

@@ -18,6 +18,9 @@ pub struct MixReport {
     pub source_rows: usize,
     /// Whether the medium-expert rule (both ends) was applied.
     pub both_ends: bool,
+    /// Rows of each source part, in input order (several source dynamics only).
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub source_parts: Vec<usize>,
 }
 
 /// Number of target rows kept: ⌊n · fraction⌋, computed so that 0.1 · 1000 is exactly 100.
@@ -77,7 +80,13 @@ pub fn mix(
     }
     let ends: Vec<bool> = t.terminals.iter().zip(&t.timeouts).map(|(a, b)| *a || *b).collect();
     t.episode = super::number_episodes(&ends).0;
-    let rep = MixReport { target_rows_in: n, target_rows: t.len(), source_rows: source.len(), both_ends };
+    let rep = MixReport {
+        target_rows_in: n,
+        target_rows: t.len(),
+        source_rows: source.len(),
+        both_ends,
+        source_parts: vec![],
+    };
     t.append(source)?;
     // ROMI's return weights over the mixed trajectories, and horizon 0 (= real), so real and
     // imagined shards share one schema and `pl.scan_parquet(dir, hive_partitioning=True)` reads
@@ -85,4 +94,111 @@ pub fn mix(
     t.weight = Some(t.return_weights());
     t.horizon = Some(vec![0; t.len()]);
     Ok((t, rep))
+}
+
+/// The mix with one or several source parts. One part is [`mix`] exactly (no `dynamics`
+/// column, the same bytes as before). Several (issue 27: one per source dynamics) are appended
+/// in order after the kept target rows, and every row gets a `dynamics` id: 0 for the target's,
+/// `k + 1` for part `k`; ROMI's return weights are computed over all of them.
+pub fn mix_sources(
+    target: &Transitions,
+    sources: &[(Transitions, std::path::PathBuf)],
+    fraction: f64,
+    both_ends: bool,
+    tpath: &Path,
+) -> Result<(Transitions, MixReport)> {
+    let Some(((first, fpath), rest)) = sources.split_first() else {
+        return Err(Error::Invalid("mix: no source table".into()));
+    };
+    if rest.is_empty() {
+        return mix(target, first, fraction, both_ends, tpath, fpath);
+    }
+    if sources.len() >= u16::MAX as usize {
+        return Err(Error::Invalid(format!("mix: {} source parts, at most {}", sources.len(), u16::MAX - 1)));
+    }
+    let mut source = first.clone();
+    source.dynamics = Some(vec![1; first.len()]);
+    let mut parts = vec![first.len()];
+    for (k, (s, spath)) in rest.iter().enumerate() {
+        for (what, a, b) in
+            [("observation width", first.obs_dim, s.obs_dim), ("action width", first.act_dim, s.act_dim)]
+        {
+            if a != b {
+                return Err(Error::Mismatch {
+                    what: what.into(),
+                    a: fpath.clone(),
+                    a_val: a.to_string(),
+                    b: spath.clone(),
+                    b_val: b.to_string(),
+                });
+            }
+        }
+        let mut s = s.clone();
+        s.dynamics = Some(vec![(k + 2) as u16; s.len()]);
+        parts.push(s.len());
+        source.append(&s)?;
+    }
+    let mut t = target.clone();
+    t.dynamics = Some(vec![0; t.len()]);
+    let (out, mut rep) = mix(&t, &source, fraction, both_ends, tpath, fpath)?;
+    if out.dynamics.as_ref().map(Vec::len) != Some(out.len()) {
+        // `append` keeps an optional column only when both sides have it; both do here.
+        return Err(Error::Invalid("mix: the dynamics column was lost in the append".into()));
+    }
+    rep.source_parts = parts;
+    Ok((out, rep))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::data::Domain;
+
+    /// `n` rows in episodes of 5 (the last row of each a timeout), rewards from `base`.
+    fn table(n: usize, domain: Domain, base: f32) -> Transitions {
+        let mut t = Transitions { obs_dim: 2, act_dim: 1, ..Default::default() };
+        for i in 0..n {
+            t.observations.extend([i as f32, base]);
+            t.next_observations.extend([i as f32 + 1.0, base]);
+            t.actions.push(0.5);
+            t.rewards.push(base + i as f32);
+            t.terminals.push(false);
+            t.timeouts.push(i % 5 == 4);
+            t.episode.push((i / 5) as u32);
+            t.step.push((i % 5) as u32);
+            t.domain.push(domain);
+        }
+        t
+    }
+
+    #[test]
+    fn one_source_is_the_plain_mix_and_several_number_their_dynamics() {
+        let (p, q) = (Path::new("t.parquet"), std::path::PathBuf::from("s.parquet"));
+        let target = table(100, Domain::Target, 0.0);
+        let (a, b) = (table(30, Domain::Source, 10.0), table(20, Domain::Source, 20.0));
+        let (plain, _) = mix(&target, &a, 0.1, false, p, &q).unwrap();
+        let (one, rep) = mix_sources(&target, &[(a.clone(), q.clone())], 0.1, false, p).unwrap();
+        assert_eq!(one, plain, "one source part: the mix as before, no dynamics column");
+        assert!(one.dynamics.is_none() && rep.source_parts.is_empty());
+        let (two, rep) = mix_sources(&target, &[(a, q.clone()), (b, q.clone())], 0.1, false, p).unwrap();
+        assert_eq!(rep.source_parts, vec![30, 20]);
+        assert_eq!(two.len(), 10 + 30 + 20);
+        let ids = two.dynamics.as_ref().unwrap();
+        assert!(ids[..10].iter().all(|d| *d == 0) && ids[10..40].iter().all(|d| *d == 1));
+        assert!(ids[40..].iter().all(|d| *d == 2));
+        assert!(two.rewards[40] == 20.0 && two.weight.as_ref().unwrap().len() == 60);
+        let episodes: std::collections::BTreeSet<u32> = two.episode.iter().copied().collect();
+        assert_eq!(episodes.len(), 2 + 6 + 4, "every part's episodes stay distinct");
+        let narrow = Transitions { obs_dim: 3, ..table(5, Domain::Source, 0.0) };
+        let e = mix_sources(
+            &target,
+            &[(table(5, Domain::Source, 0.0), q.clone()), (narrow, "n.parquet".into())],
+            0.1,
+            false,
+            p,
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(e.contains("observation width") && e.contains("n.parquet"), "{e}");
+    }
 }

@@ -83,6 +83,10 @@ pub struct Transitions {
     pub qvel: Option<StateMatrix>,
     /// Imagined rows only: the rollout step that produced the row.
     pub horizon: Option<Vec<u8>>,
+    /// Multi-source mixes only (issue 27): which of the mix's dynamics produced the row, as an
+    /// index into the list its footer records (`cari.dynamics`: 0 = the target's, then each
+    /// source shift in config order). Imagined rows carry their start row's.
+    pub dynamics: Option<Vec<u16>>,
     /// Generated rows only: log π(a|s) of the behaviour policy (D4RL's `infos/action_log_probs`;
     /// NaN where the policy has no density). Not part of the Parquet schema.
     pub log_prob: Option<Vec<f32>>,
@@ -143,6 +147,7 @@ impl Transitions {
             qpos: sm(&self.qpos),
             qvel: sm(&self.qvel),
             horizon: self.horizon.as_ref().map(|h| rows(h, 1, idx)),
+            dynamics: self.dynamics.as_ref().map(|h| rows(h, 1, idx)),
             log_prob: self.log_prob.as_ref().map(|h| rows(h, 1, idx)),
         }
     }
@@ -192,6 +197,7 @@ impl Transitions {
         }
         self.weight = join(self.weight.take(), &other.weight, empty);
         self.horizon = join(self.horizon.take(), &other.horizon, empty);
+        self.dynamics = join(self.dynamics.take(), &other.dynamics, empty);
         self.log_prob = join(self.log_prob.take(), &other.log_prob, empty);
         let join_m = |a: Option<StateMatrix>, b: &Option<StateMatrix>| match (a, b) {
             (Some(mut a), Some(b)) if a.dim == b.dim => {

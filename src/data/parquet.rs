@@ -7,7 +7,7 @@ use super::{Domain, StateMatrix, Transitions};
 use crate::error::{Error, IoContext, Result};
 use arrow_array::{
     Array, ArrayRef, BooleanArray, FixedSizeListArray, Float32Array, Float64Array, LargeStringArray, RecordBatch,
-    StringArray, StringViewArray, UInt8Array, UInt32Array,
+    StringArray, StringViewArray, UInt8Array, UInt16Array, UInt32Array,
 };
 use arrow_schema::{DataType, Field, Schema, SchemaRef};
 use parquet::arrow::ArrowWriter;
@@ -28,6 +28,9 @@ pub const FORMAT_VERSION: &str = "1";
 pub const KEY_FORMAT: &str = "cari.format_version";
 /// Footer key holding the provenance JSON (stage, config hash, input hashes, code version).
 pub const KEY_PROVENANCE: &str = "cari.provenance";
+/// Footer key of a multi-source mix: its list of dynamics (`[{id, label, dynamics}]`), which
+/// the `dynamics` column indexes.
+pub const KEY_DYNAMICS: &str = "cari.dynamics";
 /// Rows per row group (research/io.md: 256 Ki rows).
 pub const ROW_GROUP_ROWS: usize = 256 * 1024;
 
@@ -59,6 +62,9 @@ pub fn schema_for(t: &Transitions) -> SchemaRef {
     }
     if t.horizon.is_some() {
         f.push(Field::new("horizon", DataType::UInt8, false));
+    }
+    if t.dynamics.is_some() {
+        f.push(Field::new("dynamics", DataType::UInt16, false));
     }
     Arc::new(Schema::new(f))
 }
@@ -98,6 +104,9 @@ fn batch(t: &Transitions, schema: &SchemaRef, a: usize, b: usize) -> Result<Reco
     }
     if let Some(h) = &t.horizon {
         cols.push(Arc::new(UInt8Array::from(h[a..b].to_vec())));
+    }
+    if let Some(h) = &t.dynamics {
+        cols.push(Arc::new(UInt16Array::from(h[a..b].to_vec())));
     }
     RecordBatch::try_new(schema.clone(), cols).map_err(|e| Error::Invalid(format!("building record batch: {e}")))
 }
@@ -350,10 +359,10 @@ pub fn read_table(path: &Path) -> Result<Transitions> {
         ));
     }
     let has = |n: &str| builder.schema().field_with_name(n).is_ok();
-    let (hw, hq, hv, hh) = (has("weight"), has("qpos"), has("qvel"), has("horizon"));
+    let (hw, hq, hv, hh, hd) = (has("weight"), has("qpos"), has("qvel"), has("horizon"), has("dynamics"));
     let reader = builder.with_batch_size(65536).build().map_err(pq)?;
     let mut t = Transitions::default();
-    let (mut w, mut qp, mut qv, mut hz) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    let (mut w, mut qp, mut qv, mut hz, mut dy) = (Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new());
     let (mut qpd, mut qvd) = (0, 0);
     for b in reader {
         let b = b.map_err(|e| Error::Parquet { file: path.into(), msg: e.to_string() })?;
@@ -403,11 +412,16 @@ pub fn read_table(path: &Path) -> Result<Transitions> {
         if hh {
             take_prim::<arrow_array::types::UInt8Type>(path, "horizon", need(path, &b, "horizon", "UInt8")?, &mut hz)?;
         }
+        if hd {
+            let col = need(path, &b, "dynamics", "UInt16")?;
+            take_prim::<arrow_array::types::UInt16Type>(path, "dynamics", col, &mut dy)?;
+        }
     }
     t.weight = hw.then_some(w);
     t.qpos = hq.then_some(StateMatrix { dim: qpd, data: qp });
     t.qvel = hv.then_some(StateMatrix { dim: qvd, data: qv });
     t.horizon = hh.then_some(hz);
+    t.dynamics = hd.then_some(dy);
     Ok(t)
 }
 

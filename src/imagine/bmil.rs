@@ -43,7 +43,7 @@ pub fn imagine_bmil(
             let (lo, hi) = (k * chunk, ((k + 1) * chunk).min(data.len()));
             let mut rng = Rng::stream(seed, "imagine-bmil", k as u64);
             let steps = model.traces(&data.observations[lo * od..hi * od], hi - lo, horizon, noise_scale, &mut rng);
-            let mut out = imagined_table(od, ad);
+            let mut out = imagined_table(od, ad, data.dynamics.is_some());
             let mut st = RolloutStats::empty(hi - lo);
             for (h, (prev, act, later)) in steps.iter().enumerate() {
                 for r in 0..hi - lo {
@@ -54,6 +54,7 @@ pub fn imagine_bmil(
                         step: h,
                         domain: data.domain[lo + r],
                         weight: 1.0,
+                        dynamics: data.dynamics.as_ref().map(|d| d[lo + r]),
                     };
                     push_imagined(&mut out, s, &later[r * od..(r + 1) * od], &act[r * ad..(r + 1) * ad], 0.0, row);
                     st.see(0.0, s);
@@ -64,7 +65,7 @@ pub fn imagine_bmil(
         })
         .collect();
     pb.finish_and_clear();
-    let mut out = imagined_table(od, ad);
+    let mut out = imagined_table(od, ad, false);
     let mut total = RolloutStats::empty(0);
     for (t, s) in parts {
         out.append_keep_ids(&t)?;

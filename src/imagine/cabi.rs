@@ -107,7 +107,7 @@ fn chunk(data: &Transitions, m: &Bidirectional, cfg: &CabiImagine, seed: u64, k:
     let mut rng = Rng::stream(seed, "imagine-cabi", k);
     let n = cfg.chunk;
     let keep = ((n as f64 * cfg.top_k).ceil() as usize).clamp(1, n);
-    let mut out = imagined_table(od, ad);
+    let mut out = imagined_table(od, ad, data.dynamics.is_some());
     let mut st = RolloutStats::empty(2 * n);
     for (branch, forward) in [(0u64, true), (1, false)] {
         let starts: Vec<usize> = (0..n)
@@ -174,6 +174,7 @@ fn chunk(data: &Transitions, m: &Bidirectional, cfg: &CabiImagine, seed: u64, k:
                     step: h,
                     domain: data.domain[starts[r]],
                     weight: 1.0,
+                    dynamics: data.dynamics.as_ref().map(|d| d[starts[r]]),
                 };
                 super::push_imagined(&mut out, o, nx, &acts[r * ad..(r + 1) * ad], rew, row);
                 st.see(rew, there);

@@ -121,7 +121,7 @@ fn chunk(
         });
     }
     let mut alive: Vec<usize> = (0..starts.len()).collect();
-    let mut out = imagined_table(od, ad);
+    let mut out = imagined_table(od, ad, data.dynamics.is_some());
     let mut st = RolloutStats::empty(starts.len());
     for h in 0..cfg.horizon {
         if alive.is_empty() {
@@ -183,6 +183,7 @@ fn chunk(
                 step: h,
                 domain: data.domain[starts[j]],
                 weight: weights[starts[j]],
+                dynamics: data.dynamics.as_ref().map(|d| d[starts[j]]),
             };
             push_imagined(&mut out, o, nx, &acts[r * ad..(r + 1) * ad], rew, row);
             st.see(rew, &other);
@@ -266,7 +267,7 @@ pub(crate) fn run_waves(
     chunk: impl Fn(u64) -> (Transitions, RolloutStats) + Sync,
 ) -> Result<(Transitions, RolloutStats)> {
     const WAVE: u64 = 8;
-    let mut out = imagined_table(od, ad);
+    let mut out = imagined_table(od, ad, false);
     let mut total = RolloutStats::empty(0);
     let mut next = 0u64;
     let pb = crate::progress::bar(target_rows as u64, "imagine");
@@ -306,12 +307,25 @@ pub(crate) struct ImaginedRow {
     pub step: usize,
     pub domain: crate::data::Domain,
     pub weight: f32,
+    /// The start row's dynamics id (multi-source mixes only).
+    pub dynamics: Option<u16>,
 }
 
-/// An empty table of imagined rows (`horizon` and `weight` columns present), the one shape
-/// every imagination writes through [`push_imagined`].
-pub(crate) fn imagined_table(od: usize, ad: usize) -> Transitions {
-    Transitions { obs_dim: od, act_dim: ad, horizon: Some(vec![]), weight: Some(vec![]), ..Default::default() }
+/// An empty table of imagined rows (`horizon` and `weight` columns present, and `dynamics`
+/// when the start rows have one), the one shape every imagination writes through
+/// [`push_imagined`].
+/// An aggregate of parts passes `false`: appending the first part onto an empty table brings
+/// its optional columns.
+pub(crate) fn imagined_table(od: usize, ad: usize, with_dynamics: bool) -> Transitions {
+    let dynamics = with_dynamics.then(Vec::new);
+    Transitions {
+        obs_dim: od,
+        act_dim: ad,
+        horizon: Some(vec![]),
+        weight: Some(vec![]),
+        dynamics,
+        ..Default::default()
+    }
 }
 
 /// Appends one imagined transition to `out` (which has `horizon` and `weight` columns), the
@@ -333,6 +347,9 @@ pub(crate) fn push_imagined(
     out.episode.push(row.episode);
     out.step.push(row.step as u32);
     out.domain.push(row.domain);
+    if let Some(d) = out.dynamics.as_mut() {
+        d.push(row.dynamics.expect("a start row of a multi-source mix has a dynamics id"));
+    }
     out.horizon.as_mut().expect("imagined tables have a horizon column").push((row.step + 1) as u8);
     out.weight.as_mut().expect("imagined tables have a weight column").push(row.weight);
 }

@@ -161,7 +161,11 @@ fn check_with(
 ) -> Result<Vec<DomainCheck>> {
     let mut out = Vec::new();
     for (dom, sim) in sims {
-        let candidates: Vec<usize> = (0..t.len()).filter(|&i| t.domain[i] == *dom && !t.terminals[i]).collect();
+        // A multi-source mix: the source simulator is its first shift's (id 1), so only those
+        // source rows are checked against it.
+        let in_sim = |i: usize| t.dynamics.as_ref().is_none_or(|d| d[i] <= 1);
+        let candidates: Vec<usize> =
+            (0..t.len()).filter(|&i| t.domain[i] == *dom && !t.terminals[i] && in_sim(i)).collect();
         if candidates.is_empty() {
             continue;
         }

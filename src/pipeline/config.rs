@@ -46,6 +46,10 @@ pub enum BehaviorFallback {
     Error,
     /// Use the uniform-random policy, with a warning and a record in the manifest.
     Random,
+    /// Run the original dynamics' SAC checkpoints in the shifted dynamics: the cheap way to a
+    /// new source shift (issue 27; a behaviour run per shift costs hours). The manifest's
+    /// `behavior_used` says so. A missing original-dynamics run is still an error.
+    Target,
 }
 
 /// One side of the cross-domain setup.
@@ -63,6 +67,21 @@ pub struct DatasetConfig {
     /// Dynamics shift of this side (source only, normally).
     #[serde(default)]
     pub dynamics: Dynamics,
+    /// Several source dynamics in one mix (source only, generated data only; issue 27), e.g.
+    /// `[[source.shifts]]` tables `body_mass = { torso = 1.5 }` and `{ torso = 3.0 }`: each is
+    /// generated with `data.source_rows / n` rows by the level's rules and mixed in equal
+    /// shares, and the mix numbers each row's dynamics in a `dynamics` column. When set, the
+    /// list replaces `dynamics` (its first entry stands in wherever one source dynamics is
+    /// asked for: the model check).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub shifts: Vec<Dynamics>,
+}
+
+impl DatasetConfig {
+    /// The dynamics of this side's parts: `shifts`, or the one `dynamics`.
+    pub fn parts(&self) -> Vec<Dynamics> {
+        if self.shifts.is_empty() { vec![self.dynamics.clone()] } else { self.shifts.clone() }
+    }
 }
 
 /// Dataset sizes of a profile.
@@ -600,10 +619,19 @@ impl PipelineConfig {
         if self.fidelity != PAPER_TEXT {
             d = format!("{d}+{}", self.fidelity);
         }
-        match &self.run_tag {
-            Some(t) => format!("{d}@{t}"),
-            None => d,
+        let tags: Vec<String> = self.run_tag.iter().cloned().chain(self.source_tag()).collect();
+        if tags.is_empty() { d } else { format!("{d}@{}", tags.join(".")) }
+    }
+
+    /// Several source dynamics (`source.shifts`): `src-<label>-<label>…`, which the mix, every
+    /// stage fitted on it and the method's dir carry, so such a cell lives beside the
+    /// one-source cell of its variant instead of overwriting it.
+    pub fn source_tag(&self) -> Option<String> {
+        if self.source.shifts.is_empty() {
+            return None;
         }
+        let labels: Vec<String> = self.source.shifts.iter().map(|d| d.label()).collect();
+        Some(format!("src-{}", labels.join("-")))
     }
 
     /// Whether the mix keeps both ends of the target dataset (medium-expert under
@@ -614,8 +642,12 @@ impl PipelineConfig {
 
     /// Suffix of the stage names that read the mix: `-first` for a medium-expert mix of the
     /// first rows only, so both mixes (and what is fitted on them) live side by side in a cell.
-    pub fn mix_tag(&self) -> &'static str {
-        if self.level == Level::MediumExpert && !self.mix_both_ends() { "-first" } else { "" }
+    pub fn mix_tag(&self) -> String {
+        let first = if self.level == Level::MediumExpert && !self.mix_both_ends() { "-first" } else { "" };
+        match self.source_tag() {
+            Some(t) => format!("{first}@{t}"),
+            None => first.to_string(),
+        }
     }
 
     /// Imagined rows per 100 of a learner's batch: `train.imagined_per_batch` (ROMI's 10 by
@@ -1306,7 +1338,7 @@ pub fn resolve(req: &ConfigRequest) -> Result<(PipelineConfig, toml::Table)> {
         });
     }
     validate(&t, &origins)?;
-    let cfg: PipelineConfig = t.clone().try_into().map_err(|e: toml::de::Error| {
+    let mut cfg: PipelineConfig = t.clone().try_into().map_err(|e: toml::de::Error| {
         // Name where the offending key was set (a file or `--set …`) when the error says which.
         let msg = e.to_string();
         let key = msg.rsplit_once("in `").and_then(|(_, k)| k.split_once('`')).map(|(k, _)| k.to_string());
@@ -1322,9 +1354,63 @@ pub fn resolve(req: &ConfigRequest) -> Result<(PipelineConfig, toml::Table)> {
             layers.push(format!("fidelity {fidelity}"));
         }
         Error::Config {
-            file: origin.map_or(last, PathBuf::from),
+            file: origin.map_or_else(|| last.clone(), PathBuf::from),
             msg: format!("resolved config ({} + overrides) is invalid: {}", layers.join(" + "), msg.trim_end()),
         }
     })?;
+    check_shifts(&mut cfg, &mut t, &origins, &last)?;
     Ok((cfg, t))
+}
+
+/// `source.shifts` (several source dynamics): only on a generated source, at least two, all
+/// distinct and none the original dynamics (that is the target's). Its first entry becomes
+/// `source.dynamics`, in the config and in the saved table alike.
+fn check_shifts(cfg: &mut PipelineConfig, t: &mut toml::Table, origins: &Origins, last: &Path) -> Result<()> {
+    let at = |key: &str| PathBuf::from(origins.get(key).cloned().unwrap_or_else(|| last.display().to_string()));
+    let bad = |key: &str, msg: String| Err(Error::Config { file: at(key), msg });
+    if !cfg.target.shifts.is_empty() {
+        return bad(
+            "target.shifts",
+            "`target.shifts`: only the source side lists several dynamics (the target is the original one)".into(),
+        );
+    }
+    let shifts = &cfg.source.shifts;
+    if shifts.is_empty() {
+        return Ok(());
+    }
+    if let Some(f) = &cfg.source.file {
+        return bad(
+            "source.shifts",
+            format!(
+                "`source.shifts`: several source dynamics are generated, but `source.file` = {} names one                  dataset (drop one of the two)",
+                f.display()
+            ),
+        );
+    }
+    if shifts.len() < 2 {
+        return bad(
+            "source.shifts",
+            "`source.shifts`: expected at least two dynamics (for one, set `source.dynamics`)".into(),
+        );
+    }
+    for (i, d) in shifts.iter().enumerate() {
+        if d.is_original() {
+            return bad(
+                "source.shifts",
+                format!("`source.shifts[{i}]`: the original dynamics is the target's; list shifted ones only"),
+            );
+        }
+        if let Some(j) = shifts[..i].iter().position(|e| e.label() == d.label()) {
+            return bad(
+                "source.shifts",
+                format!("`source.shifts[{i}]`: the same dynamics as shifts[{j}] ({})", d.label()),
+            );
+        }
+    }
+    cfg.source.dynamics = shifts[0].clone();
+    let first = toml::Value::try_from(&shifts[0]).map_err(|e| Error::Invalid(format!("source.shifts[0]: {e}")))?;
+    if let Some(toml::Value::Table(src)) = t.get_mut("source") {
+        src.insert("dynamics".into(), first);
+    }
+    Ok(())
 }

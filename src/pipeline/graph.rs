@@ -42,13 +42,6 @@ pub fn behavior(cfg: &PipelineConfig, side: &DatasetConfig, rows: usize) -> Resu
     super::task::behavior_plan(cfg.env, &cfg.data.behavior_dir, cfg.data.behavior_fallback, side, rows)
 }
 
-fn side_cfg(cfg: &PipelineConfig, side: Side) -> &DatasetConfig {
-    match side {
-        Side::Target => &cfg.target,
-        Side::Source => &cfg.source,
-    }
-}
-
 /// Name of BMIL's model stage (in a cell, and for `cari fit-bmil`).
 pub const BMIL_FIT_STAGE: &str = "fit-bmil-backward";
 
@@ -102,22 +95,31 @@ pub fn plan(cfg: &PipelineConfig) -> Result<Vec<Planned>> {
     let seed = cfg.seed;
     let mut out = Vec::new();
     let mut converted = Vec::new();
-    for side in [Side::Target, Side::Source] {
-        let sc = side_cfg(cfg, side);
+    // One part per dataset: the target, then the source, or one per source shift (issue 27:
+    // each generated with an equal share of the source rows, its stages named by its label).
+    let mut parts: Vec<(Side, DatasetConfig, usize, String)> =
+        vec![(Side::Target, cfg.target.clone(), cfg.data.target_rows, String::new())];
+    if cfg.source.shifts.is_empty() {
+        parts.push((Side::Source, cfg.source.clone(), cfg.data.source_rows, String::new()));
+    } else {
+        let share = cfg.data.source_rows / cfg.source.shifts.len();
+        for d in &cfg.source.shifts {
+            let part = DatasetConfig { dynamics: d.clone(), shifts: vec![], ..cfg.source.clone() };
+            parts.push((Side::Source, part, share, format!("-{}", d.label())));
+        }
+    }
+    for (side, sc, rows, suffix) in &parts {
+        let (side, sc, rows) = (*side, sc, *rows);
         let (raw, format) = match &sc.file {
             Some(f) => (f.clone(), sc.format),
             None => {
-                let rows = match side {
-                    Side::Target => cfg.data.target_rows,
-                    Side::Source => cfg.data.source_rows,
-                };
                 let plan = behavior(cfg, sc, rows)?;
                 let inputs = plan
                     .files
                     .into_iter()
                     .map(|f| (format!("behavior:{}", f.file_name().map_or("".into(), |n| n.to_string_lossy())), f))
                     .collect();
-                let name = format!("generate-{}", side.as_str());
+                let name = format!("generate-{}{suffix}", side.as_str());
                 let dir = root.join(&name);
                 let spec = GenerateSpec {
                     env: cfg.env,
@@ -128,12 +130,13 @@ pub fn plan(cfg: &PipelineConfig) -> Result<Vec<Planned>> {
                     behavior_dir: cfg.data.behavior_dir.clone(),
                     fallback: cfg.data.behavior_fallback,
                     used: plan.used,
+                    part: (!suffix.is_empty()).then(|| sc.dynamics.label()),
                 };
                 out.push(Planned::new(name, dir.clone(), inputs, seed, Task::Generate(spec)));
                 (dir.join("dataset.hdf5"), InputFormat::D4rl)
             }
         };
-        let name = format!("convert-{}", side.as_str());
+        let name = format!("convert-{}{suffix}", side.as_str());
         let dir = root.join(&name);
         let task = Task::Convert(ConvertSpec { format, domain: side.domain() });
         out.push(Planned::new(name, dir.clone(), vec![("hdf5".into(), raw)], seed, task));
@@ -143,8 +146,17 @@ pub fn plan(cfg: &PipelineConfig) -> Result<Vec<Planned>> {
     // every stage fitted on it carries the same suffix, so both mixes can live in one cell.
     let tag = cfg.mix_tag();
     let mix_name = format!("mix{tag}");
-    let task = Task::Mix(MixSpec { target_fraction: cfg.mix.target_fraction, both_ends: cfg.mix_both_ends() });
-    let inputs = vec![("target".into(), converted[0].clone()), ("source".into(), converted[1].clone())];
+    let dynamics = if cfg.source.shifts.is_empty() {
+        vec![]
+    } else {
+        std::iter::once(cfg.target.dynamics.clone()).chain(cfg.source.shifts.iter().cloned()).collect()
+    };
+    let task =
+        Task::Mix(MixSpec { target_fraction: cfg.mix.target_fraction, both_ends: cfg.mix_both_ends(), dynamics });
+    let mut inputs = vec![("target".to_string(), converted[0].clone())];
+    for (k, f) in converted[1..].iter().enumerate() {
+        inputs.push((super::task::source_label(k), f.clone()));
+    }
     out.push(Planned::new(mix_name.clone(), root.join(&mix_name), inputs, seed, task));
     let mix_file = root.join(&mix_name).join("data.parquet");
     let on_mix = || vec![("data".to_string(), mix_file.clone())];
@@ -195,12 +207,19 @@ pub fn plan(cfg: &PipelineConfig) -> Result<Vec<Planned>> {
             inputs.push((if k == 0 { "policy".into() } else { format!("policy{}", k + 1) }, p.clone()));
         }
         let env = cfg.env;
+        // Target-full starts in a multi-source cell: id 0, so imagined rows match the mix.
+        let start_dynamics = (starts == RealData::TargetFull && !cfg.source.shifts.is_empty()).then_some(0);
         let spec = match (&cfg.bmil, &cfg.cabi) {
-            (Some(b), _) => {
-                ImagineSpec::Bmil { env, horizon: imagine.horizon, chunk: imagine.chunk, bmil: b.clone(), starts }
-            }
-            (None, Some(c)) => ImagineSpec::Cabi { env, imagine, cabi: c.clone(), starts },
-            (None, None) => ImagineSpec::Model { env, imagine, starts },
+            (Some(b), _) => ImagineSpec::Bmil {
+                env,
+                horizon: imagine.horizon,
+                chunk: imagine.chunk,
+                bmil: b.clone(),
+                starts,
+                start_dynamics,
+            },
+            (None, Some(c)) => ImagineSpec::Cabi { env, imagine, cabi: c.clone(), starts, start_dynamics },
+            (None, None) => ImagineSpec::Model { env, imagine, starts, start_dynamics },
         };
         out.push(Planned::new("imagine", mdir.join("imagine"), inputs, seed, Task::Imagine(spec)));
         let inputs = vec![("real".into(), mix_file.clone()), ("imagined".into(), mdir.join("imagine"))];

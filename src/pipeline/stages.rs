@@ -219,7 +219,7 @@ pub const SHARD_ROWS: usize = 250_000;
 /// `imagine`: rollouts from a fitted model (and rollout policy, if any) written as
 /// `source=imagined/part-NNNNN.parquet` in `dir`, with per-shard statistics in the metrics.
 pub fn imagine(
-    data: &Path,
+    t: &crate::data::Transitions,
     model_path: &Path,
     policy_path: Option<&Path>,
     env: crate::envs::EnvName,
@@ -231,7 +231,6 @@ pub fn imagine(
     use crate::models::Ensemble;
     use crate::models::cvae::Cvae;
     use crate::models::fit::Direction;
-    let t = parquet::read_table(data)?;
     let (model, meta) = Ensemble::load(model_path)?;
     let direction = Direction::of_saved(&meta, model_path)?;
     let cvae = match policy_path {
@@ -242,7 +241,7 @@ pub fn imagine(
         Some(c) => ActionSource::Cvae(c),
         None => ActionSource::Uniform,
     };
-    let (rows, stats) = imagine(&t, &model, &policy, env, direction, cfg, seed)?;
+    let (rows, stats) = imagine(t, &model, &policy, env, direction, cfg, seed)?;
     let (shards, by_h) = write_shards(&rows, cfg.horizon, dir, footer)?;
     tracing::info!(
         "imagine {}: {} rows from {} rollouts ({} cut short), reward [{:.3}, {:.3}], {} shards",
@@ -298,7 +297,7 @@ fn write_shards(
 
 /// `imagine` for CABI: both models and rollout policies, the double check, written as shards.
 pub fn imagine_cabi(
-    data: &Path,
+    t: &crate::data::Transitions,
     models: [&Path; 2],
     policies: [Option<&Path>; 2],
     cfg: &crate::imagine::cabi::CabiImagine,
@@ -310,7 +309,6 @@ pub fn imagine_cabi(
     use crate::imagine::cabi::{Bidirectional, imagine_cabi};
     use crate::models::Ensemble;
     use crate::models::cvae::Cvae;
-    let t = parquet::read_table(data)?;
     let mut fwd = None;
     let mut bwd = None;
     let mut first_is_forward = false;
@@ -343,7 +341,7 @@ pub fn imagine_cabi(
     }
     let (pf, pb) = if first_is_forward { (src(&pol[0]), src(&pol[1])) } else { (src(&pol[1]), src(&pol[0])) };
     let m = Bidirectional { forward: &fwd, backward: &bwd, forward_policy: &pf, backward_policy: &pb };
-    let (rows, stats) = imagine_cabi(&t, &m, cfg, seed)?;
+    let (rows, stats) = imagine_cabi(t, &m, cfg, seed)?;
     let (shards, by_h) = write_shards(&rows, cfg.horizon, dir, footer)?;
     tracing::info!(
         "imagine cabi: {} rows kept by the double check from {} rollouts, reward [{:.3}, {:.3}], {} shards",
@@ -425,7 +423,7 @@ pub fn fit_bmil(
 
 /// `imagine` for BMIL: a backward trace from every row of `data`, written as shards.
 pub fn imagine_bmil(
-    data: &Path,
+    t: &crate::data::Transitions,
     model: &Path,
     horizon: usize,
     chunk: usize,
@@ -433,9 +431,8 @@ pub fn imagine_bmil(
     cx: &Ctx<'_>,
 ) -> Result<Value> {
     let (seed, dir, footer) = (cx.seed, cx.dir, cx.footer);
-    let t = parquet::read_table(data)?;
     let (m, _) = crate::models::bmil::BackwardModel::load(model)?;
-    let (rows, stats) = crate::imagine::bmil::imagine_bmil(&t, &m, horizon, chunk, noise_scale, seed)?;
+    let (rows, stats) = crate::imagine::bmil::imagine_bmil(t, &m, horizon, chunk, noise_scale, seed)?;
     let (shards, by_h) = write_shards(&rows, horizon, dir, footer)?;
     let (amin, amax) = rows.actions.iter().fold((f32::INFINITY, f32::NEG_INFINITY), |(l, h), a| (l.min(*a), h.max(*a)));
     let outside = rows.actions.iter().filter(|a| a.abs() > 1.0).count() as f64 / rows.actions.len().max(1) as f64;

@@ -71,6 +71,10 @@ pub struct GenerateSpec {
     pub fallback: BehaviorFallback,
     /// What the plan found would be used (keyed: a retrained or substituted policy regenerates).
     pub used: String,
+    /// One of several source parts (`source.shifts`): its dynamics label, which also names its
+    /// random streams (`generate-source-<label>`), so the parts' episodes start apart. `None`
+    /// for a side's one dataset (streams `generate-<side>`, as always).
+    pub part: Option<String>,
 }
 
 /// HDF5 → Parquet.
@@ -89,6 +93,16 @@ pub struct MixSpec {
     pub target_fraction: f64,
     /// Medium-expert: half the kept target rows from each end.
     pub both_ends: bool,
+    /// Several source dynamics (issue 27): the target's dynamics, then each source shift, in
+    /// input order (`source`, `source2`, …); the mix numbers its rows by this list in a
+    /// `dynamics` column and records the list in its footer. Empty: the one-source mix (no
+    /// `dynamics` column; keyed as before).
+    pub dynamics: Vec<crate::envs::Dynamics>,
+}
+
+/// Input label of the `k`-th source part of a mix (0-based): `source`, `source2`, …
+pub fn source_label(k: usize) -> String {
+    if k == 0 { "source".into() } else { format!("source{}", k + 1) }
 }
 
 /// A long fit: its config and how often it checkpoints (not keyed).
@@ -142,13 +156,27 @@ pub struct CheckSpec {
 
 /// Model rollouts → imagined shards.
 #[derive(Debug, Clone)]
+///
+/// `start_dynamics`: the `dynamics` id given to start rows read without one: a multi-source
+/// cell starting from the full target set (id 0), so its imagined shards have the mix's
+/// schema. Keyed when set.
 pub enum ImagineSpec {
     /// One ensemble (ROMI, CARI, FOMI), with a CVAE rollout policy where the method has one.
-    Model { env: EnvName, imagine: ImagineConfig, starts: RealData },
+    Model { env: EnvName, imagine: ImagineConfig, starts: RealData, start_dynamics: Option<u16> },
     /// CABI: both directions, double-checked.
-    Cabi { env: EnvName, imagine: ImagineConfig, cabi: CabiConfig, starts: RealData },
+    Cabi { env: EnvName, imagine: ImagineConfig, cabi: CabiConfig, starts: RealData, start_dynamics: Option<u16> },
     /// BMIL: traces of its backward model from every row.
-    Bmil { env: EnvName, horizon: usize, chunk: usize, bmil: BmilConfig, starts: RealData },
+    Bmil { env: EnvName, horizon: usize, chunk: usize, bmil: BmilConfig, starts: RealData, start_dynamics: Option<u16> },
+}
+
+impl ImagineSpec {
+    fn start_dynamics(&self) -> Option<u16> {
+        match self {
+            ImagineSpec::Model { start_dynamics, .. }
+            | ImagineSpec::Cabi { start_dynamics, .. }
+            | ImagineSpec::Bmil { start_dynamics, .. } => *start_dynamics,
+        }
+    }
 }
 
 /// A trained agent over a grid of dynamics (issue 27).
@@ -240,7 +268,13 @@ impl Task {
                 "behavior": g.dataset.behavior, "behavior_used": g.used,
             }),
             Task::Convert(c) => json!({ "format": c.format, "domain": c.domain }),
-            Task::Mix(m) => json!({ "target_fraction": m.target_fraction, "both_ends": m.both_ends }),
+            Task::Mix(m) => {
+                let mut v = json!({ "target_fraction": m.target_fraction, "both_ends": m.both_ends });
+                if !m.dynamics.is_empty() {
+                    v["dynamics"] = json!(m.dynamics);
+                }
+                v
+            }
             Task::FitModel(f) => to_json(&f.config),
             Task::FitRolloutPolicy(f) => json!({ "direction": f.config.direction, "cvae": f.config.cvae }),
             Task::FitBmil(f) => json!({ "model": f.config }),
@@ -251,16 +285,21 @@ impl Task {
             }),
             Task::Imagine(spec) => {
                 let (mut v, starts) = match spec {
-                    ImagineSpec::Model { env, imagine, starts } => (json!({ "env": env, "imagine": imagine }), starts),
-                    ImagineSpec::Cabi { env, imagine, cabi, starts } => {
+                    ImagineSpec::Model { env, imagine, starts, .. } => {
+                        (json!({ "env": env, "imagine": imagine }), starts)
+                    }
+                    ImagineSpec::Cabi { env, imagine, cabi, starts, .. } => {
                         (json!({ "env": env, "imagine": imagine, "cabi": cabi }), starts)
                     }
-                    ImagineSpec::Bmil { env, horizon, chunk, bmil, starts } => {
+                    ImagineSpec::Bmil { env, horizon, chunk, bmil, starts, .. } => {
                         (json!({ "env": env, "horizon": horizon, "chunk": chunk, "bmil": bmil }), starts)
                     }
                 };
                 if *starts == RealData::TargetFull {
                     v["starts"] = json!(starts);
+                }
+                if let Some(id) = spec.start_dynamics() {
+                    v["start_dynamics"] = json!(id);
                 }
                 v
             }
@@ -354,11 +393,29 @@ impl Planned {
                 Ok(to_json(&conv.report))
             }
             Task::Mix(m) => {
-                let (tp, sp) = (self.input("target")?, self.input("source")?);
-                let (t, s) = (parquet::read_table(tp)?, parquet::read_table(sp)?);
-                let (table, rep) = mix::mix(&t, &s, m.target_fraction, m.both_ends, tp, sp)?;
-                parquet::write_table(&table, file, &provenance(&self.stage)?)?;
-                Ok(to_json(&rep))
+                let tp = self.input("target")?;
+                let t = parquet::read_table(tp)?;
+                let parts = m.dynamics.len().saturating_sub(1).max(1);
+                let mut sources = Vec::with_capacity(parts);
+                for k in 0..parts {
+                    let sp = self.input(&source_label(k))?;
+                    sources.push((parquet::read_table(sp)?, sp.to_path_buf()));
+                }
+                let (table, rep) = mix::mix_sources(&t, &sources, m.target_fraction, m.both_ends, tp)?;
+                let mut footer = provenance(&self.stage)?;
+                let mut v = to_json(&rep);
+                if !m.dynamics.is_empty() {
+                    let list: Vec<Value> = m
+                        .dynamics
+                        .iter()
+                        .enumerate()
+                        .map(|(id, d)| json!({ "id": id, "label": d.label(), "dynamics": d }))
+                        .collect();
+                    footer.push((parquet::KEY_DYNAMICS.to_string(), Value::Array(list.clone()).to_string()));
+                    v["dynamics"] = Value::Array(list);
+                }
+                parquet::write_table(&table, file, &footer)?;
+                Ok(v)
             }
             _ => Err(Error::Invalid(format!("stage {} writes a directory, not one file", self.stage.name))),
         }
@@ -393,7 +450,11 @@ impl Planned {
             Task::Imagine(spec) => {
                 let footer = provenance(&self.stage)?;
                 let cx = super::stages::Ctx { seed, dir: tmp, resume, footer: &footer };
-                let data = self.input("data")?;
+                let mut data = parquet::read_table(self.input("data")?)?;
+                if let (Some(id), None) = (spec.start_dynamics(), &data.dynamics) {
+                    data.dynamics = Some(vec![id; data.len()]);
+                }
+                let data = &data;
                 match spec {
                     ImagineSpec::Bmil { horizon, chunk, bmil, .. } => {
                         super::stages::imagine_bmil(data, self.input("model")?, *horizon, *chunk, bmil.noise_scale, &cx)
@@ -487,9 +548,16 @@ pub fn behavior_plan(
             p.used = format!("random (stand-in for {})", side.behavior);
             Ok(p)
         }
-        BehaviorFallback::Error => Err(Error::Invalid(format!(
+        BehaviorFallback::Target if !side.dynamics.is_original() => {
+            let original = run_dir(behavior_dir, env, &Dynamics::default());
+            let mut p = level_plan(&original, &side.behavior, rows)?;
+            p.used = format!("{} (the original dynamics' SAC run, in {})", side.behavior, side.dynamics.label());
+            Ok(p)
+        }
+        BehaviorFallback::Error | BehaviorFallback::Target => Err(Error::Invalid(format!(
             "behaviour policy `{}` needs the SAC run at {} (train it with `cari behavior train --env {} ...`, \
-             set data.behavior_fallback = \"random\" to stand in the random policy, \
+             set data.behavior_fallback = \"random\" to stand in the random policy \
+             (or \"target\" to run the original dynamics' run in a shifted side), \
              or point target.file / source.file at an existing HDF5 dataset)",
             side.behavior,
             dir.display(),
@@ -501,6 +569,9 @@ pub fn behavior_plan(
 fn generate_dataset(g: &GenerateSpec, name: &str, seed: u64, tmp: &Path) -> Result<Value> {
     let plan = behavior_plan(g.env, &g.behavior_dir, g.fallback, &g.dataset, g.rows)?;
     let used = plan.used.clone();
+    if used.contains("(the original dynamics' SAC run") {
+        tracing::info!("{name}: {used} (data.behavior_fallback = \"target\": no SAC run of its own)");
+    }
     if used.starts_with("random (stand-in") {
         tracing::warn!(
             "{name}: behaviour `{}` has no checkpoint at {} yet; using the uniform-random policy instead \
@@ -510,7 +581,10 @@ fn generate_dataset(g: &GenerateSpec, name: &str, seed: u64, tmp: &Path) -> Resu
         );
     }
     let model = EnvModel::new(g.env, &g.dataset.dynamics)?;
-    let purpose = format!("generate-{}", g.side.as_str());
+    let purpose = match &g.part {
+        Some(label) => format!("generate-{}-{label}", g.side.as_str()),
+        None => format!("generate-{}", g.side.as_str()),
+    };
     let policies = plan.policies()?;
     let parts: Vec<(&dyn Policy, usize)> = policies.iter().map(|(p, n)| (p.as_ref(), *n)).collect();
     let t = generate::rollout_parts(&model, &parts, seed, &purpose, g.side.domain())?;
@@ -582,7 +656,7 @@ mod tests {
         std::fs::create_dir_all(&dir).unwrap();
         let input = dir.join("in.txt");
         std::fs::write(&input, b"rows").unwrap();
-        let task = Task::Mix(MixSpec { target_fraction: 0.1, both_ends: false });
+        let task = Task::Mix(MixSpec { target_fraction: 0.1, both_ends: false, dynamics: vec![] });
         let p = Planned::new("mix", dir.join("mix"), vec![("target".into(), input)], 3, task);
         let footer = provenance(&p.stage).unwrap();
         let v: Value = serde_json::from_str(&footer[0].1).unwrap();

@@ -791,6 +791,7 @@ fn preset_section(
          headline score).\n"
     );
     robustness_section(md, cells, &variants, &methods, out, &suffix)?;
+    several_sources_section(md, cells);
     let ab = plot::ablation(cells, out, &suffix)?;
     if !ab.is_empty() {
         let _ = writeln!(md, "### Rollout-horizon ablation (walker2d-medium; paper Figure 5)\n\n{ab}");
@@ -863,6 +864,102 @@ fn robustness_section(
          method); every point of every cell is in `robustness.csv`.\n"
     );
     plot::robustness(cells, variants, methods, out, suffix)
+}
+
+/// Whether a robustness point's dynamics was among a multi-source cell's training dynamics:
+/// the target's (`original`) or one named in its `src-<label>-<label>…` tag.
+fn trained_on(tag: &str, dynamics: &str) -> bool {
+    dynamics == "original" || format!("{tag}-").contains(&format!("-{dynamics}-"))
+}
+
+/// The held-out view of cells trained on several source dynamics (`source.shifts`, issue 27):
+/// per source set, variant and method, the torso curve point by point (a `*` marks the
+/// dynamics the cell trained on, the rest are held out), the mean over the whole torso curve
+/// (its area divided by its width, on the grid's points) and over the held-out points alone.
+fn several_sources_section(md: &mut String, cells: &[Cell]) {
+    let with: Vec<&Cell> = cells
+        .iter()
+        .filter(|c| c.tag.as_deref().is_some_and(|t| t.starts_with("src-")) && !c.robustness.is_empty())
+        .collect();
+    if with.is_empty() {
+        return;
+    }
+    let mut factors: Vec<f64> =
+        with.iter().flat_map(|c| c.robustness.iter().filter(|r| r.body == "torso").map(|r| r.factor)).collect();
+    factors.push(1.0);
+    factors.sort_by(f64::total_cmp);
+    factors.dedup();
+    let mut tags: Vec<&str> = with.iter().filter_map(|c| c.tag.as_deref()).collect();
+    tags.sort_unstable();
+    tags.dedup();
+    let _ = writeln!(
+        md,
+        "### Several source dynamics: held-out torso masses (mean over seeds)\n\n\
+         Cells trained on the target's 10 % and several source shifts (`source.shifts`), scored over the \
+         torso-mass grid. `*` marks a dynamics the cell trained on; every other point is held out. *curve* \
+         is the mean over the whole torso curve, *held-out* over the unmarked points.\n"
+    );
+    let head: Vec<String> = factors.iter().map(|f| format!("x{f}")).collect();
+    let _ = writeln!(md, "| sources | variant | method | seeds | curve | held-out | {} |", head.join(" | "));
+    let _ = writeln!(md, "|---|---|---|---|---|---|{}", "---|".repeat(factors.len()));
+    let mut variants: Vec<&str> = with.iter().map(|c| c.variant.as_str()).collect();
+    variants.sort_unstable();
+    variants.dedup();
+    // Report order for the study's methods, then any other.
+    let mut methods: Vec<&str> = with.iter().map(|c| c.method.as_str()).collect();
+    methods.sort_by_key(|m| (METHODS.iter().position(|x| x == m).unwrap_or(usize::MAX), *m));
+    methods.dedup();
+    for tag in &tags {
+        for v in &variants {
+            for m in &methods {
+                let cs: Vec<&&Cell> = with
+                    .iter()
+                    .filter(|c| c.tag.as_deref() == Some(*tag) && c.variant == *v && c.method == *m)
+                    .collect();
+                if cs.is_empty() {
+                    continue;
+                }
+                // (factor, dynamics label, score) of a cell's torso curve, the original point as x1.
+                let curve = |c: &Cell| -> Vec<(f64, String, f64)> {
+                    c.robustness
+                        .iter()
+                        .filter(|r| r.body == "torso" || r.body == "original")
+                        .map(|r| {
+                            (if r.body == "original" { 1.0 } else { r.factor }, r.dynamics.clone(), r.normalized_score)
+                        })
+                        .collect()
+                };
+                let over_seeds = |f: &dyn Fn(&Cell) -> Option<f64>| -> String {
+                    let xs: Vec<f64> = cs.iter().filter_map(|c| f(c)).collect();
+                    if xs.is_empty() { "–".into() } else { format!("{:.1}", mean_std(&xs).0) }
+                };
+                let whole = over_seeds(&|c| {
+                    let xs: Vec<f64> = curve(c).into_iter().map(|p| p.2).collect();
+                    (!xs.is_empty()).then(|| mean_std(&xs).0)
+                });
+                let held = over_seeds(&|c| {
+                    let xs: Vec<f64> = curve(c).into_iter().filter(|p| !trained_on(tag, &p.1)).map(|p| p.2).collect();
+                    (!xs.is_empty()).then(|| mean_std(&xs).0)
+                });
+                let points: Vec<String> = factors
+                    .iter()
+                    .map(|f| {
+                        let score = over_seeds(&|c| curve(c).into_iter().find(|p| p.0 == *f).map(|p| p.2));
+                        let trained = cs.iter().any(|c| curve(c).iter().any(|p| p.0 == *f && trained_on(tag, &p.1)));
+                        if trained { format!("{score}*") } else { score }
+                    })
+                    .collect();
+                let sources = tag.trim_start_matches("src-");
+                let _ = writeln!(
+                    md,
+                    "| {sources} | {v} | {m} | {} | {whole} | {held} | {} |",
+                    cs.len(),
+                    points.join(" | ")
+                );
+            }
+        }
+    }
+    let _ = writeln!(md);
 }
 
 /// Where the table's cells were read, so a reader can tell checked numbers from imported ones:
@@ -1021,5 +1118,38 @@ mod tests {
         // A tie counts as neither.
         assert_eq!(kendall_tau(&[1.0, 1.0], &[2.0, 1.0]), Some(0.0));
         assert_eq!(kendall_tau(&[1.0], &[1.0]), None);
+    }
+
+    /// The held-out table marks exactly the training dynamics (x1 is trained, x1.25 is not
+    /// just because `x1` prefixes it) and averages the unmarked points.
+    #[test]
+    fn several_sources_table_marks_the_training_dynamics() {
+        let tag = "src-torso_mass_x1.5-torso_mass_x3";
+        assert!(trained_on(tag, "original") && trained_on(tag, "torso_mass_x1.5") && trained_on(tag, "torso_mass_x3"));
+        assert!(
+            !trained_on(tag, "torso_mass_x1")
+                && !trained_on(tag, "torso_mass_x2")
+                && !trained_on(tag, "torso_mass_x0.75")
+        );
+        let row = |body: &str, factor: f64, dynamics: &str, s: f64| crate::data::parquet::RobustnessRow {
+            body: body.into(),
+            factor,
+            dynamics: dynamics.into(),
+            normalized_score: s,
+        };
+        let mut c = cell("romi", 0, 1.0);
+        c.tag = Some(tag.into());
+        c.robustness = vec![
+            row("original", 1.0, "original", 50.0),
+            row("torso", 1.5, "torso_mass_x1.5", 40.0),
+            row("torso", 2.0, "torso_mass_x2", 30.0),
+            row("torso", 3.0, "torso_mass_x3", 20.0),
+        ];
+        let mut md = String::new();
+        several_sources_section(&mut md, &[c]);
+        assert!(md.contains("| torso_mass_x1.5-torso_mass_x3 | hopper-medium | romi | 1 | 35.0 | 30.0 | 50.0* | 40.0* | 30.0 | 20.0* |"), "{md}");
+        let mut md = String::new();
+        several_sources_section(&mut md, &[cell("romi", 0, 1.0)]);
+        assert!(md.is_empty(), "no multi-source cell, no section");
     }
 }

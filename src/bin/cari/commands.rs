@@ -107,7 +107,7 @@ fn one_file_or_stage(p: &Planned, out: &std::path::Path, force: bool) -> Result<
 }
 
 fn mix(a: MixArgs) -> Result<()> {
-    let task = Task::Mix(MixSpec { target_fraction: a.target_fraction, both_ends: a.both_ends });
+    let task = Task::Mix(MixSpec { target_fraction: a.target_fraction, both_ends: a.both_ends, dynamics: vec![] });
     let inputs = vec![("target".into(), a.target.clone()), ("source".into(), a.source.clone())];
     let p = Planned::new(stage_name(&a.out, "mix"), a.out.clone(), inputs, a.seed, task);
     if let Some((file, rep)) = one_file_or_stage(&p, &a.out, a.force)? {
@@ -475,7 +475,14 @@ fn imagine_starts(a: &ImagineArgs) -> RealData {
 fn imagine_bmil(a: ImagineArgs) -> Result<()> {
     let model = in_stage_dir(&a.model, cari::pipeline::stages::MODEL_FILE);
     let bmil = cari::pipeline::config::BmilConfig { noise_scale: a.noise_scale.expect("checked") };
-    let spec = ImagineSpec::Bmil { env: a.env, horizon: a.horizon, chunk: a.chunk, bmil, starts: imagine_starts(&a) };
+    let spec = ImagineSpec::Bmil {
+        env: a.env,
+        horizon: a.horizon,
+        chunk: a.chunk,
+        bmil,
+        starts: imagine_starts(&a),
+        start_dynamics: None,
+    };
     let inputs = vec![("data".to_string(), a.data.clone()), ("model".to_string(), model)];
     let outcome = a.stage.planned("imagine", inputs, Task::Imagine(spec)).run(a.stage.force)?;
     print_outcome(&a.stage.out, outcome, |m| {
@@ -515,9 +522,9 @@ fn imagine(a: ImagineArgs) -> Result<()> {
     let spec = match a.model2 {
         Some(_) => {
             let cabi = cari::pipeline::config::CabiConfig { top_k: a.top_k, reward_penalty: a.reward_penalty };
-            ImagineSpec::Cabi { env, imagine, cabi, starts }
+            ImagineSpec::Cabi { env, imagine, cabi, starts, start_dynamics: None }
         }
-        None => ImagineSpec::Model { env, imagine, starts },
+        None => ImagineSpec::Model { env, imagine, starts, start_dynamics: None },
     };
     let outcome = a.stage.planned("imagine", inputs, Task::Imagine(spec)).run(a.stage.force)?;
     print_outcome(&a.stage.out, outcome, |m| {
