@@ -243,20 +243,20 @@ pub fn load_actor(dir: &Path, file: &str, label: &str, stochastic: bool) -> Resu
         return Err(bad("not a cari SAC actor checkpoint".into()));
     }
     let num = |k: &str| meta.get(k).and_then(|v| v.parse::<usize>().ok()).ok_or_else(|| bad(format!("metadata `{k}`")));
-    let (sd, ad, h) = (num("state_dim")?, num("act_dim")?, num("hidden")?);
-    let mut actor = Actor::new(sd, ad, h, &mut Rng::new(0));
+    let (obs_dim, act_dim, h) = (num("state_dim")?, num("act_dim")?, num("hidden")?);
+    let mut actor = Actor::new(obs_dim, act_dim, h, &mut Rng::new(0));
     actor.net.take("actor", &t).map_err(bad)?;
     Ok(SacPolicy { actor, stochastic, label: label.to_string() })
 }
 
-fn save_actor(path: &Path, actor: &Actor, sd: usize, hidden: usize, step: u64) -> Result<()> {
+fn save_actor(path: &Path, actor: &Actor, obs_dim: usize, hidden: usize, step: u64) -> Result<()> {
     let mut t = BTreeMap::new();
     actor.net.put("actor", &mut t);
     let meta: BTreeMap<String, String> = [
         ("format", "cari-sac-actor".to_string()),
         ("format_version", "1".into()),
-        ("state_dim", sd.to_string()),
-        ("act_dim", actor.ad.to_string()),
+        ("state_dim", obs_dim.to_string()),
+        ("act_dim", actor.act_dim.to_string()),
         ("hidden", hidden.to_string()),
         ("step", step.to_string()),
     ]
@@ -292,8 +292,8 @@ fn rng_from(v: &serde_json::Value) -> Option<Rng> {
 
 impl Live {
     fn fresh(cfg: &RunConfig, model: &EnvModel) -> Result<Live> {
-        let (sd, ad) = (cfg.env.obs_dim(), cfg.env.act_dim());
-        let mut sac = Sac::new(cfg.sac.clone(), sd, ad, cfg.seed);
+        let (obs_dim, act_dim) = (cfg.env.obs_dim(), cfg.env.act_dim());
+        let mut sac = Sac::new(cfg.sac.clone(), obs_dim, act_dim, cfg.seed);
         if let Some(src) = &cfg.init_from {
             let p = src.join("state/resume.safetensors");
             let (t, _) = safetensors::load(&p)?;
@@ -309,7 +309,7 @@ impl Live {
         let obs = envs.iter().map(|e| e.obs()).collect();
         Ok(Live {
             sac,
-            replay: Replay::new(sd, ad, cfg.sac.buffer),
+            replay: Replay::new(obs_dim, act_dim, cfg.sac.buffer),
             envs,
             obs,
             ep_ret: vec![0.0; cfg.envs],
@@ -387,10 +387,10 @@ impl Live {
 
     /// One env step in every env (in parallel), then the gradient steps; returns how many.
     fn tick(&mut self, cfg: &RunConfig) -> Result<u64> {
-        let (sd, ad) = (cfg.env.obs_dim(), cfg.env.act_dim());
+        let (obs_dim, act_dim) = (cfg.env.obs_dim(), cfg.env.act_dim());
         let n = self.envs.len();
         let acts: Vec<f32> = if self.step < cfg.sac.start_steps {
-            (0..n * ad).map(|_| self.act_rng.range(-1.0, 1.0) as f32).collect()
+            (0..n * act_dim).map(|_| self.act_rng.range(-1.0, 1.0) as f32).collect()
         } else {
             let o: Vec<f32> = self.obs.iter().flatten().map(|v| *v as f32).collect();
             self.sac.actor.sample(&o, n, &mut self.act_rng).0
@@ -398,7 +398,7 @@ impl Live {
         let outs: Vec<_> = self
             .envs
             .par_iter_mut()
-            .zip(acts.par_chunks(ad))
+            .zip(acts.par_chunks(act_dim))
             .map(|(env, a)| {
                 let a64: Vec<f64> = a.iter().map(|v| *v as f64).collect();
                 let s = env.step(&a64)?;
@@ -408,8 +408,8 @@ impl Live {
         for (k, (s, next)) in outs.into_iter().enumerate() {
             let o: Vec<f32> = self.obs[k].iter().map(|v| *v as f32).collect();
             let nx: Vec<f32> = next.iter().map(|v| *v as f32).collect();
-            debug_assert_eq!(o.len(), sd);
-            self.replay.push(&o, &acts[k * ad..(k + 1) * ad], s.reward as f32, &nx, s.terminated);
+            debug_assert_eq!(o.len(), obs_dim);
+            self.replay.push(&o, &acts[k * act_dim..(k + 1) * act_dim], s.reward as f32, &nx, s.terminated);
             self.ep_ret[k] += s.reward;
             if s.terminated || s.truncated {
                 self.recent.push(self.ep_ret[k]);

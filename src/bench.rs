@@ -74,10 +74,11 @@ pub fn run(workload: &str, steps: usize, threads: usize) -> Result<Value> {
         }
         "cvae" => {
             // BCQ's VAE for Walker2d: [17 + 6] → 750 → 750 → 12 (×2), [17 + 12] → 750 → 750 → 6, batch 100.
-            let (sd, ad) = (17, 6);
+            let (obs_dim, act_dim) = (17, 6);
             let n = 10_000;
-            let (s, a) = (rand(n * sd, 7), rand(n * ad, 8).iter().map(|v| v.tanh() * 0.9).collect::<Vec<_>>());
-            let mut c = Cvae::new(CvaeConfig { steps: 20, ..Default::default() }, sd, ad, 0);
+            let (s, a) =
+                (rand(n * obs_dim, 7), rand(n * act_dim, 8).iter().map(|v| v.tanh() * 0.9).collect::<Vec<_>>());
+            let mut c = Cvae::new(CvaeConfig { steps: 20, ..Default::default() }, obs_dim, act_dim, 0);
             c.train(&s, &a, 0, 1000, None, |_, _| {})?;
             c.cfg.steps = steps;
             let t0 = Instant::now();
@@ -88,11 +89,11 @@ pub fn run(workload: &str, steps: usize, threads: usize) -> Result<Value> {
         "bcq" => {
             // One BCQ step (VAE + twin critics over 10 decoded next actions + actor), walker2d widths.
             use crate::agents::bcq::{Bcq, BcqConfig};
-            let (sd, ad, b) = (17, 6, 100);
-            let mut agent = Bcq::new(BcqConfig::default(), sd, ad, 0);
+            let (obs_dim, act_dim, b) = (17, 6, 100);
+            let mut agent = Bcq::new(BcqConfig::default(), obs_dim, act_dim, 0);
             let mut rng = Rng::new(1);
-            let (s, s2) = (rand(b * sd, 9), rand(b * sd, 10));
-            let a: Vec<f32> = rand(b * ad, 11).iter().map(|v| v.tanh() * 0.9).collect();
+            let (s, s2) = (rand(b * obs_dim, 9), rand(b * obs_dim, 10));
+            let a: Vec<f32> = rand(b * act_dim, 11).iter().map(|v| v.tanh() * 0.9).collect();
             let batch = Batch { s, a, r: rand(b, 12), s2, not_done: vec![1.0; b] };
             for _ in 0..5 {
                 agent.step(&batch, &mut rng)?;
@@ -116,11 +117,11 @@ pub fn run(workload: &str, steps: usize, threads: usize) -> Result<Value> {
         "sac" => {
             // One SAC update (critics, actor, α, targets), hopper widths, batch 256.
             use crate::agents::sac::{Sac, SacConfig};
-            let (sd, ad, b) = (11, 3, 256);
-            let mut agent = Sac::new(SacConfig::default(), sd, ad, 0);
+            let (obs_dim, act_dim, b) = (11, 3, 256);
+            let mut agent = Sac::new(SacConfig::default(), obs_dim, act_dim, 0);
             let mut rng = Rng::new(1);
-            let (s, s2) = (rand(b * sd, 13), rand(b * sd, 14));
-            let a: Vec<f32> = rand(b * ad, 15).iter().map(|v| v.tanh() * 0.9).collect();
+            let (s, s2) = (rand(b * obs_dim, 13), rand(b * obs_dim, 14));
+            let a: Vec<f32> = rand(b * act_dim, 15).iter().map(|v| v.tanh() * 0.9).collect();
             let batch = Batch { s, a, r: rand(b, 16), s2, not_done: vec![1.0; b] };
             for _ in 0..20 {
                 agent.update(&batch, &mut rng)?;
@@ -130,8 +131,8 @@ pub fn run(workload: &str, steps: usize, threads: usize) -> Result<Value> {
                 agent.update(&batch, &mut rng)?;
             }
             let fwd = |w: &[(usize, usize)]| -> f64 { w.iter().map(|(i, o)| 2.0 * (b * i * o) as f64).sum() };
-            let actor = [(sd, 256), (256, 256), (256, 2 * ad)];
-            let q = [(sd + ad, 256), (256, 256), (256, 1)];
+            let actor = [(obs_dim, 256), (256, 256), (256, 2 * act_dim)];
+            let q = [(obs_dim + act_dim, 256), (256, 256), (256, 1)];
             // Target: actor + 2 target critics forward; 2 critic steps; actor step: actor
             // forward/backward and both critics forward + input backward (2× forward each).
             let flops =

@@ -257,6 +257,27 @@ fn methods_plan_their_own_stages() {
         let out = run(c);
         assert!(out.contains("up to date (same inputs, config and seed), nothing to do"), "{c:?}: {out}");
     }
+    // `train --learner-config`: the cell's own values, as [learner.bcq] tables or bare fields,
+    // are the cell's train; a misspelt field is refused naming the file, and nothing runs.
+    std::fs::write(t.path("bcq-tables.toml"), "[learner.bcq]\nphi = 0.05\n\n[learner.iql]\nexpectile = 0.9\n").unwrap();
+    std::fs::write(t.path("bcq-bare.toml"), "lambda = 0.75\ntarget_samples = 10\n").unwrap();
+    std::fs::write(t.path("bcq-bad.toml"), "[learner.bcq]\nphii = 0.1\n").unwrap();
+    for f in ["bcq-tables.toml", "bcq-bare.toml"] {
+        let mut c = commands[6].clone();
+        c.extend(["--learner-config".into(), t.path(f).to_string_lossy().into_owned()]);
+        let out = run(&c);
+        assert!(out.contains("up to date (same inputs, config and seed), nothing to do"), "{f}: {out}");
+    }
+    let mut c = commands[6].clone();
+    c.extend(["--learner-config".into(), t.path("bcq-bad.toml").to_string_lossy().into_owned(), "--force".into()]);
+    let e = t.fails(&c.iter().map(String::as_str).collect::<Vec<_>>());
+    assert!(e.contains("bcq-bad.toml") && e.contains("unknown field `phii`"), "{e}");
+    std::fs::write(t.path("bcq-range.toml"), "[learner.bcq]\nlambda = 1.5\n").unwrap();
+    let n_c = c.len();
+    c[n_c - 2] = t.path("bcq-range.toml").to_string_lossy().into_owned();
+    let e = t.fails(&c.iter().map(String::as_str).collect::<Vec<_>>());
+    assert!(e.contains("bcq-range.toml") && e.contains("`learner.bcq.lambda`") && e.contains("1.5"), "{e}");
+    assert!(dir.join("romi/train/manifest.json").is_file(), "a refused --learner-config leaves the stage as it was");
     // A one-table command given a `.parquet` path writes the file alone, its provenance the stage's.
     let file = t.path("alone.parquet");
     let mut c = commands[2].clone();

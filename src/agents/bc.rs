@@ -42,10 +42,10 @@ pub struct Bc {
 
 impl Bc {
     /// A fresh actor.
-    pub fn new(cfg: BcConfig, sd: usize, ad: usize, seed: u64) -> Self {
-        let mut widths = vec![sd];
+    pub fn new(cfg: BcConfig, obs_dim: usize, act_dim: usize, seed: u64) -> Self {
+        let mut widths = vec![obs_dim];
         widths.extend(&cfg.hidden);
-        widths.push(ad);
+        widths.push(act_dim);
         let net = Mlp::new(&widths, Activation::Relu, Activation::Tanh, &mut Rng::stream(seed, "bc-init", 0));
         let opt = Adam::new(cfg.lr, &net.sizes());
         Bc { cfg, net, opt }
@@ -109,8 +109,9 @@ impl Policy for Bc {
 /// Behaviour cloning in the learner registry.
 pub const REGISTERED: super::learner::Registered = super::learner::Registered {
     algo: "bc",
-    build: |cfg, sd, ad, seed| {
-        Ok(Box::new(Bc::new(super::learner::parse_config(cfg)?, sd, ad, seed)) as Box<dyn super::learner::Learner>)
+    build: |cfg, obs_dim, act_dim, seed| {
+        Ok(Box::new(Bc::new(super::learner::parse_config(cfg)?, obs_dim, act_dim, seed))
+            as Box<dyn super::learner::Learner>)
     },
     default_config: || serde_json::to_value(BcConfig::default()).expect("json"),
 };

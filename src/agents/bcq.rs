@@ -114,9 +114,9 @@ pub struct Bcq {
     /// Hyperparameters.
     pub cfg: BcqConfig,
     /// State width.
-    pub sd: usize,
+    pub obs_dim: usize,
     /// Action width.
-    pub ad: usize,
+    pub act_dim: usize,
     actor: Mlp,
     actor_t: Mlp,
     q1: Mlp,
@@ -132,16 +132,16 @@ pub struct Bcq {
 }
 
 impl Bcq {
-    /// Fresh networks for states of width `sd` and actions of width `ad`.
-    pub fn new(cfg: BcqConfig, sd: usize, ad: usize, seed: u64) -> Self {
+    /// Fresh networks for states of width `obs_dim` and actions of width `act_dim`.
+    pub fn new(cfg: BcqConfig, obs_dim: usize, act_dim: usize, seed: u64) -> Self {
         let mut r = Rng::stream(seed, "bcq-init", 0);
         let sizes = |hidden: &Option<Vec<usize>>, out: usize| {
-            let mut s = vec![sd + ad];
+            let mut s = vec![obs_dim + act_dim];
             s.extend(hidden.as_deref().unwrap_or(&HIDDEN));
             s.push(out);
             s
         };
-        let actor = Mlp::new(&sizes(&cfg.actor_hidden, ad), Activation::Relu, Activation::Tanh, &mut r);
+        let actor = Mlp::new(&sizes(&cfg.actor_hidden, act_dim), Activation::Relu, Activation::Tanh, &mut r);
         let q1 = Mlp::new(&sizes(&cfg.critic_hidden, 1), Activation::Relu, Activation::Linear, &mut r);
         let q2 = Mlp::new(&sizes(&cfg.critic_hidden, 1), Activation::Relu, Activation::Linear, &mut r);
         let d = CvaeConfig::default();
@@ -151,7 +151,7 @@ impl Bcq {
             kl_weight: cfg.vae_kl_weight.unwrap_or(d.kl_weight),
             ..d
         };
-        let vae = Cvae::new(vae_cfg, sd, ad, seed ^ 0xB0C0);
+        let vae = Cvae::new(vae_cfg, obs_dim, act_dim, seed ^ 0xB0C0);
         let (actor_lr, critic_lr) = (cfg.actor_lr.unwrap_or(cfg.lr), cfg.critic_lr.unwrap_or(cfg.lr));
         Bcq {
             opt_actor: Adam::new(actor_lr, &actor.sizes()),
@@ -166,36 +166,36 @@ impl Bcq {
             q2,
             vae,
             cfg,
-            sd,
-            ad,
+            obs_dim,
+            act_dim,
         }
     }
 
     /// Perturbed actions clamp(a + φ·ξ([s, a]), ±1).
     fn perturb(&self, net: &Mlp, s: &[f32], a: &[f32]) -> Vec<f32> {
-        let out = net.forward_par(&concat_cols(s, self.sd, a, self.ad), a.len() / self.ad, SHARDS);
+        let out = net.forward_par(&concat_cols(s, self.obs_dim, a, self.act_dim), a.len() / self.act_dim, SHARDS);
         a.iter().zip(&out).map(|(x, o)| (x + self.cfg.phi * o).clamp(-1.0, 1.0)).collect()
     }
 
     /// One gradient step on a batch (s, a, r, s′, not_done) with its own noise stream.
     pub fn step(&mut self, batch: &Batch, rng: &mut Rng) -> Result<StepLog> {
         let Batch { s, a, r, s2, not_done } = batch;
-        let (sd, ad) = (self.sd, self.ad);
+        let (obs_dim, act_dim) = (self.obs_dim, self.act_dim);
         let b = batch.rows();
         // 1. VAE.
         let eps: Vec<f32> = (0..b * self.vae.latent).map(|_| rng.normal() as f32).collect();
         let vl = self.vae.step(&mut self.opt_vae, s, a, &eps);
         // 2. Critic target over `target_samples` decoded actions per next state.
         let k = self.cfg.target_samples;
-        let mut s2r = Vec::with_capacity(b * k * sd);
+        let mut s2r = Vec::with_capacity(b * k * obs_dim);
         for i in 0..b {
             for _ in 0..k {
-                s2r.extend_from_slice(&s2[i * sd..(i + 1) * sd]);
+                s2r.extend_from_slice(&s2[i * obs_dim..(i + 1) * obs_dim]);
             }
         }
         let a2 = self.vae.sample_par(&s2r, rng, SHARDS);
         let a2p = self.perturb(&self.actor_t, &s2r, &a2);
-        let x2 = concat_cols(&s2r, sd, &a2p, ad);
+        let x2 = concat_cols(&s2r, obs_dim, &a2p, act_dim);
         let (t1, t2) =
             rayon::join(|| self.q1_t.forward_par(&x2, b * k, SHARDS), || self.q2_t.forward_par(&x2, b * k, SHARDS));
         let lam = self.cfg.lambda;
@@ -208,16 +208,16 @@ impl Bcq {
             }
             y.push(r[i] + not_done[i] * self.cfg.gamma * best);
         }
-        let x = concat_cols(s, sd, a, ad);
+        let x = concat_cols(s, obs_dim, a, act_dim);
         let (l1, q_mean) = super::critic_step(&mut self.q1, &mut self.opt_q1, &x, &y);
         let (l2, _) = super::critic_step(&mut self.q2, &mut self.opt_q2, &x, &y);
         let critic_loss = l1 + l2;
         // 3. Actor: maximise Q1(s, ξ(s, a_vae)).
         let av = self.vae.sample(s, rng);
-        let xa = concat_cols(s, sd, &av, ad);
+        let xa = concat_cols(s, obs_dim, &av, act_dim);
         let out = self.actor.forward(&xa, b);
         let pert: Vec<f32> = av.iter().zip(&out).map(|(x, o)| (x + self.cfg.phi * o).clamp(-1.0, 1.0)).collect();
-        let xq = concat_cols(s, sd, &pert, ad);
+        let xq = concat_cols(s, obs_dim, &pert, act_dim);
         let qv = std::cell::Cell::new(0.0f64);
         let (_, dxq) = self.q1.grad(
             &xq,
@@ -229,11 +229,11 @@ impl Bcq {
             true,
         );
         let phi = self.cfg.phi;
-        let dout: Vec<f32> = (0..b * ad)
+        let dout: Vec<f32> = (0..b * act_dim)
             .map(|i| {
-                let (row, j) = (i / ad, i % ad);
+                let (row, j) = (i / act_dim, i % act_dim);
                 let raw = av[i] + phi * out[i];
-                if raw.abs() >= 1.0 { 0.0 } else { dxq[row * (sd + ad) + sd + j] * phi }
+                if raw.abs() >= 1.0 { 0.0 } else { dxq[row * (obs_dim + act_dim) + obs_dim + j] * phi }
             })
             .collect();
         let (ga, _) = self.actor.grad(&xa, b, |_| dout.clone(), false);
@@ -336,8 +336,8 @@ impl Bcq {
     /// networks (an evaluation step of 20 episodes is 2000 rows instead of 20 × 100). Rows of
     /// a GEMM do not interact, so each action is bit-identical to a lone `select`.
     pub fn select_many(&self, obs: &[&[f32]], rngs: &mut [&mut Rng]) -> Vec<Vec<f32>> {
-        let (sd, ad, n, l) = (self.sd, self.ad, self.cfg.act_samples, self.vae.latent);
-        let mut sr = Vec::with_capacity(obs.len() * n * sd);
+        let (obs_dim, act_dim, n, l) = (self.obs_dim, self.act_dim, self.cfg.act_samples, self.vae.latent);
+        let mut sr = Vec::with_capacity(obs.len() * n * obs_dim);
         let mut z = Vec::with_capacity(obs.len() * n * l);
         for (o, rng) in obs.iter().zip(rngs.iter_mut()) {
             for _ in 0..n {
@@ -348,12 +348,12 @@ impl Bcq {
         }
         let a = self.vae.decode_par(&sr, &z, SHARDS);
         let p = self.perturb(&self.actor, &sr, &a);
-        let q = self.q1.forward_par(&concat_cols(&sr, sd, &p, ad), obs.len() * n, SHARDS);
+        let q = self.q1.forward_par(&concat_cols(&sr, obs_dim, &p, act_dim), obs.len() * n, SHARDS);
         (0..obs.len())
             .map(|k| {
                 let q = &q[k * n..(k + 1) * n];
                 let best = k * n + (0..n).max_by(|x, y| q[*x].total_cmp(&q[*y]).then(y.cmp(x))).expect("n > 0");
-                p[best * ad..(best + 1) * ad].to_vec()
+                p[best * act_dim..(best + 1) * act_dim].to_vec()
             })
             .collect()
     }
@@ -381,8 +381,9 @@ impl Policy for Bcq {
 /// BCQ in the learner registry.
 pub const REGISTERED: super::learner::Registered = super::learner::Registered {
     algo: "bcq",
-    build: |cfg, sd, ad, seed| {
-        Ok(Box::new(Bcq::new(super::learner::parse_config(cfg)?, sd, ad, seed)) as Box<dyn super::learner::Learner>)
+    build: |cfg, obs_dim, act_dim, seed| {
+        Ok(Box::new(Bcq::new(super::learner::parse_config(cfg)?, obs_dim, act_dim, seed))
+            as Box<dyn super::learner::Learner>)
     },
     default_config: || serde_json::to_value(BcqConfig::default()).expect("json"),
 };
@@ -443,8 +444,8 @@ pub fn sample_batch(
     n_img: usize,
     rng: &mut Rng,
 ) -> Batch {
-    let (sd, ad) = (real.obs_dim, real.act_dim);
-    let mut out = Batch::with_capacity(batch, sd, ad);
+    let (obs_dim, act_dim) = (real.obs_dim, real.act_dim);
+    let mut out = Batch::with_capacity(batch, obs_dim, act_dim);
     let n_img = if imagined.is_some_and(|t| !t.is_empty()) { n_img.min(batch) } else { 0 };
     for k in 0..batch {
         let is_real = k < batch - n_img;
@@ -454,10 +455,10 @@ pub fn sample_batch(
             _ => rng.below(t.len() as u64) as usize,
         };
         out.push(
-            &t.observations[i * sd..(i + 1) * sd],
-            &t.actions[i * ad..(i + 1) * ad],
+            &t.observations[i * obs_dim..(i + 1) * obs_dim],
+            &t.actions[i * act_dim..(i + 1) * act_dim],
             t.rewards[i],
-            &t.next_observations[i * sd..(i + 1) * sd],
+            &t.next_observations[i * obs_dim..(i + 1) * obs_dim],
             if t.terminals[i] { 0.0 } else { 1.0 },
         );
     }

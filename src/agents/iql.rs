@@ -78,7 +78,9 @@ impl Default for IqlConfig {
 /// IQL in the learner registry.
 pub const REGISTERED: Registered = Registered {
     algo: "iql",
-    build: |cfg, sd, ad, seed| Ok(Box::new(Iql::new(parse_config(cfg)?, sd, ad, seed)) as Box<dyn Learner>),
+    build: |cfg, obs_dim, act_dim, seed| {
+        Ok(Box::new(Iql::new(parse_config(cfg)?, obs_dim, act_dim, seed)) as Box<dyn Learner>)
+    },
     default_config: || serde_json::to_value(IqlConfig::default()).expect("json"),
 };
 
@@ -90,8 +92,8 @@ const LOG_STD_MAX: f32 = 2.0;
 pub struct Iql {
     /// Hyperparameters.
     pub cfg: IqlConfig,
-    sd: usize,
-    ad: usize,
+    obs_dim: usize,
+    act_dim: usize,
     actor: Mlp,
     log_std: Vec<f32>,
     value: Mlp,
@@ -111,31 +113,31 @@ pub struct Iql {
 
 impl Iql {
     /// Fresh networks.
-    pub fn new(cfg: IqlConfig, sd: usize, ad: usize, seed: u64) -> Self {
+    pub fn new(cfg: IqlConfig, obs_dim: usize, act_dim: usize, seed: u64) -> Self {
         let mut r = Rng::stream(seed, "iql-init", 0);
         let widths = |inp: usize, out: usize| [vec![inp], cfg.hidden.clone(), vec![out]].concat();
-        let actor = Mlp::new(&widths(sd, ad), Activation::Relu, Activation::Tanh, &mut r);
-        let value = Mlp::new(&widths(sd, 1), Activation::Relu, Activation::Linear, &mut r);
-        let q1 = Mlp::new(&widths(sd + ad, 1), Activation::Relu, Activation::Linear, &mut r);
-        let q2 = Mlp::new(&widths(sd + ad, 1), Activation::Relu, Activation::Linear, &mut r);
+        let actor = Mlp::new(&widths(obs_dim, act_dim), Activation::Relu, Activation::Tanh, &mut r);
+        let value = Mlp::new(&widths(obs_dim, 1), Activation::Relu, Activation::Linear, &mut r);
+        let q1 = Mlp::new(&widths(obs_dim + act_dim, 1), Activation::Relu, Activation::Linear, &mut r);
+        let q2 = Mlp::new(&widths(obs_dim + act_dim, 1), Activation::Relu, Activation::Linear, &mut r);
         Iql {
             opt_actor: Adam::new(cfg.actor_lr, &actor.sizes()),
-            opt_log_std: Adam::new(cfg.actor_lr, &[ad]),
+            opt_log_std: Adam::new(cfg.actor_lr, &[act_dim]),
             opt_value: Adam::new(cfg.value_lr, &value.sizes()),
             opt_q1: Adam::new(cfg.critic_lr, &q1.sizes()),
             opt_q2: Adam::new(cfg.critic_lr, &q2.sizes()),
             q1_t: q1.clone(),
             q2_t: q2.clone(),
             actor,
-            log_std: vec![0.0; ad],
+            log_std: vec![0.0; act_dim],
             value,
             q1,
             q2,
             reward_scale: 1.0,
             total_steps: 1,
             cfg,
-            sd,
-            ad,
+            obs_dim,
+            act_dim,
         }
     }
 
@@ -172,23 +174,23 @@ pub fn expectile_loss(v: &[f32], q: &[f32], tau: f32) -> (f64, Vec<f32>) {
 }
 
 /// Advantage-weighted regression loss −mean_i w_i·log N(a_i; μ_i, diag(e^{2·ls})) and its
-/// gradients with respect to μ (`rows × ad`) and the log-stds `ls` (`ad`).
+/// gradients with respect to μ (`rows × act_dim`) and the log-stds `ls` (`act_dim`).
 pub fn awr_loss(mu: &[f32], a: &[f32], w: &[f32], ls: &[f32]) -> (f64, Vec<f32>, Vec<f32>) {
-    let (b, ad) = (w.len(), ls.len());
+    let (b, act_dim) = (w.len(), ls.len());
     let var: Vec<f32> = ls.iter().map(|l| (2.0 * l).exp()).collect();
     let half_ln_2pi = 0.5 * (2.0 * std::f64::consts::PI).ln();
     let mut loss = 0.0f64;
-    let mut dls = vec![0.0f32; ad];
+    let mut dls = vec![0.0f32; act_dim];
     for i in 0..b {
         let mut logp = 0.0f64;
-        for j in 0..ad {
-            let z2 = (a[i * ad + j] - mu[i * ad + j]).powi(2) / var[j];
+        for j in 0..act_dim {
+            let z2 = (a[i * act_dim + j] - mu[i * act_dim + j]).powi(2) / var[j];
             logp += -0.5 * z2 as f64 - ls[j] as f64 - half_ln_2pi;
             dls[j] -= w[i] * (z2 - 1.0) / b as f32;
         }
         loss -= w[i] as f64 * logp / b as f64;
     }
-    let dmu = (0..b * ad).map(|k| -w[k / ad] * (a[k] - mu[k]) / var[k % ad] / b as f32).collect();
+    let dmu = (0..b * act_dim).map(|k| -w[k / act_dim] * (a[k] - mu[k]) / var[k % act_dim] / b as f32).collect();
     (loss, dmu, dls)
 }
 
@@ -218,8 +220,8 @@ impl Learner for Iql {
     }
 
     fn step(&mut self, batch: &Batch, _rng: &mut Rng) -> Result<Vec<f64>> {
-        let (sd, ad, b) = (self.sd, self.ad, batch.rows());
-        let x = concat_cols(&batch.s, sd, &batch.a, ad);
+        let (obs_dim, act_dim, b) = (self.obs_dim, self.act_dim, batch.rows());
+        let x = concat_cols(&batch.s, obs_dim, &batch.a, act_dim);
         // Q of the data's actions by the target critics: min of the two.
         let (t1, t2) = (self.q1_t.forward(&x, b), self.q2_t.forward(&x, b));
         let q: Vec<f32> = t1.iter().zip(&t2).map(|(u, v)| u.min(*v)).collect();
@@ -282,7 +284,7 @@ impl Learner for Iql {
         ] {
             net.put(name, t);
         }
-        t.insert("actor.log_std".into(), F32Tensor { shape: vec![self.ad], data: self.log_std.clone() });
+        t.insert("actor.log_std".into(), F32Tensor { shape: vec![self.act_dim], data: self.log_std.clone() });
         for (name, o) in [
             ("adam.actor", &self.opt_actor),
             ("adam.log_std", &self.opt_log_std),
@@ -318,7 +320,7 @@ impl Learner for Iql {
     }
     fn put_policy(&self, t: &mut Tensors) {
         self.actor.put("actor", t);
-        t.insert("actor.log_std".into(), F32Tensor { shape: vec![self.ad], data: self.log_std.clone() });
+        t.insert("actor.log_std".into(), F32Tensor { shape: vec![self.act_dim], data: self.log_std.clone() });
     }
     fn take_policy(&mut self, t: &Tensors) -> std::result::Result<(), String> {
         self.actor.take("actor", t)?;
@@ -329,8 +331,8 @@ impl Learner for Iql {
 impl Iql {
     fn take_log_std(&mut self, t: &Tensors) -> std::result::Result<(), String> {
         let v = t.get("actor.log_std").ok_or("missing tensor actor.log_std")?;
-        if v.data.len() != self.ad {
-            return Err(format!("actor.log_std has {} values, expected {}", v.data.len(), self.ad));
+        if v.data.len() != self.act_dim {
+            return Err(format!("actor.log_std has {} values, expected {}", v.data.len(), self.act_dim));
         }
         self.log_std.clone_from(&v.data);
         Ok(())
@@ -364,7 +366,7 @@ mod tests {
     #[test]
     fn expectile_and_awr_gradients_match_finite_differences() {
         let mut r = Rng::new(3);
-        let (b, ad) = (6, 3);
+        let (b, act_dim) = (6, 3);
         let v: Vec<f32> = (0..b).map(|_| r.normal() as f32).collect();
         let q: Vec<f32> = (0..b).map(|_| r.normal() as f32).collect();
         let (_, dv) = expectile_loss(&v, &q, 0.7);
@@ -372,8 +374,8 @@ mod tests {
             let n = fd(|x| expectile_loss(x, &q, 0.7).0, &v, k);
             assert!((n - *d as f64).abs() < 1e-3, "dv[{k}]: {n} vs {d}");
         }
-        let mu: Vec<f32> = (0..b * ad).map(|_| 0.5 * r.normal() as f32).collect();
-        let a: Vec<f32> = (0..b * ad).map(|_| 0.5 * r.normal() as f32).collect();
+        let mu: Vec<f32> = (0..b * act_dim).map(|_| 0.5 * r.normal() as f32).collect();
+        let a: Vec<f32> = (0..b * act_dim).map(|_| 0.5 * r.normal() as f32).collect();
         let w: Vec<f32> = (0..b).map(|_| r.uniform() as f32 * 3.0).collect();
         let ls = vec![-0.3f32, 0.1, 0.4];
         let (_, dmu, dls) = awr_loss(&mu, &a, &w, &ls);

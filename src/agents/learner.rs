@@ -50,7 +50,7 @@ pub type Build = fn(&serde_json::Value, usize, usize, u64) -> std::result::Resul
 pub struct Registered {
     /// The name (`train.algo`, `--learner`, agent files).
     pub algo: &'static str,
-    /// Builds a fresh learner for `sd`-wide states and `ad`-wide actions from its config (JSON of
+    /// Builds a fresh learner for `obs_dim`-wide states and `act_dim`-wide actions from its config (JSON of
     /// its config type; unknown fields refused).
     pub build: Build,
     /// Its default config as JSON.
@@ -72,8 +72,15 @@ pub fn registered(algo: &str) -> Result<&'static Registered> {
 }
 
 /// A fresh learner by name.
-pub fn build(algo: &str, config: &serde_json::Value, sd: usize, ad: usize, seed: u64) -> Result<Box<dyn Learner>> {
-    (registered(algo)?.build)(config, sd, ad, seed).map_err(|e| Error::Invalid(format!("learner `{algo}`: {e}")))
+pub fn build(
+    algo: &str,
+    config: &serde_json::Value,
+    obs_dim: usize,
+    act_dim: usize,
+    seed: u64,
+) -> Result<Box<dyn Learner>> {
+    (registered(algo)?.build)(config, obs_dim, act_dim, seed)
+        .map_err(|e| Error::Invalid(format!("learner `{algo}`: {e}")))
 }
 
 /// Deserialises a learner's config, for [`Registered::build`].
@@ -108,7 +115,7 @@ pub fn load_agent(path: &Path) -> Result<Box<dyn Learner>> {
     let bad = |m: String| Error::Invalid(format!("{}: not a cari agent file: {m}", path.display()));
     let get = |k: &str| meta.get(k).ok_or_else(|| bad(format!("metadata has no `{k}`")));
     let dim = |k: &str| get(k)?.parse::<usize>().map_err(|e| bad(format!("metadata `{k}`: {e}")));
-    let (sd, ad) = (dim("obs_dim")?, dim("act_dim")?);
+    let (obs_dim, act_dim) = (dim("obs_dim")?, dim("act_dim")?);
     let config: serde_json::Value =
         serde_json::from_str(get("config")?).map_err(|e| bad(format!("metadata `config`: {e}")))?;
     let algo = get("algo")?;
@@ -118,7 +125,7 @@ pub fn load_agent(path: &Path) -> Result<Box<dyn Learner>> {
             REGISTRY.iter().map(|r| r.algo).collect::<Vec<_>>().join(", ")
         ))
     })?;
-    let mut l = (reg.build)(&config, sd, ad, 0).map_err(|e| bad(format!("{algo} {e}")))?;
+    let mut l = (reg.build)(&config, obs_dim, act_dim, 0).map_err(|e| bad(format!("{algo} {e}")))?;
     l.take_policy(&t).map_err(bad)?;
     Ok(l)
 }

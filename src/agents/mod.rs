@@ -55,8 +55,8 @@ pub fn act_with(forward: impl Fn(&[f32], usize) -> Vec<f32>, obs: &[f64], action
 pub fn act_many_with(forward: impl Fn(&[f32], usize) -> Vec<f32>, obs: &[Vec<f64>], actions: &mut [Vec<f64>]) {
     let o: Vec<f32> = obs.iter().flatten().map(|v| *v as f32).collect();
     let out = forward(&o, obs.len());
-    let ad = out.len() / obs.len().max(1);
-    for (a, v) in actions.iter_mut().zip(out.chunks(ad.max(1))) {
+    let act_dim = out.len() / obs.len().max(1);
+    for (a, v) in actions.iter_mut().zip(out.chunks(act_dim.max(1))) {
         a.iter_mut().zip(v).for_each(|(x, y)| *x = *y as f64);
     }
 }

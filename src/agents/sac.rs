@@ -81,7 +81,7 @@ pub struct Actor {
     /// The network (output width 2·|A|).
     pub net: Mlp,
     /// Action width.
-    pub ad: usize,
+    pub act_dim: usize,
 }
 
 /// Sampled actions with what the gradient needs.
@@ -92,22 +92,25 @@ struct Sample {
 
 impl Actor {
     /// A fresh actor.
-    pub fn new(sd: usize, ad: usize, hidden: usize, rng: &mut Rng) -> Self {
-        Actor { net: Mlp::new(&[sd, hidden, hidden, 2 * ad], Activation::Relu, Activation::Linear, rng), ad }
+    pub fn new(obs_dim: usize, act_dim: usize, hidden: usize, rng: &mut Rng) -> Self {
+        Actor {
+            net: Mlp::new(&[obs_dim, hidden, hidden, 2 * act_dim], Activation::Relu, Activation::Linear, rng),
+            act_dim,
+        }
     }
 
     /// Actions tanh(μ + σ·ε) and their log-densities for given noise `eps` (rows × |A|).
     fn sample_with(&self, out: &[f32], eps: &[f32]) -> Sample {
-        let ad = self.ad;
-        let rows = eps.len() / ad;
-        let mut a = Vec::with_capacity(rows * ad);
+        let act_dim = self.act_dim;
+        let rows = eps.len() / act_dim;
+        let mut a = Vec::with_capacity(rows * act_dim);
         let mut logp = Vec::with_capacity(rows);
         for r in 0..rows {
-            let o = &out[r * 2 * ad..(r + 1) * 2 * ad];
+            let o = &out[r * 2 * act_dim..(r + 1) * 2 * act_dim];
             let mut lp = 0.0f32;
-            for j in 0..ad {
-                let ls = o[ad + j].clamp(LOG_STD_MIN, LOG_STD_MAX);
-                let e = eps[r * ad + j];
+            for j in 0..act_dim {
+                let ls = o[act_dim + j].clamp(LOG_STD_MIN, LOG_STD_MAX);
+                let e = eps[r * act_dim + j];
                 let u = o[j] + ls.exp() * e;
                 lp += -0.5 * e * e - ls - HALF_LN_2PI - 2.0 * (std::f32::consts::LN_2 - u - softplus(-2.0 * u));
                 a.push(u.tanh());
@@ -119,7 +122,7 @@ impl Actor {
 
     /// Stochastic actions and log-densities for `rows` states, noise from `rng`.
     pub fn sample(&self, s: &[f32], rows: usize, rng: &mut Rng) -> (Vec<f32>, Vec<f32>) {
-        let eps: Vec<f32> = (0..rows * self.ad).map(|_| rng.normal() as f32).collect();
+        let eps: Vec<f32> = (0..rows * self.act_dim).map(|_| rng.normal() as f32).collect();
         let out = self.net.forward(s, rows);
         let x = self.sample_with(&out, &eps);
         (x.a, x.logp)
@@ -128,8 +131,10 @@ impl Actor {
     /// The deterministic action tanh(μ) (how SAC policies are evaluated).
     pub fn mean_action(&self, s: &[f32], rows: usize) -> Vec<f32> {
         let out = self.net.forward(s, rows);
-        let ad = self.ad;
-        (0..rows).flat_map(|r| out[r * 2 * ad..r * 2 * ad + ad].iter().map(|m| m.tanh()).collect::<Vec<_>>()).collect()
+        let act_dim = self.act_dim;
+        (0..rows)
+            .flat_map(|r| out[r * 2 * act_dim..r * 2 * act_dim + act_dim].iter().map(|m| m.tanh()).collect::<Vec<_>>())
+            .collect()
     }
 }
 
@@ -188,9 +193,9 @@ pub struct Sac {
     /// Hyperparameters.
     pub cfg: SacConfig,
     /// State width.
-    pub sd: usize,
+    pub obs_dim: usize,
     /// Action width.
-    pub ad: usize,
+    pub act_dim: usize,
     /// The policy.
     pub actor: Actor,
     q1: Mlp,
@@ -234,12 +239,12 @@ fn critic_step(net: &mut Mlp, opt: &mut Adam, x: &[f32], y: &[f32]) -> (f64, f64
 
 impl Sac {
     /// Fresh networks.
-    pub fn new(cfg: SacConfig, sd: usize, ad: usize, seed: u64) -> Self {
+    pub fn new(cfg: SacConfig, obs_dim: usize, act_dim: usize, seed: u64) -> Self {
         let mut r = Rng::stream(seed, "sac-init", 0);
         let h = cfg.hidden;
-        let actor = Actor::new(sd, ad, h, &mut r);
-        let q1 = Mlp::new(&[sd + ad, h, h, 1], Activation::Relu, Activation::Linear, &mut r);
-        let q2 = Mlp::new(&[sd + ad, h, h, 1], Activation::Relu, Activation::Linear, &mut r);
+        let actor = Actor::new(obs_dim, act_dim, h, &mut r);
+        let q1 = Mlp::new(&[obs_dim + act_dim, h, h, 1], Activation::Relu, Activation::Linear, &mut r);
+        let q2 = Mlp::new(&[obs_dim + act_dim, h, h, 1], Activation::Relu, Activation::Linear, &mut r);
         let lr = cfg.lr;
         Sac {
             opt_actor: Adam::new(lr, &actor.net.sizes()),
@@ -253,8 +258,8 @@ impl Sac {
             q2,
             actor,
             cfg,
-            sd,
-            ad,
+            obs_dim,
+            act_dim,
         }
     }
 
@@ -264,27 +269,27 @@ impl Sac {
     }
 
     fn target_entropy(&self) -> f32 {
-        self.cfg.target_entropy.unwrap_or(-(self.ad as f32))
+        self.cfg.target_entropy.unwrap_or(-(self.act_dim as f32))
     }
 
     /// One gradient step on a batch (s, a, r, s′, not_done): critics, then actor and α
     /// (Spinning Up's order), then the targets.
     pub fn update(&mut self, batch: &Batch, rng: &mut Rng) -> Result<SacLog> {
         let Batch { s, a, r, s2, not_done } = batch;
-        let (sd, ad) = (self.sd, self.ad);
+        let (obs_dim, act_dim) = (self.obs_dim, self.act_dim);
         let b = batch.rows();
         let alpha = self.alpha();
         // 1. Critic targets with a fresh a′ ~ π(·|s′).
         let (a2, lp2) = self.actor.sample(s2, b, rng);
-        let x2 = concat_cols(s2, sd, &a2, ad);
+        let x2 = concat_cols(s2, obs_dim, &a2, act_dim);
         let (t1, t2) = rayon::join(|| self.q1_t.forward(&x2, b), || self.q2_t.forward(&x2, b));
         let y: Vec<f32> =
             (0..b).map(|i| r[i] + self.cfg.gamma * not_done[i] * (t1[i].min(t2[i]) - alpha * lp2[i])).collect();
-        let x = concat_cols(s, sd, a, ad);
+        let x = concat_cols(s, obs_dim, a, act_dim);
         let Sac { q1, q2, opt_q1, opt_q2, .. } = self;
         let ((l1, qm), (l2, _)) = rayon::join(|| critic_step(q1, opt_q1, &x, &y), || critic_step(q2, opt_q2, &x, &y));
         // 2. Actor: minimise E[α·log π(ã|s) − min Q(s, ã)], ã = tanh(μ + σε) (reparameterised).
-        let eps: Vec<f32> = (0..b * ad).map(|_| rng.normal() as f32).collect();
+        let eps: Vec<f32> = (0..b * act_dim).map(|_| rng.normal() as f32).collect();
         let logp_out = std::cell::RefCell::new(Vec::new());
         let actor_loss = Cell::new(0.0f64);
         let (ga, _) = self.actor.net.grad(
@@ -292,25 +297,25 @@ impl Sac {
             b,
             |out| {
                 let smp = self.actor.sample_with(out, &eps);
-                let xq = concat_cols(s, sd, &smp.a, ad);
+                let xq = concat_cols(s, obs_dim, &smp.a, act_dim);
                 let ones = |q: &[f32]| vec![1.0f32; q.len()];
                 let ((v1, g1), (v2, g2)) =
                     rayon::join(|| self.q1.input_grad(&xq, b, ones), || self.q2.input_grad(&xq, b, ones));
                 let inv = 1.0 / b as f32;
-                let mut d = vec![0.0f32; b * 2 * ad];
+                let mut d = vec![0.0f32; b * 2 * act_dim];
                 let mut loss = 0.0f64;
                 for i in 0..b {
                     let use1 = v1[i] <= v2[i];
                     let (qmin, g) = if use1 { (v1[i], &g1) } else { (v2[i], &g2) };
                     loss += (alpha * smp.logp[i] - qmin) as f64;
-                    for j in 0..ad {
-                        let ai = smp.a[i * ad + j];
-                        let dq_da = g[i * (sd + ad) + sd + j];
+                    for j in 0..act_dim {
+                        let ai = smp.a[i * act_dim + j];
+                        let dq_da = g[i * (obs_dim + act_dim) + obs_dim + j];
                         let du = inv * (alpha * 2.0 * ai - dq_da * (1.0 - ai * ai));
-                        d[i * 2 * ad + j] = du;
-                        let raw = out[i * 2 * ad + ad + j];
+                        d[i * 2 * act_dim + j] = du;
+                        let raw = out[i * 2 * act_dim + act_dim + j];
                         if (LOG_STD_MIN..=LOG_STD_MAX).contains(&raw) {
-                            d[i * 2 * ad + ad + j] = -alpha * inv + du * raw.exp() * eps[i * ad + j];
+                            d[i * 2 * act_dim + act_dim + j] = -alpha * inv + du * raw.exp() * eps[i * act_dim + j];
                         }
                     }
                 }
@@ -383,8 +388,8 @@ impl Sac {
 /// The replay buffer: a ring of the last `cap` transitions, in insertion order.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Replay {
-    sd: usize,
-    ad: usize,
+    obs_dim: usize,
+    act_dim: usize,
     cap: usize,
     /// Rows held.
     pub len: usize,
@@ -398,13 +403,13 @@ pub struct Replay {
 
 impl Replay {
     /// An empty buffer of `cap` rows.
-    pub fn new(sd: usize, ad: usize, cap: usize) -> Self {
-        Replay { sd, ad, cap, len: 0, pos: 0, s: vec![], a: vec![], r: vec![], s2: vec![], nd: vec![] }
+    pub fn new(obs_dim: usize, act_dim: usize, cap: usize) -> Self {
+        Replay { obs_dim, act_dim, cap, len: 0, pos: 0, s: vec![], a: vec![], r: vec![], s2: vec![], nd: vec![] }
     }
 
     /// Adds one transition (`done` = terminal, not time-out: bootstrapping continues past a timeout).
     pub fn push(&mut self, s: &[f32], a: &[f32], r: f32, s2: &[f32], done: bool) {
-        let (sd, ad) = (self.sd, self.ad);
+        let (obs_dim, act_dim) = (self.obs_dim, self.act_dim);
         if self.len < self.cap {
             self.s.extend_from_slice(s);
             self.a.extend_from_slice(a);
@@ -414,10 +419,10 @@ impl Replay {
             self.len += 1;
         } else {
             let p = self.pos;
-            self.s[p * sd..(p + 1) * sd].copy_from_slice(s);
-            self.a[p * ad..(p + 1) * ad].copy_from_slice(a);
+            self.s[p * obs_dim..(p + 1) * obs_dim].copy_from_slice(s);
+            self.a[p * act_dim..(p + 1) * act_dim].copy_from_slice(a);
             self.r[p] = r;
-            self.s2[p * sd..(p + 1) * sd].copy_from_slice(s2);
+            self.s2[p * obs_dim..(p + 1) * obs_dim].copy_from_slice(s2);
             self.nd[p] = if done { 0.0 } else { 1.0 };
         }
         self.pos = (self.pos + 1) % self.cap;
@@ -425,15 +430,15 @@ impl Replay {
 
     /// A uniform minibatch (with replacement): (s, a, r, s′, not_done).
     pub fn sample(&self, batch: usize, rng: &mut Rng) -> Batch {
-        let (sd, ad) = (self.sd, self.ad);
-        let mut out = Batch::with_capacity(batch, sd, ad);
+        let (obs_dim, act_dim) = (self.obs_dim, self.act_dim);
+        let mut out = Batch::with_capacity(batch, obs_dim, act_dim);
         for _ in 0..batch {
             let i = rng.below(self.len as u64) as usize;
             out.push(
-                &self.s[i * sd..(i + 1) * sd],
-                &self.a[i * ad..(i + 1) * ad],
+                &self.s[i * obs_dim..(i + 1) * obs_dim],
+                &self.a[i * act_dim..(i + 1) * act_dim],
                 self.r[i],
-                &self.s2[i * sd..(i + 1) * sd],
+                &self.s2[i * obs_dim..(i + 1) * obs_dim],
                 self.nd[i],
             );
         }
@@ -443,7 +448,7 @@ impl Replay {
     /// Adds the buffer to a safetensors map (`replay.*`); the write position goes in metadata.
     pub fn put(&self, t: &mut BTreeMap<String, F32Tensor>, meta: &mut BTreeMap<String, String>) {
         let n = self.len;
-        for (k, v, d) in [("s", &self.s, self.sd), ("a", &self.a, self.ad), ("s2", &self.s2, self.sd)] {
+        for (k, v, d) in [("s", &self.s, self.obs_dim), ("a", &self.a, self.act_dim), ("s2", &self.s2, self.obs_dim)] {
             t.insert(format!("replay.{k}"), F32Tensor { shape: vec![n, d], data: v.clone() });
         }
         t.insert("replay.r".into(), F32Tensor { shape: vec![n], data: self.r.clone() });
@@ -465,7 +470,7 @@ impl Replay {
         self.nd = get("replay.not_done")?;
         self.len = self.r.len();
         self.pos = meta.get("replay.pos").and_then(|p| p.parse().ok()).ok_or("missing replay.pos")?;
-        if self.s.len() != self.len * self.sd || self.a.len() != self.len * self.ad || self.len > self.cap {
+        if self.s.len() != self.len * self.obs_dim || self.a.len() != self.len * self.act_dim || self.len > self.cap {
             return Err("replay tensors have inconsistent shapes".into());
         }
         Ok(())
@@ -480,32 +485,32 @@ mod tests {
     /// must match finite differences of the actor loss.
     #[test]
     fn actor_loss_gradient_matches_finite_differences() {
-        let (sd, ad, b) = (3, 2, 5);
+        let (obs_dim, act_dim, b) = (3, 2, 5);
         let cfg = SacConfig { hidden: 8, init_alpha: 0.3, ..Default::default() };
-        let sac = Sac::new(cfg, sd, ad, 7);
+        let sac = Sac::new(cfg, obs_dim, act_dim, 7);
         let mut r = Rng::new(1);
-        let s: Vec<f32> = (0..b * sd).map(|_| r.normal() as f32).collect();
-        let eps: Vec<f32> = (0..b * ad).map(|_| r.normal() as f32).collect();
+        let s: Vec<f32> = (0..b * obs_dim).map(|_| r.normal() as f32).collect();
+        let eps: Vec<f32> = (0..b * act_dim).map(|_| r.normal() as f32).collect();
         let alpha = sac.alpha();
         let loss_of = |out: &[f32]| -> f64 {
             let smp = sac.actor.sample_with(out, &eps);
-            let xq = concat_cols(&s, sd, &smp.a, ad);
+            let xq = concat_cols(&s, obs_dim, &smp.a, act_dim);
             let (q1, q2) = (sac.q1.forward(&xq, b), sac.q2.forward(&xq, b));
             (0..b).map(|i| (alpha * smp.logp[i] - q1[i].min(q2[i])) as f64).sum::<f64>() / b as f64
         };
         let out = sac.actor.net.forward(&s, b);
         // The analytic d(loss)/d(out), computed as in `update`.
         let smp = sac.actor.sample_with(&out, &eps);
-        let xq = concat_cols(&s, sd, &smp.a, ad);
+        let xq = concat_cols(&s, obs_dim, &smp.a, act_dim);
         let ones = |q: &[f32]| vec![1.0f32; q.len()];
         let ((v1, g1), (v2, g2)) = (sac.q1.input_grad(&xq, b, ones), sac.q2.input_grad(&xq, b, ones));
         for i in 0..b {
             let g = if v1[i] <= v2[i] { &g1 } else { &g2 };
-            for j in 0..ad {
-                let ai = smp.a[i * ad + j];
-                let du = (alpha * 2.0 * ai - g[i * (sd + ad) + sd + j] * (1.0 - ai * ai)) / b as f32;
-                let dls = -alpha / b as f32 + du * out[i * 2 * ad + ad + j].exp() * eps[i * ad + j];
-                for (k, an) in [(i * 2 * ad + j, du), (i * 2 * ad + ad + j, dls)] {
+            for j in 0..act_dim {
+                let ai = smp.a[i * act_dim + j];
+                let du = (alpha * 2.0 * ai - g[i * (obs_dim + act_dim) + obs_dim + j] * (1.0 - ai * ai)) / b as f32;
+                let dls = -alpha / b as f32 + du * out[i * 2 * act_dim + act_dim + j].exp() * eps[i * act_dim + j];
+                for (k, an) in [(i * 2 * act_dim + j, du), (i * 2 * act_dim + act_dim + j, dls)] {
                     let (mut p, mut m) = (out.clone(), out.clone());
                     p[k] += 1e-3;
                     m[k] -= 1e-3;

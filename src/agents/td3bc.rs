@@ -70,7 +70,9 @@ impl Default for Td3BcConfig {
 /// TD3+BC in the learner registry.
 pub const REGISTERED: Registered = Registered {
     algo: "td3bc",
-    build: |cfg, sd, ad, seed| Ok(Box::new(Td3Bc::new(parse_config(cfg)?, sd, ad, seed)) as Box<dyn Learner>),
+    build: |cfg, obs_dim, act_dim, seed| {
+        Ok(Box::new(Td3Bc::new(parse_config(cfg)?, obs_dim, act_dim, seed)) as Box<dyn Learner>)
+    },
     default_config: || serde_json::to_value(Td3BcConfig::default()).expect("json"),
 };
 
@@ -78,8 +80,8 @@ pub const REGISTERED: Registered = Registered {
 pub struct Td3Bc {
     /// Hyperparameters.
     pub cfg: Td3BcConfig,
-    sd: usize,
-    ad: usize,
+    obs_dim: usize,
+    act_dim: usize,
     actor: Mlp,
     actor_t: Mlp,
     q1: Mlp,
@@ -96,12 +98,12 @@ pub struct Td3Bc {
 
 impl Td3Bc {
     /// Fresh networks.
-    pub fn new(cfg: Td3BcConfig, sd: usize, ad: usize, seed: u64) -> Self {
+    pub fn new(cfg: Td3BcConfig, obs_dim: usize, act_dim: usize, seed: u64) -> Self {
         let mut r = Rng::stream(seed, "td3bc-init", 0);
         let widths = |inp: usize, out: usize| [vec![inp], cfg.hidden.clone(), vec![out]].concat();
-        let actor = Mlp::new(&widths(sd, ad), Activation::Relu, Activation::Tanh, &mut r);
-        let q1 = Mlp::new(&widths(sd + ad, 1), Activation::Relu, Activation::Linear, &mut r);
-        let q2 = Mlp::new(&widths(sd + ad, 1), Activation::Relu, Activation::Linear, &mut r);
+        let actor = Mlp::new(&widths(obs_dim, act_dim), Activation::Relu, Activation::Tanh, &mut r);
+        let q1 = Mlp::new(&widths(obs_dim + act_dim, 1), Activation::Relu, Activation::Linear, &mut r);
+        let q2 = Mlp::new(&widths(obs_dim + act_dim, 1), Activation::Relu, Activation::Linear, &mut r);
         Td3Bc {
             opt_actor: Adam::new(cfg.actor_lr, &actor.sizes()),
             opt_q1: Adam::new(cfg.critic_lr, &q1.sizes()),
@@ -112,16 +114,16 @@ impl Td3Bc {
             actor,
             q1,
             q2,
-            mean: vec![0.0; sd],
-            std: vec![1.0; sd],
+            mean: vec![0.0; obs_dim],
+            std: vec![1.0; obs_dim],
             cfg,
-            sd,
-            ad,
+            obs_dim,
+            act_dim,
         }
     }
 
     fn norm(&self, s: &[f32]) -> Vec<f32> {
-        s.iter().enumerate().map(|(i, x)| (x - self.mean[i % self.sd]) / self.std[i % self.sd]).collect()
+        s.iter().enumerate().map(|(i, x)| (x - self.mean[i % self.obs_dim]) / self.std[i % self.obs_dim]).collect()
     }
 
     /// Deterministic actions for `rows` raw states.
@@ -130,15 +132,15 @@ impl Td3Bc {
     }
 
     fn put_norm(&self, t: &mut Tensors) {
-        t.insert("norm.mean".into(), F32Tensor { shape: vec![self.sd], data: self.mean.clone() });
-        t.insert("norm.std".into(), F32Tensor { shape: vec![self.sd], data: self.std.clone() });
+        t.insert("norm.mean".into(), F32Tensor { shape: vec![self.obs_dim], data: self.mean.clone() });
+        t.insert("norm.std".into(), F32Tensor { shape: vec![self.obs_dim], data: self.std.clone() });
     }
 
     fn take_norm(&mut self, t: &Tensors) -> std::result::Result<(), String> {
         for (k, dst) in [("norm.mean", &mut self.mean), ("norm.std", &mut self.std)] {
             let v = t.get(k).ok_or(format!("missing tensor {k}"))?;
-            if v.data.len() != self.sd {
-                return Err(format!("{k} has {} values, expected {}", v.data.len(), self.sd));
+            if v.data.len() != self.obs_dim {
+                return Err(format!("{k} has {} values, expected {}", v.data.len(), self.obs_dim));
             }
             dst.clone_from(&v.data);
         }
@@ -148,16 +150,16 @@ impl Td3Bc {
 
 /// TD3+BC's actor loss −λ·mean Q + mean (π − a)² and its gradient with respect to π, from Q
 /// on the batch and dQ/d[s, π] (`mean`-scaled: `Mlp::input_grad` of 1/rows per row).
-pub fn actor_objective(q: &[f32], dq: &[f32], pi: &[f32], a: &[f32], sd: usize, lambda: f32) -> (f64, Vec<f32>) {
+pub fn actor_objective(q: &[f32], dq: &[f32], pi: &[f32], a: &[f32], obs_dim: usize, lambda: f32) -> (f64, Vec<f32>) {
     let (b, n) = (q.len(), pi.len());
-    let ad = n / b.max(1);
+    let act_dim = n / b.max(1);
     let mut bc = 0.0f64;
     let dpi = (0..n)
         .map(|i| {
-            let (row, j) = (i / ad, i % ad);
+            let (row, j) = (i / act_dim, i % act_dim);
             let diff = pi[i] - a[i];
             bc += (diff * diff) as f64 / n as f64;
-            -lambda * dq[row * (sd + ad) + sd + j] + 2.0 * diff / n as f32
+            -lambda * dq[row * (obs_dim + act_dim) + obs_dim + j] + 2.0 * diff / n as f32
         })
         .collect();
     (-(lambda as f64) * q.iter().map(|v| *v as f64).sum::<f64>() / b as f64 + bc, dpi)
@@ -166,15 +168,15 @@ pub fn actor_objective(q: &[f32], dq: &[f32], pi: &[f32], a: &[f32], sd: usize, 
 /// Mean and std (population, + `eps`) of each state column: sfujim's
 /// `ReplayBuffer.normalize_states(eps = 1e-3)`.
 pub fn state_stats(t: &Transitions, eps: f64) -> (Vec<f32>, Vec<f32>) {
-    let (sd, n) = (t.obs_dim, t.len().max(1));
-    let mut mean = vec![0.0f64; sd];
+    let (obs_dim, n) = (t.obs_dim, t.len().max(1));
+    let mut mean = vec![0.0f64; obs_dim];
     for i in 0..t.len() {
         for (m, x) in mean.iter_mut().zip(t.obs(i)) {
             *m += *x as f64;
         }
     }
     mean.iter_mut().for_each(|m| *m /= n as f64);
-    let mut var = vec![0.0f64; sd];
+    let mut var = vec![0.0f64; obs_dim];
     for i in 0..t.len() {
         for ((v, x), m) in var.iter_mut().zip(t.obs(i)).zip(&mean) {
             *v += (*x as f64 - m).powi(2);
@@ -204,17 +206,17 @@ impl Learner for Td3Bc {
     }
 
     fn step(&mut self, batch: &Batch, rng: &mut Rng) -> Result<Vec<f64>> {
-        let (sd, ad, b) = (self.sd, self.ad, batch.rows());
+        let (obs_dim, act_dim, b) = (self.obs_dim, self.act_dim, batch.rows());
         let (s, s2) = (self.norm(&batch.s), self.norm(&batch.s2));
         // Critics: y = r + γ·(1 − done)·min Q_target(s′, clip(π_target(s′) + clip(ε), ±1)).
         let (pn, nc) = (self.cfg.policy_noise, self.cfg.noise_clip);
-        let noise: Vec<f32> = (0..b * ad).map(|_| (rng.normal() as f32 * pn).clamp(-nc, nc)).collect();
+        let noise: Vec<f32> = (0..b * act_dim).map(|_| (rng.normal() as f32 * pn).clamp(-nc, nc)).collect();
         let a2: Vec<f32> =
             self.actor_t.forward(&s2, b).iter().zip(&noise).map(|(a, e)| (a + e).clamp(-1.0, 1.0)).collect();
-        let x2 = concat_cols(&s2, sd, &a2, ad);
+        let x2 = concat_cols(&s2, obs_dim, &a2, act_dim);
         let (t1, t2) = (self.q1_t.forward(&x2, b), self.q2_t.forward(&x2, b));
         let y: Vec<f32> = (0..b).map(|i| batch.r[i] + batch.not_done[i] * self.cfg.gamma * t1[i].min(t2[i])).collect();
-        let x = concat_cols(&s, sd, &batch.a, ad);
+        let x = concat_cols(&s, obs_dim, &batch.a, act_dim);
         let (l1, q_mean) = super::critic_step(&mut self.q1, &mut self.opt_q1, &x, &y);
         let (l2, _) = super::critic_step(&mut self.q2, &mut self.opt_q2, &x, &y);
         let critic_loss = l1 + l2;
@@ -224,10 +226,10 @@ impl Learner for Td3Bc {
         if it.is_multiple_of(self.cfg.policy_freq.max(1)) {
             // Actor: −λ·mean Q1(s, π(s)) + mean (π(s) − a)², λ = α / mean|Q1| (not differentiated).
             let pi = self.actor.forward(&s, b);
-            let xq = concat_cols(&s, sd, &pi, ad);
+            let xq = concat_cols(&s, obs_dim, &pi, act_dim);
             let (q, dq) = self.q1.input_grad(&xq, b, |q| vec![1.0 / b as f32; q.len()]);
             let lambda = self.cfg.alpha / (q.iter().map(|v| v.abs() as f64).sum::<f64>() / b as f64).max(1e-12) as f32;
-            let (l, dpi) = actor_objective(&q, &dq, &pi, &batch.a, sd, lambda);
+            let (l, dpi) = actor_objective(&q, &dq, &pi, &batch.a, obs_dim, lambda);
             actor_loss = l;
             let (ga, _) = self.actor.grad(&s, b, |_| dpi.clone(), false);
             self.actor.apply(&mut self.opt_actor, &ga);
@@ -307,22 +309,23 @@ mod tests {
     /// central differences, against `actor_objective` through the critic's input gradient.
     #[test]
     fn actor_gradient_matches_finite_differences() {
-        let (sd, ad, b) = (4, 2, 5);
-        let agent = Td3Bc::new(Td3BcConfig::default(), sd, ad, 1);
+        let (obs_dim, act_dim, b) = (4, 2, 5);
+        let agent = Td3Bc::new(Td3BcConfig::default(), obs_dim, act_dim, 1);
         let mut r = Rng::new(2);
-        let s: Vec<f32> = (0..b * sd).map(|_| r.normal() as f32).collect();
-        let a: Vec<f32> = (0..b * ad).map(|_| 0.5 * r.normal() as f32).collect();
-        let pi: Vec<f32> = (0..b * ad).map(|_| 0.5 * r.normal() as f32).collect();
+        let s: Vec<f32> = (0..b * obs_dim).map(|_| r.normal() as f32).collect();
+        let a: Vec<f32> = (0..b * act_dim).map(|_| 0.5 * r.normal() as f32).collect();
+        let pi: Vec<f32> = (0..b * act_dim).map(|_| 0.5 * r.normal() as f32).collect();
         let lambda = 0.7f32;
         let loss = |p: &[f32]| {
-            let q = agent.q1.forward(&concat_cols(&s, sd, p, ad), b);
-            let bc: f64 = p.iter().zip(&a).map(|(x, y)| ((x - y) * (x - y)) as f64).sum::<f64>() / (b * ad) as f64;
+            let q = agent.q1.forward(&concat_cols(&s, obs_dim, p, act_dim), b);
+            let bc: f64 = p.iter().zip(&a).map(|(x, y)| ((x - y) * (x - y)) as f64).sum::<f64>() / (b * act_dim) as f64;
             -(lambda as f64) * q.iter().map(|v| *v as f64).sum::<f64>() / b as f64 + bc
         };
-        let (q, dq) = agent.q1.input_grad(&concat_cols(&s, sd, &pi, ad), b, |q| vec![1.0 / b as f32; q.len()]);
-        let (l, dpi) = actor_objective(&q, &dq, &pi, &a, sd, lambda);
+        let (q, dq) =
+            agent.q1.input_grad(&concat_cols(&s, obs_dim, &pi, act_dim), b, |q| vec![1.0 / b as f32; q.len()]);
+        let (l, dpi) = actor_objective(&q, &dq, &pi, &a, obs_dim, lambda);
         assert!((l - loss(&pi)).abs() < 1e-5, "{l} vs {}", loss(&pi));
-        for k in 0..b * ad {
+        for k in 0..b * act_dim {
             let h = 1e-2f32;
             let (mut u, mut d) = (pi.clone(), pi.clone());
             u[k] += h;

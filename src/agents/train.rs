@@ -128,10 +128,10 @@ impl<'a> Traces<'a> {
 
 impl BatchSource for Traces<'_> {
     fn sample(&mut self, step: usize, steps: usize, rng: &mut Rng) -> Batch {
-        let (sd, ad) = (self.real.obs_dim, self.real.act_dim);
+        let (obs_dim, act_dim) = (self.real.obs_dim, self.real.act_dim);
         let mut b = Batch {
-            s: Vec::with_capacity(self.batch * sd),
-            a: Vec::with_capacity(self.batch * ad),
+            s: Vec::with_capacity(self.batch * obs_dim),
+            a: Vec::with_capacity(self.batch * act_dim),
             ..Default::default()
         };
         for _ in 0..self.n_demo {

@@ -30,8 +30,8 @@ pub fn rollout_dataset(
         return Err(Error::Invalid("generate: rows must be > 0".into()));
     }
     let name = model.name;
-    let (od, ad, nq, nv) = (name.obs_dim(), name.act_dim(), model.nq(), model.nv());
-    let mut t = Transitions { obs_dim: od, act_dim: ad, ..Default::default() };
+    let (obs_dim, act_dim, nq, nv) = (name.obs_dim(), name.act_dim(), model.nq(), model.nv());
+    let mut t = Transitions { obs_dim, act_dim, ..Default::default() };
     let mut qpos = Vec::new();
     let mut qvel = Vec::new();
     let mut next_ep = 0u64;
@@ -91,14 +91,14 @@ pub fn rollout_parts(
 /// One whole episode (terminal wins over the time limit).
 fn episode(model: &EnvModel, policy: &dyn Policy, rng: Rng) -> Result<Transitions> {
     let name = model.name;
-    let (od, ad) = (name.obs_dim(), name.act_dim());
+    let (obs_dim, act_dim) = (name.obs_dim(), name.act_dim());
     let mut env = LocoEnv::new(model, rng);
     env.reset();
-    let mut t = Transitions { obs_dim: od, act_dim: ad, ..Default::default() };
+    let mut t = Transitions { obs_dim, act_dim, ..Default::default() };
     let (mut qp, mut qv) = (Vec::new(), Vec::new());
     let mut obs = env.obs();
-    let mut act = vec![0.0; ad];
-    let mut next = vec![0.0; od];
+    let mut act = vec![0.0; act_dim];
+    let mut next = vec![0.0; obs_dim];
     let mut lp = Vec::new();
     loop {
         qp.extend_from_slice(env.qpos());

@@ -253,16 +253,16 @@ pub fn read_hdf5(path: &Path, format: InputFormat, domain: Option<Domain>) -> Re
 }
 
 fn read_flat(file: &Path, f: &hdf5::File) -> Result<Converted> {
-    let (obs, n, od) = read_matrix(file, f, "observations", None, "float")?;
+    let (obs, n, obs_dim) = read_matrix(file, f, "observations", None, "float")?;
     if n == 0 {
         return Err(Error::Empty { file: file.into(), detail: ": `observations` has 0 rows".into() });
     }
-    let (act, _, ad) = read_matrix(file, f, "actions", Some(n), "float")?;
+    let (act, _, act_dim) = read_matrix(file, f, "actions", Some(n), "float")?;
     let rew = read_vector_f32(file, f, "rewards", n)?;
     let term = read_flags(file, f, "terminals", n)?;
     let tout = if f.link_exists("timeouts") { Some(read_flags(file, f, "timeouts", n)?) } else { None };
-    check_finite(file, "observations", &obs, od)?;
-    check_finite(file, "actions", &act, ad)?;
+    check_finite(file, "observations", &obs, obs_dim)?;
+    check_finite(file, "actions", &act, act_dim)?;
     check_finite(file, "rewards", &rew, 1)?;
     let infos = if f.link_exists("infos") { f.group("infos").ok() } else { None };
     let qpos = match &infos {
@@ -283,18 +283,18 @@ fn read_flat(file: &Path, f: &hdf5::File) -> Result<Converted> {
     }
     let mut rep = ConvertReport { rows_in: n, ..Default::default() };
 
-    let mut t = Transitions { obs_dim: od, act_dim: ad, ..Default::default() };
+    let mut t = Transitions { obs_dim, act_dim, ..Default::default() };
     if f.link_exists("next_observations") {
         let (next, _, nd) = read_matrix(file, f, "next_observations", Some(n), "float")?;
-        if nd != od {
+        if nd != obs_dim {
             return Err(shape_err(
                 file,
                 "next_observations",
                 vec![n, nd],
-                format!("float [{n}, {od}] like observations"),
+                format!("float [{n}, {obs_dim}] like observations"),
             ));
         }
-        check_finite(file, "next_observations", &next, od)?;
+        check_finite(file, "next_observations", &next, obs_dim)?;
         let mut terminals = term;
         let mut timeouts = tout.clone().unwrap_or_else(|| vec![false; n]);
         let mut step = 0u32;
@@ -308,7 +308,7 @@ fn read_flat(file: &Path, f: &hdf5::File) -> Result<Converted> {
             let unflagged_end = !flagged
                 && (i + 1 == n
                     || (tout.is_none() && step >= MAX_EPISODE_STEPS)
-                    || next[i * od..(i + 1) * od] != obs[(i + 1) * od..(i + 2) * od]);
+                    || next[i * obs_dim..(i + 1) * obs_dim] != obs[(i + 1) * obs_dim..(i + 2) * obs_dim]);
             if unflagged_end {
                 timeouts[i] = true;
                 rep.repaired_timeouts += 1;
@@ -374,14 +374,14 @@ fn read_flat(file: &Path, f: &hdf5::File) -> Result<Converted> {
             rep.repaired_timeouts += 1;
         }
         let m = keep.len();
-        let mut o = Vec::with_capacity(m * od);
-        let mut nx = Vec::with_capacity(m * od);
-        let mut a = Vec::with_capacity(m * ad);
+        let mut o = Vec::with_capacity(m * obs_dim);
+        let mut nx = Vec::with_capacity(m * obs_dim);
+        let mut a = Vec::with_capacity(m * act_dim);
         let mut r = Vec::with_capacity(m);
         for &i in &keep {
-            o.extend_from_slice(&obs[i * od..(i + 1) * od]);
-            nx.extend_from_slice(&obs[(i + 1) * od..(i + 2) * od]);
-            a.extend_from_slice(&act[i * ad..(i + 1) * ad]);
+            o.extend_from_slice(&obs[i * obs_dim..(i + 1) * obs_dim]);
+            nx.extend_from_slice(&obs[(i + 1) * obs_dim..(i + 2) * obs_dim]);
+            a.extend_from_slice(&act[i * act_dim..(i + 1) * act_dim]);
             r.push(rew[i]);
         }
         let pick = |m: Option<StateMatrix>| {
@@ -430,30 +430,30 @@ fn read_minari(file: &Path, f: &hdf5::File) -> Result<Converted> {
     for (e, (_, name)) in eps.iter().enumerate() {
         let g = f.group(name).map_err(|x| h5err(file, format!("group `{name}`: {x}")))?;
         let k = |s: &str| format!("{name}/{s}");
-        let (obs, n1, od) =
+        let (obs, n1, obs_dim) =
             read_matrix(file, &g, "observations", None, "float").map_err(|x| rename_key(x, &k("observations")))?;
         if n1 < 2 {
             continue;
         }
         let n = n1 - 1;
-        let (act, _, ad) = read_matrix(file, &g, "actions", Some(n), "float (T rows; observations has T+1)")
+        let (act, _, act_dim) = read_matrix(file, &g, "actions", Some(n), "float (T rows; observations has T+1)")
             .map_err(|x| rename_key(x, &k("actions")))?;
         let rew = read_vector_f32(file, &g, "rewards", n).map_err(|x| rename_key(x, &k("rewards")))?;
         let term = read_flags(file, &g, "terminations", n).map_err(|x| rename_key(x, &k("terminations")))?;
         let mut trunc = read_flags(file, &g, "truncations", n).map_err(|x| rename_key(x, &k("truncations")))?;
-        if t.obs_dim != 0 && (t.obs_dim != od || t.act_dim != ad) {
+        if t.obs_dim != 0 && (t.obs_dim != obs_dim || t.act_dim != act_dim) {
             return Err(shape_err(
                 file,
                 &k("observations"),
-                vec![n1, od],
+                vec![n1, obs_dim],
                 format!("[T+1, {}] like the first episode", t.obs_dim),
             ));
         }
-        check_finite(file, &k("observations"), &obs, od)?;
-        check_finite(file, &k("actions"), &act, ad)?;
+        check_finite(file, &k("observations"), &obs, obs_dim)?;
+        check_finite(file, &k("actions"), &act, act_dim)?;
         check_finite(file, &k("rewards"), &rew, 1)?;
-        t.obs_dim = od;
-        t.act_dim = ad;
+        t.obs_dim = obs_dim;
+        t.act_dim = act_dim;
         rep.rows_in += n;
         for i in 0..n {
             if term[i] && trunc[i] {
@@ -472,8 +472,8 @@ fn read_minari(file: &Path, f: &hdf5::File) -> Result<Converted> {
                 file.display()
             )));
         }
-        t.observations.extend_from_slice(&obs[..n * od]);
-        t.next_observations.extend_from_slice(&obs[od..]);
+        t.observations.extend_from_slice(&obs[..n * obs_dim]);
+        t.next_observations.extend_from_slice(&obs[obs_dim..]);
         t.actions.extend_from_slice(&act);
         t.rewards.extend_from_slice(&rew);
         t.terminals.extend_from_slice(&term);

@@ -366,24 +366,25 @@ pub fn read_table(path: &Path) -> Result<Transitions> {
     let (mut qpd, mut qvd) = (0, 0);
     for b in reader {
         let b = b.map_err(|e| Error::Parquet { file: path.into(), msg: e.to_string() })?;
-        let od = take_fsl_f32(
+        let obs_dim = take_fsl_f32(
             path,
             "observations",
             need(path, &b, "observations", "FixedSizeList<Float32>")?,
             &mut t.observations,
         )?;
-        let ad = take_fsl_f32(path, "actions", need(path, &b, "actions", "FixedSizeList<Float32>")?, &mut t.actions)?;
+        let act_dim =
+            take_fsl_f32(path, "actions", need(path, &b, "actions", "FixedSizeList<Float32>")?, &mut t.actions)?;
         let nd = take_fsl_f32(
             path,
             "next_observations",
             need(path, &b, "next_observations", "FixedSizeList<Float32>")?,
             &mut t.next_observations,
         )?;
-        if nd != od {
-            return Err(schema_err(path, "next_observations", format!("width {nd}, observations width {od}")));
+        if nd != obs_dim {
+            return Err(schema_err(path, "next_observations", format!("width {nd}, observations width {obs_dim}")));
         }
-        t.obs_dim = od;
-        t.act_dim = ad;
+        t.obs_dim = obs_dim;
+        t.act_dim = act_dim;
         take_prim::<arrow_array::types::Float32Type>(
             path,
             "rewards",

@@ -129,12 +129,12 @@ fn run_group(
             e.obs()
         })
         .collect();
-    let ad = model.name.act_dim();
+    let act_dim = model.name.act_dim();
     let mut out = vec![(0.0, 0u32); envs.len()];
     let mut live: Vec<usize> = (0..envs.len()).collect();
     while !live.is_empty() {
         let o: Vec<Vec<f64>> = live.iter().map(|&k| std::mem::take(&mut obs[k])).collect();
-        let mut acts = vec![vec![0.0; ad]; live.len()];
+        let mut acts = vec![vec![0.0; act_dim]; live.len()];
         {
             let mut rngs: Vec<&mut Rng> = envs
                 .iter_mut()

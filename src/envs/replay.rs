@@ -43,7 +43,7 @@ pub fn replay(
     let (init_rows, init_cols, act_cols) = (init.rows, init.cols, actions.cols);
     let (init, actions) = (&init.data[..], &actions.data[..]);
     let (nq, nv) = (model.nq(), model.nv());
-    let ad = model.name.act_dim();
+    let act_dim = model.name.act_dim();
     if init_cols != nq + nv {
         return Err(Error::Invalid(format!(
             "{}: INIT has {init_cols} columns, expected nq+nv = {nq}+{nv} = {} for {} (qpos then qvel)",
@@ -52,9 +52,9 @@ pub fn replay(
             model.name.as_str()
         )));
     }
-    if act_cols != ad {
+    if act_cols != act_dim {
         return Err(Error::Invalid(format!(
-            "{}: ACTIONS has {act_cols} columns, expected {ad} for {}",
+            "{}: ACTIONS has {act_cols} columns, expected {act_dim} for {}",
             act_path.display(),
             model.name.as_str()
         )));
@@ -71,13 +71,18 @@ pub fn replay(
         });
     }
     if let Some(i) = actions.iter().position(|x| !x.is_finite()) {
-        return Err(Error::NonFinite { file: act_path.into(), key: "ACTIONS".into(), row: i / ad, value: actions[i] });
+        return Err(Error::NonFinite {
+            file: act_path.into(),
+            key: "ACTIONS".into(),
+            row: i / act_dim,
+            value: actions[i],
+        });
     }
-    let t_len = actions.len() / ad;
-    let od = model.name.obs_dim();
+    let t_len = actions.len() / act_dim;
+    let obs_dim = model.name.obs_dim();
     let mut env = LocoEnv::new(model, Rng::new(0));
-    let mut out = Replay { obs_dim: od, ..Default::default() };
-    let mut obs = vec![0.0; od];
+    let mut out = Replay { obs_dim, ..Default::default() };
+    let mut obs = vec![0.0; obs_dim];
     let mut ep = 0usize;
     let mut need_reset = true;
     for t in 0..t_len {
@@ -93,7 +98,7 @@ pub fn replay(
             env.reset_to(&row[..nq], &row[nq..]);
             need_reset = false;
         }
-        let s = env.step(&actions[t * ad..(t + 1) * ad])?;
+        let s = env.step(&actions[t * act_dim..(t + 1) * act_dim])?;
         env.obs_into(&mut obs);
         out.step.push(env.elapsed - 1);
         out.episode.push(ep as u32);

@@ -25,10 +25,10 @@ pub fn imagine_bmil(
     noise_scale: f32,
     seed: u64,
 ) -> Result<(Transitions, RolloutStats)> {
-    let (od, ad) = (data.obs_dim, data.act_dim);
-    if od != model.obs_dim || ad != model.act_dim {
+    let (obs_dim, act_dim) = (data.obs_dim, data.act_dim);
+    if obs_dim != model.obs_dim || act_dim != model.act_dim {
         return Err(Error::Invalid(format!(
-            "imagine (bmil): the model is for obs/act widths {}/{}, the data has {od}/{ad}",
+            "imagine (bmil): the model is for obs/act widths {}/{}, the data has {obs_dim}/{act_dim}",
             model.obs_dim, model.act_dim
         )));
     }
@@ -42,12 +42,13 @@ pub fn imagine_bmil(
         .map(|k| {
             let (lo, hi) = (k * chunk, ((k + 1) * chunk).min(data.len()));
             let mut rng = Rng::stream(seed, "imagine-bmil", k as u64);
-            let steps = model.traces(&data.observations[lo * od..hi * od], hi - lo, horizon, noise_scale, &mut rng);
-            let mut out = imagined_table(od, ad, data.dynamics.is_some());
+            let steps =
+                model.traces(&data.observations[lo * obs_dim..hi * obs_dim], hi - lo, horizon, noise_scale, &mut rng);
+            let mut out = imagined_table(obs_dim, act_dim, data.dynamics.is_some());
             let mut st = RolloutStats::empty(hi - lo);
             for (h, (prev, act, later)) in steps.iter().enumerate() {
                 for r in 0..hi - lo {
-                    let s = &prev[r * od..(r + 1) * od];
+                    let s = &prev[r * obs_dim..(r + 1) * obs_dim];
                     let row = ImaginedRow {
                         terminal: false,
                         episode: (lo + r) as u32,
@@ -56,7 +57,14 @@ pub fn imagine_bmil(
                         weight: 1.0,
                         dynamics: data.dynamics.as_ref().map(|d| d[lo + r]),
                     };
-                    push_imagined(&mut out, s, &later[r * od..(r + 1) * od], &act[r * ad..(r + 1) * ad], 0.0, row);
+                    push_imagined(
+                        &mut out,
+                        s,
+                        &later[r * obs_dim..(r + 1) * obs_dim],
+                        &act[r * act_dim..(r + 1) * act_dim],
+                        0.0,
+                        row,
+                    );
                     st.see(0.0, s);
                 }
             }
@@ -65,7 +73,7 @@ pub fn imagine_bmil(
         })
         .collect();
     pb.finish_and_clear();
-    let mut out = imagined_table(od, ad, false);
+    let mut out = imagined_table(obs_dim, act_dim, false);
     let mut total = RolloutStats::empty(0);
     for (t, s) in parts {
         out.append_keep_ids(&t)?;

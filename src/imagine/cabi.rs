@@ -95,19 +95,19 @@ fn recheck(model: &Ensemble, x: &[f32], n: usize, members: &[usize], rng: &mut R
     out
 }
 
-fn sample_actions(p: &ActionSource, s: &[f32], n: usize, ad: usize, rng: &mut Rng) -> Vec<f32> {
+fn sample_actions(p: &ActionSource, s: &[f32], n: usize, act_dim: usize, rng: &mut Rng) -> Vec<f32> {
     match p {
-        ActionSource::Uniform => (0..n * ad).map(|_| rng.range(-1.0, 1.0) as f32).collect(),
+        ActionSource::Uniform => (0..n * act_dim).map(|_| rng.range(-1.0, 1.0) as f32).collect(),
         ActionSource::Cvae(c) => c.sample(s, rng),
     }
 }
 
 fn chunk(data: &Transitions, m: &Bidirectional, cfg: &CabiImagine, seed: u64, k: u64) -> (Transitions, RolloutStats) {
-    let (od, ad) = (data.obs_dim, data.act_dim);
+    let (obs_dim, act_dim) = (data.obs_dim, data.act_dim);
     let mut rng = Rng::stream(seed, "imagine-cabi", k);
     let n = cfg.chunk;
     let keep = ((n as f64 * cfg.top_k).ceil() as usize).clamp(1, n);
-    let mut out = imagined_table(od, ad, data.dynamics.is_some());
+    let mut out = imagined_table(obs_dim, act_dim, data.dynamics.is_some());
     let mut st = RolloutStats::empty(2 * n);
     for (branch, forward) in [(0u64, true), (1, false)] {
         let starts: Vec<usize> = (0..n)
@@ -121,7 +121,7 @@ fn chunk(data: &Transitions, m: &Bidirectional, cfg: &CabiImagine, seed: u64, k:
                 }
             })
             .collect();
-        let mut cur: Vec<f32> = Vec::with_capacity(n * od);
+        let mut cur: Vec<f32> = Vec::with_capacity(n * obs_dim);
         for &i in &starts {
             cur.extend_from_slice(if forward { data.obs(i) } else { data.next_obs(i) });
         }
@@ -131,28 +131,29 @@ fn chunk(data: &Transitions, m: &Bidirectional, cfg: &CabiImagine, seed: u64, k:
             (m.backward, m.forward, m.backward_policy)
         };
         for h in 0..cfg.horizon {
-            let acts = sample_actions(policy, &cur, n, ad, &mut rng);
-            let x = concat_cols(&cur, od, &acts, ad);
+            let acts = sample_actions(policy, &cur, n, act_dim, &mut rng);
+            let x = concat_cols(&cur, obs_dim, &acts, act_dim);
             let pick: Vec<usize> = (0..n).map(|_| rng.below(model.elites.len() as u64) as usize).collect();
             let (y, dis) = predict(model, &x, n, &pick, &mut rng);
             let d = model.out;
-            let mut other: Vec<f32> = (0..n * od).map(|i| cur[i] + y[(i / od) * d + 1 + i % od]).collect();
+            let mut other: Vec<f32> =
+                (0..n * obs_dim).map(|i| cur[i] + y[(i / obs_dim) * d + 1 + i % obs_dim]).collect();
             if let Some(from) = cfg.clip_velocities_from {
-                super::clip_velocities(&mut other, od, from);
+                super::clip_velocities(&mut other, obs_dim, from);
             }
             // The same position in the check model's elite list (its own members, not the index
             // of the predicting model's member).
             let members: Vec<usize> = pick.iter().map(|&p| check.elites[p]).collect();
-            let back = recheck(check, &concat_cols(&other, od, &acts, ad), n, &members, &mut rng);
+            let back = recheck(check, &concat_cols(&other, obs_dim, &acts, act_dim), n, &members, &mut rng);
             let mut scored: Vec<(f32, usize)> = (0..n)
                 .map(|r| {
-                    let err = (0..od)
+                    let err = (0..obs_dim)
                         .map(|q| {
-                            let rebuilt = other[r * od + q] + back[r * d + 1 + q];
-                            (cur[r * od + q] - rebuilt).powi(2)
+                            let rebuilt = other[r * obs_dim + q] + back[r * d + 1 + q];
+                            (cur[r * obs_dim + q] - rebuilt).powi(2)
                         })
                         .sum::<f32>()
-                        / od as f32;
+                        / obs_dim as f32;
                     (if err.is_finite() { -err } else { f32::NEG_INFINITY }, r)
                 })
                 .collect();
@@ -161,8 +162,8 @@ fn chunk(data: &Transitions, m: &Bidirectional, cfg: &CabiImagine, seed: u64, k:
             let mut kept: Vec<usize> = scored[..keep].iter().filter(|(sc, _)| sc.is_finite()).map(|x| x.1).collect();
             kept.sort_unstable();
             for &r in &kept {
-                let here = &cur[r * od..(r + 1) * od];
-                let there = &other[r * od..(r + 1) * od];
+                let here = &cur[r * obs_dim..(r + 1) * obs_dim];
+                let there = &other[r * obs_dim..(r + 1) * obs_dim];
                 let rew = y[r * d] - cfg.reward_penalty * dis[r];
                 if !(rew.is_finite() && there.iter().all(|v| v.is_finite())) {
                     continue;
@@ -176,15 +177,15 @@ fn chunk(data: &Transitions, m: &Bidirectional, cfg: &CabiImagine, seed: u64, k:
                     weight: 1.0,
                     dynamics: data.dynamics.as_ref().map(|d| d[starts[r]]),
                 };
-                super::push_imagined(&mut out, o, nx, &acts[r * ad..(r + 1) * ad], rew, row);
+                super::push_imagined(&mut out, o, nx, &acts[r * act_dim..(r + 1) * act_dim], rew, row);
                 st.see(rew, there);
             }
             st.cut_short += n - kept.len();
             // Every sample continues (CABI); non-finite ones restart from their start state.
             for r in 0..n {
-                let nxt = &other[r * od..(r + 1) * od];
+                let nxt = &other[r * obs_dim..(r + 1) * obs_dim];
                 if nxt.iter().all(|v| v.is_finite()) {
-                    cur[r * od..(r + 1) * od].copy_from_slice(nxt);
+                    cur[r * obs_dim..(r + 1) * obs_dim].copy_from_slice(nxt);
                 }
             }
         }

@@ -89,11 +89,11 @@ pub fn correct(
             tgt.len()
         )));
     }
-    let (sd, ad) = (t.obs_dim, t.act_dim);
+    let (obs_dim, act_dim) = (t.obs_dim, t.act_dim);
     let mut rng = Rng::stream(seed, "dara", 0);
     let mut nets = [
-        Mlp::new(&[sd + ad, hidden, hidden, 1], Activation::Relu, Activation::Linear, &mut rng),
-        Mlp::new(&[2 * sd + ad, hidden, hidden, 1], Activation::Relu, Activation::Linear, &mut rng),
+        Mlp::new(&[obs_dim + act_dim, hidden, hidden, 1], Activation::Relu, Activation::Linear, &mut rng),
+        Mlp::new(&[2 * obs_dim + act_dim, hidden, hidden, 1], Activation::Relu, Activation::Linear, &mut rng),
     ];
     let mut opts = [Adam::new(3e-4, &nets[0].sizes()), Adam::new(3e-4, &nets[1].sizes())];
     let half = 128;
@@ -109,7 +109,7 @@ pub fn correct(
         }
         let y: Vec<f32> = rows.iter().map(|r| r.1).collect();
         for (k, with_next) in [(0usize, false), (1, true)] {
-            let mut x = Vec::with_capacity(rows.len() * (2 * sd + ad));
+            let mut x = Vec::with_capacity(rows.len() * (2 * obs_dim + act_dim));
             for (i, _) in &rows {
                 features(t, *i, with_next, &mut x);
             }

@@ -55,11 +55,11 @@ pub struct ImagineConfig {
     pub reverse_from_state: bool,
 }
 
-/// Clips the velocity part of each `od`-wide state in `x` from column `from` on (see
+/// Clips the velocity part of each `obs_dim`-wide state in `x` from column `from` on (see
 /// [`ImagineConfig::clip_obs`]).
-pub(crate) fn clip_velocities(x: &mut [f32], od: usize, from: usize) {
+pub(crate) fn clip_velocities(x: &mut [f32], obs_dim: usize, from: usize) {
     let c = crate::envs::VELOCITY_CLIP as f32;
-    for s in x.chunks_mut(od) {
+    for s in x.chunks_mut(obs_dim) {
         s[from..].iter_mut().for_each(|v| *v = v.clamp(-c, c));
     }
 }
@@ -110,10 +110,10 @@ fn chunk(
     seed: u64,
     k: u64,
 ) -> (Transitions, RolloutStats) {
-    let (od, ad) = (data.obs_dim, data.act_dim);
+    let (obs_dim, act_dim) = (data.obs_dim, data.act_dim);
     let mut rng = Rng::stream(seed, "imagine", k);
     let starts = draw(cdf, cfg.chunk, &mut rng);
-    let mut cur: Vec<f32> = Vec::with_capacity(starts.len() * od);
+    let mut cur: Vec<f32> = Vec::with_capacity(starts.len() * obs_dim);
     for &i in &starts {
         cur.extend_from_slice(match dir {
             Direction::Reverse if !cfg.reverse_from_state => data.next_obs(i),
@@ -121,25 +121,25 @@ fn chunk(
         });
     }
     let mut alive: Vec<usize> = (0..starts.len()).collect();
-    let mut out = imagined_table(od, ad, data.dynamics.is_some());
+    let mut out = imagined_table(obs_dim, act_dim, data.dynamics.is_some());
     let mut st = RolloutStats::empty(starts.len());
     for h in 0..cfg.horizon {
         if alive.is_empty() {
             break;
         }
         let n = alive.len();
-        let mut s = Vec::with_capacity(n * od);
+        let mut s = Vec::with_capacity(n * obs_dim);
         for &j in &alive {
-            s.extend_from_slice(&cur[j * od..(j + 1) * od]);
+            s.extend_from_slice(&cur[j * obs_dim..(j + 1) * obs_dim]);
         }
         let acts: Vec<f32> = match policy {
-            ActionSource::Uniform => (0..n * ad).map(|_| rng.range(-1.0, 1.0) as f32).collect(),
+            ActionSource::Uniform => (0..n * act_dim).map(|_| rng.range(-1.0, 1.0) as f32).collect(),
             ActionSource::Cvae(c) => c.sample(&s, &mut rng),
         };
         let mut x = Vec::with_capacity(n * model.inp);
         for (r, &j) in alive.iter().enumerate() {
-            x.extend_from_slice(&s[r * od..(r + 1) * od]);
-            x.extend_from_slice(&acts[r * ad..(r + 1) * ad]);
+            x.extend_from_slice(&s[r * obs_dim..(r + 1) * obs_dim]);
+            x.extend_from_slice(&acts[r * act_dim..(r + 1) * act_dim]);
             // A history-context model reads the real transitions before the rollout's start row.
             if model.cfg.history_width > 0 {
                 crate::models::fit::history(data, starts[j], &mut x);
@@ -154,8 +154,8 @@ fn chunk(
             let (mu, lv) = (&preds[pick[r]].0, &preds[pick[r]].1);
             let sample: Vec<f32> =
                 (0..d).map(|q| mu[r * d + q] + (0.5 * lv[r * d + q]).exp() * rng.normal() as f32).collect();
-            let here = &s[r * od..(r + 1) * od];
-            let other: Vec<f32> = (0..od).map(|q| here[q] + sample[1 + q]).collect();
+            let here = &s[r * obs_dim..(r + 1) * obs_dim];
+            let other: Vec<f32> = (0..obs_dim).map(|q| here[q] + sample[1 + q]).collect();
             let later = match dir {
                 Direction::Reverse => here,
                 Direction::Forward => other.as_slice(),
@@ -171,7 +171,7 @@ fn chunk(
             let healthy_other = env.obs_is_healthy(&other);
             let mut other = other;
             if cfg.clip_obs {
-                clip_velocities(&mut other, od, env.velocity_start());
+                clip_velocities(&mut other, obs_dim, env.velocity_start());
             }
             let (o, nx) = match dir {
                 Direction::Reverse => (other.as_slice(), here),
@@ -185,7 +185,7 @@ fn chunk(
                 weight: weights[starts[j]],
                 dynamics: data.dynamics.as_ref().map(|d| d[starts[j]]),
             };
-            push_imagined(&mut out, o, nx, &acts[r * ad..(r + 1) * ad], rew, row);
+            push_imagined(&mut out, o, nx, &acts[r * act_dim..(r + 1) * act_dim], rew, row);
             st.see(rew, &other);
             // Continue from the new state unless the step ended the rollout. A reverse step's
             // own row is terminal only when its later state is unhealthy, so under
@@ -196,7 +196,7 @@ fn chunk(
                 Direction::Forward => !done,
             };
             if continues && !done {
-                cur[j * od..(j + 1) * od].copy_from_slice(&other);
+                cur[j * obs_dim..(j + 1) * obs_dim].copy_from_slice(&other);
                 next_alive.push(j);
             } else if h + 1 < cfg.horizon {
                 st.cut_short += 1;
@@ -261,13 +261,13 @@ impl RolloutStats {
 /// Runs chunks `0, 1, …` in parallel waves of fixed size until `target_rows` rows exist (the
 /// last chunk is trimmed): the output depends on the seed only, never on the thread count.
 pub(crate) fn run_waves(
-    od: usize,
-    ad: usize,
+    obs_dim: usize,
+    act_dim: usize,
     target_rows: usize,
     chunk: impl Fn(u64) -> (Transitions, RolloutStats) + Sync,
 ) -> Result<(Transitions, RolloutStats)> {
     const WAVE: u64 = 8;
-    let mut out = imagined_table(od, ad, false);
+    let mut out = imagined_table(obs_dim, act_dim, false);
     let mut total = RolloutStats::empty(0);
     let mut next = 0u64;
     let pb = crate::progress::bar(target_rows as u64, "imagine");
@@ -316,16 +316,9 @@ pub(crate) struct ImaginedRow {
 /// [`push_imagined`].
 /// An aggregate of parts passes `false`: appending the first part onto an empty table brings
 /// its optional columns.
-pub(crate) fn imagined_table(od: usize, ad: usize, with_dynamics: bool) -> Transitions {
+pub(crate) fn imagined_table(obs_dim: usize, act_dim: usize, with_dynamics: bool) -> Transitions {
     let dynamics = with_dynamics.then(Vec::new);
-    Transitions {
-        obs_dim: od,
-        act_dim: ad,
-        horizon: Some(vec![]),
-        weight: Some(vec![]),
-        dynamics,
-        ..Default::default()
-    }
+    Transitions { obs_dim, act_dim, horizon: Some(vec![]), weight: Some(vec![]), dynamics, ..Default::default() }
 }
 
 /// Appends one imagined transition to `out` (which has `horizon` and `weight` columns), the

@@ -316,20 +316,20 @@ impl BackwardModel {
 
     /// Holdout (MSE of clamped action means, MSE of state-change means) over rows `idx`.
     fn holdout(&self, ai: &[f32], al: &[f32], oi: &[f32], ol: &[f32], idx: &[usize]) -> (f64, f64) {
-        let (sd, ad) = (self.obs_dim, self.act_dim);
+        let (obs_dim, act_dim) = (self.obs_dim, self.act_dim);
         let (mut ea, mut eo) = (0.0f64, 0.0f64);
         for blk in idx.chunks(4096) {
-            let x = gather_rows(ai, sd, blk);
+            let x = gather_rows(ai, obs_dim, blk);
             let (mu, _) = self.act_net.predict(&x, blk.len());
-            let y = gather_rows(al, ad, blk);
+            let y = gather_rows(al, act_dim, blk);
             ea += mu.iter().zip(&y).map(|(m, t)| ((m - t) * (m - t)) as f64).sum::<f64>();
-            let x = gather_rows(oi, sd + ad, blk);
+            let x = gather_rows(oi, obs_dim + act_dim, blk);
             let (mu, _) = self.obs_net.predict(&x, blk.len());
-            let y = gather_rows(ol, sd, blk);
+            let y = gather_rows(ol, obs_dim, blk);
             eo += mu.iter().zip(&y).map(|(m, t)| ((m - t) * (m - t)) as f64).sum::<f64>();
         }
         let n = idx.len().max(1) as f64;
-        (ea / (n * ad as f64), eo / (n * sd as f64))
+        (ea / (n * act_dim as f64), eo / (n * obs_dim as f64))
     }
 
     /// Fits both nets on every row of `data` (s′ → a, [s′, a] → s − s′) to convergence, as
@@ -345,14 +345,14 @@ impl BackwardModel {
         ckpt: Option<&super::Checkpointing>,
         mut on_epoch: impl FnMut(&BmilEpoch),
     ) -> Result<(BackwardModel, BmilFit)> {
-        let (sd, ad, n) = (data.obs_dim, data.act_dim, data.len());
+        let (obs_dim, act_dim, n) = (data.obs_dim, data.act_dim, data.len());
         if n < 2 {
             return Err(Error::Invalid(format!("bmil backward model: {n} rows, need at least 2")));
         }
-        let mut m = BackwardModel::new(cfg.clone(), sd, ad, seed);
+        let mut m = BackwardModel::new(cfg.clone(), obs_dim, act_dim, seed);
         let ai = &data.next_observations;
         let al = &data.actions;
-        let oi = crate::nn::concat_cols(&data.next_observations, sd, &data.actions, ad);
+        let oi = crate::nn::concat_cols(&data.next_observations, obs_dim, &data.actions, act_dim);
         let ol: Vec<f32> = data.observations.iter().zip(&data.next_observations).map(|(s, s2)| s - s2).collect();
         let mut rng = Rng::stream(seed, "bmil-fit", 0);
         let mut idx: Vec<usize> = (0..n).collect();
@@ -400,8 +400,8 @@ impl BackwardModel {
                 let hi = if b + 1 == batches { order.len() } else { (b + 1) * cfg.batch };
                 let blk = &order[b * cfg.batch..hi];
                 let rows = blk.len();
-                let (xa, ya) = (gather_rows(ai, sd, blk), gather_rows(al, ad, blk));
-                let (xo, yo) = (gather_rows(&oi, sd + ad, blk), gather_rows(&ol, sd, blk));
+                let (xa, ya) = (gather_rows(ai, obs_dim, blk), gather_rows(al, act_dim, blk));
+                let (xo, yo) = (gather_rows(&oi, obs_dim + act_dim, blk), gather_rows(&ol, obs_dim, blk));
                 let ((ga, la), (go, lo)) =
                     rayon::join(|| m.act_net.grad(&xa, &ya, rows), || m.obs_net.grad(&xo, &yo, rows));
                 if !(la + lo).is_finite() {
@@ -471,7 +471,7 @@ impl BackwardModel {
         scale_coef: f32,
         rng: &mut Rng,
     ) -> Vec<(Vec<f32>, Vec<f32>, Vec<f32>)> {
-        let (sd, ad) = (self.obs_dim, self.act_dim);
+        let (obs_dim, act_dim) = (self.obs_dim, self.act_dim);
         let mut later = starts.to_vec();
         let mut out = Vec::with_capacity(len);
         for _ in 0..len {
@@ -484,7 +484,7 @@ impl BackwardModel {
                     m + scale * rng.normal() as f32
                 })
                 .collect();
-            let x = crate::nn::concat_cols(&later, sd, &a, ad);
+            let x = crate::nn::concat_cols(&later, obs_dim, &a, act_dim);
             let (mu_o, lv_o) = self.obs_net.predict(&x, rows);
             let prev: Vec<f32> = later
                 .iter()

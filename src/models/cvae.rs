@@ -141,12 +141,12 @@ impl Cvae {
     pub fn decode_par(&self, s: &[f32], z: &[f32], shards: usize) -> Vec<f32> {
         let rows = s.len() / self.state_dim;
         let per = rows.div_ceil(shards.max(1)).max(1);
-        let (sd, l) = (self.state_dim, self.latent);
+        let (obs_dim, l) = (self.state_dim, self.latent);
         let parts: Vec<Vec<f32>> = (0..rows.div_ceil(per))
             .into_par_iter()
             .map(|k| {
                 let (lo, hi) = (k * per, ((k + 1) * per).min(rows));
-                self.decode(&s[lo * sd..hi * sd], &z[lo * l..hi * l])
+                self.decode(&s[lo * obs_dim..hi * obs_dim], &z[lo * l..hi * l])
             })
             .collect();
         parts.concat()
@@ -168,8 +168,8 @@ impl Cvae {
 
     /// Loss and gradients for one shard with given noise `eps` (`[rows, latent]`).
     fn grad(&self, s: &[f32], a: &[f32], eps: &[f32], rows: usize, total_rows: usize) -> (Vec<DenseGrad>, CvaeLoss) {
-        let (l, ad, sd) = (self.latent, self.act_dim, self.state_dim);
-        let x = concat(s, sd, a, ad, rows);
+        let (l, act_dim, obs_dim) = (self.latent, self.act_dim, self.state_dim);
+        let x = concat(s, obs_dim, a, act_dim, rows);
         let (z1, h1) = self.layers[E1].forward(&x, rows);
         let (z2, h2) = self.layers[E2].forward(&h1, rows);
         let mu = self.layers[MU].infer(&h2, rows);
@@ -177,16 +177,16 @@ impl Cvae {
         let ls: Vec<f32> = ls_raw.iter().map(|v| v.clamp(-4.0, 15.0)).collect();
         let std: Vec<f32> = ls.iter().map(|v| v.exp()).collect();
         let zl: Vec<f32> = (0..rows * l).map(|i| mu[i] + std[i] * eps[i]).collect();
-        let dx = concat(s, sd, &zl, l, rows);
+        let dx = concat(s, obs_dim, &zl, l, rows);
         let (y1, g1) = self.layers[D1].forward(&dx, rows);
         let (y2, g2) = self.layers[D2].forward(&g1, rows);
         let (u, ahat) = self.layers[D3].forward(&g2, rows);
         // Means are over the whole batch (all shards), so shard gradients sum to the batch's.
-        let rs = 1.0 / (total_rows * ad) as f32;
+        let rs = 1.0 / (total_rows * act_dim) as f32;
         let ks = self.cfg.kl_weight / (total_rows * l) as f32;
         let mut loss = CvaeLoss::default();
-        let mut da = vec![0.0; rows * ad];
-        for i in 0..rows * ad {
+        let mut da = vec![0.0; rows * act_dim];
+        for i in 0..rows * act_dim {
             let e = ahat[i] - a[i];
             loss.recon += (e * e * rs) as f64;
             da[i] = 2.0 * e * rs;
@@ -197,11 +197,11 @@ impl Cvae {
         let ddx = self.layers[D1].backward(&dx, &y1, &dg1, rows, &mut g[D1], true);
         let mut dmu = vec![0.0; rows * l];
         let mut dls = vec![0.0; rows * l];
-        let w = sd + l;
+        let w = obs_dim + l;
         for r in 0..rows {
             for k in 0..l {
                 let i = r * l + k;
-                let dz = ddx[r * w + sd + k];
+                let dz = ddx[r * w + obs_dim + k];
                 let (m, sdv) = (mu[i], std[i]);
                 // KL = −½·mean(1 + 2·ls − μ² − σ²), weighted.
                 loss.kl += (-0.5 * (1.0 + 2.0 * ls[i] - m * m - sdv * sdv) / (total_rows * l) as f32) as f64;
@@ -222,13 +222,20 @@ impl Cvae {
     pub fn step(&mut self, adam: &mut Adam, s: &[f32], a: &[f32], eps: &[f32]) -> CvaeLoss {
         let rows = a.len() / self.act_dim;
         let per = rows.div_ceil(SHARDS);
-        let (sd, ad, l) = (self.state_dim, self.act_dim, self.latent);
+        let (obs_dim, act_dim, l) = (self.state_dim, self.act_dim, self.latent);
         let parts: Vec<(Vec<DenseGrad>, CvaeLoss)> = (0..SHARDS)
             .into_par_iter()
             .filter_map(|k| {
                 let (lo, hi) = (k * per, ((k + 1) * per).min(rows));
-                (lo < hi)
-                    .then(|| self.grad(&s[lo * sd..hi * sd], &a[lo * ad..hi * ad], &eps[lo * l..hi * l], hi - lo, rows))
+                (lo < hi).then(|| {
+                    self.grad(
+                        &s[lo * obs_dim..hi * obs_dim],
+                        &a[lo * act_dim..hi * act_dim],
+                        &eps[lo * l..hi * l],
+                        hi - lo,
+                        rows,
+                    )
+                })
             })
             .collect();
         let mut it = parts.into_iter();
@@ -273,7 +280,7 @@ impl Cvae {
         let sizes: Vec<usize> = self.layers.iter().flat_map(|l| [l.w.len(), l.b.len()]).collect();
         let mut adam = Adam::new(self.cfg.lr, &sizes);
         let mut rng = Rng::stream(seed, "cvae-train", 0);
-        let (bs, sd, ad, l) = (self.cfg.batch, self.state_dim, self.act_dim, self.latent);
+        let (bs, obs_dim, act_dim, l) = (self.cfg.batch, self.state_dim, self.act_dim, self.latent);
         let mut st = TrainState { step: 0, rng: rng.state(), acc: [0; 2], k: 0, log: Vec::new() };
         let mut resumed_at = None;
         if let Some(c) = ckpt.filter(|c| c.file.exists()) {
@@ -293,12 +300,12 @@ impl Cvae {
         let pb = crate::progress::bar(self.cfg.steps as u64, "rollout-policy");
         pb.set_position(st.step as u64);
         for step in st.step..self.cfg.steps {
-            let mut s = Vec::with_capacity(bs * sd);
-            let mut a = Vec::with_capacity(bs * ad);
+            let mut s = Vec::with_capacity(bs * obs_dim);
+            let mut a = Vec::with_capacity(bs * act_dim);
             for _ in 0..bs {
                 let i = rng.below(n as u64) as usize;
-                s.extend_from_slice(&states[i * sd..(i + 1) * sd]);
-                a.extend_from_slice(&actions[i * ad..(i + 1) * ad]);
+                s.extend_from_slice(&states[i * obs_dim..(i + 1) * obs_dim]);
+                a.extend_from_slice(&actions[i * act_dim..(i + 1) * act_dim]);
             }
             let eps: Vec<f32> = (0..bs * l).map(|_| rng.normal() as f32).collect();
             let lo = self.step(&mut adam, &s, &a, &eps);
@@ -398,9 +405,9 @@ impl Cvae {
             return Err(bad("not a cari CVAE checkpoint of format version 1".into()));
         }
         let cfg: CvaeConfig = serde_json::from_str(&meta["config"]).map_err(|e| bad(e.to_string()))?;
-        let sd: usize = meta["state_dim"].parse().map_err(|_| bad("state_dim".into()))?;
-        let ad: usize = meta["act_dim"].parse().map_err(|_| bad("act_dim".into()))?;
-        let mut c = Cvae::new(cfg, sd, ad, 0);
+        let obs_dim: usize = meta["state_dim"].parse().map_err(|_| bad("state_dim".into()))?;
+        let act_dim: usize = meta["act_dim"].parse().map_err(|_| bad("act_dim".into()))?;
+        let mut c = Cvae::new(cfg, obs_dim, act_dim, 0);
         for (name, l) in NAMES.iter().zip(c.layers.iter_mut()) {
             let w = t.get(&format!("{name}.weight")).ok_or_else(|| bad(format!("missing {name}.weight")))?;
             let b = t.get(&format!("{name}.bias")).ok_or_else(|| bad(format!("missing {name}.bias")))?;
@@ -422,13 +429,13 @@ mod tests {
     #[allow(clippy::needless_range_loop)]
     fn gradients_match_finite_differences() {
         let cfg = CvaeConfig { hidden: 9, latent: 3, ..Default::default() };
-        let (sd, ad, rows) = (4, 2, 6);
-        let mut c = Cvae::new(cfg, sd, ad, 1);
+        let (obs_dim, act_dim, rows) = (4, 2, 6);
+        let mut c = Cvae::new(cfg, obs_dim, act_dim, 1);
         // Push some log-stds outside the clamp to check that branch too.
         c.layers[LS].b[0] = -6.0;
         let mut r = Rng::new(3);
-        let s: Vec<f32> = (0..rows * sd).map(|_| r.normal() as f32).collect();
-        let a: Vec<f32> = (0..rows * ad).map(|_| r.range(-0.9, 0.9) as f32).collect();
+        let s: Vec<f32> = (0..rows * obs_dim).map(|_| r.normal() as f32).collect();
+        let a: Vec<f32> = (0..rows * act_dim).map(|_| r.range(-0.9, 0.9) as f32).collect();
         let eps: Vec<f32> = (0..rows * 3).map(|_| r.normal() as f32).collect();
         let (g, _) = c.grad(&s, &a, &eps, rows, rows);
         let loss = |c: &Cvae| {
@@ -461,13 +468,16 @@ mod tests {
     #[test]
     fn learns_a_state_dependent_action_and_round_trips() {
         // a = tanh-shaped function of s: the decoder must reproduce it from z ≈ 0.
-        let (sd, ad, n) = (3, 2, 2000);
+        let (obs_dim, act_dim, n) = (3, 2, 2000);
         let mut r = Rng::new(9);
-        let s: Vec<f32> = (0..n * sd).map(|_| r.normal() as f32).collect();
+        let s: Vec<f32> = (0..n * obs_dim).map(|_| r.normal() as f32).collect();
         let a: Vec<f32> = (0..n)
-            .flat_map(|i| [(0.8 * s[i * sd]).tanh() * 0.9, (0.5 * (s[i * sd + 1] - s[i * sd + 2])).tanh() * 0.9])
+            .flat_map(|i| {
+                [(0.8 * s[i * obs_dim]).tanh() * 0.9, (0.5 * (s[i * obs_dim + 1] - s[i * obs_dim + 2])).tanh() * 0.9]
+            })
             .collect();
-        let mut c = Cvae::new(CvaeConfig { hidden: 64, steps: 1500, batch: 64, ..Default::default() }, sd, ad, 2);
+        let mut c =
+            Cvae::new(CvaeConfig { hidden: 64, steps: 1500, batch: 64, ..Default::default() }, obs_dim, act_dim, 2);
         let first = std::cell::Cell::new(None);
         let last = c
             .train(&s, &a, 4, 100, None, |_, l| {
@@ -483,8 +493,9 @@ mod tests {
         let (l, _) = Cvae::load(&d.path().join("p.safetensors")).unwrap();
         assert_eq!(l, c);
         let z = vec![0.0; 10 * c.latent];
-        let pred = c.decode(&s[..10 * sd], &z);
-        let err: f32 = pred.iter().zip(&a[..10 * ad]).map(|(x, y)| (x - y).powi(2)).sum::<f32>() / (10 * ad) as f32;
+        let pred = c.decode(&s[..10 * obs_dim], &z);
+        let err: f32 =
+            pred.iter().zip(&a[..10 * act_dim]).map(|(x, y)| (x - y).powi(2)).sum::<f32>() / (10 * act_dim) as f32;
         assert!(err < 0.05, "decode error {err}");
     }
 }

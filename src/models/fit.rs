@@ -126,21 +126,21 @@ impl ModelConfig {
 pub const HISTORY: usize = 3;
 
 /// Width of the history window for obs/act widths.
-pub fn history_width(od: usize, ad: usize) -> usize {
-    HISTORY * (od + ad)
+pub fn history_width(obs_dim: usize, act_dim: usize) -> usize {
+    HISTORY * (obs_dim + act_dim)
 }
 
 /// Appends the window before row `i`: for j = 1..=HISTORY, row i − j of the same episode as
 /// [s′ − s, a] (what the dynamics did there), zeros where the episode has no such row.
 pub fn history(t: &Transitions, i: usize, out: &mut Vec<f32>) {
-    let (od, ad) = (t.obs_dim, t.act_dim);
+    let (obs_dim, act_dim) = (t.obs_dim, t.act_dim);
     for j in 1..=HISTORY {
         match i.checked_sub(j).filter(|&k| t.episode[k] == t.episode[i]) {
             Some(k) => {
                 out.extend(t.next_obs(k).iter().zip(t.obs(k)).map(|(b, a)| b - a));
                 out.extend_from_slice(t.action(k));
             }
-            None => out.extend(std::iter::repeat_n(0.0, od + ad)),
+            None => out.extend(std::iter::repeat_n(0.0, obs_dim + act_dim)),
         }
     }
 }
@@ -148,9 +148,9 @@ pub fn history(t: &Transitions, i: usize, out: &mut Vec<f32>) {
 /// Training pairs `(x, y)` for a direction, from the rows kept (`keep`); with `with_history`,
 /// each input row ends with its history window.
 pub fn pairs(t: &Transitions, dir: Direction, rows: &[usize], with_history: bool) -> (Vec<f32>, Vec<f32>) {
-    let (od, ad) = (t.obs_dim, t.act_dim);
-    let mut x = Vec::with_capacity(rows.len() * (od + ad));
-    let mut y = Vec::with_capacity(rows.len() * (od + 1));
+    let (obs_dim, act_dim) = (t.obs_dim, t.act_dim);
+    let mut x = Vec::with_capacity(rows.len() * (obs_dim + act_dim));
+    let mut y = Vec::with_capacity(rows.len() * (obs_dim + 1));
     for &i in rows {
         let (s, s2, a) = (t.obs(i), t.next_obs(i), t.action(i));
         let (from, to) = match dir {

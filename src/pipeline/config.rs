@@ -401,6 +401,32 @@ pub struct BcqParams {
     pub vae_kl_weight: Option<f32>,
 }
 
+impl BcqParams {
+    /// The learner's config: these hyperparameters with the batch split of a train stage
+    /// (`imagined_per_100` of every 100 rows imagined; real rows ∝ return weight or uniform).
+    pub fn to_config(&self, imagined_per_100: usize, weighted_real: bool) -> crate::agents::bcq::BcqConfig {
+        let p = self.clone();
+        crate::agents::bcq::BcqConfig {
+            phi: p.phi,
+            lambda: p.lambda,
+            gamma: p.gamma,
+            tau: p.tau,
+            lr: p.lr,
+            batch: p.batch,
+            imagined_per_batch: crate::pipeline::stages::imagined_rows_of(p.batch, imagined_per_100),
+            target_samples: p.target_samples,
+            act_samples: p.act_samples,
+            weighted_real,
+            actor_lr: p.actor_lr,
+            critic_lr: p.critic_lr,
+            vae_lr: p.vae_lr,
+            actor_hidden: p.actor_hidden,
+            critic_hidden: p.critic_hidden,
+            vae_kl_weight: p.vae_kl_weight,
+        }
+    }
+}
+
 impl Default for BcqParams {
     fn default() -> Self {
         let d = crate::agents::bcq::BcqConfig::default();
@@ -423,7 +449,7 @@ impl Default for BcqParams {
     }
 }
 
-/// Hyperparameters of the learners (the `[learner.<name>]` tables; BC's stay BMIL's defaults).
+/// Hyperparameters of the learners (the `[learner.<name>]` tables).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
 #[serde(deny_unknown_fields)]
 pub struct LearnerParams {
@@ -436,6 +462,74 @@ pub struct LearnerParams {
     /// IQL (ikostrikov/implicit_q_learning `configs/mujoco_config.py`).
     #[serde(default)]
     pub iql: crate::agents::iql::IqlConfig,
+    /// Behaviour cloning, BMIL's learner (jypark0/bmil as CDG runs it).
+    #[serde(default)]
+    pub bc: crate::agents::bc::BcConfig,
+}
+
+impl LearnerParams {
+    /// `algo`'s hyperparameters as its registry entry reads them (BCQ's without a batch split:
+    /// [`PipelineConfig::bcq_config`] adds a cell's).
+    pub fn json(&self, algo: Algo) -> serde_json::Value {
+        let v = match algo {
+            Algo::Td3bc => serde_json::to_value(&self.td3bc),
+            Algo::Iql => serde_json::to_value(&self.iql),
+            Algo::Bcq => serde_json::to_value(self.bcq.to_config(0, false)),
+            Algo::Bc => serde_json::to_value(&self.bc),
+        };
+        // Plain structs of numbers: serialisation cannot fail.
+        v.unwrap_or_else(|e| serde_json::json!({ "error": e.to_string() }))
+    }
+
+    /// The hyperparameters `cari train --learner-config FILE` reads: `[learner.<name>]` tables
+    /// as in `pipelines/base.toml` (and nothing else), or the bare fields of `algo`'s table.
+    /// What the file leaves out keeps its default; an unknown learner or field is refused,
+    /// naming the file.
+    pub fn from_file(path: &Path, algo: Algo) -> Result<LearnerParams> {
+        let bad = |msg: String| Error::Config { file: path.into(), msg };
+        let t = read_toml(path)?;
+        let tables = match t.get("learner") {
+            None => toml::Table::from_iter([(algo.as_str().to_string(), toml::Value::Table(t))]),
+            Some(toml::Value::Table(l)) if t.len() == 1 => l.clone(),
+            Some(toml::Value::Table(_)) => {
+                let other: Vec<&str> = t.keys().map(String::as_str).filter(|k| *k != "learner").collect();
+                return Err(bad(format!(
+                    "a learner config holds [learner.<name>] tables only (or one learner's bare fields); \
+                     it also has {}",
+                    other.join(", ")
+                )));
+            }
+            Some(v) => {
+                return Err(bad(format!(
+                    "`learner` must be a table of [learner.<name>] tables, not a {}",
+                    v.type_str()
+                )));
+            }
+        };
+        let defaults = toml::Table::try_from(LearnerParams::default()).map_err(|e| bad(e.to_string()))?;
+        let known: Vec<&str> = defaults.keys().map(String::as_str).collect();
+        if let Some(name) = tables.keys().find(|k| !known.contains(&k.as_str())) {
+            return Err(bad(format!("[learner.{name}]: no such learner (known: {})", known.join(", "))));
+        }
+        // One learner at a time, so an error names the table it is in.
+        let mut origins = Origins::new();
+        for (name, v) in &tables {
+            let mut one = defaults.clone();
+            let over = toml::Table::from_iter([(name.clone(), v.clone())]);
+            merge_from(&mut one, over, &path.display().to_string(), "learner", &mut origins);
+            toml::Value::Table(one)
+                .try_into::<LearnerParams>()
+                .map_err(|e| bad(format!("[learner.{name}]: {}", e.message())))?;
+        }
+        let mut merged = defaults.clone();
+        merge_from(&mut merged, tables.clone(), &path.display().to_string(), "learner", &mut origins);
+        let params = toml::Value::Table(merged)
+            .try_into()
+            .map_err(|e: toml::de::Error| bad(format!("[learner]: {}", e.message())))?;
+        // The ranges a cell's `[learner.*]` is held to (FIELD_RANGES), for what the file set.
+        validate(&toml::Table::from_iter([("learner".to_string(), toml::Value::Table(tables))]), &origins)?;
+        Ok(params)
+    }
 }
 
 /// Settings of the `train` stage (the `[train]` table).
@@ -663,26 +757,9 @@ impl PipelineConfig {
 
     /// BCQ's hyperparameters from `[learner.bcq]`, its batch split by `train.imagined_per_batch`.
     pub fn bcq_config(&self) -> crate::agents::bcq::BcqConfig {
-        let p = self.learner.bcq.clone();
-        crate::agents::bcq::BcqConfig {
-            phi: p.phi,
-            lambda: p.lambda,
-            gamma: p.gamma,
-            tau: p.tau,
-            lr: p.lr,
-            batch: p.batch,
-            imagined_per_batch: crate::pipeline::stages::imagined_rows_of(p.batch, self.imagined_per_100()),
-            target_samples: p.target_samples,
-            act_samples: p.act_samples,
-            // ROMI samples real rows with the same return weights as its rollout starts.
-            weighted_real: self.imagine_config().is_some_and(|i| i.weighted_starts),
-            actor_lr: p.actor_lr,
-            critic_lr: p.critic_lr,
-            vae_lr: p.vae_lr,
-            actor_hidden: p.actor_hidden,
-            critic_hidden: p.critic_hidden,
-            vae_kl_weight: p.vae_kl_weight,
-        }
+        // ROMI samples real rows with the same return weights as its rollout starts.
+        let weighted_real = self.imagine_config().is_some_and(|i| i.weighted_starts);
+        self.learner.bcq.to_config(self.imagined_per_100(), weighted_real)
     }
     /// The learner of the train stage: `train.learner`, else the method's `train.algo`.
     pub fn learner(&self) -> Algo {
@@ -1002,6 +1079,10 @@ pub const FIELD_RANGES: &[(&str, Range)] = &[
     ("learner.iql.value_lr", rate()),
     ("learner.iql.hidden", Range::IntList { min: 1, max: 65_536 }),
     ("learner.iql.batch", Range::Int { min: 1, max: 65_536 }),
+    ("learner.bc.hidden", Range::IntList { min: 1, max: 65_536 }),
+    ("learner.bc.lr", rate()),
+    ("learner.bc.batch", Range::Int { min: 1, max: 65_536 }),
+    ("learner.bc.demo_ratio", Range::Float { min: 0.0, open_min: true, max: 1.0 }),
     ("target.dynamics.body_mass.*", Range::Float { min: 0.0, open_min: true, max: 1000.0 }),
     ("source.dynamics.body_mass.*", Range::Float { min: 0.0, open_min: true, max: 1000.0 }),
 ];

@@ -72,7 +72,7 @@ pub fn train_spec(cfg: &PipelineConfig) -> TrainSpec {
         Algo::Bcq => TrainSpec::Bcq { env, bcq: cfg.bcq_config(), budget, real_data },
         Algo::Bc => TrainSpec::Bc {
             env,
-            bc: crate::agents::bc::BcConfig::default(),
+            bc: cfg.learner.bc.clone(),
             budget,
             trace_schedule: cfg.train.trace_schedule,
             max_trace: cfg.imagine_config().map_or(0, |i| i.horizon),
@@ -253,14 +253,10 @@ pub fn plan(cfg: &PipelineConfig) -> Result<Vec<Planned>> {
 
 /// The hyperparameters of a learner that is not a method's own, as its registry reads them.
 pub fn learner_config(cfg: &PipelineConfig, algo: Algo) -> Value {
-    let v = match algo {
-        Algo::Td3bc => serde_json::to_value(&cfg.learner.td3bc),
-        Algo::Iql => serde_json::to_value(&cfg.learner.iql),
-        Algo::Bcq => serde_json::to_value(cfg.bcq_config()),
-        Algo::Bc => serde_json::to_value(crate::agents::bc::BcConfig::default()),
-    };
-    // Plain structs of numbers: serialisation cannot fail.
-    v.unwrap_or_else(|e| json!({ "error": e.to_string() }))
+    match algo {
+        Algo::Bcq => serde_json::to_value(cfg.bcq_config()).unwrap_or_else(|e| json!({ "error": e.to_string() })),
+        algo => cfg.learner.json(algo),
+    }
 }
 
 /// One line per stage: its status, and for stages that wait on others, which ones.

@@ -122,7 +122,7 @@ pub fn predict(model_path: &Path, data: &Path, out: &Path) -> Result<usize> {
     let rows: Vec<usize> = (0..t.len()).collect();
     let hist = model.cfg.context == crate::models::ensemble::Context::History;
     let (x, y) = pairs(&t, dir, &rows, hist);
-    let (d, n, od) = (model.out, t.len(), t.obs_dim);
+    let (d, n, obs_dim) = (model.out, t.len(), t.obs_dim);
     let preds: Vec<Vec<f32>> = model.elites.iter().map(|&m| model.predict_member(m, &x).0).collect();
     let k = preds.len() as f32;
     let mean: Vec<f32> = (0..n * d).map(|i| preds.iter().map(|p| p[i]).sum::<f32>() / k).collect();
@@ -137,19 +137,19 @@ pub fn predict(model_path: &Path, data: &Path, out: &Path) -> Result<usize> {
         Direction::Forward => t.obs(i),
         Direction::Reverse => t.next_obs(i),
     };
-    let mut pred_state = Vec::with_capacity(n * od);
-    let mut true_state = Vec::with_capacity(n * od);
+    let mut pred_state = Vec::with_capacity(n * obs_dim);
+    let mut true_state = Vec::with_capacity(n * obs_dim);
     let mut pred_r = Vec::with_capacity(n);
     for i in 0..n {
         pred_r.push(mean[i * d]);
         let b = base(i);
-        pred_state.extend((0..od).map(|j| b[j] + mean[i * d + 1 + j]));
-        true_state.extend((0..od).map(|j| b[j] + y[i * d + 1 + j]));
+        pred_state.extend((0..obs_dim).map(|j| b[j] + mean[i * d + 1 + j]));
+        true_state.extend((0..obs_dim).map(|j| b[j] + y[i * d + 1 + j]));
     }
     let fsl = |v: Vec<f32>| -> ArrayRef {
         Arc::new(FixedSizeListArray::new(
             Arc::new(Field::new("item", DataType::Float32, false)),
-            od as i32,
+            obs_dim as i32,
             Arc::new(Float32Array::from(v)),
             None,
         ))

@@ -361,6 +361,11 @@ pub struct TrainArgs {
     /// BC only: BMIL's trace schedule up to this length (0 = all imagined rows from the start).
     #[arg(value_parser = trace, allow_hyphen_values = true, long, default_value_t = 0)]
     pub max_trace: usize,
+    /// The learner's hyperparameters: a TOML file of `[learner.<name>]` tables (as in
+    /// pipelines/base.toml) or of the bare fields of --algo's table; what it leaves out keeps
+    /// the default, so the same values give a cell's train key.
+    #[arg(long, value_name = "TOML")]
+    pub learner_config: Option<PathBuf>,
     #[command(flatten)]
     pub stage: StageArgs,
 }

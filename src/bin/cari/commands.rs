@@ -560,28 +560,22 @@ fn train(a: TrainArgs) -> Result<()> {
         reevaluate_best: a.reevaluate_best,
     };
     let (env, real_data) = (a.env, if a.real.is_some() { RealData::TargetFull } else { RealData::Mix });
-    // As a cell specifies it (graph::train_spec), with the learners' default hyperparameters.
+    // As a cell specifies it (graph::train_spec): the learners' defaults, or --learner-config.
+    let params = match &a.learner_config {
+        Some(f) => cari::pipeline::config::LearnerParams::from_file(f, a.algo)?,
+        None => cari::pipeline::config::LearnerParams::default(),
+    };
     let spec = match a.algo {
         Algo::Bcq => {
-            let d = cari::agents::bcq::BcqConfig::default();
-            let bcq = cari::agents::bcq::BcqConfig {
-                imagined_per_batch: cari::pipeline::stages::imagined_rows_of(d.batch, a.imagined_per_batch),
-                weighted_real: a.weighted_real,
-                ..d
-            };
-            TrainSpec::Bcq { env, bcq, budget, real_data }
+            TrainSpec::Bcq { env, bcq: params.bcq.to_config(a.imagined_per_batch, a.weighted_real), budget, real_data }
         }
-        Algo::Bc => TrainSpec::Bc {
-            env,
-            bc: cari::agents::bc::BcConfig::default(),
-            budget,
-            trace_schedule: a.max_trace > 0,
-            max_trace: a.max_trace,
-        },
+        Algo::Bc => {
+            TrainSpec::Bc { env, bc: params.bc, budget, trace_schedule: a.max_trace > 0, max_trace: a.max_trace }
+        }
         algo => TrainSpec::Learner {
             algo,
             env,
-            learner: (cari::agents::learner::registered(algo.as_str())?.default_config)(),
+            learner: params.json(algo),
             budget,
             real_data,
             imagined_per_100: a.imagined_per_batch,
