@@ -5,6 +5,9 @@
 - env: Hopper/Walker2d env steps per CPU-second, cari (1 and 2 threads) vs gymnasium 1.4.0 v4.
 - nn: training steps/s of an MLP, ROMI's 7-member ensemble and BCQ's CVAE, cari vs PyTorch CPU
   (1 and 2 threads), and the fraction of the machine's float32 GEMM rate each reaches.
+- learners: BCQ, TD3+BC and IQL, cari vs d3rlpy 2.8.1 on one generated hopper-medium dataset:
+  training steps/s at 1 thread and the normalized score after the same steps, 3 seeds each
+  (benches/learners.py; the longest section, about an hour on 2 cores; it resumes).
 Prints Markdown tables (paste into BENCHMARKS.md) and writes benches/results.json.
 Measurements are interleaved (cari, reference, cari, ...) and the best of --repeat is kept.
 """
@@ -24,7 +27,9 @@ p = argparse.ArgumentParser()
 p.add_argument("--repeat", type=int, default=3)
 p.add_argument("--rows", type=int, default=1_000_000)
 p.add_argument("--env-steps", type=int, default=50_000)
-p.add_argument("--only", default="convert,env,nn", help="comma-separated sections")
+p.add_argument("--only", default="convert,env,nn,learners", help="comma-separated sections")
+p.add_argument("--learner-steps", type=int, default=20_000, help="learners: gradient steps per run")
+p.add_argument("--learner-seeds", type=int, default=3, help="learners: seeds per learner and library")
 a = p.parse_args()
 sections = set(a.only.split(","))
 
@@ -144,6 +149,11 @@ if "nn" in sections:
             qg = q["gflops"] if q.get("gflops") is not None else c["gflops"] * q["steps_per_s"] / c["steps_per_s"]
             md.append(f"| {names[w]} | {t} | {c['steps_per_s']:.1f} | {q['steps_per_s']:.1f} | {c['steps_per_s'] / q['steps_per_s']:.2f}x | {c['gflops']:.0f} ({100 * c['gflops'] / peak:.0f}%) | {qg:.0f} ({100 * qg / peak:.0f}%) |")
     md.append("")
+
+if "learners" in sections:
+    out = run([PY, os.path.join(ROOT, "benches/learners.py"), "--steps", str(a.learner_steps), "--seeds", str(a.learner_seeds)])
+    res["learners"] = json.load(open(os.path.join(ROOT, "benches/learners.json")))["learners"]
+    md.append(out["stdout"])
 
 json.dump(res, open(os.path.join(ROOT, "benches/results.json"), "w"), indent=2)
 print("\n".join(md))

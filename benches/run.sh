@@ -3,4 +3,5 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup-bench.sh
+bash scripts/setup-d3rlpy.sh
 .venv/bin/python benches/bench.py "$@"
