@@ -137,7 +137,7 @@ for algo in learners:
     rows[algo] = {"cari": c, "d3rlpy": d, "speed": {"cari": cs, "d3rlpy": ds}, "speedup": cs / ds}
     md.append(f"| {algo} | {cs:.0f} | {ds:.0f} | {cs / ds:.2f}x | {' / '.join(f'{x:.1f}' for x in cn)} | "
               f"{' / '.join(f'{x:.1f}' for x in dn)} | {statistics.mean(cn):.1f} ± {sd(cn):.1f} | {statistics.mean(dn):.1f} ± {sd(dn):.1f} |")
-versions = d[0] if learners else {}
+versions = next((r for r in done.values() if r["impl"] == "d3rlpy"), {})
 md.append(f"\nd3rlpy {versions.get('d3rlpy', '?')}, torch {versions.get('torch', '?')} (CPU). `.venv/bin/python benches/learners.py "
           f"--steps {a.steps} --seeds {a.seeds} --episodes {a.episodes} --speed-steps {a.speed_steps}` (a part of `make bench`).\n")
 json.dump({"settings": vars(a), "learners": rows}, open(os.path.join(ROOT, "benches/learners.json"), "w"), indent=2)

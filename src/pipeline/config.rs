@@ -506,26 +506,21 @@ impl LearnerParams {
                 )));
             }
         };
-        let defaults = toml::Table::try_from(LearnerParams::default()).map_err(|e| bad(e.to_string()))?;
-        let known: Vec<&str> = defaults.keys().map(String::as_str).collect();
-        if let Some(name) = tables.keys().find(|k| !known.contains(&k.as_str())) {
+        let mut merged = toml::Table::try_from(LearnerParams::default()).map_err(|e| bad(e.to_string()))?;
+        let known: Vec<String> = merged.keys().cloned().collect();
+        if let Some(name) = tables.keys().find(|k| !known.contains(k)) {
             return Err(bad(format!("[learner.{name}]: no such learner (known: {})", known.join(", "))));
         }
-        // One learner at a time, so an error names the table it is in.
+        // One learner at a time over the defaults, so an error names the table it is in.
         let mut origins = Origins::new();
+        let mut params = LearnerParams::default();
         for (name, v) in &tables {
-            let mut one = defaults.clone();
             let over = toml::Table::from_iter([(name.clone(), v.clone())]);
-            merge_from(&mut one, over, &path.display().to_string(), "learner", &mut origins);
-            toml::Value::Table(one)
-                .try_into::<LearnerParams>()
-                .map_err(|e| bad(format!("[learner.{name}]: {}", e.message())))?;
+            merge_from(&mut merged, over, &path.display().to_string(), "learner", &mut origins);
+            params = toml::Value::Table(merged.clone())
+                .try_into()
+                .map_err(|e: toml::de::Error| bad(format!("[learner.{name}]: {}", e.message())))?;
         }
-        let mut merged = defaults.clone();
-        merge_from(&mut merged, tables.clone(), &path.display().to_string(), "learner", &mut origins);
-        let params = toml::Value::Table(merged)
-            .try_into()
-            .map_err(|e: toml::de::Error| bad(format!("[learner]: {}", e.message())))?;
         // The ranges a cell's `[learner.*]` is held to (FIELD_RANGES), for what the file set.
         validate(&toml::Table::from_iter([("learner".to_string(), toml::Value::Table(tables))]), &origins)?;
         Ok(params)
