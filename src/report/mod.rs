@@ -872,10 +872,28 @@ fn trained_on(tag: &str, dynamics: &str) -> bool {
     dynamics == "original" || format!("{tag}-").contains(&format!("-{dynamics}-"))
 }
 
+/// The area under a piecewise-linear curve over its points' x range, divided by that width:
+/// the curve's mean height, which an uneven grid does not tilt toward its denser end. One
+/// point is its own value; none is `None`.
+fn area_per_width(points: &[(f64, f64)]) -> Option<f64> {
+    let mut p = points.to_vec();
+    p.sort_by(|a, b| a.0.total_cmp(&b.0));
+    p.dedup_by(|a, b| a.0 == b.0);
+    match p.as_slice() {
+        [] => None,
+        [(_, y)] => Some(*y),
+        [first, .., last] => {
+            let area: f64 = p.windows(2).map(|w| (w[1].0 - w[0].0) * (w[0].1 + w[1].1) / 2.0).sum();
+            Some(area / (last.0 - first.0))
+        }
+    }
+}
+
 /// The held-out view of cells trained on several source dynamics (`source.shifts`, issue 27):
 /// per source set, variant and method, the torso curve point by point (a `*` marks the
-/// dynamics the cell trained on, the rest are held out), the mean over the whole torso curve
-/// (its area divided by its width, on the grid's points) and over the held-out points alone.
+/// dynamics the cell trained on, the rest are held out), the whole curve's area divided by its
+/// width (trapezoids over the grid's factors, so an uneven grid does not weight its dense end)
+/// and the mean over the held-out points alone; both as mean ± std over seeds.
 fn several_sources_section(md: &mut String, cells: &[Cell]) {
     let with: Vec<&Cell> = cells
         .iter()
@@ -897,7 +915,9 @@ fn several_sources_section(md: &mut String, cells: &[Cell]) {
         "### Several source dynamics: held-out torso masses (mean over seeds)\n\n\
          Cells trained on the target's 10 % and several source shifts (`source.shifts`), scored over the \
          torso-mass grid. `*` marks a dynamics the cell trained on; every other point is held out. *curve* \
-         is the mean over the whole torso curve, *held-out* over the unmarked points.\n"
+         is the area under the whole torso curve divided by its width (trapezoids over the factors), \
+         *held-out* the mean over the unmarked points; both per seed, then mean ± std over seeds. Plots: \
+         `robustness/<variant>-<body>@<sources>.png|svg`, the trained dynamics dashed.\n"
     );
     let head: Vec<String> = factors.iter().map(|f| format!("x{f}")).collect();
     let _ = writeln!(md, "| sources | variant | method | seeds | curve | held-out | {} |", head.join(" | "));
@@ -933,11 +953,19 @@ fn several_sources_section(md: &mut String, cells: &[Cell]) {
                     let xs: Vec<f64> = cs.iter().filter_map(|c| f(c)).collect();
                     if xs.is_empty() { "–".into() } else { format!("{:.1}", mean_std(&xs).0) }
                 };
-                let whole = over_seeds(&|c| {
-                    let xs: Vec<f64> = curve(c).into_iter().map(|p| p.2).collect();
-                    (!xs.is_empty()).then(|| mean_std(&xs).0)
+                let spread = |f: &dyn Fn(&Cell) -> Option<f64>| -> String {
+                    let xs: Vec<f64> = cs.iter().filter_map(|c| f(c)).collect();
+                    if xs.is_empty() {
+                        return "–".into();
+                    }
+                    let (m, sd) = mean_std(&xs);
+                    format!("{m:.1} ± {sd:.1}")
+                };
+                let whole = spread(&|c| {
+                    let xs: Vec<(f64, f64)> = curve(c).into_iter().map(|p| (p.0, p.2)).collect();
+                    area_per_width(&xs)
                 });
-                let held = over_seeds(&|c| {
+                let held = spread(&|c| {
                     let xs: Vec<f64> = curve(c).into_iter().filter(|p| !trained_on(tag, &p.1)).map(|p| p.2).collect();
                     (!xs.is_empty()).then(|| mean_std(&xs).0)
                 });
@@ -1146,10 +1174,26 @@ mod tests {
             row("torso", 3.0, "torso_mass_x3", 20.0),
         ];
         let mut md = String::new();
-        several_sources_section(&mut md, &[c]);
-        assert!(md.contains("| torso_mass_x1.5-torso_mass_x3 | hopper-medium | romi | 1 | 35.0 | 30.0 | 50.0* | 40.0* | 30.0 | 20.0* |"), "{md}");
+        several_sources_section(&mut md, std::slice::from_ref(&c));
+        assert!(md.contains("| torso_mass_x1.5-torso_mass_x3 | hopper-medium | romi | 1 | 32.5 ± 0.0 | 30.0 ± 0.0 | 50.0* | 40.0* | 30.0 | 20.0* |"), "{md}");
+        // Trapezoids over x1..x3: (0.5·45 + 0.5·35 + 1·25) / 2 = 32.5, not the points' mean 35.
+        assert_eq!(area_per_width(&[(3.0, 20.0), (1.0, 50.0), (1.5, 40.0), (2.0, 30.0)]), Some(32.5));
+        assert_eq!(area_per_width(&[(1.0, 7.0)]), Some(7.0));
+        assert_eq!(area_per_width(&[]), None);
         let mut md = String::new();
         several_sources_section(&mut md, &[cell("romi", 0, 1.0)]);
         assert!(md.is_empty(), "no multi-source cell, no section");
+        // Each source set gets its own plot beside the one-source cells'.
+        let dir = tempfile::tempdir().unwrap();
+        let mut one = cell("romi", 0, 1.0);
+        one.robustness = vec![row("original", 1.0, "original", 60.0), row("torso", 2.0, "torso_mass_x2", 10.0)];
+        plot::robustness(&[c, one], &["hopper-medium".into()], &["romi"], dir.path(), "").unwrap();
+        let png = |stem: &str| std::fs::read(dir.path().join("robustness").join(format!("{stem}.png")));
+        if plot::font_ready() {
+            assert!(png("hopper-medium-torso@src-torso_mass_x1.5-torso_mass_x3").unwrap().starts_with(b"\x89PNG"));
+            assert!(png("hopper-medium-torso").unwrap().starts_with(b"\x89PNG"));
+        } else {
+            eprintln!("no TrueType font here: plots not checked");
+        }
     }
 }

@@ -28,7 +28,7 @@ fn colour(method: &str) -> RGBColor {
 }
 
 /// Registers a system font once; false when none is found.
-fn font_ready() -> bool {
+pub(super) fn font_ready() -> bool {
     static READY: OnceLock<bool> = OnceLock::new();
     *READY.get_or_init(|| {
         let mut candidates: Vec<String> = std::env::var("CARI_FONT").into_iter().collect();
@@ -117,6 +117,7 @@ fn draw_lines<DB: DrawingBackend>(
     title: &str,
     xlabel: &str,
     series: &Series,
+    marks: &[f64],
 ) -> Result<()>
 where
     DB::ErrorType: 'static,
@@ -154,6 +155,24 @@ where
         .light_line_style(WHITE)
         .draw()
         .map_err(perr)?;
+    // Dashed verticals at the x values the agents trained on (robustness plots), one legend entry.
+    let grey = BLACK.mix(0.45);
+    for (i, x) in marks.iter().filter(|x| (x0..=x1).contains(*x)).enumerate() {
+        let (lo, hi) = (y0 - pad, y1 + pad);
+        let dashes: Vec<PathElement<(f64, f64)>> = (0..40)
+            .filter(|k| k % 2 == 0)
+            .map(|k| {
+                let (a, b) = (lo + (hi - lo) * k as f64 / 40.0, lo + (hi - lo) * (k + 1) as f64 / 40.0);
+                PathElement::new(vec![(*x, a), (*x, b)], grey.stroke_width(1))
+            })
+            .collect();
+        let drawn = chart.draw_series(dashes).map_err(perr)?;
+        if i == 0 {
+            drawn
+                .label("trained dynamics")
+                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], grey.stroke_width(1)));
+        }
+    }
     for (name, pts) in series {
         let c = colour(name.split(['@', ' ']).next().unwrap_or(name));
         let mut upper: Vec<(f64, f64)> = pts.iter().map(|(x, m, s)| (*x, m + s)).collect();
@@ -189,8 +208,8 @@ pub fn curves(cells: &[Cell], variants: &[String], methods: &[&str], out: &Path,
         };
         both(
             &out.join("curves").join(format!("{v}{suffix}")),
-            |a| draw_lines(a, &title, "gradient steps", &series),
-            |a| draw_lines(a, &title, "gradient steps", &series),
+            |a| draw_lines(a, &title, "gradient steps", &series, &[]),
+            |a| draw_lines(a, &title, "gradient steps", &series, &[]),
         )?;
     }
     Ok(())
@@ -320,8 +339,8 @@ pub fn ablation(cells: &[Cell], out: &Path, suffix: &str) -> Result<String> {
     let title = "walker2d-medium: final score vs rollout horizon";
     both(
         &out.join(format!("ablation-horizon{suffix}")),
-        |a| draw_lines(a, title, "rollout horizon", &series),
-        |a| draw_lines(a, title, "rollout horizon", &series),
+        |a| draw_lines(a, title, "rollout horizon", &series, &[]),
+        |a| draw_lines(a, title, "rollout horizon", &series, &[]),
     )?;
     let hs: std::collections::BTreeSet<u64> = by.values().flat_map(|m| m.keys().copied()).collect();
     let mut md = format!(
@@ -345,48 +364,83 @@ pub fn ablation(cells: &[Cell], out: &Path, suffix: &str) -> Result<String> {
     Ok(md)
 }
 
-/// `robustness/<variant>-<body><suffix>.{svg,png}`: the normalized score against the body's
-/// mass factor, one line per method (mean ± std over seeds), the training dynamics at ×1.
+/// `robustness/<variant>-<body>[@<tag>]<suffix>.{svg,png}`: the normalized score against the
+/// body's mass factor, one line per method (mean ± std over seeds), a dashed vertical at each
+/// dynamics the agents trained on: ×1 for one-source cells, and for cells trained on several
+/// source dynamics (`src-…` tags, one plot per source set) their shifts too, so every point
+/// off a vertical is held out.
 pub fn robustness(cells: &[Cell], variants: &[String], methods: &[&str], out: &Path, suffix: &str) -> Result<()> {
+    let mut tags: Vec<Option<&str>> = cells
+        .iter()
+        .filter(|c| !c.robustness.is_empty())
+        .map(|c| c.tag.as_deref())
+        .filter(|t| t.is_none_or(|t| t.starts_with("src-")))
+        .collect();
+    tags.sort_unstable();
+    tags.dedup();
     for v in variants {
-        let of_v: Vec<&Cell> = cells.iter().filter(|c| &c.variant == v && c.tag.is_none()).collect();
-        let bodies: std::collections::BTreeSet<&str> = of_v
-            .iter()
-            .flat_map(|c| c.robustness.iter().map(|r| r.body.as_str()))
-            .filter(|b| !matches!(*b, "original" | "several"))
-            .collect();
-        for body in bodies {
-            let series: Series = methods
-                .iter()
-                .filter_map(|m| {
-                    let cs: Vec<&Cell> =
-                        of_v.iter().copied().filter(|c| c.method == *m && !c.robustness.is_empty()).collect();
-                    let mut by: BTreeMap<u64, (f64, Vec<f64>)> = BTreeMap::new();
-                    for c in &cs {
-                        for r in c.robustness.iter().filter(|r| r.body == body || r.body == "original") {
-                            by.entry(r.factor.to_bits()).or_insert((r.factor, vec![])).1.push(r.normalized_score);
-                        }
-                    }
-                    let mut pts: Vec<(f64, f64, f64)> = by
-                        .into_values()
-                        .map(|(f, v)| {
-                            let (m, sd) = mean_std(&v);
-                            (f, m, sd)
-                        })
-                        .collect();
-                    pts.sort_by(|a, b| a.0.total_cmp(&b.0));
-                    (!cs.is_empty()).then(|| (format!("{m} (n={})", cs.len()), pts))
-                })
-                .collect();
-            let what = if body == "all" { "every body's mass".to_string() } else { format!("{body} mass") };
-            let title = format!("{v}: score against {what} (trained at x1)");
-            let x = format!("{what} factor");
-            both(
-                &out.join("robustness").join(format!("{v}-{body}{suffix}")),
-                |a| draw_lines(a, &title, &x, &series),
-                |a| draw_lines(a, &title, &x, &series),
-            )?;
+        for tag in &tags {
+            let of_v: Vec<&Cell> = cells.iter().filter(|c| &c.variant == v && c.tag.as_deref() == *tag).collect();
+            robustness_of(&of_v, v, *tag, methods, out, suffix)?;
         }
+    }
+    Ok(())
+}
+
+/// One variant's robustness plots for one source set (`tag`: `None` for one-source cells).
+fn robustness_of(of_v: &[&Cell], v: &str, tag: Option<&str>, methods: &[&str], out: &Path, suffix: &str) -> Result<()> {
+    let bodies: std::collections::BTreeSet<&str> = of_v
+        .iter()
+        .flat_map(|c| c.robustness.iter().map(|r| r.body.as_str()))
+        .filter(|b| !matches!(*b, "original" | "several"))
+        .collect();
+    for body in bodies {
+        let rows =
+            || of_v.iter().flat_map(|c| c.robustness.iter()).filter(move |r| r.body == body || r.body == "original");
+        let mut marks: Vec<f64> = rows()
+            .filter(|r| tag.map_or(r.dynamics == "original", |t| super::trained_on(t, &r.dynamics)))
+            .map(|r| r.factor)
+            .collect();
+        marks.sort_by(f64::total_cmp);
+        marks.dedup();
+        let series: Series = methods
+            .iter()
+            .filter_map(|m| {
+                let cs: Vec<&Cell> =
+                    of_v.iter().copied().filter(|c| c.method == *m && !c.robustness.is_empty()).collect();
+                let mut by: BTreeMap<u64, (f64, Vec<f64>)> = BTreeMap::new();
+                for c in &cs {
+                    for r in c.robustness.iter().filter(|r| r.body == body || r.body == "original") {
+                        by.entry(r.factor.to_bits()).or_insert((r.factor, vec![])).1.push(r.normalized_score);
+                    }
+                }
+                let mut pts: Vec<(f64, f64, f64)> = by
+                    .into_values()
+                    .map(|(f, v)| {
+                        let (m, sd) = mean_std(&v);
+                        (f, m, sd)
+                    })
+                    .collect();
+                pts.sort_by(|a, b| a.0.total_cmp(&b.0));
+                (!cs.is_empty()).then(|| (format!("{m} (n={})", cs.len()), pts))
+            })
+            .collect();
+        let what = if body == "all" { "every body's mass".to_string() } else { format!("{body} mass") };
+        let at: Vec<String> = marks.iter().map(|f| format!("x{f}")).collect();
+        let title = match tag {
+            None => format!("{v}: score against {what} (trained at x1)"),
+            Some(_) => format!("{v}: score against {what} (trained at {}; the rest held out)", at.join(", ")),
+        };
+        let x = format!("{what} factor");
+        let stem = match tag {
+            None => format!("{v}-{body}{suffix}"),
+            Some(t) => format!("{v}-{body}@{t}{suffix}"),
+        };
+        both(
+            &out.join("robustness").join(stem),
+            |a| draw_lines(a, &title, &x, &series, &marks),
+            |a| draw_lines(a, &title, &x, &series, &marks),
+        )?;
     }
     Ok(())
 }
