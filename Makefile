@@ -23,7 +23,7 @@ help:
 	@echo "make status   ENV=...                                                   - what is up to date, and why not"
 	@echo "make data     [PROFILE=...]                                             - datasets of all 8 variants x 2 dynamics"
 	@echo "make table    [PROFILE=smoke] [SEEDS=5] [JOBS=] [ENVS=a,b] [METHODS=a,b] [LEARNERS=bcq,td3bc,iql] [ROBUSTNESS=default] [FIDELITY=cdg|paper-text] [PLAN=1] - the Table 1 study + report/ (PLAN=1: what is left and its cost, runs nothing)"
-	@echo "make heldout  [JOBS=] [PLAN=1]                                          - issue 27's held-out study (local, hopper-medium: trained on torso x1.5 + x3, scored over the default grid)"
+	@echo "make heldout  [JOBS=] [FIDELITY=cdg|paper-text] [PLAN=1]                 - issue 27's held-out study (local, hopper-medium: trained on torso x1.5 + x3, scored over the default grid)"
 	@echo "make report   [PROFILE=smoke]                                           - report/ from finished cells"
 	@echo "make ablation-horizon [PROFILE=smoke] [SEEDS=5]                         - ROMI vs CARI, horizons 1..10 (Figure 5)"
 	@echo "make behavior ROBOT=hopper [DYN=original|shifted] [STEPS=1000000]        - train (or resume) a SAC behaviour policy"
@@ -50,7 +50,8 @@ data: build
 HELDOUT_SET := source.shifts=[{body_mass={torso=1.5}},{body_mass={torso=3.0}}] data.behavior_fallback="target"
 heldout: build
 	$(BIN) study --profile local --seeds 2 --variants hopper-medium --methods bcq,romi,cari,cari-history \
-	  --robustness default $(foreach s,$(HELDOUT_SET),--set '$(s)') $(if $(JOBS),--jobs $(JOBS)) $(if $(PLAN),--plan)
+	  --robustness default $(foreach s,$(HELDOUT_SET),--set '$(s)') $(if $(JOBS),--jobs $(JOBS)) \
+	  $(if $(FIDELITY),--fidelity $(FIDELITY)) $(if $(PLAN),--plan)
 
 table: build
 	$(BIN) study --profile $(PROFILE) --seeds $(SEEDS) $(if $(JOBS),--jobs $(JOBS)) $(if $(FIDELITY),--fidelity $(FIDELITY)) \

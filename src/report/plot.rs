@@ -71,8 +71,14 @@ fn both(
     if !font_ready() {
         return Ok(());
     }
-    draw(SVGBackend::new(&stem.with_extension("svg"), SIZE).into_drawing_area())?;
-    png(BitMapBackend::new(&stem.with_extension("png"), SIZE).into_drawing_area())?;
+    // Appended, not `with_extension`: a stem may hold dots (`…@src-torso_mass_x1.5-…`).
+    let with = |ext: &str| {
+        let mut s = stem.as_os_str().to_owned();
+        s.push(format!(".{ext}"));
+        std::path::PathBuf::from(s)
+    };
+    draw(SVGBackend::new(&with("svg"), SIZE).into_drawing_area())?;
+    png(BitMapBackend::new(&with("png"), SIZE).into_drawing_area())?;
     Ok(())
 }
 
