@@ -818,7 +818,8 @@ fn robustness_section(
 ) -> Result<()> {
     let with: Vec<&Cell> = cells.iter().filter(|c| c.tag.is_none() && !c.robustness.is_empty()).collect();
     if with.is_empty() {
-        return Ok(());
+        // No table, but a source set's cells still get their plots.
+        return plot::robustness(cells, variants, methods, out, suffix);
     }
     let _ = writeln!(
         md,

@@ -384,10 +384,27 @@ pub fn robustness(cells: &[Cell], variants: &[String], methods: &[&str], out: &P
         .collect();
     tags.sort_unstable();
     tags.dedup();
-    for v in variants {
-        for tag in &tags {
-            let of_v: Vec<&Cell> = cells.iter().filter(|c| &c.variant == v && c.tag.as_deref() == *tag).collect();
-            robustness_of(&of_v, v, *tag, methods, out, suffix)?;
+    for tag in &tags {
+        // A source set's cells are not Table 1 rows: their variants and methods are their own.
+        let of_tag: Vec<&Cell> = cells.iter().filter(|c| c.tag.as_deref() == *tag).collect();
+        let (vs, ms): (Vec<String>, Vec<&str>) = match tag {
+            None => (variants.to_vec(), methods.to_vec()),
+            Some(_) => {
+                let mut vs: Vec<String> = of_tag.iter().map(|c| c.variant.clone()).collect();
+                vs.sort_unstable();
+                vs.dedup();
+                let mut ms: Vec<&str> = methods.to_vec();
+                for c in &of_tag {
+                    if !ms.contains(&c.method.as_str()) {
+                        ms.push(&c.method);
+                    }
+                }
+                (vs, ms)
+            }
+        };
+        for v in &vs {
+            let of_v: Vec<&Cell> = of_tag.iter().copied().filter(|c| &c.variant == v).collect();
+            robustness_of(&of_v, v, *tag, &ms, out, suffix)?;
         }
     }
     Ok(())
