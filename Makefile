@@ -19,10 +19,10 @@ LEARNERS ?=
 ROBUSTNESS ?=
 
 help:
-	@echo "make pipeline ENV=hopper-medium [METHOD=cari|romi|fomi|cabi|bmil|dara|bcq] [PROFILE=smoke|local|paper] [SEED=0] [LEARNER=td3bc|iql] [FIDELITY=cdg|paper-text] [ROBUSTNESS=default|GRID.toml]"
+	@echo "make pipeline ENV=hopper-medium [METHOD=cari|romi|fomi|cabi|bmil|dara|bcq] [PROFILE=smoke|local|long|paper] [SEED=0] [LEARNER=td3bc|iql] [FIDELITY=cdg|paper-text] [ROBUSTNESS=default|GRID.toml]"
 	@echo "make status   ENV=...                                                   - what is up to date, and why not"
 	@echo "make data     [PROFILE=...]                                             - datasets of all 8 variants x 2 dynamics"
-	@echo "make table    [PROFILE=smoke] [SEEDS=5] [JOBS=] [ENVS=a,b] [METHODS=a,b] [LEARNERS=bcq,td3bc,iql] [ROBUSTNESS=default] [FIDELITY=cdg|paper-text] [PLAN=1] - the Table 1 study + report/ (PLAN=1: what is left and its cost, runs nothing)"
+	@echo "make table    [PROFILE=smoke] [SEEDS=5] [JOBS=] [ENVS=a,b] [METHODS=a,b] [LEARNERS=bcq,td3bc,iql] [ROBUSTNESS=default] [FIDELITY=cdg|paper-text] [PLAN=1 [SCALE_FROM=local]] - the Table 1 study + report/ (PLAN=1: what is left and its cost, runs nothing; SCALE_FROM: cost never-run stages from another profile's)"
 	@echo "make heldout  [JOBS=] [FIDELITY=cdg|paper-text] [PLAN=1]                 - issue 27's held-out study (local, hopper-medium: trained on torso x1.5 + x3, scored over the default grid)"
 	@echo "make report   [PROFILE=smoke]                                           - report/ from finished cells"
 	@echo "make ablation-horizon [PROFILE=smoke] [SEEDS=5]                         - ROMI vs CARI, horizons 1..10 (Figure 5)"
@@ -56,7 +56,8 @@ heldout: build
 table: build
 	$(BIN) study --profile $(PROFILE) --seeds $(SEEDS) $(if $(JOBS),--jobs $(JOBS)) $(if $(FIDELITY),--fidelity $(FIDELITY)) \
 	  $(if $(ENVS),--variants $(ENVS)) $(if $(METHODS),--methods $(METHODS)) $(if $(LEARNERS),--learners $(LEARNERS)) \
-	  $(if $(ROBUSTNESS),--robustness $(ROBUSTNESS)) $(foreach s,$(SET),--set $(s)) $(if $(PLAN),--plan)
+	  $(if $(ROBUSTNESS),--robustness $(ROBUSTNESS)) $(foreach s,$(SET),--set $(s)) $(if $(PLAN),--plan) \
+	  $(if $(SCALE_FROM),--scale-from $(SCALE_FROM))
 
 report: build
 	$(BIN) report --profile $(PROFILE)

@@ -43,6 +43,18 @@ fn study_then_report_with_tables_plots_and_the_horizon_ablation() {
     // Every finished cell says what is left: after the first, cari's train (costed from bcq's).
     assert!(out.contains("(1/2; ~") && out.contains("(2/2; ~0 core-s of measured stages left)"), "{out}");
     assert!(t.path("data/runs/hopper-medium/smoke/seed0/cari/pipeline.log").is_file());
+    // `--scale-from`: a profile that has not run is costed from this one's measured stages,
+    // each scaled by its work; only with `--plan`.
+    let mut scaled = plan_args.clone();
+    let p = scaled.iter().position(|a| *a == "smoke").unwrap();
+    scaled[p] = "local";
+    scaled.extend(["--scale-from", "smoke"]);
+    let s = t.ok(&scaled);
+    assert!(s.contains("bcq/train (scaled from `smoke`)") && s.contains("costed from `smoke`'s"), "{s}");
+    assert!(s.contains("on 100 cores (`--slurm`: 1 task, one per (variant, seed) group"), "{s}");
+    assert!(!t.path("data/runs/hopper-medium/local").exists(), "--plan must not run a stage");
+    let e = t.fails(&scaled.iter().copied().filter(|a| *a != "--plan").collect::<Vec<_>>());
+    assert!(e.contains("--plan"), "{e}");
     // The ablation's cells: the same cell with another horizon lives in `<method>@h<N>/`.
     for h in ["1", "2"] {
         let set_h = format!("imagine.horizon.walker2d={h}");
@@ -305,8 +317,11 @@ fn study_then_report_with_tables_plots_and_the_horizon_ablation() {
     let n = learners.len();
     learners.truncate(n - 2); // drop --slurm FILE
     learners.push("--robustness");
+    // One (variant, seed) group, two jobs: both cells run at once, sharing the group's stages.
+    let j = learners.iter().position(|a| *a == "--jobs").unwrap() + 1;
+    learners[j] = "2";
     let out = t.ok(&learners);
-    assert!(out.contains("study: 2 cells (0 failed)"), "{out}");
+    assert!(out.contains("study: 2 cells (0 failed)") && out.contains("with 2 job(s)"), "{out}");
     for (stage, rec) in [("cari+cdg/robustness", "cari+cdg"), ("cari+cdg/robustness-td3bc", "cari+cdg/train-td3bc")] {
         assert!(
             t.path(&format!("data/runs/hopper-medium/smoke/seed0/{stage}/robustness.parquet")).is_file(),

@@ -345,8 +345,12 @@ pub fn run(
     // method dir's is this cell's, beside the stages only it runs.
     let own = root.join(cfg.method_dir());
     std::fs::create_dir_all(&own).map_err(|e| Error::io(&own, e))?;
+    // Written whole and renamed: cells of one group may run at once (a study's jobs share a
+    // group when there are fewer groups than jobs), and a reader never sees half a file.
     for rc in [root.join("resolved-config.toml"), own.join("resolved-config.toml")] {
-        std::fs::write(&rc, &text).map_err(|e| Error::io(&rc, e))?;
+        let tmp = rc.with_extension(format!("toml.tmp-{}", std::process::id()));
+        std::fs::write(&tmp, &text).map_err(|e| Error::io(&tmp, e))?;
+        std::fs::rename(&tmp, &rc).map_err(|e| Error::io(&rc, e))?;
     }
     let mut out = Vec::new();
     for p in stages {

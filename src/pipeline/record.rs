@@ -332,22 +332,28 @@ fn same_but_recorder(a: &Record, b: &Record) -> bool {
     json(a).is_some() && json(a) == json(b)
 }
 
-/// Writes `files` into `dir` through a temp dir beside it, replacing what was there.
+/// Writes `files` into `dir`, each to a temp file renamed over its name (the first file, the
+/// record itself, last, so a record in place has its curve beside it), then removes the other
+/// plain files there (a table the cell no longer has). Subdirs stay: they are the records of
+/// the cell's other learners (`cari+cdg/train-td3bc/` inside `cari+cdg/`), which replacing
+/// the whole dir deleted whenever the method's own cell was recorded after them — and a study
+/// whose jobs share a (variant, seed) group records them in either order.
 pub(crate) fn write_dir(dir: &Path, files: &[(&str, &[u8])]) -> Result<()> {
-    let parent = dir.parent().unwrap_or(Path::new("."));
-    std::fs::create_dir_all(parent).at(parent)?;
-    let name = dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
-    let tmp = parent.join(format!(".{name}.tmp-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&tmp);
-    std::fs::create_dir_all(&tmp).at(&tmp)?;
-    for (f, bytes) in files {
-        let p = tmp.join(f);
-        std::fs::write(&p, bytes).at(&p)?;
+    std::fs::create_dir_all(dir).at(dir)?;
+    for (f, bytes) in files.iter().rev() {
+        let (p, tmp) = (dir.join(f), dir.join(format!(".{f}.tmp-{}", std::process::id())));
+        std::fs::write(&tmp, bytes).at(&tmp)?;
+        std::fs::rename(&tmp, &p).at(&p)?;
     }
-    if dir.exists() {
-        std::fs::remove_dir_all(dir).at(dir)?;
+    for e in std::fs::read_dir(dir).at(dir)?.flatten() {
+        let name = e.file_name().to_string_lossy().into_owned();
+        let kept = name.starts_with('.') || files.iter().any(|(f, _)| *f == name);
+        if !kept && e.file_type().is_ok_and(|t| t.is_file()) {
+            let p = e.path();
+            std::fs::remove_file(&p).at(p)?;
+        }
     }
-    std::fs::rename(&tmp, dir).at(dir)
+    Ok(())
 }
 
 /// Reads the record in `dir`.
@@ -514,6 +520,23 @@ mod tests {
         );
         assert_eq!(learner_of_train_dir("train-iql"), Some("iql"));
         assert_eq!(learner_of_train_dir("train"), None);
+    }
+
+    /// Recording the method's own cell after another learner's keeps the latter's record (it
+    /// lives in a subdir), replaces the files it writes and drops the ones it no longer has.
+    #[test]
+    fn rewriting_a_record_keeps_the_other_learners_records_below_it() {
+        let t = tempfile::tempdir().unwrap();
+        let (own, td3bc) = (t.path().join("romi+cdg"), t.path().join("romi+cdg/train-td3bc"));
+        write_dir(&td3bc, &[(RECORD, b"td3bc"), (CURVE, b"c")]).unwrap();
+        write_dir(&own, &[(RECORD, b"old"), (CURVE, b"c"), (ROBUSTNESS, b"r")]).unwrap();
+        write_dir(&own, &[(RECORD, b"new"), (CURVE, b"c2")]).unwrap();
+        let read = |p: &Path| std::fs::read_to_string(p).unwrap();
+        assert_eq!((read(&own.join(RECORD)), read(&own.join(CURVE))), ("new".into(), "c2".into()));
+        assert!(!own.join(ROBUSTNESS).exists(), "a table the record no longer has goes");
+        assert_eq!(read(&td3bc.join(RECORD)), "td3bc", "the other learner's record stays");
+        let left: Vec<_> = std::fs::read_dir(&own).unwrap().flatten().map(|e| e.file_name()).collect();
+        assert_eq!(left.len(), 3, "record, curve and the subdir, no temp files: {left:?}");
     }
     use crate::pipeline::{MANIFEST_VERSION, OutputRecord};
     use serde_json::json;

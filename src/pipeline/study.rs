@@ -2,7 +2,8 @@
 //! pipeline, so an interrupted study resumes and a finished one costs nothing to rerun. Cells
 //! run as child `cari pipeline` processes (so each stage's CPU time is its own), grouped by
 //! (variant, seed): a group runs its methods in order, sharing the data and model stages, and
-//! `jobs` groups run at once. Each cell's log is appended to `<cell>/<method>/pipeline.log`.
+//! `jobs` cells run at once, each job in a group of its own while one is free (see [`Claims`]).
+//! Each cell's log is appended to `<cell>/<method>/pipeline.log`.
 
 use super::config::{ConfigRequest, resolve};
 use super::graph::{self, Task};
@@ -12,7 +13,7 @@ use crate::error::{Error, Result};
 use std::collections::{HashMap, HashSet};
 use std::path::{Path, PathBuf};
 use std::sync::Mutex;
-use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::atomic::Ordering;
 
 /// What to run.
 #[derive(Debug, Clone)]
@@ -41,6 +42,10 @@ pub struct StudyPlan {
     /// Learners every method's D_total is trained with (`--learners bcq,td3bc,iql`); empty:
     /// each method's own. A learner that is the method's own is its own cell.
     pub learners: Vec<String>,
+    /// `--plan --scale-from PROFILE`: cost the stages never measured at `profile` from the same
+    /// stages measured at this one, scaled by the work each does ([`scale_measured`]), so a
+    /// profile that has not run yet (`long`, `paper`) is costed from one that has.
+    pub scale_from: Option<String>,
 }
 
 impl StudyPlan {
@@ -158,7 +163,8 @@ pub fn run(plan: &StudyPlan, runs_dir: &Path) -> Result<Vec<CellOutcome>> {
         std::env::current_exe().map_err(|e| Error::Invalid(format!("study: cannot find the cari binary: {e}")))?;
     let groups: Vec<(String, u64)> =
         plan.seeds.iter().flat_map(|s| plan.variants.iter().map(move |v| (v.clone(), *s))).collect();
-    let next = AtomicUsize::new(0);
+    let cells_per_group = plan.method_learners().len();
+    let claims = Mutex::new(Claims::new(groups.len(), cells_per_group));
     let done = Mutex::new(Vec::new());
     // What is left, from the same costing as `--plan` (a few seconds of hashing): the one line
     // that tells a user of a multi-hour study how far it is. Its time, as f64 bits, is what the
@@ -178,10 +184,12 @@ pub fn run(plan: &StudyPlan, runs_dir: &Path) -> Result<Vec<CellOutcome>> {
     std::thread::scope(|sc| {
         for _ in 0..plan.jobs.max(1) {
             sc.spawn(|| {
+                let method_learners = plan.method_learners();
                 loop {
-                    let g = next.fetch_add(1, Ordering::SeqCst);
-                    let Some((variant, seed)) = groups.get(g) else { break };
-                    for (m, learner) in plan.method_learners() {
+                    let Some((g, c)) = claims.lock().expect("lock").claim() else { break };
+                    let (variant, seed) = &groups[g];
+                    let (m, learner) = method_learners[c];
+                    {
                         let cfg = plan.cell_config(variant, m, *seed, learner).ok();
                         let method_dir = cfg.as_ref().map_or_else(|| plan.method_dir(m), |c| c.method_dir());
                         let train_dir =
@@ -200,6 +208,8 @@ pub fn run(plan: &StudyPlan, runs_dir: &Path) -> Result<Vec<CellOutcome>> {
                             );
                             pb.inc(1);
                             d.push(CellOutcome { cell: cell_name, ok: true, wall_s: 0.0, log });
+                            drop(d);
+                            claims.lock().expect("lock").release(g);
                             continue;
                         }
                         let _ = std::fs::create_dir_all(&dir);
@@ -273,6 +283,8 @@ pub fn run(plan: &StudyPlan, runs_dir: &Path) -> Result<Vec<CellOutcome>> {
                         }
                         pb.inc(1);
                         d.push(CellOutcome { cell, ok, wall_s, log });
+                        drop(d);
+                        claims.lock().expect("lock").release(g);
                     }
                 }
             });
@@ -282,6 +294,42 @@ pub fn run(plan: &StudyPlan, runs_dir: &Path) -> Result<Vec<CellOutcome>> {
     let mut out = done.into_inner().expect("lock");
     out.sort_by(|a, b| a.cell.cmp(&b.cell));
     Ok(out)
+}
+
+/// Which cell a free job runs next. Cells are (group, index in the group's method order); a
+/// group's cells run in that order. A job takes the next cell of the first group that no job
+/// is working in, so with as many groups as jobs each job works through a group of its own (the
+/// group's cells in sequence, reusing its datasets and models as they are made); when every
+/// group with cells left is busy — fewer (variant, seed) groups than jobs, e.g. a one-seed
+/// study — it joins one, and the two cells share its stages through the stage locks (a cell
+/// that needs a stage another is making waits for it and then finds it up to date).
+#[derive(Debug)]
+pub struct Claims {
+    /// Per group: the index of its next unclaimed cell, and how many of its cells are running.
+    groups: Vec<(usize, usize)>,
+    cells_per_group: usize,
+}
+
+impl Claims {
+    /// `groups` groups of `cells_per_group` cells each, none claimed.
+    pub fn new(groups: usize, cells_per_group: usize) -> Self {
+        Self { groups: vec![(0, 0); groups], cells_per_group }
+    }
+
+    /// The next cell to run, `None` when every cell is claimed.
+    pub fn claim(&mut self) -> Option<(usize, usize)> {
+        let open = |(next, _): &(usize, usize)| *next < self.cells_per_group;
+        let g = self.groups.iter().position(|x| open(x) && x.1 == 0).or_else(|| self.groups.iter().position(open))?;
+        let (next, running) = &mut self.groups[g];
+        *next += 1;
+        *running += 1;
+        Some((g, *next - 1))
+    }
+
+    /// A claimed cell of group `g` has finished.
+    pub fn release(&mut self, g: usize) {
+        self.groups[g].1 = self.groups[g].1.saturating_sub(1);
+    }
 }
 
 /// Stopping a study (Ctrl-C, `kill`) stops the cell it is running too, instead of leaving it
@@ -387,6 +435,18 @@ pub struct PendingStage {
     /// stage its steps, a fit the epochs the measured fits took). `None` when no cell has run it
     /// yet.
     pub est_cpu_s: Option<f64>,
+    /// Set when `est_cpu_s` comes from another profile's measurements (`--scale-from`).
+    pub scaled: Option<Scaled>,
+}
+
+/// How a never-measured stage was costed from another profile (`--scale-from`).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Scaled {
+    /// The profile whose measurements were scaled.
+    pub from: String,
+    /// The measured fits stopped at their profile's epoch cap, below this one's: with early
+    /// stopping this fit may run longer than the estimate (counted at the measured epochs).
+    pub lower_bound: bool,
 }
 
 /// One cell of `cari study --plan`.
@@ -425,6 +485,7 @@ pub fn plan_text(cells: &[CellPlan], plan: &StudyPlan) -> String {
     let hours = |s: f64| s / 3600.0;
     let cost = core_time;
     let (mut total, mut unmeasured, mut runs) = (0.0, 0usize, 0usize);
+    let (mut scaled, mut at_least) = (0usize, 0usize);
     // The total again with each cell that has never-measured stages counted at least at what
     // its recorded siblings took whole.
     let (mut with_cells, mut fallback_cells) = (0.0, 0usize);
@@ -462,10 +523,14 @@ pub fn plan_text(cells: &[CellPlan], plan: &StudyPlan) -> String {
             .pending
             .iter()
             .map(|p| {
-                if p.why.starts_with("changed") || p.why.starts_with("resumes") {
-                    format!("{} ({})", p.rel, p.why)
-                } else {
-                    p.rel.clone()
+                let from = p
+                    .scaled
+                    .as_ref()
+                    .map(|s| format!("{}scaled from `{}`", if s.lower_bound { "at least; " } else { "" }, s.from));
+                let why = (p.why.starts_with("changed") || p.why.starts_with("resumes")).then_some(p.why.clone());
+                match [why, from].into_iter().flatten().collect::<Vec<_>>() {
+                    v if v.is_empty() => p.rel.clone(),
+                    v => format!("{} ({})", p.rel, v.join("; ")),
                 }
             })
             .collect();
@@ -491,6 +556,8 @@ pub fn plan_text(cells: &[CellPlan], plan: &StudyPlan) -> String {
         fallback_cells += usize::from(costed.is_some());
         runs += c.pending.len();
         unmeasured += never;
+        scaled += c.pending.iter().filter(|p| p.scaled.is_some()).count();
+        at_least += c.pending.iter().filter(|p| p.scaled.as_ref().is_some_and(|s| s.lower_bound)).count();
     }
     // A cell's threads are used by the BCQ steps (2 shards: 1.9x on 2 threads) and the
     // ensembles, less by evaluations and imagination: the wall time lies between CPU / cores
@@ -504,11 +571,25 @@ pub fn plan_text(cells: &[CellPlan], plan: &StudyPlan) -> String {
     };
     let _ = writeln!(
         out,
-        "left: {} cells, {runs} stage runs, ~{} (median CPU time of each stage measured at `{}`{}); \
+        "left: {} cells, {runs} stage runs, ~{} (median CPU time of each stage measured at `{}`{}{}); \
          {range} wall at --jobs {} x {} threads (all {cores} cores busy … one busy core per cell)",
         cells.len() - done,
         cost(total),
         plan.profile,
+        match (scaled, &plan.scale_from) {
+            (0, _) | (_, None) => String::new(),
+            (n, Some(f)) => format!(
+                "; {n} costed from `{f}`'s, scaled by their work{}",
+                if at_least > 0 {
+                    format!(
+                        ", {at_least} of them lower bounds (fits that reached `{f}`'s epoch cap may run longer \
+                         to early stopping)"
+                    )
+                } else {
+                    String::new()
+                }
+            ),
+        },
         if unmeasured > 0 { format!("; {unmeasured} never measured, not counted") } else { String::new() },
         plan.jobs,
         plan.threads
@@ -522,6 +603,27 @@ pub fn plan_text(cells: &[CellPlan], plan: &StudyPlan) -> String {
             cost(with_cells),
             hours(with_cells) / plan.jobs.max(1) as f64,
             plan.jobs
+        );
+    }
+    // A Slurm array (`--slurm`) runs each (variant, seed) group as one single-core task, its
+    // cells in order: 100 cores take the total / 100, but no less than the largest group.
+    let mut groups: HashMap<(&str, &str), f64> = HashMap::new();
+    for c in cells.iter().filter(|c| !c.pending.is_empty()) {
+        let (v, seed) = (c.cell.split('/').next().unwrap_or(""), c.cell.rsplit('/').next().unwrap_or(""));
+        let est: f64 = c.pending.iter().filter_map(|p| p.est_cpu_s).sum();
+        *groups.entry((v, seed)).or_default() +=
+            est + c.unmeasured_cpu_s.filter(|u| *u >= UNCOSTED_BELOW_S).unwrap_or(0.0);
+    }
+    if let Some(largest) = groups.values().copied().max_by(f64::total_cmp).filter(|g| *g > 0.0) {
+        let _ = writeln!(
+            out,
+            "      on 100 cores (`--slurm`: {} {}, one per (variant, seed) group, one core each): ~{:.1} h wall \
+             ({} in all, the largest group {})",
+            groups.len(),
+            if groups.len() == 1 { "task" } else { "tasks" },
+            (hours(with_cells) / 100.0).max(hours(largest)),
+            cost(with_cells),
+            cost(largest)
         );
     }
     out
@@ -556,6 +658,7 @@ pub fn left(plan: &StudyPlan, runs_dir: &Path) -> Option<Left> {
 /// spans sessions (a `local` grid is ~20 core-hours), without running anything.
 pub fn plan_cells(plan: &StudyPlan, runs_dir: &Path) -> Result<Vec<CellPlan>> {
     let costs = measured_costs(runs_dir, plan.results.as_deref(), &plan.profile);
+    let from_costs = plan.scale_from.as_ref().map(|f| measured_costs(runs_dir, plan.results.as_deref(), f));
     let mut cell_costs: HashMap<(String, String), Vec<f64>> = HashMap::new();
     if let Some(results) = &plan.results {
         for (_, r) in record::all(results, &plan.profile)? {
@@ -579,6 +682,23 @@ pub fn plan_cells(plan: &StudyPlan, runs_dir: &Path) -> Result<Vec<CellPlan>> {
                 let cfg = plan.cell_config(variant, m, *seed, learner)?;
                 let seed_dir = graph::cell_dir(&cfg);
                 let name = cell_name(variant, m, &cfg.train_dir_name(), *seed);
+                // The same cell at `--scale-from`'s profile: its stages by dir, to scale from.
+                let from = match &plan.scale_from {
+                    Some(f) => {
+                        let other = StudyPlan { profile: f.clone(), scale_from: None, ..plan.clone() };
+                        let from_cfg = other.cell_config(variant, m, *seed, learner)?;
+                        let from_dir = graph::cell_dir(&from_cfg);
+                        let tasks: HashMap<String, Task> = graph::plan(&from_cfg)?
+                            .into_iter()
+                            .map(|p| {
+                                let rel = p.stage.dir.strip_prefix(&from_dir).unwrap_or(&p.stage.dir);
+                                (rel.to_string_lossy().into_owned(), p.task)
+                            })
+                            .collect();
+                        Some((f.clone(), from_cfg, tasks))
+                    }
+                    None => None,
+                };
                 if let Some((dir, _)) = plan.standing_record(&cfg) {
                     out.push(CellPlan { cell: name, pending: vec![], recorded: Some(dir), unmeasured_cpu_s: None });
                     continue;
@@ -605,6 +725,18 @@ pub fn plan_cells(plan: &StudyPlan, runs_dir: &Path) -> Result<Vec<CellPlan>> {
                         Status::Damaged(w) => format!("damaged: {}", w.first().map_or("", String::as_str)),
                     };
                     let mut est = estimate(&costs, robot, &rel, |m| Some(m.cpu_s));
+                    let mut scaled = None;
+                    if est.is_none()
+                        && let (Some((f, from_cfg, tasks)), Some(fc)) = (&from, &from_costs)
+                        && let Some(ft) = tasks.get(&rel)
+                    {
+                        let s = |m: &Measured| scale_measured(&p.task, &cfg, ft, from_cfg, m);
+                        est = estimate(fc, robot, &rel, |m| s(m).map(|x| x.0));
+                        if est.is_some() {
+                            let lower = estimate(fc, robot, &rel, |m| s(m).map(|x| f64::from(u8::from(x.1))));
+                            scaled = Some(Scaled { from: f.clone(), lower_bound: lower.is_some_and(|b| b >= 0.5) });
+                        }
+                    }
                     let resume = if p.task.is_resumable() { p.stage.resume_dir().ok() } else { None };
                     // What earlier attempts spent is part of the stage's whole cost, as in a
                     // record's (`est` below is what is left); without it the CPU a resumed
@@ -640,7 +772,7 @@ pub fn plan_cells(plan: &StudyPlan, runs_dir: &Path) -> Result<Vec<CellPlan>> {
                         why = format!("{why}; {} spent", core_time(spent));
                     }
                     known_cpu_s += est.unwrap_or(0.0);
-                    pending.push(PendingStage { rel, why, est_cpu_s: est });
+                    pending.push(PendingStage { rel, why, est_cpu_s: est, scaled });
                 }
                 let unmeasured_cpu_s = pending
                     .iter()
@@ -667,6 +799,9 @@ struct Measured {
     cpu_s: f64,
     /// Epochs, for model fits (their manifests' `epochs`).
     epochs: Option<f64>,
+    /// Train stages: the share of the stage's time in gradient steps (the rest is
+    /// evaluation), from its manifest's `steps`, `train_steps_per_s` and `wall_s_with_eval`.
+    step_share: Option<f64>,
 }
 
 /// Every finished stage at `profile`, by (robot, stage dir relative to its seed dir). Reads
@@ -679,7 +814,12 @@ fn measured_costs(runs_dir: &Path, results: Option<&Path>, profile: &str) -> Has
     let mut add = |robot: &str, rel: String, m: &super::Manifest| {
         if seen.insert(m.key.clone()) {
             let epochs = m.metrics.get("epochs").and_then(|e| e.as_f64());
-            out.entry((robot.to_string(), rel)).or_default().push(Measured { cpu_s: m.cpu_s, epochs });
+            let metric = |k: &str| m.metrics.get(k).and_then(|v| v.as_f64());
+            let step_share = match (metric("steps"), metric("train_steps_per_s"), metric("wall_s_with_eval")) {
+                (Some(n), Some(r), Some(w)) if r > 0.0 && w > 0.0 => Some((n / r / w).clamp(0.0, 1.0)),
+                _ => None,
+            };
+            out.entry((robot.to_string(), rel)).or_default().push(Measured { cpu_s: m.cpu_s, epochs, step_share });
         }
     };
     let dirs = super::subdirs;
@@ -706,6 +846,84 @@ fn measured_costs(runs_dir: &Path, results: Option<&Path>, profile: &str) -> Has
         }
     }
     out
+}
+
+/// A stage's measured CPU time at one profile (`from`) scaled to another (`to`) by the work it
+/// does, each stage kind by the counts its time grows with: generated rows; dataset rows (convert,
+/// mix, merge); a fit's training rows times its epochs, the epochs taken as the measured fit's (early
+/// stopping decides them; `true` when that fit stopped at its cap and `to`'s cap is higher, so the
+/// figure is a lower bound); a CVAE's steps × batch; DARA's classifier steps; a check's rows ×
+/// horizon; imagined rows (BMIL: traces from every row × their length); a train stage's gradient
+/// steps for its measured step share and its evaluation episodes (every `eval_every` steps, and a
+/// re-evaluation of the best checkpoint) for the rest, at the measured episode lengths; the
+/// robustness grid's points × episodes. `None` when the two tasks are not the same kind.
+fn scale_measured(
+    to: &Task,
+    to_cfg: &super::config::PipelineConfig,
+    from: &Task,
+    from_cfg: &super::config::PipelineConfig,
+    m: &Measured,
+) -> Option<(f64, bool)> {
+    use super::task::ImagineSpec;
+    let ratio = |a: f64, b: f64| (a > 0.0 && b > 0.0).then(|| a / b);
+    let parts = |c: &super::config::PipelineConfig| c.source.parts().len();
+    let data_rows = |c: &super::config::PipelineConfig| (c.data.target_rows + c.data.source_rows * parts(c)) as f64;
+    // A fit trains on the mix: the kept target rows and every source part (`max_rows` caps it).
+    let fit_rows = |c: &super::config::PipelineConfig, cap: usize| {
+        let n = (c.data.target_rows as f64 * c.mix.target_fraction).round() + (c.data.source_rows * parts(c)) as f64;
+        if cap > 0 { n.min(cap as f64) } else { n }
+    };
+    let epochs = |to_cap: usize, from_cap: usize| match m.epochs {
+        Some(e) if e > 0.0 => (e.min(to_cap as f64) / e, e >= from_cap as f64 && to_cap > from_cap),
+        _ => (1.0, to_cap > from_cap),
+    };
+    let imagined = |s: &ImagineSpec, c: &super::config::PipelineConfig| match s {
+        ImagineSpec::Model { imagine, .. } | ImagineSpec::Cabi { imagine, .. } => imagine.target_rows as f64,
+        ImagineSpec::Bmil { horizon, .. } => fit_rows(c, 0) * *horizon as f64,
+    };
+    let episodes = |b: &crate::agents::train::TrainBudget| {
+        (b.steps.div_ceil(b.eval_every.max(1)) * b.eval_episodes + b.reevaluate_best.unwrap_or(0)) as f64
+    };
+    let (r, lower) = match (to, from) {
+        (Task::Generate(a), Task::Generate(b)) => (ratio(a.rows as f64, b.rows as f64)?, false),
+        (Task::Convert(_), Task::Convert(_)) | (Task::Mix(_), Task::Mix(_)) | (Task::Merge, Task::Merge) => {
+            (ratio(data_rows(to_cfg), data_rows(from_cfg))?, false)
+        }
+        (Task::FitModel(a), Task::FitModel(b)) => {
+            let (e, lower) = epochs(a.config.max_epochs, b.config.max_epochs);
+            (ratio(fit_rows(to_cfg, a.config.max_rows), fit_rows(from_cfg, b.config.max_rows))? * e, lower)
+        }
+        (Task::FitBmil(a), Task::FitBmil(b)) => {
+            let (e, lower) = epochs(a.config.max_epochs, b.config.max_epochs);
+            (ratio(fit_rows(to_cfg, 0), fit_rows(from_cfg, 0))? * e, lower)
+        }
+        (Task::FitRolloutPolicy(a), Task::FitRolloutPolicy(b)) => {
+            let work = |f: &super::task::Fit<super::task::RolloutPolicySpec>| {
+                (f.config.cvae.steps * f.config.cvae.batch) as f64
+            };
+            (ratio(work(a), work(b))?, false)
+        }
+        (Task::DaraReward(a), Task::DaraReward(b)) => (ratio(a.steps as f64, b.steps as f64)?, false),
+        (Task::CheckModel(a), Task::CheckModel(b)) => {
+            (ratio((a.rows * a.horizon.max(1)) as f64, (b.rows * b.horizon.max(1)) as f64)?, false)
+        }
+        (Task::Imagine(a), Task::Imagine(b)) => (ratio(imagined(a, to_cfg), imagined(b, from_cfg))?, false),
+        (Task::Train(a), Task::Train(b)) => {
+            let (a, b) = (a.budget(), b.budget());
+            let steps = ratio(a.steps as f64, b.steps as f64)?;
+            let evals = ratio(episodes(a), episodes(b))?;
+            match m.step_share {
+                Some(s) => (s * steps + (1.0 - s) * evals, false),
+                // Without the split, all of it as steps: low if evaluation grows faster.
+                None => (steps, evals > steps),
+            }
+        }
+        (Task::Robustness(a), Task::Robustness(b)) => {
+            (ratio((a.points.len() * a.episodes) as f64, (b.points.len() * b.episodes) as f64)?, false)
+        }
+        _ => return None,
+    };
+    Some((m.cpu_s * r, lower))
 }
 
 /// The median of `field` over the measured runs of `rel`: this robot's, else any robot's, else
@@ -746,7 +964,31 @@ mod tests {
     use super::*;
 
     fn m(cpu_s: f64, epochs: Option<f64>) -> Measured {
-        Measured { cpu_s, epochs }
+        Measured { cpu_s, epochs, step_share: None }
+    }
+
+    /// As many groups as jobs: each job keeps to a group of its own, in method order (today's
+    /// schedule). One group and two jobs: the second job joins it instead of idling.
+    #[test]
+    fn jobs_take_a_free_group_first_then_join_a_busy_one() {
+        let mut c = Claims::new(2, 3);
+        assert_eq!((c.claim(), c.claim()), (Some((0, 0)), Some((1, 0))));
+        c.release(0);
+        assert_eq!(c.claim(), Some((0, 1)), "back to its own group, in order");
+        // Both groups busy: a third job joins the first with cells left.
+        assert_eq!(c.claim(), Some((0, 2)));
+        assert_eq!(c.claim(), Some((1, 1)));
+        c.release(1);
+        assert_eq!(c.claim(), Some((1, 2)));
+        assert_eq!(c.claim(), None, "every cell claimed");
+
+        let mut one = Claims::new(1, 4);
+        assert_eq!((one.claim(), one.claim()), (Some((0, 0)), Some((0, 1))), "one seed, two jobs: two cells at once");
+        one.release(0);
+        one.release(0);
+        assert_eq!((one.claim(), one.claim(), one.claim()), (Some((0, 2)), Some((0, 3)), None));
+        assert_eq!(Claims::new(0, 3).claim(), None);
+        assert_eq!(Claims::new(2, 0).claim(), None);
     }
 
     #[test]
@@ -769,6 +1011,56 @@ mod tests {
         assert_eq!(estimate(&c, "hopper", "mix", cpu), None, "never measured");
     }
 
+    /// `--scale-from`: a stage measured at `local` costed at `long` by its work (DESIGN.md's
+    /// profiles: 20k → 200k BCQ steps, 10 x 20 → 20 x 50 evaluation episodes, 200k → 800k
+    /// imagined rows, 20k → 100k CVAE steps, the same 200k-row datasets, epoch cap 100 → 1000).
+    #[test]
+    fn a_stage_measured_at_one_profile_is_scaled_to_another_by_its_work() {
+        let cfg = |profile: &str| {
+            let plan = StudyPlan {
+                variants: vec![],
+                methods: vec![],
+                seeds: vec![],
+                profile: profile.into(),
+                config_dir: "pipelines".into(),
+                overrides: vec![],
+                jobs: 1,
+                threads: 1,
+                results: None,
+                fidelity: None,
+                learners: vec![],
+                scale_from: None,
+            };
+            let c = plan.cell_config("walker2d-medium-replay", "romi", 0, None).unwrap();
+            let dir = graph::cell_dir(&c);
+            let tasks: HashMap<String, Task> = graph::plan(&c)
+                .unwrap()
+                .into_iter()
+                .map(|p| (p.stage.dir.strip_prefix(&dir).unwrap().to_string_lossy().into_owned(), p.task))
+                .collect();
+            (c, tasks)
+        };
+        let ((local, lt), (long, gt), (paper, pt)) = (cfg("local"), cfg("long"), cfg("paper"));
+        let at = |rel: &str, m: Measured| scale_measured(&gt[rel], &long, &lt[rel], &local, &m);
+        let m = |cpu_s: f64, epochs: Option<f64>, step_share: Option<f64>| Measured { cpu_s, epochs, step_share };
+        // Steps x10 for three quarters of the time, evaluation episodes x5 for the rest.
+        assert_eq!(at("romi/train", m(100.0, None, Some(0.75))), Some((875.0, false)));
+        assert_eq!(at("romi/train", m(100.0, None, None)), Some((1000.0, false)), "no split: all steps");
+        // The same rows; a fit that stopped early keeps its epochs, one at local's cap is a floor.
+        assert_eq!(at("fit-model-reverse-plain", m(100.0, Some(17.0), None)), Some((100.0, false)));
+        assert_eq!(at("fit-model-reverse-plain", m(100.0, Some(100.0), None)), Some((100.0, true)));
+        assert_eq!(at("romi/imagine", m(10.0, None, None)), Some((40.0, false)));
+        assert_eq!(at("fit-rollout-policy-reverse", m(10.0, None, None)), Some((50.0, false)));
+        assert_eq!(at("generate-target", m(10.0, None, None)), Some((10.0, false)));
+        // Different kinds do not scale into each other.
+        assert_eq!(scale_measured(&gt["romi/train"], &long, &lt["mix"], &local, &m(1.0, None, None)), None);
+        // local -> paper: 5x the rows; 1M steps (x50) and 200 x 100 episodes (x100).
+        let to_paper = |rel: &str, m: Measured| scale_measured(&pt[rel], &paper, &lt[rel], &local, &m);
+        assert_eq!(to_paper("generate-target", m(10.0, None, None)), Some((50.0, false)));
+        assert_eq!(to_paper("fit-model-reverse-plain", m(10.0, Some(40.0), None)), Some((50.0, false)));
+        assert_eq!(to_paper("romi/train", m(10.0, None, Some(0.5))), Some((750.0, false)));
+    }
+
     #[test]
     fn the_plan_costs_never_measured_stages_from_recorded_cells_apart() {
         let plan = StudyPlan {
@@ -783,9 +1075,14 @@ mod tests {
             results: None,
             fidelity: None,
             learners: vec![],
+            scale_from: None,
         };
-        let stage =
-            |rel: &str, est: Option<f64>| PendingStage { rel: rel.into(), why: "no output yet".into(), est_cpu_s: est };
+        let stage = |rel: &str, est: Option<f64>| PendingStage {
+            rel: rel.into(),
+            why: "no output yet".into(),
+            est_cpu_s: est,
+            scaled: None,
+        };
         let cells = vec![
             CellPlan {
                 cell: "hopper-medium/cabi/seed1".into(),

@@ -950,30 +950,35 @@ fn several_sources_section(md: &mut String, cells: &[Cell]) {
                         })
                         .collect()
                 };
-                let over_seeds = |f: &dyn Fn(&Cell) -> Option<f64>| -> String {
+                // A per-seed value over the cells' seeds: the bare mean for a point column,
+                // mean ± std (`fmt_ms`) for the summaries.
+                let over_seeds = |f: &dyn Fn(&Cell) -> Option<f64>, spread: bool| -> String {
                     let xs: Vec<f64> = cs.iter().filter_map(|c| f(c)).collect();
-                    if xs.is_empty() { "–".into() } else { format!("{:.1}", mean_std(&xs).0) }
-                };
-                let spread = |f: &dyn Fn(&Cell) -> Option<f64>| -> String {
-                    let xs: Vec<f64> = cs.iter().filter_map(|c| f(c)).collect();
-                    if xs.is_empty() {
-                        return "–".into();
+                    match (xs.is_empty(), mean_std(&xs)) {
+                        (true, _) => "–".into(),
+                        (false, (m, sd)) if spread => fmt_ms(m, sd, xs.len()),
+                        (false, (m, _)) => format!("{m:.1}"),
                     }
-                    let (m, sd) = mean_std(&xs);
-                    format!("{m:.1} ± {sd:.1}")
                 };
-                let whole = spread(&|c| {
-                    let xs: Vec<(f64, f64)> = curve(c).into_iter().map(|p| (p.0, p.2)).collect();
-                    area_per_width(&xs)
-                });
-                let held = spread(&|c| {
-                    let xs: Vec<f64> = curve(c).into_iter().filter(|p| !trained_on(tag, &p.1)).map(|p| p.2).collect();
-                    (!xs.is_empty()).then(|| mean_std(&xs).0)
-                });
+                let whole = over_seeds(
+                    &|c| {
+                        let xs: Vec<(f64, f64)> = curve(c).into_iter().map(|p| (p.0, p.2)).collect();
+                        area_per_width(&xs)
+                    },
+                    true,
+                );
+                let held = over_seeds(
+                    &|c| {
+                        let xs: Vec<f64> =
+                            curve(c).into_iter().filter(|p| !trained_on(tag, &p.1)).map(|p| p.2).collect();
+                        (!xs.is_empty()).then(|| mean_std(&xs).0)
+                    },
+                    true,
+                );
                 let points: Vec<String> = factors
                     .iter()
                     .map(|f| {
-                        let score = over_seeds(&|c| curve(c).into_iter().find(|p| p.0 == *f).map(|p| p.2));
+                        let score = over_seeds(&|c| curve(c).into_iter().find(|p| p.0 == *f).map(|p| p.2), false);
                         let trained = cs.iter().any(|c| curve(c).iter().any(|p| p.0 == *f && trained_on(tag, &p.1)));
                         if trained { format!("{score}*") } else { score }
                     })
@@ -1176,7 +1181,14 @@ mod tests {
         ];
         let mut md = String::new();
         several_sources_section(&mut md, std::slice::from_ref(&c));
-        assert!(md.contains("| torso_mass_x1.5-torso_mass_x3 | hopper-medium | romi | 1 | 32.5 ± 0.0 | 30.0 ± 0.0 | 50.0* | 40.0* | 30.0 | 20.0* |"), "{md}");
+        assert!(md.contains("| torso_mass_x1.5-torso_mass_x3 | hopper-medium | romi | 1 | 32.5 | 30.0 | 50.0* | 40.0* | 30.0 | 20.0* |"), "{md}");
+        // Two seeds: the summaries as mean ± std over seeds, the points as the mean.
+        let mut c1 = c.clone();
+        c1.seed = 1;
+        c1.robustness.iter_mut().for_each(|r| r.normalized_score += 10.0);
+        let mut md = String::new();
+        several_sources_section(&mut md, &[c.clone(), c1]);
+        assert!(md.contains("| romi | 2 | 37.5 ± 5.0 | 35.0 ± 5.0 | 55.0* | 45.0* | 35.0 | 25.0* |"), "{md}");
         // Trapezoids over x1..x3: (0.5·45 + 0.5·35 + 1·25) / 2 = 32.5, not the points' mean 35.
         assert_eq!(area_per_width(&[(3.0, 20.0), (1.0, 50.0), (1.5, 40.0), (2.0, 30.0)]), Some(32.5));
         assert_eq!(area_per_width(&[(1.0, 7.0)]), Some(7.0));

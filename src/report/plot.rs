@@ -164,15 +164,8 @@ where
     // Dashed verticals at the x values the agents trained on (robustness plots), one legend entry.
     let grey = BLACK.mix(0.45);
     for (i, x) in marks.iter().filter(|x| (x0..=x1).contains(*x)).enumerate() {
-        let (lo, hi) = (y0 - pad, y1 + pad);
-        let dashes: Vec<PathElement<(f64, f64)>> = (0..40)
-            .filter(|k| k % 2 == 0)
-            .map(|k| {
-                let (a, b) = (lo + (hi - lo) * k as f64 / 40.0, lo + (hi - lo) * (k + 1) as f64 / 40.0);
-                PathElement::new(vec![(*x, a), (*x, b)], grey.stroke_width(1))
-            })
-            .collect();
-        let drawn = chart.draw_series(dashes).map_err(perr)?;
+        let line = [(*x, y0 - pad), (*x, y1 + pad)];
+        let drawn = chart.draw_series(DashedLineSeries::new(line, 6, 5, grey.stroke_width(1))).map_err(perr)?;
         if i == 0 {
             drawn
                 .label("trained dynamics")
@@ -418,9 +411,12 @@ fn robustness_of(of_v: &[&Cell], v: &str, tag: Option<&str>, methods: &[&str], o
         .filter(|b| !matches!(*b, "original" | "several"))
         .collect();
     for body in bodies {
-        let rows =
-            || of_v.iter().flat_map(|c| c.robustness.iter()).filter(move |r| r.body == body || r.body == "original");
-        let mut marks: Vec<f64> = rows()
+        // A body's curve: its own points and the original dynamics as its x1.
+        let on_curve = |r: &&crate::data::parquet::RobustnessRow| r.body == body || r.body == "original";
+        let mut marks: Vec<f64> = of_v
+            .iter()
+            .flat_map(|c| c.robustness.iter())
+            .filter(on_curve)
             .filter(|r| tag.map_or(r.dynamics == "original", |t| super::trained_on(t, &r.dynamics)))
             .map(|r| r.factor)
             .collect();
@@ -433,7 +429,7 @@ fn robustness_of(of_v: &[&Cell], v: &str, tag: Option<&str>, methods: &[&str], o
                     of_v.iter().copied().filter(|c| c.method == *m && !c.robustness.is_empty()).collect();
                 let mut by: BTreeMap<u64, (f64, Vec<f64>)> = BTreeMap::new();
                 for c in &cs {
-                    for r in c.robustness.iter().filter(|r| r.body == body || r.body == "original") {
+                    for r in c.robustness.iter().filter(on_curve) {
                         by.entry(r.factor.to_bits()).or_insert((r.factor, vec![])).1.push(r.normalized_score);
                     }
                 }

@@ -394,7 +394,8 @@ pub struct StudyArgs {
     /// grid TOML), as `cari pipeline --robustness` does.
     #[arg(long, num_args = 0..=1, default_missing_value = "default", value_name = "GRID")]
     pub robustness: Option<String>,
-    /// Cell groups run at once (default: cores / 2, at least 1).
+    /// Cells run at once (default: cores / 2, at least 1): each job in a (variant, seed) group
+    /// of its own while one is free, else beside another job in a group that has cells left.
     #[arg(value_parser = count, allow_hyphen_values = true, long)]
     pub jobs: Option<usize>,
     /// Directory of the pipeline configs.
@@ -417,6 +418,11 @@ pub struct StudyArgs {
     /// measured in the cells already run at this profile).
     #[arg(long)]
     pub plan: bool,
+    /// With `--plan`: cost the stages never measured at `--profile` from the same stages
+    /// measured at this profile, scaled by the work each does (rows, steps, epochs, evaluation
+    /// episodes): what a `long` or `paper` grid would cost, from the `local` cells that ran.
+    #[arg(long, value_name = "PROFILE", requires = "plan")]
+    pub scale_from: Option<String>,
     /// Run nothing: write a Slurm array job for the grid to this file (one task per variant and
     /// seed, `--threads` CPUs each, default 1), to run a `paper`-profile study on a cluster.
     #[arg(long, conflicts_with = "plan")]
@@ -805,7 +811,7 @@ pub struct CellArgs {
     /// Env variant, `<env>-<level>` (a file under pipelines/envs/).
     #[arg(long, default_value = "hopper-medium")]
     pub env: String,
-    /// Profile (a file under pipelines/profiles/): smoke, local or paper.
+    /// Profile (a file under pipelines/profiles/): smoke, local, long or paper.
     #[arg(long, default_value = "smoke")]
     pub profile: String,
     /// Method (a file under pipelines/methods/): bcq, dara, bmil, cabi, romi, fomi, cari.

@@ -640,6 +640,7 @@ fn study(a: StudyArgs, threads: Option<usize>) -> Result<()> {
             }
             l
         },
+        scale_from: a.scale_from.clone(),
     };
     plan.check_learners()?;
     if a.plan {
