@@ -934,6 +934,16 @@ fn estimate(
     rel: &str,
     field: impl Fn(&Measured) -> Option<f64>,
 ) -> Option<f64> {
+    estimate_of(costs, robot, rel, &field)
+}
+
+/// [`estimate`] with the field as a trait object, so the `-first` fallback can recurse.
+fn estimate_of(
+    costs: &HashMap<(String, String), Vec<Measured>>,
+    robot: &str,
+    rel: &str,
+    field: &dyn Fn(&Measured) -> Option<f64>,
+) -> Option<f64> {
     let median = |v: &mut Vec<f64>| {
         v.sort_by(f64::total_cmp);
         v[v.len() / 2]
@@ -950,13 +960,18 @@ fn estimate(
                             && Path::new(k).components().count() > 1
                             && Path::new(k).file_name().and_then(|n| n.to_str()) == Some(stage)))
             })
-            .flat_map(|(_, v)| v.iter().filter_map(&field))
+            .flat_map(|(_, v)| v.iter().filter_map(field))
             .collect();
         (!v.is_empty()).then(|| median(&mut v))
     };
     pick(true, false)
         .or_else(|| pick(false, false))
         .or_else(|| if nested { pick(true, true).or_else(|| pick(false, true)) } else { None })
+        // A medium-expert cell's first-half mix and what is fitted on it (`mix-first`,
+        // `fit-model-…-first`: CDG's ROMI/CARI/FOMI) have the rows of the both-ends ones.
+        .or_else(|| {
+            rel.contains("-first").then(|| estimate_of(costs, robot, &rel.replace("-first", ""), field)).flatten()
+        })
 }
 
 #[cfg(test)]
@@ -1009,6 +1024,8 @@ mod tests {
         assert_eq!(estimate(&c, "hopper", "romi/train", cpu), Some(50.0), "another robot's");
         assert_eq!(estimate(&c, "hopper", "fomi/train", cpu), Some(50.0), "another method's train");
         assert_eq!(estimate(&c, "hopper", "mix", cpu), None, "never measured");
+        assert_eq!(estimate(&c, "hopper", "fit-model-reverse-plain-first", cpu), Some(200.0), "the same rows");
+        assert_eq!(estimate(&c, "hopper", "mix-first", cpu), None);
     }
 
     /// `--scale-from`: a stage measured at `local` costed at `long` by its work (DESIGN.md's
