@@ -340,6 +340,10 @@ fn study_then_report_with_tables_plots_and_the_horizon_ablation() {
     assert!(b.starts_with(b"\x89PNG"), "the learner's robustness plot");
     let again = t.ok(&learners);
     assert!(again.contains("study: 2 cells (0 failed)"), "{again}");
-    let log = std::fs::read_to_string(t.path("data/runs/hopper-medium/smoke/seed0/cari+cdg/pipeline.log")).unwrap();
+    // The learner's cell logs apart from the method's own (the two may run at once).
+    let log =
+        std::fs::read_to_string(t.path("data/runs/hopper-medium/smoke/seed0/cari+cdg/pipeline-td3bc.log")).unwrap();
     assert!(log.contains("robustness-td3bc: up to date, skipped"), "cached: {log}");
+    let own = std::fs::read_to_string(t.path("data/runs/hopper-medium/smoke/seed0/cari+cdg/pipeline.log")).unwrap();
+    assert!(!own.contains("robustness-td3bc"), "{own}");
 }

@@ -3,7 +3,8 @@
 //! run as child `cari pipeline` processes (so each stage's CPU time is its own), grouped by
 //! (variant, seed): a group runs its methods in order, sharing the data and model stages, and
 //! `jobs` cells run at once, each job in a group of its own while one is free (see [`Claims`]).
-//! Each cell's log is appended to `<cell>/<method>/pipeline.log`.
+//! Each cell's log is appended to `<cell>/<method>/pipeline.log` (another learner's cell:
+//! `pipeline-<learner>.log`, see [`log_name`]).
 
 use super::config::{ConfigRequest, resolve};
 use super::graph::{self, Task};
@@ -196,7 +197,7 @@ pub fn run(plan: &StudyPlan, runs_dir: &Path) -> Result<Vec<CellOutcome>> {
                             cfg.as_ref().map_or_else(|| super::config::train_dir_of(learner), |c| c.train_dir_name());
                         let dir =
                             runs_dir.join(variant).join(&plan.profile).join(format!("seed{seed}")).join(&method_dir);
-                        let log = dir.join("pipeline.log");
+                        let log = dir.join(log_name(&train_dir));
                         let cell_name = cell_name(variant, &method_dir, &train_dir, *seed);
                         if let Some((rdir, v)) = cfg.as_ref().and_then(|c| plan.standing_record(c)) {
                             let mut d = done.lock().expect("lock");
@@ -294,6 +295,17 @@ pub fn run(plan: &StudyPlan, runs_dir: &Path) -> Result<Vec<CellOutcome>> {
     let mut out = done.into_inner().expect("lock");
     out.sort_by(|a, b| a.cell.cmp(&b.cell));
     Ok(out)
+}
+
+/// A cell's log in its method dir: `pipeline.log` for the method's own learner, and
+/// `pipeline-<learner>.log` for another learner's cell (`train-td3bc`), which may run at the
+/// same time as the method's own now that jobs share a group. (The Slurm script runs a group's
+/// cells in sequence and logs them all to `pipeline.log`, each under a header line.)
+pub fn log_name(train_dir: &str) -> String {
+    match train_dir.strip_prefix("train-") {
+        Some(learner) => format!("pipeline-{learner}.log"),
+        None => "pipeline.log".into(),
+    }
 }
 
 /// Which cell a free job runs next. Cells are (group, index in the group's method order); a
@@ -1004,6 +1016,7 @@ mod tests {
         assert_eq!((one.claim(), one.claim(), one.claim()), (Some((0, 2)), Some((0, 3)), None));
         assert_eq!(Claims::new(0, 3).claim(), None);
         assert_eq!(Claims::new(2, 0).claim(), None);
+        assert_eq!((log_name("train"), log_name("train-td3bc")), ("pipeline.log".into(), "pipeline-td3bc.log".into()));
     }
 
     #[test]
