@@ -594,8 +594,9 @@ pub fn plan_text(cells: &[CellPlan], plan: &StudyPlan) -> String {
                 "; {n} costed from `{f}`'s, scaled by their work{}",
                 if at_least > 0 {
                     format!(
-                        ", {at_least} of them lower bounds (fits that reached `{f}`'s epoch cap may run longer \
-                         to early stopping)"
+                        ", {at_least} of them {} (fits that reached `{f}`'s epoch cap may run longer \
+                         to early stopping)",
+                        if at_least == 1 { "a lower bound" } else { "lower bounds" }
                     )
                 } else {
                     String::new()
