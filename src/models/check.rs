@@ -94,10 +94,16 @@ pub fn check(
             t.obs_dim + t.act_dim
         )));
     }
-    let predict = |from: &[f32], a: &[f32], i: usize| {
-        let p = elite_mean(model, &input(from, a, hist.then_some((t, i))));
-        let next: Vec<f32> = (0..t.obs_dim).map(|j| from[j] + p[1 + j]).collect();
-        (next, Some(p[0]))
+    let (od, ad, w) = (t.obs_dim, t.act_dim, 1 + t.obs_dim);
+    let predict = |from: &[f32], a: &[f32], rows: &[usize]| {
+        let x: Vec<f32> = rows
+            .iter()
+            .enumerate()
+            .flat_map(|(k, &i)| input(&from[k * od..(k + 1) * od], &a[k * ad..(k + 1) * ad], hist.then_some((t, i))))
+            .collect();
+        let p = elite_mean(model, &x);
+        let next: Vec<f32> = (0..rows.len() * od).map(|e| from[e] + p[(e / od) * w + 1 + e % od]).collect();
+        (next, Some((0..rows.len()).map(|k| p[k * w]).collect::<Vec<f32>>()))
     };
     check_with(predict, None::<fn(&[f32]) -> Vec<f32>>, direction, t, sims, rows, horizon, seed)
 }
@@ -119,11 +125,14 @@ pub fn check_bmil(
             model.obs_dim, model.act_dim, t.obs_dim, t.act_dim
         )));
     }
-    let predict = |from: &[f32], a: &[f32], _: usize| {
-        let (d, _) = model.obs_net.predict(&[from, a].concat(), 1);
-        ((0..t.obs_dim).map(|j| from[j] + d[j]).collect::<Vec<f32>>(), None)
+    let (od, ad) = (t.obs_dim, t.act_dim);
+    let predict = |from: &[f32], a: &[f32], rows: &[usize]| {
+        let x: Vec<f32> =
+            (0..rows.len()).flat_map(|k| [&from[k * od..(k + 1) * od], &a[k * ad..(k + 1) * ad]].concat()).collect();
+        let (d, _) = model.obs_net.predict(&x, rows.len());
+        ((0..rows.len() * od).map(|e| from[e] + d[e]).collect::<Vec<f32>>(), None)
     };
-    let act = |from: &[f32]| model.act_net.predict(from, 1).0;
+    let act = |from: &[f32]| model.act_net.predict(from, from.len() / od).0;
     check_with(predict, Some(act), Direction::Reverse, t, sims, rows, horizon, seed)
 }
 
@@ -146,11 +155,13 @@ pub fn check_saved(
     Ok((direction, check(&model, direction, t, sims, rows, horizon, seed)?))
 }
 
-/// The checks of one model, given as `predict(from, a, row) → (other state, reward)` and, for
-/// a model with its own action proposal, `act(from) → mean action`.
+/// The checks of one model, given as `predict(from, a, rows) → (other states, rewards)` over a
+/// batch (`from` and `a` hold one row per entry of `rows`, the dataset row each input is for)
+/// and, for a model with its own action proposal, `act(from) → mean actions`. Each step is one
+/// batch over the sampled rows: one row at a time, a smoke cell's two 4×400 checks took 17–20 s.
 #[allow(clippy::too_many_arguments)]
 fn check_with(
-    predict: impl Fn(&[f32], &[f32], usize) -> (Vec<f32>, Option<f32>),
+    predict: impl Fn(&[f32], &[f32], &[usize]) -> (Vec<f32>, Option<Vec<f32>>),
     act: Option<impl Fn(&[f32]) -> Vec<f32>>,
     direction: Direction,
     t: &Transitions,
@@ -178,20 +189,29 @@ fn check_with(
         let mut has_reward = false;
         let mut multi = vec![(0.0f64, 0usize); horizon];
         let has_state = t.qpos.is_some() && t.qvel.is_some();
-        for &i in &pick {
+        let (od, ad) = (t.obs_dim, t.act_dim);
+        let from_of = |i: usize| match direction {
+            Direction::Forward => t.obs(i),
+            Direction::Reverse => t.next_obs(i),
+        };
+        let froms: Vec<f32> = pick.iter().flat_map(|&i| from_of(i).to_vec()).collect();
+        let actions: Vec<f32> = pick.iter().flat_map(|&i| t.action(i).to_vec()).collect();
+        let (preds, rewards) = predict(&froms, &actions, &pick);
+        let proposed = act.as_ref().map(|f| f(&froms));
+        for (k, &i) in pick.iter().enumerate() {
             let (s, s2, a) = (t.obs(i), t.next_obs(i), t.action(i));
-            let (from, to) = match direction {
-                Direction::Forward => (s, s2),
-                Direction::Reverse => (s2, s),
+            let to = match direction {
+                Direction::Forward => s2,
+                Direction::Reverse => s,
             };
-            let (pred, r) = predict(from, a, i);
-            one += mse(&pred, to);
-            if let Some(r) = r {
-                rew += ((r - t.rewards[i]) as f64).powi(2);
+            let pred = &preds[k * od..(k + 1) * od];
+            one += mse(pred, to);
+            if let Some(r) = &rewards {
+                rew += ((r[k] - t.rewards[i]) as f64).powi(2);
                 has_reward = true;
             }
-            if let Some(act) = &act {
-                acts += mse(&act(from), a);
+            if let Some(p) = &proposed {
+                acts += mse(&p[k * ad..(k + 1) * ad], a);
             }
             if has_state {
                 let x0 = t.qpos.as_ref().expect("qpos").data[i * nq];
@@ -203,38 +223,60 @@ fn check_with(
                 };
                 match direction {
                     Direction::Reverse => {
-                        rs += mse(&sim_next(&pred)?, s2);
+                        rs += mse(&sim_next(pred)?, s2);
                         rs_true += mse(&sim_next(s)?, s2);
                     }
                     Direction::Forward => {
                         let truth = sim_next(s)?;
-                        rs += mse(&pred, &truth);
+                        rs += mse(pred, &truth);
                         rs_true += mse(&truth, s2);
                     }
                 }
             }
-            // Chain the model over h dataset steps inside the episode.
-            let mut cur = from.to_vec();
-            for (h, slot) in multi.iter_mut().enumerate() {
-                let j = match direction {
-                    Direction::Forward => i + h,
-                    Direction::Reverse => match i.checked_sub(h) {
-                        Some(j) => j,
-                        None => break,
-                    },
-                };
-                if j >= t.len()
-                    || t.episode[j] != t.episode[i]
-                    || (h > 0 && direction == Direction::Forward && t.terminals[j - 1])
-                {
-                    break;
+        }
+        // Chain the model over h dataset steps inside each row's episode: the rows (dataset
+        // indices) each chain visits, fixed by the data alone, then one batch per step over the
+        // chains still going; each step's error sums in the rows' order, as one row at a time did.
+        let chains: Vec<Vec<usize>> = pick
+            .iter()
+            .map(|&i| {
+                let mut js = Vec::new();
+                for h in 0..horizon {
+                    let j = match direction {
+                        Direction::Forward => i + h,
+                        Direction::Reverse => match i.checked_sub(h) {
+                            Some(j) => j,
+                            None => break,
+                        },
+                    };
+                    if j >= t.len()
+                        || t.episode[j] != t.episode[i]
+                        || (h > 0 && direction == Direction::Forward && t.terminals[j - 1])
+                    {
+                        break;
+                    }
+                    js.push(j);
                 }
-                cur = predict(&cur, t.action(j), j).0;
+                js
+            })
+            .collect();
+        let mut cur: Vec<Vec<f32>> = pick.iter().map(|&i| from_of(i).to_vec()).collect();
+        for (h, slot) in multi.iter_mut().enumerate() {
+            let live: Vec<usize> = (0..pick.len()).filter(|&k| chains[k].len() > h).collect();
+            if live.is_empty() {
+                break;
+            }
+            let rows: Vec<usize> = live.iter().map(|&k| chains[k][h]).collect();
+            let x: Vec<f32> = live.iter().flat_map(|&k| cur[k].clone()).collect();
+            let a: Vec<f32> = rows.iter().flat_map(|&j| t.action(j).to_vec()).collect();
+            let next = predict(&x, &a, &rows).0;
+            for (n, (&k, &j)) in live.iter().zip(&rows).enumerate() {
                 let truth = match direction {
                     Direction::Forward => t.next_obs(j),
                     Direction::Reverse => t.obs(j),
                 };
-                slot.0 += mse(&cur, truth);
+                cur[k] = next[n * od..(n + 1) * od].to_vec();
+                slot.0 += mse(&cur[k], truth);
                 slot.1 += 1;
             }
         }
