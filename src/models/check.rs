@@ -260,16 +260,21 @@ fn check_with(
                 js
             })
             .collect();
-        let mut cur: Vec<Vec<f32>> = pick.iter().map(|&i| from_of(i).to_vec()).collect();
+        let mut cur: Vec<Vec<f32>> = froms.chunks(od).map(<[f32]>::to_vec).collect();
         for (h, slot) in multi.iter_mut().enumerate() {
             let live: Vec<usize> = (0..pick.len()).filter(|&k| chains[k].len() > h).collect();
             if live.is_empty() {
                 break;
             }
             let rows: Vec<usize> = live.iter().map(|&k| chains[k][h]).collect();
-            let x: Vec<f32> = live.iter().flat_map(|&k| cur[k].clone()).collect();
-            let a: Vec<f32> = rows.iter().flat_map(|&j| t.action(j).to_vec()).collect();
-            let next = predict(&x, &a, &rows).0;
+            // The first step of every chain is the one-step prediction above (row i from i).
+            let next = if h == 0 && rows == pick {
+                preds.clone()
+            } else {
+                let x: Vec<f32> = live.iter().flat_map(|&k| cur[k].clone()).collect();
+                let a: Vec<f32> = rows.iter().flat_map(|&j| t.action(j).to_vec()).collect();
+                predict(&x, &a, &rows).0
+            };
             for (n, (&k, &j)) in live.iter().zip(&rows).enumerate() {
                 let truth = match direction {
                     Direction::Forward => t.next_obs(j),
