@@ -69,7 +69,7 @@ fn cabi_bmil_and_dara_run_from_data_to_score() {
     let c = manifest(&t, "fit-rollout-policy-forward-s200b256/manifest.json")["config"]["cvae"].clone();
     let mix = format!("{}/mix/data.parquet", cell.display());
     let out_dir = format!("{}/fit-rollout-policy-forward-s200b256", cell.display());
-    let (steps, batch) = (c["steps"].to_string(), c["batch"].to_string());
+    let (steps, batch, hidden) = (c["steps"].to_string(), c["batch"].to_string(), c["hidden"].to_string());
     let same = t.ok(&[
         "fit-rollout-policy",
         "--direction",
@@ -79,6 +79,8 @@ fn cabi_bmil_and_dara_run_from_data_to_score() {
         &steps,
         "--batch",
         &batch,
+        "--hidden",
+        &hidden,
         "--data",
         &mix,
         "--out",

@@ -296,7 +296,7 @@ fn fidelity_presets_are_config_layers_with_their_own_identity() {
     let hm = status(&["--env", "hopper-medium", "--method", "romi", "--fidelity", "cdg"]);
     assert!(line(&hm, "mix").contains("convert-target") && !hm.contains("-first"), "{hm}");
     // CABI's learner is OfflineRL's BCQ under cdg: status names what it changes.
-    let cabi = status(&["--env", "hopper-medium", "--method", "cabi", "--fidelity", "cdg"]);
+    let cabi = status(&["--env", "hopper-medium", "--method", "cabi", "--fidelity", "cdg", "--profile", "local"]);
     for want in [
         "cabi+cdg/",
         "learner.bcq.batch = 256 (paper-text: 100)",
@@ -306,6 +306,9 @@ fn fidelity_presets_are_config_layers_with_their_own_identity() {
     ] {
         assert!(cabi.contains(want), "missing {want:?} in\n{cabi}");
     }
+    // The smoke profile pins its narrow learners over the preset: the batch is CDG's, the widths smoke's.
+    let smoke = status(&["--env", "hopper-medium", "--method", "cabi", "--fidelity", "cdg"]);
+    assert!(smoke.contains("learner.bcq.batch = 256") && !smoke.contains("actor_hidden"), "{smoke}");
     // CDG's real-data ratio 0.7 is paper-text's CABI setting already (30 of every 100 rows).
     assert!(!cabi.contains("train.imagined_per_batch = "), "{cabi}");
     let e = t.fails(&["status", "--config-dir", cfg.to_str().unwrap(), "--fidelity", "cgd"]);
@@ -323,6 +326,31 @@ fn fidelity_presets_are_config_layers_with_their_own_identity() {
             std::fs::copy(f.path(), copy.join(dir).join(f.file_name())).unwrap();
         }
     }
+    // A profile's `[pin]` keys win over the preset (CDG's CABI φ 0.001), and `--set` over them;
+    // a pin cannot add a method's section either, and a non-table pin is refused.
+    let smoke = std::fs::read_to_string(copy.join("profiles/smoke.toml")).unwrap();
+    let unpinned = &smoke[..smoke.find("\n[pin.").unwrap_or(smoke.len())];
+    std::fs::write(copy.join("profiles/pinned.toml"), format!("{unpinned}\n[pin.learner.bcq]\nphi = 0.2\n")).unwrap();
+    let phi = |method: &str, sets: Vec<String>| {
+        let req = ConfigRequest {
+            dir: copy.clone(),
+            env: "hopper-medium".into(),
+            profile: "pinned".into(),
+            method: method.into(),
+            seed: 0,
+            overrides: sets,
+            fidelity: Some("cdg".into()),
+        };
+        resolve(&req).map(|c| c.0.bcq_config().phi)
+    };
+    assert_eq!(phi("cabi", vec![]).unwrap(), 0.2);
+    assert_eq!(phi("cabi", vec!["learner.bcq.phi=0.3".into()]).unwrap(), 0.3);
+    std::fs::write(copy.join("profiles/pinned.toml"), format!("{unpinned}\n[pin.cabi]\ntop_k = 0.3\n")).unwrap();
+    let e = phi("romi", vec![]).unwrap_err().to_string();
+    assert!(e.contains("pinned.toml [pin]") && e.contains("has no `[cabi]` section"), "{e}");
+    std::fs::write(copy.join("profiles/pinned.toml"), format!("pin = 3\n{unpinned}")).unwrap();
+    let e = phi("romi", vec![]).unwrap_err().to_string();
+    assert!(e.contains("pinned.toml") && e.contains("`pin`: expected a table"), "{e}");
     std::fs::write(copy.join("fidelity/typo.toml"), "[method.cary.imagine]\nstarts = \"target-full\"\n").unwrap();
     let e = t.fails(&["status", "--config-dir", copy.to_str().unwrap(), "--fidelity", "typo"]);
     assert!(e.contains("typo.toml") && e.contains("`[method.cary]`: no such method"), "{e}");
@@ -448,11 +476,11 @@ fn every_numeric_flag_of_every_subcommand_refuses_nonsense_by_name() {
 /// `--set learner.bcq.*` reaches the learner.
 #[test]
 fn bcq_hyperparameters_are_config() {
-    let cfg = |method: &str, fidelity: &str, overrides: Vec<String>| {
+    let cfg_at = |profile: &str, method: &str, fidelity: &str, overrides: Vec<String>| {
         resolve(&ConfigRequest {
             dir: root().join("pipelines"),
             env: "hopper-medium".into(),
-            profile: "smoke".into(),
+            profile: profile.into(),
             method: method.into(),
             seed: 0,
             overrides,
@@ -462,6 +490,7 @@ fn bcq_hyperparameters_are_config() {
         .0
         .bcq_config()
     };
+    let cfg = |method: &str, fidelity: &str, overrides: Vec<String>| cfg_at("local", method, fidelity, overrides);
     let d = cari::agents::bcq::BcqConfig::default();
     let romi = cfg("romi", "paper-text", vec![]);
     assert_eq!(romi, cari::agents::bcq::BcqConfig { weighted_real: true, ..d.clone() });
@@ -505,4 +534,13 @@ fn bcq_hyperparameters_are_config() {
         .collect();
     assert!(shapes.iter().any(|(_, s)| s == &[400, 400]), "{shapes:?}");
     assert!(!shapes.iter().any(|(_, s)| s.contains(&300)), "sfujim's 300 is gone: {shapes:?}");
+    // The smoke profile narrows every network, the VAE included, and decodes fewer actions.
+    let smoke = cfg_at("smoke", "romi", "paper-text", vec![]);
+    assert_eq!((smoke.vae_hidden, smoke.act_samples, smoke.target_samples), (Some(64), 10, 2));
+    let agent = cari::agents::bcq::Bcq::new(smoke, 11, 3, 0);
+    assert_eq!(agent.vae.cfg.hidden, 64);
+    let mut t = std::collections::BTreeMap::new();
+    agent.put(&mut t);
+    let wide: Vec<_> = t.iter().filter(|(k, v)| !k.starts_with("adam.") && v.shape.iter().any(|d| *d > 64)).collect();
+    assert!(wide.is_empty(), "every layer at most 64 wide: {:?}", wide.iter().map(|w| w.0).collect::<Vec<_>>());
 }

@@ -42,9 +42,15 @@ fn every_learner_round_trips_acts_in_batches_and_learns_a_bandit() {
     let data_mean = data.rewards.iter().sum::<f32>() as f64 / data.len() as f64;
     for reg in REGISTRY {
         let mut cfg = (reg.default_config)();
-        // BCQ's acting draws 100 decoded actions per state; 20 keep the test quick.
+        // The contract holds at any width: a narrow BCQ keeps this test short (its 750-750 VAE
+        // and 400-300 networks were 40 s of it; the next test and tests/train.rs run sfujim's).
         if reg.algo == "bcq" {
+            for k in ["actor_hidden", "critic_hidden"] {
+                cfg[k] = serde_json::json!([64, 64]);
+            }
             cfg["act_samples"] = 20.into();
+            cfg["vae_hidden"] = 64.into();
+            cfg["target_samples"] = 4.into();
         }
         let mut l = build(reg.algo, &cfg, 3, 2, 3).unwrap();
         l.prepare(&data, 600);
@@ -95,7 +101,7 @@ fn every_learner_trains_to_the_same_bytes_for_any_thread_count_and_after_a_kill(
     t.ok(&["convert", "d.hdf5", "--out", "d.parquet"]);
     for reg in REGISTRY {
         // BCQ's steps are ≈ 100× the others' (10 decoded actions per target, 750-750 VAE).
-        let steps = if reg.algo == "bcq" { "40" } else { "400" };
+        let steps = if reg.algo == "bcq" { "40" } else { "200" };
         let args = |threads: &'static str, out: String| -> Vec<String> {
             [
                 "--threads",

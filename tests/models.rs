@@ -100,6 +100,9 @@ fn killed_fit_resumes_to_the_same_model() {
             "12",
             "--checkpoint-every-s",
             "0",
+            // Resuming does not depend on the width; 200-wide members made this 45 s.
+            "--hidden",
+            "64",
         ]
     };
     t.ok(&args("a"));

@@ -243,6 +243,7 @@ fn methods_plan_their_own_stages() {
     }
     commands[3].extend(["--data".into(), p("mix/data.parquet"), "--out".into(), p("fit-rollout-policy-reverse")]);
     commands[3].extend(["--steps".into(), s(&cvae["steps"]), "--batch".into(), s(&cvae["batch"])]);
+    commands[3].extend(["--hidden".into(), s(&cvae["hidden"])]);
     commands[4].extend(["--model".into(), p("fit-model-reverse-plain"), "--policy".into()]);
     commands[4].extend([p("fit-rollout-policy-reverse"), "--out".into(), p("romi/imagine")]);
     commands[4].extend(["--horizon".into(), s(&im["horizon"]), "--rows".into(), s(&im["target_rows"])]);
@@ -253,14 +254,23 @@ fn methods_plan_their_own_stages() {
     commands[6].extend(["--eval-every".into(), s(&budget["eval_every"])]);
     commands[6].extend(["--eval-episodes".into(), s(&budget["eval_episodes"])]);
     commands[6].extend(["--imagined-per-batch".into(), s(&bcq["bcq"]["imagined_per_batch"]), "--weighted-real".into()]);
-    for c in &commands {
+    // The profile's learner widths (smoke narrows them), as a `--learner-config` file gives them.
+    let own: String = ["target_samples", "act_samples", "actor_hidden", "critic_hidden", "vae_hidden"]
+        .iter()
+        .filter_map(|k| bcq["bcq"].get(*k).map(|v| format!("{k} = {v}\n")))
+        .collect();
+    std::fs::write(t.path("bcq-own.toml"), format!("[learner.bcq]\n{own}")).unwrap();
+    let mut own_train = commands[6].clone();
+    own_train.extend(["--learner-config".into(), t.path("bcq-own.toml").to_string_lossy().into_owned()]);
+    for c in commands[..6].iter().chain([&own_train]) {
         let out = run(c);
         assert!(out.contains("up to date (same inputs, config and seed), nothing to do"), "{c:?}: {out}");
     }
     // `train --learner-config`: the cell's own values, as [learner.bcq] tables or bare fields,
     // are the cell's train; a misspelt field is refused naming the file, and nothing runs.
-    std::fs::write(t.path("bcq-tables.toml"), "[learner.bcq]\nphi = 0.05\n\n[learner.iql]\nexpectile = 0.9\n").unwrap();
-    std::fs::write(t.path("bcq-bare.toml"), "lambda = 0.75\ntarget_samples = 10\n").unwrap();
+    let tables = format!("[learner.bcq]\nphi = 0.05\n{own}\n[learner.iql]\nexpectile = 0.9\n");
+    std::fs::write(t.path("bcq-tables.toml"), tables).unwrap();
+    std::fs::write(t.path("bcq-bare.toml"), format!("lambda = 0.75\n{own}")).unwrap();
     std::fs::write(t.path("bcq-bad.toml"), "[learner.bcq]\nphii = 0.1\n").unwrap();
     for f in ["bcq-tables.toml", "bcq-bare.toml"] {
         let mut c = commands[6].clone();

@@ -64,6 +64,10 @@ pub struct BcqConfig {
     /// The critics' hidden widths, where they are not sfujim's 400-300.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub critic_hidden: Option<Vec<usize>>,
+    /// The VAE's hidden width (both layers of encoder and decoder), where it is not sfujim's
+    /// 750: the smoke profile shrinks it so a test's BCQ steps take milliseconds.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub vae_hidden: Option<usize>,
     /// The KL term's weight in the VAE loss (both terms element means), where it is not
     /// sfujim's 0.5.
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -91,6 +95,7 @@ impl Default for BcqConfig {
             vae_lr: None,
             actor_hidden: None,
             critic_hidden: None,
+            vae_hidden: None,
             vae_kl_weight: None,
         }
     }
@@ -149,6 +154,7 @@ impl Bcq {
             lr: cfg.vae_lr.unwrap_or(cfg.lr),
             batch: cfg.batch,
             kl_weight: cfg.vae_kl_weight.unwrap_or(d.kl_weight),
+            hidden: cfg.vae_hidden.unwrap_or(d.hidden),
             ..d
         };
         let vae = Cvae::new(vae_cfg, obs_dim, act_dim, seed ^ 0xB0C0);

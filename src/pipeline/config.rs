@@ -396,6 +396,9 @@ pub struct BcqParams {
     /// The critics' hidden widths (default 400-300).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub critic_hidden: Option<Vec<usize>>,
+    /// The VAE's hidden width, both layers of encoder and decoder (default 750).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub vae_hidden: Option<usize>,
     /// Weight of the KL term against the reconstruction, both element means (default 0.5).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub vae_kl_weight: Option<f32>,
@@ -422,6 +425,7 @@ impl BcqParams {
             vae_lr: p.vae_lr,
             actor_hidden: p.actor_hidden,
             critic_hidden: p.critic_hidden,
+            vae_hidden: p.vae_hidden,
             vae_kl_weight: p.vae_kl_weight,
         }
     }
@@ -444,6 +448,7 @@ impl Default for BcqParams {
             vae_lr: d.vae_lr,
             actor_hidden: d.actor_hidden,
             critic_hidden: d.critic_hidden,
+            vae_hidden: d.vae_hidden,
             vae_kl_weight: d.vae_kl_weight,
         }
     }
@@ -582,6 +587,10 @@ pub struct BudgetConfig {
     pub model_max_rows: usize,
     /// Gradient steps of the CVAE rollout policy (ROMI: 5e5).
     pub rollout_policy_steps: usize,
+    /// The CVAE rollout policy's hidden width, where it is not ROMI's 750: the smoke profile
+    /// narrows it, since a test checks that the stage runs, not what it learns.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub rollout_policy_hidden: Option<usize>,
     /// Gradient steps of each DARA domain classifier.
     #[serde(default = "classifier_steps")]
     pub classifier_steps: usize,
@@ -810,6 +819,7 @@ impl PipelineConfig {
         (kind == RolloutPolicyKind::Cvae).then(|| crate::models::cvae::CvaeConfig {
             steps: rp.steps.unwrap_or(self.budget.rollout_policy_steps),
             batch: rp.batch.unwrap_or(d.batch),
+            hidden: self.budget.rollout_policy_hidden.unwrap_or(d.hidden),
             ..d
         })
     }
@@ -1036,6 +1046,7 @@ pub const FIELD_RANGES: &[(&str, Range)] = &[
     ("budget.model_epochs", count()),
     ("budget.model_max_rows", Range::ZeroOrInt { min: MIN_ROWS, max: MAX_COUNT }),
     ("budget.rollout_policy_steps", count()),
+    ("budget.rollout_policy_hidden", Range::Int { min: 1, max: 65_536 }),
     ("budget.classifier_steps", count()),
     ("budget.imagine_rows", count()),
     ("budget.train_steps", count()),
@@ -1053,6 +1064,7 @@ pub const FIELD_RANGES: &[(&str, Range)] = &[
     ("learner.bcq.vae_lr", rate()),
     ("learner.bcq.actor_hidden", Range::IntList { min: 1, max: 65_536 }),
     ("learner.bcq.critic_hidden", Range::IntList { min: 1, max: 65_536 }),
+    ("learner.bcq.vae_hidden", Range::Int { min: 1, max: 65_536 }),
     ("learner.bcq.vae_kl_weight", weight()),
     ("learner.td3bc.alpha", weight()),
     ("learner.td3bc.gamma", fraction()),
@@ -1300,7 +1312,7 @@ fn no_such(file: &Path, what: &str) -> Error {
 
 /// Merges and checks the config; returns it with the merged table (for saving). Order:
 /// base < env < profile < method < fidelity preset (its common keys, then its
-/// `[method.<method>]` table) < `--seed` < `--set`.
+/// `[method.<method>]` table) < the profile's `[pin]` table < `--seed` < `--set`.
 pub fn resolve(req: &ConfigRequest) -> Result<(PipelineConfig, toml::Table)> {
     let mut t = toml::Table::new();
     let env_file = req.dir.join("envs").join(format!("{}.toml", req.env));
@@ -1323,8 +1335,24 @@ pub fn resolve(req: &ConfigRequest) -> Result<(PipelineConfig, toml::Table)> {
     if base.is_file() {
         merge_from(&mut t, read_toml(&base)?, &base.display().to_string(), "", &mut origins);
     }
+    let mut pin = toml::Table::new();
     for f in [&env_file, &prof_file, &method_file] {
-        merge_from(&mut t, read_toml(f)?, &f.display().to_string(), "", &mut origins);
+        let mut layer = read_toml(f)?;
+        if f == &prof_file {
+            match layer.remove("pin") {
+                None => {}
+                Some(toml::Value::Table(p)) => pin = p,
+                Some(_) => {
+                    return Err(Error::Config {
+                        file: f.clone(),
+                        msg: "`pin`: expected a table `[pin.<section>]` of keys the profile sets over the \
+                              method and fidelity layers"
+                            .into(),
+                    });
+                }
+            }
+        }
+        merge_from(&mut t, layer, &f.display().to_string(), "", &mut origins);
         last = f.clone();
     }
     // A method is what its file's sections make it; later layers tune them, never add one.
@@ -1378,6 +1406,12 @@ pub fn resolve(req: &ConfigRequest) -> Result<(PipelineConfig, toml::Table)> {
         }
     } else if req.fidelity.is_some() {
         return Err(no_such(&fid_file, "fidelity preset"));
+    }
+    // A profile's `[pin]` keys win over the method and the preset (the smoke profile's narrow
+    // learners, which CDG's CABI settings would otherwise widen again); `--set` still wins.
+    if !pin.is_empty() {
+        merge_from(&mut t, pin, &format!("{} [pin]", prof_file.display()), "", &mut origins);
+        last = prof_file.clone();
     }
     let seed_value = i64::try_from(req.seed).map_err(|_| Error::Config {
         file: "--seed".into(),

@@ -237,6 +237,9 @@ pub struct FitPolicyArgs {
     /// Batch size.
     #[arg(value_parser = count, allow_hyphen_values = true, long, default_value_t = 100)]
     pub batch: usize,
+    /// Hidden width of encoder and decoder (ROMI: 750; a cell's `budget.rollout_policy_hidden`).
+    #[arg(value_parser = count, allow_hyphen_values = true, long, default_value_t = 750)]
+    pub hidden: usize,
     /// Name the stage as a method with its own CVAE budget does (CABI:
     /// `fit-rollout-policy-<direction>-s<steps>b<batch>`), so a fit into that cell's stage dir is
     /// the cell's stage; without it the name is the shared `fit-rollout-policy-<direction>`.

@@ -454,7 +454,8 @@ fn fit_bmil(a: FitBmilArgs) -> Result<()> {
 }
 
 fn fit_rollout_policy(a: FitPolicyArgs) -> Result<()> {
-    let cvae = cari::models::cvae::CvaeConfig { steps: a.steps, batch: a.batch, ..Default::default() };
+    let cvae =
+        cari::models::cvae::CvaeConfig { steps: a.steps, batch: a.batch, hidden: a.hidden, ..Default::default() };
     let name = graph::rollout_policy_stage_name(a.direction, &cvae, a.own_budget);
     let spec = RolloutPolicySpec { direction: a.direction, cvae };
     let task = Task::FitRolloutPolicy(Fit { config: spec, checkpoint_s: a.checkpoint_every_s });
