@@ -2,7 +2,7 @@
 //! imagination + BCQ), BMIL (backward traces + BC with the trace schedule) and DARA (corrected
 //! source rewards + BCQ); outputs read back with Python polars.
 
-mod common;
+use crate::common;
 use common::{TestEnv, root};
 
 fn run(t: &TestEnv, method: &str) -> String {

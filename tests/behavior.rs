@@ -3,7 +3,7 @@
 //! and thread counts and carry the policy's log-probabilities; a pipeline cell generates its
 //! level from the run found under `data.behavior_dir`.
 
-mod common;
+use crate::common;
 use common::{TestEnv, root};
 
 fn train_args<'a>(threads: &'a str, steps: &'a str, dir: &'a str) -> Vec<&'a str> {

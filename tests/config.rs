@@ -3,7 +3,7 @@
 //! is tried with 0, −1, a huge value, NaN/±inf and a wrong type, against the real binary. A
 //! refused value exits 2 with a message naming the field or flag, and leaves no file behind.
 
-mod common;
+use crate::common;
 use cari::pipeline::config::{ConfigRequest, field_range, leaves, resolve};
 use common::{TestEnv, bin, root};
 use std::collections::BTreeMap;

@@ -1,7 +1,7 @@
 //! `cari convert` / `mix` / `inspect` on HDF5 files written by h5py in every input layout,
 //! read back with Python polars.
 
-mod common;
+use crate::common;
 use common::{TestEnv, listing};
 
 fn convert_layout(layout: &str, extra: &[&str]) -> (TestEnv, String) {

@@ -1,7 +1,7 @@
 //! The simulator against gymnasium 1.4.0 (bit-exact), evaluation, generation determinism and
 //! bad input to the env commands.
 
-mod common;
+use crate::common;
 use common::TestEnv;
 
 fn xcheck(env: &str, mass: Option<&str>) {

@@ -2,7 +2,7 @@
 //! the termination function, do not depend on the thread count, and D_total reads in Polars
 //! with a `source` column. Plus the smoke pipeline for each model-based method.
 
-mod common;
+use crate::common;
 use common::{TestEnv, root};
 
 fn setup(t: &TestEnv) {

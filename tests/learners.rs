@@ -3,7 +3,7 @@
 //! at a time, it learns a contextual bandit, and through the real binary `cari train --algo`
 //! gives the same bytes for 1 and 2 threads and after a SIGKILL and resume as uninterrupted.
 
-mod common;
+use crate::common;
 use cari::agents::Batch;
 use cari::agents::learner::{REGISTRY, build, load_agent, save_agent};
 use cari::data::Transitions;

@@ -2,7 +2,7 @@
 //! target variance), are bit-identical for 1 and 2 threads, cache like stages, load from
 //! Python, and `predict` writes a table Polars reads.
 
-mod common;
+use crate::common;
 use common::TestEnv;
 
 fn data(t: &TestEnv) {

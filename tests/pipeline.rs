@@ -2,7 +2,7 @@
 //! change reruns exactly the dependent stages and `cari status` says why, `--force`, and bad
 //! configs.
 
-mod common;
+use crate::common;
 use common::{TestEnv, root};
 
 fn cell(extra: &[&str]) -> Vec<String> {

@@ -5,7 +5,7 @@
 //! `scancel`, the grid resubmitted, and the cancelled cell resumes from its checkpoint and ends
 //! with the same bytes. Skipped, saying why, only where the daemons cannot start.
 
-mod common;
+use crate::common;
 use common::{TestEnv, root};
 use std::path::{Path, PathBuf};
 use std::process::Command;

@@ -2,7 +2,7 @@
 //! costs nothing), `cari report` writes Table 1 (read back with polars), the plots (real PNG
 //! and SVG files) and the horizon ablation from cells tagged `h<N>`.
 
-mod common;
+use crate::common;
 use common::{TestEnv, root};
 
 #[test]

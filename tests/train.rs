@@ -1,7 +1,7 @@
 //! `cari train --algo bcq`: the learning curve and scores are identical for 1 and 2 threads,
 //! a rerun is cached, and the saved agent evaluates to the curve's last point.
 
-mod common;
+use crate::common;
 use common::TestEnv;
 
 #[test]
