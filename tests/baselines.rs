@@ -55,11 +55,11 @@ fn cabi_bmil_and_dara_run_from_data_to_score() {
     let t = TestEnv::new();
     let cell = t.path("data/runs/hopper-medium/smoke/seed0");
 
-    // CABI: both directions' 4x400 models and CVAEs; the double check keeps 20% per step; done = 0.
+    // CABI: both directions' models (4x400; smoke pins 4x64) and CVAEs; the double check keeps 20% per step; done = 0.
     let out = run(&t, "cabi");
     for s in [
-        "fit-model-forward-plain-w400",
-        "fit-model-reverse-plain-w400",
+        "fit-model-forward-plain-w64",
+        "fit-model-reverse-plain-w64",
         "fit-rollout-policy-forward-s200b256",
         "fit-rollout-policy-reverse-s200b256",
     ] {

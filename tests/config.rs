@@ -206,7 +206,7 @@ fn config_rules_across_fields_name_both() {
     a.extend(["model.members=5", "--set", "model.elites=3"]);
     a[0] = "status";
     let out = t.ok(&a);
-    assert!(out.contains("fit-model-reverse-context-m5e3"), "{out}");
+    assert!(out.contains("fit-model-reverse-context-w64-m5e3"), "{out}");
     // A seed past what TOML holds is refused by name, not wrapped to a negative number.
     let err = t.fails(&["pipeline", "--config-dir", cfg.to_str().unwrap(), "--seed", "18446744073709551615"]);
     assert!(err.contains("--seed") && err.contains("`seed`"), "{err}");
@@ -250,7 +250,7 @@ fn several_source_dynamics_are_checked_before_anything_runs() {
         "generate-source-torso_mass_x1.5",
         "convert-source-torso_mass_x3",
         "mix@src-torso_mass_x1.5-torso_mass_x3",
-        "fit-model-reverse-context@src-torso_mass_x1.5-torso_mass_x3",
+        "fit-model-reverse-context-w64@src-torso_mass_x1.5-torso_mass_x3",
     ] {
         assert!(out.contains(stage), "{stage}: {out}");
     }
@@ -283,7 +283,7 @@ fn fidelity_presets_are_config_layers_with_their_own_identity() {
         assert!(me.contains(want), "missing {want:?} in\n{me}");
     }
     assert!(line(&me, "mix-first").contains("convert-target, convert-source"), "{me}");
-    assert!(line(&me, "fit-model-reverse-context-first").contains("mix-first"), "{me}");
+    assert!(line(&me, "fit-model-reverse-context-w64-first").contains("mix-first"), "{me}");
     assert!(line(&me, "imagine").contains("after convert-target,"), "rollouts start from the target set:\n{me}");
     assert!(line(&me, "train").contains("convert-target"), "{me}");
     // cdg is the default preset.
@@ -327,11 +327,12 @@ fn fidelity_presets_are_config_layers_with_their_own_identity() {
         }
     }
     // A profile's `[pin]` keys win over the preset (CDG's CABI φ 0.001), and `--set` over them;
-    // a pin cannot add a method's section either, and a non-table pin is refused.
+    // a pinned method section applies only to the methods that have it, and a non-table pin
+    // is refused.
     let smoke = std::fs::read_to_string(copy.join("profiles/smoke.toml")).unwrap();
     let unpinned = &smoke[..smoke.find("\n[pin.").unwrap_or(smoke.len())];
     std::fs::write(copy.join("profiles/pinned.toml"), format!("{unpinned}\n[pin.learner.bcq]\nphi = 0.2\n")).unwrap();
-    let phi = |method: &str, sets: Vec<String>| {
+    let resolved = |method: &str, sets: Vec<String>| {
         let req = ConfigRequest {
             dir: copy.clone(),
             env: "hopper-medium".into(),
@@ -341,15 +342,15 @@ fn fidelity_presets_are_config_layers_with_their_own_identity() {
             overrides: sets,
             fidelity: Some("cdg".into()),
         };
-        resolve(&req).map(|c| c.0.bcq_config().phi)
+        resolve(&req).map(|c| c.0)
     };
-    assert_eq!(phi("cabi", vec![]).unwrap(), 0.2);
-    assert_eq!(phi("cabi", vec!["learner.bcq.phi=0.3".into()]).unwrap(), 0.3);
+    assert_eq!(resolved("cabi", vec![]).unwrap().bcq_config().phi, 0.2);
+    assert_eq!(resolved("cabi", vec!["learner.bcq.phi=0.3".into()]).unwrap().bcq_config().phi, 0.3);
     std::fs::write(copy.join("profiles/pinned.toml"), format!("{unpinned}\n[pin.cabi]\ntop_k = 0.3\n")).unwrap();
-    let e = phi("romi", vec![]).unwrap_err().to_string();
-    assert!(e.contains("pinned.toml [pin]") && e.contains("has no `[cabi]` section"), "{e}");
+    assert_eq!(resolved("cabi", vec![]).unwrap().cabi.unwrap().top_k, 0.3);
+    assert!(resolved("romi", vec![]).unwrap().cabi.is_none(), "a pin gave ROMI a [cabi] section");
     std::fs::write(copy.join("profiles/pinned.toml"), format!("pin = 3\n{unpinned}")).unwrap();
-    let e = phi("romi", vec![]).unwrap_err().to_string();
+    let e = resolved("romi", vec![]).unwrap_err().to_string();
     assert!(e.contains("pinned.toml") && e.contains("`pin`: expected a table"), "{e}");
     std::fs::write(copy.join("fidelity/typo.toml"), "[method.cary.imagine]\nstarts = \"target-full\"\n").unwrap();
     let e = t.fails(&["status", "--config-dir", copy.to_str().unwrap(), "--fidelity", "typo"]);

@@ -42,8 +42,15 @@ fn every_learner_round_trips_acts_in_batches_and_learns_a_bandit() {
     let data_mean = data.rewards.iter().sum::<f32>() as f64 / data.len() as f64;
     for reg in REGISTRY {
         let mut cfg = (reg.default_config)();
-        // The contract holds at any width: a narrow BCQ keeps this test short (its 750-750 VAE
-        // and 400-300 networks were 40 s of it; the next test and tests/train.rs run sfujim's).
+        // The contract holds at any width: narrow networks keep this test short (BCQ's 750-750
+        // VAE and 400-300 networks were 40 s of it, the 256-256 learners' 600 steps 13 s each
+        // on a slow machine); the next test runs the papers' widths of all but BCQ, whose
+        // sfujim widths tests/train.rs runs. IQL keeps its 256: its advantage-weighted actor
+        // learns this bandit slowest, and at 128 it scored −0.096 against the −0.101 bar.
+        let narrowed = cfg.get("hidden").and_then(|h| h.as_array()).map(|h| h.len()).filter(|_| reg.algo != "iql");
+        if let Some(h) = narrowed {
+            cfg["hidden"] = serde_json::json!(vec![128; h]);
+        }
         if reg.algo == "bcq" {
             for k in ["actor_hidden", "critic_hidden"] {
                 cfg[k] = serde_json::json!([64, 64]);
@@ -99,9 +106,15 @@ fn every_learner_trains_to_the_same_bytes_for_any_thread_count_and_after_a_kill(
     let t = TestEnv::new();
     t.ok(&["generate", "--env", "hopper", "--rows", "3000", "--out", "d.hdf5"]);
     t.ok(&["convert", "d.hdf5", "--out", "d.parquet"]);
+    // BCQ narrow: its evaluation decodes 100 actions per state through the 750-750 VAE, ≈ 30 s
+    // of this test at sfujim's widths, whose thread independence tests/train.rs checks.
+    std::fs::write(
+        t.path("bcq-narrow.toml"),
+        "act_samples = 10\ntarget_samples = 2\nvae_hidden = 64\nactor_hidden = [64, 64]\ncritic_hidden = [64, 64]\n",
+    )
+    .unwrap();
     for reg in REGISTRY {
-        // BCQ's steps are ≈ 100× the others' (10 decoded actions per target, 750-750 VAE).
-        let steps = if reg.algo == "bcq" { "40" } else { "200" };
+        let narrow: &[&str] = if reg.algo == "bcq" { &["--learner-config", "bcq-narrow.toml"] } else { &[] };
         let args = |threads: &'static str, out: String| -> Vec<String> {
             [
                 "--threads",
@@ -114,15 +127,16 @@ fn every_learner_trains_to_the_same_bytes_for_any_thread_count_and_after_a_kill(
                 "--env",
                 "hopper",
                 "--steps",
-                steps,
+                "100",
                 "--eval-every",
-                if reg.algo == "bcq" { "20" } else { "100" },
+                "50",
                 "--eval-episodes",
                 "3",
                 "--out",
                 &out,
             ]
             .iter()
+            .chain(narrow)
             .map(|s| s.to_string())
             .collect()
         };

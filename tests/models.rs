@@ -190,6 +190,10 @@ fn rollout_policy_fits_and_loads_from_python() {
             "300",
             "--seed",
             "2",
+            // Fitting, Python loading and resuming do not depend on the width; ROMI's 750 made
+            // this test 50 s (it learns as well at 128: recon 0.29 -> 0.13 either way).
+            "--hidden",
+            "128",
         ];
         a.extend_from_slice(extra);
         a
@@ -207,10 +211,10 @@ w = load_file("p/policy.safetensors")
 print(w["enc1.weight"].shape, w["dec3.weight"].shape, w["mean.weight"].shape)
 "#,
     );
-    assert!(out.contains("(14, 750) (750, 3) (750, 6)"), "{out}");
+    assert!(out.contains("(14, 128) (128, 3) (128, 6)"), "{out}");
     // Killed after its first saved state, a rerun resumes there and ends with the same policy
     // and log, byte for byte, as the uninterrupted fit above.
-    let args = args("q", &["--checkpoint-every-s", "0.5"]);
+    let args = args("q", &["--checkpoint-every-s", "0.1"]);
     t.kill_after_first_save(&args, "q");
     let log = t.ok(&args);
     assert!(log.contains("resuming at step"), "{log}");

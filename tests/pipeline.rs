@@ -44,7 +44,7 @@ fn second_run_skips_everything_and_changes_rerun_what_depends_on_them() {
         "generate-source",
         "convert-source",
         "mix",
-        "fit-model-reverse-context",
+        "fit-model-reverse-context-w64",
         "fit-rollout-policy-reverse",
     ] {
         assert!(second.contains(&format!("{s}: up to date, skipped")), "{second}");
@@ -77,7 +77,7 @@ fn second_run_skips_everything_and_changes_rerun_what_depends_on_them() {
     );
     assert!(line("generate-target").ends_with("up to date"), "{s}");
     assert!(line("mix").contains("up to date; reruns if the output of convert-source changes"), "{s}");
-    assert!(line("fit-model-reverse-context").contains("reruns if the output of mix changes"), "{s}");
+    assert!(line("fit-model-reverse-context-w64").contains("reruns if the output of mix changes"), "{s}");
 
     let args2 = cell(&["--set", "source.dynamics.body_mass.torso=3.0"]);
     let third = t.ok(&args2.iter().map(String::as_str).collect::<Vec<_>>());
@@ -122,7 +122,7 @@ fn second_run_skips_everything_and_changes_rerun_what_depends_on_them() {
     // merge's D_total links the same file, so it was truncated too.
     assert!(healed.contains("mix: rebuilding because output `data.parquet` was truncated"), "{healed}");
     assert!(healed.contains("merge: rebuilding because output `data/source=real/"), "{healed}");
-    assert!(healed.contains("ran 2 of 11") && healed.contains("fit-model-reverse-context: up to date"), "{healed}");
+    assert!(healed.contains("ran 2 of 11") && healed.contains("fit-model-reverse-context-w64: up to date"), "{healed}");
     assert_eq!(std::fs::read(&mix_file).unwrap(), mix_bytes);
 
     let conv = dir.join("convert-source/data.parquet");
@@ -133,7 +133,7 @@ fn second_run_skips_everything_and_changes_rerun_what_depends_on_them() {
     assert!(healed.contains("mix: up to date"), "the rebuilt bytes are the same: {healed}");
     assert_eq!(std::fs::read(&conv).unwrap(), conv_bytes);
 
-    let check = dir.join("check-model-reverse-context/check.json");
+    let check = dir.join("check-model-reverse-context-w64/check.json");
     let mut c = std::fs::read(&check).unwrap();
     let k = c.iter().position(|b| b.is_ascii_digit()).unwrap();
     c[k] = if c[k] == b'7' { b'8' } else { b'7' };
@@ -144,9 +144,15 @@ fn second_run_skips_everything_and_changes_rerun_what_depends_on_them() {
     assert!(s.contains("will rebuild: output `check.json` changed since it was written"), "{s}");
     let v = t.cari(&["verify", "data/runs"]);
     let vout = String::from_utf8_lossy(&v.stdout);
-    assert!(!v.status.success() && vout.contains("check-model-reverse-context: output `check.json` changed"), "{vout}");
+    assert!(
+        !v.status.success() && vout.contains("check-model-reverse-context-w64: output `check.json` changed"),
+        "{vout}"
+    );
     let healed = t.ok(&a);
-    assert!(healed.contains("ran 1 of 11") && healed.contains("check-model-reverse-context: rebuilding"), "{healed}");
+    assert!(
+        healed.contains("ran 1 of 11") && healed.contains("check-model-reverse-context-w64: rebuilding"),
+        "{healed}"
+    );
     assert!(t.ok(&["verify", "data/runs"]).contains("all intact"));
     // A touched file with the same bytes is no damage: one hash, no rebuild.
     let now = std::time::SystemTime::now();
@@ -164,11 +170,11 @@ fn methods_plan_their_own_stages() {
     let n = a.len();
     a[n - 1] = "fomi".into();
     let out = run(&a);
-    assert!(out.contains("ran 6 of 11 stages") && out.contains("fit-model-forward-plain: running"), "{out}");
+    assert!(out.contains("ran 6 of 11 stages") && out.contains("fit-model-forward-plain-w64: running"), "{out}");
     // `cari fit-model` with the cell's settings into the cell's stage dir is the cell's stage: a
     // second core can fit one of CABI's directions beside the cell, and the cell skips it.
     let dir = t.path("data/runs/walker2d-medium-expert/smoke/seed0");
-    let fit = dir.join("fit-model-forward-plain");
+    let fit = dir.join("fit-model-forward-plain-w64");
     let m: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(fit.join("manifest.json")).unwrap()).unwrap();
     let c = &m["config"];
@@ -200,14 +206,14 @@ fn methods_plan_their_own_stages() {
         e.contains("--only train: it reads the output of merge, not up to date yet: run it first (`--until merge`)"),
         "{e}"
     );
-    assert!(!dir.join("fit-model-reverse-plain").exists(), "a refused --only runs nothing");
+    assert!(!dir.join("fit-model-reverse-plain-w64").exists(), "a refused --only runs nothing");
     let n_only = only.len();
-    only[n_only - 1] = "fit-model-reverse-plain".into();
+    only[n_only - 1] = "fit-model-reverse-plain-w64".into();
     let out = run(&only);
-    assert!(out.contains("ran 1 of 1 stages") && out.contains("fit-model-reverse-plain: running"), "{out}");
+    assert!(out.contains("ran 1 of 1 stages") && out.contains("fit-model-reverse-plain-w64: running"), "{out}");
     let out = run(&a);
     assert!(
-        out.contains("fit-model-reverse-plain: up to date") && out.contains("fit-rollout-policy-reverse: running"),
+        out.contains("fit-model-reverse-plain-w64: up to date") && out.contains("fit-rollout-policy-reverse: running"),
         "{out}"
     );
     // Every stage command, run with the cell's settings into the cell's stage dir, is the
@@ -244,7 +250,7 @@ fn methods_plan_their_own_stages() {
     commands[3].extend(["--data".into(), p("mix/data.parquet"), "--out".into(), p("fit-rollout-policy-reverse")]);
     commands[3].extend(["--steps".into(), s(&cvae["steps"]), "--batch".into(), s(&cvae["batch"])]);
     commands[3].extend(["--hidden".into(), s(&cvae["hidden"])]);
-    commands[4].extend(["--model".into(), p("fit-model-reverse-plain"), "--policy".into()]);
+    commands[4].extend(["--model".into(), p("fit-model-reverse-plain-w64"), "--policy".into()]);
     commands[4].extend([p("fit-rollout-policy-reverse"), "--out".into(), p("romi/imagine")]);
     commands[4].extend(["--horizon".into(), s(&im["horizon"]), "--rows".into(), s(&im["target_rows"])]);
     commands[4].extend(["--chunk".into(), s(&im["chunk"])]);

@@ -92,7 +92,7 @@ fn study_then_report_with_tables_plots_and_the_horizon_ablation() {
     let after = t.ok(&more);
     assert!(after.contains("3 cells, 2 up to date") && after.contains("left: 1 cells"), "{after}");
     let romi = after.lines().find(|l| l.contains("hopper-medium/romi/seed0")).unwrap_or("");
-    assert!(romi.contains("romi/train") && romi.contains("fit-model-reverse-plain"), "{after}");
+    assert!(romi.contains("romi/train") && romi.contains("fit-model-reverse-plain-w64"), "{after}");
     assert!(!romi.contains("mix") && romi.contains(" core-s: "), "{after}");
     assert!(!after.contains("never measured"), "every stage has run somewhere in this study: {after}");
 

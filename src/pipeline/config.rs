@@ -1409,6 +1409,9 @@ pub fn resolve(req: &ConfigRequest) -> Result<(PipelineConfig, toml::Table)> {
     }
     // A profile's `[pin]` keys win over the method and the preset (the smoke profile's narrow
     // learners, which CDG's CABI settings would otherwise widen again); `--set` still wins.
+    // A pinned method section applies to the methods that have it: smoke narrows the dynamics
+    // model of every method that fits one, and a plain BCQ cell gains no `[model]` from it.
+    pin.retain(|k, _| !METHOD_SECTIONS.contains(&k) || method_sections.contains(&k));
     if !pin.is_empty() {
         merge_from(&mut t, pin, &format!("{} [pin]", prof_file.display()), "", &mut origins);
         last = prof_file.clone();
