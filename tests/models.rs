@@ -5,8 +5,11 @@
 use crate::common;
 use common::TestEnv;
 
+/// 8000 rows: the 200-wide fits below still learn with room (elite holdout MSE / target
+/// variance 0.16 reverse at 6 epochs, 0.12 context and 0.15 forward at 5, against the 0.2 bar)
+/// at under half of 12000 rows' time (6.7 vs 16 s a fit on 2 threads).
 fn data(t: &TestEnv) {
-    t.ok(&["generate", "--env", "hopper", "--rows", "12000", "--seed", "5", "--out", "d.hdf5"]);
+    t.ok(&["generate", "--env", "hopper", "--rows", "8000", "--seed", "5", "--out", "d.hdf5"]);
     t.ok(&["convert", "d.hdf5", "--out", "d.parquet"]);
 }
 
@@ -165,7 +168,7 @@ for name in ["cari", "fwd"]:
     print(name, p.height, round(float(err), 5), round(float(var), 5))
 "#,
     );
-    assert!(out.contains("cari 12000") && out.contains("fwd 12000"), "{out}");
+    assert!(out.contains("cari 8000") && out.contains("fwd 8000"), "{out}");
     let e =
         t.fails(&["fit-model", "--data", "d.parquet", "--direction", "forward", "--context", "linear", "--out", "bad"]);
     assert!(e.contains("reverse models only"), "{e}");
