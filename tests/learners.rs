@@ -108,11 +108,7 @@ fn every_learner_trains_to_the_same_bytes_for_any_thread_count_and_after_a_kill(
     t.ok(&["convert", "d.hdf5", "--out", "d.parquet"]);
     // BCQ narrow: its evaluation decodes 100 actions per state through the 750-750 VAE, ≈ 30 s
     // of this test at sfujim's widths, whose thread independence tests/train.rs checks.
-    std::fs::write(
-        t.path("bcq-narrow.toml"),
-        "act_samples = 10\ntarget_samples = 2\nvae_hidden = 64\nactor_hidden = [64, 64]\ncritic_hidden = [64, 64]\n",
-    )
-    .unwrap();
+    std::fs::write(t.path("bcq-narrow.toml"), common::NARROW_BCQ).unwrap();
     for reg in REGISTRY {
         let narrow: &[&str] = if reg.algo == "bcq" { &["--learner-config", "bcq-narrow.toml"] } else { &[] };
         let args = |threads: &'static str, out: String| -> Vec<String> {

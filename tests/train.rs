@@ -61,11 +61,7 @@ fn killed_training_resumes_to_the_same_result() {
     t.ok(&["convert", "d.hdf5", "--out", "d.parquet"]);
     // Narrow networks: resuming does not depend on the widths, and sfujim's made 400 steps
     // three times over most of this file's time (the test above keeps them).
-    std::fs::write(
-        t.path("narrow.toml"),
-        "act_samples = 10\ntarget_samples = 2\nvae_hidden = 64\nactor_hidden = [64, 64]\ncritic_hidden = [64, 64]\n",
-    )
-    .unwrap();
+    std::fs::write(t.path("narrow.toml"), common::NARROW_BCQ).unwrap();
     let args = |out: &'static str| {
         vec![
             "train",

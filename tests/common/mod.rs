@@ -13,6 +13,11 @@ pub fn bin() -> PathBuf {
     PathBuf::from(env!("CARGO_BIN_EXE_cari"))
 }
 
+/// A `--learner-config` file for a narrow BCQ (the smoke profile's widths and sample counts),
+/// for tests whose point is not sfujim's 750-750 VAE and 400-300 networks.
+pub const NARROW_BCQ: &str =
+    "act_samples = 10\ntarget_samples = 2\nvae_hidden = 64\nactor_hidden = [64, 64]\ncritic_hidden = [64, 64]\n";
+
 pub fn python() -> PathBuf {
     let p = root().join(".venv/bin/python");
     assert!(p.exists(), "test venv missing: run `make setup` (or `make test`)");
