@@ -85,10 +85,23 @@ behavior: build
 status: build
 	$(BIN) status --env $(ENV) --method $(METHOD) --profile $(PROFILE) --seed $(SEED) $(if $(LEARNER),--learner $(LEARNER)) $(if $(FIDELITY),--fidelity $(FIDELITY)) $(foreach s,$(SET),--set $(s))
 
+# Locally, clippy's check build and the release build are cached apart, so after an edit each
+# redoes only the cari crates. A clean CI clone has nothing cached: there the lints run inside the
+# release build itself (clippy-driver as the workspace's rustc wrapper, as `cargo clippy` sets it
+# up, with the same `-D warnings`) instead of first checking every dependency a second time.
+# Same targets as `clippy --all-targets` (lib, bin, tests; no benches or examples exist).
 test: setup
 	$(CARGO) fmt --check
+ifneq ($(filter true 1,$(CI)),)
+	@driver="$$(rustup which clippy-driver 2>/dev/null || command -v clippy-driver)"; \
+	[ -x "$$driver" ] || { echo "make test: clippy-driver not found (rustup component add clippy)" >&2; exit 1; }; \
+	echo "lint + build + test in one pass: RUSTC_WORKSPACE_WRAPPER=$$driver $(CARGO) test --release --locked"; \
+	RUSTC_WORKSPACE_WRAPPER="$$driver" CLIPPY_ARGS='-D__CLIPPY_HACKERY__warnings__CLIPPY_HACKERY__' \
+	  $(CARGO) test --release --locked
+else
 	$(CARGO) clippy --release --locked --all-targets -- -D warnings
 	$(CARGO) test --release --locked
+endif
 
 lint: setup
 	$(CARGO) fmt --check
