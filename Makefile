@@ -13,6 +13,20 @@ ifneq ($(filter true 1,$(CI)),)
 export CARGO_INCREMENTAL ?= 0
 endif
 BIN     := target/release/cari
+# The GPU backend (`cari::nn::gpu`, wgpu) is built into the binary and tested by `make test`;
+# FEATURES= builds without it (2 min less on 2 cores; `cari devices` then says so).
+FEATURES ?= gpu
+CARGO_FEATURES := $(if $(FEATURES),--features $(FEATURES))
+# A CI clone compiles the wgpu stack once, for lavapipe-run tests: at opt-level 0 it takes half
+# the CPU (2026-12-21: 257 -> 139 CPU-s), and its speed there does not matter. Local and release
+# builds keep opt-level 3 (wgpu-core's per-dispatch work is what a real GPU waits on).
+CI_WGPU_O0 := $(foreach p,naga ash wgpu-core wgpu-hal wgpu,--config 'profile.release.package.$(p).opt-level=0')
+# The GPU kernels' tests run on lavapipe where no GPU is (scripts/setup.sh unpacks it): the Vulkan
+# loader is told of that driver beside the system's (VK_ADD_DRIVER_FILES, so a real GPU stays
+# visible and preferred), and finds the unpacked loader where the system has none.
+LVP     := $(CURDIR)/third_party/lavapipe
+export VK_ADD_DRIVER_FILES := $(LVP)/lvp_icd.json$(if $(VK_ADD_DRIVER_FILES),:$(VK_ADD_DRIVER_FILES))
+export LD_LIBRARY_PATH := $(if $(LD_LIBRARY_PATH),$(LD_LIBRARY_PATH):)$(LVP)/usr/lib/x86_64-linux-gnu
 PY      := .venv/bin/python
 
 .PHONY: setup build pipeline status data table heldout report ablation-horizon behavior test lint bench clean-runs help
@@ -39,7 +53,7 @@ setup:
 	@bash scripts/setup.sh
 
 build: setup
-	$(CARGO) build --release --locked
+	$(CARGO) build --release --locked $(CARGO_FEATURES)
 
 pipeline: build
 	$(BIN) pipeline --env $(ENV) --method $(METHOD) --profile $(PROFILE) --seed $(SEED) $(if $(LEARNER),--learner $(LEARNER)) $(if $(FIDELITY),--fidelity $(FIDELITY)) $(if $(ROBUSTNESS),--robustness $(ROBUSTNESS)) $(foreach s,$(SET),--set $(s))
@@ -95,16 +109,17 @@ test: setup
 ifneq ($(filter true 1,$(CI)),)
 	@driver="$$(rustup which clippy-driver 2>/dev/null || command -v clippy-driver)"; \
 	[ -x "$$driver" ] || { echo "make test: clippy-driver not found (rustup component add clippy)" >&2; exit 1; }; \
-	echo "lint + build + test in one pass: RUSTC_WORKSPACE_WRAPPER=$$driver $(CARGO) test --release --locked"; \
+	echo "lint + build + test in one pass: RUSTC_WORKSPACE_WRAPPER=$$driver $(CARGO) test --release --locked $(CARGO_FEATURES)"; \
 	RUSTC_WORKSPACE_WRAPPER="$$driver" CLIPPY_ARGS='-D__CLIPPY_HACKERY__warnings__CLIPPY_HACKERY__' \
-	  $(CARGO) test --release --locked
+	  $(CARGO) $(CI_WGPU_O0) test --release --locked $(CARGO_FEATURES)
 else
-	$(CARGO) clippy --release --locked --all-targets -- -D warnings
-	$(CARGO) test --release --locked
+	$(CARGO) clippy --release --locked --all-targets $(CARGO_FEATURES) -- -D warnings
+	$(CARGO) test --release --locked $(CARGO_FEATURES)
 endif
 
 lint: setup
 	$(CARGO) fmt --check
+	$(CARGO) clippy --release --all-targets $(CARGO_FEATURES) -- -D warnings
 	$(CARGO) clippy --release --all-targets -- -D warnings
 
 bench: build

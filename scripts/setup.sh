@@ -109,4 +109,36 @@ if [ "${CARI_NO_VENV:-0}" != 1 ]; then
     cp "$REQS" "$STAMP"
   fi
 fi
+# 5. Mesa's lavapipe, a Vulkan device on the CPU, for the GPU kernels' tests (`--features gpu`;
+# docs/perf/lavapipe.md): two pinned Debian bookworm packages unpacked under third_party/lavapipe
+# (no root, nothing installed system-wide), its ICD file pointed at the unpacked driver. The
+# Makefile adds it to the Vulkan loader's drivers (VK_ADD_DRIVER_FILES), beside any real GPU's.
+# Skipped with CARI_NO_GPU_TEST=1.
+LVP="$TP/lavapipe"
+LVP_DEBS=(
+  "libvulkan1=1.3.239.0-1 622f28b807ba55a1f5ad1622ff83aa2c5b11fedbec074850e04c10a8f28b43d3"
+  "mesa-vulkan-drivers=22.3.6-1+deb12u2 21f9ecf52886c88247d8ef92b635b8f670ab01fd7813c98f8200220aa138f4da"
+)
+if [ "${CARI_NO_GPU_TEST:-0}" != 1 ] && [ ! -f "$LVP/lvp_icd.json" ]; then
+  log "unpacking lavapipe (Debian libvulkan1 + mesa-vulkan-drivers) into $LVP"
+  rm -rf "$LVP.tmp" && mkdir -p "$LVP.tmp/debs"
+  for entry in "${LVP_DEBS[@]}"; do
+    spec="${entry%% *}" sha="${entry##* }"
+    if ! (cd "$LVP.tmp/debs" && apt-get download -qq "$spec" 2>/dev/null); then
+      SUDO=""; [ "$(id -u)" = 0 ] || SUDO="sudo"
+      $SUDO apt-get update -qq
+      (cd "$LVP.tmp/debs" && apt-get download -qq "$spec") || { log "apt-get download $spec failed"; exit 1; }
+    fi
+    deb="$(ls "$LVP.tmp/debs/${spec%%=*}"_*.deb)"
+    echo "$sha  $deb" | sha256sum -c --quiet - || { log "checksum mismatch: $deb"; exit 1; }
+    dpkg-deb -x "$deb" "$LVP.tmp"
+  done
+  lib="$LVP/usr/lib/x86_64-linux-gnu/libvulkan_lvp.so"
+  sed "s#\"library_path\": *\"[^\"]*\"#\"library_path\": \"$lib\"#" \
+    "$LVP.tmp/usr/share/vulkan/icd.d/lvp_icd.x86_64.json" > "$LVP.tmp/lvp_icd.json"
+  missing="$(LD_LIBRARY_PATH="$LVP.tmp/usr/lib/x86_64-linux-gnu" ldd "$LVP.tmp/usr/lib/x86_64-linux-gnu/libvulkan_lvp.so" | grep 'not found' || true)"
+  [ -z "$missing" ] || { log "lavapipe needs libraries this machine lacks (apt-get install libllvm15):"; echo "$missing" >&2; exit 1; }
+  rm -rf "$LVP.tmp/debs" "$LVP" && mv "$LVP.tmp" "$LVP"
+fi
+
 log "ok"

@@ -10,6 +10,8 @@
 pub mod adam;
 pub mod dense;
 pub mod gemm;
+#[cfg(feature = "gpu")]
+pub mod gpu;
 pub mod mlp;
 pub mod safetensors;
 

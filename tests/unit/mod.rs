@@ -29,6 +29,8 @@ mod models_cvae;
 mod models_ensemble;
 mod nn_dense;
 mod nn_gemm;
+#[cfg(feature = "gpu")]
+mod nn_gpu;
 mod nn_mlp;
 mod pipeline;
 mod pipeline_record;

@@ -126,7 +126,11 @@ pub enum Cmd {
     /// Exits 1 naming each damaged stage; the next `cari pipeline` or `cari study` rebuilds
     /// exactly those.
     Verify(VerifyArgs),
-    /// Time one nn workload (gemm, mlp, ensemble, ensemble400, cvae, bcq, sac) and print JSON; used by `make bench`.
+    /// The GPU adapters the GPU backend sees (`--features gpu`), preferred first, as JSON: the one
+    /// it opens is the first, or the one whose name contains CARI_GPU_ADAPTER.
+    Devices,
+    /// Time one nn workload (gemm, mlp, ensemble, ensemble400, cvae, bcq, sac; gpu-gemm, gpu-mlp
+    /// with `--features gpu`) and print JSON; used by `make bench`.
     #[command(hide = true)]
     BenchNn {
         /// Workload.

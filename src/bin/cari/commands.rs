@@ -43,6 +43,7 @@ pub fn run(cmd: Cmd, threads: Option<usize>) -> Result<()> {
         Cmd::Behavior(BehaviorCmd::Eval(a)) => behavior_eval(a),
         Cmd::Model(ModelCmd::Check(a)) => model_check(a),
         Cmd::BenchNn { workload, steps } => bench_nn(&workload, steps),
+        Cmd::Devices => devices(),
         Cmd::Predict(a) => predict(a),
         Cmd::Status(a) => status(a),
     }
@@ -782,6 +783,26 @@ fn model_check(a: CheckArgs) -> Result<()> {
     let (direction, r) = cari::models::check::check_saved(&path, &t, &sims, a.rows, a.horizon, a.seed)?;
     println!("{}", serde_json::to_string_pretty(&json!({ "model": path, "direction": direction, "domains": r }))?);
     Ok(())
+}
+
+#[cfg(feature = "gpu")]
+fn devices() -> Result<()> {
+    let list = cari::nn::gpu::adapters();
+    let chosen = cari::nn::gpu::Gpu::open().map(|g| g.info().clone());
+    let out = json!({
+        "adapters": list,
+        "opens": chosen.as_ref().ok(),
+        "error": chosen.as_ref().err().map(|e| e.to_string()),
+        "adapter_env": std::env::var(cari::nn::gpu::ADAPTER_ENV).ok(),
+    });
+    println!("{}", serde_json::to_string_pretty(&out)?);
+    // A CARI_GPU_ADAPTER that matches nothing is a bad input: say so in the exit status too.
+    chosen.map(|_| ()).map_err(Into::into)
+}
+
+#[cfg(not(feature = "gpu"))]
+fn devices() -> Result<()> {
+    anyhow::bail!("this binary was built without the GPU backend (cargo build --release --features gpu)")
 }
 
 fn bench_nn(workload: &str, steps: usize) -> Result<()> {

@@ -1,0 +1,552 @@
+//! The nn layer's kernels on a GPU, through wgpu compute shaders (`--features gpu`; issue 26,
+//! its first part): a device, f32 tensors in device memory, and the operations one dense
+//! layer's training step needs — GEMM with either operand transposed (batched over ensemble
+//! members, bias in its epilogue), activation forward and backward, the bias gradient's column
+//! sum and the Adam update — recorded into **one command buffer per submission**
+//! ([`Recorder`]), so a whole step goes to the device with no host round trip.
+//!
+//! Why wgpu: one code base runs on Vulkan (NVIDIA, AMD, Intel), Metal and DX12, builds without a
+//! CUDA toolkit, and its kernels run on Mesa's lavapipe (a Vulkan device on the CPU), so every
+//! kernel is tested on machines without a GPU (`scripts/setup.sh` unpacks lavapipe;
+//! docs/perf/lavapipe.md).
+//!
+//! Determinism: every kernel sums in a fixed order that does not depend on the launch shape
+//! (each GEMM output is one `fma` chain over the depth, in order; the column sum adds rows in
+//! order), so one device and driver give the same bytes for the same inputs. Results are not
+//! the CPU's bits — the device rounds differently (contraction into fma) — and the tests hold
+//! each kernel to the CPU within the float error bound of its operation.
+
+use std::sync::mpsc;
+use wgpu::util::DeviceExt;
+
+/// Environment variable that picks an adapter by a case-insensitive part of its name
+/// (`llvmpipe` for lavapipe); unset: the fastest kind present (discrete > integrated > virtual >
+/// CPU).
+pub const ADAPTER_ENV: &str = "CARI_GPU_ADAPTER";
+
+/// What can go wrong on the device.
+#[derive(Debug, thiserror::Error)]
+pub enum GpuError {
+    /// No usable adapter (no Vulkan/Metal/DX12 device, or none matching [`ADAPTER_ENV`]).
+    #[error("no GPU adapter{0}")]
+    NoAdapter(String),
+    /// The adapter refused a device.
+    #[error("GPU adapter {adapter}: device request failed: {msg}")]
+    Device {
+        /// The adapter's name.
+        adapter: String,
+        /// wgpu's message.
+        msg: String,
+    },
+    /// A tensor too small for the operation asked of it, or a launch past the device's limits.
+    #[error("GPU {op}: {msg}")]
+    Shape {
+        /// The operation.
+        op: &'static str,
+        /// What did not fit.
+        msg: String,
+    },
+    /// Reading a tensor back failed (the device was lost, or a kernel faulted).
+    #[error("GPU readback failed: {0}")]
+    Readback(String),
+}
+
+/// Which device a result came from: part of a stage's identity once stages run on a GPU, so
+/// caches from two devices (or drivers) never mix.
+#[derive(Debug, Clone, PartialEq, Eq, serde::Serialize)]
+pub struct DeviceInfo {
+    /// Adapter name (`NVIDIA H100 80GB HBM3`, `llvmpipe (LLVM 15.0.6, 256 bits)`).
+    pub name: String,
+    /// Graphics API (`Vulkan`, `Metal`, `Dx12`).
+    pub backend: String,
+    /// `DiscreteGpu`, `Cpu`, ….
+    pub device_type: String,
+    /// Driver name and version string.
+    pub driver: String,
+}
+
+/// Elements per workgroup of the elementwise kernels (their `@workgroup_size`).
+const WG: u32 = 256;
+/// Output tile of one GEMM workgroup (gemm.wgsl's `TM` and `TN`).
+const TILE: u32 = 64;
+
+/// One device with the kernels compiled for it.
+pub struct Gpu {
+    device: wgpu::Device,
+    queue: wgpu::Queue,
+    info: DeviceInfo,
+    max_groups: u32,
+    gemm: wgpu::ComputePipeline,
+    act_forward: wgpu::ComputePipeline,
+    act_backward: wgpu::ComputePipeline,
+    col_sum: wgpu::ComputePipeline,
+    adam: wgpu::ComputePipeline,
+    /// Bound as the GEMM's bias when it has none (every binding needs a buffer).
+    no_bias: wgpu::Buffer,
+}
+
+/// f32 values in device memory.
+pub struct Tensor {
+    buf: wgpu::Buffer,
+    len: usize,
+}
+
+impl Tensor {
+    /// Number of f32 values.
+    pub fn len(&self) -> usize {
+        self.len
+    }
+    /// Whether it holds none.
+    pub fn is_empty(&self) -> bool {
+        self.len == 0
+    }
+}
+
+/// One GEMM `C = beta·C + op(A)·op(B) (+ bias)` over `batch` products, with the shapes and
+/// layout of [`crate::nn::gemm::gemm`]: `op(A)` is `[m, k]` (stored `[k, m]` when `at`), `op(B)` is
+/// `[k, n]` (stored `[n, k]` when `bt`), product `i` at element offsets `i·m·k`, `i·k·n`, `i·m·n`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Gemm {
+    /// Rows of `op(A)` and `C`.
+    pub m: usize,
+    /// Depth.
+    pub k: usize,
+    /// Columns of `op(B)` and `C`.
+    pub n: usize,
+    /// A is stored transposed.
+    pub at: bool,
+    /// B is stored transposed.
+    pub bt: bool,
+    /// Weight of the old `C` (0: `C` is overwritten and may hold anything, NaN included).
+    pub beta: f32,
+    /// Independent products (ensemble members).
+    pub batch: usize,
+}
+
+impl Gemm {
+    /// One product `[m, k]·[k, n]` into a fresh `C`.
+    pub fn new(m: usize, k: usize, n: usize) -> Self {
+        Gemm { m, k, n, at: false, bt: false, beta: 0.0, batch: 1 }
+    }
+}
+
+/// Adam's step constants for one update, as [`crate::nn::Adam::step`] folds them.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct AdamStep {
+    /// `lr·√(1−β₂ᵗ)/(1−β₁ᵗ)`.
+    pub step: f32,
+    /// `ε·√(1−β₂ᵗ)`.
+    pub eps: f32,
+}
+
+impl AdamStep {
+    /// The constants of update number `t` (from 1) at learning rate `lr`.
+    pub fn at(lr: f32, t: i32) -> Self {
+        let c1 = 1.0 - ADAM_B1.powi(t);
+        let c2 = 1.0 - ADAM_B2.powi(t);
+        AdamStep { step: lr * c2.sqrt() / c1, eps: 1e-8 * c2.sqrt() }
+    }
+}
+
+const ADAM_B1: f32 = 0.9;
+const ADAM_B2: f32 = 0.999;
+
+fn pipeline(device: &wgpu::Device, module: &wgpu::ShaderModule, entry: &str) -> wgpu::ComputePipeline {
+    device.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
+        label: Some(entry),
+        layout: None,
+        module,
+        entry_point: Some(entry),
+        compilation_options: Default::default(),
+        cache: None,
+    })
+}
+
+fn block_on<F: std::future::Future>(f: F) -> F::Output {
+    pollster::block_on(f)
+}
+
+/// Rank of an adapter kind when none is named: lower is preferred.
+fn kind_rank(t: wgpu::DeviceType) -> u8 {
+    match t {
+        wgpu::DeviceType::DiscreteGpu => 0,
+        wgpu::DeviceType::IntegratedGpu => 1,
+        wgpu::DeviceType::VirtualGpu => 2,
+        wgpu::DeviceType::Other => 3,
+        wgpu::DeviceType::Cpu => 4,
+    }
+}
+
+/// The adapters wgpu sees (Vulkan, Metal, DX12), with their [`DeviceInfo`], preferred first.
+pub fn adapters() -> Vec<DeviceInfo> {
+    let instance = instance();
+    let mut list = block_on(instance.enumerate_adapters(backends()));
+    list.sort_by_key(|a| kind_rank(a.get_info().device_type));
+    list.iter().map(|a| info_of(&a.get_info())).collect()
+}
+
+fn backends() -> wgpu::Backends {
+    wgpu::Backends::VULKAN | wgpu::Backends::METAL | wgpu::Backends::DX12
+}
+
+fn instance() -> wgpu::Instance {
+    let mut desc = wgpu::InstanceDescriptor::new_without_display_handle();
+    desc.backends = backends();
+    wgpu::Instance::new(desc)
+}
+
+fn info_of(i: &wgpu::AdapterInfo) -> DeviceInfo {
+    DeviceInfo {
+        name: i.name.clone(),
+        backend: format!("{:?}", i.backend),
+        device_type: format!("{:?}", i.device_type),
+        driver: format!("{} {}", i.driver, i.driver_info).trim().to_string(),
+    }
+}
+
+impl Gpu {
+    /// Opens the adapter [`ADAPTER_ENV`] names, else the most capable one, and compiles the
+    /// kernels for it.
+    pub fn open() -> Result<Gpu, GpuError> {
+        let want = std::env::var(ADAPTER_ENV).ok().filter(|s| !s.is_empty());
+        Self::open_named(want.as_deref())
+    }
+
+    /// [`Gpu::open`] with the adapter name part given (`None`: the most capable one).
+    pub fn open_named(want: Option<&str>) -> Result<Gpu, GpuError> {
+        let instance = instance();
+        let mut list = block_on(instance.enumerate_adapters(backends()));
+        list.sort_by_key(|a| kind_rank(a.get_info().device_type));
+        let seen: Vec<String> = list.iter().map(|a| a.get_info().name).collect();
+        let adapter = match want {
+            Some(w) => {
+                let w = w.to_lowercase();
+                list.into_iter().find(|a| a.get_info().name.to_lowercase().contains(&w)).ok_or_else(|| {
+                    GpuError::NoAdapter(format!(
+                        " named like `{w}` ({ADAPTER_ENV}); adapters seen: {}",
+                        if seen.is_empty() { "none".into() } else { seen.join(", ") }
+                    ))
+                })?
+            }
+            None => list.into_iter().next().ok_or_else(|| {
+                GpuError::NoAdapter(
+                    ": wgpu found no Vulkan, Metal or DX12 device (on Linux without a GPU, `scripts/setup.sh` \
+                     unpacks Mesa's lavapipe under third_party/lavapipe and `make test` points the Vulkan \
+                     loader at it; see docs/perf/lavapipe.md)"
+                        .into(),
+                )
+            })?,
+        };
+        let info = info_of(&adapter.get_info());
+        let limits = adapter.limits();
+        let (device, queue) = block_on(adapter.request_device(&wgpu::DeviceDescriptor {
+            label: Some("cari"),
+            required_features: wgpu::Features::empty(),
+            required_limits: limits.clone(),
+            ..Default::default()
+        }))
+        .map_err(|e| GpuError::Device { adapter: info.name.clone(), msg: e.to_string() })?;
+        let gemm_src = wgpu::ShaderSource::Wgsl(include_str!("gemm.wgsl").into());
+        let gemm_mod =
+            device.create_shader_module(wgpu::ShaderModuleDescriptor { label: Some("gemm"), source: gemm_src });
+        let ew_src = wgpu::ShaderSource::Wgsl(include_str!("elementwise.wgsl").into());
+        let ew =
+            device.create_shader_module(wgpu::ShaderModuleDescriptor { label: Some("elementwise"), source: ew_src });
+        let no_bias = device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("no bias"),
+            size: 4,
+            usage: wgpu::BufferUsages::STORAGE,
+            mapped_at_creation: false,
+        });
+        Ok(Gpu {
+            gemm: pipeline(&device, &gemm_mod, "main"),
+            act_forward: pipeline(&device, &ew, "act_forward"),
+            act_backward: pipeline(&device, &ew, "act_backward"),
+            col_sum: pipeline(&device, &ew, "col_sum"),
+            adam: pipeline(&device, &ew, "adam"),
+            max_groups: limits.max_compute_workgroups_per_dimension,
+            no_bias,
+            device,
+            queue,
+            info,
+        })
+    }
+
+    /// The device the kernels run on.
+    pub fn info(&self) -> &DeviceInfo {
+        &self.info
+    }
+
+    /// A tensor holding `data`.
+    pub fn upload(&self, data: &[f32]) -> Tensor {
+        let bytes: Vec<u8> =
+            if data.is_empty() { vec![0; 4] } else { data.iter().flat_map(|v| v.to_le_bytes()).collect() };
+        let buf = self.device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
+            label: None,
+            contents: &bytes,
+            usage: wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_SRC | wgpu::BufferUsages::COPY_DST,
+        });
+        Tensor { buf, len: data.len() }
+    }
+
+    /// A tensor of `len` zeros.
+    pub fn zeros(&self, len: usize) -> Tensor {
+        let buf = self.device.create_buffer(&wgpu::BufferDescriptor {
+            label: None,
+            size: (len.max(1) * 4) as u64,
+            usage: wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_SRC | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        });
+        Tensor { buf, len }
+    }
+
+    /// Overwrites a tensor with `data` (same length), in queue order with submissions.
+    pub fn write(&self, t: &Tensor, data: &[f32]) -> Result<(), GpuError> {
+        if data.len() != t.len {
+            return Err(GpuError::Shape {
+                op: "write",
+                msg: format!("{} values into a tensor of {}", data.len(), t.len),
+            });
+        }
+        if !data.is_empty() {
+            let bytes: Vec<u8> = data.iter().flat_map(|v| v.to_le_bytes()).collect();
+            self.queue.write_buffer(&t.buf, 0, &bytes);
+        }
+        Ok(())
+    }
+
+    /// Reads a tensor back (waits for every submission before it).
+    pub fn download(&self, t: &Tensor) -> Result<Vec<f32>, GpuError> {
+        if t.len == 0 {
+            return Ok(Vec::new());
+        }
+        let size = (t.len * 4) as u64;
+        let staging = self.device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("readback"),
+            size,
+            usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        });
+        let mut enc = self.device.create_command_encoder(&Default::default());
+        enc.copy_buffer_to_buffer(&t.buf, 0, &staging, 0, size);
+        self.queue.submit([enc.finish()]);
+        let slice = staging.slice(..);
+        let (tx, rx) = mpsc::channel();
+        slice.map_async(wgpu::MapMode::Read, move |r| {
+            let _ = tx.send(r);
+        });
+        self.device.poll(wgpu::PollType::wait_indefinitely()).map_err(|e| GpuError::Readback(e.to_string()))?;
+        rx.recv().map_err(|e| GpuError::Readback(e.to_string()))?.map_err(|e| GpuError::Readback(e.to_string()))?;
+        let view = slice.get_mapped_range().map_err(|e| GpuError::Readback(e.to_string()))?;
+        let out = view.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
+        drop(view);
+        staging.unmap();
+        Ok(out)
+    }
+
+    /// Starts recording operations for one submission.
+    pub fn record(&self) -> Recorder<'_> {
+        Recorder { gpu: self, enc: self.device.create_command_encoder(&Default::default()), ops: 0 }
+    }
+
+    /// Waits until the device has finished everything submitted.
+    pub fn wait(&self) -> Result<(), GpuError> {
+        self.device.poll(wgpu::PollType::wait_indefinitely()).map(|_| ()).map_err(|e| GpuError::Readback(e.to_string()))
+    }
+}
+
+/// Operations recorded for one submission ([`Recorder::submit`]); each runs after the ones
+/// recorded before it and sees what they wrote.
+pub struct Recorder<'g> {
+    gpu: &'g Gpu,
+    enc: wgpu::CommandEncoder,
+    ops: usize,
+}
+
+fn words(u: &[u32], f: &[f32]) -> Vec<u8> {
+    let mut b: Vec<u8> = u.iter().flat_map(|v| v.to_le_bytes()).collect();
+    b.extend(f.iter().flat_map(|v| v.to_le_bytes()));
+    b
+}
+
+fn u32_of(op: &'static str, what: &str, v: usize) -> Result<u32, GpuError> {
+    u32::try_from(v).map_err(|_| GpuError::Shape { op, msg: format!("{what} = {v} is past 2^32") })
+}
+
+fn need(op: &'static str, name: &str, t: &Tensor, len: usize) -> Result<(), GpuError> {
+    if t.len < len {
+        return Err(GpuError::Shape { op, msg: format!("{name} holds {} values, the operation reads {len}", t.len) });
+    }
+    Ok(())
+}
+
+impl Recorder<'_> {
+    /// Operations recorded so far.
+    pub fn len(&self) -> usize {
+        self.ops
+    }
+    /// Whether none is recorded.
+    pub fn is_empty(&self) -> bool {
+        self.ops == 0
+    }
+
+    fn dispatch(
+        &mut self,
+        pipe: &wgpu::ComputePipeline,
+        params: &[u8],
+        bufs: &[&wgpu::Buffer],
+        groups: (u32, u32, u32),
+    ) {
+        let dev = &self.gpu.device;
+        let uniform = dev.create_buffer_init(&wgpu::util::BufferInitDescriptor {
+            label: None,
+            contents: params,
+            usage: wgpu::BufferUsages::UNIFORM,
+        });
+        let mut entries = vec![wgpu::BindGroupEntry { binding: 0, resource: uniform.as_entire_binding() }];
+        for (k, b) in bufs.iter().enumerate() {
+            entries.push(wgpu::BindGroupEntry { binding: k as u32 + 1, resource: b.as_entire_binding() });
+        }
+        let bind = dev.create_bind_group(&wgpu::BindGroupDescriptor {
+            label: None,
+            layout: &pipe.get_bind_group_layout(0),
+            entries: &entries,
+        });
+        let mut pass = self.enc.begin_compute_pass(&Default::default());
+        pass.set_pipeline(pipe);
+        pass.set_bind_group(0, &bind, &[]);
+        pass.dispatch_workgroups(groups.0, groups.1, groups.2);
+        self.ops += 1;
+    }
+
+    /// Workgroups for `len` elements: a 2-D grid when one dimension would pass the limit.
+    fn groups_1d(&self, op: &'static str, len: usize) -> Result<(u32, u32, u32), GpuError> {
+        let g = u32_of(op, "workgroups", len.div_ceil(WG as usize).max(1))?;
+        let x = g.min(self.gpu.max_groups);
+        let y = g.div_ceil(x);
+        if y > self.gpu.max_groups {
+            return Err(GpuError::Shape {
+                op,
+                msg: format!("{len} elements need more workgroups than the device has"),
+            });
+        }
+        Ok((x, y, 1))
+    }
+
+    /// `C = beta·C + op(A)·op(B)`, plus `bias[j]` on every row when given (a layer's affine map).
+    pub fn gemm(&mut self, g: Gemm, a: &Tensor, b: &Tensor, c: &Tensor, bias: Option<&Tensor>) -> Result<(), GpuError> {
+        const OP: &str = "gemm";
+        let (m, k, n, batch) = (g.m, g.k, g.n, g.batch);
+        need(OP, "A", a, batch * m * k)?;
+        need(OP, "B", b, batch * k * n)?;
+        need(OP, "C", c, batch * m * n)?;
+        if let Some(bias) = bias {
+            need(OP, "bias", bias, n)?;
+        }
+        if m == 0 || n == 0 || batch == 0 {
+            return Ok(());
+        }
+        let gx = u32_of(OP, "column tiles", n.div_ceil(TILE as usize))?;
+        let gy = u32_of(OP, "row tiles", m.div_ceil(TILE as usize))?;
+        let gz = u32_of(OP, "batch", batch)?;
+        if gx.max(gy).max(gz) > self.gpu.max_groups {
+            return Err(GpuError::Shape {
+                op: OP,
+                msg: format!("{m}×{n}×{batch} needs more workgroups than the device has"),
+            });
+        }
+        let flags = u32::from(g.at) | (u32::from(g.bt) << 1) | (u32::from(bias.is_some()) << 2);
+        let u = [
+            u32_of(OP, "m", m)?,
+            u32_of(OP, "k", k)?,
+            u32_of(OP, "n", n)?,
+            flags,
+            g.beta.to_bits(),
+            u32_of(OP, "m·k", m * k)?,
+            u32_of(OP, "k·n", k * n)?,
+            u32_of(OP, "m·n", m * n)?,
+        ];
+        let bias_buf = bias.map_or(&self.gpu.no_bias, |t| &t.buf);
+        let pipe = self.gpu.gemm.clone();
+        self.dispatch(&pipe, &words(&u, &[]), &[&a.buf, &b.buf, &c.buf, bias_buf], (gx, gy, gz));
+        Ok(())
+    }
+
+    /// In place `z ← act(z)` over `len` values, writing `act′(z)` into `deriv`
+    /// ([`crate::nn::dense::activate_train`]; linear writes neither).
+    pub fn act_forward(
+        &mut self,
+        act: crate::nn::Activation,
+        z: &Tensor,
+        deriv: &Tensor,
+        len: usize,
+    ) -> Result<(), GpuError> {
+        const OP: &str = "act_forward";
+        need(OP, "z", z, len)?;
+        need(OP, "deriv", deriv, len)?;
+        let mode = match act {
+            crate::nn::Activation::Linear => return Ok(()),
+            crate::nn::Activation::Swish => 1,
+            crate::nn::Activation::Relu => 2,
+            crate::nn::Activation::Tanh => 3,
+        };
+        let groups = self.groups_1d(OP, len)?;
+        let pipe = self.gpu.act_forward.clone();
+        self.dispatch(&pipe, &ew_params(u32_of(OP, "len", len)?, mode, 0, None), &[&z.buf, &deriv.buf], groups);
+        Ok(())
+    }
+
+    /// In place `dh ← dh·act′(z)` over `len` values (the first step of a layer's backward pass).
+    pub fn act_backward(&mut self, dh: &Tensor, deriv: &Tensor, len: usize) -> Result<(), GpuError> {
+        const OP: &str = "act_backward";
+        need(OP, "dh", dh, len)?;
+        need(OP, "deriv", deriv, len)?;
+        let groups = self.groups_1d(OP, len)?;
+        let pipe = self.gpu.act_backward.clone();
+        self.dispatch(&pipe, &ew_params(u32_of(OP, "len", len)?, 0, 0, None), &[&dh.buf, &deriv.buf], groups);
+        Ok(())
+    }
+
+    /// `out[j] += Σ_r x[r·cols + j]` over `rows` rows in order (a bias gradient).
+    pub fn col_sum(&mut self, x: &Tensor, rows: usize, cols: usize, out: &Tensor) -> Result<(), GpuError> {
+        const OP: &str = "col_sum";
+        need(OP, "x", x, rows * cols)?;
+        need(OP, "out", out, cols)?;
+        let groups = self.groups_1d(OP, cols)?;
+        let pipe = self.gpu.col_sum.clone();
+        let params = ew_params(0, u32_of(OP, "rows", rows)?, u32_of(OP, "cols", cols)?, None);
+        self.dispatch(&pipe, &params, &[&x.buf, &out.buf], groups);
+        Ok(())
+    }
+
+    /// One Adam update of `len` parameters ([`crate::nn::Adam::step`] for one buffer).
+    pub fn adam(
+        &mut self,
+        s: AdamStep,
+        param: &Tensor,
+        grad: &Tensor,
+        m: &Tensor,
+        v: &Tensor,
+        len: usize,
+    ) -> Result<(), GpuError> {
+        const OP: &str = "adam";
+        for (name, t) in [("param", param), ("grad", grad), ("m", m), ("v", v)] {
+            need(OP, name, t, len)?;
+        }
+        let groups = self.groups_1d(OP, len)?;
+        let pipe = self.gpu.adam.clone();
+        let params = ew_params(u32_of(OP, "len", len)?, 0, 0, Some(s));
+        self.dispatch(&pipe, &params, &[&param.buf, &grad.buf, &m.buf, &v.buf], groups);
+        Ok(())
+    }
+
+    /// Sends everything recorded to the device as one command buffer; returns at once.
+    pub fn submit(self) {
+        self.gpu.queue.submit([self.enc.finish()]);
+    }
+}
+
+fn ew_params(len: u32, mode: u32, cols: u32, adam: Option<AdamStep>) -> Vec<u8> {
+    let s = adam.unwrap_or(AdamStep { step: 0.0, eps: 0.0 });
+    words(&[len, mode, cols, 0], &[s.step, s.eps, ADAM_B1, 1.0 - ADAM_B1, ADAM_B2, 1.0 - ADAM_B2, 0.0, 0.0])
+}

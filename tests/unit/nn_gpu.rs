@@ -1,0 +1,282 @@
+//! `cari::nn::gpu` against the CPU code it ports, on whatever device wgpu finds (lavapipe on
+//! machines without a GPU: `make test` points the Vulkan loader at the copy `scripts/setup.sh`
+//! unpacks). GEMMs are held to the float error bound of a dot product, checked against an f64
+//! reference that the CPU result must meet too; kernels that sum in the CPU's order are held to
+//! its bits.
+
+use cari::nn::dense::{Activation, Dense, activate_train};
+use cari::nn::gemm::gemm;
+use cari::nn::gpu::{AdamStep, Gemm, Gpu, GpuError};
+use cari::rng::Rng;
+use std::sync::OnceLock;
+
+/// One device for every test (opening one compiles every kernel).
+fn gpu() -> &'static Gpu {
+    static G: OnceLock<Gpu> = OnceLock::new();
+    G.get_or_init(|| match Gpu::open() {
+        Ok(g) => {
+            eprintln!("nn_gpu tests on {:?}", g.info());
+            g
+        }
+        Err(e) => {
+            panic!("{e}\n(run the tests through `make test`, which sets VK_ADD_DRIVER_FILES and LD_LIBRARY_PATH)")
+        }
+    })
+}
+
+fn random(n: usize, rng: &mut Rng) -> Vec<f32> {
+    (0..n).map(|_| rng.range(-1.0, 1.0) as f32).collect()
+}
+
+/// Element `(i, j)` of `op(A)·op(B)` in f64, with `Σ|a||b|` for its error bound.
+fn reference(g: &Gemm, a: &[f64], b: &[f64], i: usize, j: usize) -> (f64, f64) {
+    let (mut s, mut abs) = (0.0, 0.0);
+    for p in 0..g.k {
+        let x = if g.at { a[p * g.m + i] } else { a[i * g.k + p] };
+        let y = if g.bt { b[j * g.k + p] } else { b[p * g.n + j] };
+        s += x * y;
+        abs += (x * y).abs();
+    }
+    (s, abs)
+}
+
+/// Checks `got` (`[m, n]`) against `beta·c + bias + op(A)·op(B)` within γ_{k+2}·(Σ|terms|), the
+/// bound of any summation order with or without fma (Higham, Accuracy and Stability, §3.1).
+fn check_bound(what: &str, g: &Gemm, a: &[f32], b: &[f32], c0: &[f32], bias: Option<&[f32]>, got: &[f32]) {
+    let a64: Vec<f64> = a.iter().map(|&v| v as f64).collect();
+    let b64: Vec<f64> = b.iter().map(|&v| v as f64).collect();
+    let u = f64::from(f32::EPSILON) / 2.0;
+    let gamma = (g.k + 2) as f64 * u / (1.0 - (g.k + 2) as f64 * u);
+    for i in 0..g.m {
+        for j in 0..g.n {
+            let (mut s, mut abs) = reference(g, &a64, &b64, i, j);
+            if let Some(bias) = bias {
+                s += bias[j] as f64;
+                abs += (bias[j] as f64).abs();
+            }
+            if g.beta != 0.0 {
+                let old = g.beta as f64 * c0[i * g.n + j] as f64;
+                s += old;
+                abs += old.abs();
+            }
+            let x = got[i * g.n + j] as f64;
+            assert!(
+                (x - s).abs() <= gamma * abs + f64::from(f32::MIN_POSITIVE),
+                "{what} {g:?}: ({i}, {j}) = {x}, exact {s}, bound {}",
+                gamma * abs
+            );
+        }
+    }
+}
+
+fn stored(g: &Gemm) -> (usize, usize) {
+    (g.m * g.k, g.k * g.n)
+}
+
+#[test]
+fn gemm_meets_the_dot_product_error_bound_as_the_cpu_does() {
+    let gpu = gpu();
+    let mut rng = Rng::new(1);
+    let shapes = [(1, 1, 1), (3, 5, 7), (64, 64, 64), (65, 17, 130), (100, 11, 200), (129, 300, 33), (2, 0, 3)];
+    for &(m, k, n) in &shapes {
+        for (at, bt) in [(false, false), (true, false), (false, true), (true, true)] {
+            for (beta, with_bias) in [(0.0, false), (1.0, false), (1.0, true), (0.5, false)] {
+                let g = Gemm { m, k, n, at, bt, beta, batch: 1 };
+                let (la, lb) = stored(&g);
+                let (a, b, c0, bias) =
+                    (random(la, &mut rng), random(lb, &mut rng), random(m * n, &mut rng), random(n, &mut rng));
+                let bias = with_bias.then_some(bias);
+                // The CPU: the layer's affine map puts the bias rows in C and accumulates onto it.
+                let mut cpu = c0.clone();
+                if let Some(bias) = &bias {
+                    for r in 0..m {
+                        for j in 0..n {
+                            cpu[r * n + j] = c0[r * n + j] * beta + bias[j];
+                        }
+                    }
+                    gemm(m, k, n, &a, at, &b, bt, 1.0, &mut cpu);
+                } else {
+                    gemm(m, k, n, &a, at, &b, bt, beta, &mut cpu);
+                }
+                check_bound("cpu", &g, &a, &b, &c0, bias.as_deref(), &cpu);
+                let (ta, tb, tc) = (gpu.upload(&a), gpu.upload(&b), gpu.upload(&c0));
+                let tbias = bias.as_ref().map(|v| gpu.upload(v));
+                let mut rec = gpu.record();
+                rec.gemm(g, &ta, &tb, &tc, tbias.as_ref()).unwrap();
+                rec.submit();
+                let got = gpu.download(&tc).unwrap();
+                check_bound("gpu", &g, &a, &b, &c0, bias.as_deref(), &got);
+            }
+        }
+    }
+}
+
+/// The same element comes out with the same bits whatever the launch: a product alone or as
+/// a batch member, the first rows alone or inside a larger matrix, twice over.
+#[test]
+fn gemm_bits_do_not_depend_on_the_launch() {
+    let gpu = gpu();
+    let mut rng = Rng::new(2);
+    let (m, k, n, batch) = (130, 77, 90, 3);
+    let a = random(batch * m * k, &mut rng);
+    let b = random(batch * k * n, &mut rng);
+    let (ta, tb) = (gpu.upload(&a), gpu.upload(&b));
+    let all = gpu.zeros(batch * m * n);
+    let mut rec = gpu.record();
+    rec.gemm(Gemm { batch, ..Gemm::new(m, k, n) }, &ta, &tb, &all, None).unwrap();
+    rec.submit();
+    let all = gpu.download(&all).unwrap();
+    for member in 0..batch {
+        let ma = gpu.upload(&a[member * m * k..(member + 1) * m * k]);
+        let mb = gpu.upload(&b[member * k * n..(member + 1) * k * n]);
+        let one = gpu.zeros(m * n);
+        let top = gpu.zeros(64 * n);
+        let mut rec = gpu.record();
+        rec.gemm(Gemm::new(m, k, n), &ma, &mb, &one, None).unwrap();
+        rec.gemm(Gemm::new(64, k, n), &ma, &mb, &top, None).unwrap();
+        rec.submit();
+        let one = gpu.download(&one).unwrap();
+        let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+        assert_eq!(
+            bits(&one),
+            bits(&all[member * m * n..(member + 1) * m * n]),
+            "member {member} alone vs in the batch"
+        );
+        assert_eq!(bits(&gpu.download(&top).unwrap()), bits(&one[..64 * n]), "the first 64 rows alone");
+    }
+}
+
+#[test]
+fn activations_match_the_cpu_within_a_few_ulps() {
+    let gpu = gpu();
+    let mut rng = Rng::new(3);
+    let n = 70_001;
+    let z: Vec<f32> = (0..n).map(|_| (rng.range(-12.0, 12.0)) as f32).collect();
+    for act in [Activation::Swish, Activation::Relu, Activation::Tanh, Activation::Linear] {
+        let (d_cpu, y_cpu) = activate_train(act, z.clone());
+        let (tz, td) = (gpu.upload(&z), gpu.zeros(n));
+        let mut rec = gpu.record();
+        rec.act_forward(act, &tz, &td, n).unwrap();
+        rec.submit();
+        let (y, d) = (gpu.download(&tz).unwrap(), gpu.download(&td).unwrap());
+        let close = |a: f32, b: f32| (a - b).abs() <= 4.0 * f32::EPSILON * a.abs().max(b.abs()) + 1e-30;
+        for i in 0..n {
+            assert!(close(y[i], y_cpu[i]), "{act:?}({}) = {} on the device, {} on the CPU", z[i], y[i], y_cpu[i]);
+            if act != Activation::Linear {
+                // act' = 1 − t² loses digits where t² is near 1: compare absolutely there.
+                let tol = 8.0 * f32::EPSILON * d_cpu[i].abs().max(1.0);
+                assert!((d[i] - d_cpu[i]).abs() <= tol, "{act:?}'({}) = {} vs {}", z[i], d[i], d_cpu[i]);
+            }
+        }
+    }
+}
+
+/// A dense layer's whole training step — forward, backward, Adam — recorded as one
+/// submission, against `Dense::forward` / `backward` and `Adam::step` on the CPU. The bias
+/// gradient sums rows in the CPU's order, so it is held to the CPU's bits.
+#[test]
+fn a_dense_layer_step_in_one_submission_matches_the_cpu() {
+    let gpu = gpu();
+    let mut rng = Rng::new(4);
+    let (rows, inp, out) = (100, 37, 75);
+    let layer = Dense::uniform(inp, out, Activation::Swish, &mut rng);
+    let x = random(rows * inp, &mut rng);
+    let dh = random(rows * out, &mut rng);
+    // CPU.
+    let (deriv, y) = layer.forward(&x, rows);
+    let mut grad = layer.zero_grad();
+    let dx = layer.backward(&x, &deriv, &dh, rows, &mut grad, true);
+    let mut cpu = layer.clone();
+    let mut adam = cari::nn::Adam::new(1e-3, &[cpu.w.len(), cpu.b.len()]);
+    adam.step(&mut [&mut cpu.w, &mut cpu.b], &[&grad.w, &grad.b]);
+    // Device: one command buffer.
+    let (tw, tb, tx) = (gpu.upload(&layer.w), gpu.upload(&layer.b), gpu.upload(&x));
+    let (tz, td, tdh) = (gpu.zeros(rows * out), gpu.zeros(rows * out), gpu.upload(&dh));
+    let (tgw, tgb, tdx) = (gpu.zeros(inp * out), gpu.zeros(out), gpu.zeros(rows * inp));
+    let moments: Vec<_> = [inp * out, out, inp * out, out].iter().map(|&n| gpu.zeros(n)).collect();
+    let mut rec = gpu.record();
+    rec.gemm(Gemm::new(rows, inp, out), &tx, &tw, &tz, Some(&tb)).unwrap();
+    rec.act_forward(Activation::Swish, &tz, &td, rows * out).unwrap();
+    rec.act_backward(&tdh, &td, rows * out).unwrap();
+    rec.gemm(Gemm { at: true, beta: 1.0, ..Gemm::new(inp, rows, out) }, &tx, &tdh, &tgw, None).unwrap();
+    rec.col_sum(&tdh, rows, out, &tgb).unwrap();
+    rec.gemm(Gemm { bt: true, ..Gemm::new(rows, out, inp) }, &tdh, &tw, &tdx, None).unwrap();
+    let s = AdamStep::at(1e-3, 1);
+    rec.adam(s, &tw, &tgw, &moments[0], &moments[2], inp * out).unwrap();
+    rec.adam(s, &tb, &tgb, &moments[1], &moments[3], out).unwrap();
+    assert_eq!(rec.len(), 8);
+    rec.submit();
+    let rel = |what: &str, got: &[f32], want: &[f32], tol: f32| {
+        let scale = want.iter().fold(0.0f32, |a, v| a.max(v.abs())).max(1e-6);
+        for (i, (g, w)) in got.iter().zip(want).enumerate() {
+            assert!((g - w).abs() <= tol * scale, "{what}[{i}]: device {g}, CPU {w} (scale {scale})");
+        }
+    };
+    rel("y", &gpu.download(&tz).unwrap(), &y, 1e-5);
+    rel("dW", &gpu.download(&tgw).unwrap(), &grad.w, 1e-5);
+    rel("dx", &gpu.download(&tdx).unwrap(), &dx, 1e-5);
+    // db from the same dz as the device's: its sum is the CPU's, bit for bit.
+    let dz = gpu.download(&tdh).unwrap();
+    let mut db = vec![0.0f32; out];
+    for r in 0..rows {
+        for (acc, v) in db.iter_mut().zip(&dz[r * out..(r + 1) * out]) {
+            *acc += v;
+        }
+    }
+    assert_eq!(gpu.download(&tgb).unwrap(), db);
+    // Adam moves each weight by about lr: the two agree to a small part of that step.
+    let (w, b) = (gpu.download(&tw).unwrap(), gpu.download(&tb).unwrap());
+    for (what, got, want, before) in [("W", &w, &cpu.w, &layer.w), ("b", &b, &cpu.b, &layer.b)] {
+        for i in 0..got.len() {
+            assert!(
+                (got[i] - want[i]).abs() <= 1e-6 + 1e-3 * (want[i] - before[i]).abs(),
+                "{what}[{i}]: {} vs {}",
+                got[i],
+                want[i]
+            );
+        }
+    }
+}
+
+#[test]
+fn an_operation_on_too_small_a_tensor_is_an_error_not_a_fault() {
+    let gpu = gpu();
+    let (a, b, c) = (gpu.zeros(6), gpu.zeros(6), gpu.zeros(3));
+    let mut rec = gpu.record();
+    let e = rec.gemm(Gemm::new(2, 3, 2), &a, &b, &c, None).unwrap_err();
+    assert!(matches!(e, GpuError::Shape { op: "gemm", .. }), "{e}");
+    assert!(e.to_string().contains("C holds 3 values, the operation reads 4"), "{e}");
+    let e = rec.col_sum(&a, 4, 2, &c).unwrap_err();
+    assert!(e.to_string().contains("x holds 6 values, the operation reads 8"), "{e}");
+    assert!(rec.is_empty(), "a refused operation records nothing");
+    let e = Gpu::open_named(Some("no-such-adapter-xyz")).err().expect("no such adapter");
+    assert!(e.to_string().contains("no-such-adapter-xyz") && e.to_string().contains("adapters seen"), "{e}");
+}
+
+/// `cari devices` (the real binary) opens the adapter these tests run on, and a
+/// `CARI_GPU_ADAPTER` that matches nothing is an error naming it and what was seen.
+#[test]
+fn cari_devices_names_the_adapter_and_refuses_an_unknown_one() {
+    let run = |adapter: Option<&str>| {
+        let mut c = std::process::Command::new(crate::common::bin());
+        c.arg("devices");
+        match adapter {
+            Some(a) => c.env(cari::nn::gpu::ADAPTER_ENV, a),
+            None => c.env_remove(cari::nn::gpu::ADAPTER_ENV),
+        };
+        c.output().expect("run cari devices")
+    };
+    let o = run(None);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert!(!v["adapters"].as_array().unwrap().is_empty(), "{v}");
+    if std::env::var(cari::nn::gpu::ADAPTER_ENV).is_err() {
+        assert_eq!(v["opens"]["name"], gpu().info().name.as_str(), "{v}");
+    }
+    let o = run(Some("no-such-adapter-xyz"));
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("no-such-adapter-xyz") && err.contains("adapters seen"), "{err}");
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert!(v["opens"].is_null() && v["error"].as_str().unwrap().contains("no-such-adapter-xyz"), "{v}");
+}
