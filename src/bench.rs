@@ -154,35 +154,22 @@ pub fn run(workload: &str, steps: usize, threads: usize) -> Result<Value> {
 }
 
 /// The GPU workloads (`--features gpu`): the `gemm` and `mlp` shapes on the device `cari::nn::gpu`
-/// opens. `gpu-mlp` records each whole training step (forward, backward, Adam on every layer)
-/// as one submission and reads nothing back until the end, so on a real GPU it measures what a
+/// opens. `gpu-mlp` records each whole training step (forward, MSE gradient, backward, Adam on
+/// every layer; `nn::gpu::GpuMlp`) as one submission and reads nothing back until the end, so on a real GPU it measures what a
 /// step costs when launch overhead, not arithmetic, bounds it.
 #[cfg(feature = "gpu")]
 mod gpu {
     use super::{rand, train_flops};
     use crate::error::{Error, Result};
-    use crate::nn::dense::{Activation, Dense};
-    use crate::nn::gpu::{AdamStep, Gemm, Gpu, Tensor};
+    use crate::nn::dense::Activation;
+    use crate::nn::gpu::{Gemm, Gpu, GpuMlp};
+    use crate::nn::mlp::Mlp;
     use crate::rng::Rng;
     use serde_json::{Value, json};
     use std::time::Instant;
 
     fn err(e: crate::nn::gpu::GpuError) -> Error {
         Error::Invalid(format!("bench-nn: {e}"))
-    }
-
-    struct Layer {
-        inp: usize,
-        out: usize,
-        act: Activation,
-        w: Tensor,
-        b: Tensor,
-        gw: Tensor,
-        gb: Tensor,
-        moments: [Tensor; 4],
-        z: Tensor,
-        deriv: Tensor,
-        dx: Tensor,
     }
 
     pub fn run(workload: &str, steps: usize) -> Result<Value> {
@@ -203,72 +190,24 @@ mod gpu {
             run(3)?;
             (run(steps)?, 2.0 * (m * k * n) as f64, steps)
         } else {
+            // The CPU `mlp` workload's net, data and optimiser, one submission per step.
             let (rows, widths) = (256, [14usize, 256, 256, 256, 11]);
-            let mut rng = Rng::new(0);
-            let layers: Vec<Layer> = widths
-                .windows(2)
-                .enumerate()
-                .map(|(i, p)| {
-                    let act = if i + 2 == widths.len() { Activation::Linear } else { Activation::Relu };
-                    let d = Dense::uniform(p[0], p[1], act, &mut rng);
-                    Layer {
-                        inp: p[0],
-                        out: p[1],
-                        act,
-                        w: g.upload(&d.w),
-                        b: g.upload(&d.b),
-                        gw: g.zeros(p[0] * p[1]),
-                        gb: g.zeros(p[1]),
-                        moments: [g.zeros(p[0] * p[1]), g.zeros(p[1]), g.zeros(p[0] * p[1]), g.zeros(p[1])],
-                        z: g.zeros(rows * p[1]),
-                        deriv: g.zeros(rows * p[1]),
-                        dx: g.zeros(rows * p[0]),
-                    }
-                })
-                .collect();
-            let x = g.upload(&rand(rows * widths[0], 3));
-            // A fixed output gradient: the step's cost without a loss kernel.
-            let dy = rand(rows * widths[4], 4);
-            let dh = g.zeros(rows * widths[4]);
-            let step = |t: i32| -> Result<()> {
-                g.write(&dh, &dy).map_err(err)?;
+            let cpu = Mlp::new(&widths, Activation::Relu, Activation::Linear, &mut Rng::new(0));
+            let mut net = GpuMlp::new(&g, &cpu, 1e-3, rows);
+            let (x, y) = (g.upload(&rand(rows * 14, 3)), g.upload(&rand(rows * 11, 4)));
+            let mut step = || -> Result<()> {
                 let mut rec = g.record();
-                for (i, l) in layers.iter().enumerate() {
-                    let input = if i == 0 { &x } else { &layers[i - 1].z };
-                    rec.gemm(Gemm::new(rows, l.inp, l.out), input, &l.w, &l.z, Some(&l.b)).map_err(err)?;
-                    rec.act_forward(l.act, &l.z, &l.deriv, rows * l.out).map_err(err)?;
-                }
-                for (i, l) in layers.iter().enumerate().rev() {
-                    let grad_out = if i + 1 == layers.len() { &dh } else { &layers[i + 1].dx };
-                    if l.act != Activation::Linear {
-                        rec.act_backward(grad_out, &l.deriv, rows * l.out).map_err(err)?;
-                    }
-                    let input = if i == 0 { &x } else { &layers[i - 1].z };
-                    let gw = Gemm { at: true, ..Gemm::new(l.inp, rows, l.out) };
-                    rec.gemm(gw, input, grad_out, &l.gw, None).map_err(err)?;
-                    g.write(&l.gb, &vec![0.0; l.out]).map_err(err)?;
-                    rec.col_sum(grad_out, rows, l.out, &l.gb).map_err(err)?;
-                    if i > 0 {
-                        rec.gemm(Gemm { bt: true, ..Gemm::new(rows, l.out, l.inp) }, grad_out, &l.w, &l.dx, None)
-                            .map_err(err)?;
-                    }
-                }
-                let s = AdamStep::at(1e-3, t);
-                for l in &layers {
-                    let [mw, mb, vw, vb] = &l.moments;
-                    rec.adam(s, &l.w, &l.gw, mw, vw, l.inp * l.out).map_err(err)?;
-                    rec.adam(s, &l.b, &l.gb, mb, vb, l.out).map_err(err)?;
-                }
+                net.record_mse_step(&mut rec, &x, &y).map_err(err)?;
                 rec.submit();
                 Ok(())
             };
-            for t in 1..=5 {
-                step(t)?;
+            for _ in 0..5 {
+                step()?;
             }
             g.wait().map_err(err)?;
             let t0 = Instant::now();
-            for t in 0..steps {
-                step(6 + t as i32)?;
+            for _ in 0..steps {
+                step()?;
             }
             g.wait().map_err(err)?;
             let w: Vec<(usize, usize)> = widths.windows(2).map(|p| (p[0], p[1])).collect();

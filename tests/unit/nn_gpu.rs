@@ -6,7 +6,8 @@
 
 use cari::nn::dense::{Activation, Dense, activate_train};
 use cari::nn::gemm::gemm;
-use cari::nn::gpu::{AdamStep, Gemm, Gpu, GpuError};
+use cari::nn::gpu::{AdamStep, Gemm, Gpu, GpuError, GpuMlp};
+use cari::nn::mlp::Mlp;
 use cari::rng::Rng;
 use std::sync::OnceLock;
 
@@ -199,7 +200,7 @@ fn a_dense_layer_step_in_one_submission_matches_the_cpu() {
     rec.act_forward(Activation::Swish, &tz, &td, rows * out).unwrap();
     rec.act_backward(&tdh, &td, rows * out).unwrap();
     rec.gemm(Gemm { at: true, beta: 1.0, ..Gemm::new(inp, rows, out) }, &tx, &tdh, &tgw, None).unwrap();
-    rec.col_sum(&tdh, rows, out, &tgb).unwrap();
+    rec.col_sum(&tdh, rows, out, &tgb, false).unwrap();
     rec.gemm(Gemm { bt: true, ..Gemm::new(rows, out, inp) }, &tdh, &tw, &tdx, None).unwrap();
     let s = AdamStep::at(1e-3, 1);
     rec.adam(s, &tw, &tgw, &moments[0], &moments[2], inp * out).unwrap();
@@ -238,6 +239,46 @@ fn a_dense_layer_step_in_one_submission_matches_the_cpu() {
     }
 }
 
+/// `GpuMlp`'s MSE steps, each one submission, track `Mlp::mse_step` (one shard) on the CPU:
+/// after 10 steps the loss agrees to 1e-4 of itself, and the weights to a small part of the
+/// distance Adam moved them.
+#[test]
+fn an_mlp_trains_on_the_device_as_on_the_cpu() {
+    let gpu = gpu();
+    let mut rng = Rng::new(5);
+    let (rows, widths) = (128, [9usize, 48, 48, 5]);
+    let start = Mlp::new(&widths, Activation::Relu, Activation::Linear, &mut rng);
+    let (x, y) = (random(rows * 9, &mut rng), random(rows * 5, &mut rng));
+    let mut cpu = start.clone();
+    let mut adam = cari::nn::Adam::new(1e-3, &cpu.sizes());
+    let mut dev = GpuMlp::new(gpu, &start, 1e-3, rows);
+    let (tx, ty) = (gpu.upload(&x), gpu.upload(&y));
+    for _ in 0..10 {
+        cpu.mse_step(&mut adam, &x, &y, 1);
+        let mut rec = gpu.record();
+        dev.record_mse_step(&mut rec, &tx, &ty).unwrap();
+        rec.submit();
+    }
+    let mse = |p: &[f32]| p.iter().zip(&y).map(|(a, b)| ((a - b) * (a - b)) as f64).sum::<f64>() / p.len() as f64;
+    let loss_cpu = mse(&cpu.forward(&x, rows));
+    let mut rec = gpu.record();
+    dev.record_forward(&mut rec, &tx).unwrap();
+    rec.submit();
+    let loss_dev = mse(&gpu.download(dev.output()).unwrap());
+    let loss_start = mse(&start.forward(&x, rows));
+    assert!(loss_cpu < loss_start, "the CPU net learns: {loss_start} -> {loss_cpu}");
+    assert!((loss_dev - loss_cpu).abs() <= 1e-6 * loss_cpu, "loss: device {loss_dev}, CPU {loss_cpu}");
+    let net = dev.download(gpu, &start).unwrap();
+    for (k, (g, c)) in net.layers.iter().zip(&cpu.layers).enumerate() {
+        let s = &start.layers[k];
+        for (what, gv, cv, sv) in [("w", &g.w, &c.w, &s.w), ("b", &g.b, &c.b, &s.b)] {
+            let moved: f32 = cv.iter().zip(sv.iter()).map(|(a, b)| (a - b).abs()).sum::<f32>() / cv.len() as f32;
+            let off: f32 = gv.iter().zip(cv.iter()).map(|(a, b)| (a - b).abs()).sum::<f32>() / cv.len() as f32;
+            assert!(off <= 1e-4 * moved, "layer {k} {what}: mean |device - CPU| {off}, mean move {moved}");
+        }
+    }
+}
+
 #[test]
 fn an_operation_on_too_small_a_tensor_is_an_error_not_a_fault() {
     let gpu = gpu();
@@ -246,7 +287,7 @@ fn an_operation_on_too_small_a_tensor_is_an_error_not_a_fault() {
     let e = rec.gemm(Gemm::new(2, 3, 2), &a, &b, &c, None).unwrap_err();
     assert!(matches!(e, GpuError::Shape { op: "gemm", .. }), "{e}");
     assert!(e.to_string().contains("C holds 3 values, the operation reads 4"), "{e}");
-    let e = rec.col_sum(&a, 4, 2, &c).unwrap_err();
+    let e = rec.col_sum(&a, 4, 2, &c, true).unwrap_err();
     assert!(e.to_string().contains("x holds 6 values, the operation reads 8"), "{e}");
     assert!(rec.is_empty(), "a refused operation records nothing");
     let e = Gpu::open_named(Some("no-such-adapter-xyz")).err().expect("no such adapter");

@@ -5,9 +5,9 @@ struct Params {
     len: u32,
     // act_forward: 0 linear, 1 swish, 2 relu, 3 tanh. col_sum: the row count.
     mode: u32,
-    // col_sum: the column count. adam: unused.
+    // col_sum: the column count, and 1 to add to `y` (0: overwrite it).
     cols: u32,
-    _pad: u32,
+    accumulate: u32,
     // adam: lr·√(1−β₂ᵗ)/(1−β₁ᵗ) and ε·√(1−β₂ᵗ), as `Adam::step` folds them, and β₁, 1 − β₁,
     // β₂, 1 − β₂ rounded to f32 on the host as the CPU's are (a shader constant `1.0 - 0.9`
     // would be folded exactly, to another f32).
@@ -86,7 +86,8 @@ fn act_backward(@builtin(workgroup_id) wg: vec3<u32>, @builtin(num_workgroups) n
     }
 }
 
-// y[j] += Σ_r x[r·cols + j], rows summed in order as the CPU's bias gradient does (bit for bit).
+// y[j] (+)= Σ_r x[r·cols + j], rows summed in order onto 0 (or y[j]) as the CPU's bias gradient
+// does, bit for bit.
 @compute @workgroup_size(256)
 fn col_sum(@builtin(workgroup_id) wg: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
            @builtin(local_invocation_id) lid: vec3<u32>) {
@@ -94,7 +95,10 @@ fn col_sum(@builtin(workgroup_id) wg: vec3<u32>, @builtin(num_workgroups) nwg: v
     if (j >= p.cols) {
         return;
     }
-    var s = y[j];
+    var s = 0.0;
+    if (p.accumulate != 0u) {
+        s = y[j];
+    }
     for (var r = 0u; r < p.mode; r++) {
         s = s + x[r * p.cols + j];
     }
@@ -115,4 +119,15 @@ fn adam(@builtin(workgroup_id) wg: vec3<u32>, @builtin(num_workgroups) nwg: vec3
     z[i] = m;
     w[i] = v;
     x[i] = x[i] - p.step * m / (sqrt(v) + p.eps);
+}
+
+// The MSE loss's output gradient, `Mlp::mse_step`'s 2·(p − t)·scale: x predictions, y targets,
+// z the gradient; `step` holds scale = 1 / (rows · outputs).
+@compute @workgroup_size(256)
+fn mse_grad(@builtin(workgroup_id) wg: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+            @builtin(local_invocation_id) lid: vec3<u32>) {
+    let i = index(wg, nwg, lid);
+    if (i < p.len) {
+        z[i] = 2.0 * (x[i] - y[i]) * p.step;
+    }
 }

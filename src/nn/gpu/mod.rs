@@ -19,6 +19,9 @@
 use std::sync::mpsc;
 use wgpu::util::DeviceExt;
 
+mod mlp;
+pub use mlp::GpuMlp;
+
 /// Environment variable that picks an adapter by a case-insensitive part of its name
 /// (`llvmpipe` for lavapipe); unset: the fastest kind present (discrete > integrated > virtual >
 /// CPU).
@@ -81,6 +84,7 @@ pub struct Gpu {
     act_backward: wgpu::ComputePipeline,
     col_sum: wgpu::ComputePipeline,
     adam: wgpu::ComputePipeline,
+    mse_grad: wgpu::ComputePipeline,
     /// Bound as the GEMM's bias when it has none (every binding needs a buffer).
     no_bias: wgpu::Buffer,
 }
@@ -264,6 +268,7 @@ impl Gpu {
             act_backward: pipeline(&device, &ew, "act_backward"),
             col_sum: pipeline(&device, &ew, "col_sum"),
             adam: pipeline(&device, &ew, "adam"),
+            mse_grad: pipeline(&device, &ew, "mse_grad"),
             max_groups: limits.max_compute_workgroups_per_dimension,
             no_bias,
             device,
@@ -507,14 +512,23 @@ impl Recorder<'_> {
         Ok(())
     }
 
-    /// `out[j] += Σ_r x[r·cols + j]` over `rows` rows in order (a bias gradient).
-    pub fn col_sum(&mut self, x: &Tensor, rows: usize, cols: usize, out: &Tensor) -> Result<(), GpuError> {
+    /// `out[j] = Σ_r x[r·cols + j]` over `rows` rows in order (a bias gradient); with
+    /// `accumulate`, `out[j] +=` instead.
+    pub fn col_sum(
+        &mut self,
+        x: &Tensor,
+        rows: usize,
+        cols: usize,
+        out: &Tensor,
+        accumulate: bool,
+    ) -> Result<(), GpuError> {
         const OP: &str = "col_sum";
         need(OP, "x", x, rows * cols)?;
         need(OP, "out", out, cols)?;
         let groups = self.groups_1d(OP, cols)?;
         let pipe = self.gpu.col_sum.clone();
-        let params = ew_params(0, u32_of(OP, "rows", rows)?, u32_of(OP, "cols", cols)?, None);
+        let mut params = ew_params(0, u32_of(OP, "rows", rows)?, u32_of(OP, "cols", cols)?, None);
+        params[12..16].copy_from_slice(&u32::from(accumulate).to_le_bytes());
         self.dispatch(&pipe, &params, &[&x.buf, &out.buf], groups);
         Ok(())
     }
@@ -537,6 +551,21 @@ impl Recorder<'_> {
         let pipe = self.gpu.adam.clone();
         let params = ew_params(u32_of(OP, "len", len)?, 0, 0, Some(s));
         self.dispatch(&pipe, &params, &[&param.buf, &grad.buf, &m.buf, &v.buf], groups);
+        Ok(())
+    }
+
+    /// `grad = 2·(pred − target)/len` over `len` values: the output gradient of the mean
+    /// squared error ([`crate::nn::mlp::Mlp::mse_step`]'s, with `scale` = 1/len).
+    pub fn mse_grad(&mut self, pred: &Tensor, target: &Tensor, grad: &Tensor, len: usize) -> Result<(), GpuError> {
+        const OP: &str = "mse_grad";
+        for (name, t) in [("pred", pred), ("target", target), ("grad", grad)] {
+            need(OP, name, t, len)?;
+        }
+        let groups = self.groups_1d(OP, len)?;
+        let pipe = self.gpu.mse_grad.clone();
+        let scale = AdamStep { step: 1.0 / len.max(1) as f32, eps: 0.0 };
+        let params = ew_params(u32_of(OP, "len", len)?, 0, 0, Some(scale));
+        self.dispatch(&pipe, &params, &[&pred.buf, &target.buf, &grad.buf], groups);
         Ok(())
     }
 
