@@ -1,0 +1,39 @@
+#!/usr/bin/env bash
+# Runs on a GPU machine from the bundle scripts/gpu-bundle.sh made (`bash .gpu-bundle/gpu-check.sh`):
+# the adapter wgpu opens, the GPU kernels' tests, and cari's GPU workloads beside PyTorch's on
+# the same device. Results go to $OUT (or /tmp/gpu-check): gpu.txt, devices.json, tests.txt,
+# bench.jsonl. STEPS_DIV=N divides every step count (a dry run on lavapipe: STEPS_DIV=100).
+set -uo pipefail
+HERE="$(cd "$(dirname "$0")" && pwd)"
+O="${OUT:-/tmp/gpu-check}"
+mkdir -p "$O"
+W="$(mktemp -d)"
+tar -C "$W" -xJf "$HERE/bundle.tar.xz" || exit 1
+echo "bundle of commit $(cat "$W/commit")" | tee "$O/gpu.txt"
+export LD_LIBRARY_PATH="$W/lib${LD_LIBRARY_PATH:+:$LD_LIBRARY_PATH}"
+# The NVIDIA Vulkan driver: the loader's usual places, else the driver mount's file.
+if [ -z "${VK_DRIVER_FILES:-}${VK_ICD_FILENAMES:-}${VK_ADD_DRIVER_FILES:-}" ] \
+   && ! ls /usr/share/vulkan/icd.d/*.json /etc/vulkan/icd.d/*.json >/dev/null 2>&1; then
+  for f in /usr/local/nvidia/share/vulkan/icd.d/nvidia_icd.json /usr/share/nvidia/vulkan/icd.d/nvidia_icd.json; do
+    if [ -f "$f" ]; then export VK_DRIVER_FILES="$f"; break; fi
+  done
+fi
+echo "VK_DRIVER_FILES=${VK_DRIVER_FILES:-} VK_ADD_DRIVER_FILES=${VK_ADD_DRIVER_FILES:-}" | tee -a "$O/gpu.txt"
+nvidia-smi --query-gpu=name,driver_version,clocks.max.sm --format=csv 2>&1 | tee -a "$O/gpu.txt"
+"$W/bin/cari" devices 2>&1 | tee "$O/devices.json"
+# The tests find the binary where it was built (CARGO_BIN_EXE_cari): put it there.
+BUILT="$(cat "$W/bin-path")"
+if [ ! -x "$BUILT" ]; then mkdir -p "$(dirname "$BUILT")" && ln -sf "$W/bin/cari" "$BUILT"; fi
+"$W/bin/integration" --test-threads 1 unit::nn_gpu 2>&1 | tee "$O/tests.txt"
+DIV="${STEPS_DIV:-1}"
+: > "$O/bench.jsonl"
+for spec in gpu-gemm:500 gpu-mlp:3000; do
+  w="${spec%%:*}" n=$(( ${spec##*:} / DIV )); [ "$n" -ge 1 ] || n=1
+  for rep in 1 2 3; do
+    "$W/bin/cari" bench-nn "$w" --steps "$n" 2>&1 | tail -n1 | tee -a "$O/bench.jsonl"
+    if python3 -c 'import torch' 2>/dev/null; then
+      python3 "$HERE/torch_gpu.py" "$w" "$n" 2>&1 | tee -a "$O/bench.jsonl"
+    fi
+  done
+done
+rm -rf "$W"
