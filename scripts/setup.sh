@@ -113,7 +113,7 @@ fi
 # docs/perf/lavapipe.md): two pinned Debian bookworm packages unpacked under third_party/lavapipe
 # (no root, nothing installed system-wide), its ICD file pointed at the unpacked driver. The
 # Makefile adds it to the Vulkan loader's drivers (VK_ADD_DRIVER_FILES), beside any real GPU's.
-# Skipped with CARI_NO_GPU_TEST=1.
+# Skipped with CARI_NO_GPU_TEST=1, which makes the GPU tests say they were skipped.
 LVP="$TP/lavapipe"
 LVP_DEBS=(
   "libvulkan1=1.3.239.0-1 622f28b807ba55a1f5ad1622ff83aa2c5b11fedbec074850e04c10a8f28b43d3"

@@ -11,18 +11,25 @@ use cari::nn::mlp::Mlp;
 use cari::rng::Rng;
 use std::sync::OnceLock;
 
-/// One device for every test (opening one compiles every kernel).
-fn gpu() -> &'static Gpu {
+/// One device for every test (opening one compiles every kernel); `None` when the machine opted
+/// out (`CARI_NO_GPU_TEST=1`, which also skips lavapipe in `make setup`): the test then says so
+/// and passes. Without the opt-out, no device is a failure that says how to get one.
+fn gpu() -> Option<&'static Gpu> {
     static G: OnceLock<Gpu> = OnceLock::new();
-    G.get_or_init(|| match Gpu::open() {
+    if std::env::var("CARI_NO_GPU_TEST").is_ok_and(|v| v == "1") {
+        eprintln!("nn_gpu: skipped (CARI_NO_GPU_TEST=1)");
+        return None;
+    }
+    Some(G.get_or_init(|| match Gpu::open() {
         Ok(g) => {
             eprintln!("nn_gpu tests on {:?}", g.info());
             g
         }
-        Err(e) => {
-            panic!("{e}\n(run the tests through `make test`, which sets VK_ADD_DRIVER_FILES and LD_LIBRARY_PATH)")
-        }
-    })
+        Err(e) => panic!(
+            "{e}\n(run the tests through `make test`, which sets VK_ADD_DRIVER_FILES and LD_LIBRARY_PATH; \
+             CARI_NO_GPU_TEST=1 skips them)"
+        ),
+    }))
 }
 
 fn random(n: usize, rng: &mut Rng) -> Vec<f32> {
@@ -76,7 +83,7 @@ fn stored(g: &Gemm) -> (usize, usize) {
 
 #[test]
 fn gemm_meets_the_dot_product_error_bound_as_the_cpu_does() {
-    let gpu = gpu();
+    let Some(gpu) = gpu() else { return };
     let mut rng = Rng::new(1);
     let shapes = [(1, 1, 1), (3, 5, 7), (64, 64, 64), (65, 17, 130), (100, 11, 200), (129, 300, 33), (2, 0, 3)];
     for &(m, k, n) in &shapes {
@@ -116,7 +123,7 @@ fn gemm_meets_the_dot_product_error_bound_as_the_cpu_does() {
 /// a batch member, the first rows alone or inside a larger matrix, twice over.
 #[test]
 fn gemm_bits_do_not_depend_on_the_launch() {
-    let gpu = gpu();
+    let Some(gpu) = gpu() else { return };
     let mut rng = Rng::new(2);
     let (m, k, n, batch) = (130, 77, 90, 3);
     let a = random(batch * m * k, &mut rng);
@@ -149,7 +156,7 @@ fn gemm_bits_do_not_depend_on_the_launch() {
 
 #[test]
 fn activations_match_the_cpu_within_a_few_ulps() {
-    let gpu = gpu();
+    let Some(gpu) = gpu() else { return };
     let mut rng = Rng::new(3);
     let n = 70_001;
     let z: Vec<f32> = (0..n).map(|_| (rng.range(-12.0, 12.0)) as f32).collect();
@@ -177,7 +184,7 @@ fn activations_match_the_cpu_within_a_few_ulps() {
 /// gradient sums rows in the CPU's order, so it is held to the CPU's bits.
 #[test]
 fn a_dense_layer_step_in_one_submission_matches_the_cpu() {
-    let gpu = gpu();
+    let Some(gpu) = gpu() else { return };
     let mut rng = Rng::new(4);
     let (rows, inp, out) = (100, 37, 75);
     let layer = Dense::uniform(inp, out, Activation::Swish, &mut rng);
@@ -244,7 +251,7 @@ fn a_dense_layer_step_in_one_submission_matches_the_cpu() {
 /// distance Adam moved them.
 #[test]
 fn an_mlp_trains_on_the_device_as_on_the_cpu() {
-    let gpu = gpu();
+    let Some(gpu) = gpu() else { return };
     let mut rng = Rng::new(5);
     let (rows, widths) = (128, [9usize, 48, 48, 5]);
     let start = Mlp::new(&widths, Activation::Relu, Activation::Linear, &mut rng);
@@ -281,7 +288,7 @@ fn an_mlp_trains_on_the_device_as_on_the_cpu() {
 
 #[test]
 fn an_operation_on_too_small_a_tensor_is_an_error_not_a_fault() {
-    let gpu = gpu();
+    let Some(gpu) = gpu() else { return };
     let (a, b, c) = (gpu.zeros(6), gpu.zeros(6), gpu.zeros(3));
     let mut rec = gpu.record();
     let e = rec.gemm(Gemm::new(2, 3, 2), &a, &b, &c, None).unwrap_err();
@@ -298,6 +305,7 @@ fn an_operation_on_too_small_a_tensor_is_an_error_not_a_fault() {
 /// `CARI_GPU_ADAPTER` that matches nothing is an error naming it and what was seen.
 #[test]
 fn cari_devices_names_the_adapter_and_refuses_an_unknown_one() {
+    let Some(gpu) = gpu() else { return };
     let run = |adapter: Option<&str>| {
         let mut c = std::process::Command::new(crate::common::bin());
         c.arg("devices");
@@ -312,7 +320,7 @@ fn cari_devices_names_the_adapter_and_refuses_an_unknown_one() {
     let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
     assert!(!v["adapters"].as_array().unwrap().is_empty(), "{v}");
     if std::env::var(cari::nn::gpu::ADAPTER_ENV).is_err() {
-        assert_eq!(v["opens"]["name"], gpu().info().name.as_str(), "{v}");
+        assert_eq!(v["opens"]["name"], gpu.info().name.as_str(), "{v}");
     }
     let o = run(Some("no-such-adapter-xyz"));
     assert!(!o.status.success());
