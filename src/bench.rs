@@ -176,7 +176,11 @@ mod gpu {
         let g = Gpu::open().map_err(err)?;
         let (secs, flops, timed) = if workload == "gpu-gemm" {
             let (m, k, n) = (1000, 750, 750);
-            let (a, b, c) = (g.upload(&rand(m * k, 1)), g.upload(&rand(k * n, 2)), g.zeros(m * n));
+            let (a, b, c) = (
+                g.upload(&rand(m * k, 1)).map_err(err)?,
+                g.upload(&rand(k * n, 2)).map_err(err)?,
+                g.zeros(m * n).map_err(err)?,
+            );
             let run = |count: usize| -> Result<f64> {
                 let t0 = Instant::now();
                 let mut rec = g.record();
@@ -193,8 +197,8 @@ mod gpu {
             // The CPU `mlp` workload's net, data and optimiser, one submission per step.
             let (rows, widths) = (256, [14usize, 256, 256, 256, 11]);
             let cpu = Mlp::new(&widths, Activation::Relu, Activation::Linear, &mut Rng::new(0));
-            let mut net = GpuMlp::new(&g, &cpu, 1e-3, rows);
-            let (x, y) = (g.upload(&rand(rows * 14, 3)), g.upload(&rand(rows * 11, 4)));
+            let mut net = GpuMlp::new(&g, &cpu, 1e-3, rows).map_err(err)?;
+            let (x, y) = (g.upload(&rand(rows * 14, 3)).map_err(err)?, g.upload(&rand(rows * 11, 4)).map_err(err)?);
             let mut step = || -> Result<()> {
                 let mut rec = g.record();
                 net.record_mse_step(&mut rec, &x, &y).map_err(err)?;

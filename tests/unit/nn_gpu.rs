@@ -107,8 +107,8 @@ fn gemm_meets_the_dot_product_error_bound_as_the_cpu_does() {
                     gemm(m, k, n, &a, at, &b, bt, beta, &mut cpu);
                 }
                 check_bound("cpu", &g, &a, &b, &c0, bias.as_deref(), &cpu);
-                let (ta, tb, tc) = (gpu.upload(&a), gpu.upload(&b), gpu.upload(&c0));
-                let tbias = bias.as_ref().map(|v| gpu.upload(v));
+                let (ta, tb, tc) = (gpu.upload(&a).unwrap(), gpu.upload(&b).unwrap(), gpu.upload(&c0).unwrap());
+                let tbias = bias.as_ref().map(|v| gpu.upload(v).unwrap());
                 let mut rec = gpu.record();
                 rec.gemm(g, &ta, &tb, &tc, tbias.as_ref()).unwrap();
                 rec.submit();
@@ -128,17 +128,17 @@ fn gemm_bits_do_not_depend_on_the_launch() {
     let (m, k, n, batch) = (130, 77, 90, 3);
     let a = random(batch * m * k, &mut rng);
     let b = random(batch * k * n, &mut rng);
-    let (ta, tb) = (gpu.upload(&a), gpu.upload(&b));
-    let all = gpu.zeros(batch * m * n);
+    let (ta, tb) = (gpu.upload(&a).unwrap(), gpu.upload(&b).unwrap());
+    let all = gpu.zeros(batch * m * n).unwrap();
     let mut rec = gpu.record();
     rec.gemm(Gemm { batch, ..Gemm::new(m, k, n) }, &ta, &tb, &all, None).unwrap();
     rec.submit();
     let all = gpu.download(&all).unwrap();
     for member in 0..batch {
-        let ma = gpu.upload(&a[member * m * k..(member + 1) * m * k]);
-        let mb = gpu.upload(&b[member * k * n..(member + 1) * k * n]);
-        let one = gpu.zeros(m * n);
-        let top = gpu.zeros(64 * n);
+        let ma = gpu.upload(&a[member * m * k..(member + 1) * m * k]).unwrap();
+        let mb = gpu.upload(&b[member * k * n..(member + 1) * k * n]).unwrap();
+        let one = gpu.zeros(m * n).unwrap();
+        let top = gpu.zeros(64 * n).unwrap();
         let mut rec = gpu.record();
         rec.gemm(Gemm::new(m, k, n), &ma, &mb, &one, None).unwrap();
         rec.gemm(Gemm::new(64, k, n), &ma, &mb, &top, None).unwrap();
@@ -162,7 +162,7 @@ fn activations_match_the_cpu_within_a_few_ulps() {
     let z: Vec<f32> = (0..n).map(|_| (rng.range(-12.0, 12.0)) as f32).collect();
     for act in [Activation::Swish, Activation::Relu, Activation::Tanh, Activation::Linear] {
         let (d_cpu, y_cpu) = activate_train(act, z.clone());
-        let (tz, td) = (gpu.upload(&z), gpu.zeros(n));
+        let (tz, td) = (gpu.upload(&z).unwrap(), gpu.zeros(n).unwrap());
         let mut rec = gpu.record();
         rec.act_forward(act, &tz, &td, n).unwrap();
         rec.submit();
@@ -198,10 +198,10 @@ fn a_dense_layer_step_in_one_submission_matches_the_cpu() {
     let mut adam = cari::nn::Adam::new(1e-3, &[cpu.w.len(), cpu.b.len()]);
     adam.step(&mut [&mut cpu.w, &mut cpu.b], &[&grad.w, &grad.b]);
     // Device: one command buffer.
-    let (tw, tb, tx) = (gpu.upload(&layer.w), gpu.upload(&layer.b), gpu.upload(&x));
-    let (tz, td, tdh) = (gpu.zeros(rows * out), gpu.zeros(rows * out), gpu.upload(&dh));
-    let (tgw, tgb, tdx) = (gpu.zeros(inp * out), gpu.zeros(out), gpu.zeros(rows * inp));
-    let moments: Vec<_> = [inp * out, out, inp * out, out].iter().map(|&n| gpu.zeros(n)).collect();
+    let (tw, tb, tx) = (gpu.upload(&layer.w).unwrap(), gpu.upload(&layer.b).unwrap(), gpu.upload(&x).unwrap());
+    let (tz, td, tdh) = (gpu.zeros(rows * out).unwrap(), gpu.zeros(rows * out).unwrap(), gpu.upload(&dh).unwrap());
+    let (tgw, tgb, tdx) = (gpu.zeros(inp * out).unwrap(), gpu.zeros(out).unwrap(), gpu.zeros(rows * inp).unwrap());
+    let moments: Vec<_> = [inp * out, out, inp * out, out].iter().map(|&n| gpu.zeros(n).unwrap()).collect();
     let mut rec = gpu.record();
     rec.gemm(Gemm::new(rows, inp, out), &tx, &tw, &tz, Some(&tb)).unwrap();
     rec.act_forward(Activation::Swish, &tz, &td, rows * out).unwrap();
@@ -258,8 +258,8 @@ fn an_mlp_trains_on_the_device_as_on_the_cpu() {
     let (x, y) = (random(rows * 9, &mut rng), random(rows * 5, &mut rng));
     let mut cpu = start.clone();
     let mut adam = cari::nn::Adam::new(1e-3, &cpu.sizes());
-    let mut dev = GpuMlp::new(gpu, &start, 1e-3, rows);
-    let (tx, ty) = (gpu.upload(&x), gpu.upload(&y));
+    let mut dev = GpuMlp::new(gpu, &start, 1e-3, rows).unwrap();
+    let (tx, ty) = (gpu.upload(&x).unwrap(), gpu.upload(&y).unwrap());
     for _ in 0..10 {
         cpu.mse_step(&mut adam, &x, &y, 1);
         let mut rec = gpu.record();
@@ -289,7 +289,7 @@ fn an_mlp_trains_on_the_device_as_on_the_cpu() {
 #[test]
 fn an_operation_on_too_small_a_tensor_is_an_error_not_a_fault() {
     let Some(gpu) = gpu() else { return };
-    let (a, b, c) = (gpu.zeros(6), gpu.zeros(6), gpu.zeros(3));
+    let (a, b, c) = (gpu.zeros(6).unwrap(), gpu.zeros(6).unwrap(), gpu.zeros(3).unwrap());
     let mut rec = gpu.record();
     let e = rec.gemm(Gemm::new(2, 3, 2), &a, &b, &c, None).unwrap_err();
     assert!(matches!(e, GpuError::Shape { op: "gemm", .. }), "{e}");
@@ -297,6 +297,8 @@ fn an_operation_on_too_small_a_tensor_is_an_error_not_a_fault() {
     let e = rec.col_sum(&a, 4, 2, &c, true).unwrap_err();
     assert!(e.to_string().contains("x holds 6 values, the operation reads 8"), "{e}");
     assert!(rec.is_empty(), "a refused operation records nothing");
+    let e = gpu.zeros(usize::MAX / 8).err().expect("too large a tensor");
+    assert!(e.to_string().contains("exceed the device's"), "{e}");
     let e = Gpu::open_named(Some("no-such-adapter-xyz")).err().expect("no such adapter");
     assert!(e.to_string().contains("no-such-adapter-xyz") && e.to_string().contains("adapters seen"), "{e}");
 }

@@ -41,28 +41,30 @@ pub struct GpuMlp {
 
 impl GpuMlp {
     /// Uploads `net` with fresh Adam moments at learning rate `lr`, for batches of `rows` rows.
-    pub fn new(gpu: &Gpu, net: &Mlp, lr: f32, rows: usize) -> Self {
+    pub fn new(gpu: &Gpu, net: &Mlp, lr: f32, rows: usize) -> Result<Self, GpuError> {
         let layers = net
             .layers
             .iter()
-            .map(|l| Layer {
-                inp: l.inp,
-                out: l.out,
-                act: l.act,
-                w: gpu.upload(&l.w),
-                b: gpu.upload(&l.b),
-                gw: gpu.zeros(l.w.len()),
-                gb: gpu.zeros(l.b.len()),
-                mw: gpu.zeros(l.w.len()),
-                mb: gpu.zeros(l.b.len()),
-                vw: gpu.zeros(l.w.len()),
-                vb: gpu.zeros(l.b.len()),
-                z: gpu.zeros(rows * l.out),
-                deriv: gpu.zeros(rows * l.out),
-                dx: gpu.zeros(rows * l.inp),
+            .map(|l| {
+                Ok(Layer {
+                    inp: l.inp,
+                    out: l.out,
+                    act: l.act,
+                    w: gpu.upload(&l.w)?,
+                    b: gpu.upload(&l.b)?,
+                    gw: gpu.zeros(l.w.len())?,
+                    gb: gpu.zeros(l.b.len())?,
+                    mw: gpu.zeros(l.w.len())?,
+                    mb: gpu.zeros(l.b.len())?,
+                    vw: gpu.zeros(l.w.len())?,
+                    vb: gpu.zeros(l.b.len())?,
+                    z: gpu.zeros(rows * l.out)?,
+                    deriv: gpu.zeros(rows * l.out)?,
+                    dx: gpu.zeros(rows * l.inp)?,
+                })
             })
-            .collect();
-        GpuMlp { layers, rows, lr, t: 0, dout: gpu.zeros(rows * net.out()) }
+            .collect::<Result<Vec<_>, GpuError>>()?;
+        Ok(GpuMlp { layers, rows, lr, t: 0, dout: gpu.zeros(rows * net.out())? })
     }
 
     /// Rows per batch.

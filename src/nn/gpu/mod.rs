@@ -79,6 +79,9 @@ pub struct Gpu {
     queue: wgpu::Queue,
     info: DeviceInfo,
     max_groups: u32,
+    /// The most bytes one tensor may hold: the smaller of the device's buffer and storage
+    /// binding limits (past them wgpu would fail validation, which panics).
+    max_bytes: u64,
     gemm: wgpu::ComputePipeline,
     act_forward: wgpu::ComputePipeline,
     act_backward: wgpu::ComputePipeline,
@@ -270,6 +273,7 @@ impl Gpu {
             adam: pipeline(&device, &ew, "adam"),
             mse_grad: pipeline(&device, &ew, "mse_grad"),
             max_groups: limits.max_compute_workgroups_per_dimension,
+            max_bytes: limits.max_buffer_size.min(limits.max_storage_buffer_binding_size),
             no_bias,
             device,
             queue,
@@ -282,8 +286,21 @@ impl Gpu {
         &self.info
     }
 
+    /// Bytes for `len` values, or why the device cannot hold them.
+    fn bytes_for(&self, op: &'static str, len: usize) -> Result<u64, GpuError> {
+        let bytes = (len.max(1) as u64).saturating_mul(4);
+        if bytes > self.max_bytes {
+            return Err(GpuError::Shape {
+                op,
+                msg: format!("{len} values ({bytes} bytes) exceed the device's {} bytes per tensor", self.max_bytes),
+            });
+        }
+        Ok(bytes)
+    }
+
     /// A tensor holding `data`.
-    pub fn upload(&self, data: &[f32]) -> Tensor {
+    pub fn upload(&self, data: &[f32]) -> Result<Tensor, GpuError> {
+        self.bytes_for("upload", data.len())?;
         let bytes: Vec<u8> =
             if data.is_empty() { vec![0; 4] } else { data.iter().flat_map(|v| v.to_le_bytes()).collect() };
         let buf = self.device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
@@ -291,18 +308,19 @@ impl Gpu {
             contents: &bytes,
             usage: wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_SRC | wgpu::BufferUsages::COPY_DST,
         });
-        Tensor { buf, len: data.len() }
+        Ok(Tensor { buf, len: data.len() })
     }
 
     /// A tensor of `len` zeros.
-    pub fn zeros(&self, len: usize) -> Tensor {
+    pub fn zeros(&self, len: usize) -> Result<Tensor, GpuError> {
+        let size = self.bytes_for("zeros", len)?;
         let buf = self.device.create_buffer(&wgpu::BufferDescriptor {
             label: None,
-            size: (len.max(1) * 4) as u64,
+            size,
             usage: wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_SRC | wgpu::BufferUsages::COPY_DST,
             mapped_at_creation: false,
         });
-        Tensor { buf, len }
+        Ok(Tensor { buf, len })
     }
 
     /// Overwrites a tensor with `data` (same length), in queue order with submissions.
