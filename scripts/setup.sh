@@ -119,26 +119,33 @@ LVP_DEBS=(
   "libvulkan1=1.3.239.0-1 622f28b807ba55a1f5ad1622ff83aa2c5b11fedbec074850e04c10a8f28b43d3"
   "mesa-vulkan-drivers=22.3.6-1+deb12u2 21f9ecf52886c88247d8ef92b635b8f670ab01fd7813c98f8200220aa138f4da"
 )
-if [ "${CARI_NO_GPU_TEST:-0}" != 1 ] && [ ! -f "$LVP/lvp_icd.json" ]; then
-  log "unpacking lavapipe (Debian libvulkan1 + mesa-vulkan-drivers) into $LVP"
+unpack_lavapipe() {
   rm -rf "$LVP.tmp" && mkdir -p "$LVP.tmp/debs"
+  local entry spec sha deb
   for entry in "${LVP_DEBS[@]}"; do
     spec="${entry%% *}" sha="${entry##* }"
     if ! (cd "$LVP.tmp/debs" && apt-get download -qq "$spec" 2>/dev/null); then
       SUDO=""; [ "$(id -u)" = 0 ] || SUDO="sudo"
-      $SUDO apt-get update -qq
-      (cd "$LVP.tmp/debs" && apt-get download -qq "$spec") || { log "apt-get download $spec failed"; exit 1; }
+      $SUDO apt-get update -qq || return 1
+      (cd "$LVP.tmp/debs" && apt-get download -qq "$spec") || { log "apt-get download $spec failed"; return 1; }
     fi
     deb="$(ls "$LVP.tmp/debs/${spec%%=*}"_*.deb)"
-    echo "$sha  $deb" | sha256sum -c --quiet - || { log "checksum mismatch: $deb"; exit 1; }
-    dpkg-deb -x "$deb" "$LVP.tmp"
+    echo "$sha  $deb" | sha256sum -c --quiet - || { log "checksum mismatch: $deb"; return 1; }
+    dpkg-deb -x "$deb" "$LVP.tmp" || return 1
   done
-  lib="$LVP/usr/lib/x86_64-linux-gnu/libvulkan_lvp.so"
+  local lib="$LVP/usr/lib/x86_64-linux-gnu/libvulkan_lvp.so"
   sed "s#\"library_path\": *\"[^\"]*\"#\"library_path\": \"$lib\"#" \
-    "$LVP.tmp/usr/share/vulkan/icd.d/lvp_icd.x86_64.json" > "$LVP.tmp/lvp_icd.json"
+    "$LVP.tmp/usr/share/vulkan/icd.d/lvp_icd.x86_64.json" > "$LVP.tmp/lvp_icd.json" || return 1
+  local missing
   missing="$(LD_LIBRARY_PATH="$LVP.tmp/usr/lib/x86_64-linux-gnu" ldd "$LVP.tmp/usr/lib/x86_64-linux-gnu/libvulkan_lvp.so" | grep 'not found' || true)"
-  [ -z "$missing" ] || { log "lavapipe needs libraries this machine lacks (apt-get install libllvm15):"; echo "$missing" >&2; exit 1; }
+  [ -z "$missing" ] || { log "lavapipe needs libraries this machine lacks (apt-get install libllvm15):"; echo "$missing" >&2; return 1; }
   rm -rf "$LVP.tmp/debs" "$LVP" && mv "$LVP.tmp" "$LVP"
+}
+# The pipeline needs none of this: without it only the GPU tests fail (saying why), so a machine
+# where it cannot be had still sets up; CARI_NO_GPU_TEST=1 then skips those tests.
+if [ "${CARI_NO_GPU_TEST:-0}" != 1 ] && [ ! -f "$LVP/lvp_icd.json" ]; then
+  log "unpacking lavapipe (Debian libvulkan1 + mesa-vulkan-drivers) into $LVP"
+  unpack_lavapipe || { rm -rf "$LVP.tmp"; log "no lavapipe: the GPU tests will fail unless CARI_NO_GPU_TEST=1"; }
 fi
 
 log "ok"
