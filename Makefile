@@ -46,7 +46,8 @@ help:
 	@echo "make report   [PROFILE=smoke]                                           - report/ from finished cells"
 	@echo "make ablation-horizon [PROFILE=smoke] [SEEDS=5]                         - ROMI vs CARI, horizons 1..10 (Figure 5)"
 	@echo "make behavior ROBOT=hopper [DYN=original|shifted] [STEPS=1000000]        - train (or resume) a SAC behaviour policy"
-	@echo "make test                                                               - all tests"
+	@echo "make test                                                               - all tests (the GPU kernels' on lavapipe where no GPU is; CARI_NO_GPU_TEST=1 skips them)"
+	@echo "make build [FEATURES=]                                                  - the binary (FEATURES= leaves the GPU backend out; \`cari devices\` lists adapters)"
 	@echo "make bench                                                              - benchmarks beside the references"
 
 setup:
