@@ -2,7 +2,7 @@
 # Runs on a GPU machine from the bundle scripts/gpu-bundle.sh made (`bash .gpu-bundle/gpu-check.sh`):
 # the adapter wgpu opens, the GPU kernels' tests, and cari's GPU workloads beside PyTorch's on
 # the same device. Results go to $OUT (or /tmp/gpu-check): gpu.txt, devices.json, tests.txt,
-# bench.jsonl. STEPS_DIV=N divides every step count (a dry run on lavapipe: STEPS_DIV=100).
+# bench.jsonl (torch.err: what PyTorch printed on stderr). STEPS_DIV=N divides every step count (a dry run on lavapipe: STEPS_DIV=100).
 set -uo pipefail
 HERE="$(cd "$(dirname "$0")" && pwd)"
 O="${OUT:-/tmp/gpu-check}"
@@ -32,7 +32,7 @@ for spec in gpu-gemm:500 gpu-mlp:3000; do
   for rep in 1 2 3; do
     "$W/bin/cari" bench-nn "$w" --steps "$n" 2>&1 | tail -n1 | tee -a "$O/bench.jsonl"
     if python3 -c 'import torch' 2>/dev/null; then
-      python3 "$HERE/torch_gpu.py" "$w" "$n" 2>&1 | tee -a "$O/bench.jsonl"
+      python3 "$HERE/torch_gpu.py" "$w" "$n" 2>>"$O/torch.err" | tee -a "$O/bench.jsonl"
     fi
   done
 done
