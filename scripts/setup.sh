@@ -17,11 +17,12 @@ GYM_WHL_SHA=1cb947c59e7c72d8eabb2c2274c00cd20948e69f8452a9ef4092223be24fdf0e
 PY="${PYTHON:-python3}"
 
 log() { printf '[setup] %s\n' "$*" >&2; }
+# apt needs root: sudo where we are not.
+SUDO=""; [ "$(id -u)" = 0 ] || SUDO="sudo"
 
 # 1. System packages (only when missing).
 if ! pkg-config --exists hdf5 2>/dev/null; then
   log "installing libhdf5-dev pkg-config (apt)"
-  SUDO=""; [ "$(id -u)" = 0 ] || SUDO="sudo"
   $SUDO apt-get update -qq
   DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq libhdf5-dev pkg-config >/dev/null
 fi
@@ -29,7 +30,6 @@ fi
 # The report's PNG plots rasterise text with a TrueType font (DejaVu Sans; SVGs need none).
 if [ ! -f /usr/share/fonts/truetype/dejavu/DejaVuSans.ttf ] && [ -z "${CARI_FONT:-}" ]; then
   log "installing fonts-dejavu-core (apt)"
-  SUDO=""; [ "$(id -u)" = 0 ] || SUDO="sudo"
   $SUDO apt-get update -qq
   DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq fonts-dejavu-core >/dev/null || log "no font installed: PNG plots will be skipped"
 fi
@@ -39,7 +39,6 @@ fi
 # Skipped with CARI_NO_SLURM=1; without them that test says it was skipped.
 if [ "${CARI_NO_SLURM:-0}" != 1 ] && { ! command -v slurmctld >/dev/null || ! command -v munged >/dev/null; }; then
   log "installing slurm-wlm munge (apt; for the Slurm test)"
-  SUDO=""; [ "$(id -u)" = 0 ] || SUDO="sudo"
   $SUDO apt-get update -qq
   DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq --no-install-recommends slurm-wlm munge >/dev/null \
     || log "slurm-wlm/munge not installed: the Slurm test will be skipped"
@@ -125,7 +124,6 @@ unpack_lavapipe() {
   for entry in "${LVP_DEBS[@]}"; do
     spec="${entry%% *}" sha="${entry##* }"
     if ! (cd "$LVP.tmp/debs" && apt-get download -qq "$spec" 2>/dev/null); then
-      SUDO=""; [ "$(id -u)" = 0 ] || SUDO="sudo"
       $SUDO apt-get update -qq || return 1
       (cd "$LVP.tmp/debs" && apt-get download -qq "$spec") || { log "apt-get download $spec failed"; return 1; }
     fi

@@ -155,8 +155,8 @@ pub fn run(workload: &str, steps: usize, threads: usize) -> Result<Value> {
 
 /// The GPU workloads (`--features gpu`): the `gemm` and `mlp` shapes on the device `cari::nn::gpu`
 /// opens. `gpu-mlp` records each whole training step (forward, MSE gradient, backward, Adam on
-/// every layer; `nn::gpu::GpuMlp`) as one submission and reads nothing back until the end, so on a real GPU it measures what a
-/// step costs when launch overhead, not arithmetic, bounds it.
+/// every layer; `nn::gpu::GpuMlp`) as one submission and reads nothing back until the end, so
+/// on a real GPU it measures what a step costs when launch overhead, not arithmetic, bounds it.
 #[cfg(feature = "gpu")]
 mod gpu {
     use super::{rand, train_flops};

@@ -1,6 +1,21 @@
 //! Adam (Kingma & Ba, 2015) with β = (0.9, 0.999), ε = 1e-8 (TensorFlow/PyTorch defaults).
 //! L2 weight decay is part of each loss (MOPO adds `wd·½‖W‖²` terms), not decoupled here.
 
+/// β₁.
+pub const B1: f32 = 0.9;
+/// β₂.
+pub const B2: f32 = 0.999;
+/// ε.
+pub const EPS: f32 = 1e-8;
+
+/// Update `t`'s (from 1) bias corrections folded into the step and ε:
+/// (`lr·√(1−β₂ᵗ)/(1−β₁ᵗ)`, `ε·√(1−β₂ᵗ)`). The GPU's Adam (`nn::gpu`) takes the same two numbers.
+pub fn step_constants(lr: f32, t: i32) -> (f32, f32) {
+    let c1 = 1.0 - B1.powi(t);
+    let c2 = 1.0 - B2.powi(t);
+    (lr * c2.sqrt() / c1, EPS * c2.sqrt())
+}
+
 /// Moments for a list of parameter buffers.
 #[derive(Debug, Clone)]
 pub struct Adam {
@@ -40,14 +55,8 @@ impl Adam {
 
     /// One update of `params` (same order and sizes as at construction) with `grads`.
     pub fn step(&mut self, params: &mut [&mut [f32]], grads: &[&[f32]]) {
-        const B1: f32 = 0.9;
-        const B2: f32 = 0.999;
-        const EPS: f32 = 1e-8;
         self.t += 1;
-        let c1 = 1.0 - B1.powi(self.t);
-        let c2 = 1.0 - B2.powi(self.t);
-        let step = self.lr * c2.sqrt() / c1;
-        let eps = EPS * c2.sqrt();
+        let (step, eps) = step_constants(self.lr, self.t);
         for (k, (p, g)) in params.iter_mut().zip(grads).enumerate() {
             let (m, v) = (&mut self.m[k], &mut self.v[k]);
             for (((p, g), m), v) in p.iter_mut().zip(g.iter()).zip(m.iter_mut()).zip(v.iter_mut()) {

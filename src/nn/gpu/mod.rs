@@ -149,14 +149,10 @@ pub struct AdamStep {
 impl AdamStep {
     /// The constants of update number `t` (from 1) at learning rate `lr`.
     pub fn at(lr: f32, t: i32) -> Self {
-        let c1 = 1.0 - ADAM_B1.powi(t);
-        let c2 = 1.0 - ADAM_B2.powi(t);
-        AdamStep { step: lr * c2.sqrt() / c1, eps: 1e-8 * c2.sqrt() }
+        let (step, eps) = crate::nn::adam::step_constants(lr, t);
+        AdamStep { step, eps }
     }
 }
-
-const ADAM_B1: f32 = 0.9;
-const ADAM_B2: f32 = 0.999;
 
 fn pipeline(device: &wgpu::Device, module: &wgpu::ShaderModule, entry: &str) -> wgpu::ComputePipeline {
     device.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
@@ -186,20 +182,17 @@ fn kind_rank(t: wgpu::DeviceType) -> u8 {
 
 /// The adapters wgpu sees (Vulkan, Metal, DX12), with their [`DeviceInfo`], preferred first.
 pub fn adapters() -> Vec<DeviceInfo> {
-    let instance = instance();
-    let mut list = block_on(instance.enumerate_adapters(backends()));
-    list.sort_by_key(|a| kind_rank(a.get_info().device_type));
-    list.iter().map(|a| info_of(&a.get_info())).collect()
+    sorted_adapters().iter().map(|a| info_of(&a.get_info())).collect()
 }
 
-fn backends() -> wgpu::Backends {
-    wgpu::Backends::VULKAN | wgpu::Backends::METAL | wgpu::Backends::DX12
-}
-
-fn instance() -> wgpu::Instance {
+/// The adapters of the compute-capable backends, preferred first ([`kind_rank`]).
+fn sorted_adapters() -> Vec<wgpu::Adapter> {
+    let backends = wgpu::Backends::VULKAN | wgpu::Backends::METAL | wgpu::Backends::DX12;
     let mut desc = wgpu::InstanceDescriptor::new_without_display_handle();
-    desc.backends = backends();
-    wgpu::Instance::new(desc)
+    desc.backends = backends;
+    let mut list = block_on(wgpu::Instance::new(desc).enumerate_adapters(backends));
+    list.sort_by_key(|a| kind_rank(a.get_info().device_type));
+    list
 }
 
 fn info_of(i: &wgpu::AdapterInfo) -> DeviceInfo {
@@ -221,9 +214,7 @@ impl Gpu {
 
     /// [`Gpu::open`] with the adapter name part given (`None`: the most capable one).
     pub fn open_named(want: Option<&str>) -> Result<Gpu, GpuError> {
-        let instance = instance();
-        let mut list = block_on(instance.enumerate_adapters(backends()));
-        list.sort_by_key(|a| kind_rank(a.get_info().device_type));
+        let list = sorted_adapters();
         let seen: Vec<String> = list.iter().map(|a| a.get_info().name).collect();
         let adapter = match want {
             Some(w) => {
@@ -301,8 +292,7 @@ impl Gpu {
     /// A tensor holding `data`.
     pub fn upload(&self, data: &[f32]) -> Result<Tensor, GpuError> {
         self.bytes_for("upload", data.len())?;
-        let bytes: Vec<u8> =
-            if data.is_empty() { vec![0; 4] } else { data.iter().flat_map(|v| v.to_le_bytes()).collect() };
+        let bytes = if data.is_empty() { vec![0; 4] } else { words(&[], data) };
         let buf = self.device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
             label: None,
             contents: &bytes,
@@ -332,8 +322,7 @@ impl Gpu {
             });
         }
         if !data.is_empty() {
-            let bytes: Vec<u8> = data.iter().flat_map(|v| v.to_le_bytes()).collect();
-            self.queue.write_buffer(&t.buf, 0, &bytes);
+            self.queue.write_buffer(&t.buf, 0, &words(&[], data));
         }
         Ok(())
     }
@@ -490,8 +479,8 @@ impl Recorder<'_> {
             u32_of(OP, "m·n", m * n)?,
         ];
         let bias_buf = bias.map_or(&self.gpu.no_bias, |t| &t.buf);
-        let pipe = self.gpu.gemm.clone();
-        self.dispatch(&pipe, &words(&u, &[]), &[&a.buf, &b.buf, &c.buf, bias_buf], (gx, gy, gz));
+        let gpu = self.gpu;
+        self.dispatch(&gpu.gemm, &words(&u, &[]), &[&a.buf, &b.buf, &c.buf, bias_buf], (gx, gy, gz));
         Ok(())
     }
 
@@ -514,8 +503,13 @@ impl Recorder<'_> {
             crate::nn::Activation::Tanh => 3,
         };
         let groups = self.groups_1d(OP, len)?;
-        let pipe = self.gpu.act_forward.clone();
-        self.dispatch(&pipe, &ew_params(u32_of(OP, "len", len)?, mode, 0, None), &[&z.buf, &deriv.buf], groups);
+        let gpu = self.gpu;
+        self.dispatch(
+            &gpu.act_forward,
+            &ew_params(u32_of(OP, "len", len)?, mode, 0, false, [0.0; 2]),
+            &[&z.buf, &deriv.buf],
+            groups,
+        );
         Ok(())
     }
 
@@ -525,8 +519,13 @@ impl Recorder<'_> {
         need(OP, "dh", dh, len)?;
         need(OP, "deriv", deriv, len)?;
         let groups = self.groups_1d(OP, len)?;
-        let pipe = self.gpu.act_backward.clone();
-        self.dispatch(&pipe, &ew_params(u32_of(OP, "len", len)?, 0, 0, None), &[&dh.buf, &deriv.buf], groups);
+        let gpu = self.gpu;
+        self.dispatch(
+            &gpu.act_backward,
+            &ew_params(u32_of(OP, "len", len)?, 0, 0, false, [0.0; 2]),
+            &[&dh.buf, &deriv.buf],
+            groups,
+        );
         Ok(())
     }
 
@@ -544,10 +543,9 @@ impl Recorder<'_> {
         need(OP, "x", x, rows * cols)?;
         need(OP, "out", out, cols)?;
         let groups = self.groups_1d(OP, cols)?;
-        let pipe = self.gpu.col_sum.clone();
-        let mut params = ew_params(0, u32_of(OP, "rows", rows)?, u32_of(OP, "cols", cols)?, None);
-        params[12..16].copy_from_slice(&u32::from(accumulate).to_le_bytes());
-        self.dispatch(&pipe, &params, &[&x.buf, &out.buf], groups);
+        let gpu = self.gpu;
+        let params = ew_params(0, u32_of(OP, "rows", rows)?, u32_of(OP, "cols", cols)?, accumulate, [0.0; 2]);
+        self.dispatch(&gpu.col_sum, &params, &[&x.buf, &out.buf], groups);
         Ok(())
     }
 
@@ -566,9 +564,9 @@ impl Recorder<'_> {
             need(OP, name, t, len)?;
         }
         let groups = self.groups_1d(OP, len)?;
-        let pipe = self.gpu.adam.clone();
-        let params = ew_params(u32_of(OP, "len", len)?, 0, 0, Some(s));
-        self.dispatch(&pipe, &params, &[&param.buf, &grad.buf, &m.buf, &v.buf], groups);
+        let gpu = self.gpu;
+        let params = ew_params(u32_of(OP, "len", len)?, 0, 0, false, [s.step, s.eps]);
+        self.dispatch(&gpu.adam, &params, &[&param.buf, &grad.buf, &m.buf, &v.buf], groups);
         Ok(())
     }
 
@@ -580,10 +578,9 @@ impl Recorder<'_> {
             need(OP, name, t, len)?;
         }
         let groups = self.groups_1d(OP, len)?;
-        let pipe = self.gpu.mse_grad.clone();
-        let scale = AdamStep { step: 1.0 / len.max(1) as f32, eps: 0.0 };
-        let params = ew_params(u32_of(OP, "len", len)?, 0, 0, Some(scale));
-        self.dispatch(&pipe, &params, &[&pred.buf, &target.buf, &grad.buf], groups);
+        let gpu = self.gpu;
+        let params = ew_params(u32_of(OP, "len", len)?, 0, 0, false, [1.0 / len.max(1) as f32, 0.0]);
+        self.dispatch(&gpu.mse_grad, &params, &[&pred.buf, &target.buf, &grad.buf], groups);
         Ok(())
     }
 
@@ -593,7 +590,9 @@ impl Recorder<'_> {
     }
 }
 
-fn ew_params(len: u32, mode: u32, cols: u32, adam: Option<AdamStep>) -> Vec<u8> {
-    let s = adam.unwrap_or(AdamStep { step: 0.0, eps: 0.0 });
-    words(&[len, mode, cols, 0], &[s.step, s.eps, ADAM_B1, 1.0 - ADAM_B1, ADAM_B2, 1.0 - ADAM_B2, 0.0, 0.0])
+/// elementwise.wgsl's `Params`: `len`, `mode`, `cols`, `accumulate`, then `step` and `eps` (Adam's
+/// folded constants, or mse_grad's scale in `step`) and Adam's β's as the CPU rounds them.
+fn ew_params(len: u32, mode: u32, cols: u32, accumulate: bool, [step, eps]: [f32; 2]) -> Vec<u8> {
+    use crate::nn::adam::{B1, B2};
+    words(&[len, mode, cols, u32::from(accumulate)], &[step, eps, B1, 1.0 - B1, B2, 1.0 - B2, 0.0, 0.0])
 }
