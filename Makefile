@@ -21,6 +21,11 @@ CARGO_FEATURES := $(if $(FEATURES),--features $(FEATURES))
 # the CPU (2026-12-21: 257 -> 139 CPU-s), and its speed there does not matter. Local and release
 # builds keep opt-level 3 (wgpu-core's per-dispatch work is what a real GPU waits on).
 CI_WGPU_O0 := $(foreach p,naga ash wgpu-core wgpu-hal wgpu,--config 'profile.release.package.$(p).opt-level=0')
+# The Parquet/Arrow crates are CI's critical path at opt-level 3 (arrow-select 170 s, then parquet
+# 171 s, before the cari crates can start); tests write kilobytes of Parquet, so opt-level 1 is
+# plenty there. Measured 2026-12-21, fresh `cargo test --release --no-run`, CI flags, 2 cores:
+# 12m07 (1324 CPU-s) -> 7m20 (800 CPU-s) together with dropping `image` and `regex` from the graph.
+CI_ARROW_O1 := $(foreach p,parquet arrow-select arrow-cmp arrow-array arrow-data arrow-ipc arrow-schema arrow-buffer zstd-sys,--config 'profile.release.package.$(p).opt-level=1')
 # The GPU kernels' tests run on lavapipe where no GPU is (scripts/setup.sh unpacks it): the Vulkan
 # loader is told of that driver beside the system's (VK_ADD_DRIVER_FILES, so a real GPU stays
 # visible and preferred), and finds the unpacked loader where the system has none.
@@ -112,7 +117,7 @@ ifneq ($(filter true 1,$(CI)),)
 	[ -x "$$driver" ] || { echo "make test: clippy-driver not found (rustup component add clippy)" >&2; exit 1; }; \
 	echo "lint + build + test in one pass: RUSTC_WORKSPACE_WRAPPER=$$driver $(CARGO) test --release --locked $(CARGO_FEATURES)"; \
 	RUSTC_WORKSPACE_WRAPPER="$$driver" CLIPPY_ARGS='-D__CLIPPY_HACKERY__warnings__CLIPPY_HACKERY__' \
-	  $(CARGO) $(CI_WGPU_O0) test --release --locked $(CARGO_FEATURES)
+	  $(CARGO) $(CI_WGPU_O0) $(CI_ARROW_O1) test --release --locked $(CARGO_FEATURES)
 else
 	$(CARGO) clippy --release --locked --all-targets $(CARGO_FEATURES) -- -D warnings
 	$(CARGO) test --release --locked $(CARGO_FEATURES)

@@ -20,28 +20,30 @@ log() { printf '[setup] %s\n' "$*" >&2; }
 # apt needs root: sudo where we are not.
 SUDO=""; [ "$(id -u)" = 0 ] || SUDO="sudo"
 
-# 1. System packages (only when missing).
-if ! pkg-config --exists hdf5 2>/dev/null; then
-  log "installing libhdf5-dev pkg-config (apt)"
-  $SUDO apt-get update -qq
-  DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq libhdf5-dev pkg-config >/dev/null
-fi
-
+# 1. System packages (only when missing), in one `apt-get update` and one install: a fresh CI
+# machine needs all of them, and each update re-downloads the package lists.
+APT_UPDATED=0
+apt_update() { [ "$APT_UPDATED" = 1 ] || { $SUDO apt-get update -qq && APT_UPDATED=1; }; }
+apt_install() { DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq --no-install-recommends "$@" >/dev/null; }
+REQUIRED=() OPTIONAL=()
+pkg-config --exists hdf5 2>/dev/null || REQUIRED+=(libhdf5-dev pkg-config)
 # The report's PNG plots rasterise text with a TrueType font (DejaVu Sans; SVGs need none).
-if [ ! -f /usr/share/fonts/truetype/dejavu/DejaVuSans.ttf ] && [ -z "${CARI_FONT:-}" ]; then
-  log "installing fonts-dejavu-core (apt)"
-  $SUDO apt-get update -qq
-  DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq fonts-dejavu-core >/dev/null || log "no font installed: PNG plots will be skipped"
-fi
-
+[ -f /usr/share/fonts/truetype/dejavu/DejaVuSans.ttf ] || [ -n "${CARI_FONT:-}" ] || OPTIONAL+=(fonts-dejavu-core)
 # The real-Slurm test (tests/slurm.rs) runs a one-node cluster on localhost: Debian's Slurm
 # 22.05 daemons and munge for its authentication (started by the test, not by systemd).
 # Skipped with CARI_NO_SLURM=1; without them that test says it was skipped.
 if [ "${CARI_NO_SLURM:-0}" != 1 ] && { ! command -v slurmctld >/dev/null || ! command -v munged >/dev/null; }; then
-  log "installing slurm-wlm munge (apt; for the Slurm test)"
-  $SUDO apt-get update -qq
-  DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq --no-install-recommends slurm-wlm munge >/dev/null \
-    || log "slurm-wlm/munge not installed: the Slurm test will be skipped"
+  OPTIONAL+=(slurm-wlm munge)
+fi
+if [ ${#REQUIRED[@]} -gt 0 ] || [ ${#OPTIONAL[@]} -gt 0 ]; then
+  log "installing ${REQUIRED[*]} ${OPTIONAL[*]} (apt)"
+  apt_update
+  # Together first; if that fails, the required ones alone, so an optional package that cannot
+  # be had only costs its test or the PNGs.
+  if ! apt_install "${REQUIRED[@]}" "${OPTIONAL[@]}"; then
+    [ ${#REQUIRED[@]} -eq 0 ] || apt_install "${REQUIRED[@]}"
+    for p in "${OPTIONAL[@]}"; do apt_install "$p" || log "$p not installed: its test or the PNG plots will be skipped"; done
+  fi
 fi
 
 fetch_wheel() { # name==ver sha extra-pip-args... -> prints path
@@ -124,7 +126,7 @@ unpack_lavapipe() {
   for entry in "${LVP_DEBS[@]}"; do
     spec="${entry%% *}" sha="${entry##* }"
     if ! (cd "$LVP.tmp/debs" && apt-get download -qq "$spec" 2>/dev/null); then
-      $SUDO apt-get update -qq || return 1
+      apt_update || return 1
       (cd "$LVP.tmp/debs" && apt-get download -qq "$spec") || { log "apt-get download $spec failed"; return 1; }
     fi
     deb="$(ls "$LVP.tmp/debs/${spec%%=*}"_*.deb)"

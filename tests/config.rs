@@ -545,3 +545,22 @@ fn bcq_hyperparameters_are_config() {
     let wide: Vec<_> = t.iter().filter(|(k, v)| !k.starts_with("adam.") && v.shape.iter().any(|d| *d > 64)).collect();
     assert!(wide.is_empty(), "every layer at most 64 wide: {:?}", wide.iter().map(|w| w.0).collect::<Vec<_>>());
 }
+
+/// `CARI_LOG` is typed input too: a filter that does not parse stops the command before it
+/// runs (it used to fall back to the default level in silence), and a good one is taken.
+#[test]
+fn a_log_filter_that_does_not_parse_is_refused_by_name() {
+    let run = |filter: &str| {
+        let d = tempfile::tempdir().unwrap();
+        let o = Command::new(bin()).arg("devices").current_dir(d.path()).env("CARI_LOG", filter).output().unwrap();
+        assert!(files_in(d.path()).is_empty(), "CARI_LOG={filter} wrote files");
+        (o.status.code(), String::from_utf8_lossy(&o.stderr).into_owned())
+    };
+    let (code, err) = run("cari=loud");
+    assert_eq!(code, Some(2), "{err}");
+    assert!(err.contains("CARI_LOG=\"cari=loud\"") && err.contains("expected directives such as"), "{err}");
+    for good in ["warn", "cari::pipeline=debug,warn", "off"] {
+        let (_, err) = run(good);
+        assert!(!err.contains("CARI_LOG"), "CARI_LOG={good} refused: {err}");
+    }
+}

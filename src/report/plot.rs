@@ -79,8 +79,31 @@ fn both(
         std::path::PathBuf::from(s)
     };
     draw(SVGBackend::new(&with("svg"), SIZE).into_drawing_area())?;
-    png(BitMapBackend::new(&with("png"), SIZE).into_drawing_area())?;
-    Ok(())
+    let mut rgb = vec![0u8; SIZE.0 as usize * SIZE.1 as usize * 3];
+    png(BitMapBackend::with_buffer(&mut rgb, SIZE).into_drawing_area())?;
+    write_png(&with("png"), &rgb)
+}
+
+/// An 8-bit RGB image of `SIZE` to `path`, through a temp file so a failed write leaves none.
+fn write_png(path: &Path, rgb: &[u8]) -> Result<()> {
+    let tmp = path.with_file_name(format!(".{}.tmp", path.file_name().unwrap_or_default().to_string_lossy()));
+    let encode = || -> std::result::Result<(), png::EncodingError> {
+        let file = std::io::BufWriter::new(std::fs::File::create(&tmp)?);
+        let mut enc = png::Encoder::new(file, SIZE.0, SIZE.1);
+        enc.set_color(png::ColorType::Rgb);
+        enc.set_depth(png::BitDepth::Eight);
+        let mut w = enc.write_header()?;
+        w.write_image_data(rgb)?;
+        w.finish()
+    };
+    encode().map_err(|e| {
+        let _ = std::fs::remove_file(&tmp);
+        match e {
+            png::EncodingError::IoError(io) => Error::io(path, io),
+            e => perr(format!("{}: {e}", path.display())),
+        }
+    })?;
+    std::fs::rename(&tmp, path).map_err(|e| Error::io(path, e))
 }
 
 /// Mean ± std of the normalized score per evaluation step over seeds.

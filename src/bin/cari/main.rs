@@ -7,9 +7,14 @@ mod commands;
 use args::{Cli, LogFormat};
 use clap::Parser;
 
-/// Logs on stderr: `-v`/`-q` pick the level unless `CARI_LOG` sets a filter.
-fn init_logging(cli: &Cli) {
-    use tracing_subscriber::EnvFilter;
+/// Logs on stderr: `-v`/`-q` pick the level unless `CARI_LOG` sets a filter
+/// (`info`, `cari::pipeline=debug,warn`: tracing-subscriber's `Targets` syntax). A filter
+/// that does not parse is an error, not a silent fallback to the default level.
+/// `Targets` rather than `EnvFilter`: the same `target=level` directives without span-field
+/// matching, which nobody here used and which built a regex engine into every binary.
+fn init_logging(cli: &Cli) -> anyhow::Result<()> {
+    use tracing_subscriber::filter::Targets;
+    use tracing_subscriber::prelude::*;
     let level = if cli.quiet {
         "warn"
     } else {
@@ -19,12 +24,18 @@ fn init_logging(cli: &Cli) {
             _ => "trace",
         }
     };
-    let filter = EnvFilter::try_from_env("CARI_LOG").unwrap_or_else(|_| EnvFilter::new(level));
-    let b = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).with_target(false);
+    let filter: Targets = match std::env::var("CARI_LOG") {
+        Ok(s) => s.parse().map_err(|e| {
+            anyhow::anyhow!("CARI_LOG={s:?}: {e} (expected directives such as `debug` or `cari::pipeline=debug,warn`)")
+        })?,
+        Err(_) => level.parse().expect("a fixed level parses"),
+    };
+    let fmt = tracing_subscriber::fmt::layer().with_writer(std::io::stderr).with_target(false);
     match cli.log_format {
-        LogFormat::Text => b.init(),
-        LogFormat::Json => b.json().init(),
+        LogFormat::Text => tracing_subscriber::registry().with(fmt.with_filter(filter)).init(),
+        LogFormat::Json => tracing_subscriber::registry().with(fmt.json().with_filter(filter)).init(),
     }
+    Ok(())
 }
 
 /// Training allocates and frees many 100 KB–3 MB buffers per step. glibc serves those with
@@ -61,7 +72,10 @@ fn main() {
         eprintln!("arguments accepted (CARI_CHECK_ARGS is set: nothing runs)");
         return;
     }
-    init_logging(&cli);
+    if let Err(e) = init_logging(&cli) {
+        eprintln!("error: {e:#}");
+        std::process::exit(2);
+    }
     cari::pipeline::set_full_verify(cli.verify);
     if let Some(n) = cli.threads {
         rayon::ThreadPoolBuilder::new().num_threads(n).build_global().expect("thread pool set once");
