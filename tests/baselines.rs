@@ -6,8 +6,13 @@ use crate::common;
 use common::{TestEnv, root};
 
 fn run(t: &TestEnv, method: &str) -> String {
+    let a = args(method);
+    t.ok(&a.iter().map(String::as_str).collect::<Vec<_>>())
+}
+
+fn args(method: &str) -> Vec<String> {
     let cfg = root().join("pipelines");
-    t.ok(&[
+    [
         "pipeline",
         "--env",
         "hopper-medium",
@@ -24,7 +29,9 @@ fn run(t: &TestEnv, method: &str) -> String {
         "data.source_rows=3000",
         "--set",
         "budget.imagine_rows=2000",
-    ])
+    ]
+    .map(String::from)
+    .to_vec()
 }
 
 fn manifest(t: &TestEnv, rel: &str) -> serde_json::Value {
@@ -200,4 +207,42 @@ fn cabi_bmil_and_dara_run_from_data_to_score() {
     let m = manifest(&t, "dara/dara-reward/manifest.json");
     assert!(m["metrics"]["sas_accuracy"].as_f64().unwrap() > 0.5, "{m}");
     check_score(&t, "dara", "bcq");
+
+    // BMIL's learner on the GPU (lavapipe where there is none): only its train stage reruns,
+    // the adapter is in its key and manifest, and the losses summed on the device reach the curve.
+    let gpu_args = |method: &str| {
+        let mut a = args(method);
+        a.extend(["--device".to_string(), "gpu".to_string()]);
+        a
+    };
+    let gpu_args_bmil = gpu_args("bmil");
+    let refs: Vec<&str> = gpu_args_bmil.iter().map(String::as_str).collect();
+    if !cfg!(feature = "gpu") {
+        let e = t.fails(&refs);
+        assert!(e.contains("without the GPU backend"), "{e}");
+        return;
+    }
+    if std::env::var("CARI_NO_GPU_TEST").is_ok_and(|v| v == "1") {
+        eprintln!("bmil on --device gpu: skipped (CARI_NO_GPU_TEST=1)");
+        return;
+    }
+    let before = std::fs::read(cell.join("fit-bmil-backward/model.safetensors")).unwrap();
+    let out = t.ok(&refs);
+    assert!(out.contains("ran 1 of 10 stages") && out.contains("fit-bmil-backward: up to date"), "{out}");
+    assert!(out.contains("train: rerunning because config `device` added") && out.contains(" via "), "{out}");
+    assert_eq!(std::fs::read(cell.join("fit-bmil-backward/model.safetensors")).unwrap(), before);
+    let m = manifest(&t, "bmil/train/manifest.json");
+    let device = m["metrics"]["device"].as_str().unwrap_or_default().to_string();
+    assert!(!device.is_empty() && m["config"]["device"] == device.as_str(), "{m}");
+    check_score(&t, "bmil", "bc");
+    let q = t.py_code(&format!(
+        "import polars as pl; c = pl.read_csv('{}/bmil/train/curve.csv'); print(c['bc_loss'].is_finite().all(), (c['bc_loss'] > 0).all())",
+        cell.display()
+    ));
+    assert!(q.contains("True True"), "bc_loss read back from the device: {q}");
+    // A learner with no GPU step is refused before anything runs, naming the field.
+    let gpu_args_romi = gpu_args("romi");
+    let e = t.fails(&gpu_args_romi.iter().map(String::as_str).collect::<Vec<_>>());
+    assert!(e.contains("`device`") && e.contains("learner is `bcq`") && e.contains("on the GPU: bc"), "{e}");
+    assert!(!cell.join("romi").exists(), "a refused config writes nothing");
 }

@@ -32,12 +32,35 @@ impl Default for BcConfig {
 }
 
 /// The cloned policy.
-#[derive(Debug, Clone)]
 pub struct Bc {
     /// Hyperparameters.
     pub cfg: BcConfig,
+    /// The host copy: what acts, and what checkpoints hold. On a GPU it is brought up to date
+    /// by [`Learner::sync`](super::learner::Learner::sync).
     net: Mlp,
     opt: Adam,
+    #[cfg(feature = "gpu")]
+    dev: Option<OnDevice>,
+}
+
+/// BC's training state on a GPU: the network and its Adam moments in device memory, the
+/// batch's upload buffers and the loss summed since the host last read it.
+#[cfg(feature = "gpu")]
+struct OnDevice {
+    gpu: crate::nn::gpu::Gpu,
+    /// `None` when the host copy is newer (after `take`): uploaded again before the next step.
+    net: Option<crate::nn::gpu::GpuMlp>,
+    x: crate::nn::gpu::Tensor,
+    y: crate::nn::gpu::Tensor,
+    /// (Σ loss, steps) since the last sync.
+    loss: crate::nn::gpu::Tensor,
+    /// Steps ran on the device since the host copy was last read back.
+    unsynced: usize,
+}
+
+#[cfg(feature = "gpu")]
+fn gpu_err(e: crate::nn::gpu::GpuError) -> Error {
+    Error::Invalid(format!("bc on the GPU: {e}"))
 }
 
 impl Bc {
@@ -48,11 +71,65 @@ impl Bc {
         widths.push(act_dim);
         let net = Mlp::new(&widths, Activation::Relu, Activation::Tanh, &mut Rng::stream(seed, "bc-init", 0));
         let opt = Adam::new(cfg.lr, &net.sizes());
-        Bc { cfg, net, opt }
+        Bc {
+            cfg,
+            net,
+            opt,
+            #[cfg(feature = "gpu")]
+            dev: None,
+        }
     }
 
-    /// One MSE step on (s, a); returns the loss.
+    /// Trains on `gpu` from here on: each [`Bc::step`] is one submission (batch upload,
+    /// forward, backward, Adam, the loss summed on the device) with no read back; the host copy
+    /// that acts and checkpoints is refreshed by [`Learner::sync`](super::learner::Learner::sync).
+    /// Same arithmetic as the CPU step, not the same bits (the tests bound the difference).
+    #[cfg(feature = "gpu")]
+    pub fn on_gpu(mut self, gpu: crate::nn::gpu::Gpu, obs_dim: usize, act_dim: usize) -> Result<Self> {
+        let rows = self.cfg.batch;
+        let x = gpu.zeros(rows * obs_dim).map_err(gpu_err)?;
+        let y = gpu.zeros(rows * act_dim).map_err(gpu_err)?;
+        let loss = gpu.zeros(2).map_err(gpu_err)?;
+        self.dev = Some(OnDevice { gpu, net: None, x, y, loss, unsynced: 0 });
+        Ok(self)
+    }
+
+    /// The device this trains on, if not the CPU.
+    #[cfg(feature = "gpu")]
+    pub fn device(&self) -> Option<&crate::nn::gpu::DeviceInfo> {
+        self.dev.as_ref().map(|d| d.gpu.info())
+    }
+
+    /// One MSE step on (s, a); returns the loss (NaN on a GPU, where it stays on the device
+    /// until [`Learner::sync`](super::learner::Learner::sync)).
     pub fn step(&mut self, s: &[f32], a: &[f32]) -> Result<f64> {
+        #[cfg(feature = "gpu")]
+        if let Some(d) = &mut self.dev {
+            if s.len() != d.x.len() || a.len() != d.y.len() {
+                return Err(Error::Invalid(format!(
+                    "bc on the GPU: a batch of {} state and {} action values, the device buffers hold {} and {} \
+                     (batch {} rows)",
+                    s.len(),
+                    a.len(),
+                    d.x.len(),
+                    d.y.len(),
+                    self.cfg.batch
+                )));
+            }
+            if d.net.is_none() {
+                let rows = self.cfg.batch;
+                d.net = Some(crate::nn::gpu::GpuMlp::with_state(&d.gpu, &self.net, &self.opt, rows).map_err(gpu_err)?);
+            }
+            let net = d.net.as_mut().expect("uploaded above");
+            d.gpu.write(&d.x, s).map_err(gpu_err)?;
+            d.gpu.write(&d.y, a).map_err(gpu_err)?;
+            let mut rec = d.gpu.record();
+            net.record_mse_step(&mut rec, &d.x, &d.y).map_err(gpu_err)?;
+            rec.mse_loss(net.output(), &d.y, &d.loss, a.len()).map_err(gpu_err)?;
+            rec.submit();
+            d.unsynced += 1;
+            return Ok(f64::NAN);
+        }
         let loss = self.net.mse_step(&mut self.opt, s, a, 2);
         if !loss.is_finite() {
             return Err(Error::Diverged(format!("bc: loss {loss}")));
@@ -72,7 +149,12 @@ impl Bc {
         t: &std::collections::BTreeMap<String, crate::nn::safetensors::F32Tensor>,
     ) -> std::result::Result<(), String> {
         self.net.take("actor", t)?;
-        self.opt.take("adam.actor", t)
+        self.opt.take("adam.actor", t)?;
+        #[cfg(feature = "gpu")]
+        if let Some(d) = &mut self.dev {
+            d.net = None;
+        }
+        Ok(())
     }
 
     /// What acting needs (the network; no optimiser): a trained agent's file.
@@ -85,7 +167,34 @@ impl Bc {
         &mut self,
         t: &std::collections::BTreeMap<String, crate::nn::safetensors::F32Tensor>,
     ) -> std::result::Result<(), String> {
-        self.net.take("actor", t)
+        self.net.take("actor", t)?;
+        #[cfg(feature = "gpu")]
+        if let Some(d) = &mut self.dev {
+            d.net = None;
+        }
+        Ok(())
+    }
+
+    /// Reads a GPU's training state back into the host copy; returns the loss summed there
+    /// since the last call (sum, steps). Nothing to do on the CPU.
+    pub fn sync(&mut self) -> Result<Vec<(f64, usize)>> {
+        #[cfg(feature = "gpu")]
+        if let Some(d) = &mut self.dev {
+            if d.unsynced == 0 {
+                return Ok(Vec::new());
+            }
+            let net = d.net.as_ref().expect("a step ran since the last upload");
+            net.read_state(&d.gpu, &mut self.net, &mut self.opt).map_err(gpu_err)?;
+            let l = d.gpu.download(&d.loss).map_err(gpu_err)?;
+            d.gpu.write(&d.loss, &[0.0, 0.0]).map_err(gpu_err)?;
+            let steps = d.unsynced;
+            d.unsynced = 0;
+            if !l[0].is_finite() || self.net.layers.iter().any(|x| x.w.iter().any(|w| !w.is_finite())) {
+                return Err(Error::Diverged(format!("bc on the GPU: loss sum {} over {steps} steps", l[0])));
+            }
+            return Ok(vec![(f64::from(l[0]), l[1] as usize)]);
+        }
+        Ok(Vec::new())
     }
 
     /// Actions for `rows` states.
@@ -143,6 +252,9 @@ impl super::learner::Learner for Bc {
     }
     fn take_policy(&mut self, t: &super::learner::Tensors) -> std::result::Result<(), String> {
         Bc::take_policy(self, t)
+    }
+    fn sync(&mut self) -> Result<Vec<(f64, usize)>> {
+        Bc::sync(self)
     }
 }
 

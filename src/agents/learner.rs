@@ -36,6 +36,13 @@ pub trait Learner: Policy + Send + Sync {
     fn put_policy(&self, t: &mut Tensors);
     /// Restores what [`Learner::put_policy`] wrote.
     fn take_policy(&mut self, t: &Tensors) -> std::result::Result<(), String>;
+    /// Brings the host copy of a learner that trains on a device up to date (what acts,
+    /// `put` and `put_policy` read) and returns each loss column's (sum, steps) since the last
+    /// call, for the steps whose [`Learner::step`] returned NaN for it. The training loop
+    /// calls it before every evaluation and checkpoint; CPU learners have nothing to do.
+    fn sync(&mut self) -> Result<Vec<(f64, usize)>> {
+        Ok(Vec::new())
+    }
     /// Called once before training (and again before a resumed run continues) with the real
     /// rows and the run's length: what a learner derives from the dataset (TD3+BC's state
     /// normaliser, IQL's reward scale) and from the budget (IQL's cosine schedule). Must be a

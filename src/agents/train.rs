@@ -280,6 +280,12 @@ pub fn run(
         }
         pb.inc(1);
         if step % budget.eval_every.max(1) == 0 || step == budget.steps {
+            // A device learner's steps only queue work: waiting for it is training time.
+            let ts = std::time::Instant::now();
+            for (a, (sum, n)) in acc.iter_mut().zip(learner.sync()?) {
+                *a = (a.0 + sum, a.1 + n);
+            }
+            train_s += ts.elapsed().as_secs_f64();
             let e = evaluate(target, &*learner as &dyn Policy, budget.eval_episodes, seed + 100)?;
             let avg: Vec<f64> = acc.iter().map(|(sum, n)| if *n == 0 { f64::NAN } else { sum / *n as f64 }).collect();
             let extra = source.curve();

@@ -18,6 +18,25 @@ pub mod safetensors;
 pub use adam::Adam;
 pub use dense::{Activation, Dense};
 
+/// Where a learner trains (config `device`, `--device`): the CPU kernels of this module, or
+/// [`gpu`] (a binary built with `--features gpu`). Part of a train stage's identity.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum Device {
+    /// The CPU (bit-identical for any thread count).
+    #[default]
+    Cpu,
+    /// The first GPU adapter wgpu finds (`CARI_GPU_ADAPTER` picks another by name).
+    Gpu,
+}
+
+impl Device {
+    /// Whether this is the CPU (configs leave the default out, so CPU stage keys are unchanged).
+    pub fn is_cpu(&self) -> bool {
+        *self == Device::Cpu
+    }
+}
+
 /// Logistic sigmoid, stable for large |x|.
 #[inline]
 pub fn sigmoid(x: f32) -> f32 {

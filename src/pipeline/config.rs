@@ -669,6 +669,12 @@ pub struct PipelineConfig {
     /// Hyperparameters of TD3+BC and IQL.
     #[serde(default)]
     pub learner: LearnerParams,
+    /// Where the train stage's learner runs (`--device`): `cpu`, or `gpu` (issue 26: `bc` so
+    /// far, BMIL's learner; others are refused when the config is read). The adapter becomes
+    /// part of the train stage's key, so CPU and GPU results never stand in for each other;
+    /// fits and imagination stay on the CPU.
+    #[serde(default, skip_serializing_if = "crate::nn::Device::is_cpu")]
+    pub device: crate::nn::Device,
     /// The robustness stage over unseen dynamics, when `robustness.grid` is set.
     #[serde(default)]
     pub robustness: RobustnessConfig,
@@ -1169,6 +1175,9 @@ pub fn validate(t: &toml::Table, origins: &Origins) -> Result<()> {
             ),
         ));
     }
+    if let Some(d) = value_at(t, "device") {
+        check_device(d, t).map_err(|m| bad("device", m))?;
+    }
     let members = int_at(t, "model.members").unwrap_or(crate::models::fit::MEMBERS as i64);
     if let Some(elites) = int_at(t, "model.elites")
         && elites > members
@@ -1189,6 +1198,31 @@ pub fn validate(t: &toml::Table, origins: &Origins) -> Result<()> {
         ));
     }
     Ok(())
+}
+
+/// Learners with a GPU implementation (issue 26's backend, one learner at a time).
+pub const GPU_LEARNERS: [Algo; 1] = [Algo::Bc];
+
+/// `device = "gpu"` needs a binary with the GPU backend and a learner that has a GPU step.
+fn check_device(d: &toml::Value, t: &toml::Table) -> std::result::Result<(), String> {
+    if d.as_str() != Some("gpu") {
+        return Ok(()); // `cpu`, or a value the typed parse refuses with serde's message.
+    }
+    if !cfg!(feature = "gpu") {
+        return Err(
+            "\"gpu\": this binary was built without the GPU backend (`--features gpu`; `make build` has it)".into()
+        );
+    }
+    let learner = value_at(t, "train.learner").or_else(|| value_at(t, "train.algo")).and_then(|v| v.as_str());
+    let learner = learner.unwrap_or(Algo::default().as_str());
+    if GPU_LEARNERS.iter().any(|a| a.as_str() == learner) {
+        return Ok(());
+    }
+    Err(format!(
+        "\"gpu\": the train stage's learner is `{learner}`, which runs on the CPU only so far; on the GPU: {} \
+         (BMIL's learner: --method bmil, or --learner bc)",
+        GPU_LEARNERS.map(|a| a.as_str()).join(", ")
+    ))
 }
 
 /// The top-level tables that make a method what it is (its imagination or relabelling).

@@ -66,9 +66,18 @@ pub fn rollout_policy_stage_name(
 }
 
 /// The train spec of a cell: its learner on its real rows, with the method's batch split.
-pub fn train_spec(cfg: &PipelineConfig) -> TrainSpec {
+/// `device = "gpu"` opens the adapter here, so a machine without one fails before any stage
+/// runs, and the adapter it names becomes part of the stage's key.
+pub fn train_spec(cfg: &PipelineConfig) -> Result<TrainSpec> {
     let (env, budget, real_data) = (cfg.env, cfg.train_budget(), cfg.train.bcq_real_data);
-    match cfg.learner() {
+    let learner = cfg.learner();
+    if !cfg.device.is_cpu() && !super::config::GPU_LEARNERS.contains(&learner) {
+        return Err(Error::Invalid(format!(
+            "device = \"gpu\": learner `{}` runs on the CPU only so far",
+            learner.as_str()
+        )));
+    }
+    Ok(match learner {
         Algo::Bcq => TrainSpec::Bcq { env, bcq: cfg.bcq_config(), budget, real_data },
         Algo::Bc => TrainSpec::Bc {
             env,
@@ -76,6 +85,7 @@ pub fn train_spec(cfg: &PipelineConfig) -> TrainSpec {
             budget,
             trace_schedule: cfg.train.trace_schedule,
             max_trace: cfg.imagine_config().map_or(0, |i| i.horizon),
+            device: super::stages::gpu_identity(cfg.device)?,
         },
         algo => TrainSpec::Learner {
             algo,
@@ -86,7 +96,7 @@ pub fn train_spec(cfg: &PipelineConfig) -> TrainSpec {
             imagined_per_100: cfg.imagined_per_100(),
             weighted_real: cfg.bcq_config().weighted_real,
         },
-    }
+    })
 }
 
 /// The stages of a cell, in run order.
@@ -239,7 +249,7 @@ pub fn plan(cfg: &PipelineConfig) -> Result<Vec<Planned>> {
         inputs.push(("real".into(), root.join("convert-target").join("data.parquet")));
     }
     let train_dir = mdir.join(cfg.train_dir_name());
-    out.push(Planned::new(cfg.train_dir_name(), train_dir.clone(), inputs, seed, Task::Train(train_spec(cfg))));
+    out.push(Planned::new(cfg.train_dir_name(), train_dir.clone(), inputs, seed, Task::Train(train_spec(cfg)?)));
     if let Some(grid) = &cfg.robustness.grid {
         let points = crate::envs::DynamicsGrid::named(grid)?.point;
         let episodes = cfg.robustness.episodes.unwrap_or(cfg.evaluate.episodes);

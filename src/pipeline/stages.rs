@@ -759,20 +759,75 @@ fn write_curve(dir: &Path, names: &[&str], rows: &[(u64, Vec<f64>)]) -> Result<(
     parquet::write_columns(&dir.join("curve.parquet"), cols, &[])
 }
 
+/// The GPU adapter a train stage on `device` runs on, as its key names it (`<name> via
+/// <backend>, <driver>`; `None` on the CPU).
+/// Opening it is the check: no adapter, or a binary without the backend, fails here, before
+/// any stage runs.
+pub fn gpu_identity(device: crate::nn::Device) -> Result<Option<String>> {
+    match device {
+        crate::nn::Device::Cpu => Ok(None),
+        crate::nn::Device::Gpu => open_gpu().map(|g| Some(g.1)),
+    }
+}
+
+/// An opened GPU; a binary without the backend can never hold one.
+#[cfg(feature = "gpu")]
+type OpenGpu = crate::nn::gpu::Gpu;
+#[cfg(not(feature = "gpu"))]
+type OpenGpu = std::convert::Infallible;
+
+#[cfg(feature = "gpu")]
+fn open_gpu() -> Result<(OpenGpu, String)> {
+    let g = crate::nn::gpu::Gpu::open().map_err(|e| Error::Invalid(format!("device = \"gpu\": {e}")))?;
+    let i = g.info();
+    let id = format!("{} via {}, {}", i.name, i.backend, i.driver);
+    Ok((g, id))
+}
+
+#[cfg(not(feature = "gpu"))]
+fn open_gpu() -> Result<(OpenGpu, String)> {
+    Err(Error::Invalid(
+        "device = \"gpu\": this binary was built without the GPU backend (`--features gpu`; `make build` has it)"
+            .into(),
+    ))
+}
+
 /// `train --algo bc`: behaviour cloning on D_env plus, when present, imagined traces (BMIL:
 /// `demo_ratio` of each batch from the real rows, the rest from traces no longer than the
-/// schedule's current length when `max_trace` is set), evaluated like BCQ.
+/// schedule's current length when `max_trace` is set), evaluated like BCQ. With `device` (the
+/// adapter the stage was planned on) it trains there.
 pub fn train_bc(
     data: &Path,
     env: crate::envs::EnvName,
     cfg: &crate::agents::bc::BcConfig,
     budget: &TrainBudget,
     max_trace: Option<usize>,
+    device: Option<&str>,
     cx: &Ctx<'_>,
 ) -> Result<Value> {
     let (real, imagined) = load_total(data)?;
     check_obs_width(&real, env)?;
     let mut agent = crate::agents::bc::Bc::new(cfg.clone(), real.obs_dim, real.act_dim, cx.seed);
+    if let Some(planned) = device {
+        let (gpu, id) = open_gpu()?;
+        if id != planned {
+            return Err(Error::Invalid(format!(
+                "device = \"gpu\": the stage was planned on {planned}, but this process opened {id} \
+                 (set CARI_GPU_ADAPTER to the planned one, or plan the cell again here)"
+            )));
+        }
+        tracing::info!("train bc: on {id}");
+        #[cfg(feature = "gpu")]
+        {
+            agent = agent.on_gpu(gpu, real.obs_dim, real.act_dim)?;
+        }
+        #[cfg(not(feature = "gpu"))]
+        match gpu {}
+    }
     let mut source = crate::agents::train::Traces::new(&real, imagined.as_ref(), cfg.batch, cfg.demo_ratio, max_trace);
-    train_with(&mut agent, &real, imagined.as_ref(), &mut source, env, budget, cx)
+    let mut m = train_with(&mut agent, &real, imagined.as_ref(), &mut source, env, budget, cx)?;
+    if let (Some(d), Value::Object(o)) = (device, &mut m) {
+        o.insert("device".into(), json!(d));
+    }
+    Ok(m)
 }

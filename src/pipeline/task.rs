@@ -196,7 +196,15 @@ pub enum TrainSpec {
     /// BCQ, keyed as it always was (its batch split inside `bcq`).
     Bcq { env: EnvName, bcq: crate::agents::bcq::BcqConfig, budget: TrainBudget, real_data: RealData },
     /// Behaviour cloning (BMIL's learner), optionally on its trace-length schedule.
-    Bc { env: EnvName, bc: crate::agents::bc::BcConfig, budget: TrainBudget, trace_schedule: bool, max_trace: usize },
+    Bc {
+        env: EnvName,
+        bc: crate::agents::bc::BcConfig,
+        budget: TrainBudget,
+        trace_schedule: bool,
+        max_trace: usize,
+        /// The GPU adapter it trains on (`<name> via <backend>, <driver>`), `None` on the CPU.
+        device: Option<String>,
+    },
     /// Any other registered learner, with its hyperparameters as the registry reads them.
     Learner {
         algo: super::config::Algo,
@@ -308,10 +316,16 @@ impl Task {
             Task::Train(TrainSpec::Bcq { env, bcq, budget, real_data }) => json!({
                 "algo": "bcq", "env": env, "bcq": bcq, "budget": budget, "bcq_real_data": real_data,
             }),
-            Task::Train(TrainSpec::Bc { env, bc, budget, trace_schedule, max_trace }) => json!({
-                "algo": "bc", "env": env, "bc": bc, "budget": budget, "trace_schedule": trace_schedule,
-                "max_trace": max_trace,
-            }),
+            Task::Train(TrainSpec::Bc { env, bc, budget, trace_schedule, max_trace, device }) => {
+                let mut v = json!({
+                    "algo": "bc", "env": env, "bc": bc, "budget": budget, "trace_schedule": trace_schedule,
+                    "max_trace": max_trace,
+                });
+                if let Some(d) = device {
+                    v["device"] = json!(d);
+                }
+                v
+            }
             Task::Train(TrainSpec::Learner {
                 algo,
                 env,
@@ -497,8 +511,9 @@ impl Planned {
                         let td = TrainData { data, real: self.input_opt("real"), env: *env };
                         super::stages::train_bcq(&td, bcq, budget, &cx)
                     }
-                    TrainSpec::Bc { env, bc, budget, trace_schedule, max_trace } => {
-                        super::stages::train_bc(data, *env, bc, budget, trace_schedule.then_some(*max_trace), &cx)
+                    TrainSpec::Bc { env, bc, budget, trace_schedule, max_trace, device } => {
+                        let trace = trace_schedule.then_some(*max_trace);
+                        super::stages::train_bc(data, *env, bc, budget, trace, device.as_deref(), &cx)
                     }
                     TrainSpec::Learner { algo, env, learner, budget, imagined_per_100, weighted_real, .. } => {
                         let td = TrainData { data, real: self.input_opt("real"), env: *env };

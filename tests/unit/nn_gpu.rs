@@ -331,3 +331,121 @@ fn cari_devices_names_the_adapter_and_refuses_an_unknown_one() {
     let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
     assert!(v["opens"].is_null() && v["error"].as_str().unwrap().contains("no-such-adapter-xyz"), "{v}");
 }
+
+/// The loss kept on the device (`Recorder::mse_loss`) is the CPU's mean squared error to f32
+/// summation accuracy, accumulates over submissions with a count, and is the same bytes twice.
+#[test]
+fn the_mse_loss_sums_on_the_device_over_steps() {
+    let Some(gpu) = gpu() else { return };
+    let mut rng = Rng::new(11);
+    let len = 256 * 3 + 17; // lanes with different counts
+    let (p, y) = (random(len, &mut rng), random(len, &mut rng));
+    let want: f64 = p.iter().zip(&y).map(|(a, b)| ((a - b) as f64).powi(2)).sum::<f64>() / len as f64;
+    let run = || {
+        let (tp, ty, acc) = (gpu.upload(&p).unwrap(), gpu.upload(&y).unwrap(), gpu.zeros(2).unwrap());
+        for _ in 0..3 {
+            let mut rec = gpu.record();
+            rec.mse_loss(&tp, &ty, &acc, len).unwrap();
+            rec.submit();
+        }
+        gpu.download(&acc).unwrap()
+    };
+    let got = run();
+    assert_eq!(got[1], 3.0, "three steps counted");
+    let per_step = f64::from(got[0]) / 3.0;
+    assert!((per_step - want).abs() <= 1e-5 * want, "device {per_step}, f64 {want}");
+    assert_eq!(
+        run().iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
+        got.iter().map(|v| v.to_bits()).collect::<Vec<_>>()
+    );
+    let mut rec = gpu.record();
+    let e = rec.mse_loss(&gpu.zeros(4).unwrap(), &gpu.zeros(4).unwrap(), &gpu.zeros(1).unwrap(), 4).unwrap_err();
+    assert!(e.to_string().contains("acc holds 1 values, the operation reads 2"), "{e}");
+}
+
+/// A training state crosses to the device and back unchanged (weights, Adam moments, step
+/// count), so a checkpoint taken from the device resumes on either side.
+#[test]
+fn an_mlp_state_round_trips_through_the_device_bit_for_bit() {
+    let Some(gpu) = gpu() else { return };
+    let mut rng = Rng::new(12);
+    let mut net = Mlp::new(&[5, 16, 3], Activation::Relu, Activation::Tanh, &mut rng);
+    let mut adam = cari::nn::Adam::new(1e-3, &net.sizes());
+    let (x, y) = (random(32 * 5, &mut rng), random(32 * 3, &mut rng));
+    for _ in 0..3 {
+        net.mse_step(&mut adam, &x, &y, 1);
+    }
+    let dev = GpuMlp::with_state(gpu, &net, &adam, 32).unwrap();
+    let (mut net2, mut adam2) =
+        (Mlp::new(&[5, 16, 3], Activation::Relu, Activation::Tanh, &mut rng), cari::nn::Adam::new(1e-3, &net.sizes()));
+    dev.read_state(gpu, &mut net2, &mut adam2).unwrap();
+    let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+    for (a, b) in net.layers.iter().zip(&net2.layers) {
+        assert_eq!((bits(&a.w), bits(&a.b)), (bits(&b.w), bits(&b.b)));
+    }
+    let ((m, v, t), (m2, v2, t2)) = (adam.state(), adam2.state());
+    assert_eq!(t, t2);
+    for k in 0..m.len() {
+        assert_eq!((bits(&m[k]), bits(&v[k])), (bits(&m2[k]), bits(&v2[k])), "moment {k}");
+    }
+}
+
+/// BMIL's learner trained on the device tracks the CPU one: the same batches for 30 steps give
+/// losses within 1e-4 of each other and weights a small part of the distance Adam moved them;
+/// a checkpoint taken mid-run and restored continues to the same bytes as the run that was
+/// never interrupted (the device's determinism, and `take` re-uploading what it restored).
+#[test]
+fn bc_trains_on_the_device_as_on_the_cpu() {
+    use cari::agents::Learner;
+    use cari::agents::bc::{Bc, BcConfig};
+    let Some(_) = gpu() else { return };
+    let cfg = BcConfig { hidden: vec![32, 32], batch: 64, lr: 1e-3, ..Default::default() };
+    let (obs, act) = (6, 2);
+    let mut rng = Rng::new(13);
+    let batches: Vec<(Vec<f32>, Vec<f32>)> =
+        (0..30).map(|_| (random(64 * obs, &mut rng), random(64 * act, &mut rng))).collect();
+    let on_gpu = || Bc::new(cfg.clone(), obs, act, 3).on_gpu(Gpu::open().unwrap(), obs, act).unwrap();
+    let (mut cpu, mut dev) = (Bc::new(cfg.clone(), obs, act, 3), on_gpu());
+    let (mut cpu_loss, mut half, mut first) = (Vec::new(), cari::agents::learner::Tensors::new(), (0.0, 0));
+    for (k, (s, a)) in batches.iter().enumerate() {
+        cpu_loss.push(cpu.step(s, a).unwrap());
+        assert!(dev.step(s, a).unwrap().is_nan(), "the device keeps its loss");
+        if k == 14 {
+            let l = Learner::sync(&mut dev).unwrap();
+            assert_eq!(l.len(), 1);
+            first = l[0];
+            dev.put(&mut half);
+        }
+    }
+    let last = Learner::sync(&mut dev).unwrap()[0];
+    assert!(Learner::sync(&mut dev).unwrap().is_empty(), "nothing new since the last sync");
+    for ((sum, n), cpu) in [(first, &cpu_loss[..15]), (last, &cpu_loss[15..])] {
+        let want: f64 = cpu.iter().sum();
+        assert_eq!(n, 15, "steps since the last sync");
+        assert!((sum - want).abs() <= 1e-4 * want, "loss sum: device {sum}, CPU {want}");
+    }
+    let tensors = |l: &Bc| {
+        let mut t = cari::agents::learner::Tensors::new();
+        l.put(&mut t);
+        t
+    };
+    let (a, b, start) = (tensors(&cpu), tensors(&dev), tensors(&Bc::new(cfg.clone(), obs, act, 3)));
+    for (k, c) in a.iter().filter(|(k, _)| !k.starts_with("adam")) {
+        let (g, s) = (&b[k].data, &start[k].data);
+        let moved: f32 = c.data.iter().zip(s).map(|(x, y)| (x - y).abs()).sum::<f32>() / s.len() as f32;
+        let off: f32 = c.data.iter().zip(g).map(|(x, y)| (x - y).abs()).sum::<f32>() / s.len() as f32;
+        assert!(off <= 1e-3 * moved, "{k}: mean |device - CPU| {off}, mean move {moved}");
+    }
+    // A resumed device run: the mid-run checkpoint restored, the last 15 batches replayed.
+    let mut resumed = on_gpu();
+    resumed.take(&half).unwrap();
+    for (s, a) in &batches[15..] {
+        resumed.step(s, a).unwrap();
+    }
+    let again = Learner::sync(&mut resumed).unwrap()[0];
+    let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+    for (k, v) in &tensors(&resumed) {
+        assert_eq!(bits(&v.data), bits(&b[k].data), "{k}");
+    }
+    assert_eq!((again.0.to_bits(), again.1), (last.0.to_bits(), last.1), "the same losses, summed the same way");
+}

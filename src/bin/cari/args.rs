@@ -373,6 +373,10 @@ pub struct TrainArgs {
     /// the default, so the same values give a cell's train key.
     #[arg(long, value_name = "TOML")]
     pub learner_config: Option<PathBuf>,
+    /// Train on the GPU (`bc` so far; `cari devices` lists adapters, `CARI_GPU_ADAPTER` picks
+    /// one by name). The adapter is part of the stage's key.
+    #[arg(long, value_enum, default_value_t = cari::nn::Device::Cpu)]
+    pub device: cari::nn::Device,
     #[command(flatten)]
     pub stage: StageArgs,
 }
@@ -853,6 +857,10 @@ pub struct CellArgs {
     /// `<method>+<preset>/`.
     #[arg(long, default_value = DEFAULT_FIDELITY)]
     pub fidelity: String,
+    /// Where the train stage's learner runs: `gpu` trains `bc` (BMIL's learner) on the GPU so
+    /// far; other learners refuse it. Same as `--set device="gpu"`.
+    #[arg(long, value_enum)]
+    pub device: Option<cari::nn::Device>,
 }
 
 #[derive(Args, Debug)]
@@ -892,6 +900,7 @@ pub fn request(c: &CellArgs) -> ConfigRequest {
             .map(|l| format!("train.learner={:?}", l.as_str()))
             .into_iter()
             .chain(c.robustness.as_ref().map(|g| format!("robustness.grid={g:?}")))
+            .chain(c.device.map(|d| format!("device={:?}", if d.is_cpu() { "cpu" } else { "gpu" })))
             .chain(c.overrides.iter().cloned())
             .collect(),
     }

@@ -567,12 +567,27 @@ fn train(a: TrainArgs) -> Result<()> {
         Some(f) => cari::pipeline::config::LearnerParams::from_file(f, a.algo)?,
         None => cari::pipeline::config::LearnerParams::default(),
     };
+    if !a.device.is_cpu() && !cari::pipeline::config::GPU_LEARNERS.contains(&a.algo) {
+        return Err(cari::Error::Invalid(format!(
+            "--device gpu: learner `{}` runs on the CPU only so far (on the GPU: bc)",
+            a.algo.as_str()
+        ))
+        .into());
+    }
     let spec = match a.algo {
         Algo::Bcq => {
             TrainSpec::Bcq { env, bcq: params.bcq.to_config(a.imagined_per_batch, a.weighted_real), budget, real_data }
         }
         Algo::Bc => {
-            TrainSpec::Bc { env, bc: params.bc, budget, trace_schedule: a.max_trace > 0, max_trace: a.max_trace }
+            let device = cari::pipeline::stages::gpu_identity(a.device)?;
+            TrainSpec::Bc {
+                env,
+                bc: params.bc,
+                budget,
+                trace_schedule: a.max_trace > 0,
+                max_trace: a.max_trace,
+                device,
+            }
         }
         algo => TrainSpec::Learner {
             algo,

@@ -131,3 +131,29 @@ fn mse_grad(@builtin(workgroup_id) wg: vec3<u32>, @builtin(num_workgroups) nwg: 
         z[i] = 2.0 * (x[i] - y[i]) * p.step;
     }
 }
+
+var<workgroup> part: array<f32, 256>;
+
+// A step's mean squared error kept on the device until the host reads it (at an evaluation):
+// z[0] += Σ (x − y)² · step (step = 1 / len), z[1] += 1. One workgroup: each lane sums its
+// stride in order, then a fixed tree, so one device and driver give the same bytes every run.
+@compute @workgroup_size(256)
+fn mse_loss(@builtin(local_invocation_id) lid: vec3<u32>) {
+    var s = 0.0;
+    for (var i = lid.x; i < p.len; i += 256u) {
+        let d = x[i] - y[i];
+        s = s + d * d;
+    }
+    part[lid.x] = s;
+    workgroupBarrier();
+    for (var h = 128u; h > 0u; h = h >> 1u) {
+        if (lid.x < h) {
+            part[lid.x] = part[lid.x] + part[lid.x + h];
+        }
+        workgroupBarrier();
+    }
+    if (lid.x == 0u) {
+        z[0] = z[0] + part[0] * p.step;
+        z[1] = z[1] + 1.0;
+    }
+}

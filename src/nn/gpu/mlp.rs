@@ -5,6 +5,7 @@
 //! the device's rounding (the tests bound how much).
 
 use super::{AdamStep, Gemm, Gpu, GpuError, Recorder, Tensor};
+use crate::nn::Adam;
 use crate::nn::dense::Activation;
 use crate::nn::mlp::Mlp;
 
@@ -65,6 +66,40 @@ impl GpuMlp {
             })
             .collect::<Result<Vec<_>, GpuError>>()?;
         Ok(GpuMlp { layers, rows, lr, t: 0, dout: gpu.zeros(rows * net.out())? })
+    }
+
+    /// Uploads `net` with `adam`'s moments, step count and learning rate: a training state
+    /// (a resumed run, or a host copy restored from a checkpoint) continued on the device.
+    pub fn with_state(gpu: &Gpu, net: &Mlp, adam: &Adam, rows: usize) -> Result<Self, GpuError> {
+        let (m, v, t) = adam.state();
+        if m.len() != 2 * net.layers.len() {
+            return Err(GpuError::Shape {
+                op: "GpuMlp::with_state",
+                msg: format!("Adam holds {} buffers for a {}-layer net", m.len(), net.layers.len()),
+            });
+        }
+        let mut dev = GpuMlp::new(gpu, net, adam.lr, rows)?;
+        for (k, l) in dev.layers.iter().enumerate() {
+            gpu.write(&l.mw, &m[2 * k])?;
+            gpu.write(&l.mb, &m[2 * k + 1])?;
+            gpu.write(&l.vw, &v[2 * k])?;
+            gpu.write(&l.vb, &v[2 * k + 1])?;
+        }
+        dev.t = t;
+        Ok(dev)
+    }
+
+    /// Reads the weights, Adam's moments and step count back into `net` and `adam` (shaped as
+    /// the ones this was made from): what a checkpoint or an evaluation on the host needs.
+    pub fn read_state(&self, gpu: &Gpu, net: &mut Mlp, adam: &mut Adam) -> Result<(), GpuError> {
+        let (mut m, mut v) = (Vec::new(), Vec::new());
+        for (c, g) in net.layers.iter_mut().zip(&self.layers) {
+            c.w = gpu.download(&g.w)?;
+            c.b = gpu.download(&g.b)?;
+            m.extend([gpu.download(&g.mw)?, gpu.download(&g.mb)?]);
+            v.extend([gpu.download(&g.vw)?, gpu.download(&g.vb)?]);
+        }
+        adam.set_state(m, v, self.t).map_err(|msg| GpuError::Shape { op: "GpuMlp::read_state", msg })
     }
 
     /// Rows per batch.
