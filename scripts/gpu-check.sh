@@ -27,11 +27,12 @@ if [ ! -x "$BUILT" ]; then mkdir -p "$(dirname "$BUILT")" && ln -sf "$W/bin/cari
 "$W/bin/integration" --test-threads 1 unit::nn_gpu 2>&1 | tee "$O/tests.txt"
 DIV="${STEPS_DIV:-1}"
 : > "$O/bench.jsonl"
-for spec in gpu-gemm:500 gpu-mlp:3000; do
+# gpu-host: the host's CPU time per recorded step (no PyTorch counterpart).
+for spec in gpu-gemm:500 gpu-mlp:3000 gpu-host:2000; do
   w="${spec%%:*}" n=$(( ${spec##*:} / DIV )); [ "$n" -ge 1 ] || n=1
   for rep in 1 2 3; do
     "$W/bin/cari" bench-nn "$w" --steps "$n" 2>&1 | tail -n1 | tee -a "$O/bench.jsonl"
-    if python3 -c 'import torch' 2>/dev/null; then
+    if [ "$w" != gpu-host ] && python3 -c 'import torch' 2>/dev/null; then
       python3 "$HERE/torch_gpu.py" "$w" "$n" 2>>"$O/torch.err" | tee -a "$O/bench.jsonl"
     fi
   done

@@ -139,10 +139,10 @@ pub fn run(workload: &str, steps: usize, threads: usize) -> Result<Value> {
                 fwd(&actor) + 2.0 * fwd(&q) + 2.0 * train_flops(&q, b) + train_flops(&actor, b) + 2.0 * 2.0 * fwd(&q);
             (t0.elapsed().as_secs_f64(), flops, steps)
         }
-        "gpu-gemm" | "gpu-mlp" => return gpu::run(workload, steps),
+        "gpu-gemm" | "gpu-mlp" | "gpu-host" => return gpu::run(workload, steps),
         other => {
             return Err(Error::Invalid(format!(
-                "bench-nn: unknown workload `{other}` (gemm, mlp, ensemble, ensemble400, cvae, bcq, sac, gpu-gemm, gpu-mlp)"
+                "bench-nn: unknown workload `{other}` (gemm, mlp, ensemble, ensemble400, cvae, bcq, sac, gpu-gemm, gpu-mlp, gpu-host)"
             )));
         }
     };
@@ -174,6 +174,9 @@ mod gpu {
 
     pub fn run(workload: &str, steps: usize) -> Result<Value> {
         let g = Gpu::open().map_err(err)?;
+        if workload == "gpu-host" {
+            return host(&g, steps);
+        }
         let (secs, flops, timed) = if workload == "gpu-gemm" {
             let (m, k, n) = (1000, 750, 750);
             let (a, b, c) = (
@@ -221,6 +224,44 @@ mod gpu {
         Ok(json!({
             "impl": "cari-gpu", "workload": workload, "device": g.info(), "steps": timed, "seconds": secs,
             "steps_per_s": sps, "gflops": sps * flops / 1e9,
+        }))
+    }
+
+    /// `gpu-host`: the host's share of a step, what bounds small networks on a real GPU: the
+    /// `gpu-mlp` step recorded and submitted with the device idle (it finishes before the next
+    /// step starts, untimed), so the time is wgpu's encoding, validation and submission alone
+    /// (this thread's CPU time; the wall time beside it).
+    fn host(g: &Gpu, steps: usize) -> Result<Value> {
+        let (rows, widths) = (256, [14usize, 256, 256, 256, 11]);
+        let cpu = Mlp::new(&widths, Activation::Relu, Activation::Linear, &mut Rng::new(0));
+        let mut net = GpuMlp::new(g, &cpu, 1e-3, rows).map_err(err)?;
+        let (x, y) = (g.upload(&vec![0.5; rows * 14]).map_err(err)?, g.upload(&vec![0.25; rows * 11]).map_err(err)?);
+        // This thread's CPU time: on lavapipe the device's own threads share the cores, so
+        // wall time would count their preemption of this one.
+        let cpu_s = || {
+            let mut ts = libc::timespec { tv_sec: 0, tv_nsec: 0 };
+            // SAFETY: a valid clock id and a pointer to a live timespec.
+            unsafe { libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut ts) };
+            ts.tv_sec as f64 + ts.tv_nsec as f64 * 1e-9
+        };
+        let (mut host_s, mut wall_s, mut dispatches) = (0.0, 0.0, 0);
+        for k in 0..steps + 5 {
+            let (t0, c0) = (Instant::now(), cpu_s());
+            let mut rec = g.record();
+            net.record_mse_step(&mut rec, &x, &y).map_err(err)?;
+            dispatches = rec.len();
+            rec.submit();
+            if k >= 5 {
+                host_s += cpu_s() - c0;
+                wall_s += t0.elapsed().as_secs_f64();
+            }
+            g.wait().map_err(err)?;
+        }
+        Ok(json!({
+            "impl": "cari-gpu", "workload": "gpu-host", "device": g.info(), "steps": steps,
+            "host_us_per_step": 1e6 * host_s / steps as f64, "wall_us_per_step": 1e6 * wall_s / steps as f64,
+            "dispatches_per_step": dispatches,
+            "host_us_per_dispatch": 1e6 * host_s / (steps * dispatches.max(1)) as f64,
         }))
     }
 }

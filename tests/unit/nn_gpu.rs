@@ -449,3 +449,47 @@ fn bc_trains_on_the_device_as_on_the_cpu() {
     }
     assert_eq!((again.0.to_bits(), again.1), (last.0.to_bits(), last.1), "the same losses, summed the same way");
 }
+
+/// A step replayed from its `Plan` is the step recorded afresh, byte for byte, and
+/// `Recorder::write` lands where it is recorded: two steps in one submission (each writing its
+/// own Adam constants) equal two steps in two, and equal a net whose every step is recorded
+/// anew (its input alternates between two tensors of the same values, so no plan is reused).
+#[test]
+fn a_replayed_step_is_the_recorded_step() {
+    let Some(gpu) = gpu() else { return };
+    let mut rng = Rng::new(14);
+    let (rows, widths) = (32, [7usize, 24, 24, 3]);
+    let start = Mlp::new(&widths, Activation::Relu, Activation::Tanh, &mut rng);
+    let (x, y) = (random(rows * 7, &mut rng), random(rows * 3, &mut rng));
+    let (tx, tx2, ty) = (gpu.upload(&x).unwrap(), gpu.upload(&x).unwrap(), gpu.upload(&y).unwrap());
+    let bits = |net: &GpuMlp| {
+        let m = net.download(gpu, &start).unwrap();
+        m.layers.iter().flat_map(|l| l.w.iter().chain(&l.b).map(|v| v.to_bits())).collect::<Vec<_>>()
+    };
+    // Four steps, one submission each: the first three replays come from the first plan.
+    let mut replayed = GpuMlp::new(gpu, &start, 1e-3, rows).unwrap();
+    for _ in 0..4 {
+        let mut rec = gpu.record();
+        replayed.record_mse_step(&mut rec, &tx, &ty).unwrap();
+        rec.submit();
+    }
+    // Four steps, two per submission.
+    let mut paired = GpuMlp::new(gpu, &start, 1e-3, rows).unwrap();
+    for _ in 0..2 {
+        let mut rec = gpu.record();
+        paired.record_mse_step(&mut rec, &tx, &ty).unwrap();
+        paired.record_mse_step(&mut rec, &tx, &ty).unwrap();
+        rec.submit();
+    }
+    // Four steps, each recorded op by op.
+    let mut fresh = GpuMlp::new(gpu, &start, 1e-3, rows).unwrap();
+    for k in 0..4 {
+        let mut rec = gpu.record();
+        fresh.record_mse_step(&mut rec, if k % 2 == 0 { &tx } else { &tx2 }, &ty).unwrap();
+        rec.submit();
+    }
+    let want = bits(&fresh);
+    assert_eq!(bits(&replayed), want, "replayed plan vs steps recorded afresh");
+    assert_eq!(bits(&paired), want, "two steps in one submission");
+    assert_ne!(want, bits(&GpuMlp::new(gpu, &start, 1e-3, rows).unwrap()), "the steps changed the weights");
+}

@@ -129,8 +129,8 @@ pub enum Cmd {
     /// The GPU adapters the GPU backend sees (`--features gpu`), preferred first, as JSON: the one
     /// it opens is the first, or the one whose name contains CARI_GPU_ADAPTER.
     Devices,
-    /// Time one nn workload (gemm, mlp, ensemble, ensemble400, cvae, bcq, sac; gpu-gemm, gpu-mlp
-    /// with `--features gpu`) and print JSON; used by `make bench`.
+    /// Time one nn workload (gemm, mlp, ensemble, ensemble400, cvae, bcq, sac; gpu-gemm, gpu-mlp,
+    /// gpu-host with `--features gpu`) and print JSON; used by `make bench`.
     #[command(hide = true)]
     BenchNn {
         /// Workload.

@@ -8,9 +8,9 @@ struct Params {
     // col_sum: the column count, and 1 to add to `y` (0: overwrite it).
     cols: u32,
     accumulate: u32,
-    // adam: lr·√(1−β₂ᵗ)/(1−β₁ᵗ) and ε·√(1−β₂ᵗ), as `Adam::step` folds them, and β₁, 1 − β₁,
-    // β₂, 1 − β₂ rounded to f32 on the host as the CPU's are (a shader constant `1.0 - 0.9`
-    // would be folded exactly, to another f32).
+    // mse_grad, mse_loss: the scale in `step`. adam: β₁, 1 − β₁, β₂, 1 − β₂ rounded to f32 on
+    // the host as the CPU's are (a shader constant `1.0 - 0.9` would be folded exactly, to
+    // another f32); its step constants are in `c`.
     step: f32,
     eps: f32,
     b1: f32,
@@ -26,6 +26,9 @@ struct Params {
 @group(0) @binding(2) var<storage, read_write> y: array<f32>;
 @group(0) @binding(3) var<storage, read_write> z: array<f32>;
 @group(0) @binding(4) var<storage, read_write> w: array<f32>;
+// adam: its step constants (step, eps), from a tensor, so a replayed step's bind groups stay
+// the same while the constants change every update.
+@group(0) @binding(5) var<storage, read_write> c: array<f32>;
 
 fn index(wg: vec3<u32>, nwg: vec3<u32>, lid: vec3<u32>) -> u32 {
     return (wg.y * nwg.x + wg.x) * 256u + lid.x;
@@ -105,7 +108,7 @@ fn col_sum(@builtin(workgroup_id) wg: vec3<u32>, @builtin(num_workgroups) nwg: v
     y[j] = s;
 }
 
-// One Adam update: x params, y grads, z first moments, w second moments.
+// One Adam update: x params, y grads, z first moments, w second moments, c = (step, eps).
 @compute @workgroup_size(256)
 fn adam(@builtin(workgroup_id) wg: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
         @builtin(local_invocation_id) lid: vec3<u32>) {
@@ -118,7 +121,7 @@ fn adam(@builtin(workgroup_id) wg: vec3<u32>, @builtin(num_workgroups) nwg: vec3
     let v = p.b2 * w[i] + p.nb2 * g * g;
     z[i] = m;
     w[i] = v;
-    x[i] = x[i] - p.step * m / (sqrt(v) + p.eps);
+    x[i] = x[i] - c[0] * m / (sqrt(v) + c[1]);
 }
 
 // The MSE loss's output gradient, `Mlp::mse_step`'s 2·(p − t)·scale: x predictions, y targets,

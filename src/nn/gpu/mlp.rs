@@ -4,7 +4,7 @@
 //! The same arithmetic as [`Mlp::mse_step`] with one shard; it differs from the CPU's only by
 //! the device's rounding (the tests bound how much).
 
-use super::{AdamStep, Gemm, Gpu, GpuError, Recorder, Tensor};
+use super::{AdamStep, Gemm, Gpu, GpuError, Plan, Recorder, Tensor};
 use crate::nn::Adam;
 use crate::nn::dense::Activation;
 use crate::nn::mlp::Mlp;
@@ -38,6 +38,11 @@ pub struct GpuMlp {
     /// Adam updates so far (its bias corrections need the count; kept on the host).
     t: i32,
     dout: Tensor,
+    /// Adam's step constants of the update being recorded, written into the stream before it.
+    consts: Tensor,
+    /// The MSE step as recorded the first time, with the input and target tensors it reads:
+    /// replayed while they are the same.
+    plan: Option<(Plan, wgpu::Buffer, wgpu::Buffer)>,
 }
 
 impl GpuMlp {
@@ -65,7 +70,7 @@ impl GpuMlp {
                 })
             })
             .collect::<Result<Vec<_>, GpuError>>()?;
-        Ok(GpuMlp { layers, rows, lr, t: 0, dout: gpu.zeros(rows * net.out())? })
+        Ok(GpuMlp { layers, rows, lr, t: 0, dout: gpu.zeros(rows * net.out())?, consts: gpu.zeros(2)?, plan: None })
     }
 
     /// Uploads `net` with `adam`'s moments, step count and learning rate: a training state
@@ -124,7 +129,21 @@ impl GpuMlp {
     }
 
     /// Records one MSE regression step on (`x`, `y`): forward, `2·(p − y)/len`, backward, Adam.
+    /// The first step on a pair of tensors is recorded op by op and kept as a [`Plan`]; later
+    /// steps on the same pair replay it after writing this update's Adam constants, so a
+    /// step's host cost is its encoding alone.
     pub fn record_mse_step(&mut self, rec: &mut Recorder, x: &Tensor, y: &Tensor) -> Result<(), GpuError> {
+        let s = AdamStep::at(self.lr, self.t + 1);
+        rec.write(&self.consts, &[s.step, s.eps])?;
+        if let Some((plan, px, py)) = &self.plan
+            && *px == x.buf
+            && *py == y.buf
+        {
+            rec.replay(plan);
+            self.t += 1;
+            return Ok(());
+        }
+        let from = rec.len();
         let rows = self.rows;
         self.record_forward(rec, x)?;
         let out = self.layers.last().expect("layers").out;
@@ -142,12 +161,12 @@ impl GpuMlp {
                 rec.gemm(Gemm { bt: true, ..Gemm::new(rows, l.out, l.inp) }, dz, &l.w, &l.dx, None)?;
             }
         }
-        self.t += 1;
-        let s = AdamStep::at(self.lr, self.t);
         for l in &self.layers {
-            rec.adam(s, &l.w, &l.gw, &l.mw, &l.vw, l.inp * l.out)?;
-            rec.adam(s, &l.b, &l.gb, &l.mb, &l.vb, l.out)?;
+            rec.adam_with(&self.consts, &l.w, &l.gw, &l.mw, &l.vw, l.inp * l.out)?;
+            rec.adam_with(&self.consts, &l.b, &l.gb, &l.mb, &l.vb, l.out)?;
         }
+        self.plan = Some((rec.plan_since(from), x.buf.clone(), y.buf.clone()));
+        self.t += 1;
         Ok(())
     }
 

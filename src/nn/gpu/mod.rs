@@ -360,7 +360,7 @@ impl Gpu {
 
     /// Starts recording operations for one submission.
     pub fn record(&self) -> Recorder<'_> {
-        Recorder { gpu: self, enc: self.device.create_command_encoder(&Default::default()), ops: 0 }
+        Recorder { gpu: self, ops: Vec::new() }
     }
 
     /// Waits until the device has finished everything submitted.
@@ -371,10 +371,50 @@ impl Gpu {
 
 /// Operations recorded for one submission ([`Recorder::submit`]); each runs after the ones
 /// recorded before it and sees what they wrote.
+///
+/// Recording builds each operation's bind group (its tensors and launch parameters); encoding
+/// waits for `submit`, which puts every run of dispatches into one compute pass. An operation
+/// list can be kept as a [`Plan`] and replayed into later recorders, so a training step on the
+/// same tensors costs its encoding only: the host's share, which bounds small networks on a
+/// real GPU (`cari bench-nn gpu-host`).
 pub struct Recorder<'g> {
     gpu: &'g Gpu,
-    enc: wgpu::CommandEncoder,
-    ops: usize,
+    ops: Vec<Op>,
+}
+
+/// One recorded operation.
+#[derive(Clone)]
+enum Op {
+    Dispatch {
+        pipe: wgpu::ComputePipeline,
+        bind: wgpu::BindGroup,
+        groups: (u32, u32, u32),
+    },
+    /// `len` bytes from `src` to `dst` at this point of the command stream.
+    Copy {
+        src: wgpu::Buffer,
+        dst: wgpu::Buffer,
+        len: u64,
+    },
+}
+
+/// Operations recorded once ([`Recorder::plan_since`]) to replay into later submissions
+/// ([`Recorder::replay`]): the same kernels on the same tensors with the same launch
+/// parameters, so the same bytes as recording them again.
+#[derive(Clone)]
+pub struct Plan {
+    ops: Vec<Op>,
+}
+
+impl Plan {
+    /// Operations in the plan.
+    pub fn len(&self) -> usize {
+        self.ops.len()
+    }
+    /// Whether it has none.
+    pub fn is_empty(&self) -> bool {
+        self.ops.is_empty()
+    }
 }
 
 fn words(u: &[u32], f: &[f32]) -> Vec<u8> {
@@ -397,11 +437,44 @@ fn need(op: &'static str, name: &str, t: &Tensor, len: usize) -> Result<(), GpuE
 impl Recorder<'_> {
     /// Operations recorded so far.
     pub fn len(&self) -> usize {
-        self.ops
+        self.ops.len()
     }
     /// Whether none is recorded.
     pub fn is_empty(&self) -> bool {
-        self.ops == 0
+        self.ops.is_empty()
+    }
+
+    /// The operations recorded after the first `from` (a [`Recorder::len`] taken earlier),
+    /// kept to [`Recorder::replay`] later.
+    pub fn plan_since(&self, from: usize) -> Plan {
+        Plan { ops: self.ops[from.min(self.ops.len())..].to_vec() }
+    }
+
+    /// Appends a plan's operations, as if recorded again here.
+    pub fn replay(&mut self, plan: &Plan) {
+        self.ops.extend(plan.ops.iter().cloned());
+    }
+
+    /// Overwrites `t` with `data` at this point of the submission: operations recorded before
+    /// read the old values, those after the new ones (unlike [`Gpu::write`], which lands before
+    /// the whole submission). For per-step constants of a replayed [`Plan`].
+    pub fn write(&mut self, t: &Tensor, data: &[f32]) -> Result<(), GpuError> {
+        if data.len() != t.len {
+            return Err(GpuError::Shape {
+                op: "write",
+                msg: format!("{} values into a tensor of {}", data.len(), t.len),
+            });
+        }
+        if data.is_empty() {
+            return Ok(());
+        }
+        let src = self.gpu.device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
+            label: None,
+            contents: &words(&[], data),
+            usage: wgpu::BufferUsages::COPY_SRC,
+        });
+        self.ops.push(Op::Copy { src, dst: t.buf.clone(), len: (data.len() * 4) as u64 });
+        Ok(())
     }
 
     fn dispatch(
@@ -426,11 +499,7 @@ impl Recorder<'_> {
             layout: &pipe.get_bind_group_layout(0),
             entries: &entries,
         });
-        let mut pass = self.enc.begin_compute_pass(&Default::default());
-        pass.set_pipeline(pipe);
-        pass.set_bind_group(0, &bind, &[]);
-        pass.dispatch_workgroups(groups.0, groups.1, groups.2);
-        self.ops += 1;
+        self.ops.push(Op::Dispatch { pipe: pipe.clone(), bind, groups });
     }
 
     /// Workgroups for `len` elements: a 2-D grid when one dimension would pass the limit.
@@ -561,14 +630,31 @@ impl Recorder<'_> {
         v: &Tensor,
         len: usize,
     ) -> Result<(), GpuError> {
+        let consts = self.gpu.upload(&[s.step, s.eps])?;
+        self.adam_with(&consts, param, grad, m, v, len)
+    }
+
+    /// [`Recorder::adam`] with its step constants read from `consts` (`[step, eps]` of an
+    /// [`AdamStep`]) when it runs: a [`Plan`]'s updates, whose constants
+    /// [`Recorder::write`] sets before each replay.
+    pub fn adam_with(
+        &mut self,
+        consts: &Tensor,
+        param: &Tensor,
+        grad: &Tensor,
+        m: &Tensor,
+        v: &Tensor,
+        len: usize,
+    ) -> Result<(), GpuError> {
         const OP: &str = "adam";
         for (name, t) in [("param", param), ("grad", grad), ("m", m), ("v", v)] {
             need(OP, name, t, len)?;
         }
+        need(OP, "consts", consts, 2)?;
         let groups = self.groups_1d(OP, len)?;
         let gpu = self.gpu;
-        let params = ew_params(u32_of(OP, "len", len)?, 0, 0, false, [s.step, s.eps]);
-        self.dispatch(&gpu.adam, &params, &[&param.buf, &grad.buf, &m.buf, &v.buf], groups);
+        let params = ew_params(u32_of(OP, "len", len)?, 0, 0, false, [0.0; 2]);
+        self.dispatch(&gpu.adam, &params, &[&param.buf, &grad.buf, &m.buf, &v.buf, &consts.buf], groups);
         Ok(())
     }
 
@@ -600,14 +686,32 @@ impl Recorder<'_> {
         Ok(())
     }
 
-    /// Sends everything recorded to the device as one command buffer; returns at once.
+    /// Sends everything recorded to the device as one command buffer (each run of dispatches
+    /// in one compute pass; WebGPU orders a pass's dispatches and makes each one's writes
+    /// visible to the next); returns at once.
     pub fn submit(self) {
-        self.gpu.queue.submit([self.enc.finish()]);
+        let mut enc = self.gpu.device.create_command_encoder(&Default::default());
+        let mut ops = self.ops.iter().peekable();
+        while ops.peek().is_some() {
+            if let Some(Op::Copy { src, dst, len }) = ops.peek() {
+                enc.copy_buffer_to_buffer(src, 0, dst, 0, *len);
+                ops.next();
+                continue;
+            }
+            let mut pass = enc.begin_compute_pass(&Default::default());
+            while let Some(Op::Dispatch { pipe, bind, groups }) = ops.peek() {
+                pass.set_pipeline(pipe);
+                pass.set_bind_group(0, bind, &[]);
+                pass.dispatch_workgroups(groups.0, groups.1, groups.2);
+                ops.next();
+            }
+        }
+        self.gpu.queue.submit([enc.finish()]);
     }
 }
 
-/// elementwise.wgsl's `Params`: `len`, `mode`, `cols`, `accumulate`, then `step` and `eps` (Adam's
-/// folded constants, or mse_grad's scale in `step`) and Adam's β's as the CPU rounds them.
+/// elementwise.wgsl's `Params`: `len`, `mode`, `cols`, `accumulate`, then `step` and `eps` (the
+/// MSE kernels' scale in `step`) and Adam's β's as the CPU rounds them.
 fn ew_params(len: u32, mode: u32, cols: u32, accumulate: bool, [step, eps]: [f32; 2]) -> Vec<u8> {
     use crate::nn::adam::{B1, B2};
     words(&[len, mode, cols, u32::from(accumulate)], &[step, eps, B1, 1.0 - B1, B2, 1.0 - B2, 0.0, 0.0])
