@@ -92,6 +92,10 @@ fn write_png(path: &Path, rgb: &[u8]) -> Result<()> {
         let mut enc = png::Encoder::new(file, SIZE.0, SIZE.1);
         enc.set_color(png::ColorType::Rgb);
         enc.set_depth(png::BitDepth::Eight);
+        // Plots are flat colour: per-row adaptive filters and the best deflate keep them as
+        // small as plotters' own encoder made them.
+        enc.set_adaptive_filter(png::AdaptiveFilterType::Adaptive);
+        enc.set_compression(png::Compression::Best);
         let mut w = enc.write_header()?;
         w.write_image_data(rgb)?;
         w.finish()
