@@ -162,7 +162,7 @@ mod gpu {
     use super::{rand, train_flops};
     use crate::error::{Error, Result};
     use crate::nn::dense::Activation;
-    use crate::nn::gpu::{Gemm, Gpu, GpuMlp};
+    use crate::nn::gpu::{Gemm, Gpu, GpuMlp, Tensor};
     use crate::nn::mlp::Mlp;
     use crate::rng::Rng;
     use serde_json::{Value, json};
@@ -197,11 +197,7 @@ mod gpu {
             run(3)?;
             (run(steps)?, 2.0 * (m * k * n) as f64, steps)
         } else {
-            // The CPU `mlp` workload's net, data and optimiser, one submission per step.
-            let (rows, widths) = (256, [14usize, 256, 256, 256, 11]);
-            let cpu = Mlp::new(&widths, Activation::Relu, Activation::Linear, &mut Rng::new(0));
-            let mut net = GpuMlp::new(&g, &cpu, 1e-3, rows).map_err(err)?;
-            let (x, y) = (g.upload(&rand(rows * 14, 3)).map_err(err)?, g.upload(&rand(rows * 11, 4)).map_err(err)?);
+            let (mut net, x, y) = mlp_workload(&g)?;
             let mut step = || -> Result<()> {
                 let mut rec = g.record();
                 net.record_mse_step(&mut rec, &x, &y).map_err(err)?;
@@ -217,8 +213,8 @@ mod gpu {
                 step()?;
             }
             g.wait().map_err(err)?;
-            let w: Vec<(usize, usize)> = widths.windows(2).map(|p| (p[0], p[1])).collect();
-            (t0.elapsed().as_secs_f64(), train_flops(&w, rows), steps)
+            let w: Vec<(usize, usize)> = MLP_WIDTHS.windows(2).map(|p| (p[0], p[1])).collect();
+            (t0.elapsed().as_secs_f64(), train_flops(&w, MLP_ROWS), steps)
         };
         let sps = timed as f64 / secs;
         Ok(json!({
@@ -227,15 +223,24 @@ mod gpu {
         }))
     }
 
+    /// The CPU `mlp` workload's net, batch and learning rate on the device (`gpu-mlp`, `gpu-host`).
+    const MLP_ROWS: usize = 256;
+    const MLP_WIDTHS: [usize; 5] = [14, 256, 256, 256, 11];
+
+    fn mlp_workload(g: &Gpu) -> Result<(GpuMlp, Tensor, Tensor)> {
+        let cpu = Mlp::new(&MLP_WIDTHS, Activation::Relu, Activation::Linear, &mut Rng::new(0));
+        let net = GpuMlp::new(g, &cpu, 1e-3, MLP_ROWS).map_err(err)?;
+        let x = g.upload(&rand(MLP_ROWS * MLP_WIDTHS[0], 3)).map_err(err)?;
+        let y = g.upload(&rand(MLP_ROWS * MLP_WIDTHS[4], 4)).map_err(err)?;
+        Ok((net, x, y))
+    }
+
     /// `gpu-host`: the host's share of a step, what bounds small networks on a real GPU: the
     /// `gpu-mlp` step recorded and submitted with the device idle (it finishes before the next
     /// step starts, untimed), so the time is wgpu's encoding, validation and submission alone
     /// (this thread's CPU time; the wall time beside it).
     fn host(g: &Gpu, steps: usize) -> Result<Value> {
-        let (rows, widths) = (256, [14usize, 256, 256, 256, 11]);
-        let cpu = Mlp::new(&widths, Activation::Relu, Activation::Linear, &mut Rng::new(0));
-        let mut net = GpuMlp::new(g, &cpu, 1e-3, rows).map_err(err)?;
-        let (x, y) = (g.upload(&vec![0.5; rows * 14]).map_err(err)?, g.upload(&vec![0.25; rows * 11]).map_err(err)?);
+        let (mut net, x, y) = mlp_workload(g)?;
         // This thread's CPU time: on lavapipe the device's own threads share the cores, so
         // wall time would count their preemption of this one.
         let cpu_s = || {

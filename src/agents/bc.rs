@@ -94,12 +94,6 @@ impl Bc {
         Ok(self)
     }
 
-    /// The device this trains on, if not the CPU.
-    #[cfg(feature = "gpu")]
-    pub fn device(&self) -> Option<&crate::nn::gpu::DeviceInfo> {
-        self.dev.as_ref().map(|d| d.gpu.info())
-    }
-
     /// One MSE step on (s, a); returns the loss (NaN on a GPU, where it stays on the device
     /// until [`Learner::sync`](super::learner::Learner::sync)).
     pub fn step(&mut self, s: &[f32], a: &[f32]) -> Result<f64> {

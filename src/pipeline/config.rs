@@ -1201,7 +1201,20 @@ pub fn validate(t: &toml::Table, origins: &Origins) -> Result<()> {
 }
 
 /// Learners with a GPU implementation (issue 26's backend, one learner at a time).
-pub const GPU_LEARNERS: [Algo; 1] = [Algo::Bc];
+const GPU_LEARNERS: [Algo; 1] = [Algo::Bc];
+
+/// Whether `learner` (a registry name) has a GPU step: the one rule behind `device = "gpu"`
+/// in a config, a planned cell and `cari train --device gpu`; the refusal names the learner
+/// and those that have one.
+pub fn gpu_learner(learner: &str) -> std::result::Result<(), String> {
+    if GPU_LEARNERS.iter().any(|a| a.as_str() == learner) {
+        return Ok(());
+    }
+    Err(format!(
+        "the train stage's learner is `{learner}`, which runs on the CPU only so far; on the GPU: {}",
+        GPU_LEARNERS.map(|a| a.as_str()).join(", ")
+    ))
+}
 
 /// `device = "gpu"` needs a binary with the GPU backend and a learner that has a GPU step.
 fn check_device(d: &toml::Value, t: &toml::Table) -> std::result::Result<(), String> {
@@ -1215,14 +1228,7 @@ fn check_device(d: &toml::Value, t: &toml::Table) -> std::result::Result<(), Str
     }
     let learner = value_at(t, "train.learner").or_else(|| value_at(t, "train.algo")).and_then(|v| v.as_str());
     let learner = learner.unwrap_or(Algo::default().as_str());
-    if GPU_LEARNERS.iter().any(|a| a.as_str() == learner) {
-        return Ok(());
-    }
-    Err(format!(
-        "\"gpu\": the train stage's learner is `{learner}`, which runs on the CPU only so far; on the GPU: {} \
-         (BMIL's learner: --method bmil, or --learner bc)",
-        GPU_LEARNERS.map(|a| a.as_str()).join(", ")
-    ))
+    gpu_learner(learner).map_err(|m| format!("\"gpu\": {m} (BMIL's learner: --method bmil, or --learner bc)"))
 }
 
 /// The top-level tables that make a method what it is (its imagination or relabelling).

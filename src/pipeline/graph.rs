@@ -71,11 +71,8 @@ pub fn rollout_policy_stage_name(
 pub fn train_spec(cfg: &PipelineConfig) -> Result<TrainSpec> {
     let (env, budget, real_data) = (cfg.env, cfg.train_budget(), cfg.train.bcq_real_data);
     let learner = cfg.learner();
-    if !cfg.device.is_cpu() && !super::config::GPU_LEARNERS.contains(&learner) {
-        return Err(Error::Invalid(format!(
-            "device = \"gpu\": learner `{}` runs on the CPU only so far",
-            learner.as_str()
-        )));
+    if !cfg.device.is_cpu() {
+        super::config::gpu_learner(learner.as_str()).map_err(|m| Error::Invalid(format!("device = \"gpu\": {m}")))?;
     }
     Ok(match learner {
         Algo::Bcq => TrainSpec::Bcq { env, bcq: cfg.bcq_config(), budget, real_data },

@@ -760,13 +760,13 @@ fn write_curve(dir: &Path, names: &[&str], rows: &[(u64, Vec<f64>)]) -> Result<(
 }
 
 /// The GPU adapter a train stage on `device` runs on, as its key names it (`<name> via
-/// <backend>, <driver>`; `None` on the CPU).
-/// Opening it is the check: no adapter, or a binary without the backend, fails here, before
-/// any stage runs.
+/// <backend>, <driver>`; `None` on the CPU). Choosing it is the check: no adapter, or a binary
+/// without the backend, fails here, before any stage runs. Only the adapter is looked up
+/// (`Gpu::chosen`): the device is opened, and its kernels compiled, by the stage that trains.
 pub fn gpu_identity(device: crate::nn::Device) -> Result<Option<String>> {
     match device {
         crate::nn::Device::Cpu => Ok(None),
-        crate::nn::Device::Gpu => open_gpu().map(|g| Some(g.1)),
+        crate::nn::Device::Gpu => chosen_gpu().map(Some),
     }
 }
 
@@ -777,19 +777,43 @@ type OpenGpu = crate::nn::gpu::Gpu;
 type OpenGpu = std::convert::Infallible;
 
 #[cfg(feature = "gpu")]
+fn gpu_err(e: crate::nn::gpu::GpuError) -> Error {
+    Error::Invalid(format!("device = \"gpu\": {e}"))
+}
+
+#[cfg(feature = "gpu")]
+fn identity(i: &crate::nn::gpu::DeviceInfo) -> String {
+    format!("{} via {}, {}", i.name, i.backend, i.driver)
+}
+
+#[cfg(feature = "gpu")]
+fn chosen_gpu() -> Result<String> {
+    crate::nn::gpu::Gpu::chosen().map(|i| identity(&i)).map_err(gpu_err)
+}
+
+#[cfg(feature = "gpu")]
 fn open_gpu() -> Result<(OpenGpu, String)> {
-    let g = crate::nn::gpu::Gpu::open().map_err(|e| Error::Invalid(format!("device = \"gpu\": {e}")))?;
-    let i = g.info();
-    let id = format!("{} via {}, {}", i.name, i.backend, i.driver);
+    let g = crate::nn::gpu::Gpu::open().map_err(gpu_err)?;
+    let id = identity(g.info());
     Ok((g, id))
 }
 
 #[cfg(not(feature = "gpu"))]
-fn open_gpu() -> Result<(OpenGpu, String)> {
-    Err(Error::Invalid(
+fn no_backend() -> Error {
+    Error::Invalid(
         "device = \"gpu\": this binary was built without the GPU backend (`--features gpu`; `make build` has it)"
             .into(),
-    ))
+    )
+}
+
+#[cfg(not(feature = "gpu"))]
+fn chosen_gpu() -> Result<String> {
+    Err(no_backend())
+}
+
+#[cfg(not(feature = "gpu"))]
+fn open_gpu() -> Result<(OpenGpu, String)> {
+    Err(no_backend())
 }
 
 /// `train --algo bc`: behaviour cloning on D_env plus, when present, imagined traces (BMIL:

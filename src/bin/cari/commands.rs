@@ -567,12 +567,9 @@ fn train(a: TrainArgs) -> Result<()> {
         Some(f) => cari::pipeline::config::LearnerParams::from_file(f, a.algo)?,
         None => cari::pipeline::config::LearnerParams::default(),
     };
-    if !a.device.is_cpu() && !cari::pipeline::config::GPU_LEARNERS.contains(&a.algo) {
-        return Err(cari::Error::Invalid(format!(
-            "--device gpu: learner `{}` runs on the CPU only so far (on the GPU: bc)",
-            a.algo.as_str()
-        ))
-        .into());
+    if !a.device.is_cpu() {
+        cari::pipeline::config::gpu_learner(a.algo.as_str())
+            .map_err(|m| cari::Error::Invalid(format!("--device gpu: {m} (--algo bc)")))?;
     }
     let spec = match a.algo {
         Algo::Bcq => {

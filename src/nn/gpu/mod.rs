@@ -196,6 +196,36 @@ fn sorted_adapters() -> Vec<wgpu::Adapter> {
     list
 }
 
+/// The adapter `want` names (a case-insensitive part of its name), else the most capable one.
+fn pick(want: Option<&str>) -> Result<wgpu::Adapter, GpuError> {
+    let list = sorted_adapters();
+    let seen: Vec<String> = list.iter().map(|a| a.get_info().name).collect();
+    match want {
+        Some(w) => {
+            let w = w.to_lowercase();
+            list.into_iter().find(|a| a.get_info().name.to_lowercase().contains(&w)).ok_or_else(|| {
+                GpuError::NoAdapter(format!(
+                    " named like `{w}` ({ADAPTER_ENV}); adapters seen: {}",
+                    if seen.is_empty() { "none".into() } else { seen.join(", ") }
+                ))
+            })
+        }
+        None => list.into_iter().next().ok_or_else(|| {
+            GpuError::NoAdapter(
+                ": wgpu found no Vulkan, Metal or DX12 device (on Linux without a GPU, `scripts/setup.sh` \
+                 unpacks Mesa's lavapipe under third_party/lavapipe and `make test` points the Vulkan \
+                 loader at it; see docs/perf/lavapipe.md)"
+                    .into(),
+            )
+        }),
+    }
+}
+
+/// The adapter name part [`ADAPTER_ENV`] asks for, if set.
+fn wanted() -> Option<String> {
+    std::env::var(ADAPTER_ENV).ok().filter(|s| !s.is_empty())
+}
+
 fn info_of(i: &wgpu::AdapterInfo) -> DeviceInfo {
     DeviceInfo {
         name: i.name.clone(),
@@ -209,33 +239,18 @@ impl Gpu {
     /// Opens the adapter [`ADAPTER_ENV`] names, else the most capable one, and compiles the
     /// kernels for it.
     pub fn open() -> Result<Gpu, GpuError> {
-        let want = std::env::var(ADAPTER_ENV).ok().filter(|s| !s.is_empty());
-        Self::open_named(want.as_deref())
+        Self::open_named(wanted().as_deref())
+    }
+
+    /// The adapter [`Gpu::open`] would open, without opening it (no device, no kernels
+    /// compiled): what a plan needs to know, and to fail on when there is none.
+    pub fn chosen() -> Result<DeviceInfo, GpuError> {
+        pick(wanted().as_deref()).map(|a| info_of(&a.get_info()))
     }
 
     /// [`Gpu::open`] with the adapter name part given (`None`: the most capable one).
     pub fn open_named(want: Option<&str>) -> Result<Gpu, GpuError> {
-        let list = sorted_adapters();
-        let seen: Vec<String> = list.iter().map(|a| a.get_info().name).collect();
-        let adapter = match want {
-            Some(w) => {
-                let w = w.to_lowercase();
-                list.into_iter().find(|a| a.get_info().name.to_lowercase().contains(&w)).ok_or_else(|| {
-                    GpuError::NoAdapter(format!(
-                        " named like `{w}` ({ADAPTER_ENV}); adapters seen: {}",
-                        if seen.is_empty() { "none".into() } else { seen.join(", ") }
-                    ))
-                })?
-            }
-            None => list.into_iter().next().ok_or_else(|| {
-                GpuError::NoAdapter(
-                    ": wgpu found no Vulkan, Metal or DX12 device (on Linux without a GPU, `scripts/setup.sh` \
-                     unpacks Mesa's lavapipe under third_party/lavapipe and `make test` points the Vulkan \
-                     loader at it; see docs/perf/lavapipe.md)"
-                        .into(),
-                )
-            })?,
-        };
+        let adapter = pick(want)?;
         let info = info_of(&adapter.get_info());
         let limits = adapter.limits();
         let (device, queue) = block_on(adapter.request_device(&wgpu::DeviceDescriptor {
@@ -317,12 +332,7 @@ impl Gpu {
 
     /// Overwrites a tensor with `data` (same length), in queue order with submissions.
     pub fn write(&self, t: &Tensor, data: &[f32]) -> Result<(), GpuError> {
-        if data.len() != t.len {
-            return Err(GpuError::Shape {
-                op: "write",
-                msg: format!("{} values into a tensor of {}", data.len(), t.len),
-            });
-        }
+        same_len(t, data)?;
         if !data.is_empty() {
             self.queue.write_buffer(&t.buf, 0, &words(&[], data));
         }
@@ -406,17 +416,6 @@ pub struct Plan {
     ops: Vec<Op>,
 }
 
-impl Plan {
-    /// Operations in the plan.
-    pub fn len(&self) -> usize {
-        self.ops.len()
-    }
-    /// Whether it has none.
-    pub fn is_empty(&self) -> bool {
-        self.ops.is_empty()
-    }
-}
-
 fn words(u: &[u32], f: &[f32]) -> Vec<u8> {
     let mut b: Vec<u8> = u.iter().flat_map(|v| v.to_le_bytes()).collect();
     b.extend(f.iter().flat_map(|v| v.to_le_bytes()));
@@ -425,6 +424,14 @@ fn words(u: &[u32], f: &[f32]) -> Vec<u8> {
 
 fn u32_of(op: &'static str, what: &str, v: usize) -> Result<u32, GpuError> {
     u32::try_from(v).map_err(|_| GpuError::Shape { op, msg: format!("{what} = {v} is past 2^32") })
+}
+
+/// `write`s take exactly a tensor's length (a shorter one would leave stale values behind).
+fn same_len(t: &Tensor, data: &[f32]) -> Result<(), GpuError> {
+    if data.len() != t.len {
+        return Err(GpuError::Shape { op: "write", msg: format!("{} values into a tensor of {}", data.len(), t.len) });
+    }
+    Ok(())
 }
 
 fn need(op: &'static str, name: &str, t: &Tensor, len: usize) -> Result<(), GpuError> {
@@ -459,12 +466,7 @@ impl Recorder<'_> {
     /// read the old values, those after the new ones (unlike [`Gpu::write`], which lands before
     /// the whole submission). For per-step constants of a replayed [`Plan`].
     pub fn write(&mut self, t: &Tensor, data: &[f32]) -> Result<(), GpuError> {
-        if data.len() != t.len {
-            return Err(GpuError::Shape {
-                op: "write",
-                msg: format!("{} values into a tensor of {}", data.len(), t.len),
-            });
-        }
+        same_len(t, data)?;
         if data.is_empty() {
             return Ok(());
         }
