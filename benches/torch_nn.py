@@ -1,6 +1,9 @@
 """PyTorch CPU reference for `cari bench-nn`: the same workloads, sizes and optimiser.
+TORCH_DEVICE=cuda runs them on the GPU instead (fp32, TF32 off; scripts/gpu-check.sh sets it
+for `bcq`, beside `cari bench-nn gpu-bcq`).
 usage: torch_nn.py WORKLOAD STEPS THREADS  -> one JSON line"""
 import json
+import os
 import sys
 import time
 
@@ -10,7 +13,15 @@ import torch
 workload, steps, threads = sys.argv[1], int(sys.argv[2]), int(sys.argv[3])
 torch.set_num_threads(threads)
 torch.manual_seed(0)
-g = torch.Generator().manual_seed(0)
+dev = os.environ.get("TORCH_DEVICE", "cpu")
+torch.set_default_device(dev)
+torch.backends.cuda.matmul.allow_tf32 = False
+g = torch.Generator(device=dev).manual_seed(0)
+
+
+def sync():
+    if dev != "cpu":
+        torch.cuda.synchronize()
 
 
 def flops(widths, b):
@@ -250,9 +261,12 @@ else:
 
 for _ in range(20):
     step()
+sync()
 t0 = time.perf_counter()
 for _ in range(steps):
     step()
+sync()
 secs = time.perf_counter() - t0
-print(json.dumps({"impl": "torch", "workload": workload, "threads": threads, "steps": steps, "seconds": secs,
+impl = "torch" if dev == "cpu" else f"torch-{dev}"
+print(json.dumps({"impl": impl, "workload": workload, "threads": threads, "steps": steps, "seconds": secs,
                   "steps_per_s": steps / secs, "gflops": steps * fl / secs / 1e9 if fl else None}))

@@ -33,5 +33,5 @@ git rev-parse HEAD > "$STAGE/commit"
 echo "$ROOT/target/release/cari" > "$STAGE/bin-path"
 rm -rf "$B" && mkdir -p "$B"
 tar -C "$STAGE" -cJf "$B/bundle.tar.xz" .
-cp scripts/gpu-check.sh benches/torch_gpu.py "$B/"
+cp scripts/gpu-check.sh benches/torch_gpu.py benches/torch_nn.py "$B/"
 du -sh "$B" >&2

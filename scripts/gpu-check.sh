@@ -37,4 +37,14 @@ for spec in gpu-gemm:500 gpu-mlp:3000 gpu-host:2000; do
     fi
   done
 done
+# gpu-bcq: a whole BCQ step (walker2d widths, sfujim's sizes) on the device, beside PyTorch's
+# eager step on CUDA (benches/torch_nn.py with TORCH_DEVICE=cuda) and cari's CPU step.
+n=$(( 500 / DIV )); [ "$n" -ge 1 ] || n=1
+for rep in 1 2 3; do
+  "$W/bin/cari" bench-nn gpu-bcq --steps "$n" 2>&1 | tail -n1 | tee -a "$O/bench.jsonl"
+  if python3 -c 'import torch' 2>/dev/null; then
+    TORCH_DEVICE=cuda python3 "$HERE/torch_nn.py" bcq "$n" 1 2>>"$O/torch.err" | tee -a "$O/bench.jsonl"
+  fi
+done
+"$W/bin/cari" bench-nn bcq --steps $(( 50 / DIV + 1 )) 2>&1 | tail -n1 | tee -a "$O/bench.jsonl"
 rm -rf "$W"

@@ -87,14 +87,8 @@ pub fn run(workload: &str, steps: usize, threads: usize) -> Result<Value> {
             (t0.elapsed().as_secs_f64(), train_flops(&w, 100), steps)
         }
         "bcq" => {
-            // One BCQ step (VAE + twin critics over 10 decoded next actions + actor), walker2d widths.
-            use crate::agents::bcq::{Bcq, BcqConfig};
-            let (obs_dim, act_dim, b) = (17, 6, 100);
-            let mut agent = Bcq::new(BcqConfig::default(), obs_dim, act_dim, 0);
+            let (mut agent, batch, flops) = bcq_workload();
             let mut rng = Rng::new(1);
-            let (s, s2) = (rand(b * obs_dim, 9), rand(b * obs_dim, 10));
-            let a: Vec<f32> = rand(b * act_dim, 11).iter().map(|v| v.tanh() * 0.9).collect();
-            let batch = Batch { s, a, r: rand(b, 12), s2, not_done: vec![1.0; b] };
             for _ in 0..5 {
                 agent.step(&batch, &mut rng)?;
             }
@@ -102,17 +96,7 @@ pub fn run(workload: &str, steps: usize, threads: usize) -> Result<Value> {
             for _ in 0..steps {
                 agent.step(&batch, &mut rng)?;
             }
-            let fwd = |w: &[(usize, usize)], n: usize| -> f64 { w.iter().map(|(i, o)| 2.0 * (n * i * o) as f64).sum() };
-            let dec = [(29, 750), (750, 750), (750, 6)];
-            let actor = [(23, 400), (400, 300), (300, 6)];
-            let q = [(23, 400), (400, 300), (300, 1)];
-            // VAE step; target: decoder, target actor and both target critics on 1000 rows; two
-            // critic steps; actor step (decoder + actor + critic forward, actor + critic backward).
-            let vae = train_flops(&[(23, 750), (750, 750), (750, 24), (29, 750), (750, 750), (750, 6)], b);
-            let target = fwd(&dec, 1000) + fwd(&actor, 1000) + 2.0 * fwd(&q, 1000);
-            let critics = 2.0 * train_flops(&q, b);
-            let actor_step = fwd(&dec, b) + 3.0 * fwd(&actor, b) + 3.0 * fwd(&q, b);
-            (t0.elapsed().as_secs_f64(), vae + target + critics + actor_step, steps)
+            (t0.elapsed().as_secs_f64(), flops, steps)
         }
         "sac" => {
             // One SAC update (critics, actor, α, targets), hopper widths, batch 256.
@@ -139,10 +123,10 @@ pub fn run(workload: &str, steps: usize, threads: usize) -> Result<Value> {
                 fwd(&actor) + 2.0 * fwd(&q) + 2.0 * train_flops(&q, b) + train_flops(&actor, b) + 2.0 * 2.0 * fwd(&q);
             (t0.elapsed().as_secs_f64(), flops, steps)
         }
-        "gpu-gemm" | "gpu-mlp" | "gpu-host" => return gpu::run(workload, steps),
+        "gpu-gemm" | "gpu-mlp" | "gpu-host" | "gpu-bcq" => return gpu::run(workload, steps),
         other => {
             return Err(Error::Invalid(format!(
-                "bench-nn: unknown workload `{other}` (gemm, mlp, ensemble, ensemble400, cvae, bcq, sac, gpu-gemm, gpu-mlp, gpu-host)"
+                "bench-nn: unknown workload `{other}` (gemm, mlp, ensemble, ensemble400, cvae, bcq, sac, gpu-gemm, gpu-mlp, gpu-host, gpu-bcq)"
             )));
         }
     };
@@ -151,6 +135,28 @@ pub fn run(workload: &str, steps: usize, threads: usize) -> Result<Value> {
         "impl": "cari", "workload": workload, "threads": threads, "steps": timed, "seconds": secs,
         "steps_per_s": sps, "gflops": sps * flops_per_step / 1e9,
     }))
+}
+
+/// The `bcq` workload: one BCQ step (VAE, twin critics over 10 decoded next actions, actor,
+/// targets) at walker2d widths and sfujim's sizes, on a fixed batch; with its FLOPs.
+fn bcq_workload() -> (crate::agents::bcq::Bcq, Batch, f64) {
+    use crate::agents::bcq::{Bcq, BcqConfig};
+    let (obs_dim, act_dim, b) = (17, 6, 100);
+    let agent = Bcq::new(BcqConfig::default(), obs_dim, act_dim, 0);
+    let (s, s2) = (rand(b * obs_dim, 9), rand(b * obs_dim, 10));
+    let a: Vec<f32> = rand(b * act_dim, 11).iter().map(|v| v.tanh() * 0.9).collect();
+    let batch = Batch { s, a, r: rand(b, 12), s2, not_done: vec![1.0; b] };
+    let fwd = |w: &[(usize, usize)], n: usize| -> f64 { w.iter().map(|(i, o)| 2.0 * (n * i * o) as f64).sum() };
+    let dec = [(29, 750), (750, 750), (750, 6)];
+    let actor = [(23, 400), (400, 300), (300, 6)];
+    let q = [(23, 400), (400, 300), (300, 1)];
+    // VAE step; target: decoder, target actor and both target critics on 1000 rows; two
+    // critic steps; actor step (decoder + actor + critic forward, actor + critic backward).
+    let vae = train_flops(&[(23, 750), (750, 750), (750, 24), (29, 750), (750, 750), (750, 6)], b);
+    let target = fwd(&dec, 1000) + fwd(&actor, 1000) + 2.0 * fwd(&q, 1000);
+    let critics = 2.0 * train_flops(&q, b);
+    let actor_step = fwd(&dec, b) + 3.0 * fwd(&actor, b) + 3.0 * fwd(&q, b);
+    (agent, batch, vae + target + critics + actor_step)
 }
 
 /// The GPU workloads (`--features gpu`): the `gemm` and `mlp` shapes on the device `cari::nn::gpu`
@@ -177,7 +183,23 @@ mod gpu {
         if workload == "gpu-host" {
             return host(&g, steps);
         }
-        let (secs, flops, timed) = if workload == "gpu-gemm" {
+        let (secs, flops, timed) = if workload == "gpu-bcq" {
+            // The CPU `bcq` workload's step on the device: one submission per step, the batch
+            // and the step's noise uploaded, nothing read back until the end.
+            let (agent, batch, flops) = super::bcq_workload();
+            let mut agent = agent.on_gpu(Gpu::open().map_err(err)?)?;
+            let mut rng = Rng::new(1);
+            for _ in 0..5 {
+                agent.step(&batch, &mut rng)?;
+            }
+            agent.sync()?;
+            let t0 = Instant::now();
+            for _ in 0..steps {
+                agent.step(&batch, &mut rng)?;
+            }
+            agent.sync()?;
+            (t0.elapsed().as_secs_f64(), flops, steps)
+        } else if workload == "gpu-gemm" {
             let (m, k, n) = (1000, 750, 750);
             let (a, b, c) = (
                 g.upload(&rand(m * k, 1)).map_err(err)?,

@@ -240,9 +240,26 @@ fn cabi_bmil_and_dara_run_from_data_to_score() {
         cell.display()
     ));
     assert!(q.contains("True True"), "bc_loss read back from the device: {q}");
+    // BCQ on the GPU: DARA's cell again, only its train stage reruns (20 steps: lavapipe runs a
+    // smoke BCQ step in ~0.2 s), with the four losses summed on the device in its curve.
+    let mut dara = gpu_args("dara");
+    dara.extend(["--set", "budget.train_steps=20", "--set", "budget.eval_every=10"].map(String::from));
+    let out = t.ok(&dara.iter().map(String::as_str).collect::<Vec<_>>());
+    assert!(out.contains("ran 1 of ") && out.contains("dara-reward: up to date"), "{out}");
+    assert!(out.contains("config `device` added") && out.contains(" via "), "{out}");
+    let m = manifest(&t, "dara/train/manifest.json");
+    assert!(m["config"]["device"].as_str().is_some_and(|d| d == m["metrics"]["device"]), "{m}");
+    check_score(&t, "dara", "bcq");
+    let q = t.py_code(&format!(
+        "import polars as pl; c = pl.read_csv('{}/dara/train/curve.csv')\n\
+         print(all(c[k].is_finite().all() for k in ['critic_loss', 'actor_loss', 'vae_loss', 'q_mean']), (c['vae_loss'] > 0).all())",
+        cell.display()
+    ));
+    assert!(q.contains("True True"), "BCQ's losses read back from the device: {q}");
     // A learner with no GPU step is refused before anything runs, naming the field.
-    let gpu_args_romi = gpu_args("romi");
-    let e = t.fails(&gpu_args_romi.iter().map(String::as_str).collect::<Vec<_>>());
-    assert!(e.contains("`device`") && e.contains("learner is `bcq`") && e.contains("on the GPU: bc"), "{e}");
+    let mut td3bc = gpu_args("romi");
+    td3bc.extend(["--learner", "td3bc"].map(String::from));
+    let e = t.fails(&td3bc.iter().map(String::as_str).collect::<Vec<_>>());
+    assert!(e.contains("`device`") && e.contains("learner is `td3bc`") && e.contains("on the GPU: bcq, bc"), "{e}");
     assert!(!cell.join("romi").exists(), "a refused config writes nothing");
 }

@@ -20,6 +20,10 @@ use crate::nn::mlp::Mlp;
 use crate::rng::Rng;
 use serde::{Deserialize, Serialize};
 
+#[cfg(feature = "gpu")]
+#[path = "bcq_gpu.rs"]
+mod gpu;
+
 /// Fixed row blocks for the large inference passes (target over 10 actions per state, acting
 /// over 100): part of the arithmetic's layout, not of the scheduling.
 #[doc(hidden)]
@@ -137,6 +141,10 @@ pub struct Bcq {
     opt_q1: Adam,
     opt_q2: Adam,
     opt_vae: Adam,
+    /// Training on a GPU ([`Bcq::on_gpu`]): the host copy above is what acts and checkpoints,
+    /// brought up to date by [`Learner::sync`](super::learner::Learner::sync).
+    #[cfg(feature = "gpu")]
+    dev: Option<gpu::OnDevice>,
 }
 
 impl Bcq {
@@ -177,7 +185,32 @@ impl Bcq {
             cfg,
             obs_dim,
             act_dim,
+            #[cfg(feature = "gpu")]
+            dev: None,
         }
+    }
+
+    /// Trains on `gpu` from here on: each [`Bcq::step`] is one submission (the VAE, critic and
+    /// actor updates and the target updates, with the batch and the step's noise uploaded) with
+    /// no read back, and returns NaN losses; [`Learner::sync`](super::learner::Learner::sync)
+    /// reads the networks and the summed losses back. Same arithmetic and the same random
+    /// draws as the CPU step, not the same bits (the tests bound the difference).
+    #[cfg(feature = "gpu")]
+    pub fn on_gpu(mut self, gpu: crate::nn::gpu::Gpu) -> Result<Self> {
+        self.dev = Some(gpu::OnDevice::new(gpu)?);
+        Ok(self)
+    }
+
+    /// Reads a GPU's training state back into the host copy; returns each loss's (sum, steps)
+    /// since the last call. Nothing to do on the CPU.
+    pub fn sync(&mut self) -> Result<Vec<(f64, usize)>> {
+        #[cfg(feature = "gpu")]
+        if let Some(mut d) = self.dev.take() {
+            let r = d.sync(self);
+            self.dev = Some(d);
+            return r;
+        }
+        Ok(Vec::new())
     }
 
     /// Perturbed actions clamp(a + φ·ξ([s, a]), ±1).
@@ -189,6 +222,13 @@ impl Bcq {
 
     /// One gradient step on a batch (s, a, r, s′, not_done) with its own noise stream.
     pub fn step(&mut self, batch: &Batch, rng: &mut Rng) -> Result<StepLog> {
+        #[cfg(feature = "gpu")]
+        if let Some(mut d) = self.dev.take() {
+            let r = d.step(self, batch, rng);
+            self.dev = Some(d);
+            r?;
+            return Ok(StepLog { critic_loss: f64::NAN, actor_loss: f64::NAN, vae_loss: f64::NAN, q_mean: f64::NAN });
+        }
         let Batch { s, a, r, s2, not_done } = batch;
         let (obs_dim, act_dim) = (self.obs_dim, self.act_dim);
         let b = batch.rows();
@@ -315,6 +355,10 @@ impl Bcq {
         ] {
             o.take(name, t)?;
         }
+        #[cfg(feature = "gpu")]
+        if let Some(d) = &mut self.dev {
+            d.invalidate();
+        }
         Ok(())
     }
 
@@ -334,6 +378,10 @@ impl Bcq {
         for (name, net) in [("actor", &mut self.actor), ("q1", &mut self.q1), ("q2", &mut self.q2)] {
             net.take(name, t)?;
         }
+        #[cfg(feature = "gpu")]
+        if let Some(d) = &mut self.dev {
+            d.invalidate();
+        }
         self.vae.take("vae", t)
     }
 
@@ -344,7 +392,9 @@ impl Bcq {
 
     /// [`Bcq::select`] for several states, each with its own stream, in one pass through the
     /// networks (an evaluation step of 20 episodes is 2000 rows instead of 20 × 100). Rows of
-    /// a GEMM do not interact, so each action is bit-identical to a lone `select`.
+    /// a GEMM do not interact, so each action is bit-identical to a lone `select`. Training on
+    /// a GPU, the pass runs there (the same draws; the device's rounding), on the weights the
+    /// last sync read back.
     pub fn select_many(&self, obs: &[&[f32]], rngs: &mut [&mut Rng]) -> Vec<Vec<f32>> {
         let (obs_dim, act_dim, n, l) = (self.obs_dim, self.act_dim, self.cfg.act_samples, self.vae.latent);
         let mut sr = Vec::with_capacity(obs.len() * n * obs_dim);
@@ -355,6 +405,13 @@ impl Bcq {
             }
             // The draws of `Cvae::sample_par` for these n rows, from this state's stream.
             z.extend((0..n * l).map(|_| (rng.normal() as f32).clamp(-0.5, 0.5)));
+        }
+        #[cfg(feature = "gpu")]
+        if let Some(d) = self.dev.as_ref().filter(|d| d.holds_nets()) {
+            match d.select(self, &concat_cols(&sr, obs_dim, &z, l), obs.len()) {
+                Ok(best) => return best.chunks(act_dim).map(<[f32]>::to_vec).collect(),
+                Err(e) => tracing::warn!("bcq: acting on the GPU failed ({e}); acting with the host copy"),
+            }
         }
         let a = self.vae.decode_par(&sr, &z, SHARDS);
         let p = self.perturb(&self.actor, &sr, &a);
@@ -426,6 +483,9 @@ impl super::learner::Learner for Bcq {
     }
     fn take_policy(&mut self, t: &super::learner::Tensors) -> std::result::Result<(), String> {
         Bcq::take_policy(self, t)
+    }
+    fn sync(&mut self) -> Result<Vec<(f64, usize)>> {
+        Bcq::sync(self)
     }
 }
 

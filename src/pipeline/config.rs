@@ -1201,7 +1201,7 @@ pub fn validate(t: &toml::Table, origins: &Origins) -> Result<()> {
 }
 
 /// Learners with a GPU implementation (issue 26's backend, one learner at a time).
-const GPU_LEARNERS: [Algo; 1] = [Algo::Bc];
+const GPU_LEARNERS: [Algo; 2] = [Algo::Bcq, Algo::Bc];
 
 /// Whether `learner` (a registry name) has a GPU step: the one rule behind `device = "gpu"`
 /// in a config, a planned cell and `cari train --device gpu`; the refusal names the learner
@@ -1228,7 +1228,7 @@ fn check_device(d: &toml::Value, t: &toml::Table) -> std::result::Result<(), Str
     }
     let learner = value_at(t, "train.learner").or_else(|| value_at(t, "train.algo")).and_then(|v| v.as_str());
     let learner = learner.unwrap_or(Algo::default().as_str());
-    gpu_learner(learner).map_err(|m| format!("\"gpu\": {m} (BMIL's learner: --method bmil, or --learner bc)"))
+    gpu_learner(learner).map_err(|m| format!("\"gpu\": {m} (`--learner bcq` or `--learner bc`)"))
 }
 
 /// The top-level tables that make a method what it is (its imagination or relabelling).

@@ -75,7 +75,13 @@ pub fn train_spec(cfg: &PipelineConfig) -> Result<TrainSpec> {
         super::config::gpu_learner(learner.as_str()).map_err(|m| Error::Invalid(format!("device = \"gpu\": {m}")))?;
     }
     Ok(match learner {
-        Algo::Bcq => TrainSpec::Bcq { env, bcq: cfg.bcq_config(), budget, real_data },
+        Algo::Bcq => TrainSpec::Bcq {
+            env,
+            bcq: cfg.bcq_config(),
+            budget,
+            real_data,
+            device: super::stages::gpu_identity(cfg.device)?,
+        },
         Algo::Bc => TrainSpec::Bc {
             env,
             bc: cfg.learner.bc.clone(),

@@ -673,11 +673,21 @@ pub fn train_bcq(
     td: &TrainData<'_>,
     cfg: &crate::agents::bcq::BcqConfig,
     budget: &TrainBudget,
+    device: Option<&str>,
     cx: &Ctx<'_>,
 ) -> Result<Value> {
     let env = td.env;
     let (real, imagined, cdf) = offline_rows(td.data, td.real, cfg.weighted_real, env)?;
     let mut agent = crate::agents::bcq::Bcq::new(cfg.clone(), real.obs_dim, real.act_dim, cx.seed);
+    if let Some(planned) = device {
+        let gpu = open_planned_gpu(planned, "bcq")?;
+        #[cfg(feature = "gpu")]
+        {
+            agent = agent.on_gpu(gpu)?;
+        }
+        #[cfg(not(feature = "gpu"))]
+        match gpu {}
+    }
     let mut source = crate::agents::train::Mixed {
         real: &real,
         cdf,
@@ -685,7 +695,24 @@ pub fn train_bcq(
         batch: cfg.batch,
         imagined_per_batch: cfg.imagined_per_batch,
     };
-    train_with(&mut agent, &real, imagined.as_ref(), &mut source, env, budget, cx)
+    let mut m = train_with(&mut agent, &real, imagined.as_ref(), &mut source, env, budget, cx)?;
+    if let (Some(d), Value::Object(o)) = (device, &mut m) {
+        o.insert("device".into(), json!(d));
+    }
+    Ok(m)
+}
+
+/// Opens the GPU a train stage was planned on (its key names the adapter), refusing another.
+fn open_planned_gpu(planned: &str, algo: &str) -> Result<OpenGpu> {
+    let (gpu, id) = open_gpu()?;
+    if id != planned {
+        return Err(Error::Invalid(format!(
+            "device = \"gpu\": the stage was planned on {planned}, but this process opened {id} \
+             (set CARI_GPU_ADAPTER to the planned one, or plan the cell again here)"
+        )));
+    }
+    tracing::info!("train {algo}: on {id}");
+    Ok(gpu)
 }
 
 /// `train --algo td3bc|iql|…`: a registered offline-RL learner (config: its hyperparameters as
@@ -833,14 +860,7 @@ pub fn train_bc(
     check_obs_width(&real, env)?;
     let mut agent = crate::agents::bc::Bc::new(cfg.clone(), real.obs_dim, real.act_dim, cx.seed);
     if let Some(planned) = device {
-        let (gpu, id) = open_gpu()?;
-        if id != planned {
-            return Err(Error::Invalid(format!(
-                "device = \"gpu\": the stage was planned on {planned}, but this process opened {id} \
-                 (set CARI_GPU_ADAPTER to the planned one, or plan the cell again here)"
-            )));
-        }
-        tracing::info!("train bc: on {id}");
+        let gpu = open_planned_gpu(planned, "bc")?;
         #[cfg(feature = "gpu")]
         {
             agent = agent.on_gpu(gpu, real.obs_dim, real.act_dim)?;

@@ -194,7 +194,15 @@ pub struct RobustnessSpec {
 #[derive(Debug, Clone)]
 pub enum TrainSpec {
     /// BCQ, keyed as it always was (its batch split inside `bcq`).
-    Bcq { env: EnvName, bcq: crate::agents::bcq::BcqConfig, budget: TrainBudget, real_data: RealData },
+    Bcq {
+        env: EnvName,
+        bcq: crate::agents::bcq::BcqConfig,
+        budget: TrainBudget,
+        real_data: RealData,
+        /// The GPU adapter it trains on (`<name> via <backend>, <driver>`), `None` on the CPU
+        /// (and then not in the key, so CPU keys stay as they were).
+        device: Option<String>,
+    },
     /// Behaviour cloning (BMIL's learner), optionally on its trace-length schedule.
     Bc {
         env: EnvName,
@@ -313,9 +321,15 @@ impl Task {
             }
             Task::Merge => json!({}),
             Task::Robustness(r) => json!({ "env": r.env, "points": r.points, "episodes": r.episodes }),
-            Task::Train(TrainSpec::Bcq { env, bcq, budget, real_data }) => json!({
-                "algo": "bcq", "env": env, "bcq": bcq, "budget": budget, "bcq_real_data": real_data,
-            }),
+            Task::Train(TrainSpec::Bcq { env, bcq, budget, real_data, device }) => {
+                let mut v = json!({
+                    "algo": "bcq", "env": env, "bcq": bcq, "budget": budget, "bcq_real_data": real_data,
+                });
+                if let Some(d) = device {
+                    v["device"] = json!(d);
+                }
+                v
+            }
             Task::Train(TrainSpec::Bc { env, bc, budget, trace_schedule, max_trace, device }) => {
                 let mut v = json!({
                     "algo": "bc", "env": env, "bc": bc, "budget": budget, "trace_schedule": trace_schedule,
@@ -507,9 +521,9 @@ impl Planned {
                 let cx = super::stages::Ctx { seed, dir: tmp, resume, footer: &[] };
                 let data = self.input("data")?;
                 match spec {
-                    TrainSpec::Bcq { env, bcq, budget, .. } => {
+                    TrainSpec::Bcq { env, bcq, budget, device, .. } => {
                         let td = TrainData { data, real: self.input_opt("real"), env: *env };
-                        super::stages::train_bcq(&td, bcq, budget, &cx)
+                        super::stages::train_bcq(&td, bcq, budget, device.as_deref(), &cx)
                     }
                     TrainSpec::Bc { env, bc, budget, trace_schedule, max_trace, device } => {
                         let trace = trace_schedule.then_some(*max_trace);

@@ -493,3 +493,134 @@ fn a_replayed_step_is_the_recorded_step() {
     assert_eq!(bits(&paired), want, "two steps in one submission");
     assert_ne!(want, bits(&GpuMlp::new(gpu, &start, 1e-3, rows).unwrap()), "the steps changed the weights");
 }
+
+/// BCQ's step on the device (VAE, both critics, actor and targets in one submission, the noise
+/// drawn on the host in the CPU's order) follows the CPU's over 20 steps: the summed losses to
+/// a small part of themselves and every network to a small part of the distance it moved; and a
+/// mid-run checkpoint restored continues to the bytes of the run that was never interrupted.
+#[test]
+fn bcq_trains_on_the_device_as_on_the_cpu() {
+    use cari::agents::bcq::{Bcq, BcqConfig};
+    use cari::agents::{Batch, Learner};
+    let Some(_) = gpu() else { return };
+    let cfg = BcqConfig {
+        batch: 32,
+        target_samples: 4,
+        act_samples: 8,
+        actor_hidden: Some(vec![24, 16]),
+        critic_hidden: Some(vec![24, 16]),
+        vae_hidden: Some(32),
+        ..Default::default()
+    };
+    let (obs, act, steps, half_at) = (5, 2, 20, 10);
+    let mut rng = Rng::new(21);
+    let batches: Vec<Batch> = (0..steps)
+        .map(|_| {
+            let mut b = Batch::with_capacity(32, obs, act);
+            for _ in 0..32 {
+                let (s, a, s2) = (random(obs, &mut rng), random(act, &mut rng), random(obs, &mut rng));
+                let done = rng.below(8) == 0;
+                b.push(&s, &a, rng.range(-1.0, 1.0) as f32, &s2, if done { 0.0 } else { 1.0 });
+            }
+            b
+        })
+        .collect();
+    let stream = |k: usize| Rng::stream(9, "bcq-gpu-test", k as u64);
+    let on_gpu = || Bcq::new(cfg.clone(), obs, act, 4).on_gpu(Gpu::open().unwrap()).unwrap();
+    let (mut cpu, mut dev) = (Bcq::new(cfg.clone(), obs, act, 4), on_gpu());
+    let mut cpu_loss = Vec::new();
+    let (mut first, mut half) = (Vec::new(), cari::agents::learner::Tensors::new());
+    for (k, b) in batches.iter().enumerate() {
+        cpu_loss.push(Learner::step(&mut cpu, b, &mut stream(k)).unwrap());
+        assert!(Learner::step(&mut dev, b, &mut stream(k)).unwrap().iter().all(|l| l.is_nan()));
+        if k + 1 == half_at {
+            first = Learner::sync(&mut dev).unwrap();
+            Learner::put(&dev, &mut half);
+        }
+    }
+    let last = Learner::sync(&mut dev).unwrap();
+    assert!(Learner::sync(&mut dev).unwrap().is_empty(), "nothing new since the last sync");
+    let names = Learner::loss_names(&cpu);
+    for (got, cpu) in [(&first, &cpu_loss[..half_at]), (&last, &cpu_loss[half_at..])] {
+        assert_eq!(got.len(), names.len());
+        for (c, (name, (sum, n))) in names.iter().zip(got).enumerate() {
+            let want: f64 = cpu.iter().map(|l| l[c]).sum();
+            assert_eq!(*n, cpu.len(), "{name}: steps since the last sync");
+            let tol = 1e-5 * want.abs().max(1e-2);
+            assert!((sum - want).abs() <= tol, "{name} sum: device {sum}, CPU {want}");
+        }
+    }
+    let tensors = |l: &Bcq| {
+        let mut t = cari::agents::learner::Tensors::new();
+        Learner::put(l, &mut t);
+        t
+    };
+    let (a, b, start) = (tensors(&cpu), tensors(&dev), tensors(&Bcq::new(cfg.clone(), obs, act, 4)));
+    assert_eq!(a.keys().collect::<Vec<_>>(), b.keys().collect::<Vec<_>>());
+    for (k, c) in a.iter().filter(|(k, _)| !k.starts_with("adam")) {
+        let (g, s) = (&b[k].data, &start[k].data);
+        let moved: f32 = c.data.iter().zip(s).map(|(x, y)| (x - y).abs()).sum::<f32>() / s.len() as f32;
+        let off: f32 = c.data.iter().zip(g).map(|(x, y)| (x - y).abs()).sum::<f32>() / s.len() as f32;
+        assert!(off <= 1e-4 * moved, "{k}: mean |device - CPU| {off}, mean move {moved}");
+    }
+    let mut resumed = on_gpu();
+    Learner::take(&mut resumed, &half).unwrap();
+    for (k, b) in batches.iter().enumerate().skip(half_at) {
+        Learner::step(&mut resumed, b, &mut stream(k)).unwrap();
+    }
+    let again = Learner::sync(&mut resumed).unwrap();
+    let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+    for (k, v) in &tensors(&resumed) {
+        assert_eq!(bits(&v.data), bits(&b[k].data), "{k}");
+    }
+    let sums = |l: &[(f64, usize)]| l.iter().map(|(s, n)| (s.to_bits(), *n)).collect::<Vec<_>>();
+    assert_eq!(sums(&again), sums(&last), "the same losses, summed the same way");
+}
+
+/// A BCQ training on the device acts there too (an evaluation's batched selection: decode,
+/// perturb, score with Q1, keep the best of each state's candidates), choosing what the host
+/// copy chooses from the same draws; the buffers made for 5 states serve 3, and 7 make new ones.
+#[test]
+fn bcq_acts_on_the_device_as_on_the_cpu() {
+    use cari::agents::bcq::{Bcq, BcqConfig};
+    use cari::agents::{Batch, Learner};
+    let Some(_) = gpu() else { return };
+    let cfg = BcqConfig {
+        batch: 16,
+        target_samples: 3,
+        act_samples: 12,
+        actor_hidden: Some(vec![24, 16]),
+        critic_hidden: Some(vec![24, 16]),
+        vae_hidden: Some(32),
+        ..Default::default()
+    };
+    let (obs, act) = (5, 2);
+    let mut rng = Rng::new(22);
+    let mut dev = Bcq::new(cfg.clone(), obs, act, 6).on_gpu(Gpu::open().unwrap()).unwrap();
+    for k in 0..3 {
+        let mut b = Batch::with_capacity(16, obs, act);
+        for _ in 0..16 {
+            let (s, a, s2) = (random(obs, &mut rng), random(act, &mut rng), random(obs, &mut rng));
+            b.push(&s, &a, rng.range(-1.0, 1.0) as f32, &s2, 1.0);
+        }
+        Learner::step(&mut dev, &b, &mut Rng::stream(1, "act-test", k)).unwrap();
+    }
+    Learner::sync(&mut dev).unwrap();
+    let mut t = cari::agents::learner::Tensors::new();
+    Learner::put_policy(&dev, &mut t);
+    let mut host = Bcq::new(cfg.clone(), obs, act, 0);
+    Learner::take_policy(&mut host, &t).unwrap();
+    for states in [5usize, 3, 7] {
+        let o: Vec<Vec<f32>> = (0..states).map(|_| random(obs, &mut rng)).collect();
+        let o: Vec<&[f32]> = o.iter().map(|x| &x[..]).collect();
+        let streams = |k: u64| (0..states as u64).map(|i| Rng::stream(k, "act", i)).collect::<Vec<_>>();
+        let (mut r1, mut r2) = (streams(states as u64), streams(states as u64));
+        let got = dev.select_many(&o, &mut r1.iter_mut().collect::<Vec<_>>());
+        let want = host.select_many(&o, &mut r2.iter_mut().collect::<Vec<_>>());
+        assert_eq!(got.len(), states);
+        for (g, w) in got.iter().zip(&want) {
+            assert!(g.iter().zip(w).all(|(a, b)| (a - b).abs() <= 1e-5), "{states} states: device {g:?}, host {w:?}");
+        }
+        assert_eq!(r1.iter().map(|r| r.state()).collect::<Vec<_>>(), r2.iter().map(|r| r.state()).collect::<Vec<_>>());
+    }
+}

@@ -569,12 +569,16 @@ fn train(a: TrainArgs) -> Result<()> {
     };
     if !a.device.is_cpu() {
         cari::pipeline::config::gpu_learner(a.algo.as_str())
-            .map_err(|m| cari::Error::Invalid(format!("--device gpu: {m} (--algo bc)")))?;
+            .map_err(|m| cari::Error::Invalid(format!("--device gpu: {m} (--algo bcq or bc)")))?;
     }
     let spec = match a.algo {
-        Algo::Bcq => {
-            TrainSpec::Bcq { env, bcq: params.bcq.to_config(a.imagined_per_batch, a.weighted_real), budget, real_data }
-        }
+        Algo::Bcq => TrainSpec::Bcq {
+            env,
+            bcq: params.bcq.to_config(a.imagined_per_batch, a.weighted_real),
+            budget,
+            real_data,
+            device: cari::pipeline::stages::gpu_identity(a.device)?,
+        },
         Algo::Bc => {
             let device = cari::pipeline::stages::gpu_identity(a.device)?;
             TrainSpec::Bc {

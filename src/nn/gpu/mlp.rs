@@ -1,13 +1,48 @@
-//! [`Mlp`] on the device: its weights, Adam moments and activations live in device memory, and
-//! one MSE training step (forward, loss gradient, backward, Adam on every layer) is recorded
-//! into the caller's [`Recorder`], so a step is part of one submission with no host round trip.
-//! The same arithmetic as [`Mlp::mse_step`] with one shard; it differs from the CPU's only by
-//! the device's rounding (the tests bound how much).
+//! Dense networks on the device. [`GpuNet`] holds a stack of layers' weights (and, when it
+//! trains, their gradients and Adam moments) in device memory; [`Acts`] holds one forward pass's
+//! activations for a fixed number of rows, so one net can run at several batch sizes (BCQ's
+//! critics at 100 rows for their update and at 1000 for the target). Forward, backward (weight
+//! gradients, input gradient or both), Adam and Polyak averaging are recorded into the caller's
+//! [`Recorder`], so a learner's whole step is one submission with no host round trip.
+//!
+//! [`GpuMlp`] is the simplest user: an [`Mlp`] regressed with MSE, one step per call. Each
+//! operation is the CPU's arithmetic ([`crate::nn::dense::Dense::backward`],
+//! [`crate::nn::Adam::step`], [`Mlp::soft_update`]) with the device's rounding.
 
 use super::{AdamStep, Gemm, Gpu, GpuError, Plan, Recorder, Tensor};
 use crate::nn::Adam;
-use crate::nn::dense::Activation;
+use crate::nn::dense::{Activation, Dense};
 use crate::nn::mlp::Mlp;
+
+/// Adam's moments in [`Adam::new`]'s order (each layer's weight, then its bias) and its update
+/// count: what moves between a host optimiser and a [`GpuNet`].
+#[derive(Debug, Clone, PartialEq)]
+pub struct Moments {
+    /// First moments.
+    pub m: Vec<Vec<f32>>,
+    /// Second moments.
+    pub v: Vec<Vec<f32>>,
+    /// Updates so far.
+    pub t: i32,
+}
+
+impl Moments {
+    /// A copy of `adam`'s state.
+    pub fn of(adam: &Adam) -> Self {
+        let (m, v, t) = adam.state();
+        Moments { m: m.to_vec(), v: v.to_vec(), t }
+    }
+}
+
+/// Gradient and Adam moments of one trainable layer.
+struct Train {
+    gw: Tensor,
+    gb: Tensor,
+    mw: Tensor,
+    mb: Tensor,
+    vw: Tensor,
+    vb: Tensor,
+}
 
 struct Layer {
     inp: usize,
@@ -15,31 +50,268 @@ struct Layer {
     act: Activation,
     w: Tensor,
     b: Tensor,
-    gw: Tensor,
-    gb: Tensor,
-    /// Adam's first and second moments of `w` and `b`.
-    mw: Tensor,
-    mb: Tensor,
-    vw: Tensor,
-    vb: Tensor,
-    /// The layer's output (after its activation), `[rows, out]`.
-    z: Tensor,
-    /// act′ at the pre-activation, `[rows, out]`.
-    deriv: Tensor,
-    /// Gradient at the layer's input, `[rows, inp]` (unused for the first layer).
-    dx: Tensor,
+    train: Option<Train>,
 }
 
-/// An [`Mlp`] on the device, for batches of a fixed number of rows.
-pub struct GpuMlp {
+/// A stack of dense layers in device memory. Made by [`GpuNet::frozen`] (weights only: a
+/// target network, moved by [`GpuNet::record_soft_update`]) or [`GpuNet::trainable`]
+/// (gradients and Adam moments as well).
+pub struct GpuNet {
     layers: Vec<Layer>,
-    rows: usize,
     lr: f32,
     /// Adam updates so far (its bias corrections need the count; kept on the host).
     t: i32,
-    dout: Tensor,
-    /// Adam's step constants of the update being recorded, written into the stream before it.
+    /// Adam's step constants of the update being recorded (`[step, eps]`).
     consts: Tensor,
+}
+
+/// One forward pass's activations of a [`GpuNet`] at `rows` rows, and the input gradients of
+/// its backward pass.
+pub struct Acts {
+    rows: usize,
+    /// Each layer's output (after its activation), `[rows, out]`.
+    z: Vec<Tensor>,
+    /// act′ at each layer's pre-activation, `[rows, out]`.
+    deriv: Vec<Tensor>,
+    /// The gradient at each layer's input, `[rows, inp]` (the first one only when asked for).
+    dx: Vec<Tensor>,
+}
+
+impl Acts {
+    /// Rows of the pass.
+    pub fn rows(&self) -> usize {
+        self.rows
+    }
+    /// The last recorded forward pass's output, `[rows, out]`.
+    pub fn output(&self) -> &Tensor {
+        self.z.last().expect("a net has layers")
+    }
+    /// The gradient at the input of the last backward pass recorded with `need_dx`,
+    /// `[rows, in]`.
+    pub fn input_grad(&self) -> &Tensor {
+        &self.dx[0]
+    }
+}
+
+fn shape_err(op: &'static str, msg: String) -> GpuError {
+    GpuError::Shape { op, msg }
+}
+
+impl GpuNet {
+    /// `layers` uploaded without training state.
+    pub fn frozen(gpu: &Gpu, layers: &[Dense]) -> Result<Self, GpuError> {
+        Self::build(gpu, layers, None)
+    }
+
+    /// `layers` uploaded with Adam's state `adam` and learning rate `lr`.
+    pub fn trainable(gpu: &Gpu, layers: &[Dense], adam: &Moments, lr: f32) -> Result<Self, GpuError> {
+        let sizes: Vec<usize> = layers.iter().flat_map(|l| [l.w.len(), l.b.len()]).collect();
+        let fits = |x: &[Vec<f32>]| x.len() == sizes.len() && x.iter().zip(&sizes).all(|(b, n)| b.len() == *n);
+        if !fits(&adam.m) || !fits(&adam.v) {
+            return Err(shape_err(
+                "GpuNet::trainable",
+                format!("Adam's moments do not match the parameter sizes {sizes:?} of a {}-layer net", layers.len()),
+            ));
+        }
+        let mut net = Self::build(gpu, layers, Some(adam))?;
+        net.lr = lr;
+        net.t = adam.t;
+        Ok(net)
+    }
+
+    /// [`GpuNet::trainable`] from an [`Mlp`] and its optimiser.
+    pub fn from_mlp(gpu: &Gpu, net: &Mlp, adam: &Adam) -> Result<Self, GpuError> {
+        Self::trainable(gpu, &net.layers, &Moments::of(adam), adam.lr)
+    }
+
+    fn build(gpu: &Gpu, layers: &[Dense], adam: Option<&Moments>) -> Result<Self, GpuError> {
+        let layers = layers
+            .iter()
+            .enumerate()
+            .map(|(k, l)| {
+                let train = match adam {
+                    None => None,
+                    Some(Moments { m, v, .. }) => Some(Train {
+                        gw: gpu.zeros(l.w.len())?,
+                        gb: gpu.zeros(l.b.len())?,
+                        mw: gpu.upload(&m[2 * k])?,
+                        mb: gpu.upload(&m[2 * k + 1])?,
+                        vw: gpu.upload(&v[2 * k])?,
+                        vb: gpu.upload(&v[2 * k + 1])?,
+                    }),
+                };
+                Ok(Layer { inp: l.inp, out: l.out, act: l.act, w: gpu.upload(&l.w)?, b: gpu.upload(&l.b)?, train })
+            })
+            .collect::<Result<Vec<_>, GpuError>>()?;
+        if layers.is_empty() {
+            return Err(shape_err("GpuNet", "a net needs at least one layer".into()));
+        }
+        Ok(GpuNet { layers, lr: 0.0, t: 0, consts: gpu.zeros(2)? })
+    }
+
+    /// Input width.
+    pub fn inp(&self) -> usize {
+        self.layers[0].inp
+    }
+    /// Output width.
+    pub fn out(&self) -> usize {
+        self.layers.last().expect("layers").out
+    }
+    /// Adam updates recorded so far.
+    pub fn updates(&self) -> i32 {
+        self.t
+    }
+
+    /// Activation buffers for passes of `rows` rows.
+    pub fn acts(&self, gpu: &Gpu, rows: usize) -> Result<Acts, GpuError> {
+        let mut a = Acts { rows, z: Vec::new(), deriv: Vec::new(), dx: Vec::new() };
+        for l in &self.layers {
+            a.z.push(gpu.zeros(rows * l.out)?);
+            a.deriv.push(gpu.zeros(rows * l.out)?);
+            a.dx.push(gpu.zeros(rows * l.inp)?);
+        }
+        Ok(a)
+    }
+
+    fn check_acts(&self, op: &'static str, acts: &Acts) -> Result<(), GpuError> {
+        let ok = acts.z.len() == self.layers.len()
+            && self.layers.iter().zip(&acts.z).all(|(l, z)| z.len() == acts.rows * l.out);
+        if !ok {
+            return Err(shape_err(op, "activation buffers made for another net".into()));
+        }
+        Ok(())
+    }
+
+    /// Records the forward pass of `x` (`[rows, in]`) into `acts`.
+    pub fn record_forward(&self, rec: &mut Recorder, acts: &Acts, x: &Tensor) -> Result<(), GpuError> {
+        self.check_acts("GpuNet::forward", acts)?;
+        let rows = acts.rows;
+        for (i, l) in self.layers.iter().enumerate() {
+            let input = if i == 0 { x } else { &acts.z[i - 1] };
+            rec.gemm(Gemm::new(rows, l.inp, l.out), input, &l.w, &acts.z[i], Some(&l.b))?;
+            rec.act_forward(l.act, &acts.z[i], &acts.deriv[i], rows * l.out)?;
+        }
+        Ok(())
+    }
+
+    /// Records the backward pass of the forward pass last recorded into `acts` on input `x`,
+    /// for the output gradient `dout` (`[rows, out]`, **overwritten**: it becomes the
+    /// pre-activation gradient). With `grads` the weight gradients are written (overwritten,
+    /// not added: one backward pass per update); with `need_dx` the input gradient lands in
+    /// [`Acts::input_grad`].
+    pub fn record_backward(
+        &self,
+        rec: &mut Recorder,
+        acts: &Acts,
+        x: &Tensor,
+        dout: &Tensor,
+        grads: bool,
+        need_dx: bool,
+    ) -> Result<(), GpuError> {
+        const OP: &str = "GpuNet::backward";
+        self.check_acts(OP, acts)?;
+        let rows = acts.rows;
+        for i in (0..self.layers.len()).rev() {
+            let l = &self.layers[i];
+            let dz = if i + 1 == self.layers.len() { dout } else { &acts.dx[i + 1] };
+            if l.act != Activation::Linear {
+                rec.act_backward(dz, &acts.deriv[i], rows * l.out)?;
+            }
+            if grads {
+                let t = l.train.as_ref().ok_or_else(|| shape_err(OP, "weight gradients of a frozen net".into()))?;
+                let input = if i == 0 { x } else { &acts.z[i - 1] };
+                rec.gemm(Gemm { at: true, ..Gemm::new(l.inp, rows, l.out) }, input, dz, &t.gw, None)?;
+                rec.col_sum(dz, rows, l.out, &t.gb, false)?;
+            }
+            if i > 0 || need_dx {
+                rec.gemm(Gemm { bt: true, ..Gemm::new(rows, l.out, l.inp) }, dz, &l.w, &acts.dx[i], None)?;
+            }
+        }
+        Ok(())
+    }
+
+    /// Records one Adam update of every parameter from the gradients last recorded. The step
+    /// constants are written into the stream just before it, so a [`Plan`] that holds this
+    /// update replays correctly only through [`GpuNet::record_adam_consts`] (see there).
+    pub fn record_adam(&mut self, rec: &mut Recorder) -> Result<(), GpuError> {
+        self.record_adam_consts(rec)?;
+        self.record_adam_ops(rec)
+    }
+
+    /// Writes the constants of the next update into the stream and counts it: what a replayed
+    /// [`Plan`] holding [`GpuNet::record_adam_ops`] needs before it.
+    pub fn record_adam_consts(&mut self, rec: &mut Recorder) -> Result<(), GpuError> {
+        let s = AdamStep::at(self.lr, self.t + 1);
+        rec.write(&self.consts, &[s.step, s.eps])?;
+        self.t += 1;
+        Ok(())
+    }
+
+    /// The Adam update's dispatches alone, reading the constants [`GpuNet::record_adam_consts`]
+    /// wrote.
+    pub fn record_adam_ops(&self, rec: &mut Recorder) -> Result<(), GpuError> {
+        for l in &self.layers {
+            let t = l.train.as_ref().ok_or_else(|| shape_err("GpuNet::adam", "Adam on a frozen net".into()))?;
+            rec.adam_with(&self.consts, &l.w, &t.gw, &t.mw, &t.vw, l.inp * l.out)?;
+            rec.adam_with(&self.consts, &l.b, &t.gb, &t.mb, &t.vb, l.out)?;
+        }
+        Ok(())
+    }
+
+    /// Polyak averaging towards `src` (same shape): θ ← τ·θ_src + (1 − τ)·θ, as
+    /// [`Mlp::soft_update`].
+    pub fn record_soft_update(&self, rec: &mut Recorder, src: &GpuNet, tau: f32) -> Result<(), GpuError> {
+        if src.layers.len() != self.layers.len()
+            || src.layers.iter().zip(&self.layers).any(|(a, b)| a.inp != b.inp || a.out != b.out)
+        {
+            return Err(shape_err("GpuNet::soft_update", "source and target nets differ in shape".into()));
+        }
+        for (t, s) in self.layers.iter().zip(&src.layers) {
+            rec.lerp(&t.w, &s.w, tau, t.inp * t.out)?;
+            rec.lerp(&t.b, &s.b, tau, t.out)?;
+        }
+        Ok(())
+    }
+
+    /// Reads the weights back into `layers` (shaped as the ones this was made from).
+    pub fn read_weights(&self, gpu: &Gpu, layers: &mut [Dense]) -> Result<(), GpuError> {
+        if layers.len() != self.layers.len() {
+            return Err(shape_err(
+                "GpuNet::read_weights",
+                format!("{} layers into {}", self.layers.len(), layers.len()),
+            ));
+        }
+        for (c, g) in layers.iter_mut().zip(&self.layers) {
+            c.w = gpu.download(&g.w)?;
+            c.b = gpu.download(&g.b)?;
+        }
+        Ok(())
+    }
+
+    /// Reads Adam's moments back, in [`Adam::new`]'s order, with the update count.
+    pub fn read_moments(&self, gpu: &Gpu) -> Result<Moments, GpuError> {
+        let (mut m, mut v) = (Vec::new(), Vec::new());
+        for l in &self.layers {
+            let t = l.train.as_ref().ok_or_else(|| shape_err("GpuNet::read_moments", "a frozen net".into()))?;
+            m.extend([gpu.download(&t.mw)?, gpu.download(&t.mb)?]);
+            v.extend([gpu.download(&t.vw)?, gpu.download(&t.vb)?]);
+        }
+        Ok(Moments { m, v, t: self.t })
+    }
+
+    /// Reads weights and optimiser state back into `net` and `adam`.
+    pub fn read_mlp(&self, gpu: &Gpu, net: &mut Mlp, adam: &mut Adam) -> Result<(), GpuError> {
+        self.read_weights(gpu, &mut net.layers)?;
+        let Moments { m, v, t } = self.read_moments(gpu)?;
+        adam.set_state(m, v, t).map_err(|msg| shape_err("GpuNet::read_mlp", msg))
+    }
+}
+
+/// An [`Mlp`] on the device regressed with MSE, for batches of a fixed number of rows.
+pub struct GpuMlp {
+    net: GpuNet,
+    acts: Acts,
+    dout: Tensor,
     /// The MSE step as recorded the first time, with the input and target tensors it reads:
     /// replayed while they are the same.
     plan: Option<(Plan, wgpu::Buffer, wgpu::Buffer)>,
@@ -48,84 +320,36 @@ pub struct GpuMlp {
 impl GpuMlp {
     /// Uploads `net` with fresh Adam moments at learning rate `lr`, for batches of `rows` rows.
     pub fn new(gpu: &Gpu, net: &Mlp, lr: f32, rows: usize) -> Result<Self, GpuError> {
-        let layers = net
-            .layers
-            .iter()
-            .map(|l| {
-                Ok(Layer {
-                    inp: l.inp,
-                    out: l.out,
-                    act: l.act,
-                    w: gpu.upload(&l.w)?,
-                    b: gpu.upload(&l.b)?,
-                    gw: gpu.zeros(l.w.len())?,
-                    gb: gpu.zeros(l.b.len())?,
-                    mw: gpu.zeros(l.w.len())?,
-                    mb: gpu.zeros(l.b.len())?,
-                    vw: gpu.zeros(l.w.len())?,
-                    vb: gpu.zeros(l.b.len())?,
-                    z: gpu.zeros(rows * l.out)?,
-                    deriv: gpu.zeros(rows * l.out)?,
-                    dx: gpu.zeros(rows * l.inp)?,
-                })
-            })
-            .collect::<Result<Vec<_>, GpuError>>()?;
-        Ok(GpuMlp { layers, rows, lr, t: 0, dout: gpu.zeros(rows * net.out())?, consts: gpu.zeros(2)?, plan: None })
+        Self::with_state(gpu, net, &Adam::new(lr, &net.sizes()), rows)
     }
 
     /// Uploads `net` with `adam`'s moments, step count and learning rate: a training state
     /// (a resumed run, or a host copy restored from a checkpoint) continued on the device.
     pub fn with_state(gpu: &Gpu, net: &Mlp, adam: &Adam, rows: usize) -> Result<Self, GpuError> {
-        let (m, v, t) = adam.state();
-        if m.len() != 2 * net.layers.len() {
-            return Err(GpuError::Shape {
-                op: "GpuMlp::with_state",
-                msg: format!("Adam holds {} buffers for a {}-layer net", m.len(), net.layers.len()),
-            });
-        }
-        let mut dev = GpuMlp::new(gpu, net, adam.lr, rows)?;
-        for (k, l) in dev.layers.iter().enumerate() {
-            gpu.write(&l.mw, &m[2 * k])?;
-            gpu.write(&l.mb, &m[2 * k + 1])?;
-            gpu.write(&l.vw, &v[2 * k])?;
-            gpu.write(&l.vb, &v[2 * k + 1])?;
-        }
-        dev.t = t;
-        Ok(dev)
+        let dev = GpuNet::from_mlp(gpu, net, adam)?;
+        let acts = dev.acts(gpu, rows)?;
+        Ok(GpuMlp { dout: gpu.zeros(rows * dev.out())?, net: dev, acts, plan: None })
     }
 
     /// Reads the weights, Adam's moments and step count back into `net` and `adam` (shaped as
     /// the ones this was made from): what a checkpoint or an evaluation on the host needs.
     pub fn read_state(&self, gpu: &Gpu, net: &mut Mlp, adam: &mut Adam) -> Result<(), GpuError> {
-        let (mut m, mut v) = (Vec::new(), Vec::new());
-        for (c, g) in net.layers.iter_mut().zip(&self.layers) {
-            c.w = gpu.download(&g.w)?;
-            c.b = gpu.download(&g.b)?;
-            m.extend([gpu.download(&g.mw)?, gpu.download(&g.mb)?]);
-            v.extend([gpu.download(&g.vw)?, gpu.download(&g.vb)?]);
-        }
-        adam.set_state(m, v, self.t).map_err(|msg| GpuError::Shape { op: "GpuMlp::read_state", msg })
+        self.net.read_mlp(gpu, net, adam)
     }
 
     /// Rows per batch.
     pub fn rows(&self) -> usize {
-        self.rows
+        self.acts.rows
     }
 
     /// Records the forward pass of `x` (`[rows, in]`); [`GpuMlp::output`] then holds the result.
     pub fn record_forward(&self, rec: &mut Recorder, x: &Tensor) -> Result<(), GpuError> {
-        let rows = self.rows;
-        for (i, l) in self.layers.iter().enumerate() {
-            let input = if i == 0 { x } else { &self.layers[i - 1].z };
-            rec.gemm(Gemm::new(rows, l.inp, l.out), input, &l.w, &l.z, Some(&l.b))?;
-            rec.act_forward(l.act, &l.z, &l.deriv, rows * l.out)?;
-        }
-        Ok(())
+        self.net.record_forward(rec, &self.acts, x)
     }
 
     /// The last recorded forward pass's output, `[rows, out]`.
     pub fn output(&self) -> &Tensor {
-        &self.layers.last().expect("an Mlp has layers").z
+        self.acts.output()
     }
 
     /// Records one MSE regression step on (`x`, `y`): forward, `2·(p − y)/len`, backward, Adam.
@@ -133,50 +357,28 @@ impl GpuMlp {
     /// steps on the same pair replay it after writing this update's Adam constants, so a
     /// step's host cost is its encoding alone.
     pub fn record_mse_step(&mut self, rec: &mut Recorder, x: &Tensor, y: &Tensor) -> Result<(), GpuError> {
-        let s = AdamStep::at(self.lr, self.t + 1);
-        rec.write(&self.consts, &[s.step, s.eps])?;
+        self.net.record_adam_consts(rec)?;
         if let Some((plan, px, py)) = &self.plan
             && *px == x.buf
             && *py == y.buf
         {
             rec.replay(plan);
-            self.t += 1;
             return Ok(());
         }
         let from = rec.len();
-        let rows = self.rows;
-        self.record_forward(rec, x)?;
-        let out = self.layers.last().expect("layers").out;
-        rec.mse_grad(self.output(), y, &self.dout, rows * out)?;
-        for i in (0..self.layers.len()).rev() {
-            let l = &self.layers[i];
-            let dz = if i + 1 == self.layers.len() { &self.dout } else { &self.layers[i + 1].dx };
-            if l.act != Activation::Linear {
-                rec.act_backward(dz, &l.deriv, rows * l.out)?;
-            }
-            let input = if i == 0 { x } else { &self.layers[i - 1].z };
-            rec.gemm(Gemm { at: true, ..Gemm::new(l.inp, rows, l.out) }, input, dz, &l.gw, None)?;
-            rec.col_sum(dz, rows, l.out, &l.gb, false)?;
-            if i > 0 {
-                rec.gemm(Gemm { bt: true, ..Gemm::new(rows, l.out, l.inp) }, dz, &l.w, &l.dx, None)?;
-            }
-        }
-        for l in &self.layers {
-            rec.adam_with(&self.consts, &l.w, &l.gw, &l.mw, &l.vw, l.inp * l.out)?;
-            rec.adam_with(&self.consts, &l.b, &l.gb, &l.mb, &l.vb, l.out)?;
-        }
+        let len = self.acts.rows * self.net.out();
+        self.net.record_forward(rec, &self.acts, x)?;
+        rec.mse_grad(self.acts.output(), y, &self.dout, len)?;
+        self.net.record_backward(rec, &self.acts, x, &self.dout, true, false)?;
+        self.net.record_adam_ops(rec)?;
         self.plan = Some((rec.plan_since(from), x.buf.clone(), y.buf.clone()));
-        self.t += 1;
         Ok(())
     }
 
     /// The weights, read back into a copy of `like` (the net this one was made from).
     pub fn download(&self, gpu: &Gpu, like: &Mlp) -> Result<Mlp, GpuError> {
         let mut net = like.clone();
-        for (c, g) in net.layers.iter_mut().zip(&self.layers) {
-            c.w = gpu.download(&g.w)?;
-            c.b = gpu.download(&g.b)?;
-        }
+        self.net.read_weights(gpu, &mut net.layers)?;
         Ok(net)
     }
 }

@@ -20,7 +20,9 @@ use std::sync::mpsc;
 use wgpu::util::DeviceExt;
 
 mod mlp;
-pub use mlp::GpuMlp;
+mod rl;
+pub use mlp::{Acts, GpuMlp, GpuNet, Moments};
+pub use rl::{Cols, LossTerm, NO_SLOT};
 
 /// Environment variable that picks an adapter by a case-insensitive part of its name
 /// (`llvmpipe` for lavapipe); unset: the fastest kind present (discrete > integrated > virtual >
@@ -89,6 +91,7 @@ pub struct Gpu {
     adam: wgpu::ComputePipeline,
     mse_grad: wgpu::ComputePipeline,
     mse_loss: wgpu::ComputePipeline,
+    rl: rl::Kernels,
     /// Bound as the GEMM's bias when it has none (every binding needs a buffer).
     no_bias: wgpu::Buffer,
 }
@@ -280,6 +283,7 @@ impl Gpu {
             adam: pipeline(&device, &ew, "adam"),
             mse_grad: pipeline(&device, &ew, "mse_grad"),
             mse_loss: pipeline(&device, &ew, "mse_loss"),
+            rl: rl::Kernels::new(&device),
             max_groups: limits.max_compute_workgroups_per_dimension,
             max_bytes: limits.max_buffer_size.min(limits.max_storage_buffer_binding_size),
             no_bias,
@@ -411,7 +415,7 @@ enum Op {
 /// Operations recorded once ([`Recorder::plan_since`]) to replay into later submissions
 /// ([`Recorder::replay`]): the same kernels on the same tensors with the same launch
 /// parameters, so the same bytes as recording them again.
-#[derive(Clone)]
+#[derive(Clone, Default)]
 pub struct Plan {
     ops: Vec<Op>,
 }

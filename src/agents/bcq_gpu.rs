@@ -1,0 +1,486 @@
+//! BCQ's training step on a GPU (`--features gpu`, `device = "gpu"`; issue 26): the VAE, critic
+//! and actor updates and the three target updates of [`Bcq::step`] recorded as one
+//! submission, with no read back. The host samples the batch and draws the step's noise from
+//! the same stream in the same order as the CPU step (so a device run follows the CPU run up to
+//! rounding, which the tests bound), uploads them, and replays the step recorded the first time.
+//! Losses are summed on the device and read at [`Bcq::sync`], with every network and Adam moment,
+//! into the host copy that acts and checkpoints.
+//!
+//! The CVAE's two encoder heads (μ and log σ, each `hidden → latent`) are one `hidden → 2·latent`
+//! layer here, their columns side by side: the same products, one GEMM.
+
+use super::Bcq;
+use crate::agents::Batch;
+use crate::error::{Error, Result};
+use crate::models::cvae::Cvae;
+use crate::nn::Adam;
+use crate::nn::dense::{Activation, Dense};
+use crate::nn::gpu::{Acts, Cols, Gpu, GpuError, GpuNet, LossTerm, Moments, NO_SLOT, Plan, Tensor};
+use crate::rng::Rng;
+
+fn gpu_err(e: GpuError) -> Error {
+    Error::Invalid(format!("bcq on the GPU: {e}"))
+}
+
+/// Loss slots on the device: critic, actor, VAE, mean Q1, steps.
+const SLOTS: usize = 5;
+const STEPS: usize = 4;
+
+/// BCQ's training state on a GPU.
+pub(super) struct OnDevice {
+    gpu: Gpu,
+    /// `None` when the host copy is newer (a fresh agent, or after `take`): uploaded before the
+    /// next step.
+    nets: Option<Nets>,
+    /// Acting on the device (an evaluation's batched action selection), made at its first use
+    /// for as many states as it was asked for; it reads `nets`, so it goes with them.
+    eval: std::sync::Mutex<Option<Eval>>,
+    /// (Σ loss per [`SLOTS`]) since the last sync.
+    acc: Tensor,
+    unsynced: usize,
+}
+
+/// The host's per-step inputs.
+struct Io {
+    s: Tensor,
+    a: Tensor,
+    r: Tensor,
+    nd: Tensor,
+    /// Next states, each repeated `target_samples` times.
+    s2r: Tensor,
+    /// The VAE step's noise, the target's latents, the actor's latents.
+    eps: Tensor,
+    z2: Tensor,
+    za: Tensor,
+}
+
+struct Nets {
+    actor: GpuNet,
+    actor_t: GpuNet,
+    q1: GpuNet,
+    q2: GpuNet,
+    q1_t: GpuNet,
+    q2_t: GpuNet,
+    /// The CVAE: enc1, enc2, heads (μ | log σ); dec1, dec2, dec3.
+    enc: GpuNet,
+    dec: GpuNet,
+    io: Io,
+    // Activations at batch rows (b) and at target rows (b·k).
+    enc_b: Acts,
+    dec_b: Acts,
+    dec_bk: Acts,
+    actor_b: Acts,
+    actor_bk: Acts,
+    q_b: Acts,
+    q1_bk: Acts,
+    q2_bk: Acts,
+    // Inputs built on the device and gradients between nets.
+    x_sa: Tensor,
+    xd: Tensor,
+    xd2: Tensor,
+    x2: Tensor,
+    xd_a: Tensor,
+    xa: Tensor,
+    xq: Tensor,
+    y: Tensor,
+    drecon: Tensor,
+    dheads: Tensor,
+    dq: Tensor,
+    dq_actor: Tensor,
+    dout: Tensor,
+    /// The step as recorded the first time.
+    plan: Option<Plan>,
+}
+
+/// Buffers and the recorded pass of acting for `cap` states at once, `n` decoded actions each.
+struct Eval {
+    cap: usize,
+    /// `[s | z]` of every candidate, written by the host.
+    xd: Tensor,
+    x: Tensor,
+    xq: Tensor,
+    dec: Acts,
+    actor: Acts,
+    q: Acts,
+    /// The chosen action per state, `[cap, act]`.
+    best: Tensor,
+    plan: Plan,
+}
+
+/// `[h, l]` + `[h, l]` → `[h, 2l]`, row by row (the heads' weights, or their moments).
+fn fuse(a: &[f32], b: &[f32], l: usize) -> Vec<f32> {
+    a.chunks(l).zip(b.chunks(l)).flat_map(|(x, y)| x.iter().chain(y).copied()).collect()
+}
+
+/// The inverse of [`fuse`].
+fn split(f: &[f32], l: usize) -> (Vec<f32>, Vec<f32>) {
+    let (mut a, mut b) = (Vec::with_capacity(f.len() / 2), Vec::with_capacity(f.len() / 2));
+    for row in f.chunks(2 * l) {
+        a.extend_from_slice(&row[..l]);
+        b.extend_from_slice(&row[l..]);
+    }
+    (a, b)
+}
+
+// Cvae layer order (models::cvae): enc1, enc2, mean, log_std, dec1, dec2, dec3.
+const MU: usize = 2;
+const LS: usize = 3;
+
+/// The encoder as three layers (heads fused) and the decoder, with their Adam moments.
+fn cvae_parts(vae: &Cvae, adam: &Adam) -> ([Vec<Dense>; 2], [Moments; 2]) {
+    let l = vae.latent;
+    let (mu, ls) = (&vae.layers[MU], &vae.layers[LS]);
+    let heads = Dense {
+        inp: mu.inp,
+        out: 2 * l,
+        w: fuse(&mu.w, &ls.w, l),
+        b: mu.b.iter().chain(&ls.b).copied().collect(),
+        act: Activation::Linear,
+    };
+    let enc = vec![vae.layers[0].clone(), vae.layers[1].clone(), heads];
+    let dec = vae.layers[4..].to_vec();
+    let (m, v, t) = adam.state();
+    let fused = |x: &[Vec<f32>]| {
+        let mut e = x[..4].to_vec();
+        e.push(fuse(&x[2 * MU], &x[2 * LS], l));
+        e.push(x[2 * MU + 1].iter().chain(&x[2 * LS + 1]).copied().collect());
+        (e, x[8..].to_vec())
+    };
+    let ((em, dm), (ev, dv)) = (fused(m), fused(v));
+    ([enc, dec], [Moments { m: em, v: ev, t }, Moments { m: dm, v: dv, t }])
+}
+
+/// Puts [`cvae_parts`]' device copies back into `vae` and `adam`.
+fn read_cvae(
+    gpu: &Gpu,
+    enc: &GpuNet,
+    dec: &GpuNet,
+    vae: &mut Cvae,
+    adam: &mut Adam,
+) -> std::result::Result<(), GpuError> {
+    let l = vae.latent;
+    let mut e = vec![vae.layers[0].clone(), vae.layers[1].clone(), Dense { out: 2 * l, ..vae.layers[MU].clone() }];
+    enc.read_weights(gpu, &mut e)?;
+    dec.read_weights(gpu, &mut vae.layers[4..])?;
+    let (hw, hb) = (split(&e[2].w, l), (e[2].b[..l].to_vec(), e[2].b[l..].to_vec()));
+    vae.layers[0] = e[0].clone();
+    vae.layers[1] = e[1].clone();
+    (vae.layers[MU].w, vae.layers[LS].w) = hw;
+    (vae.layers[MU].b, vae.layers[LS].b) = hb;
+    let Moments { m: em, v: ev, t } = enc.read_moments(gpu)?;
+    let Moments { m: dm, v: dv, .. } = dec.read_moments(gpu)?;
+    let unfuse = |e: Vec<Vec<f32>>, d: Vec<Vec<f32>>| {
+        let mut out = e[..4].to_vec();
+        let (wm, wl) = split(&e[4], l);
+        out.extend([wm, e[5][..l].to_vec(), wl, e[5][l..].to_vec()]);
+        out.extend(d);
+        out
+    };
+    adam.set_state(unfuse(em, dm), unfuse(ev, dv), t).map_err(|msg| GpuError::Shape { op: "bcq read_cvae", msg })
+}
+
+impl OnDevice {
+    pub(super) fn new(gpu: Gpu) -> Result<Self> {
+        let acc = gpu.zeros(SLOTS).map_err(gpu_err)?;
+        Ok(OnDevice { gpu, nets: None, eval: std::sync::Mutex::new(None), acc, unsynced: 0 })
+    }
+
+    /// The host copy is newer: upload it before the next step.
+    pub(super) fn invalidate(&mut self) {
+        self.nets = None;
+        *self.eval.get_mut().unwrap_or_else(|p| p.into_inner()) = None;
+    }
+
+    /// Whether the device holds the networks (it acts with them only when it does).
+    pub(super) fn holds_nets(&self) -> bool {
+        self.nets.is_some()
+    }
+
+    /// [`Bcq::select_many`]'s pass on the device: `xd` holds `[s | z]` for `states` states × `n`
+    /// candidates (the host drew z from each state's stream); returns the chosen actions,
+    /// `[states, act]`. The device's weights must be the host copy's (the training loop syncs
+    /// before it evaluates).
+    pub(super) fn select(&self, bcq: &Bcq, xd: &[f32], states: usize) -> std::result::Result<Vec<f32>, GpuError> {
+        let n = self
+            .nets
+            .as_ref()
+            .ok_or_else(|| GpuError::Shape { op: "bcq select", msg: "no nets on the device".into() })?;
+        let g = &self.gpu;
+        let (per, obs, act, l) = (bcq.cfg.act_samples, bcq.obs_dim, bcq.act_dim, bcq.vae.latent);
+        let mut slot = self.eval.lock().unwrap_or_else(|p| p.into_inner());
+        if slot.as_ref().is_none_or(|e| e.cap < states) {
+            *slot = Some(record_select(g, n, bcq, states)?);
+        }
+        let e = slot.as_ref().expect("made above");
+        // Rows past `states` keep whatever they held: rows do not interact, and their choices
+        // are not read.
+        let mut full = xd.to_vec();
+        full.resize(e.cap * per * (obs + l), 0.0);
+        g.write(&e.xd, &full)?;
+        let mut rec = g.record();
+        rec.replay(&e.plan);
+        rec.submit();
+        let mut best = g.download(&e.best)?;
+        best.truncate(states * act);
+        Ok(best)
+    }
+
+    fn upload(&self, bcq: &Bcq) -> std::result::Result<Nets, GpuError> {
+        let g = &self.gpu;
+        let (b, k) = (bcq.cfg.batch, bcq.cfg.target_samples);
+        let (obs, act, l) = (bcq.obs_dim, bcq.act_dim, bcq.vae.latent);
+        let trainable = |net: &crate::nn::mlp::Mlp, adam: &Adam| GpuNet::from_mlp(g, net, adam);
+        let ([enc_l, dec_l], [enc_m, dec_m]) = cvae_parts(&bcq.vae, &bcq.opt_vae);
+        let lr = bcq.opt_vae.lr;
+        let enc = GpuNet::trainable(g, &enc_l, &enc_m, lr)?;
+        let dec = GpuNet::trainable(g, &dec_l, &dec_m, lr)?;
+        let actor = trainable(&bcq.actor, &bcq.opt_actor)?;
+        let q1 = trainable(&bcq.q1, &bcq.opt_q1)?;
+        Ok(Nets {
+            enc_b: enc.acts(g, b)?,
+            dec_b: dec.acts(g, b)?,
+            dec_bk: dec.acts(g, b * k)?,
+            actor_b: actor.acts(g, b)?,
+            actor_bk: actor.acts(g, b * k)?,
+            q_b: q1.acts(g, b)?,
+            q1_bk: q1.acts(g, b * k)?,
+            q2_bk: q1.acts(g, b * k)?,
+            actor_t: GpuNet::frozen(g, &bcq.actor_t.layers)?,
+            q2: trainable(&bcq.q2, &bcq.opt_q2)?,
+            q1_t: GpuNet::frozen(g, &bcq.q1_t.layers)?,
+            q2_t: GpuNet::frozen(g, &bcq.q2_t.layers)?,
+            actor,
+            q1,
+            enc,
+            dec,
+            io: Io {
+                s: g.zeros(b * obs)?,
+                a: g.zeros(b * act)?,
+                r: g.zeros(b)?,
+                nd: g.zeros(b)?,
+                s2r: g.zeros(b * k * obs)?,
+                eps: g.zeros(b * l)?,
+                z2: g.zeros(b * k * l)?,
+                za: g.zeros(b * l)?,
+            },
+            x_sa: g.zeros(b * (obs + act))?,
+            xd: g.zeros(b * (obs + l))?,
+            xd2: g.zeros(b * k * (obs + l))?,
+            x2: g.zeros(b * k * (obs + act))?,
+            xd_a: g.zeros(b * (obs + l))?,
+            xa: g.zeros(b * (obs + act))?,
+            xq: g.zeros(b * (obs + act))?,
+            y: g.zeros(b)?,
+            drecon: g.zeros(b * act)?,
+            dheads: g.zeros(b * 2 * l)?,
+            dq: g.zeros(b)?,
+            dq_actor: g.zeros(b)?,
+            dout: g.zeros(b * act)?,
+            plan: None,
+        })
+    }
+
+    /// One step of [`Bcq::step`] on the device. The noise is drawn here, from `rng`, in the
+    /// CPU step's order.
+    pub(super) fn step(&mut self, bcq: &Bcq, batch: &Batch, rng: &mut Rng) -> Result<()> {
+        let (b, k) = (bcq.cfg.batch, bcq.cfg.target_samples);
+        let (obs, l) = (bcq.obs_dim, bcq.vae.latent);
+        if batch.rows() != b {
+            return Err(Error::Invalid(format!(
+                "bcq on the GPU: a batch of {} rows, the device buffers hold {b} (batch)",
+                batch.rows()
+            )));
+        }
+        if self.nets.is_none() {
+            self.nets = Some(self.upload(bcq).map_err(gpu_err)?);
+        }
+        let eps: Vec<f32> = (0..b * l).map(|_| rng.normal() as f32).collect();
+        let z2: Vec<f32> = (0..b * k * l).map(|_| (rng.normal() as f32).clamp(-0.5, 0.5)).collect();
+        let za: Vec<f32> = (0..b * l).map(|_| (rng.normal() as f32).clamp(-0.5, 0.5)).collect();
+        let mut s2r = Vec::with_capacity(b * k * obs);
+        for row in batch.s2.chunks(obs) {
+            for _ in 0..k {
+                s2r.extend_from_slice(row);
+            }
+        }
+        let n = self.nets.as_mut().expect("uploaded above");
+        let g = &self.gpu;
+        let io = &n.io;
+        for (t, v) in [
+            (&io.s, &batch.s),
+            (&io.a, &batch.a),
+            (&io.r, &batch.r),
+            (&io.nd, &batch.not_done),
+            (&io.s2r, &s2r),
+            (&io.eps, &eps),
+            (&io.z2, &z2),
+            (&io.za, &za),
+        ] {
+            g.write(t, v).map_err(gpu_err)?;
+        }
+        let mut rec = g.record();
+        for net in [&mut n.enc, &mut n.dec, &mut n.q1, &mut n.q2, &mut n.actor] {
+            net.record_adam_consts(&mut rec).map_err(gpu_err)?;
+        }
+        match &n.plan {
+            Some(plan) => rec.replay(plan),
+            None => {
+                let from = rec.len();
+                record_step(&mut rec, n, bcq, &self.acc).map_err(gpu_err)?;
+                n.plan = Some(rec.plan_since(from));
+            }
+        }
+        rec.submit();
+        self.unsynced += 1;
+        Ok(())
+    }
+
+    /// Reads every network, Adam moment and the summed losses back into `bcq`; returns each
+    /// loss column's (sum, steps) since the last call.
+    pub(super) fn sync(&mut self, bcq: &mut Bcq) -> Result<Vec<(f64, usize)>> {
+        if self.unsynced == 0 {
+            return Ok(Vec::new());
+        }
+        let n = self.nets.as_ref().expect("a step ran since the last upload");
+        let g = &self.gpu;
+        (|| -> std::result::Result<(), GpuError> {
+            n.actor.read_mlp(g, &mut bcq.actor, &mut bcq.opt_actor)?;
+            n.q1.read_mlp(g, &mut bcq.q1, &mut bcq.opt_q1)?;
+            n.q2.read_mlp(g, &mut bcq.q2, &mut bcq.opt_q2)?;
+            n.actor_t.read_weights(g, &mut bcq.actor_t.layers)?;
+            n.q1_t.read_weights(g, &mut bcq.q1_t.layers)?;
+            n.q2_t.read_weights(g, &mut bcq.q2_t.layers)?;
+            read_cvae(g, &n.enc, &n.dec, &mut bcq.vae, &mut bcq.opt_vae)
+        })()
+        .map_err(gpu_err)?;
+        let acc = g.download(&self.acc).map_err(gpu_err)?;
+        g.write(&self.acc, &[0.0; SLOTS]).map_err(gpu_err)?;
+        let steps = std::mem::take(&mut self.unsynced);
+        if acc.iter().any(|v| !v.is_finite()) || bcq.q1.layers.iter().any(|x| x.w.iter().any(|w| !w.is_finite())) {
+            return Err(Error::Diverged(format!(
+                "bcq on the GPU: loss sums critic {} actor {} vae {} over {steps} steps",
+                acc[0], acc[1], acc[2]
+            )));
+        }
+        let counted = acc[STEPS] as usize;
+        Ok(acc[..STEPS].iter().map(|v| (f64::from(*v), counted)).collect())
+    }
+}
+
+/// Records acting for `cap` states: decode every candidate, perturb it with the actor, score it
+/// with Q1 and keep each state's best (`Bcq::select_many`).
+fn record_select(g: &Gpu, n: &Nets, bcq: &Bcq, cap: usize) -> std::result::Result<Eval, GpuError> {
+    let (per, obs, act, l) = (bcq.cfg.act_samples, bcq.obs_dim, bcq.act_dim, bcq.vae.latent);
+    let rows = cap * per;
+    let (sa, sl) = (obs + act, obs + l);
+    let e = Eval {
+        cap,
+        xd: g.zeros(rows * sl)?,
+        x: g.zeros(rows * sa)?,
+        xq: g.zeros(rows * sa)?,
+        dec: n.dec.acts(g, rows)?,
+        actor: n.actor.acts(g, rows)?,
+        q: n.q1.acts(g, rows)?,
+        best: g.zeros(cap * act)?,
+        plan: Plan::default(),
+    };
+    let mut rec = g.record();
+    n.dec.record_forward(&mut rec, &e.dec, &e.xd)?;
+    let a = e.dec.output();
+    for dst in [&e.x, &e.xq] {
+        rec.copy_cols(&e.xd, Cols::at(sl, 0), dst, Cols::at(sa, 0), rows, obs)?;
+    }
+    rec.copy_cols(a, Cols::whole(act), &e.x, Cols::at(sa, obs), rows, act)?;
+    n.actor.record_forward(&mut rec, &e.actor, &e.x)?;
+    rec.perturb(a, e.actor.output(), &e.xq, Cols::at(sa, obs), rows, act, bcq.cfg.phi)?;
+    n.q1.record_forward(&mut rec, &e.q, &e.xq)?;
+    rec.argmax_rows(e.q.output(), &e.xq, Cols::at(sa, obs), &e.best, cap, per, act)?;
+    let plan = rec.plan_since(0);
+    Ok(Eval { plan, ..e })
+}
+
+/// Records the step's operations (after the Adam constants): what [`OnDevice::step`] keeps as
+/// its [`Plan`].
+fn record_step(
+    rec: &mut crate::nn::gpu::Recorder,
+    n: &Nets,
+    bcq: &Bcq,
+    acc: &Tensor,
+) -> std::result::Result<(), GpuError> {
+    let c = &bcq.cfg;
+    let (b, k) = (c.batch, c.target_samples);
+    let (obs, act, l) = (bcq.obs_dim, bcq.act_dim, bcq.vae.latent);
+    let (sa, sl) = (obs + act, obs + l);
+    let io = &n.io;
+    // [s | block] of `rows` rows in `dst` (`width` = the block's width).
+    let build = |rec: &mut crate::nn::gpu::Recorder,
+                 s: &Tensor,
+                 block: &Tensor,
+                 dst: &Tensor,
+                 rows: usize,
+                 width: usize|
+     -> std::result::Result<(), GpuError> {
+        rec.copy_cols(s, Cols::whole(obs), dst, Cols::at(obs + width, 0), rows, obs)?;
+        rec.copy_cols(block, Cols::whole(width), dst, Cols::at(obs + width, obs), rows, width)
+    };
+    // 1. The VAE: recon MSE + w·KL (element means), as `Cvae::grad`.
+    let kl_w = bcq.vae.cfg.kl_weight;
+    build(rec, &io.s, &io.a, &n.x_sa, b, act)?;
+    n.enc.record_forward(rec, &n.enc_b, &n.x_sa)?;
+    let heads = n.enc_b.output();
+    rec.copy_cols(&io.s, Cols::whole(obs), &n.xd, Cols::at(sl, 0), b, obs)?;
+    rec.latent(heads, &io.eps, &n.xd, Cols::at(sl, obs), b, l)?;
+    n.dec.record_forward(rec, &n.dec_b, &n.xd)?;
+    let ahat = n.dec_b.output();
+    let rs = 1.0 / (b * act) as f32;
+    rec.loss_sum(LossTerm::SquaredError, ahat, Some(&io.a), acc, b * act, 2, NO_SLOT, rs)?;
+    rec.loss_sum(LossTerm::CvaeKl { latent: l }, heads, None, acc, b * l, 2, NO_SLOT, kl_w / (b * l) as f32)?;
+    rec.mse_grad(ahat, &io.a, &n.drecon, b * act)?;
+    n.dec.record_backward(rec, &n.dec_b, &n.xd, &n.drecon, true, true)?;
+    rec.heads_grad(heads, &io.eps, n.dec_b.input_grad(), Cols::at(sl, obs), &n.dheads, b, l, kl_w / (b * l) as f32)?;
+    n.enc.record_backward(rec, &n.enc_b, &n.x_sa, &n.dheads, true, false)?;
+    n.enc.record_adam_ops(rec)?;
+    n.dec.record_adam_ops(rec)?;
+    // 2. The critics' target over k decoded, perturbed actions per next state.
+    build(rec, &io.s2r, &io.z2, &n.xd2, b * k, l)?;
+    n.dec.record_forward(rec, &n.dec_bk, &n.xd2)?;
+    let a2 = n.dec_bk.output();
+    build(rec, &io.s2r, a2, &n.x2, b * k, act)?;
+    n.actor_t.record_forward(rec, &n.actor_bk, &n.x2)?;
+    rec.perturb(a2, n.actor_bk.output(), &n.x2, Cols::at(sa, obs), b * k, act, c.phi)?;
+    n.q1_t.record_forward(rec, &n.q1_bk, &n.x2)?;
+    n.q2_t.record_forward(rec, &n.q2_bk, &n.x2)?;
+    rec.double_q_target(n.q1_bk.output(), n.q2_bk.output(), &io.r, &io.nd, &n.y, b, k, c.lambda, c.gamma)?;
+    // The critics, one after the other towards y (`agents::critic_step`).
+    for (q, first) in [(&n.q1, true), (&n.q2, false)] {
+        q.record_forward(rec, &n.q_b, &n.x_sa)?;
+        let out = n.q_b.output();
+        if first {
+            rec.loss_sum(LossTerm::Value, out, None, acc, b, 3, NO_SLOT, 1.0 / b as f32)?;
+        }
+        rec.loss_sum(LossTerm::SquaredError, out, Some(&n.y), acc, b, 0, NO_SLOT, 1.0 / b as f32)?;
+        rec.mse_grad(out, &n.y, &n.dq, b)?;
+        q.record_backward(rec, &n.q_b, &n.x_sa, &n.dq, true, false)?;
+        q.record_adam_ops(rec)?;
+    }
+    // 3. The actor: maximise Q1(s, clamp(a_vae + φ·ξ(s, a_vae))).
+    build(rec, &io.s, &io.za, &n.xd_a, b, l)?;
+    n.dec.record_forward(rec, &n.dec_b, &n.xd_a)?;
+    let av = n.dec_b.output();
+    build(rec, &io.s, av, &n.xa, b, act)?;
+    n.actor.record_forward(rec, &n.actor_b, &n.xa)?;
+    let out = n.actor_b.output();
+    rec.copy_cols(&io.s, Cols::whole(obs), &n.xq, Cols::at(sa, 0), b, obs)?;
+    rec.perturb(av, out, &n.xq, Cols::at(sa, obs), b, act, c.phi)?;
+    n.q1.record_forward(rec, &n.q_b, &n.xq)?;
+    rec.loss_sum(LossTerm::Value, n.q_b.output(), None, acc, b, 1, STEPS, -1.0 / b as f32)?;
+    rec.write(&n.dq_actor, &vec![-1.0 / b as f32; b])?;
+    n.q1.record_backward(rec, &n.q_b, &n.xq, &n.dq_actor, false, true)?;
+    rec.perturb_grad(av, out, n.q_b.input_grad(), Cols::at(sa, obs), &n.dout, b, act, c.phi)?;
+    n.actor.record_backward(rec, &n.actor_b, &n.xa, &n.dout, true, false)?;
+    n.actor.record_adam_ops(rec)?;
+    // 4. The targets.
+    n.q1_t.record_soft_update(rec, &n.q1, c.tau)?;
+    n.q2_t.record_soft_update(rec, &n.q2, c.tau)?;
+    n.actor_t.record_soft_update(rec, &n.actor, c.tau)
+}

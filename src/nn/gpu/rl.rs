@@ -1,0 +1,319 @@
+//! The operations an offline-RL step records around its GEMMs (rl.wgsl): building network
+//! inputs from column blocks, Polyak averaging, the CVAE's reparameterisation and latent
+//! gradient, BCQ's perturbation and its gradient, the soft clipped double-Q target and loss
+//! sums kept on the device. Generic in their shapes; the formulas are the ones the CPU learners
+//! use (cited in the kernels).
+
+use super::{GpuError, Recorder, Tensor, need, pipeline, u32_of, words};
+
+/// No count slot for [`Recorder::loss_sum`].
+pub const NO_SLOT: usize = u32::MAX as usize;
+
+/// What [`Recorder::loss_sum`] adds up.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum LossTerm {
+    /// (x − y)², elementwise.
+    SquaredError,
+    /// x itself (a mean, with scale 1/len).
+    Value,
+    /// The CVAE's KL term −½·(1 + 2·log σ − μ² − σ²) of encoder heads `[rows, 2·latent]` (μ,
+    /// then raw log σ clamped to [−4, 15]); `len` counts latent values (rows · latent).
+    CvaeKl {
+        /// Latent width.
+        latent: usize,
+    },
+}
+
+/// rl.wgsl's pipelines.
+pub(super) struct Kernels {
+    copy_cols: wgpu::ComputePipeline,
+    lerp: wgpu::ComputePipeline,
+    latent: wgpu::ComputePipeline,
+    heads_grad: wgpu::ComputePipeline,
+    perturb: wgpu::ComputePipeline,
+    perturb_grad: wgpu::ComputePipeline,
+    double_q_target: wgpu::ComputePipeline,
+    loss_sum: wgpu::ComputePipeline,
+    argmax_rows: wgpu::ComputePipeline,
+}
+
+impl Kernels {
+    pub(super) fn new(device: &wgpu::Device) -> Self {
+        let src = wgpu::ShaderSource::Wgsl(include_str!("rl.wgsl").into());
+        let m = device.create_shader_module(wgpu::ShaderModuleDescriptor { label: Some("rl"), source: src });
+        Kernels {
+            copy_cols: pipeline(device, &m, "copy_cols"),
+            lerp: pipeline(device, &m, "lerp"),
+            latent: pipeline(device, &m, "latent"),
+            heads_grad: pipeline(device, &m, "heads_grad"),
+            perturb: pipeline(device, &m, "perturb"),
+            perturb_grad: pipeline(device, &m, "perturb_grad"),
+            double_q_target: pipeline(device, &m, "double_q_target"),
+            loss_sum: pipeline(device, &m, "loss_sum"),
+            argmax_rows: pipeline(device, &m, "argmax_rows"),
+        }
+    }
+}
+
+/// A block of columns inside a row-major matrix: `stride` values per row, the block from
+/// column `col`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Cols {
+    /// Values per row of the matrix.
+    pub stride: usize,
+    /// The block's first column.
+    pub col: usize,
+}
+
+impl Cols {
+    /// The block at column `col` of rows `stride` wide.
+    pub fn at(stride: usize, col: usize) -> Self {
+        Cols { stride, col }
+    }
+    /// A whole matrix `width` wide.
+    pub fn whole(width: usize) -> Self {
+        Cols { stride: width, col: 0 }
+    }
+    fn check(&self, op: &'static str, name: &str, t: &Tensor, rows: usize, width: usize) -> Result<(), GpuError> {
+        if self.col + width > self.stride {
+            return Err(GpuError::Shape {
+                op,
+                msg: format!("{name}: columns {}..{} past a row of {}", self.col, self.col + width, self.stride),
+            });
+        }
+        need(op, name, t, rows * self.stride)
+    }
+}
+
+/// rl.wgsl's `Params`.
+fn params(u: [usize; 6], f: [f32; 4], op: &'static str) -> Result<Vec<u8>, GpuError> {
+    let mut w = [0u32; 8];
+    for (k, v) in u.iter().enumerate() {
+        w[k] = if *v == NO_SLOT { u32::MAX } else { u32_of(op, "a launch parameter", *v)? };
+    }
+    Ok(words(&w, &f))
+}
+
+impl Recorder<'_> {
+    fn rl_dispatch(
+        &mut self,
+        op: &'static str,
+        pick: fn(&Kernels) -> &wgpu::ComputePipeline,
+        u: [usize; 6],
+        f: [f32; 4],
+        bufs: &[&Tensor],
+        len: usize,
+    ) -> Result<(), GpuError> {
+        let groups = self.groups_1d(op, len)?;
+        let bytes = params(u, f, op)?;
+        let gpu = self.gpu;
+        let bufs: Vec<&wgpu::Buffer> = bufs.iter().map(|t| &t.buf).collect();
+        self.dispatch(pick(&gpu.rl), &bytes, &bufs, groups);
+        Ok(())
+    }
+
+    /// Copies `width` columns of `rows` rows from block `from` of `src` into block `to` of
+    /// `dst` (building an input such as [s, a] on the device).
+    #[allow(clippy::too_many_arguments)]
+    pub fn copy_cols(
+        &mut self,
+        src: &Tensor,
+        from: Cols,
+        dst: &Tensor,
+        to: Cols,
+        rows: usize,
+        width: usize,
+    ) -> Result<(), GpuError> {
+        const OP: &str = "copy_cols";
+        from.check(OP, "src", src, rows, width)?;
+        to.check(OP, "dst", dst, rows, width)?;
+        let u = [rows, width, from.stride, from.col, to.stride, to.col];
+        self.rl_dispatch(OP, |k| &k.copy_cols, u, [0.0; 4], &[src, dst], rows * width)
+    }
+
+    /// `target ← τ·src + (1 − τ)·target` over `len` values (a target network's update).
+    pub fn lerp(&mut self, target: &Tensor, src: &Tensor, tau: f32, len: usize) -> Result<(), GpuError> {
+        const OP: &str = "lerp";
+        need(OP, "target", target, len)?;
+        need(OP, "src", src, len)?;
+        self.rl_dispatch(OP, |k| &k.lerp, [len, 0, 0, 0, 0, 0], [tau, 1.0 - tau, 0.0, 0.0], &[target, src], len)
+    }
+
+    /// The CVAE's latent `μ + exp(clamp(log σ, −4, 15))·ε` from encoder `heads`
+    /// (`[rows, 2·latent]`) and noise `eps` (`[rows, latent]`), into block `to` of `dst`.
+    pub fn latent(
+        &mut self,
+        heads: &Tensor,
+        eps: &Tensor,
+        dst: &Tensor,
+        to: Cols,
+        rows: usize,
+        latent: usize,
+    ) -> Result<(), GpuError> {
+        const OP: &str = "latent";
+        need(OP, "heads", heads, rows * 2 * latent)?;
+        need(OP, "eps", eps, rows * latent)?;
+        to.check(OP, "dst", dst, rows, latent)?;
+        let u = [rows, latent, 0, 0, to.stride, to.col];
+        self.rl_dispatch(OP, |k| &k.latent, u, [0.0; 4], &[heads, eps, dst], rows * latent)
+    }
+
+    /// The encoder heads' gradient (`[rows, 2·latent]` into `out`) from the decoder's input
+    /// gradient `dz` (the latent at block `at`), the heads, the noise, and the KL term's
+    /// scale `ks` (weight / (batch rows · latent)).
+    #[allow(clippy::too_many_arguments)]
+    pub fn heads_grad(
+        &mut self,
+        heads: &Tensor,
+        eps: &Tensor,
+        dz: &Tensor,
+        at: Cols,
+        out: &Tensor,
+        rows: usize,
+        latent: usize,
+        ks: f32,
+    ) -> Result<(), GpuError> {
+        const OP: &str = "heads_grad";
+        need(OP, "heads", heads, rows * 2 * latent)?;
+        need(OP, "eps", eps, rows * latent)?;
+        need(OP, "out", out, rows * 2 * latent)?;
+        at.check(OP, "dz", dz, rows, latent)?;
+        let u = [rows, latent, at.stride, at.col, 0, 0];
+        self.rl_dispatch(OP, |k| &k.heads_grad, u, [ks, 0.0, 0.0, 0.0], &[heads, eps, dz, out], rows * latent)
+    }
+
+    /// BCQ's perturbed actions `clamp(a + φ·o, ±1)` (`a`, `o`: `[rows, width]`) into block
+    /// `to` of `dst`.
+    #[allow(clippy::too_many_arguments)]
+    pub fn perturb(
+        &mut self,
+        a: &Tensor,
+        o: &Tensor,
+        dst: &Tensor,
+        to: Cols,
+        rows: usize,
+        width: usize,
+        phi: f32,
+    ) -> Result<(), GpuError> {
+        const OP: &str = "perturb";
+        need(OP, "a", a, rows * width)?;
+        need(OP, "o", o, rows * width)?;
+        to.check(OP, "dst", dst, rows, width)?;
+        let u = [rows, width, 0, 0, to.stride, to.col];
+        self.rl_dispatch(OP, |k| &k.perturb, u, [phi, 0.0, 0.0, 0.0], &[a, o, dst], rows * width)
+    }
+
+    /// The gradient at the actor's output of [`Recorder::perturb`]: `φ·dq` (the action block
+    /// `at` of the critic's input gradient) where the clamp does not hold, else 0, into `out`.
+    #[allow(clippy::too_many_arguments)]
+    pub fn perturb_grad(
+        &mut self,
+        a: &Tensor,
+        o: &Tensor,
+        dq: &Tensor,
+        at: Cols,
+        out: &Tensor,
+        rows: usize,
+        width: usize,
+        phi: f32,
+    ) -> Result<(), GpuError> {
+        const OP: &str = "perturb_grad";
+        need(OP, "a", a, rows * width)?;
+        need(OP, "o", o, rows * width)?;
+        need(OP, "out", out, rows * width)?;
+        at.check(OP, "dq", dq, rows, width)?;
+        let u = [rows, width, at.stride, at.col, 0, 0];
+        self.rl_dispatch(OP, |k| &k.perturb_grad, u, [phi, 0.0, 0.0, 0.0], &[a, o, dq, out], rows * width)
+    }
+
+    /// BCQ's critic target `y = r + nd·γ·max_j(λ·min(q1, q2) + (1 − λ)·max(q1, q2))` over
+    /// `per` target values per row (`q1`, `q2`: `[rows·per]`).
+    #[allow(clippy::too_many_arguments)]
+    pub fn double_q_target(
+        &mut self,
+        q1: &Tensor,
+        q2: &Tensor,
+        r: &Tensor,
+        not_done: &Tensor,
+        y: &Tensor,
+        rows: usize,
+        per: usize,
+        lambda: f32,
+        gamma: f32,
+    ) -> Result<(), GpuError> {
+        const OP: &str = "double_q_target";
+        if per == 0 {
+            return Err(GpuError::Shape { op: OP, msg: "no target value per row".into() });
+        }
+        need(OP, "q1", q1, rows * per)?;
+        need(OP, "q2", q2, rows * per)?;
+        for (name, t) in [("r", r), ("not_done", not_done), ("y", y)] {
+            need(OP, name, t, rows)?;
+        }
+        let f = [lambda, 1.0 - lambda, gamma, 0.0];
+        self.rl_dispatch(OP, |k| &k.double_q_target, [rows, per, 0, 0, 0, 0], f, &[q1, q2, r, not_done, y], rows)
+    }
+
+    /// For each of `groups` groups of `per` candidates: copies the `width`-wide block `at` of
+    /// the highest-`scores` candidate's row of `rows` into `out` (`[groups, width]`); the first
+    /// candidate wins a tie, as [`crate::agents::bcq::Bcq::select_many`] picks on the CPU.
+    #[allow(clippy::too_many_arguments)]
+    pub fn argmax_rows(
+        &mut self,
+        scores: &Tensor,
+        rows: &Tensor,
+        at: Cols,
+        out: &Tensor,
+        groups: usize,
+        per: usize,
+        width: usize,
+    ) -> Result<(), GpuError> {
+        const OP: &str = "argmax_rows";
+        if per == 0 {
+            return Err(GpuError::Shape { op: OP, msg: "no candidate per group".into() });
+        }
+        need(OP, "scores", scores, groups * per)?;
+        at.check(OP, "rows", rows, groups * per, width)?;
+        need(OP, "out", out, groups * width)?;
+        let u = [groups, per, at.stride, at.col, width, 0];
+        self.rl_dispatch(OP, |k| &k.argmax_rows, u, [0.0; 4], &[scores, rows, out], groups)
+    }
+
+    /// `acc[slot] += scale·Σ term` over `len` terms, and `acc[count] += 1` unless `count` is
+    /// [`NO_SLOT`]: a training loss summed over steps on the device, read when the host needs
+    /// it. `y` is read by [`LossTerm::SquaredError`] only. One workgroup, a fixed order.
+    #[allow(clippy::too_many_arguments)]
+    pub fn loss_sum(
+        &mut self,
+        term: LossTerm,
+        x: &Tensor,
+        y: Option<&Tensor>,
+        acc: &Tensor,
+        len: usize,
+        slot: usize,
+        count: usize,
+        scale: f32,
+    ) -> Result<(), GpuError> {
+        const OP: &str = "loss_sum";
+        let (mode, width) = match term {
+            LossTerm::SquaredError => (0, 0),
+            LossTerm::Value => (1, 0),
+            LossTerm::CvaeKl { latent } => (2, latent.max(1)),
+        };
+        need(OP, "x", x, if mode == 2 { 2 * len } else { len })?;
+        if mode == 0 {
+            need(
+                OP,
+                "y",
+                y.ok_or_else(|| GpuError::Shape { op: OP, msg: "squared error without a target".into() })?,
+                len,
+            )?;
+        }
+        need(OP, "acc", acc, slot.max(if count == NO_SLOT { 0 } else { count }) + 1)?;
+        let bytes = params([len, width, mode, 0, slot, count], [scale, 0.0, 0.0, 0.0], OP)?;
+        let gpu = self.gpu;
+        let yb = y.map_or(&gpu.no_bias, |t| &t.buf);
+        self.dispatch(&gpu.rl.loss_sum, &bytes, &[&x.buf, yb, &acc.buf], (1, 1, 1));
+        Ok(())
+    }
+}

@@ -1,0 +1,229 @@
+// Kernels an offline-RL step needs around its GEMMs: column copies that build a network's input
+// ([s, a], [s, z]), Polyak averaging, the CVAE's reparameterisation and its latent gradient,
+// BCQ's perturbation and its gradient, the soft clipped double-Q target, and loss sums kept on
+// the device. Each ports its CPU loop (`agents::bcq::Bcq::step`, `models::cvae::Cvae::grad`,
+// `nn::mlp::Mlp::soft_update`) with the same formulas and the same order of every sum, so a
+// result differs from the CPU's by rounding only.
+struct Params {
+    // Rows of the operation (or the element count of lerp and loss_sum).
+    rows: u32,
+    // Columns each row moves or holds (copy_cols, perturb: the width; latent, heads_grad: the
+    // latent width; target: actions per state).
+    width: u32,
+    // Source row stride and first column (copy_cols, heads_grad: the gradient's stride and the
+    // latent's first column); loss_sum: the mode.
+    sc: u32,
+    s0: u32,
+    // Destination row stride and first column; loss_sum: the slot and the count slot
+    // (0xffffffff: none).
+    dc: u32,
+    d0: u32,
+    _pad0: u32,
+    _pad1: u32,
+    // lerp: τ, 1 − τ (rounded on the host as the CPU's); perturb: φ; target: λ, 1 − λ, γ;
+    // heads_grad: the KL term's scale; loss_sum: the scale.
+    f0: f32,
+    f1: f32,
+    f2: f32,
+    f3: f32,
+}
+
+@group(0) @binding(0) var<uniform> p: Params;
+@group(0) @binding(1) var<storage, read_write> x: array<f32>;
+@group(0) @binding(2) var<storage, read_write> y: array<f32>;
+@group(0) @binding(3) var<storage, read_write> z: array<f32>;
+@group(0) @binding(4) var<storage, read_write> w: array<f32>;
+@group(0) @binding(5) var<storage, read_write> v: array<f32>;
+
+fn index(wg: vec3<u32>, nwg: vec3<u32>, lid: vec3<u32>) -> u32 {
+    return (wg.y * nwg.x + wg.x) * 256u + lid.x;
+}
+
+// y[r·dc + d0 + j] = x[r·sc + s0 + j] for j < width.
+@compute @workgroup_size(256)
+fn copy_cols(@builtin(workgroup_id) wg: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+             @builtin(local_invocation_id) lid: vec3<u32>) {
+    let i = index(wg, nwg, lid);
+    if (i >= p.rows * p.width) {
+        return;
+    }
+    let r = i / p.width;
+    let j = i % p.width;
+    y[r * p.dc + p.d0 + j] = x[r * p.sc + p.s0 + j];
+}
+
+// Target nets: x ← τ·y + (1 − τ)·x over `rows` values (`Mlp::soft_update`).
+@compute @workgroup_size(256)
+fn lerp(@builtin(workgroup_id) wg: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+        @builtin(local_invocation_id) lid: vec3<u32>) {
+    let i = index(wg, nwg, lid);
+    if (i < p.rows) {
+        x[i] = p.f0 * y[i] + p.f1 * x[i];
+    }
+}
+
+// The CVAE's reparameterisation: x the encoder heads [rows, 2·l] (μ, then raw log σ), y the
+// noise [rows, l]; z[r·dc + d0 + k] = μ + exp(clamp(log σ, −4, 15))·ε.
+@compute @workgroup_size(256)
+fn latent(@builtin(workgroup_id) wg: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+          @builtin(local_invocation_id) lid: vec3<u32>) {
+    let i = index(wg, nwg, lid);
+    let l = p.width;
+    if (i >= p.rows * l) {
+        return;
+    }
+    let r = i / l;
+    let k = i % l;
+    let mu = x[r * 2u * l + k];
+    let ls = clamp(x[r * 2u * l + l + k], -4.0, 15.0);
+    z[r * p.dc + p.d0 + k] = mu + exp(ls) * y[i];
+}
+
+// The encoder heads' gradient: x the heads, y the noise, z the decoder's input gradient
+// [rows, sc] with the latent's columns from s0; w[r·2l + k] = dz + ks·μ and
+// w[r·2l + l + k] = (dz·ε·σ + ks·(σ² − 1)) where log σ was inside its clamp, else 0
+// (`Cvae::grad`; ks = KL weight / (rows·l) in f0).
+@compute @workgroup_size(256)
+fn heads_grad(@builtin(workgroup_id) wg: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+              @builtin(local_invocation_id) lid: vec3<u32>) {
+    let i = index(wg, nwg, lid);
+    let l = p.width;
+    if (i >= p.rows * l) {
+        return;
+    }
+    let r = i / l;
+    let k = i % l;
+    let mu = x[r * 2u * l + k];
+    let raw = x[r * 2u * l + l + k];
+    let sd = exp(clamp(raw, -4.0, 15.0));
+    let dz = z[r * p.sc + p.s0 + k];
+    let ks = p.f0;
+    w[r * 2u * l + k] = dz + ks * mu;
+    var dls = dz * y[i] * sd + ks * (sd * sd - 1.0);
+    if (!(raw >= -4.0 && raw <= 15.0)) {
+        dls = 0.0;
+    }
+    w[r * 2u * l + l + k] = dls;
+}
+
+// BCQ's perturbed action: x the actions [rows, width], y the actor's output;
+// z[r·dc + d0 + j] = clamp(a + φ·o, −1, 1).
+@compute @workgroup_size(256)
+fn perturb(@builtin(workgroup_id) wg: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+           @builtin(local_invocation_id) lid: vec3<u32>) {
+    let i = index(wg, nwg, lid);
+    if (i >= p.rows * p.width) {
+        return;
+    }
+    let r = i / p.width;
+    let j = i % p.width;
+    z[r * p.dc + p.d0 + j] = clamp(x[i] + p.f0 * y[i], -1.0, 1.0);
+}
+
+// Its gradient at the actor's output: x the actions, y the actor's output, z the critic's input
+// gradient [rows, sc] with the action's columns from s0; w = 0 where |a + φ·o| ≥ 1 (the clamp
+// holds), else φ·dQ/da.
+@compute @workgroup_size(256)
+fn perturb_grad(@builtin(workgroup_id) wg: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+                @builtin(local_invocation_id) lid: vec3<u32>) {
+    let i = index(wg, nwg, lid);
+    if (i >= p.rows * p.width) {
+        return;
+    }
+    let r = i / p.width;
+    let j = i % p.width;
+    let raw = x[i] + p.f0 * y[i];
+    if (abs(raw) >= 1.0) {
+        w[i] = 0.0;
+    } else {
+        w[i] = z[r * p.sc + p.s0 + j] * p.f0;
+    }
+}
+
+// BCQ's critic target: x, y the target critics over `width` actions per state (rows·width
+// values), z rewards, w not-done flags; v[i] = r + nd·γ·max_j(λ·min + (1 − λ)·max), the j in
+// order from −∞ as the CPU's loop.
+@compute @workgroup_size(256)
+fn double_q_target(@builtin(workgroup_id) wg: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+                   @builtin(local_invocation_id) lid: vec3<u32>) {
+    let i = index(wg, nwg, lid);
+    if (i >= p.rows) {
+        return;
+    }
+    // The CPU starts from −∞; the first term is the same maximum (and WGSL has no −∞ literal).
+    var best = p.f0 * min(x[i * p.width], y[i * p.width]) + p.f1 * max(x[i * p.width], y[i * p.width]);
+    for (var j = 1u; j < p.width; j++) {
+        let a = x[i * p.width + j];
+        let b = y[i * p.width + j];
+        best = max(best, p.f0 * min(a, b) + p.f1 * max(a, b));
+    }
+    v[i] = z[i] + w[i] * p.f2 * best;
+}
+
+var<workgroup> part: array<f32, 256>;
+
+// A loss summed on the device until the host reads it: z[slot] += scale · Σ term, and
+// z[count] += 1 unless count is none. Terms over `rows` values, by mode (in sc):
+// 0: (x − y)²; 1: x; 2: the CVAE's KL term −½·(1 + 2·ls − μ² − σ²) of heads x [·, 2·l]
+// (l = width; rows counts latent values). One workgroup: each lane sums its stride in order,
+// then a fixed tree, so one device and driver give the same bytes every run.
+@compute @workgroup_size(256)
+fn loss_sum(@builtin(local_invocation_id) lid: vec3<u32>) {
+    var s = 0.0;
+    for (var i = lid.x; i < p.rows; i += 256u) {
+        switch p.sc {
+            case 0u: {
+                let d = x[i] - y[i];
+                s = s + d * d;
+            }
+            case 1u: {
+                s = s + x[i];
+            }
+            default: {
+                let l = p.width;
+                let r = i / l;
+                let k = i % l;
+                let mu = x[r * 2u * l + k];
+                let ls = clamp(x[r * 2u * l + l + k], -4.0, 15.0);
+                let sd = exp(ls);
+                s = s - 0.5 * (1.0 + 2.0 * ls - mu * mu - sd * sd);
+            }
+        }
+    }
+    part[lid.x] = s;
+    workgroupBarrier();
+    for (var h = 128u; h > 0u; h = h >> 1u) {
+        if (lid.x < h) {
+            part[lid.x] = part[lid.x] + part[lid.x + h];
+        }
+        workgroupBarrier();
+    }
+    if (lid.x == 0u) {
+        z[p.dc] = z[p.dc] + part[0] * p.f0;
+        if (p.d0 != 0xffffffffu) {
+            z[p.d0] = z[p.d0] + 1.0;
+        }
+    }
+}
+
+// Acting: x the scores of `width` candidates per group (rows groups), y the candidates' rows
+// [rows·width, sc] with the action block from s0, dc values wide; z[g·dc + j] = the block of the
+// group's highest-scoring candidate, the first one on ties (the CPU's `max_by` order).
+@compute @workgroup_size(256)
+fn argmax_rows(@builtin(workgroup_id) wg: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+               @builtin(local_invocation_id) lid: vec3<u32>) {
+    let g = index(wg, nwg, lid);
+    if (g >= p.rows) {
+        return;
+    }
+    var best = 0u;
+    for (var j = 1u; j < p.width; j++) {
+        if (x[g * p.width + j] > x[g * p.width + best]) {
+            best = j;
+        }
+    }
+    let row = g * p.width + best;
+    for (var j = 0u; j < p.dc; j++) {
+        z[g * p.dc + j] = y[row * p.sc + p.s0 + j];
+    }
+}
