@@ -332,6 +332,23 @@ fn methods_plan_their_own_stages() {
         Some(2200),
         "the mix: 200 target + 2000 source"
     );
+    // On the GPU (lavapipe where there is none): the CVAE rollout policy and BCQ train there,
+    // the dynamics model stays as it is; both stages' keys and manifests name the adapter.
+    if cfg!(feature = "gpu") && !std::env::var("CARI_NO_GPU_TEST").is_ok_and(|v| v == "1") {
+        let mut g = a.clone();
+        g.extend(
+            ["--device", "gpu", "--set", "budget.train_steps=20", "--set", "budget.eval_every=10"].map(String::from),
+        );
+        let out = run(&g);
+        assert!(out.contains("fit-rollout-policy-reverse: rerunning because config `device` added"), "{out}");
+        assert!(out.contains("ran 4 of 11 stages"), "rollout policy, imagine, merge, train: {out}");
+        let (policy, train) = (manifest("fit-rollout-policy-reverse"), manifest("cari/train"));
+        let device = policy["metrics"]["device"].as_str().unwrap_or_default().to_string();
+        assert!(device.contains(" via ") && policy["config"]["device"] == device.as_str(), "{policy}");
+        assert_eq!(train["config"]["device"], device.as_str(), "{train}");
+        assert!(policy["metrics"]["final_recon"].as_f64().is_some_and(|r| r.is_finite() && r > 0.0), "{policy}");
+        assert!(train["metrics"]["final_normalized_score"].as_f64().is_some_and(f64::is_finite), "{train}");
+    }
     let mut h = a.clone();
     h[2] = "hopper-medium".into();
     let out = run(&h);

@@ -5,17 +5,14 @@
 //! rounding, which the tests bound), uploads them, and replays the step recorded the first time.
 //! Losses are summed on the device and read at [`Bcq::sync`], with every network and Adam moment,
 //! into the host copy that acts and checkpoints.
-//!
-//! The CVAE's two encoder heads (μ and log σ, each `hidden → latent`) are one `hidden → 2·latent`
-//! layer here, their columns side by side: the same products, one GEMM.
+//! The generative model is [`GpuCvae`], the rollout-policy fit's device CVAE.
 
 use super::Bcq;
 use crate::agents::Batch;
 use crate::error::{Error, Result};
-use crate::models::cvae::Cvae;
+use crate::models::cvae::gpu::{GpuCvae, LossSlots};
 use crate::nn::Adam;
-use crate::nn::dense::{Activation, Dense};
-use crate::nn::gpu::{Acts, Cols, Gpu, GpuError, GpuNet, LossTerm, Moments, NO_SLOT, Plan, Tensor};
+use crate::nn::gpu::{Acts, Cols, Gpu, GpuError, GpuNet, LossTerm, NO_SLOT, Plan, Tensor};
 use crate::rng::Rng;
 
 fn gpu_err(e: GpuError) -> Error {
@@ -61,12 +58,9 @@ struct Nets {
     q2: GpuNet,
     q1_t: GpuNet,
     q2_t: GpuNet,
-    /// The CVAE: enc1, enc2, heads (μ | log σ); dec1, dec2, dec3.
-    enc: GpuNet,
-    dec: GpuNet,
+    vae: GpuCvae,
     io: Io,
     // Activations at batch rows (b) and at target rows (b·k).
-    enc_b: Acts,
     dec_b: Acts,
     dec_bk: Acts,
     actor_b: Acts,
@@ -76,15 +70,12 @@ struct Nets {
     q2_bk: Acts,
     // Inputs built on the device and gradients between nets.
     x_sa: Tensor,
-    xd: Tensor,
     xd2: Tensor,
     x2: Tensor,
     xd_a: Tensor,
     xa: Tensor,
     xq: Tensor,
     y: Tensor,
-    drecon: Tensor,
-    dheads: Tensor,
     dq: Tensor,
     dq_actor: Tensor,
     dout: Tensor,
@@ -105,78 +96,6 @@ struct Eval {
     /// The chosen action per state, `[cap, act]`.
     best: Tensor,
     plan: Plan,
-}
-
-/// `[h, l]` + `[h, l]` → `[h, 2l]`, row by row (the heads' weights, or their moments).
-fn fuse(a: &[f32], b: &[f32], l: usize) -> Vec<f32> {
-    a.chunks(l).zip(b.chunks(l)).flat_map(|(x, y)| x.iter().chain(y).copied()).collect()
-}
-
-/// The inverse of [`fuse`].
-fn split(f: &[f32], l: usize) -> (Vec<f32>, Vec<f32>) {
-    let (mut a, mut b) = (Vec::with_capacity(f.len() / 2), Vec::with_capacity(f.len() / 2));
-    for row in f.chunks(2 * l) {
-        a.extend_from_slice(&row[..l]);
-        b.extend_from_slice(&row[l..]);
-    }
-    (a, b)
-}
-
-// Cvae layer order (models::cvae): enc1, enc2, mean, log_std, dec1, dec2, dec3.
-const MU: usize = 2;
-const LS: usize = 3;
-
-/// The encoder as three layers (heads fused) and the decoder, with their Adam moments.
-fn cvae_parts(vae: &Cvae, adam: &Adam) -> ([Vec<Dense>; 2], [Moments; 2]) {
-    let l = vae.latent;
-    let (mu, ls) = (&vae.layers[MU], &vae.layers[LS]);
-    let heads = Dense {
-        inp: mu.inp,
-        out: 2 * l,
-        w: fuse(&mu.w, &ls.w, l),
-        b: mu.b.iter().chain(&ls.b).copied().collect(),
-        act: Activation::Linear,
-    };
-    let enc = vec![vae.layers[0].clone(), vae.layers[1].clone(), heads];
-    let dec = vae.layers[4..].to_vec();
-    let (m, v, t) = adam.state();
-    let fused = |x: &[Vec<f32>]| {
-        let mut e = x[..4].to_vec();
-        e.push(fuse(&x[2 * MU], &x[2 * LS], l));
-        e.push(x[2 * MU + 1].iter().chain(&x[2 * LS + 1]).copied().collect());
-        (e, x[8..].to_vec())
-    };
-    let ((em, dm), (ev, dv)) = (fused(m), fused(v));
-    ([enc, dec], [Moments { m: em, v: ev, t }, Moments { m: dm, v: dv, t }])
-}
-
-/// Puts [`cvae_parts`]' device copies back into `vae` and `adam`.
-fn read_cvae(
-    gpu: &Gpu,
-    enc: &GpuNet,
-    dec: &GpuNet,
-    vae: &mut Cvae,
-    adam: &mut Adam,
-) -> std::result::Result<(), GpuError> {
-    let l = vae.latent;
-    let mut e = vec![vae.layers[0].clone(), vae.layers[1].clone(), Dense { out: 2 * l, ..vae.layers[MU].clone() }];
-    enc.read_weights(gpu, &mut e)?;
-    dec.read_weights(gpu, &mut vae.layers[4..])?;
-    let (hw, hb) = (split(&e[2].w, l), (e[2].b[..l].to_vec(), e[2].b[l..].to_vec()));
-    vae.layers[0] = e[0].clone();
-    vae.layers[1] = e[1].clone();
-    (vae.layers[MU].w, vae.layers[LS].w) = hw;
-    (vae.layers[MU].b, vae.layers[LS].b) = hb;
-    let Moments { m: em, v: ev, t } = enc.read_moments(gpu)?;
-    let Moments { m: dm, v: dv, .. } = dec.read_moments(gpu)?;
-    let unfuse = |e: Vec<Vec<f32>>, d: Vec<Vec<f32>>| {
-        let mut out = e[..4].to_vec();
-        let (wm, wl) = split(&e[4], l);
-        out.extend([wm, e[5][..l].to_vec(), wl, e[5][l..].to_vec()]);
-        out.extend(d);
-        out
-    };
-    adam.set_state(unfuse(em, dm), unfuse(ev, dv), t).map_err(|msg| GpuError::Shape { op: "bcq read_cvae", msg })
 }
 
 impl OnDevice {
@@ -230,16 +149,12 @@ impl OnDevice {
         let (b, k) = (bcq.cfg.batch, bcq.cfg.target_samples);
         let (obs, act, l) = (bcq.obs_dim, bcq.act_dim, bcq.vae.latent);
         let trainable = |net: &crate::nn::mlp::Mlp, adam: &Adam| GpuNet::from_mlp(g, net, adam);
-        let ([enc_l, dec_l], [enc_m, dec_m]) = cvae_parts(&bcq.vae, &bcq.opt_vae);
-        let lr = bcq.opt_vae.lr;
-        let enc = GpuNet::trainable(g, &enc_l, &enc_m, lr)?;
-        let dec = GpuNet::trainable(g, &dec_l, &dec_m, lr)?;
+        let vae = GpuCvae::new(g, &bcq.vae, &bcq.opt_vae, b)?;
         let actor = trainable(&bcq.actor, &bcq.opt_actor)?;
         let q1 = trainable(&bcq.q1, &bcq.opt_q1)?;
         Ok(Nets {
-            enc_b: enc.acts(g, b)?,
-            dec_b: dec.acts(g, b)?,
-            dec_bk: dec.acts(g, b * k)?,
+            dec_b: vae.decoder().acts(g, b)?,
+            dec_bk: vae.decoder().acts(g, b * k)?,
             actor_b: actor.acts(g, b)?,
             actor_bk: actor.acts(g, b * k)?,
             q_b: q1.acts(g, b)?,
@@ -251,8 +166,7 @@ impl OnDevice {
             q2_t: GpuNet::frozen(g, &bcq.q2_t.layers)?,
             actor,
             q1,
-            enc,
-            dec,
+            vae,
             io: Io {
                 s: g.zeros(b * obs)?,
                 a: g.zeros(b * act)?,
@@ -264,15 +178,12 @@ impl OnDevice {
                 za: g.zeros(b * l)?,
             },
             x_sa: g.zeros(b * (obs + act))?,
-            xd: g.zeros(b * (obs + l))?,
             xd2: g.zeros(b * k * (obs + l))?,
             x2: g.zeros(b * k * (obs + act))?,
             xd_a: g.zeros(b * (obs + l))?,
             xa: g.zeros(b * (obs + act))?,
             xq: g.zeros(b * (obs + act))?,
             y: g.zeros(b)?,
-            drecon: g.zeros(b * act)?,
-            dheads: g.zeros(b * 2 * l)?,
             dq: g.zeros(b)?,
             dq_actor: g.zeros(b)?,
             dout: g.zeros(b * act)?,
@@ -319,7 +230,8 @@ impl OnDevice {
             g.write(t, v).map_err(gpu_err)?;
         }
         let mut rec = g.record();
-        for net in [&mut n.enc, &mut n.dec, &mut n.q1, &mut n.q2, &mut n.actor] {
+        n.vae.record_adam_consts(&mut rec).map_err(gpu_err)?;
+        for net in [&mut n.q1, &mut n.q2, &mut n.actor] {
             net.record_adam_consts(&mut rec).map_err(gpu_err)?;
         }
         match &n.plan {
@@ -350,7 +262,7 @@ impl OnDevice {
             n.actor_t.read_weights(g, &mut bcq.actor_t.layers)?;
             n.q1_t.read_weights(g, &mut bcq.q1_t.layers)?;
             n.q2_t.read_weights(g, &mut bcq.q2_t.layers)?;
-            read_cvae(g, &n.enc, &n.dec, &mut bcq.vae, &mut bcq.opt_vae)
+            n.vae.read(g, &mut bcq.vae, &mut bcq.opt_vae)
         })()
         .map_err(gpu_err)?;
         let acc = g.download(&self.acc).map_err(gpu_err)?;
@@ -378,14 +290,14 @@ fn record_select(g: &Gpu, n: &Nets, bcq: &Bcq, cap: usize) -> std::result::Resul
         xd: g.zeros(rows * sl)?,
         x: g.zeros(rows * sa)?,
         xq: g.zeros(rows * sa)?,
-        dec: n.dec.acts(g, rows)?,
+        dec: n.vae.decoder().acts(g, rows)?,
         actor: n.actor.acts(g, rows)?,
         q: n.q1.acts(g, rows)?,
         best: g.zeros(cap * act)?,
         plan: Plan::default(),
     };
     let mut rec = g.record();
-    n.dec.record_forward(&mut rec, &e.dec, &e.xd)?;
+    n.vae.decoder().record_forward(&mut rec, &e.dec, &e.xd)?;
     let a = e.dec.output();
     for dst in [&e.x, &e.xq] {
         rec.copy_cols(&e.xd, Cols::at(sl, 0), dst, Cols::at(sa, 0), rows, obs)?;
@@ -410,7 +322,7 @@ fn record_step(
     let c = &bcq.cfg;
     let (b, k) = (c.batch, c.target_samples);
     let (obs, act, l) = (bcq.obs_dim, bcq.act_dim, bcq.vae.latent);
-    let (sa, sl) = (obs + act, obs + l);
+    let sa = obs + act;
     let io = &n.io;
     // [s | block] of `rows` rows in `dst` (`width` = the block's width).
     let build = |rec: &mut crate::nn::gpu::Recorder,
@@ -423,27 +335,15 @@ fn record_step(
         rec.copy_cols(s, Cols::whole(obs), dst, Cols::at(obs + width, 0), rows, obs)?;
         rec.copy_cols(block, Cols::whole(width), dst, Cols::at(obs + width, obs), rows, width)
     };
-    // 1. The VAE: recon MSE + w·KL (element means), as `Cvae::grad`.
-    let kl_w = bcq.vae.cfg.kl_weight;
+    // 1. The VAE (`Cvae::step`): its loss recon + w·KL into the VAE slot.
     build(rec, &io.s, &io.a, &n.x_sa, b, act)?;
-    n.enc.record_forward(rec, &n.enc_b, &n.x_sa)?;
-    let heads = n.enc_b.output();
-    rec.copy_cols(&io.s, Cols::whole(obs), &n.xd, Cols::at(sl, 0), b, obs)?;
-    rec.latent(heads, &io.eps, &n.xd, Cols::at(sl, obs), b, l)?;
-    n.dec.record_forward(rec, &n.dec_b, &n.xd)?;
-    let ahat = n.dec_b.output();
-    let rs = 1.0 / (b * act) as f32;
-    rec.loss_sum(LossTerm::SquaredError, ahat, Some(&io.a), acc, b * act, 2, NO_SLOT, rs)?;
-    rec.loss_sum(LossTerm::CvaeKl { latent: l }, heads, None, acc, b * l, 2, NO_SLOT, kl_w / (b * l) as f32)?;
-    rec.mse_grad(ahat, &io.a, &n.drecon, b * act)?;
-    n.dec.record_backward(rec, &n.dec_b, &n.xd, &n.drecon, true, true)?;
-    rec.heads_grad(heads, &io.eps, n.dec_b.input_grad(), Cols::at(sl, obs), &n.dheads, b, l, kl_w / (b * l) as f32)?;
-    n.enc.record_backward(rec, &n.enc_b, &n.x_sa, &n.dheads, true, false)?;
-    n.enc.record_adam_ops(rec)?;
-    n.dec.record_adam_ops(rec)?;
+    let kl_scale = bcq.vae.cfg.kl_weight / (b * l) as f32;
+    let slots = LossSlots { recon: 2, kl: 2, kl_scale, count: NO_SLOT };
+    n.vae.record_step(rec, &n.x_sa, &io.s, &io.a, &io.eps, acc, slots)?;
+    let dec = n.vae.decoder();
     // 2. The critics' target over k decoded, perturbed actions per next state.
     build(rec, &io.s2r, &io.z2, &n.xd2, b * k, l)?;
-    n.dec.record_forward(rec, &n.dec_bk, &n.xd2)?;
+    dec.record_forward(rec, &n.dec_bk, &n.xd2)?;
     let a2 = n.dec_bk.output();
     build(rec, &io.s2r, a2, &n.x2, b * k, act)?;
     n.actor_t.record_forward(rec, &n.actor_bk, &n.x2)?;
@@ -465,7 +365,7 @@ fn record_step(
     }
     // 3. The actor: maximise Q1(s, clamp(a_vae + φ·ξ(s, a_vae))).
     build(rec, &io.s, &io.za, &n.xd_a, b, l)?;
-    n.dec.record_forward(rec, &n.dec_b, &n.xd_a)?;
+    dec.record_forward(rec, &n.dec_b, &n.xd_a)?;
     let av = n.dec_b.output();
     build(rec, &io.s, av, &n.xa, b, act)?;
     n.actor.record_forward(rec, &n.actor_b, &n.xa)?;

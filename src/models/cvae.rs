@@ -17,6 +17,17 @@ use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::path::Path;
 
+#[cfg(feature = "gpu")]
+#[path = "cvae_gpu.rs"]
+pub mod gpu;
+
+/// A device a fit may run on: a GPU with the backend, nothing without it.
+#[cfg(feature = "gpu")]
+pub type FitDevice = crate::nn::gpu::Gpu;
+/// A device a fit may run on: a GPU with the backend, nothing without it.
+#[cfg(not(feature = "gpu"))]
+pub type FitDevice = std::convert::Infallible;
+
 /// Checkpoint format version.
 pub const FORMAT_VERSION: u32 = 1;
 /// Gradient shards per batch (fixed: part of the arithmetic, not of the scheduling).
@@ -282,6 +293,24 @@ impl Cvae {
         seed: u64,
         log_every: usize,
         ckpt: Option<&super::Checkpointing>,
+        on_log: impl FnMut(usize, CvaeLoss),
+    ) -> Result<CvaeFit> {
+        self.train_on(None, states, actions, seed, log_every, ckpt, on_log)
+    }
+
+    /// [`Cvae::train`] on `device` when given: the same batches and noise, drawn on the host in
+    /// the same order, each step one submission ([`gpu::GpuCvae`]); the losses are summed on
+    /// the device and read at each log point, and a checkpoint waits for the next log point (so
+    /// a resumed fit sums its losses as an uninterrupted one: the same bytes on one device).
+    #[allow(clippy::too_many_arguments)]
+    pub fn train_on(
+        &mut self,
+        device: Option<FitDevice>,
+        states: &[f32],
+        actions: &[f32],
+        seed: u64,
+        log_every: usize,
+        ckpt: Option<&super::Checkpointing>,
         mut on_log: impl FnMut(usize, CvaeLoss),
     ) -> Result<CvaeFit> {
         let n = actions.len() / self.act_dim;
@@ -307,6 +336,17 @@ impl Cvae {
             .iter()
             .map(|(s, r, kl)| (*s, CvaeLoss { recon: f64::from_bits(*r), kl: f64::from_bits(*kl) }))
             .collect();
+        #[cfg(feature = "gpu")]
+        let gpu_err = |e: crate::nn::gpu::GpuError| Error::Invalid(format!("cvae on the GPU: {e}"));
+        #[cfg(feature = "gpu")]
+        let mut dev = match device {
+            Some(g) => Some(gpu::Trainer::new(g, self, &adam).map_err(gpu_err)?),
+            None => None,
+        };
+        #[cfg(not(feature = "gpu"))]
+        if let Some(d) = device {
+            match d {}
+        }
         let mut saved_at = std::time::Instant::now();
         let pb = crate::progress::bar(self.cfg.steps as u64, "rollout-policy");
         pb.set_position(st.step as u64);
@@ -319,14 +359,29 @@ impl Cvae {
                 a.extend_from_slice(&actions[i * act_dim..(i + 1) * act_dim]);
             }
             let eps: Vec<f32> = (0..bs * l).map(|_| rng.normal() as f32).collect();
-            let lo = self.step(&mut adam, &s, &a, &eps);
-            if !(lo.recon.is_finite() && lo.kl.is_finite()) {
-                return Err(Error::Diverged(format!("cvae: loss recon {} kl {} at step {step}", lo.recon, lo.kl)));
+            let at_log = k + 1 == log_every || step + 1 == self.cfg.steps;
+            #[cfg(feature = "gpu")]
+            let on_device = dev.is_some();
+            #[cfg(not(feature = "gpu"))]
+            let on_device = false;
+            #[cfg(feature = "gpu")]
+            if let Some(d) = &mut dev {
+                d.step(&s, &a, &eps).map_err(gpu_err)?;
+                if at_log {
+                    let lo = d.take_loss().map_err(gpu_err)?;
+                    (acc.recon, acc.kl) = (acc.recon + lo.recon, acc.kl + lo.kl);
+                }
             }
-            acc.recon += lo.recon;
-            acc.kl += lo.kl;
+            if !on_device {
+                let lo = self.step(&mut adam, &s, &a, &eps);
+                acc.recon += lo.recon;
+                acc.kl += lo.kl;
+            }
+            if !(acc.recon.is_finite() && acc.kl.is_finite()) {
+                return Err(Error::Diverged(format!("cvae: loss recon {} kl {} at step {step}", acc.recon, acc.kl)));
+            }
             k += 1;
-            if k == log_every || step + 1 == self.cfg.steps {
+            if at_log {
                 let mean = CvaeLoss { recon: acc.recon / k as f64, kl: acc.kl / k as f64 };
                 on_log(step + 1, mean);
                 log.push((step + 1, mean));
@@ -334,8 +389,13 @@ impl Cvae {
                 k = 0;
             }
             pb.inc(1);
-            if let Some(c) = ckpt.filter(|c| step + 1 < self.cfg.steps && saved_at.elapsed().as_secs_f64() >= c.every_s)
-            {
+            if let Some(c) = ckpt.filter(|c| {
+                step + 1 < self.cfg.steps && saved_at.elapsed().as_secs_f64() >= c.every_s && (!on_device || at_log)
+            }) {
+                #[cfg(feature = "gpu")]
+                if let Some(d) = &dev {
+                    d.read(self, &mut adam).map_err(gpu_err)?;
+                }
                 let st = TrainState {
                     step: step + 1,
                     rng: rng.state(),
@@ -348,6 +408,10 @@ impl Cvae {
             }
         }
         pb.finish_and_clear();
+        #[cfg(feature = "gpu")]
+        if let Some(d) = &dev {
+            d.read(self, &mut adam).map_err(gpu_err)?;
+        }
         let last = log.last().map_or_else(CvaeLoss::default, |l| l.1);
         Ok(CvaeFit { log, last, resumed_at })
     }

@@ -669,10 +669,10 @@ pub struct PipelineConfig {
     /// Hyperparameters of TD3+BC and IQL.
     #[serde(default)]
     pub learner: LearnerParams,
-    /// Where the train stage's learner runs (`--device`): `cpu`, or `gpu` (issue 26: `bc` so
-    /// far, BMIL's learner; others are refused when the config is read). The adapter becomes
-    /// part of the train stage's key, so CPU and GPU results never stand in for each other;
-    /// fits and imagination stay on the CPU.
+    /// Where the train stage's learner and the CVAE rollout-policy fits run (`--device`):
+    /// `cpu`, or `gpu` (issue 26: learners `bcq` and `bc`; others are refused when the config is
+    /// read). The adapter becomes part of those stages' keys, so CPU and GPU results never
+    /// stand in for each other; the dynamics-model fits and imagination stay on the CPU.
     #[serde(default, skip_serializing_if = "crate::nn::Device::is_cpu")]
     pub device: crate::nn::Device,
     /// The robustness stage over unseen dynamics, when `robustness.grid` is set.

@@ -191,7 +191,8 @@ pub fn plan(cfg: &PipelineConfig) -> Result<Vec<Planned>> {
             let own = cfg.rollout_policy.as_ref().is_some_and(|r| r.own_budget());
             let name = format!("{}{tag}", rollout_policy_stage_name(direction, &cvae, own));
             policies.push(root.join(&name).join(super::stages::POLICY_FILE));
-            let task = Task::FitRolloutPolicy(Fit::new(RolloutPolicySpec { direction, cvae }));
+            let device = super::stages::gpu_identity(cfg.device)?;
+            let task = Task::FitRolloutPolicy(Fit::new(RolloutPolicySpec { direction, cvae, device }));
             out.push(Planned::new(name.clone(), root.join(&name), on_mix(), seed, task));
         }
     }

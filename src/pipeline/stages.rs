@@ -175,8 +175,7 @@ pub const POLICY_FILE: &str = "policy.safetensors";
 /// for forward ones; writes `policy.safetensors` and `training-log.csv`.
 pub fn fit_rollout_policy(
     data: &Path,
-    direction: crate::models::fit::Direction,
-    cfg: &crate::models::cvae::CvaeConfig,
+    spec: &super::task::RolloutPolicySpec,
     seed: u64,
     dir: &Path,
     resume: Option<&Path>,
@@ -184,6 +183,11 @@ pub fn fit_rollout_policy(
 ) -> Result<Value> {
     use crate::models::cvae::Cvae;
     use crate::models::fit::Direction;
+    let (direction, cfg) = (spec.direction, &spec.cvae);
+    let device = match &spec.device {
+        Some(planned) => Some(open_planned_gpu(planned, &format!("fit-rollout-policy {}", direction.as_str()))?),
+        None => None,
+    };
     let t = parquet::read_table(data)?;
     let states = match direction {
         Direction::Reverse => &t.next_observations,
@@ -193,7 +197,7 @@ pub fn fit_rollout_policy(
     let every = (cfg.steps / 20).max(1);
     let state = resume.map(|d| d.join(RESUME_FILE));
     let ckpt = state.as_deref().map(|file| crate::models::Checkpointing { file, every_s: checkpoint_s });
-    let fit = c.train(states, &t.actions, seed, every, ckpt.as_ref(), |step, l| {
+    let fit = c.train_on(device, states, &t.actions, seed, every, ckpt.as_ref(), |step, l| {
         tracing::info!("fit-rollout-policy {}: step {step} recon {:.5} kl {:.5}", direction.as_str(), l.recon, l.kl);
     })?;
     // Written from the whole log at the end, so a resumed fit's file has every entry.
@@ -206,11 +210,15 @@ pub fn fit_rollout_policy(
     let mut extra = BTreeMap::new();
     extra.insert("direction".into(), direction.as_str().into());
     c.save(&dir.join(POLICY_FILE), &extra)?;
-    Ok(json!({
+    let mut m = json!({
         "direction": direction, "steps": cfg.steps, "rows": t.len(),
         "first_recon": fit.log.first().map(|l| l.1.recon), "final_recon": fit.last.recon, "final_kl": fit.last.kl,
         "log": fit.log.iter().map(|(s, l)| json!({"step": s, "recon": l.recon, "kl": l.kl})).collect::<Vec<_>>(),
-    }))
+    });
+    if let Some(d) = &spec.device {
+        m["device"] = json!(d);
+    }
+    Ok(m)
 }
 
 /// Rows per imagined shard.

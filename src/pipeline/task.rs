@@ -128,6 +128,8 @@ pub struct RolloutPolicySpec {
     pub direction: Direction,
     /// The CVAE and its budget.
     pub cvae: crate::models::cvae::CvaeConfig,
+    /// The GPU adapter it fits on, `None` on the CPU (and then not in the key).
+    pub device: Option<String>,
 }
 
 /// DARA's classifiers and corrected rewards.
@@ -292,7 +294,13 @@ impl Task {
                 v
             }
             Task::FitModel(f) => to_json(&f.config),
-            Task::FitRolloutPolicy(f) => json!({ "direction": f.config.direction, "cvae": f.config.cvae }),
+            Task::FitRolloutPolicy(f) => {
+                let mut v = json!({ "direction": f.config.direction, "cvae": f.config.cvae });
+                if let Some(d) = &f.config.device {
+                    v["device"] = json!(d);
+                }
+                v
+            }
             Task::FitBmil(f) => json!({ "model": f.config }),
             Task::DaraReward(d) => json!({ "dara": d.dara, "steps": d.steps }),
             Task::CheckModel(c) => json!({
@@ -459,15 +467,9 @@ impl Planned {
             Task::FitModel(f) => {
                 super::stages::fit_model(self.input("data")?, &f.config, seed, tmp, resume, f.checkpoint_s)
             }
-            Task::FitRolloutPolicy(f) => super::stages::fit_rollout_policy(
-                self.input("data")?,
-                f.config.direction,
-                &f.config.cvae,
-                seed,
-                tmp,
-                resume,
-                f.checkpoint_s,
-            ),
+            Task::FitRolloutPolicy(f) => {
+                super::stages::fit_rollout_policy(self.input("data")?, &f.config, seed, tmp, resume, f.checkpoint_s)
+            }
             Task::FitBmil(f) => {
                 super::stages::fit_bmil(self.input("data")?, &f.config, seed, tmp, resume, f.checkpoint_s)
             }

@@ -624,3 +624,52 @@ fn bcq_acts_on_the_device_as_on_the_cpu() {
         assert_eq!(r1.iter().map(|r| r.state()).collect::<Vec<_>>(), r2.iter().map(|r| r.state()).collect::<Vec<_>>());
     }
 }
+
+/// The rollout-policy fit on the device (`Cvae::train_on`: the CPU loop's batches and noise,
+/// each step one submission, the losses summed there and read at each log point) follows the
+/// CPU fit: every logged loss to a small part of itself and every weight to a small part of how
+/// far it moved; and a fit resumed from its checkpoint ends with the uninterrupted one's bytes.
+#[test]
+fn the_cvae_fits_on_the_device_as_on_the_cpu() {
+    use cari::models::Checkpointing;
+    use cari::models::cvae::{Cvae, CvaeConfig};
+    let Some(_) = gpu() else { return };
+    let (obs, act, n) = (6, 3, 500);
+    let mut rng = Rng::new(23);
+    let (s, a) = (random(n * obs, &mut rng), random(n * act, &mut rng));
+    let cfg = CvaeConfig { hidden: 32, batch: 40, steps: 40, ..Default::default() };
+    let fresh = || Cvae::new(cfg.clone(), obs, act, 8);
+    let (mut cpu, mut dev) = (fresh(), fresh());
+    let c = cpu.train(&s, &a, 3, 10, None, |_, _| {}).unwrap();
+    let d = dev.train_on(Some(Gpu::open().unwrap()), &s, &a, 3, 10, None, |_, _| {}).unwrap();
+    assert_eq!(c.log.len(), 4);
+    for ((cs, cl), (ds, dl)) in c.log.iter().zip(&d.log) {
+        assert_eq!(cs, ds);
+        for (what, x, y) in [("recon", cl.recon, dl.recon), ("kl", cl.kl, dl.kl)] {
+            assert!((x - y).abs() <= 1e-4 * x.abs().max(1e-3), "step {cs} {what}: CPU {x}, device {y}");
+        }
+    }
+    let start = fresh();
+    for (k, ((c, g), s0)) in cpu.layers.iter().zip(&dev.layers).zip(&start.layers).enumerate() {
+        let moved: f32 = c.w.iter().zip(&s0.w).map(|(x, y)| (x - y).abs()).sum::<f32>() / c.w.len() as f32;
+        let off: f32 = c.w.iter().zip(&g.w).map(|(x, y)| (x - y).abs()).sum::<f32>() / c.w.len() as f32;
+        assert!(off <= 1e-4 * moved, "layer {k}: mean |device - CPU| {off}, mean move {moved}");
+    }
+    // Stopped after 30 steps (its last checkpoint: the log point at 20), then resumed to 40.
+    let dir = std::env::temp_dir().join(format!("cari-cvae-gpu-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let file = dir.join("state.safetensors");
+    let ckpt = Checkpointing { file: &file, every_s: 0.0 };
+    let mut part = Cvae::new(CvaeConfig { steps: 30, ..cfg.clone() }, obs, act, 8);
+    part.train_on(Some(Gpu::open().unwrap()), &s, &a, 3, 10, Some(&ckpt), |_, _| {}).unwrap();
+    let mut resumed = fresh();
+    let r = resumed.train_on(Some(Gpu::open().unwrap()), &s, &a, 3, 10, Some(&ckpt), |_, _| {}).unwrap();
+    assert_eq!(r.resumed_at, Some(20), "resumed from the log point at 20");
+    let bits = |v: &Cvae| v.layers.iter().flat_map(|l| l.w.iter().chain(&l.b).map(|x| x.to_bits())).collect::<Vec<_>>();
+    assert_eq!(bits(&resumed), bits(&dev), "resumed vs uninterrupted");
+    let logs = |f: &cari::models::cvae::CvaeFit| {
+        f.log.iter().map(|(s, l)| (*s, l.recon.to_bits(), l.kl.to_bits())).collect::<Vec<_>>()
+    };
+    assert_eq!(logs(&r), logs(&d), "the same log");
+    std::fs::remove_dir_all(&dir).ok();
+}

@@ -253,6 +253,10 @@ pub struct FitPolicyArgs {
     /// resumes from the last save and ends with the same policy.
     #[arg(value_parser = seconds, allow_hyphen_values = true, long, default_value_t = cari::pipeline::stages::FIT_CHECKPOINT_S)]
     pub checkpoint_every_s: f64,
+    /// Fit on the GPU (`cari devices` lists adapters, `CARI_GPU_ADAPTER` picks one by name):
+    /// the adapter is part of the stage's key, as a cell with `device = "gpu"` has it.
+    #[arg(long, value_enum, default_value_t = cari::nn::Device::Cpu)]
+    pub device: cari::nn::Device,
 }
 
 #[derive(Args, Debug)]
@@ -373,8 +377,8 @@ pub struct TrainArgs {
     /// the default, so the same values give a cell's train key.
     #[arg(long, value_name = "TOML")]
     pub learner_config: Option<PathBuf>,
-    /// Train on the GPU (`bc` so far; `cari devices` lists adapters, `CARI_GPU_ADAPTER` picks
-    /// one by name). The adapter is part of the stage's key.
+    /// Train on the GPU (`bcq` and `bc` so far; `cari devices` lists adapters,
+    /// `CARI_GPU_ADAPTER` picks one by name). The adapter is part of the stage's key.
     #[arg(long, value_enum, default_value_t = cari::nn::Device::Cpu)]
     pub device: cari::nn::Device,
     #[command(flatten)]
@@ -857,8 +861,9 @@ pub struct CellArgs {
     /// `<method>+<preset>/`.
     #[arg(long, default_value = DEFAULT_FIDELITY)]
     pub fidelity: String,
-    /// Where the train stage's learner runs: `gpu` trains `bc` (BMIL's learner) on the GPU so
-    /// far; other learners refuse it. Same as `--set device="gpu"`.
+    /// Where the cell's learner and CVAE rollout policies train: `gpu` runs them on the GPU
+    /// (learners `bcq` and `bc` so far; the others refuse it; the dynamics models stay on the
+    /// CPU). Same as `--set device="gpu"`.
     #[arg(long, value_enum)]
     pub device: Option<cari::nn::Device>,
 }

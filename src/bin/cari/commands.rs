@@ -458,7 +458,8 @@ fn fit_rollout_policy(a: FitPolicyArgs) -> Result<()> {
     let cvae =
         cari::models::cvae::CvaeConfig { steps: a.steps, batch: a.batch, hidden: a.hidden, ..Default::default() };
     let name = graph::rollout_policy_stage_name(a.direction, &cvae, a.own_budget);
-    let spec = RolloutPolicySpec { direction: a.direction, cvae };
+    let device = cari::pipeline::stages::gpu_identity(a.device)?;
+    let spec = RolloutPolicySpec { direction: a.direction, cvae, device };
     let task = Task::FitRolloutPolicy(Fit { config: spec, checkpoint_s: a.checkpoint_every_s });
     let outcome = a.stage.planned(&name, vec![("data".into(), a.data.clone())], task).run(a.stage.force)?;
     print_outcome(&a.stage.out, outcome, |m| {
