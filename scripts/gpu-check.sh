@@ -47,4 +47,15 @@ for rep in 1 2 3; do
   fi
 done
 "$W/bin/cari" bench-nn bcq --steps $(( 50 / DIV + 1 )) 2>&1 | tail -n1 | tee -a "$O/bench.jsonl"
+# A smoke ROMI cell end to end with every fit on the device, then on the CPU (run from the repo
+# root, where pipelines/ is); each stage's wall time is in its manifest, gathered in stages.jsonl.
+for dev in gpu cpu; do
+  "$W/bin/cari" pipeline --env hopper-medium --method romi --profile smoke --device "$dev" \
+    --set "runs_dir=\"$W/runs-$dev\"" > "$O/smoke-$dev.txt" 2>&1
+  echo "smoke on $dev: exit $?" | tee -a "$O/gpu.txt"
+  find "$W/runs-$dev" -name manifest.json -exec python3 -c 'import json, sys
+for f in sys.argv[2:]:
+    m = json.load(open(f)); print(json.dumps({"device": sys.argv[1], "stage": m.get("stage"), "wall_s": m.get("wall_s")}))' "$dev" {} + \
+    >> "$O/stages.jsonl" 2>/dev/null
+done
 rm -rf "$W"

@@ -222,7 +222,7 @@ mod gpu {
             let (mut net, x, y) = mlp_workload(&g)?;
             let mut step = || -> Result<()> {
                 let mut rec = g.record();
-                net.record_mse_step(&mut rec, &x, &y).map_err(err)?;
+                net.record_mse_step(&mut rec, &x, &y, None).map_err(err)?;
                 rec.submit();
                 Ok(())
             };
@@ -275,7 +275,7 @@ mod gpu {
         for k in 0..steps + 5 {
             let (t0, c0) = (Instant::now(), cpu_s());
             let mut rec = g.record();
-            net.record_mse_step(&mut rec, &x, &y).map_err(err)?;
+            net.record_mse_step(&mut rec, &x, &y, None).map_err(err)?;
             dispatches = rec.len();
             rec.submit();
             if k >= 5 {

@@ -332,20 +332,32 @@ fn methods_plan_their_own_stages() {
         Some(2200),
         "the mix: 200 target + 2000 source"
     );
-    // On the GPU (lavapipe where there is none): the CVAE rollout policy and BCQ train there,
-    // the dynamics model stays as it is; both stages' keys and manifests name the adapter.
+    // On the GPU (lavapipe where there is none): the dynamics ensemble, the CVAE rollout policy
+    // and BCQ train there (the model's simulator check, imagination and merge rerun on what they
+    // made); each fit's key and manifest name the adapter.
     if cfg!(feature = "gpu") && !std::env::var("CARI_NO_GPU_TEST").is_ok_and(|v| v == "1") {
         let mut g = a.clone();
-        g.extend(
-            ["--device", "gpu", "--set", "budget.train_steps=20", "--set", "budget.eval_every=10"].map(String::from),
-        );
+        // Fewer epochs and steps: lavapipe runs the kernels hundreds of times slower than a GPU.
+        let few = ["budget.model_epochs=2", "budget.train_steps=20", "budget.eval_every=10"];
+        g.extend(["--device".to_string(), "gpu".to_string()]);
+        g.extend(few.iter().flat_map(|s| ["--set".to_string(), s.to_string()]));
         let out = run(&g);
         assert!(out.contains("fit-rollout-policy-reverse: rerunning because config `device` added"), "{out}");
-        assert!(out.contains("ran 4 of 11 stages"), "rollout policy, imagine, merge, train: {out}");
+        assert!(out.contains("ran 6 of 11 stages"), "model, check, rollout policy, imagine, merge, train: {out}");
+        let fit = std::fs::read_dir(&dir)
+            .unwrap()
+            .filter_map(|e| e.ok()?.file_name().into_string().ok())
+            .find(|n| n.starts_with("fit-model-reverse-context"))
+            .expect("CARI's model fit");
+        assert!(out.contains(&format!("{fit}: rerunning because config `device` added")), "{out}");
+        let model = manifest(&fit);
         let (policy, train) = (manifest("fit-rollout-policy-reverse"), manifest("cari/train"));
         let device = policy["metrics"]["device"].as_str().unwrap_or_default().to_string();
         assert!(device.contains(" via ") && policy["config"]["device"] == device.as_str(), "{policy}");
         assert_eq!(train["config"]["device"], device.as_str(), "{train}");
+        assert_eq!(model["config"]["device"], device.as_str(), "{model}");
+        // (How closely a device fit follows the CPU's is tests/unit/nn_gpu.rs's; here, the stage.)
+        assert!(model["metrics"]["elite_holdout_mse"].as_f64().is_some_and(f64::is_finite), "{model}");
         assert!(policy["metrics"]["final_recon"].as_f64().is_some_and(|r| r.is_finite() && r > 0.0), "{policy}");
         assert!(train["metrics"]["final_normalized_score"].as_f64().is_some_and(f64::is_finite), "{train}");
     }

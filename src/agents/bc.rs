@@ -118,8 +118,7 @@ impl Bc {
             d.gpu.write(&d.x, s).map_err(gpu_err)?;
             d.gpu.write(&d.y, a).map_err(gpu_err)?;
             let mut rec = d.gpu.record();
-            net.record_mse_step(&mut rec, &d.x, &d.y).map_err(gpu_err)?;
-            rec.mse_loss(net.output(), &d.y, &d.loss, a.len()).map_err(gpu_err)?;
+            net.record_mse_step(&mut rec, &d.x, &d.y, Some(&d.loss)).map_err(gpu_err)?;
             rec.submit();
             d.unsynced += 1;
             return Ok(f64::NAN);

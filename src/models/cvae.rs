@@ -21,12 +21,7 @@ use std::path::Path;
 #[path = "cvae_gpu.rs"]
 pub mod gpu;
 
-/// A device a fit may run on: a GPU with the backend, nothing without it.
-#[cfg(feature = "gpu")]
-pub type FitDevice = crate::nn::gpu::Gpu;
-/// A device a fit may run on: a GPU with the backend, nothing without it.
-#[cfg(not(feature = "gpu"))]
-pub type FitDevice = std::convert::Infallible;
+pub use super::FitDevice;
 
 /// Checkpoint format version.
 pub const FORMAT_VERSION: u32 = 1;

@@ -7,26 +7,14 @@
 use super::{Cvae, CvaeLoss};
 use crate::nn::Adam;
 use crate::nn::dense::{Activation, Dense};
-use crate::nn::gpu::{Acts, Cols, Gpu, GpuError, GpuNet, LossTerm, Moments, NO_SLOT, Plan, Recorder, Tensor};
+use crate::nn::gpu::{
+    Acts, Cols, Gpu, GpuError, GpuNet, LossTerm, Moments, NO_SLOT, Plan, Recorder, Tensor, fuse_cols as fuse,
+    split_cols as split,
+};
 
 // Cvae layer order: enc1, enc2, mean, log_std, dec1, dec2, dec3.
 const MU: usize = 2;
 const LS: usize = 3;
-
-/// `[h, l]` + `[h, l]` → `[h, 2l]`, row by row (the heads' weights, or their moments).
-fn fuse(a: &[f32], b: &[f32], l: usize) -> Vec<f32> {
-    a.chunks(l).zip(b.chunks(l)).flat_map(|(x, y)| x.iter().chain(y).copied()).collect()
-}
-
-/// The inverse of [`fuse`].
-fn split(f: &[f32], l: usize) -> (Vec<f32>, Vec<f32>) {
-    let (mut a, mut b) = (Vec::with_capacity(f.len() / 2), Vec::with_capacity(f.len() / 2));
-    for row in f.chunks(2 * l) {
-        a.extend_from_slice(&row[..l]);
-        b.extend_from_slice(&row[l..]);
-    }
-    (a, b)
-}
 
 /// Where [`GpuCvae::record_step`] adds its losses: `acc[recon] += recon MSE` and
 /// `acc[kl] += kl_scale · Σ KL terms` (`1/(rows·latent)` for the KL itself, times the KL weight

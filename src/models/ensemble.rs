@@ -22,6 +22,10 @@ use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::path::Path;
 
+#[cfg(feature = "gpu")]
+#[path = "ensemble_gpu.rs"]
+mod gpu;
+
 /// Checkpoint format version.
 pub const FORMAT_VERSION: u32 = 1;
 
@@ -542,6 +546,23 @@ impl Ensemble {
         y: &[f32],
         seed: u64,
         ckpt: Option<&Checkpointing>,
+        on_epoch: impl FnMut(&EpochLog),
+    ) -> Result<TrainReport> {
+        self.train_on(None, x, y, seed, ckpt, on_epoch)
+    }
+
+    /// [`Ensemble::train`] with its gradient steps on `device` when given: the same split,
+    /// bootstrap and batches, drawn on the host; every member's step and the bounds' update in
+    /// one submission. The host reads the members back after each epoch (holdout MSE, early
+    /// stopping, elites and the log stay as on the CPU) and the optimisers at a checkpoint, so a
+    /// resumed fit ends with the uninterrupted one's bytes on one device.
+    pub fn train_on(
+        &mut self,
+        device: Option<super::FitDevice>,
+        x: &[f32],
+        y: &[f32],
+        seed: u64,
+        ckpt: Option<&Checkpointing>,
         mut on_epoch: impl FnMut(&EpochLog),
     ) -> Result<TrainReport> {
         let n = x.len() / self.inp;
@@ -592,6 +613,17 @@ impl Ensemble {
             (first, since, steps, train_s_before) = (st.next_epoch, st.since, st.steps, st.train_s);
             tracing::info!("fit-model: resuming at epoch {first} from {}", c.file.display());
         }
+        #[cfg(feature = "gpu")]
+        let gpu_err = |e: crate::nn::gpu::GpuError| Error::Invalid(format!("dynamics ensemble on the GPU: {e}"));
+        #[cfg(feature = "gpu")]
+        let mut dev = match device {
+            Some(g) => Some(gpu::Trainer::new(g, self, &adams, &bound_adam).map_err(gpu_err)?),
+            None => None,
+        };
+        #[cfg(not(feature = "gpu"))]
+        if let Some(d) = device {
+            match d {}
+        }
         let mut saved_at = std::time::Instant::now();
         let mut stop_reason = format!("max_epochs ({}) reached", self.cfg.max_epochs);
         let pb = crate::progress::bar(self.cfg.max_epochs as u64, "fit-model");
@@ -609,6 +641,16 @@ impl Ensemble {
             let mut epoch_loss = 0.0;
             for bi in 0..batches {
                 let (a, b) = (bi * bs, ((bi + 1) * bs).min(ntr));
+                #[cfg(feature = "gpu")]
+                if let Some(d) = &mut dev {
+                    let mb: Vec<(Vec<f32>, Vec<f32>)> = (0..self.cfg.members)
+                        .into_par_iter()
+                        .map(|m| (gather_rows(&xtr, inp, &orders[m][a..b]), gather_rows(&ytr, out, &orders[m][a..b])))
+                        .collect();
+                    d.step(&mb).map_err(gpu_err)?;
+                    steps += 1;
+                    continue;
+                }
                 let grads: Vec<MemberGrad> = (0..self.cfg.members)
                     .into_par_iter()
                     .map(|m| {
@@ -646,6 +688,14 @@ impl Ensemble {
                 bound_adam.step(&mut [&mut self.max_logvar[..], &mut self.min_logvar[..]], &[&dmax, &dmin]);
                 steps += 1;
             }
+            #[cfg(feature = "gpu")]
+            if let Some(d) = &mut dev {
+                epoch_loss = d.take_loss().map_err(gpu_err)?;
+                if !epoch_loss.is_finite() {
+                    return Err(Error::Diverged(format!("dynamics ensemble: loss {epoch_loss} over epoch {epoch}")));
+                }
+                d.read_weights(self).map_err(gpu_err)?;
+            }
             let mse: Vec<f64> = (0..self.cfg.members).into_par_iter().map(|m| self.mse(m, &xho, &yho)).collect();
             let mut improved = false;
             for m in 0..self.cfg.members {
@@ -674,6 +724,10 @@ impl Ensemble {
                     best: best.iter().map(|b| b.to_bits()).collect(),
                     log: log.iter().map(EpochBits::encode).collect(),
                 };
+                #[cfg(feature = "gpu")]
+                if let Some(d) = &dev {
+                    d.read_adams(&mut adams, &mut bound_adam).map_err(gpu_err)?;
+                }
                 self.save_state(c.file, &st, &snapshot, &adams, &bound_adam)?;
                 saved_at = std::time::Instant::now();
             }

@@ -70,6 +70,10 @@ pub struct ModelConfig {
     /// Hidden width of every layer (None = the network's default, 200).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub hidden: Option<usize>,
+    /// The GPU adapter it fits on (`<name> via <backend>, <driver>`), `None` on the CPU (and
+    /// then not in the stage's key).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub device: Option<String>,
 }
 
 fn yes() -> bool {
@@ -185,6 +189,18 @@ pub fn fit(
     cfg: &ModelConfig,
     seed: u64,
     ckpt: Option<&super::Checkpointing>,
+    on_epoch: impl FnMut(&super::ensemble::EpochLog),
+) -> Result<(Ensemble, TrainReport)> {
+    fit_on(None, t, cfg, seed, ckpt, on_epoch)
+}
+
+/// [`fit`] with the ensemble's steps on `device` ([`Ensemble::train_on`]).
+pub fn fit_on(
+    device: Option<super::FitDevice>,
+    t: &Transitions,
+    cfg: &ModelConfig,
+    seed: u64,
+    ckpt: Option<&super::Checkpointing>,
     mut on_epoch: impl FnMut(&super::ensemble::EpochLog),
 ) -> Result<(Ensemble, TrainReport)> {
     if cfg.context != Context::None && cfg.direction == Direction::Forward {
@@ -200,6 +216,6 @@ pub fn fit(
     ec.history_width = if hist { history_width(t.obs_dim, t.act_dim) } else { 0 };
     let inp = t.obs_dim + t.act_dim + ec.history_width;
     let mut e = Ensemble::new(ec, inp, t.obs_dim + 1, seed)?;
-    let rep = e.train(&x, &y, seed, ckpt, &mut on_epoch)?;
+    let rep = e.train_on(device, &x, &y, seed, ckpt, &mut on_epoch)?;
     Ok((e, rep))
 }

@@ -14,6 +14,14 @@ use crate::nn::safetensors::{self, F32Tensor};
 use std::collections::BTreeMap;
 use std::path::Path;
 
+/// A device a fit may run on ([`cvae::Cvae::train_on`], [`Ensemble::train_on`]): a GPU with
+/// the backend, nothing without it.
+#[cfg(feature = "gpu")]
+pub type FitDevice = crate::nn::gpu::Gpu;
+/// A device a fit may run on: a GPU with the backend, nothing without it.
+#[cfg(not(feature = "gpu"))]
+pub type FitDevice = std::convert::Infallible;
+
 /// Where and how often a long fit ([`Ensemble::train`], [`cvae::Cvae::train`]) saves its state:
 /// a killed fit resumes from the last save and ends with the same model as an uninterrupted one.
 #[derive(Debug, Clone, Copy)]

@@ -669,10 +669,11 @@ pub struct PipelineConfig {
     /// Hyperparameters of TD3+BC and IQL.
     #[serde(default)]
     pub learner: LearnerParams,
-    /// Where the train stage's learner and the CVAE rollout-policy fits run (`--device`):
-    /// `cpu`, or `gpu` (issue 26: learners `bcq` and `bc`; others are refused when the config is
-    /// read). The adapter becomes part of those stages' keys, so CPU and GPU results never
-    /// stand in for each other; the dynamics-model fits and imagination stay on the CPU.
+    /// Where the train stage's learner, the dynamics-model fits and the CVAE rollout-policy fits
+    /// run (`--device`): `cpu`, or `gpu` (issue 26: learners `bcq` and `bc`; others are refused
+    /// when the config is read). The adapter becomes part of those stages' keys, so CPU and GPU
+    /// results never stand in for each other; imagination and evaluation's episodes stay on
+    /// the CPU.
     #[serde(default, skip_serializing_if = "crate::nn::Device::is_cpu")]
     pub device: crate::nn::Device,
     /// The robustness stage over unseen dynamics, when `robustness.grid` is set.
@@ -863,6 +864,8 @@ impl PipelineConfig {
             elites: m.elites.unwrap_or(crate::models::fit::ELITES),
             max_epochs: self.budget.model_epochs,
             max_rows: self.budget.model_max_rows,
+            // Set by the plan (graph::plan), which looks the adapter up.
+            device: None,
         })
     }
 }

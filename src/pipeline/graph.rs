@@ -178,7 +178,9 @@ pub fn plan(cfg: &PipelineConfig) -> Result<Vec<Planned>> {
     // the same model in a cell share the stage.
     let mut models: Vec<PathBuf> = Vec::new();
     let mut policies: Vec<PathBuf> = Vec::new();
-    for mc in cfg.model_configs() {
+    let device = super::stages::gpu_identity(cfg.device)?;
+    for mut mc in cfg.model_configs() {
+        mc.device.clone_from(&device);
         let fit_name = format!("{}{tag}", model_fit_name(&mc));
         let model_file = root.join(&fit_name).join(super::stages::MODEL_FILE);
         let (label, direction) = (mc.label(), mc.direction);
@@ -191,8 +193,8 @@ pub fn plan(cfg: &PipelineConfig) -> Result<Vec<Planned>> {
             let own = cfg.rollout_policy.as_ref().is_some_and(|r| r.own_budget());
             let name = format!("{}{tag}", rollout_policy_stage_name(direction, &cvae, own));
             policies.push(root.join(&name).join(super::stages::POLICY_FILE));
-            let device = super::stages::gpu_identity(cfg.device)?;
-            let task = Task::FitRolloutPolicy(Fit::new(RolloutPolicySpec { direction, cvae, device }));
+            let spec = RolloutPolicySpec { direction, cvae, device: device.clone() };
+            let task = Task::FitRolloutPolicy(Fit::new(spec));
             out.push(Planned::new(name.clone(), root.join(&name), on_mix(), seed, task));
         }
     }

@@ -2,7 +2,7 @@
 
 use crate::data::parquet;
 use crate::error::{Error, IoContext, Result};
-use crate::models::fit::{ModelConfig, fit};
+use crate::models::fit::ModelConfig;
 use serde_json::{Value, json};
 use std::collections::BTreeMap;
 use std::io::Write;
@@ -56,7 +56,11 @@ pub fn fit_model(
     let t = parquet::read_table(data)?;
     let state = resume.map(|d| d.join(RESUME_FILE));
     let ckpt = state.as_deref().map(|file| crate::models::Checkpointing { file, every_s: checkpoint_s });
-    let (model, rep) = fit(&t, cfg, seed, ckpt.as_ref(), |e| {
+    let device = match &cfg.device {
+        Some(planned) => Some(open_planned_gpu(planned, &format!("fit-model {}", cfg.label()))?),
+        None => None,
+    };
+    let (model, rep) = crate::models::fit::fit_on(device, &t, cfg, seed, ckpt.as_ref(), |e| {
         tracing::info!(
             "fit-model {}: epoch {} train loss {:.4}, holdout MSE min {:.5}",
             cfg.label(),

@@ -36,6 +36,27 @@ fn random(n: usize, rng: &mut Rng) -> Vec<f32> {
     (0..n).map(|_| rng.range(-1.0, 1.0) as f32).collect()
 }
 
+/// A device-trained parameter `dev` follows the CPU's `cpu` from `start`: their mean distance
+/// is at most `tol` of the mean distance the CPU moved it.
+fn assert_follows(what: &str, cpu: &[f32], dev: &[f32], start: &[f32], tol: f32) {
+    let mean = |a: &[f32], b: &[f32]| a.iter().zip(b).map(|(x, y)| (x - y).abs()).sum::<f32>() / a.len() as f32;
+    let (moved, off) = (mean(cpu, start), mean(cpu, dev));
+    assert!(off <= tol * moved, "{what}: mean |device - CPU| {off}, mean move {moved}");
+}
+
+/// BCQ with narrow networks, so a step takes milliseconds on lavapipe.
+fn small_bcq(batch: usize, target_samples: usize, act_samples: usize) -> cari::agents::bcq::BcqConfig {
+    cari::agents::bcq::BcqConfig {
+        batch,
+        target_samples,
+        act_samples,
+        actor_hidden: Some(vec![24, 16]),
+        critic_hidden: Some(vec![24, 16]),
+        vae_hidden: Some(32),
+        ..Default::default()
+    }
+}
+
 /// Element `(i, j)` of `op(A)·op(B)` in f64, with `Σ|a||b|` for its error bound.
 fn reference(g: &Gemm, a: &[f64], b: &[f64], i: usize, j: usize) -> (f64, f64) {
     let (mut s, mut abs) = (0.0, 0.0);
@@ -263,7 +284,7 @@ fn an_mlp_trains_on_the_device_as_on_the_cpu() {
     for _ in 0..10 {
         cpu.mse_step(&mut adam, &x, &y, 1);
         let mut rec = gpu.record();
-        dev.record_mse_step(&mut rec, &tx, &ty).unwrap();
+        dev.record_mse_step(&mut rec, &tx, &ty, None).unwrap();
         rec.submit();
     }
     let mse = |p: &[f32]| p.iter().zip(&y).map(|(a, b)| ((a - b) * (a - b)) as f64).sum::<f64>() / p.len() as f64;
@@ -279,9 +300,7 @@ fn an_mlp_trains_on_the_device_as_on_the_cpu() {
     for (k, (g, c)) in net.layers.iter().zip(&cpu.layers).enumerate() {
         let s = &start.layers[k];
         for (what, gv, cv, sv) in [("w", &g.w, &c.w, &s.w), ("b", &g.b, &c.b, &s.b)] {
-            let moved: f32 = cv.iter().zip(sv.iter()).map(|(a, b)| (a - b).abs()).sum::<f32>() / cv.len() as f32;
-            let off: f32 = gv.iter().zip(cv.iter()).map(|(a, b)| (a - b).abs()).sum::<f32>() / cv.len() as f32;
-            assert!(off <= 1e-4 * moved, "layer {k} {what}: mean |device - CPU| {off}, mean move {moved}");
+            assert_follows(&format!("layer {k} {what}"), cv, gv, sv, 1e-4);
         }
     }
 }
@@ -432,9 +451,7 @@ fn bc_trains_on_the_device_as_on_the_cpu() {
     let (a, b, start) = (tensors(&cpu), tensors(&dev), tensors(&Bc::new(cfg.clone(), obs, act, 3)));
     for (k, c) in a.iter().filter(|(k, _)| !k.starts_with("adam")) {
         let (g, s) = (&b[k].data, &start[k].data);
-        let moved: f32 = c.data.iter().zip(s).map(|(x, y)| (x - y).abs()).sum::<f32>() / s.len() as f32;
-        let off: f32 = c.data.iter().zip(g).map(|(x, y)| (x - y).abs()).sum::<f32>() / s.len() as f32;
-        assert!(off <= 1e-3 * moved, "{k}: mean |device - CPU| {off}, mean move {moved}");
+        assert_follows(k, &c.data, g, s, 1e-3);
     }
     // A resumed device run: the mid-run checkpoint restored, the last 15 batches replayed.
     let mut resumed = on_gpu();
@@ -470,22 +487,22 @@ fn a_replayed_step_is_the_recorded_step() {
     let mut replayed = GpuMlp::new(gpu, &start, 1e-3, rows).unwrap();
     for _ in 0..4 {
         let mut rec = gpu.record();
-        replayed.record_mse_step(&mut rec, &tx, &ty).unwrap();
+        replayed.record_mse_step(&mut rec, &tx, &ty, None).unwrap();
         rec.submit();
     }
     // Four steps, two per submission.
     let mut paired = GpuMlp::new(gpu, &start, 1e-3, rows).unwrap();
     for _ in 0..2 {
         let mut rec = gpu.record();
-        paired.record_mse_step(&mut rec, &tx, &ty).unwrap();
-        paired.record_mse_step(&mut rec, &tx, &ty).unwrap();
+        paired.record_mse_step(&mut rec, &tx, &ty, None).unwrap();
+        paired.record_mse_step(&mut rec, &tx, &ty, None).unwrap();
         rec.submit();
     }
     // Four steps, each recorded op by op.
     let mut fresh = GpuMlp::new(gpu, &start, 1e-3, rows).unwrap();
     for k in 0..4 {
         let mut rec = gpu.record();
-        fresh.record_mse_step(&mut rec, if k % 2 == 0 { &tx } else { &tx2 }, &ty).unwrap();
+        fresh.record_mse_step(&mut rec, if k % 2 == 0 { &tx } else { &tx2 }, &ty, None).unwrap();
         rec.submit();
     }
     let want = bits(&fresh);
@@ -500,18 +517,10 @@ fn a_replayed_step_is_the_recorded_step() {
 /// mid-run checkpoint restored continues to the bytes of the run that was never interrupted.
 #[test]
 fn bcq_trains_on_the_device_as_on_the_cpu() {
-    use cari::agents::bcq::{Bcq, BcqConfig};
+    use cari::agents::bcq::Bcq;
     use cari::agents::{Batch, Learner};
     let Some(_) = gpu() else { return };
-    let cfg = BcqConfig {
-        batch: 32,
-        target_samples: 4,
-        act_samples: 8,
-        actor_hidden: Some(vec![24, 16]),
-        critic_hidden: Some(vec![24, 16]),
-        vae_hidden: Some(32),
-        ..Default::default()
-    };
+    let cfg = small_bcq(32, 4, 8);
     let (obs, act, steps, half_at) = (5, 2, 20, 10);
     let mut rng = Rng::new(21);
     let batches: Vec<Batch> = (0..steps)
@@ -559,9 +568,7 @@ fn bcq_trains_on_the_device_as_on_the_cpu() {
     assert_eq!(a.keys().collect::<Vec<_>>(), b.keys().collect::<Vec<_>>());
     for (k, c) in a.iter().filter(|(k, _)| !k.starts_with("adam")) {
         let (g, s) = (&b[k].data, &start[k].data);
-        let moved: f32 = c.data.iter().zip(s).map(|(x, y)| (x - y).abs()).sum::<f32>() / s.len() as f32;
-        let off: f32 = c.data.iter().zip(g).map(|(x, y)| (x - y).abs()).sum::<f32>() / s.len() as f32;
-        assert!(off <= 1e-4 * moved, "{k}: mean |device - CPU| {off}, mean move {moved}");
+        assert_follows(k, &c.data, g, s, 1e-4);
     }
     let mut resumed = on_gpu();
     Learner::take(&mut resumed, &half).unwrap();
@@ -582,18 +589,10 @@ fn bcq_trains_on_the_device_as_on_the_cpu() {
 /// copy chooses from the same draws; the buffers made for 5 states serve 3, and 7 make new ones.
 #[test]
 fn bcq_acts_on_the_device_as_on_the_cpu() {
-    use cari::agents::bcq::{Bcq, BcqConfig};
+    use cari::agents::bcq::Bcq;
     use cari::agents::{Batch, Learner};
     let Some(_) = gpu() else { return };
-    let cfg = BcqConfig {
-        batch: 16,
-        target_samples: 3,
-        act_samples: 12,
-        actor_hidden: Some(vec![24, 16]),
-        critic_hidden: Some(vec![24, 16]),
-        vae_hidden: Some(32),
-        ..Default::default()
-    };
+    let cfg = small_bcq(16, 3, 12);
     let (obs, act) = (5, 2);
     let mut rng = Rng::new(22);
     let mut dev = Bcq::new(cfg.clone(), obs, act, 6).on_gpu(Gpu::open().unwrap()).unwrap();
@@ -651,9 +650,7 @@ fn the_cvae_fits_on_the_device_as_on_the_cpu() {
     }
     let start = fresh();
     for (k, ((c, g), s0)) in cpu.layers.iter().zip(&dev.layers).zip(&start.layers).enumerate() {
-        let moved: f32 = c.w.iter().zip(&s0.w).map(|(x, y)| (x - y).abs()).sum::<f32>() / c.w.len() as f32;
-        let off: f32 = c.w.iter().zip(&g.w).map(|(x, y)| (x - y).abs()).sum::<f32>() / c.w.len() as f32;
-        assert!(off <= 1e-4 * moved, "layer {k}: mean |device - CPU| {off}, mean move {moved}");
+        assert_follows(&format!("layer {k}"), &c.w, &g.w, &s0.w, 1e-4);
     }
     // Stopped after 30 steps (its last checkpoint: the log point at 20), then resumed to 40.
     let dir = std::env::temp_dir().join(format!("cari-cvae-gpu-{}", std::process::id()));
@@ -672,4 +669,81 @@ fn the_cvae_fits_on_the_device_as_on_the_cpu() {
     };
     assert_eq!(logs(&r), logs(&d), "the same log");
     std::fs::remove_dir_all(&dir).ok();
+}
+
+/// The dynamics ensemble's fit on the device (every member's step and the bounds' update in one
+/// submission; holdout, early stopping and elites on the host) follows the CPU fit for each
+/// context kind: every epoch's training loss and holdout MSE to a small part of themselves and
+/// every weight to a small part of how far it moved; and a fit resumed from its checkpoint ends
+/// with the uninterrupted one's bytes.
+#[test]
+fn the_ensemble_fits_on_the_device_as_on_the_cpu() {
+    use cari::models::Checkpointing;
+    use cari::models::ensemble::{Context, Ensemble, EnsembleConfig};
+    let Some(_) = gpu() else { return };
+    for (context, history) in [(Context::None, 0), (Context::Linear, 0), (Context::History, 4)] {
+        let (inp, out, n) = (5 + history, 4, 300);
+        let mut rng = Rng::new(24);
+        let x = random(n * inp, &mut rng);
+        let y: Vec<f32> =
+            (0..n * out).map(|i| x[(i / out) * inp + i % out] * 0.5 + rng.range(-0.1, 0.1) as f32).collect();
+        let cfg = EnsembleConfig {
+            members: 3,
+            elites: 2,
+            hidden: vec![16, 16],
+            hidden_decay: vec![2.5e-5, 5e-5],
+            context,
+            context_dim: 6,
+            history_width: history,
+            batch: 64,
+            max_epochs: 3,
+            patience: 100,
+            ..Default::default()
+        };
+        let fresh = || Ensemble::new(cfg.clone(), inp, out, 2).unwrap();
+        let (mut cpu, mut dev) = (fresh(), fresh());
+        let c = cpu.train(&x, &y, 5, None, |_| {}).unwrap();
+        let d = dev.train_on(Some(Gpu::open().unwrap()), &x, &y, 5, None, |_| {}).unwrap();
+        assert_eq!(c.log.len(), d.log.len(), "{context:?}");
+        for (ce, de) in c.log.iter().zip(&d.log) {
+            let close = |a: f64, b: f64| (a - b).abs() <= 1e-4 * a.abs().max(1e-3);
+            assert!(
+                close(ce.train_loss, de.train_loss),
+                "{context:?} epoch {}: train loss CPU {} device {}",
+                ce.epoch,
+                ce.train_loss,
+                de.train_loss
+            );
+            for (a, b) in ce.holdout_mse.iter().zip(&de.holdout_mse) {
+                assert!(close(*a, *b), "{context:?} epoch {}: holdout CPU {a} device {b}", ce.epoch);
+            }
+        }
+        let start = fresh();
+        for (m, ((cm, dm), sm)) in cpu.members.iter().zip(&dev.members).zip(&start.members).enumerate() {
+            for (k, ((cl, dl), sl)) in cm.layers().iter().zip(dm.layers()).zip(sm.layers()).enumerate() {
+                assert_follows(&format!("{context:?} member {m} layer {k}"), &cl.w, &dl.w, &sl.w, 1e-3);
+            }
+        }
+        assert_follows(&format!("{context:?} max_logvar"), &cpu.max_logvar, &dev.max_logvar, &start.max_logvar, 1e-3);
+        // Two epochs with a checkpoint after each, then a fit that resumes to the third.
+        let dir = std::env::temp_dir().join(format!("cari-ens-gpu-{}-{context:?}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let file = dir.join("state.safetensors");
+        let ckpt = Checkpointing { file: &file, every_s: 0.0 };
+        let mut part = Ensemble::new(EnsembleConfig { max_epochs: 2, ..cfg.clone() }, inp, out, 2).unwrap();
+        part.train_on(Some(Gpu::open().unwrap()), &x, &y, 5, Some(&ckpt), |_| {}).unwrap();
+        let mut resumed = fresh();
+        resumed.train_on(Some(Gpu::open().unwrap()), &x, &y, 5, Some(&ckpt), |_| {}).unwrap();
+        let bits = |e: &Ensemble| {
+            e.members
+                .iter()
+                .flat_map(|m| {
+                    m.layers().into_iter().flat_map(|l| l.w.iter().chain(&l.b).map(|v| v.to_bits())).collect::<Vec<_>>()
+                })
+                .collect::<Vec<_>>()
+        };
+        assert_eq!(bits(&resumed), bits(&dev), "{context:?}: resumed vs uninterrupted");
+        assert_eq!(resumed.elites, dev.elites);
+        std::fs::remove_dir_all(&dir).ok();
+    }
 }

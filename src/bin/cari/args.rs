@@ -223,6 +223,10 @@ pub struct FitModelArgs {
     /// resumes from the last save and ends with the same model.
     #[arg(value_parser = seconds, allow_hyphen_values = true, long, default_value_t = cari::pipeline::stages::FIT_CHECKPOINT_S)]
     pub checkpoint_every_s: f64,
+    /// Fit on the GPU (`cari devices` lists adapters, `CARI_GPU_ADAPTER` picks one by name):
+    /// the adapter is part of the stage's key, as a cell with `device = "gpu"` has it.
+    #[arg(long, value_enum, default_value_t = cari::nn::Device::Cpu)]
+    pub device: cari::nn::Device,
 }
 
 #[derive(Args, Debug)]
@@ -861,9 +865,9 @@ pub struct CellArgs {
     /// `<method>+<preset>/`.
     #[arg(long, default_value = DEFAULT_FIDELITY)]
     pub fidelity: String,
-    /// Where the cell's learner and CVAE rollout policies train: `gpu` runs them on the GPU
-    /// (learners `bcq` and `bc` so far; the others refuse it; the dynamics models stay on the
-    /// CPU). Same as `--set device="gpu"`.
+    /// Where the cell's learner, dynamics models and CVAE rollout policies train: `gpu` runs
+    /// them on the GPU (learners `bcq` and `bc` so far; the others refuse it). Same as
+    /// `--set device="gpu"`.
     #[arg(long, value_enum)]
     pub device: Option<cari::nn::Device>,
 }

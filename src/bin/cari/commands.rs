@@ -419,6 +419,7 @@ fn fit_model(a: FitModelArgs) -> Result<()> {
         elites: a.elites,
         max_epochs: a.max_epochs,
         max_rows: a.max_rows,
+        device: cari::pipeline::stages::gpu_identity(a.device)?,
     };
     let name = graph::model_fit_name(&mc);
     let task = Task::FitModel(Fit { config: mc, checkpoint_s: a.checkpoint_every_s });

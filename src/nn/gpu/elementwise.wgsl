@@ -8,7 +8,7 @@ struct Params {
     // col_sum: the column count, and 1 to add to `y` (0: overwrite it).
     cols: u32,
     accumulate: u32,
-    // mse_grad, mse_loss: the scale in `step`. adam: β₁, 1 − β₁, β₂, 1 − β₂ rounded to f32 on
+    // mse_grad: the scale in `step`. adam: β₁, 1 − β₁, β₂, 1 − β₂ rounded to f32 on
     // the host as the CPU's are (a shader constant `1.0 - 0.9` would be folded exactly, to
     // another f32); its step constants are in `c`.
     step: f32,
@@ -132,31 +132,5 @@ fn mse_grad(@builtin(workgroup_id) wg: vec3<u32>, @builtin(num_workgroups) nwg: 
     let i = index(wg, nwg, lid);
     if (i < p.len) {
         z[i] = 2.0 * (x[i] - y[i]) * p.step;
-    }
-}
-
-var<workgroup> part: array<f32, 256>;
-
-// A step's mean squared error kept on the device until the host reads it (at an evaluation):
-// z[0] += Σ (x − y)² · step (step = 1 / len), z[1] += 1. One workgroup: each lane sums its
-// stride in order, then a fixed tree, so one device and driver give the same bytes every run.
-@compute @workgroup_size(256)
-fn mse_loss(@builtin(local_invocation_id) lid: vec3<u32>) {
-    var s = 0.0;
-    for (var i = lid.x; i < p.len; i += 256u) {
-        let d = x[i] - y[i];
-        s = s + d * d;
-    }
-    part[lid.x] = s;
-    workgroupBarrier();
-    for (var h = 128u; h > 0u; h = h >> 1u) {
-        if (lid.x < h) {
-            part[lid.x] = part[lid.x] + part[lid.x + h];
-        }
-        workgroupBarrier();
-    }
-    if (lid.x == 0u) {
-        z[0] = z[0] + part[0] * p.step;
-        z[1] = z[1] + 1.0;
     }
 }

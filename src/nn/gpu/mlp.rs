@@ -258,6 +258,29 @@ impl GpuNet {
         Ok(())
     }
 
+    /// L2 weight decay on every layer's weights (not biases), MOPO's `wd·½‖W‖²`: adds `wd·W` to
+    /// the weight gradients the last backward pass wrote, and `Σ ½·wd·W²` to `acc[slot]`. One
+    /// rate per layer.
+    pub fn record_weight_decay(
+        &self,
+        rec: &mut Recorder,
+        rates: &[f32],
+        acc: &Tensor,
+        slot: usize,
+    ) -> Result<(), GpuError> {
+        const OP: &str = "GpuNet::weight_decay";
+        if rates.len() != self.layers.len() {
+            return Err(shape_err(OP, format!("{} rates for {} layers", rates.len(), self.layers.len())));
+        }
+        for (l, wd) in self.layers.iter().zip(rates) {
+            let t = l.train.as_ref().ok_or_else(|| shape_err(OP, "decay on a frozen net".into()))?;
+            let n = l.inp * l.out;
+            rec.loss_sum(super::LossTerm::Square, &l.w, None, acc, n, slot, super::NO_SLOT, 0.5 * wd)?;
+            rec.axpy(&t.gw, *wd, &l.w, n)?;
+        }
+        Ok(())
+    }
+
     /// Polyak averaging towards `src` (same shape): θ ← τ·θ_src + (1 − τ)·θ, as
     /// [`Mlp::soft_update`].
     pub fn record_soft_update(&self, rec: &mut Recorder, src: &GpuNet, tau: f32) -> Result<(), GpuError> {
@@ -307,14 +330,30 @@ impl GpuNet {
     }
 }
 
+/// `[h, l]` + `[h, l]` → `[h, 2l]`, row by row: two heads on the same input as one layer
+/// (their weights, or their moments).
+pub fn fuse_cols(a: &[f32], b: &[f32], l: usize) -> Vec<f32> {
+    a.chunks(l).zip(b.chunks(l)).flat_map(|(x, y)| x.iter().chain(y).copied()).collect()
+}
+
+/// The inverse of [`fuse_cols`].
+pub fn split_cols(f: &[f32], l: usize) -> (Vec<f32>, Vec<f32>) {
+    let (mut a, mut b) = (Vec::with_capacity(f.len() / 2), Vec::with_capacity(f.len() / 2));
+    for row in f.chunks(2 * l) {
+        a.extend_from_slice(&row[..l]);
+        b.extend_from_slice(&row[l..]);
+    }
+    (a, b)
+}
+
 /// An [`Mlp`] on the device regressed with MSE, for batches of a fixed number of rows.
 pub struct GpuMlp {
     net: GpuNet,
     acts: Acts,
     dout: Tensor,
-    /// The MSE step as recorded the first time, with the input and target tensors it reads:
-    /// replayed while they are the same.
-    plan: Option<(Plan, wgpu::Buffer, wgpu::Buffer)>,
+    /// The MSE step as recorded the first time, with the input, target and loss tensors it
+    /// reads: replayed while they are the same.
+    plan: Option<(Plan, [Option<wgpu::Buffer>; 3])>,
 }
 
 impl GpuMlp {
@@ -352,15 +391,22 @@ impl GpuMlp {
         self.acts.output()
     }
 
-    /// Records one MSE regression step on (`x`, `y`): forward, `2·(p − y)/len`, backward, Adam.
-    /// The first step on a pair of tensors is recorded op by op and kept as a [`Plan`]; later
-    /// steps on the same pair replay it after writing this update's Adam constants, so a
-    /// step's host cost is its encoding alone.
-    pub fn record_mse_step(&mut self, rec: &mut Recorder, x: &Tensor, y: &Tensor) -> Result<(), GpuError> {
+    /// Records one MSE regression step on (`x`, `y`): forward, `2·(p − y)/len`, backward, Adam;
+    /// with `loss`, the step's MSE is added to `loss[0]` and counted in `loss[1]`
+    /// ([`Recorder::mse_loss`]). The first step on a set of tensors is recorded op by op and
+    /// kept as a [`Plan`]; later steps on the same ones replay it after writing this update's
+    /// Adam constants, so a step's host cost is its encoding alone.
+    pub fn record_mse_step(
+        &mut self,
+        rec: &mut Recorder,
+        x: &Tensor,
+        y: &Tensor,
+        loss: Option<&Tensor>,
+    ) -> Result<(), GpuError> {
         self.net.record_adam_consts(rec)?;
-        if let Some((plan, px, py)) = &self.plan
-            && *px == x.buf
-            && *py == y.buf
+        let key = [Some(x.buf.clone()), Some(y.buf.clone()), loss.map(|t| t.buf.clone())];
+        if let Some((plan, k)) = &self.plan
+            && *k == key
         {
             rec.replay(plan);
             return Ok(());
@@ -368,10 +414,13 @@ impl GpuMlp {
         let from = rec.len();
         let len = self.acts.rows * self.net.out();
         self.net.record_forward(rec, &self.acts, x)?;
+        if let Some(acc) = loss {
+            rec.mse_loss(self.acts.output(), y, acc, len)?;
+        }
         rec.mse_grad(self.acts.output(), y, &self.dout, len)?;
         self.net.record_backward(rec, &self.acts, x, &self.dout, true, false)?;
         self.net.record_adam_ops(rec)?;
-        self.plan = Some((rec.plan_since(from), x.buf.clone(), y.buf.clone()));
+        self.plan = Some((rec.plan_since(from), key));
         Ok(())
     }
 

@@ -21,7 +21,7 @@ use wgpu::util::DeviceExt;
 
 mod mlp;
 mod rl;
-pub use mlp::{Acts, GpuMlp, GpuNet, Moments};
+pub use mlp::{Acts, GpuMlp, GpuNet, Moments, fuse_cols, split_cols};
 pub use rl::{Cols, LossTerm, NO_SLOT};
 
 /// Environment variable that picks an adapter by a case-insensitive part of its name
@@ -90,7 +90,6 @@ pub struct Gpu {
     col_sum: wgpu::ComputePipeline,
     adam: wgpu::ComputePipeline,
     mse_grad: wgpu::ComputePipeline,
-    mse_loss: wgpu::ComputePipeline,
     rl: rl::Kernels,
     /// Bound as the GEMM's bias when it has none (every binding needs a buffer).
     no_bias: wgpu::Buffer,
@@ -282,7 +281,6 @@ impl Gpu {
             col_sum: pipeline(&device, &ew, "col_sum"),
             adam: pipeline(&device, &ew, "adam"),
             mse_grad: pipeline(&device, &ew, "mse_grad"),
-            mse_loss: pipeline(&device, &ew, "mse_loss"),
             rl: rl::Kernels::new(&device),
             max_groups: limits.max_compute_workgroups_per_dimension,
             max_bytes: limits.max_buffer_size.min(limits.max_storage_buffer_binding_size),
@@ -681,15 +679,10 @@ impl Recorder<'_> {
     /// `acc[0] += mean((pred − target)²)` over `len` values and `acc[1] += 1`: a training
     /// loss summed on the device over many steps, read back when the host needs it (the
     /// average is `acc[0] / acc[1]`). Sums in f32, in a fixed order.
+    /// ([`Recorder::loss_sum`] of the squared error into slot 0, counted in slot 1.)
     pub fn mse_loss(&mut self, pred: &Tensor, target: &Tensor, acc: &Tensor, len: usize) -> Result<(), GpuError> {
-        const OP: &str = "mse_loss";
-        need(OP, "pred", pred, len)?;
-        need(OP, "target", target, len)?;
-        need(OP, "acc", acc, 2)?;
-        let gpu = self.gpu;
-        let params = ew_params(u32_of(OP, "len", len)?, 0, 0, false, [1.0 / len.max(1) as f32, 0.0]);
-        self.dispatch(&gpu.mse_loss, &params, &[&pred.buf, &target.buf, &acc.buf], (1, 1, 1));
-        Ok(())
+        let scale = 1.0 / len.max(1) as f32;
+        self.loss_sum(LossTerm::SquaredError, pred, Some(target), acc, len, 0, 1, scale)
     }
 
     /// Sends everything recorded to the device as one command buffer (each run of dispatches

@@ -16,6 +16,8 @@ pub enum LossTerm {
     SquaredError,
     /// x itself (a mean, with scale 1/len).
     Value,
+    /// x² (a weight-decay term, with scale wd/2).
+    Square,
     /// The CVAE's KL term −½·(1 + 2·log σ − μ² − σ²) of encoder heads `[rows, 2·latent]` (μ,
     /// then raw log σ clamped to [−4, 15]); `len` counts latent values (rows · latent).
     CvaeKl {
@@ -35,6 +37,8 @@ pub(super) struct Kernels {
     double_q_target: wgpu::ComputePipeline,
     loss_sum: wgpu::ComputePipeline,
     argmax_rows: wgpu::ComputePipeline,
+    axpy: wgpu::ComputePipeline,
+    gauss_nll: wgpu::ComputePipeline,
 }
 
 impl Kernels {
@@ -51,6 +55,8 @@ impl Kernels {
             double_q_target: pipeline(device, &m, "double_q_target"),
             loss_sum: pipeline(device, &m, "loss_sum"),
             argmax_rows: pipeline(device, &m, "argmax_rows"),
+            axpy: pipeline(device, &m, "axpy"),
+            gauss_nll: pipeline(device, &m, "gauss_nll"),
         }
     }
 }
@@ -254,6 +260,48 @@ impl Recorder<'_> {
         self.rl_dispatch(OP, |k| &k.double_q_target, [rows, per, 0, 0, 0, 0], f, &[q1, q2, r, not_done, y], rows)
     }
 
+    /// `x += a·y` over `len` values (a weight-decay gradient, or one gradient added to another).
+    pub fn axpy(&mut self, x: &Tensor, a: f32, y: &Tensor, len: usize) -> Result<(), GpuError> {
+        const OP: &str = "axpy";
+        need(OP, "x", x, len)?;
+        need(OP, "y", y, len)?;
+        self.rl_dispatch(OP, |k| &k.axpy, [len, 0, 0, 0, 0, 0], [a, 0.0, 0.0, 0.0], &[x, y], len)
+    }
+
+    /// The dynamics ensemble's Gaussian NLL with soft log-variance bounds over `rows` rows of
+    /// `d` outputs (`models::ensemble`'s member gradient): from `heads` (`[rows, 2d]`: μ, then the
+    /// raw log-variance), `target` (`[rows, d]`) and `bounds` (`[2d]`: max, then min) it writes
+    /// the heads' gradient `dheads` (`[rows, 2d]`), each value's share of the bounds' gradient
+    /// `dbounds` (`[rows, 2d]`, summed over rows by the caller) and its loss term `terms`
+    /// (`[rows, d]`), every one scaled by 1/(rows·d).
+    #[allow(clippy::too_many_arguments)]
+    pub fn gauss_nll(
+        &mut self,
+        heads: &Tensor,
+        target: &Tensor,
+        bounds: &Tensor,
+        dheads: &Tensor,
+        dbounds: &Tensor,
+        terms: &Tensor,
+        rows: usize,
+        d: usize,
+    ) -> Result<(), GpuError> {
+        const OP: &str = "gauss_nll";
+        for (name, t, len) in [
+            ("heads", heads, 2 * rows * d),
+            ("target", target, rows * d),
+            ("bounds", bounds, 2 * d),
+            ("dheads", dheads, 2 * rows * d),
+            ("dbounds", dbounds, 2 * rows * d),
+            ("terms", terms, rows * d),
+        ] {
+            need(OP, name, t, len)?;
+        }
+        let scale = 1.0 / (rows * d).max(1) as f32;
+        let bufs = [heads, target, bounds, dheads, dbounds, terms];
+        self.rl_dispatch(OP, |k| &k.gauss_nll, [rows, d, 0, 0, 0, 0], [scale, 0.0, 0.0, 0.0], &bufs, rows * d)
+    }
+
     /// For each of `groups` groups of `per` candidates: copies the `width`-wide block `at` of
     /// the highest-`scores` candidate's row of `rows` into `out` (`[groups, width]`); the first
     /// candidate wins a tie, as [`crate::agents::bcq::Bcq::select_many`] picks on the CPU.
@@ -298,6 +346,7 @@ impl Recorder<'_> {
         let (mode, width) = match term {
             LossTerm::SquaredError => (0, 0),
             LossTerm::Value => (1, 0),
+            LossTerm::Square => (3, 0),
             LossTerm::CvaeKl { latent } => (2, latent.max(1)),
         };
         need(OP, "x", x, if mode == 2 { 2 * len } else { len })?;

@@ -164,7 +164,7 @@ var<workgroup> part: array<f32, 256>;
 
 // A loss summed on the device until the host reads it: z[slot] += scale · Σ term, and
 // z[count] += 1 unless count is none. Terms over `rows` values, by mode (in sc):
-// 0: (x − y)²; 1: x; 2: the CVAE's KL term −½·(1 + 2·ls − μ² − σ²) of heads x [·, 2·l]
+// 0: (x − y)²; 1: x; 3: x²; 2: the CVAE's KL term −½·(1 + 2·ls − μ² − σ²) of heads x [·, 2·l]
 // (l = width; rows counts latent values). One workgroup: each lane sums its stride in order,
 // then a fixed tree, so one device and driver give the same bytes every run.
 @compute @workgroup_size(256)
@@ -178,6 +178,9 @@ fn loss_sum(@builtin(local_invocation_id) lid: vec3<u32>) {
             }
             case 1u: {
                 s = s + x[i];
+            }
+            case 3u: {
+                s = s + x[i] * x[i];
             }
             default: {
                 let l = p.width;
@@ -226,4 +229,74 @@ fn argmax_rows(@builtin(workgroup_id) wg: vec3<u32>, @builtin(num_workgroups) nw
     for (var j = 0u; j < p.dc; j++) {
         z[g * p.dc + j] = y[row * p.sc + p.s0 + j];
     }
+}
+
+@group(0) @binding(6) var<storage, read_write> u: array<f32>;
+
+// x += f0·y over `rows` values (a weight-decay gradient g += wd·w; a summed gradient).
+@compute @workgroup_size(256)
+fn axpy(@builtin(workgroup_id) wg: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+        @builtin(local_invocation_id) lid: vec3<u32>) {
+    let i = index(wg, nwg, lid);
+    if (i < p.rows) {
+        x[i] = x[i] + p.f0 * y[i];
+    }
+}
+
+// `nn::softplus`: x past 20, e^x below −20, else ln(1 + e^x) (with ln1p's accuracy near 0).
+fn softplus(x: f32) -> f32 {
+    if (x > 20.0) {
+        return x;
+    }
+    let e = exp(x);
+    if (x < -20.0) {
+        return e;
+    }
+    let w = 1.0 + e;
+    if (w == 1.0) {
+        return e;
+    }
+    return log(w) * e / (w - 1.0);
+}
+
+fn sigmoid(x: f32) -> f32 {
+    if (x >= 0.0) {
+        return 1.0 / (1.0 + exp(-x));
+    }
+    let e = exp(x);
+    return e / (1.0 + e);
+}
+
+// The ensemble's Gaussian NLL with soft log-variance bounds (`Ensemble::member_grad`), over
+// rows·d values (width = d): x the heads [rows, 2d] (μ | raw log-variance), y the targets
+// [rows, d], z the bounds [2d] (max | min); writes w = d/dheads [rows, 2d], v = each value's
+// share of d/dbounds [rows, 2d], u = its loss term (e²·e^−lv + lv)·scale (scale = 1/(rows·d) in f0).
+@compute @workgroup_size(256)
+fn gauss_nll(@builtin(workgroup_id) wg: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+             @builtin(local_invocation_id) lid: vec3<u32>) {
+    let i = index(wg, nwg, lid);
+    let d = p.width;
+    if (i >= p.rows * d) {
+        return;
+    }
+    let r = i / d;
+    let k = i % d;
+    let mx = z[k];
+    let mn = z[d + k];
+    let raw = x[r * 2u * d + d + k];
+    let uu = mx - raw;
+    let t = mx - softplus(uu);
+    let lv = mn + softplus(t - mn);
+    let inv = exp(-lv);
+    let e = x[r * 2u * d + k] - y[i];
+    let scale = p.f0;
+    u[i] = (e * e * inv + lv) * scale;
+    w[r * 2u * d + k] = 2.0 * e * inv * scale;
+    let dlv = (1.0 - e * e * inv) * scale;
+    let s_tm = sigmoid(t - mn);
+    let s_u = sigmoid(uu);
+    let dt = dlv * s_tm;
+    w[r * 2u * d + d + k] = dt * s_u;
+    v[r * 2u * d + k] = dt * (1.0 - s_u);
+    v[r * 2u * d + d + k] = dlv * (1.0 - s_tm);
 }

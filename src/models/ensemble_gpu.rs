@@ -1,0 +1,328 @@
+//! The dynamics ensemble's training step on a GPU (`--features gpu`; issue 26): for every
+//! member, [`Ensemble::member_grad`]'s arithmetic (trunk, context branch, the two heads fused
+//! into one `feature → 2·out` layer, Gaussian NLL with the soft log-variance bounds, backward,
+//! MOPO's weight decay) and its Adam update, then the bounds' Adam update, recorded as one
+//! submission and replayed. The host draws every member's batch as the CPU loop does; at the
+//! end of an epoch it reads the members and bounds back (holdout MSE, early stopping and elites
+//! stay on the host), and Adam's state at a checkpoint.
+
+use super::{Context, Ensemble, Member};
+use crate::nn::Adam;
+use crate::nn::dense::{Activation, Dense};
+use crate::nn::gpu::{
+    Acts, Cols, Gpu, GpuError, GpuNet, LossTerm, Moments, NO_SLOT, Plan, Recorder, Tensor, fuse_cols, split_cols,
+};
+
+/// One member's networks on the device.
+struct MemberNets {
+    trunk: GpuNet,
+    ctx: Option<GpuNet>,
+    heads: GpuNet,
+}
+
+/// One member's buffers for batches of one row count.
+struct MemberBufs {
+    /// The member's batch input `[rows, inp]` and targets `[rows, out]`, written by the host.
+    x: Tensor,
+    y: Tensor,
+    /// History context: the trunk's columns and the window, split from `x`.
+    split: Option<(Tensor, Tensor)>,
+    trunk: Acts,
+    ctx: Option<Acts>,
+    heads: Acts,
+    /// `[h | context]`, the heads' input, when there is a context branch.
+    feat: Option<Tensor>,
+    dheads: Tensor,
+    dbounds: Tensor,
+    terms: Tensor,
+    /// The trunk's and the context branch's output gradients, when there is a context branch.
+    dh: Option<(Tensor, Tensor)>,
+}
+
+/// The step for batches of `rows` rows (an epoch's last batch is shorter).
+struct Shape {
+    rows: usize,
+    bufs: Vec<MemberBufs>,
+    plan: Option<Plan>,
+}
+
+/// The ensemble's training state on a device.
+pub(super) struct Trainer {
+    gpu: Gpu,
+    members: Vec<MemberNets>,
+    /// Log-variance bounds `[max | min]`, their gradient and Adam state.
+    bounds: Tensor,
+    gbounds: Tensor,
+    bm: Tensor,
+    bv: Tensor,
+    bconsts: Tensor,
+    bt: i32,
+    lr: f32,
+    /// Σ loss since the last read.
+    acc: Tensor,
+    shapes: Vec<Shape>,
+    inp: usize,
+    out: usize,
+    context: Context,
+    hidden_decay: Vec<f32>,
+    head_decay: f32,
+}
+
+fn heads_layer(m: &Member) -> Dense {
+    let d = m.mean.out;
+    Dense {
+        inp: m.mean.inp,
+        out: 2 * d,
+        w: fuse_cols(&m.mean.w, &m.logvar.w, d),
+        b: m.mean.b.iter().chain(&m.logvar.b).copied().collect(),
+        act: Activation::Linear,
+    }
+}
+
+/// A member's Adam buffers (hidden…, context, mean, logvar; weight then bias each) split as the
+/// device nets hold them: trunk, context, fused heads.
+fn split_moments(x: &[Vec<f32>], hidden: usize, ctx: bool, d: usize) -> [Vec<Vec<f32>>; 3] {
+    let trunk = x[..2 * hidden].to_vec();
+    let c = if ctx { x[2 * hidden..2 * hidden + 2].to_vec() } else { Vec::new() };
+    let h = 2 * hidden + if ctx { 2 } else { 0 };
+    let heads = vec![fuse_cols(&x[h], &x[h + 2], d), x[h + 1].iter().chain(&x[h + 3]).copied().collect()];
+    [trunk, c, heads]
+}
+
+/// The inverse of [`split_moments`].
+fn join_moments(trunk: Vec<Vec<f32>>, ctx: Vec<Vec<f32>>, heads: Vec<Vec<f32>>, d: usize) -> Vec<Vec<f32>> {
+    let mut out = trunk;
+    out.extend(ctx);
+    let (wm, wl) = split_cols(&heads[0], d);
+    out.extend([wm, heads[1][..d].to_vec(), wl, heads[1][d..].to_vec()]);
+    out
+}
+
+impl Trainer {
+    /// Uploads the members with their optimisers and the bounds with theirs.
+    pub(super) fn new(gpu: Gpu, e: &Ensemble, adams: &[Adam], bound_adam: &Adam) -> Result<Self, GpuError> {
+        let (d, ctx) = (e.out, e.cfg.context != Context::None);
+        let mut members = Vec::with_capacity(e.members.len());
+        for (m, adam) in e.members.iter().zip(adams) {
+            let (mm, vv, t) = adam.state();
+            let [tm, cm, hm] = split_moments(mm, m.hidden.len(), ctx, d);
+            let [tv, cv, hv] = split_moments(vv, m.hidden.len(), ctx, d);
+            let lr = adam.lr;
+            members.push(MemberNets {
+                trunk: GpuNet::trainable(&gpu, &m.hidden, &Moments { m: tm, v: tv, t }, lr)?,
+                ctx: match &m.context {
+                    Some(c) => {
+                        Some(GpuNet::trainable(&gpu, std::slice::from_ref(c), &Moments { m: cm, v: cv, t }, lr)?)
+                    }
+                    None => None,
+                },
+                heads: GpuNet::trainable(&gpu, &[heads_layer(m)], &Moments { m: hm, v: hv, t }, lr)?,
+            });
+        }
+        let (bm, bv, bt) = bound_adam.state();
+        let cat = |x: &[Vec<f32>]| x.concat();
+        let bounds: Vec<f32> = e.max_logvar.iter().chain(&e.min_logvar).copied().collect();
+        Ok(Trainer {
+            bounds: gpu.upload(&bounds)?,
+            gbounds: gpu.zeros(2 * d)?,
+            bm: gpu.upload(&cat(bm))?,
+            bv: gpu.upload(&cat(bv))?,
+            bconsts: gpu.zeros(2)?,
+            bt,
+            lr: bound_adam.lr,
+            acc: gpu.zeros(1)?,
+            shapes: Vec::new(),
+            members,
+            inp: e.inp,
+            out: d,
+            context: e.cfg.context,
+            hidden_decay: e.cfg.hidden_decay.clone(),
+            head_decay: e.cfg.head_decay,
+            gpu,
+        })
+    }
+
+    fn shape(&self, rows: usize) -> Result<Shape, GpuError> {
+        let g = &self.gpu;
+        let (inp, d) = (self.inp, self.out);
+        let mut bufs = Vec::with_capacity(self.members.len());
+        for m in &self.members {
+            let trunk_in = m.trunk.inp();
+            let hw = m.trunk.out();
+            let split = if self.context == Context::History {
+                Some((g.zeros(rows * trunk_in)?, g.zeros(rows * (inp - trunk_in))?))
+            } else {
+                None
+            };
+            let cw = m.ctx.as_ref().map_or(0, |c| c.out());
+            bufs.push(MemberBufs {
+                x: g.zeros(rows * inp)?,
+                y: g.zeros(rows * d)?,
+                split,
+                trunk: m.trunk.acts(g, rows)?,
+                ctx: m.ctx.as_ref().map(|c| c.acts(g, rows)).transpose()?,
+                heads: m.heads.acts(g, rows)?,
+                feat: m.ctx.as_ref().map(|_| g.zeros(rows * (hw + cw))).transpose()?,
+                dheads: g.zeros(rows * 2 * d)?,
+                dbounds: g.zeros(rows * 2 * d)?,
+                terms: g.zeros(rows * d)?,
+                dh: m
+                    .ctx
+                    .as_ref()
+                    .map(|_| Ok::<_, GpuError>((g.zeros(rows * hw)?, g.zeros(rows * cw)?)))
+                    .transpose()?,
+            });
+        }
+        Ok(Shape { rows, bufs, plan: None })
+    }
+
+    /// One step: `batches[m]` is member m's (inputs, targets), standardised, `rows` rows each.
+    pub(super) fn step(&mut self, batches: &[(Vec<f32>, Vec<f32>)]) -> Result<(), GpuError> {
+        let rows = batches.first().map_or(0, |b| b.1.len() / self.out);
+        let k = match self.shapes.iter().position(|s| s.rows == rows) {
+            Some(k) => k,
+            None => {
+                let s = self.shape(rows)?;
+                self.shapes.push(s);
+                self.shapes.len() - 1
+            }
+        };
+        let g = &self.gpu;
+        for (b, (x, y)) in self.shapes[k].bufs.iter().zip(batches) {
+            g.write(&b.x, x)?;
+            g.write(&b.y, y)?;
+        }
+        let mut rec = g.record();
+        for m in &mut self.members {
+            m.trunk.record_adam_consts(&mut rec)?;
+            if let Some(c) = &mut m.ctx {
+                c.record_adam_consts(&mut rec)?;
+            }
+            m.heads.record_adam_consts(&mut rec)?;
+        }
+        self.bt += 1;
+        let s = crate::nn::gpu::AdamStep::at(self.lr, self.bt);
+        rec.write(&self.bconsts, &[s.step, s.eps])?;
+        match &self.shapes[k].plan {
+            Some(p) => rec.replay(p),
+            None => {
+                let from = rec.len();
+                self.record(&mut rec, &self.shapes[k])?;
+                let plan = rec.plan_since(from);
+                self.shapes[k].plan = Some(plan);
+            }
+        }
+        rec.submit();
+        Ok(())
+    }
+
+    fn record(&self, rec: &mut Recorder, shape: &Shape) -> Result<(), GpuError> {
+        let (rows, d) = (shape.rows, self.out);
+        let mut init = vec![0.01f32; d];
+        init.extend(std::iter::repeat_n(-0.01f32, d));
+        rec.write(&self.gbounds, &init)?;
+        for (m, b) in self.members.iter().zip(&shape.bufs) {
+            let (trunk_in, hw) = (m.trunk.inp(), m.trunk.out());
+            let x = match &b.split {
+                Some((main, win)) => {
+                    let hwin = self.inp - trunk_in;
+                    rec.copy_cols(&b.x, Cols::at(self.inp, 0), main, Cols::whole(trunk_in), rows, trunk_in)?;
+                    rec.copy_cols(&b.x, Cols::at(self.inp, trunk_in), win, Cols::whole(hwin), rows, hwin)?;
+                    main
+                }
+                None => &b.x,
+            };
+            m.trunk.record_forward(rec, &b.trunk, x)?;
+            let h = b.trunk.output();
+            let feat = match (&m.ctx, &b.ctx, &b.feat) {
+                (Some(c), Some(ca), Some(feat)) => {
+                    let cin = b.split.as_ref().map_or(h, |s| &s.1);
+                    c.record_forward(rec, ca, cin)?;
+                    let (cw, fw) = (c.out(), hw + c.out());
+                    rec.copy_cols(h, Cols::whole(hw), feat, Cols::at(fw, 0), rows, hw)?;
+                    rec.copy_cols(ca.output(), Cols::whole(cw), feat, Cols::at(fw, hw), rows, cw)?;
+                    feat
+                }
+                _ => h,
+            };
+            m.heads.record_forward(rec, &b.heads, feat)?;
+            rec.gauss_nll(b.heads.output(), &b.y, &self.bounds, &b.dheads, &b.dbounds, &b.terms, rows, d)?;
+            rec.loss_sum(LossTerm::Value, &b.terms, None, &self.acc, rows * d, 0, NO_SLOT, 1.0)?;
+            m.heads.record_backward(rec, &b.heads, feat, &b.dheads, true, true)?;
+            let dfeat = b.heads.input_grad();
+            let dh = match (&m.ctx, &b.ctx, &b.dh) {
+                (Some(c), Some(ca), Some((dh, dc))) => {
+                    let (cw, fw) = (c.out(), hw + c.out());
+                    rec.copy_cols(dfeat, Cols::at(fw, 0), dh, Cols::whole(hw), rows, hw)?;
+                    rec.copy_cols(dfeat, Cols::at(fw, hw), dc, Cols::whole(cw), rows, cw)?;
+                    match &b.split {
+                        // The history encoder reads the input window: nothing flows into the trunk.
+                        Some((_, win)) => c.record_backward(rec, ca, win, dc, true, false)?,
+                        None => {
+                            c.record_backward(rec, ca, h, dc, true, true)?;
+                            rec.axpy(dh, 1.0, ca.input_grad(), rows * hw)?;
+                        }
+                    }
+                    c.record_weight_decay(rec, &[self.head_decay], &self.acc, 0)?;
+                    dh
+                }
+                _ => dfeat,
+            };
+            m.trunk.record_backward(rec, &b.trunk, x, dh, true, false)?;
+            m.trunk.record_weight_decay(rec, &self.hidden_decay, &self.acc, 0)?;
+            m.heads.record_weight_decay(rec, &[self.head_decay], &self.acc, 0)?;
+            rec.col_sum(&b.dbounds, rows, 2 * d, &self.gbounds, true)?;
+            m.trunk.record_adam_ops(rec)?;
+            if let Some(c) = &m.ctx {
+                c.record_adam_ops(rec)?;
+            }
+            m.heads.record_adam_ops(rec)?;
+        }
+        rec.adam_with(&self.bconsts, &self.bounds, &self.gbounds, &self.bm, &self.bv, 2 * d)
+    }
+
+    /// The loss summed since the last call (every member's NLL and decay terms, per step).
+    pub(super) fn take_loss(&mut self) -> Result<f64, GpuError> {
+        let v = self.gpu.download(&self.acc)?;
+        self.gpu.write(&self.acc, &[0.0])?;
+        Ok(f64::from(v[0]))
+    }
+
+    /// Reads the members' weights and the bounds back into `e`.
+    pub(super) fn read_weights(&self, e: &mut Ensemble) -> Result<(), GpuError> {
+        let g = &self.gpu;
+        let d = self.out;
+        for (m, dev) in e.members.iter_mut().zip(&self.members) {
+            dev.trunk.read_weights(g, &mut m.hidden)?;
+            if let (Some(c), Some(dc)) = (&mut m.context, &dev.ctx) {
+                dc.read_weights(g, std::slice::from_mut(c))?;
+            }
+            let mut heads = [heads_layer(m)];
+            dev.heads.read_weights(g, &mut heads)?;
+            (m.mean.w, m.logvar.w) = split_cols(&heads[0].w, d);
+            (m.mean.b, m.logvar.b) = (heads[0].b[..d].to_vec(), heads[0].b[d..].to_vec());
+        }
+        let b = g.download(&self.bounds)?;
+        (e.max_logvar, e.min_logvar) = (b[..d].to_vec(), b[d..].to_vec());
+        Ok(())
+    }
+
+    /// Reads every optimiser's state back (a checkpoint).
+    pub(super) fn read_adams(&self, adams: &mut [Adam], bound_adam: &mut Adam) -> Result<(), GpuError> {
+        let g = &self.gpu;
+        let d = self.out;
+        let bad = |msg| GpuError::Shape { op: "ensemble read_adams", msg };
+        for (adam, dev) in adams.iter_mut().zip(&self.members) {
+            let t = dev.trunk.read_moments(g)?;
+            let c = dev.ctx.as_ref().map(|c| c.read_moments(g)).transpose()?;
+            let h = dev.heads.read_moments(g)?;
+            let (cm, cv) = c.map_or((Vec::new(), Vec::new()), |c| (c.m, c.v));
+            let m = join_moments(t.m, cm, h.m, d);
+            let v = join_moments(t.v, cv, h.v, d);
+            adam.set_state(m, v, t.t).map_err(bad)?;
+        }
+        let (m, v) = (g.download(&self.bm)?, g.download(&self.bv)?);
+        let halves = |x: Vec<f32>| vec![x[..d].to_vec(), x[d..].to_vec()];
+        bound_adam.set_state(halves(m), halves(v), self.bt).map_err(bad)
+    }
+}
