@@ -47,6 +47,16 @@ for rep in 1 2 3; do
   fi
 done
 "$W/bin/cari" bench-nn bcq --steps $(( 50 / DIV + 1 )) 2>&1 | tail -n1 | tee -a "$O/bench.jsonl"
+# gpu-ensemble: one epoch of ROMI's 7 x 4x200 ensemble fit (1000 batches, holdout on the host),
+# beside PyTorch's ensemble step on CUDA and cari's CPU epoch.
+n=$(( 1000 / DIV )); [ "$n" -ge 1 ] || n=1
+for rep in 1 2 3; do
+  "$W/bin/cari" bench-nn gpu-ensemble --steps "$n" 2>&1 | tail -n1 | tee -a "$O/bench.jsonl"
+  if python3 -c 'import torch' 2>/dev/null; then
+    TORCH_DEVICE=cuda python3 "$HERE/torch_nn.py" ensemble "$n" 1 2>>"$O/torch.err" | tee -a "$O/bench.jsonl"
+  fi
+done
+"$W/bin/cari" bench-nn ensemble --steps $(( 200 / DIV + 1 )) 2>&1 | tail -n1 | tee -a "$O/bench.jsonl"
 # A smoke ROMI cell end to end with every fit on the device, then on the CPU (run from the repo
 # root, where pipelines/ is); each stage's wall time is in its manifest, gathered in stages.jsonl.
 for dev in gpu cpu; do

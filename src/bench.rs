@@ -57,21 +57,7 @@ pub fn run(workload: &str, steps: usize, threads: usize) -> Result<Value> {
             let w: Vec<(usize, usize)> = widths.windows(2).map(|p| (p[0], p[1])).collect();
             (t0.elapsed().as_secs_f64(), train_flops(&w, b), steps)
         }
-        "ensemble" | "ensemble400" => {
-            // ROMI's model: 7 × (14 → 200×4 swish → 12 mean + 12 log-var), batch 256, one epoch;
-            // `ensemble400`: CABI's width, 4×400.
-            let (inp, out, b) = (14, 12, 256);
-            let h = if workload == "ensemble400" { 400 } else { 200 };
-            let rows = (steps * b) * 10 / 8 + 1;
-            let (x, y) = (rand(rows * inp, 5), rand(rows * out, 6));
-            let cfg = EnsembleConfig { max_epochs: 1, hidden: vec![h; 4], ..Default::default() };
-            let mut e = Ensemble::new(cfg, inp, out, 0)?;
-            let t0 = Instant::now();
-            let rep = e.train(&x, &y, 0, None, |_| {})?;
-            let batches = rep.train_rows.div_ceil(b);
-            let w = [(14, h), (h, h), (h, h), (h, h), (h, 24)];
-            (t0.elapsed().as_secs_f64(), 7.0 * train_flops(&w, b), batches)
-        }
+        "ensemble" | "ensemble400" => ensemble_workload(workload == "ensemble400", steps, None)?,
         "cvae" => {
             // BCQ's VAE for Walker2d: [17 + 6] → 750 → 750 → 12 (×2), [17 + 12] → 750 → 750 → 6, batch 100.
             let (obs_dim, act_dim) = (17, 6);
@@ -123,10 +109,12 @@ pub fn run(workload: &str, steps: usize, threads: usize) -> Result<Value> {
                 fwd(&actor) + 2.0 * fwd(&q) + 2.0 * train_flops(&q, b) + train_flops(&actor, b) + 2.0 * 2.0 * fwd(&q);
             (t0.elapsed().as_secs_f64(), flops, steps)
         }
-        "gpu-gemm" | "gpu-mlp" | "gpu-host" | "gpu-bcq" => return gpu::run(workload, steps),
+        "gpu-gemm" | "gpu-mlp" | "gpu-host" | "gpu-bcq" | "gpu-ensemble" | "gpu-ensemble400" => {
+            return gpu::run(workload, steps);
+        }
         other => {
             return Err(Error::Invalid(format!(
-                "bench-nn: unknown workload `{other}` (gemm, mlp, ensemble, ensemble400, cvae, bcq, sac, gpu-gemm, gpu-mlp, gpu-host, gpu-bcq)"
+                "bench-nn: unknown workload `{other}` (gemm, mlp, ensemble, ensemble400, cvae, bcq, sac, gpu-gemm, gpu-mlp, gpu-host, gpu-bcq, gpu-ensemble, gpu-ensemble400)"
             )));
         }
     };
@@ -135,6 +123,24 @@ pub fn run(workload: &str, steps: usize, threads: usize) -> Result<Value> {
         "impl": "cari", "workload": workload, "threads": threads, "steps": timed, "seconds": secs,
         "steps_per_s": sps, "gflops": sps * flops_per_step / 1e9,
     }))
+}
+
+/// The `ensemble` workloads: ROMI's model, 7 × (14 → 200×4 swish → 12 mean + 12 log-var), batch
+/// 256, one epoch of `steps` batches (holdout MSE included); `wide`: CABI's width, 4×400. On
+/// `device` when given (`gpu-ensemble`, `gpu-ensemble400`). Returns (seconds, FLOPs per step,
+/// steps).
+fn ensemble_workload(wide: bool, steps: usize, device: Option<crate::models::FitDevice>) -> Result<(f64, f64, usize)> {
+    let (inp, out, b) = (14, 12, 256);
+    let h = if wide { 400 } else { 200 };
+    let rows = (steps * b) * 10 / 8 + 1;
+    let (x, y) = (rand(rows * inp, 5), rand(rows * out, 6));
+    let cfg = EnsembleConfig { max_epochs: 1, hidden: vec![h; 4], ..Default::default() };
+    let mut e = Ensemble::new(cfg, inp, out, 0)?;
+    let t0 = Instant::now();
+    let rep = e.train_on(device, &x, &y, 0, None, |_| {})?;
+    let batches = rep.train_rows.div_ceil(b);
+    let w = [(14, h), (h, h), (h, h), (h, h), (h, 24)];
+    Ok((t0.elapsed().as_secs_f64(), 7.0 * train_flops(&w, b), batches))
 }
 
 /// The `bcq` workload: one BCQ step (VAE, twin critics over 10 decoded next actions, actor,
@@ -183,7 +189,11 @@ mod gpu {
         if workload == "gpu-host" {
             return host(&g, steps);
         }
-        let (secs, flops, timed) = if workload == "gpu-bcq" {
+        let (secs, flops, timed) = if let Some(w) = workload.strip_prefix("gpu-").filter(|w| w.starts_with("ensemble"))
+        {
+            // The CPU `ensemble` workloads' epoch with its steps on the device.
+            super::ensemble_workload(w == "ensemble400", steps, Some(Gpu::open().map_err(err)?))?
+        } else if workload == "gpu-bcq" {
             // The CPU `bcq` workload's step on the device: one submission per step, the batch
             // and the step's noise uploaded, nothing read back until the end.
             let (agent, batch, flops) = super::bcq_workload();
