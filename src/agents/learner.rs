@@ -48,6 +48,12 @@ pub trait Learner: Policy + Send + Sync {
     /// normaliser, IQL's reward scale) and from the budget (IQL's cosine schedule). Must be a
     /// pure function of its arguments, so a resumed run equals an uninterrupted one.
     fn prepare(&mut self, _real: &crate::data::Transitions, _total_steps: usize) {}
+    /// Trains on `gpu` from here on (a learner with a device step; the others refuse, naming
+    /// themselves): steps return NaN losses and [`Learner::sync`] reads the state back.
+    #[cfg(feature = "gpu")]
+    fn use_gpu(&mut self, _gpu: crate::nn::gpu::Gpu) -> Result<()> {
+        Err(Error::Invalid(format!("learner `{}` has no GPU step", self.algo())))
+    }
 }
 
 /// Builds a learner from (config JSON, state width, action width, seed).

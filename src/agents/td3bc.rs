@@ -21,6 +21,10 @@ use crate::nn::safetensors::F32Tensor;
 use crate::rng::Rng;
 use serde::{Deserialize, Serialize};
 
+#[cfg(feature = "gpu")]
+#[path = "td3bc_gpu.rs"]
+mod gpu;
+
 /// Hyperparameters (sfujim/TD3_BC `main.py` defaults).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -95,6 +99,10 @@ pub struct Td3Bc {
     /// State normaliser (mean, std): identity until [`Learner::prepare`].
     mean: Vec<f32>,
     std: Vec<f32>,
+    /// Training on a GPU ([`Td3Bc::on_gpu`]): the host copy above acts and checkpoints, brought
+    /// up to date by [`Learner::sync`].
+    #[cfg(feature = "gpu")]
+    dev: Option<gpu::OnDevice>,
 }
 
 impl Td3Bc {
@@ -120,7 +128,19 @@ impl Td3Bc {
             cfg,
             obs_dim,
             act_dim,
+            #[cfg(feature = "gpu")]
+            dev: None,
         }
+    }
+
+    /// Trains on `gpu` from here on: each step is one submission (target, critics and, every
+    /// `policy_freq` steps, the actor and the targets) with no read back, returning NaN losses;
+    /// [`Learner::sync`] reads the networks and the summed losses back. The same arithmetic
+    /// and draws as the CPU step, not the same bits (the tests bound the difference).
+    #[cfg(feature = "gpu")]
+    pub fn on_gpu(mut self, gpu: crate::nn::gpu::Gpu) -> Result<Self> {
+        self.dev = Some(gpu::OnDevice::new(gpu)?);
+        Ok(self)
     }
 
     fn norm(&self, s: &[f32]) -> Vec<f32> {
@@ -207,6 +227,13 @@ impl Learner for Td3Bc {
     }
 
     fn step(&mut self, batch: &Batch, rng: &mut Rng) -> Result<Vec<f64>> {
+        #[cfg(feature = "gpu")]
+        if let Some(mut d) = self.dev.take() {
+            let r = d.step(self, batch, rng);
+            self.dev = Some(d);
+            r?;
+            return Ok(vec![f64::NAN; 3]);
+        }
         let (obs_dim, act_dim, b) = (self.obs_dim, self.act_dim, batch.rows());
         let (s, s2) = (self.norm(&batch.s), self.norm(&batch.s2));
         // Critics: y = r + γ·(1 − done)·min Q_target(s′, clip(π_target(s′) + clip(ε), ±1)).
@@ -278,6 +305,10 @@ impl Learner for Td3Bc {
         {
             o.take(name, t)?;
         }
+        #[cfg(feature = "gpu")]
+        if let Some(d) = &mut self.dev {
+            d.invalidate();
+        }
         self.take_norm(t)
     }
     fn put_policy(&self, t: &mut Tensors) {
@@ -286,7 +317,25 @@ impl Learner for Td3Bc {
     }
     fn take_policy(&mut self, t: &Tensors) -> std::result::Result<(), String> {
         self.actor.take("actor", t)?;
+        #[cfg(feature = "gpu")]
+        if let Some(d) = &mut self.dev {
+            d.invalidate();
+        }
         self.take_norm(t)
+    }
+    #[cfg(feature = "gpu")]
+    fn use_gpu(&mut self, gpu: crate::nn::gpu::Gpu) -> Result<()> {
+        self.dev = Some(gpu::OnDevice::new(gpu)?);
+        Ok(())
+    }
+    fn sync(&mut self) -> Result<Vec<(f64, usize)>> {
+        #[cfg(feature = "gpu")]
+        if let Some(mut d) = self.dev.take() {
+            let r = d.sync(self);
+            self.dev = Some(d);
+            return r;
+        }
+        Ok(Vec::new())
     }
 }
 

@@ -670,10 +670,10 @@ pub struct PipelineConfig {
     #[serde(default)]
     pub learner: LearnerParams,
     /// Where the train stage's learner, the dynamics-model fits and the CVAE rollout-policy fits
-    /// run (`--device`): `cpu`, or `gpu` (issue 26: learners `bcq` and `bc`; others are refused
-    /// when the config is read). The adapter becomes part of those stages' keys, so CPU and GPU
-    /// results never stand in for each other; imagination and evaluation's episodes stay on
-    /// the CPU.
+    /// run (`--device`): `cpu`, or `gpu` (issue 26: learners `bcq`, `td3bc` and `bc`; `iql` is
+    /// refused when the config is read). The adapter becomes part of those stages' keys, so CPU
+    /// and GPU results never stand in for each other; imagination and evaluation's episodes
+    /// stay on the CPU.
     #[serde(default, skip_serializing_if = "crate::nn::Device::is_cpu")]
     pub device: crate::nn::Device,
     /// The robustness stage over unseen dynamics, when `robustness.grid` is set.
@@ -1204,7 +1204,7 @@ pub fn validate(t: &toml::Table, origins: &Origins) -> Result<()> {
 }
 
 /// Learners with a GPU implementation (issue 26's backend, one learner at a time).
-const GPU_LEARNERS: [Algo; 2] = [Algo::Bcq, Algo::Bc];
+const GPU_LEARNERS: [Algo; 3] = [Algo::Bcq, Algo::Bc, Algo::Td3bc];
 
 /// Whether `learner` (a registry name) has a GPU step: the one rule behind `device = "gpu"`
 /// in a config, a planned cell and `cari train --device gpu`; the refusal names the learner
@@ -1231,7 +1231,7 @@ fn check_device(d: &toml::Value, t: &toml::Table) -> std::result::Result<(), Str
     }
     let learner = value_at(t, "train.learner").or_else(|| value_at(t, "train.algo")).and_then(|v| v.as_str());
     let learner = learner.unwrap_or(Algo::default().as_str());
-    gpu_learner(learner).map_err(|m| format!("\"gpu\": {m} (`--learner bcq` or `--learner bc`)"))
+    gpu_learner(learner).map_err(|m| format!("\"gpu\": {m} (`--learner bcq`, `bc` or `td3bc`)"))
 }
 
 /// The top-level tables that make a method what it is (its imagination or relabelling).

@@ -98,6 +98,7 @@ pub fn train_spec(cfg: &PipelineConfig) -> Result<TrainSpec> {
             real_data,
             imagined_per_100: cfg.imagined_per_100(),
             weighted_real: cfg.bcq_config().weighted_real,
+            device: super::stages::gpu_identity(cfg.device)?,
         },
     })
 }

@@ -39,6 +39,8 @@ pub struct TrainData<'a> {
     pub real: Option<&'a Path>,
     /// Evaluation robot (original dynamics).
     pub env: crate::envs::EnvName,
+    /// The GPU adapter the stage was planned on (`None`: the CPU).
+    pub device: Option<&'a str>,
 }
 
 /// `fit-model`: fits the ensemble on `data` and writes `model.safetensors` and
@@ -685,10 +687,9 @@ pub fn train_bcq(
     td: &TrainData<'_>,
     cfg: &crate::agents::bcq::BcqConfig,
     budget: &TrainBudget,
-    device: Option<&str>,
     cx: &Ctx<'_>,
 ) -> Result<Value> {
-    let env = td.env;
+    let (env, device) = (td.env, td.device);
     let (real, imagined, cdf) = offline_rows(td.data, td.real, cfg.weighted_real, env)?;
     let mut agent = crate::agents::bcq::Bcq::new(cfg.clone(), real.obs_dim, real.act_dim, cx.seed);
     if let Some(planned) = device {
@@ -743,6 +744,13 @@ pub fn train_learner(
     let env = td.env;
     let (real, imagined, cdf) = offline_rows(td.data, td.real, weighted_real, env)?;
     let mut agent = crate::agents::learner::build(algo, config, real.obs_dim, real.act_dim, cx.seed)?;
+    if let Some(planned) = td.device {
+        let gpu = open_planned_gpu(planned, algo)?;
+        #[cfg(feature = "gpu")]
+        agent.use_gpu(gpu)?;
+        #[cfg(not(feature = "gpu"))]
+        match gpu {}
+    }
     let batch = agent.batch_size();
     let mut source = crate::agents::train::Mixed {
         real: &real,
@@ -751,7 +759,11 @@ pub fn train_learner(
         batch,
         imagined_per_batch: imagined_rows_of(batch, imagined_per_batch),
     };
-    train_with(agent.as_mut(), &real, imagined.as_ref(), &mut source, env, budget, cx)
+    let mut m = train_with(agent.as_mut(), &real, imagined.as_ref(), &mut source, env, budget, cx)?;
+    if let (Some(d), Value::Object(o)) = (td.device, &mut m) {
+        o.insert("device".into(), json!(d));
+    }
+    Ok(m)
 }
 
 /// Imagined rows of a `batch`-row batch at `per_100` of every 100 (rounded).

@@ -224,6 +224,8 @@ pub enum TrainSpec {
         real_data: RealData,
         imagined_per_100: usize,
         weighted_real: bool,
+        /// The GPU adapter it trains on, `None` on the CPU (and then not in the key).
+        device: Option<String>,
     },
 }
 
@@ -356,11 +358,16 @@ impl Task {
                 real_data,
                 imagined_per_100,
                 weighted_real,
+                device,
             }) => {
-                json!({
+                let mut v = json!({
                     "algo": algo.as_str(), "env": env, "learner": learner, "budget": budget, "real_data": real_data,
                     "imagined_per_batch": imagined_per_100, "weighted_real": weighted_real,
-                })
+                });
+                if let Some(d) = device {
+                    v["device"] = json!(d);
+                }
+                v
             }
         }
     }
@@ -524,15 +531,17 @@ impl Planned {
                 let data = self.input("data")?;
                 match spec {
                     TrainSpec::Bcq { env, bcq, budget, device, .. } => {
-                        let td = TrainData { data, real: self.input_opt("real"), env: *env };
-                        super::stages::train_bcq(&td, bcq, budget, device.as_deref(), &cx)
+                        let td = TrainData { data, real: self.input_opt("real"), env: *env, device: device.as_deref() };
+                        super::stages::train_bcq(&td, bcq, budget, &cx)
                     }
                     TrainSpec::Bc { env, bc, budget, trace_schedule, max_trace, device } => {
                         let trace = trace_schedule.then_some(*max_trace);
                         super::stages::train_bc(data, *env, bc, budget, trace, device.as_deref(), &cx)
                     }
-                    TrainSpec::Learner { algo, env, learner, budget, imagined_per_100, weighted_real, .. } => {
-                        let td = TrainData { data, real: self.input_opt("real"), env: *env };
+                    TrainSpec::Learner {
+                        algo, env, learner, budget, imagined_per_100, weighted_real, device, ..
+                    } => {
+                        let td = TrainData { data, real: self.input_opt("real"), env: *env, device: device.as_deref() };
                         let a = algo.as_str();
                         super::stages::train_learner(&td, a, learner, *imagined_per_100, *weighted_real, budget, &cx)
                     }

@@ -747,3 +747,72 @@ fn the_ensemble_fits_on_the_device_as_on_the_cpu() {
         std::fs::remove_dir_all(&dir).ok();
     }
 }
+
+/// TD3+BC's step on the device (target with policy smoothing, both critics, and every second
+/// step the actor with λ from the batch's |Q| and the target updates, in one submission) follows
+/// the CPU's over 20 steps: loss sums (the actor's over its own steps) to a small part of
+/// themselves, every network to a small part of how far it moved; a resumed run equals the
+/// uninterrupted one bit for bit.
+#[test]
+fn td3bc_trains_on_the_device_as_on_the_cpu() {
+    use cari::agents::td3bc::{Td3Bc, Td3BcConfig};
+    use cari::agents::{Batch, Learner};
+    let Some(_) = gpu() else { return };
+    let cfg = Td3BcConfig { hidden: vec![24, 16], batch: 32, ..Default::default() };
+    let (obs, act, steps, half_at) = (5, 2, 20, 10);
+    let mut rng = Rng::new(25);
+    let batches: Vec<Batch> = (0..steps)
+        .map(|_| {
+            let mut b = Batch::with_capacity(32, obs, act);
+            for _ in 0..32 {
+                let (s, a, s2) = (random(obs, &mut rng), random(act, &mut rng), random(obs, &mut rng));
+                let done = rng.below(8) == 0;
+                b.push(&s, &a, rng.range(-1.0, 1.0) as f32, &s2, if done { 0.0 } else { 1.0 });
+            }
+            b
+        })
+        .collect();
+    let stream = |k: usize| Rng::stream(10, "td3bc-gpu-test", k as u64);
+    let on_gpu = || Td3Bc::new(cfg.clone(), obs, act, 4).on_gpu(Gpu::open().unwrap()).unwrap();
+    let (mut cpu, mut dev) = (Td3Bc::new(cfg.clone(), obs, act, 4), on_gpu());
+    let mut cpu_loss = Vec::new();
+    let (mut first, mut half) = (Vec::new(), cari::agents::learner::Tensors::new());
+    for (k, b) in batches.iter().enumerate() {
+        cpu_loss.push(cpu.step(b, &mut stream(k)).unwrap());
+        assert!(dev.step(b, &mut stream(k)).unwrap().iter().all(|l| l.is_nan()));
+        if k + 1 == half_at {
+            first = dev.sync().unwrap();
+            dev.put(&mut half);
+        }
+    }
+    let last = dev.sync().unwrap();
+    for (got, cpu) in [(&first, &cpu_loss[..half_at]), (&last, &cpu_loss[half_at..])] {
+        for (c, (name, (sum, n))) in Learner::loss_names(&dev).iter().zip(got).enumerate() {
+            let vals: Vec<f64> = cpu.iter().map(|l| l[c]).filter(|v| !v.is_nan()).collect();
+            let want: f64 = vals.iter().sum();
+            assert_eq!(*n, vals.len(), "{name}: steps counted");
+            assert!((sum - want).abs() <= 1e-5 * want.abs().max(1e-2), "{name} sum: device {sum}, CPU {want}");
+        }
+    }
+    let tensors = |l: &Td3Bc| {
+        let mut t = cari::agents::learner::Tensors::new();
+        l.put(&mut t);
+        t
+    };
+    let (a, b, start) = (tensors(&cpu), tensors(&dev), tensors(&Td3Bc::new(cfg.clone(), obs, act, 4)));
+    for (k, c) in a.iter().filter(|(k, _)| !k.starts_with("adam") && !k.starts_with("norm")) {
+        assert_follows(k, &c.data, &b[k].data, &start[k].data, 1e-4);
+    }
+    let mut resumed = on_gpu();
+    resumed.take(&half).unwrap();
+    for (k, bt) in batches.iter().enumerate().skip(half_at) {
+        resumed.step(bt, &mut stream(k)).unwrap();
+    }
+    let again = resumed.sync().unwrap();
+    let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+    for (k, v) in &tensors(&resumed) {
+        assert_eq!(bits(&v.data), bits(&b[k].data), "{k}");
+    }
+    let sums = |l: &[(f64, usize)]| l.iter().map(|(s, n)| (s.to_bits(), *n)).collect::<Vec<_>>();
+    assert_eq!(sums(&again), sums(&last));
+}

@@ -571,7 +571,7 @@ fn train(a: TrainArgs) -> Result<()> {
     };
     if !a.device.is_cpu() {
         cari::pipeline::config::gpu_learner(a.algo.as_str())
-            .map_err(|m| cari::Error::Invalid(format!("--device gpu: {m} (--algo bcq or bc)")))?;
+            .map_err(|m| cari::Error::Invalid(format!("--device gpu: {m} (--algo bcq, bc or td3bc)")))?;
     }
     let spec = match a.algo {
         Algo::Bcq => TrainSpec::Bcq {
@@ -600,6 +600,7 @@ fn train(a: TrainArgs) -> Result<()> {
             real_data,
             imagined_per_100: a.imagined_per_batch,
             weighted_real: a.weighted_real,
+            device: cari::pipeline::stages::gpu_identity(a.device)?,
         },
     };
     let mut inputs = vec![("data".to_string(), a.data.clone())];

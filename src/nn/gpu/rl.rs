@@ -39,6 +39,8 @@ pub(super) struct Kernels {
     argmax_rows: wgpu::ComputePipeline,
     axpy: wgpu::ComputePipeline,
     gauss_nll: wgpu::ComputePipeline,
+    td3bc_lambda: wgpu::ComputePipeline,
+    td3bc_dpi: wgpu::ComputePipeline,
 }
 
 impl Kernels {
@@ -57,6 +59,8 @@ impl Kernels {
             argmax_rows: pipeline(device, &m, "argmax_rows"),
             axpy: pipeline(device, &m, "axpy"),
             gauss_nll: pipeline(device, &m, "gauss_nll"),
+            td3bc_lambda: pipeline(device, &m, "td3bc_lambda"),
+            td3bc_dpi: pipeline(device, &m, "td3bc_dpi"),
         }
     }
 }
@@ -300,6 +304,52 @@ impl Recorder<'_> {
         let scale = 1.0 / (rows * d).max(1) as f32;
         let bufs = [heads, target, bounds, dheads, dbounds, terms];
         self.rl_dispatch(OP, |k| &k.gauss_nll, [rows, d, 0, 0, 0, 0], [scale, 0.0, 0.0, 0.0], &bufs, rows * d)
+    }
+
+    /// TD3+BC's λ = α / max(mean|q|, 1e-12) over `rows` critic values into `lambda[0]`, and the
+    /// actor loss's −λ·mean q added to `acc[slot]`.
+    pub fn td3bc_lambda(
+        &mut self,
+        q: &Tensor,
+        lambda: &Tensor,
+        acc: &Tensor,
+        slot: usize,
+        rows: usize,
+        alpha: f32,
+    ) -> Result<(), GpuError> {
+        const OP: &str = "td3bc_lambda";
+        need(OP, "q", q, rows)?;
+        need(OP, "lambda", lambda, 1)?;
+        need(OP, "acc", acc, slot + 1)?;
+        let bytes = params([rows, 0, 0, 0, slot, 0], [alpha, 0.0, 0.0, 0.0], OP)?;
+        let gpu = self.gpu;
+        self.dispatch(&gpu.rl.td3bc_lambda, &bytes, &[&q.buf, &lambda.buf, &acc.buf], (1, 1, 1));
+        Ok(())
+    }
+
+    /// TD3+BC's actor gradient at π: `−λ·dq + 2·(π − a)/n` (`dq`: the action block `at` of the
+    /// critic's input gradient, scaled 1/rows; n = rows·width) into `out`.
+    #[allow(clippy::too_many_arguments)]
+    pub fn td3bc_dpi(
+        &mut self,
+        dq: &Tensor,
+        at: Cols,
+        pi: &Tensor,
+        a: &Tensor,
+        lambda: &Tensor,
+        out: &Tensor,
+        rows: usize,
+        width: usize,
+    ) -> Result<(), GpuError> {
+        const OP: &str = "td3bc_dpi";
+        at.check(OP, "dq", dq, rows, width)?;
+        for (name, t, len) in
+            [("pi", pi, rows * width), ("a", a, rows * width), ("lambda", lambda, 1), ("out", out, rows * width)]
+        {
+            need(OP, name, t, len)?;
+        }
+        let u = [rows, width, at.stride, at.col, 0, 0];
+        self.rl_dispatch(OP, |k| &k.td3bc_dpi, u, [0.0; 4], &[dq, pi, a, lambda, out], rows * width)
     }
 
     /// For each of `groups` groups of `per` candidates: copies the `width`-wide block `at` of

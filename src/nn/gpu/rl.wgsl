@@ -300,3 +300,50 @@ fn gauss_nll(@builtin(workgroup_id) wg: vec3<u32>, @builtin(num_workgroups) nwg:
     v[r * 2u * d + k] = dt * (1.0 - s_u);
     v[r * 2u * d + d + k] = dlv * (1.0 - s_tm);
 }
+
+// TD3+BC's λ = α / max(mean|Q|, 1e-12) over the batch's `rows` values of x (Q1(s, π(s))), into
+// y[0]; and the actor loss's first term −λ·mean Q added to z[slot] (dc). One workgroup, a fixed
+// order, as loss_sum. α in f0.
+var<workgroup> part_abs: array<f32, 256>;
+@compute @workgroup_size(256)
+fn td3bc_lambda(@builtin(local_invocation_id) lid: vec3<u32>) {
+    var s = 0.0;
+    var a = 0.0;
+    for (var i = lid.x; i < p.rows; i += 256u) {
+        s = s + x[i];
+        a = a + abs(x[i]);
+    }
+    part[lid.x] = s;
+    part_abs[lid.x] = a;
+    workgroupBarrier();
+    for (var h = 128u; h > 0u; h = h >> 1u) {
+        if (lid.x < h) {
+            part[lid.x] = part[lid.x] + part[lid.x + h];
+            part_abs[lid.x] = part_abs[lid.x] + part_abs[lid.x + h];
+        }
+        workgroupBarrier();
+    }
+    if (lid.x == 0u) {
+        let n = f32(p.rows);
+        let lam = p.f0 / max(part_abs[0] / n, 1e-12);
+        y[0] = lam;
+        z[p.dc] = z[p.dc] - lam * part[0] / n;
+    }
+}
+
+// TD3+BC's actor gradient at π (`agents::td3bc::actor_objective`): x the critic's input gradient
+// [rows, sc] with the action block from s0 (scaled 1/rows), y π, z the data actions, w[0] λ;
+// v[i] = −λ·dQ/dπ + 2·(π − a)/n over the rows·width values (n = rows·width).
+@compute @workgroup_size(256)
+fn td3bc_dpi(@builtin(workgroup_id) wg: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+             @builtin(local_invocation_id) lid: vec3<u32>) {
+    let i = index(wg, nwg, lid);
+    let n = p.rows * p.width;
+    if (i >= n) {
+        return;
+    }
+    let r = i / p.width;
+    let j = i % p.width;
+    let diff = y[i] - z[i];
+    v[i] = -w[0] * x[r * p.sc + p.s0 + j] + 2.0 * diff / f32(n);
+}

@@ -1,0 +1,225 @@
+//! TD3+BC's step on a GPU (`--features gpu`, `device = "gpu"`; issue 26): the target with
+//! policy smoothing, both critics and, every `policy_freq` steps, the actor (λ computed on the
+//! device from the batch's |Q|) and the three target updates, as one submission. The host
+//! normalises the states and draws the smoothing noise as the CPU step does; the two kinds of
+//! step (with and without the actor) are each recorded once and replayed.
+
+use super::Td3Bc;
+use crate::agents::Batch;
+use crate::error::{Error, Result};
+use crate::nn::gpu::{Acts, Cols, Gpu, GpuError, GpuNet, LossTerm, NO_SLOT, Plan, Tensor};
+use crate::rng::Rng;
+
+fn gpu_err(e: GpuError) -> Error {
+    Error::Invalid(format!("td3bc on the GPU: {e}"))
+}
+
+/// Loss slots: critic, actor, mean Q1, steps, actor steps.
+const SLOTS: usize = 5;
+
+pub(super) struct OnDevice {
+    gpu: Gpu,
+    nets: Option<Nets>,
+    acc: Tensor,
+    unsynced: usize,
+}
+
+struct Nets {
+    actor: GpuNet,
+    actor_t: GpuNet,
+    q1: GpuNet,
+    q2: GpuNet,
+    q1_t: GpuNet,
+    q2_t: GpuNet,
+    actor_b: Acts,
+    q_b: Acts,
+    q1_b2: Acts,
+    q2_b2: Acts,
+    // Host inputs: normalised s and s′, a, r, not-done, the smoothing noise.
+    s: Tensor,
+    s2: Tensor,
+    a: Tensor,
+    r: Tensor,
+    nd: Tensor,
+    noise: Tensor,
+    x: Tensor,
+    x2: Tensor,
+    xq: Tensor,
+    y: Tensor,
+    dq: Tensor,
+    dq_actor: Tensor,
+    lambda: Tensor,
+    dpi: Tensor,
+    /// The step without the actor, and with it.
+    plans: [Option<Plan>; 2],
+}
+
+impl OnDevice {
+    pub(super) fn new(gpu: Gpu) -> Result<Self> {
+        let acc = gpu.zeros(SLOTS).map_err(gpu_err)?;
+        Ok(OnDevice { gpu, nets: None, acc, unsynced: 0 })
+    }
+
+    pub(super) fn invalidate(&mut self) {
+        self.nets = None;
+    }
+
+    fn upload(&self, l: &Td3Bc) -> std::result::Result<Nets, GpuError> {
+        let g = &self.gpu;
+        let (b, obs, act) = (l.cfg.batch, l.obs_dim, l.act_dim);
+        let actor = GpuNet::from_mlp(g, &l.actor, &l.opt_actor)?;
+        let q1 = GpuNet::from_mlp(g, &l.q1, &l.opt_q1)?;
+        Ok(Nets {
+            actor_b: actor.acts(g, b)?,
+            q_b: q1.acts(g, b)?,
+            q1_b2: q1.acts(g, b)?,
+            q2_b2: q1.acts(g, b)?,
+            actor_t: GpuNet::frozen(g, &l.actor_t.layers)?,
+            q2: GpuNet::from_mlp(g, &l.q2, &l.opt_q2)?,
+            q1_t: GpuNet::frozen(g, &l.q1_t.layers)?,
+            q2_t: GpuNet::frozen(g, &l.q2_t.layers)?,
+            actor,
+            q1,
+            s: g.zeros(b * obs)?,
+            s2: g.zeros(b * obs)?,
+            a: g.zeros(b * act)?,
+            r: g.zeros(b)?,
+            nd: g.zeros(b)?,
+            noise: g.zeros(b * act)?,
+            x: g.zeros(b * (obs + act))?,
+            x2: g.zeros(b * (obs + act))?,
+            xq: g.zeros(b * (obs + act))?,
+            y: g.zeros(b)?,
+            dq: g.zeros(b)?,
+            dq_actor: g.zeros(b)?,
+            lambda: g.zeros(1)?,
+            dpi: g.zeros(b * act)?,
+            plans: [None, None],
+        })
+    }
+
+    /// One step of the CPU's `Td3Bc::step` on the device.
+    pub(super) fn step(&mut self, l: &Td3Bc, batch: &Batch, rng: &mut Rng) -> Result<()> {
+        let (b, act) = (l.cfg.batch, l.act_dim);
+        if batch.rows() != b {
+            return Err(Error::Invalid(format!(
+                "td3bc on the GPU: a batch of {} rows, the device buffers hold {b} (batch)",
+                batch.rows()
+            )));
+        }
+        if self.nets.is_none() {
+            self.nets = Some(self.upload(l).map_err(gpu_err)?);
+        }
+        let (s, s2) = (l.norm(&batch.s), l.norm(&batch.s2));
+        let (pn, nc) = (l.cfg.policy_noise, l.cfg.noise_clip);
+        let noise: Vec<f32> = (0..b * act).map(|_| (rng.normal() as f32 * pn).clamp(-nc, nc)).collect();
+        let n = self.nets.as_mut().expect("uploaded above");
+        let g = &self.gpu;
+        for (t, v) in
+            [(&n.s, &s), (&n.s2, &s2), (&n.a, &batch.a), (&n.r, &batch.r), (&n.nd, &batch.not_done), (&n.noise, &noise)]
+        {
+            g.write(t, v).map_err(gpu_err)?;
+        }
+        // The critics' Adam count after this step is sfujim's `total_it`.
+        let with_actor = ((n.q1.updates() + 1) as usize).is_multiple_of(l.cfg.policy_freq.max(1));
+        let mut rec = g.record();
+        n.q1.record_adam_consts(&mut rec).map_err(gpu_err)?;
+        n.q2.record_adam_consts(&mut rec).map_err(gpu_err)?;
+        if with_actor {
+            n.actor.record_adam_consts(&mut rec).map_err(gpu_err)?;
+        }
+        let k = usize::from(with_actor);
+        match &n.plans[k] {
+            Some(p) => rec.replay(p),
+            None => {
+                let from = rec.len();
+                record_step(&mut rec, n, l, &self.acc, with_actor).map_err(gpu_err)?;
+                n.plans[k] = Some(rec.plan_since(from));
+            }
+        }
+        rec.submit();
+        self.unsynced += 1;
+        Ok(())
+    }
+
+    /// Reads every network, Adam moment and the summed losses back into `l`.
+    pub(super) fn sync(&mut self, l: &mut Td3Bc) -> Result<Vec<(f64, usize)>> {
+        if self.unsynced == 0 {
+            return Ok(Vec::new());
+        }
+        let n = self.nets.as_ref().expect("a step ran since the last upload");
+        let g = &self.gpu;
+        (|| -> std::result::Result<(), GpuError> {
+            n.actor.read_mlp(g, &mut l.actor, &mut l.opt_actor)?;
+            n.q1.read_mlp(g, &mut l.q1, &mut l.opt_q1)?;
+            n.q2.read_mlp(g, &mut l.q2, &mut l.opt_q2)?;
+            n.actor_t.read_weights(g, &mut l.actor_t.layers)?;
+            n.q1_t.read_weights(g, &mut l.q1_t.layers)?;
+            n.q2_t.read_weights(g, &mut l.q2_t.layers)
+        })()
+        .map_err(gpu_err)?;
+        let acc = g.download(&self.acc).map_err(gpu_err)?;
+        g.write(&self.acc, &[0.0; SLOTS]).map_err(gpu_err)?;
+        let steps = std::mem::take(&mut self.unsynced);
+        if acc.iter().any(|v| !v.is_finite()) {
+            return Err(Error::Diverged(format!(
+                "td3bc on the GPU: loss sums critic {} actor {} over {steps} steps",
+                acc[0], acc[1]
+            )));
+        }
+        let (all, actor) = (acc[3] as usize, acc[4] as usize);
+        Ok(vec![(f64::from(acc[0]), all), (f64::from(acc[1]), actor), (f64::from(acc[2]), all)])
+    }
+}
+
+fn record_step(
+    rec: &mut crate::nn::gpu::Recorder,
+    n: &Nets,
+    l: &Td3Bc,
+    acc: &Tensor,
+    with_actor: bool,
+) -> std::result::Result<(), GpuError> {
+    let c = &l.cfg;
+    let (b, obs, act) = (c.batch, l.obs_dim, l.act_dim);
+    let sa = obs + act;
+    // Target: y = r + γ·nd·min Q_target(s′, clip(π_target(s′) + ε, ±1)).
+    n.actor_t.record_forward(rec, &n.actor_b, &n.s2)?;
+    rec.copy_cols(&n.s2, Cols::whole(obs), &n.x2, Cols::at(sa, 0), b, obs)?;
+    rec.perturb(n.actor_b.output(), &n.noise, &n.x2, Cols::at(sa, obs), b, act, 1.0)?;
+    n.q1_t.record_forward(rec, &n.q1_b2, &n.x2)?;
+    n.q2_t.record_forward(rec, &n.q2_b2, &n.x2)?;
+    rec.double_q_target(n.q1_b2.output(), n.q2_b2.output(), &n.r, &n.nd, &n.y, b, 1, 1.0, c.gamma)?;
+    // The critics (`agents::critic_step`).
+    rec.copy_cols(&n.s, Cols::whole(obs), &n.x, Cols::at(sa, 0), b, obs)?;
+    rec.copy_cols(&n.a, Cols::whole(act), &n.x, Cols::at(sa, obs), b, act)?;
+    for (q, first) in [(&n.q1, true), (&n.q2, false)] {
+        q.record_forward(rec, &n.q_b, &n.x)?;
+        let out = n.q_b.output();
+        if first {
+            rec.loss_sum(LossTerm::Value, out, None, acc, b, 2, 3, 1.0 / b as f32)?;
+        }
+        rec.loss_sum(LossTerm::SquaredError, out, Some(&n.y), acc, b, 0, NO_SLOT, 1.0 / b as f32)?;
+        rec.mse_grad(out, &n.y, &n.dq, b)?;
+        q.record_backward(rec, &n.q_b, &n.x, &n.dq, true, false)?;
+        q.record_adam_ops(rec)?;
+    }
+    if !with_actor {
+        return Ok(());
+    }
+    // The actor: −λ·mean Q1(s, π(s)) + mean (π(s) − a)², λ = α / mean|Q1|.
+    n.actor.record_forward(rec, &n.actor_b, &n.s)?;
+    let pi = n.actor_b.output();
+    rec.copy_cols(&n.s, Cols::whole(obs), &n.xq, Cols::at(sa, 0), b, obs)?;
+    rec.copy_cols(pi, Cols::whole(act), &n.xq, Cols::at(sa, obs), b, act)?;
+    n.q1.record_forward(rec, &n.q_b, &n.xq)?;
+    rec.td3bc_lambda(n.q_b.output(), &n.lambda, acc, 1, b, c.alpha)?;
+    rec.loss_sum(LossTerm::SquaredError, pi, Some(&n.a), acc, b * act, 1, 4, 1.0 / (b * act) as f32)?;
+    rec.write(&n.dq_actor, &vec![1.0 / b as f32; b])?;
+    n.q1.record_backward(rec, &n.q_b, &n.xq, &n.dq_actor, false, true)?;
+    rec.td3bc_dpi(n.q_b.input_grad(), Cols::at(sa, obs), pi, &n.a, &n.lambda, &n.dpi, b, act)?;
+    n.actor.record_backward(rec, &n.actor_b, &n.s, &n.dpi, true, false)?;
+    n.actor.record_adam_ops(rec)?;
+    n.q1_t.record_soft_update(rec, &n.q1, c.tau)?;
+    n.q2_t.record_soft_update(rec, &n.q2, c.tau)?;
+    n.actor_t.record_soft_update(rec, &n.actor, c.tau)
+}
