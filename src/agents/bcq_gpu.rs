@@ -9,6 +9,7 @@
 
 use super::Bcq;
 use crate::agents::Batch;
+use crate::agents::device::{CriticSlots, read_back, record_twin_critics};
 use crate::error::{Error, Result};
 use crate::models::cvae::gpu::{GpuCvae, LossSlots};
 use crate::nn::Adam;
@@ -255,15 +256,19 @@ impl OnDevice {
         }
         let n = self.nets.as_ref().expect("a step ran since the last upload");
         let g = &self.gpu;
-        (|| -> std::result::Result<(), GpuError> {
-            n.actor.read_mlp(g, &mut bcq.actor, &mut bcq.opt_actor)?;
-            n.q1.read_mlp(g, &mut bcq.q1, &mut bcq.opt_q1)?;
-            n.q2.read_mlp(g, &mut bcq.q2, &mut bcq.opt_q2)?;
-            n.actor_t.read_weights(g, &mut bcq.actor_t.layers)?;
-            n.q1_t.read_weights(g, &mut bcq.q1_t.layers)?;
-            n.q2_t.read_weights(g, &mut bcq.q2_t.layers)?;
-            n.vae.read(g, &mut bcq.vae, &mut bcq.opt_vae)
-        })()
+        let b = &mut *bcq;
+        read_back(
+            g,
+            vec![
+                (&n.actor, &mut b.actor, Some(&mut b.opt_actor)),
+                (&n.q1, &mut b.q1, Some(&mut b.opt_q1)),
+                (&n.q2, &mut b.q2, Some(&mut b.opt_q2)),
+                (&n.actor_t, &mut b.actor_t, None),
+                (&n.q1_t, &mut b.q1_t, None),
+                (&n.q2_t, &mut b.q2_t, None),
+            ],
+        )
+        .and_then(|()| n.vae.read(g, &mut b.vae, &mut b.opt_vae))
         .map_err(gpu_err)?;
         let acc = g.download(&self.acc).map_err(gpu_err)?;
         g.write(&self.acc, &[0.0; SLOTS]).map_err(gpu_err)?;
@@ -352,17 +357,8 @@ fn record_step(
     n.q2_t.record_forward(rec, &n.q2_bk, &n.x2)?;
     rec.double_q_target(n.q1_bk.output(), n.q2_bk.output(), &io.r, &io.nd, &n.y, b, k, c.lambda, c.gamma)?;
     // The critics, one after the other towards y (`agents::critic_step`).
-    for (q, first) in [(&n.q1, true), (&n.q2, false)] {
-        q.record_forward(rec, &n.q_b, &n.x_sa)?;
-        let out = n.q_b.output();
-        if first {
-            rec.loss_sum(LossTerm::Value, out, None, acc, b, 3, NO_SLOT, 1.0 / b as f32)?;
-        }
-        rec.loss_sum(LossTerm::SquaredError, out, Some(&n.y), acc, b, 0, NO_SLOT, 1.0 / b as f32)?;
-        rec.mse_grad(out, &n.y, &n.dq, b)?;
-        q.record_backward(rec, &n.q_b, &n.x_sa, &n.dq, true, false)?;
-        q.record_adam_ops(rec)?;
-    }
+    let slots = CriticSlots { loss: 0, q_mean: 3, count: NO_SLOT };
+    record_twin_critics(rec, [&n.q1, &n.q2], &n.q_b, &n.x_sa, &n.y, &n.dq, acc, &slots, b)?;
     // 3. The actor: maximise Q1(s, clamp(a_vae + φ·ξ(s, a_vae))).
     build(rec, &io.s, &io.za, &n.xd_a, b, l)?;
     dec.record_forward(rec, &n.dec_b, &n.xd_a)?;

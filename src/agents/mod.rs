@@ -4,6 +4,8 @@
 
 pub mod bc;
 pub mod bcq;
+#[cfg(feature = "gpu")]
+mod device;
 pub mod iql;
 pub mod learner;
 pub mod sac;

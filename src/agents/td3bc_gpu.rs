@@ -6,8 +6,9 @@
 
 use super::Td3Bc;
 use crate::agents::Batch;
+use crate::agents::device::{CriticSlots, read_back, record_twin_critics};
 use crate::error::{Error, Result};
-use crate::nn::gpu::{Acts, Cols, Gpu, GpuError, GpuNet, LossTerm, NO_SLOT, Plan, Tensor};
+use crate::nn::gpu::{Acts, Cols, Gpu, GpuError, GpuNet, LossTerm, Plan, Tensor};
 use crate::rng::Rng;
 
 fn gpu_err(e: GpuError) -> Error {
@@ -149,14 +150,17 @@ impl OnDevice {
         }
         let n = self.nets.as_ref().expect("a step ran since the last upload");
         let g = &self.gpu;
-        (|| -> std::result::Result<(), GpuError> {
-            n.actor.read_mlp(g, &mut l.actor, &mut l.opt_actor)?;
-            n.q1.read_mlp(g, &mut l.q1, &mut l.opt_q1)?;
-            n.q2.read_mlp(g, &mut l.q2, &mut l.opt_q2)?;
-            n.actor_t.read_weights(g, &mut l.actor_t.layers)?;
-            n.q1_t.read_weights(g, &mut l.q1_t.layers)?;
-            n.q2_t.read_weights(g, &mut l.q2_t.layers)
-        })()
+        read_back(
+            g,
+            vec![
+                (&n.actor, &mut l.actor, Some(&mut l.opt_actor)),
+                (&n.q1, &mut l.q1, Some(&mut l.opt_q1)),
+                (&n.q2, &mut l.q2, Some(&mut l.opt_q2)),
+                (&n.actor_t, &mut l.actor_t, None),
+                (&n.q1_t, &mut l.q1_t, None),
+                (&n.q2_t, &mut l.q2_t, None),
+            ],
+        )
         .map_err(gpu_err)?;
         let acc = g.download(&self.acc).map_err(gpu_err)?;
         g.write(&self.acc, &[0.0; SLOTS]).map_err(gpu_err)?;
@@ -192,17 +196,8 @@ fn record_step(
     // The critics (`agents::critic_step`).
     rec.copy_cols(&n.s, Cols::whole(obs), &n.x, Cols::at(sa, 0), b, obs)?;
     rec.copy_cols(&n.a, Cols::whole(act), &n.x, Cols::at(sa, obs), b, act)?;
-    for (q, first) in [(&n.q1, true), (&n.q2, false)] {
-        q.record_forward(rec, &n.q_b, &n.x)?;
-        let out = n.q_b.output();
-        if first {
-            rec.loss_sum(LossTerm::Value, out, None, acc, b, 2, 3, 1.0 / b as f32)?;
-        }
-        rec.loss_sum(LossTerm::SquaredError, out, Some(&n.y), acc, b, 0, NO_SLOT, 1.0 / b as f32)?;
-        rec.mse_grad(out, &n.y, &n.dq, b)?;
-        q.record_backward(rec, &n.q_b, &n.x, &n.dq, true, false)?;
-        q.record_adam_ops(rec)?;
-    }
+    let slots = CriticSlots { loss: 0, q_mean: 2, count: 3 };
+    record_twin_critics(rec, [&n.q1, &n.q2], &n.q_b, &n.x, &n.y, &n.dq, acc, &slots, b)?;
     if !with_actor {
         return Ok(());
     }

@@ -44,6 +44,21 @@ fn assert_follows(what: &str, cpu: &[f32], dev: &[f32], start: &[f32], tol: f32)
     assert!(off <= tol * moved, "{what}: mean |device - CPU| {off}, mean move {moved}");
 }
 
+/// `steps` batches of `rows` random transitions, one in eight terminal.
+fn random_batches(steps: usize, rows: usize, obs: usize, act: usize, rng: &mut Rng) -> Vec<cari::agents::Batch> {
+    (0..steps)
+        .map(|_| {
+            let mut b = cari::agents::Batch::with_capacity(rows, obs, act);
+            for _ in 0..rows {
+                let (s, a, s2) = (random(obs, rng), random(act, rng), random(obs, rng));
+                let done = rng.below(8) == 0;
+                b.push(&s, &a, rng.range(-1.0, 1.0) as f32, &s2, if done { 0.0 } else { 1.0 });
+            }
+            b
+        })
+        .collect()
+}
+
 /// BCQ with narrow networks, so a step takes milliseconds on lavapipe.
 fn small_bcq(batch: usize, target_samples: usize, act_samples: usize) -> cari::agents::bcq::BcqConfig {
     cari::agents::bcq::BcqConfig {
@@ -517,23 +532,13 @@ fn a_replayed_step_is_the_recorded_step() {
 /// mid-run checkpoint restored continues to the bytes of the run that was never interrupted.
 #[test]
 fn bcq_trains_on_the_device_as_on_the_cpu() {
+    use cari::agents::Learner;
     use cari::agents::bcq::Bcq;
-    use cari::agents::{Batch, Learner};
     let Some(_) = gpu() else { return };
     let cfg = small_bcq(32, 4, 8);
     let (obs, act, steps, half_at) = (5, 2, 20, 10);
     let mut rng = Rng::new(21);
-    let batches: Vec<Batch> = (0..steps)
-        .map(|_| {
-            let mut b = Batch::with_capacity(32, obs, act);
-            for _ in 0..32 {
-                let (s, a, s2) = (random(obs, &mut rng), random(act, &mut rng), random(obs, &mut rng));
-                let done = rng.below(8) == 0;
-                b.push(&s, &a, rng.range(-1.0, 1.0) as f32, &s2, if done { 0.0 } else { 1.0 });
-            }
-            b
-        })
-        .collect();
+    let batches = random_batches(steps, 32, obs, act, &mut rng);
     let stream = |k: usize| Rng::stream(9, "bcq-gpu-test", k as u64);
     let on_gpu = || Bcq::new(cfg.clone(), obs, act, 4).on_gpu(Gpu::open().unwrap()).unwrap();
     let (mut cpu, mut dev) = (Bcq::new(cfg.clone(), obs, act, 4), on_gpu());
@@ -755,23 +760,13 @@ fn the_ensemble_fits_on_the_device_as_on_the_cpu() {
 /// uninterrupted one bit for bit.
 #[test]
 fn td3bc_trains_on_the_device_as_on_the_cpu() {
+    use cari::agents::Learner;
     use cari::agents::td3bc::{Td3Bc, Td3BcConfig};
-    use cari::agents::{Batch, Learner};
     let Some(_) = gpu() else { return };
     let cfg = Td3BcConfig { hidden: vec![24, 16], batch: 32, ..Default::default() };
     let (obs, act, steps, half_at) = (5, 2, 20, 10);
     let mut rng = Rng::new(25);
-    let batches: Vec<Batch> = (0..steps)
-        .map(|_| {
-            let mut b = Batch::with_capacity(32, obs, act);
-            for _ in 0..32 {
-                let (s, a, s2) = (random(obs, &mut rng), random(act, &mut rng), random(obs, &mut rng));
-                let done = rng.below(8) == 0;
-                b.push(&s, &a, rng.range(-1.0, 1.0) as f32, &s2, if done { 0.0 } else { 1.0 });
-            }
-            b
-        })
-        .collect();
+    let batches = random_batches(steps, 32, obs, act, &mut rng);
     let stream = |k: usize| Rng::stream(10, "td3bc-gpu-test", k as u64);
     let on_gpu = || Td3Bc::new(cfg.clone(), obs, act, 4).on_gpu(Gpu::open().unwrap()).unwrap();
     let (mut cpu, mut dev) = (Td3Bc::new(cfg.clone(), obs, act, 4), on_gpu());

@@ -1,0 +1,58 @@
+//! What the learners' GPU steps share (`--features gpu`): the twin critics' update and the read
+//! back of device networks into their host copies.
+
+use crate::nn::Adam;
+use crate::nn::gpu::{Acts, GpuError, GpuNet, LossTerm, NO_SLOT, Recorder, Tensor};
+use crate::nn::mlp::Mlp;
+
+/// Where [`record_twin_critics`] adds its losses: both critics' MSE into `loss`, Q1's mean into
+/// `q_mean`, and a step into `count` ([`NO_SLOT`]: none).
+pub(crate) struct CriticSlots {
+    pub loss: usize,
+    pub q_mean: usize,
+    pub count: usize,
+}
+
+/// Both critics' MSE steps towards `y` on `x` (`rows` rows), one after the other, as
+/// [`super::critic_step`] twice: forward into `acts`, loss sums, `2·(q − y)/rows` into `dq`,
+/// backward, Adam (its constants written before the plan).
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn record_twin_critics(
+    rec: &mut Recorder,
+    critics: [&GpuNet; 2],
+    acts: &Acts,
+    x: &Tensor,
+    y: &Tensor,
+    dq: &Tensor,
+    acc: &Tensor,
+    slots: &CriticSlots,
+    rows: usize,
+) -> Result<(), GpuError> {
+    let scale = 1.0 / rows as f32;
+    for (k, q) in critics.into_iter().enumerate() {
+        q.record_forward(rec, acts, x)?;
+        let out = acts.output();
+        if k == 0 {
+            rec.loss_sum(LossTerm::Value, out, None, acc, rows, slots.q_mean, slots.count, scale)?;
+        }
+        rec.loss_sum(LossTerm::SquaredError, out, Some(y), acc, rows, slots.loss, NO_SLOT, scale)?;
+        rec.mse_grad(out, y, dq, rows)?;
+        q.record_backward(rec, acts, x, dq, true, false)?;
+        q.record_adam_ops(rec)?;
+    }
+    Ok(())
+}
+
+/// Reads device nets back into their host copies, with the optimiser's state where one trains.
+pub(crate) fn read_back(
+    g: &crate::nn::gpu::Gpu,
+    nets: Vec<(&GpuNet, &mut Mlp, Option<&mut Adam>)>,
+) -> Result<(), GpuError> {
+    for (dev, host, adam) in nets {
+        match adam {
+            Some(a) => dev.read_mlp(g, host, a)?,
+            None => dev.read_weights(g, &mut host.layers)?,
+        }
+    }
+    Ok(())
+}
