@@ -37,26 +37,23 @@ for spec in gpu-gemm:500 gpu-mlp:3000 gpu-host:2000; do
     fi
   done
 done
-# gpu-bcq: a whole BCQ step (walker2d widths, sfujim's sizes) on the device, beside PyTorch's
-# eager step on CUDA (benches/torch_nn.py with TORCH_DEVICE=cuda) and cari's CPU step.
-n=$(( 500 / DIV )); [ "$n" -ge 1 ] || n=1
-for rep in 1 2 3; do
-  "$W/bin/cari" bench-nn gpu-bcq --steps "$n" 2>&1 | tail -n1 | tee -a "$O/bench.jsonl"
-  if python3 -c 'import torch' 2>/dev/null; then
-    TORCH_DEVICE=cuda python3 "$HERE/torch_nn.py" bcq "$n" 1 2>>"$O/torch.err" | tee -a "$O/bench.jsonl"
-  fi
-done
-"$W/bin/cari" bench-nn bcq --steps $(( 50 / DIV + 1 )) 2>&1 | tail -n1 | tee -a "$O/bench.jsonl"
-# gpu-ensemble: one epoch of ROMI's 7 x 4x200 ensemble fit (1000 batches, holdout on the host),
-# beside PyTorch's ensemble step on CUDA and cari's CPU epoch.
-n=$(( 1000 / DIV )); [ "$n" -ge 1 ] || n=1
-for rep in 1 2 3; do
-  "$W/bin/cari" bench-nn gpu-ensemble --steps "$n" 2>&1 | tail -n1 | tee -a "$O/bench.jsonl"
-  if python3 -c 'import torch' 2>/dev/null; then
-    TORCH_DEVICE=cuda python3 "$HERE/torch_nn.py" ensemble "$n" 1 2>>"$O/torch.err" | tee -a "$O/bench.jsonl"
-  fi
-done
-"$W/bin/cari" bench-nn ensemble --steps $(( 200 / DIV + 1 )) 2>&1 | tail -n1 | tee -a "$O/bench.jsonl"
+# A whole learner or model step on the device, three times, each beside the same workload of
+# benches/torch_nn.py on CUDA (TORCH_DEVICE=cuda), then cari's CPU workload once for scale:
+# beside_torch WORKLOAD STEPS CPU_STEPS.
+beside_torch() {
+  local n=$(( $2 / DIV )); [ "$n" -ge 1 ] || n=1
+  for rep in 1 2 3; do
+    "$W/bin/cari" bench-nn "gpu-$1" --steps "$n" 2>&1 | tail -n1 | tee -a "$O/bench.jsonl"
+    if python3 -c 'import torch' 2>/dev/null; then
+      TORCH_DEVICE=cuda python3 "$HERE/torch_nn.py" "$1" "$n" 1 2>>"$O/torch.err" | tee -a "$O/bench.jsonl"
+    fi
+  done
+  "$W/bin/cari" bench-nn "$1" --steps $(( $3 / DIV + 1 )) 2>&1 | tail -n1 | tee -a "$O/bench.jsonl"
+}
+# bcq: a whole BCQ step (walker2d widths, sfujim's sizes; PyTorch's eager step).
+beside_torch bcq 500 50
+# ensemble: one epoch of ROMI's 7 x 4x200 ensemble fit (1000 batches, holdout on the host).
+beside_torch ensemble 1000 200
 # A smoke ROMI cell end to end with every fit on the device, then on the CPU (run from the repo
 # root, where pipelines/ is); each stage's wall time is in its manifest, gathered in stages.jsonl.
 for dev in gpu cpu; do

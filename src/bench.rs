@@ -197,7 +197,7 @@ mod gpu {
             // The CPU `bcq` workload's step on the device: one submission per step, the batch
             // and the step's noise uploaded, nothing read back until the end.
             let (agent, batch, flops) = super::bcq_workload();
-            let mut agent = agent.on_gpu(Gpu::open().map_err(err)?)?;
+            let mut agent = crate::agents::Learner::on_gpu(agent, Gpu::open().map_err(err)?)?;
             let mut rng = Rng::new(1);
             for _ in 0..5 {
                 agent.step(&batch, &mut rng)?;

@@ -80,20 +80,6 @@ impl Bc {
         }
     }
 
-    /// Trains on `gpu` from here on: each [`Bc::step`] is one submission (batch upload,
-    /// forward, backward, Adam, the loss summed on the device) with no read back; the host copy
-    /// that acts and checkpoints is refreshed by [`Learner::sync`](super::learner::Learner::sync).
-    /// Same arithmetic as the CPU step, not the same bits (the tests bound the difference).
-    #[cfg(feature = "gpu")]
-    pub fn on_gpu(mut self, gpu: crate::nn::gpu::Gpu, obs_dim: usize, act_dim: usize) -> Result<Self> {
-        let rows = self.cfg.batch;
-        let x = gpu.zeros(rows * obs_dim).map_err(gpu_err)?;
-        let y = gpu.zeros(rows * act_dim).map_err(gpu_err)?;
-        let loss = gpu.zeros(2).map_err(gpu_err)?;
-        self.dev = Some(OnDevice { gpu, net: None, x, y, loss, unsynced: 0 });
-        Ok(self)
-    }
-
     /// One MSE step on (s, a); returns the loss (NaN on a GPU, where it stays on the device
     /// until [`Learner::sync`](super::learner::Learner::sync)).
     pub fn step(&mut self, s: &[f32], a: &[f32]) -> Result<f64> {
@@ -178,8 +164,7 @@ impl Bc {
             }
             let net = d.net.as_ref().expect("a step ran since the last upload");
             net.read_state(&d.gpu, &mut self.net, &mut self.opt).map_err(gpu_err)?;
-            let l = d.gpu.download(&d.loss).map_err(gpu_err)?;
-            d.gpu.write(&d.loss, &[0.0, 0.0]).map_err(gpu_err)?;
+            let l = d.gpu.take(&d.loss).map_err(gpu_err)?;
             let steps = d.unsynced;
             d.unsynced = 0;
             if !l[0].is_finite() || self.net.layers.iter().any(|x| x.w.iter().any(|w| !w.is_finite())) {
@@ -248,6 +233,17 @@ impl super::learner::Learner for Bc {
     }
     fn sync(&mut self) -> Result<Vec<(f64, usize)>> {
         Bc::sync(self)
+    }
+    /// Each [`Bc::step`] on the device: batch upload, forward, backward, Adam and the loss
+    /// summed there, one submission.
+    #[cfg(feature = "gpu")]
+    fn use_gpu(&mut self, gpu: crate::nn::gpu::Gpu) -> Result<()> {
+        let (rows, obs_dim, act_dim) = (self.cfg.batch, self.net.inp(), self.net.out());
+        let x = gpu.zeros(rows * obs_dim).map_err(gpu_err)?;
+        let y = gpu.zeros(rows * act_dim).map_err(gpu_err)?;
+        let loss = gpu.zeros(2).map_err(gpu_err)?;
+        self.dev = Some(OnDevice { gpu, net: None, x, y, loss, unsynced: 0 });
+        Ok(())
     }
 }
 

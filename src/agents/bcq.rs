@@ -141,8 +141,9 @@ pub struct Bcq {
     opt_q1: Adam,
     opt_q2: Adam,
     opt_vae: Adam,
-    /// Training on a GPU ([`Bcq::on_gpu`]): the host copy above is what acts and checkpoints,
-    /// brought up to date by [`Learner::sync`](super::learner::Learner::sync).
+    /// Training on a GPU ([`Learner::use_gpu`](super::learner::Learner::use_gpu)): the host
+    /// copy above is what acts and checkpoints, brought up to date by
+    /// [`Learner::sync`](super::learner::Learner::sync).
     #[cfg(feature = "gpu")]
     dev: Option<gpu::OnDevice>,
 }
@@ -188,17 +189,6 @@ impl Bcq {
             #[cfg(feature = "gpu")]
             dev: None,
         }
-    }
-
-    /// Trains on `gpu` from here on: each [`Bcq::step`] is one submission (the VAE, critic and
-    /// actor updates and the target updates, with the batch and the step's noise uploaded) with
-    /// no read back, and returns NaN losses; [`Learner::sync`](super::learner::Learner::sync)
-    /// reads the networks and the summed losses back. Same arithmetic and the same random
-    /// draws as the CPU step, not the same bits (the tests bound the difference).
-    #[cfg(feature = "gpu")]
-    pub fn on_gpu(mut self, gpu: crate::nn::gpu::Gpu) -> Result<Self> {
-        self.dev = Some(gpu::OnDevice::new(gpu)?);
-        Ok(self)
     }
 
     /// Reads a GPU's training state back into the host copy; returns each loss's (sum, steps)
@@ -486,6 +476,13 @@ impl super::learner::Learner for Bcq {
     }
     fn sync(&mut self) -> Result<Vec<(f64, usize)>> {
         Bcq::sync(self)
+    }
+    /// Each [`Bcq::step`] on the device: the VAE, critic and actor updates and the target
+    /// updates, with the batch and the step's noise uploaded, one submission.
+    #[cfg(feature = "gpu")]
+    fn use_gpu(&mut self, gpu: crate::nn::gpu::Gpu) -> Result<()> {
+        self.dev = Some(gpu::OnDevice::new(gpu)?);
+        Ok(())
     }
 }
 

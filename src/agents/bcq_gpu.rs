@@ -270,8 +270,7 @@ impl OnDevice {
         )
         .and_then(|()| n.vae.read(g, &mut b.vae, &mut b.opt_vae))
         .map_err(gpu_err)?;
-        let acc = g.download(&self.acc).map_err(gpu_err)?;
-        g.write(&self.acc, &[0.0; SLOTS]).map_err(gpu_err)?;
+        let acc = g.take(&self.acc).map_err(gpu_err)?;
         let steps = std::mem::take(&mut self.unsynced);
         if acc.iter().any(|v| !v.is_finite()) || bcq.q1.layers.iter().any(|x| x.w.iter().any(|w| !w.is_finite())) {
             return Err(Error::Diverged(format!(

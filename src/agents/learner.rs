@@ -49,10 +49,21 @@ pub trait Learner: Policy + Send + Sync {
     /// pure function of its arguments, so a resumed run equals an uninterrupted one.
     fn prepare(&mut self, _real: &crate::data::Transitions, _total_steps: usize) {}
     /// Trains on `gpu` from here on (a learner with a device step; the others refuse, naming
-    /// themselves): steps return NaN losses and [`Learner::sync`] reads the state back.
+    /// themselves): each step is one submission with no read back and returns NaN losses, and
+    /// [`Learner::sync`] reads the networks and the summed losses back. The same arithmetic and
+    /// draws as the CPU step, not the same bits (tests/unit/nn_gpu.rs bounds the difference).
     #[cfg(feature = "gpu")]
     fn use_gpu(&mut self, _gpu: crate::nn::gpu::Gpu) -> Result<()> {
         Err(Error::Invalid(format!("learner `{}` has no GPU step", self.algo())))
+    }
+    /// [`Learner::use_gpu`] as a builder.
+    #[cfg(feature = "gpu")]
+    fn on_gpu(mut self, gpu: crate::nn::gpu::Gpu) -> Result<Self>
+    where
+        Self: Sized,
+    {
+        self.use_gpu(gpu)?;
+        Ok(self)
     }
 }
 

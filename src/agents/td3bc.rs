@@ -99,7 +99,7 @@ pub struct Td3Bc {
     /// State normaliser (mean, std): identity until [`Learner::prepare`].
     mean: Vec<f32>,
     std: Vec<f32>,
-    /// Training on a GPU ([`Td3Bc::on_gpu`]): the host copy above acts and checkpoints, brought
+    /// Training on a GPU ([`Learner::use_gpu`]): the host copy above acts and checkpoints, brought
     /// up to date by [`Learner::sync`].
     #[cfg(feature = "gpu")]
     dev: Option<gpu::OnDevice>,
@@ -131,16 +131,6 @@ impl Td3Bc {
             #[cfg(feature = "gpu")]
             dev: None,
         }
-    }
-
-    /// Trains on `gpu` from here on: each step is one submission (target, critics and, every
-    /// `policy_freq` steps, the actor and the targets) with no read back, returning NaN losses;
-    /// [`Learner::sync`] reads the networks and the summed losses back. The same arithmetic
-    /// and draws as the CPU step, not the same bits (the tests bound the difference).
-    #[cfg(feature = "gpu")]
-    pub fn on_gpu(mut self, gpu: crate::nn::gpu::Gpu) -> Result<Self> {
-        self.dev = Some(gpu::OnDevice::new(gpu)?);
-        Ok(self)
     }
 
     fn norm(&self, s: &[f32]) -> Vec<f32> {
@@ -323,6 +313,8 @@ impl Learner for Td3Bc {
         }
         self.take_norm(t)
     }
+    /// Each step on the device: target, critics and, every `policy_freq` steps, the actor and
+    /// the targets, one submission.
     #[cfg(feature = "gpu")]
     fn use_gpu(&mut self, gpu: crate::nn::gpu::Gpu) -> Result<()> {
         self.dev = Some(gpu::OnDevice::new(gpu)?);

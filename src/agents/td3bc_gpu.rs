@@ -162,8 +162,7 @@ impl OnDevice {
             ],
         )
         .map_err(gpu_err)?;
-        let acc = g.download(&self.acc).map_err(gpu_err)?;
-        g.write(&self.acc, &[0.0; SLOTS]).map_err(gpu_err)?;
+        let acc = g.take(&self.acc).map_err(gpu_err)?;
         let steps = std::mem::take(&mut self.unsynced);
         if acc.iter().any(|v| !v.is_finite()) {
             return Err(Error::Diverged(format!(

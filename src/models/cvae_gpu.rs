@@ -219,8 +219,7 @@ impl Trainer {
 
     /// The losses summed since the last call.
     pub(super) fn take_loss(&mut self) -> Result<CvaeLoss, GpuError> {
-        let v = self.gpu.download(&self.acc)?;
-        self.gpu.write(&self.acc, &[0.0, 0.0])?;
+        let v = self.gpu.take(&self.acc)?;
         Ok(CvaeLoss { recon: f64::from(v[0]), kl: f64::from(v[1]) })
     }
 

@@ -283,8 +283,7 @@ impl Trainer {
 
     /// The loss summed since the last call (every member's NLL and decay terms, per step).
     pub(super) fn take_loss(&mut self) -> Result<f64, GpuError> {
-        let v = self.gpu.download(&self.acc)?;
-        self.gpu.write(&self.acc, &[0.0])?;
+        let v = self.gpu.take(&self.acc)?;
         Ok(f64::from(v[0]))
     }
 

@@ -607,17 +607,25 @@ pub fn load_total(path: &Path) -> Result<(crate::data::Transitions, Option<crate
 /// the one training loop ([`crate::agents::train::run`]), evaluated in the target dynamics;
 /// writes `curve.csv` / `curve.parquet` (step, return mean/std, normalized score, the learner's
 /// losses, mean episode length) and the final `agent.safetensors`, and returns the metrics
-/// (`final_normalized_score`, `best_normalized_score`, …).
+/// (`final_normalized_score`, `best_normalized_score`, …). With `td.device` the learner trains
+/// on the GPU the stage was planned on, and the metrics name it.
 fn train_with(
     learner: &mut dyn crate::agents::Learner,
+    td: &TrainData<'_>,
     real: &crate::data::Transitions,
     imagined: Option<&crate::data::Transitions>,
     source: &mut dyn crate::agents::train::BatchSource,
-    env: crate::envs::EnvName,
     budget: &TrainBudget,
     cx: &Ctx<'_>,
 ) -> Result<Value> {
-    let (seed, dir, resume) = (cx.seed, cx.dir, cx.resume);
+    let (seed, dir, resume, env) = (cx.seed, cx.dir, cx.resume, td.env);
+    if let Some(planned) = td.device {
+        let gpu = open_planned_gpu(planned, &format!("train {}", learner.algo()))?;
+        #[cfg(feature = "gpu")]
+        learner.use_gpu(gpu)?;
+        #[cfg(not(feature = "gpu"))]
+        match gpu {}
+    }
     use crate::envs::{Dynamics, EnvModel};
     let target = EnvModel::new(env, &Dynamics::default())?;
     let t0 = std::time::Instant::now();
@@ -644,6 +652,9 @@ fn train_with(
     });
     if let Value::Object(o) = &mut m {
         o.extend(source.metrics());
+        if let Some(d) = td.device {
+            o.insert("device".into(), json!(d));
+        }
         if let Some(r) = &curve.reevaluated {
             o.insert("reported_rule".into(), json!("best-reevaluated"));
             o.insert("reported_normalized_score".into(), json!(r.normalized_score));
@@ -689,18 +700,8 @@ pub fn train_bcq(
     budget: &TrainBudget,
     cx: &Ctx<'_>,
 ) -> Result<Value> {
-    let (env, device) = (td.env, td.device);
-    let (real, imagined, cdf) = offline_rows(td.data, td.real, cfg.weighted_real, env)?;
+    let (real, imagined, cdf) = offline_rows(td.data, td.real, cfg.weighted_real, td.env)?;
     let mut agent = crate::agents::bcq::Bcq::new(cfg.clone(), real.obs_dim, real.act_dim, cx.seed);
-    if let Some(planned) = device {
-        let gpu = open_planned_gpu(planned, "bcq")?;
-        #[cfg(feature = "gpu")]
-        {
-            agent = agent.on_gpu(gpu)?;
-        }
-        #[cfg(not(feature = "gpu"))]
-        match gpu {}
-    }
     let mut source = crate::agents::train::Mixed {
         real: &real,
         cdf,
@@ -708,15 +709,12 @@ pub fn train_bcq(
         batch: cfg.batch,
         imagined_per_batch: cfg.imagined_per_batch,
     };
-    let mut m = train_with(&mut agent, &real, imagined.as_ref(), &mut source, env, budget, cx)?;
-    if let (Some(d), Value::Object(o)) = (device, &mut m) {
-        o.insert("device".into(), json!(d));
-    }
-    Ok(m)
+    train_with(&mut agent, td, &real, imagined.as_ref(), &mut source, budget, cx)
 }
 
-/// Opens the GPU a train stage was planned on (its key names the adapter), refusing another.
-fn open_planned_gpu(planned: &str, algo: &str) -> Result<OpenGpu> {
+/// Opens the GPU a stage was planned on (its key names the adapter), refusing another;
+/// `what` names the stage in the log.
+fn open_planned_gpu(planned: &str, what: &str) -> Result<OpenGpu> {
     let (gpu, id) = open_gpu()?;
     if id != planned {
         return Err(Error::Invalid(format!(
@@ -724,7 +722,7 @@ fn open_planned_gpu(planned: &str, algo: &str) -> Result<OpenGpu> {
              (set CARI_GPU_ADAPTER to the planned one, or plan the cell again here)"
         )));
     }
-    tracing::info!("train {algo}: on {id}");
+    tracing::info!("{what}: on {id}");
     Ok(gpu)
 }
 
@@ -741,16 +739,8 @@ pub fn train_learner(
     budget: &TrainBudget,
     cx: &Ctx<'_>,
 ) -> Result<Value> {
-    let env = td.env;
-    let (real, imagined, cdf) = offline_rows(td.data, td.real, weighted_real, env)?;
+    let (real, imagined, cdf) = offline_rows(td.data, td.real, weighted_real, td.env)?;
     let mut agent = crate::agents::learner::build(algo, config, real.obs_dim, real.act_dim, cx.seed)?;
-    if let Some(planned) = td.device {
-        let gpu = open_planned_gpu(planned, algo)?;
-        #[cfg(feature = "gpu")]
-        agent.use_gpu(gpu)?;
-        #[cfg(not(feature = "gpu"))]
-        match gpu {}
-    }
     let batch = agent.batch_size();
     let mut source = crate::agents::train::Mixed {
         real: &real,
@@ -759,11 +749,7 @@ pub fn train_learner(
         batch,
         imagined_per_batch: imagined_rows_of(batch, imagined_per_batch),
     };
-    let mut m = train_with(agent.as_mut(), &real, imagined.as_ref(), &mut source, env, budget, cx)?;
-    if let (Some(d), Value::Object(o)) = (td.device, &mut m) {
-        o.insert("device".into(), json!(d));
-    }
-    Ok(m)
+    train_with(agent.as_mut(), td, &real, imagined.as_ref(), &mut source, budget, cx)
 }
 
 /// Imagined rows of a `batch`-row batch at `per_100` of every 100 (rounded).
@@ -869,33 +855,18 @@ fn open_gpu() -> Result<(OpenGpu, String)> {
 
 /// `train --algo bc`: behaviour cloning on D_env plus, when present, imagined traces (BMIL:
 /// `demo_ratio` of each batch from the real rows, the rest from traces no longer than the
-/// schedule's current length when `max_trace` is set), evaluated like BCQ. With `device` (the
-/// adapter the stage was planned on) it trains there.
+/// schedule's current length when `max_trace` is set), evaluated like BCQ (`td.real` is not
+/// read: BMIL's real rows are D_env's).
 pub fn train_bc(
-    data: &Path,
-    env: crate::envs::EnvName,
+    td: &TrainData<'_>,
     cfg: &crate::agents::bc::BcConfig,
     budget: &TrainBudget,
     max_trace: Option<usize>,
-    device: Option<&str>,
     cx: &Ctx<'_>,
 ) -> Result<Value> {
-    let (real, imagined) = load_total(data)?;
-    check_obs_width(&real, env)?;
+    let (real, imagined) = load_total(td.data)?;
+    check_obs_width(&real, td.env)?;
     let mut agent = crate::agents::bc::Bc::new(cfg.clone(), real.obs_dim, real.act_dim, cx.seed);
-    if let Some(planned) = device {
-        let gpu = open_planned_gpu(planned, "bc")?;
-        #[cfg(feature = "gpu")]
-        {
-            agent = agent.on_gpu(gpu, real.obs_dim, real.act_dim)?;
-        }
-        #[cfg(not(feature = "gpu"))]
-        match gpu {}
-    }
     let mut source = crate::agents::train::Traces::new(&real, imagined.as_ref(), cfg.batch, cfg.demo_ratio, max_trace);
-    let mut m = train_with(&mut agent, &real, imagined.as_ref(), &mut source, env, budget, cx)?;
-    if let (Some(d), Value::Object(o)) = (device, &mut m) {
-        o.insert("device".into(), json!(d));
-    }
-    Ok(m)
+    train_with(&mut agent, td, &real, imagined.as_ref(), &mut source, budget, cx)
 }

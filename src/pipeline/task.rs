@@ -536,7 +536,8 @@ impl Planned {
                     }
                     TrainSpec::Bc { env, bc, budget, trace_schedule, max_trace, device } => {
                         let trace = trace_schedule.then_some(*max_trace);
-                        super::stages::train_bc(data, *env, bc, budget, trace, device.as_deref(), &cx)
+                        let td = TrainData { data, real: None, env: *env, device: device.as_deref() };
+                        super::stages::train_bc(&td, bc, budget, trace, &cx)
                     }
                     TrainSpec::Learner {
                         algo, env, learner, budget, imagined_per_100, weighted_real, device, ..

@@ -438,7 +438,7 @@ fn bc_trains_on_the_device_as_on_the_cpu() {
     let mut rng = Rng::new(13);
     let batches: Vec<(Vec<f32>, Vec<f32>)> =
         (0..30).map(|_| (random(64 * obs, &mut rng), random(64 * act, &mut rng))).collect();
-    let on_gpu = || Bc::new(cfg.clone(), obs, act, 3).on_gpu(Gpu::open().unwrap(), obs, act).unwrap();
+    let on_gpu = || Bc::new(cfg.clone(), obs, act, 3).on_gpu(Gpu::open().unwrap()).unwrap();
     let (mut cpu, mut dev) = (Bc::new(cfg.clone(), obs, act, 3), on_gpu());
     let (mut cpu_loss, mut half, mut first) = (Vec::new(), cari::agents::learner::Tensors::new(), (0.0, 0));
     for (k, (s, a)) in batches.iter().enumerate() {

@@ -370,6 +370,13 @@ impl Gpu {
         Ok(out)
     }
 
+    /// Reads a tensor back and zeroes it (a loss sum kept on the device, read at a log point).
+    pub fn take(&self, t: &Tensor) -> Result<Vec<f32>, GpuError> {
+        let v = self.download(t)?;
+        self.write(t, &vec![0.0; t.len])?;
+        Ok(v)
+    }
+
     /// Starts recording operations for one submission.
     pub fn record(&self) -> Recorder<'_> {
         Recorder { gpu: self, ops: Vec::new() }
