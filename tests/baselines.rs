@@ -270,13 +270,18 @@ fn cabi_bmil_and_dara_run_from_data_to_score() {
         cell.display()
     ));
     assert!(q.contains("True"), "TD3+BC's losses read back from the device: {q}");
-    // A learner with no GPU step is refused before anything runs, naming the field.
-    let mut iql = gpu_args("romi");
+    // IQL on the GPU, on the same D_total (`dara/train-iql`): its four losses in the curve.
+    let mut iql = dara.clone();
     iql.extend(["--learner", "iql"].map(String::from));
-    let e = t.fails(&iql.iter().map(String::as_str).collect::<Vec<_>>());
-    assert!(
-        e.contains("`device`") && e.contains("learner is `iql`") && e.contains("on the GPU: bcq, bc, td3bc"),
-        "{e}"
-    );
-    assert!(!cell.join("romi").exists(), "a refused config writes nothing");
+    let out = t.ok(&iql.iter().map(String::as_str).collect::<Vec<_>>());
+    assert!(out.contains("train-iql: running"), "{out}");
+    let m = manifest(&t, "dara/train-iql/manifest.json");
+    assert!(m["config"]["device"].as_str().is_some_and(|d| d == m["metrics"]["device"]), "{m}");
+    assert!(m["metrics"]["final_normalized_score"].as_f64().is_some_and(f64::is_finite), "{m}");
+    let q = t.py_code(&format!(
+        "import polars as pl; c = pl.read_csv('{}/dara/train-iql/curve.csv')\n\
+         print(all(c[k].is_finite().all() for k in ['value_loss', 'critic_loss', 'actor_loss', 'q_mean']))",
+        cell.display()
+    ));
+    assert!(q.contains("True"), "IQL's losses read back from the device: {q}");
 }

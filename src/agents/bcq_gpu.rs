@@ -356,7 +356,7 @@ fn record_step(
     n.q2_t.record_forward(rec, &n.q2_bk, &n.x2)?;
     rec.double_q_target(n.q1_bk.output(), n.q2_bk.output(), &io.r, &io.nd, &n.y, b, k, c.lambda, c.gamma)?;
     // The critics, one after the other towards y (`agents::critic_step`).
-    let slots = CriticSlots { loss: 0, q_mean: 3, count: NO_SLOT };
+    let slots = CriticSlots { loss: 0, q_mean: Some(3), count: NO_SLOT };
     record_twin_critics(rec, [&n.q1, &n.q2], &n.q_b, &n.x_sa, &n.y, &n.dq, acc, &slots, b)?;
     // 3. The actor: maximise Q1(s, clamp(a_vae + φ·ξ(s, a_vae))).
     build(rec, &io.s, &io.za, &n.xd_a, b, l)?;

@@ -6,10 +6,10 @@ use crate::nn::gpu::{Acts, GpuError, GpuNet, LossTerm, NO_SLOT, Recorder, Tensor
 use crate::nn::mlp::Mlp;
 
 /// Where [`record_twin_critics`] adds its losses: both critics' MSE into `loss`, Q1's mean into
-/// `q_mean`, and a step into `count` ([`NO_SLOT`]: none).
+/// `q_mean` (if any), and a step into `count` ([`NO_SLOT`]: none).
 pub(crate) struct CriticSlots {
     pub loss: usize,
-    pub q_mean: usize,
+    pub q_mean: Option<usize>,
     pub count: usize,
 }
 
@@ -32,10 +32,15 @@ pub(crate) fn record_twin_critics(
     for (k, q) in critics.into_iter().enumerate() {
         q.record_forward(rec, acts, x)?;
         let out = acts.output();
-        if k == 0 {
-            rec.loss_sum(LossTerm::Value, out, None, acc, rows, slots.q_mean, slots.count, scale)?;
+        // The step count goes with the first sum of the first critic.
+        let count = if k == 0 { slots.count } else { NO_SLOT };
+        match slots.q_mean {
+            Some(slot) if k == 0 => {
+                rec.loss_sum(LossTerm::Value, out, None, acc, rows, slot, count, scale)?;
+                rec.loss_sum(LossTerm::SquaredError, out, Some(y), acc, rows, slots.loss, NO_SLOT, scale)?;
+            }
+            _ => rec.loss_sum(LossTerm::SquaredError, out, Some(y), acc, rows, slots.loss, count, scale)?,
         }
-        rec.loss_sum(LossTerm::SquaredError, out, Some(y), acc, rows, slots.loss, NO_SLOT, scale)?;
         rec.mse_grad(out, y, dq, rows)?;
         q.record_backward(rec, acts, x, dq, true, false)?;
         q.record_adam_ops(rec)?;

@@ -26,6 +26,10 @@ use crate::nn::safetensors::F32Tensor;
 use crate::rng::Rng;
 use serde::{Deserialize, Serialize};
 
+#[cfg(feature = "gpu")]
+#[path = "iql_gpu.rs"]
+mod gpu;
+
 /// Hyperparameters (IQL `configs/mujoco_config.py`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -110,6 +114,10 @@ pub struct Iql {
     reward_scale: f32,
     #[doc(hidden)]
     pub total_steps: usize,
+    /// Training on a GPU ([`Learner::use_gpu`]): the host copy above acts and checkpoints, brought
+    /// up to date by [`Learner::sync`].
+    #[cfg(feature = "gpu")]
+    dev: Option<gpu::OnDevice>,
 }
 
 impl Iql {
@@ -139,6 +147,8 @@ impl Iql {
             cfg,
             obs_dim,
             act_dim,
+            #[cfg(feature = "gpu")]
+            dev: None,
         }
     }
 
@@ -222,6 +232,13 @@ impl Learner for Iql {
     }
 
     fn step(&mut self, batch: &Batch, _rng: &mut Rng) -> Result<Vec<f64>> {
+        #[cfg(feature = "gpu")]
+        if let Some(mut d) = self.dev.take() {
+            let r = d.step(self, batch);
+            self.dev = Some(d);
+            r?;
+            return Ok(vec![f64::NAN; 4]);
+        }
         let (obs_dim, act_dim, b) = (self.obs_dim, self.act_dim, batch.rows());
         let x = concat_cols(&batch.s, obs_dim, &batch.a, act_dim);
         // Q of the data's actions by the target critics: min of the two.
@@ -318,6 +335,7 @@ impl Learner for Iql {
         ] {
             o.take(name, t)?;
         }
+        self.invalidate_device();
         Ok(())
     }
     fn put_policy(&self, t: &mut Tensors) {
@@ -326,11 +344,36 @@ impl Learner for Iql {
     }
     fn take_policy(&mut self, t: &Tensors) -> std::result::Result<(), String> {
         self.actor.take("actor", t)?;
+        self.invalidate_device();
         self.take_log_std(t)
+    }
+    /// Each step on the device: value, actor (with its log-stds) and critics, then the targets,
+    /// one submission.
+    #[cfg(feature = "gpu")]
+    fn use_gpu(&mut self, gpu: crate::nn::gpu::Gpu) -> Result<()> {
+        self.dev = Some(gpu::OnDevice::new(gpu)?);
+        Ok(())
+    }
+    fn sync(&mut self) -> Result<Vec<(f64, usize)>> {
+        #[cfg(feature = "gpu")]
+        if let Some(mut d) = self.dev.take() {
+            let r = d.sync(self);
+            self.dev = Some(d);
+            return r;
+        }
+        Ok(Vec::new())
     }
 }
 
 impl Iql {
+    /// Host state changed under a device run: the device copy is uploaded again at the next step.
+    fn invalidate_device(&mut self) {
+        #[cfg(feature = "gpu")]
+        if let Some(d) = &mut self.dev {
+            d.invalidate();
+        }
+    }
+
     fn take_log_std(&mut self, t: &Tensors) -> std::result::Result<(), String> {
         let v = t.get("actor.log_std").ok_or("missing tensor actor.log_std")?;
         if v.data.len() != self.act_dim {

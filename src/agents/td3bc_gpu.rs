@@ -195,7 +195,7 @@ fn record_step(
     // The critics (`agents::critic_step`).
     rec.copy_cols(&n.s, Cols::whole(obs), &n.x, Cols::at(sa, 0), b, obs)?;
     rec.copy_cols(&n.a, Cols::whole(act), &n.x, Cols::at(sa, obs), b, act)?;
-    let slots = CriticSlots { loss: 0, q_mean: 2, count: 3 };
+    let slots = CriticSlots { loss: 0, q_mean: Some(2), count: 3 };
     record_twin_critics(rec, [&n.q1, &n.q2], &n.q_b, &n.x, &n.y, &n.dq, acc, &slots, b)?;
     if !with_actor {
         return Ok(());

@@ -1203,8 +1203,9 @@ pub fn validate(t: &toml::Table, origins: &Origins) -> Result<()> {
     Ok(())
 }
 
-/// Learners with a GPU implementation (issue 26's backend, one learner at a time).
-const GPU_LEARNERS: [Algo; 3] = [Algo::Bcq, Algo::Bc, Algo::Td3bc];
+/// Learners with a GPU implementation (issue 26's backend): all four registered ones; a new
+/// learner joins when it implements `Learner::use_gpu`.
+const GPU_LEARNERS: [Algo; 4] = [Algo::Bcq, Algo::Bc, Algo::Td3bc, Algo::Iql];
 
 /// Whether `learner` (a registry name) has a GPU step: the one rule behind `device = "gpu"`
 /// in a config, a planned cell and `cari train --device gpu`; the refusal names the learner

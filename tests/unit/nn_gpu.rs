@@ -811,3 +811,77 @@ fn td3bc_trains_on_the_device_as_on_the_cpu() {
     let sums = |l: &[(f64, usize)]| l.iter().map(|(s, n)| (s.to_bits(), *n)).collect::<Vec<_>>();
     assert_eq!(sums(&again), sums(&last));
 }
+
+/// IQL's step on the device (the value net's expectile step, the actor's advantage-weighted step
+/// with its log-stds, both critics on the scaled reward plus γ·V(s′), the target updates, in one
+/// submission) follows the CPU's over 20 steps of a cosine-decayed actor rate and a reward scale
+/// of 2.5, one log-std outside its clamp: loss sums to a small part of themselves, every network
+/// and the log-stds to a small part of how far they moved; a resumed run equals the uninterrupted one bit for bit.
+#[test]
+fn iql_trains_on_the_device_as_on_the_cpu() {
+    use cari::agents::Learner;
+    use cari::agents::iql::{Iql, IqlConfig};
+    let Some(_) = gpu() else { return };
+    let cfg = IqlConfig { hidden: vec![24, 16], batch: 32, ..Default::default() };
+    let (obs, act, steps, half_at) = (5, 2, 20, 10);
+    let mut rng = Rng::new(26);
+    let batches = random_batches(steps, 32, obs, act, &mut rng);
+    // Two episodes whose returns differ by 400: IQL's reward factor 1000 / 400.
+    let mut real = cari::data::Transitions { obs_dim: obs, act_dim: act, ..Default::default() };
+    real.rewards = vec![100.0, 500.0];
+    real.episode = vec![0, 1];
+    // One log-std below its clamp: it gets no gradient on either.
+    let fresh = || {
+        let mut l = Iql::new(cfg.clone(), obs, act, 4);
+        l.prepare(&real, steps);
+        let mut t = cari::agents::learner::Tensors::new();
+        l.put(&mut t);
+        t.get_mut("actor.log_std").unwrap().data = vec![-6.0, 0.3];
+        l.take(&t).unwrap();
+        l
+    };
+    let on_gpu = || fresh().on_gpu(Gpu::open().unwrap()).unwrap();
+    let (mut cpu, mut dev) = (fresh(), on_gpu());
+    let mut cpu_loss = Vec::new();
+    let (mut first, mut half) = (Vec::new(), cari::agents::learner::Tensors::new());
+    for (k, b) in batches.iter().enumerate() {
+        cpu_loss.push(cpu.step(b, &mut Rng::new(0)).unwrap());
+        assert!(dev.step(b, &mut Rng::new(0)).unwrap().iter().all(|l| l.is_nan()));
+        if k + 1 == half_at {
+            first = dev.sync().unwrap();
+            dev.put(&mut half);
+        }
+    }
+    let last = dev.sync().unwrap();
+    for (got, cpu) in [(&first, &cpu_loss[..half_at]), (&last, &cpu_loss[half_at..])] {
+        assert_eq!(got.len(), 4);
+        for (c, (name, (sum, n))) in Learner::loss_names(&dev).iter().zip(got).enumerate() {
+            let want: f64 = cpu.iter().map(|l| l[c]).sum();
+            assert_eq!(*n, cpu.len(), "{name}: steps counted");
+            assert!((sum - want).abs() <= 1e-5 * want.abs().max(1e-2), "{name} sum: device {sum}, CPU {want}");
+        }
+    }
+    let tensors = |l: &Iql| {
+        let mut t = cari::agents::learner::Tensors::new();
+        l.put(&mut t);
+        t
+    };
+    let (a, b, start) = (tensors(&cpu), tensors(&dev), tensors(&fresh()));
+    assert_eq!(a.keys().collect::<Vec<_>>(), b.keys().collect::<Vec<_>>());
+    for (k, c) in a.iter().filter(|(k, _)| !k.starts_with("adam")) {
+        assert_follows(k, &c.data, &b[k].data, &start[k].data, 1e-4);
+    }
+    assert_eq!(a["adam.log_std.t"].data, b["adam.log_std.t"].data);
+    let mut resumed = on_gpu();
+    resumed.take(&half).unwrap();
+    for bt in &batches[half_at..] {
+        resumed.step(bt, &mut Rng::new(0)).unwrap();
+    }
+    let again = resumed.sync().unwrap();
+    let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+    for (k, v) in &tensors(&resumed) {
+        assert_eq!(bits(&v.data), bits(&b[k].data), "{k}");
+    }
+    let sums = |l: &[(f64, usize)]| l.iter().map(|(s, n)| (s.to_bits(), *n)).collect::<Vec<_>>();
+    assert_eq!(sums(&again), sums(&last));
+}

@@ -381,7 +381,7 @@ pub struct TrainArgs {
     /// the default, so the same values give a cell's train key.
     #[arg(long, value_name = "TOML")]
     pub learner_config: Option<PathBuf>,
-    /// Train on the GPU (`bcq`, `td3bc` and `bc` so far; `cari devices` lists adapters,
+    /// Train on the GPU (every learner: `bcq`, `bc`, `td3bc`, `iql`; `cari devices` lists adapters,
     /// `CARI_GPU_ADAPTER` picks one by name). The adapter is part of the stage's key.
     #[arg(long, value_enum, default_value_t = cari::nn::Device::Cpu)]
     pub device: cari::nn::Device,
@@ -866,7 +866,7 @@ pub struct CellArgs {
     #[arg(long, default_value = DEFAULT_FIDELITY)]
     pub fidelity: String,
     /// Where the cell's learner, dynamics models and CVAE rollout policies train: `gpu` runs
-    /// them on the GPU (learners `bcq`, `td3bc` and `bc` so far; `iql` refuses it). Same as
+    /// them on the GPU (every learner: `bcq`, `bc`, `td3bc`, `iql`). Same as
     /// `--set device="gpu"`.
     #[arg(long, value_enum)]
     pub device: Option<cari::nn::Device>,

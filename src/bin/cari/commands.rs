@@ -571,7 +571,7 @@ fn train(a: TrainArgs) -> Result<()> {
     };
     if !a.device.is_cpu() {
         cari::pipeline::config::gpu_learner(a.algo.as_str())
-            .map_err(|m| cari::Error::Invalid(format!("--device gpu: {m} (--algo bcq, bc or td3bc)")))?;
+            .map_err(|m| cari::Error::Invalid(format!("--device gpu: {m}")))?;
     }
     let spec = match a.algo {
         Algo::Bcq => TrainSpec::Bcq {

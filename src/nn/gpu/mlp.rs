@@ -161,6 +161,11 @@ impl GpuNet {
     pub fn updates(&self) -> i32 {
         self.t
     }
+    /// Adam's learning rate from the next [`GpuNet::record_adam_consts`] on (a schedule, such as
+    /// IQL's cosine decay of its actor's).
+    pub fn set_lr(&mut self, lr: f32) {
+        self.lr = lr;
+    }
 
     /// Activation buffers for passes of `rows` rows.
     pub fn acts(&self, gpu: &Gpu, rows: usize) -> Result<Acts, GpuError> {

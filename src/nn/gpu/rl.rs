@@ -1,7 +1,8 @@
 //! The operations an offline-RL step records around its GEMMs (rl.wgsl): building network
 //! inputs from column blocks, Polyak averaging, the CVAE's reparameterisation and latent
-//! gradient, BCQ's perturbation and its gradient, the soft clipped double-Q target and loss
-//! sums kept on the device. Generic in their shapes; the formulas are the ones the CPU learners
+//! gradient, BCQ's perturbation and its gradient, the soft clipped double-Q target, TD3+BC's
+//! λ and actor gradient, IQL's expectile and advantage-weighted losses, and loss sums kept on
+//! the device. Generic in their shapes; the formulas are the ones the CPU learners
 //! use (cited in the kernels).
 
 use super::{GpuError, Recorder, Tensor, need, pipeline, u32_of, words};
@@ -41,6 +42,9 @@ pub(super) struct Kernels {
     gauss_nll: wgpu::ComputePipeline,
     td3bc_lambda: wgpu::ComputePipeline,
     td3bc_dpi: wgpu::ComputePipeline,
+    iql_expectile: wgpu::ComputePipeline,
+    iql_weights: wgpu::ComputePipeline,
+    iql_awr: wgpu::ComputePipeline,
 }
 
 impl Kernels {
@@ -61,6 +65,9 @@ impl Kernels {
             gauss_nll: pipeline(device, &m, "gauss_nll"),
             td3bc_lambda: pipeline(device, &m, "td3bc_lambda"),
             td3bc_dpi: pipeline(device, &m, "td3bc_dpi"),
+            iql_expectile: pipeline(device, &m, "iql_expectile"),
+            iql_weights: pipeline(device, &m, "iql_weights"),
+            iql_awr: pipeline(device, &m, "iql_awr"),
         }
     }
 }
@@ -350,6 +357,82 @@ impl Recorder<'_> {
         }
         let u = [rows, width, at.stride, at.col, 0, 0];
         self.rl_dispatch(OP, |k| &k.td3bc_dpi, u, [0.0; 4], &[dq, pi, a, lambda, out], rows * width)
+    }
+
+    /// IQL's value step from the target critics' `q1`, `q2` and `v` = V(s) (`rows` each): q =
+    /// min(q1, q2) into `q`, dL/dV of the expectile loss into `dv`, each row's loss term into
+    /// `terms` (their mean is the loss: [`Recorder::loss_sum`] with scale 1/rows).
+    #[allow(clippy::too_many_arguments)]
+    pub fn iql_expectile(
+        &mut self,
+        q1: &Tensor,
+        q2: &Tensor,
+        v: &Tensor,
+        q: &Tensor,
+        dv: &Tensor,
+        terms: &Tensor,
+        rows: usize,
+        expectile: f32,
+    ) -> Result<(), GpuError> {
+        const OP: &str = "iql_expectile";
+        for (name, t) in [("q1", q1), ("q2", q2), ("v", v), ("q", q), ("dv", dv), ("terms", terms)] {
+            need(OP, name, t, rows)?;
+        }
+        let f = [expectile, 1.0 - expectile, 0.0, 0.0];
+        self.rl_dispatch(OP, |k| &k.iql_expectile, [rows, 0, 0, 0, 0, 0], f, &[q1, q2, v, q, dv, terms], rows)
+    }
+
+    /// IQL's advantage weights `min(exp((q − v)·β), max_weight)` over `rows` values into `out`.
+    pub fn iql_weights(
+        &mut self,
+        q: &Tensor,
+        v: &Tensor,
+        out: &Tensor,
+        rows: usize,
+        beta: f32,
+        max_weight: f32,
+    ) -> Result<(), GpuError> {
+        const OP: &str = "iql_weights";
+        for (name, t) in [("q", q), ("v", v), ("out", out)] {
+            need(OP, name, t, rows)?;
+        }
+        let f = [beta, max_weight, 0.0, 0.0];
+        self.rl_dispatch(OP, |k| &k.iql_weights, [rows, 0, 0, 0, 0, 0], f, &[q, v, out], rows)
+    }
+
+    /// IQL's advantage-weighted regression of a Gaussian with state-independent log-stds
+    /// (`log_std`, `[width]`, clamped to `bounds`): from the weights (`[rows]`), the means `mu`
+    /// and the data's actions `a` (`[rows, width]`) it writes dL/dμ into `dmu` and into `terms`
+    /// (`[rows, 2·width]`) the log-likelihood terms and then each value's share of dL/dlog σ,
+    /// so that [`Recorder::col_sum`] over `2·width` columns gives `[Σ log-lik | dL/dlog σ]`.
+    #[allow(clippy::too_many_arguments)]
+    pub fn iql_awr(
+        &mut self,
+        weights: &Tensor,
+        mu: &Tensor,
+        a: &Tensor,
+        log_std: &Tensor,
+        dmu: &Tensor,
+        terms: &Tensor,
+        rows: usize,
+        width: usize,
+        bounds: (f32, f32),
+    ) -> Result<(), GpuError> {
+        const OP: &str = "iql_awr";
+        for (name, t, len) in [
+            ("weights", weights, rows),
+            ("mu", mu, rows * width),
+            ("a", a, rows * width),
+            ("log_std", log_std, width),
+            ("dmu", dmu, rows * width),
+            ("terms", terms, 2 * rows * width),
+        ] {
+            need(OP, name, t, len)?;
+        }
+        let half_ln_2pi = (0.5 * (2.0 * std::f64::consts::PI).ln()) as f32;
+        let f = [bounds.0, bounds.1, half_ln_2pi, 0.0];
+        let bufs = [weights, mu, a, log_std, dmu, terms];
+        self.rl_dispatch(OP, |k| &k.iql_awr, [rows, width, 0, 0, 0, 0], f, &bufs, rows * width)
     }
 
     /// For each of `groups` groups of `per` candidates: copies the `width`-wide block `at` of

@@ -1,8 +1,8 @@
 // Kernels an offline-RL step needs around its GEMMs: column copies that build a network's input
 // ([s, a], [s, z]), Polyak averaging, the CVAE's reparameterisation and its latent gradient,
-// BCQ's perturbation and its gradient, the soft clipped double-Q target, and loss sums kept on
-// the device. Each ports its CPU loop (`agents::bcq::Bcq::step`, `models::cvae::Cvae::grad`,
-// `nn::mlp::Mlp::soft_update`) with the same formulas and the same order of every sum, so a
+// BCQ's perturbation and its gradient, the soft clipped double-Q target, TD3+BC's and IQL's
+// actor and value terms, and loss sums kept on the device. Each ports its CPU loop
+// (`agents::bcq::Bcq::step`, `models::cvae::Cvae::grad`, `agents::iql`, `nn::mlp::Mlp::soft_update`) with the same formulas and the same order of every sum, so a
 // result differs from the CPU's by rounding only.
 struct Params {
     // Rows of the operation (or the element count of lerp and loss_sum).
@@ -346,4 +346,69 @@ fn td3bc_dpi(@builtin(workgroup_id) wg: vec3<u32>, @builtin(num_workgroups) nwg:
     let j = i % p.width;
     let diff = y[i] - z[i];
     v[i] = -w[0] * x[r * p.sc + p.s0 + j] + 2.0 * diff / f32(n);
+}
+
+// IQL's value step (`agents::iql::expectile_loss` with q = min of the target critics): x, y the
+// target critics' Q of the data's actions, z V(s) [rows]; writes w = q = min(x, y),
+// v = dL/dV = −2·ω·(q − V)/rows and u = the loss term ω·(q − V)², ω = τ where q ≥ V, else 1 − τ
+// (τ in f0, 1 − τ in f1, rounded on the host as the CPU's).
+@compute @workgroup_size(256)
+fn iql_expectile(@builtin(workgroup_id) wg: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+                 @builtin(local_invocation_id) lid: vec3<u32>) {
+    let i = index(wg, nwg, lid);
+    if (i >= p.rows) {
+        return;
+    }
+    let q = min(x[i], y[i]);
+    let diff = q - z[i];
+    var om = p.f0;
+    if (diff < 0.0) {
+        om = p.f1;
+    }
+    w[i] = q;
+    v[i] = -2.0 * om * diff / f32(p.rows);
+    u[i] = om * diff * diff;
+}
+
+// IQL's advantage weights: x q, y V(s) [rows]; z[i] = min(exp((q − V)·β), max) (β in f0, the
+// clip in f1).
+@compute @workgroup_size(256)
+fn iql_weights(@builtin(workgroup_id) wg: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+               @builtin(local_invocation_id) lid: vec3<u32>) {
+    let i = index(wg, nwg, lid);
+    if (i < p.rows) {
+        z[i] = min(exp((x[i] - y[i]) * p.f0), p.f1);
+    }
+}
+
+// IQL's actor (`agents::iql::awr_loss`) over rows·width values: x the weights [rows], y μ
+// [rows, width], z the data's actions, w the raw log-stds [width] (clamped to [f0, f1]); writes
+// v = dL/dμ = −ω·(a − μ)/σ²/rows, and u [rows, 2·width]: columns 0..width the log-likelihood
+// terms ω·(−½·z² − log σ − ½·ln 2π) (½·ln 2π in f2; the loss is −Σ/rows), columns width..2·width
+// each value's share −ω·(z² − 1)/rows of dL/dlog σ, 0 where the raw log σ is outside its clamp
+// (the clamp passes no gradient), so one column sum gives both.
+@compute @workgroup_size(256)
+fn iql_awr(@builtin(workgroup_id) wg: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+           @builtin(local_invocation_id) lid: vec3<u32>) {
+    let i = index(wg, nwg, lid);
+    let n = p.width;
+    if (i >= p.rows * n) {
+        return;
+    }
+    let r = i / n;
+    let j = i % n;
+    let raw = w[j];
+    let ls = clamp(raw, p.f0, p.f1);
+    let var_ = exp(2.0 * ls);
+    let om = x[r];
+    let e = z[i] - y[i];
+    let z2 = e * e / var_;
+    let b = f32(p.rows);
+    v[i] = -om * e / var_ / b;
+    u[r * 2u * n + j] = om * (-0.5 * z2 - ls - p.f2);
+    var d = -om * (z2 - 1.0) / b;
+    if (!(raw >= p.f0 && raw <= p.f1)) {
+        d = 0.0;
+    }
+    u[r * 2u * n + n + j] = d;
 }
