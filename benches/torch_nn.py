@@ -1,6 +1,6 @@
 """PyTorch CPU reference for `cari bench-nn`: the same workloads, sizes and optimiser.
 TORCH_DEVICE=cuda runs them on the GPU instead (fp32, TF32 off; scripts/gpu-check.sh sets it
-for `bcq`, beside `cari bench-nn gpu-bcq`).
+for `bcq`, `sac` and `ensemble`, beside `cari bench-nn gpu-<workload>`).
 usage: torch_nn.py WORKLOAD STEPS THREADS  -> one JSON line"""
 import json
 import os
@@ -22,6 +22,12 @@ g = torch.Generator(device=dev).manual_seed(0)
 def sync():
     if dev != "cpu":
         torch.cuda.synchronize()
+
+
+def out(loss):
+    """A step's loss as a number on the CPU; on a GPU the tensor, so a step does not wait for
+    the device (cari's GPU steps read their losses back only at log points too)."""
+    return loss.item() if dev == "cpu" else loss
 
 
 def flops(widths, b):
@@ -89,7 +95,7 @@ if workload == "mlp":
         opt.zero_grad()
         loss.backward()
         opt.step()
-        return loss.item()
+        return out(loss)
 
     fl = flops(list(zip(widths[:-1], widths[1:])), b)
 elif workload in ("ensemble", "ensemble400"):
@@ -130,7 +136,7 @@ elif workload in ("ensemble", "ensemble400"):
         opt.zero_grad()
         loss.backward()
         opt.step()
-        return loss.item()
+        return out(loss)
 
     fl = E * flops([(14, H), (H, H), (H, H), (H, H), (H, 24)], b)
 elif workload == "cvae":
@@ -150,7 +156,7 @@ elif workload == "cvae":
         opt.zero_grad()
         loss.backward()
         opt.step()
-        return loss.item()
+        return out(loss)
 
     fl = flops([(23, 750), (750, 750), (750, 24), (29, 750), (750, 750), (750, 6)], b)
 elif workload == "bcq":
@@ -204,7 +210,7 @@ elif workload == "bcq":
                 tp.mul_(0.995).add_(0.005 * p)
             for p, tp in zip(actor.parameters(), actor_t.parameters()):
                 tp.mul_(0.995).add_(0.005 * p)
-        return cl.item()
+        return out(cl)
 
     fl = None
 elif workload == "sac":
@@ -253,7 +259,7 @@ elif workload == "sac":
             for net, tgt in ((q1, q1t), (q2, q2t)):
                 for p_, tp in zip(net.parameters(), tgt.parameters()):
                     tp.mul_(0.995).add_(0.005 * p_)
-        return ql.item()
+        return out(ql)
 
     fl = None
 else:

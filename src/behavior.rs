@@ -48,6 +48,10 @@ pub struct RunConfig {
     pub sac: SacConfig,
     /// Run dir whose final networks this run starts from (fine-tuning), if any.
     pub init_from: Option<PathBuf>,
+    /// The GPU adapter SAC updates and acts on (`--device gpu`; `nn::device::gpu_identity`),
+    /// none on the CPU. Part of what a run is: a resumed run opens the same adapter.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub device: Option<String>,
 }
 
 /// One checkpoint in the index.
@@ -294,6 +298,12 @@ impl Live {
     fn fresh(cfg: &RunConfig, model: &EnvModel) -> Result<Live> {
         let (obs_dim, act_dim) = (cfg.env.obs_dim(), cfg.env.act_dim());
         let mut sac = Sac::new(cfg.sac.clone(), obs_dim, act_dim, cfg.seed);
+        if let Some(planned) = &cfg.device {
+            #[cfg(feature = "gpu")]
+            sac.use_gpu(crate::nn::device::open_planned_gpu(planned, "sac")?)?;
+            #[cfg(not(feature = "gpu"))]
+            match crate::nn::device::open_planned_gpu(planned, "sac")? {}
+        }
         if let Some(src) = &cfg.init_from {
             let p = src.join("state/resume.safetensors");
             let (t, _) = safetensors::load(&p)?;
@@ -393,7 +403,7 @@ impl Live {
             (0..n * act_dim).map(|_| self.act_rng.range(-1.0, 1.0) as f32).collect()
         } else {
             let o: Vec<f32> = self.obs.iter().flatten().map(|v| *v as f32).collect();
-            self.sac.actor.sample(&o, n, &mut self.act_rng).0
+            self.sac.sample_actions(&o, n, &mut self.act_rng)?
         };
         let outs: Vec<_> = self
             .envs
@@ -496,6 +506,10 @@ pub fn train(dir: &Path, cfg: &RunConfig, piece: Piece, command: &str) -> Result
         updates_in_interval += live.tick(cfg)?;
         pb.set_position(live.step);
         if live.step.is_multiple_of(cfg.checkpoint_every) {
+            // A device run's networks and last statistics come back to the host here.
+            if let Some(log) = live.sac.sync()? {
+                live.last = log;
+            }
             live.wall_s = wall0 + t0.elapsed().as_secs_f64();
             let ups = updates_in_interval as f64 / interval.elapsed().as_secs_f64().max(1e-9);
             let ck = checkpoint(dir, cfg, &model, &live, ups)?;

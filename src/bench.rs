@@ -85,14 +85,8 @@ pub fn run(workload: &str, steps: usize, threads: usize) -> Result<Value> {
             (t0.elapsed().as_secs_f64(), flops, steps)
         }
         "sac" => {
-            // One SAC update (critics, actor, α, targets), hopper widths, batch 256.
-            use crate::agents::sac::{Sac, SacConfig};
-            let (obs_dim, act_dim, b) = (11, 3, 256);
-            let mut agent = Sac::new(SacConfig::default(), obs_dim, act_dim, 0);
+            let (mut agent, batch, flops) = sac_workload();
             let mut rng = Rng::new(1);
-            let (s, s2) = (rand(b * obs_dim, 13), rand(b * obs_dim, 14));
-            let a: Vec<f32> = rand(b * act_dim, 15).iter().map(|v| v.tanh() * 0.9).collect();
-            let batch = Batch { s, a, r: rand(b, 16), s2, not_done: vec![1.0; b] };
             for _ in 0..20 {
                 agent.update(&batch, &mut rng)?;
             }
@@ -100,21 +94,14 @@ pub fn run(workload: &str, steps: usize, threads: usize) -> Result<Value> {
             for _ in 0..steps {
                 agent.update(&batch, &mut rng)?;
             }
-            let fwd = |w: &[(usize, usize)]| -> f64 { w.iter().map(|(i, o)| 2.0 * (b * i * o) as f64).sum() };
-            let actor = [(obs_dim, 256), (256, 256), (256, 2 * act_dim)];
-            let q = [(obs_dim + act_dim, 256), (256, 256), (256, 1)];
-            // Target: actor + 2 target critics forward; 2 critic steps; actor step: actor
-            // forward/backward and both critics forward + input backward (2× forward each).
-            let flops =
-                fwd(&actor) + 2.0 * fwd(&q) + 2.0 * train_flops(&q, b) + train_flops(&actor, b) + 2.0 * 2.0 * fwd(&q);
             (t0.elapsed().as_secs_f64(), flops, steps)
         }
-        "gpu-gemm" | "gpu-mlp" | "gpu-host" | "gpu-bcq" | "gpu-ensemble" | "gpu-ensemble400" => {
+        "gpu-gemm" | "gpu-mlp" | "gpu-host" | "gpu-bcq" | "gpu-sac" | "gpu-ensemble" | "gpu-ensemble400" => {
             return gpu::run(workload, steps);
         }
         other => {
             return Err(Error::Invalid(format!(
-                "bench-nn: unknown workload `{other}` (gemm, mlp, ensemble, ensemble400, cvae, bcq, sac, gpu-gemm, gpu-mlp, gpu-host, gpu-bcq, gpu-ensemble, gpu-ensemble400)"
+                "bench-nn: unknown workload `{other}` (gemm, mlp, ensemble, ensemble400, cvae, bcq, sac, gpu-gemm, gpu-mlp, gpu-host, gpu-bcq, gpu-sac, gpu-ensemble, gpu-ensemble400)"
             )));
         }
     };
@@ -141,6 +128,24 @@ fn ensemble_workload(wide: bool, steps: usize, device: Option<crate::models::Fit
     let batches = rep.train_rows.div_ceil(b);
     let w = [(14, h), (h, h), (h, h), (h, h), (h, 24)];
     Ok((t0.elapsed().as_secs_f64(), 7.0 * train_flops(&w, b), batches))
+}
+
+/// The `sac` workload: one SAC update (critics, actor, α, targets) at hopper widths, batch 256,
+/// on a fixed batch; with its FLOPs.
+fn sac_workload() -> (crate::agents::sac::Sac, Batch, f64) {
+    use crate::agents::sac::{Sac, SacConfig};
+    let (obs_dim, act_dim, b) = (11, 3, 256);
+    let agent = Sac::new(SacConfig::default(), obs_dim, act_dim, 0);
+    let (s, s2) = (rand(b * obs_dim, 13), rand(b * obs_dim, 14));
+    let a: Vec<f32> = rand(b * act_dim, 15).iter().map(|v| v.tanh() * 0.9).collect();
+    let batch = Batch { s, a, r: rand(b, 16), s2, not_done: vec![1.0; b] };
+    let fwd = |w: &[(usize, usize)]| -> f64 { w.iter().map(|(i, o)| 2.0 * (b * i * o) as f64).sum() };
+    let actor = [(obs_dim, 256), (256, 256), (256, 2 * act_dim)];
+    let q = [(obs_dim + act_dim, 256), (256, 256), (256, 1)];
+    // Target: actor + 2 target critics forward; 2 critic steps; actor step: actor
+    // forward/backward and both critics forward + input backward (2× forward each).
+    let flops = fwd(&actor) + 2.0 * fwd(&q) + 2.0 * train_flops(&q, b) + train_flops(&actor, b) + 2.0 * 2.0 * fwd(&q);
+    (agent, batch, flops)
 }
 
 /// The `bcq` workload: one BCQ step (VAE, twin critics over 10 decoded next actions, actor,
@@ -206,6 +211,21 @@ mod gpu {
             let t0 = Instant::now();
             for _ in 0..steps {
                 agent.step(&batch, &mut rng)?;
+            }
+            agent.sync()?;
+            (t0.elapsed().as_secs_f64(), flops, steps)
+        } else if workload == "gpu-sac" {
+            // The CPU `sac` workload's update on the device, read back once at the end.
+            let (mut agent, batch, flops) = super::sac_workload();
+            agent.use_gpu(Gpu::open().map_err(err)?)?;
+            let mut rng = Rng::new(1);
+            for _ in 0..5 {
+                agent.update(&batch, &mut rng)?;
+            }
+            agent.sync()?;
+            let t0 = Instant::now();
+            for _ in 0..steps {
+                agent.update(&batch, &mut rng)?;
             }
             agent.sync()?;
             (t0.elapsed().as_secs_f64(), flops, steps)

@@ -32,6 +32,60 @@ fn train_args<'a>(threads: &'a str, steps: &'a str, dir: &'a str) -> Vec<&'a str
     ]
 }
 
+/// SAC with its updates and actor passes on the GPU (lavapipe where there is none): the run
+/// records the adapter, in pieces it equals one go bit for bit (the device's sums are in a fixed
+/// order), its checkpoints evaluate to finite returns, and resuming it on the CPU is refused.
+#[test]
+fn sac_on_the_gpu_resumes_bit_for_bit_and_keeps_its_device() {
+    let t = TestEnv::new();
+    // Short and narrow: lavapipe runs about 7 such updates a second. Updates start at step
+    // 1000 (SAC's `update_after`), so one go makes 40 and the pieces 20 + 20.
+    let gpu = |steps: &'static str, dir: &'static str| {
+        let mut a = train_args("2", steps, dir);
+        let at = |a: &[&str], k: &str| a.iter().position(|x| *x == k).unwrap() + 1;
+        for (k, v) in
+            [("--checkpoint-every", "20"), ("--start-steps", "1000"), ("--eval-episodes", "1"), ("--hidden", "16")]
+        {
+            let i = at(&a, k);
+            a[i] = v;
+        }
+        a.extend(["--device", "gpu"]);
+        a
+    };
+    if !cfg!(feature = "gpu") {
+        let e = t.fails(&gpu("1040", "one"));
+        assert!(e.contains("without the GPU backend"), "{e}");
+        return;
+    }
+    if std::env::var("CARI_NO_GPU_TEST").is_ok_and(|v| v == "1") {
+        eprintln!("sac on --device gpu: skipped (CARI_NO_GPU_TEST=1)");
+        return;
+    }
+    t.ok(&gpu("1040", "one"));
+    t.ok(&gpu("1020", "pieces"));
+    t.ok(&gpu("1040", "pieces"));
+    let ck = "hopper-original/checkpoints/step-0001040.safetensors";
+    let a = std::fs::read(t.path(&format!("one/{ck}"))).unwrap();
+    let b = std::fs::read(t.path(&format!("pieces/{ck}"))).unwrap();
+    assert!(a == b, "resumed device run differs from the uninterrupted one");
+    assert_eq!(curve(&t, "one"), curve(&t, "pieces"));
+    let ix: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(t.path("one/hopper-original/behavior.json")).unwrap()).unwrap();
+    assert!(ix["config"]["device"].as_str().is_some_and(|d| d.contains(" via ")), "{}", ix["config"]);
+    let last = ix["checkpoints"].as_array().unwrap().last().unwrap();
+    assert_eq!(last["step"], 1040);
+    for k in ["eval_return_mean", "normalized_score"] {
+        assert!(last[k].as_f64().is_some_and(f64::is_finite), "{k}: {last}");
+    }
+    for k in ["critic_loss", "actor_loss", "alpha", "entropy", "q_mean"] {
+        assert!(last["last_update"][k].as_f64().is_some_and(f64::is_finite), "{k}: {last}");
+    }
+    let mut cpu = gpu("1060", "one");
+    cpu.truncate(cpu.len() - 2);
+    let e = t.fails(&cpu);
+    assert!(e.contains("different config") && e.contains("device"), "{e}");
+}
+
 /// The deterministic columns of curve.csv (timing columns dropped).
 fn curve(t: &TestEnv, dir: &str) -> Vec<String> {
     std::fs::read_to_string(t.path(&format!("{dir}/hopper-original/curve.csv")))

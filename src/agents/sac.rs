@@ -25,6 +25,10 @@ use serde::{Deserialize, Serialize};
 use std::cell::Cell;
 use std::collections::BTreeMap;
 
+#[cfg(feature = "gpu")]
+#[path = "sac_gpu.rs"]
+mod gpu;
+
 const LOG_STD_MIN: f32 = -20.0;
 const LOG_STD_MAX: f32 = 2.0;
 #[doc(hidden)]
@@ -191,7 +195,7 @@ pub struct SacLog {
 }
 
 /// The learner.
-#[derive(Debug, Clone)]
+#[derive(Debug)]
 pub struct Sac {
     /// Hyperparameters.
     pub cfg: SacConfig,
@@ -212,6 +216,10 @@ pub struct Sac {
     opt_q1: Adam,
     opt_q2: Adam,
     opt_alpha: Adam,
+    /// Updating on a GPU ([`Sac::use_gpu`]): the host copy above checkpoints and evaluates,
+    /// brought up to date by [`Sac::sync`].
+    #[cfg(feature = "gpu")]
+    dev: Option<gpu::OnDevice>,
 }
 
 /// One MSE step of a critic towards `y`; returns (loss, mean Q).
@@ -265,7 +273,43 @@ impl Sac {
             cfg,
             obs_dim,
             act_dim,
+            #[cfg(feature = "gpu")]
+            dev: None,
         }
+    }
+
+    /// Updates (and acts) on `gpu` from here on: each update is one submission with no read
+    /// back and returns NaN statistics; [`Sac::sync`] reads the networks and the last update's
+    /// statistics back. The same arithmetic and draws as the CPU update, not the same bits.
+    #[cfg(feature = "gpu")]
+    pub fn use_gpu(&mut self, gpu: crate::nn::gpu::Gpu) -> Result<()> {
+        self.dev = Some(gpu::OnDevice::new(gpu)?);
+        Ok(())
+    }
+
+    /// Brings the host networks, optimiser state and α up to date with a device run and returns
+    /// the last update's statistics (`None` on the CPU or with nothing new).
+    pub fn sync(&mut self) -> Result<Option<SacLog>> {
+        #[cfg(feature = "gpu")]
+        if let Some(mut d) = self.dev.take() {
+            let r = d.sync(self);
+            self.dev = Some(d);
+            return r;
+        }
+        Ok(None)
+    }
+
+    /// Stochastic actions for `rows` states with noise from `rng` ([`Actor::sample`]; on a
+    /// device run, the actor's pass runs there and the host samples from its output).
+    pub fn sample_actions(&mut self, s: &[f32], rows: usize, rng: &mut Rng) -> Result<Vec<f32>> {
+        #[cfg(feature = "gpu")]
+        if let Some(mut d) = self.dev.take() {
+            let eps: Vec<f32> = (0..rows * self.act_dim).map(|_| rng.normal() as f32).collect();
+            let out = d.actor_out(self, s, rows);
+            self.dev = Some(d);
+            return Ok(self.actor.sample_with(&out?, &eps).a);
+        }
+        Ok(self.actor.sample(s, rows, rng).0)
     }
 
     /// Current temperature α.
@@ -280,6 +324,14 @@ impl Sac {
     /// One gradient step on a batch (s, a, r, s′, not_done): critics, then actor and α
     /// (Spinning Up's order), then the targets.
     pub fn update(&mut self, batch: &Batch, rng: &mut Rng) -> Result<SacLog> {
+        #[cfg(feature = "gpu")]
+        if let Some(mut d) = self.dev.take() {
+            let r = d.update(self, batch, rng);
+            self.dev = Some(d);
+            r?;
+            let nan = f64::NAN;
+            return Ok(SacLog { critic_loss: nan, actor_loss: nan, alpha: nan, entropy: nan, q_mean: nan });
+        }
         let Batch { s, a, r, s2, not_done } = batch;
         let (obs_dim, act_dim) = (self.obs_dim, self.act_dim);
         let b = batch.rows();
@@ -385,6 +437,10 @@ impl Sac {
             self.opt_q1.take("adam.q1", t)?;
             self.opt_q2.take("adam.q2", t)?;
             self.opt_alpha.take("adam.alpha", t)?;
+        }
+        #[cfg(feature = "gpu")]
+        if let Some(d) = &mut self.dev {
+            d.invalidate();
         }
         Ok(())
     }

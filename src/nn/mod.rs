@@ -9,6 +9,7 @@
 
 pub mod adam;
 pub mod dense;
+pub mod device;
 pub mod gemm;
 #[cfg(feature = "gpu")]
 pub mod gpu;

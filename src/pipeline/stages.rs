@@ -3,6 +3,8 @@
 use crate::data::parquet;
 use crate::error::{Error, IoContext, Result};
 use crate::models::fit::ModelConfig;
+pub use crate::nn::device::gpu_identity;
+use crate::nn::device::open_planned_gpu;
 use serde_json::{Value, json};
 use std::collections::BTreeMap;
 use std::io::Write;
@@ -712,20 +714,6 @@ pub fn train_bcq(
     train_with(&mut agent, td, &real, imagined.as_ref(), &mut source, budget, cx)
 }
 
-/// Opens the GPU a stage was planned on (its key names the adapter), refusing another;
-/// `what` names the stage in the log.
-fn open_planned_gpu(planned: &str, what: &str) -> Result<OpenGpu> {
-    let (gpu, id) = open_gpu()?;
-    if id != planned {
-        return Err(Error::Invalid(format!(
-            "device = \"gpu\": the stage was planned on {planned}, but this process opened {id} \
-             (set CARI_GPU_ADAPTER to the planned one, or plan the cell again here)"
-        )));
-    }
-    tracing::info!("{what}: on {id}");
-    Ok(gpu)
-}
-
 /// `train --algo td3bc|iql|…`: a registered offline-RL learner (config: its hyperparameters as
 /// JSON) on D_total. Imagined rows take `imagined_per_batch` of every 100 rows of its batch
 /// (BCQ's ROMI ratio, scaled to the learner's batch size); real rows are drawn ∝ ROMI's return
@@ -794,63 +782,6 @@ fn write_curve(dir: &Path, names: &[&str], rows: &[(u64, Vec<f64>)]) -> Result<(
         cols.push((n, Arc::new(Float64Array::from(rows.iter().map(|r| r.1[k]).collect::<Vec<_>>()))));
     }
     parquet::write_columns(&dir.join("curve.parquet"), cols, &[])
-}
-
-/// The GPU adapter a train stage on `device` runs on, as its key names it (`<name> via
-/// <backend>, <driver>`; `None` on the CPU). Choosing it is the check: no adapter, or a binary
-/// without the backend, fails here, before any stage runs. Only the adapter is looked up
-/// (`Gpu::chosen`): the device is opened, and its kernels compiled, by the stage that trains.
-pub fn gpu_identity(device: crate::nn::Device) -> Result<Option<String>> {
-    match device {
-        crate::nn::Device::Cpu => Ok(None),
-        crate::nn::Device::Gpu => chosen_gpu().map(Some),
-    }
-}
-
-/// An opened GPU; a binary without the backend can never hold one.
-#[cfg(feature = "gpu")]
-type OpenGpu = crate::nn::gpu::Gpu;
-#[cfg(not(feature = "gpu"))]
-type OpenGpu = std::convert::Infallible;
-
-#[cfg(feature = "gpu")]
-fn gpu_err(e: crate::nn::gpu::GpuError) -> Error {
-    Error::Invalid(format!("device = \"gpu\": {e}"))
-}
-
-#[cfg(feature = "gpu")]
-fn identity(i: &crate::nn::gpu::DeviceInfo) -> String {
-    format!("{} via {}, {}", i.name, i.backend, i.driver)
-}
-
-#[cfg(feature = "gpu")]
-fn chosen_gpu() -> Result<String> {
-    crate::nn::gpu::Gpu::chosen().map(|i| identity(&i)).map_err(gpu_err)
-}
-
-#[cfg(feature = "gpu")]
-fn open_gpu() -> Result<(OpenGpu, String)> {
-    let g = crate::nn::gpu::Gpu::open().map_err(gpu_err)?;
-    let id = identity(g.info());
-    Ok((g, id))
-}
-
-#[cfg(not(feature = "gpu"))]
-fn no_backend() -> Error {
-    Error::Invalid(
-        "device = \"gpu\": this binary was built without the GPU backend (`--features gpu`; `make build` has it)"
-            .into(),
-    )
-}
-
-#[cfg(not(feature = "gpu"))]
-fn chosen_gpu() -> Result<String> {
-    Err(no_backend())
-}
-
-#[cfg(not(feature = "gpu"))]
-fn open_gpu() -> Result<(OpenGpu, String)> {
-    Err(no_backend())
 }
 
 /// `train --algo bc`: behaviour cloning on D_env plus, when present, imagined traces (BMIL:

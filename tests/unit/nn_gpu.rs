@@ -885,3 +885,81 @@ fn iql_trains_on_the_device_as_on_the_cpu() {
     let sums = |l: &[(f64, usize)]| l.iter().map(|(s, n)| (s.to_bits(), *n)).collect::<Vec<_>>();
     assert_eq!(sums(&again), sums(&last));
 }
+
+/// SAC's update on the device (target with a fresh a′ ~ π, both critics, the actor through the
+/// lower critic, the temperature, the target updates, in one submission) follows the CPU's over
+/// 20 updates: the last update's statistics to a small part of themselves, every network and
+/// log α to a small part of how far they moved; its actions (the actor's pass on the device,
+/// sampled on the host) are the CPU's to rounding; a resumed run equals the uninterrupted one
+/// bit for bit.
+#[test]
+fn sac_updates_on_the_device_as_on_the_cpu() {
+    use cari::agents::sac::{Sac, SacConfig, SacLog};
+    let Some(_) = gpu() else { return };
+    let cfg = SacConfig { hidden: 24, batch: 32, init_alpha: 0.3, ..Default::default() };
+    let (obs, act, steps, half_at) = (5, 2, 20, 10);
+    let mut rng = Rng::new(27);
+    let batches = random_batches(steps, 32, obs, act, &mut rng);
+    let on_gpu = || {
+        let mut s = Sac::new(cfg.clone(), obs, act, 4);
+        s.use_gpu(Gpu::open().unwrap()).unwrap();
+        s
+    };
+    let (mut cpu, mut dev) = (Sac::new(cfg.clone(), obs, act, 4), on_gpu());
+    let (mut r_cpu, mut r_dev) = (Rng::new(5), Rng::new(5));
+    let (mut cpu_log, mut half) = (SacLog::default(), std::collections::BTreeMap::new());
+    for (k, b) in batches.iter().enumerate() {
+        cpu_log = cpu.update(b, &mut r_cpu).unwrap();
+        assert!(dev.update(b, &mut r_dev).unwrap().critic_loss.is_nan());
+        if k + 1 == half_at {
+            assert!(dev.sync().unwrap().is_some());
+            dev.put(&mut half);
+        }
+    }
+    let s: Vec<f32> = random(3 * obs, &mut rng);
+    let (a_cpu, a_dev) =
+        (cpu.sample_actions(&s, 3, &mut Rng::new(8)).unwrap(), dev.sample_actions(&s, 3, &mut Rng::new(8)).unwrap());
+    for (x, y) in a_cpu.iter().zip(&a_dev) {
+        assert!((x - y).abs() < 1e-5, "actions: CPU {a_cpu:?}, device {a_dev:?}");
+    }
+    let got = dev.sync().unwrap().expect("updates since the last sync");
+    assert!(dev.sync().unwrap().is_none(), "nothing new");
+    for (name, c, d) in [
+        ("critic_loss", cpu_log.critic_loss, got.critic_loss),
+        ("actor_loss", cpu_log.actor_loss, got.actor_loss),
+        ("alpha", cpu_log.alpha, got.alpha),
+        ("entropy", cpu_log.entropy, got.entropy),
+        ("q_mean", cpu_log.q_mean, got.q_mean),
+    ] {
+        assert!((c - d).abs() <= 1e-5 * c.abs().max(1e-2), "{name}: device {d}, CPU {c}");
+    }
+    let tensors = |l: &Sac| {
+        let mut t = std::collections::BTreeMap::new();
+        l.put(&mut t);
+        t
+    };
+    let (a, b, start) = (tensors(&cpu), tensors(&dev), tensors(&Sac::new(cfg.clone(), obs, act, 4)));
+    assert_eq!(a.keys().collect::<Vec<_>>(), b.keys().collect::<Vec<_>>());
+    for (k, c) in a.iter().filter(|(k, _)| !k.starts_with("adam")) {
+        assert_follows(k, &c.data, &b[k].data, &start[k].data, 1e-4);
+    }
+    assert_eq!(a["adam.alpha.t"].data, b["adam.alpha.t"].data);
+    let mut resumed = on_gpu();
+    resumed.take(&half, true).unwrap();
+    let mut r = Rng::new(5);
+    for bt in &batches[..half_at] {
+        // The update stream where the first run was at its half.
+        for _ in 0..2 * bt.rows() * act {
+            r.normal();
+        }
+    }
+    for bt in &batches[half_at..] {
+        resumed.update(bt, &mut r).unwrap();
+    }
+    let again = resumed.sync().unwrap().unwrap();
+    let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+    for (k, v) in &tensors(&resumed) {
+        assert_eq!(bits(&v.data), bits(&b[k].data), "{k}");
+    }
+    assert_eq!(format!("{again:?}"), format!("{got:?}"));
+}

@@ -544,6 +544,11 @@ pub struct BehaviorTrainArgs {
     /// Seed.
     #[arg(allow_hyphen_values = true, long, default_value_t = 0)]
     pub seed: u64,
+    /// SAC's updates and the actor's passes on the GPU (`cari devices` lists adapters,
+    /// `CARI_GPU_ADAPTER` picks one). The adapter is part of the run's config: a resumed run
+    /// must open the same one.
+    #[arg(long, value_enum, default_value_t = cari::nn::Device::Cpu)]
+    pub device: cari::nn::Device,
 }
 
 #[derive(Args, Debug)]

@@ -753,6 +753,7 @@ fn behavior_train(a: BehaviorTrainArgs) -> Result<()> {
         eval_episodes: a.eval_episodes,
         sac: SacConfig { start_steps: a.start_steps, hidden: a.hidden, ..Default::default() },
         init_from: a.init_from.clone(),
+        device: cari::nn::device::gpu_identity(a.device)?,
     };
     let dir = behavior::run_dir(&a.root, a.env, &dynamics);
     let command = std::env::args().collect::<Vec<_>>().join(" ");

@@ -1,9 +1,9 @@
 //! The operations an offline-RL step records around its GEMMs (rl.wgsl): building network
 //! inputs from column blocks, Polyak averaging, the CVAE's reparameterisation and latent
 //! gradient, BCQ's perturbation and its gradient, the soft clipped double-Q target, TD3+BC's
-//! λ and actor gradient, IQL's expectile and advantage-weighted losses, and loss sums kept on
-//! the device. Generic in their shapes; the formulas are the ones the CPU learners
-//! use (cited in the kernels).
+//! λ and actor gradient, IQL's expectile and advantage-weighted losses, SAC's squashed Gaussian,
+//! its soft target, actor gradient and temperature, and loss sums kept on the device. Generic
+//! in their shapes; the formulas are the ones the CPU learners use (cited in the kernels).
 
 use super::{GpuError, Recorder, Tensor, need, pipeline, u32_of, words};
 
@@ -45,6 +45,11 @@ pub(super) struct Kernels {
     iql_expectile: wgpu::ComputePipeline,
     iql_weights: wgpu::ComputePipeline,
     iql_awr: wgpu::ComputePipeline,
+    sac_sample: wgpu::ComputePipeline,
+    sac_soft_min: wgpu::ComputePipeline,
+    sac_pick: wgpu::ComputePipeline,
+    sac_actor_grad: wgpu::ComputePipeline,
+    sac_alpha: wgpu::ComputePipeline,
 }
 
 impl Kernels {
@@ -68,6 +73,11 @@ impl Kernels {
             iql_expectile: pipeline(device, &m, "iql_expectile"),
             iql_weights: pipeline(device, &m, "iql_weights"),
             iql_awr: pipeline(device, &m, "iql_awr"),
+            sac_sample: pipeline(device, &m, "sac_sample"),
+            sac_soft_min: pipeline(device, &m, "sac_soft_min"),
+            sac_pick: pipeline(device, &m, "sac_pick"),
+            sac_actor_grad: pipeline(device, &m, "sac_actor_grad"),
+            sac_alpha: pipeline(device, &m, "sac_alpha"),
         }
     }
 }
@@ -433,6 +443,151 @@ impl Recorder<'_> {
         let f = [bounds.0, bounds.1, half_ln_2pi, 0.0];
         let bufs = [weights, mu, a, log_std, dmu, terms];
         self.rl_dispatch(OP, |k| &k.iql_awr, [rows, width, 0, 0, 0, 0], f, &bufs, rows * width)
+    }
+
+    /// SAC's tanh-squashed Gaussian: from the actor's `out` (`[rows, 2·width]`: μ, raw log σ
+    /// clamped to `bounds`) and the noise `eps` (`[rows, width]`), the actions tanh(μ + σ·ε)
+    /// into block `to` of `dst` and each row's log-density into `logp`
+    /// ([`crate::agents::sac::Actor::sample_with`]).
+    #[allow(clippy::too_many_arguments)]
+    pub fn sac_sample(
+        &mut self,
+        out: &Tensor,
+        eps: &Tensor,
+        dst: &Tensor,
+        to: Cols,
+        logp: &Tensor,
+        rows: usize,
+        width: usize,
+        bounds: (f32, f32),
+    ) -> Result<(), GpuError> {
+        const OP: &str = "sac_sample";
+        need(OP, "out", out, 2 * rows * width)?;
+        need(OP, "eps", eps, rows * width)?;
+        need(OP, "logp", logp, rows)?;
+        to.check(OP, "dst", dst, rows, width)?;
+        let half_ln_2pi = (0.5 * (2.0 * std::f64::consts::PI).ln()) as f32;
+        let f = [half_ln_2pi, std::f32::consts::LN_2, bounds.0, bounds.1];
+        let u = [rows, width, 0, 0, to.stride, to.col];
+        self.rl_dispatch(OP, |k| &k.sac_sample, u, f, &[out, eps, dst, logp], rows)
+    }
+
+    /// SAC's soft value of the target critics `min(q1, q2) − α·logp` over `rows` values into
+    /// `out`, α = exp(`log_alpha[0]`).
+    pub fn sac_soft_min(
+        &mut self,
+        q1: &Tensor,
+        q2: &Tensor,
+        logp: &Tensor,
+        log_alpha: &Tensor,
+        out: &Tensor,
+        rows: usize,
+    ) -> Result<(), GpuError> {
+        const OP: &str = "sac_soft_min";
+        for (name, t, len) in
+            [("q1", q1, rows), ("q2", q2, rows), ("logp", logp, rows), ("log_alpha", log_alpha, 1), ("out", out, rows)]
+        {
+            need(OP, name, t, len)?;
+        }
+        self.rl_dispatch(
+            OP,
+            |k| &k.sac_soft_min,
+            [rows, 0, 0, 0, 0, 0],
+            [0.0; 4],
+            &[q1, q2, logp, log_alpha, out],
+            rows,
+        )
+    }
+
+    /// Per row, the lower of two critics' values `q1`, `q2` (Q1 on ties) into `qmin` and its
+    /// action gradient (block `at` of the input gradients `g1`, `g2`) into `dqda`
+    /// (`[rows, width]`).
+    #[allow(clippy::too_many_arguments)]
+    pub fn sac_pick(
+        &mut self,
+        q1: &Tensor,
+        q2: &Tensor,
+        g1: &Tensor,
+        g2: &Tensor,
+        at: Cols,
+        dqda: &Tensor,
+        qmin: &Tensor,
+        rows: usize,
+        width: usize,
+    ) -> Result<(), GpuError> {
+        const OP: &str = "sac_pick";
+        for (name, t, len) in [("q1", q1, rows), ("q2", q2, rows), ("dqda", dqda, rows * width), ("qmin", qmin, rows)] {
+            need(OP, name, t, len)?;
+        }
+        at.check(OP, "g1", g1, rows, width)?;
+        at.check(OP, "g2", g2, rows, width)?;
+        let u = [rows, width, at.stride, at.col, 0, 0];
+        self.rl_dispatch(OP, |k| &k.sac_pick, u, [0.0; 4], &[q1, q2, g1, g2, dqda, qmin], rows)
+    }
+
+    /// SAC's actor gradient at its output (`[rows, 2·width]` into `dout`) from the output `out`,
+    /// the noise `eps`, the sampled actions (block `at` of `a`), dQ/da and α = exp(`log_alpha[0]`);
+    /// the log σ half is 0 where the raw log σ is outside `bounds`.
+    #[allow(clippy::too_many_arguments)]
+    pub fn sac_actor_grad(
+        &mut self,
+        out: &Tensor,
+        eps: &Tensor,
+        a: &Tensor,
+        at: Cols,
+        dqda: &Tensor,
+        log_alpha: &Tensor,
+        dout: &Tensor,
+        rows: usize,
+        width: usize,
+        bounds: (f32, f32),
+    ) -> Result<(), GpuError> {
+        const OP: &str = "sac_actor_grad";
+        for (name, t, len) in [
+            ("out", out, 2 * rows * width),
+            ("eps", eps, rows * width),
+            ("dqda", dqda, rows * width),
+            ("log_alpha", log_alpha, 1),
+            ("dout", dout, 2 * rows * width),
+        ] {
+            need(OP, name, t, len)?;
+        }
+        at.check(OP, "a", a, rows, width)?;
+        let u = [rows, width, 0, 0, at.stride, at.col];
+        let f = [0.0, 0.0, bounds.0, bounds.1];
+        self.rl_dispatch(OP, |k| &k.sac_actor_grad, u, f, &[out, eps, a, dqda, log_alpha, dout], rows * width)
+    }
+
+    /// SAC's temperature gradient −(mean `logp` + `target_entropy`) into `grad[0]`, and into
+    /// `acc` the actor loss α·mean logp − mean `qmin` (slot `actor`) and the entropy −mean logp
+    /// (slot `entropy`), α = exp(`log_alpha[0]`). One workgroup, a fixed order.
+    #[allow(clippy::too_many_arguments)]
+    pub fn sac_alpha(
+        &mut self,
+        logp: &Tensor,
+        qmin: &Tensor,
+        log_alpha: &Tensor,
+        grad: &Tensor,
+        acc: &Tensor,
+        slots: (usize, usize),
+        rows: usize,
+        target_entropy: f32,
+    ) -> Result<(), GpuError> {
+        const OP: &str = "sac_alpha";
+        for (name, t, len) in [
+            ("logp", logp, rows),
+            ("qmin", qmin, rows),
+            ("log_alpha", log_alpha, 1),
+            ("grad", grad, 1),
+            ("acc", acc, slots.0.max(slots.1) + 1),
+        ] {
+            need(OP, name, t, len)?;
+        }
+        let bytes = params([rows, 0, 0, 0, slots.0, slots.1], [target_entropy, 0.0, 0.0, 0.0], OP)?;
+        let gpu = self.gpu;
+        let bufs = [&logp.buf, &qmin.buf, &log_alpha.buf, &grad.buf, &acc.buf];
+        self.dispatch(&gpu.rl.sac_alpha, &bytes, &bufs, (1, 1, 1));
+        Ok(())
     }
 
     /// For each of `groups` groups of `per` candidates: copies the `width`-wide block `at` of

@@ -412,3 +412,117 @@ fn iql_awr(@builtin(workgroup_id) wg: vec3<u32>, @builtin(num_workgroups) nwg: v
     }
     u[r * 2u * n + n + j] = d;
 }
+
+// tanh by the logistic function, finite for every input (WGSL's tanh may overflow to NaN).
+fn tanh_safe(x: f32) -> f32 {
+    return 2.0 * sigmoid(2.0 * x) - 1.0;
+}
+
+// SAC's tanh-squashed Gaussian (`agents::sac::Actor::sample_with`), one row per invocation: x the
+// actor's output [rows, 2·width] (μ, then the raw log σ clamped to [f2, f3]), y the noise
+// [rows, width]; z[r·dc + d0 + j] = tanh(u), u = μ + σ·ε, and w[r] = Σ_j (−½ε² − log σ − ½ln 2π
+// − 2·(ln 2 − u − softplus(−2u))) in j's order (½ln 2π in f0, ln 2 in f1).
+@compute @workgroup_size(256)
+fn sac_sample(@builtin(workgroup_id) wg: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+              @builtin(local_invocation_id) lid: vec3<u32>) {
+    let r = index(wg, nwg, lid);
+    if (r >= p.rows) {
+        return;
+    }
+    let l = p.width;
+    var lp = 0.0;
+    for (var j = 0u; j < l; j++) {
+        let ls = clamp(x[r * 2u * l + l + j], p.f2, p.f3);
+        let e = y[r * l + j];
+        let u = x[r * 2u * l + j] + exp(ls) * e;
+        lp = lp + (-0.5 * e * e - ls - p.f0 - 2.0 * (p.f1 - u - softplus(-2.0 * u)));
+        z[r * p.dc + p.d0 + j] = tanh_safe(u);
+    }
+    w[r] = lp;
+}
+
+// SAC's soft target value: x, y the target critics at (s′, a′), z log π(a′|s′), w[0] log α;
+// v[i] = min(x, y) − α·z (`double_q_target` then adds r + γ·nd·).
+@compute @workgroup_size(256)
+fn sac_soft_min(@builtin(workgroup_id) wg: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+                @builtin(local_invocation_id) lid: vec3<u32>) {
+    let i = index(wg, nwg, lid);
+    if (i < p.rows) {
+        v[i] = min(x[i], y[i]) - exp(w[0]) * z[i];
+    }
+}
+
+// SAC's actor sees the lower critic, Q1 on ties (as the CPU): x, y Q1, Q2 [rows]; z, w their
+// input gradients [rows, sc] with the action block from s0; v[r·width + j] = the chosen dQ/da,
+// u[r] = min Q.
+@compute @workgroup_size(256)
+fn sac_pick(@builtin(workgroup_id) wg: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+            @builtin(local_invocation_id) lid: vec3<u32>) {
+    let r = index(wg, nwg, lid);
+    if (r >= p.rows) {
+        return;
+    }
+    let use1 = x[r] <= y[r];
+    for (var j = 0u; j < p.width; j++) {
+        let k = r * p.sc + p.s0 + j;
+        v[r * p.width + j] = select(w[k], z[k], use1);
+    }
+    u[r] = select(y[r], x[r], use1);
+}
+
+// SAC's actor gradient at its output (`Sac::update`) over rows·width values: x the output
+// [rows, 2·width], y the noise, z the sampled actions (block d0 of rows dc wide), w dQ/da
+// [rows, width], v[0] log α; u[r·2w + j] = du = (α·2a − dQ/da·(1 − a²))/rows and
+// u[r·2w + w + j] = −α/rows + du·e^raw·ε where the raw log σ is inside [f2, f3], else 0.
+@compute @workgroup_size(256)
+fn sac_actor_grad(@builtin(workgroup_id) wg: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+                  @builtin(local_invocation_id) lid: vec3<u32>) {
+    let i = index(wg, nwg, lid);
+    let l = p.width;
+    if (i >= p.rows * l) {
+        return;
+    }
+    let r = i / l;
+    let j = i % l;
+    let alpha = exp(v[0]);
+    let inv = 1.0 / f32(p.rows);
+    let a = z[r * p.dc + p.d0 + j];
+    let du = inv * (alpha * 2.0 * a - w[i] * (1.0 - a * a));
+    u[r * 2u * l + j] = du;
+    let raw = x[r * 2u * l + l + j];
+    var d = 0.0;
+    if (raw >= p.f2 && raw <= p.f3) {
+        d = -alpha * inv + du * exp(raw) * y[i];
+    }
+    u[r * 2u * l + l + j] = d;
+}
+
+// SAC's temperature and actor loss, one workgroup in a fixed order: x log π [rows], y min Q
+// [rows], z[0] log α; w[0] = −(mean log π + H̄), the gradient of −log α·(log π + H̄) (H̄ in
+// f0); v[dc] += α·mean log π − mean Q (the actor loss), v[d0] += −mean log π (the entropy).
+@compute @workgroup_size(256)
+fn sac_alpha(@builtin(local_invocation_id) lid: vec3<u32>) {
+    var s = 0.0;
+    var q = 0.0;
+    for (var i = lid.x; i < p.rows; i += 256u) {
+        s = s + x[i];
+        q = q + y[i];
+    }
+    part[lid.x] = s;
+    part_abs[lid.x] = q;
+    workgroupBarrier();
+    for (var h = 128u; h > 0u; h = h >> 1u) {
+        if (lid.x < h) {
+            part[lid.x] = part[lid.x] + part[lid.x + h];
+            part_abs[lid.x] = part_abs[lid.x] + part_abs[lid.x + h];
+        }
+        workgroupBarrier();
+    }
+    if (lid.x == 0u) {
+        let n = f32(p.rows);
+        let mean_lp = part[0] / n;
+        w[0] = -(mean_lp + p.f0);
+        v[p.dc] = v[p.dc] + exp(z[0]) * mean_lp - part_abs[0] / n;
+        v[p.d0] = v[p.d0] - mean_lp;
+    }
+}
