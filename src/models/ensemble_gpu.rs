@@ -2,7 +2,9 @@
 //! member, [`Ensemble::member_grad`]'s arithmetic (trunk, context branch, the two heads fused
 //! into one `feature → 2·out` layer, Gaussian NLL with the soft log-variance bounds, backward,
 //! MOPO's weight decay) and its Adam update, then the bounds' Adam update, recorded as one
-//! submission and replayed. The host draws every member's batch as the CPU loop does; at the
+//! submission and replayed. The members are stacked (`GpuNet::members`), so each layer of all
+//! of them is one batched GEMM and each elementwise op one dispatch: a step's dispatch count
+//! does not grow with the member count. The host draws every member's batch as the CPU loop does; at the
 //! end of an epoch it reads the members and bounds back (holdout MSE, early stopping and elites
 //! stay on the host), and Adam's state at a checkpoint.
 
@@ -13,16 +15,18 @@ use crate::nn::gpu::{
     Acts, Cols, Gpu, GpuError, GpuNet, LossTerm, Moments, NO_SLOT, Plan, Recorder, Tensor, fuse_cols, split_cols,
 };
 
-/// One member's networks on the device.
-struct MemberNets {
+/// Every member's networks on the device, stacked (`GpuNet::members`): one batched GEMM per
+/// layer runs all of them.
+struct Nets {
     trunk: GpuNet,
     ctx: Option<GpuNet>,
     heads: GpuNet,
 }
 
-/// One member's buffers for batches of one row count.
-struct MemberBufs {
-    /// The member's batch input `[rows, inp]` and targets `[rows, out]`, written by the host.
+/// Every member's buffers for batches of one row count, member after member.
+struct Bufs {
+    /// The members' batch inputs `[members, rows, inp]` and targets `[members, rows, out]`,
+    /// written by the host.
     x: Tensor,
     y: Tensor,
     /// History context: the trunk's columns and the window, split from `x`.
@@ -42,14 +46,15 @@ struct MemberBufs {
 /// The step for batches of `rows` rows (an epoch's last batch is shorter).
 struct Shape {
     rows: usize,
-    bufs: Vec<MemberBufs>,
+    bufs: Bufs,
     plan: Option<Plan>,
 }
 
 /// The ensemble's training state on a device.
 pub(super) struct Trainer {
     gpu: Gpu,
-    members: Vec<MemberNets>,
+    nets: Nets,
+    members: usize,
     /// Log-variance bounds `[max | min]`, their gradient and Adam state.
     bounds: Tensor,
     gbounds: Tensor,
@@ -102,23 +107,29 @@ impl Trainer {
     /// Uploads the members with their optimisers and the bounds with theirs.
     pub(super) fn new(gpu: Gpu, e: &Ensemble, adams: &[Adam], bound_adam: &Adam) -> Result<Self, GpuError> {
         let (d, ctx) = (e.out, e.cfg.context != Context::None);
-        let mut members = Vec::with_capacity(e.members.len());
+        let (mut tm, mut cm, mut hm) = (Vec::new(), Vec::new(), Vec::new());
         for (m, adam) in e.members.iter().zip(adams) {
             let (mm, vv, t) = adam.state();
-            let [tm, cm, hm] = split_moments(mm, m.hidden.len(), ctx, d);
-            let [tv, cv, hv] = split_moments(vv, m.hidden.len(), ctx, d);
-            let lr = adam.lr;
-            members.push(MemberNets {
-                trunk: GpuNet::trainable(&gpu, &m.hidden, &Moments { m: tm, v: tv, t }, lr)?,
-                ctx: match &m.context {
-                    Some(c) => {
-                        Some(GpuNet::trainable(&gpu, std::slice::from_ref(c), &Moments { m: cm, v: cv, t }, lr)?)
-                    }
-                    None => None,
-                },
-                heads: GpuNet::trainable(&gpu, &[heads_layer(m)], &Moments { m: hm, v: hv, t }, lr)?,
-            });
+            let [tmm, cmm, hmm] = split_moments(mm, m.hidden.len(), ctx, d);
+            let [tvv, cvv, hvv] = split_moments(vv, m.hidden.len(), ctx, d);
+            tm.push(Moments { m: tmm, v: tvv, t });
+            cm.push(Moments { m: cmm, v: cvv, t });
+            hm.push(Moments { m: hmm, v: hvv, t });
         }
+        let lr = adams.first().map_or(0.0, |a| a.lr);
+        let trunks: Vec<&[Dense]> = e.members.iter().map(|m| &m.hidden[..]).collect();
+        let heads: Vec<[Dense; 1]> = e.members.iter().map(|m| [heads_layer(m)]).collect();
+        let heads: Vec<&[Dense]> = heads.iter().map(|h| &h[..]).collect();
+        let ctxs: Option<Vec<&[Dense]>> =
+            e.members.iter().map(|m| m.context.as_ref().map(std::slice::from_ref)).collect();
+        let nets = Nets {
+            trunk: GpuNet::members(&gpu, &trunks, &tm, lr)?,
+            ctx: match ctxs {
+                Some(c) if ctx => Some(GpuNet::members(&gpu, &c, &cm, lr)?),
+                _ => None,
+            },
+            heads: GpuNet::members(&gpu, &heads, &hm, lr)?,
+        };
         let (bm, bv, bt) = bound_adam.state();
         let cat = |x: &[Vec<f32>]| x.concat();
         let bounds: Vec<f32> = e.max_logvar.iter().chain(&e.min_logvar).copied().collect();
@@ -132,7 +143,8 @@ impl Trainer {
             lr: bound_adam.lr,
             acc: gpu.zeros(1)?,
             shapes: Vec::new(),
-            members,
+            nets,
+            members: e.members.len(),
             inp: e.inp,
             out: d,
             context: e.cfg.context,
@@ -144,35 +156,29 @@ impl Trainer {
 
     fn shape(&self, rows: usize) -> Result<Shape, GpuError> {
         let g = &self.gpu;
-        let (inp, d) = (self.inp, self.out);
-        let mut bufs = Vec::with_capacity(self.members.len());
-        for m in &self.members {
-            let trunk_in = m.trunk.inp();
-            let hw = m.trunk.out();
-            let split = if self.context == Context::History {
-                Some((g.zeros(rows * trunk_in)?, g.zeros(rows * (inp - trunk_in))?))
-            } else {
-                None
-            };
-            let cw = m.ctx.as_ref().map_or(0, |c| c.out());
-            bufs.push(MemberBufs {
-                x: g.zeros(rows * inp)?,
-                y: g.zeros(rows * d)?,
-                split,
-                trunk: m.trunk.acts(g, rows)?,
-                ctx: m.ctx.as_ref().map(|c| c.acts(g, rows)).transpose()?,
-                heads: m.heads.acts(g, rows)?,
-                feat: m.ctx.as_ref().map(|_| g.zeros(rows * (hw + cw))).transpose()?,
-                dheads: g.zeros(rows * 2 * d)?,
-                dbounds: g.zeros(rows * 2 * d)?,
-                terms: g.zeros(rows * d)?,
-                dh: m
-                    .ctx
-                    .as_ref()
-                    .map(|_| Ok::<_, GpuError>((g.zeros(rows * hw)?, g.zeros(rows * cw)?)))
-                    .transpose()?,
-            });
-        }
+        let (inp, d, n) = (self.inp, self.out, self.members * rows);
+        let m = &self.nets;
+        let trunk_in = m.trunk.inp();
+        let hw = m.trunk.out();
+        let split = if self.context == Context::History {
+            Some((g.zeros(n * trunk_in)?, g.zeros(n * (inp - trunk_in))?))
+        } else {
+            None
+        };
+        let cw = m.ctx.as_ref().map_or(0, |c| c.out());
+        let bufs = Bufs {
+            x: g.zeros(n * inp)?,
+            y: g.zeros(n * d)?,
+            split,
+            trunk: m.trunk.acts(g, rows)?,
+            ctx: m.ctx.as_ref().map(|c| c.acts(g, rows)).transpose()?,
+            heads: m.heads.acts(g, rows)?,
+            feat: m.ctx.as_ref().map(|_| g.zeros(n * (hw + cw))).transpose()?,
+            dheads: g.zeros(n * 2 * d)?,
+            dbounds: g.zeros(n * 2 * d)?,
+            terms: g.zeros(n * d)?,
+            dh: m.ctx.as_ref().map(|_| Ok::<_, GpuError>((g.zeros(n * hw)?, g.zeros(n * cw)?))).transpose()?,
+        };
         Ok(Shape { rows, bufs, plan: None })
     }
 
@@ -188,18 +194,22 @@ impl Trainer {
             }
         };
         let g = &self.gpu;
-        for (b, (x, y)) in self.shapes[k].bufs.iter().zip(batches) {
-            g.write(&b.x, x)?;
-            g.write(&b.y, y)?;
+        if batches.len() != self.members {
+            return Err(GpuError::Shape {
+                op: "ensemble step",
+                msg: format!("{} batches for {} members", batches.len(), self.members),
+            });
         }
+        let b = &self.shapes[k].bufs;
+        g.write(&b.x, &batches.iter().flat_map(|(x, _)| x.iter().copied()).collect::<Vec<f32>>())?;
+        g.write(&b.y, &batches.iter().flat_map(|(_, y)| y.iter().copied()).collect::<Vec<f32>>())?;
         let mut rec = g.record();
-        for m in &mut self.members {
-            m.trunk.record_adam_consts(&mut rec)?;
-            if let Some(c) = &mut m.ctx {
-                c.record_adam_consts(&mut rec)?;
-            }
-            m.heads.record_adam_consts(&mut rec)?;
+        let m = &mut self.nets;
+        m.trunk.record_adam_consts(&mut rec)?;
+        if let Some(c) = &mut m.ctx {
+            c.record_adam_consts(&mut rec)?;
         }
+        m.heads.record_adam_consts(&mut rec)?;
         self.bt += 1;
         let s = crate::nn::gpu::AdamStep::at(self.lr, self.bt);
         rec.write(&self.bconsts, &[s.step, s.eps])?;
@@ -209,6 +219,11 @@ impl Trainer {
                 let from = rec.len();
                 self.record(&mut rec, &self.shapes[k])?;
                 let plan = rec.plan_since(from);
+                tracing::debug!(
+                    "ensemble step on the device: {} operations for {} members, batches of {rows}",
+                    plan.len(),
+                    self.members
+                );
                 self.shapes[k].plan = Some(plan);
             }
         }
@@ -217,67 +232,69 @@ impl Trainer {
     }
 
     fn record(&self, rec: &mut Recorder, shape: &Shape) -> Result<(), GpuError> {
-        let (rows, d) = (shape.rows, self.out);
+        let (rows, d, k) = (shape.rows, self.out, self.members);
+        // Every row of every member: the elementwise and column-copy ops see one matrix.
+        let n = k * rows;
         let mut init = vec![0.01f32; d];
         init.extend(std::iter::repeat_n(-0.01f32, d));
         rec.write(&self.gbounds, &init)?;
-        for (m, b) in self.members.iter().zip(&shape.bufs) {
-            let (trunk_in, hw) = (m.trunk.inp(), m.trunk.out());
-            let x = match &b.split {
-                Some((main, win)) => {
-                    let hwin = self.inp - trunk_in;
-                    rec.copy_cols(&b.x, Cols::at(self.inp, 0), main, Cols::whole(trunk_in), rows, trunk_in)?;
-                    rec.copy_cols(&b.x, Cols::at(self.inp, trunk_in), win, Cols::whole(hwin), rows, hwin)?;
-                    main
-                }
-                None => &b.x,
-            };
-            m.trunk.record_forward(rec, &b.trunk, x)?;
-            let h = b.trunk.output();
-            let feat = match (&m.ctx, &b.ctx, &b.feat) {
-                (Some(c), Some(ca), Some(feat)) => {
-                    let cin = b.split.as_ref().map_or(h, |s| &s.1);
-                    c.record_forward(rec, ca, cin)?;
-                    let (cw, fw) = (c.out(), hw + c.out());
-                    rec.copy_cols(h, Cols::whole(hw), feat, Cols::at(fw, 0), rows, hw)?;
-                    rec.copy_cols(ca.output(), Cols::whole(cw), feat, Cols::at(fw, hw), rows, cw)?;
-                    feat
-                }
-                _ => h,
-            };
-            m.heads.record_forward(rec, &b.heads, feat)?;
-            rec.gauss_nll(b.heads.output(), &b.y, &self.bounds, &b.dheads, &b.dbounds, &b.terms, rows, d)?;
-            rec.loss_sum(LossTerm::Value, &b.terms, None, &self.acc, rows * d, 0, NO_SLOT, 1.0)?;
-            m.heads.record_backward(rec, &b.heads, feat, &b.dheads, true, true)?;
-            let dfeat = b.heads.input_grad();
-            let dh = match (&m.ctx, &b.ctx, &b.dh) {
-                (Some(c), Some(ca), Some((dh, dc))) => {
-                    let (cw, fw) = (c.out(), hw + c.out());
-                    rec.copy_cols(dfeat, Cols::at(fw, 0), dh, Cols::whole(hw), rows, hw)?;
-                    rec.copy_cols(dfeat, Cols::at(fw, hw), dc, Cols::whole(cw), rows, cw)?;
-                    match &b.split {
-                        // The history encoder reads the input window: nothing flows into the trunk.
-                        Some((_, win)) => c.record_backward(rec, ca, win, dc, true, false)?,
-                        None => {
-                            c.record_backward(rec, ca, h, dc, true, true)?;
-                            rec.axpy(dh, 1.0, ca.input_grad(), rows * hw)?;
-                        }
-                    }
-                    c.record_weight_decay(rec, &[self.head_decay], &self.acc, 0)?;
-                    dh
-                }
-                _ => dfeat,
-            };
-            m.trunk.record_backward(rec, &b.trunk, x, dh, true, false)?;
-            m.trunk.record_weight_decay(rec, &self.hidden_decay, &self.acc, 0)?;
-            m.heads.record_weight_decay(rec, &[self.head_decay], &self.acc, 0)?;
-            rec.col_sum(&b.dbounds, rows, 2 * d, &self.gbounds, true)?;
-            m.trunk.record_adam_ops(rec)?;
-            if let Some(c) = &m.ctx {
-                c.record_adam_ops(rec)?;
+        let (m, b) = (&self.nets, &shape.bufs);
+        let (trunk_in, hw) = (m.trunk.inp(), m.trunk.out());
+        let x = match &b.split {
+            Some((main, win)) => {
+                let hwin = self.inp - trunk_in;
+                rec.copy_cols(&b.x, Cols::at(self.inp, 0), main, Cols::whole(trunk_in), n, trunk_in)?;
+                rec.copy_cols(&b.x, Cols::at(self.inp, trunk_in), win, Cols::whole(hwin), n, hwin)?;
+                main
             }
-            m.heads.record_adam_ops(rec)?;
+            None => &b.x,
+        };
+        m.trunk.record_forward(rec, &b.trunk, x)?;
+        let h = b.trunk.output();
+        let feat = match (&m.ctx, &b.ctx, &b.feat) {
+            (Some(c), Some(ca), Some(feat)) => {
+                let cin = b.split.as_ref().map_or(h, |s| &s.1);
+                c.record_forward(rec, ca, cin)?;
+                let (cw, fw) = (c.out(), hw + c.out());
+                rec.copy_cols(h, Cols::whole(hw), feat, Cols::at(fw, 0), n, hw)?;
+                rec.copy_cols(ca.output(), Cols::whole(cw), feat, Cols::at(fw, hw), n, cw)?;
+                feat
+            }
+            _ => h,
+        };
+        m.heads.record_forward(rec, &b.heads, feat)?;
+        rec.gauss_nll(b.heads.output(), &b.y, &self.bounds, &b.dheads, &b.dbounds, &b.terms, k, rows, d)?;
+        rec.loss_sum(LossTerm::Value, &b.terms, None, &self.acc, n * d, 0, NO_SLOT, 1.0)?;
+        m.heads.record_backward(rec, &b.heads, feat, &b.dheads, true, true)?;
+        let dfeat = b.heads.input_grad();
+        let dh = match (&m.ctx, &b.ctx, &b.dh) {
+            (Some(c), Some(ca), Some((dh, dc))) => {
+                let (cw, fw) = (c.out(), hw + c.out());
+                rec.copy_cols(dfeat, Cols::at(fw, 0), dh, Cols::whole(hw), n, hw)?;
+                rec.copy_cols(dfeat, Cols::at(fw, hw), dc, Cols::whole(cw), n, cw)?;
+                match &b.split {
+                    // The history encoder reads the input window: nothing flows into the trunk.
+                    Some((_, win)) => c.record_backward(rec, ca, win, dc, true, false)?,
+                    None => {
+                        c.record_backward(rec, ca, h, dc, true, true)?;
+                        rec.axpy(dh, 1.0, ca.input_grad(), n * hw)?;
+                    }
+                }
+                c.record_weight_decay(rec, &[self.head_decay], &self.acc, 0)?;
+                dh
+            }
+            _ => dfeat,
+        };
+        m.trunk.record_backward(rec, &b.trunk, x, dh, true, false)?;
+        m.trunk.record_weight_decay(rec, &self.hidden_decay, &self.acc, 0)?;
+        m.heads.record_weight_decay(rec, &[self.head_decay], &self.acc, 0)?;
+        // Member after member, row after row: the CPU's order of the bounds' gradient sum.
+        rec.col_sum(&b.dbounds, n, 2 * d, &self.gbounds, true)?;
+        m.trunk.record_adam_ops(rec)?;
+        if let Some(c) = &m.ctx {
+            c.record_adam_ops(rec)?;
         }
+        m.heads.record_adam_ops(rec)?;
         rec.adam_with(&self.bconsts, &self.bounds, &self.gbounds, &self.bm, &self.bv, 2 * d)
     }
 
@@ -289,17 +306,20 @@ impl Trainer {
 
     /// Reads the members' weights and the bounds back into `e`.
     pub(super) fn read_weights(&self, e: &mut Ensemble) -> Result<(), GpuError> {
-        let g = &self.gpu;
-        let d = self.out;
-        for (m, dev) in e.members.iter_mut().zip(&self.members) {
-            dev.trunk.read_weights(g, &mut m.hidden)?;
-            if let (Some(c), Some(dc)) = (&mut m.context, &dev.ctx) {
-                dc.read_weights(g, std::slice::from_mut(c))?;
-            }
-            let mut heads = [heads_layer(m)];
-            dev.heads.read_weights(g, &mut heads)?;
-            (m.mean.w, m.logvar.w) = split_cols(&heads[0].w, d);
-            (m.mean.b, m.logvar.b) = (heads[0].b[..d].to_vec(), heads[0].b[d..].to_vec());
+        let (g, d, dev) = (&self.gpu, self.out, &self.nets);
+        let mut trunks: Vec<&mut [Dense]> = e.members.iter_mut().map(|m| &mut m.hidden[..]).collect();
+        dev.trunk.read_members(g, &mut trunks)?;
+        if let Some(dc) = &dev.ctx {
+            let mut ctxs: Vec<&mut [Dense]> =
+                e.members.iter_mut().filter_map(|m| m.context.as_mut().map(std::slice::from_mut)).collect();
+            dc.read_members(g, &mut ctxs)?;
+        }
+        let mut heads: Vec<[Dense; 1]> = e.members.iter().map(|m| [heads_layer(m)]).collect();
+        let mut hs: Vec<&mut [Dense]> = heads.iter_mut().map(|h| &mut h[..]).collect();
+        dev.heads.read_members(g, &mut hs)?;
+        for (m, [h]) in e.members.iter_mut().zip(heads) {
+            (m.mean.w, m.logvar.w) = split_cols(&h.w, d);
+            (m.mean.b, m.logvar.b) = (h.b[..d].to_vec(), h.b[d..].to_vec());
         }
         let b = g.download(&self.bounds)?;
         (e.max_logvar, e.min_logvar) = (b[..d].to_vec(), b[d..].to_vec());
@@ -308,14 +328,13 @@ impl Trainer {
 
     /// Reads every optimiser's state back (a checkpoint).
     pub(super) fn read_adams(&self, adams: &mut [Adam], bound_adam: &mut Adam) -> Result<(), GpuError> {
-        let g = &self.gpu;
-        let d = self.out;
+        let (g, d, dev) = (&self.gpu, self.out, &self.nets);
         let bad = |msg| GpuError::Shape { op: "ensemble read_adams", msg };
-        for (adam, dev) in adams.iter_mut().zip(&self.members) {
-            let t = dev.trunk.read_moments(g)?;
-            let c = dev.ctx.as_ref().map(|c| c.read_moments(g)).transpose()?;
-            let h = dev.heads.read_moments(g)?;
-            let (cm, cv) = c.map_or((Vec::new(), Vec::new()), |c| (c.m, c.v));
+        let trunk = dev.trunk.read_member_moments(g)?;
+        let ctx = dev.ctx.as_ref().map(|c| c.read_member_moments(g)).transpose()?;
+        let heads = dev.heads.read_member_moments(g)?;
+        for (i, (adam, (t, h))) in adams.iter_mut().zip(trunk.into_iter().zip(heads)).enumerate() {
+            let (cm, cv) = ctx.as_ref().map_or((Vec::new(), Vec::new()), |c| (c[i].m.clone(), c[i].v.clone()));
             let m = join_moments(t.m, cm, h.m, d);
             let v = join_moments(t.v, cv, h.v, d);
             adam.set_state(m, v, t.t).map_err(bad)?;

@@ -963,3 +963,68 @@ fn sac_updates_on_the_device_as_on_the_cpu() {
     }
     assert_eq!(format!("{again:?}"), format!("{got:?}"));
 }
+
+/// Nets stacked side by side (`GpuNet::members`: one batched GEMM per layer, one dispatch per
+/// elementwise op for all of them, each member's bias its own) train exactly as each one alone:
+/// three steps of three swish members give every member's weights, biases and Adam moments the
+/// bits of the same member trained by itself.
+#[test]
+fn stacked_members_train_bit_for_bit_as_each_one_alone() {
+    use cari::nn::gpu::{GpuNet, Moments};
+    let Some(g) = gpu() else { return };
+    let (k, rows, widths) = (3, 20, [5, 12, 7, 4]);
+    let mut rng = Rng::new(28);
+    let nets: Vec<Mlp> = (0..k).map(|_| Mlp::new(&widths, Activation::Swish, Activation::Linear, &mut rng)).collect();
+    let data: Vec<Vec<(Vec<f32>, Vec<f32>)>> =
+        (0..3).map(|_| (0..k).map(|_| (random(rows * 5, &mut rng), random(rows * 4, &mut rng))).collect()).collect();
+    let adams: Vec<cari::nn::Adam> = nets.iter().map(|n| cari::nn::Adam::new(1e-3, &n.sizes())).collect();
+    // One step: forward, each member's MSE gradient 2·(o − y)/(rows·out) on the host, backward,
+    // Adam; `x`, `y` member after member.
+    let step = |net: &mut GpuNet, acts: &cari::nn::gpu::Acts, x: &[f32], y: &[f32]| {
+        let (tx, dy) = (g.upload(x).unwrap(), g.zeros(y.len()).unwrap());
+        let mut rec = g.record();
+        net.record_adam_consts(&mut rec).unwrap();
+        net.record_forward(&mut rec, acts, &tx).unwrap();
+        rec.submit();
+        let out = g.download(acts.output()).unwrap();
+        let d: Vec<f32> = out.iter().zip(y).map(|(o, t)| 2.0 * (o - t) / (rows * 4) as f32).collect();
+        g.write(&dy, &d).unwrap();
+        let mut rec = g.record();
+        net.record_backward(&mut rec, acts, &tx, &dy, true, false).unwrap();
+        net.record_adam_ops(&mut rec).unwrap();
+        rec.submit();
+    };
+    let layers: Vec<&[Dense]> = nets.iter().map(|n| &n.layers[..]).collect();
+    let moments: Vec<Moments> = adams.iter().map(Moments::of).collect();
+    let mut stack = GpuNet::members(g, &layers, &moments, 1e-3).unwrap();
+    let sacts = stack.acts(g, rows).unwrap();
+    for batch in &data {
+        let x: Vec<f32> = batch.iter().flat_map(|(x, _)| x.clone()).collect();
+        let y: Vec<f32> = batch.iter().flat_map(|(_, y)| y.clone()).collect();
+        step(&mut stack, &sacts, &x, &y);
+    }
+    let mut got: Vec<Vec<Dense>> = nets.iter().map(|n| n.layers.clone()).collect();
+    let mut views: Vec<&mut [Dense]> = got.iter_mut().map(|l| &mut l[..]).collect();
+    stack.read_members(g, &mut views).unwrap();
+    let got_m = stack.read_member_moments(g).unwrap();
+    let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+    for i in 0..k {
+        let mut one = GpuNet::trainable(g, &nets[i].layers, &moments[i], 1e-3).unwrap();
+        let acts = one.acts(g, rows).unwrap();
+        for batch in &data {
+            step(&mut one, &acts, &batch[i].0, &batch[i].1);
+        }
+        let mut alone = nets[i].layers.clone();
+        one.read_weights(g, &mut alone).unwrap();
+        for (l, (a, b)) in alone.iter().zip(&got[i]).enumerate() {
+            assert_eq!(bits(&a.w), bits(&b.w), "member {i} layer {l} weights");
+            assert_eq!(bits(&a.b), bits(&b.b), "member {i} layer {l} bias");
+        }
+        let m = one.read_moments(g).unwrap();
+        assert_eq!(m.t, got_m[i].t);
+        for (a, b) in m.m.iter().chain(&m.v).zip(got_m[i].m.iter().chain(&got_m[i].v)) {
+            assert_eq!(bits(a), bits(b), "member {i} moments");
+        }
+    }
+    assert!(GpuNet::members(g, &layers[..2], &moments, 1e-3).is_err(), "members and optimisers must agree");
+}

@@ -2,6 +2,7 @@
 // (`nn::dense::activate_train`, `Dense::backward`, `nn::Adam::step`) with the same formulas, so a
 // result differs from the CPU's only by the device's rounding (fma contraction), not by method.
 struct Params {
+    // The element count (col_sum: the group count).
     len: u32,
     // act_forward: 0 linear, 1 swish, 2 relu, 3 tanh. col_sum: the row count.
     mode: u32,
@@ -95,15 +96,19 @@ fn act_backward(@builtin(workgroup_id) wg: vec3<u32>, @builtin(num_workgroups) n
 fn col_sum(@builtin(workgroup_id) wg: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
            @builtin(local_invocation_id) lid: vec3<u32>) {
     let j = index(wg, nwg, lid);
-    if (j >= p.cols) {
+    if (j >= p.len * p.cols) {
         return;
     }
+    // Group g (len: the group count) sums its own rows: x[g][r][c] into y[g][c].
+    let g = j / p.cols;
+    let c = j % p.cols;
+    let base = g * p.mode * p.cols + c;
     var s = 0.0;
     if (p.accumulate != 0u) {
         s = y[j];
     }
     for (var r = 0u; r < p.mode; r++) {
-        s = s + x[r * p.cols + j];
+        s = s + x[base + r * p.cols];
     }
     y[j] = s;
 }

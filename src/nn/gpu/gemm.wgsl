@@ -1,5 +1,6 @@
 // C = beta·C + op(A)·op(B) (+ bias[j] when flags bit 2), row-major, for `batch` independent
-// products (workgroup_id.z; the ensemble's members) at element strides sa, sb, sc.
+// products (workgroup_id.z; the ensemble's members) at element strides sa, sb, sc (and n for
+// the bias: product z adds bias[z·n + j]).
 // Every output element is one fma chain over p = 0..k in order, so its bits do not depend on
 // the tiling, the workgroup count or the batch: the same device and driver give the same bytes.
 struct Params {
@@ -59,6 +60,7 @@ fn main(
     let ba = wg.z * p.sa;
     let bb = wg.z * p.sb;
     let bc = wg.z * p.sc;
+    let bz = wg.z * p.n;
     // Thread (x, y) owns rows row0 + y + 16r and columns col0 + x + 16s, r, s in 0..4.
     var acc: array<f32, 16>;
     for (var e = 0u; e < 16u; e++) {
@@ -100,7 +102,7 @@ fn main(
                 let o = bc + i * p.n + j;
                 var v = acc[r * 4u + s];
                 if ((p.flags & 4u) != 0u) {
-                    v = bias[j] + v;
+                    v = bias[bz + j] + v;
                 }
                 if (p.beta != 0.0) {
                     v = p.beta * c[o] + v;

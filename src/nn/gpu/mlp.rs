@@ -55,9 +55,13 @@ struct Layer {
 
 /// A stack of dense layers in device memory. Made by [`GpuNet::frozen`] (weights only: a
 /// target network, moved by [`GpuNet::record_soft_update`]) or [`GpuNet::trainable`]
-/// (gradients and Adam moments as well).
+/// (gradients and Adam moments as well); [`GpuNet::members`] holds several nets of one shape
+/// side by side (an ensemble), each layer's weights `[members, in, out]`, so one batched GEMM
+/// runs every member's layer and one dispatch its activation and Adam update.
 pub struct GpuNet {
     layers: Vec<Layer>,
+    /// Nets stacked (1 but for an ensemble).
+    members: usize,
     lr: f32,
     /// Adam updates so far (its bias corrections need the count; kept on the host).
     t: i32,
@@ -100,7 +104,7 @@ fn shape_err(op: &'static str, msg: String) -> GpuError {
 impl GpuNet {
     /// `layers` uploaded without training state.
     pub fn frozen(gpu: &Gpu, layers: &[Dense]) -> Result<Self, GpuError> {
-        Self::build(gpu, layers, None)
+        Self::build(gpu, &[layers], None)
     }
 
     /// `layers` uploaded with Adam's state `adam` and learning rate `lr`.
@@ -113,9 +117,24 @@ impl GpuNet {
                 format!("Adam's moments do not match the parameter sizes {sizes:?} of a {}-layer net", layers.len()),
             ));
         }
-        let mut net = Self::build(gpu, layers, Some(adam))?;
+        Self::members(gpu, &[layers], std::slice::from_ref(adam), lr)
+    }
+
+    /// Nets of one shape (`nets[i]`: member i's layers, `adams[i]` its Adam state; one update
+    /// count for all) stacked side by side, trained together.
+    pub fn members(gpu: &Gpu, nets: &[&[Dense]], adams: &[Moments], lr: f32) -> Result<Self, GpuError> {
+        let Some(first) = adams.first() else {
+            return Err(shape_err("GpuNet::members", "no member".into()));
+        };
+        if adams.len() != nets.len() || adams.iter().any(|a| a.t != first.t) {
+            return Err(shape_err(
+                "GpuNet::members",
+                format!("{} nets, {} optimisers (they must agree, with one update count)", nets.len(), adams.len()),
+            ));
+        }
+        let mut net = Self::build(gpu, nets, Some(adams))?;
         net.lr = lr;
-        net.t = adam.t;
+        net.t = first.t;
         Ok(net)
     }
 
@@ -124,29 +143,40 @@ impl GpuNet {
         Self::trainable(gpu, &net.layers, &Moments::of(adam), adam.lr)
     }
 
-    fn build(gpu: &Gpu, layers: &[Dense], adam: Option<&Moments>) -> Result<Self, GpuError> {
-        let layers = layers
+    fn build(gpu: &Gpu, nets: &[&[Dense]], adams: Option<&[Moments]>) -> Result<Self, GpuError> {
+        let first = nets.first().copied().unwrap_or(&[]);
+        let same = |a: &Dense, b: &Dense| a.inp == b.inp && a.out == b.out && a.act == b.act;
+        if nets.iter().any(|n| n.len() != first.len() || n.iter().zip(first).any(|(a, b)| !same(a, b))) {
+            return Err(shape_err("GpuNet", "stacked members differ in shape".into()));
+        }
+        // Member after member: layer k's `[members, ·]` buffers.
+        fn cat<'a>(n: usize, f: impl Fn(usize) -> &'a [f32]) -> Vec<f32> {
+            (0..n).flat_map(f).copied().collect()
+        }
+        let n = nets.len();
+        let layers = first
             .iter()
             .enumerate()
             .map(|(k, l)| {
-                let train = match adam {
+                let train = match adams {
                     None => None,
-                    Some(Moments { m, v, .. }) => Some(Train {
-                        gw: gpu.zeros(l.w.len())?,
-                        gb: gpu.zeros(l.b.len())?,
-                        mw: gpu.upload(&m[2 * k])?,
-                        mb: gpu.upload(&m[2 * k + 1])?,
-                        vw: gpu.upload(&v[2 * k])?,
-                        vb: gpu.upload(&v[2 * k + 1])?,
+                    Some(a) => Some(Train {
+                        gw: gpu.zeros(nets.len() * l.w.len())?,
+                        gb: gpu.zeros(nets.len() * l.b.len())?,
+                        mw: gpu.upload(&cat(n, |i| &a[i].m[2 * k]))?,
+                        mb: gpu.upload(&cat(n, |i| &a[i].m[2 * k + 1]))?,
+                        vw: gpu.upload(&cat(n, |i| &a[i].v[2 * k]))?,
+                        vb: gpu.upload(&cat(n, |i| &a[i].v[2 * k + 1]))?,
                     }),
                 };
-                Ok(Layer { inp: l.inp, out: l.out, act: l.act, w: gpu.upload(&l.w)?, b: gpu.upload(&l.b)?, train })
+                let (w, b) = (cat(n, |i| &nets[i][k].w), cat(n, |i| &nets[i][k].b));
+                Ok(Layer { inp: l.inp, out: l.out, act: l.act, w: gpu.upload(&w)?, b: gpu.upload(&b)?, train })
             })
             .collect::<Result<Vec<_>, GpuError>>()?;
         if layers.is_empty() {
             return Err(shape_err("GpuNet", "a net needs at least one layer".into()));
         }
-        Ok(GpuNet { layers, lr: 0.0, t: 0, consts: gpu.zeros(2)? })
+        Ok(GpuNet { layers, members: nets.len(), lr: 0.0, t: 0, consts: gpu.zeros(2)? })
     }
 
     /// Input width.
@@ -167,34 +197,36 @@ impl GpuNet {
         self.lr = lr;
     }
 
-    /// Activation buffers for passes of `rows` rows.
+    /// Activation buffers for passes of `rows` rows (per member: a stacked net's passes take
+    /// `[members, rows, in]` and give `[members, rows, out]`).
     pub fn acts(&self, gpu: &Gpu, rows: usize) -> Result<Acts, GpuError> {
         let mut a = Acts { rows, z: Vec::new(), deriv: Vec::new(), dx: Vec::new() };
+        let k = self.members;
         for l in &self.layers {
-            a.z.push(gpu.zeros(rows * l.out)?);
-            a.deriv.push(gpu.zeros(rows * l.out)?);
-            a.dx.push(gpu.zeros(rows * l.inp)?);
+            a.z.push(gpu.zeros(k * rows * l.out)?);
+            a.deriv.push(gpu.zeros(k * rows * l.out)?);
+            a.dx.push(gpu.zeros(k * rows * l.inp)?);
         }
         Ok(a)
     }
 
     fn check_acts(&self, op: &'static str, acts: &Acts) -> Result<(), GpuError> {
         let ok = acts.z.len() == self.layers.len()
-            && self.layers.iter().zip(&acts.z).all(|(l, z)| z.len() == acts.rows * l.out);
+            && self.layers.iter().zip(&acts.z).all(|(l, z)| z.len() == self.members * acts.rows * l.out);
         if !ok {
             return Err(shape_err(op, "activation buffers made for another net".into()));
         }
         Ok(())
     }
 
-    /// Records the forward pass of `x` (`[rows, in]`) into `acts`.
+    /// Records the forward pass of `x` (`[rows, in]`, per member) into `acts`.
     pub fn record_forward(&self, rec: &mut Recorder, acts: &Acts, x: &Tensor) -> Result<(), GpuError> {
         self.check_acts("GpuNet::forward", acts)?;
-        let rows = acts.rows;
+        let (rows, k) = (acts.rows, self.members);
         for (i, l) in self.layers.iter().enumerate() {
             let input = if i == 0 { x } else { &acts.z[i - 1] };
-            rec.gemm(Gemm::new(rows, l.inp, l.out), input, &l.w, &acts.z[i], Some(&l.b))?;
-            rec.act_forward(l.act, &acts.z[i], &acts.deriv[i], rows * l.out)?;
+            rec.gemm(Gemm { batch: k, ..Gemm::new(rows, l.inp, l.out) }, input, &l.w, &acts.z[i], Some(&l.b))?;
+            rec.act_forward(l.act, &acts.z[i], &acts.deriv[i], k * rows * l.out)?;
         }
         Ok(())
     }
@@ -215,21 +247,22 @@ impl GpuNet {
     ) -> Result<(), GpuError> {
         const OP: &str = "GpuNet::backward";
         self.check_acts(OP, acts)?;
-        let rows = acts.rows;
+        let (rows, k) = (acts.rows, self.members);
         for i in (0..self.layers.len()).rev() {
             let l = &self.layers[i];
             let dz = if i + 1 == self.layers.len() { dout } else { &acts.dx[i + 1] };
             if l.act != Activation::Linear {
-                rec.act_backward(dz, &acts.deriv[i], rows * l.out)?;
+                rec.act_backward(dz, &acts.deriv[i], k * rows * l.out)?;
             }
             if grads {
                 let t = l.train.as_ref().ok_or_else(|| shape_err(OP, "weight gradients of a frozen net".into()))?;
                 let input = if i == 0 { x } else { &acts.z[i - 1] };
-                rec.gemm(Gemm { at: true, ..Gemm::new(l.inp, rows, l.out) }, input, dz, &t.gw, None)?;
-                rec.col_sum(dz, rows, l.out, &t.gb, false)?;
+                rec.gemm(Gemm { at: true, batch: k, ..Gemm::new(l.inp, rows, l.out) }, input, dz, &t.gw, None)?;
+                rec.col_sums(dz, k, rows, l.out, &t.gb, false)?;
             }
             if i > 0 || need_dx {
-                rec.gemm(Gemm { bt: true, ..Gemm::new(rows, l.out, l.inp) }, dz, &l.w, &acts.dx[i], None)?;
+                let g = Gemm { bt: true, batch: k, ..Gemm::new(rows, l.out, l.inp) };
+                rec.gemm(g, dz, &l.w, &acts.dx[i], None)?;
             }
         }
         Ok(())
@@ -255,10 +288,11 @@ impl GpuNet {
     /// The Adam update's dispatches alone, reading the constants [`GpuNet::record_adam_consts`]
     /// wrote.
     pub fn record_adam_ops(&self, rec: &mut Recorder) -> Result<(), GpuError> {
+        let k = self.members;
         for l in &self.layers {
             let t = l.train.as_ref().ok_or_else(|| shape_err("GpuNet::adam", "Adam on a frozen net".into()))?;
-            rec.adam_with(&self.consts, &l.w, &t.gw, &t.mw, &t.vw, l.inp * l.out)?;
-            rec.adam_with(&self.consts, &l.b, &t.gb, &t.mb, &t.vb, l.out)?;
+            rec.adam_with(&self.consts, &l.w, &t.gw, &t.mw, &t.vw, k * l.inp * l.out)?;
+            rec.adam_with(&self.consts, &l.b, &t.gb, &t.mb, &t.vb, k * l.out)?;
         }
         Ok(())
     }
@@ -279,7 +313,7 @@ impl GpuNet {
         }
         for (l, wd) in self.layers.iter().zip(rates) {
             let t = l.train.as_ref().ok_or_else(|| shape_err(OP, "decay on a frozen net".into()))?;
-            let n = l.inp * l.out;
+            let n = self.members * l.inp * l.out;
             rec.loss_sum(super::LossTerm::Square, &l.w, None, acc, n, slot, super::NO_SLOT, 0.5 * wd)?;
             rec.axpy(&t.gw, *wd, &l.w, n)?;
         }
@@ -290,41 +324,64 @@ impl GpuNet {
     /// [`Mlp::soft_update`].
     pub fn record_soft_update(&self, rec: &mut Recorder, src: &GpuNet, tau: f32) -> Result<(), GpuError> {
         if src.layers.len() != self.layers.len()
+            || src.members != self.members
             || src.layers.iter().zip(&self.layers).any(|(a, b)| a.inp != b.inp || a.out != b.out)
         {
             return Err(shape_err("GpuNet::soft_update", "source and target nets differ in shape".into()));
         }
+        let k = self.members;
         for (t, s) in self.layers.iter().zip(&src.layers) {
-            rec.lerp(&t.w, &s.w, tau, t.inp * t.out)?;
-            rec.lerp(&t.b, &s.b, tau, t.out)?;
+            rec.lerp(&t.w, &s.w, tau, k * t.inp * t.out)?;
+            rec.lerp(&t.b, &s.b, tau, k * t.out)?;
         }
         Ok(())
     }
 
     /// Reads the weights back into `layers` (shaped as the ones this was made from).
     pub fn read_weights(&self, gpu: &Gpu, layers: &mut [Dense]) -> Result<(), GpuError> {
-        if layers.len() != self.layers.len() {
+        self.read_members(gpu, &mut [layers])
+    }
+
+    /// Reads every stacked member's weights back into `nets` (member i's layers in `nets[i]`).
+    pub fn read_members(&self, gpu: &Gpu, nets: &mut [&mut [Dense]]) -> Result<(), GpuError> {
+        if nets.len() != self.members || nets.iter().any(|n| n.len() != self.layers.len()) {
             return Err(shape_err(
                 "GpuNet::read_weights",
-                format!("{} layers into {}", self.layers.len(), layers.len()),
+                format!("{} members of {} layers into {} nets", self.members, self.layers.len(), nets.len()),
             ));
         }
-        for (c, g) in layers.iter_mut().zip(&self.layers) {
-            c.w = gpu.download(&g.w)?;
-            c.b = gpu.download(&g.b)?;
+        for (k, g) in self.layers.iter().enumerate() {
+            let (w, b) = (gpu.download(&g.w)?, gpu.download(&g.b)?);
+            for (net, (w, b)) in nets.iter_mut().zip(w.chunks(g.inp * g.out).zip(b.chunks(g.out))) {
+                (net[k].w, net[k].b) = (w.to_vec(), b.to_vec());
+            }
         }
         Ok(())
     }
 
     /// Reads Adam's moments back, in [`Adam::new`]'s order, with the update count.
     pub fn read_moments(&self, gpu: &Gpu) -> Result<Moments, GpuError> {
-        let (mut m, mut v) = (Vec::new(), Vec::new());
+        if self.members != 1 {
+            return Err(shape_err("GpuNet::read_moments", format!("{} stacked members", self.members)));
+        }
+        Ok(self.read_member_moments(gpu)?.remove(0))
+    }
+
+    /// Each stacked member's Adam moments, in [`Adam::new`]'s order, with the update count.
+    pub fn read_member_moments(&self, gpu: &Gpu) -> Result<Vec<Moments>, GpuError> {
+        let mut out: Vec<Moments> =
+            (0..self.members).map(|_| Moments { m: Vec::new(), v: Vec::new(), t: self.t }).collect();
         for l in &self.layers {
             let t = l.train.as_ref().ok_or_else(|| shape_err("GpuNet::read_moments", "a frozen net".into()))?;
-            m.extend([gpu.download(&t.mw)?, gpu.download(&t.mb)?]);
-            v.extend([gpu.download(&t.vw)?, gpu.download(&t.vb)?]);
+            let (nw, nb) = (l.inp * l.out, l.out);
+            let (mw, mb, vw, vb) =
+                (gpu.download(&t.mw)?, gpu.download(&t.mb)?, gpu.download(&t.vw)?, gpu.download(&t.vb)?);
+            for (i, o) in out.iter_mut().enumerate() {
+                o.m.extend([mw[i * nw..(i + 1) * nw].to_vec(), mb[i * nb..(i + 1) * nb].to_vec()]);
+                o.v.extend([vw[i * nw..(i + 1) * nw].to_vec(), vb[i * nb..(i + 1) * nb].to_vec()]);
+            }
         }
-        Ok(Moments { m, v, t: self.t })
+        Ok(out)
     }
 
     /// Reads weights and optimiser state back into `net` and `adam`.

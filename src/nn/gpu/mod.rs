@@ -114,7 +114,8 @@ impl Tensor {
 
 /// One GEMM `C = beta·C + op(A)·op(B) (+ bias)` over `batch` products, with the shapes and
 /// layout of [`crate::nn::gemm::gemm`]: `op(A)` is `[m, k]` (stored `[k, m]` when `at`), `op(B)` is
-/// `[k, n]` (stored `[n, k]` when `bt`), product `i` at element offsets `i·m·k`, `i·k·n`, `i·m·n`.
+/// `[k, n]` (stored `[n, k]` when `bt`), product `i` at element offsets `i·m·k`, `i·k·n`, `i·m·n`
+/// (and its bias at `i·n`).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Gemm {
     /// Rows of `op(A)` and `C`.
@@ -425,6 +426,17 @@ pub struct Plan {
     ops: Vec<Op>,
 }
 
+impl Plan {
+    /// Operations (dispatches and writes) it holds: what a step costs in launches.
+    pub fn len(&self) -> usize {
+        self.ops.len()
+    }
+    /// Whether it holds none.
+    pub fn is_empty(&self) -> bool {
+        self.ops.is_empty()
+    }
+}
+
 fn words(u: &[u32], f: &[f32]) -> Vec<u8> {
     let mut b: Vec<u8> = u.iter().flat_map(|v| v.to_le_bytes()).collect();
     b.extend(f.iter().flat_map(|v| v.to_le_bytes()));
@@ -535,7 +547,7 @@ impl Recorder<'_> {
         need(OP, "B", b, batch * k * n)?;
         need(OP, "C", c, batch * m * n)?;
         if let Some(bias) = bias {
-            need(OP, "bias", bias, n)?;
+            need(OP, "bias", bias, batch * n)?;
         }
         if m == 0 || n == 0 || batch == 0 {
             return Ok(());
@@ -621,13 +633,33 @@ impl Recorder<'_> {
         out: &Tensor,
         accumulate: bool,
     ) -> Result<(), GpuError> {
+        self.col_sums(x, 1, rows, cols, out, accumulate)
+    }
+
+    /// [`Recorder::col_sum`] of each of `groups` stacked `[rows, cols]` blocks of `x` into its
+    /// own `cols` values of `out` (`[groups, cols]`): the bias gradients of stacked members.
+    pub fn col_sums(
+        &mut self,
+        x: &Tensor,
+        groups: usize,
+        rows: usize,
+        cols: usize,
+        out: &Tensor,
+        accumulate: bool,
+    ) -> Result<(), GpuError> {
         const OP: &str = "col_sum";
-        need(OP, "x", x, rows * cols)?;
-        need(OP, "out", out, cols)?;
-        let groups = self.groups_1d(OP, cols)?;
+        need(OP, "x", x, groups * rows * cols)?;
+        need(OP, "out", out, groups * cols)?;
+        let wgs = self.groups_1d(OP, groups * cols)?;
         let gpu = self.gpu;
-        let params = ew_params(0, u32_of(OP, "rows", rows)?, u32_of(OP, "cols", cols)?, accumulate, [0.0; 2]);
-        self.dispatch(&gpu.col_sum, &params, &[&x.buf, &out.buf], groups);
+        let params = ew_params(
+            u32_of(OP, "groups", groups)?,
+            u32_of(OP, "rows", rows)?,
+            u32_of(OP, "cols", cols)?,
+            accumulate,
+            [0.0; 2],
+        );
+        self.dispatch(&gpu.col_sum, &params, &[&x.buf, &out.buf], wgs);
         Ok(())
     }
 

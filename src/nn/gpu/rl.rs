@@ -290,11 +290,12 @@ impl Recorder<'_> {
     }
 
     /// The dynamics ensemble's Gaussian NLL with soft log-variance bounds over `rows` rows of
-    /// `d` outputs (`models::ensemble`'s member gradient): from `heads` (`[rows, 2d]`: μ, then the
-    /// raw log-variance), `target` (`[rows, d]`) and `bounds` (`[2d]`: max, then min) it writes
-    /// the heads' gradient `dheads` (`[rows, 2d]`), each value's share of the bounds' gradient
-    /// `dbounds` (`[rows, 2d]`, summed over rows by the caller) and its loss term `terms`
-    /// (`[rows, d]`), every one scaled by 1/(rows·d).
+    /// `d` outputs for each of `members` stacked members (`models::ensemble`'s member gradient):
+    /// from `heads` (`[members·rows, 2d]`: μ, then the raw log-variance), `target`
+    /// (`[members·rows, d]`) and the shared `bounds` (`[2d]`: max, then min) it writes the heads'
+    /// gradient `dheads`, each value's share of the bounds' gradient `dbounds` (both
+    /// `[members·rows, 2d]`; the caller sums the shares over rows) and its loss term `terms`
+    /// (`[members·rows, d]`), every one scaled by 1/(rows·d): each member's mean.
     #[allow(clippy::too_many_arguments)]
     pub fn gauss_nll(
         &mut self,
@@ -304,23 +305,25 @@ impl Recorder<'_> {
         dheads: &Tensor,
         dbounds: &Tensor,
         terms: &Tensor,
+        members: usize,
         rows: usize,
         d: usize,
     ) -> Result<(), GpuError> {
         const OP: &str = "gauss_nll";
+        let all = members * rows;
         for (name, t, len) in [
-            ("heads", heads, 2 * rows * d),
-            ("target", target, rows * d),
+            ("heads", heads, 2 * all * d),
+            ("target", target, all * d),
             ("bounds", bounds, 2 * d),
-            ("dheads", dheads, 2 * rows * d),
-            ("dbounds", dbounds, 2 * rows * d),
-            ("terms", terms, rows * d),
+            ("dheads", dheads, 2 * all * d),
+            ("dbounds", dbounds, 2 * all * d),
+            ("terms", terms, all * d),
         ] {
             need(OP, name, t, len)?;
         }
         let scale = 1.0 / (rows * d).max(1) as f32;
         let bufs = [heads, target, bounds, dheads, dbounds, terms];
-        self.rl_dispatch(OP, |k| &k.gauss_nll, [rows, d, 0, 0, 0, 0], [scale, 0.0, 0.0, 0.0], &bufs, rows * d)
+        self.rl_dispatch(OP, |k| &k.gauss_nll, [all, d, 0, 0, 0, 0], [scale, 0.0, 0.0, 0.0], &bufs, all * d)
     }
 
     /// TD3+BC's λ = α / max(mean|q|, 1e-12) over `rows` critic values into `lambda[0]`, and the
