@@ -119,7 +119,7 @@ if "env" in sections:
 if "nn" in sections:
     if not os.path.exists(BPY):
         sys.exit("bench venv missing: run scripts/setup-bench.sh (make bench does)")
-    steps = {"gemm": 30, "mlp": 300, "ensemble": 100, "ensemble400": 40, "cvae": 150, "bcq": 60, "sac": 300}
+    steps = {"gemm": 30, "mlp": 300, "ensemble": 100, "ensemble400": 40, "cvae": 150, "bcq": 60, "sac": 300, "td3bc": 300, "iql": 300}
     nn = {}
     for w, n in steps.items():
         for t in (1, 2):
@@ -142,7 +142,7 @@ if "nn" in sections:
     md.append(f"1-core float32 GEMM rate ([1000x750]x[750x750], best of numpy/torch/cari on 1 thread): **{peak:.0f} GFLOP/s**; the percentages refer to it (2-thread rows can exceed 100%).")
     md.append(f"CPU SIMD flags: {' '.join(res['cpu_simd_flags'])}.\n")
     md.append("| workload | threads | cari steps/s | PyTorch steps/s | cari / PyTorch | cari GFLOP/s (% of peak) | PyTorch GFLOP/s (% of peak) |\n|---|---|---|---|---|---|---|")
-    names = {"gemm": "GEMM 1000x750x750", "mlp": "MLP 14-256-256-256-11 ReLU, batch 256", "ensemble": "ROMI ensemble 7 x (4x200 swish), Gaussian NLL, batch 256", "ensemble400": "CABI ensemble 7 x (4x400 swish), Gaussian NLL, batch 256", "cvae": "BCQ CVAE 750-750 (walker2d), batch 100", "bcq": "BCQ step (walker2d), batch 100", "sac": "SAC update (hopper), batch 256"}
+    names = {"gemm": "GEMM 1000x750x750", "mlp": "MLP 14-256-256-256-11 ReLU, batch 256", "ensemble": "ROMI ensemble 7 x (4x200 swish), Gaussian NLL, batch 256", "ensemble400": "CABI ensemble 7 x (4x400 swish), Gaussian NLL, batch 256", "cvae": "BCQ CVAE 750-750 (walker2d), batch 100", "bcq": "BCQ step (walker2d), batch 100", "sac": "SAC update (hopper), batch 256", "td3bc": "TD3+BC update (hopper), batch 256", "iql": "IQL update (hopper), batch 256"}
     for w in steps:
         for t in (1, 2):
             c, q = nn[f"{w}/{t}"]["cari"], nn[f"{w}/{t}"]["torch"]

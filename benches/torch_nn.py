@@ -1,6 +1,6 @@
 """PyTorch CPU reference for `cari bench-nn`: the same workloads, sizes and optimiser.
 TORCH_DEVICE=cuda runs them on the GPU instead (fp32, TF32 off; scripts/gpu-check.sh sets it
-for `bcq`, `sac` and `ensemble`, beside `cari bench-nn gpu-<workload>`).
+for `bcq`, `sac`, `td3bc`, `iql` and `ensemble`, beside `cari bench-nn gpu-<workload>`).
 usage: torch_nn.py WORKLOAD STEPS THREADS  -> one JSON line"""
 import json
 import os
@@ -260,6 +260,84 @@ elif workload == "sac":
                 for p_, tp in zip(net.parameters(), tgt.parameters()):
                     tp.mul_(0.995).add_(0.005 * p_)
         return out(ql)
+
+    fl = None
+elif workload in ("td3bc", "iql"):
+    # One TD3+BC update (sfujim/TD3_BC `TD3_BC.py`: policy smoothing, twin critics, the actor and
+    # the targets every second step, lambda = 2.5 / mean|Q|) or one IQL update (ikostrikov/
+    # implicit_q_learning, in cari's order: expectile value step, advantage-weighted actor with a
+    # state-independent log-std and a cosine-decayed rate, critics on r + gamma V(s')), hopper
+    # widths 11/3, 256-256 ReLU nets, batch 256, Adam 3e-4: `cari bench-nn td3bc|iql`.
+    import copy
+    import torch.nn.functional as F
+    sd, ad, b = 11, 3, 256
+
+    def mlp(i, o, tanh=False):
+        layers = [torch.nn.Linear(i, 256), torch.nn.ReLU(), torch.nn.Linear(256, 256), torch.nn.ReLU(), torch.nn.Linear(256, o)]
+        return torch.nn.Sequential(*(layers + [torch.nn.Tanh()] if tanh else layers))
+
+    actor, q1, q2 = mlp(sd, ad, tanh=True), mlp(sd + ad, 1), mlp(sd + ad, 1)
+    q1t, q2t = copy.deepcopy(q1), copy.deepcopy(q2)
+    oq1, oq2 = torch.optim.Adam(q1.parameters(), lr=3e-4), torch.optim.Adam(q2.parameters(), lr=3e-4)
+    s, s2 = torch.randn(b, sd), torch.randn(b, sd)
+    a, r, nd = torch.tanh(torch.randn(b, ad)) * 0.9, torch.randn(b, 1), torch.ones(b, 1)
+    x = torch.cat([s, a], 1)
+
+    def soft(net, tgt):
+        with torch.no_grad():
+            for p_, tp in zip(net.parameters(), tgt.parameters()):
+                tp.mul_(0.995).add_(0.005 * p_)
+
+    def critics(y):
+        l1, l2 = F.mse_loss(q1(x), y), F.mse_loss(q2(x), y)
+        oq1.zero_grad(); l1.backward(); oq1.step()
+        oq2.zero_grad(); l2.backward(); oq2.step()
+        return l1 + l2
+
+    if workload == "td3bc":
+        actor_t = copy.deepcopy(actor)
+        oa = torch.optim.Adam(actor.parameters(), lr=3e-4)
+
+        def step(i=[0]):
+            i[0] += 1
+            with torch.no_grad():
+                noise = (torch.randn_like(a) * 0.2).clamp(-0.5, 0.5)
+                a2 = (actor_t(s2) + noise).clamp(-1, 1)
+                x2 = torch.cat([s2, a2], 1)
+                y = r + nd * 0.99 * torch.min(q1t(x2), q2t(x2))
+            cl = critics(y)
+            if i[0] % 2 == 0:
+                pi = actor(s)
+                q = q1(torch.cat([s, pi], 1))
+                lmbda = 2.5 / q.abs().mean().detach()
+                al = -lmbda * q.mean() + F.mse_loss(pi, a)
+                oa.zero_grad(); al.backward(); oa.step()
+                soft(q1, q1t); soft(q2, q2t); soft(actor, actor_t)
+            return out(cl)
+    else:
+        value = mlp(sd, 1)
+        log_std = torch.zeros(ad, requires_grad=True)
+        ov = torch.optim.Adam(value.parameters(), lr=3e-4)
+        oa = torch.optim.Adam(list(actor.parameters()) + [log_std], lr=3e-4)
+        sched = torch.optim.lr_scheduler.CosineAnnealingLR(oa, 1_000_000)
+
+        def step():
+            with torch.no_grad():
+                tq = torch.min(q1t(x), q2t(x))
+            diff = tq - value(s)
+            vl = (torch.abs(0.7 - (diff < 0).float()) * diff ** 2).mean()
+            ov.zero_grad(); vl.backward(); ov.step()
+            with torch.no_grad():
+                w = torch.exp(3.0 * (tq - value(s))).clamp(max=100.0)
+            mu, ls = actor(s), log_std.clamp(-5.0, 2.0)
+            logp = torch.distributions.Normal(mu, ls.exp()).log_prob(a).sum(1, keepdim=True)
+            al = -(w * logp).mean()
+            oa.zero_grad(); al.backward(); oa.step(); sched.step()
+            with torch.no_grad():
+                y = r + 0.99 * nd * value(s2)
+            cl = critics(y)
+            soft(q1, q1t); soft(q2, q2t)
+            return out(cl)
 
     fl = None
 else:

@@ -54,6 +54,9 @@ beside_torch() {
 beside_torch bcq 500 50
 # sac: one SAC update (hopper widths, batch 256; behaviour runs with --device gpu).
 beside_torch sac 1000 100
+# td3bc, iql: the offline learners users reach for beside BCQ (hopper widths, batch 256).
+beside_torch td3bc 1000 100
+beside_torch iql 1000 100
 # ensemble: one epoch of ROMI's 7 x 4x200 ensemble fit (1000 batches, holdout on the host).
 beside_torch ensemble 1000 200
 # A smoke ROMI cell end to end with every fit on the device, then on the CPU (run from the repo

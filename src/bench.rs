@@ -84,6 +84,18 @@ pub fn run(workload: &str, steps: usize, threads: usize) -> Result<Value> {
             }
             (t0.elapsed().as_secs_f64(), flops, steps)
         }
+        "td3bc" | "iql" => {
+            let (mut agent, batch, flops) = learner_workload(workload)?;
+            let mut rng = Rng::new(1);
+            for _ in 0..20 {
+                agent.step(&batch, &mut rng)?;
+            }
+            let t0 = Instant::now();
+            for _ in 0..steps {
+                agent.step(&batch, &mut rng)?;
+            }
+            (t0.elapsed().as_secs_f64(), flops, steps)
+        }
         "sac" => {
             let (mut agent, batch, flops) = sac_workload();
             let mut rng = Rng::new(1);
@@ -96,12 +108,13 @@ pub fn run(workload: &str, steps: usize, threads: usize) -> Result<Value> {
             }
             (t0.elapsed().as_secs_f64(), flops, steps)
         }
-        "gpu-gemm" | "gpu-mlp" | "gpu-host" | "gpu-bcq" | "gpu-sac" | "gpu-ensemble" | "gpu-ensemble400" => {
+        "gpu-gemm" | "gpu-mlp" | "gpu-host" | "gpu-bcq" | "gpu-sac" | "gpu-td3bc" | "gpu-iql" | "gpu-ensemble"
+        | "gpu-ensemble400" => {
             return gpu::run(workload, steps);
         }
         other => {
             return Err(Error::Invalid(format!(
-                "bench-nn: unknown workload `{other}` (gemm, mlp, ensemble, ensemble400, cvae, bcq, sac, gpu-gemm, gpu-mlp, gpu-host, gpu-bcq, gpu-sac, gpu-ensemble, gpu-ensemble400)"
+                "bench-nn: unknown workload `{other}` (gemm, mlp, ensemble, ensemble400, cvae, bcq, sac, td3bc, iql, gpu-gemm, gpu-mlp, gpu-host, gpu-bcq, gpu-sac, gpu-td3bc, gpu-iql, gpu-ensemble, gpu-ensemble400)"
             )));
         }
     };
@@ -146,6 +159,33 @@ fn sac_workload() -> (crate::agents::sac::Sac, Batch, f64) {
     // forward/backward and both critics forward + input backward (2× forward each).
     let flops = fwd(&actor) + 2.0 * fwd(&q) + 2.0 * train_flops(&q, b) + train_flops(&actor, b) + 2.0 * 2.0 * fwd(&q);
     (agent, batch, flops)
+}
+
+/// The `td3bc` and `iql` workloads: one update of the registered learner with its defaults
+/// (256-256 ReLU nets, batch 256; sfujim/TD3_BC and ikostrikov/implicit_q_learning sizes) at
+/// hopper widths on a fixed batch, with its FLOPs (TD3+BC's actor every second step, counted
+/// as half a step). IQL is prepared for a 1M-step run, so its actor's rate stays near 3e-4.
+fn learner_workload(algo: &str) -> Result<(Box<dyn crate::agents::Learner>, Batch, f64)> {
+    let (obs_dim, act_dim, b) = (11, 3, 256);
+    let reg = crate::agents::learner::registered(algo)?;
+    let mut agent = crate::agents::learner::build(algo, &(reg.default_config)(), obs_dim, act_dim, 0)?;
+    agent.prepare(&crate::data::Transitions { obs_dim, act_dim, ..Default::default() }, 1_000_000);
+    let (s, s2) = (rand(b * obs_dim, 17), rand(b * obs_dim, 18));
+    let a: Vec<f32> = rand(b * act_dim, 19).iter().map(|v| v.tanh() * 0.9).collect();
+    let batch = Batch { s, a, r: rand(b, 20), s2, not_done: vec![1.0; b] };
+    let fwd = |w: &[(usize, usize)]| -> f64 { w.iter().map(|(i, o)| 2.0 * (b * i * o) as f64).sum() };
+    let net = |i: usize, o: usize| [(i, 256), (256, 256), (256, o)];
+    let (actor, q, v) = (net(obs_dim, act_dim), net(obs_dim + act_dim, 1), net(obs_dim, 1));
+    let flops = if algo == "td3bc" {
+        // Target actor + 2 target critics forward, 2 critic steps; half the time the actor step:
+        // actor forward and backward, Q1 forward and its input gradient (one more forward's worth).
+        fwd(&actor) + 2.0 * fwd(&q) + 2.0 * train_flops(&q, b) + 0.5 * (train_flops(&actor, b) + 2.0 * fwd(&q))
+    } else {
+        // 2 target critics forward, the value step, V(s) and V(s′) forward, the actor step, 2
+        // critic steps.
+        2.0 * fwd(&q) + train_flops(&v, b) + 2.0 * fwd(&v) + train_flops(&actor, b) + 2.0 * train_flops(&q, b)
+    };
+    Ok((agent, batch, flops))
 }
 
 /// The `bcq` workload: one BCQ step (VAE, twin critics over 10 decoded next actions, actor,
@@ -203,6 +243,22 @@ mod gpu {
             // and the step's noise uploaded, nothing read back until the end.
             let (agent, batch, flops) = super::bcq_workload();
             let mut agent = crate::agents::Learner::on_gpu(agent, Gpu::open().map_err(err)?)?;
+            let mut rng = Rng::new(1);
+            for _ in 0..5 {
+                agent.step(&batch, &mut rng)?;
+            }
+            agent.sync()?;
+            let t0 = Instant::now();
+            for _ in 0..steps {
+                agent.step(&batch, &mut rng)?;
+            }
+            agent.sync()?;
+            (t0.elapsed().as_secs_f64(), flops, steps)
+        } else if let Some(algo) = workload.strip_prefix("gpu-").filter(|w| *w == "td3bc" || *w == "iql") {
+            // The CPU workload's update on the device, read back once at the end.
+            let (agent, batch, flops) = super::learner_workload(algo)?;
+            let mut agent = agent;
+            agent.use_gpu(Gpu::open().map_err(err)?)?;
             let mut rng = Rng::new(1);
             for _ in 0..5 {
                 agent.step(&batch, &mut rng)?;
