@@ -90,11 +90,13 @@ impl Dense {
         activate_train(self.act, z)
     }
 
-    /// Forward pass for inference (no derivative kept).
+    /// Forward pass for inference (no derivative kept: the 1000-row target passes of BCQ and
+    /// every rollout would otherwise allocate, fill and drop one).
     pub fn infer(&self, x: &[f32], rows: usize) -> Vec<f32> {
         let mut z = Vec::new();
         self.affine(x, rows, &mut z);
-        activate_train(self.act, z).1
+        activate(self.act, &mut z);
+        z
     }
 
     /// Backward pass. `x` is the layer input, `deriv` the factor from [`Dense::forward`], `dh`
@@ -135,6 +137,30 @@ impl Dense {
         let mut dx = vec![0.0; rows * self.inp];
         gemm(rows, self.out, self.inp, &dz, false, &self.w, true, 0.0, &mut dx);
         dx
+    }
+}
+
+/// Applies an activation in place, with [`activate_train`]'s formulas (so the same bits),
+/// keeping no derivative.
+pub fn activate(act: Activation, z: &mut [f32]) {
+    match act {
+        Activation::Linear => {}
+        Activation::Swish => {
+            for v in z.iter_mut() {
+                let x = *v;
+                *v = x * sigmoid_fast(x);
+            }
+        }
+        Activation::Relu => {
+            for v in z.iter_mut() {
+                *v = if *v > 0.0 { *v } else { 0.0 };
+            }
+        }
+        Activation::Tanh => {
+            for v in z.iter_mut() {
+                *v = 2.0 * sigmoid_fast(2.0 * *v) - 1.0;
+            }
+        }
     }
 }
 

@@ -39,3 +39,19 @@ fn fast_exp_and_sigmoid_are_accurate() {
         assert!(e < 1e-6, "sigmoid({x}) err {e}");
     }
 }
+
+/// Inference applies each activation in place with the training pass's formulas: `infer`'s
+/// output has the bits of `forward`'s for every activation, NaN, ±0 and both clamps of the fast
+/// exponential included (so keeping no derivative changes no result).
+#[test]
+fn inference_gives_the_training_pass_output_bit_for_bit() {
+    let mut rng = cari::rng::Rng::new(9);
+    let (inp, out, rows) = (6, 9, 40);
+    let mut x: Vec<f32> = (0..rows * inp).map(|_| (rng.normal() * 30.0) as f32).collect();
+    x[..6].copy_from_slice(&[f32::NAN, 0.0, -0.0, 200.0, -200.0, 1e-30]);
+    for act in [Activation::Linear, Activation::Relu, Activation::Swish, Activation::Tanh] {
+        let layer = Dense::uniform(inp, out, act, &mut rng);
+        let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+        assert_eq!(bits(&layer.infer(&x, rows)), bits(&layer.forward(&x, rows).1), "{act:?}");
+    }
+}
