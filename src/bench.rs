@@ -217,6 +217,7 @@ fn bcq_workload() -> (crate::agents::bcq::Bcq, Batch, f64) {
 #[cfg(feature = "gpu")]
 mod gpu {
     use super::{rand, train_flops};
+    use crate::agents::Learner;
     use crate::error::{Error, Result};
     use crate::nn::dense::Activation;
     use crate::nn::gpu::{Gemm, Gpu, GpuMlp, Tensor};
@@ -227,6 +228,28 @@ mod gpu {
 
     fn err(e: crate::nn::gpu::GpuError) -> Error {
         Error::Invalid(format!("bench-nn: {e}"))
+    }
+
+    /// Seconds for `steps` device steps of `agent` (`step`), after 5 untimed ones; `sync` reads
+    /// the device back before the clock starts and once at its end, so the figure holds every
+    /// step's work and one read back.
+    fn timed<A>(
+        agent: &mut A,
+        steps: usize,
+        step: impl Fn(&mut A, &mut Rng) -> Result<()>,
+        sync: impl Fn(&mut A) -> Result<()>,
+    ) -> Result<f64> {
+        let mut rng = Rng::new(1);
+        for _ in 0..5 {
+            step(agent, &mut rng)?;
+        }
+        sync(agent)?;
+        let t0 = Instant::now();
+        for _ in 0..steps {
+            step(agent, &mut rng)?;
+        }
+        sync(agent)?;
+        Ok(t0.elapsed().as_secs_f64())
     }
 
     pub fn run(workload: &str, steps: usize) -> Result<Value> {
@@ -242,49 +265,18 @@ mod gpu {
             // The CPU `bcq` workload's step on the device: one submission per step, the batch
             // and the step's noise uploaded, nothing read back until the end.
             let (agent, batch, flops) = super::bcq_workload();
-            let mut agent = crate::agents::Learner::on_gpu(agent, Gpu::open().map_err(err)?)?;
-            let mut rng = Rng::new(1);
-            for _ in 0..5 {
-                agent.step(&batch, &mut rng)?;
-            }
-            agent.sync()?;
-            let t0 = Instant::now();
-            for _ in 0..steps {
-                agent.step(&batch, &mut rng)?;
-            }
-            agent.sync()?;
-            (t0.elapsed().as_secs_f64(), flops, steps)
+            let mut agent: Box<dyn Learner> = Box::new(Learner::on_gpu(agent, Gpu::open().map_err(err)?)?);
+            (timed(&mut agent, steps, |a, r| a.step(&batch, r).map(drop), |a| a.sync().map(drop))?, flops, steps)
         } else if let Some(algo) = workload.strip_prefix("gpu-").filter(|w| *w == "td3bc" || *w == "iql") {
             // The CPU workload's update on the device, read back once at the end.
-            let (agent, batch, flops) = super::learner_workload(algo)?;
-            let mut agent = agent;
+            let (mut agent, batch, flops) = super::learner_workload(algo)?;
             agent.use_gpu(Gpu::open().map_err(err)?)?;
-            let mut rng = Rng::new(1);
-            for _ in 0..5 {
-                agent.step(&batch, &mut rng)?;
-            }
-            agent.sync()?;
-            let t0 = Instant::now();
-            for _ in 0..steps {
-                agent.step(&batch, &mut rng)?;
-            }
-            agent.sync()?;
-            (t0.elapsed().as_secs_f64(), flops, steps)
+            (timed(&mut agent, steps, |a, r| a.step(&batch, r).map(drop), |a| a.sync().map(drop))?, flops, steps)
         } else if workload == "gpu-sac" {
             // The CPU `sac` workload's update on the device, read back once at the end.
             let (mut agent, batch, flops) = super::sac_workload();
             agent.use_gpu(Gpu::open().map_err(err)?)?;
-            let mut rng = Rng::new(1);
-            for _ in 0..5 {
-                agent.update(&batch, &mut rng)?;
-            }
-            agent.sync()?;
-            let t0 = Instant::now();
-            for _ in 0..steps {
-                agent.update(&batch, &mut rng)?;
-            }
-            agent.sync()?;
-            (t0.elapsed().as_secs_f64(), flops, steps)
+            (timed(&mut agent, steps, |a, r| a.update(&batch, r).map(drop), |a| a.sync().map(drop))?, flops, steps)
         } else if workload == "gpu-gemm" {
             let (m, k, n) = (1000, 750, 750);
             let (a, b, c) = (

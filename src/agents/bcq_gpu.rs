@@ -9,7 +9,7 @@
 
 use super::Bcq;
 use crate::agents::Batch;
-use crate::agents::device::{CriticSlots, read_back, record_twin_critics};
+use crate::agents::device::{CriticSlots, read_back, record_twin_critics, take_sums};
 use crate::error::{Error, Result};
 use crate::models::cvae::gpu::{GpuCvae, LossSlots};
 use crate::nn::Adam;
@@ -235,14 +235,10 @@ impl OnDevice {
         for net in [&mut n.q1, &mut n.q2, &mut n.actor] {
             net.record_adam_consts(&mut rec).map_err(gpu_err)?;
         }
-        match &n.plan {
-            Some(plan) => rec.replay(plan),
-            None => {
-                let from = rec.len();
-                record_step(&mut rec, n, bcq, &self.acc).map_err(gpu_err)?;
-                n.plan = Some(rec.plan_since(from));
-            }
-        }
+        let mut plan = n.plan.take();
+        let recorded = rec.replay_or_record(&mut plan, |rec| record_step(rec, n, bcq, &self.acc));
+        n.plan = plan;
+        recorded.map_err(gpu_err)?;
         rec.submit();
         self.unsynced += 1;
         Ok(())
@@ -270,13 +266,9 @@ impl OnDevice {
         )
         .and_then(|()| n.vae.read(g, &mut b.vae, &mut b.opt_vae))
         .map_err(gpu_err)?;
-        let acc = g.take(&self.acc).map_err(gpu_err)?;
-        let steps = std::mem::take(&mut self.unsynced);
-        if acc.iter().any(|v| !v.is_finite()) || bcq.q1.layers.iter().any(|x| x.w.iter().any(|w| !w.is_finite())) {
-            return Err(Error::Diverged(format!(
-                "bcq on the GPU: loss sums critic {} actor {} vae {} over {steps} steps",
-                acc[0], acc[1], acc[2]
-            )));
+        let acc = take_sums(g, &self.acc, &mut self.unsynced, "bcq", &["critic", "actor", "vae"])?;
+        if bcq.q1.layers.iter().any(|x| x.w.iter().any(|w| !w.is_finite())) {
+            return Err(Error::Diverged("bcq on the GPU: a non-finite critic weight".into()));
         }
         let counted = acc[STEPS] as usize;
         Ok(acc[..STEPS].iter().map(|v| (f64::from(*v), counted)).collect())

@@ -1,8 +1,9 @@
 //! What the learners' GPU steps share (`--features gpu`): the twin critics' update and the read
 //! back of device networks into their host copies.
 
+use crate::error::{Error, Result as CariResult};
 use crate::nn::Adam;
-use crate::nn::gpu::{Acts, GpuError, GpuNet, LossTerm, NO_SLOT, Recorder, Tensor};
+use crate::nn::gpu::{Acts, Gpu, GpuError, GpuNet, LossTerm, NO_SLOT, Recorder, Tensor};
 use crate::nn::mlp::Mlp;
 
 /// Where [`record_twin_critics`] adds its losses: both critics' MSE into `loss`, Q1's mean into
@@ -60,4 +61,22 @@ pub(crate) fn read_back(
         }
     }
     Ok(())
+}
+
+/// Reads and zeroes a learner's loss sums `acc` after `*steps` device steps (and resets the
+/// count): a non-finite sum is divergence, reported with the first sums by `names`.
+pub(crate) fn take_sums(
+    g: &Gpu,
+    acc: &Tensor,
+    steps: &mut usize,
+    learner: &str,
+    names: &[&str],
+) -> CariResult<Vec<f32>> {
+    let sums = g.take(acc).map_err(|e| Error::Invalid(format!("{learner} on the GPU: {e}")))?;
+    let n = std::mem::take(steps);
+    if sums.iter().any(|v| !v.is_finite()) {
+        let named: Vec<String> = names.iter().zip(&sums).map(|(k, v)| format!("{k} {v}")).collect();
+        return Err(Error::Diverged(format!("{learner} on the GPU: loss sums {} over {n} steps", named.join(" "))));
+    }
+    Ok(sums)
 }

@@ -6,7 +6,7 @@
 
 use super::{Iql, LOG_STD_MAX, LOG_STD_MIN};
 use crate::agents::Batch;
-use crate::agents::device::{CriticSlots, read_back, record_twin_critics};
+use crate::agents::device::{CriticSlots, read_back, record_twin_critics, take_sums};
 use crate::error::{Error, Result};
 use crate::nn::gpu::{Acts, AdamStep, Cols, Gpu, GpuError, GpuNet, LossTerm, NO_SLOT, Plan, Recorder, Tensor};
 
@@ -148,14 +148,10 @@ impl OnDevice {
         rec.write(&n.ls_consts, &[ls.step, ls.eps]).map_err(gpu_err)?;
         n.q1.record_adam_consts(&mut rec).map_err(gpu_err)?;
         n.q2.record_adam_consts(&mut rec).map_err(gpu_err)?;
-        match &n.plan {
-            Some(p) => rec.replay(p),
-            None => {
-                let from = rec.len();
-                record_step(&mut rec, n, l, &self.acc).map_err(gpu_err)?;
-                n.plan = Some(rec.plan_since(from));
-            }
-        }
+        let mut plan = n.plan.take();
+        let recorded = rec.replay_or_record(&mut plan, |rec| record_step(rec, n, l, &self.acc));
+        n.plan = plan;
+        recorded.map_err(gpu_err)?;
         rec.submit();
         self.unsynced += 1;
         Ok(())
@@ -186,14 +182,7 @@ impl OnDevice {
             .set_state(vec![down(&n.m_ls)?], vec![down(&n.v_ls)?], n.ls_t)
             .map_err(|m| Error::Invalid(format!("iql on the GPU: log-std moments: {m}")))?;
         (l.opt_actor.lr, l.opt_log_std.lr) = (n.lr, n.lr);
-        let acc = g.take(&self.acc).map_err(gpu_err)?;
-        let steps = std::mem::take(&mut self.unsynced);
-        if acc.iter().any(|v| !v.is_finite()) {
-            return Err(Error::Diverged(format!(
-                "iql on the GPU: loss sums value {} critic {} actor {} over {steps} steps",
-                acc[0], acc[1], acc[2]
-            )));
-        }
+        let acc = take_sums(g, &self.acc, &mut self.unsynced, "iql", &["value", "critic", "actor"])?;
         let all = acc[COUNT] as usize;
         Ok(acc[..COUNT].iter().map(|s| (f64::from(*s), all)).collect())
     }

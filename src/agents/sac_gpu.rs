@@ -177,14 +177,10 @@ impl OnDevice {
         n.alpha_t += 1;
         let s = AdamStep::at(l.opt_alpha.lr, n.alpha_t);
         rec.write(&n.alpha_consts, &[s.step, s.eps]).map_err(gpu_err)?;
-        match &n.plan {
-            Some(p) => rec.replay(p),
-            None => {
-                let from = rec.len();
-                record_update(&mut rec, n, l, acc).map_err(gpu_err)?;
-                n.plan = Some(rec.plan_since(from));
-            }
-        }
+        let mut plan = n.plan.take();
+        let recorded = rec.replay_or_record(&mut plan, |rec| record_update(rec, n, l, acc));
+        n.plan = plan;
+        recorded.map_err(gpu_err)?;
         rec.submit();
         self.unsynced += 1;
         Ok(())

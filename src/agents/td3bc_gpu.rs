@@ -6,7 +6,7 @@
 
 use super::Td3Bc;
 use crate::agents::Batch;
-use crate::agents::device::{CriticSlots, read_back, record_twin_critics};
+use crate::agents::device::{CriticSlots, read_back, record_twin_critics, take_sums};
 use crate::error::{Error, Result};
 use crate::nn::gpu::{Acts, Cols, Gpu, GpuError, GpuNet, LossTerm, Plan, Tensor};
 use crate::rng::Rng;
@@ -130,14 +130,10 @@ impl OnDevice {
             n.actor.record_adam_consts(&mut rec).map_err(gpu_err)?;
         }
         let k = usize::from(with_actor);
-        match &n.plans[k] {
-            Some(p) => rec.replay(p),
-            None => {
-                let from = rec.len();
-                record_step(&mut rec, n, l, &self.acc, with_actor).map_err(gpu_err)?;
-                n.plans[k] = Some(rec.plan_since(from));
-            }
-        }
+        let mut plan = n.plans[k].take();
+        let recorded = rec.replay_or_record(&mut plan, |rec| record_step(rec, n, l, &self.acc, with_actor));
+        n.plans[k] = plan;
+        recorded.map_err(gpu_err)?;
         rec.submit();
         self.unsynced += 1;
         Ok(())
@@ -162,14 +158,7 @@ impl OnDevice {
             ],
         )
         .map_err(gpu_err)?;
-        let acc = g.take(&self.acc).map_err(gpu_err)?;
-        let steps = std::mem::take(&mut self.unsynced);
-        if acc.iter().any(|v| !v.is_finite()) {
-            return Err(Error::Diverged(format!(
-                "td3bc on the GPU: loss sums critic {} actor {} over {steps} steps",
-                acc[0], acc[1]
-            )));
-        }
+        let acc = take_sums(g, &self.acc, &mut self.unsynced, "td3bc", &["critic", "actor"])?;
         let (all, actor) = (acc[3] as usize, acc[4] as usize);
         Ok(vec![(f64::from(acc[0]), all), (f64::from(acc[1]), actor), (f64::from(acc[2]), all)])
     }

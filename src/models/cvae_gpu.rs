@@ -199,20 +199,18 @@ impl Trainer {
         g.write(&self.eps, eps)?;
         let mut rec = g.record();
         self.net.record_adam_consts(&mut rec)?;
-        match &self.plan {
-            Some(p) => rec.replay(p),
-            None => {
-                let from = rec.len();
-                let (obs, act) = (self.net.obs, self.net.act);
-                let (b, sa) = (self.net.rows, obs + act);
-                rec.copy_cols(&self.s, Cols::whole(obs), &self.sa, Cols::at(sa, 0), b, obs)?;
-                rec.copy_cols(&self.a, Cols::whole(act), &self.sa, Cols::at(sa, obs), b, act)?;
-                let kl_scale = 1.0 / (b * self.net.latent) as f32;
-                let slots = LossSlots { recon: 0, kl: 1, kl_scale, count: NO_SLOT };
-                self.net.record_step(&mut rec, &self.sa, &self.s, &self.a, &self.eps, &self.acc, slots)?;
-                self.plan = Some(rec.plan_since(from));
-            }
-        }
+        let mut plan = self.plan.take();
+        let recorded = rec.replay_or_record(&mut plan, |rec| {
+            let (obs, act) = (self.net.obs, self.net.act);
+            let (b, sa) = (self.net.rows, obs + act);
+            rec.copy_cols(&self.s, Cols::whole(obs), &self.sa, Cols::at(sa, 0), b, obs)?;
+            rec.copy_cols(&self.a, Cols::whole(act), &self.sa, Cols::at(sa, obs), b, act)?;
+            let kl_scale = 1.0 / (b * self.net.latent) as f32;
+            let slots = LossSlots { recon: 0, kl: 1, kl_scale, count: NO_SLOT };
+            self.net.record_step(rec, &self.sa, &self.s, &self.a, &self.eps, &self.acc, slots)
+        });
+        self.plan = plan;
+        recorded?;
         rec.submit();
         Ok(())
     }

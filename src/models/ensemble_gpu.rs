@@ -213,20 +213,18 @@ impl Trainer {
         self.bt += 1;
         let s = crate::nn::gpu::AdamStep::at(self.lr, self.bt);
         rec.write(&self.bconsts, &[s.step, s.eps])?;
-        match &self.shapes[k].plan {
-            Some(p) => rec.replay(p),
-            None => {
-                let from = rec.len();
-                self.record(&mut rec, &self.shapes[k])?;
-                let plan = rec.plan_since(from);
-                tracing::debug!(
-                    "ensemble step on the device: {} operations for {} members, batches of {rows}",
-                    plan.len(),
-                    self.members
-                );
-                self.shapes[k].plan = Some(plan);
-            }
+        let mut plan = self.shapes[k].plan.take();
+        let first = plan.is_none();
+        let recorded = rec.replay_or_record(&mut plan, |rec| self.record(rec, &self.shapes[k]));
+        if first && let Some(p) = &plan {
+            tracing::debug!(
+                "ensemble step on the device: {} operations for {} members, batches of {rows}",
+                p.len(),
+                self.members
+            );
         }
+        self.shapes[k].plan = plan;
+        recorded?;
         rec.submit();
         Ok(())
     }

@@ -483,6 +483,24 @@ impl Recorder<'_> {
         self.ops.extend(plan.ops.iter().cloned());
     }
 
+    /// Replays `plan`, or, the first time (`None`), records it with `record` and keeps it: a
+    /// step's operations are recorded once and replayed by every later step of its shape.
+    pub fn replay_or_record(
+        &mut self,
+        plan: &mut Option<Plan>,
+        record: impl FnOnce(&mut Self) -> Result<(), GpuError>,
+    ) -> Result<(), GpuError> {
+        match plan {
+            Some(p) => self.replay(p),
+            None => {
+                let from = self.len();
+                record(self)?;
+                *plan = Some(self.plan_since(from));
+            }
+        }
+        Ok(())
+    }
+
     /// Overwrites `t` with `data` at this point of the submission: operations recorded before
     /// read the old values, those after the new ones (unlike [`Gpu::write`], which lands before
     /// the whole submission). For per-step constants of a replayed [`Plan`].

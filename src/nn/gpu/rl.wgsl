@@ -305,6 +305,20 @@ fn gauss_nll(@builtin(workgroup_id) wg: vec3<u32>, @builtin(num_workgroups) nwg:
 // y[0]; and the actor loss's first term −λ·mean Q added to z[slot] (dc). One workgroup, a fixed
 // order, as loss_sum. α in f0.
 var<workgroup> part_abs: array<f32, 256>;
+
+// Sums `part` and `part_abs` (each lane's value at its index) over the workgroup into element
+// 0 of each, by one fixed tree: a one-workgroup kernel's two sums in the same order every run.
+// Called by every lane (its barriers need uniform control flow).
+fn tree_sum2(i: u32) {
+    workgroupBarrier();
+    for (var h = 128u; h > 0u; h = h >> 1u) {
+        if (i < h) {
+            part[i] = part[i] + part[i + h];
+            part_abs[i] = part_abs[i] + part_abs[i + h];
+        }
+        workgroupBarrier();
+    }
+}
 @compute @workgroup_size(256)
 fn td3bc_lambda(@builtin(local_invocation_id) lid: vec3<u32>) {
     var s = 0.0;
@@ -315,14 +329,7 @@ fn td3bc_lambda(@builtin(local_invocation_id) lid: vec3<u32>) {
     }
     part[lid.x] = s;
     part_abs[lid.x] = a;
-    workgroupBarrier();
-    for (var h = 128u; h > 0u; h = h >> 1u) {
-        if (lid.x < h) {
-            part[lid.x] = part[lid.x] + part[lid.x + h];
-            part_abs[lid.x] = part_abs[lid.x] + part_abs[lid.x + h];
-        }
-        workgroupBarrier();
-    }
+    tree_sum2(lid.x);
     if (lid.x == 0u) {
         let n = f32(p.rows);
         let lam = p.f0 / max(part_abs[0] / n, 1e-12);
@@ -510,14 +517,7 @@ fn sac_alpha(@builtin(local_invocation_id) lid: vec3<u32>) {
     }
     part[lid.x] = s;
     part_abs[lid.x] = q;
-    workgroupBarrier();
-    for (var h = 128u; h > 0u; h = h >> 1u) {
-        if (lid.x < h) {
-            part[lid.x] = part[lid.x] + part[lid.x + h];
-            part_abs[lid.x] = part_abs[lid.x] + part_abs[lid.x + h];
-        }
-        workgroupBarrier();
-    }
+    tree_sum2(lid.x);
     if (lid.x == 0u) {
         let n = f32(p.rows);
         let mean_lp = part[0] / n;
