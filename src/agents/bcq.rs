@@ -195,9 +195,7 @@ impl Bcq {
     /// since the last call. Nothing to do on the CPU.
     pub fn sync(&mut self) -> Result<Vec<(f64, usize)>> {
         #[cfg(feature = "gpu")]
-        if let Some(mut d) = self.dev.take() {
-            let r = d.sync(self);
-            self.dev = Some(d);
+        if let Some(r) = super::device::with_device(self, |l| &mut l.dev, |d, l| d.sync(l)) {
             return r;
         }
         Ok(Vec::new())
@@ -213,9 +211,7 @@ impl Bcq {
     /// One gradient step on a batch (s, a, r, s′, not_done) with its own noise stream.
     pub fn step(&mut self, batch: &Batch, rng: &mut Rng) -> Result<StepLog> {
         #[cfg(feature = "gpu")]
-        if let Some(mut d) = self.dev.take() {
-            let r = d.step(self, batch, rng);
-            self.dev = Some(d);
+        if let Some(r) = super::device::with_device(self, |l| &mut l.dev, |d, l| d.step(l, batch, rng)) {
             r?;
             return Ok(StepLog { critic_loss: f64::NAN, actor_loss: f64::NAN, vae_loss: f64::NAN, q_mean: f64::NAN });
         }

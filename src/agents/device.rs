@@ -80,3 +80,17 @@ pub(crate) fn take_sums(
     }
     Ok(sums)
 }
+
+/// Runs `f` on a learner's device state together with the learner: the state is taken out of
+/// its slot for the call (so `f` may borrow the learner whole) and put back whatever `f`
+/// returns; `None` when the learner trains on the CPU (an empty slot).
+pub(crate) fn with_device<L, D, R>(
+    l: &mut L,
+    slot: fn(&mut L) -> &mut Option<D>,
+    f: impl FnOnce(&mut D, &mut L) -> R,
+) -> Option<R> {
+    let mut d = slot(l).take()?;
+    let r = f(&mut d, l);
+    *slot(l) = Some(d);
+    Some(r)
+}

@@ -233,9 +233,7 @@ impl Learner for Iql {
 
     fn step(&mut self, batch: &Batch, _rng: &mut Rng) -> Result<Vec<f64>> {
         #[cfg(feature = "gpu")]
-        if let Some(mut d) = self.dev.take() {
-            let r = d.step(self, batch);
-            self.dev = Some(d);
+        if let Some(r) = super::device::with_device(self, |l| &mut l.dev, |d, l| d.step(l, batch)) {
             r?;
             return Ok(vec![f64::NAN; 4]);
         }
@@ -356,9 +354,7 @@ impl Learner for Iql {
     }
     fn sync(&mut self) -> Result<Vec<(f64, usize)>> {
         #[cfg(feature = "gpu")]
-        if let Some(mut d) = self.dev.take() {
-            let r = d.sync(self);
-            self.dev = Some(d);
+        if let Some(r) = super::device::with_device(self, |l| &mut l.dev, |d, l| d.sync(l)) {
             return r;
         }
         Ok(Vec::new())

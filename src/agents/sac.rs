@@ -291,9 +291,7 @@ impl Sac {
     /// the last update's statistics (`None` on the CPU or with nothing new).
     pub fn sync(&mut self) -> Result<Option<SacLog>> {
         #[cfg(feature = "gpu")]
-        if let Some(mut d) = self.dev.take() {
-            let r = d.sync(self);
-            self.dev = Some(d);
+        if let Some(r) = super::device::with_device(self, |l| &mut l.dev, |d, l| d.sync(l)) {
             return r;
         }
         Ok(None)
@@ -303,11 +301,16 @@ impl Sac {
     /// device run, the actor's pass runs there and the host samples from its output).
     pub fn sample_actions(&mut self, s: &[f32], rows: usize, rng: &mut Rng) -> Result<Vec<f32>> {
         #[cfg(feature = "gpu")]
-        if let Some(mut d) = self.dev.take() {
-            let eps: Vec<f32> = (0..rows * self.act_dim).map(|_| rng.normal() as f32).collect();
-            let out = d.actor_out(self, s, rows);
-            self.dev = Some(d);
-            return Ok(self.actor.sample_with(&out?, &eps).a);
+        if let Some(a) = super::device::with_device(
+            self,
+            |l| &mut l.dev,
+            |d, l| {
+                // The CPU's order: the noise first, then the actor's pass.
+                let eps: Vec<f32> = (0..rows * l.act_dim).map(|_| rng.normal() as f32).collect();
+                d.actor_out(l, s, rows).map(|out| l.actor.sample_with(&out, &eps).a)
+            },
+        ) {
+            return a;
         }
         Ok(self.actor.sample(s, rows, rng).0)
     }
@@ -325,9 +328,7 @@ impl Sac {
     /// (Spinning Up's order), then the targets.
     pub fn update(&mut self, batch: &Batch, rng: &mut Rng) -> Result<SacLog> {
         #[cfg(feature = "gpu")]
-        if let Some(mut d) = self.dev.take() {
-            let r = d.update(self, batch, rng);
-            self.dev = Some(d);
+        if let Some(r) = super::device::with_device(self, |l| &mut l.dev, |d, l| d.update(l, batch, rng)) {
             r?;
             let nan = f64::NAN;
             return Ok(SacLog { critic_loss: nan, actor_loss: nan, alpha: nan, entropy: nan, q_mean: nan });

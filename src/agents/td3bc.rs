@@ -218,9 +218,7 @@ impl Learner for Td3Bc {
 
     fn step(&mut self, batch: &Batch, rng: &mut Rng) -> Result<Vec<f64>> {
         #[cfg(feature = "gpu")]
-        if let Some(mut d) = self.dev.take() {
-            let r = d.step(self, batch, rng);
-            self.dev = Some(d);
+        if let Some(r) = super::device::with_device(self, |l| &mut l.dev, |d, l| d.step(l, batch, rng)) {
             r?;
             return Ok(vec![f64::NAN; 3]);
         }
@@ -322,9 +320,7 @@ impl Learner for Td3Bc {
     }
     fn sync(&mut self) -> Result<Vec<(f64, usize)>> {
         #[cfg(feature = "gpu")]
-        if let Some(mut d) = self.dev.take() {
-            let r = d.sync(self);
-            self.dev = Some(d);
+        if let Some(r) = super::device::with_device(self, |l| &mut l.dev, |d, l| d.sync(l)) {
             return r;
         }
         Ok(Vec::new())

@@ -59,6 +59,36 @@ fn random_batches(steps: usize, rows: usize, obs: usize, act: usize, rng: &mut R
         .collect()
 }
 
+/// Each loss column's device sums (`got`: (sum, steps) from `Learner::sync`) against the CPU's
+/// losses of the same steps (`cpu`, one row per step; NaN where a step has no value): the
+/// step counts exactly, the sums to 1e-5 of themselves.
+fn assert_sums_follow(names: &[&str], got: &[(f64, usize)], cpu: &[Vec<f64>]) {
+    assert_eq!(got.len(), names.len());
+    for (c, (name, (sum, n))) in names.iter().zip(got).enumerate() {
+        let vals: Vec<f64> = cpu.iter().map(|l| l[c]).filter(|v| !v.is_nan()).collect();
+        let want: f64 = vals.iter().sum();
+        assert_eq!(*n, vals.len(), "{name}: steps counted");
+        assert!((sum - want).abs() <= 1e-5 * want.abs().max(1e-2), "{name} sum: device {sum}, CPU {want}");
+    }
+}
+
+/// A learner's whole training state (`Learner::put`).
+fn state_of(l: &impl cari::agents::Learner) -> cari::agents::learner::Tensors {
+    let mut t = cari::agents::learner::Tensors::new();
+    l.put(&mut t);
+    t
+}
+
+/// Two training states hold the same tensors bit for bit (a resumed run against the
+/// uninterrupted one).
+fn assert_same_bits(got: &cari::agents::learner::Tensors, want: &cari::agents::learner::Tensors) {
+    let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+    assert_eq!(got.keys().collect::<Vec<_>>(), want.keys().collect::<Vec<_>>());
+    for (k, v) in got {
+        assert_eq!(bits(&v.data), bits(&want[k].data), "{k}");
+    }
+}
+
 /// BCQ with narrow networks, so a step takes milliseconds on lavapipe.
 fn small_bcq(batch: usize, target_samples: usize, act_samples: usize) -> cari::agents::bcq::BcqConfig {
     cari::agents::bcq::BcqConfig {
@@ -458,12 +488,7 @@ fn bc_trains_on_the_device_as_on_the_cpu() {
         assert_eq!(n, 15, "steps since the last sync");
         assert!((sum - want).abs() <= 1e-4 * want, "loss sum: device {sum}, CPU {want}");
     }
-    let tensors = |l: &Bc| {
-        let mut t = cari::agents::learner::Tensors::new();
-        l.put(&mut t);
-        t
-    };
-    let (a, b, start) = (tensors(&cpu), tensors(&dev), tensors(&Bc::new(cfg.clone(), obs, act, 3)));
+    let (a, b, start) = (state_of(&cpu), state_of(&dev), state_of(&Bc::new(cfg.clone(), obs, act, 3)));
     for (k, c) in a.iter().filter(|(k, _)| !k.starts_with("adam")) {
         let (g, s) = (&b[k].data, &start[k].data);
         assert_follows(k, &c.data, g, s, 1e-3);
@@ -475,10 +500,7 @@ fn bc_trains_on_the_device_as_on_the_cpu() {
         resumed.step(s, a).unwrap();
     }
     let again = Learner::sync(&mut resumed).unwrap()[0];
-    let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
-    for (k, v) in &tensors(&resumed) {
-        assert_eq!(bits(&v.data), bits(&b[k].data), "{k}");
-    }
+    assert_same_bits(&state_of(&resumed), &b);
     assert_eq!((again.0.to_bits(), again.1), (last.0.to_bits(), last.1), "the same losses, summed the same way");
 }
 
@@ -554,22 +576,11 @@ fn bcq_trains_on_the_device_as_on_the_cpu() {
     }
     let last = Learner::sync(&mut dev).unwrap();
     assert!(Learner::sync(&mut dev).unwrap().is_empty(), "nothing new since the last sync");
-    let names = Learner::loss_names(&cpu);
     for (got, cpu) in [(&first, &cpu_loss[..half_at]), (&last, &cpu_loss[half_at..])] {
-        assert_eq!(got.len(), names.len());
-        for (c, (name, (sum, n))) in names.iter().zip(got).enumerate() {
-            let want: f64 = cpu.iter().map(|l| l[c]).sum();
-            assert_eq!(*n, cpu.len(), "{name}: steps since the last sync");
-            let tol = 1e-5 * want.abs().max(1e-2);
-            assert!((sum - want).abs() <= tol, "{name} sum: device {sum}, CPU {want}");
-        }
+        assert!(cpu.iter().flatten().all(|v| v.is_finite()), "BCQ reports every loss every step");
+        assert_sums_follow(Learner::loss_names(&dev), got, cpu);
     }
-    let tensors = |l: &Bcq| {
-        let mut t = cari::agents::learner::Tensors::new();
-        Learner::put(l, &mut t);
-        t
-    };
-    let (a, b, start) = (tensors(&cpu), tensors(&dev), tensors(&Bcq::new(cfg.clone(), obs, act, 4)));
+    let (a, b, start) = (state_of(&cpu), state_of(&dev), state_of(&Bcq::new(cfg.clone(), obs, act, 4)));
     assert_eq!(a.keys().collect::<Vec<_>>(), b.keys().collect::<Vec<_>>());
     for (k, c) in a.iter().filter(|(k, _)| !k.starts_with("adam")) {
         let (g, s) = (&b[k].data, &start[k].data);
@@ -581,10 +592,7 @@ fn bcq_trains_on_the_device_as_on_the_cpu() {
         Learner::step(&mut resumed, b, &mut stream(k)).unwrap();
     }
     let again = Learner::sync(&mut resumed).unwrap();
-    let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
-    for (k, v) in &tensors(&resumed) {
-        assert_eq!(bits(&v.data), bits(&b[k].data), "{k}");
-    }
+    assert_same_bits(&state_of(&resumed), &b);
     let sums = |l: &[(f64, usize)]| l.iter().map(|(s, n)| (s.to_bits(), *n)).collect::<Vec<_>>();
     assert_eq!(sums(&again), sums(&last), "the same losses, summed the same way");
 }
@@ -782,19 +790,9 @@ fn td3bc_trains_on_the_device_as_on_the_cpu() {
     }
     let last = dev.sync().unwrap();
     for (got, cpu) in [(&first, &cpu_loss[..half_at]), (&last, &cpu_loss[half_at..])] {
-        for (c, (name, (sum, n))) in Learner::loss_names(&dev).iter().zip(got).enumerate() {
-            let vals: Vec<f64> = cpu.iter().map(|l| l[c]).filter(|v| !v.is_nan()).collect();
-            let want: f64 = vals.iter().sum();
-            assert_eq!(*n, vals.len(), "{name}: steps counted");
-            assert!((sum - want).abs() <= 1e-5 * want.abs().max(1e-2), "{name} sum: device {sum}, CPU {want}");
-        }
+        assert_sums_follow(Learner::loss_names(&dev), got, cpu);
     }
-    let tensors = |l: &Td3Bc| {
-        let mut t = cari::agents::learner::Tensors::new();
-        l.put(&mut t);
-        t
-    };
-    let (a, b, start) = (tensors(&cpu), tensors(&dev), tensors(&Td3Bc::new(cfg.clone(), obs, act, 4)));
+    let (a, b, start) = (state_of(&cpu), state_of(&dev), state_of(&Td3Bc::new(cfg.clone(), obs, act, 4)));
     for (k, c) in a.iter().filter(|(k, _)| !k.starts_with("adam") && !k.starts_with("norm")) {
         assert_follows(k, &c.data, &b[k].data, &start[k].data, 1e-4);
     }
@@ -804,10 +802,7 @@ fn td3bc_trains_on_the_device_as_on_the_cpu() {
         resumed.step(bt, &mut stream(k)).unwrap();
     }
     let again = resumed.sync().unwrap();
-    let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
-    for (k, v) in &tensors(&resumed) {
-        assert_eq!(bits(&v.data), bits(&b[k].data), "{k}");
-    }
+    assert_same_bits(&state_of(&resumed), &b);
     let sums = |l: &[(f64, usize)]| l.iter().map(|(s, n)| (s.to_bits(), *n)).collect::<Vec<_>>();
     assert_eq!(sums(&again), sums(&last));
 }
@@ -854,19 +849,10 @@ fn iql_trains_on_the_device_as_on_the_cpu() {
     }
     let last = dev.sync().unwrap();
     for (got, cpu) in [(&first, &cpu_loss[..half_at]), (&last, &cpu_loss[half_at..])] {
-        assert_eq!(got.len(), 4);
-        for (c, (name, (sum, n))) in Learner::loss_names(&dev).iter().zip(got).enumerate() {
-            let want: f64 = cpu.iter().map(|l| l[c]).sum();
-            assert_eq!(*n, cpu.len(), "{name}: steps counted");
-            assert!((sum - want).abs() <= 1e-5 * want.abs().max(1e-2), "{name} sum: device {sum}, CPU {want}");
-        }
+        assert!(cpu.iter().flatten().all(|v| v.is_finite()), "IQL reports every loss every step");
+        assert_sums_follow(Learner::loss_names(&dev), got, cpu);
     }
-    let tensors = |l: &Iql| {
-        let mut t = cari::agents::learner::Tensors::new();
-        l.put(&mut t);
-        t
-    };
-    let (a, b, start) = (tensors(&cpu), tensors(&dev), tensors(&fresh()));
+    let (a, b, start) = (state_of(&cpu), state_of(&dev), state_of(&fresh()));
     assert_eq!(a.keys().collect::<Vec<_>>(), b.keys().collect::<Vec<_>>());
     for (k, c) in a.iter().filter(|(k, _)| !k.starts_with("adam")) {
         assert_follows(k, &c.data, &b[k].data, &start[k].data, 1e-4);
@@ -878,10 +864,7 @@ fn iql_trains_on_the_device_as_on_the_cpu() {
         resumed.step(bt, &mut Rng::new(0)).unwrap();
     }
     let again = resumed.sync().unwrap();
-    let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
-    for (k, v) in &tensors(&resumed) {
-        assert_eq!(bits(&v.data), bits(&b[k].data), "{k}");
-    }
+    assert_same_bits(&state_of(&resumed), &b);
     let sums = |l: &[(f64, usize)]| l.iter().map(|(s, n)| (s.to_bits(), *n)).collect::<Vec<_>>();
     assert_eq!(sums(&again), sums(&last));
 }
@@ -957,10 +940,7 @@ fn sac_updates_on_the_device_as_on_the_cpu() {
         resumed.update(bt, &mut r).unwrap();
     }
     let again = resumed.sync().unwrap().unwrap();
-    let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
-    for (k, v) in &tensors(&resumed) {
-        assert_eq!(bits(&v.data), bits(&b[k].data), "{k}");
-    }
+    assert_same_bits(&tensors(&resumed), &b);
     assert_eq!(format!("{again:?}"), format!("{got:?}"));
 }
 
