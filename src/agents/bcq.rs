@@ -233,7 +233,7 @@ impl Bcq {
         let a2p = self.perturb(&self.actor_t, &s2r, &a2);
         let x2 = concat_cols(&s2r, obs_dim, &a2p, act_dim);
         let (t1, t2) =
-            rayon::join(|| self.q1_t.forward_par(&x2, b * k, SHARDS), || self.q2_t.forward_par(&x2, b * k, SHARDS));
+            crate::nn::join(|| self.q1_t.forward_par(&x2, b * k, SHARDS), || self.q2_t.forward_par(&x2, b * k, SHARDS));
         let lam = self.cfg.lambda;
         let mut y = Vec::with_capacity(b);
         for i in 0..b {
@@ -245,8 +245,11 @@ impl Bcq {
             y.push(r[i] + not_done[i] * self.cfg.gamma * best);
         }
         let x = concat_cols(s, obs_dim, a, act_dim);
-        let (l1, q_mean) = super::critic_step(&mut self.q1, &mut self.opt_q1, &x, &y);
-        let (l2, _) = super::critic_step(&mut self.q2, &mut self.opt_q2, &x, &y);
+        // The two critics' steps share nothing but their inputs: side by side, same bits.
+        let ((l1, q_mean), (l2, _)) = crate::nn::join(
+            || super::critic_step(&mut self.q1, &mut self.opt_q1, &x, &y),
+            || super::critic_step(&mut self.q2, &mut self.opt_q2, &x, &y),
+        );
         let critic_loss = l1 + l2;
         // 3. Actor: maximise Q1(s, ξ(s, a_vae)).
         let av = self.vae.sample(s, rng);

@@ -240,7 +240,7 @@ impl Learner for Iql {
         let (obs_dim, act_dim, b) = (self.obs_dim, self.act_dim, batch.rows());
         let x = concat_cols(&batch.s, obs_dim, &batch.a, act_dim);
         // Q of the data's actions by the target critics: min of the two.
-        let (t1, t2) = (self.q1_t.forward(&x, b), self.q2_t.forward(&x, b));
+        let (t1, t2) = crate::nn::join(|| self.q1_t.forward(&x, b), || self.q2_t.forward(&x, b));
         let q: Vec<f32> = t1.iter().zip(&t2).map(|(u, v)| u.min(*v)).collect();
         // 1. Value: expectile regression, L = mean |τ − 1(q − v < 0)|·(q − v)².
         let vloss = std::cell::Cell::new(0.0f64);
@@ -278,8 +278,12 @@ impl Learner for Iql {
         let v2 = self.value.forward(&batch.s2, b);
         let y: Vec<f32> =
             (0..b).map(|i| batch.r[i] * self.reward_scale + batch.not_done[i] * self.cfg.gamma * v2[i]).collect();
-        let critic_loss = super::critic_step(&mut self.q1, &mut self.opt_q1, &x, &y).0
-            + super::critic_step(&mut self.q2, &mut self.opt_q2, &x, &y).0;
+        // The two critics' steps share nothing but their inputs: side by side, same bits.
+        let (c1, c2) = crate::nn::join(
+            || super::critic_step(&mut self.q1, &mut self.opt_q1, &x, &y),
+            || super::critic_step(&mut self.q2, &mut self.opt_q2, &x, &y),
+        );
+        let critic_loss = c1.0 + c2.0;
         self.q1_t.soft_update(&self.q1, self.cfg.tau);
         self.q2_t.soft_update(&self.q2, self.cfg.tau);
         let q_mean = q.iter().map(|v| *v as f64).sum::<f64>() / b as f64;

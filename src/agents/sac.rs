@@ -340,12 +340,13 @@ impl Sac {
         // 1. Critic targets with a fresh a′ ~ π(·|s′).
         let (a2, lp2) = self.actor.sample(s2, b, rng);
         let x2 = concat_cols(s2, obs_dim, &a2, act_dim);
-        let (t1, t2) = rayon::join(|| self.q1_t.forward(&x2, b), || self.q2_t.forward(&x2, b));
+        let (t1, t2) = crate::nn::join(|| self.q1_t.forward(&x2, b), || self.q2_t.forward(&x2, b));
         let y: Vec<f32> =
             (0..b).map(|i| r[i] + self.cfg.gamma * not_done[i] * (t1[i].min(t2[i]) - alpha * lp2[i])).collect();
         let x = concat_cols(s, obs_dim, a, act_dim);
         let Sac { q1, q2, opt_q1, opt_q2, .. } = self;
-        let ((l1, qm), (l2, _)) = rayon::join(|| critic_step(q1, opt_q1, &x, &y), || critic_step(q2, opt_q2, &x, &y));
+        let ((l1, qm), (l2, _)) =
+            crate::nn::join(|| critic_step(q1, opt_q1, &x, &y), || critic_step(q2, opt_q2, &x, &y));
         // 2. Actor: minimise E[α·log π(ã|s) − min Q(s, ã)], ã = tanh(μ + σε) (reparameterised).
         let eps: Vec<f32> = (0..b * act_dim).map(|_| rng.normal() as f32).collect();
         let logp_out = std::cell::RefCell::new(Vec::new());
@@ -358,7 +359,7 @@ impl Sac {
                 let xq = concat_cols(s, obs_dim, &smp.a, act_dim);
                 let ones = |q: &[f32]| vec![1.0f32; q.len()];
                 let ((v1, g1), (v2, g2)) =
-                    rayon::join(|| self.q1.input_grad(&xq, b, ones), || self.q2.input_grad(&xq, b, ones));
+                    crate::nn::join(|| self.q1.input_grad(&xq, b, ones), || self.q2.input_grad(&xq, b, ones));
                 let inv = 1.0 / b as f32;
                 let mut d = vec![0.0f32; b * 2 * act_dim];
                 let mut loss = 0.0f64;

@@ -230,11 +230,14 @@ impl Learner for Td3Bc {
         let a2: Vec<f32> =
             self.actor_t.forward(&s2, b).iter().zip(&noise).map(|(a, e)| (a + e).clamp(-1.0, 1.0)).collect();
         let x2 = concat_cols(&s2, obs_dim, &a2, act_dim);
-        let (t1, t2) = (self.q1_t.forward(&x2, b), self.q2_t.forward(&x2, b));
+        let (t1, t2) = crate::nn::join(|| self.q1_t.forward(&x2, b), || self.q2_t.forward(&x2, b));
         let y: Vec<f32> = (0..b).map(|i| batch.r[i] + batch.not_done[i] * self.cfg.gamma * t1[i].min(t2[i])).collect();
         let x = concat_cols(&s, obs_dim, &batch.a, act_dim);
-        let (l1, q_mean) = super::critic_step(&mut self.q1, &mut self.opt_q1, &x, &y);
-        let (l2, _) = super::critic_step(&mut self.q2, &mut self.opt_q2, &x, &y);
+        // The two critics' steps share nothing but their inputs: side by side, same bits.
+        let ((l1, q_mean), (l2, _)) = crate::nn::join(
+            || super::critic_step(&mut self.q1, &mut self.opt_q1, &x, &y),
+            || super::critic_step(&mut self.q2, &mut self.opt_q2, &x, &y),
+        );
         let critic_loss = l1 + l2;
         // The critics' Adam step count is sfujim's `total_it`.
         let it = self.opt_q1.state().2 as usize;

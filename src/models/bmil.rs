@@ -406,7 +406,7 @@ impl BackwardModel {
                 let (xa, ya) = (gather_rows(ai, obs_dim, blk), gather_rows(al, act_dim, blk));
                 let (xo, yo) = (gather_rows(&oi, obs_dim + act_dim, blk), gather_rows(&ol, obs_dim, blk));
                 let ((ga, la), (go, lo)) =
-                    rayon::join(|| m.act_net.grad(&xa, &ya, rows), || m.obs_net.grad(&xo, &yo, rows));
+                    crate::nn::join(|| m.act_net.grad(&xa, &ya, rows), || m.obs_net.grad(&xo, &yo, rows));
                 if !(la + lo).is_finite() {
                     return Err(Error::Diverged(format!("bmil backward model: loss {} at epoch {epoch}", la + lo)));
                 }

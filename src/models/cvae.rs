@@ -12,7 +12,6 @@ use crate::nn::dense::{Dense, DenseGrad};
 use crate::nn::safetensors::{self, F32Tensor};
 use crate::nn::{Activation, Adam};
 use crate::rng::Rng;
-use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -151,13 +150,10 @@ impl Cvae {
         let rows = s.len() / self.state_dim;
         let per = rows.div_ceil(shards.max(1)).max(1);
         let (obs_dim, l) = (self.state_dim, self.latent);
-        let parts: Vec<Vec<f32>> = (0..rows.div_ceil(per))
-            .into_par_iter()
-            .map(|k| {
-                let (lo, hi) = (k * per, ((k + 1) * per).min(rows));
-                self.decode(&s[lo * obs_dim..hi * obs_dim], &z[lo * l..hi * l])
-            })
-            .collect();
+        let parts: Vec<Vec<f32>> = crate::nn::map_blocks(rows.div_ceil(per), |k| {
+            let (lo, hi) = (k * per, ((k + 1) * per).min(rows));
+            self.decode(&s[lo * obs_dim..hi * obs_dim], &z[lo * l..hi * l])
+        });
         parts.concat()
     }
 
@@ -240,21 +236,21 @@ impl Cvae {
         let rows = a.len() / self.act_dim;
         let per = rows.div_ceil(SHARDS);
         let (obs_dim, act_dim, l) = (self.state_dim, self.act_dim, self.latent);
-        let parts: Vec<(Vec<DenseGrad>, CvaeLoss)> = (0..SHARDS)
-            .into_par_iter()
-            .filter_map(|k| {
-                let (lo, hi) = (k * per, ((k + 1) * per).min(rows));
-                (lo < hi).then(|| {
-                    self.grad(
-                        &s[lo * obs_dim..hi * obs_dim],
-                        &a[lo * act_dim..hi * act_dim],
-                        &eps[lo * l..hi * l],
-                        hi - lo,
-                        rows,
-                    )
-                })
+        let parts: Vec<(Vec<DenseGrad>, CvaeLoss)> = crate::nn::map_blocks(SHARDS, |k| {
+            let (lo, hi) = (k * per, ((k + 1) * per).min(rows));
+            (lo < hi).then(|| {
+                self.grad(
+                    &s[lo * obs_dim..hi * obs_dim],
+                    &a[lo * act_dim..hi * act_dim],
+                    &eps[lo * l..hi * l],
+                    hi - lo,
+                    rows,
+                )
             })
-            .collect();
+        })
+        .into_iter()
+        .flatten()
+        .collect();
         let mut it = parts.into_iter();
         let (mut g, mut loss) = it.next().expect("one shard");
         for (gk, lk) in it {

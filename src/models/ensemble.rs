@@ -651,15 +651,12 @@ impl Ensemble {
                     steps += 1;
                     continue;
                 }
-                let grads: Vec<MemberGrad> = (0..self.cfg.members)
-                    .into_par_iter()
-                    .map(|m| {
-                        let idx = &orders[m][a..b];
-                        let xb = gather_rows(&xtr, inp, idx);
-                        let yb = gather_rows(&ytr, out, idx);
-                        self.member_grad(m, &xb, &yb, b - a)
-                    })
-                    .collect();
+                let grads: Vec<MemberGrad> = crate::nn::map_blocks(self.cfg.members, |m| {
+                    let idx = &orders[m][a..b];
+                    let xb = gather_rows(&xtr, inp, idx);
+                    let yb = gather_rows(&ytr, out, idx);
+                    self.member_grad(m, &xb, &yb, b - a)
+                });
                 let loss: f64 = grads.iter().map(|g| g.loss).sum();
                 if !loss.is_finite() {
                     return Err(Error::Diverged(format!(

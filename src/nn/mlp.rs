@@ -49,13 +49,10 @@ impl Mlp {
     pub fn forward_par(&self, x: &[f32], rows: usize, shards: usize) -> Vec<f32> {
         let (inp, out) = (self.inp(), self.out());
         let per = rows.div_ceil(shards.max(1)).max(1);
-        let parts: Vec<Vec<f32>> = (0..rows.div_ceil(per))
-            .into_par_iter()
-            .map(|k| {
-                let (lo, hi) = (k * per, ((k + 1) * per).min(rows));
-                self.forward(&x[lo * inp..hi * inp], hi - lo)
-            })
-            .collect();
+        let parts: Vec<Vec<f32>> = super::map_blocks(rows.div_ceil(per), |k| {
+            let (lo, hi) = (k * per, ((k + 1) * per).min(rows));
+            self.forward(&x[lo * inp..hi * inp], hi - lo)
+        });
         let mut y = Vec::with_capacity(rows * out);
         for p in parts {
             y.extend(p);

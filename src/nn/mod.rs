@@ -38,6 +38,28 @@ impl Device {
     }
 }
 
+/// `rayon::join`, except with a one-thread pool, where it runs `a` then `b` on this thread: a
+/// join from outside the pool hands both halves to the pool's thread (usually on the other
+/// core, its caches cold) and waits, which cost a sequential learner step 13 % (TD3+BC and IQL
+/// at `--threads 1`, 2026-12-21). Same results either way: the halves share no state.
+pub fn join<A, B, RA, RB>(a: A, b: B) -> (RA, RB)
+where
+    A: FnOnce() -> RA + Send,
+    B: FnOnce() -> RB + Send,
+    RA: Send,
+    RB: Send,
+{
+    if rayon::current_num_threads() > 1 { rayon::join(a, b) } else { (a(), b()) }
+}
+
+/// `(0..n).map(f)` over fixed blocks, in parallel unless the pool has one thread (then on this
+/// thread, for [`join`]'s reason). The blocks are fixed by the caller, so the result is the
+/// same either way.
+pub fn map_blocks<T: Send>(n: usize, f: impl Fn(usize) -> T + Sync + Send) -> Vec<T> {
+    use rayon::prelude::*;
+    if rayon::current_num_threads() > 1 { (0..n).into_par_iter().map(f).collect() } else { (0..n).map(f).collect() }
+}
+
 /// Logistic sigmoid, stable for large |x|.
 #[inline]
 pub fn sigmoid(x: f32) -> f32 {

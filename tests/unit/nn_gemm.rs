@@ -32,3 +32,40 @@ fn all_transpose_combinations_match_naive() {
         }
     }
 }
+
+/// Every split of a product into blocks of rows or columns has the bits of the whole product:
+/// what lets `gemm` use the thread pool without making results depend on threads. The shapes
+/// cover a depth over matrixmultiply's depth block (k > 256), edge tiles (widths not a multiple
+/// of 8), both transposes and both betas (the bias-prefilled forward pass and the overwritten
+/// input gradient).
+#[test]
+fn split_products_have_the_bits_of_the_whole() {
+    for &(m, k, n) in &[(100, 750, 750), (37, 300, 13), (13, 41, 300), (256, 14, 200), (750, 100, 29), (9, 9, 9)] {
+        let a: Vec<f32> = (0..m * k).map(|i| (i as f32 * 0.37).sin()).collect();
+        let b: Vec<f32> = (0..k * n).map(|i| (i as f32 * 0.11).cos()).collect();
+        let c0: Vec<f32> = (0..m * n).map(|i| (i as f32 * 0.07).sin() * 3.0).collect();
+        for at in [false, true] {
+            for bt in [false, true] {
+                for beta in [0.0, 1.0] {
+                    let mut whole = c0.clone();
+                    gemm_split(m, k, n, &a, at, &b, bt, beta, &mut whole, 1);
+                    for parts in [2, 3, 5, 16] {
+                        let mut c = c0.clone();
+                        gemm_split(m, k, n, &a, at, &b, bt, beta, &mut c, parts);
+                        let same = c.iter().zip(&whole).all(|(x, y)| x.to_bits() == y.to_bits());
+                        assert!(same, "{m}x{k}x{n} at={at} bt={bt} beta={beta}: {parts} parts differ");
+                    }
+                    // `gemm` from a test thread (outside the pool) splits the large ones.
+                    let mut c = c0.clone();
+                    gemm(m, k, n, &a, at, &b, bt, beta, &mut c);
+                    assert!(c.iter().zip(&whole).all(|(x, y)| x.to_bits() == y.to_bits()), "{m}x{k}x{n} gemm");
+                    let r = naive(m, k, n, &a, at, &b, bt);
+                    for ((x, y), z) in whole.iter().zip(&r).zip(&c0) {
+                        let want = beta * z + y;
+                        assert!((x - want).abs() <= 1e-4 * (1.0 + want.abs()) * (k as f32).sqrt(), "{m}x{k}x{n} naive");
+                    }
+                }
+            }
+        }
+    }
+}
