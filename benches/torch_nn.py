@@ -102,20 +102,20 @@ elif workload in ("ensemble", "ensemble400"):
     # ROMI's model: 7 x (14 -> 200x4 swish -> 12 mean + 12 logvar), batched members (baddbmm),
     # Gaussian NLL with learnable soft bounds, per-layer L2 decay, Adam 1e-3, batch 256.
     # ensemble400: CABI's width (4 x 400).
-    E, b, inp, out = 7, 256, 14, 12
+    E, b, inp, odim = 7, 256, 14, 12
     H = 400 if workload == "ensemble400" else 200
     dims = [inp, H, H, H, H]
     ws = [torch.nn.Parameter(torch.randn(E, dims[i], dims[i + 1]) / (2 * dims[i] ** 0.5)) for i in range(4)]
     bs = [torch.nn.Parameter(torch.zeros(E, 1, dims[i + 1])) for i in range(4)]
-    wm = torch.nn.Parameter(torch.randn(E, H, out) / (2 * H ** 0.5))
-    wl = torch.nn.Parameter(torch.randn(E, H, out) / (2 * H ** 0.5))
-    bm, bl = torch.nn.Parameter(torch.zeros(E, 1, out)), torch.nn.Parameter(torch.zeros(E, 1, out))
-    mx, mn = torch.nn.Parameter(torch.full((1, out), 0.5)), torch.nn.Parameter(torch.full((1, out), -10.0))
+    wm = torch.nn.Parameter(torch.randn(E, H, odim) / (2 * H ** 0.5))
+    wl = torch.nn.Parameter(torch.randn(E, H, odim) / (2 * H ** 0.5))
+    bm, bl = torch.nn.Parameter(torch.zeros(E, 1, odim)), torch.nn.Parameter(torch.zeros(E, 1, odim))
+    mx, mn = torch.nn.Parameter(torch.full((1, odim), 0.5)), torch.nn.Parameter(torch.full((1, odim), -10.0))
     params = ws + bs + [wm, wl, bm, bl, mx, mn]
     opt = torch.optim.Adam(params, lr=1e-3)
     wd = [2.5e-5, 5e-5, 7.5e-5, 7.5e-5]
     n = 256 * 50
-    X, Y = torch.randn(n, inp), torch.randn(n, out)
+    X, Y = torch.randn(n, inp), torch.randn(n, odim)
     boot = torch.randint(0, n, (E, n), generator=g)
 
     def step(i=[0]):
