@@ -26,9 +26,33 @@ fn train_flops(widths: &[(usize, usize)], b: usize) -> f64 {
     3.0 * fwd - 2.0 * (b * widths[0].0 * widths[0].1) as f64
 }
 
+/// Seconds for `steps` steps of `agent` (`step`, one noise stream seeded 1), after `warmup`
+/// untimed ones. `sync` runs before the clock starts and once at its end: on a device it reads
+/// the state back, so the figure holds every step's work and one read back; on the CPU it is a
+/// no-op.
+fn timed<A>(
+    agent: &mut A,
+    warmup: usize,
+    steps: usize,
+    step: impl Fn(&mut A, &mut Rng) -> Result<()>,
+    sync: impl Fn(&mut A) -> Result<()>,
+) -> Result<f64> {
+    let mut rng = Rng::new(1);
+    for _ in 0..warmup {
+        step(agent, &mut rng)?;
+    }
+    sync(agent)?;
+    let t0 = Instant::now();
+    for _ in 0..steps {
+        step(agent, &mut rng)?;
+    }
+    sync(agent)?;
+    Ok(t0.elapsed().as_secs_f64())
+}
+
 /// Runs `workload` (`gemm`, `mlp`, `ensemble`, `cvae`) for `steps` timed steps.
 pub fn run(workload: &str, steps: usize, threads: usize) -> Result<Value> {
-    let (secs, flops_per_step, timed) = match workload {
+    let (secs, flops_per_step, n_timed) = match workload {
         "gemm" => {
             // [1000×750]·[750×750], one GEMM per thread at a time (ours are single-threaded).
             let (m, k, n) = (1000, 750, 750);
@@ -74,39 +98,15 @@ pub fn run(workload: &str, steps: usize, threads: usize) -> Result<Value> {
         }
         "bcq" => {
             let (mut agent, batch, flops) = bcq_workload();
-            let mut rng = Rng::new(1);
-            for _ in 0..5 {
-                agent.step(&batch, &mut rng)?;
-            }
-            let t0 = Instant::now();
-            for _ in 0..steps {
-                agent.step(&batch, &mut rng)?;
-            }
-            (t0.elapsed().as_secs_f64(), flops, steps)
+            (timed(&mut agent, 5, steps, |a, r| a.step(&batch, r).map(drop), |_| Ok(()))?, flops, steps)
         }
         "td3bc" | "iql" => {
             let (mut agent, batch, flops) = learner_workload(workload)?;
-            let mut rng = Rng::new(1);
-            for _ in 0..20 {
-                agent.step(&batch, &mut rng)?;
-            }
-            let t0 = Instant::now();
-            for _ in 0..steps {
-                agent.step(&batch, &mut rng)?;
-            }
-            (t0.elapsed().as_secs_f64(), flops, steps)
+            (timed(&mut agent, 20, steps, |a, r| a.step(&batch, r).map(drop), |_| Ok(()))?, flops, steps)
         }
         "sac" => {
             let (mut agent, batch, flops) = sac_workload();
-            let mut rng = Rng::new(1);
-            for _ in 0..20 {
-                agent.update(&batch, &mut rng)?;
-            }
-            let t0 = Instant::now();
-            for _ in 0..steps {
-                agent.update(&batch, &mut rng)?;
-            }
-            (t0.elapsed().as_secs_f64(), flops, steps)
+            (timed(&mut agent, 20, steps, |a, r| a.update(&batch, r).map(drop), |_| Ok(()))?, flops, steps)
         }
         "gpu-gemm" | "gpu-mlp" | "gpu-host" | "gpu-bcq" | "gpu-sac" | "gpu-td3bc" | "gpu-iql" | "gpu-ensemble"
         | "gpu-ensemble400" => {
@@ -118,9 +118,9 @@ pub fn run(workload: &str, steps: usize, threads: usize) -> Result<Value> {
             )));
         }
     };
-    let sps = timed as f64 / secs;
+    let sps = n_timed as f64 / secs;
     Ok(json!({
-        "impl": "cari", "workload": workload, "threads": threads, "steps": timed, "seconds": secs,
+        "impl": "cari", "workload": workload, "threads": threads, "steps": n_timed, "seconds": secs,
         "steps_per_s": sps, "gflops": sps * flops_per_step / 1e9,
     }))
 }
@@ -230,95 +230,85 @@ mod gpu {
         Error::Invalid(format!("bench-nn: {e}"))
     }
 
-    /// Seconds for `steps` device steps of `agent` (`step`), after 5 untimed ones; `sync` reads
-    /// the device back before the clock starts and once at its end, so the figure holds every
-    /// step's work and one read back.
-    fn timed<A>(
-        agent: &mut A,
-        steps: usize,
-        step: impl Fn(&mut A, &mut Rng) -> Result<()>,
-        sync: impl Fn(&mut A) -> Result<()>,
-    ) -> Result<f64> {
-        let mut rng = Rng::new(1);
-        for _ in 0..5 {
-            step(agent, &mut rng)?;
-        }
-        sync(agent)?;
-        let t0 = Instant::now();
-        for _ in 0..steps {
-            step(agent, &mut rng)?;
-        }
-        sync(agent)?;
-        Ok(t0.elapsed().as_secs_f64())
-    }
-
     pub fn run(workload: &str, steps: usize) -> Result<Value> {
         let g = Gpu::open().map_err(err)?;
         if workload == "gpu-host" {
             return host(&g, steps);
         }
-        let (secs, flops, timed) = if let Some(w) = workload.strip_prefix("gpu-").filter(|w| w.starts_with("ensemble"))
-        {
-            // The CPU `ensemble` workloads' epoch with its steps on the device.
-            super::ensemble_workload(w == "ensemble400", steps, Some(Gpu::open().map_err(err)?))?
-        } else if workload == "gpu-bcq" {
-            // The CPU `bcq` workload's step on the device: one submission per step, the batch
-            // and the step's noise uploaded, nothing read back until the end.
-            let (agent, batch, flops) = super::bcq_workload();
-            let mut agent: Box<dyn Learner> = Box::new(Learner::on_gpu(agent, Gpu::open().map_err(err)?)?);
-            (timed(&mut agent, steps, |a, r| a.step(&batch, r).map(drop), |a| a.sync().map(drop))?, flops, steps)
-        } else if let Some(algo) = workload.strip_prefix("gpu-").filter(|w| *w == "td3bc" || *w == "iql") {
-            // The CPU workload's update on the device, read back once at the end.
-            let (mut agent, batch, flops) = super::learner_workload(algo)?;
-            agent.use_gpu(Gpu::open().map_err(err)?)?;
-            (timed(&mut agent, steps, |a, r| a.step(&batch, r).map(drop), |a| a.sync().map(drop))?, flops, steps)
-        } else if workload == "gpu-sac" {
-            // The CPU `sac` workload's update on the device, read back once at the end.
-            let (mut agent, batch, flops) = super::sac_workload();
-            agent.use_gpu(Gpu::open().map_err(err)?)?;
-            (timed(&mut agent, steps, |a, r| a.update(&batch, r).map(drop), |a| a.sync().map(drop))?, flops, steps)
-        } else if workload == "gpu-gemm" {
-            let (m, k, n) = (1000, 750, 750);
-            let (a, b, c) = (
-                g.upload(&rand(m * k, 1)).map_err(err)?,
-                g.upload(&rand(k * n, 2)).map_err(err)?,
-                g.zeros(m * n).map_err(err)?,
-            );
-            let run = |count: usize| -> Result<f64> {
-                let t0 = Instant::now();
-                let mut rec = g.record();
-                for _ in 0..count {
-                    rec.gemm(Gemm::new(m, k, n), &a, &b, &c, None).map_err(err)?;
+        let (secs, flops, n_timed) =
+            if let Some(w) = workload.strip_prefix("gpu-").filter(|w| w.starts_with("ensemble")) {
+                // The CPU `ensemble` workloads' epoch with its steps on the device.
+                super::ensemble_workload(w == "ensemble400", steps, Some(Gpu::open().map_err(err)?))?
+            } else if workload == "gpu-bcq" {
+                // The CPU `bcq` workload's step on the device: one submission per step, the batch
+                // and the step's noise uploaded, nothing read back until the end.
+                let (agent, batch, flops) = super::bcq_workload();
+                let mut agent: Box<dyn Learner> = Box::new(Learner::on_gpu(agent, Gpu::open().map_err(err)?)?);
+                (
+                    super::timed(&mut agent, 5, steps, |a, r| a.step(&batch, r).map(drop), |a| a.sync().map(drop))?,
+                    flops,
+                    steps,
+                )
+            } else if let Some(algo) = workload.strip_prefix("gpu-").filter(|w| *w == "td3bc" || *w == "iql") {
+                // The CPU workload's update on the device, read back once at the end.
+                let (mut agent, batch, flops) = super::learner_workload(algo)?;
+                agent.use_gpu(Gpu::open().map_err(err)?)?;
+                (
+                    super::timed(&mut agent, 5, steps, |a, r| a.step(&batch, r).map(drop), |a| a.sync().map(drop))?,
+                    flops,
+                    steps,
+                )
+            } else if workload == "gpu-sac" {
+                // The CPU `sac` workload's update on the device, read back once at the end.
+                let (mut agent, batch, flops) = super::sac_workload();
+                agent.use_gpu(Gpu::open().map_err(err)?)?;
+                (
+                    super::timed(&mut agent, 5, steps, |a, r| a.update(&batch, r).map(drop), |a| a.sync().map(drop))?,
+                    flops,
+                    steps,
+                )
+            } else if workload == "gpu-gemm" {
+                let (m, k, n) = (1000, 750, 750);
+                let (a, b, c) = (
+                    g.upload(&rand(m * k, 1)).map_err(err)?,
+                    g.upload(&rand(k * n, 2)).map_err(err)?,
+                    g.zeros(m * n).map_err(err)?,
+                );
+                let run = |count: usize| -> Result<f64> {
+                    let t0 = Instant::now();
+                    let mut rec = g.record();
+                    for _ in 0..count {
+                        rec.gemm(Gemm::new(m, k, n), &a, &b, &c, None).map_err(err)?;
+                    }
+                    rec.submit();
+                    g.wait().map_err(err)?;
+                    Ok(t0.elapsed().as_secs_f64())
+                };
+                run(3)?;
+                (run(steps)?, 2.0 * (m * k * n) as f64, steps)
+            } else {
+                let (mut net, x, y) = mlp_workload(&g)?;
+                let mut step = || -> Result<()> {
+                    let mut rec = g.record();
+                    net.record_mse_step(&mut rec, &x, &y, None).map_err(err)?;
+                    rec.submit();
+                    Ok(())
+                };
+                for _ in 0..5 {
+                    step()?;
                 }
-                rec.submit();
                 g.wait().map_err(err)?;
-                Ok(t0.elapsed().as_secs_f64())
+                let t0 = Instant::now();
+                for _ in 0..steps {
+                    step()?;
+                }
+                g.wait().map_err(err)?;
+                let w: Vec<(usize, usize)> = MLP_WIDTHS.windows(2).map(|p| (p[0], p[1])).collect();
+                (t0.elapsed().as_secs_f64(), train_flops(&w, MLP_ROWS), steps)
             };
-            run(3)?;
-            (run(steps)?, 2.0 * (m * k * n) as f64, steps)
-        } else {
-            let (mut net, x, y) = mlp_workload(&g)?;
-            let mut step = || -> Result<()> {
-                let mut rec = g.record();
-                net.record_mse_step(&mut rec, &x, &y, None).map_err(err)?;
-                rec.submit();
-                Ok(())
-            };
-            for _ in 0..5 {
-                step()?;
-            }
-            g.wait().map_err(err)?;
-            let t0 = Instant::now();
-            for _ in 0..steps {
-                step()?;
-            }
-            g.wait().map_err(err)?;
-            let w: Vec<(usize, usize)> = MLP_WIDTHS.windows(2).map(|p| (p[0], p[1])).collect();
-            (t0.elapsed().as_secs_f64(), train_flops(&w, MLP_ROWS), steps)
-        };
-        let sps = timed as f64 / secs;
+        let sps = n_timed as f64 / secs;
         Ok(json!({
-            "impl": "cari-gpu", "workload": workload, "device": g.info(), "steps": timed, "seconds": secs,
+            "impl": "cari-gpu", "workload": workload, "device": g.info(), "steps": n_timed, "seconds": secs,
             "steps_per_s": sps, "gflops": sps * flops / 1e9,
         }))
     }

@@ -33,6 +33,10 @@ fn all_transpose_combinations_match_naive() {
     }
 }
 
+fn same_bits(a: &[f32], b: &[f32]) -> bool {
+    a.len() == b.len() && a.iter().zip(b).all(|(x, y)| x.to_bits() == y.to_bits())
+}
+
 /// Every split of a product into blocks of rows or columns has the bits of the whole product:
 /// what lets `gemm` use the thread pool without making results depend on threads. The shapes
 /// cover a depth over matrixmultiply's depth block (k > 256), edge tiles (widths not a multiple
@@ -52,13 +56,12 @@ fn split_products_have_the_bits_of_the_whole() {
                     for parts in [2, 3, 5, 16] {
                         let mut c = c0.clone();
                         gemm_split(m, k, n, &a, at, &b, bt, beta, &mut c, parts);
-                        let same = c.iter().zip(&whole).all(|(x, y)| x.to_bits() == y.to_bits());
-                        assert!(same, "{m}x{k}x{n} at={at} bt={bt} beta={beta}: {parts} parts differ");
+                        assert!(same_bits(&c, &whole), "{m}x{k}x{n} at={at} bt={bt} beta={beta}: {parts} parts differ");
                     }
                     // `gemm` from a test thread (outside the pool) splits the large ones.
                     let mut c = c0.clone();
                     gemm(m, k, n, &a, at, &b, bt, beta, &mut c);
-                    assert!(c.iter().zip(&whole).all(|(x, y)| x.to_bits() == y.to_bits()), "{m}x{k}x{n} gemm");
+                    assert!(same_bits(&c, &whole), "{m}x{k}x{n} gemm");
                     let r = naive(m, k, n, &a, at, &b, bt);
                     for ((x, y), z) in whole.iter().zip(&r).zip(&c0) {
                         let want = beta * z + y;
