@@ -651,7 +651,7 @@ impl Ensemble {
                     steps += 1;
                     continue;
                 }
-                let grads: Vec<MemberGrad> = crate::nn::map_blocks(self.cfg.members, |m| {
+                let grads: Vec<MemberGrad> = crate::nn::map_balanced(self.cfg.members, |m| {
                     let idx = &orders[m][a..b];
                     let xb = gather_rows(&xtr, inp, idx);
                     let yb = gather_rows(&ytr, out, idx);

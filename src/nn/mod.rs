@@ -60,6 +60,23 @@ pub fn map_blocks<T: Send>(n: usize, f: impl Fn(usize) -> T + Sync + Send) -> Ve
     if rayon::current_num_threads() > 1 { (0..n).into_par_iter().map(f).collect() } else { (0..n).map(f).collect() }
 }
 
+/// [`map_blocks`] for a few equal, heavy items (an ensemble's members). With `t` threads and
+/// `n = q·t + r` items (`q ≥ 1`, `r > 0`), the first `q·t` run in parallel and the last `r` one
+/// after another on the calling thread, where each of their large products splits over the
+/// threads ([`gemm::gemm`]): 7 members on 2 cores otherwise run 4 : 3, one core idle for a
+/// seventh of each step. Same results: an item is computed the same way wherever it runs.
+pub fn map_balanced<T: Send>(n: usize, f: impl Fn(usize) -> T + Sync + Send) -> Vec<T> {
+    use rayon::prelude::*;
+    let threads = rayon::current_num_threads();
+    let rest = n % threads;
+    if threads == 1 || n < threads || rest == 0 || rayon::current_thread_index().is_some() {
+        return map_blocks(n, f);
+    }
+    let mut out: Vec<T> = (0..n - rest).into_par_iter().map(&f).collect();
+    out.extend((n - rest..n).map(&f));
+    out
+}
+
 /// Logistic sigmoid, stable for large |x|.
 #[inline]
 pub fn sigmoid(x: f32) -> f32 {

@@ -72,3 +72,33 @@ fn split_products_have_the_bits_of_the_whole() {
         }
     }
 }
+
+/// `map_balanced` (the ensemble's member schedule) gives the items in order and with the bits
+/// of one thread: called from the test thread (outside the global pool, whose last items run
+/// here with their products split over the pool) and inside pools of 1–8 threads (where it
+/// maps in the pool); for item counts below, at and above the thread count.
+#[test]
+fn balanced_map_has_the_bits_of_one_thread() {
+    let (m, k, n) = (256, 200, 200);
+    let a: Vec<f32> = (0..m * k).map(|i| (i as f32 * 0.37).sin()).collect();
+    let item = |i: usize| {
+        let b: Vec<f32> = (0..k * n).map(|j| ((i * 7 + j) as f32 * 0.11).cos()).collect();
+        let mut c = vec![0.5; m * n];
+        gemm(m, k, n, &a, false, &b, true, 1.0, &mut c);
+        c
+    };
+    let one: Vec<Vec<f32>> = (0..7).map(item).collect();
+    let check = |got: Vec<Vec<f32>>, items: usize, what: &str| {
+        assert_eq!(got.len(), items, "{what}");
+        for (i, c) in got.iter().enumerate() {
+            assert!(same_bits(c, &one[i]), "{what}, {items} items: item {i} differs");
+        }
+    };
+    for items in [1, 2, 3, 7] {
+        check(cari::nn::map_balanced(items, item), items, "global pool, from outside");
+        for threads in [1, 2, 3, 4, 8] {
+            let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+            check(pool.install(|| cari::nn::map_balanced(items, item)), items, &format!("in a pool of {threads}"));
+        }
+    }
+}
