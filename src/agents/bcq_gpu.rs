@@ -9,16 +9,12 @@
 
 use super::Bcq;
 use crate::agents::Batch;
-use crate::agents::device::{CriticSlots, read_back, record_twin_critics, take_sums};
+use crate::agents::device::{CriticSlots, Session, read_back, record_twin_critics, write_all};
 use crate::error::{Error, Result};
 use crate::models::cvae::gpu::{GpuCvae, LossSlots};
 use crate::nn::Adam;
 use crate::nn::gpu::{Acts, Cols, Gpu, GpuError, GpuNet, LossTerm, NO_SLOT, Plan, Tensor};
 use crate::rng::Rng;
-
-fn gpu_err(e: GpuError) -> Error {
-    Error::Invalid(format!("bcq on the GPU: {e}"))
-}
 
 /// Loss slots on the device: critic, actor, VAE, mean Q1, steps.
 const SLOTS: usize = 5;
@@ -26,16 +22,11 @@ const STEPS: usize = 4;
 
 /// BCQ's training state on a GPU.
 pub(super) struct OnDevice {
-    gpu: Gpu,
-    /// `None` when the host copy is newer (a fresh agent, or after `take`): uploaded before the
-    /// next step.
-    nets: Option<Nets>,
+    /// The networks, the recorded step and the (Σ loss per [`SLOTS`]) since the last sync.
+    s: Session<Nets>,
     /// Acting on the device (an evaluation's batched action selection), made at its first use
-    /// for as many states as it was asked for; it reads `nets`, so it goes with them.
+    /// for as many states as it was asked for; it reads the session's nets, so it goes with them.
     eval: std::sync::Mutex<Option<Eval>>,
-    /// (Σ loss per [`SLOTS`]) since the last sync.
-    acc: Tensor,
-    unsynced: usize,
 }
 
 /// The host's per-step inputs.
@@ -80,8 +71,6 @@ struct Nets {
     dq: Tensor,
     dq_actor: Tensor,
     dout: Tensor,
-    /// The step as recorded the first time.
-    plan: Option<Plan>,
 }
 
 /// Buffers and the recorded pass of acting for `cap` states at once, `n` decoded actions each.
@@ -101,19 +90,18 @@ struct Eval {
 
 impl OnDevice {
     pub(super) fn new(gpu: Gpu) -> Result<Self> {
-        let acc = gpu.zeros(SLOTS).map_err(gpu_err)?;
-        Ok(OnDevice { gpu, nets: None, eval: std::sync::Mutex::new(None), acc, unsynced: 0 })
+        Ok(OnDevice { s: Session::new(gpu, "bcq", SLOTS)?, eval: std::sync::Mutex::new(None) })
     }
 
     /// The host copy is newer: upload it before the next step.
     pub(super) fn invalidate(&mut self) {
-        self.nets = None;
+        self.s.invalidate();
         *self.eval.get_mut().unwrap_or_else(|p| p.into_inner()) = None;
     }
 
     /// Whether the device holds the networks (it acts with them only when it does).
     pub(super) fn holds_nets(&self) -> bool {
-        self.nets.is_some()
+        self.s.nets().is_some()
     }
 
     /// [`Bcq::select_many`]'s pass on the device: `xd` holds `[s | z]` for `states` states × `n`
@@ -121,11 +109,9 @@ impl OnDevice {
     /// `[states, act]`. The device's weights must be the host copy's (the training loop syncs
     /// before it evaluates).
     pub(super) fn select(&self, bcq: &Bcq, xd: &[f32], states: usize) -> std::result::Result<Vec<f32>, GpuError> {
-        let n = self
-            .nets
-            .as_ref()
-            .ok_or_else(|| GpuError::Shape { op: "bcq select", msg: "no nets on the device".into() })?;
-        let g = &self.gpu;
+        let n =
+            self.s.nets().ok_or_else(|| GpuError::Shape { op: "bcq select", msg: "no nets on the device".into() })?;
+        let g = self.s.gpu();
         let (per, obs, act, l) = (bcq.cfg.act_samples, bcq.obs_dim, bcq.act_dim, bcq.vae.latent);
         let mut slot = self.eval.lock().unwrap_or_else(|p| p.into_inner());
         if slot.as_ref().is_none_or(|e| e.cap < states) {
@@ -145,8 +131,7 @@ impl OnDevice {
         Ok(best)
     }
 
-    fn upload(&self, bcq: &Bcq) -> std::result::Result<Nets, GpuError> {
-        let g = &self.gpu;
+    fn upload(g: &Gpu, bcq: &Bcq) -> std::result::Result<Nets, GpuError> {
         let (b, k) = (bcq.cfg.batch, bcq.cfg.target_samples);
         let (obs, act, l) = (bcq.obs_dim, bcq.act_dim, bcq.vae.latent);
         let trainable = |net: &crate::nn::mlp::Mlp, adam: &Adam| GpuNet::from_mlp(g, net, adam);
@@ -188,7 +173,6 @@ impl OnDevice {
             dq: g.zeros(b)?,
             dq_actor: g.zeros(b)?,
             dout: g.zeros(b * act)?,
-            plan: None,
         })
     }
 
@@ -197,15 +181,7 @@ impl OnDevice {
     pub(super) fn step(&mut self, bcq: &Bcq, batch: &Batch, rng: &mut Rng) -> Result<()> {
         let (b, k) = (bcq.cfg.batch, bcq.cfg.target_samples);
         let (obs, l) = (bcq.obs_dim, bcq.vae.latent);
-        if batch.rows() != b {
-            return Err(Error::Invalid(format!(
-                "bcq on the GPU: a batch of {} rows, the device buffers hold {b} (batch)",
-                batch.rows()
-            )));
-        }
-        if self.nets.is_none() {
-            self.nets = Some(self.upload(bcq).map_err(gpu_err)?);
-        }
+        self.s.check_rows(batch.rows(), b)?;
         let eps: Vec<f32> = (0..b * l).map(|_| rng.normal() as f32).collect();
         let z2: Vec<f32> = (0..b * k * l).map(|_| (rng.normal() as f32).clamp(-0.5, 0.5)).collect();
         let za: Vec<f32> = (0..b * l).map(|_| (rng.normal() as f32).clamp(-0.5, 0.5)).collect();
@@ -215,43 +191,40 @@ impl OnDevice {
                 s2r.extend_from_slice(row);
             }
         }
-        let n = self.nets.as_mut().expect("uploaded above");
-        let g = &self.gpu;
+        let err = self.s.err();
+        let (g, n) = self.s.nets_mut(|g| Self::upload(g, bcq))?;
         let io = &n.io;
-        for (t, v) in [
-            (&io.s, &batch.s),
-            (&io.a, &batch.a),
-            (&io.r, &batch.r),
-            (&io.nd, &batch.not_done),
-            (&io.s2r, &s2r),
-            (&io.eps, &eps),
-            (&io.z2, &z2),
-            (&io.za, &za),
-        ] {
-            g.write(t, v).map_err(gpu_err)?;
-        }
-        let mut rec = g.record();
-        n.vae.record_adam_consts(&mut rec).map_err(gpu_err)?;
-        for net in [&mut n.q1, &mut n.q2, &mut n.actor] {
-            net.record_adam_consts(&mut rec).map_err(gpu_err)?;
-        }
-        let mut plan = n.plan.take();
-        let recorded = rec.replay_or_record(&mut plan, |rec| record_step(rec, n, bcq, &self.acc));
-        n.plan = plan;
-        recorded.map_err(gpu_err)?;
-        rec.submit();
-        self.unsynced += 1;
-        Ok(())
+        write_all(
+            g,
+            &[
+                (&io.s, &batch.s),
+                (&io.a, &batch.a),
+                (&io.r, &batch.r),
+                (&io.nd, &batch.not_done),
+                (&io.s2r, &s2r),
+                (&io.eps, &eps),
+                (&io.z2, &z2),
+                (&io.za, &za),
+            ],
+        )
+        .map_err(err)?;
+        self.s.run(
+            0,
+            |rec, n| {
+                n.vae.record_adam_consts(rec)?;
+                [&mut n.q1, &mut n.q2, &mut n.actor].into_iter().try_for_each(|net| net.record_adam_consts(rec))
+            },
+            |rec, n, acc| record_step(rec, n, bcq, acc),
+        )
     }
 
     /// Reads every network, Adam moment and the summed losses back into `bcq`; returns each
     /// loss column's (sum, steps) since the last call.
     pub(super) fn sync(&mut self, bcq: &mut Bcq) -> Result<Vec<(f64, usize)>> {
-        if self.unsynced == 0 {
+        let err = self.s.err();
+        let Some((g, n)) = self.s.unsynced() else {
             return Ok(Vec::new());
-        }
-        let n = self.nets.as_ref().expect("a step ran since the last upload");
-        let g = &self.gpu;
+        };
         let b = &mut *bcq;
         read_back(
             g,
@@ -265,8 +238,8 @@ impl OnDevice {
             ],
         )
         .and_then(|()| n.vae.read(g, &mut b.vae, &mut b.opt_vae))
-        .map_err(gpu_err)?;
-        let acc = take_sums(g, &self.acc, &mut self.unsynced, "bcq", &["critic", "actor", "vae"])?;
+        .map_err(err)?;
+        let acc = self.s.take_sums(&["critic", "actor", "vae"])?;
         if bcq.q1.layers.iter().any(|x| x.w.iter().any(|w| !w.is_finite())) {
             return Err(Error::Diverged("bcq on the GPU: a non-finite critic weight".into()));
         }

@@ -1,10 +1,141 @@
-//! What the learners' GPU steps share (`--features gpu`): the twin critics' update and the read
+//! What the learners' GPU steps share (`--features gpu`): the [`Session`] that holds a
+//! learner's device state and runs its recorded step, the twin critics' update and the read
 //! back of device networks into their host copies.
 
 use crate::error::{Error, Result as CariResult};
 use crate::nn::Adam;
-use crate::nn::gpu::{Acts, Gpu, GpuError, GpuNet, LossTerm, NO_SLOT, Recorder, Tensor};
+use crate::nn::gpu::{Acts, Gpu, GpuError, GpuNet, LossTerm, NO_SLOT, Plan, Recorder, Tensor};
 use crate::nn::mlp::Mlp;
+
+/// A device error as the learner's: "td3bc on the GPU: …".
+pub(crate) fn on_gpu(learner: &'static str) -> impl Fn(GpuError) -> Error + Copy {
+    move |e| Error::Invalid(format!("{learner} on the GPU: {e}"))
+}
+
+/// A learner's training state on a GPU, the skeleton BCQ, TD3+BC, IQL and SAC share: the
+/// device networks `N`, uploaded from the host copy before the first step after it changed;
+/// each kind of step as recorded the first time and replayed since; the loss sums on the
+/// device and how many steps they hold, read at a sync.
+pub(crate) struct Session<N> {
+    gpu: Gpu,
+    /// `None` when the host copy is newer (a fresh learner, or after `take`).
+    nets: Option<N>,
+    /// One recorded step per kind (TD3+BC's with and without the actor). A plan reads `nets`'
+    /// buffers, so it goes with them.
+    plans: Vec<Option<Plan>>,
+    acc: Tensor,
+    unsynced: usize,
+    learner: &'static str,
+}
+
+impl<N> std::fmt::Debug for Session<N> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "Session({} on {:?}, {} steps unsynced)", self.learner, self.gpu.info(), self.unsynced)
+    }
+}
+
+impl<N> Session<N> {
+    /// A session with `slots` loss sums; `learner` names it in errors.
+    pub(crate) fn new(gpu: Gpu, learner: &'static str, slots: usize) -> CariResult<Self> {
+        let acc = gpu.zeros(slots).map_err(on_gpu(learner))?;
+        Ok(Session { gpu, nets: None, plans: Vec::new(), acc, unsynced: 0, learner })
+    }
+
+    /// This learner's [`on_gpu`].
+    pub(crate) fn err(&self) -> impl Fn(GpuError) -> Error + Copy + use<N> {
+        on_gpu(self.learner)
+    }
+
+    pub(crate) fn gpu(&self) -> &Gpu {
+        &self.gpu
+    }
+
+    /// The device networks, if the device holds the host copy's.
+    pub(crate) fn nets(&self) -> Option<&N> {
+        self.nets.as_ref()
+    }
+
+    /// The host copy is newer: it is uploaded before the next step, and the steps not yet
+    /// synced, which it replaced, are dropped.
+    pub(crate) fn invalidate(&mut self) {
+        self.nets = None;
+        self.plans.clear();
+        self.unsynced = 0;
+    }
+
+    /// Refuses a batch of `rows` rows where the device buffers hold `batch`.
+    pub(crate) fn check_rows(&self, rows: usize, batch: usize) -> CariResult<()> {
+        if rows == batch {
+            return Ok(());
+        }
+        Err(Error::Invalid(format!(
+            "{} on the GPU: a batch of {rows} rows, the device buffers hold {batch} (batch)",
+            self.learner
+        )))
+    }
+
+    /// The device and its networks, uploaded by `upload` first where the host copy is newer
+    /// (the loss sums restart with them).
+    pub(crate) fn nets_mut(&mut self, upload: impl FnOnce(&Gpu) -> Result<N, GpuError>) -> CariResult<(&Gpu, &mut N)> {
+        if self.nets.is_none() {
+            let err = self.err();
+            let nets = upload(&self.gpu).map_err(err)?;
+            self.gpu.take(&self.acc).map_err(err)?;
+            self.nets = Some(nets);
+        }
+        Ok((&self.gpu, self.nets.as_mut().expect("uploaded above")))
+    }
+
+    /// Runs one step of kind `kind` on the uploaded networks: `consts` writes what changes
+    /// from step to step (Adam's bias corrections, a learning rate) ahead of the plan, then the
+    /// plan `record` made the first time is replayed, all in one submission.
+    pub(crate) fn run(
+        &mut self,
+        kind: usize,
+        consts: impl FnOnce(&mut Recorder, &mut N) -> Result<(), GpuError>,
+        record: impl FnOnce(&mut Recorder, &N, &Tensor) -> Result<(), GpuError>,
+    ) -> CariResult<()> {
+        let err = self.err();
+        let nets =
+            self.nets.as_mut().ok_or_else(|| err(GpuError::Shape { op: "step", msg: "no nets uploaded".into() }))?;
+        let mut rec = self.gpu.record();
+        consts(&mut rec, nets).map_err(err)?;
+        if self.plans.len() <= kind {
+            self.plans.resize_with(kind + 1, || None);
+        }
+        let (nets, acc) = (&*nets, &self.acc);
+        rec.replay_or_record(&mut self.plans[kind], |rec| record(rec, nets, acc)).map_err(err)?;
+        rec.submit();
+        self.unsynced += 1;
+        Ok(())
+    }
+
+    /// The device and its networks when steps ran since the last sync; `None` when none did.
+    pub(crate) fn unsynced(&self) -> Option<(&Gpu, &N)> {
+        if self.unsynced == 0 {
+            return None;
+        }
+        self.nets.as_ref().map(|n| (&self.gpu, n))
+    }
+
+    /// Reads and zeroes the loss sums of the steps since the last sync: a non-finite sum is
+    /// divergence, reported with the first sums by `names`.
+    pub(crate) fn take_sums(&mut self, names: &[&str]) -> CariResult<Vec<f32>> {
+        take_sums(&self.gpu, &self.acc, &mut self.unsynced, self.learner, names)
+    }
+
+    /// Reads the sums as they stand (SAC's step overwrites them: its last step's statistics)
+    /// and counts the steps as synced.
+    pub(crate) fn last_sums(&mut self) -> CariResult<Vec<f32>> {
+        self.unsynced = 0;
+        self.gpu.download(&self.acc).map_err(self.err())
+    }
+}
+
+/// Writes the host's per-step inputs into their device tensors.
+pub(crate) fn write_all(g: &Gpu, inputs: &[(&Tensor, &[f32])]) -> Result<(), GpuError> {
+    inputs.iter().try_for_each(|(t, v)| g.write(t, v))
+}
 
 /// Where [`record_twin_critics`] adds its losses: both critics' MSE into `loss`, Q1's mean into
 /// `q_mean` (if any), and a step into `count` ([`NO_SLOT`]: none).
@@ -65,13 +196,7 @@ pub(crate) fn read_back(
 
 /// Reads and zeroes a learner's loss sums `acc` after `*steps` device steps (and resets the
 /// count): a non-finite sum is divergence, reported with the first sums by `names`.
-pub(crate) fn take_sums(
-    g: &Gpu,
-    acc: &Tensor,
-    steps: &mut usize,
-    learner: &str,
-    names: &[&str],
-) -> CariResult<Vec<f32>> {
+fn take_sums(g: &Gpu, acc: &Tensor, steps: &mut usize, learner: &str, names: &[&str]) -> CariResult<Vec<f32>> {
     let sums = g.take(acc).map_err(|e| Error::Invalid(format!("{learner} on the GPU: {e}")))?;
     let n = std::mem::take(steps);
     if sums.iter().any(|v| !v.is_finite()) {

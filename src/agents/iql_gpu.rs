@@ -6,23 +6,16 @@
 
 use super::{Iql, LOG_STD_MAX, LOG_STD_MIN};
 use crate::agents::Batch;
-use crate::agents::device::{CriticSlots, read_back, record_twin_critics, take_sums};
+use crate::agents::device::{CriticSlots, Session, read_back, record_twin_critics, write_all};
 use crate::error::{Error, Result};
-use crate::nn::gpu::{Acts, AdamStep, Cols, Gpu, GpuError, GpuNet, LossTerm, NO_SLOT, Plan, Recorder, Tensor};
-
-fn gpu_err(e: GpuError) -> Error {
-    Error::Invalid(format!("iql on the GPU: {e}"))
-}
+use crate::nn::gpu::{Acts, AdamStep, Cols, Gpu, GpuError, GpuNet, LossTerm, NO_SLOT, Recorder, Tensor};
 
 /// Loss slots, in [`crate::agents::Learner::loss_names`]' order, then the step count.
 const SLOTS: usize = 5;
 const COUNT: usize = 4;
 
 pub(super) struct OnDevice {
-    gpu: Gpu,
-    nets: Option<Nets>,
-    acc: Tensor,
-    unsynced: usize,
+    s: Session<Nets>,
 }
 
 struct Nets {
@@ -61,21 +54,18 @@ struct Nets {
     awr_sums: Tensor,
     y: Tensor,
     dq: Tensor,
-    plan: Option<Plan>,
 }
 
 impl OnDevice {
     pub(super) fn new(gpu: Gpu) -> Result<Self> {
-        let acc = gpu.zeros(SLOTS).map_err(gpu_err)?;
-        Ok(OnDevice { gpu, nets: None, acc, unsynced: 0 })
+        Ok(OnDevice { s: Session::new(gpu, "iql", SLOTS)? })
     }
 
     pub(super) fn invalidate(&mut self) {
-        self.nets = None;
+        self.s.invalidate();
     }
 
-    fn upload(&self, l: &Iql) -> std::result::Result<Nets, GpuError> {
-        let g = &self.gpu;
+    fn upload(g: &Gpu, l: &Iql) -> std::result::Result<Nets, GpuError> {
         let (b, obs, act) = (l.cfg.batch, l.obs_dim, l.act_dim);
         let actor = GpuNet::from_mlp(g, &l.actor, &l.opt_actor)?;
         let value = GpuNet::from_mlp(g, &l.value, &l.opt_value)?;
@@ -115,55 +105,41 @@ impl OnDevice {
             awr_sums: g.zeros(2 * act)?,
             y: g.zeros(b)?,
             dq: g.zeros(b)?,
-            plan: None,
         })
     }
 
     /// One step of the CPU's `Iql::step` on the device.
     pub(super) fn step(&mut self, l: &Iql, batch: &Batch) -> Result<()> {
-        let b = l.cfg.batch;
-        if batch.rows() != b {
-            return Err(Error::Invalid(format!(
-                "iql on the GPU: a batch of {} rows, the device buffers hold {b} (batch)",
-                batch.rows()
-            )));
-        }
-        if self.nets.is_none() {
-            self.nets = Some(self.upload(l).map_err(gpu_err)?);
-        }
+        self.s.check_rows(batch.rows(), l.cfg.batch)?;
         let r: Vec<f32> = batch.r.iter().map(|r| r * l.reward_scale).collect();
-        let n = self.nets.as_mut().expect("uploaded above");
-        let g = &self.gpu;
-        for (t, v) in [(&n.s, &batch.s), (&n.s2, &batch.s2), (&n.a, &batch.a), (&n.r, &r), (&n.nd, &batch.not_done)] {
-            g.write(t, v).map_err(gpu_err)?;
-        }
-        // The actor's rate for this update, from its count before it (as the CPU step).
-        n.lr = l.actor_lr(n.actor.updates() as usize);
-        n.actor.set_lr(n.lr);
-        n.ls_t += 1;
-        let ls = AdamStep::at(n.lr, n.ls_t);
-        let mut rec = g.record();
-        n.value.record_adam_consts(&mut rec).map_err(gpu_err)?;
-        n.actor.record_adam_consts(&mut rec).map_err(gpu_err)?;
-        rec.write(&n.ls_consts, &[ls.step, ls.eps]).map_err(gpu_err)?;
-        n.q1.record_adam_consts(&mut rec).map_err(gpu_err)?;
-        n.q2.record_adam_consts(&mut rec).map_err(gpu_err)?;
-        let mut plan = n.plan.take();
-        let recorded = rec.replay_or_record(&mut plan, |rec| record_step(rec, n, l, &self.acc));
-        n.plan = plan;
-        recorded.map_err(gpu_err)?;
-        rec.submit();
-        self.unsynced += 1;
-        Ok(())
+        let err = self.s.err();
+        let (g, n) = self.s.nets_mut(|g| Self::upload(g, l))?;
+        write_all(g, &[(&n.s, &batch.s), (&n.s2, &batch.s2), (&n.a, &batch.a), (&n.r, &r), (&n.nd, &batch.not_done)])
+            .map_err(err)?;
+        self.s.run(
+            0,
+            |rec, n| {
+                // The actor's rate for this update, from its count before it (as the CPU step).
+                n.lr = l.actor_lr(n.actor.updates() as usize);
+                n.actor.set_lr(n.lr);
+                n.ls_t += 1;
+                let ls = AdamStep::at(n.lr, n.ls_t);
+                n.value.record_adam_consts(rec)?;
+                n.actor.record_adam_consts(rec)?;
+                rec.write(&n.ls_consts, &[ls.step, ls.eps])?;
+                n.q1.record_adam_consts(rec)?;
+                n.q2.record_adam_consts(rec)
+            },
+            |rec, n, acc| record_step(rec, n, l, acc),
+        )
     }
 
     /// Reads every network, Adam moment, the log-stds and the summed losses back into `l`.
     pub(super) fn sync(&mut self, l: &mut Iql) -> Result<Vec<(f64, usize)>> {
-        if self.unsynced == 0 {
+        let err = self.s.err();
+        let Some((g, n)) = self.s.unsynced() else {
             return Ok(Vec::new());
-        }
-        let n = self.nets.as_ref().expect("a step ran since the last upload");
-        let g = &self.gpu;
+        };
         read_back(
             g,
             vec![
@@ -175,14 +151,14 @@ impl OnDevice {
                 (&n.q2_t, &mut l.q2_t, None),
             ],
         )
-        .map_err(gpu_err)?;
-        let down = |t: &Tensor| g.download(t).map_err(gpu_err);
+        .map_err(err)?;
+        let down = |t: &Tensor| g.download(t).map_err(err);
         l.log_std = down(&n.log_std)?;
         l.opt_log_std
             .set_state(vec![down(&n.m_ls)?], vec![down(&n.v_ls)?], n.ls_t)
             .map_err(|m| Error::Invalid(format!("iql on the GPU: log-std moments: {m}")))?;
         (l.opt_actor.lr, l.opt_log_std.lr) = (n.lr, n.lr);
-        let acc = take_sums(g, &self.acc, &mut self.unsynced, "iql", &["value", "critic", "actor"])?;
+        let acc = self.s.take_sums(&["value", "critic", "actor"])?;
         let all = acc[COUNT] as usize;
         Ok(acc[..COUNT].iter().map(|s| (f64::from(*s), all)).collect())
     }

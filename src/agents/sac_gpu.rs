@@ -7,31 +7,19 @@
 
 use super::{LOG_STD_MAX, LOG_STD_MIN, Sac, SacLog};
 use crate::agents::Batch;
-use crate::agents::device::{CriticSlots, read_back, record_twin_critics};
+use crate::agents::device::{CriticSlots, Session, read_back, record_twin_critics, write_all};
 use crate::error::{Error, Result};
-use crate::nn::gpu::{Acts, AdamStep, Cols, Gpu, GpuError, GpuNet, NO_SLOT, Plan, Recorder, Tensor};
+use crate::nn::gpu::{Acts, AdamStep, Cols, Gpu, GpuError, GpuNet, NO_SLOT, Recorder, Tensor};
 use crate::rng::Rng;
-
-fn gpu_err(e: GpuError) -> Error {
-    Error::Invalid(format!("sac on the GPU: {e}"))
-}
 
 /// The last update's statistics: critic loss, actor loss, entropy, mean Q1 (zeroed before each
 /// update, so a read gives [`SacLog`] of the last one, as the CPU reports).
 const SLOTS: usize = 4;
 const BOUNDS: (f32, f32) = (LOG_STD_MIN, LOG_STD_MAX);
 
+#[derive(Debug)]
 pub(super) struct OnDevice {
-    gpu: Gpu,
-    nets: Option<Nets>,
-    acc: Tensor,
-    unsynced: usize,
-}
-
-impl std::fmt::Debug for OnDevice {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        write!(f, "OnDevice({:?}, {} updates unsynced)", self.gpu.info(), self.unsynced)
-    }
+    s: Session<Nets>,
 }
 
 struct Nets {
@@ -73,28 +61,17 @@ struct Nets {
     dqda: Tensor,
     qmin: Tensor,
     dout: Tensor,
-    plan: Option<Plan>,
     /// Acting: the input and activations at each row count asked for.
     acting: Vec<(usize, Tensor, Acts)>,
 }
 
 impl OnDevice {
     pub(super) fn new(gpu: Gpu) -> Result<Self> {
-        let acc = gpu.zeros(SLOTS).map_err(gpu_err)?;
-        Ok(OnDevice { gpu, nets: None, acc, unsynced: 0 })
+        Ok(OnDevice { s: Session::new(gpu, "sac", SLOTS)? })
     }
 
     pub(super) fn invalidate(&mut self) {
-        self.nets = None;
-        self.unsynced = 0;
-    }
-
-    /// The device copy, uploaded from `l` first where there is none.
-    fn nets<'a>(gpu: &Gpu, nets: &'a mut Option<Nets>, l: &Sac) -> Result<&'a mut Nets> {
-        if nets.is_none() {
-            *nets = Some(Self::upload(gpu, l).map_err(gpu_err)?);
-        }
-        Ok(nets.as_mut().expect("uploaded above"))
+        self.s.invalidate();
     }
 
     fn upload(g: &Gpu, l: &Sac) -> std::result::Result<Nets, GpuError> {
@@ -140,7 +117,6 @@ impl OnDevice {
             dqda: g.zeros(b * act)?,
             qmin: g.zeros(b)?,
             dout: g.zeros(2 * b * act)?,
-            plan: None,
             acting: Vec::new(),
         })
     }
@@ -148,67 +124,61 @@ impl OnDevice {
     /// One update of the CPU's `Sac::update` on the device.
     pub(super) fn update(&mut self, l: &Sac, batch: &Batch, rng: &mut Rng) -> Result<()> {
         let (b, act) = (l.cfg.batch, l.act_dim);
-        if batch.rows() != b {
-            return Err(Error::Invalid(format!(
-                "sac on the GPU: a batch of {} rows, the device buffers hold {b} (batch)",
-                batch.rows()
-            )));
-        }
+        self.s.check_rows(batch.rows(), b)?;
         // The CPU draws the target's noise, then the actor's.
         let eps2: Vec<f32> = (0..b * act).map(|_| rng.normal() as f32).collect();
         let eps: Vec<f32> = (0..b * act).map(|_| rng.normal() as f32).collect();
-        let (gpu, acc) = (&self.gpu, &self.acc);
-        let n = Self::nets(gpu, &mut self.nets, l)?;
-        for (t, v) in [
-            (&n.s, &batch.s),
-            (&n.a, &batch.a),
-            (&n.r, &batch.r),
-            (&n.s2, &batch.s2),
-            (&n.nd, &batch.not_done),
-            (&n.eps2, &eps2),
-            (&n.eps, &eps),
-        ] {
-            gpu.write(t, v).map_err(gpu_err)?;
-        }
-        let mut rec = gpu.record();
-        n.q1.record_adam_consts(&mut rec).map_err(gpu_err)?;
-        n.q2.record_adam_consts(&mut rec).map_err(gpu_err)?;
-        n.actor.record_adam_consts(&mut rec).map_err(gpu_err)?;
-        n.alpha_t += 1;
-        let s = AdamStep::at(l.opt_alpha.lr, n.alpha_t);
-        rec.write(&n.alpha_consts, &[s.step, s.eps]).map_err(gpu_err)?;
-        let mut plan = n.plan.take();
-        let recorded = rec.replay_or_record(&mut plan, |rec| record_update(rec, n, l, acc));
-        n.plan = plan;
-        recorded.map_err(gpu_err)?;
-        rec.submit();
-        self.unsynced += 1;
-        Ok(())
+        let err = self.s.err();
+        let (g, n) = self.s.nets_mut(|g| Self::upload(g, l))?;
+        write_all(
+            g,
+            &[
+                (&n.s, &batch.s),
+                (&n.a, &batch.a),
+                (&n.r, &batch.r),
+                (&n.s2, &batch.s2),
+                (&n.nd, &batch.not_done),
+                (&n.eps2, &eps2),
+                (&n.eps, &eps),
+            ],
+        )
+        .map_err(err)?;
+        self.s.run(
+            0,
+            |rec, n| {
+                n.q1.record_adam_consts(rec)?;
+                n.q2.record_adam_consts(rec)?;
+                n.actor.record_adam_consts(rec)?;
+                n.alpha_t += 1;
+                let s = AdamStep::at(l.opt_alpha.lr, n.alpha_t);
+                rec.write(&n.alpha_consts, &[s.step, s.eps])
+            },
+            |rec, n, acc| record_update(rec, n, l, acc),
+        )
     }
 
     /// The actor's raw output (`[rows, 2·|A|]`) for `rows` states, computed on the device.
     pub(super) fn actor_out(&mut self, l: &Sac, s: &[f32], rows: usize) -> Result<Vec<f32>> {
-        let gpu = &self.gpu;
-        let n = Self::nets(gpu, &mut self.nets, l)?;
+        let err = self.s.err();
+        let (gpu, n) = self.s.nets_mut(|g| Self::upload(g, l))?;
         if !n.acting.iter().any(|(r, _, _)| *r == rows) {
-            let acts = n.actor.acts(gpu, rows).map_err(gpu_err)?;
-            n.acting.push((rows, gpu.zeros(rows * l.obs_dim).map_err(gpu_err)?, acts));
+            let acts = n.actor.acts(gpu, rows).map_err(err)?;
+            n.acting.push((rows, gpu.zeros(rows * l.obs_dim).map_err(err)?, acts));
         }
         let (_, x, acts) = n.acting.iter().find(|(r, _, _)| *r == rows).expect("made above");
-        gpu.write(x, s).map_err(gpu_err)?;
+        gpu.write(x, s).map_err(err)?;
         let mut rec = gpu.record();
-        n.actor.record_forward(&mut rec, acts, x).map_err(gpu_err)?;
+        n.actor.record_forward(&mut rec, acts, x).map_err(err)?;
         rec.submit();
-        gpu.download(acts.output()).map_err(gpu_err)
+        gpu.download(acts.output()).map_err(err)
     }
 
     /// Reads every network, Adam moment and log α back into `l`; the last update's statistics.
     pub(super) fn sync(&mut self, l: &mut Sac) -> Result<Option<SacLog>> {
-        if self.unsynced == 0 {
+        let err = self.s.err();
+        let Some((g, n)) = self.s.unsynced() else {
             return Ok(None);
-        }
-        let n = self.nets.as_ref().expect("an update ran since the last upload");
-        let g = &self.gpu;
+        };
         read_back(
             g,
             vec![
@@ -219,14 +189,13 @@ impl OnDevice {
                 (&n.q2_t, &mut l.q2_t, None),
             ],
         )
-        .map_err(gpu_err)?;
-        let down = |t: &Tensor| g.download(t).map_err(gpu_err);
+        .map_err(err)?;
+        let down = |t: &Tensor| g.download(t).map_err(err);
         l.log_alpha = down(&n.log_alpha)?[0];
         l.opt_alpha
             .set_state(vec![down(&n.m_alpha)?], vec![down(&n.v_alpha)?], n.alpha_t)
             .map_err(|m| Error::Invalid(format!("sac on the GPU: alpha moments: {m}")))?;
-        let acc = down(&self.acc)?;
-        self.unsynced = 0;
+        let acc = self.s.last_sums()?;
         let log = SacLog {
             critic_loss: f64::from(acc[0]),
             actor_loss: f64::from(acc[1]),

@@ -6,23 +6,16 @@
 
 use super::Td3Bc;
 use crate::agents::Batch;
-use crate::agents::device::{CriticSlots, read_back, record_twin_critics, take_sums};
-use crate::error::{Error, Result};
-use crate::nn::gpu::{Acts, Cols, Gpu, GpuError, GpuNet, LossTerm, Plan, Tensor};
+use crate::agents::device::{CriticSlots, Session, read_back, record_twin_critics, write_all};
+use crate::error::Result;
+use crate::nn::gpu::{Acts, Cols, Gpu, GpuError, GpuNet, LossTerm, Tensor};
 use crate::rng::Rng;
-
-fn gpu_err(e: GpuError) -> Error {
-    Error::Invalid(format!("td3bc on the GPU: {e}"))
-}
 
 /// Loss slots: critic, actor, mean Q1, steps, actor steps.
 const SLOTS: usize = 5;
 
 pub(super) struct OnDevice {
-    gpu: Gpu,
-    nets: Option<Nets>,
-    acc: Tensor,
-    unsynced: usize,
+    s: Session<Nets>,
 }
 
 struct Nets {
@@ -51,22 +44,18 @@ struct Nets {
     dq_actor: Tensor,
     lambda: Tensor,
     dpi: Tensor,
-    /// The step without the actor, and with it.
-    plans: [Option<Plan>; 2],
 }
 
 impl OnDevice {
     pub(super) fn new(gpu: Gpu) -> Result<Self> {
-        let acc = gpu.zeros(SLOTS).map_err(gpu_err)?;
-        Ok(OnDevice { gpu, nets: None, acc, unsynced: 0 })
+        Ok(OnDevice { s: Session::new(gpu, "td3bc", SLOTS)? })
     }
 
     pub(super) fn invalidate(&mut self) {
-        self.nets = None;
+        self.s.invalidate();
     }
 
-    fn upload(&self, l: &Td3Bc) -> std::result::Result<Nets, GpuError> {
-        let g = &self.gpu;
+    fn upload(g: &Gpu, l: &Td3Bc) -> std::result::Result<Nets, GpuError> {
         let (b, obs, act) = (l.cfg.batch, l.obs_dim, l.act_dim);
         let actor = GpuNet::from_mlp(g, &l.actor, &l.opt_actor)?;
         let q1 = GpuNet::from_mlp(g, &l.q1, &l.opt_q1)?;
@@ -95,57 +84,52 @@ impl OnDevice {
             dq_actor: g.zeros(b)?,
             lambda: g.zeros(1)?,
             dpi: g.zeros(b * act)?,
-            plans: [None, None],
         })
     }
 
-    /// One step of the CPU's `Td3Bc::step` on the device.
+    /// One step of the CPU's `Td3Bc::step` on the device: the kind with the actor every
+    /// `policy_freq` steps, the one without between.
     pub(super) fn step(&mut self, l: &Td3Bc, batch: &Batch, rng: &mut Rng) -> Result<()> {
         let (b, act) = (l.cfg.batch, l.act_dim);
-        if batch.rows() != b {
-            return Err(Error::Invalid(format!(
-                "td3bc on the GPU: a batch of {} rows, the device buffers hold {b} (batch)",
-                batch.rows()
-            )));
-        }
-        if self.nets.is_none() {
-            self.nets = Some(self.upload(l).map_err(gpu_err)?);
-        }
+        self.s.check_rows(batch.rows(), b)?;
         let (s, s2) = (l.norm(&batch.s), l.norm(&batch.s2));
         let (pn, nc) = (l.cfg.policy_noise, l.cfg.noise_clip);
         let noise: Vec<f32> = (0..b * act).map(|_| (rng.normal() as f32 * pn).clamp(-nc, nc)).collect();
-        let n = self.nets.as_mut().expect("uploaded above");
-        let g = &self.gpu;
-        for (t, v) in
-            [(&n.s, &s), (&n.s2, &s2), (&n.a, &batch.a), (&n.r, &batch.r), (&n.nd, &batch.not_done), (&n.noise, &noise)]
-        {
-            g.write(t, v).map_err(gpu_err)?;
-        }
+        let err = self.s.err();
+        let (g, n) = self.s.nets_mut(|g| Self::upload(g, l))?;
+        write_all(
+            g,
+            &[
+                (&n.s, &s),
+                (&n.s2, &s2),
+                (&n.a, &batch.a),
+                (&n.r, &batch.r),
+                (&n.nd, &batch.not_done),
+                (&n.noise, &noise),
+            ],
+        )
+        .map_err(err)?;
         // The critics' Adam count after this step is sfujim's `total_it`.
         let with_actor = ((n.q1.updates() + 1) as usize).is_multiple_of(l.cfg.policy_freq.max(1));
-        let mut rec = g.record();
-        n.q1.record_adam_consts(&mut rec).map_err(gpu_err)?;
-        n.q2.record_adam_consts(&mut rec).map_err(gpu_err)?;
-        if with_actor {
-            n.actor.record_adam_consts(&mut rec).map_err(gpu_err)?;
-        }
-        let k = usize::from(with_actor);
-        let mut plan = n.plans[k].take();
-        let recorded = rec.replay_or_record(&mut plan, |rec| record_step(rec, n, l, &self.acc, with_actor));
-        n.plans[k] = plan;
-        recorded.map_err(gpu_err)?;
-        rec.submit();
-        self.unsynced += 1;
-        Ok(())
+        self.s.run(
+            usize::from(with_actor),
+            |rec, n| {
+                n.q1.record_adam_consts(rec)?;
+                n.q2.record_adam_consts(rec)?;
+                if with_actor {
+                    n.actor.record_adam_consts(rec)?;
+                }
+                Ok(())
+            },
+            |rec, n, acc| record_step(rec, n, l, acc, with_actor),
+        )
     }
 
     /// Reads every network, Adam moment and the summed losses back into `l`.
     pub(super) fn sync(&mut self, l: &mut Td3Bc) -> Result<Vec<(f64, usize)>> {
-        if self.unsynced == 0 {
+        let Some((g, n)) = self.s.unsynced() else {
             return Ok(Vec::new());
-        }
-        let n = self.nets.as_ref().expect("a step ran since the last upload");
-        let g = &self.gpu;
+        };
         read_back(
             g,
             vec![
@@ -157,8 +141,8 @@ impl OnDevice {
                 (&n.q2_t, &mut l.q2_t, None),
             ],
         )
-        .map_err(gpu_err)?;
-        let acc = take_sums(g, &self.acc, &mut self.unsynced, "td3bc", &["critic", "actor"])?;
+        .map_err(self.s.err())?;
+        let acc = self.s.take_sums(&["critic", "actor"])?;
         let (all, actor) = (acc[3] as usize, acc[4] as usize);
         Ok(vec![(f64::from(acc[0]), all), (f64::from(acc[1]), actor), (f64::from(acc[2]), all)])
     }

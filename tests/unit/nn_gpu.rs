@@ -805,6 +805,17 @@ fn td3bc_trains_on_the_device_as_on_the_cpu() {
     assert_same_bits(&state_of(&resumed), &b);
     let sums = |l: &[(f64, usize)]| l.iter().map(|(s, n)| (s.to_bits(), *n)).collect::<Vec<_>>();
     assert_eq!(sums(&again), sums(&last));
+    // A `take` over device steps not yet synced drops them, sums included: the next sync has
+    // nothing to report, and training goes on from what was taken as if they never ran.
+    let mut dropped = on_gpu();
+    dropped.step(&batches[0], &mut stream(0)).unwrap();
+    dropped.take(&half).unwrap();
+    assert!(dropped.sync().unwrap().is_empty());
+    for (k, bt) in batches.iter().enumerate().skip(half_at) {
+        dropped.step(bt, &mut stream(k)).unwrap();
+    }
+    assert_eq!(sums(&dropped.sync().unwrap()), sums(&last));
+    assert_same_bits(&state_of(&dropped), &b);
 }
 
 /// IQL's step on the device (the value net's expectile step, the actor's advantage-weighted step
