@@ -564,3 +564,34 @@ fn a_log_filter_that_does_not_parse_is_refused_by_name() {
         assert!(!err.contains("CARI_LOG"), "CARI_LOG={good} refused: {err}");
     }
 }
+
+/// A per-robot field (`imagine.horizon`) takes one value for both robots, from `--set` or a
+/// file, with the same resolved config as the table, its ranges still checked per robot; a
+/// `--set` with an empty key part is refused by name.
+#[test]
+fn one_value_sets_a_per_robot_field_for_both_robots() {
+    let req = |overrides: &[&str]| ConfigRequest {
+        dir: root().join("pipelines"),
+        env: "walker2d-medium-replay".into(),
+        profile: "smoke".into(),
+        method: "romi".into(),
+        seed: 0,
+        overrides: overrides.iter().map(|s| s.to_string()).collect(),
+        fidelity: None,
+    };
+    let (one, one_t) = resolve(&req(&["imagine.horizon=3"])).unwrap();
+    let (both, both_t) = resolve(&req(&["imagine.horizon.hopper=3", "imagine.horizon.walker2d=3"])).unwrap();
+    assert_eq!(format!("{one:?}"), format!("{both:?}"));
+    assert_eq!(one_t, both_t);
+    assert_eq!(one_t["imagine"]["horizon"]["walker2d"].as_integer(), Some(3));
+    // A later per-robot key still wins over the one value.
+    let (mixed, _) = resolve(&req(&["imagine.horizon=3", "imagine.horizon.walker2d=7"])).unwrap();
+    let h = mixed.imagine.as_ref().map(|i| (i.horizon.hopper, i.horizon.walker2d));
+    assert_eq!(h, Some((3, 7)));
+    let e = resolve(&req(&["imagine.horizon=0"])).unwrap_err().to_string();
+    assert!(e.contains("imagine.horizon.hopper") && e.contains("from 1 to 1000"), "{e}");
+    for bad in ["=3", "imagine..horizon=3", ".x=1"] {
+        let e = resolve(&req(&[bad])).unwrap_err().to_string();
+        assert!(e.contains(bad) && e.contains("non-empty parts"), "{bad}: {e}");
+    }
+}

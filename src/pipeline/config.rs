@@ -878,11 +878,22 @@ fn read_toml(path: &Path) -> Result<toml::Table> {
 /// Where each leaf of a resolved config was set last: dotted key → a file path or `--set K=V`.
 pub type Origins = std::collections::BTreeMap<String, String>;
 
+/// The fields that take a value per robot ([`PerEnv`]): one value there is both robots'
+/// (`--set imagine.horizon=3`), expanded as it is merged, so that ranges, origins and the
+/// saved config see `hopper` and `walker2d` as if the table had been written.
+const PER_ENV: &[&str] = &["imagine.horizon"];
+
 /// Deep-merges `over` into `base` (tables merge, everything else replaces), remembering in
 /// `origins` that every leaf of `over` came from `origin`.
 fn merge_from(base: &mut toml::Table, over: toml::Table, origin: &str, prefix: &str, origins: &mut Origins) {
     for (k, v) in over {
         let path = if prefix.is_empty() { k.clone() } else { format!("{prefix}.{k}") };
+        let v = match v {
+            v if PER_ENV.contains(&path.as_str()) && !v.is_table() => {
+                toml::Value::Table(["hopper", "walker2d"].iter().map(|r| (r.to_string(), v.clone())).collect())
+            }
+            v => v,
+        };
         match (base.get_mut(&k), v) {
             (Some(toml::Value::Table(b)), toml::Value::Table(o)) => merge_from(b, o, origin, &path, origins),
             (_, v) => {
@@ -1277,6 +1288,11 @@ fn check_method_shape(sections: &[&str], file: &Path) -> Result<()> {
 /// Parses `a.b.c=value` (value as TOML, else a string) into a nested table.
 pub fn parse_override(s: &str) -> Result<toml::Table> {
     let (key, val) = s.split_once('=').ok_or_else(|| Error::Invalid(format!("--set `{s}`: expected KEY=VALUE")))?;
+    if key.trim().split('.').any(|p| p.trim().is_empty()) {
+        return Err(Error::Invalid(format!(
+            "--set `{s}`: expected KEY=VALUE with a dotted key of non-empty parts (`budget.train_steps=1000`)"
+        )));
+    }
     let value: toml::Value = toml::from_str::<toml::Table>(&format!("v = {val}"))
         .ok()
         .and_then(|mut t| t.remove("v"))
