@@ -223,3 +223,37 @@ fn killed_convert_leaves_no_output() {
     let left: Vec<String> = listing(t.dir.path()).into_iter().filter(|n| n.contains(".tmp-")).collect();
     assert!(left.is_empty(), "stale temp files not swept: {left:?}");
 }
+
+/// A stage command never writes over what it reads: an output that is an input, a directory
+/// holding one (a stage dir is replaced whole) or a path inside an input directory is refused
+/// by name, exit 2, with every input byte for byte as it was.
+#[test]
+fn an_output_over_an_input_is_refused_and_the_input_kept() {
+    let t = TestEnv::new();
+    t.ok(&["generate", "--env", "hopper", "--rows", "1500", "--seed", "2", "--out", "d.hdf5"]);
+    t.ok(&["convert", "d.hdf5", "--out", "d.parquet"]);
+    t.ok(&["fit-model", "--data", "d.parquet", "--direction", "reverse", "--out", "m", "--max-epochs", "1"]);
+    std::fs::create_dir_all(t.path("dir")).unwrap();
+    std::fs::copy(t.path("d.parquet"), t.path("dir/d.parquet")).unwrap();
+    let files = ["d.hdf5", "d.parquet", "dir/d.parquet", "m/model.safetensors"];
+    let before: Vec<Vec<u8>> = files.iter().map(|f| std::fs::read(t.path(f)).unwrap()).collect();
+    for (args, input) in [
+        (vec!["convert", "d.hdf5", "--out", "d.hdf5"], "`hdf5` (d.hdf5)"),
+        (vec!["mix", "--target", "d.parquet", "--source", "dir/d.parquet", "--out", "d.parquet"], "`target`"),
+        (vec!["fit-model", "--data", "dir/d.parquet", "--direction", "forward", "--out", "dir"], "`data`"),
+        (vec!["fit-model", "--data", "dir/d.parquet", "--direction", "forward", "--out", "."], "`data`"),
+        (vec!["train", "--data", "dir/d.parquet", "--env", "hopper", "--out", "dir", "--steps", "2"], "`data`"),
+        (vec!["predict", "--model", "m", "--data", "d.parquet", "--out", "m/model.safetensors"], "`model`"),
+        (vec!["predict", "--model", "m", "--data", "d.parquet", "--out", "d.parquet"], "`data`"),
+    ] {
+        let o = t.cari(&args);
+        let e = String::from_utf8_lossy(&o.stderr);
+        assert_eq!(o.status.code(), Some(2), "{args:?}: {e}");
+        assert!(e.contains("would overwrite its input") && e.contains(input), "{args:?}: {e}");
+    }
+    for (f, b) in files.iter().zip(&before) {
+        assert!(&std::fs::read(t.path(f)).unwrap() == b, "{f} changed");
+    }
+    // Beside the inputs is fine.
+    t.ok(&["predict", "--model", "m", "--data", "d.parquet", "--out", "dir/p.parquet"]);
+}

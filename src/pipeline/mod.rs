@@ -527,6 +527,7 @@ impl Stage {
         carried: &std::cell::Cell<crate::progress::Elapsed>,
         work: impl FnOnce(&Path) -> Result<Value>,
     ) -> Result<Outcome> {
+        refuse_output_over_inputs(&self.name, &self.dir, &self.inputs)?;
         // `--out rev` has the parent "", which read_dir refuses: that is ".".
         let parent = match self.dir.parent() {
             Some(p) if !p.as_os_str().is_empty() => p.to_path_buf(),
@@ -636,4 +637,36 @@ pub fn peak_rss_mib() -> f64 {
             s.lines().find(|l| l.starts_with("VmHWM:")).and_then(|l| l.split_whitespace().nth(1)?.parse::<f64>().ok())
         })
         .map_or(0.0, |kb| kb / 1024.0)
+}
+
+/// Refuses an output that would replace what a stage reads: `out` is one of `inputs`, a
+/// directory holding one (a stage dir is replaced whole), or lies inside an input directory.
+/// Before this, `cari convert d.hdf5 --out d.hdf5` turned the input into a stage dir and
+/// `cari mix --target t.parquet … --out t.parquet` overwrote it.
+pub fn refuse_output_over_inputs(stage: &str, out: &Path, inputs: &[(String, PathBuf)]) -> Result<()> {
+    let o = resolved(out);
+    for (label, p) in inputs {
+        // A missing input is reported by the stage itself ("does not exist yet").
+        let Ok(i) = p.canonicalize() else { continue };
+        if i == o || i.starts_with(&o) || (i.is_dir() && o.starts_with(&i)) {
+            return Err(Error::Invalid(format!(
+                "stage `{stage}`: the output {} would overwrite its input `{label}` ({}); choose another output path",
+                out.display(),
+                p.display()
+            )));
+        }
+    }
+    Ok(())
+}
+
+/// `p` made absolute with links resolved as far as it exists (an output need not exist yet).
+fn resolved(p: &Path) -> PathBuf {
+    if let Ok(c) = p.canonicalize() {
+        return c;
+    }
+    let parent = p.parent().filter(|x| !x.as_os_str().is_empty()).unwrap_or(Path::new("."));
+    match (parent.canonicalize(), p.file_name()) {
+        (Ok(pp), Some(n)) => pp.join(n),
+        _ => std::path::absolute(p).unwrap_or_else(|_| p.to_path_buf()),
+    }
 }

@@ -115,6 +115,8 @@ pub fn predict(model_path: &Path, data: &Path, out: &Path) -> Result<usize> {
     use arrow_array::{ArrayRef, FixedSizeListArray, Float32Array, UInt32Array};
     use arrow_schema::{DataType, Field};
     use std::sync::Arc;
+    let inputs = [("model".to_string(), model_path.to_path_buf()), ("data".to_string(), data.to_path_buf())];
+    super::refuse_output_over_inputs("predict", out, &inputs)?;
     let (model, meta) = Ensemble::load(model_path)?;
     let t = parquet::read_table(data)?;
     if t.obs_dim + t.act_dim + model.cfg.history_width != model.inp {

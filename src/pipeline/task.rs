@@ -427,6 +427,7 @@ impl Planned {
     /// The one-table stages (convert, mix) written to `file` rather than into a stage dir, with
     /// the stage's provenance in its footer (`cari convert … --out FILE.parquet`).
     pub fn write_file(&self, file: &Path) -> Result<Value> {
+        super::refuse_output_over_inputs(&self.stage.name, file, &self.stage.inputs)?;
         match &self.task {
             Task::Convert(c) => {
                 let conv = read_hdf5(self.input("hdf5")?, c.format, Some(c.domain))?;
