@@ -218,13 +218,30 @@ impl Index {
     /// actor of a run without them), then every checkpoint before medium.
     pub fn replay_policies(&self) -> Vec<ReplayPart<'_>> {
         let Some(m) = self.medium() else { return vec![] };
+        self.replay_policies_until(m.step)
+    }
+
+    /// [`Index::replay_policies`] for a replay that ends at `end` (a calibrated end point)
+    /// rather than at the medium point: the first interval's policy, then every checkpoint
+    /// before `end`.
+    pub fn replay_policies_until(&self, end: u64) -> Vec<ReplayPart<'_>> {
         let first = match (&self.initial_actor, self.config.sac.start_steps) {
             (Some(f), 0) => ReplayPart::Initial(f),
             _ => ReplayPart::Random,
         };
         let mut v = vec![first];
-        v.extend(self.checkpoints.iter().filter(|c| c.step < m.step).map(ReplayPart::Checkpoint));
+        v.extend(self.checkpoints.iter().filter(|c| c.step < end).map(ReplayPart::Checkpoint));
         v
+    }
+
+    /// The checkpoint at `step` (a calibrated choice names one).
+    pub fn checkpoint_at(&self, step: u64, dir: &Path) -> Result<&Checkpoint> {
+        self.checkpoints.iter().find(|c| c.step == step).ok_or_else(|| {
+            Error::Invalid(format!(
+                "{}: a calibrated level names step {step}, which the run has no checkpoint at (rerun `cari behavior calibrate`)",
+                dir.display()
+            ))
+        })
     }
 }
 
@@ -824,10 +841,28 @@ pub fn level_plan(dir: &Path, level: &str, rows: usize) -> Result<LevelPlan> {
         return Ok(plan("random".into(), vec![(LevelPart::Random, rows)], vec![]));
     }
     let ix = Index::load(dir)?;
-    let (Some(medium), Some(expert)) = (ix.medium().cloned(), ix.expert().cloned()) else {
+    let (Some(rule_medium), Some(expert)) = (ix.medium().cloned(), ix.expert().cloned()) else {
         return Err(Error::Invalid(format!("{}: the run has no checkpoints yet", dir.display())));
     };
     let mut files = vec![dir.join("behavior.json")];
+    // A calibrated choice (`cari behavior calibrate`) replaces the rule's, and is an input.
+    let mut chosen = |which: &str, rule: u64| -> Result<u64> {
+        Ok(match load_choice(dir, which)? {
+            Some(c) => {
+                files.push(choice_file(dir, which));
+                c.step
+            }
+            None => rule,
+        })
+    };
+    let medium = match level {
+        "medium" | "medium-expert" => {
+            let step = chosen("medium", rule_medium.step)?;
+            ix.checkpoint_at(step, dir)?.clone()
+        }
+        _ => rule_medium.clone(),
+    };
+    let replay_end = if level == "medium-replay" { chosen("medium-replay", rule_medium.step)? } else { medium.step };
     let (used, parts) = match level {
         "medium" => {
             files.push(dir.join(&medium.file));
@@ -846,7 +881,7 @@ pub fn level_plan(dir: &Path, level: &str, rows: usize) -> Result<LevelPlan> {
             )
         }
         "medium-replay" => {
-            let pols = ix.replay_policies();
+            let pols = ix.replay_policies_until(replay_end);
             let n = pols.len();
             let mut parts = Vec::with_capacity(n);
             for (k, p) in pols.iter().enumerate() {
@@ -864,11 +899,285 @@ pub fn level_plan(dir: &Path, level: &str, rows: usize) -> Result<LevelPlan> {
                 }
             }
             let first = if matches!(pols[0], ReplayPart::Random) { "random" } else { "the starting actor" };
-            (format!("sac replay: {first} + {} checkpoints before medium @ step {}", n - 1, medium.step), parts)
+            let end = if replay_end == rule_medium.step { "medium" } else { "the calibrated end" };
+            (format!("sac replay: {first} + {} checkpoints before {end} @ step {replay_end}", n - 1), parts)
         }
         other => {
             return Err(Error::Invalid(format!("unknown behaviour level `{other}` (expected one of {LEVELS:?})")));
         }
     };
     Ok(plan(used, parts, files))
+}
+
+/// One D4RL v0 dataset's size and quality: what `cari behavior calibrate` matches a level to.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct D4rlDataset {
+    /// Robot.
+    pub env: EnvName,
+    /// Level name (`medium-replay` is v0's `*_mixed.hdf5`).
+    pub level: &'static str,
+    /// Transitions in the file.
+    pub rows: usize,
+    /// Episodes (split at terminals and timeouts).
+    pub episodes: usize,
+    /// Mean undiscounted return of its episodes.
+    pub mean_return: f64,
+}
+
+/// The v0 datasets CDG trains on (its `*/bash/*.sh` name `walker2d-random-v0`), as profiled
+/// from the D4RL files in `CShark-4891/rl_final_project`, `src/results/dataset_profiles/d4rl/
+/// <name>.json` (commits 9f06d19, 356bbbc, 2c94bf2): "Transitions", "Episodes" and "Quality" /
+/// "Mean Return". The episode counts of hopper-medium, walker2d-medium and
+/// hopper-medium-expert are the TFDS catalog's (`d4rl_mujoco_hopper`, `…_walker2d`, configs
+/// `v0-*`), an independent check. v0's random datasets come from a randomly initialised
+/// policy (Fu et al. 2020 §5), not uniform actions: hence hopper-random's 299.
+pub const D4RL_V0: &[D4rlDataset] = &[
+    D4rlDataset { env: EnvName::Hopper, level: "random", rows: 999_980, episodes: 8_792, mean_return: 299.296 },
+    D4rlDataset { env: EnvName::Hopper, level: "medium", rows: 1_000_000, episodes: 3_064, mean_return: 1021.749 },
+    D4rlDataset { env: EnvName::Hopper, level: "medium-replay", rows: 200_919, episodes: 1_250, mean_return: 470.517 },
+    D4rlDataset {
+        env: EnvName::Hopper,
+        level: "medium-expert",
+        rows: 1_200_919,
+        episodes: 2_277,
+        mean_return: 1850.521,
+    },
+    D4rlDataset { env: EnvName::Walker2d, level: "random", rows: 999_987, episodes: 50_987, mean_return: 0.905 },
+    D4rlDataset { env: EnvName::Walker2d, level: "medium", rows: 1_000_000, episodes: 5_315, mean_return: 498.369 },
+    D4rlDataset { env: EnvName::Walker2d, level: "medium-replay", rows: 100_930, episodes: 501, mean_return: 358.441 },
+    D4rlDataset {
+        env: EnvName::Walker2d,
+        level: "medium-expert",
+        rows: 1_999_663,
+        episodes: 6_942,
+        mean_return: 1062.278,
+    },
+];
+
+/// The D4RL v0 dataset of `env` at `level`, if there is one.
+pub fn d4rl_v0(env: EnvName, level: &str) -> Option<&'static D4rlDataset> {
+    D4RL_V0.iter().find(|d| d.env == env && d.level == level)
+}
+
+/// The levels a calibration can move: medium (which checkpoint) and medium-replay (where the
+/// replay ends). Medium-expert follows medium; expert is the final checkpoint; random is
+/// uniform actions.
+pub const CALIBRATED_LEVELS: &[&str] = &["medium", "medium-replay"];
+
+/// A level's calibrated choice, `<run>/calibration/<level>.json`: the checkpoint step (medium)
+/// or the replay's end step (medium-replay) whose generated dataset's mean return came closest
+/// to the target, where the rule's own choice missed it by more than the tolerance. Present
+/// only then, so a level the rule already matches keeps its stage keys.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LevelChoice {
+    /// `medium` or `medium-replay`.
+    pub level: String,
+    /// The chosen step.
+    pub step: u64,
+    /// The mean return of its dataset as measured (`rows` rows, `seed`).
+    pub dataset_mean_return: f64,
+    /// What it was matched to.
+    pub target_return: f64,
+    /// Where the target comes from (D4RL v0's dataset, or `--target-return`).
+    pub target_source: String,
+    /// The rule's step and its dataset's mean return, which missed.
+    pub rule_step: u64,
+    /// See `rule_step`.
+    pub rule_mean_return: f64,
+    /// Rows and seed of every dataset measured.
+    pub rows: usize,
+    /// See `rows`.
+    pub seed: u64,
+}
+
+/// Where a level's calibrated choice lives.
+pub fn choice_file(dir: &Path, level: &str) -> PathBuf {
+    dir.join("calibration").join(format!("{level}.json"))
+}
+
+/// A level's calibrated choice, if the run has one.
+pub fn load_choice(dir: &Path, level: &str) -> Result<Option<LevelChoice>> {
+    let f = choice_file(dir, level);
+    if !f.is_file() {
+        return Ok(None);
+    }
+    let s = std::fs::read_to_string(&f).at(&f)?;
+    let c: LevelChoice = serde_json::from_str(&s).map_err(|e| Error::Config { file: f.clone(), msg: e.to_string() })?;
+    if c.level != level {
+        return Err(Error::Config { file: f, msg: format!("`level` is `{}`, expected `{level}`", c.level) });
+    }
+    Ok(Some(c))
+}
+
+/// One candidate a calibration measured.
+#[derive(Debug, Clone, Serialize)]
+pub struct Candidate {
+    /// Checkpoint step (medium) or replay end step (medium-replay).
+    pub step: u64,
+    /// Episodes in its dataset.
+    pub episodes: usize,
+    /// Their mean return.
+    pub mean_return: f64,
+}
+
+/// What `cari behavior calibrate` found.
+#[derive(Debug, Clone, Serialize)]
+pub struct Calibration {
+    /// The level.
+    pub level: String,
+    /// The target mean return and where it comes from.
+    pub target_return: f64,
+    /// See `target_return`.
+    pub target_source: String,
+    /// The rule's choice, measured.
+    pub rule: Candidate,
+    /// Every other candidate measured (none when the rule's was within the tolerance).
+    pub candidates: Vec<Candidate>,
+    /// The choice written, or `None`: the rule's stands.
+    pub choice: Option<LevelChoice>,
+}
+
+/// Mean episode return and episode count of `level` generated with `step` as its medium
+/// checkpoint or replay end (`rows` rows, `seed`), in the run's own dynamics.
+fn measure(dir: &Path, ix: &Index, level: &str, step: u64, rows: usize, seed: u64) -> Result<Candidate> {
+    let model = EnvModel::new(ix.config.env, &ix.config.dynamics)?;
+    let parts: Vec<(LevelPart, usize)> = match level {
+        "medium" => vec![(LevelPart::Checkpoint(ix.checkpoint_at(step, dir)?.clone()), rows)],
+        _ => {
+            let pols = ix.replay_policies_until(step);
+            let n = pols.len();
+            pols.iter()
+                .enumerate()
+                .map(|(k, p)| {
+                    let part = match p {
+                        ReplayPart::Random => LevelPart::Random,
+                        ReplayPart::Initial(f) => LevelPart::Actor { file: f.to_string(), label: "sac@0".into() },
+                        ReplayPart::Checkpoint(ck) => LevelPart::Checkpoint((*ck).clone()),
+                    };
+                    (part, rows / n + usize::from(k < rows % n))
+                })
+                .collect()
+        }
+    };
+    let plan = LevelPlan { used: String::new(), parts, files: vec![], dir: dir.to_path_buf() };
+    let policies = plan.policies()?;
+    let parts: Vec<(&dyn Policy, usize)> = policies.iter().map(|(p, n)| (p.as_ref(), *n)).collect();
+    let t = crate::data::generate::rollout_parts(&model, &parts, seed, "generate", crate::data::Domain::Target)?;
+    let r = t.episode_returns();
+    Ok(Candidate { step, episodes: r.len(), mean_return: r.iter().sum::<f64>() / r.len().max(1) as f64 })
+}
+
+/// Calibrates `level` of the run in `dir` (`cari behavior calibrate`): measures the dataset the
+/// rule makes (`rows` rows, `seed`, generated as `cari generate` does); if its mean return is
+/// within `tolerance` (a fraction) of the target (D4RL v0's dataset for the run's robot, or
+/// `target`), the rule stands and any earlier choice is removed. Otherwise every candidate is
+/// measured (medium: each checkpoint but the final one; medium-replay: each checkpoint step as
+/// the replay's end) and the closest is written to `calibration/<level>.json`, with every
+/// measurement in `calibration/<level>-candidates.csv`.
+pub fn calibrate(
+    dir: &Path,
+    level: &str,
+    rows: usize,
+    seed: u64,
+    target: Option<f64>,
+    tolerance: f64,
+) -> Result<Calibration> {
+    if !CALIBRATED_LEVELS.contains(&level) {
+        return Err(Error::Invalid(format!(
+            "behavior calibrate: level `{level}` has no choice to calibrate (expected one of {CALIBRATED_LEVELS:?}; \
+             medium-expert follows medium, expert is the final checkpoint, random is uniform actions)"
+        )));
+    }
+    let ix = Index::load(dir)?;
+    let (target_return, target_source) = match target {
+        Some(t) => (t, "--target-return".to_string()),
+        None if ix.config.dynamics.is_original() => {
+            let d = d4rl_v0(ix.config.env, level).ok_or_else(|| {
+                Error::Invalid(format!("behavior calibrate: no D4RL v0 dataset for {} {level}", ix.config.env.as_str()))
+            })?;
+            (d.mean_return, format!("D4RL v0 {}-{level} (behavior::D4RL_V0)", ix.config.env.as_str()))
+        }
+        None => {
+            return Err(Error::Invalid(format!(
+                "behavior calibrate: {} trains in shifted dynamics ({}), and D4RL's datasets are of the original ones: \
+                 pass --target-return",
+                dir.display(),
+                ix.config.dynamics.label()
+            )));
+        }
+    };
+    let Some(rule) = ix.medium().map(|m| m.step) else {
+        return Err(Error::Invalid(format!("{}: the run has no checkpoints yet", dir.display())));
+    };
+    let rule = measure(dir, &ix, level, rule, rows, seed)?;
+    let miss = |c: &Candidate| (c.mean_return - target_return).abs();
+    let cal_dir = dir.join("calibration");
+    let file = choice_file(dir, level);
+    if miss(&rule) <= tolerance * target_return.abs() {
+        if file.is_file() {
+            std::fs::remove_file(&file).at(&file)?;
+        }
+        return Ok(Calibration {
+            level: level.into(),
+            target_return,
+            target_source,
+            rule,
+            candidates: vec![],
+            choice: None,
+        });
+    }
+    // Candidates need their actor files: medium the checkpoint's own, medium-replay every one
+    // before its end (only those up to the medium point and the final one are committed; a
+    // later end needs the run's checkpoints in between regenerated, DESIGN.md §7).
+    let last = ix.expert().map(|e| e.step);
+    let has = |c: &Checkpoint| dir.join(&c.file).is_file();
+    let steps: Vec<u64> = ix
+        .checkpoints
+        .iter()
+        .filter(|c| c.step != rule.step)
+        .filter(|c| match level {
+            "medium" => Some(c.step) != last && has(c),
+            _ => ix.checkpoints.iter().filter(|p| p.step < c.step).all(has),
+        })
+        .map(|c| c.step)
+        .collect();
+    let pb = crate::progress::bar(steps.len() as u64, "calibrate");
+    let mut candidates = Vec::with_capacity(steps.len());
+    for s in steps {
+        candidates.push(measure(dir, &ix, level, s, rows, seed)?);
+        pb.inc(1);
+    }
+    pb.finish_and_clear();
+    let best = candidates.iter().chain([&rule]).min_by(|a, b| miss(a).total_cmp(&miss(b))).expect("the rule's");
+    std::fs::create_dir_all(&cal_dir).at(&cal_dir)?;
+    let mut csv = String::from("step,episodes,mean_return\n");
+    let mut all: Vec<&Candidate> = candidates.iter().chain([&rule]).collect();
+    all.sort_by_key(|c| c.step);
+    for c in all {
+        csv.push_str(&format!("{},{},{:.3}\n", c.step, c.episodes, c.mean_return));
+    }
+    let csv_file = cal_dir.join(format!("{level}-candidates.csv"));
+    std::fs::write(&csv_file, csv).at(&csv_file)?;
+    let choice = (best.step != rule.step).then(|| LevelChoice {
+        level: level.into(),
+        step: best.step,
+        dataset_mean_return: best.mean_return,
+        target_return,
+        target_source: target_source.clone(),
+        rule_step: rule.step,
+        rule_mean_return: rule.mean_return,
+        rows,
+        seed,
+    });
+    match &choice {
+        Some(c) => {
+            let tmp = cal_dir.join(format!(".{level}.json.tmp"));
+            std::fs::write(&tmp, serde_json::to_string_pretty(c).expect("json") + "\n").at(&tmp)?;
+            std::fs::rename(&tmp, &file).at(&file)?;
+        }
+        None if file.is_file() => std::fs::remove_file(&file).at(&file)?,
+        None => {}
+    }
+    Ok(Calibration { level: level.into(), target_return, target_source, rule, candidates, choice })
 }

@@ -244,4 +244,57 @@ fn a_pipeline_cell_generates_its_level_from_the_behavior_run() {
     let status = t.ok(&st);
     let line = status.lines().find(|l| l.contains("generate-target")).unwrap_or_default();
     assert!(line.contains("will rerun") && line.contains("behavior:"), "{status}");
+
+    // Calibration (issue 28): the rule's medium is measured; a target it misses makes the
+    // closest other checkpoint the medium, in calibration/medium.json, which the cell's
+    // generate stage then reads and keys on; a target the rule meets removes the choice.
+    t.ok(&args);
+    let run = "data/behavior/hopper-original";
+    let calibrate = |target: f64| -> serde_json::Value {
+        let out = t.cari(&[
+            "-q",
+            "behavior",
+            "calibrate",
+            "--dir",
+            run,
+            "--level",
+            "medium",
+            "--rows",
+            "1200",
+            "--target-return",
+            &target.to_string(),
+            "--tolerance",
+            "0.001",
+        ]);
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        serde_json::from_slice(&out.stdout).unwrap()
+    };
+    let far = calibrate(1e9);
+    let rule = far["rule"]["step"].as_u64().unwrap();
+    let cands = far["candidates"].as_array().unwrap();
+    // Checkpoints 500, 1000 and 1500: every one but the rule's and (unless it is the rule's,
+    // as in this tiny run) the final one.
+    let steps: Vec<u64> = cands.iter().map(|c| c["step"].as_u64().unwrap()).collect();
+    assert!(!steps.is_empty() && !steps.contains(&rule), "{far}");
+    let (other, other_mean) = (steps[0], cands[0]["mean_return"].as_f64().unwrap());
+    let c = calibrate(other_mean);
+    assert_eq!(c["choice"]["step"].as_u64(), Some(other), "{c}");
+    assert!(t.path(&format!("{run}/calibration/medium-candidates.csv")).is_file());
+    let status = t.ok(&st);
+    let line = status.lines().find(|l| l.contains("generate-target")).unwrap_or_default();
+    assert!(line.contains("will rerun") && line.contains("`behavior:medium.json` added"), "{status}");
+    t.ok(&args);
+    let m: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(t.path(&format!("{cell}/generate-target/manifest.json"))).unwrap(),
+    )
+    .unwrap();
+    let used = m["metrics"]["behavior_used"].as_str().unwrap().to_string();
+    assert!(used.starts_with(&format!("sac medium @ step {other} ")), "{used}");
+    // The rule's own mean: it stands, the choice goes, and the cell is as before calibrating.
+    let back = calibrate(far["rule"]["mean_return"].as_f64().unwrap());
+    assert!(back["choice"].is_null() && back["candidates"].as_array().unwrap().is_empty(), "{back}");
+    assert!(!t.path(&format!("{run}/calibration/medium.json")).exists());
+    let status = t.ok(&st);
+    let line = status.lines().find(|l| l.contains("generate-target")).unwrap_or_default();
+    assert!(line.contains("will rerun"), "the choice's stage output is not the rule's: {status}");
 }

@@ -499,6 +499,13 @@ pub enum BehaviorCmd {
     /// Evaluate a run's random, medium and expert policies (deterministic, in the run's own
     /// dynamics) and write evaluation.json and README.md in the run dir.
     Eval(BehaviorEvalArgs),
+    /// Match a level's dataset to D4RL v0's (issue 28): generate the dataset the rule makes
+    /// (medium: the checkpoint nearest 1/3 of the expert; medium-replay: the run up to it) and
+    /// measure its mean episode return; within --tolerance of D4RL v0's dataset the rule
+    /// stands, otherwise every checkpoint is tried and the closest is written to
+    /// calibration/<level>.json, which `cari generate` and the pipeline then use (and key on).
+    /// Every measurement goes to calibration/<level>-candidates.csv.
+    Calibrate(BehaviorCalibrateArgs),
 }
 
 #[derive(Args, Debug)]
@@ -565,6 +572,28 @@ pub struct BehaviorEvalArgs {
     /// run's datasets regenerate.
     #[arg(long)]
     pub checkpoint_lengths: bool,
+}
+
+#[derive(Args, Debug)]
+pub struct BehaviorCalibrateArgs {
+    /// A run dir (data/behavior/<env>-<dynamics>).
+    #[arg(long)]
+    pub dir: PathBuf,
+    /// `medium` or `medium-replay`.
+    #[arg(long)]
+    pub level: String,
+    /// Rows of every dataset measured (`local`'s 200k by default).
+    #[arg(value_parser = count, allow_hyphen_values = true, long, default_value_t = 200_000)]
+    pub rows: usize,
+    /// Seed of the measured datasets.
+    #[arg(value_parser = count_or_zero_u64, allow_hyphen_values = true, long, default_value_t = 0)]
+    pub seed: u64,
+    /// The mean return to match instead of D4RL v0's (required for a shifted-dynamics run).
+    #[arg(value_parser = finite, allow_hyphen_values = true, long)]
+    pub target_return: Option<f64>,
+    /// How far (a fraction of the target) the rule's dataset may miss before it is replaced.
+    #[arg(value_parser = fraction, allow_hyphen_values = true, long, default_value_t = 0.1)]
+    pub tolerance: f64,
 }
 
 pub fn parse_dynamics(s: &str) -> Result<Dynamics> {

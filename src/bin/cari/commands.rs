@@ -41,6 +41,7 @@ pub fn run(cmd: Cmd, threads: Option<usize>) -> Result<()> {
         Cmd::DaraReward(a) => dara_reward(a),
         Cmd::Behavior(BehaviorCmd::Train(a)) => behavior_train(a),
         Cmd::Behavior(BehaviorCmd::Eval(a)) => behavior_eval(a),
+        Cmd::Behavior(BehaviorCmd::Calibrate(a)) => behavior_calibrate(a),
         Cmd::Model(ModelCmd::Check(a)) => model_check(a),
         Cmd::BenchNn { workload, steps } => bench_nn(&workload, steps),
         Cmd::Devices => devices(),
@@ -783,6 +784,34 @@ fn behavior_eval(a: BehaviorEvalArgs) -> Result<()> {
     }
     let ev = cari::behavior::evaluate_run(&a.dir, a.episodes)?;
     println!("{}", serde_json::to_string_pretty(&ev)?);
+    Ok(())
+}
+
+fn behavior_calibrate(a: BehaviorCalibrateArgs) -> Result<()> {
+    let c = cari::behavior::calibrate(&a.dir, &a.level, a.rows, a.seed, a.target_return, a.tolerance)?;
+    let off = |r: f64| 100.0 * (r - c.target_return) / c.target_return.abs().max(1e-9);
+    let verdict = match &c.choice {
+        None if c.candidates.is_empty() => format!("within {:.0} %: the rule stands", 100.0 * a.tolerance),
+        None => "no other checkpoint comes closer: the rule stands".to_string(),
+        Some(ch) => format!(
+            "step {} instead: {:.1} ({:+.1} %), written to {}",
+            ch.step,
+            ch.dataset_mean_return,
+            off(ch.dataset_mean_return),
+            cari::behavior::choice_file(&a.dir, &a.level).display()
+        ),
+    };
+    tracing::info!(
+        "{} {}: the rule's step {} gives a mean return of {:.1} ({:+.1} % of {:.1}, {}); {verdict}",
+        a.dir.display(),
+        c.level,
+        c.rule.step,
+        c.rule.mean_return,
+        off(c.rule.mean_return),
+        c.target_return,
+        c.target_source
+    );
+    println!("{}", serde_json::to_string_pretty(&c)?);
     Ok(())
 }
 
