@@ -825,6 +825,22 @@ impl LevelPlan {
     }
 }
 
+/// A medium-replay dataset's parts: `rows` split equally over the intervals' policies.
+fn replay_parts(pols: &[ReplayPart<'_>], rows: usize) -> Vec<(LevelPart, usize)> {
+    let n = pols.len();
+    pols.iter()
+        .enumerate()
+        .map(|(k, p)| {
+            let part = match p {
+                ReplayPart::Random => LevelPart::Random,
+                ReplayPart::Initial(f) => LevelPart::Actor { file: f.to_string(), label: "sac@0".into() },
+                ReplayPart::Checkpoint(ck) => LevelPart::Checkpoint((*ck).clone()),
+            };
+            (part, rows / n + usize::from(k < rows % n))
+        })
+        .collect()
+}
+
 /// Resolves `level` for `rows` rows from the run in `dir` (D4RL protocol, DESIGN.md §7):
 /// random = uniform actions; medium / expert = that checkpoint's stochastic policy;
 /// medium-replay = every checkpoint interval before the medium point, equal rows each (the
@@ -883,19 +899,12 @@ pub fn level_plan(dir: &Path, level: &str, rows: usize) -> Result<LevelPlan> {
         "medium-replay" => {
             let pols = ix.replay_policies_until(replay_end);
             let n = pols.len();
-            let mut parts = Vec::with_capacity(n);
-            for (k, p) in pols.iter().enumerate() {
-                let share = rows / n + usize::from(k < rows % n);
+            let parts = replay_parts(&pols, rows);
+            for (p, _) in &parts {
                 match p {
-                    ReplayPart::Random => parts.push((LevelPart::Random, share)),
-                    ReplayPart::Initial(f) => {
-                        files.push(dir.join(f));
-                        parts.push((LevelPart::Actor { file: f.to_string(), label: "sac@0".into() }, share));
-                    }
-                    ReplayPart::Checkpoint(ck) => {
-                        files.push(dir.join(&ck.file));
-                        parts.push((LevelPart::Checkpoint((*ck).clone()), share));
-                    }
+                    LevelPart::Random => {}
+                    LevelPart::Actor { file, .. } => files.push(dir.join(file)),
+                    LevelPart::Checkpoint(ck) => files.push(dir.join(&ck.file)),
                 }
             }
             let first = if matches!(pols[0], ReplayPart::Random) { "random" } else { "the starting actor" };
@@ -1044,21 +1053,7 @@ fn measure(dir: &Path, ix: &Index, level: &str, step: u64, rows: usize, seed: u6
     let model = EnvModel::new(ix.config.env, &ix.config.dynamics)?;
     let parts: Vec<(LevelPart, usize)> = match level {
         "medium" => vec![(LevelPart::Checkpoint(ix.checkpoint_at(step, dir)?.clone()), rows)],
-        _ => {
-            let pols = ix.replay_policies_until(step);
-            let n = pols.len();
-            pols.iter()
-                .enumerate()
-                .map(|(k, p)| {
-                    let part = match p {
-                        ReplayPart::Random => LevelPart::Random,
-                        ReplayPart::Initial(f) => LevelPart::Actor { file: f.to_string(), label: "sac@0".into() },
-                        ReplayPart::Checkpoint(ck) => LevelPart::Checkpoint((*ck).clone()),
-                    };
-                    (part, rows / n + usize::from(k < rows % n))
-                })
-                .collect()
-        }
+        _ => replay_parts(&ix.replay_policies_until(step), rows),
     };
     let plan = LevelPlan { used: String::new(), parts, files: vec![], dir: dir.to_path_buf() };
     let policies = plan.policies()?;
