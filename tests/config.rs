@@ -393,6 +393,8 @@ const FLAG_ZERO_OK: &[&str] = &[
     "--noise-std",
     "--noise-scale",
     "--stop-at-return",
+    // A return to match: walker2d-random's episodes average 0.9 and go down to −16.
+    "--target-return",
 ];
 
 fn cari_check(args: &[&str]) -> (Option<i32>, String) {
@@ -451,7 +453,7 @@ fn every_numeric_flag_of_every_subcommand_refuses_nonsense_by_name() {
             for v in ["0", "-1", "1000000000000000000", "1e300", "nan", "inf", "-inf", "1.5x"] {
                 let accepted = (v == "0" && FLAG_ZERO_OK.contains(&flag))
                     || (v == "1000000000000000000" && flag == "--seed")
-                    || (v == "-1" && flag == "--stop-at-return");
+                    || (v == "-1" && ["--stop-at-return", "--target-return"].contains(&flag));
                 let mut a = cmd.clone();
                 a.extend([flag, v]);
                 let (code, out) = cari_check(&a);
@@ -594,4 +596,49 @@ fn one_value_sets_a_per_robot_field_for_both_robots() {
         let e = resolve(&req(&[bad])).unwrap_err().to_string();
         assert!(e.contains(bad) && e.contains("non-empty parts"), "{bad}: {e}");
     }
+}
+
+/// `data.target_rows = "d4rl"` (the paper profile) sizes each variant's datasets as D4RL v0's,
+/// source included; a profile with a number keeps it, and `--set data.target_rows=d4rl` asks
+/// for D4RL's size anywhere.
+#[test]
+fn the_paper_profile_takes_each_variants_size_from_d4rl_v0() {
+    let rows = |env: &str, profile: &str, overrides: &[&str]| {
+        let (c, _) = resolve(&ConfigRequest {
+            dir: root().join("pipelines"),
+            env: env.into(),
+            profile: profile.into(),
+            method: "romi".into(),
+            seed: 0,
+            overrides: overrides.iter().map(|s| s.to_string()).collect(),
+            fidelity: None,
+        })
+        .unwrap();
+        (c.data.target_rows, c.data.source_rows)
+    };
+    // D4RL v0's rows (behavior::D4RL_V0), written out here as the test's own numbers.
+    for (env, n) in [
+        ("hopper-medium", 1_000_000),
+        ("hopper-medium-replay", 200_919),
+        ("walker2d-medium-replay", 100_930),
+        ("hopper-medium-expert", 1_200_919),
+        ("walker2d-medium-expert", 1_999_663),
+        ("walker2d-random", 999_987),
+    ] {
+        assert_eq!(rows(env, "paper", &[]), (n, n), "{env}");
+    }
+    assert_eq!(rows("walker2d-medium-replay", "local", &[]), (200_000, 200_000));
+    assert_eq!(rows("walker2d-medium-replay", "local", &["data.target_rows=d4rl"]), (100_930, 200_000));
+    let e = resolve(&ConfigRequest {
+        dir: root().join("pipelines"),
+        env: "hopper-medium".into(),
+        profile: "local".into(),
+        method: "romi".into(),
+        seed: 0,
+        overrides: vec!["data.target_rows=d4r1".into()],
+        fidelity: None,
+    })
+    .unwrap_err()
+    .to_string();
+    assert!(e.contains("data.target_rows") && e.contains("d4r1"), "{e}");
 }

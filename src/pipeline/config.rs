@@ -1285,6 +1285,36 @@ fn check_method_shape(sections: &[&str], file: &Path) -> Result<()> {
     Ok(())
 }
 
+/// `data.target_rows` / `data.source_rows = "d4rl"` (the `paper` profile): D4RL v0's row count
+/// for the variant's robot and level (`behavior::D4RL_V0`), so medium-replay has 200 919 /
+/// 100 930 rows and medium-expert 1.2 M / 2 M, as the datasets CDG trains on. The source side
+/// takes the target's count: DARA's source datasets follow D4RL's protocol, and their sizes
+/// are not published (`../shared/research/anchors.md` §1.2).
+fn d4rl_rows(t: &mut toml::Table, origins: &mut Origins) -> Result<()> {
+    let env = match t.get("env").and_then(|v| v.as_str()) {
+        Some("hopper") => crate::envs::EnvName::Hopper,
+        Some("walker2d") => crate::envs::EnvName::Walker2d,
+        // Deserialising the config names a missing or unknown robot.
+        _ => return Ok(()),
+    };
+    let level = t.get("level").and_then(|v| v.as_str()).unwrap_or_default().to_string();
+    let Some(toml::Value::Table(data)) = t.get_mut("data") else { return Ok(()) };
+    for key in ["target_rows", "source_rows"] {
+        if data.get(key).and_then(|v| v.as_str()) != Some("d4rl") {
+            continue;
+        }
+        let path = format!("data.{key}");
+        let from = origins.get(&path).cloned().unwrap_or_else(|| "the resolved config".into());
+        let d = crate::behavior::d4rl_v0(env, &level).ok_or_else(|| Error::Config {
+            file: from.clone().into(),
+            msg: format!("`{path}` = \"d4rl\": D4RL v0 has no {}-{level} dataset to take its size from", env.as_str()),
+        })?;
+        data.insert(key.into(), toml::Value::Integer(d.rows as i64));
+        origins.insert(path, format!("{from} (D4RL v0 {}-{level}: {} rows)", env.as_str(), d.rows));
+    }
+    Ok(())
+}
+
 /// Parses `a.b.c=value` (value as TOML, else a string) into a nested table.
 pub fn parse_override(s: &str) -> Result<toml::Table> {
     let (key, val) = s.split_once('=').ok_or_else(|| Error::Invalid(format!("--set `{s}`: expected KEY=VALUE")))?;
@@ -1510,6 +1540,7 @@ pub fn resolve(req: &ConfigRequest) -> Result<(PipelineConfig, toml::Table)> {
             ),
         });
     }
+    d4rl_rows(&mut t, &mut origins)?;
     validate(&t, &origins)?;
     let mut cfg: PipelineConfig = t.clone().try_into().map_err(|e: toml::de::Error| {
         // Name where the offending key was set (a file or `--set …`) when the error says which.

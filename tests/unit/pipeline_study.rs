@@ -93,10 +93,12 @@ fn a_stage_measured_at_one_profile_is_scaled_to_another_by_its_work() {
     assert_eq!(at("generate-target", m(10.0, None, None)), Some((10.0, false)));
     // Different kinds do not scale into each other.
     assert_eq!(scale_measured(&gt["romi/train"], &long, &lt["mix"], &local, &m(1.0, None, None)), None);
-    // local -> paper: 5x the rows; 1M steps (x50) and 200 x 100 episodes (x100).
+    // local -> paper: D4RL v0's 100 930 rows of walker2d-medium-replay (0.505x local's 200k);
+    // 1M steps (x50) and 200 x 100 episodes (x100).
     let to_paper = |rel: &str, m: Measured| scale_measured(&pt[rel], &paper, &lt[rel], &local, &m);
-    assert_eq!(to_paper("generate-target", m(10.0, None, None)), Some((50.0, false)));
-    assert_eq!(to_paper("fit-model-reverse-plain", m(10.0, Some(40.0), None)), Some((50.0, false)));
+    let close = |got: Option<(f64, bool)>, want: f64| got.is_some_and(|(v, f)| (v - want).abs() < 1e-9 && !f);
+    assert!(close(to_paper("generate-target", m(10.0, None, None)), 10.0 * 100_930.0 / 200_000.0));
+    assert!(close(to_paper("fit-model-reverse-plain", m(10.0, Some(40.0), None)), 10.0 * 100_930.0 / 200_000.0));
     assert_eq!(to_paper("romi/train", m(10.0, None, Some(0.5))), Some((750.0, false)));
 }
 

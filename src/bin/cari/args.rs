@@ -586,7 +586,7 @@ pub struct BehaviorCalibrateArgs {
     #[arg(value_parser = count, allow_hyphen_values = true, long, default_value_t = 200_000)]
     pub rows: usize,
     /// Seed of the measured datasets.
-    #[arg(value_parser = count_or_zero_u64, allow_hyphen_values = true, long, default_value_t = 0)]
+    #[arg(allow_hyphen_values = true, long, default_value_t = 0)]
     pub seed: u64,
     /// The mean return to match instead of D4RL v0's (required for a shifted-dynamics run).
     #[arg(value_parser = finite, allow_hyphen_values = true, long)]
