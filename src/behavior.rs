@@ -1068,8 +1068,8 @@ fn measure(dir: &Path, ix: &Index, level: &str, step: u64, rows: usize, seed: u6
 /// within `tolerance` (a fraction) of the target (D4RL v0's dataset for the run's robot, or
 /// `target`), the rule stands and any earlier choice is removed. Otherwise every candidate is
 /// measured (medium: each checkpoint but the final one; medium-replay: each checkpoint step as
-/// the replay's end) and the closest is written to `calibration/<level>.json`, with every
-/// measurement in `calibration/<level>-candidates.csv`.
+/// the replay's end, on the target's side of the rule's end) and the closest is written to
+/// `calibration/<level>.json`, with every measurement in `calibration/<level>-candidates.csv`.
 pub fn calibrate(
     dir: &Path,
     level: &str,
@@ -1133,7 +1133,12 @@ pub fn calibrate(
         .filter(|c| c.step != rule.step)
         .filter(|c| match level {
             "medium" => Some(c.step) != last && has(c),
-            _ => ix.checkpoints.iter().filter(|p| p.step < c.step).all(has),
+            // A replay's mean return grows, by and large, with its end (each later interval
+            // is a better-trained policy's): only ends on the target's side of the rule's.
+            _ => {
+                (c.step > rule.step) == (rule.mean_return < target_return)
+                    && ix.checkpoints.iter().filter(|p| p.step < c.step).all(has)
+            }
         })
         .map(|c| c.step)
         .collect();
