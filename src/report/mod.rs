@@ -130,6 +130,35 @@ pub struct Cell {
     pub source: Source,
     /// Its agent over a grid of dynamics (the robustness stage), when the cell has one.
     pub robustness: Vec<crate::data::parquet::RobustnessRow>,
+    /// The generated target dataset it trained on (its `generate-target` stage), when it was
+    /// generated rather than read from a file.
+    pub dataset: Option<DatasetStat>,
+}
+
+/// A generated target dataset's size and quality, from its `generate-target` manifest.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct DatasetStat {
+    /// Rows.
+    pub rows: u64,
+    /// Episodes.
+    pub episodes: u64,
+    /// Mean episode return.
+    pub return_mean: f64,
+    /// What made it (`sac medium @ step 122000`).
+    pub behavior_used: String,
+}
+
+impl DatasetStat {
+    /// From a manifest, when it is a generate stage's.
+    fn of(m: &Manifest) -> Option<DatasetStat> {
+        let g = |k: &str| m.metrics.get(k);
+        Some(DatasetStat {
+            rows: g("rows")?.as_u64()?,
+            episodes: g("episodes")?.as_u64()?,
+            return_mean: g("return_mean")?.as_f64()?,
+            behavior_used: g("behavior_used").and_then(|v| v.as_str()).unwrap_or_default().to_string(),
+        })
+    }
 }
 
 /// Where a [`Cell`] was read.
@@ -175,6 +204,7 @@ impl Cell {
             stale: r.changed_input(external),
             source: if r.chain.is_empty() { Source::Imported } else { Source::Record },
             robustness: crate::data::parquet::read_robustness(&dir.join(record::ROBUSTNESS)).unwrap_or_default(),
+            dataset: r.chain.iter().find(|c| c.dir == "generate-target").and_then(|c| DatasetStat::of(&c.manifest)),
         }
     }
 }
@@ -301,6 +331,10 @@ pub fn collect(runs: &Path, profile: &str) -> Result<Vec<Cell>> {
                     robustness: record::current_robustness(&train, &chain[0].1)
                         .and_then(|p| crate::data::parquet::read_robustness(&p).ok())
                         .unwrap_or_default(),
+                    dataset: chain
+                        .iter()
+                        .find(|(d, _)| d.strip_prefix(&sdir).is_ok_and(|r| r == Path::new("generate-target")))
+                        .and_then(|(_, m)| DatasetStat::of(m)),
                 });
             }
         }
@@ -517,6 +551,7 @@ pub fn write(all: &[Cell], profile: &str, out: &Path) -> Result<Vec<Row>> {
         }
         let _ = writeln!(md);
     }
+    datasets_section(&mut md, cells, out)?;
     let mut by_stage: BTreeMap<String, Vec<(f64, f64)>> = BTreeMap::new();
     let mut seen = BTreeSet::new();
     for c in cells {
@@ -619,6 +654,69 @@ pub fn write(all: &[Cell], profile: &str, out: &Path) -> Result<Vec<Row>> {
         crate::data::parquet::atomic_write(&p, |tmp| std::fs::write(tmp, csv.as_bytes()).at(tmp))?;
     }
     Ok(rows)
+}
+
+/// The generated target datasets beside D4RL v0's (`behavior::D4RL_V0`, issue 28): one row per
+/// variant and seed in `datasets.csv`, and per variant in `table1.md` (mean over seeds).
+fn datasets_section(md: &mut String, cells: &[Cell], out: &Path) -> Result<()> {
+    let mut by: BTreeMap<(String, u64), &DatasetStat> = BTreeMap::new();
+    for c in cells {
+        if let Some(d) = &c.dataset {
+            by.entry((c.variant.clone(), c.seed)).or_insert(d);
+        }
+    }
+    if by.is_empty() {
+        return Ok(());
+    }
+    let v0 = |variant: &str| {
+        let (env, level) = variant.split_once('-')?;
+        let env = match env {
+            "hopper" => crate::envs::EnvName::Hopper,
+            "walker2d" => crate::envs::EnvName::Walker2d,
+            _ => return None,
+        };
+        crate::behavior::d4rl_v0(env, level)
+    };
+    let mut csv =
+        String::from("variant,seed,rows,episodes,return_mean,behavior_used,d4rl_v0_rows,d4rl_v0_return_mean\n");
+    for ((variant, seed), d) in &by {
+        let (r, m) = v0(variant)
+            .map_or((String::new(), String::new()), |x| (x.rows.to_string(), format!("{:.3}", x.mean_return)));
+        let _ = writeln!(
+            csv,
+            "{variant},{seed},{},{},{:.3},{},{r},{m}",
+            d.rows, d.episodes, d.return_mean, d.behavior_used
+        );
+    }
+    let p = out.join("datasets.csv");
+    crate::data::parquet::atomic_write(&p, |tmp| std::fs::write(tmp, csv.as_bytes()).at(tmp))?;
+    let _ = writeln!(
+        md,
+        "## The target datasets beside D4RL v0's\n\nMean episode return of each generated target dataset (mean over \
+         the seeds here; per seed in `datasets.csv`) against the D4RL v0 dataset CDG trains on \
+         (`behavior::D4RL_V0`; `data/behavior/README.md` has the sources and the calibration).\n\n\
+         | variant | seeds | rows | episodes | mean return | D4RL v0: rows, mean return | ours vs v0 | made by |\n\
+         |---|---|---|---|---|---|---|---|"
+    );
+    let variants: BTreeSet<&String> = by.keys().map(|(v, _)| v).collect();
+    for v in variants {
+        let ds: Vec<&DatasetStat> = by.iter().filter(|((x, _), _)| x == v).map(|(_, d)| *d).collect();
+        let n = ds.len() as f64;
+        let ret = ds.iter().map(|d| d.return_mean).sum::<f64>() / n;
+        let eps = ds.iter().map(|d| d.episodes as f64).sum::<f64>() / n;
+        let rows = ds.iter().map(|d| d.rows as f64).sum::<f64>() / n;
+        let made: BTreeSet<&str> = ds.iter().map(|d| d.behavior_used.as_str()).collect();
+        let (theirs, off) = v0(v).map_or(("—".to_string(), "—".to_string()), |x| {
+            (
+                format!("{}, {:.1}", x.rows, x.mean_return),
+                format!("{:+.1} %", 100.0 * (ret - x.mean_return) / x.mean_return.abs()),
+            )
+        });
+        let made = made.into_iter().collect::<Vec<_>>().join("; ");
+        let _ = writeln!(md, "| {v} | {} | {rows:.0} | {eps:.0} | {ret:.1} | {theirs} | {off} | {made} |", ds.len());
+    }
+    let _ = writeln!(md);
+    Ok(())
 }
 
 /// One section of `table1.md` (a preset, with each method's own learner or one learner for

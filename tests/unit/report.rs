@@ -21,6 +21,7 @@ fn cell(method: &str, seed: u64, final_score: f64) -> Cell {
         stale: None,
         source: Source::Run,
         robustness: vec![],
+        dataset: None,
     }
 }
 
@@ -167,4 +168,31 @@ fn several_sources_table_marks_the_training_dynamics() {
     } else {
         eprintln!("no TrueType font here: plots not checked");
     }
+}
+
+/// The generated target datasets go beside D4RL v0's: per seed in `datasets.csv` (a seed's
+/// dataset once, whichever cells trained on it), per variant in `table1.md`, and no section
+/// without them.
+#[test]
+fn the_datasets_are_reported_beside_d4rl_v0() {
+    let ds = |ret: f64| DatasetStat {
+        rows: 200_000,
+        episodes: 560,
+        return_mean: ret,
+        behavior_used: "sac medium @ step 122000".into(),
+    };
+    let with = |method: &str, seed: u64, ret: f64| Cell { dataset: Some(ds(ret)), ..cell(method, seed, 10.0) };
+    let cells = vec![with("romi", 0, 1000.0), with("cari", 0, 1000.0), with("romi", 1, 1100.0)];
+    let out = tempfile::tempdir().unwrap();
+    write(&cells, "smoke", out.path()).unwrap();
+    let csv = std::fs::read_to_string(out.path().join("datasets.csv")).unwrap();
+    assert_eq!(csv.lines().count(), 3, "header + seeds 0 and 1: {csv}");
+    assert!(csv.contains("hopper-medium,1,200000,560,1100.000,sac medium @ step 122000,1000000,1021.749"), "{csv}");
+    let md = std::fs::read_to_string(out.path().join("table1.md")).unwrap();
+    // (1000 + 1100) / 2 = 1050 against 1021.749: +2.8 %.
+    assert!(md.contains("| hopper-medium | 2 | 200000 | 560 | 1050.0 | 1000000, 1021.7 | +2.8 % |"), "{md}");
+    let none = tempfile::tempdir().unwrap();
+    write(&[cell("romi", 0, 10.0)], "smoke", none.path()).unwrap();
+    assert!(!none.path().join("datasets.csv").exists());
+    assert!(!std::fs::read_to_string(none.path().join("table1.md")).unwrap().contains("D4RL v0's"));
 }
