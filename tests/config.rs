@@ -640,5 +640,5 @@ fn the_paper_profile_takes_each_variants_size_from_d4rl_v0() {
     })
     .unwrap_err()
     .to_string();
-    assert!(e.contains("data.target_rows") && e.contains("d4r1"), "{e}");
+    assert!(e.contains("data.target_rows") && e.contains("d4r1") && e.contains("or \"d4rl\""), "{e}");
 }

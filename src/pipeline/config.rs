@@ -1300,11 +1300,21 @@ fn d4rl_rows(t: &mut toml::Table, origins: &mut Origins) -> Result<()> {
     let level = t.get("level").and_then(|v| v.as_str()).unwrap_or_default().to_string();
     let Some(toml::Value::Table(data)) = t.get_mut("data") else { return Ok(()) };
     for key in ["target_rows", "source_rows"] {
-        if data.get(key).and_then(|v| v.as_str()) != Some("d4rl") {
-            continue;
-        }
         let path = format!("data.{key}");
         let from = origins.get(&path).cloned().unwrap_or_else(|| "the resolved config".into());
+        match data.get(key).and_then(|v| v.as_str()) {
+            None => continue,
+            Some("d4rl") => {}
+            Some(other) => {
+                return Err(Error::Config {
+                    file: from.into(),
+                    msg: format!(
+                        "`{path}`: expected an integer from 1 to {MAX_COUNT}, or \"d4rl\" (D4RL v0's size for the \
+                         variant), got the string {other:?}"
+                    ),
+                });
+            }
+        }
         let d = crate::behavior::d4rl_v0(env, &level).ok_or_else(|| Error::Config {
             file: from.clone().into(),
             msg: format!("`{path}` = \"d4rl\": D4RL v0 has no {}-{level} dataset to take its size from", env.as_str()),
