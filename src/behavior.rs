@@ -14,6 +14,7 @@
 //! checkpoint whose evaluated return is closest to ⅓ of the expert's.
 
 use crate::agents::sac::{Actor, Replay, Sac, SacConfig, SacLog, SacPolicy};
+use crate::data::{Domain, Transitions};
 use crate::envs::eval::{Policy, evaluate};
 use crate::envs::{Dynamics, EnvModel, EnvName, LocoEnv};
 use crate::error::{Error, IoContext, Result};
@@ -809,6 +810,14 @@ pub enum LevelPart {
 }
 
 impl LevelPlan {
+    /// The plan's dataset: each part rolled out by its policy, `rows` rows each
+    /// ([`crate::data::generate::rollout_parts`]).
+    pub fn rollout(&self, model: &EnvModel, seed: u64, purpose: &str, domain: Domain) -> Result<Transitions> {
+        let policies = self.policies()?;
+        let parts: Vec<(&dyn Policy, usize)> = policies.iter().map(|(p, n)| (p.as_ref(), *n)).collect();
+        crate::data::generate::rollout_parts(model, &parts, seed, purpose, domain)
+    }
+
     /// The parts' policies, loaded from the run's files.
     pub fn policies(&self) -> Result<Vec<(Box<dyn Policy>, usize)>> {
         self.parts
@@ -847,22 +856,15 @@ fn replay_parts(pols: &[ReplayPart<'_>], rows: usize) -> Vec<(LevelPart, usize)>
 /// training run's replay buffer up to medium, regenerated: the first interval's actions were
 /// uniform); medium-expert = half medium, half expert. Reads the run's index only.
 pub fn level_plan(dir: &Path, level: &str, rows: usize) -> Result<LevelPlan> {
-    let plan = |used: String, parts: Vec<(LevelPart, usize)>, files: Vec<PathBuf>| LevelPlan {
-        used,
-        parts,
-        files,
-        dir: dir.to_path_buf(),
-    };
     if level == "random" {
-        return Ok(plan("random".into(), vec![(LevelPart::Random, rows)], vec![]));
+        let parts = vec![(LevelPart::Random, rows)];
+        return Ok(LevelPlan { used: "random".into(), parts, files: vec![], dir: dir.to_path_buf() });
     }
     let ix = Index::load(dir)?;
-    let (Some(rule_medium), Some(expert)) = (ix.medium().cloned(), ix.expert().cloned()) else {
-        return Err(Error::Invalid(format!("{}: the run has no checkpoints yet", dir.display())));
-    };
+    let Some(rule) = ix.medium().map(|m| m.step) else { return Err(no_checkpoints(dir)) };
     let mut files = vec![dir.join("behavior.json")];
     // A calibrated choice (`cari behavior calibrate`) replaces the rule's, and is an input.
-    let mut chosen = |which: &str, rule: u64| -> Result<u64> {
+    let mut chosen = |which: &str| -> Result<u64> {
         Ok(match load_choice(dir, which)? {
             Some(c) => {
                 files.push(choice_file(dir, which));
@@ -871,14 +873,31 @@ pub fn level_plan(dir: &Path, level: &str, rows: usize) -> Result<LevelPlan> {
             None => rule,
         })
     };
-    let medium = match level {
-        "medium" | "medium-expert" => {
-            let step = chosen("medium", rule_medium.step)?;
-            ix.checkpoint_at(step, dir)?.clone()
-        }
-        _ => rule_medium.clone(),
+    let medium = if matches!(level, "medium" | "medium-expert") { chosen("medium")? } else { rule };
+    let replay_end = if level == "medium-replay" { chosen("medium-replay")? } else { rule };
+    plan_at(dir, &ix, level, medium, replay_end, rows, files)
+}
+
+fn no_checkpoints(dir: &Path) -> Error {
+    Error::Invalid(format!("{}: the run has no checkpoints yet", dir.display()))
+}
+
+/// [`level_plan`] with the medium checkpoint at step `medium` and the replay ending at
+/// `replay_end`, whatever the rule or a calibration says; `files` are the inputs read so far.
+/// What a calibration measures is therefore what `cari generate` and the pipeline make.
+fn plan_at(
+    dir: &Path,
+    ix: &Index,
+    level: &str,
+    medium: u64,
+    replay_end: u64,
+    rows: usize,
+    mut files: Vec<PathBuf>,
+) -> Result<LevelPlan> {
+    let (Some(rule), Some(expert)) = (ix.medium().map(|m| m.step), ix.expert().cloned()) else {
+        return Err(no_checkpoints(dir));
     };
-    let replay_end = if level == "medium-replay" { chosen("medium-replay", rule_medium.step)? } else { medium.step };
+    let medium = ix.checkpoint_at(medium, dir)?.clone();
     let (used, parts) = match level {
         "medium" => {
             files.push(dir.join(&medium.file));
@@ -908,14 +927,14 @@ pub fn level_plan(dir: &Path, level: &str, rows: usize) -> Result<LevelPlan> {
                 }
             }
             let first = if matches!(pols[0], ReplayPart::Random) { "random" } else { "the starting actor" };
-            let end = if replay_end == rule_medium.step { "medium" } else { "the calibrated end" };
+            let end = if replay_end == rule { "medium" } else { "the calibrated end" };
             (format!("sac replay: {first} + {} checkpoints before {end} @ step {replay_end}", n - 1), parts)
         }
         other => {
             return Err(Error::Invalid(format!("unknown behaviour level `{other}` (expected one of {LEVELS:?})")));
         }
     };
-    Ok(plan(used, parts, files))
+    Ok(LevelPlan { used, parts, files, dir: dir.to_path_buf() })
 }
 
 /// One D4RL v0 dataset's size and quality: what `cari behavior calibrate` matches a level to.
@@ -1048,17 +1067,11 @@ pub struct Calibration {
 }
 
 /// Mean episode return and episode count of `level` generated with `step` as its medium
-/// checkpoint or replay end (`rows` rows, `seed`), in the run's own dynamics.
+/// checkpoint or replay end (`rows` rows, `seed`), in the run's own dynamics, as
+/// `cari generate` makes it.
 fn measure(dir: &Path, ix: &Index, level: &str, step: u64, rows: usize, seed: u64) -> Result<Candidate> {
     let model = EnvModel::new(ix.config.env, &ix.config.dynamics)?;
-    let parts: Vec<(LevelPart, usize)> = match level {
-        "medium" => vec![(LevelPart::Checkpoint(ix.checkpoint_at(step, dir)?.clone()), rows)],
-        _ => replay_parts(&ix.replay_policies_until(step), rows),
-    };
-    let plan = LevelPlan { used: String::new(), parts, files: vec![], dir: dir.to_path_buf() };
-    let policies = plan.policies()?;
-    let parts: Vec<(&dyn Policy, usize)> = policies.iter().map(|(p, n)| (p.as_ref(), *n)).collect();
-    let t = crate::data::generate::rollout_parts(&model, &parts, seed, "generate", crate::data::Domain::Target)?;
+    let t = plan_at(dir, ix, level, step, step, rows, vec![])?.rollout(&model, seed, "generate", Domain::Target)?;
     let r = t.episode_returns();
     Ok(Candidate { step, episodes: r.len(), mean_return: r.iter().sum::<f64>() / r.len().max(1) as f64 })
 }
@@ -1108,57 +1121,46 @@ pub fn calibrate(
     let rule = measure(dir, &ix, level, rule, rows, seed)?;
     let miss = |c: &Candidate| (c.mean_return - target_return).abs();
     let cal_dir = dir.join("calibration");
-    let file = choice_file(dir, level);
-    if miss(&rule) <= tolerance * target_return.abs() {
-        if file.is_file() {
-            std::fs::remove_file(&file).at(&file)?;
+    let mut candidates = Vec::new();
+    if miss(&rule) > tolerance * target_return.abs() {
+        // Candidates need their actor files: medium the checkpoint's own, medium-replay every
+        // one before its end (only those up to the medium point and the final one are
+        // committed; a later end needs the run's checkpoints in between regenerated,
+        // DESIGN.md §7).
+        let last = ix.expert().map(|e| e.step);
+        let has = |c: &Checkpoint| dir.join(&c.file).is_file();
+        let steps: Vec<u64> = ix
+            .checkpoints
+            .iter()
+            .filter(|c| c.step != rule.step)
+            .filter(|c| match level {
+                "medium" => Some(c.step) != last && has(c),
+                // A replay's mean return grows, by and large, with its end (each later
+                // interval is a better-trained policy's): only ends on the target's side.
+                _ => {
+                    (c.step > rule.step) == (rule.mean_return < target_return)
+                        && ix.checkpoints.iter().filter(|p| p.step < c.step).all(has)
+                }
+            })
+            .map(|c| c.step)
+            .collect();
+        let pb = crate::progress::bar(steps.len() as u64, "calibrate");
+        for s in steps {
+            candidates.push(measure(dir, &ix, level, s, rows, seed)?);
+            pb.inc(1);
         }
-        return Ok(Calibration {
-            level: level.into(),
-            target_return,
-            target_source,
-            rule,
-            candidates: vec![],
-            choice: None,
-        });
+        pb.finish_and_clear();
+        let mut all: Vec<&Candidate> = candidates.iter().chain([&rule]).collect();
+        all.sort_by_key(|c| c.step);
+        let mut csv = String::from("step,episodes,mean_return\n");
+        for c in all {
+            csv.push_str(&format!("{},{},{:.3}\n", c.step, c.episodes, c.mean_return));
+        }
+        let csv_file = cal_dir.join(format!("{level}-candidates.csv"));
+        crate::data::parquet::atomic_write(&csv_file, |tmp| std::fs::write(tmp, &csv).at(tmp))?;
     }
-    // Candidates need their actor files: medium the checkpoint's own, medium-replay every one
-    // before its end (only those up to the medium point and the final one are committed; a
-    // later end needs the run's checkpoints in between regenerated, DESIGN.md §7).
-    let last = ix.expert().map(|e| e.step);
-    let has = |c: &Checkpoint| dir.join(&c.file).is_file();
-    let steps: Vec<u64> = ix
-        .checkpoints
-        .iter()
-        .filter(|c| c.step != rule.step)
-        .filter(|c| match level {
-            "medium" => Some(c.step) != last && has(c),
-            // A replay's mean return grows, by and large, with its end (each later interval
-            // is a better-trained policy's): only ends on the target's side of the rule's.
-            _ => {
-                (c.step > rule.step) == (rule.mean_return < target_return)
-                    && ix.checkpoints.iter().filter(|p| p.step < c.step).all(has)
-            }
-        })
-        .map(|c| c.step)
-        .collect();
-    let pb = crate::progress::bar(steps.len() as u64, "calibrate");
-    let mut candidates = Vec::with_capacity(steps.len());
-    for s in steps {
-        candidates.push(measure(dir, &ix, level, s, rows, seed)?);
-        pb.inc(1);
-    }
-    pb.finish_and_clear();
+    // Within the tolerance there are no candidates, and the rule's is the best.
     let best = candidates.iter().chain([&rule]).min_by(|a, b| miss(a).total_cmp(&miss(b))).expect("the rule's");
-    std::fs::create_dir_all(&cal_dir).at(&cal_dir)?;
-    let mut csv = String::from("step,episodes,mean_return\n");
-    let mut all: Vec<&Candidate> = candidates.iter().chain([&rule]).collect();
-    all.sort_by_key(|c| c.step);
-    for c in all {
-        csv.push_str(&format!("{},{},{:.3}\n", c.step, c.episodes, c.mean_return));
-    }
-    let csv_file = cal_dir.join(format!("{level}-candidates.csv"));
-    std::fs::write(&csv_file, csv).at(&csv_file)?;
     let choice = (best.step != rule.step).then(|| LevelChoice {
         level: level.into(),
         step: best.step,
@@ -1170,11 +1172,11 @@ pub fn calibrate(
         rows,
         seed,
     });
+    let file = choice_file(dir, level);
     match &choice {
         Some(c) => {
-            let tmp = cal_dir.join(format!(".{level}.json.tmp"));
-            std::fs::write(&tmp, serde_json::to_string_pretty(c).expect("json") + "\n").at(&tmp)?;
-            std::fs::rename(&tmp, &file).at(&file)?;
+            let json = serde_json::to_string_pretty(c).expect("json") + "\n";
+            crate::data::parquet::atomic_write(&file, |tmp| std::fs::write(tmp, &json).at(tmp))?;
         }
         None if file.is_file() => std::fs::remove_file(&file).at(&file)?,
         None => {}

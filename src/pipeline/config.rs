@@ -1291,11 +1291,9 @@ fn check_method_shape(sections: &[&str], file: &Path) -> Result<()> {
 /// takes the target's count: DARA's source datasets follow D4RL's protocol, and their sizes
 /// are not published (`../shared/research/anchors.md` §1.2).
 fn d4rl_rows(t: &mut toml::Table, origins: &mut Origins) -> Result<()> {
-    let env = match t.get("env").and_then(|v| v.as_str()) {
-        Some("hopper") => crate::envs::EnvName::Hopper,
-        Some("walker2d") => crate::envs::EnvName::Walker2d,
-        // Deserialising the config names a missing or unknown robot.
-        _ => return Ok(()),
+    // Deserialising the config names a missing or unknown robot.
+    let Some(Ok(env)) = t.get("env").and_then(|v| v.as_str()).map(crate::envs::EnvName::parse) else {
+        return Ok(());
     };
     let level = t.get("level").and_then(|v| v.as_str()).unwrap_or_default().to_string();
     let Some(toml::Value::Table(data)) = t.get_mut("data") else { return Ok(()) };

@@ -12,7 +12,6 @@ use crate::agents::train::TrainBudget;
 use crate::behavior::{LevelPlan, level_plan, run_dir};
 use crate::data::hdf5io::{InputFormat, read_hdf5};
 use crate::data::{Domain, generate, mix, parquet};
-use crate::envs::eval::Policy;
 use crate::envs::{Dynamics, EnvModel, EnvName};
 use crate::error::{Error, Result};
 use crate::imagine::ImagineConfig;
@@ -627,9 +626,7 @@ fn generate_dataset(g: &GenerateSpec, name: &str, seed: u64, tmp: &Path) -> Resu
         Some(label) => format!("generate-{}-{label}", g.side.as_str()),
         None => format!("generate-{}", g.side.as_str()),
     };
-    let policies = plan.policies()?;
-    let parts: Vec<(&dyn Policy, usize)> = policies.iter().map(|(p, n)| (p.as_ref(), *n)).collect();
-    let t = generate::rollout_parts(&model, &parts, seed, &purpose, g.side.domain())?;
+    let t = plan.rollout(&model, seed, &purpose, g.side.domain())?;
     let rets = t.episode_returns();
     generate::write_d4rl(
         &t,

@@ -670,12 +670,7 @@ fn datasets_section(md: &mut String, cells: &[Cell], out: &Path) -> Result<()> {
     }
     let v0 = |variant: &str| {
         let (env, level) = variant.split_once('-')?;
-        let env = match env {
-            "hopper" => crate::envs::EnvName::Hopper,
-            "walker2d" => crate::envs::EnvName::Walker2d,
-            _ => return None,
-        };
-        crate::behavior::d4rl_v0(env, level)
+        crate::behavior::d4rl_v0(crate::envs::EnvName::parse(env).ok()?, level)
     };
     let mut csv =
         String::from("variant,seed,rows,episodes,return_mean,behavior_used,d4rl_v0_rows,d4rl_v0_return_mean\n");
@@ -701,10 +696,8 @@ fn datasets_section(md: &mut String, cells: &[Cell], out: &Path) -> Result<()> {
     let variants: BTreeSet<&String> = by.keys().map(|(v, _)| v).collect();
     for v in variants {
         let ds: Vec<&DatasetStat> = by.iter().filter(|((x, _), _)| x == v).map(|(_, d)| *d).collect();
-        let n = ds.len() as f64;
-        let ret = ds.iter().map(|d| d.return_mean).sum::<f64>() / n;
-        let eps = ds.iter().map(|d| d.episodes as f64).sum::<f64>() / n;
-        let rows = ds.iter().map(|d| d.rows as f64).sum::<f64>() / n;
+        let mean = |f: fn(&DatasetStat) -> f64| mean_std(&ds.iter().map(|d| f(d)).collect::<Vec<_>>()).0;
+        let (ret, eps, rows) = (mean(|d| d.return_mean), mean(|d| d.episodes as f64), mean(|d| d.rows as f64));
         let made: BTreeSet<&str> = ds.iter().map(|d| d.behavior_used.as_str()).collect();
         let (theirs, off) = v0(v).map_or(("—".to_string(), "—".to_string()), |x| {
             (

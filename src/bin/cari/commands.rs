@@ -146,9 +146,8 @@ fn generate(a: GenerateArgs) -> Result<()> {
         }
         Some(dir) => {
             let plan = cari::behavior::level_plan(dir, &a.level, a.rows)?;
-            let policies = plan.policies()?;
-            let parts: Vec<(&dyn Policy, usize)> = policies.iter().map(|(p, n)| (p.as_ref(), *n)).collect();
-            (plan.used, cari::data::generate::rollout_parts(&model, &parts, a.seed, "generate", Domain::Target)?)
+            let t = plan.rollout(&model, a.seed, "generate", Domain::Target)?;
+            (plan.used, t)
         }
     };
     cari::data::generate::write_d4rl(
