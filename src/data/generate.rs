@@ -13,8 +13,26 @@ use crate::rng::Rng;
 use rayon::prelude::*;
 use std::path::Path;
 
-/// Episodes run per parallel wave (fixed, so output is independent of the thread count).
+/// The most episodes one parallel wave runs. A wave's size never changes the bytes: episode `i`
+/// has its own stream, and episodes are kept in index order until `rows` is reached, so a wave
+/// only decides how many episodes past the last kept one are simulated and thrown away.
 const WAVE: usize = 32;
+
+/// Episodes the next wave runs: enough for the rows still missing at the mean episode length seen
+/// so far (plus a quarter, so one more wave is rarely needed), rounded up to the thread count and
+/// at most [`WAVE`]. Before any episode is seen, one per thread. A medium-replay part of 1.7k rows
+/// from a 300-step policy needs about 6 episodes; a fixed wave of 32 ran 5x the work.
+#[doc(hidden)]
+pub fn wave_size(missing: usize, rows_seen: usize, episodes_seen: usize, threads: usize) -> usize {
+    let threads = threads.max(1);
+    let want = if episodes_seen == 0 {
+        threads
+    } else {
+        let mean = rows_seen as f64 / episodes_seen as f64;
+        (missing as f64 / mean * 1.25).ceil() as usize
+    };
+    want.max(1).div_ceil(threads).saturating_mul(threads).min(WAVE.max(threads))
+}
 
 /// Rolls `policy` out until `rows` transitions exist. The last episode is cut at `rows` and its
 /// last row marked as a timeout, so every episode in the file ends with a flag.
@@ -35,13 +53,17 @@ pub fn rollout_dataset(
     let mut qpos = Vec::new();
     let mut qvel = Vec::new();
     let mut next_ep = 0u64;
+    let (mut rows_seen, mut episodes_seen) = (0usize, 0usize);
     let pb = crate::progress::bar(rows as u64, "generate");
     while t.len() < rows {
-        let eps: Vec<Transitions> = (next_ep..next_ep + WAVE as u64)
+        let wave = wave_size(rows - t.len(), rows_seen, episodes_seen, rayon::current_num_threads()) as u64;
+        let eps: Vec<Transitions> = (next_ep..next_ep + wave)
             .into_par_iter()
             .map(|i| episode(model, policy, Rng::stream(seed, purpose, i)))
             .collect::<Result<_>>()?;
-        next_ep += WAVE as u64;
+        next_ep += wave;
+        rows_seen += eps.iter().map(Transitions::len).sum::<usize>();
+        episodes_seen += eps.len();
         for e in eps {
             if t.len() >= rows {
                 break;
