@@ -48,8 +48,11 @@ fn study_then_report_with_tables_plots_and_the_horizon_ablation() {
     let mut scaled = plan_args.clone();
     let p = scaled.iter().position(|a| *a == "smoke").unwrap();
     scaled[p] = "local";
+    let unscaled = t.ok(&scaled);
+    assert!(unscaled.contains("no stage has run at `local` yet: `--plan --scale-from PROFILE`"), "{unscaled}");
     scaled.extend(["--scale-from", "smoke"]);
     let s = t.ok(&scaled);
+    assert!(!s.contains("no stage has run"), "{s}");
     assert!(s.contains("bcq/train (scaled from `smoke`)") && s.contains("costed from `smoke`'s"), "{s}");
     assert!(s.contains("on 100 cores (`--slurm`: 1 task, one per (variant, seed) group"), "{s}");
     assert!(!t.path("data/runs/hopper-medium/local").exists(), "--plan must not run a stage");

@@ -608,6 +608,15 @@ pub fn plan_text(cells: &[CellPlan], plan: &StudyPlan) -> String {
         plan.jobs,
         plan.threads
     );
+    if runs > 0 && unmeasured == runs && plan.scale_from.is_none() {
+        // A profile nothing has run at (e.g. `long`) would otherwise read as costing nothing.
+        let _ = writeln!(
+            out,
+            "      no stage has run at `{}` yet: `--plan --scale-from PROFILE` costs them from a profile \
+             that has (e.g. `local`), scaled by their work",
+            plan.profile
+        );
+    }
     if fallback_cells > 0 {
         let _ = writeln!(
             out,
