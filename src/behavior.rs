@@ -1119,6 +1119,12 @@ pub fn calibrate(
         return Err(Error::Invalid(format!("{}: the run has no checkpoints yet", dir.display())));
     };
     let rule = measure(dir, &ix, level, rule, rows, seed)?;
+    tracing::info!(
+        "calibrate {level}: the rule's step {}: mean return {:.1} (target {target_return:.1} ± {:.0} %)",
+        rule.step,
+        rule.mean_return,
+        tolerance * 100.0
+    );
     let miss = |c: &Candidate| (c.mean_return - target_return).abs();
     let cal_dir = dir.join("calibration");
     let mut candidates = Vec::new();
@@ -1145,8 +1151,16 @@ pub fn calibrate(
             .map(|c| c.step)
             .collect();
         let pb = crate::progress::bar(steps.len() as u64, "calibrate");
-        for s in steps {
-            candidates.push(measure(dir, &ix, level, s, rows, seed)?);
+        let n = steps.len();
+        for (i, s) in steps.into_iter().enumerate() {
+            let c = measure(dir, &ix, level, s, rows, seed)?;
+            // The bar is hidden off a terminal; a log line per candidate shows a long search move.
+            tracing::info!(
+                "calibrate {level}: candidate {}/{n}, step {s}: mean return {:.1} (target {target_return:.1})",
+                i + 1,
+                c.mean_return
+            );
+            candidates.push(c);
             pb.inc(1);
         }
         pb.finish_and_clear();
