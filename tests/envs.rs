@@ -129,6 +129,17 @@ np.save("act_f32.npy", np.zeros((10, 3), np.float32))
     std::fs::write(t.path("dyn2.toml"), "[dynamics]\nbody_mas = { torso = 2.0 }\n").unwrap();
     let e = t.fails(&["evaluate", "--env", "hopper", "--dynamics", "dyn2.toml"]);
     assert!(e.contains("dyn2.toml") && e.contains("unknown field `body_mas`"), "{e}");
+    // Dynamics MuJoCo cannot simulate: it resets the state and goes on, so the env refuses
+    // them at the first diverged step; its warnings go to the log, not to stdout or to a
+    // MUJOCO_LOG.TXT in the working directory.
+    std::fs::write(t.path("dyn3.toml"), "[dynamics]\nbody_mass = { torso = 1e6 }\n").unwrap();
+    let o = t.cari(&["generate", "--env", "hopper", "--dynamics", "dyn3.toml", "--rows", "500", "--out", "d.hdf5"]);
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(2), "{e}");
+    assert!(e.contains("torso_mass_x1000000") && e.contains("diverged at step 1"), "{e}");
+    assert_eq!(e.matches("MuJoCo:").count(), 1, "one MuJoCo warning shown, the rest at -v: {e}");
+    assert!(o.stdout.is_empty(), "{}", String::from_utf8_lossy(&o.stdout));
+    assert!(!t.path("d.hdf5").exists() && !t.path("MUJOCO_LOG.TXT").exists());
     let info = t.ok(&["env", "info", "--env", "walker2d"]);
     assert!(info.contains("thigh_left") && info.contains("\"nq\": 9"), "{info}");
 }

@@ -193,6 +193,8 @@ pub struct LocoEnv {
     /// The env's random stream (reset noise).
     pub rng: Rng,
     act: Vec<f64>,
+    /// The dynamics' label, for the error a diverged simulation gives.
+    dynamics: String,
 }
 
 impl LocoEnv {
@@ -211,6 +213,7 @@ impl LocoEnv {
             elapsed: 0,
             rng,
             act: vec![0.0; model.name.act_dim()],
+            dynamics: model.dynamics.label(),
         }
     }
 
@@ -281,6 +284,11 @@ impl LocoEnv {
         o
     }
 
+    /// How often MuJoCo has found this data's acceleration unusable (and reset it).
+    fn unstable_count(&self) -> i32 {
+        self.data.ffi().warning[mujoco_rs::mujoco_c::mjtWarning::mjWARN_BADQACC as usize].number
+    }
+
     /// One env step. The action must be finite; it is clipped to [−1, 1] (D4RL's wrapper)
     /// before both the control and the control cost.
     pub fn step(&mut self, action: &[f64]) -> Result<StepOut> {
@@ -304,8 +312,22 @@ impl LocoEnv {
         }
         let x0 = self.data.qpos()[0];
         self.data.ctrl_mut().copy_from_slice(&self.act);
+        let unstable_before = self.unstable_count();
         for _ in 0..FRAME_SKIP {
             self.data.step();
+        }
+        // MuJoCo answers a NaN, infinite or huge acceleration by resetting the state and going
+        // on; a dataset or a score would then hold rows of a simulation that jumped back to its
+        // initial pose. Such dynamics (a body mass of 1e6) are refused instead.
+        if self.unstable_count() != unstable_before {
+            return Err(Error::Invalid(format!(
+                "{} under dynamics `{}`: the simulation diverged at step {} (MuJoCo found a NaN, infinite \
+                 or huge acceleration and reset the state); these dynamics cannot be simulated at this time \
+                 step: check the `[dynamics]` values",
+                self.name.as_str(),
+                self.dynamics,
+                self.elapsed + 1
+            )));
         }
         let xv = (self.data.qpos()[0] - x0) / self.dt;
         let mut sq = 0.0;

@@ -62,9 +62,36 @@ fn quiet_broken_pipe() {
     }
 }
 
+/// MuJoCo prints its warnings to stdout (where `cari … --json`-style output goes) and appends
+/// them to `MUJOCO_LOG.TXT` in the working directory. Its messages go to our log instead.
+fn route_mujoco_messages() {
+    use mujoco_rs::wrappers::mj_logging::{MjLogMessage, MjtLogLevel, log_config, set_log_config};
+    // An unstable model warns once per solver iteration (100 lines for one diverged step), and
+    // the env's own error says what it means: the first warning is shown, the rest at `-v`.
+    static WARNED: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
+    fn handler(m: &MjLogMessage) {
+        let subject = m.subject();
+        match m.level() {
+            MjtLogLevel::mjLOG_ERROR => tracing::error!(target: "mujoco", "{subject}"),
+            MjtLogLevel::mjLOG_WARNING if !WARNED.swap(true, std::sync::atomic::Ordering::Relaxed) => {
+                tracing::warn!(target: "mujoco", "MuJoCo: {subject} (its further warnings at -v)")
+            }
+            _ => tracing::debug!(target: "mujoco", "MuJoCo: {subject}"),
+        }
+    }
+    // SAFETY: called once at the start of main, before any thread exists or any model is
+    // loaded. The hook turns every info topic on (per-step timing messages among them); they
+    // are turned off again, as MuJoCo's default has them.
+    unsafe {
+        mujoco_rs::logging::set_log_handler(handler);
+        set_log_config(log_config().with_topics(0));
+    }
+}
+
 fn main() {
     tune_allocator();
     quiet_broken_pipe();
+    route_mujoco_messages();
     let cli = Cli::parse();
     // For tests of the argument parser (`tests/config.rs`): stop once the flags are accepted,
     // so probing every flag with good and bad values runs nothing.
