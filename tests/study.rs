@@ -130,6 +130,9 @@ fn study_then_report_with_tables_plots_and_the_horizon_ablation() {
     assert!(!md.contains(" ± 0.0 (46.3"), "one seed has no spread to show:\n{md}");
     assert!(md.contains("Rollout-horizon ablation") && md.contains("h=1 | h=2"), "{md}");
     assert!(md.contains("| train |"), "per-stage time: {md}");
+    // Each curve against the paper: cari's smoke cell (paper 46.3) ends far below half of it.
+    let row = md.lines().find(|l| l.starts_with("| hopper-medium | cari | 0 | ")).unwrap_or_default();
+    assert!(md.contains("### Learning curves against the paper") && row.contains("| 46.3 |"), "{md}");
     assert!(md.contains("the paper's claim CARI ≥ ROMI ≥ CABI > BMIL: cari ≥ romi: not run"), "{md}");
     assert!(
         md.contains("## Mean of the last 3 evaluations") && md.contains("  - mean of the last 3 evaluations: "),

@@ -875,10 +875,11 @@ fn preset_section(
     for r in rows {
         let _ = writeln!(md, "| {} | {} | {:.0} | {:.0} |", r.variant, r.method, r.wall_s, r.cpu_s);
     }
+    curves_against_paper(md, cells, &variants, &methods);
     let _ = writeln!(
         md,
-        "\nPlots: `curves/<variant>{suffix}.png|svg` (mean ± std band over seeds), `table1{suffix}.png|svg` (the \
-         headline score).\n"
+        "\nPlots: `curves/<variant>{suffix}.png|svg` (mean ± std band over seeds, the paper's score of each method \
+         dashed), `table1{suffix}.png|svg` (the headline score).\n"
     );
     robustness_section(md, cells, &variants, &methods, out, &suffix)?;
     several_sources_section(md, cells);
@@ -889,6 +890,48 @@ fn preset_section(
     plot::curves(cells, &variants, &methods, out, &suffix)?;
     plot::bars(rows, &variants, &methods, out, &suffix)?;
     Ok(())
+}
+
+/// The first evaluation step at which `curve` reaches `level`, if it does.
+pub fn first_reaching(curve: &[(u64, f64)], level: f64) -> Option<u64> {
+    curve.iter().find(|(_, v)| *v >= level).map(|(s, _)| *s)
+}
+
+/// Per cell with a curve and a paper score: where its curve ends and the first evaluation at
+/// which it reaches half the paper's score, so a long run shows whether it heads there.
+fn curves_against_paper(md: &mut String, cells: &[Cell], variants: &[String], methods: &[&str]) {
+    let mut lines = Vec::new();
+    for v in variants {
+        for m in methods {
+            let Some((paper, _)) = paper_score(v, m) else { continue };
+            let mut of: Vec<&Cell> = cells
+                .iter()
+                .filter(|c| &c.variant == v && c.method == *m && c.tag.is_none() && !c.curve.is_empty())
+                .collect();
+            of.sort_by_key(|c| c.seed);
+            for c in of {
+                let (last_step, last) = *c.curve.last().expect("non-empty");
+                let half = first_reaching(&c.curve, paper / 2.0)
+                    .map_or_else(|| "not reached".to_string(), |s| format!("step {s}"));
+                lines.push(format!(
+                    "| {v} | {m} | {} | {last_step} | {last:.1} | {:.1} | {paper:.1} | {half} |",
+                    c.seed, c.best_score
+                ));
+            }
+        }
+    }
+    if lines.is_empty() {
+        return;
+    }
+    let _ = writeln!(
+        md,
+        "\n### Learning curves against the paper\n\nEach cell's curve: its last evaluation, its best, the paper's \
+         score and the first evaluation at which it reached half of it.\n\n| variant | method | seed | steps | last \
+         evaluation | best | paper | half the paper's first reached |\n|---|---|---|---|---|---|---|---|"
+    );
+    for l in lines {
+        let _ = writeln!(md, "{l}");
+    }
 }
 
 /// The bodies of the default robustness grid, in report order.

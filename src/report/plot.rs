@@ -152,6 +152,7 @@ fn draw_lines<DB: DrawingBackend>(
     xlabel: &str,
     series: &Series,
     marks: &[f64],
+    levels: &[(String, f64)],
 ) -> Result<()>
 where
     DB::ErrorType: 'static,
@@ -167,6 +168,10 @@ where
     }
     if !x0.is_finite() {
         return Ok(());
+    }
+    for (_, y) in levels {
+        y0 = y0.min(*y);
+        y1 = y1.max(*y);
     }
     if x1 <= x0 {
         x1 = x0 + 1.0;
@@ -200,6 +205,15 @@ where
                 .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], grey.stroke_width(1)));
         }
     }
+    // Dashed horizontals at reference scores (the paper's, in the method's colour).
+    for (name, y) in levels {
+        let c = colour(name.split(['@', ' ', ':']).next().unwrap_or(name));
+        chart
+            .draw_series(DashedLineSeries::new([(x0, *y), (x1, *y)], 8, 6, c.stroke_width(1)))
+            .map_err(perr)?
+            .label(name.clone())
+            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], c.stroke_width(1)));
+    }
     for (name, pts) in series {
         let c = colour(name.split(['@', ' ']).next().unwrap_or(name));
         let mut upper: Vec<(f64, f64)> = pts.iter().map(|(x, m, s)| (*x, m + s)).collect();
@@ -228,6 +242,12 @@ pub fn curves(cells: &[Cell], variants: &[String], methods: &[&str], out: &Path,
                 (!cs.is_empty()).then(|| (format!("{m} (n={})", cs.len()), band(&cs)))
             })
             .collect();
+        // The paper's score of each method drawn, so a reader sees whether a curve heads there.
+        let levels: Vec<(String, f64)> = methods
+            .iter()
+            .filter(|m| series.iter().any(|(n, _)| n.split(' ').next() == Some(**m)))
+            .filter_map(|m| super::paper_score(v, m).map(|(p, _)| (format!("{m}: paper {p:.1}"), p)))
+            .collect();
         let title = if with_curve < of_v.len() {
             format!("{v}: learning curves, {with_curve} of {} cells (the rest imported without one)", of_v.len())
         } else {
@@ -235,8 +255,8 @@ pub fn curves(cells: &[Cell], variants: &[String], methods: &[&str], out: &Path,
         };
         both(
             &out.join("curves").join(format!("{v}{suffix}")),
-            |a| draw_lines(a, &title, "gradient steps", &series, &[]),
-            |a| draw_lines(a, &title, "gradient steps", &series, &[]),
+            |a| draw_lines(a, &title, "gradient steps", &series, &[], &levels),
+            |a| draw_lines(a, &title, "gradient steps", &series, &[], &levels),
         )?;
     }
     Ok(())
@@ -366,8 +386,8 @@ pub fn ablation(cells: &[Cell], out: &Path, suffix: &str) -> Result<String> {
     let title = "walker2d-medium: final score vs rollout horizon";
     both(
         &out.join(format!("ablation-horizon{suffix}")),
-        |a| draw_lines(a, title, "rollout horizon", &series, &[]),
-        |a| draw_lines(a, title, "rollout horizon", &series, &[]),
+        |a| draw_lines(a, title, "rollout horizon", &series, &[], &[]),
+        |a| draw_lines(a, title, "rollout horizon", &series, &[], &[]),
     )?;
     let hs: std::collections::BTreeSet<u64> = by.values().flat_map(|m| m.keys().copied()).collect();
     let mut md = format!(
@@ -485,8 +505,8 @@ fn robustness_of(of_v: &[&Cell], v: &str, tag: Option<&str>, methods: &[&str], o
         };
         both(
             &out.join("robustness").join(stem),
-            |a| draw_lines(a, &title, &x, &series, &marks),
-            |a| draw_lines(a, &title, &x, &series, &marks),
+            |a| draw_lines(a, &title, &x, &series, &marks, &[]),
+            |a| draw_lines(a, &title, &x, &series, &marks, &[]),
         )?;
     }
     Ok(())

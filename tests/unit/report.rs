@@ -196,3 +196,13 @@ fn the_datasets_are_reported_beside_d4rl_v0() {
     assert!(!none.path().join("datasets.csv").exists());
     assert!(!std::fs::read_to_string(none.path().join("table1.md")).unwrap().contains("D4RL v0's"));
 }
+
+#[test]
+fn a_curve_reaches_a_level_at_its_first_evaluation_at_or_above_it() {
+    let curve = [(2000, 10.0), (4000, 23.5), (6000, 20.0), (8000, 30.0)];
+    assert_eq!(first_reaching(&curve, 23.5), Some(4000), "reaching counts, not only crossing");
+    assert_eq!(first_reaching(&curve, 25.0), Some(8000), "the dip after 4000 does not undo it");
+    assert_eq!(first_reaching(&curve, 5.0), Some(2000));
+    assert_eq!(first_reaching(&curve, 30.1), None);
+    assert_eq!(first_reaching(&[], 1.0), None);
+}
