@@ -864,50 +864,64 @@ pub fn level_plan(dir: &Path, level: &str, rows: usize) -> Result<LevelPlan> {
     let Some(rule) = ix.medium().map(|m| m.step) else { return Err(no_checkpoints(dir)) };
     let mut files = vec![dir.join("behavior.json")];
     // A calibrated choice (`cari behavior calibrate`) replaces the rule's, and is an input.
-    let mut chosen = |which: &str| -> Result<u64> {
+    let Some(last) = ix.expert().map(|e| e.step) else { return Err(no_checkpoints(dir)) };
+    let mut chosen = |which: &str, default: u64| -> Result<u64> {
         Ok(match load_choice(dir, which)? {
             Some(c) => {
                 files.push(choice_file(dir, which));
                 c.step
             }
-            None => rule,
+            None => default,
         })
     };
-    let medium = if matches!(level, "medium" | "medium-expert") { chosen("medium")? } else { rule };
-    let replay_end = if level == "medium-replay" { chosen("medium-replay")? } else { rule };
-    plan_at(dir, &ix, level, medium, replay_end, rows, files)
+    let steps = Steps {
+        medium: if matches!(level, "medium" | "medium-expert") { chosen("medium", rule)? } else { rule },
+        replay_end: if level == "medium-replay" { chosen("medium-replay", rule)? } else { rule },
+        expert: if level == "medium-expert" { chosen("medium-expert", last)? } else { last },
+    };
+    plan_at(dir, &ix, level, steps, rows, files)
+}
+
+/// The checkpoints a level is made from: the medium one, where the replay ends and the expert
+/// (medium-expert's second half; the `expert` level is always the final checkpoint).
+#[derive(Debug, Clone, Copy)]
+struct Steps {
+    medium: u64,
+    replay_end: u64,
+    expert: u64,
 }
 
 fn no_checkpoints(dir: &Path) -> Error {
     Error::Invalid(format!("{}: the run has no checkpoints yet", dir.display()))
 }
 
-/// [`level_plan`] with the medium checkpoint at step `medium` and the replay ending at
-/// `replay_end`, whatever the rule or a calibration says; `files` are the inputs read so far.
-/// What a calibration measures is therefore what `cari generate` and the pipeline make.
+/// [`level_plan`] at the given `steps`, whatever the rule or a calibration says; `files` are
+/// the inputs read so far. What a calibration measures is therefore what `cari generate` and
+/// the pipeline make.
 fn plan_at(
     dir: &Path,
     ix: &Index,
     level: &str,
-    medium: u64,
-    replay_end: u64,
+    steps: Steps,
     rows: usize,
     mut files: Vec<PathBuf>,
 ) -> Result<LevelPlan> {
-    let (Some(rule), Some(expert)) = (ix.medium().map(|m| m.step), ix.expert().cloned()) else {
+    let (Some(rule), Some(last)) = (ix.medium().map(|m| m.step), ix.expert().cloned()) else {
         return Err(no_checkpoints(dir));
     };
-    let medium = ix.checkpoint_at(medium, dir)?.clone();
+    let medium = ix.checkpoint_at(steps.medium, dir)?.clone();
+    let replay_end = steps.replay_end;
     let (used, parts) = match level {
         "medium" => {
             files.push(dir.join(&medium.file));
             (format!("sac medium @ step {}", medium.step), vec![(LevelPart::Checkpoint(medium), rows)])
         }
         "expert" => {
-            files.push(dir.join(&expert.file));
-            (format!("sac expert @ step {}", expert.step), vec![(LevelPart::Checkpoint(expert), rows)])
+            files.push(dir.join(&last.file));
+            (format!("sac expert @ step {}", last.step), vec![(LevelPart::Checkpoint(last), rows)])
         }
         "medium-expert" => {
+            let expert = ix.checkpoint_at(steps.expert, dir)?.clone();
             files.push(dir.join(&medium.file));
             files.push(dir.join(&expert.file));
             (
@@ -987,19 +1001,19 @@ pub fn d4rl_v0(env: EnvName, level: &str) -> Option<&'static D4rlDataset> {
     D4RL_V0.iter().find(|d| d.env == env && d.level == level)
 }
 
-/// The levels a calibration can move: medium (which checkpoint) and medium-replay (where the
-/// replay ends). Medium-expert follows medium; expert is the final checkpoint; random is
-/// uniform actions.
-pub const CALIBRATED_LEVELS: &[&str] = &["medium", "medium-replay"];
+/// The levels a calibration can move: medium (which checkpoint), medium-replay (where the
+/// replay ends) and medium-expert (which checkpoint is its expert half; its medium half follows
+/// medium). Expert is the final checkpoint; random is uniform actions.
+pub const CALIBRATED_LEVELS: &[&str] = &["medium", "medium-replay", "medium-expert"];
 
-/// A level's calibrated choice, `<run>/calibration/<level>.json`: the checkpoint step (medium)
-/// or the replay's end step (medium-replay) whose generated dataset's mean return came closest
+/// A level's calibrated choice, `<run>/calibration/<level>.json`: the checkpoint step (medium),
+/// the replay's end step (medium-replay) or the expert half's checkpoint (medium-expert) whose generated dataset's mean return came closest
 /// to the target, where the rule's own choice missed it by more than the tolerance. Present
 /// only then, so a level the rule already matches keeps its stage keys.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct LevelChoice {
-    /// `medium` or `medium-replay`.
+    /// `medium`, `medium-replay` or `medium-expert`.
     pub level: String,
     /// The chosen step.
     pub step: u64,
@@ -1069,9 +1083,16 @@ pub struct Calibration {
 /// Mean episode return and episode count of `level` generated with `step` as its medium
 /// checkpoint or replay end (`rows` rows, `seed`), in the run's own dynamics, as
 /// `cari generate` makes it.
-fn measure(dir: &Path, ix: &Index, level: &str, step: u64, rows: usize, seed: u64) -> Result<Candidate> {
+/// Generates `level` with its calibrated step at `step` (the others as `base` has them) and
+/// measures the dataset's mean episode return.
+fn measure(dir: &Path, ix: &Index, level: &str, base: Steps, step: u64, rows: usize, seed: u64) -> Result<Candidate> {
     let model = EnvModel::new(ix.config.env, &ix.config.dynamics)?;
-    let t = plan_at(dir, ix, level, step, step, rows, vec![])?.rollout(&model, seed, "generate", Domain::Target)?;
+    let steps = match level {
+        "medium" => Steps { medium: step, ..base },
+        "medium-replay" => Steps { replay_end: step, ..base },
+        _ => Steps { expert: step, ..base },
+    };
+    let t = plan_at(dir, ix, level, steps, rows, vec![])?.rollout(&model, seed, "generate", Domain::Target)?;
     let r = t.episode_returns();
     Ok(Candidate { step, episodes: r.len(), mean_return: r.iter().sum::<f64>() / r.len().max(1) as f64 })
 }
@@ -1081,7 +1102,8 @@ fn measure(dir: &Path, ix: &Index, level: &str, step: u64, rows: usize, seed: u6
 /// within `tolerance` (a fraction) of the target (D4RL v0's dataset for the run's robot, or
 /// `target`), the rule stands and any earlier choice is removed. Otherwise every candidate is
 /// measured (medium: each checkpoint but the final one; medium-replay: each checkpoint step as
-/// the replay's end, on the target's side of the rule's end) and the closest is written to
+/// the replay's end, on the target's side of the rule's end; medium-expert: each checkpoint
+/// after the medium one as the expert half) and the closest is written to
 /// `calibration/<level>.json`, with every measurement in `calibration/<level>-candidates.csv`.
 pub fn calibrate(
     dir: &Path,
@@ -1094,7 +1116,7 @@ pub fn calibrate(
     if !CALIBRATED_LEVELS.contains(&level) {
         return Err(Error::Invalid(format!(
             "behavior calibrate: level `{level}` has no choice to calibrate (expected one of {CALIBRATED_LEVELS:?}; \
-             medium-expert follows medium, expert is the final checkpoint, random is uniform actions)"
+             expert is the final checkpoint, random is uniform actions)"
         )));
     }
     let ix = Index::load(dir)?;
@@ -1115,10 +1137,18 @@ pub fn calibrate(
             )));
         }
     };
-    let Some(rule) = ix.medium().map(|m| m.step) else {
-        return Err(Error::Invalid(format!("{}: the run has no checkpoints yet", dir.display())));
+    let (Some(medium_rule), Some(last)) = (ix.medium().map(|m| m.step), ix.expert().map(|e| e.step)) else {
+        return Err(no_checkpoints(dir));
     };
-    let rule = measure(dir, &ix, level, rule, rows, seed)?;
+    // Medium-expert's medium half is medium's own (calibrated or not); its rule is the final
+    // checkpoint as the expert.
+    let medium = match load_choice(dir, "medium")? {
+        Some(c) if level == "medium-expert" => c.step,
+        _ => medium_rule,
+    };
+    let base = Steps { medium, replay_end: medium_rule, expert: last };
+    let rule = if level == "medium-expert" { last } else { medium_rule };
+    let rule = measure(dir, &ix, level, base, rule, rows, seed)?;
     tracing::info!(
         "calibrate {level}: the rule's step {}: mean return {:.1} (target {target_return:.1} ± {:.0} %)",
         rule.step,
@@ -1133,14 +1163,16 @@ pub fn calibrate(
         // one before its end (only those up to the medium point and the final one are
         // committed; a later end needs the run's checkpoints in between regenerated,
         // DESIGN.md §7).
-        let last = ix.expert().map(|e| e.step);
         let has = |c: &Checkpoint| dir.join(&c.file).is_file();
         let steps: Vec<u64> = ix
             .checkpoints
             .iter()
             .filter(|c| c.step != rule.step)
             .filter(|c| match level {
-                "medium" => Some(c.step) != last && has(c),
+                "medium" => c.step != last && has(c),
+                // An expert stronger than the final checkpoint needs the run continued; one
+                // between the medium point and the end is what a calibration can pick.
+                "medium-expert" => c.step > medium && has(c),
                 // A replay's mean return grows, by and large, with its end (each later
                 // interval is a better-trained policy's): only ends on the target's side.
                 _ => {
@@ -1153,7 +1185,7 @@ pub fn calibrate(
         let pb = crate::progress::bar(steps.len() as u64, "calibrate");
         let n = steps.len();
         for (i, s) in steps.into_iter().enumerate() {
-            let c = measure(dir, &ix, level, s, rows, seed)?;
+            let c = measure(dir, &ix, level, base, s, rows, seed)?;
             // The bar is hidden off a terminal; a log line per candidate shows a long search move.
             tracing::info!(
                 "calibrate {level}: candidate {}/{n}, step {s}: mean return {:.1} (target {target_return:.1})",

@@ -250,7 +250,7 @@ fn a_pipeline_cell_generates_its_level_from_the_behavior_run() {
     // generate stage then reads and keys on; a target the rule meets removes the choice.
     t.ok(&args);
     let run = "data/behavior/hopper-original";
-    let calibrate = |target: f64| -> serde_json::Value {
+    let calibrate_level = |level: &str, target: f64| -> serde_json::Value {
         let out = t.cari(&[
             "-q",
             "behavior",
@@ -258,7 +258,7 @@ fn a_pipeline_cell_generates_its_level_from_the_behavior_run() {
             "--dir",
             run,
             "--level",
-            "medium",
+            level,
             "--rows",
             "1200",
             "--target-return",
@@ -269,6 +269,7 @@ fn a_pipeline_cell_generates_its_level_from_the_behavior_run() {
         assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
         serde_json::from_slice(&out.stdout).unwrap()
     };
+    let calibrate = |target: f64| calibrate_level("medium", target);
     let far = calibrate(1e9);
     let rule = far["rule"]["step"].as_u64().unwrap();
     let cands = far["candidates"].as_array().unwrap();
@@ -290,6 +291,32 @@ fn a_pipeline_cell_generates_its_level_from_the_behavior_run() {
     .unwrap();
     let used = m["metrics"]["behavior_used"].as_str().unwrap().to_string();
     assert!(used.starts_with(&format!("sac medium @ step {other} ")), "{used}");
+    // Medium-expert's expert half: its rule is the final checkpoint (1500); the candidates are
+    // the checkpoints after medium's (500 now), and a choice is the cell's input too.
+    let far_me = calibrate_level("medium-expert", 1e9);
+    assert_eq!(far_me["rule"]["step"].as_u64(), Some(1500), "{far_me}");
+    let me: Vec<(u64, f64)> = far_me["candidates"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|c| (c["step"].as_u64().unwrap(), c["mean_return"].as_f64().unwrap()))
+        .collect();
+    assert_eq!(me.iter().map(|c| c.0).collect::<Vec<_>>(), vec![1000], "after medium, not the final one: {far_me}");
+    let c = calibrate_level("medium-expert", me[0].1);
+    assert_eq!(c["choice"]["step"].as_u64(), Some(1000), "{c}");
+    let status = t.ok(&st);
+    let line = status.lines().find(|l| l.contains("generate-target")).unwrap_or_default();
+    assert!(line.contains("will rerun") && line.contains("`behavior:medium-expert.json` added"), "{status}");
+    t.ok(&args);
+    let m: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(t.path(&format!("{cell}/generate-target/manifest.json"))).unwrap(),
+    )
+    .unwrap();
+    let used = m["metrics"]["behavior_used"].as_str().unwrap().to_string();
+    assert_eq!(used, format!("sac medium @ step {other} + expert @ step 1000"), "{used}");
+    let back_me = calibrate_level("medium-expert", far_me["rule"]["mean_return"].as_f64().unwrap());
+    assert!(back_me["choice"].is_null(), "{back_me}");
+    assert!(!t.path(&format!("{run}/calibration/medium-expert.json")).exists());
     // The rule's own mean: it stands, the choice goes, and the cell is as before calibrating.
     let back = calibrate(far["rule"]["mean_return"].as_f64().unwrap());
     assert!(back["choice"].is_null() && back["candidates"].as_array().unwrap().is_empty(), "{back}");

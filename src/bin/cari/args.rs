@@ -500,11 +500,12 @@ pub enum BehaviorCmd {
     /// dynamics) and write evaluation.json and README.md in the run dir.
     Eval(BehaviorEvalArgs),
     /// Match a level's dataset to D4RL v0's (issue 28): generate the dataset the rule makes
-    /// (medium: the checkpoint nearest 1/3 of the expert; medium-replay: the run up to it) and
-    /// measure its mean episode return; within --tolerance of D4RL v0's dataset the rule
-    /// stands, otherwise every checkpoint is tried and the closest is written to
-    /// calibration/<level>.json, which `cari generate` and the pipeline then use (and key on).
-    /// Every measurement goes to calibration/<level>-candidates.csv.
+    /// (medium: the checkpoint nearest 1/3 of the expert; medium-replay: the run up to it;
+    /// medium-expert: medium + the final checkpoint) and measure its mean episode return;
+    /// within --tolerance of D4RL v0's dataset the rule stands, otherwise every candidate
+    /// checkpoint is tried and the closest is written to calibration/<level>.json, which `cari
+    /// generate` and the pipeline then use (and key on). Every measurement goes to
+    /// calibration/<level>-candidates.csv.
     Calibrate(BehaviorCalibrateArgs),
 }
 
@@ -579,7 +580,7 @@ pub struct BehaviorCalibrateArgs {
     /// A run dir (data/behavior/<env>-<dynamics>).
     #[arg(long)]
     pub dir: PathBuf,
-    /// `medium` or `medium-replay`.
+    /// `medium`, `medium-replay` or `medium-expert` (its expert half; calibrate medium first).
     #[arg(long)]
     pub level: String,
     /// Rows of every dataset measured (`local`'s 200k by default).
