@@ -1007,9 +1007,10 @@ pub fn d4rl_v0(env: EnvName, level: &str) -> Option<&'static D4rlDataset> {
 pub const CALIBRATED_LEVELS: &[&str] = &["medium", "medium-replay", "medium-expert"];
 
 /// A level's calibrated choice, `<run>/calibration/<level>.json`: the checkpoint step (medium),
-/// the replay's end step (medium-replay) or the expert half's checkpoint (medium-expert) whose generated dataset's mean return came closest
-/// to the target, where the rule's own choice missed it by more than the tolerance. Present
-/// only then, so a level the rule already matches keeps its stage keys.
+/// the replay's end step (medium-replay) or the expert half's checkpoint (medium-expert) whose
+/// generated dataset's mean return came closest to the target, where the rule's own choice
+/// missed it by more than the tolerance. Present only then, so a level the rule already
+/// matches keeps its stage keys.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct LevelChoice {

@@ -62,8 +62,9 @@ fn quiet_broken_pipe() {
     }
 }
 
-/// MuJoCo prints its warnings to stdout (where `cari … --json`-style output goes) and appends
-/// them to `MUJOCO_LOG.TXT` in the working directory. Its messages go to our log instead.
+/// MuJoCo prints every warning to stderr, past our log's format and level (15 520 lines for
+/// one unstable 200-row dataset), and appends each to `MUJOCO_LOG.TXT` in the working
+/// directory. Its messages go to our log instead.
 fn route_mujoco_messages() {
     use mujoco_rs::wrappers::mj_logging::{MjLogMessage, MjtLogLevel, log_config, set_log_config};
     // An unstable model warns once per solver iteration (100 lines for one diverged step), and
