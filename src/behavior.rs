@@ -875,11 +875,32 @@ pub fn level_plan(dir: &Path, level: &str, rows: usize) -> Result<LevelPlan> {
         })
     };
     let steps = Steps {
-        medium: if matches!(level, "medium" | "medium-expert") { chosen("medium", rule)? } else { rule },
-        replay_end: if level == "medium-replay" { chosen("medium-replay", rule)? } else { rule },
+        // Hopper's v0 medium-expert has no medium half, so it does not read medium's choice.
+        medium: if level == "medium" || (level == "medium-expert" && !v0_hopper_layout(&ix, level)) {
+            chosen("medium", rule)?
+        } else {
+            rule
+        },
+        replay_end: if level == "medium-replay" || v0_hopper_layout(&ix, level) {
+            chosen("medium-replay", rule)?
+        } else {
+            rule
+        },
         expert: if level == "medium-expert" { chosen("medium-expert", last)? } else { last },
     };
     plan_at(dir, &ix, level, steps, rows, files)
+}
+
+/// The rows of D4RL v0's hopper-medium-expert that are hopper-expert-v0's; the 200 919 after
+/// them are hopper-mixed-v0's, its medium-replay (of 1 200 919).
+pub const V0_HOPPER_ME_EXPERT_ROWS: usize = 1_000_000;
+
+/// Whether `level` of this run is laid out as D4RL v0's hopper-medium-expert: the expert's rows,
+/// then a medium-replay's, not medium + expert. v0 combined hopper-expert-v0 with hopper-mixed-v0
+/// by mistake (Farama-Foundation/D4RL issue #19, confirmed there row for row; v1 fixed it), and
+/// CDG trains on v0. Walker2d's v0 medium-expert is medium + expert, as D4RL intended.
+fn v0_hopper_layout(ix: &Index, level: &str) -> bool {
+    level == "medium-expert" && ix.config.env == EnvName::Hopper
 }
 
 /// The checkpoints a level is made from: the medium one, where the replay ends and the expert
@@ -906,7 +927,7 @@ fn plan_at(
     rows: usize,
     mut files: Vec<PathBuf>,
 ) -> Result<LevelPlan> {
-    let (Some(rule), Some(last)) = (ix.medium().map(|m| m.step), ix.expert().cloned()) else {
+    let (Some(_), Some(last)) = (ix.medium(), ix.expert().cloned()) else {
         return Err(no_checkpoints(dir));
     };
     let medium = ix.checkpoint_at(steps.medium, dir)?.clone();
@@ -920,6 +941,15 @@ fn plan_at(
             files.push(dir.join(&last.file));
             (format!("sac expert @ step {}", last.step), vec![(LevelPart::Checkpoint(last), rows)])
         }
+        "medium-expert" if v0_hopper_layout(ix, level) => {
+            let expert = ix.checkpoint_at(steps.expert, dir)?.clone();
+            files.push(dir.join(&expert.file));
+            let d4rl = d4rl_v0(EnvName::Hopper, level).map_or(1_200_919, |d| d.rows);
+            let expert_rows = (rows as u128 * V0_HOPPER_ME_EXPERT_ROWS as u128 / d4rl as u128) as usize;
+            let (replay, mut parts) = replay_plan(dir, ix, replay_end, rows - expert_rows, &mut files);
+            parts.insert(0, (LevelPart::Checkpoint(expert.clone()), expert_rows));
+            (format!("sac expert @ step {} + {replay} (D4RL v0's hopper layout)", expert.step), parts)
+        }
         "medium-expert" => {
             let expert = ix.checkpoint_at(steps.expert, dir)?.clone();
             files.push(dir.join(&medium.file));
@@ -930,25 +960,39 @@ fn plan_at(
             )
         }
         "medium-replay" => {
-            let pols = ix.replay_policies_until(replay_end);
-            let n = pols.len();
-            let parts = replay_parts(&pols, rows);
-            for (p, _) in &parts {
-                match p {
-                    LevelPart::Random => {}
-                    LevelPart::Actor { file, .. } => files.push(dir.join(file)),
-                    LevelPart::Checkpoint(ck) => files.push(dir.join(&ck.file)),
-                }
-            }
-            let first = if matches!(pols[0], ReplayPart::Random) { "random" } else { "the starting actor" };
-            let end = if replay_end == rule { "medium" } else { "the calibrated end" };
-            (format!("sac replay: {first} + {} checkpoints before {end} @ step {replay_end}", n - 1), parts)
+            let (replay, parts) = replay_plan(dir, ix, replay_end, rows, &mut files);
+            (format!("sac {replay}"), parts)
         }
         other => {
             return Err(Error::Invalid(format!("unknown behaviour level `{other}` (expected one of {LEVELS:?})")));
         }
     };
     Ok(LevelPlan { used, parts, files, dir: dir.to_path_buf() })
+}
+
+/// A medium-replay of `rows` rows ending at `replay_end`: what it is (for `used`) and its parts;
+/// their files are added to `files`.
+fn replay_plan(
+    dir: &Path,
+    ix: &Index,
+    replay_end: u64,
+    rows: usize,
+    files: &mut Vec<PathBuf>,
+) -> (String, Vec<(LevelPart, usize)>) {
+    let pols = ix.replay_policies_until(replay_end);
+    let n = pols.len();
+    let parts = replay_parts(&pols, rows);
+    for (p, _) in &parts {
+        match p {
+            LevelPart::Random => {}
+            LevelPart::Actor { file, .. } => files.push(dir.join(file)),
+            LevelPart::Checkpoint(ck) => files.push(dir.join(&ck.file)),
+        }
+    }
+    let first = if matches!(pols[0], ReplayPart::Random) { "random" } else { "the starting actor" };
+    let rule = ix.medium().map(|m| m.step);
+    let end = if Some(replay_end) == rule { "medium" } else { "the calibrated end" };
+    (format!("replay: {first} + {} checkpoints before {end} @ step {replay_end}", n - 1), parts)
 }
 
 /// One D4RL v0 dataset's size and quality: what `cari behavior calibrate` matches a level to.
@@ -1143,11 +1187,13 @@ pub fn calibrate(
     };
     // Medium-expert's medium half is medium's own (calibrated or not); its rule is the final
     // checkpoint as the expert.
-    let medium = match load_choice(dir, "medium")? {
-        Some(c) if level == "medium-expert" => c.step,
-        _ => medium_rule,
+    let chosen = |which: &str| -> Result<u64> {
+        Ok(match load_choice(dir, which)? {
+            Some(c) if level == "medium-expert" => c.step,
+            _ => medium_rule,
+        })
     };
-    let base = Steps { medium, replay_end: medium_rule, expert: last };
+    let base = Steps { medium: chosen("medium")?, replay_end: chosen("medium-replay")?, expert: last };
     let rule = if level == "medium-expert" { last } else { medium_rule };
     let rule = measure(dir, &ix, level, base, rule, rows, seed)?;
     tracing::info!(
@@ -1173,7 +1219,7 @@ pub fn calibrate(
                 "medium" => c.step != last && has(c),
                 // An expert stronger than the final checkpoint needs the run continued; one
                 // between the medium point and the end is what a calibration can pick.
-                "medium-expert" => c.step > medium && has(c),
+                "medium-expert" => c.step > base.medium && has(c),
                 // A replay's mean return grows, by and large, with its end (each later
                 // interval is a better-trained policy's): only ends on the target's side.
                 _ => {

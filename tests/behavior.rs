@@ -204,33 +204,54 @@ fn sac_in_pieces_equals_one_go_and_its_datasets_are_reproducible() {
 fn a_pipeline_cell_generates_its_level_from_the_behavior_run() {
     let t = TestEnv::new();
     t.ok(&train_args("2", "1000", "data/behavior"));
-    let cfg = root().join("pipelines");
-    let args = [
-        "pipeline",
-        "--env",
-        "hopper-medium-expert",
-        "--profile",
-        "smoke",
-        "--method",
-        "bcq",
-        "--config-dir",
-        cfg.to_str().unwrap(),
-        "--set",
-        "data.target_rows=3000",
-        "--set",
-        "data.source_rows=2000",
-        "--until",
-        "mix",
-    ];
+    // 'static, so that the argument lists below can be built by closures.
+    let cfg: &'static str = Box::leak(root().join("pipelines").to_string_lossy().into_owned().into_boxed_str());
+    let args_of = |variant: &'static str| {
+        vec![
+            "pipeline",
+            "--env",
+            variant,
+            "--profile",
+            "smoke",
+            "--method",
+            "bcq",
+            "--config-dir",
+            cfg,
+            "--set",
+            "data.target_rows=3000",
+            "--set",
+            "data.source_rows=2000",
+            "--until",
+            "mix",
+        ]
+    };
+    let status_of = |args: &[&'static str]| {
+        let mut st = vec!["status"];
+        st.extend(&args[1..args.len() - 2]);
+        st
+    };
+    let generate_target_line = |st: &[&str]| {
+        let status = t.ok(st);
+        status.lines().find(|l| l.contains("generate-target")).unwrap_or_default().to_string()
+    };
+    let used_of = |cell: &str| {
+        let m: serde_json::Value = serde_json::from_str(
+            &std::fs::read_to_string(t.path(&format!("{cell}/generate-target/manifest.json"))).unwrap(),
+        )
+        .unwrap();
+        m["metrics"]["behavior_used"].as_str().unwrap().to_string()
+    };
+    // Hopper's medium-expert is laid out as D4RL v0's: the expert's rows, then a medium-replay's.
+    let args = args_of("hopper-medium-expert");
+    let st = status_of(&args);
     let log = t.ok(&args);
     assert!(log.contains("no checkpoint") || log.contains("stand"), "the shifted side has no run: {log}");
     let cell = "data/runs/hopper-medium-expert/smoke/seed0";
-    let m: serde_json::Value = serde_json::from_str(
-        &std::fs::read_to_string(t.path(&format!("{cell}/generate-target/manifest.json"))).unwrap(),
-    )
-    .unwrap();
-    let used = m["metrics"]["behavior_used"].as_str().unwrap().to_string();
-    assert!(used.starts_with("sac medium @ step") && used.contains("expert @ step 1000"), "{used}");
+    let used = used_of(cell);
+    assert!(
+        used.starts_with("sac expert @ step 1000 + replay: random + ") && used.ends_with("(D4RL v0's hopper layout)"),
+        "{used}"
+    );
     let ms: serde_json::Value = serde_json::from_str(
         &std::fs::read_to_string(t.path(&format!("{cell}/generate-source/manifest.json"))).unwrap(),
     )
@@ -239,16 +260,17 @@ fn a_pipeline_cell_generates_its_level_from_the_behavior_run() {
     assert!(!t.path(&format!("{cell}/bcq")).exists(), "--until mix must stop before training");
     // Retraining the behaviour run changes the generate stage's inputs: it reruns and says why.
     t.ok(&train_args("2", "1500", "data/behavior"));
-    let mut st = vec!["status"];
-    st.extend(&args[1..args.len() - 2]);
-    let status = t.ok(&st);
-    let line = status.lines().find(|l| l.contains("generate-target")).unwrap_or_default();
-    assert!(line.contains("will rerun") && line.contains("behavior:"), "{status}");
+    let line = generate_target_line(&st);
+    assert!(line.contains("will rerun") && line.contains("behavior:"), "{line}");
 
     // Calibration (issue 28): the rule's medium is measured; a target it misses makes the
-    // closest other checkpoint the medium, in calibration/medium.json, which the cell's
+    // closest other checkpoint the medium, in calibration/medium.json, which the medium cell's
     // generate stage then reads and keys on; a target the rule meets removes the choice.
+    let args_m = args_of("hopper-medium");
+    let st_m = status_of(&args_m);
+    let cell_m = "data/runs/hopper-medium/smoke/seed0";
     t.ok(&args);
+    t.ok(&args_m);
     let run = "data/behavior/hopper-original";
     let calibrate_level = |level: &str, target: f64| -> serde_json::Value {
         let out = t.cari(&[
@@ -281,16 +303,12 @@ fn a_pipeline_cell_generates_its_level_from_the_behavior_run() {
     let c = calibrate(other_mean);
     assert_eq!(c["choice"]["step"].as_u64(), Some(other), "{c}");
     assert!(t.path(&format!("{run}/calibration/medium-candidates.csv")).is_file());
-    let status = t.ok(&st);
-    let line = status.lines().find(|l| l.contains("generate-target")).unwrap_or_default();
-    assert!(line.contains("will rerun") && line.contains("`behavior:medium.json` added"), "{status}");
-    t.ok(&args);
-    let m: serde_json::Value = serde_json::from_str(
-        &std::fs::read_to_string(t.path(&format!("{cell}/generate-target/manifest.json"))).unwrap(),
-    )
-    .unwrap();
-    let used = m["metrics"]["behavior_used"].as_str().unwrap().to_string();
-    assert!(used.starts_with(&format!("sac medium @ step {other} ")), "{used}");
+    let line = generate_target_line(&st_m);
+    assert!(line.contains("will rerun") && line.contains("`behavior:medium.json` added"), "{line}");
+    assert!(generate_target_line(&st).contains("up to date"), "hopper's medium-expert has no medium half");
+    t.ok(&args_m);
+    let used = used_of(cell_m);
+    assert_eq!(used, format!("sac medium @ step {other}"));
     // Medium-expert's expert half: its rule is the final checkpoint (1500); the candidates are
     // the checkpoints after medium's (500 now), and a choice is the cell's input too.
     let far_me = calibrate_level("medium-expert", 1e9);
@@ -304,16 +322,11 @@ fn a_pipeline_cell_generates_its_level_from_the_behavior_run() {
     assert_eq!(me.iter().map(|c| c.0).collect::<Vec<_>>(), vec![1000], "after medium, not the final one: {far_me}");
     let c = calibrate_level("medium-expert", me[0].1);
     assert_eq!(c["choice"]["step"].as_u64(), Some(1000), "{c}");
-    let status = t.ok(&st);
-    let line = status.lines().find(|l| l.contains("generate-target")).unwrap_or_default();
-    assert!(line.contains("will rerun") && line.contains("`behavior:medium-expert.json` added"), "{status}");
+    let line = generate_target_line(&st);
+    assert!(line.contains("will rerun") && line.contains("`behavior:medium-expert.json` added"), "{line}");
     t.ok(&args);
-    let m: serde_json::Value = serde_json::from_str(
-        &std::fs::read_to_string(t.path(&format!("{cell}/generate-target/manifest.json"))).unwrap(),
-    )
-    .unwrap();
-    let used = m["metrics"]["behavior_used"].as_str().unwrap().to_string();
-    assert_eq!(used, format!("sac medium @ step {other} + expert @ step 1000"), "{used}");
+    let used = used_of(cell);
+    assert!(used.starts_with("sac expert @ step 1000 + replay: "), "{used}");
     let back_me = calibrate_level("medium-expert", far_me["rule"]["mean_return"].as_f64().unwrap());
     assert!(back_me["choice"].is_null(), "{back_me}");
     assert!(!t.path(&format!("{run}/calibration/medium-expert.json")).exists());
@@ -321,7 +334,6 @@ fn a_pipeline_cell_generates_its_level_from_the_behavior_run() {
     let back = calibrate(far["rule"]["mean_return"].as_f64().unwrap());
     assert!(back["choice"].is_null() && back["candidates"].as_array().unwrap().is_empty(), "{back}");
     assert!(!t.path(&format!("{run}/calibration/medium.json")).exists());
-    let status = t.ok(&st);
-    let line = status.lines().find(|l| l.contains("generate-target")).unwrap_or_default();
-    assert!(line.contains("will rerun"), "the choice's stage output is not the rule's: {status}");
+    let line = generate_target_line(&st_m);
+    assert!(line.contains("will rerun"), "the choice's stage output is not the rule's: {line}");
 }
