@@ -861,10 +861,11 @@ pub fn level_plan(dir: &Path, level: &str, rows: usize) -> Result<LevelPlan> {
         return Ok(LevelPlan { used: "random".into(), parts, files: vec![], dir: dir.to_path_buf() });
     }
     let ix = Index::load(dir)?;
-    let Some(rule) = ix.medium().map(|m| m.step) else { return Err(no_checkpoints(dir)) };
+    let (Some(rule), Some(last)) = (ix.medium().map(|m| m.step), ix.expert().map(|e| e.step)) else {
+        return Err(no_checkpoints(dir));
+    };
     let mut files = vec![dir.join("behavior.json")];
     // A calibrated choice (`cari behavior calibrate`) replaces the rule's, and is an input.
-    let Some(last) = ix.expert().map(|e| e.step) else { return Err(no_checkpoints(dir)) };
     let mut chosen = |which: &str, default: u64| -> Result<u64> {
         Ok(match load_choice(dir, which)? {
             Some(c) => {
@@ -927,9 +928,7 @@ fn plan_at(
     rows: usize,
     mut files: Vec<PathBuf>,
 ) -> Result<LevelPlan> {
-    let (Some(_), Some(last)) = (ix.medium(), ix.expert().cloned()) else {
-        return Err(no_checkpoints(dir));
-    };
+    let Some(last) = ix.expert().cloned() else { return Err(no_checkpoints(dir)) };
     let medium = ix.checkpoint_at(steps.medium, dir)?.clone();
     let replay_end = steps.replay_end;
     let (used, parts) = match level {
@@ -944,7 +943,7 @@ fn plan_at(
         "medium-expert" if v0_hopper_layout(ix, level) => {
             let expert = ix.checkpoint_at(steps.expert, dir)?.clone();
             files.push(dir.join(&expert.file));
-            let d4rl = d4rl_v0(EnvName::Hopper, level).map_or(1_200_919, |d| d.rows);
+            let d4rl = d4rl_v0(EnvName::Hopper, level).expect("D4RL_V0 lists hopper-medium-expert").rows;
             let expert_rows = (rows as u128 * V0_HOPPER_ME_EXPERT_ROWS as u128 / d4rl as u128) as usize;
             let (replay, mut parts) = replay_plan(dir, ix, replay_end, rows - expert_rows, &mut files);
             parts.insert(0, (LevelPart::Checkpoint(expert.clone()), expert_rows));
@@ -1125,11 +1124,9 @@ pub struct Calibration {
     pub choice: Option<LevelChoice>,
 }
 
-/// Mean episode return and episode count of `level` generated with `step` as its medium
-/// checkpoint or replay end (`rows` rows, `seed`), in the run's own dynamics, as
-/// `cari generate` makes it.
-/// Generates `level` with its calibrated step at `step` (the others as `base` has them) and
-/// measures the dataset's mean episode return.
+/// Mean episode return and episode count of `level` generated as `cari generate` makes it
+/// (`rows` rows, `seed`, the run's own dynamics), with its calibrated step (medium checkpoint,
+/// replay end or medium-expert's expert) at `step` and the others as `base` has them.
 fn measure(dir: &Path, ix: &Index, level: &str, base: Steps, step: u64, rows: usize, seed: u64) -> Result<Candidate> {
     let model = EnvModel::new(ix.config.env, &ix.config.dynamics)?;
     let steps = match level {
