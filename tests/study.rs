@@ -148,6 +148,10 @@ fn study_then_report_with_tables_plots_and_the_horizon_ablation() {
     }
     let svg = std::fs::read_to_string(t.path("report/curves/hopper-medium.svg")).unwrap();
     assert!(svg.contains("<svg") && svg.contains("cari") && svg.contains("bcq"), "legend names the methods");
+    // One legend row per method, its paper value beside its seeds; one row says what the dashes are.
+    let dashes =
+        svg.matches("dashed: the paper&apos;s score").count() + svg.matches("dashed: the paper's score").count();
+    assert!(svg.contains("; paper 46.3)") && !svg.contains("cari: paper") && dashes == 1, "compact legend: {svg}");
 
     // Records: the study left each cell's scores, curve and manifests in results/, and so did
     // the Slurm task (`cari pipeline --results`). Without the run dirs (a fresh clone), the report reads the
@@ -173,6 +177,12 @@ fn study_then_report_with_tables_plots_and_the_horizon_ablation() {
         ))
     };
     let from_runs = cells_of("report/cells.csv");
+    let order_of = |csv: &str| {
+        t.py_code(&format!(
+            "import polars as pl; print(pl.read_csv('{csv}').filter(pl.col('variant') == 'hopper-medium').select('fidelity', 'method', 'tag', 'seed').rows())"
+        ))
+    };
+    let runs_order = order_of("report/cells.csv"); // the ablation's cells have no records
     // `cari verify` checks the records against the manifests they carry and the run dirs here.
     let v = t.ok(&["verify", "data/runs", "--results", "results"]);
     assert!(
@@ -207,6 +217,14 @@ fn study_then_report_with_tables_plots_and_the_horizon_ablation() {
         from_records,
         "the records give the runs' numbers"
     );
+    assert_eq!(runs_order, order_of("report-rec/cells.csv"), "one row order, whatever the cells were read from");
+    // Mixed: seed 1 from its run dir, seed 0's cells from their records.
+    let part = t.path("data/runs-part/hopper-medium/smoke");
+    std::fs::create_dir_all(&part).unwrap();
+    std::os::unix::fs::symlink(t.path("data/runs-away/hopper-medium/smoke/seed1"), part.join("seed1")).unwrap();
+    t.ok(&["report", "--profile", "smoke", "--runs", "data/runs-part", "--out", "report-mixed"]);
+    assert_eq!(runs_order, order_of("report-mixed/cells.csv"), "runs and records interleave in one order");
+    std::fs::remove_dir_all(t.path("data/runs-part")).unwrap();
     let md = std::fs::read_to_string(t.path("report-rec/table1.md")).unwrap();
     assert!(md.contains("2 come from `results/` records") && md.contains("1 were imported"), "{md}");
     let plan = t.ok(&plan_args);

@@ -258,6 +258,14 @@ pub fn collect_all(runs: &Path, results: &Path, profile: &str) -> Result<Vec<Cel
             cells.push(c);
         }
     }
+    // One order whatever each cell was read from, so a report regenerated on a fresh clone
+    // (records only) lists its rows as the one made beside the run dirs did.
+    cells.sort_by(|a, b| {
+        let key = |c: &Cell| {
+            (c.fidelity.clone(), c.variant.clone(), c.method.clone(), c.learner.clone(), c.tag.clone(), c.seed)
+        };
+        key(a).cmp(&key(b))
+    });
     Ok(cells)
 }
 

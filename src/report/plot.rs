@@ -6,6 +6,7 @@
 use super::{Cell, Row, mean_std};
 use crate::error::{Error, Result};
 use plotters::coord::Shift;
+use plotters::element::DashedPathElement;
 use plotters::prelude::*;
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -146,6 +147,8 @@ where
 
 type Series = Vec<(String, Vec<(f64, f64, f64)>)>;
 
+/// Lines with ±std bands; `marks` are dashed verticals (trained dynamics) and `levels` dashed
+/// horizontals, `(method, score)`, in that method's colour.
 fn draw_lines<DB: DrawingBackend>(
     root: DrawingArea<DB, Shift>,
     title: &str,
@@ -205,14 +208,18 @@ where
                 .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], grey.stroke_width(1)));
         }
     }
-    // Dashed horizontals at reference scores (the paper's, in the method's colour).
-    for (name, y) in levels {
-        let c = colour(name.split(['@', ' ', ':']).next().unwrap_or(name));
-        chart
-            .draw_series(DashedLineSeries::new([(x0, *y), (x1, *y)], 8, 6, c.stroke_width(1)))
-            .map_err(perr)?
-            .label(name.clone())
-            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], c.stroke_width(1)));
+    // Dashed horizontals at reference scores (the paper's), each in its method's colour. One
+    // legend entry says what the dashes are; each method's own entry names its value, so seven
+    // methods take seven legend rows, not fourteen.
+    for (i, (method, y)) in levels.iter().enumerate() {
+        let c = colour(method);
+        let drawn =
+            chart.draw_series(DashedLineSeries::new([(x0, *y), (x1, *y)], 8, 6, c.stroke_width(1))).map_err(perr)?;
+        if i == 0 {
+            drawn
+                .label("dashed: the paper's score")
+                .legend(move |(x, y)| DashedPathElement::new(vec![(x, y), (x + 18, y)], 4, 3, grey.stroke_width(1)));
+        }
     }
     for (name, pts) in series {
         let c = colour(name.split(['@', ' ']).next().unwrap_or(name));
@@ -246,7 +253,18 @@ pub fn curves(cells: &[Cell], variants: &[String], methods: &[&str], out: &Path,
         let levels: Vec<(String, f64)> = methods
             .iter()
             .filter(|m| series.iter().any(|(n, _)| n.split(' ').next() == Some(**m)))
-            .filter_map(|m| super::paper_score(v, m).map(|(p, _)| (format!("{m}: paper {p:.1}"), p)))
+            .filter_map(|m| super::paper_score(v, m).map(|(p, _)| (m.to_string(), p)))
+            .collect();
+        // A method's legend entry carries its paper value beside its seed count.
+        let series: Series = series
+            .into_iter()
+            .map(|(name, pts)| {
+                let m = name.split(' ').next().unwrap_or(&name);
+                match levels.iter().find(|(lm, _)| lm == m) {
+                    Some((_, p)) => (name.replacen(')', &format!("; paper {p:.1})"), 1), pts),
+                    None => (name, pts),
+                }
+            })
             .collect();
         let title = if with_curve < of_v.len() {
             format!("{v}: learning curves, {with_curve} of {} cells (the rest imported without one)", of_v.len())
