@@ -1147,6 +1147,8 @@ fn measure(dir: &Path, ix: &Index, level: &str, base: Steps, step: u64, rows: us
 /// the replay's end, on the target's side of the rule's end; medium-expert: each checkpoint
 /// after the medium one as the expert half) and the closest is written to
 /// `calibration/<level>.json`, with every measurement in `calibration/<level>-candidates.csv`.
+/// A choice already there that was measured at another `rows` or `seed` is replaced only with
+/// `replace`: it may be hours of measurement, and the cells of that level key on it.
 pub fn calibrate(
     dir: &Path,
     level: &str,
@@ -1154,6 +1156,7 @@ pub fn calibrate(
     seed: u64,
     target: Option<f64>,
     tolerance: f64,
+    replace: bool,
 ) -> Result<Calibration> {
     if !CALIBRATED_LEVELS.contains(&level) {
         return Err(Error::Invalid(format!(
@@ -1161,7 +1164,30 @@ pub fn calibrate(
              expert is the final checkpoint, random is uniform actions)"
         )));
     }
+    // Fewer rows than one whole episode measure only episodes the dataset's end cuts short.
+    if rows < crate::envs::MAX_STEPS as usize {
+        return Err(Error::Invalid(format!(
+            "behavior calibrate: --rows {rows} is less than one episode ({} steps): every measured episode would \
+             be cut short by the dataset's end",
+            crate::envs::MAX_STEPS
+        )));
+    }
     let ix = Index::load(dir)?;
+    if let Some(old) = load_choice(dir, level)?
+        && (old.rows, old.seed) != (rows, seed)
+        && !replace
+    {
+        return Err(Error::Invalid(format!(
+            "{}: this choice (step {}) was measured at {} rows, seed {}; this calibration measures {rows} rows, \
+             seed {seed} and would replace or remove it: pass --rows {} --seed {}, or --replace",
+            choice_file(dir, level).display(),
+            old.step,
+            old.rows,
+            old.seed,
+            old.rows,
+            old.seed
+        )));
+    }
     let (target_return, target_source) = match target {
         Some(t) => (t, "--target-return".to_string()),
         None if ix.config.dynamics.is_original() => {

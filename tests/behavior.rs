@@ -302,6 +302,28 @@ fn a_pipeline_cell_generates_its_level_from_the_behavior_run() {
     let (other, other_mean) = (steps[0], cands[0]["mean_return"].as_f64().unwrap());
     let c = calibrate(other_mean);
     assert_eq!(c["choice"]["step"].as_u64(), Some(other), "{c}");
+    // A choice measured at 1200 rows is not replaced by a measurement at others without
+    // --replace, nor measured on fewer rows than one episode; both leave the files as they were.
+    let choice_file = t.path(&format!("{run}/calibration/medium.json"));
+    let before = std::fs::read(&choice_file).unwrap();
+    for (rows, says) in [("1300", "was measured at 1200 rows, seed 0"), ("999", "less than one episode (1000 steps)")] {
+        let target = other_mean.to_string();
+        let o = t.cari(&[
+            "behavior",
+            "calibrate",
+            "--dir",
+            run,
+            "--level",
+            "medium",
+            "--rows",
+            rows,
+            "--target-return",
+            &target,
+        ]);
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(!o.status.success() && err.contains(says), "--rows {rows}: {err}");
+    }
+    assert_eq!(std::fs::read(&choice_file).unwrap(), before, "refused calibrations leave the choice alone");
     assert!(t.path(&format!("{run}/calibration/medium-candidates.csv")).is_file());
     let line = generate_target_line(&st_m);
     assert!(line.contains("will rerun") && line.contains("`behavior:medium.json` added"), "{line}");

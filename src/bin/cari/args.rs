@@ -595,6 +595,10 @@ pub struct BehaviorCalibrateArgs {
     /// How far (a fraction of the target) the rule's dataset may miss before it is replaced.
     #[arg(value_parser = fraction, allow_hyphen_values = true, long, default_value_t = 0.1)]
     pub tolerance: f64,
+    /// Replace a choice that was measured at other --rows or --seed (refused without it: a
+    /// committed calibration is hours of measurement, and cells key on it).
+    #[arg(long)]
+    pub replace: bool,
 }
 
 pub fn parse_dynamics(s: &str) -> Result<Dynamics> {

@@ -787,7 +787,7 @@ fn behavior_eval(a: BehaviorEvalArgs) -> Result<()> {
 }
 
 fn behavior_calibrate(a: BehaviorCalibrateArgs) -> Result<()> {
-    let c = cari::behavior::calibrate(&a.dir, &a.level, a.rows, a.seed, a.target_return, a.tolerance)?;
+    let c = cari::behavior::calibrate(&a.dir, &a.level, a.rows, a.seed, a.target_return, a.tolerance, a.replace)?;
     let off = |r: f64| 100.0 * (r - c.target_return) / c.target_return.abs().max(1e-9);
     let verdict = match &c.choice {
         None if c.candidates.is_empty() => format!("within {:.0} %: the rule stands", 100.0 * a.tolerance),
