@@ -209,8 +209,8 @@ where
         }
     }
     // Dashed horizontals at reference scores (the paper's), each in its method's colour. One
-    // legend entry says what the dashes are; each method's own entry names its value, so seven
-    // methods take seven legend rows, not fourteen.
+    // legend entry says what the dashes are; each method's own entry names its value, so the
+    // legend takes one row per method and one more, not two per method.
     for (i, (method, y)) in levels.iter().enumerate() {
         let c = colour(method);
         let drawn =
