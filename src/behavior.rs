@@ -1177,15 +1177,11 @@ pub fn calibrate(
         && (old.rows, old.seed) != (rows, seed)
         && !replace
     {
+        let (file, step, r, s) = (choice_file(dir, level), old.step, old.rows, old.seed);
         return Err(Error::Invalid(format!(
-            "{}: this choice (step {}) was measured at {} rows, seed {}; this calibration measures {rows} rows, \
-             seed {seed} and would replace or remove it: pass --rows {} --seed {}, or --replace",
-            choice_file(dir, level).display(),
-            old.step,
-            old.rows,
-            old.seed,
-            old.rows,
-            old.seed
+            "{}: this choice (step {step}) was measured at {r} rows, seed {s}; this calibration measures {rows} \
+             rows, seed {seed} and would replace or remove it: pass --rows {r} --seed {s}, or --replace",
+            file.display()
         )));
     }
     let (target_return, target_source) = match target {

@@ -224,6 +224,11 @@ impl Cell {
     pub fn cpu_s(&self) -> f64 {
         self.stages.iter().map(|s| s.cpu_s).sum()
     }
+    /// What makes two cells the same one, in report order: preset, variant, method, learner
+    /// (as configured), tag, seed. A run dir's cell and a record of it share it.
+    fn identity(&self) -> (&str, &str, &str, Option<&str>, Option<&str>, u64) {
+        (&self.fidelity, &self.variant, &self.method, self.learner.as_deref(), self.tag.as_deref(), self.seed)
+    }
     /// The columns that name the cell in `cells.csv` and `robustness.csv`:
     /// `fidelity,variant,method,learner,tag,seed`.
     fn csv_key(&self) -> String {
@@ -246,26 +251,13 @@ pub fn collect_all(runs: &Path, results: &Path, profile: &str) -> Result<Vec<Cel
     let mut cells = if runs.is_dir() || recs.is_empty() { collect(runs, profile)? } else { Vec::new() };
     for (dir, r) in &recs {
         let c = Cell::from_record(dir, r, &mut external);
-        let same = |x: &Cell| {
-            x.variant == c.variant
-                && x.method == c.method
-                && x.fidelity == c.fidelity
-                && x.learner == c.learner
-                && x.tag == c.tag
-                && x.seed == c.seed
-        };
-        if !cells.iter().any(same) {
+        if !cells.iter().any(|x| x.identity() == c.identity()) {
             cells.push(c);
         }
     }
     // One order whatever each cell was read from, so a report regenerated on a fresh clone
     // (records only) lists its rows as the one made beside the run dirs did.
-    cells.sort_by(|a, b| {
-        let key = |c: &Cell| {
-            (c.fidelity.clone(), c.variant.clone(), c.method.clone(), c.learner.clone(), c.tag.clone(), c.seed)
-        };
-        key(a).cmp(&key(b))
-    });
+    cells.sort_by(|a, b| a.identity().cmp(&b.identity()));
     Ok(cells)
 }
 

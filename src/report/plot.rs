@@ -242,30 +242,23 @@ pub fn curves(cells: &[Cell], variants: &[String], methods: &[&str], out: &Path,
         let of_v: Vec<&Cell> = cells.iter().filter(|c| &c.variant == v && c.tag.is_none()).collect();
         // Imported cells have scores but no curve: each line says how many seeds it averages.
         let with_curve = of_v.iter().filter(|c| !c.curve.is_empty()).count();
-        let series: Series = methods
-            .iter()
-            .filter_map(|m| {
-                let cs: Vec<&Cell> = of_v.iter().copied().filter(|c| c.method == *m && !c.curve.is_empty()).collect();
-                (!cs.is_empty()).then(|| (format!("{m} (n={})", cs.len()), band(&cs)))
-            })
-            .collect();
-        // The paper's score of each method drawn, so a reader sees whether a curve heads there.
-        let levels: Vec<(String, f64)> = methods
-            .iter()
-            .filter(|m| series.iter().any(|(n, _)| n.split(' ').next() == Some(**m)))
-            .filter_map(|m| super::paper_score(v, m).map(|(p, _)| (m.to_string(), p)))
-            .collect();
-        // A method's legend entry carries its paper value beside its seed count.
-        let series: Series = series
-            .into_iter()
-            .map(|(name, pts)| {
-                let m = name.split(' ').next().unwrap_or(&name);
-                match levels.iter().find(|(lm, _)| lm == m) {
-                    Some((_, p)) => (name.replacen(')', &format!("; paper {p:.1})"), 1), pts),
-                    None => (name, pts),
-                }
-            })
-            .collect();
+        // The paper's score of each method drawn, so a reader sees whether a curve heads there;
+        // its legend entry carries that value beside its seed count.
+        let mut series: Series = Vec::new();
+        let mut levels: Vec<(String, f64)> = Vec::new();
+        for m in methods {
+            let cs: Vec<&Cell> = of_v.iter().copied().filter(|c| c.method == *m && !c.curve.is_empty()).collect();
+            if cs.is_empty() {
+                continue;
+            }
+            let paper = super::paper_score(v, m).map(|(p, _)| p);
+            let label = match paper {
+                Some(p) => format!("{m} (n={}; paper {p:.1})", cs.len()),
+                None => format!("{m} (n={})", cs.len()),
+            };
+            series.push((label, band(&cs)));
+            levels.extend(paper.map(|p| (m.to_string(), p)));
+        }
         let title = if with_curve < of_v.len() {
             format!("{v}: learning curves, {with_curve} of {} cells (the rest imported without one)", of_v.len())
         } else {
