@@ -306,6 +306,25 @@ fn fidelity_presets_are_config_layers_with_their_own_identity() {
     ] {
         assert!(cabi.contains(want), "missing {want:?} in\n{cabi}");
     }
+    // Its two ensembles are OfflineRL's, one epoch each, terminal rows kept: stages of their own.
+    for want in [
+        "model.recipe = \"offlinerl\" (paper-text: unset)",
+        "model.epochs = 1 (paper-text: unset)",
+        "model.exclude_terminals = false",
+        "fit-model-forward-plain-w400-offlinerl-epochs1 ",
+        "fit-model-reverse-plain-w400-offlinerl-epochs1 ",
+    ] {
+        assert!(cabi.contains(want), "missing {want:?} in\n{cabi}");
+    }
+    let plain =
+        status(&["--env", "hopper-medium", "--method", "cabi", "--fidelity", "paper-text", "--profile", "local"]);
+    assert!(plain.contains("fit-model-forward-plain-w400 ") && !plain.contains("offlinerl"), "{plain}");
+    // OfflineRL's ensemble has no context head: CARI's model cannot take its recipe.
+    let c = cfg.to_str().unwrap();
+    let e = t.fails(&["status", "--config-dir", c, "--method", "cari", "--set", "model.recipe=\"offlinerl\""]);
+    assert!(e.contains("`model.recipe` and `model.context`") && e.contains("no context head"), "{e}");
+    let e = t.fails(&["status", "--config-dir", c, "--method", "cabi", "--set", "model.epochs=0"]);
+    assert!(e.contains("model.epochs"), "{e}");
     // The smoke profile pins its narrow learners over the preset: the batch is CDG's, the widths smoke's.
     let smoke = status(&["--env", "hopper-medium", "--method", "cabi", "--fidelity", "cdg"]);
     assert!(smoke.contains("learner.bcq.batch = 256") && !smoke.contains("actor_hidden"), "{smoke}");

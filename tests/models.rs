@@ -131,6 +131,73 @@ fn killed_fit_resumes_to_the_same_model() {
     assert!(t.resume_state("b").is_none(), "saved state left behind after success");
 }
 
+/// CDG's CABI model (`--recipe offlinerl`): raw inputs (an identity scaler), OfflineRL's holdout
+/// of ⌊0.2·n⌋ + 1 rows, exactly the epochs asked for, a model that learns; killed after its
+/// first saved epoch it resumes to the same bytes (its bootstrap is drawn per epoch). A MOPO
+/// fit's saved config names no recipe, so no existing fit changed its key or bytes.
+#[test]
+fn offlinerl_recipe_fits_as_cdgs_cabi_and_resumes() {
+    let t = TestEnv::new();
+    data(&t);
+    let args = |out: &'static str, recipe: &'static str| {
+        let mut a = vec![
+            "fit-model",
+            "--data",
+            "d.parquet",
+            "--direction",
+            "forward",
+            "--recipe",
+            recipe,
+            "--max-epochs",
+            "20",
+            "--max-rows",
+            "3000",
+            "--keep-terminals",
+            "--hidden",
+            "64",
+            "--checkpoint-every-s",
+            "0",
+            "--out",
+            out,
+        ];
+        if recipe == "offlinerl" {
+            a.push("--fixed-epochs");
+        }
+        a
+    };
+    t.ok(&args("a", "offlinerl"));
+    let m = manifest(&t, "a");
+    assert_eq!((m["metrics"]["holdout_rows"].as_u64(), m["metrics"]["train_rows"].as_u64()), (Some(601), Some(2399)));
+    assert_eq!(m["metrics"]["epoch_log"].as_array().unwrap().len(), 20, "{m}");
+    assert!(m["metrics"]["stop_reason"].as_str().unwrap().starts_with("fixed_epochs"), "{m}");
+    // It learns, slowly: on raw inputs the NLL weights the velocities little, and 20 epochs of
+    // 2400 rows leave the holdout MSE near the target variance (0.198 against 0.200; a PyTorch
+    // replica of the recipe, benches/offlinerl_xcheck.py, gives 0.202 against 0.207 here, and
+    // both fall to 0.47 x the variance by 60 epochs of the 8000 rows).
+    let first = m["metrics"]["epoch_log"][0]["holdout_mse"].as_array().unwrap().iter().map(|v| v.as_f64().unwrap());
+    let first = first.fold(f64::INFINITY, f64::min);
+    let mse = m["metrics"]["elite_holdout_mse"].as_f64().unwrap();
+    assert!(mse < 0.9 * first, "elite holdout MSE {mse}, first epoch's best {first}: no learning");
+    let (e, meta) = cari::models::Ensemble::load(&t.path("a/model.safetensors")).unwrap();
+    assert_eq!(e.cfg.recipe, cari::models::ensemble::Recipe::Offlinerl);
+    assert!(e.scaler.mean.iter().all(|v| *v == 0.0) && e.scaler.std.iter().all(|v| *v == 1.0), "{:?}", e.scaler);
+    assert!(meta["config"].contains("\"recipe\":\"offlinerl\",\"fixed_epochs\":true"), "{}", meta["config"]);
+    t.kill_after_first_save(&args("b", "offlinerl"), "b");
+    let log = t.ok(&args("b", "offlinerl"));
+    assert!(log.contains("resuming at epoch"), "{log}");
+    for f in ["model.safetensors", "training-log.csv"] {
+        assert!(
+            std::fs::read(t.path("a").join(f)).unwrap() == std::fs::read(t.path("b").join(f)).unwrap(),
+            "{f} differs"
+        );
+    }
+    t.ok(&args("c", "mopo"));
+    let (mopo, meta) = cari::models::Ensemble::load(&t.path("c/model.safetensors")).unwrap();
+    assert!(!meta["config"].contains("recipe") && !meta["config"].contains("fixed_epochs"), "{}", meta["config"]);
+    assert_eq!(manifest(&t, "c")["metrics"]["holdout_rows"].as_u64(), Some(600), "MOPO's ⌊0.2·n⌋");
+    assert!(mopo.scaler.std.iter().any(|v| *v != 1.0), "MOPO standardises its inputs");
+}
+
 #[test]
 fn cari_and_forward_models_fit_and_predict() {
     let t = TestEnv::new();

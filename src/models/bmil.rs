@@ -92,32 +92,15 @@ pub struct ProbGrad {
     pub max_lv: Vec<f32>,
 }
 
-/// Normal weights with std 1/(2·√in), cut at ±2 in absolute value (`trunc_normal_init`: torch's
-/// `trunc_normal_(std, a=-2, b=2)`, bounds in weight units, not in standard deviations).
-fn bmil_layer(inp: usize, out: usize, act: Activation, rng: &mut Rng) -> Dense {
-    let std = 1.0 / (2.0 * (inp as f64).sqrt());
-    let w = (0..inp * out)
-        .map(|_| {
-            loop {
-                let v = rng.normal() * std;
-                if v.abs() <= 2.0 {
-                    break v as f32;
-                }
-            }
-        })
-        .collect();
-    Dense { inp, out, w, b: vec![0.0; out], act }
-}
-
 impl ProbNet {
     /// A fresh net `inp → out`.
     pub fn new(inp: usize, out: usize, hidden: usize, mu_bound: Option<(f32, f32)>, rng: &mut Rng) -> Self {
         let layers = vec![
-            bmil_layer(inp, hidden, Activation::Relu, rng),
-            bmil_layer(hidden, hidden, Activation::Relu, rng),
-            bmil_layer(hidden, hidden, Activation::Relu, rng),
-            bmil_layer(hidden, hidden, Activation::Linear, rng),
-            bmil_layer(hidden, 2 * out, Activation::Linear, rng),
+            Dense::torch_trunc_normal(inp, hidden, Activation::Relu, rng),
+            Dense::torch_trunc_normal(hidden, hidden, Activation::Relu, rng),
+            Dense::torch_trunc_normal(hidden, hidden, Activation::Relu, rng),
+            Dense::torch_trunc_normal(hidden, hidden, Activation::Linear, rng),
+            Dense::torch_trunc_normal(hidden, 2 * out, Activation::Linear, rng),
         ];
         ProbNet { net: Mlp { layers }, min_lv: vec![LV_MIN0; out], max_lv: vec![LV_MAX0; out], mu_bound }
     }

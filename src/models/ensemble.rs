@@ -8,6 +8,9 @@
 //! 200→200 context branch `c = W·h + b` (weight decay 1e-4, no activation), and both heads read
 //! `concat(h, c)`.
 //!
+//! CABI under CDG (`Recipe::Offlinerl`): OfflineRL's `EnsembleTransition` and CABI's
+//! `train_transition`, whose recipe differs from MOPO's in most places (see [`Recipe`]).
+//!
 //! Members are trained in parallel (rayon), each with single-threaded GEMMs, so results do not
 //! depend on the thread count.
 
@@ -42,6 +45,45 @@ pub enum Context {
     /// beside the trunk's features; the trunk itself sees only [s′, a].
     History,
 }
+
+/// Whose training recipe the ensemble follows. The network (swish trunk, mean and bounded
+/// log-spread heads, elites by holdout MSE) is the same; what is learnt and how differs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum Recipe {
+    /// MOPO's TensorFlow model (ROMI, CARI): see the module doc.
+    #[default]
+    Mopo,
+    /// OfflineRL's `EnsembleTransition` as CDG's CABI trains it (YanasGH/CDG at ca2fe0b,
+    /// `cabi/offlinerl/utils/net/model/ensemble.py` and `cabi/offlinerl/algo/modelbase/cabi.py`):
+    /// - raw inputs, no standardisation (`cabi.py:372-408` feed `obs`/`act` as they are);
+    /// - weights N(0, 1/(2√in)) cut at ±2 absolute (`ensemble.py:15`, `trunc_normal_`'s default
+    ///   bounds are values, not standard deviations), zero biases;
+    /// - the heads model a log-*std* soft-clamped to learnt bounds initialised at [−5, 1]
+    ///   (`ensemble.py:65-66, :73`, `soft_clamp` in `offlinerl/utils/function.py`);
+    /// - loss: the Gaussian NLL averaged over members, rows and outputs, + 0.01·mean(max) −
+    ///   0.01·mean(min) (`cabi.py:372-382`);
+    /// - Adam with coupled weight decay 7.5e-5 on every parameter, the bounds and biases too
+    ///   (`cabi.py:88, :91`), its rate × 0.99 after every epoch but the last (`:116, :119`,
+    ///   `:195`, `:227`);
+    /// - a fresh bootstrap per member every epoch, batches in its order (`:168-172`);
+    /// - holdout min(⌊0.2·n⌋ + 1, 1000) rows (`:150`), scored by the MSE of the mean;
+    /// - a member's weights kept whenever its holdout MSE falls at all (`:176-183`, best starting
+    ///   at +∞); without `fixed_epochs`, stop after 5 epochs in which none fell (`with_cnt`,
+    ///   `:188-190`).
+    Offlinerl,
+}
+
+impl Recipe {
+    fn is_mopo(&self) -> bool {
+        *self == Recipe::Mopo
+    }
+}
+
+/// OfflineRL's coupled Adam weight decay (CDG `cabi/offlinerl/algo/modelbase/cabi.py:88, :91`).
+pub const OFFLINERL_WEIGHT_DECAY: f32 = 7.5e-5;
+/// OfflineRL's per-epoch learning-rate factor (`ExponentialLR(gamma=0.99)`, `cabi.py:116, :119`).
+pub const OFFLINERL_LR_DECAY: f64 = 0.99;
 
 /// Hyperparameters (defaults: ROMI/MOPO, research/anchors.md §1.3 and §2).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -78,6 +120,13 @@ pub struct EnsembleConfig {
     pub min_improvement: f64,
     /// Hard cap on epochs (profiles set it).
     pub max_epochs: usize,
+    /// The training recipe (MOPO's unless set; absent from saved configs then, so the keys and
+    /// files of every MOPO fit stay as they were).
+    #[serde(default, skip_serializing_if = "Recipe::is_mopo")]
+    pub recipe: Recipe,
+    /// Train exactly `max_epochs` epochs, no early stopping (OfflineRL's `with_cnt = False`).
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub fixed_epochs: bool,
 }
 
 impl Default for EnsembleConfig {
@@ -98,6 +147,8 @@ impl Default for EnsembleConfig {
             patience: 5,
             min_improvement: 0.01,
             max_epochs: 1000,
+            recipe: Recipe::Mopo,
+            fixed_epochs: false,
         }
     }
 }
@@ -122,6 +173,12 @@ impl EnsembleConfig {
         }
         if self.elites == 0 || self.elites > self.members {
             return Err(Error::Invalid(format!("ensemble: elites ({}) must be in 1..={}", self.elites, self.members)));
+        }
+        if self.recipe == Recipe::Offlinerl && self.context != Context::None {
+            return Err(Error::Invalid(
+                "ensemble: the offlinerl recipe (OfflineRL's EnsembleTransition) has no context head; context must be none"
+                    .into(),
+            ));
         }
         Ok(())
     }
@@ -209,25 +266,27 @@ struct Cache {
 
 impl Member {
     fn new(inp: usize, out: usize, cfg: &EnsembleConfig, rng: &mut Rng) -> Self {
+        let init = |i: usize, o: usize, act: Activation, rng: &mut Rng| match cfg.recipe {
+            Recipe::Mopo => Dense::truncated_normal(i, o, act, rng),
+            Recipe::Offlinerl => Dense::torch_trunc_normal(i, o, act, rng),
+        };
         let mut hidden = Vec::new();
         let mut w = inp - cfg.history_width;
         for &h in &cfg.hidden {
-            hidden.push(Dense::truncated_normal(w, h, Activation::Swish, rng));
+            hidden.push(init(w, h, Activation::Swish, rng));
             w = h;
         }
         let context = match cfg.context {
-            Context::Linear => Some(Dense::truncated_normal(w, cfg.context_dim, Activation::Linear, rng)),
-            Context::History => {
-                Some(Dense::truncated_normal(cfg.history_width, cfg.context_dim, Activation::Linear, rng))
-            }
+            Context::Linear => Some(init(w, cfg.context_dim, Activation::Linear, rng)),
+            Context::History => Some(init(cfg.history_width, cfg.context_dim, Activation::Linear, rng)),
             Context::None => None,
         };
         let feat = w + context.as_ref().map_or(0, |c| c.out);
         Member {
             hidden,
             context,
-            mean: Dense::truncated_normal(feat, out, Activation::Linear, rng),
-            logvar: Dense::truncated_normal(feat, out, Activation::Linear, rng),
+            mean: init(feat, out, Activation::Linear, rng),
+            logvar: init(feat, out, Activation::Linear, rng),
         }
     }
 
@@ -326,7 +385,8 @@ pub struct Ensemble {
     pub out: usize,
     /// Members.
     pub members: Vec<Member>,
-    /// Learnable upper bound of the log-variance, per output.
+    /// Learnable upper bound of the log-variance, per output (of the log-std under
+    /// [`Recipe::Offlinerl`]).
     pub max_logvar: Vec<f32>,
     /// Learnable lower bound, per output.
     pub min_logvar: Vec<f32>,
@@ -410,12 +470,17 @@ impl Ensemble {
         let members = (0..cfg.members)
             .map(|m| Member::new(inp, out, &cfg, &mut Rng::stream(seed, "ensemble-init", m as u64)))
             .collect();
+        // MOPO's log-variance bounds start at [−10, 0.5]; OfflineRL's log-std ones at [−5, 1].
+        let (max0, min0) = match cfg.recipe {
+            Recipe::Mopo => (0.5, -10.0),
+            Recipe::Offlinerl => (1.0, -5.0),
+        };
         Ok(Ensemble {
             inp,
             out,
             members,
-            max_logvar: vec![0.5; out],
-            min_logvar: vec![-10.0; out],
+            max_logvar: vec![max0; out],
+            min_logvar: vec![min0; out],
             scaler: Scaler { mean: vec![0.0; inp], std: vec![1.0; inp] },
             elites: (0..cfg.elites).collect(),
             holdout_mse: vec![],
@@ -428,22 +493,33 @@ impl Ensemble {
         let rows = x.len() / self.inp;
         let xs = self.scaler.transform(x);
         let c = self.members[m].forward(&xs, rows);
+        // A bounded log-std is half the log-variance.
+        let k = match self.cfg.recipe {
+            Recipe::Mopo => 1.0,
+            Recipe::Offlinerl => 2.0,
+        };
         let lv = c
             .raw
             .iter()
             .enumerate()
-            .map(|(i, r)| bound(*r, self.max_logvar[i % self.out], self.min_logvar[i % self.out]))
+            .map(|(i, r)| k * bound(*r, self.max_logvar[i % self.out], self.min_logvar[i % self.out]))
             .collect();
         (c.mu, lv)
     }
 
-    /// One member's loss and gradients on a standardised batch.
+    /// One member's loss and gradients on a standardised batch: MOPO's `mean(e²·e^{−lv} + lv)`
+    /// + its per-layer L2 terms, or under [`Recipe::Offlinerl`] its share of the NLL averaged
+    /// over members, `Σ(½e²·e^{−2ls} + ls + ½ln 2π) / (members·rows·outputs)`, + ½·7.5e-5·‖θ‖²
+    /// over every weight and bias (Adam's coupled decay, as a loss term so its gradient is the
+    /// same `wd·θ`). The bounds' penalties and decay are the trainer's.
     #[doc(hidden)]
     pub fn member_grad(&self, m: usize, x: &[f32], y: &[f32], rows: usize) -> MemberGrad {
         let mem = &self.members[m];
         let c = mem.forward(x, rows);
         let d = self.out;
-        let scale = 1.0 / (rows * d) as f32;
+        let offl = self.cfg.recipe == Recipe::Offlinerl;
+        let scale = if offl { 1.0 / (rows * d * self.cfg.members) as f32 } else { 1.0 / (rows * d) as f32 };
+        let half_ln_2pi = 0.5 * (2.0 * std::f32::consts::PI).ln();
         let mut dmu = vec![0.0; rows * d];
         let mut draw = vec![0.0; rows * d];
         let mut dmax = vec![0.0; d];
@@ -456,11 +532,19 @@ impl Ensemble {
             let u = mx - raw;
             let t = mx - softplus(u);
             let lv = mn + softplus(t - mn);
-            let inv = (-lv).exp();
             let e = c.mu[i] - y[i];
-            loss += ((e * e * inv + lv) * scale) as f64;
-            dmu[i] = 2.0 * e * inv * scale;
-            let dlv = (1.0 - e * e * inv) * scale;
+            let dlv = if offl {
+                // lv is the log-std here.
+                let inv = (-2.0 * lv).exp();
+                loss += ((0.5 * e * e * inv + lv + half_ln_2pi) * scale) as f64;
+                dmu[i] = e * inv * scale;
+                (1.0 - e * e * inv) * scale
+            } else {
+                let inv = (-lv).exp();
+                loss += ((e * e * inv + lv) * scale) as f64;
+                dmu[i] = 2.0 * e * inv * scale;
+                (1.0 - e * e * inv) * scale
+            };
             let s_tm = sigmoid(t - mn);
             let s_u = sigmoid(u);
             let dt = dlv * s_tm;
@@ -502,6 +586,29 @@ impl Ensemble {
         for l in (0..mem.hidden.len()).rev() {
             dh = mem.hidden[l].backward(&c.xs[l], &c.zs[l], &dh, rows, &mut g_hidden[l], l > 0);
         }
+        let mut g_ctx = g_ctx;
+        if offl {
+            let wd = OFFLINERL_WEIGHT_DECAY;
+            let mut gl: Vec<&mut DenseGrad> = g_hidden.iter_mut().collect();
+            gl.extend(g_ctx.iter_mut());
+            gl.push(&mut g_mean);
+            gl.push(&mut g_lv);
+            let mut decay = 0.0f64;
+            for (g, l) in gl.into_iter().zip(mem.layers()) {
+                g.w.iter_mut().zip(&l.w).for_each(|(gw, w)| *gw += wd * w);
+                g.b.iter_mut().zip(&l.b).for_each(|(gb, b)| *gb += wd * b);
+                decay += decay_term(&l.w, wd) + decay_term(&l.b, wd);
+            }
+            return MemberGrad {
+                hidden: g_hidden,
+                context: g_ctx,
+                mean: g_mean,
+                logvar: g_lv,
+                dmax,
+                dmin,
+                loss: loss + decay,
+            };
+        }
         // L2 weight decay on weights (MOPO: wd · ½‖W‖²).
         let mut decay = 0.0f64;
         for (l, g) in g_hidden.iter_mut().enumerate() {
@@ -511,7 +618,6 @@ impl Ensemble {
         }
         let hd = self.cfg.head_decay;
         let mut heads: Vec<(&mut DenseGrad, &Dense)> = vec![(&mut g_mean, &mem.mean), (&mut g_lv, &mem.logvar)];
-        let mut g_ctx = g_ctx;
         if let (Some(g), Some(l)) = (g_ctx.as_mut(), mem.context.as_ref()) {
             heads.push((g, l));
         }
@@ -572,22 +678,33 @@ impl Ensemble {
                 y.len() / self.out.max(1)
             )));
         }
+        let offl = self.cfg.recipe == Recipe::Offlinerl;
+        if offl && device.is_some() {
+            return Err(Error::Invalid(
+                "ensemble: the offlinerl recipe (CDG's CABI model) fits on the CPU only; run its fit-model stage without `--device gpu`"
+                    .into(),
+            ));
+        }
         let (inp, out) = (self.inp, self.out);
         let mut rng = Rng::stream(seed, "ensemble-split", 0);
         let mut perm: Vec<usize> = (0..n).collect();
         shuffle(&mut perm, &mut rng);
-        let n_hold = ((n as f64 * self.cfg.holdout_ratio) as usize).min(self.cfg.max_holdout).min(n - 1);
+        // OfflineRL: `min(int(n * 0.2) + 1, 1000)` (CDG cabi/offlinerl/algo/modelbase/cabi.py:150).
+        let n_hold =
+            ((n as f64 * self.cfg.holdout_ratio) as usize + usize::from(offl)).min(self.cfg.max_holdout).min(n - 1);
         let (hold_idx, train_idx) = perm.split_at(n_hold);
         let xtr_raw = gather_rows(x, inp, train_idx);
-        self.scaler = Scaler::fit(&xtr_raw, inp);
+        self.scaler =
+            if offl { Scaler { mean: vec![0.0; inp], std: vec![1.0; inp] } } else { Scaler::fit(&xtr_raw, inp) };
         let xtr = self.scaler.transform(&xtr_raw);
         let ytr = gather_rows(y, out, train_idx);
         let xho = self.scaler.transform(&gather_rows(x, inp, hold_idx));
         let yho = gather_rows(y, out, hold_idx);
         let ntr = train_idx.len();
         let target_var = variance(&yho, out);
-        // Bootstrap: each member resamples the training split with replacement, once.
-        let boot: Vec<Vec<usize>> = (0..self.cfg.members)
+        // Bootstrap: each member resamples the training split with replacement, once (MOPO) or
+        // every epoch (OfflineRL, drawn in the epoch loop).
+        let boot: Vec<Vec<usize>> = (0..if offl { 0 } else { self.cfg.members })
             .map(|m| {
                 let mut r = Rng::stream(seed, "ensemble-bootstrap", m as u64);
                 (0..ntr).map(|_| r.below(ntr as u64) as usize).collect()
@@ -596,7 +713,11 @@ impl Ensemble {
         let sizes: Vec<usize> = self.members[0].layers().iter().flat_map(|l| [l.w.len(), l.b.len()]).collect();
         let mut adams: Vec<Adam> = (0..self.cfg.members).map(|_| Adam::new(self.cfg.lr, &sizes)).collect();
         let mut bound_adam = Adam::new(self.cfg.lr, &[out, out]);
-        let mut best: Vec<f64> = (0..self.cfg.members).map(|m| self.mse(m, &xho, &yho)).collect();
+        let mut best: Vec<f64> = if offl {
+            vec![f64::INFINITY; self.cfg.members]
+        } else {
+            (0..self.cfg.members).map(|m| self.mse(m, &xho, &yho)).collect()
+        };
         let mut snapshot = self.members.clone();
         let mut since = 0usize;
         let mut log = Vec::new();
@@ -625,19 +746,39 @@ impl Ensemble {
             match d {}
         }
         let mut saved_at = std::time::Instant::now();
-        let mut stop_reason = format!("max_epochs ({}) reached", self.cfg.max_epochs);
+        let mut stop_reason = if self.cfg.fixed_epochs {
+            format!("fixed_epochs: {} epochs run", self.cfg.max_epochs)
+        } else {
+            format!("max_epochs ({}) reached", self.cfg.max_epochs)
+        };
         let pb = crate::progress::bar(self.cfg.max_epochs as u64, "fit-model");
         pb.set_position(first as u64);
         for epoch in first..self.cfg.max_epochs {
-            let orders: Vec<Vec<usize>> = boot
-                .iter()
-                .enumerate()
-                .map(|(m, b)| {
-                    let mut o = b.clone();
-                    shuffle(&mut o, &mut Rng::stream(seed, "ensemble-shuffle", (epoch * self.cfg.members + m) as u64));
-                    o
-                })
-                .collect();
+            let orders: Vec<Vec<usize>> = if offl {
+                (0..self.cfg.members)
+                    .map(|m| {
+                        let key = (epoch * self.cfg.members + m) as u64;
+                        let mut r = Rng::stream(seed, "ensemble-bootstrap-epoch", key);
+                        (0..ntr).map(|_| r.below(ntr as u64) as usize).collect()
+                    })
+                    .collect()
+            } else {
+                boot.iter()
+                    .enumerate()
+                    .map(|(m, b)| {
+                        let mut o = b.clone();
+                        let key = (epoch * self.cfg.members + m) as u64;
+                        shuffle(&mut o, &mut Rng::stream(seed, "ensemble-shuffle", key));
+                        o
+                    })
+                    .collect()
+            };
+            if offl {
+                // ExponentialLR(0.99), stepped after every epoch that does not end the fit.
+                let lr = (self.cfg.lr as f64 * OFFLINERL_LR_DECAY.powi(epoch as i32)) as f32;
+                adams.iter_mut().for_each(|a| a.lr = lr);
+                bound_adam.lr = lr;
+            }
             let mut epoch_loss = 0.0;
             for bi in 0..batches {
                 let (a, b) = (bi * bs, ((bi + 1) * bs).min(ntr));
@@ -664,8 +805,17 @@ impl Ensemble {
                     )));
                 }
                 epoch_loss += loss;
-                let mut dmax = vec![0.01f32; out];
-                let mut dmin = vec![-0.01f32; out];
+                // MOPO: + 0.01·Σmax − 0.01·Σmin; OfflineRL: + 0.01·mean(max) − 0.01·mean(min)
+                // and the bounds' coupled decay.
+                let (mut dmax, mut dmin) = if offl {
+                    let (p, wd) = (0.01 / out as f32, OFFLINERL_WEIGHT_DECAY);
+                    (
+                        self.max_logvar.iter().map(|v| p + wd * v).collect::<Vec<f32>>(),
+                        self.min_logvar.iter().map(|v| -p + wd * v).collect::<Vec<f32>>(),
+                    )
+                } else {
+                    (vec![0.01f32; out], vec![-0.01f32; out])
+                };
                 for g in &grads {
                     dmax.iter_mut().zip(&g.dmax).for_each(|(a, b)| *a += b);
                     dmin.iter_mut().zip(&g.dmin).for_each(|(a, b)| *a += b);
@@ -696,7 +846,12 @@ impl Ensemble {
             let mse: Vec<f64> = (0..self.cfg.members).into_par_iter().map(|m| self.mse(m, &xho, &yho)).collect();
             let mut improved = false;
             for m in 0..self.cfg.members {
-                if (best[m] - mse[m]) / best[m].max(1e-12) > self.cfg.min_improvement {
+                let better = if offl {
+                    mse[m] < best[m]
+                } else {
+                    (best[m] - mse[m]) / best[m].max(1e-12) > self.cfg.min_improvement
+                };
+                if better {
                     best[m] = mse[m];
                     snapshot[m] = self.members[m].clone();
                     improved = true;
@@ -707,9 +862,14 @@ impl Ensemble {
             on_epoch(&e);
             log.push(e);
             pb.inc(1);
-            if since > self.cfg.patience {
-                stop_reason =
-                    format!("no member improved > {}% for {} epochs", self.cfg.min_improvement * 100.0, since);
+            // OfflineRL stops at the 5th epoch without a gain (`cnt >= 5`), MOPO after the 6th.
+            let patience_out = if offl { since >= self.cfg.patience } else { since > self.cfg.patience };
+            if !self.cfg.fixed_epochs && patience_out {
+                stop_reason = if offl {
+                    format!("no member's holdout MSE fell for {since} epochs")
+                } else {
+                    format!("no member improved > {}% for {} epochs", self.cfg.min_improvement * 100.0, since)
+                };
                 break;
             }
             if let Some(c) = ckpt.filter(|c| saved_at.elapsed().as_secs_f64() >= c.every_s) {

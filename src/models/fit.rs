@@ -7,7 +7,7 @@
 //! Terminal rows are left out by default, as CDG does for the dynamics model
 //! (`done_frame=False`): in D4RL v0 files their successor is the next episode's first state.
 
-use super::ensemble::{Context, Ensemble, EnsembleConfig, TrainReport};
+use super::ensemble::{Context, Ensemble, EnsembleConfig, Recipe, TrainReport};
 use crate::data::Transitions;
 use crate::error::{Error, Result};
 use serde::{Deserialize, Serialize};
@@ -74,6 +74,17 @@ pub struct ModelConfig {
     /// then not in the stage's key).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub device: Option<String>,
+    /// The training recipe ([`Recipe`]); MOPO's is left out of the key, so every fit keyed
+    /// before the field existed keeps its key.
+    #[serde(default, skip_serializing_if = "is_mopo")]
+    pub recipe: Recipe,
+    /// `max_epochs` exactly, no early stopping (left out of the key when false).
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub fixed_epochs: bool,
+}
+
+fn is_mopo(r: &Recipe) -> bool {
+    *r == Recipe::Mopo
 }
 
 fn yes() -> bool {
@@ -104,7 +115,15 @@ impl ModelConfig {
             Some(w) => vec![w; base.hidden.len()],
             None => base.hidden.clone(),
         };
-        EnsembleConfig { members: self.members, elites: self.elites, max_epochs: self.max_epochs, hidden, ..base }
+        EnsembleConfig {
+            members: self.members,
+            elites: self.elites,
+            max_epochs: self.max_epochs,
+            hidden,
+            recipe: self.recipe,
+            fixed_epochs: self.fixed_epochs,
+            ..base
+        }
     }
     /// Short name, e.g. `reverse-linear`, used for stage directories.
     pub fn label(&self) -> String {
@@ -121,6 +140,12 @@ impl ModelConfig {
         // do not refit each other's model in turn.
         if (self.members, self.elites) != (MEMBERS, ELITES) {
             s.push_str(&format!("-m{}e{}", self.members, self.elites));
+        }
+        if self.recipe == Recipe::Offlinerl {
+            s.push_str("-offlinerl");
+        }
+        if self.fixed_epochs {
+            s.push_str(&format!("-epochs{}", self.max_epochs));
         }
         s
     }

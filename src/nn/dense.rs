@@ -58,6 +58,26 @@ impl Dense {
         Dense { inp, out, w, b: vec![0.0; out], act }
     }
 
+    /// Normal weights with std 1/(2·√in) cut at ±2 in *absolute value*, zero bias: PyTorch's
+    /// `trunc_normal_(w, std=1/(2√in))`, whose default bounds `a=-2, b=2` are weight values,
+    /// not standard deviations (over 4 std away for any width, so nearly a plain normal). The
+    /// init of BMIL's backward nets and OfflineRL's `EnsembleLinear` (CDG
+    /// `cabi/offlinerl/utils/net/model/ensemble.py:15`).
+    pub fn torch_trunc_normal(inp: usize, out: usize, act: Activation, rng: &mut Rng) -> Self {
+        let std = 1.0 / (2.0 * (inp as f64).sqrt());
+        let w = (0..inp * out)
+            .map(|_| {
+                loop {
+                    let v = rng.normal() * std;
+                    if v.abs() <= 2.0 {
+                        break v as f32;
+                    }
+                }
+            })
+            .collect();
+        Dense { inp, out, w, b: vec![0.0; out], act }
+    }
+
     /// PyTorch's `nn.Linear` default: U(±1/√in) for weights and bias (BCQ, CVAE).
     pub fn uniform(inp: usize, out: usize, act: Activation, rng: &mut Rng) -> Self {
         let k = 1.0 / (inp as f64).sqrt();

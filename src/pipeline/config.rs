@@ -175,6 +175,19 @@ pub struct MethodModel {
     /// Members kept for prediction, those of lowest holdout MSE (default 5; at most `members`).
     #[serde(default)]
     pub elites: Option<usize>,
+    /// Whose training recipe: `mopo` (default; ROMI, CARI, FOMI) or `offlinerl` (CDG's CABI:
+    /// OfflineRL's ensemble, [`crate::models::ensemble::Recipe::Offlinerl`]).
+    #[serde(default, skip_serializing_if = "is_default")]
+    pub recipe: crate::models::ensemble::Recipe,
+    /// Train exactly this many epochs, no early stopping (OfflineRL's `with_cnt = False` with
+    /// `forward_train_epoch`); capped by the profile's `budget.model_epochs`. Unset: early
+    /// stopping under that cap.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub epochs: Option<usize>,
+}
+
+fn is_default<T: Default + PartialEq>(v: &T) -> bool {
+    *v == T::default()
 }
 
 /// CABI's bidirectional imagination (its `[cabi]` table; dmksjfl/CABI `cabi_config.py`).
@@ -862,7 +875,9 @@ impl PipelineConfig {
             exclude_terminals: m.exclude_terminals,
             members: m.members.unwrap_or(crate::models::fit::MEMBERS),
             elites: m.elites.unwrap_or(crate::models::fit::ELITES),
-            max_epochs: self.budget.model_epochs,
+            max_epochs: m.epochs.map_or(self.budget.model_epochs, |e| e.min(self.budget.model_epochs)),
+            recipe: m.recipe,
+            fixed_epochs: m.epochs.is_some(),
             max_rows: self.budget.model_max_rows,
             // Set by the plan (graph::plan), which looks the adapter up.
             device: None,
@@ -1048,6 +1063,7 @@ pub const FIELD_RANGES: &[(&str, Range)] = &[
     ("model.hidden", width()),
     ("model.members", Range::Int { min: 1, max: 64 }),
     ("model.elites", Range::Int { min: 1, max: 64 }),
+    ("model.epochs", count()),
     ("rollout_policy.steps", count()),
     ("rollout_policy.batch", Range::Int { min: 1, max: 65_536 }),
     // A horizon past the 1000-step time limit cannot be reached by any episode.
@@ -1201,6 +1217,24 @@ pub fn validate(t: &toml::Table, origins: &Origins) -> Result<()> {
             "model.members",
             format!("{elites} elites of a {members}-member ensemble: need elites <= members"),
         ));
+    }
+    if value_at(t, "model.recipe").and_then(|v| v.as_str()) == Some("offlinerl") {
+        if let Some(c) = value_at(t, "model.context").and_then(|v| v.as_str())
+            && c != "none"
+        {
+            return Err(both(
+                "model.recipe",
+                "model.context",
+                format!("\"offlinerl\" (OfflineRL's ensemble) has no context head; got context \"{c}\", need \"none\""),
+            ));
+        }
+        if value_at(t, "device").and_then(|v| v.as_str()) == Some("gpu") {
+            return Err(both(
+                "model.recipe",
+                "device",
+                "the \"offlinerl\" ensemble fits on the CPU only; drop `device = \"gpu\"` for this method".into(),
+            ));
+        }
     }
     if let (Some(rows), Some(f)) = (int_at(t, "data.target_rows"), float_at(t, "mix.target_fraction"))
         && ((rows as f64) * f).floor() < 1.0

@@ -219,6 +219,13 @@ pub struct FitModelArgs {
     /// Hidden width of every layer (default 200; CABI: 400).
     #[arg(value_parser = width, allow_hyphen_values = true, long)]
     pub hidden: Option<usize>,
+    /// Training recipe: `mopo` (ROMI, CARI, FOMI) or `offlinerl` (CDG's CABI: raw inputs,
+    /// log-std bounds, coupled weight decay, a decaying rate, a bootstrap per epoch).
+    #[arg(long, value_enum, default_value = "mopo")]
+    pub recipe: cari::models::ensemble::Recipe,
+    /// Train exactly `--max-epochs` epochs, no early stopping (OfflineRL's `with_cnt = False`).
+    #[arg(long)]
+    pub fixed_epochs: bool,
     /// Save the training state at most this often (seconds; 0 = every epoch): a killed fit
     /// resumes from the last save and ends with the same model.
     #[arg(value_parser = seconds, allow_hyphen_values = true, long, default_value_t = cari::pipeline::stages::FIT_CHECKPOINT_S)]

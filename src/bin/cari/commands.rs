@@ -420,6 +420,8 @@ fn fit_model(a: FitModelArgs) -> Result<()> {
         max_epochs: a.max_epochs,
         max_rows: a.max_rows,
         device: cari::pipeline::stages::gpu_identity(a.device)?,
+        recipe: a.recipe,
+        fixed_epochs: a.fixed_epochs,
     };
     let name = graph::model_fit_name(&mc);
     let task = Task::FitModel(Fit { config: mc, checkpoint_s: a.checkpoint_every_s });
