@@ -306,13 +306,13 @@ fn fidelity_presets_are_config_layers_with_their_own_identity() {
     ] {
         assert!(cabi.contains(want), "missing {want:?} in\n{cabi}");
     }
-    // Its two ensembles are OfflineRL's, one epoch each, terminal rows kept: stages of their own.
+    // Its two ensembles are OfflineRL's, 100 epochs each, terminal rows kept: stages of their own.
     for want in [
         "model.recipe = \"offlinerl\" (paper-text: unset)",
-        "model.epochs = 1 (paper-text: unset)",
+        "model.epochs = 100 (paper-text: unset)",
         "model.exclude_terminals = false",
-        "fit-model-forward-plain-w400-offlinerl-epochs1 ",
-        "fit-model-reverse-plain-w400-offlinerl-epochs1 ",
+        "fit-model-forward-plain-w400-offlinerl-epochs100 ",
+        "fit-model-reverse-plain-w400-offlinerl-epochs100 ",
     ] {
         assert!(cabi.contains(want), "missing {want:?} in\n{cabi}");
     }
