@@ -48,7 +48,7 @@ help:
 	@echo "make data     [PROFILE=...]                                             - datasets of all 8 variants x 2 dynamics"
 	@echo "make table    [PROFILE=smoke] [SEEDS=5] [JOBS=] [ENVS=a,b] [METHODS=a,b] [LEARNERS=bcq,td3bc,iql] [ROBUSTNESS=default] [FIDELITY=cdg|paper-text] [PLAN=1 [SCALE_FROM=local]] - the Table 1 study + report/ (PLAN=1: what is left and its cost, runs nothing; SCALE_FROM: cost never-run stages from another profile's)"
 	@echo "make heldout  [JOBS=] [FIDELITY=cdg|paper-text] [PLAN=1]                 - issue 27's held-out study (local, hopper-medium: trained on torso x1.5 + x3, scored over the default grid)"
-	@echo "make report   [PROFILE=smoke]                                           - report/ from finished cells"
+	@echo "make report   [PROFILE=smoke] [SET='k=v ...']                            - report/ from finished cells (SET: the overrides they ran with)"
 	@echo "make ablation-horizon [PROFILE=smoke] [SEEDS=5]                         - ROMI vs CARI, horizons 1..10 (Figure 5)"
 	@echo "make behavior ROBOT=hopper [DYN=original|shifted] [STEPS=1000000]        - train (or resume) a SAC behaviour policy"
 	@echo "make test                                                               - all tests (the GPU kernels' on lavapipe where no GPU is; CARI_NO_GPU_TEST=1 skips them)"
@@ -85,7 +85,7 @@ table: build
 	  $(if $(SCALE_FROM),--scale-from $(SCALE_FROM))
 
 report: build
-	$(BIN) report --profile $(PROFILE)
+	$(BIN) report --profile $(PROFILE) $(foreach s,$(SET),--set $(s))
 
 # Paper Figure 5: ROMI vs CARI on walker2d-medium with rollout horizons 1..10 (cells tagged h<N>).
 HORIZONS ?= 1 2 3 4 5 6 7 8 9 10
@@ -94,7 +94,7 @@ ablation-horizon: build
 	  $(BIN) pipeline --env walker2d-medium --method $$m --profile $(PROFILE) --seed $$s \
 	    --set imagine.horizon.walker2d=$$h --set run_tag=\"h$$h\" $(foreach s,$(SET),--set $(s)) || exit 1; \
 	done; done; done
-	$(BIN) report --profile $(PROFILE)
+	$(BIN) report --profile $(PROFILE) $(foreach s,$(SET),--set $(s))
 
 ROBOT ?= hopper
 DYN   ?= original

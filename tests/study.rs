@@ -370,4 +370,25 @@ fn study_then_report_with_tables_plots_and_the_horizon_ablation() {
     assert!(log.contains("robustness-td3bc: up to date, skipped"), "cached: {log}");
     let own = std::fs::read_to_string(t.path("data/runs/hopper-medium/smoke/seed0/cari+cdg/pipeline.log")).unwrap();
     assert!(!own.contains("robustness-td3bc"), "{own}");
+
+    // A `--set` experiment in a cell's own dirs (CARI's cdg train cut to 150 steps) is not the
+    // study's cell. `cari report`, checking each cell against its config and the overrides the
+    // study ran with, keeps it out of the tables and says what differs.
+    let mut rep = vec!["report", "--profile", "smoke", "--config-dir", cfg, "--out", "report-check"];
+    rep.extend(small);
+    let out = t.ok(&rep);
+    assert!(out.contains("(0 superseded)"), "the study's own cells pass: {out}");
+    let mut exp = vec!["pipeline", "--env", "hopper-medium", "--method", "cari", "--config-dir", cfg];
+    exp.extend(small);
+    exp.extend(["--set", "budget.train_steps=150"]);
+    t.ok(&exp);
+    let out = t.ok(&rep);
+    assert!(out.contains("(1 superseded)"), "{out}");
+    let md = std::fs::read_to_string(t.path("report-check/table1.md")).unwrap();
+    let section = md.split("## Superseded cells").nth(1).unwrap_or_default();
+    assert!(
+        section.contains("| hopper-medium | cari | cdg | bcq | 0 |")
+            && section.contains("`cari+cdg/train` ran with other settings: config `budget.steps` changed: 150 -> 200"),
+        "{md}"
+    );
 }

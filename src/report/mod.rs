@@ -244,14 +244,22 @@ impl Cell {
 
 /// Every finished cell of `profile`: those under `runs`, then the `results/` records of the
 /// cells that are not there (a fresh clone, another machine). A run dir that is here speaks for
-/// its cell, superseded or not. Superseded cells are marked (`Cell::stale`).
-pub fn collect_all(runs: &Path, results: &Path, profile: &str) -> Result<Vec<Cell>> {
+/// its cell, superseded or not. Superseded cells are marked (`Cell::stale`): an input rebuilt
+/// since, or, with `config_dir`, a stage that is not what the cell's config plans now (a
+/// `--set` other than the study's, say a 250-step experiment in the cell's own dirs, or a
+/// config edited since).
+pub fn collect_all(runs: &Path, results: &Path, profile: &str, check: Option<PlanCheck>) -> Result<Vec<Cell>> {
     let recs = record::all(results, profile)?;
     let mut external = BTreeMap::new();
-    let mut cells = if runs.is_dir() || recs.is_empty() { collect(runs, profile)? } else { Vec::new() };
+    let mut cells = if runs.is_dir() || recs.is_empty() { collect(runs, profile, check)? } else { Vec::new() };
     for (dir, r) in &recs {
-        let c = Cell::from_record(dir, r, &mut external);
+        let mut c = Cell::from_record(dir, r, &mut external);
         if !cells.iter().any(|x| x.identity() == c.identity()) {
+            if c.stale.is_none()
+                && let Some(pc) = check
+            {
+                c.stale = planned_now(pc, runs, profile, &c, |cfg| record::verdict(r, cfg));
+            }
             cells.push(c);
         }
     }
@@ -261,8 +269,58 @@ pub fn collect_all(runs: &Path, results: &Path, profile: &str) -> Result<Vec<Cel
     Ok(cells)
 }
 
-/// Finds every finished cell of `profile` under `runs`, marking superseded ones (`Cell::stale`).
-pub fn collect(runs: &Path, profile: &str) -> Result<Vec<Cell>> {
+/// What the report checks cells against: the `pipelines/` directory and the `--set` overrides
+/// the cells were meant to run with (a study's own).
+#[derive(Debug, Clone, Copy)]
+pub struct PlanCheck<'a> {
+    /// The `pipelines/` directory.
+    pub config_dir: &'a Path,
+    /// `KEY=VALUE` overrides every cell ran with.
+    pub overrides: &'a [String],
+}
+
+/// Why `cell` is not what its config plans now, if it is not ([`record::cell_config`] resolves
+/// it; `verdict` compares). A cell whose config cannot be resolved here (a tagged cell, a method
+/// file this checkout lacks) is left as it is, and said so in the log.
+fn planned_now(
+    check: PlanCheck,
+    runs: &Path,
+    profile: &str,
+    cell: &Cell,
+    verdict: impl FnOnce(&crate::pipeline::config::PipelineConfig) -> Result<record::Verdict>,
+) -> Option<String> {
+    // A tag stands for overrides its name does not spell out: nothing to resolve.
+    if cell.tag.is_some() {
+        return None;
+    }
+    let method_dir = match cell.fidelity.as_str() {
+        PAPER_TEXT => cell.method.clone(),
+        f => format!("{}+{f}", cell.method),
+    };
+    let name = || format!("{}/{method_dir}/seed{}", cell.variant, cell.seed);
+    let (dir, learner) = (check.config_dir, cell.learner.as_deref());
+    let cfg =
+        match record::cell_config(dir, runs, profile, &cell.variant, &method_dir, learner, cell.seed, check.overrides)?
+        {
+            Ok(cfg) => cfg,
+            Err(e) => {
+                tracing::debug!("report: {}: not checked against its config ({e})", name());
+                return None;
+            }
+        };
+    match verdict(&cfg) {
+        Ok(record::Verdict::Stale(why)) => Some(why),
+        Ok(_) => None,
+        Err(e) => {
+            tracing::debug!("report: {}: not checked against its plan ({e})", name());
+            None
+        }
+    }
+}
+
+/// Finds every finished cell of `profile` under `runs`, marking superseded ones (`Cell::stale`;
+/// with `config_dir`, also those whose stages are not what their config plans now).
+pub fn collect(runs: &Path, profile: &str, check: Option<PlanCheck>) -> Result<Vec<Cell>> {
     let mut cells = Vec::new();
     let mut external = BTreeMap::new();
     let rd = crate::pipeline::subdirs;
@@ -308,7 +366,7 @@ pub fn collect(runs: &Path, profile: &str) -> Result<Vec<Cell>> {
                     })
                     .collect();
                 let algo = chain[0].1.config.get("algo").and_then(|a| a.as_str()).map(str::to_string);
-                cells.push(Cell {
+                let mut cell = Cell {
                     variant: variant.clone(),
                     method: name.method.to_string(),
                     fidelity: name.fidelity.to_string(),
@@ -335,7 +393,13 @@ pub fn collect(runs: &Path, profile: &str) -> Result<Vec<Cell>> {
                         .iter()
                         .find(|(d, _)| d.strip_prefix(&sdir).is_ok_and(|r| r == Path::new("generate-target")))
                         .and_then(|(_, m)| DatasetStat::of(m)),
-                });
+                };
+                if cell.stale.is_none()
+                    && let Some(pc) = check
+                {
+                    cell.stale = planned_now(pc, runs, profile, &cell, |cfg| record::run_verdict(&chain, cfg));
+                }
+                cells.push(cell);
             }
         }
     }
@@ -536,8 +600,9 @@ pub fn write(all: &[Cell], profile: &str, out: &Path) -> Result<Vec<Row>> {
         let _ = writeln!(
             md,
             "## Superseded cells (not in the tables)\n\nA stage of each of these read an input that was rebuilt \
-             after it ran, so its numbers describe data or models that no longer exist; rerunning the study \
-             (`cari study`, `make table`) replaces them.\n\n| variant | method | preset | learner | seed | final | best | why |\n\
+             after it ran, or ran with settings other than what the cell's config plans now (a `--set` the \
+             study does not pass, or a config file edited since), so its numbers are not this cell's; rerunning \
+             the study (`cari study`, `make table`) replaces them.\n\n| variant | method | preset | learner | seed | final | best | why |\n\
              |---|---|---|---|---|---|---|---|"
         );
         for c in &stale {

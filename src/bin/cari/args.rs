@@ -473,6 +473,14 @@ pub struct ReportArgs {
     /// Report directory.
     #[arg(long, default_value = "report")]
     pub out: PathBuf,
+    /// The `pipelines/` directory the cells are checked against: a cell whose stages are not
+    /// what its config plans now (a `--set` experiment in its dirs, an edited config) is kept out
+    /// of the tables. A missing directory skips the check.
+    #[arg(long, default_value = "pipelines")]
+    pub config_dir: PathBuf,
+    /// The `KEY=VALUE` overrides the cells ran with (a `cari study --set …`'s), for that check.
+    #[arg(long = "set")]
+    pub overrides: Vec<String>,
 }
 
 #[derive(Args, Debug)]

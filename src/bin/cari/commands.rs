@@ -705,7 +705,8 @@ fn study(a: StudyArgs, threads: Option<usize>) -> Result<()> {
         t0.elapsed().as_secs_f64(),
         plan.threads
     );
-    let cells = cari::report::collect_all(&a.runs, &a.results, &a.profile)?;
+    let check = cari::report::PlanCheck { config_dir: &a.config_dir, overrides: &a.overrides };
+    let cells = cari::report::collect_all(&a.runs, &a.results, &a.profile, Some(check))?;
     let rows = cari::report::write(&cells, &a.profile, &a.out)?;
     println!("report: {} rows -> {}", rows.len(), a.out.join("table1.md").display());
     if !failed.is_empty() {
@@ -718,7 +719,9 @@ fn study(a: StudyArgs, threads: Option<usize>) -> Result<()> {
 }
 
 fn report(a: ReportArgs) -> Result<()> {
-    let cells = cari::report::collect_all(&a.runs, &a.results, &a.profile)?;
+    let check =
+        a.config_dir.is_dir().then_some(cari::report::PlanCheck { config_dir: &a.config_dir, overrides: &a.overrides });
+    let cells = cari::report::collect_all(&a.runs, &a.results, &a.profile, check)?;
     let rows = cari::report::write(&cells, &a.profile, &a.out)?;
     let stale = cells.iter().filter(|c| c.stale.is_some()).count();
     if stale > 0 {
