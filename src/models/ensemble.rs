@@ -75,7 +75,8 @@ pub enum Recipe {
 }
 
 impl Recipe {
-    fn is_mopo(&self) -> bool {
+    /// The default: left out of keys and saved configs.
+    pub fn is_mopo(&self) -> bool {
         *self == Recipe::Mopo
     }
 }
@@ -212,6 +213,10 @@ impl Scaler {
         }
         let std = var.iter().map(|s| (s / n).sqrt()).map(|s| if s < 1e-12 { 1.0 } else { s as f32 }).collect();
         Scaler { mean: mean.into_iter().map(|m| m as f32).collect(), std }
+    }
+    /// No standardisation: what a fresh ensemble has, and what OfflineRL's recipe keeps.
+    pub fn identity(d: usize) -> Self {
+        Scaler { mean: vec![0.0; d], std: vec![1.0; d] }
     }
     /// Standardises rows.
     pub fn transform(&self, x: &[f32]) -> Vec<f32> {
@@ -481,7 +486,7 @@ impl Ensemble {
             members,
             max_logvar: vec![max0; out],
             min_logvar: vec![min0; out],
-            scaler: Scaler { mean: vec![0.0; inp], std: vec![1.0; inp] },
+            scaler: Scaler::identity(inp),
             elites: (0..cfg.elites).collect(),
             holdout_mse: vec![],
             cfg,
@@ -586,44 +591,35 @@ impl Ensemble {
         for l in (0..mem.hidden.len()).rev() {
             dh = mem.hidden[l].backward(&c.xs[l], &c.zs[l], &dh, rows, &mut g_hidden[l], l > 0);
         }
+        // Each layer's gradient with its weights and (weight, bias) decay, in the order the loss
+        // adds them: MOPO's L2 on weights (wd · ½‖W‖², per hidden layer, then the heads and the
+        // context branch), OfflineRL's coupled decay on every weight and bias.
         let mut g_ctx = g_ctx;
+        let ctx = g_ctx.as_mut().zip(mem.context.as_ref());
+        let mut decayed: Vec<(&mut DenseGrad, &Dense, f32, f32)> = Vec::new();
         if offl {
             let wd = OFFLINERL_WEIGHT_DECAY;
-            let mut gl: Vec<&mut DenseGrad> = g_hidden.iter_mut().collect();
-            gl.extend(g_ctx.iter_mut());
-            gl.push(&mut g_mean);
-            gl.push(&mut g_lv);
-            let mut decay = 0.0f64;
-            for (g, l) in gl.into_iter().zip(mem.layers()) {
-                g.w.iter_mut().zip(&l.w).for_each(|(gw, w)| *gw += wd * w);
-                g.b.iter_mut().zip(&l.b).for_each(|(gb, b)| *gb += wd * b);
-                decay += decay_term(&l.w, wd) + decay_term(&l.b, wd);
-            }
-            return MemberGrad {
-                hidden: g_hidden,
-                context: g_ctx,
-                mean: g_mean,
-                logvar: g_lv,
-                dmax,
-                dmin,
-                loss: loss + decay,
-            };
+            decayed.extend(g_hidden.iter_mut().zip(&mem.hidden).map(|(g, l)| (g, l, wd, wd)));
+            decayed.extend(ctx.map(|(g, l)| (g, l, wd, wd)));
+            decayed.push((&mut g_mean, &mem.mean, wd, wd));
+            decayed.push((&mut g_lv, &mem.logvar, wd, wd));
+        } else {
+            let hd = self.cfg.head_decay;
+            let hidden = g_hidden.iter_mut().zip(&mem.hidden).zip(&self.cfg.hidden_decay);
+            decayed.extend(hidden.map(|((g, l), wd)| (g, l, *wd, 0.0)));
+            decayed.push((&mut g_mean, &mem.mean, hd, 0.0));
+            decayed.push((&mut g_lv, &mem.logvar, hd, 0.0));
+            decayed.extend(ctx.map(|(g, l)| (g, l, hd, 0.0)));
         }
-        // L2 weight decay on weights (MOPO: wd · ½‖W‖²).
         let mut decay = 0.0f64;
-        for (l, g) in g_hidden.iter_mut().enumerate() {
-            let wd = self.cfg.hidden_decay[l];
-            g.w.iter_mut().zip(&mem.hidden[l].w).for_each(|(gw, w)| *gw += wd * w);
-            decay += decay_term(&mem.hidden[l].w, wd);
-        }
-        let hd = self.cfg.head_decay;
-        let mut heads: Vec<(&mut DenseGrad, &Dense)> = vec![(&mut g_mean, &mem.mean), (&mut g_lv, &mem.logvar)];
-        if let (Some(g), Some(l)) = (g_ctx.as_mut(), mem.context.as_ref()) {
-            heads.push((g, l));
-        }
-        for (g, l) in heads {
-            g.w.iter_mut().zip(&l.w).for_each(|(gw, w)| *gw += hd * w);
-            decay += decay_term(&l.w, hd);
+        for (g, l, wd_w, wd_b) in decayed {
+            g.w.iter_mut().zip(&l.w).for_each(|(gw, w)| *gw += wd_w * w);
+            let mut d = decay_term(&l.w, wd_w);
+            if wd_b != 0.0 {
+                g.b.iter_mut().zip(&l.b).for_each(|(gb, b)| *gb += wd_b * b);
+                d += decay_term(&l.b, wd_b);
+            }
+            decay += d;
         }
         MemberGrad { hidden: g_hidden, context: g_ctx, mean: g_mean, logvar: g_lv, dmax, dmin, loss: loss + decay }
     }
@@ -694,8 +690,7 @@ impl Ensemble {
             ((n as f64 * self.cfg.holdout_ratio) as usize + usize::from(offl)).min(self.cfg.max_holdout).min(n - 1);
         let (hold_idx, train_idx) = perm.split_at(n_hold);
         let xtr_raw = gather_rows(x, inp, train_idx);
-        self.scaler =
-            if offl { Scaler { mean: vec![0.0; inp], std: vec![1.0; inp] } } else { Scaler::fit(&xtr_raw, inp) };
+        self.scaler = if offl { Scaler::identity(inp) } else { Scaler::fit(&xtr_raw, inp) };
         let xtr = self.scaler.transform(&xtr_raw);
         let ytr = gather_rows(y, out, train_idx);
         let xho = self.scaler.transform(&gather_rows(x, inp, hold_idx));

@@ -76,15 +76,11 @@ pub struct ModelConfig {
     pub device: Option<String>,
     /// The training recipe ([`Recipe`]); MOPO's is left out of the key, so every fit keyed
     /// before the field existed keeps its key.
-    #[serde(default, skip_serializing_if = "is_mopo")]
+    #[serde(default, skip_serializing_if = "Recipe::is_mopo")]
     pub recipe: Recipe,
     /// `max_epochs` exactly, no early stopping (left out of the key when false).
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub fixed_epochs: bool,
-}
-
-fn is_mopo(r: &Recipe) -> bool {
-    *r == Recipe::Mopo
 }
 
 fn yes() -> bool {

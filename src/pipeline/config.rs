@@ -177,17 +177,13 @@ pub struct MethodModel {
     pub elites: Option<usize>,
     /// Whose training recipe: `mopo` (default; ROMI, CARI, FOMI) or `offlinerl` (CDG's CABI:
     /// OfflineRL's ensemble, [`crate::models::ensemble::Recipe::Offlinerl`]).
-    #[serde(default, skip_serializing_if = "is_default")]
+    #[serde(default, skip_serializing_if = "crate::models::ensemble::Recipe::is_mopo")]
     pub recipe: crate::models::ensemble::Recipe,
     /// Train exactly this many epochs, no early stopping (OfflineRL's `with_cnt = False` with
     /// `forward_train_epoch`); capped by the profile's `budget.model_epochs`. Unset: early
     /// stopping under that cap.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub epochs: Option<usize>,
-}
-
-fn is_default<T: Default + PartialEq>(v: &T) -> bool {
-    *v == T::default()
 }
 
 /// CABI's bidirectional imagination (its `[cabi]` table; dmksjfl/CABI `cabi_config.py`).

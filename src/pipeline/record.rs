@@ -508,59 +508,22 @@ pub fn verdict(rec: &Record, cfg: &PipelineConfig) -> Result<Verdict> {
     Ok(Verdict::Current)
 }
 
-/// The config a finished cell would be planned with now: its variant, profile, method,
-/// preset and seed as `cari study` runs them with `overrides`, its learner where the train dir
-/// names one, under `runs`. `None` for a tagged cell (`cari@h3`, a held-out grid's
-/// `@src-…`): its tag stands for overrides the dir name does not spell out.
-#[allow(clippy::too_many_arguments)]
-pub fn cell_config(
-    config_dir: &Path,
-    runs: &Path,
-    profile: &str,
-    variant: &str,
-    method_dir: &str,
-    learner: Option<&str>,
-    seed: u64,
-    overrides: &[String],
-) -> Option<Result<PipelineConfig>> {
-    let name = MethodDir::parse(method_dir);
-    if name.tag.is_some() {
-        return None;
-    }
-    let user = overrides;
-    let mut overrides = vec![format!("runs_dir={}", toml::Value::String(runs.to_string_lossy().into_owned()))];
-    if let Some(l) = learner {
-        overrides.push(format!("train.learner={}", toml::Value::String(l.to_string())));
-    }
-    overrides.extend(user.iter().cloned());
-    let req = super::config::ConfigRequest {
-        dir: config_dir.to_path_buf(),
-        env: variant.to_string(),
-        profile: profile.to_string(),
-        method: name.method.to_string(),
-        seed,
-        overrides,
-        fidelity: (name.fidelity != super::config::PAPER_TEXT).then(|| name.fidelity.to_string()),
-    };
-    Some(super::config::resolve(&req).map(|(cfg, _)| cfg))
-}
-
-/// Whether a cell read from its run dir (`chain`, as [`chain`] reads it) is the cell `cfg`
-/// plans: every stage of the chain is one of the plan's, with the config, seed and code
-/// version the plan gives it. A stage that ran with a `--set` the study does not pass, or
-/// before a config file changed, is named with what differs. Inputs are [`changed_input`]'s.
+/// [`verdict`] for a cell read from its run dir (`chain`, as [`chain`] reads it): every stage
+/// of the chain is one of the plan's, and its key is the one the planned stage gives the
+/// inputs it read. The inputs are the manifest's own here (whether they are still there is
+/// [`changed_input`]'s question), so what differs is the config, seed or code version: a
+/// stage that ran with a `--set` the cell's study does not pass, or before a config changed.
 pub fn run_verdict(chain: &[(PathBuf, Manifest)], cfg: &PipelineConfig) -> Result<Verdict> {
     let seed_dir = graph::cell_dir(cfg);
     let planned = graph::plan(cfg)?;
     for (dir, m) in chain {
+        let rel = dir.strip_prefix(&seed_dir).unwrap_or(dir).display();
         let Some(p) = planned.iter().find(|p| p.stage.dir == *dir) else {
-            let rel = dir.strip_prefix(&seed_dir).unwrap_or(dir);
-            return Ok(Verdict::Stale(format!("stage `{}` is not part of the cell as planned now", rel.display())));
+            return Ok(Verdict::Stale(format!("stage `{rel}` is not part of the cell as planned now")));
         };
-        if p.stage.config != m.config || p.stage.seed != m.seed || p.stage.code_version() != m.code_version {
-            let rel = dir.strip_prefix(&seed_dir).unwrap_or(dir);
+        if p.stage.key(&m.inputs) != m.key {
             let why = p.stage.diff(m, &m.inputs);
-            return Ok(Verdict::Stale(format!("`{}` ran with other settings: {}", rel.display(), why.join("; "))));
+            return Ok(Verdict::Stale(format!("`{rel}` ran with other settings: {}", why.join("; "))));
         }
     }
     Ok(Verdict::Current)

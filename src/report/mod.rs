@@ -258,7 +258,7 @@ pub fn collect_all(runs: &Path, results: &Path, profile: &str, check: Option<Pla
             if c.stale.is_none()
                 && let Some(pc) = check
             {
-                c.stale = planned_now(pc, runs, profile, &c, |cfg| record::verdict(r, cfg));
+                c.stale = planned_now(pc, profile, &c, |cfg| record::verdict(r, cfg));
             }
             cells.push(c);
         }
@@ -270,7 +270,7 @@ pub fn collect_all(runs: &Path, results: &Path, profile: &str, check: Option<Pla
 }
 
 /// What the report checks cells against: the `pipelines/` directory and the `--set` overrides
-/// the cells were meant to run with (a study's own).
+/// the cells ran with, `runs_dir` among them (a study passes its cells' own).
 #[derive(Debug, Clone, Copy)]
 pub struct PlanCheck<'a> {
     /// The `pipelines/` directory.
@@ -279,35 +279,48 @@ pub struct PlanCheck<'a> {
     pub overrides: &'a [String],
 }
 
-/// Why `cell` is not what its config plans now, if it is not ([`record::cell_config`] resolves
-/// it; `verdict` compares). A cell whose config cannot be resolved here (a tagged cell, a method
-/// file this checkout lacks) is left as it is, and said so in the log.
+impl PlanCheck<'_> {
+    /// The config `cell` would be planned with now, as `cari study` resolves its cells
+    /// (`StudyPlan::cell_config`, with the cell's own preset).
+    fn config(&self, profile: &str, cell: &Cell) -> Result<crate::pipeline::config::PipelineConfig> {
+        let mut overrides = self.overrides.to_vec();
+        if let Some(l) = &cell.learner {
+            overrides.push(format!("train.learner={l:?}"));
+        }
+        let req = crate::pipeline::config::ConfigRequest {
+            dir: self.config_dir.to_path_buf(),
+            env: cell.variant.clone(),
+            profile: profile.to_string(),
+            method: cell.method.clone(),
+            seed: cell.seed,
+            overrides,
+            fidelity: (cell.fidelity != PAPER_TEXT).then(|| cell.fidelity.clone()),
+        };
+        Ok(crate::pipeline::config::resolve(&req)?.0)
+    }
+}
+
+/// Why `cell` is not what its config plans now, if it is not (`verdict` compares). A cell
+/// whose config cannot be resolved here (a method file this checkout lacks) is left as it is,
+/// and said so in the log; so is a tagged one, whose tag stands for overrides its name does not
+/// spell out.
 fn planned_now(
     check: PlanCheck,
-    runs: &Path,
     profile: &str,
     cell: &Cell,
     verdict: impl FnOnce(&crate::pipeline::config::PipelineConfig) -> Result<record::Verdict>,
 ) -> Option<String> {
-    // A tag stands for overrides its name does not spell out: nothing to resolve.
     if cell.tag.is_some() {
         return None;
     }
-    let method_dir = match cell.fidelity.as_str() {
-        PAPER_TEXT => cell.method.clone(),
-        f => format!("{}+{f}", cell.method),
+    let name = || format!("{}/{}+{}/seed{}", cell.variant, cell.method, cell.fidelity, cell.seed);
+    let cfg = match check.config(profile, cell) {
+        Ok(cfg) => cfg,
+        Err(e) => {
+            tracing::debug!("report: {}: not checked against its config ({e})", name());
+            return None;
+        }
     };
-    let name = || format!("{}/{method_dir}/seed{}", cell.variant, cell.seed);
-    let (dir, learner) = (check.config_dir, cell.learner.as_deref());
-    let cfg =
-        match record::cell_config(dir, runs, profile, &cell.variant, &method_dir, learner, cell.seed, check.overrides)?
-        {
-            Ok(cfg) => cfg,
-            Err(e) => {
-                tracing::debug!("report: {}: not checked against its config ({e})", name());
-                return None;
-            }
-        };
     match verdict(&cfg) {
         Ok(record::Verdict::Stale(why)) => Some(why),
         Ok(_) => None,
@@ -397,7 +410,7 @@ pub fn collect(runs: &Path, profile: &str, check: Option<PlanCheck>) -> Result<V
                 if cell.stale.is_none()
                     && let Some(pc) = check
                 {
-                    cell.stale = planned_now(pc, runs, profile, &cell, |cfg| record::run_verdict(&chain, cfg));
+                    cell.stale = planned_now(pc, profile, &cell, |cfg| record::run_verdict(&chain, cfg));
                 }
                 cells.push(cell);
             }

@@ -705,7 +705,7 @@ fn study(a: StudyArgs, threads: Option<usize>) -> Result<()> {
         t0.elapsed().as_secs_f64(),
         plan.threads
     );
-    let check = cari::report::PlanCheck { config_dir: &a.config_dir, overrides: &a.overrides };
+    let check = cari::report::PlanCheck { config_dir: &plan.config_dir, overrides: &plan.overrides };
     let cells = cari::report::collect_all(&a.runs, &a.results, &a.profile, Some(check))?;
     let rows = cari::report::write(&cells, &a.profile, &a.out)?;
     println!("report: {} rows -> {}", rows.len(), a.out.join("table1.md").display());
@@ -719,8 +719,11 @@ fn study(a: StudyArgs, threads: Option<usize>) -> Result<()> {
 }
 
 fn report(a: ReportArgs) -> Result<()> {
+    // As `cari study` passes them: the cells write where the report reads.
+    let mut overrides = vec![format!("runs_dir={:?}", a.runs.display().to_string())];
+    overrides.extend(a.overrides.iter().cloned());
     let check =
-        a.config_dir.is_dir().then_some(cari::report::PlanCheck { config_dir: &a.config_dir, overrides: &a.overrides });
+        a.config_dir.is_dir().then_some(cari::report::PlanCheck { config_dir: &a.config_dir, overrides: &overrides });
     let cells = cari::report::collect_all(&a.runs, &a.results, &a.profile, check)?;
     let rows = cari::report::write(&cells, &a.profile, &a.out)?;
     let stale = cells.iter().filter(|c| c.stale.is_some()).count();
