@@ -20,7 +20,8 @@ fn args(method: &str) -> Vec<String> {
         method,
         "--config-dir",
         cfg.to_str().unwrap(),
-        // cdg changes none of these three yet (issue 28, items 6 and 7): their plain stage dirs.
+        // The paper's text: one BMIL fit and its traces as stages (cdg refits inside BC's
+        // training: `bmil_under_cdg_refits_every_epoch_inside_its_train_stage`).
         "--fidelity",
         "paper-text",
         "--set",
@@ -42,6 +43,11 @@ fn manifest(t: &TestEnv, rel: &str) -> serde_json::Value {
 }
 
 fn check_score(t: &TestEnv, method: &str, algo: &str) {
+    check_score_of(t, method, algo, 2)
+}
+
+/// [`check_score`] of a run with `evaluations` curve rows.
+fn check_score_of(t: &TestEnv, method: &str, algo: &str, evaluations: usize) {
     let m = manifest(t, &format!("{method}/train/manifest.json"));
     assert_eq!(m["metrics"]["algo"], algo, "{method}");
     assert!(m["metrics"]["final_normalized_score"].as_f64().is_some_and(f64::is_finite), "{method}: {m}");
@@ -50,7 +56,7 @@ fn check_score(t: &TestEnv, method: &str, algo: &str) {
         "import polars as pl; c = pl.read_parquet('{}'); print(c.height, c['normalized_score'].is_finite().all())",
         curve.display()
     ));
-    assert!(q.contains("2 True"), "{method}: {q}");
+    assert!(q.contains(&format!("{evaluations} True")), "{method}: {q}");
     // The final agent is saved and acts on its own (`cari evaluate --agent <train dir>`).
     let dir = format!("data/runs/hopper-medium/smoke/seed0/{method}/train");
     let e = t.ok(&["evaluate", "--env", "hopper", "--agent", &dir, "--episodes", "1"]);
@@ -284,4 +290,46 @@ fn cabi_bmil_and_dara_run_from_data_to_score() {
         cell.display()
     ));
     assert!(q.contains("True"), "IQL's losses read back from the device: {q}");
+}
+
+/// BMIL under `cdg` runs as CDG's trainer does: the train stage reads the mix and refits the
+/// backward model before every 250-step epoch, with new traces at the schedule's length; no
+/// fit, imagine or merge stage. Another learner has no traces to train on and is refused.
+#[test]
+fn bmil_under_cdg_refits_every_epoch_inside_its_train_stage() {
+    let t = TestEnv::new();
+    let mut a = args("bmil");
+    a[8] = "cdg".into();
+    a.extend(["--set", "budget.train_steps=750", "--set", "budget.eval_every=250"].map(String::from));
+    let refs: Vec<&str> = a.iter().map(String::as_str).collect();
+    let out = t.ok(&refs);
+    assert!(out.contains("ran 6 of 6 stages") && !out.contains("fit-bmil-backward"), "{out}");
+    for k in 0..3 {
+        assert!(out.contains(&format!("bmil refit {k} of 3: ")), "refit {k}: {out}");
+    }
+    let m = manifest(&t, "bmil+cdg/train/manifest.json");
+    assert_eq!(m["config"]["refit"]["epoch_steps"], 250, "{m}");
+    assert_eq!(m["config"]["refit"]["model"]["holdout_last_batch"], true, "{m}");
+    assert_eq!(m["metrics"]["refits"], 3, "{m}");
+    // threshold_linear_fn scaled to 3 epochs: 1 until 0.75, then up to 10 at 3.
+    assert_eq!(m["metrics"]["refit_trace_len"], serde_json::json!([1, 2, 6]), "{m}");
+    assert!(m["metrics"]["refit_fit_epochs"].as_array().unwrap().iter().all(|e| e == 4), "smoke's epoch cap: {m}");
+    check_score_of(&t, "bmil+cdg", "bc", 3);
+    let cell = t.path("data/runs/hopper-medium/smoke/seed0");
+    let q = t.py_code(&format!(
+        "import polars as pl; c = pl.read_csv('{}/bmil+cdg/train/curve.csv'); print(c['trace_len'].to_list(), c['model_holdout_mse'].is_finite().all())",
+        cell.display()
+    ));
+    assert!(q.contains("[1.0, 2.0, 6.0] True"), "{q}");
+    // The last refit's model is kept beside the agent, in BMIL's format.
+    let model = cell.join("bmil+cdg/train/model.safetensors");
+    let (_, meta) = cari::nn::safetensors::load(&model).unwrap();
+    assert_eq!(meta["format"], cari::models::bmil::FORMAT);
+    assert!(t.ok(&refs).contains("train: up to date"));
+    let mut td3bc = a.clone();
+    td3bc.extend(["--learner".to_string(), "td3bc".to_string()]);
+    let e = t.fails(&td3bc.iter().map(String::as_str).collect::<Vec<_>>());
+    assert!(e.contains("bmil.refit_every_epoch") && e.contains("td3bc"), "{e}");
+    let e = t.fails(&[refs.clone(), vec!["--set", "bmil.epochs=0"]].concat());
+    assert!(e.contains("bmil.epochs"), "{e}");
 }

@@ -8,6 +8,7 @@ pub mod bcq;
 mod device;
 pub mod iql;
 pub mod learner;
+pub mod refit;
 pub mod sac;
 pub mod td3bc;
 pub mod train;

@@ -46,7 +46,7 @@ pub struct Reevaluated {
 /// Where a learner's batches come from.
 pub trait BatchSource {
     /// The batch of step `step` (1-based) of `steps`, drawn from `rng`.
-    fn sample(&mut self, step: usize, steps: usize, rng: &mut Rng) -> Batch;
+    fn sample(&mut self, step: usize, steps: usize, rng: &mut Rng) -> Result<Batch>;
     /// Curve columns the source adds after the learner's losses, with their values now.
     fn curve(&self) -> Vec<(&'static str, f64)> {
         vec![]
@@ -54,6 +54,16 @@ pub trait BatchSource {
     /// Numbers for the stage's metrics (BMIL's demonstration share).
     fn metrics(&self) -> serde_json::Map<String, serde_json::Value> {
         serde_json::Map::new()
+    }
+    /// What a resumed run needs of the source besides the training stream (BMIL's refitted
+    /// model): tensors into `t`, the rest as the returned JSON. Sources that hold nothing
+    /// learnt write nothing.
+    fn save(&self, _t: &mut Tensors) -> serde_json::Value {
+        serde_json::Value::Null
+    }
+    /// Restores what [`BatchSource::save`] wrote.
+    fn load(&mut self, _t: &Tensors, _v: &serde_json::Value) -> std::result::Result<(), String> {
+        Ok(())
     }
 }
 
@@ -73,15 +83,15 @@ pub struct Mixed<'a> {
 }
 
 impl BatchSource for Mixed<'_> {
-    fn sample(&mut self, _step: usize, _steps: usize, rng: &mut Rng) -> Batch {
-        super::bcq::sample_batch(
+    fn sample(&mut self, _step: usize, _steps: usize, rng: &mut Rng) -> Result<Batch> {
+        Ok(super::bcq::sample_batch(
             self.real,
             self.cdf.as_deref(),
             self.imagined,
             self.batch,
             self.imagined_per_batch,
             rng,
-        )
+        ))
     }
 }
 
@@ -126,19 +136,25 @@ impl<'a> Traces<'a> {
     }
 }
 
+/// A BC batch's first `n_demo` rows, uniform over `real` (states and actions only), with room
+/// for `batch` rows: BMIL's demonstration share, before its trace rows.
+pub(crate) fn demonstrations(real: &Transitions, batch: usize, n_demo: usize, rng: &mut Rng) -> Batch {
+    let mut b = Batch {
+        s: Vec::with_capacity(batch * real.obs_dim),
+        a: Vec::with_capacity(batch * real.act_dim),
+        ..Default::default()
+    };
+    for _ in 0..n_demo {
+        let i = rng.below(real.len() as u64) as usize;
+        b.s.extend_from_slice(real.obs(i));
+        b.a.extend_from_slice(real.action(i));
+    }
+    b
+}
+
 impl BatchSource for Traces<'_> {
-    fn sample(&mut self, step: usize, steps: usize, rng: &mut Rng) -> Batch {
-        let (obs_dim, act_dim) = (self.real.obs_dim, self.real.act_dim);
-        let mut b = Batch {
-            s: Vec::with_capacity(self.batch * obs_dim),
-            a: Vec::with_capacity(self.batch * act_dim),
-            ..Default::default()
-        };
-        for _ in 0..self.n_demo {
-            let i = rng.below(self.real.len() as u64) as usize;
-            b.s.extend_from_slice(self.real.obs(i));
-            b.a.extend_from_slice(self.real.action(i));
-        }
+    fn sample(&mut self, step: usize, steps: usize, rng: &mut Rng) -> Result<Batch> {
+        let mut b = demonstrations(self.real, self.batch, self.n_demo, rng);
         if let Some(t) = self.imagined.filter(|_| !self.order.is_empty()) {
             let max_h = self.by_len.len() - 1;
             self.len_now =
@@ -150,7 +166,7 @@ impl BatchSource for Traces<'_> {
                 b.a.extend_from_slice(t.action(i));
             }
         }
-        b
+        Ok(b)
     }
     fn curve(&self) -> Vec<(&'static str, f64)> {
         vec![("trace_len", self.len_now as f64)]
@@ -205,15 +221,27 @@ struct ResumeMeta {
     /// under [`BEST`] (only under [`TrainBudget::reevaluate_best`]).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     best: Option<(u64, u64)>,
+    /// The batch source's own state ([`BatchSource::save`]); its tensors are under [`SOURCE`].
+    #[serde(default, skip_serializing_if = "serde_json::Value::is_null")]
+    source: serde_json::Value,
 }
 
 /// Prefix of the best checkpoint's tensors inside a training checkpoint.
 const BEST: &str = "best/";
+/// Prefix of the batch source's tensors inside a training checkpoint.
+const SOURCE: &str = "source/";
 
 impl ResumeMeta {
-    fn new(step: usize, rng: [u64; 4], rows: &[(u64, Vec<f64>)], train_s: f64, best: Option<(u64, f64)>) -> Self {
+    fn new(
+        step: usize,
+        rng: [u64; 4],
+        rows: &[(u64, Vec<f64>)],
+        train_s: f64,
+        best: Option<(u64, f64)>,
+        source: serde_json::Value,
+    ) -> Self {
         let row_bits = rows.iter().map(|(s, v)| (*s, v.iter().map(|x| x.to_bits()).collect())).collect();
-        ResumeMeta { step, rng, rows: vec![], row_bits, train_s, best: best.map(|(s, b)| (s, b.to_bits())) }
+        ResumeMeta { step, rng, rows: vec![], row_bits, train_s, best: best.map(|(s, b)| (s, b.to_bits())), source }
     }
     fn curve_rows(self) -> Vec<(u64, Vec<f64>)> {
         if self.row_bits.is_empty() {
@@ -254,12 +282,19 @@ pub fn run(
     let mut best: Option<(u64, f64)> = None;
     let mut best_t: Option<Tensors> = None;
     if let Some(f) = state_file.filter(|f| f.is_file()) {
+        let prefixed = |t: &Tensors, p: &str| -> Tensors {
+            t.iter().filter_map(|(k, v)| Some((k.strip_prefix(p)?.to_string(), v.clone()))).collect()
+        };
+        let mut source_t = Tensors::new();
         let st: ResumeMeta = crate::models::load_state(f, |t| {
-            let kept: Tensors =
-                t.iter().filter_map(|(k, v)| Some((k.strip_prefix(BEST)?.to_string(), v.clone()))).collect();
+            let kept = prefixed(t, BEST);
             best_t = (!kept.is_empty()).then_some(kept);
+            source_t = prefixed(t, SOURCE);
             learner.take(t)
         })?;
+        source
+            .load(&source_t, &st.source)
+            .map_err(|e| crate::error::Error::Invalid(format!("{}: batch source state: {e}", f.display())))?;
         rng = Rng::from_state(st.rng);
         (train_s, first) = (st.train_s, st.step + 1);
         best = st.best.map(|(s, b)| (s, f64::from_bits(b)));
@@ -270,7 +305,7 @@ pub fn run(
     pb.set_position(first as u64 - 1);
     for step in first..=budget.steps {
         let ts = std::time::Instant::now();
-        let batch = source.sample(step, budget.steps, &mut rng);
+        let batch = source.sample(step, budget.steps, &mut rng)?;
         let l = learner.step(&batch, &mut rng)?;
         train_s += ts.elapsed().as_secs_f64();
         for (a, x) in acc.iter_mut().zip(&l) {
@@ -322,7 +357,13 @@ pub fn run(
                 for (k, v) in best_t.iter().flatten() {
                     t.insert(format!("{BEST}{k}"), v.clone());
                 }
-                crate::models::save_state(f, &t, &ResumeMeta::new(step, rng.state(), &rows, train_s, best))?;
+                let mut st = Tensors::new();
+                let source_state = source.save(&mut st);
+                for (k, v) in st {
+                    t.insert(format!("{SOURCE}{k}"), v);
+                }
+                let meta = ResumeMeta::new(step, rng.state(), &rows, train_s, best, source_state);
+                crate::models::save_state(f, &t, &meta)?;
             }
         }
     }

@@ -48,6 +48,12 @@ pub struct BmilModelConfig {
     pub min_improvement: f64,
     /// Epoch cap (the profile's `budget.model_epochs`; BMIL has none).
     pub max_epochs: usize,
+    /// Score each epoch as BMIL does: the holdout MSE of the last batch of a reshuffled holdout
+    /// (`backward.py:394-450` compares `test_loss` after its loop over
+    /// `test_batch.split(batch_size, merge_last=True)`, i.e. the last batch's), not the whole
+    /// holdout's. Absent from the stage config when off, so fits keyed before it keep their key.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub holdout_last_batch: bool,
 }
 
 impl Default for BmilModelConfig {
@@ -61,6 +67,7 @@ impl Default for BmilModelConfig {
             patience: 3,
             min_improvement: 1e-3,
             max_epochs: 1000,
+            holdout_last_batch: false,
         }
     }
 }
@@ -318,131 +325,20 @@ impl BackwardModel {
         (ea / (n * act_dim as f64), eo / (n * obs_dim as f64))
     }
 
-    /// Fits both nets on every row of `data` (s′ → a, [s′, a] → s − s′) to convergence, as
-    /// BMIL's `update_converge`: BMIL calls it again before each of its 400 epochs on the same
-    /// demonstrations (continuing from the last weights); a staged pipeline fits once. The
-    /// holdout score is the whole holdout's (BMIL's loop keeps its last batch's). With `ckpt` the
-    /// state is saved at most every `every_s` seconds after an epoch and a rerun continues from
-    /// it to the same model.
+    /// Fits both nets on every row of `data` (s′ → a, [s′, a] → s − s′) to convergence from fresh
+    /// weights: BMIL's first `update_converge` ([`Converging::update_converge`] call 0). With
+    /// `ckpt` the state is saved at most every `every_s` seconds after an epoch and a rerun
+    /// continues from it to the same model.
     pub fn fit(
         data: &crate::data::Transitions,
         cfg: &BmilModelConfig,
         seed: u64,
         ckpt: Option<&super::Checkpointing>,
-        mut on_epoch: impl FnMut(&BmilEpoch),
+        on_epoch: impl FnMut(&BmilEpoch),
     ) -> Result<(BackwardModel, BmilFit)> {
-        let (obs_dim, act_dim, n) = (data.obs_dim, data.act_dim, data.len());
-        if n < 2 {
-            return Err(Error::Invalid(format!("bmil backward model: {n} rows, need at least 2")));
-        }
-        let mut m = BackwardModel::new(cfg.clone(), obs_dim, act_dim, seed);
-        let ai = &data.next_observations;
-        let al = &data.actions;
-        let oi = crate::nn::concat_cols(&data.next_observations, obs_dim, &data.actions, act_dim);
-        let ol: Vec<f32> = data.observations.iter().zip(&data.next_observations).map(|(s, s2)| s - s2).collect();
-        let mut rng = Rng::stream(seed, "bmil-fit", 0);
-        let mut idx: Vec<usize> = (0..n).collect();
-        super::ensemble::shuffle(&mut idx, &mut rng);
-        let n_train = ((n as f64 * (1.0 - cfg.holdout_ratio)) as usize).clamp(1, n - 1);
-        let (train, hold) = idx.split_at(n_train);
-        let (train, hold) = (train.to_vec(), hold.to_vec());
-        let mut adam_a = Adam::new(cfg.lr, &m.act_net.sizes());
-        let mut adam_o = Adam::new(cfg.lr, &m.obs_net.sizes());
-        let mut st = FitState {
-            next_epoch: 0,
-            best: 1e4f64.to_bits(),
-            since: 0,
-            rng: rng.state(),
-            steps: 0,
-            train_s: 0.0,
-            log: Vec::new(),
-        };
-        let mut log: Vec<BmilEpoch> = Vec::new();
-        if let Some(c) = ckpt.filter(|c| c.file.exists()) {
-            st = super::load_state(c.file, |t| {
-                m.act_net.take("act_net", t)?;
-                m.obs_net.take("obs_net", t)?;
-                adam_a.take("adam_act", t)?;
-                adam_o.take("adam_obs", t)
-            })?;
-            tracing::info!("fit-bmil-backward: resuming at epoch {} from {}", st.next_epoch, c.file.display());
-            log = st.log.iter().map(BmilEpoch::decode).collect();
-        }
-        rng = Rng::from_state(st.rng);
-        let t0 = std::time::Instant::now();
-        let mut saved_at = std::time::Instant::now();
-        let mut stop_reason = format!("epoch cap {}", cfg.max_epochs);
-        let batches = (train.len() / cfg.batch).max(1);
-        let pb = crate::progress::bar(cfg.max_epochs as u64, "bmil backward model");
-        pb.set_position(st.next_epoch as u64);
-        let mut epoch = st.next_epoch;
-        while epoch < cfg.max_epochs {
-            // A fresh permutation of the split each epoch, so an epoch depends on the stream only.
-            let mut order = train.clone();
-            super::ensemble::shuffle(&mut order, &mut rng);
-            let mut loss = 0.0;
-            for b in 0..batches {
-                // The last batch takes the remainder (tianshou's `merge_last`).
-                let hi = if b + 1 == batches { order.len() } else { (b + 1) * cfg.batch };
-                let blk = &order[b * cfg.batch..hi];
-                let rows = blk.len();
-                let (xa, ya) = (gather_rows(ai, obs_dim, blk), gather_rows(al, act_dim, blk));
-                let (xo, yo) = (gather_rows(&oi, obs_dim + act_dim, blk), gather_rows(&ol, obs_dim, blk));
-                let ((ga, la), (go, lo)) =
-                    crate::nn::join(|| m.act_net.grad(&xa, &ya, rows), || m.obs_net.grad(&xo, &yo, rows));
-                if !(la + lo).is_finite() {
-                    return Err(Error::Diverged(format!("bmil backward model: loss {} at epoch {epoch}", la + lo)));
-                }
-                m.act_net.apply(&mut adam_a, ga, cfg.weight_decay);
-                m.obs_net.apply(&mut adam_o, go, cfg.weight_decay);
-                loss += la + lo;
-                st.steps += 1;
-            }
-            let (ha, ho) = m.holdout(ai, al, &oi, &ol, &hold);
-            let e = BmilEpoch { epoch, train_loss: loss / batches as f64, holdout_act_mse: ha, holdout_obs_mse: ho };
-            on_epoch(&e);
-            log.push(e);
-            pb.inc(1);
-            let best = f64::from_bits(st.best);
-            if (best - (ha + ho)) / best > cfg.min_improvement {
-                st.best = (ha + ho).to_bits();
-                st.since = 0;
-            } else {
-                st.since += 1;
-            }
-            epoch += 1;
-            if st.since > cfg.patience {
-                stop_reason = format!("no {}% holdout gain for {} epochs", cfg.min_improvement * 100.0, st.since);
-                break;
-            }
-            if let Some(c) = ckpt.filter(|c| saved_at.elapsed().as_secs_f64() >= c.every_s && epoch < cfg.max_epochs) {
-                let mut t = BTreeMap::new();
-                m.act_net.put("act_net", &mut t);
-                m.obs_net.put("obs_net", &mut t);
-                adam_a.put("adam_act", &mut t);
-                adam_o.put("adam_obs", &mut t);
-                let s = FitState {
-                    next_epoch: epoch,
-                    rng: rng.state(),
-                    train_s: st.train_s + t0.elapsed().as_secs_f64(),
-                    log: log.iter().map(BmilEpoch::encode).collect(),
-                    ..st
-                };
-                super::save_state(c.file, &t, &s)?;
-                saved_at = std::time::Instant::now();
-            }
-        }
-        pb.finish_and_clear();
-        let train_s = st.train_s + t0.elapsed().as_secs_f64();
-        let fit = BmilFit {
-            train_rows: train.len(),
-            holdout_rows: hold.len(),
-            epochs: log.len(),
-            stop_reason,
-            steps_per_s: st.steps as f64 / train_s.max(1e-9),
-            log,
-        };
-        Ok((m, fit))
+        let mut c = Converging::new(cfg.clone(), data.obs_dim, data.act_dim, seed);
+        let fit = c.update_converge(data, seed, 0, ckpt, on_epoch)?;
+        Ok((c.model, fit))
     }
 
     /// Backward traces of length `len` from each of the `rows` states `starts` (`[rows, obs]`),
@@ -513,4 +409,194 @@ impl BackwardModel {
         m.obs_net.take("obs_net", &t).map_err(bad)?;
         Ok((m, meta))
     }
+}
+
+/// A backward model with its two Adam optimisers: what BMIL's trainer carries from one
+/// `update_converge` to the next (`bmil/src/trainer/bc.py:45-52` refits the same model, with
+/// the same `optim`, before every epoch; CDG ca2fe0b).
+pub struct Converging {
+    /// The nets.
+    pub model: BackwardModel,
+    adam_a: Adam,
+    adam_o: Adam,
+}
+
+impl Converging {
+    /// Fresh nets (seeded as [`BackwardModel::new`]) and fresh optimisers.
+    pub fn new(cfg: BmilModelConfig, obs_dim: usize, act_dim: usize, seed: u64) -> Self {
+        let model = BackwardModel::new(cfg, obs_dim, act_dim, seed);
+        let adam_a = Adam::new(model.cfg.lr, &model.act_net.sizes());
+        let adam_o = Adam::new(model.cfg.lr, &model.obs_net.sizes());
+        Converging { model, adam_a, adam_o }
+    }
+
+    /// One `update_converge` (`bmil/src/dynamics/backward.py:255-466`): a fresh shuffled split
+    /// of every row of `data` (holdout `holdout_ratio`, the stream (seed, "bmil-fit", `call`)),
+    /// the best holdout score reset to 1e4, then epochs from the current weights and optimiser
+    /// moments until more than `patience` epochs bring no `min_improvement` relative gain (or
+    /// `max_epochs`). Call 0 on fresh nets is the `fit-bmil-backward` stage. With `ckpt` (the
+    /// stage's) the state is saved at most every `every_s` seconds after an epoch and a rerun
+    /// continues from it to the same model.
+    pub fn update_converge(
+        &mut self,
+        data: &crate::data::Transitions,
+        seed: u64,
+        call: u64,
+        ckpt: Option<&super::Checkpointing>,
+        mut on_epoch: impl FnMut(&BmilEpoch),
+    ) -> Result<BmilFit> {
+        let (obs_dim, act_dim, n) = (data.obs_dim, data.act_dim, data.len());
+        if n < 2 {
+            return Err(Error::Invalid(format!("bmil backward model: {n} rows, need at least 2")));
+        }
+        if (obs_dim, act_dim) != (self.model.obs_dim, self.model.act_dim) {
+            return Err(Error::Invalid(format!(
+                "bmil backward model: fitted for obs/act widths {}/{}, the data has {obs_dim}/{act_dim}",
+                self.model.obs_dim, self.model.act_dim
+            )));
+        }
+        let cfg = self.model.cfg.clone();
+        let Converging { model: m, adam_a, adam_o } = self;
+        let ai = &data.next_observations;
+        let al = &data.actions;
+        let oi = crate::nn::concat_cols(&data.next_observations, obs_dim, &data.actions, act_dim);
+        let ol: Vec<f32> = data.observations.iter().zip(&data.next_observations).map(|(s, s2)| s - s2).collect();
+        let mut rng = Rng::stream(seed, "bmil-fit", call);
+        let mut idx: Vec<usize> = (0..n).collect();
+        super::ensemble::shuffle(&mut idx, &mut rng);
+        let n_train = ((n as f64 * (1.0 - cfg.holdout_ratio)) as usize).clamp(1, n - 1);
+        let (train, hold) = idx.split_at(n_train);
+        let (train, hold) = (train.to_vec(), hold.to_vec());
+        let mut st = FitState {
+            next_epoch: 0,
+            best: 1e4f64.to_bits(),
+            since: 0,
+            rng: rng.state(),
+            steps: 0,
+            train_s: 0.0,
+            log: Vec::new(),
+        };
+        let mut log: Vec<BmilEpoch> = Vec::new();
+        if let Some(c) = ckpt.filter(|c| c.file.exists()) {
+            st = super::load_state(c.file, |t| {
+                m.act_net.take("act_net", t)?;
+                m.obs_net.take("obs_net", t)?;
+                adam_a.take("adam_act", t)?;
+                adam_o.take("adam_obs", t)
+            })?;
+            tracing::info!("fit-bmil-backward: resuming at epoch {} from {}", st.next_epoch, c.file.display());
+            log = st.log.iter().map(BmilEpoch::decode).collect();
+        }
+        rng = Rng::from_state(st.rng);
+        let t0 = std::time::Instant::now();
+        let mut saved_at = std::time::Instant::now();
+        let mut stop_reason = format!("epoch cap {}", cfg.max_epochs);
+        let batches = (train.len() / cfg.batch).max(1);
+        let pb = crate::progress::bar(cfg.max_epochs as u64, "bmil backward model");
+        pb.set_position(st.next_epoch as u64);
+        let mut epoch = st.next_epoch;
+        while epoch < cfg.max_epochs {
+            // A fresh permutation of the split each epoch, so an epoch depends on the stream only.
+            let mut order = train.clone();
+            super::ensemble::shuffle(&mut order, &mut rng);
+            let mut loss = 0.0;
+            for b in 0..batches {
+                // The last batch takes the remainder (tianshou's `merge_last`).
+                let hi = if b + 1 == batches { order.len() } else { (b + 1) * cfg.batch };
+                let blk = &order[b * cfg.batch..hi];
+                let rows = blk.len();
+                let (xa, ya) = (gather_rows(ai, obs_dim, blk), gather_rows(al, act_dim, blk));
+                let (xo, yo) = (gather_rows(&oi, obs_dim + act_dim, blk), gather_rows(&ol, obs_dim, blk));
+                let ((ga, la), (go, lo)) =
+                    crate::nn::join(|| m.act_net.grad(&xa, &ya, rows), || m.obs_net.grad(&xo, &yo, rows));
+                if !(la + lo).is_finite() {
+                    return Err(Error::Diverged(format!(
+                        "bmil backward model: loss {} at epoch {epoch} of update {call}",
+                        la + lo
+                    )));
+                }
+                m.act_net.apply(adam_a, ga, cfg.weight_decay);
+                m.obs_net.apply(adam_o, go, cfg.weight_decay);
+                loss += la + lo;
+                st.steps += 1;
+            }
+            let (ha, ho) = if cfg.holdout_last_batch {
+                // BMIL's score: the last batch of the holdout, reshuffled every epoch.
+                let mut h = hold.clone();
+                super::ensemble::shuffle(&mut h, &mut rng);
+                m.holdout(ai, al, &oi, &ol, &h[last_batch(h.len(), cfg.batch)..])
+            } else {
+                m.holdout(ai, al, &oi, &ol, &hold)
+            };
+            let e = BmilEpoch { epoch, train_loss: loss / batches as f64, holdout_act_mse: ha, holdout_obs_mse: ho };
+            on_epoch(&e);
+            log.push(e);
+            pb.inc(1);
+            let best = f64::from_bits(st.best);
+            if (best - (ha + ho)) / best > cfg.min_improvement {
+                st.best = (ha + ho).to_bits();
+                st.since = 0;
+            } else {
+                st.since += 1;
+            }
+            epoch += 1;
+            if st.since > cfg.patience {
+                stop_reason = format!("no {}% holdout gain for {} epochs", cfg.min_improvement * 100.0, st.since);
+                break;
+            }
+            if let Some(c) = ckpt.filter(|c| saved_at.elapsed().as_secs_f64() >= c.every_s && epoch < cfg.max_epochs) {
+                let mut t = BTreeMap::new();
+                m.act_net.put("act_net", &mut t);
+                m.obs_net.put("obs_net", &mut t);
+                adam_a.put("adam_act", &mut t);
+                adam_o.put("adam_obs", &mut t);
+                let s = FitState {
+                    next_epoch: epoch,
+                    rng: rng.state(),
+                    train_s: st.train_s + t0.elapsed().as_secs_f64(),
+                    log: log.iter().map(BmilEpoch::encode).collect(),
+                    ..st
+                };
+                super::save_state(c.file, &t, &s)?;
+                saved_at = std::time::Instant::now();
+            }
+        }
+        pb.finish_and_clear();
+        let train_s = st.train_s + t0.elapsed().as_secs_f64();
+        Ok(BmilFit {
+            train_rows: train.len(),
+            holdout_rows: hold.len(),
+            epochs: log.len(),
+            stop_reason,
+            steps_per_s: st.steps as f64 / train_s.max(1e-9),
+            log,
+        })
+    }
+
+    /// Nets and optimiser moments under `prefix` (a resumable state).
+    pub fn put(&self, prefix: &str, t: &mut BTreeMap<String, F32Tensor>) {
+        self.model.act_net.put(&format!("{prefix}act_net"), t);
+        self.model.obs_net.put(&format!("{prefix}obs_net"), t);
+        self.adam_a.put(&format!("{prefix}adam_act"), t);
+        self.adam_o.put(&format!("{prefix}adam_obs"), t);
+    }
+
+    /// Restores what [`Converging::put`] wrote.
+    pub fn take(&mut self, prefix: &str, t: &BTreeMap<String, F32Tensor>) -> std::result::Result<(), String> {
+        self.model.act_net.take(&format!("{prefix}act_net"), t)?;
+        self.model.obs_net.take(&format!("{prefix}obs_net"), t)?;
+        self.adam_a.take(&format!("{prefix}adam_act"), t)?;
+        self.adam_o.take(&format!("{prefix}adam_obs"), t)
+    }
+}
+
+/// Start of the last batch when `len` rows are split into batches of `size` with tianshou's
+/// `Batch.split(size, merge_last=True)`: a remainder joins the batch before it.
+#[doc(hidden)]
+pub fn last_batch(len: usize, size: usize) -> usize {
+    let size = size.max(1);
+    if len <= size {
+        return 0;
+    }
+    if len.is_multiple_of(size) { len - size } else { (len / size - 1) * size }
 }

@@ -205,6 +205,32 @@ pub struct BmilConfig {
     /// `scale_coef` of the "entropy" action noise, std = scale·(−lv)·e^{lv} (CDG Hopper and
     /// Walker2d: 40; BMIL's own maze runs: 1, Adroit: 3).
     pub noise_scale: f32,
+    /// Refit the backward model and draw new traces before every epoch of `epoch_steps` BC
+    /// steps, as BMIL's trainer does (`bmil/src/trainer/bc.py:33-131`, CDG ca2fe0b): each refit
+    /// continues the last one's weights and optimiser moments on a new 80/20 split. The cell
+    /// then has no `fit-bmil-backward`, `imagine` or `merge` stage: its train stage does all of
+    /// it. Off: one fit, traces drawn once (the paper's text).
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub refit_every_epoch: bool,
+    /// BC steps per epoch (`policy.train.step_per_epoch: 250`, bmil/conf/experiment/bmil/*_v0.yaml).
+    #[serde(default = "bmil_epoch_steps", skip_serializing_if = "is_bmil_epoch_steps")]
+    pub epoch_steps: usize,
+    /// BC epochs (`policy.train.n_epoch: 400`), capped by the profile's `budget.train_steps`:
+    /// the run is min(epochs · epoch_steps, train_steps) steps. Unset: the profile's steps.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub epochs: Option<usize>,
+    /// Score a fit's epochs on the last batch of a reshuffled holdout, as BMIL does
+    /// ([`crate::models::bmil::BmilModelConfig::holdout_last_batch`]); off: the whole holdout.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub holdout_last_batch: bool,
+}
+
+fn bmil_epoch_steps() -> usize {
+    250
+}
+
+fn is_bmil_epoch_steps(v: &usize) -> bool {
+    *v == bmil_epoch_steps()
 }
 
 /// DARA's reward correction (its `[dara]` table; research/anchors.md §5).
@@ -798,8 +824,11 @@ impl PipelineConfig {
 
     /// Training budget.
     pub fn train_budget(&self) -> crate::agents::train::TrainBudget {
+        // BMIL's own epoch count, when set, can only shorten the profile's run.
+        let own =
+            self.bmil.as_ref().and_then(|b| Some(b.epochs? * b.epoch_steps)).filter(|_| self.learner() == Algo::Bc);
         crate::agents::train::TrainBudget {
-            steps: self.budget.train_steps,
+            steps: own.map_or(self.budget.train_steps, |s| s.min(self.budget.train_steps)),
             eval_every: self.budget.eval_every,
             eval_episodes: self.evaluate.episodes,
             reevaluate_best: (self.train.report == ReportRule::BestReevaluated).then_some(self.evaluate.episodes),
@@ -858,8 +887,27 @@ impl PipelineConfig {
 
     /// The `fit-bmil-backward` stage config (BMIL only).
     pub fn bmil_model_config(&self) -> Option<crate::models::bmil::BmilModelConfig> {
-        self.bmil.as_ref()?;
-        Some(crate::models::bmil::BmilModelConfig { max_epochs: self.budget.model_epochs, ..Default::default() })
+        let b = self.bmil.as_ref()?;
+        Some(crate::models::bmil::BmilModelConfig {
+            max_epochs: self.budget.model_epochs,
+            holdout_last_batch: b.holdout_last_batch,
+            ..Default::default()
+        })
+    }
+
+    /// BMIL's per-epoch refit, when `[bmil] refit_every_epoch` asks for it: the train stage's
+    /// model, trace and epoch settings.
+    pub fn bmil_refit(&self) -> Option<crate::agents::refit::RefitConfig> {
+        let b = self.bmil.as_ref().filter(|b| b.refit_every_epoch)?;
+        let imagine = self.imagine_config()?;
+        Some(crate::agents::refit::RefitConfig {
+            model: self.bmil_model_config()?,
+            epoch_steps: b.epoch_steps,
+            noise_scale: b.noise_scale,
+            max_trace: imagine.horizon,
+            schedule: self.train.trace_schedule,
+            chunk: imagine.chunk,
+        })
     }
 
     /// The `fit-model` stage config, if the method fits a model.
@@ -1069,6 +1117,8 @@ pub const FIELD_RANGES: &[(&str, Range)] = &[
     ("cabi.top_k", fraction()),
     ("cabi.reward_penalty", weight()),
     ("bmil.noise_scale", weight()),
+    ("bmil.epoch_steps", count()),
+    ("bmil.epochs", count()),
     ("dara.eta", weight()),
     ("dara.clip", Range::Float { min: 0.0, open_min: true, max: 1e6 }),
     ("dara.noise_std", weight()),

@@ -803,3 +803,28 @@ pub fn train_bc(
     let mut source = crate::agents::train::Traces::new(&real, imagined.as_ref(), cfg.batch, cfg.demo_ratio, max_trace);
     train_with(&mut agent, td, &real, imagined.as_ref(), &mut source, budget, cx)
 }
+
+/// `train --algo bc` as BMIL's trainer runs it ([`crate::agents::refit`]): on the mix alone,
+/// refitting the backward model and drawing new traces before every epoch. The last refit's
+/// model is kept beside the agent as `model.safetensors`.
+pub fn train_bc_refit(
+    td: &TrainData<'_>,
+    cfg: &crate::agents::bc::BcConfig,
+    budget: &TrainBudget,
+    refit: &crate::agents::refit::RefitConfig,
+    cx: &Ctx<'_>,
+) -> Result<Value> {
+    let (real, imagined) = load_total(td.data)?;
+    if imagined.is_some() {
+        return Err(Error::Invalid(format!(
+            "train (bmil refit): {} holds imagined rows; a refitting BMIL draws its own traces from the mix",
+            td.data.display()
+        )));
+    }
+    check_obs_width(&real, td.env)?;
+    let mut agent = crate::agents::bc::Bc::new(cfg.clone(), real.obs_dim, real.act_dim, cx.seed);
+    let mut source = crate::agents::refit::Refit::new(&real, refit.clone(), cfg.batch, cfg.demo_ratio, cx.seed)?;
+    let m = train_with(&mut agent, td, &real, None, &mut source, budget, cx)?;
+    source.model().save(&cx.dir.join(MODEL_FILE), &BTreeMap::new())?;
+    Ok(m)
+}

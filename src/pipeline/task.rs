@@ -213,6 +213,9 @@ pub enum TrainSpec {
         max_trace: usize,
         /// The GPU adapter it trains on (`<name> via <backend>, <driver>`), `None` on the CPU.
         device: Option<String>,
+        /// BMIL's refit every epoch (`[bmil] refit_every_epoch`): the stage reads the mix and
+        /// fits, traces and clones itself. `None`: it reads D_total (and is keyed as before).
+        refit: Option<crate::agents::refit::RefitConfig>,
     },
     /// Any other registered learner, with its hyperparameters as the registry reads them.
     Learner {
@@ -339,13 +342,16 @@ impl Task {
                 }
                 v
             }
-            Task::Train(TrainSpec::Bc { env, bc, budget, trace_schedule, max_trace, device }) => {
+            Task::Train(TrainSpec::Bc { env, bc, budget, trace_schedule, max_trace, device, refit }) => {
                 let mut v = json!({
                     "algo": "bc", "env": env, "bc": bc, "budget": budget, "trace_schedule": trace_schedule,
                     "max_trace": max_trace,
                 });
                 if let Some(d) = device {
                     v["device"] = json!(d);
+                }
+                if let Some(r) = refit {
+                    v["refit"] = json!(r);
                 }
                 v
             }
@@ -534,10 +540,13 @@ impl Planned {
                         let td = TrainData { data, real: self.input_opt("real"), env: *env, device: device.as_deref() };
                         super::stages::train_bcq(&td, bcq, budget, &cx)
                     }
-                    TrainSpec::Bc { env, bc, budget, trace_schedule, max_trace, device } => {
+                    TrainSpec::Bc { env, bc, budget, trace_schedule, max_trace, device, refit } => {
                         let trace = trace_schedule.then_some(*max_trace);
                         let td = TrainData { data, real: None, env: *env, device: device.as_deref() };
-                        super::stages::train_bc(&td, bc, budget, trace, &cx)
+                        match refit {
+                            Some(r) => super::stages::train_bc_refit(&td, bc, budget, r, &cx),
+                            None => super::stages::train_bc(&td, bc, budget, trace, &cx),
+                        }
                     }
                     TrainSpec::Learner {
                         algo, env, learner, budget, imagined_per_100, weighted_real, device, ..

@@ -15,6 +15,7 @@ fn attempt_clock() -> std::sync::MutexGuard<'static, ()> {
 mod agents_bc;
 mod agents_bcq;
 mod agents_iql;
+mod agents_refit;
 mod agents_sac;
 mod agents_td3bc;
 mod behavior;

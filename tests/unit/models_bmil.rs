@@ -113,3 +113,53 @@ fn saves_and_loads_and_rejects_other_files() {
     let e = BackwardModel::load(&p).unwrap_err().to_string();
     assert!(e.contains("m.safetensors") && e.contains(FORMAT), "{e}");
 }
+
+/// tianshou's `Batch.split(size, merge_last=True)`: a remainder joins the batch before it, so
+/// the last batch holds between `size + 1` and `2·size − 1` rows, or exactly `size`.
+#[test]
+fn the_last_batch_is_tianshous_merged_one() {
+    for (len, size, start) in
+        [(1000, 256, 512), (600, 256, 256), (300, 256, 0), (512, 256, 256), (256, 256, 0), (10, 256, 0)]
+    {
+        assert_eq!(last_batch(len, size), start, "len {len}, size {size}");
+    }
+}
+
+/// BMIL's `update_converge` called again continues from the last call's weights and optimiser
+/// (so it is not a fresh fit of the same call), restarts its early stopping (at least
+/// `patience + 2` epochs: the first always "improves" on 1e4), and call 0 is the stage's fit.
+#[test]
+fn a_second_update_converge_continues_the_first_and_restarts_early_stopping() {
+    let t = linear_system(1500, 9);
+    let cfg = BmilModelConfig { hidden: 16, max_epochs: 60, ..Default::default() };
+    let (fitted, _) = BackwardModel::fit(&t, &cfg, 4, None, |_| {}).unwrap();
+    let mut c = Converging::new(cfg.clone(), 2, 1, 4);
+    c.update_converge(&t, 4, 0, None, |_| {}).unwrap();
+    assert_eq!(c.model, fitted, "call 0 is BackwardModel::fit");
+    let second = c.update_converge(&t, 4, 1, None, |_| {}).unwrap();
+    assert!(second.epochs >= cfg.patience + 2, "{} epochs: {}", second.epochs, second.stop_reason);
+    assert_ne!(c.model, fitted);
+    let mut fresh = Converging::new(cfg.clone(), 2, 1, 4);
+    fresh.update_converge(&t, 4, 1, None, |_| {}).unwrap();
+    assert_ne!(fresh.model, c.model, "call 1 started from call 0's weights, not fresh ones");
+    // Its state round-trips through tensors (what a resumed BMIL run restores).
+    let mut tensors = BTreeMap::new();
+    c.put("x/", &mut tensors);
+    let mut back = Converging::new(cfg, 2, 1, 99);
+    back.take("x/", &tensors).unwrap();
+    assert_eq!(back.model, c.model);
+    assert!(back.take("y/", &tensors).is_err());
+}
+
+/// Scored on the last batch of a reshuffled holdout (BMIL's `test_loss`), an epoch trains the
+/// same way but scores other rows than the whole holdout.
+#[test]
+fn last_batch_scoring_trains_alike_and_scores_a_subset() {
+    let t = linear_system(3000, 10);
+    let cfg = |last| BmilModelConfig { hidden: 16, max_epochs: 2, holdout_last_batch: last, ..Default::default() };
+    let (_, whole) = BackwardModel::fit(&t, &cfg(false), 1, None, |_| {}).unwrap();
+    let (_, last) = BackwardModel::fit(&t, &cfg(true), 1, None, |_| {}).unwrap();
+    assert_eq!(whole.log[0].train_loss, last.log[0].train_loss);
+    assert_ne!(whole.log[0].holdout_obs_mse, last.log[0].holdout_obs_mse);
+    assert_eq!(whole.holdout_rows, last.holdout_rows);
+}

@@ -480,7 +480,13 @@ fn imagine_starts(a: &ImagineArgs) -> RealData {
 
 fn imagine_bmil(a: ImagineArgs) -> Result<()> {
     let model = in_stage_dir(&a.model, cari::pipeline::stages::MODEL_FILE);
-    let bmil = cari::pipeline::config::BmilConfig { noise_scale: a.noise_scale.expect("checked") };
+    let bmil = cari::pipeline::config::BmilConfig {
+        noise_scale: a.noise_scale.expect("checked"),
+        refit_every_epoch: false,
+        epoch_steps: 250,
+        epochs: None,
+        holdout_last_batch: false,
+    };
     let spec = ImagineSpec::Bmil {
         env: a.env,
         horizon: a.horizon,
@@ -592,6 +598,9 @@ fn train(a: TrainArgs) -> Result<()> {
                 trace_schedule: a.max_trace > 0,
                 max_trace: a.max_trace,
                 device,
+                // BMIL's per-epoch refit reads the mix and fits its own model: a cell's stage
+                // (`[bmil] refit_every_epoch`), not a standalone train on D_total.
+                refit: None,
             }
         }
         algo => TrainSpec::Learner {
