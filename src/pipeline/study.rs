@@ -747,13 +747,16 @@ pub fn plan_cells(plan: &StudyPlan, runs_dir: &Path) -> Result<Vec<CellPlan>> {
                         Status::Blocked(_) => format!("after {}", waits.join(", ")),
                         Status::Damaged(w) => format!("damaged: {}", w.first().map_or("", String::as_str)),
                     };
-                    let mut est = estimate(&costs, robot, &rel, |m| Some(m.cpu_s));
+                    let refit = matches!(&p.task, Task::Train(super::task::TrainSpec::Bc { refit: Some(_), .. }));
+                    let mut est = estimate(&costs, robot, &rel, |m| (m.refit == refit).then_some(m.cpu_s));
                     let mut scaled = None;
                     if est.is_none()
                         && let (Some((f, from_cfg, tasks)), Some(fc)) = (&from, &from_costs)
                         && let Some(ft) = tasks.get(&rel)
                     {
-                        let s = |m: &Measured| scale_measured(&p.task, &cfg, ft, from_cfg, m);
+                        let s = |m: &Measured| {
+                            (m.refit == refit).then(|| scale_measured(&p.task, &cfg, ft, from_cfg, m)).flatten()
+                        };
                         est = estimate(fc, robot, &rel, |m| s(m).map(|x| x.0));
                         if est.is_some() {
                             let lower = estimate(fc, robot, &rel, |m| s(m).map(|x| f64::from(u8::from(x.1))));
@@ -829,6 +832,10 @@ pub struct Measured {
     /// evaluation), from its manifest's `steps`, `train_steps_per_s` and `wall_s_with_eval`.
     #[doc(hidden)]
     pub step_share: Option<f64>,
+    /// A BMIL train stage that refits every epoch (its config has `refit`): tens of times the
+    /// work of one on drawn traces under the same name, so neither costs the other.
+    #[doc(hidden)]
+    pub refit: bool,
 }
 
 /// Every finished stage at `profile`, by (robot, stage dir relative to its seed dir). Reads
@@ -846,7 +853,12 @@ fn measured_costs(runs_dir: &Path, results: Option<&Path>, profile: &str) -> Has
                 (Some(n), Some(r), Some(w)) if r > 0.0 && w > 0.0 => Some((n / r / w).clamp(0.0, 1.0)),
                 _ => None,
             };
-            out.entry((robot.to_string(), rel)).or_default().push(Measured { cpu_s: m.cpu_s, epochs, step_share });
+            out.entry((robot.to_string(), rel)).or_default().push(Measured {
+                cpu_s: m.cpu_s,
+                epochs,
+                step_share,
+                refit: m.config.get("refit").is_some(),
+            });
         }
     };
     let dirs = super::subdirs;
