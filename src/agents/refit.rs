@@ -72,12 +72,11 @@ pub struct Refit<'a> {
     batch: usize,
     n_demo: usize,
     conv: Converging,
-    /// Refits done (the model is that of refit `calls − 1`).
-    calls: usize,
     /// The epoch whose traces `trace_s` / `trace_a` hold.
     epoch: Option<usize>,
     trace_s: Vec<f32>,
     trace_a: Vec<f32>,
+    /// One entry per refit done (the model is that of the last).
     log: Vec<RefitLog>,
     /// Refits this instance ran (a resumed run's later ones only).
     fitted_here: usize,
@@ -106,7 +105,6 @@ impl<'a> Refit<'a> {
             batch,
             n_demo,
             conv,
-            calls: 0,
             epoch: None,
             trace_s: vec![],
             trace_a: vec![],
@@ -127,8 +125,8 @@ impl<'a> Refit<'a> {
 
     /// Refits up to epoch `e`'s and draws its traces.
     fn enter(&mut self, e: usize, epochs: usize) -> Result<()> {
-        while self.calls <= e {
-            let k = self.calls;
+        while self.log.len() <= e {
+            let k = self.log.len();
             let fit = self.conv.update_converge(self.real, self.seed, k as u64, None, |_| {})?;
             let last = fit.log.last().map_or(f64::NAN, |l| l.holdout_act_mse + l.holdout_obs_mse);
             let trace_len =
@@ -139,7 +137,6 @@ impl<'a> Refit<'a> {
                 fit.stop_reason
             );
             self.log.push(RefitLog { fit_epochs: fit.epochs, holdout_mse: last.to_bits(), trace_len });
-            self.calls += 1;
             self.fitted_here += 1;
         }
         let len = self.log[e].trace_len;
@@ -219,7 +216,7 @@ impl super::train::BatchSource for Refit<'_> {
 
     fn save(&self, t: &mut Tensors) -> serde_json::Value {
         self.conv.put("", t);
-        serde_json::json!({ "calls": self.calls, "log": self.log })
+        serde_json::json!({ "calls": self.log.len(), "log": self.log })
     }
 
     fn load(&mut self, t: &Tensors, v: &serde_json::Value) -> std::result::Result<(), String> {
@@ -230,7 +227,7 @@ impl super::train::BatchSource for Refit<'_> {
             return Err(format!("refit log has {} entries for {calls} refits", log.len()));
         }
         self.conv.take("", t)?;
-        (self.calls, self.log, self.epoch) = (calls, log, None);
+        (self.log, self.epoch) = (log, None);
         Ok(())
     }
 }

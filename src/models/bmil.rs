@@ -456,7 +456,6 @@ impl Converging {
             )));
         }
         let cfg = self.model.cfg.clone();
-        let Converging { model: m, adam_a, adam_o } = self;
         let ai = &data.next_observations;
         let al = &data.actions;
         let oi = crate::nn::concat_cols(&data.next_observations, obs_dim, &data.actions, act_dim);
@@ -478,12 +477,7 @@ impl Converging {
         };
         let mut log: Vec<BmilEpoch> = Vec::new();
         if let Some(c) = ckpt.filter(|c| c.file.exists()) {
-            st = super::load_state(c.file, |t| {
-                m.act_net.take("act_net", t)?;
-                m.obs_net.take("obs_net", t)?;
-                adam_a.take("adam_act", t)?;
-                adam_o.take("adam_obs", t)
-            })?;
+            st = super::load_state(c.file, |t| self.take("", t))?;
             tracing::info!("fit-bmil-backward: resuming at epoch {} from {}", st.next_epoch, c.file.display());
             log = st.log.iter().map(BmilEpoch::decode).collect();
         }
@@ -507,6 +501,7 @@ impl Converging {
                 let rows = blk.len();
                 let (xa, ya) = (gather_rows(ai, obs_dim, blk), gather_rows(al, act_dim, blk));
                 let (xo, yo) = (gather_rows(&oi, obs_dim + act_dim, blk), gather_rows(&ol, obs_dim, blk));
+                let m = &self.model;
                 let ((ga, la), (go, lo)) =
                     crate::nn::join(|| m.act_net.grad(&xa, &ya, rows), || m.obs_net.grad(&xo, &yo, rows));
                 if !(la + lo).is_finite() {
@@ -515,8 +510,8 @@ impl Converging {
                         la + lo
                     )));
                 }
-                m.act_net.apply(adam_a, ga, cfg.weight_decay);
-                m.obs_net.apply(adam_o, go, cfg.weight_decay);
+                self.model.act_net.apply(&mut self.adam_a, ga, cfg.weight_decay);
+                self.model.obs_net.apply(&mut self.adam_o, go, cfg.weight_decay);
                 loss += la + lo;
                 st.steps += 1;
             }
@@ -524,9 +519,9 @@ impl Converging {
                 // BMIL's score: the last batch of the holdout, reshuffled every epoch.
                 let mut h = hold.clone();
                 super::ensemble::shuffle(&mut h, &mut rng);
-                m.holdout(ai, al, &oi, &ol, &h[last_batch(h.len(), cfg.batch)..])
+                self.model.holdout(ai, al, &oi, &ol, &h[last_batch(h.len(), cfg.batch)..])
             } else {
-                m.holdout(ai, al, &oi, &ol, &hold)
+                self.model.holdout(ai, al, &oi, &ol, &hold)
             };
             let e = BmilEpoch { epoch, train_loss: loss / batches as f64, holdout_act_mse: ha, holdout_obs_mse: ho };
             on_epoch(&e);
@@ -546,10 +541,7 @@ impl Converging {
             }
             if let Some(c) = ckpt.filter(|c| saved_at.elapsed().as_secs_f64() >= c.every_s && epoch < cfg.max_epochs) {
                 let mut t = BTreeMap::new();
-                m.act_net.put("act_net", &mut t);
-                m.obs_net.put("obs_net", &mut t);
-                adam_a.put("adam_act", &mut t);
-                adam_o.put("adam_obs", &mut t);
+                self.put("", &mut t);
                 let s = FitState {
                     next_epoch: epoch,
                     rng: rng.state(),

@@ -225,6 +225,20 @@ pub struct BmilConfig {
     pub holdout_last_batch: bool,
 }
 
+impl BmilConfig {
+    /// The paper text's BMIL (one fit, traces drawn once) with this action-noise scale: what
+    /// `cari imagine` with a BMIL model runs.
+    pub fn drawn_once(noise_scale: f32) -> Self {
+        BmilConfig {
+            noise_scale,
+            refit_every_epoch: false,
+            epoch_steps: bmil_epoch_steps(),
+            epochs: None,
+            holdout_last_batch: false,
+        }
+    }
+}
+
 fn bmil_epoch_steps() -> usize {
     250
 }

@@ -71,7 +71,8 @@ pub fn rollout_policy_stage_name(
 pub fn train_spec(cfg: &PipelineConfig) -> Result<TrainSpec> {
     let (env, budget, real_data) = (cfg.env, cfg.train_budget(), cfg.train.bcq_real_data);
     let learner = cfg.learner();
-    if cfg.bmil_refit().is_some() && learner != Algo::Bc {
+    let refit = cfg.bmil_refit();
+    if refit.is_some() && learner != Algo::Bc {
         return Err(Error::Invalid(format!(
             "`bmil.refit_every_epoch` draws BMIL's traces inside BC's training, so learner `{}` has none to \
              train on: leave --learner out, or set bmil.refit_every_epoch=false (--fidelity paper-text)",
@@ -96,7 +97,7 @@ pub fn train_spec(cfg: &PipelineConfig) -> Result<TrainSpec> {
             trace_schedule: cfg.train.trace_schedule,
             max_trace: cfg.imagine_config().map_or(0, |i| i.horizon),
             device: super::stages::gpu_identity(cfg.device)?,
-            refit: cfg.bmil_refit(),
+            refit,
         },
         algo => TrainSpec::Learner {
             algo,
@@ -207,7 +208,9 @@ pub fn plan(cfg: &PipelineConfig) -> Result<Vec<Planned>> {
             out.push(Planned::new(name.clone(), root.join(&name), on_mix(), seed, task));
         }
     }
-    if let Some(bmil_model) = cfg.bmil_model_config().filter(|_| cfg.bmil_refit().is_none()) {
+    // BMIL refitting every epoch fits and draws its traces inside its train stage.
+    let refits = cfg.bmil_refit().is_some();
+    if let Some(bmil_model) = cfg.bmil_model_config().filter(|_| !refits) {
         // A fit scored as BMIL scores it is another fit: its own dir beside the whole-holdout one.
         let scored = if bmil_model.holdout_last_batch { "-lastbatch" } else { "" };
         let name = format!("{BMIL_FIT_STAGE}{scored}{tag}");
@@ -219,8 +222,7 @@ pub fn plan(cfg: &PipelineConfig) -> Result<Vec<Planned>> {
         out.push(Planned::new(check.clone(), root.join(&check), inputs, seed, Task::CheckModel(check_spec(cfg))));
     }
     let mdir = root.join(cfg.method_dir());
-    // BMIL refitting every epoch draws its traces inside its train stage.
-    if let Some(imagine) = cfg.imagine_config().filter(|_| cfg.bmil_refit().is_none()) {
+    if let Some(imagine) = cfg.imagine_config().filter(|_| !refits) {
         // Rollout starts: the mix, or the full target set (`imagine.starts = "target-full"`).
         let starts = cfg.imagine.as_ref().map_or(RealData::Mix, |i| i.starts);
         let start_file = match starts {

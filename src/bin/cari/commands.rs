@@ -480,13 +480,7 @@ fn imagine_starts(a: &ImagineArgs) -> RealData {
 
 fn imagine_bmil(a: ImagineArgs) -> Result<()> {
     let model = in_stage_dir(&a.model, cari::pipeline::stages::MODEL_FILE);
-    let bmil = cari::pipeline::config::BmilConfig {
-        noise_scale: a.noise_scale.expect("checked"),
-        refit_every_epoch: false,
-        epoch_steps: 250,
-        epochs: None,
-        holdout_last_batch: false,
-    };
+    let bmil = cari::pipeline::config::BmilConfig::drawn_once(a.noise_scale.expect("checked"));
     let spec = ImagineSpec::Bmil {
         env: a.env,
         horizon: a.horizon,
