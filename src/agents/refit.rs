@@ -16,7 +16,6 @@ use crate::data::Transitions;
 use crate::error::{Error, Result};
 use crate::models::bmil::{BmilModelConfig, Converging};
 use crate::rng::Rng;
-use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 /// The refit's settings (part of the train stage's config).
@@ -140,16 +139,17 @@ impl<'a> Refit<'a> {
             self.fitted_here += 1;
         }
         let len = self.log[e].trace_len;
-        let (obs_dim, act_dim, n, chunk) = (self.real.obs_dim, self.real.act_dim, self.real.len(), self.cfg.chunk);
-        let model = &self.conv.model;
+        let (obs_dim, act_dim) = (self.real.obs_dim, self.real.act_dim);
         let stream = format!("bmil-refit-traces-{e}");
-        let parts: Vec<(Vec<f32>, Vec<f32>)> = (0..n.div_ceil(chunk))
-            .into_par_iter()
-            .map(|c| {
-                let (lo, hi) = (c * chunk, ((c + 1) * chunk).min(n));
-                let mut rng = Rng::stream(self.seed, &stream, c as u64);
-                let starts = &self.real.observations[lo * obs_dim..hi * obs_dim];
-                let steps = model.traces(starts, hi - lo, len, self.cfg.noise_scale, &mut rng);
+        let obs = &self.real.observations[..self.real.len() * obs_dim];
+        let parts = self.conv.model.traces_by_chunk(
+            obs,
+            self.cfg.chunk,
+            len,
+            self.cfg.noise_scale,
+            self.seed,
+            &stream,
+            |lo, hi, steps| {
                 let mut s = Vec::with_capacity(len * (hi - lo) * obs_dim);
                 let mut a = Vec::with_capacity(len * (hi - lo) * act_dim);
                 for (prev, act, _) in steps {
@@ -157,8 +157,8 @@ impl<'a> Refit<'a> {
                     a.extend(act);
                 }
                 (s, a)
-            })
-            .collect();
+            },
+        );
         self.trace_s.clear();
         self.trace_a.clear();
         for (s, a) in parts {

@@ -13,8 +13,6 @@ use super::{ImaginedRow, RolloutStats, finish_chunk, imagined_table, push_imagin
 use crate::data::Transitions;
 use crate::error::{Error, Result};
 use crate::models::bmil::BackwardModel;
-use crate::rng::Rng;
-use rayon::prelude::*;
 
 /// Traces from every row of `data`; returns the rows (rollout by rollout) and their statistics.
 pub fn imagine_bmil(
@@ -37,41 +35,35 @@ pub fn imagine_bmil(
     }
     let chunks = data.len().div_ceil(chunk);
     let pb = crate::progress::bar(chunks as u64, "bmil traces");
-    let parts: Vec<(Transitions, RolloutStats)> = (0..chunks)
-        .into_par_iter()
-        .map(|k| {
-            let (lo, hi) = (k * chunk, ((k + 1) * chunk).min(data.len()));
-            let mut rng = Rng::stream(seed, "imagine-bmil", k as u64);
-            let steps =
-                model.traces(&data.observations[lo * obs_dim..hi * obs_dim], hi - lo, horizon, noise_scale, &mut rng);
-            let mut out = imagined_table(obs_dim, act_dim, data.dynamics.is_some());
-            let mut st = RolloutStats::empty(hi - lo);
-            for (h, (prev, act, later)) in steps.iter().enumerate() {
-                for r in 0..hi - lo {
-                    let s = &prev[r * obs_dim..(r + 1) * obs_dim];
-                    let row = ImaginedRow {
-                        terminal: false,
-                        episode: (lo + r) as u32,
-                        step: h,
-                        domain: data.domain[lo + r],
-                        weight: 1.0,
-                        dynamics: data.dynamics.as_ref().map(|d| d[lo + r]),
-                    };
-                    push_imagined(
-                        &mut out,
-                        s,
-                        &later[r * obs_dim..(r + 1) * obs_dim],
-                        &act[r * act_dim..(r + 1) * act_dim],
-                        0.0,
-                        row,
-                    );
-                    st.see(0.0, s);
-                }
+    let obs = &data.observations[..data.len() * obs_dim];
+    let parts = model.traces_by_chunk(obs, chunk, horizon, noise_scale, seed, "imagine-bmil", |lo, hi, steps| {
+        let mut out = imagined_table(obs_dim, act_dim, data.dynamics.is_some());
+        let mut st = RolloutStats::empty(hi - lo);
+        for (h, (prev, act, later)) in steps.iter().enumerate() {
+            for r in 0..hi - lo {
+                let s = &prev[r * obs_dim..(r + 1) * obs_dim];
+                let row = ImaginedRow {
+                    terminal: false,
+                    episode: (lo + r) as u32,
+                    step: h,
+                    domain: data.domain[lo + r],
+                    weight: 1.0,
+                    dynamics: data.dynamics.as_ref().map(|d| d[lo + r]),
+                };
+                push_imagined(
+                    &mut out,
+                    s,
+                    &later[r * obs_dim..(r + 1) * obs_dim],
+                    &act[r * act_dim..(r + 1) * act_dim],
+                    0.0,
+                    row,
+                );
+                st.see(0.0, s);
             }
-            pb.inc(1);
-            (finish_chunk(out, data), st)
-        })
-        .collect();
+        }
+        pb.inc(1);
+        (finish_chunk(out, data), st)
+    });
     pb.finish_and_clear();
     let mut out = imagined_table(obs_dim, act_dim, false);
     let mut total = RolloutStats::empty(0);

@@ -378,6 +378,35 @@ impl BackwardModel {
         out
     }
 
+    /// [`Self::traces`] from every row of `starts` (`[n, obs]`), `chunk` start rows at a time in
+    /// parallel, chunk `c` drawing from the stream (seed, `stream`, c) so that the traces do not
+    /// depend on the thread count. `f(lo, hi, steps)` turns chunk `lo..hi`'s steps into what the
+    /// caller keeps; the results come back in chunk order.
+    #[allow(clippy::too_many_arguments)]
+    pub fn traces_by_chunk<T: Send>(
+        &self,
+        starts: &[f32],
+        chunk: usize,
+        len: usize,
+        scale_coef: f32,
+        seed: u64,
+        stream: &str,
+        f: impl Fn(usize, usize, Vec<(Vec<f32>, Vec<f32>, Vec<f32>)>) -> T + Sync,
+    ) -> Vec<T> {
+        use rayon::prelude::*;
+        let n = starts.len() / self.obs_dim;
+        (0..n.div_ceil(chunk.max(1)))
+            .into_par_iter()
+            .map(|c| {
+                let (lo, hi) = (c * chunk, ((c + 1) * chunk).min(n));
+                let mut rng = Rng::stream(seed, stream, c as u64);
+                let steps =
+                    self.traces(&starts[lo * self.obs_dim..hi * self.obs_dim], hi - lo, len, scale_coef, &mut rng);
+                f(lo, hi, steps)
+            })
+            .collect()
+    }
+
     /// Writes the model with `extra` metadata.
     pub fn save(&self, path: &Path, extra: &BTreeMap<String, String>) -> Result<()> {
         let mut t = BTreeMap::new();
