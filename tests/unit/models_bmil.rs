@@ -163,3 +163,25 @@ fn last_batch_scoring_trains_alike_and_scores_a_subset() {
     assert_ne!(whole.log[0].holdout_obs_mse, last.log[0].holdout_obs_mse);
     assert_eq!(whole.holdout_rows, last.holdout_rows);
 }
+
+/// Chunk `c` of `traces_by_chunk` is `traces` on its start rows with the stream (seed, stream,
+/// c), the chunks come back in order, a short last chunk included, and the thread count
+/// changes nothing.
+#[test]
+fn chunked_traces_are_per_chunk_streams_in_order() {
+    let t = linear_system(50, 4);
+    let m = BackwardModel::new(BmilModelConfig { hidden: 8, ..Default::default() }, t.obs_dim, t.act_dim, 1);
+    let starts = &t.observations[..23 * t.obs_dim];
+    let run = |threads: usize| {
+        let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+        pool.install(|| m.traces_by_chunk(starts, 10, 3, 40.0, 5, "s", |lo, hi, steps| (lo, hi, steps)))
+    };
+    let got = run(1);
+    assert_eq!(got.iter().map(|(lo, hi, _)| (*lo, *hi)).collect::<Vec<_>>(), [(0, 10), (10, 20), (20, 23)]);
+    for (c, (lo, hi, steps)) in got.iter().enumerate() {
+        let want =
+            m.traces(&starts[lo * t.obs_dim..hi * t.obs_dim], hi - lo, 3, 40.0, &mut Rng::stream(5, "s", c as u64));
+        assert_eq!(steps, &want, "chunk {c}");
+    }
+    assert_eq!(got, run(3));
+}
