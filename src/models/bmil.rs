@@ -381,7 +381,8 @@ impl BackwardModel {
     /// [`Self::traces`] from every row of `starts` (`[n, obs]`), `chunk` start rows at a time in
     /// parallel, chunk `c` drawing from the stream (seed, `stream`, c) so that the traces do not
     /// depend on the thread count. `f(lo, hi, steps)` turns chunk `lo..hi`'s steps into what the
-    /// caller keeps; the results come back in chunk order.
+    /// caller keeps; the results come back in chunk order. `chunk` must be positive (both
+    /// callers refuse 0 with a config error before they get here).
     #[allow(clippy::too_many_arguments)]
     pub fn traces_by_chunk<T: Send>(
         &self,
@@ -395,7 +396,7 @@ impl BackwardModel {
     ) -> Vec<T> {
         use rayon::prelude::*;
         let n = starts.len() / self.obs_dim;
-        (0..n.div_ceil(chunk.max(1)))
+        (0..n.div_ceil(chunk))
             .into_par_iter()
             .map(|c| {
                 let (lo, hi) = (c * chunk, ((c + 1) * chunk).min(n));
