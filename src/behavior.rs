@@ -807,6 +807,8 @@ pub enum LevelPart {
     Actor { file: String, label: String },
     /// A checkpoint's stochastic policy.
     Checkpoint(Checkpoint),
+    /// A checkpoint of the run's continuation ([`continuation`]), in that run's dir.
+    Continued { dir: PathBuf, checkpoint: Checkpoint },
 }
 
 impl LevelPlan {
@@ -827,6 +829,7 @@ impl LevelPlan {
                     LevelPart::Random => Box::new(crate::envs::eval::RandomPolicy),
                     LevelPart::Actor { file, label } => Box::new(load_actor(&self.dir, file, label, true)?),
                     LevelPart::Checkpoint(ck) => Box::new(load_policy(&self.dir, ck, true)?),
+                    LevelPart::Continued { dir, checkpoint } => Box::new(load_policy(dir, checkpoint, true)?),
                 };
                 Ok((p, *n))
             })
@@ -887,9 +890,18 @@ pub fn level_plan(dir: &Path, level: &str, rows: usize) -> Result<LevelPlan> {
         } else {
             rule
         },
-        expert: if level == "medium-expert" { chosen("medium-expert", last)? } else { last },
+        expert: last,
+        expert_run: None,
     };
-    plan_at(dir, &ix, level, steps, rows, files)
+    let steps = match (level, load_choice(dir, "medium-expert")?) {
+        ("medium-expert", Some(c)) => {
+            files.push(choice_file(dir, "medium-expert"));
+            let run = c.run.as_deref().map(|r| sibling(dir, r)).transpose()?;
+            Steps { expert: c.step, expert_run: run, ..steps }
+        }
+        _ => steps,
+    };
+    plan_at(dir, &ix, level, &steps, rows, files)
 }
 
 /// The rows of D4RL v0's hopper-medium-expert that are hopper-expert-v0's; the 200 919 after
@@ -906,11 +918,69 @@ fn v0_hopper_layout(ix: &Index, level: &str) -> bool {
 
 /// The checkpoints a level is made from: the medium one, where the replay ends and the expert
 /// (medium-expert's second half; the `expert` level is always the final checkpoint).
-#[derive(Debug, Clone, Copy)]
+#[derive(Debug, Clone)]
 struct Steps {
     medium: u64,
     replay_end: u64,
     expert: u64,
+    /// The run dir `expert` is a checkpoint of when it is not this run's: its continuation.
+    expert_run: Option<PathBuf>,
+}
+
+/// Checks that `other` continues the run in `dir` and loads its index. A continuation is the
+/// same run (config and seed) trained further in a run dir of its own, so that this run's index
+/// (an input of every dataset made from it) and its medium rule stay put while a later
+/// checkpoint serves as medium-expert's expert. A resumed run is bit-for-bit (DESIGN.md §7), so
+/// its checkpoint at this run's final step must equal this run's byte for byte.
+pub fn continuation(dir: &Path, ix: &Index, other: &Path) -> Result<Index> {
+    let oix = Index::load(other)?;
+    let not = |why: String| {
+        Error::Invalid(format!("{} does not continue the run in {}: {why}", other.display(), dir.display()))
+    };
+    if oix.config != ix.config {
+        return Err(not("its config (behavior.json `config`) differs".into()));
+    }
+    let last = ix.expert().ok_or_else(|| no_checkpoints(dir))?;
+    let theirs = oix
+        .checkpoints
+        .iter()
+        .find(|c| c.step == last.step)
+        .ok_or_else(|| not(format!("it has no checkpoint at step {}, this run's final one", last.step)))?;
+    let (a, b) = (dir.join(&last.file), other.join(&theirs.file));
+    if std::fs::read(&a).at(&a)? != std::fs::read(&b).at(&b)? {
+        return Err(not(format!("{} and {} differ", b.display(), a.display())));
+    }
+    Ok(oix)
+}
+
+/// Medium-expert's expert half (this run's checkpoint or its continuation's), with its file
+/// added to `files`, and how `used` names it.
+fn expert_half(dir: &Path, ix: &Index, steps: &Steps, files: &mut Vec<PathBuf>) -> Result<(LevelPart, String)> {
+    Ok(match &steps.expert_run {
+        None => {
+            let ck = ix.checkpoint_at(steps.expert, dir)?.clone();
+            files.push(dir.join(&ck.file));
+            let name = format!("step {}", ck.step);
+            (LevelPart::Checkpoint(ck), name)
+        }
+        Some(other) => {
+            let oix = continuation(dir, ix, other)?;
+            let ck = oix.checkpoint_at(steps.expert, other)?.clone();
+            let file = other.join(&ck.file);
+            if !file.is_file() {
+                return Err(Error::Invalid(format!(
+                    "{}: medium-expert's expert is step {} of {}, whose actor file {} is missing",
+                    choice_file(dir, "medium-expert").display(),
+                    ck.step,
+                    other.display(),
+                    file.display()
+                )));
+            }
+            files.push(file);
+            let name = format!("step {} of the continued run {}", ck.step, sibling_name(other));
+            (LevelPart::Continued { dir: other.clone(), checkpoint: ck }, name)
+        }
+    })
 }
 
 fn no_checkpoints(dir: &Path) -> Error {
@@ -924,7 +994,7 @@ fn plan_at(
     dir: &Path,
     ix: &Index,
     level: &str,
-    steps: Steps,
+    steps: &Steps,
     rows: usize,
     mut files: Vec<PathBuf>,
 ) -> Result<LevelPlan> {
@@ -941,21 +1011,19 @@ fn plan_at(
             (format!("sac expert @ step {}", last.step), vec![(LevelPart::Checkpoint(last), rows)])
         }
         "medium-expert" if v0_hopper_layout(ix, level) => {
-            let expert = ix.checkpoint_at(steps.expert, dir)?.clone();
-            files.push(dir.join(&expert.file));
+            let (expert, name) = expert_half(dir, ix, steps, &mut files)?;
             let d4rl = d4rl_v0(EnvName::Hopper, level).expect("D4RL_V0 lists hopper-medium-expert").rows;
             let expert_rows = (rows as u128 * V0_HOPPER_ME_EXPERT_ROWS as u128 / d4rl as u128) as usize;
             let (replay, mut parts) = replay_plan(dir, ix, replay_end, rows - expert_rows, &mut files);
-            parts.insert(0, (LevelPart::Checkpoint(expert.clone()), expert_rows));
-            (format!("sac expert @ step {} + {replay} (D4RL v0's hopper layout)", expert.step), parts)
+            parts.insert(0, (expert, expert_rows));
+            (format!("sac expert @ {name} + {replay} (D4RL v0's hopper layout)"), parts)
         }
         "medium-expert" => {
-            let expert = ix.checkpoint_at(steps.expert, dir)?.clone();
             files.push(dir.join(&medium.file));
-            files.push(dir.join(&expert.file));
+            let (expert, name) = expert_half(dir, ix, steps, &mut files)?;
             (
-                format!("sac medium @ step {} + expert @ step {}", medium.step, expert.step),
-                vec![(LevelPart::Checkpoint(medium), rows / 2), (LevelPart::Checkpoint(expert), rows - rows / 2)],
+                format!("sac medium @ step {} + expert @ {name}", medium.step),
+                vec![(LevelPart::Checkpoint(medium), rows / 2), (expert, rows - rows / 2)],
             )
         }
         "medium-replay" => {
@@ -986,6 +1054,7 @@ fn replay_plan(
             LevelPart::Random => {}
             LevelPart::Actor { file, .. } => files.push(dir.join(file)),
             LevelPart::Checkpoint(ck) => files.push(dir.join(&ck.file)),
+            LevelPart::Continued { dir, checkpoint } => files.push(dir.join(&checkpoint.file)),
         }
     }
     let first = if matches!(pols[0], ReplayPart::Random) { "random" } else { "the starting actor" };
@@ -1075,6 +1144,10 @@ pub struct LevelChoice {
     pub rows: usize,
     /// See `rows`.
     pub seed: u64,
+    /// The run dir (relative to this one, `../<name>`) whose checkpoint `step` is, when it is
+    /// not this run's: a [`continuation`] of it (medium-expert's expert only).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub run: Option<String>,
 }
 
 /// Where a level's calibrated choice lives.
@@ -1096,11 +1169,32 @@ pub fn load_choice(dir: &Path, level: &str) -> Result<Option<LevelChoice>> {
     Ok(Some(c))
 }
 
+/// How a calibration measures (`cari behavior calibrate`'s flags).
+#[derive(Debug, Clone, Copy)]
+pub struct CalibrateOptions<'a> {
+    /// Rows of every dataset measured.
+    pub rows: usize,
+    /// Their seed.
+    pub seed: u64,
+    /// The mean return to match instead of D4RL v0's (required for shifted dynamics).
+    pub target: Option<f64>,
+    /// How far (a fraction of the target) the rule may miss before it is replaced.
+    pub tolerance: f64,
+    /// Replace a choice measured at other `rows` or `seed`.
+    pub replace: bool,
+    /// A [`continuation`] of the run, beside it: medium-expert's candidates are then its
+    /// checkpoints past the run's end.
+    pub continued: Option<&'a Path>,
+}
+
 /// One candidate a calibration measured.
 #[derive(Debug, Clone, Serialize)]
 pub struct Candidate {
     /// Checkpoint step (medium) or replay end step (medium-replay).
     pub step: u64,
+    /// The continuation (`../<name>`) the checkpoint is of, if not of the calibrated run.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub run: Option<String>,
     /// Episodes in its dataset.
     pub episodes: usize,
     /// Their mean return.
@@ -1126,17 +1220,51 @@ pub struct Calibration {
 
 /// Mean episode return and episode count of `level` generated as `cari generate` makes it
 /// (`rows` rows, `seed`, the run's own dynamics), with its calibrated step (medium checkpoint,
-/// replay end or medium-expert's expert) at `step` and the others as `base` has them.
-fn measure(dir: &Path, ix: &Index, level: &str, base: Steps, step: u64, rows: usize, seed: u64) -> Result<Candidate> {
+/// replay end or medium-expert's expert, that one of `run`, a continuation, where given) at
+/// `step` and the others as `base` has them.
+fn measure(
+    dir: &Path,
+    ix: &Index,
+    level: &str,
+    base: &Steps,
+    at: (u64, Option<&Path>),
+    rows: usize,
+    seed: u64,
+) -> Result<Candidate> {
+    let (step, run) = at;
     let model = EnvModel::new(ix.config.env, &ix.config.dynamics)?;
+    let base = base.clone();
     let steps = match level {
         "medium" => Steps { medium: step, ..base },
         "medium-replay" => Steps { replay_end: step, ..base },
-        _ => Steps { expert: step, ..base },
+        _ => Steps { expert: step, expert_run: run.map(Path::to_path_buf), ..base },
     };
-    let t = plan_at(dir, ix, level, steps, rows, vec![])?.rollout(&model, seed, "generate", Domain::Target)?;
+    let t = plan_at(dir, ix, level, &steps, rows, vec![])?.rollout(&model, seed, "generate", Domain::Target)?;
     let r = t.episode_returns();
-    Ok(Candidate { step, episodes: r.len(), mean_return: r.iter().sum::<f64>() / r.len().max(1) as f64 })
+    Ok(Candidate {
+        step,
+        run: run.map(sibling_name),
+        episodes: r.len(),
+        mean_return: r.iter().sum::<f64>() / r.len().max(1) as f64,
+    })
+}
+
+/// How a choice file names a sibling run dir: `../<name>`, so that it holds in any checkout.
+fn sibling_name(other: &Path) -> String {
+    format!("../{}", other.file_name().map(|n| n.to_string_lossy()).unwrap_or_default())
+}
+
+/// The run dir a medium-expert choice's `run` (`../<name>`) names, beside `dir`.
+fn sibling(dir: &Path, run: &str) -> Result<PathBuf> {
+    match run.strip_prefix("../") {
+        Some(name) if !name.is_empty() && !name.contains('/') && name != ".." && name != "." => {
+            Ok(dir.parent().unwrap_or(Path::new("")).join(name))
+        }
+        _ => Err(Error::Config {
+            file: choice_file(dir, "medium-expert"),
+            msg: format!("`run` is `{run}`, expected `../<name>`: a run dir beside this one"),
+        }),
+    }
 }
 
 /// Calibrates `level` of the run in `dir` (`cari behavior calibrate`): measures the dataset the
@@ -1149,15 +1277,8 @@ fn measure(dir: &Path, ix: &Index, level: &str, base: Steps, step: u64, rows: us
 /// `calibration/<level>.json`, with every measurement in `calibration/<level>-candidates.csv`.
 /// A choice already there that was measured at another `rows` or `seed` is replaced only with
 /// `replace`: it may be hours of measurement, and the cells of that level key on it.
-pub fn calibrate(
-    dir: &Path,
-    level: &str,
-    rows: usize,
-    seed: u64,
-    target: Option<f64>,
-    tolerance: f64,
-    replace: bool,
-) -> Result<Calibration> {
+pub fn calibrate(dir: &Path, level: &str, o: &CalibrateOptions<'_>) -> Result<Calibration> {
+    let CalibrateOptions { rows, seed, target, tolerance, replace, continued } = *o;
     if !CALIBRATED_LEVELS.contains(&level) {
         return Err(Error::Invalid(format!(
             "behavior calibrate: level `{level}` has no choice to calibrate (expected one of {CALIBRATED_LEVELS:?}; \
@@ -1173,6 +1294,28 @@ pub fn calibrate(
         )));
     }
     let ix = Index::load(dir)?;
+    let continued = match continued {
+        None => None,
+        Some(_) if level != "medium-expert" => {
+            return Err(Error::Invalid(format!(
+                "behavior calibrate: --continued gives medium-expert's expert half a later checkpoint; level `{level}` \
+                 reads none"
+            )));
+        }
+        Some(other) => {
+            let parent = |p: &Path| p.canonicalize().ok().and_then(|c| c.parent().map(Path::to_path_buf));
+            let same = |a: &Path, b: &Path| a.canonicalize().ok().is_some_and(|a| b.canonicalize().ok() == Some(a));
+            if parent(other).is_none() || parent(other) != parent(dir) || same(dir, other) {
+                return Err(Error::Invalid(format!(
+                    "behavior calibrate: --continued {}: expected another run dir beside {} (the choice names it \
+                     `../<name>`, so it must hold in every checkout)",
+                    other.display(),
+                    dir.display()
+                )));
+            }
+            Some((other, continuation(dir, &ix, other)?))
+        }
+    };
     if let Some(old) = load_choice(dir, level)?
         && (old.rows, old.seed) != (rows, seed)
         && !replace
@@ -1212,9 +1355,10 @@ pub fn calibrate(
             _ => medium_rule,
         })
     };
-    let base = Steps { medium: chosen("medium")?, replay_end: chosen("medium-replay")?, expert: last };
+    let base =
+        Steps { medium: chosen("medium")?, replay_end: chosen("medium-replay")?, expert: last, expert_run: None };
     let rule = if level == "medium-expert" { last } else { medium_rule };
-    let rule = measure(dir, &ix, level, base, rule, rows, seed)?;
+    let rule = measure(dir, &ix, level, &base, (rule, None), rows, seed)?;
     tracing::info!(
         "calibrate {level}: the rule's step {}: mean return {:.1} (target {target_return:.1} ± {:.0} %)",
         rule.step,
@@ -1230,7 +1374,7 @@ pub fn calibrate(
         // committed; a later end needs the run's checkpoints in between regenerated,
         // DESIGN.md §7).
         let has = |c: &Checkpoint| dir.join(&c.file).is_file();
-        let steps: Vec<u64> = ix
+        let own = ix
             .checkpoints
             .iter()
             .filter(|c| c.step != rule.step)
@@ -1246,12 +1390,31 @@ pub fn calibrate(
                         && ix.checkpoints.iter().filter(|p| p.step < c.step).all(has)
                 }
             })
-            .map(|c| c.step)
-            .collect();
+            .map(|c| (c.step, None));
+        // A continuation is named because the run's own checkpoints fall short: its checkpoints
+        // past the run's end are the candidates (those with their actor files).
+        let steps: Vec<(u64, Option<&Path>)> = match &continued {
+            None => own.collect(),
+            Some((other, oix)) => {
+                let later: Vec<_> = oix
+                    .checkpoints
+                    .iter()
+                    .filter(|c| c.step > last && other.join(&c.file).is_file())
+                    .map(|c| (c.step, Some(*other)))
+                    .collect();
+                if later.is_empty() {
+                    return Err(Error::Invalid(format!(
+                        "behavior calibrate: --continued {}: no checkpoint past step {last} has its actor file",
+                        other.display()
+                    )));
+                }
+                later
+            }
+        };
         let pb = crate::progress::bar(steps.len() as u64, "calibrate");
         let n = steps.len();
-        for (i, s) in steps.into_iter().enumerate() {
-            let c = measure(dir, &ix, level, base, s, rows, seed)?;
+        for (i, (s, run)) in steps.into_iter().enumerate() {
+            let c = measure(dir, &ix, level, &base, (s, run), rows, seed)?;
             // The bar is hidden off a terminal; a log line per candidate shows a long search move.
             tracing::info!(
                 "calibrate {level}: candidate {}/{n}, step {s}: mean return {:.1} (target {target_return:.1})",
@@ -1264,9 +1427,10 @@ pub fn calibrate(
         pb.finish_and_clear();
         let mut all: Vec<&Candidate> = candidates.iter().chain([&rule]).collect();
         all.sort_by_key(|c| c.step);
-        let mut csv = String::from("step,episodes,mean_return\n");
+        let mut csv = String::from("step,episodes,mean_return,run\n");
         for c in all {
-            csv.push_str(&format!("{},{},{:.3}\n", c.step, c.episodes, c.mean_return));
+            let run = c.run.as_deref().unwrap_or_default();
+            csv.push_str(&format!("{},{},{:.3},{run}\n", c.step, c.episodes, c.mean_return));
         }
         let csv_file = cal_dir.join(format!("{level}-candidates.csv"));
         crate::data::parquet::atomic_write(&csv_file, |tmp| std::fs::write(tmp, &csv).at(tmp))?;
@@ -1283,6 +1447,7 @@ pub fn calibrate(
         rule_mean_return: rule.mean_return,
         rows,
         seed,
+        run: best.run.clone(),
     });
     let file = choice_file(dir, level);
     match &choice {

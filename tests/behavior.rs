@@ -272,22 +272,15 @@ fn a_pipeline_cell_generates_its_level_from_the_behavior_run() {
     t.ok(&args);
     t.ok(&args_m);
     let run = "data/behavior/hopper-original";
+    let calibrate_with = |level: &str, target: f64, extra: &[&str]| {
+        let target = target.to_string();
+        let mut a = vec!["-q", "behavior", "calibrate", "--dir", run, "--level", level, "--rows", "1200"];
+        a.extend(["--target-return", &target, "--tolerance", "0.001"]);
+        a.extend(extra);
+        t.cari(&a)
+    };
     let calibrate_level = |level: &str, target: f64| -> serde_json::Value {
-        let out = t.cari(&[
-            "-q",
-            "behavior",
-            "calibrate",
-            "--dir",
-            run,
-            "--level",
-            level,
-            "--rows",
-            "1200",
-            "--target-return",
-            &target.to_string(),
-            "--tolerance",
-            "0.001",
-        ]);
+        let out = calibrate_with(level, target, &[]);
         assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
         serde_json::from_slice(&out.stdout).unwrap()
     };
@@ -358,4 +351,69 @@ fn a_pipeline_cell_generates_its_level_from_the_behavior_run() {
     assert!(!t.path(&format!("{run}/calibration/medium.json")).exists());
     let line = generate_target_line(&st_m);
     assert!(line.contains("will rerun"), "the choice's stage output is not the rule's: {line}");
+
+    // A continuation (issue 28 (d)): the same run trained on in a dir of its own (copied with
+    // its state and resumed) gives medium-expert a later expert while this run's index, which
+    // every level keys on, stays put. Its later checkpoints are the only candidates; the choice
+    // names the run `../<name>`; the cell reads the continuation's actor file.
+    let copy = |from: &str, to: &str| {
+        let st = std::process::Command::new("cp").args(["-r", from, to]).current_dir(t.path("")).status().unwrap();
+        assert!(st.success(), "cp -r {from} {to}");
+    };
+    t.ok(&args_m);
+    std::fs::create_dir_all(t.path("cont")).unwrap();
+    copy(run, "cont/hopper-original");
+    t.ok(&train_args("2", "2500", "cont"));
+    let cont = "data/behavior/hopper-original-continued";
+    std::fs::rename(t.path("cont/hopper-original"), t.path(cont)).unwrap();
+    let index_before = std::fs::read(t.path(&format!("{run}/behavior.json"))).unwrap();
+    let calibrate_cont = |level: &str, cont: &str, target: f64| calibrate_with(level, target, &["--continued", cont]);
+    let o = calibrate_cont("medium-expert", cont, 1e9);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let c: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let cands: Vec<(u64, &str)> = c["candidates"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|c| (c["step"].as_u64().unwrap(), c["run"].as_str().unwrap()))
+        .collect();
+    let name = "../hopper-original-continued";
+    assert_eq!(cands, vec![(2000, name), (2500, name)], "only the continuation's later checkpoints: {c}");
+    assert_eq!(c["choice"]["run"].as_str(), Some(name), "{c}");
+    let chosen = c["choice"]["step"].as_u64().unwrap();
+    assert_eq!(std::fs::read(t.path(&format!("{run}/behavior.json"))).unwrap(), index_before);
+    let csv = std::fs::read_to_string(t.path(&format!("{run}/calibration/medium-expert-candidates.csv"))).unwrap();
+    assert!(csv.starts_with("step,episodes,mean_return,run\n") && csv.contains(&format!(",{name}\n")), "{csv}");
+    let line = generate_target_line(&st);
+    assert!(line.contains("will rerun") && line.contains("medium-expert.json"), "{line}");
+    t.ok(&args);
+    let used = used_of(cell);
+    assert!(used.starts_with(&format!("sac expert @ step {chosen} of the continued run {name} + replay: ")), "{used}");
+    assert!(generate_target_line(&st_m).contains("up to date"), "hopper-medium does not read the continuation");
+    // What is not a continuation is refused, by the calibration and by the cell, naming why.
+    let ck = |dir: &str, step: u64| t.path(&format!("{dir}/checkpoints/step-{step:07}.safetensors"));
+    let saved = std::fs::read(ck(cont, 1500)).unwrap();
+    std::fs::copy(ck(cont, 1000), ck(cont, 1500)).unwrap();
+    let o = calibrate_cont("medium-expert", cont, 1e9);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && err.contains("does not continue the run") && err.contains("differ"), "{err}");
+    let err = t.fails(&args);
+    assert!(err.contains("does not continue the run"), "{err}");
+    std::fs::write(ck(cont, 1500), saved).unwrap();
+    for (level, dir, says) in [
+        ("medium", cont, "--continued gives medium-expert"),
+        ("medium-expert", run, "expected another run dir beside"),
+        ("medium-expert", "cont", "expected another run dir beside"),
+    ] {
+        let o = calibrate_cont(level, dir, 1e9);
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(!o.status.success() && err.contains(says), "{level} {dir}: {err}");
+    }
+    assert!(generate_target_line(&st).contains("up to date"), "refusals leave the choice as it was");
+    // A choice whose `run` is not a run dir beside this one is a config error naming the file.
+    let me_file = t.path(&format!("{run}/calibration/medium-expert.json"));
+    let good = std::fs::read_to_string(&me_file).unwrap();
+    std::fs::write(&me_file, good.replace(name, "hopper-original-continued")).unwrap();
+    let err = t.fails(&args);
+    assert!(err.contains("medium-expert.json") && err.contains("expected `../<name>`"), "{err}");
 }

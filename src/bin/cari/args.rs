@@ -516,10 +516,11 @@ pub enum BehaviorCmd {
     Eval(BehaviorEvalArgs),
     /// Match a level's dataset to D4RL v0's (issue 28): generate the dataset the rule makes
     /// (medium: the checkpoint nearest 1/3 of the expert; medium-replay: the run up to it;
-    /// medium-expert: medium + the final checkpoint) and measure its mean episode return;
+    /// medium-expert: the final checkpoint as its expert) and measure its mean episode return;
     /// within --tolerance of D4RL v0's dataset the rule stands, otherwise every candidate
-    /// checkpoint is tried and the closest is written to calibration/<level>.json, which `cari
-    /// generate` and the pipeline then use (and key on). Every measurement goes to
+    /// checkpoint is tried (medium-expert with --continued: the continuation's later ones) and
+    /// the closest is written to calibration/<level>.json, which `cari generate` and the
+    /// pipeline then use (and key on). Every measurement goes to
     /// calibration/<level>-candidates.csv.
     Calibrate(BehaviorCalibrateArgs),
 }
@@ -614,6 +615,12 @@ pub struct BehaviorCalibrateArgs {
     /// committed calibration is hours of measurement, and cells key on it).
     #[arg(long)]
     pub replace: bool,
+    /// medium-expert only: a run dir beside --dir that continues its run (the same run trained
+    /// further: config equal, its checkpoint at the run's final step byte-equal). Its later
+    /// checkpoints are then the candidates for the expert half, and the run's own index, which
+    /// every dataset of the run keys on, stays as it is.
+    #[arg(long)]
+    pub continued: Option<PathBuf>,
 }
 
 pub fn parse_dynamics(s: &str) -> Result<Dynamics> {

@@ -798,14 +798,23 @@ fn behavior_eval(a: BehaviorEvalArgs) -> Result<()> {
 }
 
 fn behavior_calibrate(a: BehaviorCalibrateArgs) -> Result<()> {
-    let c = cari::behavior::calibrate(&a.dir, &a.level, a.rows, a.seed, a.target_return, a.tolerance, a.replace)?;
+    let opts = cari::behavior::CalibrateOptions {
+        rows: a.rows,
+        seed: a.seed,
+        target: a.target_return,
+        tolerance: a.tolerance,
+        replace: a.replace,
+        continued: a.continued.as_deref(),
+    };
+    let c = cari::behavior::calibrate(&a.dir, &a.level, &opts)?;
     let off = |r: f64| 100.0 * (r - c.target_return) / c.target_return.abs().max(1e-9);
     let verdict = match &c.choice {
         None if c.candidates.is_empty() => format!("within {:.0} %: the rule stands", 100.0 * a.tolerance),
         None => "no other checkpoint comes closer: the rule stands".to_string(),
         Some(ch) => format!(
-            "step {} instead: {:.1} ({:+.1} %), written to {}",
+            "step {}{} instead: {:.1} ({:+.1} %), written to {}",
             ch.step,
+            ch.run.as_deref().map(|r| format!(" of {r}")).unwrap_or_default(),
             ch.dataset_mean_return,
             off(ch.dataset_mean_return),
             cari::behavior::choice_file(&a.dir, &a.level).display()
