@@ -893,13 +893,15 @@ pub fn level_plan(dir: &Path, level: &str, rows: usize) -> Result<LevelPlan> {
         expert: last,
         expert_run: None,
     };
-    let steps = match (level, load_choice(dir, "medium-expert")?) {
-        ("medium-expert", Some(c)) => {
+    // Only medium-expert reads its choice: a broken file of it must not stop the other levels.
+    let me_choice = if level == "medium-expert" { load_choice(dir, level)? } else { None };
+    let steps = match me_choice {
+        Some(c) => {
             files.push(choice_file(dir, "medium-expert"));
             let run = c.run.as_deref().map(|r| sibling(dir, r)).transpose()?;
             Steps { expert: c.step, expert_run: run, ..steps }
         }
-        _ => steps,
+        None => steps,
     };
     plan_at(dir, &ix, level, &steps, rows, files)
 }

@@ -416,4 +416,6 @@ fn a_pipeline_cell_generates_its_level_from_the_behavior_run() {
     std::fs::write(&me_file, good.replace(name, "hopper-original-continued")).unwrap();
     let err = t.fails(&args);
     assert!(err.contains("medium-expert.json") && err.contains("expected `../<name>`"), "{err}");
+    t.ok(&args_m);
+    assert!(generate_target_line(&st_m).contains("up to date"), "other levels do not read medium-expert's choice");
 }
