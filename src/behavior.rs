@@ -1305,9 +1305,11 @@ pub fn calibrate(dir: &Path, level: &str, o: &CalibrateOptions<'_>) -> Result<Ca
             )));
         }
         Some(other) => {
-            let parent = |p: &Path| p.canonicalize().ok().and_then(|c| c.parent().map(Path::to_path_buf));
-            let same = |a: &Path, b: &Path| a.canonicalize().ok().is_some_and(|a| b.canonicalize().ok() == Some(a));
-            if parent(other).is_none() || parent(other) != parent(dir) || same(dir, other) {
+            // The choice will name it `../<name>`, resolved by `sibling` from `dir`: that must
+            // lead back to this very dir, and not to the run itself.
+            let canon = |p: &Path| p.canonicalize().ok();
+            let named = sibling(dir, &sibling_name(other)).ok().and_then(|p| canon(&p));
+            if canon(other).is_none() || named != canon(other) || canon(dir) == canon(other) {
                 return Err(Error::Invalid(format!(
                     "behavior calibrate: --continued {}: expected another run dir beside {} (the choice names it \
                      `../<name>`, so it must hold in every checkout)",
