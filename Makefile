@@ -122,6 +122,7 @@ else
 	$(CARGO) clippy --release --locked --all-targets $(CARGO_FEATURES) -- -D warnings
 	$(CARGO) test --release --locked $(CARGO_FEATURES)
 endif
+	$(CARGO) run -q --release --locked --manifest-path tests/gemm-avx2/Cargo.toml --target-dir target/gemm-avx2
 
 lint: setup
 	$(CARGO) fmt --check

@@ -102,3 +102,20 @@ fn balanced_map_has_the_bits_of_one_thread() {
         }
     }
 }
+
+#[path = "../gemm-avx2/src/reference.rs"]
+mod reference;
+
+/// The products' bits do not depend on the CPU: the kernel matrixmultiply selects at run time
+/// (AVX-512 where the CPU has `avx512f`, else FMA + AVX2) gives exactly the bits of the portable
+/// FMA chains of [`reference`], so a model fitted on an AVX-512 machine and one fitted on an
+/// AVX2-only machine are the same bytes, and a cell checkpointed on one resumes on the other.
+/// The FMA + AVX2 kernel is held to the same bits on every CPU by `tests/gemm-avx2` (a build of
+/// matrixmultiply without its AVX-512 kernel, which `make test` runs). Which kernel ran here is
+/// printed (`--nocapture`).
+#[test]
+fn products_have_the_bits_of_a_portable_fma_chain_on_the_selected_kernel() {
+    println!("gemm kernel under test: {}", reference::selected_kernel(true));
+    let bad = reference::check(|m, k, n, a, at, b, bt, beta, c| gemm_split(m, k, n, a, at, b, bt, beta, c, 1));
+    assert!(bad.is_empty(), "products off the FMA-chain bits:\n{}", bad.join("\n"));
+}
