@@ -173,10 +173,15 @@ fn study_then_report_with_tables_plots_and_the_horizon_ablation() {
     assert!(dirs[0] == "train" && dirs.contains(&"mix") && dirs.contains(&"imagine"), "{dirs:?}");
     let cells_of = |csv: &str| {
         t.py_code(&format!(
-            "import polars as pl; d = pl.read_csv('{csv}').filter(pl.col('tag').is_null() & (pl.col('seed') == 0)).sort('method'); print(d.select('method', 'final_score', 'last_score', 'best_score').rows(), d['source'].to_list())"
+            "import polars as pl; d = pl.read_csv('{csv}').filter(pl.col('tag').is_null() & (pl.col('seed') == 0)).sort('method'); print(d.select('method', 'final_score', 'last_score', 'best_score', 'machine').rows(), d['source'].to_list())"
         ))
     };
     let from_runs = cells_of("report/cells.csv");
+    // Every stage names the machine it ran on, so costs from two machine kinds stay apart; the
+    // records keep it (compared below with the runs' rows).
+    let machine = cari::pipeline::host_cpu();
+    assert!(machine.ends_with(" cores") && machine.matches(", ").count() >= 2, "{machine}");
+    assert!(from_runs.contains(&format!("'{machine}')")), "cells.csv names this machine ({machine}): {from_runs}");
     let order_of = |csv: &str| {
         t.py_code(&format!(
             "import polars as pl; print(pl.read_csv('{csv}').filter(pl.col('variant') == 'hopper-medium').select('fidelity', 'method', 'tag', 'seed').rows())"

@@ -223,6 +223,11 @@ pub struct Manifest {
     pub cpu_s: f64,
     /// Peak resident memory of the process so far, MiB.
     pub peak_rss_mib: f64,
+    /// The machine that ran the stage ([`host_cpu`]): its `wall_s` and `cpu_s` depend on it
+    /// (the AVX-512 GEMM kernel is 1.3–1.6× the AVX2 one), its outputs do not. Absent in
+    /// manifests written before 2026-12-25.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub cpu: Option<String>,
 }
 
 /// blake3 of a file's bytes.
@@ -602,6 +607,7 @@ impl Stage {
                 wall_s: spent.wall_s,
                 cpu_s: spent.cpu_s,
                 peak_rss_mib: peak_rss_mib(),
+                cpu: Some(host_cpu()),
             };
             let mp = tmp.join(MANIFEST);
             let f = File::create(&mp).at(&mp)?;
@@ -637,6 +643,43 @@ pub fn peak_rss_mib() -> f64 {
             s.lines().find(|l| l.starts_with("VmHWM:")).and_then(|l| l.split_whitespace().nth(1)?.parse::<f64>().ok())
         })
         .map_or(0.0, |kb| kb / 1024.0)
+}
+
+/// This machine in a few words, for telling apart costs measured on different machines: the
+/// CPU model (`/proc/cpuinfo`), the widest SIMD level the nn layer's GEMM uses on it
+/// (`avx512f` where matrixmultiply picks its AVX-512 kernel, else `avx2+fma`) and the cores,
+/// e.g. `AMD EPYC, avx512f, 2 cores`.
+pub fn host_cpu() -> String {
+    let model = std::fs::read_to_string("/proc/cpuinfo")
+        .ok()
+        .and_then(|s| {
+            s.lines()
+                .find(|l| l.starts_with("model name"))
+                .and_then(|l| l.split_once(':'))
+                .map(|(_, v)| v.trim().to_string())
+        })
+        .filter(|m| !m.is_empty())
+        .unwrap_or_else(|| std::env::consts::ARCH.to_string());
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+    format!("{model}, {}, {cores} cores", simd_level())
+}
+
+/// The SIMD level of the GEMM kernel matrixmultiply selects on this CPU (see [`host_cpu`]).
+fn simd_level() -> &'static str {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx512f") {
+            return "avx512f";
+        }
+        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+            return "avx2+fma";
+        }
+        "sse2"
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        std::env::consts::ARCH
+    }
 }
 
 /// Refuses an output that would replace what a stage reads: `out` is one of `inputs`, a

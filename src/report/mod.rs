@@ -82,6 +82,8 @@ pub struct StageTime {
     pub wall_s: f64,
     /// CPU seconds.
     pub cpu_s: f64,
+    /// The machine that measured them (the manifest's `cpu`; `None` before it was recorded).
+    pub machine: Option<String>,
 }
 
 pub use crate::pipeline::record::LAST_EVALS;
@@ -179,11 +181,16 @@ impl Cell {
     pub fn from_record(dir: &Path, r: &Record, external: &mut BTreeMap<PathBuf, Option<String>>) -> Cell {
         let curve_text = std::fs::read_to_string(dir.join(record::CURVE)).unwrap_or_default();
         let stages = if r.chain.is_empty() {
-            vec![StageTime { stage: "(all, imported)".into(), wall_s: r.wall_s, cpu_s: r.cpu_s }]
+            vec![StageTime { stage: "(all, imported)".into(), wall_s: r.wall_s, cpu_s: r.cpu_s, machine: None }]
         } else {
             r.chain
                 .iter()
-                .map(|c| StageTime { stage: c.dir.clone(), wall_s: c.manifest.wall_s, cpu_s: c.manifest.cpu_s })
+                .map(|c| StageTime {
+                    stage: c.dir.clone(),
+                    wall_s: c.manifest.wall_s,
+                    cpu_s: c.manifest.cpu_s,
+                    machine: c.manifest.cpu.clone(),
+                })
                 .collect()
         };
         Cell {
@@ -223,6 +230,12 @@ impl Cell {
     /// CPU seconds of all its stages.
     pub fn cpu_s(&self) -> f64 {
         self.stages.iter().map(|s| s.cpu_s).sum()
+    }
+    /// The machines its stages ran on, distinct and sorted, joined by ` + ` (a cell resumed on
+    /// another machine, or whose shared stages ran elsewhere); empty when none was recorded.
+    pub fn machines(&self) -> String {
+        let set: std::collections::BTreeSet<&str> = self.stages.iter().filter_map(|s| s.machine.as_deref()).collect();
+        set.into_iter().collect::<Vec<_>>().join(" + ")
     }
     /// What makes two cells the same one, in report order: preset, variant, method, learner
     /// (as configured), tag, seed. A run dir's cell and a record of it share it.
@@ -376,6 +389,7 @@ pub fn collect(runs: &Path, profile: &str, check: Option<PlanCheck>) -> Result<V
                         stage: d.strip_prefix(&sdir).unwrap_or(d).display().to_string(),
                         wall_s: m.wall_s,
                         cpu_s: m.cpu_s,
+                        machine: m.cpu.clone(),
                     })
                     .collect();
                 let algo = chain[0].1.config.get("algo").and_then(|a| a.as_str()).map(str::to_string);
@@ -568,6 +582,11 @@ pub fn paired_seeds(cells: &[Cell], variant: &str, a: &str, b: &str, score: fn(&
 }
 
 /// `mean ± std`, or the bare mean for one seed (a std of 0.0 over one run would read as "no spread").
+/// A CSV field, quoted (RFC 4180) when it holds a comma, a quote or a line break.
+fn csv_field(v: &str) -> String {
+    if v.contains([',', '"', '\n', '\r']) { format!("\"{}\"", v.replace('"', "\"\"")) } else { v.to_string() }
+}
+
 fn fmt_ms(m: f64, s: f64, seeds: usize) -> String {
     if seeds < 2 { format!("{m:.1}") } else { format!("{m:.1} ± {s:.1}") }
 }
@@ -687,12 +706,12 @@ pub fn write(all: &[Cell], profile: &str, out: &Path) -> Result<Vec<Row>> {
     crate::data::parquet::atomic_write(&p, |tmp| std::fs::write(tmp, csv.as_bytes()).at(tmp))?;
     let mut cells_csv = String::from(
         "fidelity,variant,method,learner,tag,seed,reported_score,final_score,last_score,best_score,final_episode_length,\
-         wall_s,cpu_s,stale,source\n",
+         wall_s,cpu_s,stale,source,machine\n",
     );
     for c in all {
         let _ = writeln!(
             cells_csv,
-            "{},{},{:.4},{:.4},{:.4},{},{:.1},{:.1},{},{}",
+            "{},{},{:.4},{:.4},{:.4},{},{:.1},{:.1},{},{},{}",
             c.csv_key(),
             c.reported_score.map_or(String::new(), |v| format!("{v:.4}")),
             c.final_score,
@@ -706,7 +725,8 @@ pub fn write(all: &[Cell], profile: &str, out: &Path) -> Result<Vec<Row>> {
                 Source::Run => "run",
                 Source::Record => "record",
                 Source::Imported => "imported",
-            }
+            },
+            csv_field(&c.machines())
         );
     }
     let p = out.join("cells.csv");

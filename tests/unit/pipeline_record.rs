@@ -56,6 +56,7 @@ fn manifest(stage: &str, output_hash: &str, files: &[(&str, &str)]) -> Manifest 
         wall_s: 1.0,
         cpu_s: 1.0,
         peak_rss_mib: 1.0,
+        cpu: None,
     }
 }
 
