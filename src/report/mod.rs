@@ -581,12 +581,12 @@ pub fn paired_seeds(cells: &[Cell], variant: &str, a: &str, b: &str, score: fn(&
     seeds.into_iter().filter_map(|s| Some((score(find(a, s)?), score(find(b, s)?)))).collect()
 }
 
-/// `mean ± std`, or the bare mean for one seed (a std of 0.0 over one run would read as "no spread").
 /// A CSV field, quoted (RFC 4180) when it holds a comma, a quote or a line break.
 fn csv_field(v: &str) -> String {
     if v.contains([',', '"', '\n', '\r']) { format!("\"{}\"", v.replace('"', "\"\"")) } else { v.to_string() }
 }
 
+/// `mean ± std`, or the bare mean for one seed (a std of 0.0 over one run would read as "no spread").
 fn fmt_ms(m: f64, s: f64, seeds: usize) -> String {
     if seeds < 2 { format!("{m:.1}") } else { format!("{m:.1} ± {s:.1}") }
 }
