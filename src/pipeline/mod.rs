@@ -224,8 +224,8 @@ pub struct Manifest {
     /// Peak resident memory of the process so far, MiB.
     pub peak_rss_mib: f64,
     /// The machine that ran the stage ([`host_cpu`]): its `wall_s` and `cpu_s` depend on it
-    /// (the AVX-512 GEMM kernel is 1.3–1.6× the AVX2 one), its outputs do not. Absent in
-    /// manifests written before 2026-12-25.
+    /// (cari's 1-core GEMM: 105 GFLOP/s on the AVX-512 EPYC, 77 on the AVX2 one), its outputs
+    /// do not. Absent in manifests written before 2026-12-25.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub cpu: Option<String>,
 }
