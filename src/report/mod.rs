@@ -86,6 +86,13 @@ pub struct StageTime {
     pub machine: Option<String>,
 }
 
+impl StageTime {
+    /// A finished stage's times and machine, as its manifest recorded them.
+    fn of(stage: String, m: &Manifest) -> StageTime {
+        StageTime { stage, wall_s: m.wall_s, cpu_s: m.cpu_s, machine: m.cpu.clone() }
+    }
+}
+
 pub use crate::pipeline::record::LAST_EVALS;
 use crate::pipeline::record::{curve_column, scores};
 
@@ -183,15 +190,7 @@ impl Cell {
         let stages = if r.chain.is_empty() {
             vec![StageTime { stage: "(all, imported)".into(), wall_s: r.wall_s, cpu_s: r.cpu_s, machine: None }]
         } else {
-            r.chain
-                .iter()
-                .map(|c| StageTime {
-                    stage: c.dir.clone(),
-                    wall_s: c.manifest.wall_s,
-                    cpu_s: c.manifest.cpu_s,
-                    machine: c.manifest.cpu.clone(),
-                })
-                .collect()
+            r.chain.iter().map(|c| StageTime::of(c.dir.clone(), &c.manifest)).collect()
         };
         Cell {
             variant: r.variant.clone(),
@@ -234,7 +233,7 @@ impl Cell {
     /// The machines its stages ran on, distinct and sorted, joined by ` + ` (a cell resumed on
     /// another machine, or whose shared stages ran elsewhere); empty when none was recorded.
     pub fn machines(&self) -> String {
-        let set: std::collections::BTreeSet<&str> = self.stages.iter().filter_map(|s| s.machine.as_deref()).collect();
+        let set: BTreeSet<&str> = self.stages.iter().filter_map(|s| s.machine.as_deref()).collect();
         set.into_iter().collect::<Vec<_>>().join(" + ")
     }
     /// What makes two cells the same one, in report order: preset, variant, method, learner
@@ -385,12 +384,7 @@ pub fn collect(runs: &Path, profile: &str, check: Option<PlanCheck>) -> Result<V
                 let sc = scores(&chain[0].1, &curve_text);
                 let stages = chain
                     .iter()
-                    .map(|(d, m)| StageTime {
-                        stage: d.strip_prefix(&sdir).unwrap_or(d).display().to_string(),
-                        wall_s: m.wall_s,
-                        cpu_s: m.cpu_s,
-                        machine: m.cpu.clone(),
-                    })
+                    .map(|(d, m)| StageTime::of(d.strip_prefix(&sdir).unwrap_or(d).display().to_string(), m))
                     .collect();
                 let algo = chain[0].1.config.get("algo").and_then(|a| a.as_str()).map(str::to_string);
                 let mut cell = Cell {
