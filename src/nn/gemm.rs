@@ -76,6 +76,27 @@ pub fn gemm_split(
     });
 }
 
+/// The SIMD level of the kernel matrixmultiply selects on this CPU: `avx512f` (its AVX-512
+/// kernel, in cari's build, which has matrixmultiply's `avx512` feature), `avx2+fma`, or what
+/// lies below. The bits are the same on every one (`tests/gemm-avx2`); the speed is not, which
+/// is why every stage manifest names it.
+pub fn simd_level() -> &'static str {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx512f") {
+            return "avx512f";
+        }
+        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+            return "avx2+fma";
+        }
+        "sse2"
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        std::env::consts::ARCH
+    }
+}
+
 /// A raw pointer the blocks share; sound because the blocks write disjoint elements.
 #[derive(Clone, Copy)]
 struct Ptr(*mut f32);

@@ -661,25 +661,7 @@ pub fn host_cpu() -> String {
         .filter(|m| !m.is_empty())
         .unwrap_or_else(|| std::env::consts::ARCH.to_string());
     let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
-    format!("{model}, {}, {cores} cores", simd_level())
-}
-
-/// The SIMD level of the GEMM kernel matrixmultiply selects on this CPU (see [`host_cpu`]).
-fn simd_level() -> &'static str {
-    #[cfg(target_arch = "x86_64")]
-    {
-        if std::arch::is_x86_feature_detected!("avx512f") {
-            return "avx512f";
-        }
-        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
-            return "avx2+fma";
-        }
-        "sse2"
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        std::env::consts::ARCH
-    }
+    format!("{model}, {}, {cores} cores", crate::nn::gemm::simd_level())
 }
 
 /// Refuses an output that would replace what a stage reads: `out` is one of `inputs`, a

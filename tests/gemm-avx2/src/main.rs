@@ -1,7 +1,7 @@
 //! Holds cari's `gemm` (its own source, `src/nn/gemm.rs`) on matrixmultiply's FMA + AVX2 kernel
 //! to the FMA-chain bits (see `Cargo.toml`); exits 1 naming every product whose bits differ.
 
-#[allow(dead_code)] // `gemm` and `PAR_MIN_MACS` are cari's; this check calls `gemm_split`
+#[allow(dead_code)] // `gemm`, `PAR_MIN_MACS` and `simd_level` are cari's; this check calls `gemm_split`
 #[path = "../../../src/nn/gemm.rs"]
 mod gemm;
 mod reference;
