@@ -115,7 +115,7 @@ mod reference;
 /// printed (`--nocapture`).
 #[test]
 fn products_have_the_bits_of_a_portable_fma_chain_on_the_selected_kernel() {
-    println!("gemm kernel under test: {}", reference::selected_kernel(true));
+    println!("gemm kernel under test: {}", reference::selected_kernel(simd_level(), true));
     let bad = reference::check(|m, k, n, a, at, b, bt, beta, c| gemm_split(m, k, n, a, at, b, bt, beta, c, 1));
     assert!(bad.is_empty(), "products off the FMA-chain bits:\n{}", bad.join("\n"));
 }

@@ -87,28 +87,20 @@ pub fn check(gemm: impl Fn(usize, usize, usize, &[f32], bool, &[f32], bool, f32,
     bad
 }
 
-/// Which of matrixmultiply's kernels runs on this CPU, in words; `avx512_compiled`: whether the
-/// build has matrixmultiply's `avx512` feature (cari's does; `tests/gemm-avx2` does not).
-pub fn selected_kernel(avx512_compiled: bool) -> &'static str {
-    #[cfg(target_arch = "x86_64")]
-    {
-        let avx512 = std::arch::is_x86_feature_detected!("avx512f");
-        let fma = std::arch::is_x86_feature_detected!("fma") && std::arch::is_x86_feature_detected!("avx2");
-        match (avx512_compiled, avx512, fma) {
-            (true, true, _) => "matrixmultiply's AVX-512 kernel (this CPU has avx512f)",
-            (true, false, true) => {
-                "matrixmultiply's FMA + AVX2 kernel (this CPU lacks avx512f, so the AVX-512 kernel is not exercised here)"
-            }
-            (false, true, true) => {
-                "matrixmultiply's FMA + AVX2 kernel, forced (AVX-512 not compiled in; this CPU has avx512f)"
-            }
-            (false, false, true) => "matrixmultiply's FMA + AVX2 kernel (AVX-512 not compiled in)",
-            _ => "a kernel without FMA (this CPU lacks fma/avx2, below cari's x86-64-v3 floor)",
+/// Which of matrixmultiply's kernels runs, in words, from the CPU's SIMD level as cari's
+/// `nn::gemm::simd_level` tells it; `avx512_compiled`: whether the build has matrixmultiply's
+/// `avx512` feature (cari's does; `tests/gemm-avx2` does not).
+pub fn selected_kernel(level: &str, avx512_compiled: bool) -> &'static str {
+    match (level, avx512_compiled) {
+        ("avx512f", true) => "matrixmultiply's AVX-512 kernel (this CPU has avx512f)",
+        ("avx512f", false) => {
+            "matrixmultiply's FMA + AVX2 kernel, forced (AVX-512 not compiled in; this CPU has avx512f)"
         }
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        let _ = avx512_compiled;
-        "a non-x86 kernel"
+        ("avx2+fma", true) => {
+            "matrixmultiply's FMA + AVX2 kernel (this CPU lacks avx512f, so the AVX-512 kernel is not exercised here)"
+        }
+        ("avx2+fma", false) => "matrixmultiply's FMA + AVX2 kernel (AVX-512 not compiled in)",
+        ("sse2", _) => "a kernel without FMA (this CPU lacks fma/avx2, below cari's x86-64-v3 floor)",
+        _ => "a non-x86 kernel",
     }
 }
