@@ -49,7 +49,7 @@ help:
 	@echo "make table    [PROFILE=smoke] [SEEDS=5] [JOBS=] [ENVS=a,b] [METHODS=a,b] [LEARNERS=bcq,td3bc,iql] [ROBUSTNESS=default] [FIDELITY=cdg|paper-text] [PLAN=1 [SCALE_FROM=local]] - the Table 1 study + report/ (PLAN=1: what is left and its cost, runs nothing; SCALE_FROM: cost never-run stages from another profile's)"
 	@echo "make heldout  [JOBS=] [FIDELITY=cdg|paper-text] [PLAN=1]                 - issue 27's held-out study (local, hopper-medium: trained on torso x1.5 + x3, scored over the default grid)"
 	@echo "make report   [PROFILE=smoke] [SET='k=v ...']                            - report/ from finished cells (SET: the overrides they ran with)"
-	@echo "make ablation-horizon [PROFILE=smoke] [SEEDS=5]                         - ROMI vs CARI, horizons 1..10 (Figure 5)"
+	@echo "make ablation-horizon [PROFILE=smoke] [SEEDS=5] [HORIZONS=1,3,5] [JOBS=] [PLAN=1] - ROMI vs CARI over rollout horizons (Figure 5; default 1..10)"
 	@echo "make behavior ROBOT=hopper [DYN=original|shifted] [STEPS=1000000]        - train (or resume) a SAC behaviour policy"
 	@echo "make test                                                               - all tests (the GPU kernels' on lavapipe where no GPU is; CARI_NO_GPU_TEST=1 skips them)"
 	@echo "make build [FEATURES=]                                                  - the binary (FEATURES= leaves the GPU backend out; \`cari devices\` lists adapters)"
@@ -87,14 +87,14 @@ table: build
 report: build
 	$(BIN) report --profile $(PROFILE) $(foreach s,$(SET),--set $(s))
 
-# Paper Figure 5: ROMI vs CARI on walker2d-medium with rollout horizons 1..10 (cells tagged h<N>).
-HORIZONS ?= 1 2 3 4 5 6 7 8 9 10
+# Paper Figure 5: ROMI vs CARI on walker2d-medium at each rollout horizon, one study whose cells
+# are tagged h<N> (they share each seed's data and model fits); PLAN=1 prints what is left and its
+# cost, JOBS= runs cells side by side, and the study writes the report with the ablation table.
+HORIZONS ?= 1,2,3,4,5,6,7,8,9,10
 ablation-horizon: build
-	@for h in $(HORIZONS); do for m in romi cari; do for s in $$(seq 0 $$(($(or $(SEEDS),3) - 1))); do \
-	  $(BIN) pipeline --env walker2d-medium --method $$m --profile $(PROFILE) --seed $$s \
-	    --set imagine.horizon.walker2d=$$h --set run_tag=\"h$$h\" $(foreach s,$(SET),--set $(s)) || exit 1; \
-	done; done; done
-	$(BIN) report --profile $(PROFILE) $(foreach s,$(SET),--set $(s))
+	$(BIN) study --profile $(PROFILE) --seeds $(SEEDS) --variants walker2d-medium --methods romi,cari \
+	  --horizons $(HORIZONS) $(if $(JOBS),--jobs $(JOBS)) $(if $(FIDELITY),--fidelity $(FIDELITY)) \
+	  $(foreach s,$(SET),--set $(s)) $(if $(PLAN),--plan) $(if $(SCALE_FROM),--scale-from $(SCALE_FROM))
 
 ROBOT ?= hopper
 DYN   ?= original

@@ -283,8 +283,9 @@ print(w["enc1.weight"].shape, w["dec3.weight"].shape, w["mean.weight"].shape)
     );
     assert!(out.contains("(14, 128) (128, 3) (128, 6)"), "{out}");
     // Killed after its first saved state, a rerun resumes there and ends with the same policy
-    // and log, byte for byte, as the uninterrupted fit above.
-    let args = args("q", &["--checkpoint-every-s", "0.1"]);
+    // and log, byte for byte, as the uninterrupted fit above. A state after every step: on an
+    // AVX-512 EPYC the 300 steps take under 0.1 s, so a 0.1 s period saved none (2 of 3 runs).
+    let args = args("q", &["--checkpoint-every-s", "0"]);
     t.kill_after_first_save(&args, "q");
     let log = t.ok(&args);
     assert!(log.contains("resuming at step"), "{log}");

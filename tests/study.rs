@@ -58,29 +58,70 @@ fn study_then_report_with_tables_plots_and_the_horizon_ablation() {
     assert!(!t.path("data/runs/hopper-medium/local").exists(), "--plan must not run a stage");
     let e = t.fails(&scaled.iter().copied().filter(|a| *a != "--plan").collect::<Vec<_>>());
     assert!(e.contains("--plan"), "{e}");
-    // The ablation's cells: the same cell with another horizon lives in `<method>@h<N>/`.
-    for h in ["1", "2"] {
-        let set_h = format!("imagine.horizon.walker2d={h}");
-        let tag = format!("run_tag=\"h{h}\"");
-        let mut a = vec![
-            "pipeline",
-            "--env",
-            "walker2d-medium",
-            "--method",
-            "romi",
-            "--config-dir",
-            cfg,
-            "--fidelity",
-            "paper-text",
-            "--set",
-            &set_h,
-            "--set",
-            &tag,
-        ];
-        a.extend(small);
-        t.ok(&a);
-    }
+    // The ablation's cells: `--horizons` runs each method at every horizon, in `<method>@h<N>/`,
+    // the second sharing the first's data and model fit; the plan says so before anything runs.
+    let mut ab = vec![
+        "study",
+        "--profile",
+        "smoke",
+        "--seeds",
+        "1",
+        "--variants",
+        "walker2d-medium",
+        "--methods",
+        "romi",
+        "--horizons",
+        "1,2,1",
+        "--jobs",
+        "1",
+        "--config-dir",
+        cfg,
+        "--fidelity",
+        "paper-text",
+    ];
+    ab.extend(small);
+    let mut ab_plan = ab.clone();
+    ab_plan.push("--plan");
+    let p = t.ok(&ab_plan);
+    assert!(p.contains("1 variants x 1 methods x 2 horizons x 1 seeds = 2 cells, 0 up to date"), "{p}");
+    let line = |h: &str| p.lines().find(|l| l.contains(&format!("walker2d-medium/romi@{h}/seed0"))).unwrap_or("");
+    assert!(line("h1").contains("fit-model-reverse-plain") && line("h1").contains("romi@h1/imagine"), "{p}");
+    assert!(line("h2").contains("romi@h2/imagine") && !line("h2").contains("fit-model"), "shared fit: {p}");
+    let bad = |extra: &[&str], methods: &str| {
+        let mut a: Vec<&str> = ab_plan.iter().map(|x| if *x == "romi" { methods } else { x }).collect();
+        a.extend(extra);
+        t.fails(&a)
+    };
+    let e = bad(&[], "romi,bcq");
+    assert!(e.contains("method `bcq` imagines no rollouts") && e.contains("pipelines/methods/bcq.toml"), "{e}");
+    let e = bad(&["--set", "run_tag=\"x\""], "romi");
+    assert!(e.contains("drop `--set run_tag=\"x\"`"), "{e}");
+    let e = bad(&["--horizons", "0"], "romi");
+    assert!(e.contains("--horizons"), "{e}");
+    let o = t.ok(&ab);
+    assert!(o.contains("study: 2 cells (0 failed)"), "{o}");
     assert!(t.path("data/runs/walker2d-medium/smoke/seed0/romi@h2/train/manifest.json").is_file());
+    assert!(t.path("results/smoke/walker2d-medium/seed0/romi@h1/record.json").is_file(), "recorded as a study cell");
+    let h2 = std::fs::read_to_string(t.path("data/runs/walker2d-medium/smoke/seed0/romi@h2/resolved-config.toml"));
+    assert!(h2.as_deref().unwrap_or_default().contains("run_tag = \"h2\""), "{h2:?}");
+    // As a Slurm array job: the task runs the same tagged cells (up to date here), logging to
+    // their own dirs; an untagged romi cell would mean the horizon was not passed.
+    ab.extend(["--slurm", "ablation.sbatch"]);
+    assert!(t.ok(&ab).contains("1 array tasks ((variant, seed) groups) x 2 cells (methods x horizons x learners)"));
+    let script = std::fs::read_to_string(t.path("ablation.sbatch")).unwrap();
+    assert!(script.contains("METHODS=('romi - 1' 'romi - 2')"), "{script}");
+    let o = std::process::Command::new("bash")
+        .arg("ablation.sbatch")
+        .current_dir(t.path(""))
+        .env("SLURM_ARRAY_TASK_ID", "0")
+        .output()
+        .unwrap();
+    let so = String::from_utf8_lossy(&o.stdout);
+    assert!(o.status.success() && so.contains("done: walker2d-medium/romi@h2/seed0"), "{so}");
+    let log = std::fs::read_to_string(t.path("data/runs/walker2d-medium/smoke/seed0/romi@h2/pipeline.log")).unwrap();
+    let task_part = log.split("---- slurm task 0: walker2d-medium/romi@h2/seed0 ----").nth(1).unwrap_or_default();
+    assert!(task_part.contains("nothing to do"), "the task found the study's cell: {log}");
+    assert!(!t.path("data/runs/walker2d-medium/smoke/seed0/romi").exists(), "no untagged cell ran");
     // A second study run finds every stage up to date.
     let again = t.ok(&args);
     assert!(again.contains("study: 2 cells (0 failed)"), "{again}");
@@ -187,11 +228,11 @@ fn study_then_report_with_tables_plots_and_the_horizon_ablation() {
             "import polars as pl; print(pl.read_csv('{csv}').filter(pl.col('variant') == 'hopper-medium').select('fidelity', 'method', 'tag', 'seed').rows())"
         ))
     };
-    let runs_order = order_of("report/cells.csv"); // the ablation's cells have no records
+    let runs_order = order_of("report/cells.csv");
     // `cari verify` checks the records against the manifests they carry and the run dirs here.
     let v = t.ok(&["verify", "data/runs", "--results", "results"]);
     assert!(
-        v.contains("all intact") && v.contains("records (2 compared with their run dir here): all consistent"),
+        v.contains("all intact") && v.contains("records (4 compared with their run dir here): all consistent"),
         "{v}"
     );
     let curve = rec("bcq").join("curve.csv");
@@ -231,7 +272,7 @@ fn study_then_report_with_tables_plots_and_the_horizon_ablation() {
     assert_eq!(runs_order, order_of("report-mixed/cells.csv"), "runs and records interleave in one order");
     std::fs::remove_dir_all(t.path("data/runs-part")).unwrap();
     let md = std::fs::read_to_string(t.path("report-rec/table1.md")).unwrap();
-    assert!(md.contains("2 come from `results/` records") && md.contains("1 were imported"), "{md}");
+    assert!(md.contains("4 come from `results/` records") && md.contains("1 were imported"), "{md}");
     let plan = t.ok(&plan_args);
     assert!(plan.contains("2 cells, 2 up to date (2 from records)"), "{plan}");
     assert!(plan.contains("recorded in results/smoke/hopper-medium/seed0/bcq"), "{plan}");
@@ -336,7 +377,10 @@ fn study_then_report_with_tables_plots_and_the_horizon_ablation() {
     learners.extend(["--slurm", "learners.sbatch"]);
     assert!(t.ok(&learners).contains("x 2 cells (methods x learners)"));
     let script = std::fs::read_to_string(t.path("learners.sbatch")).unwrap();
-    assert!(script.contains("METHODS=('cari bcq' 'cari td3bc')") && script.contains("--learner \"$L\""), "{script}");
+    assert!(
+        script.contains("METHODS=('cari bcq -' 'cari td3bc -')") && script.contains("--learner \"$L\""),
+        "{script}"
+    );
     let e = t.fails(&["study", "--learners", "sac"]);
     assert!(e.contains("invalid value 'sac' for '--learners"), "{e}");
 

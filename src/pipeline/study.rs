@@ -43,31 +43,61 @@ pub struct StudyPlan {
     /// Learners every method's D_total is trained with (`--learners bcq,td3bc,iql`); empty:
     /// each method's own. A learner that is the method's own is its own cell.
     pub learners: Vec<String>,
+    /// Rollout horizons every method imagines with (`--horizons 1,3,5`, the paper's Figure 5):
+    /// each its own cell, tagged `h<N>`, sharing the group's data and model fits; empty: the
+    /// method's configured horizon, untagged.
+    pub horizons: Vec<usize>,
     /// `--plan --scale-from PROFILE`: cost the stages never measured at `profile` from the same
     /// stages measured at this one, scaled by the work each does ([`scale_measured`]), so a
     /// profile that has not run yet (`long`, `paper`) is costed from one that has.
     pub scale_from: Option<String>,
 }
 
-impl StudyPlan {
-    /// The resolved config of one cell (`learner`: train that learner on the method's D_total).
-    #[doc(hidden)]
-    pub fn cell_config(
-        &self,
-        variant: &str,
-        method: &str,
-        seed: u64,
-        learner: Option<&str>,
-    ) -> Result<super::config::PipelineConfig> {
-        let mut overrides = self.overrides.clone();
-        if let Some(l) = learner {
-            overrides.push(format!("train.learner={l:?}"));
+/// One cell of a (variant, seed) group: a method, the learner trained on its D_total and the
+/// rollout horizon it imagines with.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct GroupCell<'a> {
+    /// The method (`pipelines/methods/<method>.toml`).
+    pub method: &'a str,
+    /// Another learner than the method's own (`--learners`), trained in `train-<learner>/`.
+    pub learner: Option<&'a str>,
+    /// A horizon of `--horizons`: the cell's stages live in `<method>@h<N>/`.
+    pub horizon: Option<usize>,
+}
+
+impl GroupCell<'_> {
+    /// The `--set` overrides that make a method's cell this one: what [`StudyPlan::cell_config`]
+    /// adds to the study's own, and what the child `cari pipeline` is given (the learner as
+    /// `--learner`, the same key).
+    pub fn overrides(&self) -> Vec<String> {
+        let mut o: Vec<String> = self.learner.iter().map(|l| format!("train.learner={l:?}")).collect();
+        if let Some(h) = self.horizon {
+            o.push(format!("imagine.horizon={h}"));
+            o.push(format!("run_tag=\"h{h}\""));
         }
+        o
+    }
+
+    /// The method as a plan names the cell: `romi`, or `romi@h3` for a horizon's.
+    pub fn label(&self) -> String {
+        match self.horizon {
+            Some(h) => format!("{}@h{h}", self.method),
+            None => self.method.to_string(),
+        }
+    }
+}
+
+impl StudyPlan {
+    /// The resolved config of one cell.
+    #[doc(hidden)]
+    pub fn cell_config(&self, variant: &str, cell: &GroupCell, seed: u64) -> Result<super::config::PipelineConfig> {
+        let mut overrides = self.overrides.clone();
+        overrides.extend(cell.overrides());
         let req = ConfigRequest {
             dir: self.config_dir.clone(),
             env: variant.to_string(),
             profile: self.profile.clone(),
-            method: method.to_string(),
+            method: cell.method.to_string(),
             seed,
             overrides,
             fidelity: self.fidelity.clone(),
@@ -75,34 +105,78 @@ impl StudyPlan {
         Ok(resolve(&req)?.0)
     }
 
-    /// The cells of one (variant, seed) group, in run order: each method, with each learner of
-    /// `--learners` (or its own alone).
-    pub fn method_learners(&self) -> Vec<(&str, Option<&str>)> {
+    /// The cells of one (variant, seed) group, in run order: each method, at each horizon of
+    /// `--horizons` (or its own), with each learner of `--learners` (or its own alone).
+    pub fn group_cells(&self) -> Vec<GroupCell<'_>> {
+        let horizons: Vec<Option<usize>> =
+            if self.horizons.is_empty() { vec![None] } else { self.horizons.iter().copied().map(Some).collect() };
+        let learners: Vec<Option<&str>> = if self.learners.is_empty() {
+            vec![None]
+        } else {
+            self.learners.iter().map(|l| Some(l.as_str())).collect()
+        };
         let mut out = Vec::new();
         for m in &self.methods {
-            if self.learners.is_empty() {
-                out.push((m.as_str(), None));
-            }
-            for l in &self.learners {
-                out.push((m.as_str(), Some(l.as_str())));
+            for &horizon in &horizons {
+                for &learner in &learners {
+                    out.push(GroupCell { method: m, learner, horizon });
+                }
             }
         }
         out
     }
 
-    /// Refuses learners the registry does not know, naming those it does.
-    pub fn check_learners(&self) -> Result<()> {
+    /// What a group's cells are made of, for messages: `methods x learners`, with
+    /// `x horizons` between when `--horizons` is given.
+    pub fn cells_shape(&self) -> &'static str {
+        if self.horizons.is_empty() { "methods x learners" } else { "methods x horizons x learners" }
+    }
+
+    /// Refuses what the grid cannot run, before any cell starts: a learner the registry does
+    /// not know (naming those it does), and with `--horizons` a method that imagines no
+    /// rollouts, or a `--set` of the keys a horizon's cell sets itself.
+    pub fn check(&self) -> Result<()> {
         for l in &self.learners {
             crate::agents::learner::registered(l)?;
+        }
+        if self.horizons.is_empty() {
+            return Ok(());
+        }
+        for o in &self.overrides {
+            let key = o.split('=').next().unwrap_or_default().trim();
+            if key == "run_tag" || key.starts_with("imagine.horizon") {
+                return Err(Error::Invalid(format!(
+                    "--horizons sets `imagine.horizon` and `run_tag` of each cell itself; drop `--set {o}`"
+                )));
+            }
+        }
+        for v in &self.variants {
+            for m in &self.methods {
+                let cfg = self.cell_config(v, &GroupCell { method: m, learner: None, horizon: None }, 0)?;
+                if cfg.imagine.is_none() {
+                    return Err(Error::Invalid(format!(
+                        "--horizons: method `{m}` imagines no rollouts (pipelines/methods/{m}.toml has no \
+                         `[imagine]`), so it has no horizon to vary; give --methods of those that do \
+                         (romi, cari, fomi, cabi, bmil)"
+                    )));
+                }
+            }
         }
         Ok(())
     }
 
-    /// The stage dir name of `method`'s cells (`cari`, `cari+cdg`), for their logs.
-    fn method_dir(&self, method: &str) -> String {
+    /// The stage dir name of a cell's method (`cari`, `cari+cdg`, `cari+cdg@h3`), for its log
+    /// when its config cannot be resolved.
+    fn method_dir(&self, cell: &GroupCell) -> String {
+        let tag = cell.horizon.map(|h| format!("@h{h}")).unwrap_or_default();
+        format!("{}{}{tag}", cell.method, self.preset_suffix())
+    }
+
+    /// What the preset adds to a method's stage dir: `+cdg`, or nothing for paper-text.
+    fn preset_suffix(&self) -> String {
         match self.fidelity.as_deref() {
-            Some(f) if f != super::config::PAPER_TEXT => format!("{method}+{f}"),
-            _ => method.to_string(),
+            Some(f) if f != super::config::PAPER_TEXT => format!("+{f}"),
+            _ => String::new(),
         }
     }
 
@@ -165,7 +239,7 @@ pub fn run(plan: &StudyPlan, runs_dir: &Path) -> Result<Vec<CellOutcome>> {
         std::env::current_exe().map_err(|e| Error::Invalid(format!("study: cannot find the cari binary: {e}")))?;
     let groups: Vec<(String, u64)> =
         plan.seeds.iter().flat_map(|s| plan.variants.iter().map(move |v| (v.clone(), *s))).collect();
-    let cells_per_group = plan.method_learners().len();
+    let cells_per_group = plan.group_cells().len();
     let claims = Mutex::new(Claims::new(groups.len(), cells_per_group));
     let done = Mutex::new(Vec::new());
     // What is left, from the same costing as `--plan` (a few seconds of hashing): the one line
@@ -181,19 +255,20 @@ pub fn run(plan: &StudyPlan, runs_dir: &Path) -> Result<Vec<CellOutcome>> {
         );
     }
     let left_took = std::sync::atomic::AtomicU64::new(t.elapsed().as_secs_f64().to_bits());
-    let total = groups.len() * plan.method_learners().len();
+    let total = groups.len() * cells_per_group;
     let pb = crate::progress::bar(total as u64, "study");
     std::thread::scope(|sc| {
         for _ in 0..plan.jobs.max(1) {
             sc.spawn(|| {
-                let method_learners = plan.method_learners();
+                let group_cells = plan.group_cells();
                 loop {
                     let Some((g, c)) = claims.lock().expect("lock").claim() else { break };
                     let (variant, seed) = &groups[g];
-                    let (m, learner) = method_learners[c];
+                    let cell = group_cells[c];
+                    let (m, learner) = (cell.method, cell.learner);
                     {
-                        let cfg = plan.cell_config(variant, m, *seed, learner).ok();
-                        let method_dir = cfg.as_ref().map_or_else(|| plan.method_dir(m), |c| c.method_dir());
+                        let cfg = plan.cell_config(variant, &cell, *seed).ok();
+                        let method_dir = cfg.as_ref().map_or_else(|| plan.method_dir(&cell), |c| c.method_dir());
                         let train_dir =
                             cfg.as_ref().map_or_else(|| super::config::train_dir_of(learner), |c| c.train_dir_name());
                         let dir =
@@ -228,7 +303,8 @@ pub fn run(plan: &StudyPlan, runs_dir: &Path) -> Result<Vec<CellOutcome>> {
                         if let Some(l) = learner {
                             cmd.args(["--learner", l]);
                         }
-                        for o in &plan.overrides {
+                        let own = GroupCell { learner: None, ..cell }.overrides();
+                        for o in plan.overrides.iter().chain(&own) {
                             cmd.args(["--set", o]);
                         }
                         die_with_parent(&mut cmd);
@@ -376,11 +452,15 @@ pub fn slurm_script(plan: &StudyPlan, exe: &Path, workdir: &Path, runs_dir: &Pat
     let q = |s: &str| format!("'{}'", s.replace('\'', r"'\''"));
     let groups: Vec<String> =
         plan.seeds.iter().flat_map(|s| plan.variants.iter().map(move |v| q(&format!("{v} {s}")))).collect();
-    // A cell: its method, and the learner of `--learners` where there is one ("romi td3bc").
+    // A cell: its method, the learner of `--learners` and the horizon of `--horizons`, `-` for
+    // the method's own ("romi td3bc -", "cari - 3").
     let methods: Vec<String> = plan
-        .method_learners()
+        .group_cells()
         .into_iter()
-        .map(|(m, l)| q(&l.map_or_else(|| m.to_string(), |l| format!("{m} {l}"))))
+        .map(|c| {
+            let h = c.horizon.map_or_else(|| "-".to_string(), |h| h.to_string());
+            q(&format!("{} {} {h}", c.method, c.learner.unwrap_or("-")))
+        })
         .collect();
     let sets: String = plan.overrides.iter().map(|o| format!(" --set {}", q(o))).collect();
     let runs = q(&runs_dir.display().to_string());
@@ -389,7 +469,7 @@ pub fn slurm_script(plan: &StudyPlan, exe: &Path, workdir: &Path, runs_dir: &Pat
         plan.results.as_ref().map(|r| format!(" --results {}", q(&r.display().to_string()))).unwrap_or_default();
     let profile = q(&plan.profile);
     let fidelity = plan.fidelity.as_deref().map(|f| format!(" --fidelity {}", q(f))).unwrap_or_default();
-    let method_suffix = q(&plan.method_dir(""));
+    let method_suffix = q(&plan.preset_suffix());
     format!(
         r#"#!/bin/bash
 #SBATCH --job-name=cari-{name}
@@ -399,7 +479,7 @@ pub fn slurm_script(plan: &StudyPlan, exe: &Path, workdir: &Path, runs_dir: &Pat
 # A task preempted or lost with its node is requeued; its cells resume where they stopped.
 #SBATCH --requeue
 #SBATCH --open-mode=append
-# Written by `cari study --slurm`: {n} (variant, seed) groups x {m} cells (methods x learners) at profile `{name}`.
+# Written by `cari study --slurm`: {n} (variant, seed) groups x {m} cells ({shape}) at profile `{name}`.
 # Submit with `sbatch <this file>` (add --partition/--time/--gres lines for your cluster above),
 # then `cari report --profile {name}` once the tasks are done. Cells are cached: resubmitting
 # after a failure or a time limit reruns only what is missing, and train stages resume.
@@ -410,14 +490,19 @@ METHODS=({methods})
 read -r VARIANT SEED <<< "${{TASKS[${{SLURM_ARRAY_TASK_ID:?run under sbatch or set SLURM_ARRAY_TASK_ID}}]}}"
 status=0
 for CELL in "${{METHODS[@]}}"; do
-  read -r M L <<< "$CELL"
-  dir={runs}/"$VARIANT"/{profile}/seed"$SEED"/"$M"{method_suffix}
+  read -r M L H <<< "$CELL"
+  ARGS=()
+  TAG=
+  NAME="$M"
+  if [ "$H" != - ]; then ARGS+=(--set "imagine.horizon=$H" --set "run_tag=\"h$H\""); TAG="@h$H"; NAME="$M$TAG"; fi
+  if [ "$L" != - ]; then ARGS+=(--learner "$L"); NAME="$NAME/train-$L"; fi
+  dir={runs}/"$VARIANT"/{profile}/seed"$SEED"/"$M"{method_suffix}"$TAG"
   mkdir -p "$dir"
-  echo "---- slurm task ${{SLURM_ARRAY_TASK_ID}}: $VARIANT/$CELL/seed$SEED ----" >> "$dir/pipeline.log"
-  if {exe} --threads {threads} pipeline --env "$VARIANT" --method "$M" --profile {profile} --seed "$SEED" ${{L:+--learner "$L"}} --config-dir {config}{fidelity}{sets}{record} >> "$dir/pipeline.log" 2>&1; then
-    echo "done: $VARIANT/$CELL/seed$SEED"
+  echo "---- slurm task ${{SLURM_ARRAY_TASK_ID}}: $VARIANT/$NAME/seed$SEED ----" >> "$dir/pipeline.log"
+  if {exe} --threads {threads} pipeline --env "$VARIANT" --method "$M" --profile {profile} --seed "$SEED" ${{ARGS[@]+"${{ARGS[@]}}"}} --config-dir {config}{fidelity}{sets}{record} >> "$dir/pipeline.log" 2>&1; then
+    echo "done: $VARIANT/$NAME/seed$SEED"
   else
-    echo "failed: $VARIANT/$CELL/seed$SEED (log: $dir/pipeline.log)"; status=1
+    echo "failed: $VARIANT/$NAME/seed$SEED (log: $dir/pipeline.log)"; status=1
   fi
 done
 exit $status
@@ -427,7 +512,8 @@ exit $status
         threads = plan.threads.max(1),
         runs_raw = runs_dir.display(),
         n = groups.len(),
-        m = plan.method_learners().len(),
+        m = plan.group_cells().len(),
+        shape = plan.cells_shape(),
         workdir = q(&workdir.display().to_string()),
         groups = groups.join(" "),
         methods = methods.join(" "),
@@ -505,11 +591,15 @@ pub fn plan_text(cells: &[CellPlan], plan: &StudyPlan) -> String {
     let done = cells.iter().filter(|c| c.pending.is_empty()).count();
     let _ = writeln!(
         out,
-        "study plan ({}, preset {}): {} variants x {} methods{} x {} seeds = {} cells, {done} up to date{}",
+        "study plan ({}, preset {}): {} variants x {} methods{}{} x {} seeds = {} cells, {done} up to date{}",
         plan.profile,
         plan.fidelity.as_deref().unwrap_or(super::config::PAPER_TEXT),
         plan.variants.len(),
         plan.methods.len(),
+        match plan.horizons.len() {
+            0 => String::new(),
+            n => format!(" x {n} horizons"),
+        },
         match plan.learners.len() {
             0 => String::new(),
             n => format!(" x {n} learners"),
@@ -701,15 +791,15 @@ pub fn plan_cells(plan: &StudyPlan, runs_dir: &Path) -> Result<Vec<CellPlan>> {
         for variant in &plan.variants {
             let robot = robot_of(variant);
             let mut counted: HashSet<PathBuf> = HashSet::new();
-            for (m, learner) in plan.method_learners() {
-                let cfg = plan.cell_config(variant, m, *seed, learner)?;
+            for cell in plan.group_cells() {
+                let cfg = plan.cell_config(variant, &cell, *seed)?;
                 let seed_dir = graph::cell_dir(&cfg);
-                let name = cell_name(variant, m, &cfg.train_dir_name(), *seed);
+                let name = cell_name(variant, &cell.label(), &cfg.train_dir_name(), *seed);
                 // The same cell at `--scale-from`'s profile: its stages by dir, to scale from.
                 let from = match &plan.scale_from {
                     Some(f) => {
                         let other = StudyPlan { profile: f.clone(), scale_from: None, ..plan.clone() };
-                        let from_cfg = other.cell_config(variant, m, *seed, learner)?;
+                        let from_cfg = other.cell_config(variant, &cell, *seed)?;
                         let from_dir = graph::cell_dir(&from_cfg);
                         let tasks: HashMap<String, Task> = graph::plan(&from_cfg)?
                             .into_iter()

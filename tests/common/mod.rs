@@ -92,11 +92,21 @@ impl TestEnv {
             .spawn()
             .unwrap();
         let t0 = std::time::Instant::now();
+        let mut exited = false;
         while self.resume_state(out).is_none() && t0.elapsed().as_secs() < 120 {
+            // A run that ends without saving would otherwise be waited on for the full limit.
+            if child.try_wait().unwrap().is_some() {
+                exited = true;
+                break;
+            }
             std::thread::sleep(std::time::Duration::from_millis(10));
         }
         child.kill().unwrap();
         let status = child.wait().unwrap();
+        assert!(
+            !exited,
+            "the run ended ({status}) before it saved a resumable state: it needs more work or a shorter period"
+        );
         assert!(self.resume_state(out).is_some(), "no resumable state was saved");
         assert!(!status.success(), "the run finished before it was killed; the test needs a longer run");
         assert!(!self.path(out).join("manifest.json").exists(), "a killed run must leave no output");

@@ -68,9 +68,12 @@ fn a_stage_measured_at_one_profile_is_scaled_to_another_by_its_work() {
             results: None,
             fidelity: None,
             learners: vec![],
+            horizons: vec![],
             scale_from: None,
         };
-        let c = plan.cell_config("walker2d-medium-replay", "romi", 0, None).unwrap();
+        let c = plan
+            .cell_config("walker2d-medium-replay", &GroupCell { method: "romi", learner: None, horizon: None }, 0)
+            .unwrap();
         let dir = graph::cell_dir(&c);
         let tasks: HashMap<String, Task> = graph::plan(&c)
             .unwrap()
@@ -117,6 +120,7 @@ fn the_plan_costs_never_measured_stages_from_recorded_cells_apart() {
         results: None,
         fidelity: None,
         learners: vec![],
+        horizons: vec![],
         scale_from: None,
     };
     let stage = |rel: &str, est: Option<f64>| PendingStage {

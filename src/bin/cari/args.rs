@@ -416,6 +416,11 @@ pub struct StudyArgs {
     /// the report gives each learner a Table 1 of its own.
     #[arg(long, value_enum, value_delimiter = ',')]
     pub learners: Vec<Algo>,
+    /// Rollout horizons (comma-separated, e.g. `1,3,5,7,10`: the paper's Figure 5): each
+    /// method's cell at every one, tagged `h<N>` (`<method>@h<N>/`, sharing the group's data
+    /// and model fits); the report draws the ablation from them. Methods that imagine only.
+    #[arg(value_parser = horizon, allow_hyphen_values = true, long, value_delimiter = ',')]
+    pub horizons: Vec<usize>,
     /// Add every cell's robustness stage (its agent over a grid of dynamics; `default` or a
     /// grid TOML), as `cari pipeline --robustness` does.
     #[arg(long, num_args = 0..=1, default_missing_value = "default", value_name = "GRID")]

@@ -666,9 +666,18 @@ fn study(a: StudyArgs, threads: Option<usize>) -> Result<()> {
             }
             l
         },
+        horizons: {
+            let mut h: Vec<usize> = Vec::new();
+            for x in &a.horizons {
+                if !h.contains(x) {
+                    h.push(*x);
+                }
+            }
+            h
+        },
         scale_from: a.scale_from.clone(),
     };
-    plan.check_learners()?;
+    plan.check()?;
     if a.plan {
         print!("{}", cari::pipeline::study::plan_text(&cari::pipeline::study::plan_cells(&plan, &a.runs)?, &plan));
         return Ok(());
@@ -690,10 +699,11 @@ fn study(a: StudyArgs, threads: Option<usize>) -> Result<()> {
         std::fs::write(&tmp, text).with_context(|| format!("writing {}", tmp.display()))?;
         std::fs::rename(&tmp, f).with_context(|| format!("writing {}", f.display()))?;
         println!(
-            "{}: {} array tasks ((variant, seed) groups) x {} cells (methods x learners); submit with `sbatch {}`",
+            "{}: {} array tasks ((variant, seed) groups) x {} cells ({}); submit with `sbatch {}`",
             f.display(),
             plan.variants.len() * plan.seeds.len(),
-            plan.method_learners().len(),
+            plan.group_cells().len(),
+            plan.cells_shape(),
             f.display()
         );
         return Ok(());
