@@ -441,3 +441,55 @@ fn study_then_report_with_tables_plots_and_the_horizon_ablation() {
         "{md}"
     );
 }
+
+/// `--plan` on a cell whose train stage was cut short and has not finished anywhere: the stage
+/// is costed at its own rate so far (its CPU time over the steps it did, times the steps left),
+/// not left out of the total as never measured.
+#[test]
+fn a_cut_short_stage_never_measured_is_costed_at_its_own_rate() {
+    let t = TestEnv::new();
+    let cfg = root().join("pipelines");
+    let cfg = cfg.to_str().unwrap();
+    let sets = [
+        "--set",
+        "data.target_rows=3000",
+        "--set",
+        "data.source_rows=3000",
+        "--set",
+        "budget.train_steps=3000",
+        "--set",
+        "budget.eval_every=100",
+        "--set",
+        "evaluate.episodes=1",
+    ];
+    let mut run = vec!["pipeline", "--env", "hopper-medium", "--method", "bcq", "--config-dir", cfg];
+    run.extend(["--fidelity", "paper-text"]);
+    run.extend(sets);
+    let mut child = std::process::Command::new(common::bin())
+        .args(&run)
+        .current_dir(t.path(""))
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let cell = t.path("data/runs/hopper-medium/smoke/seed0/bcq");
+    let saved = || {
+        std::fs::read_dir(&cell).into_iter().flatten().flatten().any(|e| {
+            e.file_name().to_string_lossy().starts_with(".train.resume-") && e.path().join("elapsed.json").is_file()
+        })
+    };
+    let t0 = std::time::Instant::now();
+    while !saved() && child.try_wait().unwrap().is_none() && t0.elapsed().as_secs() < 120 {
+        std::thread::sleep(std::time::Duration::from_millis(10));
+    }
+    child.kill().unwrap();
+    let status = child.wait().unwrap();
+    assert!(saved() && !status.success(), "the train stage must be cut after its first checkpoint ({status})");
+    let mut plan = vec!["study", "--profile", "smoke", "--seeds", "1", "--variants", "hopper-medium", "--methods"];
+    plan.extend(["bcq", "--config-dir", cfg, "--fidelity", "paper-text", "--plan"]);
+    plan.extend(sets);
+    let p = t.ok(&plan);
+    let line = p.lines().find(|l| l.contains("hopper-medium/bcq/seed0")).unwrap_or_default();
+    assert!(line.contains("bcq/train (resumes at step ") && line.contains("/3000; "), "{p}");
+    assert!(line.contains(" spent; ~") && line.contains(" left at its own rate)"), "{p}");
+    assert!(!p.contains("never measured"), "the cut stage is costed: {p}");
+}

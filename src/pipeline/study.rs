@@ -887,6 +887,17 @@ pub fn plan_cells(plan: &StudyPlan, runs_dir: &Path) -> Result<Vec<CellPlan>> {
                     if spent > 0.0 && why.starts_with("resumes") {
                         why = format!("{why}; {} spent", core_time(spent));
                     }
+                    // Never measured anywhere, but part done at a known share of a fixed amount
+                    // of work (a train or CVAE stage's steps, a fixed-epoch fit's epochs): what
+                    // is left at the rate it has run so far.
+                    if est.is_none()
+                        && spent > 0.0
+                        && let Some((done, total)) = resume.as_deref().and_then(|d| share_done(&p.task, steps, d))
+                    {
+                        let left = spent * (total - done) as f64 / done as f64;
+                        why = format!("{why}; ~{} left at its own rate", core_time(left));
+                        est = Some(left);
+                    }
                     known_cpu_s += est.unwrap_or(0.0);
                     pending.push(PendingStage { rel, why, est_cpu_s: est, scaled });
                 }
@@ -901,6 +912,18 @@ pub fn plan_cells(plan: &StudyPlan, runs_dir: &Path) -> Result<Vec<CellPlan>> {
         }
     }
     Ok(out)
+}
+
+/// How much of a fixed amount of work a resumable stage has done, as (done, total), when it is
+/// under way: a train or CVAE stage's steps (`steps`: its total), a fixed-epoch model fit's
+/// epochs. `None` for a fit that stops early (its total is not known before it ends).
+fn share_done(task: &Task, steps: Option<usize>, resume_dir: &Path) -> Option<(usize, usize)> {
+    let (done, total) = match task {
+        Task::FitModel(f) if f.config.fixed_epochs => (resumed_epoch(resume_dir)?, f.config.max_epochs),
+        Task::Train(_) | Task::FitRolloutPolicy(_) => (resumed_step(resume_dir)?, steps?),
+        _ => return None,
+    };
+    (done > 0 && done < total).then_some((done, total))
 }
 
 /// `hopper` of `hopper-medium`: stage costs are shared between a robot's levels.
