@@ -169,7 +169,8 @@ fn study_then_report_with_tables_plots_and_the_horizon_ablation() {
     let md = std::fs::read_to_string(t.path("report/table1.md")).unwrap();
     assert!(md.contains("| hopper-medium |") && md.contains("(46.3 ± 0.9)"), "paper's CARI number beside ours:\n{md}");
     assert!(!md.contains(" ± 0.0 (46.3"), "one seed has no spread to show:\n{md}");
-    assert!(md.contains("Rollout-horizon ablation") && md.contains("h=1 | h=2"), "{md}");
+    assert!(md.contains("Rollout-horizon ablation") && md.contains("walker2d-medium, final score"), "{md}");
+    assert!(md.contains("| method | h=1 | h=2 |") && md.contains("`ablation-horizon-walker2d-medium.png|svg`"), "{md}");
     assert!(md.contains("| train |"), "per-stage time: {md}");
     // Each curve against the paper: cari's smoke cell (paper 46.3) ends far below half of it.
     let row = md.lines().find(|l| l.starts_with("| hopper-medium | cari | 0 | ")).unwrap_or_default();
@@ -183,7 +184,7 @@ fn study_then_report_with_tables_plots_and_the_horizon_ablation() {
         "import polars as pl; d = pl.read_csv('report/table1.csv'); print(sorted(d['method'].to_list()), d['final_mean'].is_finite().all(), d['last_mean'].is_finite().all(), (d['wall_s'] > 0).all())",
     );
     assert!(q.contains("['bcq', 'cari'] True True True"), "{q}");
-    for f in ["report/table1.png", "report/curves/hopper-medium.png", "report/ablation-horizon.png"] {
+    for f in ["report/table1.png", "report/curves/hopper-medium.png", "report/ablation-horizon-walker2d-medium.png"] {
         let b = std::fs::read(t.path(f)).unwrap_or_default();
         assert!(b.starts_with(b"\x89PNG") && b.len() > 5000, "{f}: not a PNG with content ({} bytes)", b.len());
     }

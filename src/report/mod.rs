@@ -807,7 +807,7 @@ fn datasets_section(md: &mut String, cells: &[Cell], out: &Path) -> Result<()> {
 /// One section of `table1.md` (a preset, with each method's own learner or one learner for
 /// all): the headline "as the paper reports", the final / last / best tables, the orderings
 /// against the paper's claim, the cost per cell, and its plots (`curves/<variant><suffix>`,
-/// `table1<suffix>`, `ablation-horizon<suffix>`; the suffix is `+<preset>` for presets other
+/// `table1<suffix>`, `ablation-horizon-<variant><suffix>`; the suffix is `+<preset>` for presets other
 /// than paper-text, whose plots keep plain names, then `~<learner>` for another learner).
 fn preset_section(
     md: &mut String,
@@ -977,7 +977,7 @@ fn preset_section(
     several_sources_section(md, cells);
     let ab = plot::ablation(cells, out, &suffix)?;
     if !ab.is_empty() {
-        let _ = writeln!(md, "### Rollout-horizon ablation (walker2d-medium; paper Figure 5)\n\n{ab}");
+        let _ = write!(md, "### Rollout-horizon ablation (paper Figure 5: walker2d-medium)\n\n{ab}");
     }
     plot::curves(cells, &variants, &methods, out, &suffix)?;
     plot::bars(rows, &variants, &methods, out, &suffix)?;

@@ -366,59 +366,61 @@ pub fn bars(rows: &[Row], variants: &[String], methods: &[&str], out: &Path, suf
     )
 }
 
-/// The rollout-horizon ablation (paper Figure 5): cells tagged `h<N>` on walker2d-medium, one
-/// line per method over N (final score, mean ± std over seeds). Returns a markdown table, or
-/// an empty string when there are no such cells.
+/// The rollout-horizon ablation (paper Figure 5, walker2d-medium there): for each variant with
+/// cells tagged `h<N>` (`cari study --horizons`), one line per method over N (final score, mean
+/// ± std over seeds) in `ablation-horizon-<variant><suffix>`. Returns a markdown table per
+/// variant, or an empty string when there are no such cells.
 pub fn ablation(cells: &[Cell], out: &Path, suffix: &str) -> Result<String> {
-    let mut by: BTreeMap<String, BTreeMap<u64, Vec<f64>>> = BTreeMap::new();
-    for c in cells.iter().filter(|c| c.variant == "walker2d-medium") {
+    // variant -> method -> horizon -> final scores
+    let mut by: BTreeMap<&str, BTreeMap<&str, BTreeMap<u64, Vec<f64>>>> = BTreeMap::new();
+    for c in cells {
         let Some(h) = c.tag.as_deref().and_then(|t| t.strip_prefix('h')).and_then(|h| h.parse::<u64>().ok()) else {
             continue;
         };
-        by.entry(c.method.clone()).or_default().entry(h).or_default().push(c.final_score);
+        by.entry(&c.variant).or_default().entry(&c.method).or_default().entry(h).or_default().push(c.final_score);
     }
-    if by.is_empty() {
-        return Ok(String::new());
-    }
-    let series: Series = by
-        .iter()
-        .map(|(m, hs)| {
-            (
-                m.clone(),
-                hs.iter()
+    let mut md = String::new();
+    for (variant, methods) in &by {
+        let series: Series = methods
+            .iter()
+            .map(|(m, hs)| {
+                let points = hs
+                    .iter()
                     .map(|(h, v)| {
                         let (mm, s) = mean_std(v);
                         (*h as f64, mm, s)
                     })
-                    .collect(),
-            )
-        })
-        .collect();
-    let title = "walker2d-medium: final score vs rollout horizon";
-    both(
-        &out.join(format!("ablation-horizon{suffix}")),
-        |a| draw_lines(a, title, "rollout horizon", &series, &[], &[]),
-        |a| draw_lines(a, title, "rollout horizon", &series, &[], &[]),
-    )?;
-    let hs: std::collections::BTreeSet<u64> = by.values().flat_map(|m| m.keys().copied()).collect();
-    let mut md = format!(
-        "| method | {} |\n|---|{}\n",
-        hs.iter().map(|h| format!("h={h}")).collect::<Vec<_>>().join(" | "),
-        "---|".repeat(hs.len())
-    );
-    for (m, v) in &by {
-        let cells: Vec<String> = hs
-            .iter()
-            .map(|h| {
-                v.get(h).map_or("–".into(), |x| {
-                    let (a, b) = mean_std(x);
-                    format!("{a:.1} ± {b:.1}")
-                })
+                    .collect();
+                (m.to_string(), points)
             })
             .collect();
-        md.push_str(&format!("| {m} | {} |\n", cells.join(" | ")));
+        let title = format!("{variant}: final score vs rollout horizon");
+        let file = format!("ablation-horizon-{variant}{suffix}");
+        both(
+            &out.join(&file),
+            |a| draw_lines(a, &title, "rollout horizon", &series, &[], &[]),
+            |a| draw_lines(a, &title, "rollout horizon", &series, &[], &[]),
+        )?;
+        let hs: std::collections::BTreeSet<u64> = methods.values().flat_map(|m| m.keys().copied()).collect();
+        md.push_str(&format!(
+            "{variant}, final score (mean ± std over seeds; one seed: its score):\n\n| method | {} |\n|---|{}\n",
+            hs.iter().map(|h| format!("h={h}")).collect::<Vec<_>>().join(" | "),
+            "---|".repeat(hs.len())
+        ));
+        for (m, v) in methods {
+            let row: Vec<String> = hs
+                .iter()
+                .map(|h| {
+                    v.get(h).map_or("–".into(), |x| {
+                        let (a, b) = mean_std(x);
+                        super::fmt_ms(a, b, x.len())
+                    })
+                })
+                .collect();
+            md.push_str(&format!("| {m} | {} |\n", row.join(" | ")));
+        }
+        md.push_str(&format!("\nPlot: `{file}.png|svg`.\n\n"));
     }
-    md.push_str(&format!("\nPlot: `ablation-horizon{suffix}.png|svg`.\n"));
     Ok(md)
 }
 
