@@ -1,7 +1,8 @@
-//! `cari study`: the grid env variant × method × seed at a profile. Every cell is a cached
-//! pipeline, so an interrupted study resumes and a finished one costs nothing to rerun. Cells
-//! run as child `cari pipeline` processes (so each stage's CPU time is its own), grouped by
-//! (variant, seed): a group runs its methods in order, sharing the data and model stages, and
+//! `cari study`: the grid env variant × method × seed at a profile (and, where asked, × rollout
+//! horizon and × learner: [`GroupCell`]). Every cell is a cached pipeline, so an interrupted
+//! study resumes and a finished one costs nothing to rerun. Cells run as child `cari pipeline`
+//! processes (so each stage's CPU time is its own), grouped by (variant, seed): a group runs
+//! its cells in order, sharing the data and model stages, and
 //! `jobs` cells run at once, each job in a group of its own while one is free (see [`Claims`]).
 //! Each cell's log is appended to `<cell>/<method>/pipeline.log` (another learner's cell:
 //! `pipeline-<learner>.log`, see [`log_name`]).
