@@ -945,8 +945,14 @@ fn preset_section(
                     (Some(x), Some(y)) => {
                         let holds = |x: f64, y: f64| if *op == ">" { x > y } else { x >= y };
                         // Seeds share their data and models, so the per-seed comparison is paired.
+                        // One pair says more than the means only when a method has seeds
+                        // outside it (three ROMI seeds against CABI's first).
                         let paired = paired_seeds(cells, v, a, b, *of_cell);
-                        let per_seed = if paired.len() < 2 {
+                        let seeds_of = |m: &str| {
+                            cells.iter().filter(|c| c.variant == *v && c.method == m && c.tag.is_none()).count()
+                        };
+                        let news = paired.len() >= 2 || seeds_of(a).max(seeds_of(b)) > paired.len();
+                        let per_seed = if paired.is_empty() || !news {
                             String::new()
                         } else {
                             let k = paired.iter().filter(|(x, y)| holds(*x, *y)).count();

@@ -78,6 +78,21 @@ fn seeds_pair_up_where_both_methods_ran() {
     assert!(paired_seeds(&cells, "walker2d-medium", "cari", "romi", |c| c.final_score).is_empty());
 }
 
+/// The paper's chain per seed: one shared seed is shown when a method has seeds outside it
+/// (its mean is over more seeds than the pair), and not when both ran that seed alone.
+#[test]
+fn one_paired_seed_is_shown_when_a_method_has_more() {
+    let cells = vec![cell("romi", 0, 50.0), cell("romi", 1, 30.0), cell("romi", 2, 70.0), cell("cabi", 1, 35.0)];
+    let out = tempfile::tempdir().unwrap();
+    write(&cells, "smoke", out.path()).unwrap();
+    let md = std::fs::read_to_string(out.path().join("table1.md")).unwrap();
+    assert!(md.contains("romi ≥ cabi: yes (50.0 vs 35.0; in 0 of 1 seeds)"), "{md}");
+    let alone = vec![cell("romi", 1, 30.0), cell("cabi", 1, 35.0)];
+    write(&alone, "smoke", out.path()).unwrap();
+    let md = std::fs::read_to_string(out.path().join("table1.md")).unwrap();
+    assert!(md.contains("romi ≥ cabi: no (30.0 vs 35.0);"), "{md}");
+}
+
 #[test]
 fn the_provenance_sentence_counts_every_source_it_has() {
     let with = |source| Cell { source, ..cell("cari", 0, 1.0) };
