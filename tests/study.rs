@@ -12,22 +12,14 @@ fn study_then_report_with_tables_plots_and_the_horizon_ablation() {
     let cfg = cfg.to_str().unwrap();
     let small =
         ["--set", "data.target_rows=3000", "--set", "data.source_rows=3000", "--set", "budget.imagine_rows=2000"];
-    let mut args = vec![
-        "study",
-        "--profile",
-        "smoke",
-        "--seeds",
-        "1",
-        "--variants",
-        "hopper-medium",
-        "--methods",
-        "bcq,cari",
-        "--jobs",
-        "1",
-        "--config-dir",
-        cfg,
-    ];
-    args.extend(small);
+    // A one-seed smoke study of `variants` x `methods` on the small data.
+    let study = |variants: &'static str, methods: &'static str| {
+        let mut a = vec!["study", "--profile", "smoke", "--seeds", "1", "--variants", variants, "--methods", methods];
+        a.extend(["--jobs", "1", "--config-dir", cfg]);
+        a.extend(small);
+        a
+    };
+    let mut args = study("hopper-medium", "bcq,cari");
     // The cells below run the paper-text preset (plain dirs); the default, cdg, comes last.
     let mut args_cdg = args.clone();
     args.extend(["--fidelity", "paper-text"]);
@@ -60,26 +52,8 @@ fn study_then_report_with_tables_plots_and_the_horizon_ablation() {
     assert!(e.contains("--plan"), "{e}");
     // The ablation's cells: `--horizons` runs each method at every horizon, in `<method>@h<N>/`,
     // the second sharing the first's data and model fit; the plan says so before anything runs.
-    let mut ab = vec![
-        "study",
-        "--profile",
-        "smoke",
-        "--seeds",
-        "1",
-        "--variants",
-        "walker2d-medium",
-        "--methods",
-        "romi",
-        "--horizons",
-        "1,2,1",
-        "--jobs",
-        "1",
-        "--config-dir",
-        cfg,
-        "--fidelity",
-        "paper-text",
-    ];
-    ab.extend(small);
+    let mut ab = study("walker2d-medium", "romi");
+    ab.extend(["--horizons", "1,2,1", "--fidelity", "paper-text"]);
     let mut ab_plan = ab.clone();
     ab_plan.push("--plan");
     let p = t.ok(&ab_plan);

@@ -72,17 +72,27 @@ impl GroupCell<'_> {
     /// `--learner`, the same key).
     pub fn overrides(&self) -> Vec<String> {
         let mut o: Vec<String> = self.learner.iter().map(|l| format!("train.learner={l:?}")).collect();
-        if let Some(h) = self.horizon {
-            o.push(format!("imagine.horizon={h}"));
-            o.push(format!("run_tag=\"h{h}\""));
-        }
+        o.extend(self.horizon_sets());
         o
+    }
+
+    /// The `--set`s of its horizon: `imagine.horizon` and the `run_tag` its dirs carry.
+    fn horizon_sets(&self) -> Vec<String> {
+        match (self.horizon, self.tag()) {
+            (Some(h), Some(tag)) => vec![format!("imagine.horizon={h}"), format!("run_tag={tag:?}")],
+            _ => Vec::new(),
+        }
+    }
+
+    /// Its run tag, `h3` for a horizon's cell.
+    fn tag(&self) -> Option<String> {
+        self.horizon.map(|h| format!("h{h}"))
     }
 
     /// The method as a plan names the cell: `romi`, or `romi@h3` for a horizon's.
     pub fn label(&self) -> String {
-        match self.horizon {
-            Some(h) => format!("{}@h{h}", self.method),
+        match self.tag() {
+            Some(tag) => format!("{}@{tag}", self.method),
             None => self.method.to_string(),
         }
     }
@@ -169,7 +179,7 @@ impl StudyPlan {
     /// The stage dir name of a cell's method (`cari`, `cari+cdg`, `cari+cdg@h3`), for its log
     /// when its config cannot be resolved.
     fn method_dir(&self, cell: &GroupCell) -> String {
-        let tag = cell.horizon.map(|h| format!("@h{h}")).unwrap_or_default();
+        let tag = cell.tag().map(|t| format!("@{t}")).unwrap_or_default();
         format!("{}{}{tag}", cell.method, self.preset_suffix())
     }
 
@@ -304,8 +314,7 @@ pub fn run(plan: &StudyPlan, runs_dir: &Path) -> Result<Vec<CellOutcome>> {
                         if let Some(l) = learner {
                             cmd.args(["--learner", l]);
                         }
-                        let own = GroupCell { learner: None, ..cell }.overrides();
-                        for o in plan.overrides.iter().chain(&own) {
+                        for o in plan.overrides.iter().chain(&cell.horizon_sets()) {
                             cmd.args(["--set", o]);
                         }
                         die_with_parent(&mut cmd);

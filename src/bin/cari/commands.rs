@@ -628,6 +628,17 @@ fn train(a: TrainArgs) -> Result<()> {
     Ok(())
 }
 
+/// Each item once, in the order first given (`--learners bcq,td3bc,bcq` is two cells).
+fn first_of_each<T: PartialEq>(items: impl IntoIterator<Item = T>) -> Vec<T> {
+    let mut out = Vec::new();
+    for x in items {
+        if !out.contains(&x) {
+            out.push(x);
+        }
+    }
+    out
+}
+
 fn study(a: StudyArgs, threads: Option<usize>) -> Result<()> {
     // `--threads` bounds the whole study (jobs × threads per cell), as it bounds one command.
     let cores = threads.unwrap_or_else(|| std::thread::available_parallelism().map_or(2, |n| n.get()));
@@ -657,24 +668,8 @@ fn study(a: StudyArgs, threads: Option<usize>) -> Result<()> {
         threads: (cores / jobs).max(1),
         results: Some(a.results.clone()),
         fidelity: Some(a.fidelity.clone()),
-        learners: {
-            let mut l: Vec<String> = Vec::new();
-            for x in &a.learners {
-                if !l.iter().any(|y| y == x.as_str()) {
-                    l.push(x.as_str().to_string());
-                }
-            }
-            l
-        },
-        horizons: {
-            let mut h: Vec<usize> = Vec::new();
-            for x in &a.horizons {
-                if !h.contains(x) {
-                    h.push(*x);
-                }
-            }
-            h
-        },
+        learners: first_of_each(a.learners.iter().map(|x| x.as_str().to_string())),
+        horizons: first_of_each(a.horizons.iter().copied()),
         scale_from: a.scale_from.clone(),
     };
     plan.check()?;
