@@ -540,12 +540,16 @@ pub struct PendingStage {
     /// Why it would run.
     pub why: String,
     /// CPU seconds it should take: the median of the same stage measured at this profile in any
-    /// cell (same robot first), scaled by what an interrupted stage has left (a train or CVAE
+    /// cell (same robot first, this machine kind's runs first), scaled by what an interrupted stage has left (a train or CVAE
     /// stage its steps, a fit the epochs the measured fits took). `None` when no cell has run it
     /// yet.
     pub est_cpu_s: Option<f64>,
     /// Set when `est_cpu_s` comes from another profile's measurements (`--scale-from`).
     pub scaled: Option<Scaled>,
+    /// `est_cpu_s` comes from runs on other machines only: no manifest of the stage names this
+    /// host's CPU ([`super::host_cpu`]; manifests before 2026-12-25 name none). Costs measured
+    /// here are preferred, since the same stage takes 1.4x longer on one EPYC kind than the other.
+    pub elsewhere: bool,
 }
 
 /// How a never-measured stage was costed from another profile (`--scale-from`).
@@ -595,6 +599,8 @@ pub fn plan_text(cells: &[CellPlan], plan: &StudyPlan) -> String {
     let cost = core_time;
     let (mut total, mut unmeasured, mut runs) = (0.0, 0usize, 0usize);
     let (mut scaled, mut at_least) = (0usize, 0usize);
+    // Stages costed at all, and those of them costed from other machines' runs only.
+    let (mut costed_runs, mut elsewhere) = (0usize, 0usize);
     // The total again with each cell that has never-measured stages counted at least at what
     // its recorded siblings took whole.
     let (mut with_cells, mut fallback_cells) = (0.0, 0usize);
@@ -669,6 +675,8 @@ pub fn plan_text(cells: &[CellPlan], plan: &StudyPlan) -> String {
         fallback_cells += usize::from(costed.is_some());
         runs += c.pending.len();
         unmeasured += never;
+        costed_runs += c.pending.len() - never;
+        elsewhere += c.pending.iter().filter(|p| p.est_cpu_s.is_some() && p.elsewhere).count();
         scaled += c.pending.iter().filter(|p| p.scaled.is_some()).count();
         at_least += c.pending.iter().filter(|p| p.scaled.as_ref().is_some_and(|s| s.lower_bound)).count();
     }
@@ -708,6 +716,14 @@ pub fn plan_text(cells: &[CellPlan], plan: &StudyPlan) -> String {
         plan.jobs,
         plan.threads
     );
+    if elsewhere > 0 {
+        let _ = writeln!(
+            out,
+            "      {elsewhere} of the {costed_runs} costed stage runs from other machines' runs only \
+             (this one: {}; cari's 1-core GEMM runs 1.4x faster on one EPYC kind than on another)",
+            super::host_cpu()
+        );
+    }
     if runs > 0 && unmeasured == runs && plan.scale_from.is_none() {
         // A profile nothing has run at (e.g. `long`) would otherwise read as costing nothing.
         let _ = writeln!(
@@ -780,8 +796,9 @@ pub fn left(plan: &StudyPlan, runs_dir: &Path) -> Option<Left> {
 /// What the study would still run, cell by cell, with measured costs: the plan of a study that
 /// spans sessions (a `local` grid is ~20 core-hours), without running anything.
 pub fn plan_cells(plan: &StudyPlan, runs_dir: &Path) -> Result<Vec<CellPlan>> {
-    let costs = measured_costs(runs_dir, plan.results.as_deref(), &plan.profile);
-    let from_costs = plan.scale_from.as_ref().map(|f| measured_costs(runs_dir, plan.results.as_deref(), f));
+    let host = super::host_cpu();
+    let costs = measured_costs(runs_dir, plan.results.as_deref(), &plan.profile, &host);
+    let from_costs = plan.scale_from.as_ref().map(|f| measured_costs(runs_dir, plan.results.as_deref(), f, &host));
     let mut cell_costs: HashMap<(String, String), Vec<f64>> = HashMap::new();
     if let Some(results) = &plan.results {
         for (_, r) in record::all(results, &plan.profile)? {
@@ -848,7 +865,9 @@ pub fn plan_cells(plan: &StudyPlan, runs_dir: &Path) -> Result<Vec<CellPlan>> {
                         Status::Damaged(w) => format!("damaged: {}", w.first().map_or("", String::as_str)),
                     };
                     let refit = matches!(&p.task, Task::Train(super::task::TrainSpec::Bc { refit: Some(_), .. }));
-                    let mut est = estimate(&costs, robot, &rel, |m| (m.refit == refit).then_some(m.cpu_s));
+                    let first = estimate_where(&costs, robot, &rel, &|m| (m.refit == refit).then_some(m.cpu_s));
+                    let mut elsewhere = first.is_some_and(|e| !e.here);
+                    let mut est = first.map(|e| e.value);
                     let mut scaled = None;
                     if est.is_none()
                         && let (Some((f, from_cfg, tasks)), Some(fc)) = (&from, &from_costs)
@@ -857,7 +876,9 @@ pub fn plan_cells(plan: &StudyPlan, runs_dir: &Path) -> Result<Vec<CellPlan>> {
                         let s = |m: &Measured| {
                             (m.refit == refit).then(|| scale_measured(&p.task, &cfg, ft, from_cfg, m)).flatten()
                         };
-                        est = estimate(fc, robot, &rel, |m| s(m).map(|x| x.0));
+                        let e = estimate_where(fc, robot, &rel, &|m| s(m).map(|x| x.0));
+                        elsewhere = e.is_some_and(|e| !e.here);
+                        est = e.map(|e| e.value);
                         if est.is_some() {
                             let lower = estimate(fc, robot, &rel, |m| s(m).map(|x| f64::from(u8::from(x.1))));
                             scaled = Some(Scaled { from: f.clone(), lower_bound: lower.is_some_and(|b| b >= 0.5) });
@@ -907,9 +928,10 @@ pub fn plan_cells(plan: &StudyPlan, runs_dir: &Path) -> Result<Vec<CellPlan>> {
                         let left = spent * (total - done) as f64 / done as f64;
                         why = format!("{why}; ~{} left at its own rate", core_time(left));
                         est = Some(left);
+                        elsewhere = false;
                     }
                     known_cpu_s += est.unwrap_or(0.0);
-                    pending.push(PendingStage { rel, why, est_cpu_s: est, scaled });
+                    pending.push(PendingStage { rel, why, est_cpu_s: est, scaled, elsewhere });
                 }
                 let unmeasured_cpu_s = pending
                     .iter()
@@ -959,13 +981,21 @@ pub struct Measured {
     /// work of one on drawn traces under the same name, so neither costs the other.
     #[doc(hidden)]
     pub refit: bool,
+    /// Run on this machine kind: its manifest's `cpu` is this host's ([`super::host_cpu`]).
+    #[doc(hidden)]
+    pub here: bool,
 }
 
 /// Every finished stage at `profile`, by (robot, stage dir relative to its seed dir). Reads
 /// `<runs>/<variant>/<profile>/seed*/{stage,method/stage}/manifest.json`, then the chains of the
 /// `results/` records (each stage once: a stage in both counts by its key once), so a fresh
 /// clone of a study that spans sessions costs what is left from what has run.
-fn measured_costs(runs_dir: &Path, results: Option<&Path>, profile: &str) -> HashMap<(String, String), Vec<Measured>> {
+fn measured_costs(
+    runs_dir: &Path,
+    results: Option<&Path>,
+    profile: &str,
+    host: &str,
+) -> HashMap<(String, String), Vec<Measured>> {
     let mut out: HashMap<(String, String), Vec<Measured>> = HashMap::new();
     let mut seen: HashSet<String> = HashSet::new();
     let mut add = |robot: &str, rel: String, m: &super::Manifest| {
@@ -981,6 +1011,7 @@ fn measured_costs(runs_dir: &Path, results: Option<&Path>, profile: &str) -> Has
                 epochs,
                 step_share,
                 refit: m.config.get("refit").is_some(),
+                here: m.cpu.as_deref() == Some(host),
             });
         }
     };
@@ -1089,8 +1120,20 @@ pub fn scale_measured(
     Some((m.cpu_s * r, lower))
 }
 
+/// A median of measured runs, and whether it is of runs on this machine kind.
+#[derive(Debug, Clone, Copy, PartialEq)]
+#[doc(hidden)]
+pub struct Estimate {
+    #[doc(hidden)]
+    pub value: f64,
+    /// Taken over runs on this machine kind ([`Measured::here`]) only.
+    #[doc(hidden)]
+    pub here: bool,
+}
+
 /// The median of `field` over the measured runs of `rel`: this robot's, else any robot's, else
-/// (for a method's stage such as `fomi/train`) the same stage of any method.
+/// (for a method's stage such as `fomi/train`) the same stage of any method. At each of these
+/// steps the runs on this machine kind are taken alone when there are any.
 #[doc(hidden)]
 pub fn estimate(
     costs: &HashMap<(String, String), Vec<Measured>>,
@@ -1098,24 +1141,25 @@ pub fn estimate(
     rel: &str,
     field: impl Fn(&Measured) -> Option<f64>,
 ) -> Option<f64> {
-    estimate_of(costs, robot, rel, &field)
+    estimate_where(costs, robot, rel, &field).map(|e| e.value)
 }
 
-/// [`estimate`] with the field as a trait object, so the `-first` fallback can recurse.
-fn estimate_of(
+/// [`estimate`], saying whether the median is of this machine kind's runs.
+#[doc(hidden)]
+pub fn estimate_where(
     costs: &HashMap<(String, String), Vec<Measured>>,
     robot: &str,
     rel: &str,
     field: &dyn Fn(&Measured) -> Option<f64>,
-) -> Option<f64> {
+) -> Option<Estimate> {
     let median = |v: &mut Vec<f64>| {
         v.sort_by(f64::total_cmp);
         v[v.len() / 2]
     };
     let stage = Path::new(rel).file_name().and_then(|n| n.to_str()).unwrap_or(rel);
     let nested = Path::new(rel).components().count() > 1;
-    let pick = |same_robot: bool, any_method: bool| -> Option<f64> {
-        let mut v: Vec<f64> = costs
+    let pick = |same_robot: bool, any_method: bool| -> Option<Estimate> {
+        let runs: Vec<(bool, f64)> = costs
             .iter()
             .filter(|((r, k), _)| {
                 (!same_robot || r == robot)
@@ -1124,9 +1168,11 @@ fn estimate_of(
                             && Path::new(k).components().count() > 1
                             && Path::new(k).file_name().and_then(|n| n.to_str()) == Some(stage)))
             })
-            .flat_map(|(_, v)| v.iter().filter_map(field))
+            .flat_map(|(_, v)| v.iter().filter_map(|m| field(m).map(|x| (m.here, x))))
             .collect();
-        (!v.is_empty()).then(|| median(&mut v))
+        let here = runs.iter().any(|r| r.0);
+        let mut v: Vec<f64> = runs.iter().filter(|r| r.0 || !here).map(|r| r.1).collect();
+        (!v.is_empty()).then(|| Estimate { value: median(&mut v), here })
     };
     pick(true, false)
         .or_else(|| pick(false, false))
@@ -1134,6 +1180,6 @@ fn estimate_of(
         // A medium-expert cell's first-half mix and what is fitted on it (`mix-first`,
         // `fit-model-…-first`: CDG's ROMI/CARI/FOMI) have the rows of the both-ends ones.
         .or_else(|| {
-            rel.contains("-first").then(|| estimate_of(costs, robot, &rel.replace("-first", ""), field)).flatten()
+            rel.contains("-first").then(|| estimate_where(costs, robot, &rel.replace("-first", ""), field)).flatten()
         })
 }

@@ -3,7 +3,7 @@ use cari::pipeline::study::*;
 use std::collections::HashMap;
 
 fn m(cpu_s: f64, epochs: Option<f64>) -> Measured {
-    Measured { cpu_s, epochs, step_share: None, refit: false }
+    Measured { cpu_s, epochs, step_share: None, refit: false, here: false }
 }
 
 /// As many groups as jobs: each job keeps to a group of its own, in method order (today's
@@ -50,6 +50,28 @@ fn estimates_prefer_the_same_robot_then_any_robot_then_any_method() {
     assert_eq!(estimate(&c, "hopper", "mix-first", cpu), None);
 }
 
+/// The same stage runs 1.4x longer on one EPYC kind than on the other: a median over this
+/// machine kind's runs alone, when it has any at that step of the fallback.
+#[test]
+fn estimates_prefer_runs_on_this_machine_kind() {
+    let mut c: HashMap<(String, String), Vec<Measured>> = HashMap::new();
+    let k = |r: &str, s: &str| (r.to_string(), s.to_string());
+    let here = |cpu_s: f64| Measured { here: true, ..m(cpu_s, None) };
+    c.insert(k("hopper", "mix"), vec![m(10.0, None), m(11.0, None), here(30.0)]);
+    c.insert(k("hopper", "cari/train"), vec![m(100.0, None), m(120.0, None)]);
+    c.insert(k("walker2d", "cari/train"), vec![here(500.0)]);
+    c.insert(k("walker2d", "romi/train"), vec![m(70.0, None), here(90.0), here(80.0)]);
+    let cpu = |m: &Measured| Some(m.cpu_s);
+    let at = |robot: &str, rel: &str| estimate_where(&c, robot, rel, &cpu);
+    assert_eq!(at("hopper", "mix"), Some(Estimate { value: 30.0, here: true }), "two runs elsewhere, one here");
+    // This robot's runs elsewhere come before another robot's here: a walker's train is no hopper's.
+    assert_eq!(at("hopper", "cari/train"), Some(Estimate { value: 120.0, here: false }));
+    assert_eq!(at("walker2d", "cari/train"), Some(Estimate { value: 500.0, here: true }));
+    assert_eq!(at("walker2d", "fomi/train"), Some(Estimate { value: 90.0, here: true }), "any method's, here");
+    assert_eq!(at("walker2d", "romi/train"), Some(Estimate { value: 90.0, here: true }));
+    assert_eq!(estimate(&c, "hopper", "mix", cpu), Some(30.0));
+}
+
 /// `--scale-from`: a stage measured at `local` costed at `long` by its work (DESIGN.md's
 /// profiles: 20k → 200k BCQ steps, 10 x 20 → 20 x 50 evaluation episodes, 200k → 800k
 /// imagined rows, 20k → 100k CVAE steps, the same 200k-row datasets, epoch cap 100 → 1000).
@@ -84,8 +106,13 @@ fn a_stage_measured_at_one_profile_is_scaled_to_another_by_its_work() {
     };
     let ((local, lt), (long, gt), (paper, pt)) = (cfg("local"), cfg("long"), cfg("paper"));
     let at = |rel: &str, m: Measured| scale_measured(&gt[rel], &long, &lt[rel], &local, &m);
-    let m =
-        |cpu_s: f64, epochs: Option<f64>, step_share: Option<f64>| Measured { cpu_s, epochs, step_share, refit: false };
+    let m = |cpu_s: f64, epochs: Option<f64>, step_share: Option<f64>| Measured {
+        cpu_s,
+        epochs,
+        step_share,
+        refit: false,
+        here: false,
+    };
     // Steps x10 for three quarters of the time, evaluation episodes x5 for the rest.
     assert_eq!(at("romi/train", m(100.0, None, Some(0.75))), Some((875.0, false)));
     assert_eq!(at("romi/train", m(100.0, None, None)), Some((1000.0, false)), "no split: all steps");
@@ -128,6 +155,7 @@ fn the_plan_costs_never_measured_stages_from_recorded_cells_apart() {
         why: "no output yet".into(),
         est_cpu_s: est,
         scaled: None,
+        elsewhere: false,
     };
     let cells = vec![
         CellPlan {
@@ -163,4 +191,9 @@ fn the_plan_costs_never_measured_stages_from_recorded_cells_apart() {
     assert!(text.contains("~30 core-min (+ ~1.5 core-h for 1 never-measured stage, from recorded cells)"), "{text}");
     assert!(text.contains("left: 2 cells, 3 stage runs, ~60 core-min") && text.contains("1 never measured"), "{text}");
     assert!(text.contains("costed from recorded cells: ~2.5 core-h (~1.2 h wall at 2 cells at once)"), "{text}");
+    assert!(!text.contains("other machines"), "every cost measured here: {text}");
+    let mut away = cells.clone();
+    away[1].pending[0].elsewhere = true;
+    let text = plan_text(&away, &plan);
+    assert!(text.contains("1 of the 2 costed stage runs from other machines' runs only (this one: "), "{text}");
 }
