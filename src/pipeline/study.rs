@@ -974,7 +974,7 @@ pub struct Measured {
     #[doc(hidden)]
     pub epochs: Option<f64>,
     /// Train stages: the share of the stage's time in gradient steps (the rest is
-    /// evaluation), from its manifest's `steps`, `train_steps_per_s` and `wall_s_with_eval`.
+    /// evaluation), from its manifest's `steps` and `train_steps_per_s` over its whole wall time.
     #[doc(hidden)]
     pub step_share: Option<f64>,
     /// A BMIL train stage that refits every epoch (its config has `refit`): tens of times the
@@ -984,6 +984,16 @@ pub struct Measured {
     /// Run on this machine kind: its manifest's `cpu` is this host's ([`super::host_cpu`]).
     #[doc(hidden)]
     pub here: bool,
+}
+
+/// A train stage's share of its wall time in gradient steps: `steps` at `steps_per_s` (over
+/// every attempt's steps) against the whole stage's wall time. That is the manifest's `wall_s`,
+/// which counts earlier attempts; its metric `wall_s_with_eval` counts only the last one, so a
+/// resumed stage read as all steps and no evaluation.
+#[doc(hidden)]
+pub fn step_share(steps: f64, steps_per_s: f64, wall_s_with_eval: f64, wall_s: f64) -> Option<f64> {
+    let wall = wall_s_with_eval.max(wall_s);
+    (steps_per_s > 0.0 && wall > 0.0).then(|| (steps / steps_per_s / wall).clamp(0.0, 1.0))
 }
 
 /// Every finished stage at `profile`, by (robot, stage dir relative to its seed dir). Reads
@@ -1003,7 +1013,7 @@ fn measured_costs(
             let epochs = m.metrics.get("epochs").and_then(|e| e.as_f64());
             let metric = |k: &str| m.metrics.get(k).and_then(|v| v.as_f64());
             let step_share = match (metric("steps"), metric("train_steps_per_s"), metric("wall_s_with_eval")) {
-                (Some(n), Some(r), Some(w)) if r > 0.0 && w > 0.0 => Some((n / r / w).clamp(0.0, 1.0)),
+                (Some(n), Some(r), Some(w)) => step_share(n, r, w, m.wall_s),
                 _ => None,
             };
             out.entry((robot.to_string(), rel)).or_default().push(Measured {

@@ -197,3 +197,14 @@ fn the_plan_costs_never_measured_stages_from_recorded_cells_apart() {
     let text = plan_text(&away, &plan);
     assert!(text.contains("1 of the 2 costed stage runs from other machines' runs only (this one: "), "{text}");
 }
+
+/// walker2d-medium-replay's `long` BCQ train, resumed at step 180 000: 200 000 steps at 25.95
+/// steps/s over every attempt (7 707 s), 8 491 s of wall time in all, 547 s in its last attempt.
+#[test]
+fn a_resumed_train_stage_shares_its_time_over_every_attempt() {
+    let share = step_share(200_000.0, 25.95, 547.0, 8491.0).unwrap();
+    assert!((share - 0.9077).abs() < 1e-3, "{share}");
+    // Not resumed: the two wall times differ by the stage's setup only.
+    assert_eq!(step_share(1000.0, 10.0, 200.0, 190.0), Some(0.5));
+    assert_eq!(step_share(1000.0, 0.0, 200.0, 200.0), None);
+}
