@@ -540,9 +540,9 @@ pub struct PendingStage {
     /// Why it would run.
     pub why: String,
     /// CPU seconds it should take: the median of the same stage measured at this profile in any
-    /// cell (same robot first, this machine kind's runs first), scaled by what an interrupted stage has left (a train or CVAE
-    /// stage its steps, a fit the epochs the measured fits took). `None` when no cell has run it
-    /// yet.
+    /// cell (same robot first, this machine kind's runs first), scaled by what an interrupted
+    /// stage has left (a train or CVAE stage its steps, a fit the epochs the measured fits
+    /// took). `None` when no cell has run it yet.
     pub est_cpu_s: Option<f64>,
     /// Set when `est_cpu_s` comes from another profile's measurements (`--scale-from`).
     pub scaled: Option<Scaled>,
@@ -865,9 +865,7 @@ pub fn plan_cells(plan: &StudyPlan, runs_dir: &Path) -> Result<Vec<CellPlan>> {
                         Status::Damaged(w) => format!("damaged: {}", w.first().map_or("", String::as_str)),
                     };
                     let refit = matches!(&p.task, Task::Train(super::task::TrainSpec::Bc { refit: Some(_), .. }));
-                    let first = estimate_where(&costs, robot, &rel, &|m| (m.refit == refit).then_some(m.cpu_s));
-                    let mut elsewhere = first.is_some_and(|e| !e.here);
-                    let mut est = first.map(|e| e.value);
+                    let mut est = estimate_where(&costs, robot, &rel, &|m| (m.refit == refit).then_some(m.cpu_s));
                     let mut scaled = None;
                     if est.is_none()
                         && let (Some((f, from_cfg, tasks)), Some(fc)) = (&from, &from_costs)
@@ -876,9 +874,7 @@ pub fn plan_cells(plan: &StudyPlan, runs_dir: &Path) -> Result<Vec<CellPlan>> {
                         let s = |m: &Measured| {
                             (m.refit == refit).then(|| scale_measured(&p.task, &cfg, ft, from_cfg, m)).flatten()
                         };
-                        let e = estimate_where(fc, robot, &rel, &|m| s(m).map(|x| x.0));
-                        elsewhere = e.is_some_and(|e| !e.here);
-                        est = e.map(|e| e.value);
+                        est = estimate_where(fc, robot, &rel, &|m| s(m).map(|x| x.0));
                         if est.is_some() {
                             let lower = estimate(fc, robot, &rel, |m| s(m).map(|x| f64::from(u8::from(x.1))));
                             scaled = Some(Scaled { from: f.clone(), lower_bound: lower.is_some_and(|b| b >= 0.5) });
@@ -901,7 +897,9 @@ pub fn plan_cells(plan: &StudyPlan, runs_dir: &Path) -> Result<Vec<CellPlan>> {
                         && let Some(step) = resumed_step(dir)
                     {
                         why = format!("resumes at step {step}/{total}");
-                        est = est.map(|e| e * (1.0 - step as f64 / total as f64).max(0.0));
+                        if let Some(e) = &mut est {
+                            e.value *= (1.0 - step as f64 / total as f64).max(0.0);
+                        }
                     }
                     // A fit's length depends on early stopping: scale by the epochs the measured
                     // fits of this stage took (at least one more epoch is left).
@@ -912,7 +910,9 @@ pub fn plan_cells(plan: &StudyPlan, runs_dir: &Path) -> Result<Vec<CellPlan>> {
                         why = format!("resumes at epoch {epoch}");
                         if let Some(total) = estimate(&costs, robot, &rel, |m| m.epochs).filter(|t| *t >= 1.0) {
                             why = format!("resumes at epoch {epoch}, measured fits took {total:.0}");
-                            est = est.map(|e| e * (total - epoch as f64).max(1.0) / total);
+                            if let Some(e) = &mut est {
+                                e.value *= (total - epoch as f64).max(1.0) / total;
+                            }
                         }
                     }
                     if spent > 0.0 && why.starts_with("resumes") {
@@ -927,11 +927,12 @@ pub fn plan_cells(plan: &StudyPlan, runs_dir: &Path) -> Result<Vec<CellPlan>> {
                     {
                         let left = spent * (total - done) as f64 / done as f64;
                         why = format!("{why}; ~{} left at its own rate", core_time(left));
-                        est = Some(left);
-                        elsewhere = false;
+                        // This checkout's own run: measured here.
+                        est = Some(Estimate { value: left, here: true });
                     }
-                    known_cpu_s += est.unwrap_or(0.0);
-                    pending.push(PendingStage { rel, why, est_cpu_s: est, scaled, elsewhere });
+                    let (est_cpu_s, elsewhere) = (est.map(|e| e.value), est.is_some_and(|e| !e.here));
+                    known_cpu_s += est_cpu_s.unwrap_or(0.0);
+                    pending.push(PendingStage { rel, why, est_cpu_s, scaled, elsewhere });
                 }
                 let unmeasured_cpu_s = pending
                     .iter()

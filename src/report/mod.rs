@@ -948,9 +948,7 @@ fn preset_section(
                         // One pair says more than the means only when a method has seeds
                         // outside it (three ROMI seeds against CABI's first).
                         let paired = paired_seeds(cells, v, a, b, *of_cell);
-                        let seeds_of = |m: &str| {
-                            cells.iter().filter(|c| c.variant == *v && c.method == m && c.tag.is_none()).count()
-                        };
+                        let seeds_of = |m: &str| get(v, m).map_or(0, |r| r.seeds);
                         let news = paired.len() >= 2 || seeds_of(a).max(seeds_of(b)) > paired.len();
                         let per_seed = if paired.is_empty() || !news {
                             String::new()

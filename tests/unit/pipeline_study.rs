@@ -106,13 +106,7 @@ fn a_stage_measured_at_one_profile_is_scaled_to_another_by_its_work() {
     };
     let ((local, lt), (long, gt), (paper, pt)) = (cfg("local"), cfg("long"), cfg("paper"));
     let at = |rel: &str, m: Measured| scale_measured(&gt[rel], &long, &lt[rel], &local, &m);
-    let m = |cpu_s: f64, epochs: Option<f64>, step_share: Option<f64>| Measured {
-        cpu_s,
-        epochs,
-        step_share,
-        refit: false,
-        here: false,
-    };
+    let m = |cpu_s: f64, epochs: Option<f64>, step_share: Option<f64>| Measured { step_share, ..m(cpu_s, epochs) };
     // Steps x10 for three quarters of the time, evaluation episodes x5 for the rest.
     assert_eq!(at("romi/train", m(100.0, None, Some(0.75))), Some((875.0, false)));
     assert_eq!(at("romi/train", m(100.0, None, None)), Some((1000.0, false)), "no split: all steps");
