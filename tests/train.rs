@@ -86,6 +86,10 @@ fn killed_training_resumes_to_the_same_result() {
     let best = |out: &'static str| [args(out), vec!["--reevaluate-best", "3"]].concat();
     t.ok(&best("a"));
     t.kill_after_first_save(&best("b"), "b");
+    // Stand in a long first attempt: the stage's manifest and its `wall_s_with_eval` (which
+    // `study --plan` splits into steps and evaluations) both count it.
+    let resume = t.resume_state("b").unwrap().parent().unwrap().to_path_buf();
+    std::fs::write(resume.join(cari::progress::ELAPSED_FILE), r#"{"wall_s": 1000.0, "cpu_s": 900.0}"#).unwrap();
     let log = t.ok(&best("b"));
     assert!(log.contains("resuming at step"), "{log}");
     let read = |f: &str| std::fs::read(t.path(f)).unwrap();
@@ -98,6 +102,9 @@ fn killed_training_resumes_to_the_same_result() {
     for k in ["reported_normalized_score", "reported_step", "reported_return_mean"] {
         assert!(ma[k].is_number() && ma[k] == mb[k], "{k}: {} vs {}", ma[k], mb[k]);
     }
+    let manifest: serde_json::Value = serde_json::from_slice(&read("b/manifest.json")).unwrap();
+    let (wall, with_eval) = (manifest["wall_s"].as_f64().unwrap(), mb["wall_s_with_eval"].as_f64().unwrap());
+    assert!((1000.0..1100.0).contains(&with_eval) && with_eval <= wall && wall < 1100.0, "{with_eval} {wall}");
     assert_eq!(ma["reported_rule"], "best-reevaluated");
     assert_eq!(ma["reported_episodes"], 3);
     // The kept step is the last evaluation scoring the curve's best (CDG's `>=`).

@@ -632,6 +632,9 @@ fn train_with(
     }
     use crate::envs::{Dynamics, EnvModel};
     let target = EnvModel::new(env, &Dynamics::default())?;
+    // Earlier attempts' wall time up to their last save, so `wall_s_with_eval` covers the
+    // whole stage as `train_steps_per_s` does (read before this attempt saves over it).
+    let before_s = resume.map_or(0.0, |d| crate::progress::spent_before(d).wall_s);
     let t0 = std::time::Instant::now();
     let state = resume.map(|d| d.join(RESUME_FILE));
     let curve = crate::agents::train::run(learner, real, source, &target, budget, seed, state.as_deref())?;
@@ -652,7 +655,7 @@ fn train_with(
         "imagined_rows": imagined.map_or(0, |t| t.len()),
         "final_normalized_score": last_norm, "best_normalized_score": curve.best_normalized(),
         "final_return_mean": last_ret, "train_steps_per_s": budget.steps as f64 / curve.train_s.max(1e-9),
-        "wall_s_with_eval": t0.elapsed().as_secs_f64(), "evaluations": curve.rows.len(),
+        "wall_s_with_eval": before_s + t0.elapsed().as_secs_f64(), "evaluations": curve.rows.len(),
     });
     if let Value::Object(o) = &mut m {
         o.extend(source.metrics());

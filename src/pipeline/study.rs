@@ -988,9 +988,10 @@ pub struct Measured {
 }
 
 /// A train stage's share of its wall time in gradient steps: `steps` at `steps_per_s` (over
-/// every attempt's steps) against the whole stage's wall time. That is the manifest's `wall_s`,
-/// which counts earlier attempts; its metric `wall_s_with_eval` counts only the last one, so a
-/// resumed stage read as all steps and no evaluation.
+/// every attempt's steps) against the whole stage's wall time: the larger of the manifest's
+/// `wall_s` and the metric `wall_s_with_eval`. Both count earlier attempts now; trains written
+/// before 2026-12-25 counted only the last attempt in the metric, so a resumed one read as all
+/// steps and no evaluation.
 #[doc(hidden)]
 pub fn step_share(steps: f64, steps_per_s: f64, wall_s_with_eval: f64, wall_s: f64) -> Option<f64> {
     let wall = wall_s_with_eval.max(wall_s);
