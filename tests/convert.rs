@@ -64,6 +64,12 @@ fn inspect_reads_hdf5_inputs_as_convert_does() {
     for k in ["rows", "episodes", "returns", "terminals", "timeouts", "columns", "observation_dims"] {
         assert_eq!(h5[k], pq[k], "{k}");
     }
+    let r = &pq["columns"]["rewards"];
+    let f = |k: &str| r[k].as_f64().unwrap_or_else(|| panic!("no {k}: {r}"));
+    assert!(
+        f("min") <= f("p0_1") && f("p0_1") <= f("mean") && f("mean") <= f("p99_9") && f("p99_9") <= f("max"),
+        "{r}"
+    );
     std::fs::write(t.path("bad.hdf5"), b"not an hdf5 file").unwrap();
     let e = t.fails(&["inspect", "bad.hdf5"]);
     assert!(e.contains("bad.hdf5"), "{e}");

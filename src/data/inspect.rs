@@ -8,28 +8,52 @@ use serde::Serialize;
 use std::collections::BTreeMap;
 use std::path::Path;
 
-/// min / mean / max of a column.
+/// min / mean / max of a column, and its 0.1 % and 99.9 % quantiles: imagined rows can hold a
+/// few values far outside the data (a reverse rollout drifting off), which the extremes show
+/// and the quantiles tell apart from a shifted bulk.
 #[derive(Debug, Clone, Serialize)]
 pub struct Range {
     /// Smallest value.
     pub min: f64,
+    /// 0.1 % quantile (linear between order statistics, as numpy's default).
+    pub p0_1: f64,
     /// Mean value.
     pub mean: f64,
+    /// 99.9 % quantile.
+    pub p99_9: f64,
     /// Largest value.
     pub max: f64,
 }
 
 impl Range {
-    fn of(v: impl Iterator<Item = f64>) -> Option<Range> {
-        let (mut lo, mut hi, mut s, mut n) = (f64::INFINITY, f64::NEG_INFINITY, 0.0, 0usize);
-        for x in v {
+    fn of(mut v: Vec<f64>) -> Option<Range> {
+        let n = v.len();
+        if n == 0 {
+            return None;
+        }
+        let (mut lo, mut hi, mut s) = (f64::INFINITY, f64::NEG_INFINITY, 0.0);
+        for &x in &v {
             lo = lo.min(x);
             hi = hi.max(x);
             s += x;
-            n += 1;
         }
-        (n > 0).then(|| Range { min: lo, mean: s / n as f64, max: hi })
+        let (p0_1, p99_9) = (quantile(&mut v, 0.001), quantile(&mut v, 0.999));
+        Some(Range { min: lo, p0_1, mean: s / n as f64, p99_9, max: hi })
     }
+}
+
+/// The `q` quantile of `v` (non-empty), interpolated linearly between the two order statistics
+/// around `q·(n − 1)`; reorders `v` (two selections, no full sort).
+#[doc(hidden)]
+pub fn quantile(v: &mut [f64], q: f64) -> f64 {
+    let pos = q.clamp(0.0, 1.0) * (v.len() - 1) as f64;
+    let (i, frac) = (pos.floor() as usize, pos - pos.floor());
+    let (_, &mut a, rest) = v.select_nth_unstable_by(i, f64::total_cmp);
+    if frac == 0.0 || rest.is_empty() {
+        return a;
+    }
+    let b = rest.iter().copied().min_by(f64::total_cmp).unwrap_or(a);
+    a + (b - a) * frac
 }
 
 /// What `cari inspect` reports.
@@ -55,9 +79,9 @@ pub struct Summary {
     pub domains: BTreeMap<String, usize>,
     /// Rows per hive partition `source=...` (D_total directories).
     pub partitions: BTreeMap<String, usize>,
-    /// Per column: min/mean/max over all entries.
+    /// Per column: min, quantiles, mean and max over all entries.
     pub columns: BTreeMap<String, Range>,
-    /// Per observation dimension: min/mean/max.
+    /// Per observation dimension: the same.
     pub observation_dims: Vec<Range>,
 }
 
@@ -135,9 +159,9 @@ pub fn inspect(path: &Path) -> Result<Summary> {
             }
         }
     }
-    s.returns = Range::of(returns.into_iter());
-    s.columns = vals.into_iter().filter_map(|(k, v)| Range::of(v.into_iter()).map(|r| (k, r))).collect();
-    s.observation_dims = per_dim.into_iter().filter_map(|v| Range::of(v.into_iter())).collect();
+    s.returns = Range::of(returns);
+    s.columns = vals.into_iter().filter_map(|(k, v)| Range::of(v).map(|r| (k, r))).collect();
+    s.observation_dims = per_dim.into_iter().filter_map(Range::of).collect();
     Ok(s)
 }
 
@@ -157,9 +181,13 @@ impl std::fmt::Display for Summary {
             let p: Vec<String> = self.partitions.iter().map(|(k, v)| format!("source={k}: {v}")).collect();
             writeln!(f, "partitions {}", p.join("  "))?;
         }
-        writeln!(f, "{:<18} {:>14} {:>14} {:>14}", "column", "min", "mean", "max")?;
+        writeln!(f, "{:<18} {:>14} {:>14} {:>14} {:>14} {:>14}", "column", "min", "p0.1", "mean", "p99.9", "max")?;
         for (k, r) in &self.columns {
-            writeln!(f, "{:<18} {:>14.5} {:>14.5} {:>14.5}", k, r.min, r.mean, r.max)?;
+            writeln!(
+                f,
+                "{:<18} {:>14.5} {:>14.5} {:>14.5} {:>14.5} {:>14.5}",
+                k, r.min, r.p0_1, r.mean, r.p99_9, r.max
+            )?;
         }
         Ok(())
     }

@@ -20,6 +20,7 @@ mod agents_sac;
 mod agents_td3bc;
 mod behavior;
 mod data_generate;
+mod data_inspect;
 mod data_mix;
 mod envs;
 mod envs_dynamics;
