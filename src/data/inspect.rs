@@ -49,9 +49,11 @@ pub fn quantile(v: &mut [f64], q: f64) -> f64 {
     let pos = q.clamp(0.0, 1.0) * (v.len() - 1) as f64;
     let (i, frac) = (pos.floor() as usize, pos - pos.floor());
     let (_, &mut a, rest) = v.select_nth_unstable_by(i, f64::total_cmp);
-    if frac == 0.0 || rest.is_empty() {
+    // Exact order statistic: no interpolation (an infinite neighbour would make it NaN).
+    if frac == 0.0 {
         return a;
     }
+    // The next order statistic is the smallest value above the i-th.
     let b = rest.iter().copied().min_by(f64::total_cmp).unwrap_or(a);
     a + (b - a) * frac
 }
