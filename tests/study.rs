@@ -139,6 +139,13 @@ fn study_then_report_with_tables_plots_and_the_horizon_ablation() {
     assert!(String::from_utf8_lossy(&o.stdout).contains("done: hopper-medium/bcq/seed1"));
     assert!(t.path("data/runs/hopper-medium/smoke/seed1/bcq/train/manifest.json").is_file());
 
+    // A mistyped profile names the ones that have cells, and writes nothing.
+    let err = t.fails(&["report", "--profile", "smokey", "--out", "report-typo"]);
+    assert!(
+        err.contains("no finished cells for profile `smokey`") && err.contains("profiles with cells: smoke"),
+        "{err}"
+    );
+    assert!(!t.path("report-typo").exists(), "no partial output");
     t.ok(&["report", "--profile", "smoke"]);
     let md = std::fs::read_to_string(t.path("report/table1.md")).unwrap();
     assert!(md.contains("| hopper-medium |") && md.contains("(46.3 ± 0.9)"), "paper's CARI number beside ours:\n{md}");

@@ -263,7 +263,7 @@ impl Cell {
 pub fn collect_all(runs: &Path, results: &Path, profile: &str, check: Option<PlanCheck>) -> Result<Vec<Cell>> {
     let recs = record::all(results, profile)?;
     let mut external = BTreeMap::new();
-    let mut cells = if runs.is_dir() || recs.is_empty() { collect(runs, profile, check)? } else { Vec::new() };
+    let mut cells = if runs.is_dir() { collect(runs, profile, check)? } else { Vec::new() };
     for (dir, r) in &recs {
         let mut c = Cell::from_record(dir, r, &mut external);
         if !cells.iter().any(|x| x.identity() == c.identity()) {
@@ -278,7 +278,44 @@ pub fn collect_all(runs: &Path, results: &Path, profile: &str, check: Option<Pla
     // One order whatever each cell was read from, so a report regenerated on a fresh clone
     // (records only) lists its rows as the one made beside the run dirs did.
     cells.sort_by(|a, b| a.identity().cmp(&b.identity()));
+    if cells.is_empty() {
+        return Err(no_cells(runs, results, profile));
+    }
     Ok(cells)
+}
+
+/// The profiles with cells in either place (records under `results/<profile>/`, seed dirs under
+/// `runs/<variant>/<profile>/`, finished or not), sorted: what a user who mistyped `--profile` meant.
+#[doc(hidden)]
+pub fn profiles_with_cells(runs: &Path, results: &Path) -> Vec<String> {
+    let name = |p: &Path| p.file_name().and_then(|n| n.to_str()).map(str::to_string);
+    let mut out: BTreeSet<String> = crate::pipeline::subdirs(results)
+        .iter()
+        .filter_map(|p| name(p))
+        .filter(|p| record::all(results, p).is_ok_and(|r| !r.is_empty()))
+        .collect();
+    for v in crate::pipeline::subdirs(runs) {
+        let is_seed =
+            |d: &PathBuf| name(d).is_some_and(|n| n.strip_prefix("seed").is_some_and(|k| k.parse::<u64>().is_ok()));
+        let cells = |p: &&PathBuf| crate::pipeline::subdirs(p).iter().any(is_seed);
+        out.extend(crate::pipeline::subdirs(&v).iter().filter(cells).filter_map(|p| name(p)));
+    }
+    out.into_iter().collect()
+}
+
+/// "No finished cells", naming where it looked and which profiles do have cells.
+fn no_cells(runs: &Path, results: &Path, profile: &str) -> Error {
+    let have = profiles_with_cells(runs, results);
+    let have = if have.is_empty() {
+        "none has any: run `cari study` or `make table` first".to_string()
+    } else {
+        format!("profiles with cells: {}", have.join(", "))
+    };
+    Error::Invalid(format!(
+        "no finished cells for profile `{profile}` under {} or {} ({have})",
+        results.display(),
+        runs.display()
+    ))
 }
 
 /// What the report checks cells against: the `pipelines/` directory and the `--set` overrides
@@ -590,7 +627,6 @@ fn fmt_ms(m: f64, s: f64, seeds: usize) -> String {
 /// Superseded cells (`Cell::stale`) are listed with their scores in their own section and in
 /// `cells.csv`, and kept out of the table, the orderings and the plots.
 pub fn write(all: &[Cell], profile: &str, out: &Path) -> Result<Vec<Row>> {
-    std::fs::create_dir_all(out).at(out)?;
     let (fresh, stale): (Vec<Cell>, Vec<Cell>) = all.iter().cloned().partition(|c| c.stale.is_none());
     let cells = &fresh[..];
     let rows = table(cells);
@@ -602,6 +638,8 @@ pub fn write(all: &[Cell], profile: &str, out: &Path) -> Result<Vec<Row>> {
         };
         return Err(Error::Invalid(format!("no finished cells for profile `{profile}`{why}")));
     }
+    // After the check: a report that cannot be written leaves no empty dir behind.
+    std::fs::create_dir_all(out).at(out)?;
     let mut md = String::new();
     let seeds: BTreeSet<u64> = cells.iter().map(|c| c.seed).collect();
     let _ = writeln!(md, "# Table 1 — profile `{profile}`\n");
