@@ -207,6 +207,19 @@ fn config_rules_across_fields_name_both() {
     a[0] = "status";
     let out = t.ok(&a);
     assert!(out.contains("fit-model-reverse-context-w64-m5e3"), "{out}");
+    // The data-range switch is read by the model-rollout methods only: CABI's own rollouts
+    // would ignore it, so it is refused there by name; a negative margin is refused by range.
+    let mut a = base.to_vec();
+    a.extend(["imagine.data_range_margin=0.1", "--method", "cabi"]);
+    let err = t.fails(&a);
+    assert!(err.contains("`imagine.data_range_margin`") && err.contains("romi, cari, fomi"), "{err}");
+    let mut a = base.to_vec();
+    a.push("imagine.data_range_margin=-0.5");
+    assert!(t.fails(&a).contains("`imagine.data_range_margin`"));
+    let mut a = base.to_vec();
+    a.extend(["imagine.data_range_margin=0.1", "--method", "romi"]);
+    a[0] = "status";
+    t.ok(&a);
     // A seed past what TOML holds is refused by name, not wrapped to a negative number.
     let err = t.fails(&["pipeline", "--config-dir", cfg.to_str().unwrap(), "--seed", "18446744073709551615"]);
     assert!(err.contains("--seed") && err.contains("`seed`"), "{err}");
@@ -411,6 +424,8 @@ const FLAG_ZERO_OK: &[&str] = &[
     "--eta",
     "--noise-std",
     "--noise-scale",
+    // Keep imagined steps inside the data's own range, no wider.
+    "--data-range-margin",
     "--stop-at-return",
     // A return to match: walker2d-random's episodes average 0.9 and go down to −16.
     "--target-return",

@@ -130,6 +130,33 @@ for name in ("r1", "rt"):
     print(name, int(term.sum()))
 "#,
     );
+    // The data-range deviation (`--data-range-margin`, `imagine.data_range_margin`): with a
+    // margin of 0 every stored state and reward lies in the start rows' range (the raw reverse
+    // rollouts above leave it: velocities past ±10), and the manifest counts what it dropped.
+    t.ok(&[&a[..], &["--rows", "3000", "--chunk", "200", "--data-range-margin", "0", "--out", "rr"]].concat());
+    let inside = t.py_code(
+        r#"
+import numpy as np, polars as pl
+real = pl.read_parquet("t.parquet")
+states = np.concatenate([real["observations"].to_numpy(), real["next_observations"].to_numpy()])
+lo, hi = states.min(0), states.max(0)
+rlo, rhi = real["rewards"].min(), real["rewards"].max()
+for name in ("r1", "rr"):
+    d = pl.read_parquet(f"{name}/source=imagined/part-00000.parquet")
+    s = np.concatenate([d["observations"].to_numpy(), d["next_observations"].to_numpy()])
+    r = d["rewards"].to_numpy()
+    print(name, d.height, bool(((s >= lo) & (s <= hi)).all() and ((r >= rlo) & (r <= rhi)).all()))
+"#,
+    );
+    assert!(inside.contains("r1 3000 False") && inside.contains("rr 3000 True"), "{inside}");
+    let m: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(t.path("rr/manifest.json")).unwrap()).unwrap();
+    let dropped = m["metrics"]["out_of_range"].as_u64().unwrap_or(0);
+    assert!(dropped > 0 && m["metrics"]["cut_short"].as_u64().unwrap_or(0) >= dropped, "{}", m["metrics"]);
+    assert!(cfg("rr").contains("\"data_range_margin\": 0.0") && !cfg("r1").contains("data_range_margin"));
+    let r1: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(t.path("r1/manifest.json")).unwrap()).unwrap();
+    assert!(r1["metrics"].get("out_of_range").is_none(), "off: no such metric");
     // CDG's reverse starts (`--reverse-from-state`, `imagine.reverse_start = "state"`): a
     // rollout's first row ends in a dataset state s, not a next state s′.
     t.ok(&[&a[..], &["--rows", "3000", "--chunk", "200", "--reverse-from-state", "--out", "rs"]].concat());

@@ -44,6 +44,14 @@ pub struct ImagineConfig {
     /// clip. Absent from the stage config when off, so existing cells keep their cache key.
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub clip_obs: bool,
+    /// Drop a predicted step whose new state or reward lies outside the start rows' range
+    /// (per state dimension over s and s′, and the reward's), widened on each side by this
+    /// fraction of that range, and end its rollout there. A deviation for asking whether the
+    /// rows that drift far from the data cost a method its score: ROMI's and CDG's code keep
+    /// every finite row (`cari/utils/model_utils.py` `model_rollout`). Absent when unset, so
+    /// existing cells keep their key.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub data_range_margin: Option<f64>,
     /// Reverse rollouts continue one step past an unhealthy predicted earlier state and store
     /// it as a terminal row, as CDG does (`pipeline::config::MethodImagine::terminal_step`).
     /// Absent from the stage config when off (existing cells keep their key).
@@ -71,8 +79,12 @@ pub struct RolloutStats {
     pub rows: usize,
     /// Rollouts started.
     pub rollouts: usize,
-    /// Rollouts stopped before the horizon by the termination function.
+    /// Rollouts stopped before the horizon by the termination function (or by
+    /// [`ImagineConfig::data_range_margin`]).
     pub cut_short: usize,
+    /// Predicted steps dropped for leaving the data's range ([`ImagineConfig::data_range_margin`]).
+    #[serde(default)]
+    pub out_of_range: usize,
     /// Reward range.
     pub reward_min: f32,
     /// Reward range.
@@ -81,6 +93,44 @@ pub struct RolloutStats {
     pub state_min: f32,
     /// Largest imagined state value.
     pub state_max: f32,
+}
+
+/// The box [`ImagineConfig::data_range_margin`] keeps imagined steps in: per state dimension
+/// (over every s and s′ of the start rows) and for the reward, [min − m·w, max + m·w] with w
+/// the range's width.
+#[derive(Debug, Clone, PartialEq)]
+pub struct DataBounds {
+    /// Per state dimension: (lowest, highest) allowed.
+    pub state: Vec<(f32, f32)>,
+    /// The reward's (lowest, highest) allowed.
+    pub reward: (f32, f32),
+}
+
+impl DataBounds {
+    /// The bounds of `data`'s states and rewards widened by `margin` of each range.
+    pub fn of(data: &Transitions, margin: f64) -> Self {
+        let widen = |lo: f32, hi: f32| {
+            let w = (f64::from(hi) - f64::from(lo)) * margin;
+            ((f64::from(lo) - w) as f32, (f64::from(hi) + w) as f32)
+        };
+        let mut state = vec![(f32::INFINITY, f32::NEG_INFINITY); data.obs_dim];
+        for i in 0..data.len() {
+            for s in [data.obs(i), data.next_obs(i)] {
+                for (b, &v) in state.iter_mut().zip(s) {
+                    *b = (b.0.min(v), b.1.max(v));
+                }
+            }
+        }
+        let (rlo, rhi) =
+            data.rewards.iter().fold((f32::INFINITY, f32::NEG_INFINITY), |(a, b), &r| (a.min(r), b.max(r)));
+        DataBounds { state: state.into_iter().map(|(lo, hi)| widen(lo, hi)).collect(), reward: widen(rlo, rhi) }
+    }
+
+    /// Whether a predicted reward and state lie inside.
+    pub fn holds(&self, reward: f32, state: &[f32]) -> bool {
+        let inside = |(lo, hi): (f32, f32), v: f32| lo <= v && v <= hi;
+        inside(self.reward, reward) && self.state.iter().zip(state).all(|(&b, &v)| inside(b, v))
+    }
 }
 
 /// Draws `n` indices ∝ `cdf` increments.
@@ -107,6 +157,7 @@ fn chunk(
     env: EnvName,
     dir: Direction,
     cfg: &ImagineConfig,
+    bounds: Option<&DataBounds>,
     seed: u64,
     k: u64,
 ) -> (Transitions, RolloutStats) {
@@ -163,6 +214,11 @@ fn chunk(
             let done = !env.obs_is_healthy(later);
             let rew = sample[0];
             if !(rew.is_finite() && other.iter().all(|v| v.is_finite())) {
+                st.cut_short += 1;
+                continue;
+            }
+            if bounds.is_some_and(|b| !b.holds(rew, &other)) {
+                st.out_of_range += 1;
                 st.cut_short += 1;
                 continue;
             }
@@ -251,6 +307,7 @@ impl RolloutStats {
     fn absorb(&mut self, s: &RolloutStats) {
         self.rollouts += s.rollouts;
         self.cut_short += s.cut_short;
+        self.out_of_range += s.out_of_range;
         self.reward_min = self.reward_min.min(s.reward_min);
         self.reward_max = self.reward_max.max(s.reward_max);
         self.state_min = self.state_min.min(s.state_min);
@@ -403,7 +460,16 @@ pub fn imagine(
     if acc <= 0.0 {
         return Err(Error::Invalid("imagine: no start state has positive weight".into()));
     }
+    let bounds = match cfg.data_range_margin {
+        Some(m) if !(m.is_finite() && m >= 0.0) => {
+            return Err(Error::Invalid(format!(
+                "imagine: data_range_margin must be a finite number ≥ 0 (a fraction of each range), got {m}"
+            )));
+        }
+        Some(m) => Some(DataBounds::of(data, m)),
+        None => None,
+    };
     run_waves(data.obs_dim, data.act_dim, cfg.target_rows, |k| {
-        chunk(data, &weights, &cdf, model, policy, env, dir, cfg, seed, k)
+        chunk(data, &weights, &cdf, model, policy, env, dir, cfg, bounds.as_ref(), seed, k)
     })
 }

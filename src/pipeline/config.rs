@@ -317,6 +317,12 @@ pub struct MethodImagine {
     /// Clip imagined velocities to the observation space (fidelity switch; ROMI/CDG: off).
     #[serde(default)]
     pub clip_obs: bool,
+    /// A deviation in no preset (ROMI's and CDG's code keep every finite row): drop an imagined
+    /// step whose state or reward leaves the start rows' range, per dimension, by more than this
+    /// fraction of that range, and end its rollout there (`ImagineConfig::data_range_margin`).
+    /// Model-rollout methods only (ROMI, CARI, FOMI). Unset: off.
+    #[serde(default)]
+    pub data_range_margin: Option<f64>,
     /// Where rollouts start: the mix the model was fitted on (ours) or the full target dataset
     /// with its own return weights (CDG's ROMI/CARI/FOMI, `train_bcq_cari.py:117-128,162-164`).
     #[serde(default)]
@@ -861,6 +867,7 @@ impl PipelineConfig {
             target_rows: self.budget.imagine_rows,
             weighted_starts: im.weighted_starts,
             clip_obs: im.clip_obs,
+            data_range_margin: im.data_range_margin,
             terminal_step: im.terminal_step,
             reverse_from_state: im.reverse_start == ReverseStart::State,
         })
@@ -1128,6 +1135,7 @@ pub const FIELD_RANGES: &[(&str, Range)] = &[
     ("imagine.horizon.hopper", Range::Int { min: 1, max: 1000 }),
     ("imagine.horizon.walker2d", Range::Int { min: 1, max: 1000 }),
     ("imagine.chunk", count()),
+    ("imagine.data_range_margin", Range::Float { min: 0.0, open_min: false, max: 1e6 }),
     ("cabi.top_k", fraction()),
     ("cabi.reward_penalty", weight()),
     ("bmil.noise_scale", weight()),
@@ -1665,6 +1673,20 @@ pub fn resolve(req: &ConfigRequest) -> Result<(PipelineConfig, toml::Table)> {
         }
     })?;
     check_shifts(&mut cfg, &mut t, &origins, &last)?;
+    // CABI's and BMIL's rollouts have their own loops, which do not read it: refused rather
+    // than a setting that changes the stage key and nothing else.
+    if cfg.imagine.as_ref().is_some_and(|i| i.data_range_margin.is_some()) && (cfg.cabi.is_some() || cfg.bmil.is_some())
+    {
+        let from = origins.get("imagine.data_range_margin").cloned().unwrap_or_else(|| last.display().to_string());
+        return Err(Error::Config {
+            file: from.into(),
+            msg: format!(
+                "`imagine.data_range_margin`: method `{}` imagines with its own rollouts, which do not read it; \
+                 it applies to the model-rollout methods (romi, cari, fomi)",
+                req.method
+            ),
+        });
+    }
     Ok((cfg, t))
 }
 

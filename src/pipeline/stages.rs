@@ -271,12 +271,17 @@ pub fn imagine(
         stats.reward_max,
         shards.len()
     );
-    Ok(json!({
+    let mut m = json!({
         "direction": direction, "policy": if cvae.is_some() { "cvae" } else { "uniform" },
         "rows": stats.rows, "rollouts": stats.rollouts, "cut_short": stats.cut_short,
         "rows_per_horizon_step": by_h, "reward_min": stats.reward_min, "reward_max": stats.reward_max,
         "state_min": stats.state_min, "state_max": stats.state_max, "shards": shards,
-    }))
+    });
+    if cfg.data_range_margin.is_some() {
+        m["out_of_range"] = json!(stats.out_of_range);
+        tracing::info!("imagine: {} predicted steps dropped outside the data's range", stats.out_of_range);
+    }
+    Ok(m)
 }
 
 /// Writes imagined rows as `source=imagined/part-NNNNN.parquet` shards; returns per-shard

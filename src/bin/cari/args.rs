@@ -333,6 +333,11 @@ pub struct ImagineArgs {
     /// Clip imagined velocities to the observation space (±10), as the env does.
     #[arg(long)]
     pub clip_obs: bool,
+    /// Drop an imagined step whose state or reward leaves the data's range by more than this
+    /// fraction of it, ending its rollout (`imagine.data_range_margin`; a deviation from
+    /// ROMI's and CDG's code, which keep every finite row).
+    #[arg(value_parser = weight, allow_hyphen_values = true, long)]
+    pub data_range_margin: Option<f32>,
     /// Reverse rollouts: continue one step past an unhealthy predicted earlier state and store
     /// it as a terminal row (CDG's rollouts; `imagine.terminal_step` in the config).
     #[arg(long)]

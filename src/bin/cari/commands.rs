@@ -509,6 +509,7 @@ fn imagine(a: ImagineArgs) -> Result<()> {
         target_rows: a.rows.expect("clap requires --rows without --noise-scale"),
         weighted_starts: !a.uniform_starts,
         clip_obs: a.clip_obs,
+        data_range_margin: a.data_range_margin.map(f64::from),
         terminal_step: a.terminal_step,
         reverse_from_state: a.reverse_from_state,
     };
