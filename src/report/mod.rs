@@ -284,22 +284,20 @@ pub fn collect_all(runs: &Path, results: &Path, profile: &str, check: Option<Pla
     Ok(cells)
 }
 
+/// The seed a cell's `seed<k>` dir names, if it is one.
+fn seed_of_dir(dir: &Path) -> Option<u64> {
+    dir.file_name()?.to_str()?.strip_prefix("seed")?.parse().ok()
+}
+
 /// The profiles with cells in either place (records under `results/<profile>/`, seed dirs under
 /// `runs/<variant>/<profile>/`, finished or not), sorted: what a user who mistyped `--profile` meant.
-#[doc(hidden)]
-pub fn profiles_with_cells(runs: &Path, results: &Path) -> Vec<String> {
-    let name = |p: &Path| p.file_name().and_then(|n| n.to_str()).map(str::to_string);
-    let mut out: BTreeSet<String> = crate::pipeline::subdirs(results)
-        .iter()
-        .filter_map(|p| name(p))
-        .filter(|p| record::all(results, p).is_ok_and(|r| !r.is_empty()))
-        .collect();
-    for v in crate::pipeline::subdirs(runs) {
-        let is_seed =
-            |d: &PathBuf| name(d).is_some_and(|n| n.strip_prefix("seed").is_some_and(|k| k.parse::<u64>().is_ok()));
-        let cells = |p: &&PathBuf| crate::pipeline::subdirs(p).iter().any(is_seed);
-        out.extend(crate::pipeline::subdirs(&v).iter().filter(cells).filter_map(|p| name(p)));
-    }
+fn profiles_with_cells(runs: &Path, results: &Path) -> Vec<String> {
+    let sub = crate::pipeline::subdirs;
+    let name = |p: &PathBuf| p.file_name().and_then(|n| n.to_str()).map(str::to_string);
+    let recorded = sub(results).into_iter().filter_map(|p| name(&p));
+    let mut out: BTreeSet<String> = recorded.filter(|p| record::all(results, p).is_ok_and(|r| !r.is_empty())).collect();
+    let has_seeds = |p: &PathBuf| sub(p).iter().any(|d| seed_of_dir(d).is_some());
+    out.extend(sub(runs).iter().flat_map(|v| sub(v)).filter(has_seeds).filter_map(|p| name(&p)));
     out.into_iter().collect()
 }
 
@@ -399,11 +397,7 @@ pub fn collect(runs: &Path, profile: &str, check: Option<PlanCheck>) -> Result<V
             continue;
         }
         for sdir in rd(&pdir) {
-            let Some(seed) =
-                sdir.file_name().and_then(|n| n.to_str()).and_then(|n| n.strip_prefix("seed")?.parse().ok())
-            else {
-                continue;
-            };
+            let Some(seed) = seed_of_dir(&sdir) else { continue };
             // The method's own learner in `<method>/train`, others in `<method>/train-<learner>`.
             let trains = rd(&sdir).into_iter().flat_map(|m| {
                 rd(&m).into_iter().filter(|t| {
